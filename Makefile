@@ -1,0 +1,39 @@
+# Two commands on a fresh machine with Python 3.11+ and pip: `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+# CPU build of torch; override (e.g. `make test TORCH_VERSION=2.14.1`) to use another.
+TORCH_VERSION ?= 2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+DEMO_OUT ?= runs/demo
+
+.PHONY: install test demo bench reproduce reproduce-quick clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install "torch==$(TORCH_VERSION)"
+	$(PY) -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: install
+	$(PY) -m pytest -q
+
+demo: install
+	$(VENV)/bin/torch-mppi-cbf run --scenario single --controller mppi-cbf \
+		--samples 200 --horizon 20 --seeds 0:3 --out $(DEMO_OUT)
+
+bench: install
+	$(PY) -m pip install -e ".[bench]"
+	$(PY) scripts/bench_solver.py
+	$(PY) scripts/bench_controllers.py
+
+reproduce: install
+	$(PY) scripts/reproduce_paper.py
+
+clean:
+	rm -rf $(VENV) *.egg-info

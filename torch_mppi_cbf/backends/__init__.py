@@ -1,0 +1,1 @@
+"""Solver backends of the safe-distribution program, one per file, chosen by name."""
