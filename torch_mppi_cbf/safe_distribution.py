@@ -226,7 +226,8 @@ class SafeDistributionLayer(nn.Module):
 
     def _prepare(self, A, b, mu0, P0, c, delta, validate):
         if not isinstance(A, torch.Tensor) or not A.is_floating_point():
-            raise ValueError(f"A: expected a floating-point torch.Tensor of shape (B, {self.J}, {self.m}), got {type(A).__name__}")
+            got = f"dtype {A.dtype}" if isinstance(A, torch.Tensor) else type(A).__name__
+            raise ValueError(f"A: expected a floating-point torch.Tensor of shape (B, {self.J}, {self.m}), got {got}")
         dtype, device = A.dtype, A.device
         if A.dim() != 3 or A.shape[1:] != (self.J, self.m):
             raise ValueError(f"A: expected shape (B, {self.J}, {self.m}), got {_shape(A)}")
@@ -244,8 +245,10 @@ class SafeDistributionLayer(nn.Module):
         P0 = _as_tensor("P0", P0, dtype, device)
         if P0.shape not in ((self.m, self.m), (B, self.m, self.m)):
             raise ValueError(f"P0: expected shape ({self.m}, {self.m}) or ({B}, {self.m}, {self.m}), got {_shape(P0)}")
+        if c is None or validate:
+            c_default = chance_constant(delta)  # validates delta even when c is given
         if c is None:
-            c = chance_constant(delta)
+            c = c_default
         elif validate and not isinstance(c, torch.Tensor):
             if not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
                 raise ValueError(f"c: expected a finite float > 0, got {c!r}")
@@ -325,6 +328,8 @@ def solve_safe_distribution(
     _check_choice("norm", norm, NORMS)
     _check_choice("backend", backend, BACKENDS)
     chance_constant(delta)  # validates delta even when c is given
+    if not (isinstance(slack_penalty, (int, float)) and math.isfinite(slack_penalty) and slack_penalty > 0):
+        raise ValueError(f"slack_penalty: expected a finite float > 0, got {slack_penalty!r}")
     if not isinstance(A, torch.Tensor) or A.dim() != 3:
         raise ValueError(f"A: expected a tensor of shape (B, J, m), got {_shape(A) if isinstance(A, torch.Tensor) else type(A).__name__}")
     m, J = int(A.shape[2]), int(A.shape[1])

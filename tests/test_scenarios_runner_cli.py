@@ -1,0 +1,445 @@
+"""Scenarios, the episode runner, TensorBoard logging, plotting and the command line (paper Sec. V)."""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import re
+import statistics
+from dataclasses import dataclass
+
+import pytest
+import torch
+from torch import nn
+
+from torch_mppi_cbf import cli
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.costs import GoalCost
+from torch_mppi_cbf.dynamics import Unicycle
+from torch_mppi_cbf.plotting import plot_costs, plot_samples, plot_trajectories
+from torch_mppi_cbf.runner import EpisodeResult, build_controller, run_episode
+from torch_mppi_cbf.scenarios import Scenario, narrow, single
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# ----------------------------------------------------------------------------- stand-in controller
+@dataclass
+class _Diag:
+    """Diagnostics in the contract's shape (single environment)."""
+
+    states: torch.Tensor  # (K, T+1, n)
+    costs: torch.Tensor  # (K,)
+    weights: torch.Tensor  # (K,)
+    ess: torch.Tensor  # ()
+    safe_fraction: torch.Tensor  # ()
+
+
+class ProportionalController(nn.Module):
+    """Turn towards the goal and drive at ``v_des`` (slower near it); fake ``last`` diagnostics.
+
+    ``noise`` > 0 adds generator noise to the action so seeding can be observed; ``nan_at`` returns a
+    NaN action at that call.
+    """
+
+    def __init__(self, scenario: Scenario, K: int = 6, T: int = 4, noise: float = 0.0, nan_at: int | None = None):
+        super().__init__()
+        self.goal = scenario.goal_tensor()
+        self.v_des, self.K, self.T, self.noise, self.nan_at = scenario.v_des, K, T, noise, nan_at
+        self.generator = torch.Generator().manual_seed(12345)
+        self.calls = 0
+        self.resets = 0
+        self.last = None
+
+    def reset(self, seed: int | None = None) -> None:
+        self.resets += 1
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        e = self.goal - x[:2]
+        dist = torch.linalg.vector_norm(e)
+        err = torch.atan2(e[1], e[0]) - x[2]
+        err = torch.atan2(err.sin(), err.cos())
+        u = torch.stack((torch.clamp(4.0 * dist, max=self.v_des), 8.0 * err))
+        u = u + self.noise * torch.randn(2, generator=self.generator, dtype=u.dtype)
+        states = x.expand(self.K, self.T + 1, 3) + torch.linspace(0, 1, self.K)[:, None, None]
+        self.last = _Diag(states=states, costs=torch.arange(self.K, dtype=torch.float64) + self.calls,
+                          weights=torch.full((self.K,), 1.0 / self.K), ess=torch.tensor(0.5 * self.K),
+                          safe_fraction=torch.tensor(0.25 + 0.5 * (self.calls % 2)))
+        if self.calls == self.nan_at:
+            u = torch.full_like(u, math.nan)
+        self.calls += 1
+        return u
+
+
+class ListWriter:
+    """Collects ``add_scalar`` calls (the SummaryWriter subset run_episode uses)."""
+
+    def __init__(self):
+        self.scalars: dict[str, list[tuple[int, float]]] = {}
+
+    def add_scalar(self, tag, value, step):
+        self.scalars.setdefault(tag, []).append((step, value))
+
+
+def _open_scenario(**kw) -> Scenario:
+    base = dict(start=(0.0, 0.0, 0.0), goal=(2.0, 1.0), obstacles=[(5.0, 5.0, 0.5)])
+    base.update(kw)
+    return Scenario(**base)
+
+
+# ----------------------------------------------------------------------------- scenarios
+def test_scenario_json_round_trip(tmp_path):
+    for s in (single(), narrow(0.1), Scenario(start=[1, 2, 0.3], goal=[-1, 4], obstacles=[[0, 0, 1], [3, 1, 0.2]],
+                                               v_des=1.5, dt=0.1, goal_tolerance=0.2, max_steps=17)):
+        path = tmp_path / "s.json"
+        s.to_json(path)
+        back = Scenario.from_json(path)
+        assert back == s
+        data = json.loads(path.read_text())
+        assert sorted(data) == sorted(Scenario.field_names())
+        assert Scenario.from_dict(data) == s
+
+
+def _write(tmp_path, data) -> str:
+    path = tmp_path / "bad.json"
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d.pop("goal"), r"'goal': missing"),
+        (lambda d: d.pop("start"), r"'start': missing"),
+        (lambda d: d.update(start=[0.0, 0.0]), r"'start': expected 3 numbers"),
+        (lambda d: d.update(goal=[1.0, 2.0, 3.0]), r"'goal': expected 2 numbers"),
+        (lambda d: d.update(obstacles=[[1.0, 2.0]]), r"'obstacles\[0\]': expected 3 numbers"),
+        (lambda d: d.update(obstacles=[[2.2, 2.0, -0.5]]), r"'obstacles\[0\]': expected a radius r > 0"),
+        (lambda d: d.update(obstacles=[]), r"'obstacles': expected at least one"),
+        (lambda d: d.update(v_des="fast"), r"'v_des': expected a number"),
+        (lambda d: d.update(start=[0, "x", 0]), r"'start\[1\]': expected a number"),
+        (lambda d: d.update(dt=True), r"'dt': expected a number"),
+        (lambda d: d.update(dt=0.0), r"'dt': expected a number > 0"),
+        (lambda d: d.update(goal_tolerance=-1), r"'goal_tolerance': expected a number > 0"),
+        (lambda d: d.update(max_steps=20.5), r"'max_steps': expected a positive integer"),
+        (lambda d: d.update(max_steps=0), r"'max_steps': expected a positive integer"),
+        (lambda d: d.update(speed=2.0), r"'speed': unknown field"),
+    ],
+)
+def test_scenario_file_errors_name_the_field(tmp_path, edit, match):
+    data = single().to_dict()
+    edit(data)
+    with pytest.raises(ValueError, match=match):
+        Scenario.from_json(_write(tmp_path, data))
+
+
+def test_scenario_file_invalid_json_and_missing_file(tmp_path):
+    with pytest.raises(ValueError, match=r"invalid JSON at line 1"):
+        Scenario.from_json(_write(tmp_path, '{"start": [0, 0, 0],'))
+    with pytest.raises(ValueError, match=r"expected a JSON object"):
+        Scenario.from_json(_write(tmp_path, "[1, 2]"))
+    with pytest.raises(ValueError, match=r"cannot be read"):
+        Scenario.from_json(tmp_path / "nope.json")
+
+
+def test_builtin_single_is_paper_v_b():
+    s = Scenario.builtin("single")
+    assert s.start[:2] == (0.0, 0.0) and s.goal == (4.0, 4.0)
+    assert s.obstacles == ((2.2, 2.0, 0.5),)
+    assert (s.v_des, s.dt) == (2.0, 0.05)
+    with pytest.raises(ValueError, match=r"scenario: must be one of"):
+        Scenario.builtin("double")
+
+
+@pytest.mark.parametrize("gap", [0.1, 0.2, 0.4])
+def test_builtin_narrow_geometry(gap):
+    s = Scenario.builtin("narrow", gap=gap) if gap != 0.2 else Scenario.builtin("narrow")
+    obs = torch.tensor(s.obstacles, dtype=torch.float64)
+    assert obs.shape == (3, 3)
+    centres, radii = obs[:, :2], obs[:, 2]
+    assert torch.equal(radii, torch.full((3,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(centres.sum(-1), torch.full((3,), 4.0, dtype=torch.float64), rtol=0, atol=1e-12)
+    assert any(torch.allclose(c, torch.tensor([2.0, 2.0], dtype=torch.float64)) for c in centres)
+    # Order the circles along the line and measure the surface gaps between neighbours.
+    order = torch.argsort(centres[:, 0])
+    c, r = centres[order], radii[order]
+    gaps = torch.linalg.vector_norm(c[1:] - c[:-1], dim=-1) - r[1:] - r[:-1]
+    torch.testing.assert_close(gaps, torch.full((2,), gap, dtype=torch.float64), rtol=0, atol=1e-12)
+    # The straight start-goal segment x = y is blocked by the middle circle.
+    assert float(s.min_barrier(torch.tensor([2.0, 2.0], dtype=torch.float64))) < 0
+
+
+def test_narrow_rejects_bad_gap():
+    with pytest.raises(ValueError, match=r"gap: expected a surface gap > 0"):
+        narrow(gap=0.0)
+    with pytest.raises(ValueError, match=r"'gap': expected a number"):
+        narrow(gap="wide")
+
+
+def test_min_barrier_matches_circle_obstacles():
+    s = narrow(0.2)
+    x = torch.randn(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 2 + 2
+    obs = s.obstacle_tensor()
+    ref = CircleObstacles(obs[:, :2], obs[:, 2]).double()(x).amin(-1)
+    torch.testing.assert_close(s.min_barrier(x[:, :2]), ref)
+
+
+# ----------------------------------------------------------------------------- seeds / summary
+@pytest.mark.parametrize("text", ["3", "3:3", "4:2", "a:b", "-1:2", "1:2:3", "", ":"])
+def test_parse_seeds_errors(text):
+    with pytest.raises(ValueError, match=r"--seeds: expected A:B"):
+        cli.parse_seeds(text)
+
+
+def test_parse_seeds_range():
+    assert cli.parse_seeds("0:3") == range(0, 3)
+    assert list(cli.parse_seeds("5:7")) == [5, 6]
+
+
+def test_summarize_statistics():
+    keys = ("seed", "reached", "collided", "steps", "min_barrier", "safe_sample_fraction", "ms_per_step")
+    rows = [
+        (0, True, False, 10, 0.3, 0.2, 5.0),
+        (1, True, True, 20, -0.1, 0.4, 1.0),
+        (2, False, False, 30, 0.2, None, 3.0),
+        (3, True, False, 41, 0.1, 0.9, 2.0),
+    ]
+    recs = [dict(zip(keys, row)) for row in rows]
+    s = cli.summarize(recs)
+    assert list(s) == list(cli.SUMMARY_KEYS)
+    assert s["success_rate"] == 2 / 4  # seeds 0 and 3 (seed 1 collided, seed 2 did not reach)
+    assert s["collision_rate"] == 1 / 4
+    assert s["median_steps"] == (10 + 41) / 2  # successful episodes only
+    assert s["mean_safe_sample_fraction"] == pytest.approx((0.2 + 0.4 + 0.9) / 3)
+    assert s["median_ms_per_step"] == (2.0 + 3.0) / 2
+    none = cli.summarize([dict(recs[2])])
+    assert none["median_steps"] is None and none["success_rate"] == 0.0
+    assert none["mean_safe_sample_fraction"] is None
+    with pytest.raises(ValueError, match="records"):
+        cli.summarize([])
+
+
+# ----------------------------------------------------------------------------- run_episode
+def test_run_episode_reaches_and_stops():
+    s = _open_scenario(max_steps=500)
+    ctrl = ProportionalController(s)
+    writer = ListWriter()
+    res = run_episode(ctrl, s, writer=writer, record_samples_at=(0, 3, 10_000))
+    assert res.reached and not res.collided and res.failure is None
+    S = res.steps
+    assert 0 < S < 500 and ctrl.calls == S and ctrl.resets == 1
+    assert res.states.shape == (S + 1, 3) and res.actions.shape == (S, 2)
+    for name in ("step_costs", "safe_fraction", "ess", "solver_ms", "step_ms"):
+        assert getattr(res, name).shape == (S,), name
+    assert res.min_barrier.shape == (S + 1,)
+    goal = s.goal_tensor()
+    dist = torch.linalg.vector_norm(res.states[:, :2] - goal, dim=-1)
+    # Stopped at the first state within tolerance.
+    assert dist[-1] <= s.goal_tolerance and bool((dist[:-1] > s.goal_tolerance).all())
+    # The executed trajectory is the unicycle's Euler rollout of the recorded actions.
+    dyn = Unicycle(s.dt).double()
+    torch.testing.assert_close(res.states[1:], dyn.step(res.states[:-1], res.actions))
+    # Running cost of the executed steps equals GoalCost (eq. sim_cost_function).
+    ref = GoalCost(goal, v_des=s.v_des).double()(res.states[:-1], res.actions, dyn)
+    torch.testing.assert_close(res.step_costs, ref)
+    # Diagnostics read from controller.last.
+    torch.testing.assert_close(res.ess, torch.full((S,), 3.0, dtype=torch.float64))
+    torch.testing.assert_close(res.safe_fraction[:2], torch.tensor([0.25, 0.75], dtype=torch.float64))
+    assert bool(res.solver_ms.isnan().all()) and bool((res.step_ms >= 0).all())
+    assert res.ms_per_step == pytest.approx(float(res.step_ms.mean()))
+    assert sorted(res.samples) == [0, 3]
+    st, co = res.samples[3]
+    assert st.shape == (6, 5, 3) and torch.equal(co, torch.arange(6, dtype=torch.float64) + 3)
+    # Writer: one scalar per step for each reported tag, none for the unreported solver time.
+    assert set(writer.scalars) == {"cost", "min_barrier", "safe_sample_fraction", "ess", "ms_per_step"}
+    assert [t for t, _ in writer.scalars["cost"]] == list(range(S))
+    torch.testing.assert_close(torch.tensor([v for _, v in writer.scalars["cost"]], dtype=torch.float64),
+                               res.step_costs)
+
+
+def test_run_episode_step_limit_and_start_at_goal():
+    s = _open_scenario(goal=(10.0, 0.0), obstacles=[(5.0, 3.0, 0.5)])
+    res = run_episode(ProportionalController(s), s, max_steps=7)
+    assert res.steps == 7 and not res.reached and res.states.shape == (8, 3)
+    at_goal = _open_scenario(goal=(0.05, 0.0))
+    ctrl = ProportionalController(at_goal)
+    res = run_episode(ctrl, at_goal)
+    assert res.reached and res.steps == 0 and ctrl.calls == 0
+    assert res.states.shape == (1, 3) and res.actions.shape == (0, 2) and math.isnan(res.ms_per_step)
+    with pytest.raises(ValueError, match="max_steps"):
+        run_episode(ctrl, at_goal, max_steps=0)
+
+
+def test_run_episode_collision_at_start_counts():
+    # Only the start (0, 0) lies inside the obstacle: the first step (0.1 forward) leaves it for good.
+    s = _open_scenario(goal=(3.0, 0.0), obstacles=[(-0.2, 0.0, 0.25)])
+    res = run_episode(ProportionalController(s), s)
+    assert res.min_barrier[0] < 0 and bool((res.min_barrier[1:] > 0).all())
+    assert res.collided and res.reached and not res.success
+    clean = _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 1.0, 0.3)])
+    res = run_episode(ProportionalController(clean), clean)
+    assert not res.collided and res.success and res.min_barrier_overall > 0
+
+
+def test_run_episode_collision_mid_path():
+    # An obstacle across the straight path: the proportional controller drives through it.
+    s = _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 0.0, 0.3)])
+    res = run_episode(ProportionalController(s), s)
+    assert res.collided and res.min_barrier[0] > 0 and res.reached
+
+
+def test_run_episode_nan_action_is_recorded_not_raised():
+    s = _open_scenario()
+    res = run_episode(ProportionalController(s, nan_at=3), s)
+    assert res.failure is not None and "non-finite action" in res.failure
+    assert not res.reached and res.steps == 3 and bool(torch.isfinite(res.actions).all())
+
+
+def test_run_episode_seed_reseeds_controller():
+    s = _open_scenario()
+    a = run_episode(ProportionalController(s, noise=0.3), s, seed=4, max_steps=20)
+    b = run_episode(ProportionalController(s, noise=0.3), s, seed=4, max_steps=20)
+    c = run_episode(ProportionalController(s, noise=0.3), s, seed=5, max_steps=20)
+    assert torch.equal(a.actions, b.actions) and not torch.equal(a.actions, c.actions)
+
+
+# ----------------------------------------------------------------------------- plotting
+def test_plots_write_pngs(tmp_path):
+    s = _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 0.0, 0.3), (2.0, 1.0, 0.2)])
+    res = [run_episode(ProportionalController(s), s), run_episode(ProportionalController(s, noise=0.5), s, seed=1)]
+    fig = plot_trajectories(s, res, None, "t", labels=["a", "b"])
+    ax = fig.axes[0]
+    assert ax.get_aspect() == 1.0
+    assert sum(line.get_marker() == "x" for line in ax.get_lines()) == sum(r.collided for r in res) == 2
+    assert len(ax.patches) == len(s.obstacles) + 1  # obstacles + goal disc
+    for fn, args in (
+        (plot_trajectories, (s, res)),
+        (plot_costs, (res,)),
+        (plot_samples, (s, torch.randn(8, 5, 3), torch.rand(8) * 100 + 1)),
+    ):
+        path = tmp_path / f"{fn.__name__}.png"
+        fn(*args, path, "title")
+        assert path.read_bytes()[:8] == PNG_MAGIC
+    with pytest.raises(ValueError, match=r"costs: expected shape \(8,\)"):
+        plot_samples(s, torch.randn(8, 5, 3), torch.rand(7), None)
+    with pytest.raises(ValueError, match=r"states: expected shape \(K, T\+1, n\)"):
+        plot_samples(s, torch.randn(8, 5), torch.rand(8), None)
+    with pytest.raises(ValueError, match="labels"):
+        plot_costs(res, None, labels=["one"])
+
+
+# ----------------------------------------------------------------------------- CLI
+def _scalars(run_dir: str) -> dict[str, list[float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
+    def fake_build(name, scenario, *, samples, horizon, seed, **kw):
+        return ProportionalController(scenario, K=samples, T=horizon, noise=0.2)
+
+    monkeypatch.setattr(cli, "build_controller", fake_build)
+    scen = tmp_path / "scen.json"
+    _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 0.0, 0.3)], max_steps=300).to_json(scen)
+    out = tmp_path / "out"
+    rc = cli.main(["run", "--scenario", str(scen), "--controller", "mppi", "--samples", "5", "--horizon", "3",
+                   "--seeds", "2:5", "--plot-samples-at", "1", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics) == ["config", "records", "summary"]
+    assert metrics["config"]["seeds"] == [2, 5] and metrics["config"]["max_steps"] == 300
+    recs = metrics["records"]
+    assert [r["seed"] for r in recs] == [2, 3, 4]
+    for r in recs:
+        assert list(r) == list(cli.RECORD_KEYS)
+        assert r["reached"] and r["collided"]  # drives straight through the obstacle
+        assert r["min_barrier"] < 0 and 0 < r["steps"] < 300 and r["ms_per_step"] >= 0
+    # The summary is the statistics of the records written.
+    assert metrics["summary"] == cli.summarize(recs)
+    assert metrics["summary"]["success_rate"] == 0.0 and metrics["summary"]["median_steps"] is None
+    assert (out / "trajectories.png").read_bytes()[:8] == PNG_MAGIC
+    assert (out / "samples_2.png").read_bytes()[:8] == PNG_MAGIC
+    for seed in (2, 3, 4):
+        assert glob.glob(str(out / "tb" / str(seed) / "events.out.tfevents.*"))
+    sc = _scalars(str(out / "tb" / "3"))
+    for tag in ("cost", "min_barrier", "safe_sample_fraction", "ess", "ms_per_step"):
+        assert len(sc[tag]) == recs[1]["steps"], tag
+    assert sc["episode/steps"] == [recs[1]["steps"]]
+    assert min(sc["min_barrier"]) == pytest.approx(recs[1]["min_barrier"], rel=1e-6)
+    assert statistics.fmean(sc["safe_sample_fraction"]) == pytest.approx(recs[1]["safe_sample_fraction"])
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--seeds", "3:1"], r"error: --seeds: expected A:B"),
+        (["--seeds", "0:1", "--gap", "0.3"], r"error: --gap: only applies to --scenario narrow"),
+        (["--seeds", "0:1", "--samples", "0"], r"error: --samples: expected a positive integer"),
+        (["--seeds", "0:1", "--max-steps", "-2"], r"error: --max-steps: expected a positive integer"),
+        (["--seeds", "0:1", "--alpha", "-1"], r"error: alpha: expected a finite float > 0"),  # from the controller
+    ],
+)
+def test_cli_value_errors_are_clean(tmp_path, capsys, argv, match):
+    base = {"--scenario": "single", "--controller": "mppi", "--samples": "4", "--horizon": "3",
+            "--out": str(tmp_path / "o")}
+    for k in argv[::2]:
+        base.pop(k, None)
+    full = ["run"] + [a for kv in base.items() for a in kv] + argv
+    assert cli.main(full) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err) and "Traceback" not in err
+    assert not (tmp_path / "o").exists()  # validated before any output is written
+
+
+def test_cli_bad_scenario_file_and_unknown_option(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    data = single().to_dict()
+    data["obstacles"] = [[2.2, 2.0, -0.5]]
+    bad.write_text(json.dumps(data))
+    common = ["--controller", "mppi", "--samples", "4", "--horizon", "3", "--seeds", "0:1", "--out", str(tmp_path)]
+    assert cli.main(["run", "--scenario", str(bad)] + common) == 2
+    assert "error: scenario file" in capsys.readouterr().err
+    assert cli.main(["run", "--scenario", "nowhere"] + common) == 2
+    assert "error: --scenario: must be one of" in capsys.readouterr().err
+    assert cli.main(["run", "--scenario", "single", "--bogus", "1"] + common) == 2
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+    assert cli.main(["run", "--scenario", "single", "--controller", "pid"] + common[2:]) == 2
+    assert "invalid choice: 'pid'" in capsys.readouterr().err
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_build_controller_rejects_bad_name():
+    with pytest.raises(ValueError, match=r"controller: must be one of"):
+        build_controller("pid", single(), samples=4, horizon=3)
+    with pytest.raises(ValueError, match=r"samples: expected a positive integer"):
+        build_controller("mppi", single(), samples=0, horizon=3)
+
+
+@pytest.mark.parametrize("name", ["mppi", "shield", "mppi-cbf"])
+def test_cli_real_controllers_tiny(tmp_path, name, capsys):
+    out = tmp_path / name
+    rc = cli.main(["run", "--scenario", "single", "--controller", name, "--samples", "8", "--horizon", "4",
+                   "--seeds", "0:1", "--max-steps", "5", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rec = json.loads((out / "metrics.json").read_text())["records"][0]
+    assert rec["steps"] == 5 and not rec["reached"] and not rec["collided"]
+    assert 0.0 <= rec["safe_sample_fraction"] <= 1.0
+
+
+def test_run_episode_real_mppi_seeded_and_samples():
+    s = single()
+    ctrl = build_controller("mppi", s, samples=16, horizon=5, seed=0)
+    a = run_episode(ctrl, s, seed=3, max_steps=8, record_samples_at=(2,))
+    b = run_episode(ctrl, s, seed=3, max_steps=8)  # same controller, reset and reseeded
+    c = run_episode(ctrl, s, seed=4, max_steps=8)
+    assert torch.equal(a.actions, b.actions) and not torch.equal(a.actions, c.actions)
+    states, costs = a.samples[2]
+    assert states.shape == (16, 6, 3) and costs.shape == (16,)
+    # The recorded rollouts start at the executed state of that step.
+    torch.testing.assert_close(states[:, 0].double(), a.states[2].expand(16, 3), rtol=0, atol=1e-5)

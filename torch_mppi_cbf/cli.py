@@ -1,0 +1,270 @@
+"""Command line: ``torch-mppi-cbf run`` runs one configuration over a range of seeds.
+
+Example::
+
+    torch-mppi-cbf run --scenario single --controller mppi-cbf --samples 200 --horizon 20 \\
+        --seeds 0:3 --out runs/demo
+
+writes
+
+* ``OUT/metrics.json``::
+
+      {"config": {...},
+       "records": [{"seed", "reached", "collided", "steps", "min_barrier",
+                    "safe_sample_fraction", "ms_per_step"}, ...],
+       "summary": {"success_rate", "collision_rate", "median_steps",
+                   "mean_safe_sample_fraction", "median_ms_per_step"}}
+
+  (see :func:`summarize` for the statistics; non-finite numbers are written as ``null``),
+* ``OUT/trajectories.png`` (executed trajectories, one per seed) and ``OUT/costs.png`` (running cost),
+* a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.tb`).
+
+``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
+invalid value (``error: ...`` on stderr, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+from typing import Any, Sequence
+
+import torch
+
+from .runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
+from .scenarios import BUILTIN_SCENARIOS, Scenario
+
+__all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser"]
+
+RECORD_KEYS = ("seed", "reached", "collided", "steps", "min_barrier", "safe_sample_fraction", "ms_per_step")
+SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sample_fraction", "median_ms_per_step")
+
+
+def parse_seeds(text: str) -> range:
+    """``"A:B"`` -> ``range(A, B)``: the seeds ``A .. B-1`` (integers, ``0 <= A < B``).
+
+    Raises:
+        ValueError: naming ``--seeds`` for anything else.
+    """
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a, b = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--seeds: expected A:B with integers 0 <= A < B (seeds A..B-1), got {text!r}") from None
+    if a < 0 or b <= a:
+        raise ValueError(f"--seeds: expected A:B with 0 <= A < B (seeds A..B-1), got {text!r}")
+    return range(a, b)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def record_of(seed: int, result: EpisodeResult) -> dict[str, Any]:
+    """The ``metrics.json`` record of one episode.
+
+    ``min_barrier`` is ``min_t min_j h_j(x_t)`` over the executed states, ``safe_sample_fraction`` the
+    mean over steps of the controller's safe-sample fraction, ``ms_per_step`` the mean wall-clock time
+    of a control call; ``None`` where undefined (no step executed, or not reported).
+    """
+    return {
+        "seed": int(seed),
+        "reached": bool(result.reached),
+        "collided": bool(result.collided),
+        "steps": int(result.steps),
+        "min_barrier": _finite_or_none(result.min_barrier_overall),
+        "safe_sample_fraction": _finite_or_none(result.mean_safe_fraction),
+        "ms_per_step": _finite_or_none(result.ms_per_step),
+    }
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Summary statistics over episode records (:func:`record_of`).
+
+    * ``success_rate``: fraction of episodes that reached the goal and did not collide.
+    * ``collision_rate``: fraction of episodes that collided.
+    * ``median_steps``: median ``steps`` over the *successful* episodes only; ``None`` if none
+      succeeded (a failed episode's length is the step limit, not a time to goal).
+    * ``mean_safe_sample_fraction``: mean over episodes of their ``safe_sample_fraction`` (those
+      that report one; ``None`` if none does).
+    * ``median_ms_per_step``: median over episodes of ``ms_per_step`` (``None`` if none).
+
+    Medians of an even count are the mean of the two middle values (:func:`statistics.median`).
+
+    Raises:
+        ValueError: for an empty ``records``.
+    """
+    if not records:
+        raise ValueError("records: expected at least one episode record, got none")
+    n = len(records)
+    success = [r for r in records if r["reached"] and not r["collided"]]
+    safe = [r["safe_sample_fraction"] for r in records if r["safe_sample_fraction"] is not None]
+    ms = [r["ms_per_step"] for r in records if r["ms_per_step"] is not None]
+    return {
+        "success_rate": len(success) / n,
+        "collision_rate": sum(bool(r["collided"]) for r in records) / n,
+        "median_steps": statistics.median(r["steps"] for r in success) if success else None,
+        "mean_safe_sample_fraction": statistics.fmean(safe) if safe else None,
+        "median_ms_per_step": statistics.median(ms) if ms else None,
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (``run`` subcommand)."""
+    parser = argparse.ArgumentParser(prog="torch-mppi-cbf", description="MPPI-CBF experiments (paper Sec. V).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run one controller configuration over a range of seeds")
+    run.add_argument("--scenario", required=True,
+                     help=f"built-in {'/'.join(BUILTIN_SCENARIOS)} or a scenario .json file")
+    run.add_argument("--controller", required=True, choices=CONTROLLERS)
+    run.add_argument("--samples", required=True, type=int, help="number of samples K")
+    run.add_argument("--horizon", required=True, type=int, help="horizon T (steps)")
+    run.add_argument("--seeds", required=True, help="A:B runs seeds A..B-1")
+    run.add_argument("--form", default="gaussian", choices=("gaussian", "paper"),
+                     help="chance-constraint form of the safe-distribution program")
+    run.add_argument("--backend", default="native", choices=("native", "cvxpylayers"))
+    run.add_argument("--alpha", type=float, default=None, help="CBF gain (default: the controller's)")
+    run.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
+    run.add_argument("--gap", type=float, default=None, help="surface gap of the narrow scenario (default 0.2)")
+    run.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller dtype")
+    run.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    run.add_argument("--plot-samples-at", type=int, default=None, metavar="STEP",
+                     help="also plot the sample rollouts of control step STEP (OUT/samples_<seed>.png)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--out", required=True, help="output directory")
+    return parser
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    if args.scenario == "narrow":
+        return Scenario.builtin("narrow", **({} if args.gap is None else {"gap": args.gap}))
+    if args.gap is not None:
+        raise ValueError(f"--gap: only applies to --scenario narrow, got --scenario {args.scenario!r}")
+    if args.scenario in BUILTIN_SCENARIOS:
+        return Scenario.builtin(args.scenario)
+    if not args.scenario.endswith(".json"):
+        raise ValueError(f"--scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {args.scenario!r}")
+    return Scenario.from_json(args.scenario)
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from .plotting import plot_costs, plot_samples, plot_trajectories
+    from .tb import episode_writer, log_episode
+
+    seeds = parse_seeds(args.seeds)
+    scenario = _scenario(args)
+    for name in ("samples", "horizon"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name}: expected a positive integer, got {getattr(args, name)}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps: expected a positive integer, got {args.max_steps}")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads: expected a positive integer, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    if args.plot_samples_at is not None and args.plot_samples_at < 0:
+        raise ValueError(f"--plot-samples-at: expected a step >= 0, got {args.plot_samples_at}")
+    dtype = None if args.dtype is None else getattr(torch, args.dtype)
+    max_steps = args.max_steps if args.max_steps is not None else scenario.max_steps
+    config = {
+        "scenario": args.scenario,
+        "scenario_spec": scenario.to_dict(),
+        "controller": args.controller,
+        "samples": args.samples,
+        "horizon": args.horizon,
+        "seeds": [seeds.start, seeds.stop],
+        "form": args.form,
+        "backend": args.backend,
+        "alpha": args.alpha,
+        "max_steps": max_steps,
+        "gap": args.gap,
+        "dtype": args.dtype,
+    }
+
+    def make(seed: int):
+        return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon,
+                                form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype)
+
+    # Build the first controller before writing anything: invalid options fail without partial output.
+    first = make(seeds[0])
+    os.makedirs(args.out, exist_ok=True)
+    record_at = () if args.plot_samples_at is None else (args.plot_samples_at,)
+
+    records: list[dict[str, Any]] = []
+    results: list[EpisodeResult] = []
+    done_steps: list[int] = []
+    n_reached = 0
+
+    def summary_text() -> str:
+        if not done_steps:
+            return ""
+        return f", reached {n_reached}/{len(done_steps)}, median {statistics.median(done_steps):g} steps"
+
+    bar = tqdm(seeds, desc=f"{args.controller} K={args.samples} T={args.horizon}", unit="seed",
+               disable=args.quiet, file=sys.stderr)
+    for seed in bar:
+        ctrl = first if seed == seeds[0] else make(seed)
+
+        def progress(step: int, seed: int = seed) -> None:
+            bar.set_postfix_str(f"seed {seed} step {step}/{max_steps}{summary_text()}", refresh=step % 10 == 0)
+
+        writer = episode_writer(os.path.join(args.out, "tb"), seed, config)
+        try:
+            result = run_episode(ctrl, scenario, max_steps=max_steps, writer=writer,
+                                 record_samples_at=record_at, seed=seed, on_step=progress)
+            log_episode(writer, result)
+        finally:
+            writer.close()
+        done_steps.append(result.steps)
+        n_reached += result.reached
+        bar.set_postfix_str(f"last {result.steps} steps{summary_text()}")
+        if result.failure is not None:
+            print(f"warning: seed {seed}: episode stopped: {result.failure}", file=sys.stderr)
+        records.append(record_of(seed, result))
+        results.append(result)
+        if args.plot_samples_at in result.samples:
+            states, costs = result.samples[args.plot_samples_at]
+            plot_samples(scenario, states, costs, os.path.join(args.out, f"samples_{seed}.png"),
+                         f"{args.controller}: samples at t = {args.plot_samples_at * scenario.dt:.2f} s, seed {seed}",
+                         executed=result.states[: args.plot_samples_at + 1])
+    bar.close()
+
+    metrics = {"config": config, "records": records, "summary": summarize(records)}
+    with open(os.path.join(args.out, "metrics.json"), "w", encoding="utf-8") as fh:
+        json.dump(metrics, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+    labels = [f"seed {s}" for s in seeds]
+    title = f"{args.controller}, {args.scenario}, K={args.samples}, T={args.horizon}"
+    plot_trajectories(scenario, results, os.path.join(args.out, "trajectories.png"), title, labels=labels)
+    plot_costs(results, os.path.join(args.out, "costs.png"), title, labels=labels, dt=scenario.dt)
+    return metrics
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``torch-mppi-cbf``; returns the exit code (0 ok, 2 usage or value error)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse already printed its message; return instead of exiting
+        return int(exc.code) if isinstance(exc.code, int) else 2
+    try:
+        metrics = _run(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    s = metrics["summary"]
+    print(f"{args.out}/metrics.json: success_rate={s['success_rate']:.3f} collision_rate={s['collision_rate']:.3f} "
+          f"median_steps={s['median_steps']} median_ms_per_step={s['median_ms_per_step']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
