@@ -266,7 +266,8 @@ def run_episode(
     while not reached and len(actions) < max_steps:
         t = len(actions)
         tic = time.perf_counter()
-        u = controller(x)
+        with torch.no_grad():  # evaluation: no graph through alpha and c across the episode
+            u = controller(x)
         if isinstance(u, torch.Tensor) and u.is_cuda:
             torch.cuda.synchronize(u.device)  # time the work, not the kernel launch
         ms = 1e3 * (time.perf_counter() - tic)

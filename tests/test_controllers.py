@@ -1,0 +1,318 @@
+"""MPPI, shielded MPPI and MPPI-CBF: update law, safety of the samples, the shield's QP, gradients, errors."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI, project_halfspaces
+from torch_mppi_cbf.controllers.shielded import _subset_masks
+from torch_mppi_cbf.costs import GoalCost
+from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.safe_distribution import Status
+
+D = torch.float64
+ALL = (MPPI, ShieldedMPPI, MPPICBF)
+# Close to the obstacle (h = 0.27) and heading straight at it.
+NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)])
+
+
+def _make(cls, K=32, T=8, barrier=None, dyn=None, **kw):
+    dyn = dyn or Unicycle()
+    barrier = barrier or CircleObstacles([[2.2, 2.0]], [0.5])
+    return cls(dyn, GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw)
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_update_law_weights_and_shift(cls):
+    ctrl = _make(cls, seed=0, lambda_=30.0)
+    ctrl(torch.zeros(3))
+    u_prev = ctrl.nominal.clone()
+    ctrl(torch.tensor([0.1, 0.0, 0.2]))
+    last = ctrl.last
+    # Weights of eq. discrete_update_law, recomputed independently in float64.
+    S = last.costs.double()
+    w_ref = torch.exp(-S / 30.0 - torch.logsumexp(-S / 30.0, 0))
+    torch.testing.assert_close(last.weights.double(), w_ref, rtol=1e-5, atol=1e-7)
+    assert abs(float(last.weights.detach().sum()) - 1.0) < 1e-5
+    torch.testing.assert_close(last.nominal, u_prev + (last.weights[:, None, None] * last.perturbations).sum(0))
+    # Shift (Algorithm 1's last lines): U_i <- U_{i+1}, U_{T-1} <- u_init = 0.
+    torch.testing.assert_close(ctrl.nominal, torch.cat((last.nominal[1:], torch.zeros(1, 2))))
+    if cls is not ShieldedMPPI:
+        torch.testing.assert_close(last.action, last.nominal[0])
+    assert last.states.shape == (32, 9, 3) and last.status.shape == (32, 8) and last.slack.shape == (32, 8, 1)
+    torch.testing.assert_close(last.states[:, 0], torch.tensor([0.1, 0.0, 0.2]).expand(32, 3))
+    assert 1.0 <= float(last.ess) <= 32.0
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_seeds_reproduce_and_differ(cls):
+    x = torch.tensor([0.5, 0.2, 0.4])
+    a = [_make(cls, seed=s)(x) for s in (3, 3, 4)]
+    assert torch.equal(a[0], a[1])
+    assert not torch.allclose(a[0], a[2])
+    g = torch.Generator().manual_seed(3)
+    assert torch.equal(_make(cls, generator=g)(x), a[0])  # a generator seeded alike gives the same run
+    ctrl = _make(cls, seed=3)
+    first = ctrl(x)
+    ctrl.reset(seed=3)
+    assert torch.equal(ctrl.nominal, torch.zeros(8, 2)) and torch.equal(ctrl(x), first)
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_float32_float64_and_conversion(cls):
+    x32 = torch.tensor([0.5, 0.2, 0.4])
+    u32 = _make(cls, seed=1)(x32)
+    ctrl = _make(cls, seed=1).double()
+    assert ctrl.nominal.dtype == D and ctrl.noise_sigma.dtype == D and ctrl.barrier.centers.dtype == D
+    u64 = ctrl(x32)  # a float32 state is converted to the module's dtype
+    assert u32.dtype == torch.float32 and u64.dtype == D
+    assert ctrl.last.states.dtype == D
+    assert bool(torch.isfinite(u64).all()) and bool(torch.isfinite(u32).all())
+    assert abs(float(ctrl.last.weights.detach().sum()) - 1.0) < 1e-12
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_batch_of_independent_environments(cls):
+    xs = torch.tensor([[0.0, 0.0, 0.0], [1.6, 1.6, 0.6], [3.0, 1.0, 1.0]])
+    ctrl = _make(cls, seed=5)
+    u = ctrl(xs)
+    assert u.shape == (3, 2) and ctrl.nominal.shape == (3, 8, 2)
+    last = ctrl.last
+    assert last.states.shape == (3, 32, 9, 3) and last.costs.shape == (3, 32) and last.ess.shape == (3,)
+    assert last.safe_fraction.shape == (3,) and last.slack.shape == (3, 32, 8, 1)
+    # Each environment has its own noise ...
+    assert not torch.allclose(last.perturbations[0], last.perturbations[2])
+    # ... and depends only on its own state: moving environment 1 leaves environments 0 and 2 unchanged.
+    xs2 = xs.clone()
+    xs2[1] = torch.tensor([2.5, 1.0, -0.5])
+    u2 = _make(cls, seed=5)(xs2)
+    torch.testing.assert_close(u2[[0, 2]], u[[0, 2]], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(u2[1], u[1])
+    # E = 1 draws exactly the noise of the single-state controller.
+    torch.testing.assert_close(_make(cls, seed=5)(xs[:1])[0], _make(cls, seed=5)(xs[0]))
+    with pytest.raises(ValueError, match=r"x: expected shape \(3, 3\) \(the batch of this controller"):
+        ctrl(xs[:2])
+
+
+def test_mppi_cbf_samples_are_safe_where_mppi_samples_are_not():
+    # Nominal forward at v = 2 toward the obstacle: most MPPI rollouts hit it within T = 10 steps.
+    kw = dict(K=200, T=10, u_init=[2.0, 0.0], seed=0)
+    mppi, cbf = _make(MPPI, **kw), _make(MPPICBF, **kw)
+    mppi(NEAR), cbf(NEAR)
+    assert float(mppi.last.safe_fraction) < 0.5
+    assert float(cbf.last.safe_fraction) > 0.95
+    # Every per-step safe-distribution problem was solved without slack ...
+    assert bool((cbf.last.status == Status.SOLVED.value).all()) and float(cbf.last.max_slack) == 0.0
+    # ... and the sampled controls satisfy the per-step CBF condition at about the 1 - delta rate:
+    # recompute A, b of the applied control from the recorded states and the nominal.
+    st, du = cbf.last.states, cbf.last.perturbations
+    nominal = torch.full((10, 2), 0.0) + torch.tensor([2.0, 0.0])
+    A, b, _ = cbf._cbf_rows(st[:, :-1], nominal.expand(200, 10, 2))
+    # Where the scale collapses along a row the sample sits on the boundary: allow float32 rounding.
+    holds = ((A @ du.unsqueeze(-1)).squeeze(-1) >= b - 1e-5 * (1 + b.abs())).all(-1)
+    assert float(holds.double().mean()) >= 0.98
+    assert bool((A.abs().amax(-1) > 0.1).any())  # the constraint is really there (rows non-trivial)
+
+
+def test_shield_output_satisfies_qp_and_matches_cvxpy():
+    ctrl = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+    x = NEAR.double()
+    u = ctrl(x)
+    u_mppi = ctrl.last.nominal[0]
+    A, r = ctrl.filter_rows(x[None], u_mppi[None])
+    A, r = A[0], r[0]
+    d = u - u_mppi
+    assert float(d.detach().norm()) > 1e-3  # the filter is active in this configuration
+    assert bool(((A @ d) >= r - 1e-6).all())
+    assert ctrl.last.filter_status.item() == Status.SOLVED.value
+    # Independent reference: the QP of eq. simple_QP written in cvxpy.
+    uu = cp.Variable(2)
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    Lgh = ctrl.barrier.lie_derivatives(x, ctrl.dynamics)[2].numpy()
+    h = ctrl.barrier(x).numpy()
+    rhs = -float(ctrl.alpha.detach()) * h + float(ctrl.c.detach()) * np.linalg.norm(Lgh @ L, axis=1)
+    cp.Problem(cp.Minimize(cp.sum_squares(uu - u_mppi.numpy())), [Lgh @ uu >= rhs]).solve(solver=cp.CLARABEL)
+    np.testing.assert_allclose(u.detach().numpy(), uu.value, atol=1e-6)
+
+
+def test_project_halfspaces_matches_cvxpy_including_parallel_and_infeasible_rows():
+    gen = torch.Generator().manual_seed(0)
+    J, m, E = 3, 2, 12
+    A = torch.randn(E, J, m, generator=gen, dtype=D)
+    A[:4, :, 1] = 0.0  # unicycle-like: all rows parallel
+    r = torch.randn(E, J, generator=gen, dtype=D)
+    A[-1] = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], dtype=D)  # x >= 1 and x <= -1: infeasible
+    r[-1] = torch.tensor([1.0, 1.0, 0.5], dtype=D)
+    d, lam = project_halfspaces(A, r, _subset_masks(J))
+    infeasible = 0
+    for e in range(E - 1):
+        z = cp.Variable(m)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(z)), [A[e].numpy() @ z >= r[e].numpy()])
+        prob.solve(solver=cp.CLARABEL)
+        if prob.status == cp.OPTIMAL:
+            np.testing.assert_allclose(d[e].numpy(), z.value, atol=1e-6)
+            assert bool((A[e] @ d[e] >= r[e] - 1e-8).all())
+        else:  # parallel rows can contradict: the softened problem (rho = 1e6) in cvxpy
+            s = cp.Variable(J)
+            cp.Problem(cp.Minimize(1e6 * cp.sum_squares(s) + cp.sum_squares(z)), [A[e].numpy() @ z + s >= r[e].numpy()]).solve(solver=cp.CLARABEL)
+            np.testing.assert_allclose(d[e].numpy(), z.value, atol=1e-6)
+            infeasible += 1
+    assert infeasible >= 1  # the case is exercised
+    assert bool((lam >= 0).all())
+    # Infeasible pair: x stays at the middle (0), y >= 0.5 holds.
+    np.testing.assert_allclose(d[-1].numpy(), [0.0, 0.5], atol=1e-6)
+
+
+@pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
+def test_start_inside_obstacle_reports_slack_and_stays_finite(cls):
+    ctrl = _make(cls, seed=0)
+    x = torch.tensor([2.2, 2.0, 0.3])  # the obstacle's centre: L_g h = 0 while -alpha h > 0
+    for _ in range(3):
+        u = ctrl(x)
+        assert bool(torch.isfinite(u).all())
+        x = ctrl.dynamics.step(x, u.detach())
+    ctrl.reset()
+    ctrl(torch.tensor([2.2, 2.0, 0.3]))
+    assert float(ctrl.last.max_slack) > 0.1
+    if cls is MPPICBF:
+        assert bool((ctrl.last.status[:, 0] == Status.INFEASIBLE.value).all())
+        torch.testing.assert_close(ctrl.last.slack[:, 0, 0], (ctrl.alpha * 0.25).detach().expand(32), rtol=1e-3, atol=1e-4)
+    else:
+        assert ctrl.last.filter_status.item() == Status.INFEASIBLE.value
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_lambda_extremes_are_finite(cls):
+    x = torch.tensor([0.5, 0.2, 0.4])
+    cold, hot = _make(cls, seed=0, lambda_=1e-6), _make(cls, seed=0, lambda_=1e6)
+    assert bool(torch.isfinite(cold(x)).all()) and bool(torch.isfinite(hot(x)).all())
+    assert int(cold.last.weights.argmax()) == int(cold.last.costs.argmin()) and float(cold.last.weights.detach().max()) > 0.99
+    assert float((hot.last.weights.detach() - 1 / 32).abs().max()) < 1e-3
+
+
+class _NaNCost(nn.Module):
+    def forward(self, x, u, dynamics):
+        return torch.full(x.shape[:-1], float("nan"), dtype=x.dtype)
+
+
+def test_non_finite_update_falls_back_to_the_nominal():
+    ctrl = MPPI(Unicycle(), _NaNCost(), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=8, horizon=4, seed=0, u_init=[1.0, 0.5])
+    u = ctrl(torch.zeros(3))
+    torch.testing.assert_close(u, torch.tensor([1.0, 0.5]))
+    assert bool(ctrl.last.fallback)
+
+
+@pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
+def test_action_is_differentiable_in_alpha_and_c(cls):
+    # MPPI-CBF at rest near the obstacle: the rows are active but only shrink the scale part way, so
+    # both alpha and c move the samples (with v = 2 toward it the v-scale collapses and c drops out).
+    ctrl = _make(cls, seed=0, u_init=[2.0 if cls is ShieldedMPPI else 0.0, 0.0], T=6).double()
+    x = NEAR.double()
+    ctrl(x).sum().backward()
+    for p in (ctrl.log_alpha, ctrl.log_c):
+        assert p.grad is not None and bool(torch.isfinite(p.grad)) and float(p.grad.abs()) > 1e-8
+    # Two consecutive calls (the nominal is detached in between), then one backward of their sum.
+    ctrl.zero_grad()
+    x1 = ctrl.dynamics.step(x, ctrl(x))
+    loss = ctrl(x1).sum() + x1.sum()
+    loss.backward()
+    assert bool(torch.isfinite(ctrl.log_alpha.grad)) and float(ctrl.log_alpha.grad.abs()) > 0
+
+
+def test_gradient_matches_finite_differences_for_the_shield():
+    ctrl = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+    x = NEAR.double()
+    ctrl(x)[0].backward()
+    g = float(ctrl.log_alpha.grad)
+    vals = []
+    for s in (1e-5, -1e-5):
+        c2 = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+        c2.alpha = float(ctrl.alpha.detach()) * math.exp(s)
+        vals.append(float(c2(x)[0].detach()))
+    assert abs(g - (vals[0] - vals[1]) / 2e-5) < 1e-4 * (1 + abs(g))
+
+
+def test_noise_sigma_is_the_single_source_of_the_sampling_covariance():
+    ctrl = _make(MPPI, K=4000, T=2, seed=0)
+    ctrl.noise_sigma = torch.tensor([[0.25, 0.1], [0.1, 0.5]])  # no stale Cholesky cache
+    ctrl(torch.zeros(3))
+    du = ctrl.last.perturbations.reshape(-1, 2).double()
+    torch.testing.assert_close(du.T.cov(), torch.tensor([[0.25, 0.1], [0.1, 0.5]], dtype=D), atol=0.03, rtol=0)
+
+
+def test_discrete_and_continuous_rows_against_hand_formulas():
+    dyn = SingleIntegrator2D()
+    obs = CircleObstacles([[1.0, 0.5]], [0.3])
+    ctrl = _make(MPPICBF, dyn=dyn, barrier=obs, condition="discrete", gamma=0.2, seed=0).double()
+    x, u = torch.tensor([0.2, -0.4], dtype=D), torch.tensor([0.7, 1.1], dtype=D)
+    o = torch.tensor([1.0, 0.5], dtype=D)
+    h = lambda p: ((p - o) ** 2).sum() - 0.09  # noqa: E731
+    xp = x + 0.05 * u
+    A, b, _ = ctrl._cbf_rows(x, u)
+    torch.testing.assert_close(A[0], 2 * (xp - o) * 0.05)
+    torch.testing.assert_close(b[0], 0.8 * h(x) - h(xp))
+    cont = _make(MPPICBF, dyn=dyn, barrier=obs, alpha=1.5, seed=0).double()
+    A, b, _ = cont._cbf_rows(x, u)
+    torch.testing.assert_close(A[0], 2 * (x - o))
+    torch.testing.assert_close(b[0], -1.5 * h(x) - A[0] @ u)
+    # Both conditions drive the controller (general rows with two non-zero entries).
+    for c in (ctrl, cont):
+        assert bool(torch.isfinite(c(torch.tensor([0.6, 0.3]))).all())
+
+
+def test_state_dict_round_trip():
+    src = _make(MPPICBF, seed=0, alpha=3.0)
+    src(torch.zeros(2, 3))
+    dst = _make(MPPICBF, seed=0)
+    dst.load_state_dict(src.state_dict())
+    assert torch.equal(dst.nominal, src.nominal) and dst.nominal.shape == (2, 8, 2)
+    torch.testing.assert_close(dst.alpha, torch.tensor(3.0))
+    assert set(src.state_dict()) == {"noise_sigma", "u_init", "nominal", "log_alpha", "log_c"} | {
+        k for k in src.state_dict() if k.startswith(("dynamics.", "cost.", "barrier.", "layer."))
+    }
+
+
+def test_bad_input_errors():
+    ctrl = _make(MPPICBF, seed=0)
+    with pytest.raises(ValueError, match="x: expected finite state values, got NaN"):
+        ctrl(torch.tensor([0.0, float("nan"), 0.0]))
+    with pytest.raises(ValueError, match=r"x: expected shape \(3,\) or \(E, 3\), got \(2,\)"):
+        ctrl(torch.zeros(2))
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['num_sample'\]"):
+        _make(MPPI, num_sample=3)
+    with pytest.raises(ValueError, match="form: must be one of"):
+        _make(MPPICBF, form="exact")
+    with pytest.raises(ValueError, match="backend: must be one of"):
+        _make(MPPI, backend="gpu")
+    with pytest.raises(ValueError, match="condition: must be one of"):
+        _make(MPPI, condition="sampled")
+    with pytest.raises(ValueError, match="lambda_: expected a finite float > 0"):
+        _make(MPPI, lambda_=0.0)
+    with pytest.raises(ValueError, match=r"gamma: expected a float in \(0, 1\]"):
+        _make(MPPI, gamma=1.5)
+    with pytest.raises(ValueError, match="noise_sigma: expected a positive definite"):
+        _make(MPPI, noise_sigma=[[1.0, 2.0], [2.0, 1.0]])
+    with pytest.raises(ValueError, match="num_samples: expected a positive int"):
+        _make(MPPI, K=0)
+    with pytest.raises(ValueError, match=r"delta: expected a float in \(0, 0.5\)"):
+        _make(MPPI, delta=0.7)
+    with pytest.raises(ValueError, match="seed, generator: give at most one"):
+        _make(MPPI, seed=1, generator=torch.Generator())
+    with pytest.raises(ValueError, match="alpha: expected a finite float > 0"):
+        ctrl.alpha = -1.0
+
+
+def test_bench_script_quick_runs(capsys):
+    import runpy
+    from pathlib import Path
+
+    mod = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "bench_controllers.py"), run_name="bench")
+    mod["main"](["--quick", "--threads", "1"])
+    assert "MPPI-CBF / MPPI" in capsys.readouterr().out

@@ -1,0 +1,86 @@
+r"""Running costs of the paper's experiments (Sec. V-B).
+
+* :class:`GoalCost`: eq. ``sim_cost_function``, ``q = w_pos ||p_d - p||^2 + w_vel (v_d - v)^2``.
+* :class:`CollisionPenalty`: the indicator term MPPI adds, ``10000 * 1[p in complement(C)]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .barriers import Barrier
+from .dynamics import ControlAffineDynamics
+
+__all__ = ["GoalCost", "CollisionPenalty"]
+
+
+def _positive_float(name: str, value, *, allow_zero: bool = False) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name}: expected a finite float {bound}, got {value!r}")
+    return float(value)
+
+
+class GoalCost(nn.Module):
+    r"""Goal-reaching running cost, paper eq. ``sim_cost_function``.
+
+    .. math::  q(x, u) = w_\mathrm{pos}\,\|p_d - p(x)\|_2^2 + w_\mathrm{vel}\,(v_d - v(x, u))^2
+
+    where ``p(x)`` is :meth:`ControlAffineDynamics.position` and ``v`` :meth:`ControlAffineDynamics.speed`
+    (the unicycle's forward speed including the sampled perturbation).
+
+    Args:
+        goal: ``(2,)`` target position ``p_d``.
+        v_des: desired speed ``v_d`` (paper: 2).
+        w_pos: position weight (paper: 10).
+        w_vel: speed weight (paper: 1).
+
+    Example:
+        >>> from torch_mppi_cbf.dynamics import Unicycle
+        >>> GoalCost(torch.tensor([4.0, 4.0]))(torch.zeros(3), torch.tensor([2.0, 0.0]), Unicycle())
+        tensor(320.)
+    """
+
+    def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0) -> None:
+        super().__init__()
+        goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
+        if goal.shape != (2,) or not bool(torch.isfinite(goal).all()):
+            raise ValueError(f"goal: expected a finite tensor of shape (2,), got shape {tuple(goal.shape)}")
+        if not (isinstance(v_des, (int, float)) and math.isfinite(v_des)):
+            raise ValueError(f"v_des: expected a finite float, got {v_des!r}")
+        self.register_buffer("goal", goal)
+        self.v_des = float(v_des)
+        self.w_pos = _positive_float("w_pos", w_pos, allow_zero=True)
+        self.w_vel = _positive_float("w_vel", w_vel, allow_zero=True)
+
+    def extra_repr(self) -> str:
+        return f"v_des={self.v_des}, w_pos={self.w_pos}, w_vel={self.w_vel}"
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics: ControlAffineDynamics) -> torch.Tensor:
+        """``q(x, u)``: ``(..., n), (..., m) -> (...)``."""
+        e = self.goal - dynamics.position(x)
+        return self.w_pos * (e * e).sum(-1) + self.w_vel * (self.v_des - dynamics.speed(x, u)) ** 2
+
+
+class CollisionPenalty(nn.Module):
+    r"""Indicator penalty of the MPPI baseline (paper Sec. V-B): ``weight * 1[min_j h_j(x) < 0]``.
+
+    Args:
+        barrier: defines the safe set ``C = {h >= 0}``.
+        weight: penalty per unsafe state (paper: 10000), ``>= 0``.
+    """
+
+    def __init__(self, barrier: Barrier, weight: float = 1e4) -> None:
+        super().__init__()
+        if not isinstance(barrier, Barrier):
+            raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
+        self.barrier = barrier
+        self.weight = _positive_float("weight", weight, allow_zero=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., n) -> (...)``; piecewise constant, so it carries no gradient."""
+        return self.weight * (self.barrier(x).amin(-1) < 0).to(x.dtype)
