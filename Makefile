@@ -33,7 +33,10 @@ bench: install
 	$(PY) scripts/bench_controllers.py
 
 reproduce: install
-	$(PY) scripts/reproduce_paper.py
+	$(PY) scripts/reproduce_paper.py --update-readme
+
+reproduce-quick: install
+	$(PY) scripts/reproduce_paper.py --quick --out runs/paper-quick
 
 clean:
 	rm -rf $(VENV) *.egg-info
