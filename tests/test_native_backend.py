@@ -1,0 +1,305 @@
+"""The native safe-distribution solver against independent references.
+
+References: the cvxpylayers backend (Clarabel through diffcp, its own cone formulation with the LMI of
+eq. ``SDP for MPPI_CBF`` for the paper form), the per-instance cvxpy problem of ``tests/reference.py``,
+hand-derived closed forms and finite differences (gradcheck).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import warnings
+
+import pytest
+import torch
+
+from instance_suite import KINDS, Batch, classify, random_instances, spread, suite, unicycle_instances
+from reference import reference_solve
+from torch_mppi_cbf import SafeDistributionLayer
+from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.backends.native import NativeSafeDistribution
+
+RHO = 1e4
+F64 = torch.float64
+# Minimum number of instances of each kind (classified from the cvxpylayers solution) per form.
+MIN_KINDS = {"inactive": 300, "single": 700, "multi": 300, "infeasible": 100}
+
+
+def _cvx(form: str, m: int, J: int) -> CvxpyLayersSafeDistribution:
+    return CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=RHO)
+
+
+def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(B,)`` every entry within ``tol (1 + |y|)``."""
+    B = x.shape[0]
+    return ((x - y).abs() <= tol * (1.0 + y.abs())).reshape(B, -1).all(-1)
+
+
+@pytest.fixture(scope="module", params=["gaussian", "paper"])
+def solved_suite(request):
+    """The fixed suite solved by the cvxpylayers backend (the reference) and the native one."""
+    form = request.param
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate" on a few instances
+        for batch in suite(form):
+            _, J, m = batch.A.shape
+            ref = _cvx(form, m, J)(*batch.args)
+            nat = NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)(*batch.args)
+            out.append((batch, ref, nat))
+    return form, out
+
+
+def test_suite_agreement(solved_suite):
+    """>= 2,000 instances of every kind agree with the cvxpylayers backend to 1e-5 (float64)."""
+    form, batches = solved_suite
+    counts = collections.Counter()
+    compared = dropped = 0
+    for batch, (rm, rP, rs, rc), (nm, nP, ns, nc) in batches:
+        kinds, clear = classify(batch, rm, rP, rs, form)
+        keep = clear & rc
+        dropped += int((~keep).sum())
+        counts.update(k for k, ok in zip(kinds, keep.tolist()) if ok)
+        assert bool(nc.all()), f"native not converged on {int((~nc).sum())} instances ({batch.family})"
+        ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
+        bad = (keep & ~ok).nonzero().squeeze(-1).tolist()
+        assert not bad, f"{form} {batch.family} {tuple(batch.A.shape)}: disagree on {bad[:10]}"
+        compared += int(keep.sum())
+    assert compared >= 2000, compared
+    assert dropped <= 0.02 * (compared + dropped), dropped  # near active-set changes or reference not converged
+    for kind in KINDS:
+        assert counts[kind] >= MIN_KINDS[kind], (form, dict(counts))
+
+
+def test_suite_feasible_and_no_worse(solved_suite):
+    """Native solutions are primal feasible and their cost is no worse than the reference's."""
+    form, batches = solved_suite
+    for batch, (rm, rP, rs, rc), (nm, nP, ns, _) in batches:
+        resid = (batch.A @ nm[..., None]).squeeze(-1) - batch.b + ns - spread(batch.A, nP, batch.c, form)
+        assert bool((resid >= -1e-8 * (1 + batch.b.abs())).all())
+        assert bool((ns >= -1e-9).all())
+
+        def cost(mu, P, s):
+            return (mu - batch.mu0).abs().sum(-1) + (P - batch.P0).flatten(1).norm(dim=-1) + RHO * s.sum(-1)
+
+        cn, cr = cost(nm, nP, ns), cost(rm, rP, rs)
+        assert bool((cn <= cr + 1e-7 * (1 + cr))[rc].all())
+
+
+def _single_row(a, b, mu0, P0, c):
+    t = lambda x: torch.as_tensor(x, dtype=F64)[None]  # noqa: E731
+    return t(a)[:, None, :], t([b]), t(mu0), t(P0), t(c)
+
+
+def test_closed_form_gaussian_hand_derived():
+    """Single row, gaussian: scale shrinks along a (rate c||a||) before the mean moves (rate ||a||_inf)."""
+    a, c, P0, mu0 = torch.tensor([2.0, 1.0], dtype=F64), 2.0, torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64)
+    r0 = float(a.norm())  # ||P0^T a||
+    solver = NativeSafeDistribution(2, 1, form="gaussian", slack_penalty=RHO)
+    # deficit delta = b + c r0 (mu0 = 0) below the scale capacity c r0: only the scale changes,
+    # D = -(delta / c) a a^T / (r0 ||a||^2) (here P0 = I so v = a)
+    delta = 0.5 * c * r0
+    mean, scale, slack, _ = solver(*_single_row(a, delta - c * r0, mu0, P0, c))
+    expected_scale = P0 - (delta / c) / r0 * torch.outer(a, a) / a.square().sum()
+    torch.testing.assert_close(scale[0], expected_scale, rtol=0, atol=1e-12)
+    torch.testing.assert_close(mean[0], mu0, rtol=0, atol=1e-12)
+    # deficit above capacity: the scale collapses along a (P^T a = 0), the rest moves mean_0 by rest / |a_0|
+    delta = c * r0 + 3.0
+    mean, scale, slack, _ = solver(*_single_row(a, delta - c * r0, mu0, P0, c))
+    torch.testing.assert_close(scale[0].T @ a, torch.zeros(2, dtype=F64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(mean[0], torch.tensor([3.0 / 2.0, 0.0], dtype=F64), rtol=0, atol=1e-12)
+    assert float(slack.abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+@pytest.mark.parametrize("c", [0.4, 1.0, 2.878])
+def test_closed_form_vs_per_instance_cvxpy(form, c):
+    """Single active row with every ordering of the rates (small c: the mean beats the scale)."""
+    batch = random_instances(12, 1, 3, seed=7, violated=(1, 1), form=form)
+    batch = Batch(batch.A, batch.b, batch.mu0, batch.P0, torch.full_like(batch.c, c), "random")
+    # recompute b for this c so that the row is violated by a margin in (0, 2)
+    r0 = (batch.A @ batch.P0).norm(dim=-1)
+    gap = torch.linspace(0.05, 2.0, 12, dtype=F64)[:, None]
+    b = (batch.A @ batch.mu0[..., None]).squeeze(-1) - c * (r0.square() if form == "paper" else r0) + gap
+    mean, scale, slack, conv = NativeSafeDistribution(3, 1, form=form, slack_penalty=RHO)(batch.A, b, batch.mu0, batch.P0, batch.c)
+    assert bool(conv.all())
+    for i in range(12):
+        ref = reference_solve(batch.A[i].numpy(), b[i].numpy(), batch.mu0[i].numpy(), batch.P0[i].numpy(), c, form)
+        assert ref["dual"][0] > 1e-6  # the row is really active
+        torch.testing.assert_close(mean[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(scale[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
+
+
+def _grad_batches(form: str) -> list[Batch]:
+    """Instances away from non-smooth points: no zero rows, scale not collapsed onto a row."""
+    out = []
+    for batch in (
+        unicycle_instances(20, 3, seed=31),
+        random_instances(40, 3, 2, seed=32, violated=(2, 3), form=form),
+        random_instances(40, 4, 3, seed=33, violated=(2, 4), form=form),
+    ):
+        out.append(batch)
+    return out
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_gradients_match_cvxpylayers(form):
+    """Vector-Jacobian products w.r.t. A, b, mu0, P0, c agree with diffcp's to 1e-4 relative."""
+    g = torch.Generator().manual_seed(0)
+    checked = collections.Counter()
+    for batch in _grad_batches(form):
+        B, J, m = batch.A.shape
+        W = [torch.randn(B, *s, generator=g, dtype=F64) for s in ((m,), (m, m), (J,))]
+        grads, outs = [], []
+        for solver in (NativeSafeDistribution(m, J, form=form, slack_penalty=RHO), _cvx(form, m, J)):
+            inp = [t.clone().requires_grad_(True) for t in batch.args]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                out = solver(*inp)
+            loss = sum((o * w).sum() for o, w in zip(out[:3], W))
+            grads.append(torch.autograd.grad(loss, inp))
+            outs.append([o.detach() for o in out])
+        rm, rP, rs, rc = outs[1]
+        kinds, clear = classify(batch, rm, rP, rs, form, clear=1e-3)
+        # exclude the gaussian cone vertex (an active row with P^T a = 0): not differentiable there
+        resid = (batch.A @ rm[..., None]).squeeze(-1) - batch.b + rs - spread(batch.A, rP, batch.c, form)
+        vertex = ((batch.A @ rP).norm(dim=-1) < 1e-6) & (resid < 1e-6)
+        smooth = clear & rc & ~vertex.any(-1)
+        for name, gn, gc in zip(("A", "b", "mu0", "P0", "c"), *grads):
+            d = (gn - gc).reshape(B, -1).abs().amax(-1)
+            scale_ = gc.reshape(B, -1).abs().amax(-1) + 1.0
+            bad = (smooth & (d > 1e-4 * scale_)).nonzero().squeeze(-1).tolist()
+            assert not bad, f"{form} {batch.family} grad {name}: {bad}, rel {(d / scale_)[bad].tolist()}"
+        checked.update(k for k, ok in zip(kinds, smooth.tolist()) if ok)
+    assert checked["single"] >= 10 and checked["multi"] >= 10, dict(checked)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_gradcheck(form):
+    """Finite differences on a closed-form instance (one active row) and an interior-point one (two)."""
+    a = torch.tensor([[[1.3, -0.4, 0.2]]], dtype=F64)
+    a2 = torch.tensor([[[1.3, -0.4, 0.2], [0.3, 1.1, -0.5]]], dtype=F64)
+    mu0 = torch.tensor([[0.1, -0.2, 0.3]], dtype=F64)
+    P0 = torch.tensor([[[0.5, 0.1, 0.0], [0.0, 0.4, 0.1], [0.1, 0.0, 0.6]]], dtype=F64)
+    c = torch.tensor([2.0], dtype=F64)
+    # the interior-point solution is accurate to ~1e-8, so its central differences carry ~1e-8 / eps of
+    # noise: eps = 1e-4 (truncation ~eps^2) with atol 1e-3; its gradients are also checked against
+    # diffcp at 1e-4 in test_gradients_match_cvxpylayers
+    for A, b, eps, atol in ((a, torch.tensor([[0.9]], dtype=F64), 1e-6, 1e-6), (a2, torch.tensor([[0.9, 0.7]], dtype=F64), 1e-4, 1e-3)):
+        solver = NativeSafeDistribution(3, A.shape[1], form=form, slack_penalty=RHO)
+        _, _, _, conv = solver(A, b, mu0, P0, c)
+        assert bool(conv.all())
+
+        def f(A, b, mu0, P0, c):
+            mean, scale, slack, _ = solver(A, b, mu0, P0, c)
+            return mean, scale, slack
+
+        inputs = tuple(t.clone().requires_grad_(True) for t in (A, b, mu0, P0, c))
+        assert torch.autograd.gradcheck(f, inputs, eps=eps, atol=atol, rtol=1e-3)
+
+
+def test_two_rows_really_use_the_interior_point():
+    """The gradcheck's second instance has two active rows (so the IPM path is what is checked)."""
+    A = torch.tensor([[[1.3, -0.4, 0.2], [0.3, 1.1, -0.5]]], dtype=F64)
+    b = torch.tensor([[0.9, 0.7]], dtype=F64)
+    mu0 = torch.tensor([0.1, -0.2, 0.3], dtype=F64).numpy()
+    P0 = torch.tensor([[0.5, 0.1, 0.0], [0.0, 0.4, 0.1], [0.1, 0.0, 0.6]], dtype=F64).numpy()
+    for form in ("gaussian", "paper"):
+        ref = reference_solve(A[0].numpy(), b[0].numpy(), mu0, P0, 2.0, form)
+        assert (ref["dual"] > 1e-6).all()
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_float32_matches_float64(form):
+    """float32 in, float32 out: within 1e-3 relative of float64 (closed form in float32 rounding; the
+    interior-point fallback runs in float64 and is exact up to the float32 rounding of the data)."""
+    for batch in (unicycle_instances(300, 3, seed=41, gap=(-0.3, 1.0)), random_instances(200, 3, 3, seed=42, form=form)):
+        _, J, m = batch.A.shape
+        solver = NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)
+        m64, P64, s64, c64 = solver(*batch.args)
+        m32, P32, s32, c32 = solver(*batch.to(torch.float32).args)
+        assert m32.dtype == torch.float32 and bool(c32.all())
+        ok = _close(m32.double(), m64, 1e-3) & _close(P32.double(), P64, 1e-3) & _close(s32.double(), s64, 1e-3)
+        assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_dense_and_compact_fallback_agree(form):
+    batch = random_instances(100, 4, 3, seed=51, violated=(0, 4), zero_rows=0.2, form=form)
+    a = NativeSafeDistribution(3, 4, form=form, fallback="compact")(*batch.args)
+    d = NativeSafeDistribution(3, 4, form=form, fallback="dense")(*batch.args)
+    for x, y in zip(a, d):
+        torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_infeasible_instances(form):
+    """Contradicting rows: finite outputs, feasible False and the slack of the per-instance cvxpy solve."""
+    a = torch.tensor([0.8, -0.3], dtype=F64)
+    A = torch.stack([a, -1.5 * a], 0)[None].repeat(3, 1, 1)
+    # a u >= 1 and -1.5 a u >= b_1 > -1.5 contradict; the norms differ, so the slack split is unique
+    b = torch.tensor([[1.0, 1.0], [0.5, 2.0], [2.0, -1.0]], dtype=F64)
+    layer = SafeDistributionLayer(2, 2, form=form, backend="native")
+    sol = layer(A, b)
+    assert not bool(sol.feasible.any())
+    assert all(bool(torch.isfinite(t).all()) for t in (sol.mean, sol.scale, sol.slack))
+    for i in range(3):
+        ref = reference_solve(A[i].numpy(), b[i].numpy(), [0.0, 0.0], torch.eye(2).numpy(), layer_c(), form)
+        assert ref["slack"].max() > 1e-3
+        torch.testing.assert_close(sol.slack[i], torch.as_tensor(ref["slack"]), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(sol.mean[i], torch.as_tensor(ref["mean"]), rtol=1e-5, atol=1e-5)
+
+
+def layer_c() -> float:
+    from torch_mppi_cbf import chance_constant
+
+    return chance_constant(0.002)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+@pytest.mark.parametrize("b_zero_row", [-0.5, 0.0, 0.7])
+def test_zero_rows_no_nan(form, b_zero_row):
+    """a_j = 0: slack max(0, b_j), the rest solved as without the row; values and gradients finite."""
+    A = torch.tensor([[[1.0, 0.5], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]], dtype=F64, requires_grad=True)
+    b = torch.tensor([[0.4, b_zero_row], [b_zero_row, -1.0]], dtype=F64, requires_grad=True)
+    mu0 = torch.zeros(2, 2, dtype=F64, requires_grad=True)
+    P0 = torch.eye(2, dtype=F64).repeat(2, 1, 1).requires_grad_(True)
+    c = torch.tensor([2.0, 2.0], dtype=F64, requires_grad=True)
+    for fallback in ("compact", "dense"):
+        mean, scale, slack, conv = NativeSafeDistribution(2, 2, form=form, fallback=fallback)(A, b, mu0, P0, c)
+        assert bool(conv.all())
+        torch.testing.assert_close(slack[0, 1], torch.tensor(max(0.0, b_zero_row), dtype=F64))
+        torch.testing.assert_close(slack[1], torch.tensor([max(0.0, b_zero_row), 0.0], dtype=F64))
+        ref = reference_solve(A[0, :1].detach().numpy(), b[0, :1].detach().numpy(), [0, 0], torch.eye(2).numpy(), 2.0, form)
+        torch.testing.assert_close(mean[0].detach(), torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
+        grads = torch.autograd.grad((mean.sum() + scale.sum() + slack.sum()), (A, b, mu0, P0, c))
+        assert all(bool(torch.isfinite(g).all()) for g in grads)
+
+
+def test_empty_and_single_batch():
+    solver = NativeSafeDistribution(2, 3, form="gaussian")
+    batch = unicycle_instances(5, 3, seed=3)
+    out0 = solver(*(t[:0] for t in batch.args))
+    assert [tuple(t.shape) for t in out0] == [(0, 2), (0, 2, 2), (0, 3), (0,)]
+    out1 = solver(*(t[2:3] for t in batch.args))
+    out5 = solver(*batch.args)
+    for x, y in zip(out1, out5):
+        torch.testing.assert_close(x, y[2:3])
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="fallback: must be one of"):
+        NativeSafeDistribution(2, 1, form="gaussian", fallback="sparse")
+    with pytest.raises(ValueError, match="norm: the native backend supports norm='fro' only"):
+        NativeSafeDistribution(2, 1, form="gaussian", norm="spectral")
+    with pytest.raises(ValueError, match="form: must be one of"):
+        NativeSafeDistribution(2, 1, form="lmi")
+    with pytest.raises(ValueError, match="max_iter: expected a positive int"):
+        NativeSafeDistribution(2, 1, form="gaussian", max_iter=0)
+
+
+def test_is_the_default_backend():
+    layer = SafeDistributionLayer(2, 1)
+    assert isinstance(layer.solver, NativeSafeDistribution)
+    assert math.isclose(layer.solver.slack_penalty, 1e4)

@@ -1,0 +1,484 @@
+r"""Batched primal-dual interior-point method for the safe-distribution program (the native fallback).
+
+The program of :mod:`torch_mppi_cbf.safe_distribution` (eq. ``convex_opt`` with ``norm="fro"``) is
+written as a linear cone program in ``x = (d (m), t (m), vec D (m^2), t_F, s (J))`` with ``d = mu - mu0``,
+``D = P - P0`` (row-major ``vec``), ``t`` the epigraph of ``|d|`` and ``t_F`` that of ``||D||_F``:
+
+.. math::
+
+    \min_x\ q^\top x = \textstyle\sum_k t_k + t_F + \rho \sum_j s_j
+    \quad\text{s.t.}\quad h - G x \in \mathcal K ,
+
+where the cone ``K`` is the product of
+
+* the nonnegative orthant of ``t_k - d_k``, ``t_k + d_k`` and ``s_j`` (``2m + J`` entries),
+* the second-order cone ``(t_F, vec D)`` of dimension ``m^2 + 1``,
+* per row ``j`` with ``g_j = a_j^T(mu0 + d) - b_j + s_j`` and ``w_j = (P0 + D)^T a_j``:
+  ``(g_j, c w_j)`` in the SOC of dimension ``m + 1`` (``form="gaussian"``), or the rotated cone
+  ``g_j >= c ||w_j||^2  <=>  (g_j + 1, 2 sqrt(c) w_j, g_j - 1)`` in the SOC of dimension ``m + 2``
+  (``form="paper"``, the Schur complement of the LMI of eq. ``SDP for MPPI_CBF``).
+
+The solver is the path-following method of CVXOPT's ``coneqp`` (Vandenberghe 2010, "The CVXOPT linear
+and quadratic cone program solvers") without equality constraints: Nesterov-Todd scaling, Mehrotra
+predictor-corrector, the dense ``n x n`` normal equations ``G^T W^{-2} G`` (``n = 2m + m^2 + 1 + J``,
+at most 33 for ``m = 4``, ``J = 8``) by batched Cholesky. Every instance runs the same fixed number of
+iterations; converged instances are frozen (step zero), so nothing synchronises with the host unless
+``check_every`` asks for an early exit.
+
+Differentiation is implicit, at the returned point ``(x, s, z)``: with ``F1 = G^T z + q`` and
+``F2 = G x + s - h`` rebuilt from the differentiable data ``(G(theta), h(theta))`` and the complementarity
+linearised with the final NT scaling ``W``, one Newton step ``dx = (G^T W^{-2} G)^{-1} (-F1 - G^T W^{-2}
+F2)`` has value ~0 and the implicit-function derivative as its derivative; the solver returns
+``x + (dx - dx.detach())``. This is the derivative of the central-path point at the final (tiny) ``mu``:
+away from changes of the active set it equals the derivative of the solution up to ``O(mu)``; at a change
+it is a smoothed (averaged) generalised derivative.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class ConeLayout:
+    """Index layout of variables and cones for given ``(m, J, form)``."""
+
+    m: int
+    J: int
+    form: str
+
+    @property
+    def n(self) -> int:
+        """Number of variables ``2m + m^2 + 1 + J``."""
+        return 2 * self.m + self.m * self.m + 1 + self.J
+
+    @property
+    def nl(self) -> int:
+        """Orthant entries ``2m + J``."""
+        return 2 * self.m + self.J
+
+    @property
+    def kf(self) -> int:
+        """Dimension of the Frobenius cone."""
+        return self.m * self.m + 1
+
+    @property
+    def kr(self) -> int:
+        """Dimension of one row cone."""
+        return self.m + 1 if self.form == "gaussian" else self.m + 2
+
+    @property
+    def M(self) -> int:
+        """Total cone dimension."""
+        return self.nl + self.kf + self.J * self.kr
+
+    @property
+    def degree(self) -> int:
+        """Barrier degree: one per orthant entry and one per second-order cone."""
+        return self.nl + 1 + self.J
+
+    # variable offsets
+    @property
+    def o_t(self) -> int:
+        return self.m
+
+    @property
+    def o_D(self) -> int:
+        return 2 * self.m
+
+    @property
+    def o_tF(self) -> int:
+        return 2 * self.m + self.m * self.m
+
+    @property
+    def o_s(self) -> int:
+        return 2 * self.m + self.m * self.m + 1
+
+
+# --------------------------------------------------------------------------------------------------
+# Problem data
+# --------------------------------------------------------------------------------------------------
+
+
+def build_problem(
+    lay: ConeLayout, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, rho: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``G (B, M, n)``, ``h (B, M)``, ``q (n,)`` of the cone program (differentiable in the data)."""
+    m, J, n = lay.m, lay.J, lay.n
+    B = A.shape[0]
+    dtype, device = A.dtype, A.device
+    # Constant blocks: orthant rows t - d, t + d, s and the Frobenius cone (t_F, vec D), as h - G x.
+    G_lp = torch.zeros(lay.nl, n, dtype=dtype, device=device)
+    eye_m = torch.eye(m, dtype=dtype, device=device)
+    G_lp[:m, :m] = eye_m
+    G_lp[:m, lay.o_t : lay.o_t + m] = -eye_m
+    G_lp[m : 2 * m, :m] = -eye_m
+    G_lp[m : 2 * m, lay.o_t : lay.o_t + m] = -eye_m
+    G_lp[2 * m :, lay.o_s :] = -torch.eye(J, dtype=dtype, device=device)
+    G_f = torch.zeros(lay.kf, n, dtype=dtype, device=device)
+    G_f[0, lay.o_tF] = -1.0
+    G_f[1:, lay.o_D : lay.o_D + m * m] = -torch.eye(m * m, dtype=dtype, device=device)
+
+    # Row cones. g_j = a_j^T mu0 - b_j + a_j^T d + s_j; (D^T a_j)_l = sum_k a_jk D_kl, i.e. the
+    # (m, m^2) matrix kron(a_j^T, I_m) acting on the row-major vec(D).
+    Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)  # (B, J)
+    v = (A @ P0)  # (B, J, m): row j is (P0^T a_j)^T
+    lin_g = torch.zeros(B, J, n, dtype=dtype, device=device)
+    lin_g = lin_g.index_copy(2, torch.arange(m, device=device), A)
+    lin_g = lin_g + torch.nn.functional.pad(
+        torch.eye(J, dtype=dtype, device=device).expand(B, J, J), (lay.o_s, 0)
+    )
+    kron = (A[:, :, None, :, None] * eye_m[None, None, :, None, :]).reshape(B, J, m, m * m)  # (B,J,l,k*m+l')
+    lin_w = torch.nn.functional.pad(kron, (lay.o_D, n - lay.o_D - m * m))  # (B, J, m, n)
+    g0 = Amu0 - b
+    if lay.form == "gaussian":
+        cc = c[:, None, None, None]
+        L = torch.cat([lin_g.unsqueeze(2), cc * lin_w], dim=2)  # (B, J, m+1, n)
+        h_r = torch.cat([g0.unsqueeze(-1), c[:, None, None] * v], dim=-1)  # (B, J, m+1)
+    else:
+        sc = 2.0 * c.sqrt()
+        L = torch.cat([lin_g.unsqueeze(2), sc[:, None, None, None] * lin_w, lin_g.unsqueeze(2)], dim=2)
+        h_r = torch.cat([(g0 + 1.0).unsqueeze(-1), sc[:, None, None] * v, (g0 - 1.0).unsqueeze(-1)], dim=-1)
+    G = torch.cat(
+        [G_lp.expand(B, -1, -1), G_f.expand(B, -1, -1), -L.reshape(B, J * lay.kr, n)], dim=1
+    )
+    h = torch.cat([torch.zeros(B, lay.nl + lay.kf, dtype=dtype, device=device), h_r.reshape(B, -1)], dim=1)
+    q = torch.zeros(n, dtype=dtype, device=device)
+    q[lay.o_t : lay.o_t + m] = 1.0
+    q[lay.o_tF] = 1.0
+    q[lay.o_s :] = rho
+    return G, h, q
+
+
+# --------------------------------------------------------------------------------------------------
+# Cone algebra on flat vectors (B, M). Every orthant entry is treated as a one-dimensional second-order
+# cone, so the whole product cone is a list of SOCs described by segment matrices: one code path, a
+# handful of matmuls per operation, no concatenation.
+# --------------------------------------------------------------------------------------------------
+
+
+class Cones:
+    """Jordan algebra, NT scaling and step lengths on the product cone of a :class:`ConeLayout`."""
+
+    def __init__(self, lay: ConeLayout) -> None:
+        self.lay = lay
+        dims = [1] * lay.nl + [lay.kf] + [lay.kr] * lay.J
+        self.dims = dims
+        self._cache: dict = {}
+
+    def consts(self, dtype: torch.dtype, device: torch.device):
+        """``(S (M, nc) membership, head (M,) mask, tail (M,) mask, jsign (M,), hidx (nc,))``."""
+        key = (dtype, device)
+        if key not in self._cache:
+            M, nc = self.lay.M, len(self.dims)
+            S = torch.zeros(M, nc, dtype=dtype)
+            head = torch.zeros(M, dtype=dtype)
+            hidx = torch.zeros(nc, dtype=torch.long)
+            o = 0
+            for k, d in enumerate(self.dims):
+                S[o : o + d, k] = 1.0
+                head[o] = 1.0
+                hidx[k] = o
+                o += d
+            tail = 1.0 - head
+            jsign = head - tail
+            self._cache[key] = tuple(t.to(device) for t in (S, head, tail, jsign, hidx))
+        return self._cache[key]
+
+    def unit(self, like: torch.Tensor) -> torch.Tensor:
+        return self.consts(like.dtype, like.device)[1]
+
+    def min_eig(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` smallest spectral value ``x_0 - ||x_1||`` over all cones."""
+        S, head, tail, jsign, hidx = self.consts(x.dtype, x.device)
+        n1 = ((x * tail).square() @ S).sqrt()
+        return (x[..., hidx] - n1).amin(-1)
+
+    def det(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, nc)`` ``x0^2 - ||x1||^2`` as ``(x0 - ||x1||)(x0 + ||x1||)`` (no cancellation)."""
+        S, head, tail, jsign, hidx = self.consts(x.dtype, x.device)
+        n1 = ((x * tail).square() @ S).sqrt()
+        x0 = x[..., hidx]
+        return (x0 - n1) * (x0 + n1)
+
+    def prod(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Jordan product ``x o y = (x^T y, x0 y1 + y0 x1)`` per cone."""
+        S, head, tail, jsign, hidx = self.consts(x.dtype, x.device)
+        x0 = x[..., hidx] @ S.T
+        y0 = y[..., hidx] @ S.T
+        return head * (((x * y) @ S) @ S.T) + tail * (x0 * y + y0 * x)
+
+    def div(self, lam: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """``u`` with ``lam o u = r`` (``lam`` in the interior)."""
+        S, head, tail, jsign, hidx = self.consts(lam.dtype, lam.device)
+        l0 = lam[..., hidx]
+        u0 = (l0 * r[..., hidx] - (lam * r * tail) @ S) / self.det(lam)
+        u0e = u0 @ S.T
+        return head * u0e + tail * (r - u0e * lam) / (l0 @ S.T)
+
+    def nt_scaling(self, s: torch.Tensor, z: torch.Tensor):
+        """NT scaling ``W = beta (2 v v^T - J)`` per cone (``W z = W^{-1} s = lambda``).
+
+        Returns ``((beta (B, nc), v (B, M)), lam (B, M))`` (Vandenberghe 2010, Sec. 4).
+        """
+        S, head, tail, jsign, hidx = self.consts(s.dtype, s.device)
+        ds, dz = self.det(s), self.det(z)
+        sbar = s / (ds.sqrt() @ S.T)
+        zbar = z / (dz.sqrt() @ S.T)
+        gamma = ((1.0 + (sbar * zbar) @ S) / 2.0).sqrt()
+        wbar = (sbar + jsign * zbar) / ((2.0 * gamma) @ S.T)
+        v = (wbar + head) / ((2.0 * (wbar[..., hidx] + 1.0)).sqrt() @ S.T)
+        beta = (ds / dz).sqrt().sqrt()
+        scaling = (beta, v)
+        return scaling, self.apply_w(scaling, z)
+
+    def apply_w(self, scaling, x: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+        """``W x`` or ``W^{-1} x`` for ``x (B, M)``."""
+        S, head, tail, jsign, hidx = self.consts(x.dtype, x.device)
+        beta, v = scaling
+        vv = jsign * v if inverse else v
+        out = 2.0 * vv * (((vv * x) @ S) @ S.T) - jsign * x
+        be = beta @ S.T
+        return out / be if inverse else out * be
+
+    def apply_winv_mat(self, scaling, G: torch.Tensor) -> torch.Tensor:
+        """``W^{-1} G`` for ``G (B, M, n)``."""
+        S, head, tail, jsign, hidx = self.consts(G.dtype, G.device)
+        beta, v = scaling
+        jv = (jsign * v).unsqueeze(-1)  # (B, M, 1)
+        proj = S.T @ (jv * G)  # (B, nc, n): (Jv)^T G per cone
+        out = 2.0 * jv * (S @ proj) - jsign[:, None] * G
+        return out / (beta @ S.T).unsqueeze(-1)
+
+    def max_step(self, lam: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` the largest ``alpha`` with ``lam + alpha d`` in the cone (``inf`` if unbounded).
+
+        ``lam + alpha d in K <=> e + alpha P(lam^{-1/2}) d in K``; with ``u = lam / sqrt(det lam)``,
+        ``P(lam^{-1/2}) = det(lam)^{-1/2} [[u0, -u1^T], [-u1, I + u1 u1^T / (1 + u0)]]`` (a Lorentz boost).
+        """
+        S, head, tail, jsign, hidx = self.consts(lam.dtype, lam.device)
+        a = self.det(lam).sqrt()  # (B, nc)
+        u = lam / (a @ S.T)
+        u0 = u[..., hidx]
+        d0 = d[..., hidx]
+        ut = u * tail
+        u1d1 = (ut * d) @ S
+        y0 = (u0 * d0 - u1d1) / a
+        y1 = (tail * d - ut * (d0 @ S.T) + ut * ((u1d1 / (1.0 + u0)) @ S.T)) / (a @ S.T)
+        worst = ((y1.square() @ S).sqrt() - y0).amax(-1)
+        return torch.where(worst > 0, 1.0 / worst.clamp_min(1e-300), torch.full_like(worst, float("inf")))
+
+
+# --------------------------------------------------------------------------------------------------
+# The solver
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IPMSettings:
+    """Iteration budget and tolerances (relative to ``max(1, ||h||)`` and ``max(1, ||q||)``)."""
+
+    max_iter: int
+    feastol: float
+    gaptol: float
+    converged_tol: float
+    check_every: int = 0  # 0: never synchronise (fixed budget); k: early exit test every k iterations
+
+
+def default_settings(dtype: torch.dtype, check_every: int = 0) -> IPMSettings:
+    if dtype == torch.float64:
+        return IPMSettings(max_iter=40, feastol=1e-13, gaptol=1e-14, converged_tol=1e-8, check_every=check_every)
+    return IPMSettings(max_iter=30, feastol=1e-6, gaptol=1e-6, converged_tol=1e-3, check_every=check_every)
+
+
+def _solve_normal(Gs: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve ``(Gs^T Gs) x = rhs`` for a batch, by Cholesky with a tiny diagonal shift."""
+    H = Gs.mT @ Gs
+    n = H.shape[-1]
+    diag = H.diagonal(dim1=-2, dim2=-1)
+    eps = torch.finfo(H.dtype).eps
+    H = H + torch.diag_embed(eps * (1.0 + diag))
+    L, _ = torch.linalg.cholesky_ex(H)
+    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+
+
+def strictly_feasible_start(
+    lay: ConeLayout, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, rho: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""A strictly feasible primal ``x`` and dual ``z`` in closed form (the method is then feasible-start).
+
+    Primal: ``d = 0``, ``D = 0``, ``t = 1``, ``t_F = 1`` and ``s_j = 1 + max(0, spread_j - (a_j^T mu0 - b_j))``.
+    Dual (``q = -G^T z``): row cones ``(eta, 0)`` with ``eta = min(1/2, rho/2) / (1 + sum_j ||a_j||_inf)``,
+    orthant ``z^\pm_k = (1 \mp sigma_k) / 2`` with ``sigma_k = eta sum_j a_jk`` (so ``|sigma_k| <= 1/2``),
+    ``z_{s_j} = rho - eta``, Frobenius cone ``(1, 0)``.
+    """
+    B, J, m = A.shape
+    r0 = (A @ P0).norm(dim=-1)
+    spread0 = c[:, None] * (r0.square() if lay.form == "paper" else r0)
+    g0 = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
+    x = A.new_zeros(B, lay.n)
+    x[:, lay.o_t : lay.o_t + m] = 1.0
+    x[:, lay.o_tF] = 1.0
+    x[:, lay.o_s :] = 1.0 + (spread0 - g0).clamp_min(0.0)
+    eta = min(0.5, 0.5 * rho) / (1.0 + A.abs().amax(-1).sum(-1))  # (B,)
+    sigma = eta[:, None] * A.sum(1)  # (B, m)
+    z = A.new_zeros(B, lay.M)
+    z[:, :m] = (1.0 + sigma) / 2.0  # t - d >= 0
+    z[:, m : 2 * m] = (1.0 - sigma) / 2.0  # t + d >= 0
+    z[:, 2 * m : lay.nl] = rho - eta[:, None]
+    z[:, lay.nl] = 1.0
+    heads = lay.nl + lay.kf + lay.kr * torch.arange(J, device=A.device)
+    z[:, heads] = eta[:, None]
+    return x, z
+
+
+def ipm_solve(
+    G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, start: tuple[torch.Tensor, torch.Tensor], cones: Cones, settings: IPMSettings
+):
+    """Solve ``min q^T x s.t. G x + s = h, s in K`` for a batch (all inputs detached).
+
+    Args:
+        G: ``(B, M, n)``.
+        h: ``(B, M)``.
+        q: ``(n,)``.
+        start: strictly feasible ``(x (B, n), z (B, M))``.
+        cones: cone layout and algebra.
+        settings: iteration budget and tolerances.
+
+    Returns:
+        ``x (B, n)``, ``s (B, M)``, ``z (B, M)`` and ``converged (B,)`` bool.
+    """
+    B, M, n = G.shape
+    dtype = G.dtype
+    e = cones.unit(G)
+    deg = cones.lay.degree
+    qB = q.expand(B, n)
+    hn = torch.linalg.vector_norm(h, dim=-1).clamp_min(1.0)
+    qn = torch.linalg.vector_norm(q).clamp_min(1.0)
+
+    x, z = start
+    s = h - (G @ x.unsqueeze(-1)).squeeze(-1)
+
+    done = torch.zeros(B, dtype=torch.bool, device=G.device)
+    # The best iterate so far (by the largest of the three relative residuals) is what is returned:
+    # once the gap reaches rounding level, further steps can only lose accuracy (the unscaled dual
+    # update W^{-1} dz~ amplifies rounding on nearly active cones).
+    best = (x, s, z)
+    best_merit = torch.full((B,), float("inf"), dtype=dtype, device=G.device)
+
+    def residuals(x, s, z):
+        rx = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + qB
+        rz = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+        gap = (s * z).sum(-1)
+        pcost = (qB * x).sum(-1)
+        pres = torch.linalg.vector_norm(rz, dim=-1) / hn
+        dres = torch.linalg.vector_norm(rx, dim=-1) / qn
+        relgap = gap / hn  # absolute in the scale of the data: the rho-weighted cost would hide errors in x
+        return rx, rz, gap, pres, dres, relgap
+
+    for it in range(settings.max_iter):
+        rx, rz, gap, pres, dres, relgap = residuals(x, s, z)
+        finite = torch.isfinite(x).all(-1) & torch.isfinite(s).all(-1) & torch.isfinite(z).all(-1)
+        merit = torch.where(finite, torch.maximum(torch.maximum(pres, dres), relgap.abs()), torch.full_like(pres, float("inf")))
+        better = merit < best_merit
+        best_merit = torch.where(better, merit, best_merit)
+        bx = better.unsqueeze(-1)
+        best = tuple(torch.where(bx, new, old) for new, old in zip((x, s, z), best))
+        ok = (pres <= settings.feastol) & (dres <= settings.feastol) & (relgap <= settings.gaptol)
+        done = done | ok | ~finite
+        if settings.check_every and it % settings.check_every == 0 and bool(done.all()):
+            break
+        mu = gap / deg
+        scaling, lam = cones.nt_scaling(s, z)
+        Gs = cones.apply_winv_mat(scaling, G)  # (B, M, n) = W^{-1} G
+        H = Gs.mT @ Gs
+        Hd = H.diagonal(dim1=-2, dim2=-1)
+        H = H + torch.diag_embed(torch.finfo(dtype).eps * (1.0 + Hd))
+        L, _ = torch.linalg.cholesky_ex(H)
+        def solve(bx, bz, bs):
+            # G^T dz = bx, G dx + ds = bz, lam o (W dz + W^{-1} ds) = bs, via the normal equations
+            u = cones.div(lam, bs)
+            v = u - cones.apply_w(scaling, bz, inverse=True)
+            dx = torch.cholesky_solve((bx - (Gs.mT @ v.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L).squeeze(-1)
+            dz_t = (Gs @ dx.unsqueeze(-1)).squeeze(-1) + v
+            return dx, cones.apply_w(scaling, u - dz_t), cones.apply_w(scaling, dz_t, inverse=True)
+
+        def kkt(bs):
+            # one step of iterative refinement on the unscaled residuals (as CVXOPT does): the
+            # scaled solve loses accuracy in dz = W^{-1} dz~ where W^{-1} is huge (nearly active cones)
+            bx, bz = -rx, -rz
+            dx, ds, dz = solve(bx, bz, bs)
+            e1 = bx - (G.mT @ dz.unsqueeze(-1)).squeeze(-1)
+            e2 = bz - (G @ dx.unsqueeze(-1)).squeeze(-1) - ds
+            e3 = bs - cones.prod(lam, cones.apply_w(scaling, dz) + cones.apply_w(scaling, ds, inverse=True))
+            cx, cs, cz = solve(e1, e2, e3)
+            dx, ds, dz = dx + cx, ds + cs, dz + cz
+            return dx, ds, dz, cones.apply_w(scaling, ds, inverse=True), cones.apply_w(scaling, dz)
+
+        lam2 = cones.prod(lam, lam)
+        dx_a, _, _, ds_a, dz_a = kkt(-lam2)
+        step_a = torch.minimum(cones.max_step(lam, ds_a), cones.max_step(lam, dz_a)).clamp(max=1.0)
+        dsdz = (ds_a * dz_a).sum(-1)
+        sig = ((1.0 - step_a) + step_a * step_a * dsdz / gap.clamp_min(torch.finfo(dtype).tiny)).clamp(0.0, 1.0) ** 3
+        bs = -lam2 - cones.prod(ds_a, dz_a) + (sig * mu).unsqueeze(-1) * e
+        dx, ds, dz, ds_t, dz_t = kkt(bs)
+        step = torch.minimum(cones.max_step(lam, ds_t), cones.max_step(lam, dz_t))
+        step = (0.99 * step).clamp(max=1.0)
+        step = torch.where(done | ~torch.isfinite(step), torch.zeros_like(step), step)
+        upd = step.unsqueeze(-1)
+        x = x + upd * dx.nan_to_num()
+        s = s + upd * ds.nan_to_num()
+        z = z + upd * dz.nan_to_num()
+
+    rx, rz, gap, pres, dres, relgap = residuals(x, s, z)
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(s).all(-1) & torch.isfinite(z).all(-1)
+    merit = torch.where(finite, torch.maximum(torch.maximum(pres, dres), relgap.abs()), torch.full_like(pres, float("inf")))
+    better = (merit < best_merit).unsqueeze(-1)
+    x, s, z = (torch.where(better, new, old) for new, old in zip((x, s, z), best))
+    best_merit = torch.minimum(merit, best_merit)
+    converged = best_merit <= settings.converged_tol
+    return x, s, z, converged
+
+
+def implicit_step(
+    G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones
+) -> torch.Tensor:
+    """``x`` carrying the implicit-function derivative of the solution with respect to ``(G, h)``.
+
+    ``x, s, z`` are the detached solver output; ``G, h`` carry the graph of the problem data. With
+    ``F = (G^T z + q, G x + s - h, s o z)`` (complementarity as the Jordan product), one Newton step
+    ``dx`` of ``J_F [dx; dz; ds] = -F`` with ``J_F = [[0, G^T, 0], [G, 0, I], [0, Arw(s), Arw(z)]]``
+    detached and ``F`` differentiable has value ~0 and derivative ``-J_F^{-1} dF/dtheta``, the
+    implicit-function derivative (OptNet). ``J_F`` is nonsingular and well conditioned at a strictly
+    complementary solution, unlike the NT-scaled normal equations at tiny ``mu``, so it is solved
+    densely (size ``n + 2M``, at most 195, for the interior-point instances only). The returned
+    tensor equals ``x`` in value.
+    """
+    B, M, n = G.shape
+    Gd = G.detach()
+    S, head, tail, jsign, hidx = cones.consts(G.dtype, G.device)
+    same = S @ S.T  # (M, M) entries of one cone
+    to_head = same * head[None, :]  # [i, j] = 1 if j is the head of the cone of i
+
+    def arrow(v):  # (B, M, M) with arrow(v) y = v o y
+        v0 = v[..., hidx] @ S.T
+        return head[:, None] * same * v[:, None, :] + torch.diag_embed(tail * v0) + (tail * v)[..., None] * to_head
+
+    zero_nn = G.new_zeros(B, n, n)
+    eye = torch.eye(M, dtype=G.dtype, device=G.device).expand(B, M, M)
+    Jf = torch.cat(
+        [
+            torch.cat([zero_nn, Gd.mT, G.new_zeros(B, n, M)], -1),
+            torch.cat([Gd, G.new_zeros(B, M, M), eye], -1),
+            torch.cat([G.new_zeros(B, M, n), arrow(s), arrow(z)], -1),
+        ],
+        1,
+    )
+    F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
+    F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+    rhs = -torch.cat([F1, F2, G.new_zeros(B, M)], -1)
+    LU, piv, _ = torch.linalg.lu_factor_ex(Jf)
+    dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
+    return x + (dx - dx.detach())
