@@ -383,6 +383,7 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
         (["--seeds", "0:1", "--samples", "0"], r"error: --samples: expected a positive integer"),
         (["--seeds", "0:1", "--max-steps", "-2"], r"error: --max-steps: expected a positive integer"),
         (["--seeds", "0:1", "--alpha", "-1"], r"error: alpha: expected a finite float > 0"),  # from the controller
+        (["--seeds", "0:1", "--threads", "-1"], r"error: --threads: expected a non-negative integer"),
     ],
 )
 def test_cli_value_errors_are_clean(tmp_path, capsys, argv, match):

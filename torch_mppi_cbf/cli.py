@@ -133,7 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
     run.add_argument("--gap", type=float, default=None, help="surface gap of the narrow scenario (default 0.2)")
     run.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller dtype")
-    run.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    run.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: a control step is many small tensor ops, which extra threads "
+        "slow down, e.g. 26 vs 166 ms per step at K=200 on a loaded 2-core machine; 0 keeps torch's default)",
+    )
     run.add_argument("--plot-samples-at", type=int, default=None, metavar="STEP",
                      help="also plot the sample rollouts of control step STEP (OUT/samples_<seed>.png)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -166,9 +172,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"--{name}: expected a positive integer, got {getattr(args, name)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps: expected a positive integer, got {args.max_steps}")
-    if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads: expected a positive integer, got {args.threads}")
+    if args.threads < 0:
+        raise ValueError(f"--threads: expected a non-negative integer, got {args.threads}")
+    if args.threads > 0:
         torch.set_num_threads(args.threads)
     if args.plot_samples_at is not None and args.plot_samples_at < 0:
         raise ValueError(f"--plot-samples-at: expected a step >= 0, got {args.plot_samples_at}")
