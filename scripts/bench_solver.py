@@ -9,7 +9,7 @@ linearly in B (it solves the instances one by one); such cells are marked ``*``.
 
 Usage::
 
-    python scripts/bench_solver.py [--quick] [--max-cvx-batch 1000] [--form gaussian] [--no-write]
+    python scripts/bench_solver.py [--quick] [--max-cvx-batch 1000] [--form gaussian] [--threads N] [--no-write]
 """
 
 from __future__ import annotations
@@ -34,8 +34,13 @@ from instance_suite import unicycle_instances  # noqa: E402
 
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
+from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates, parallel_pair_candidates  # noqa: E402
 
-START, END = "<!-- bench_solver:start -->", "<!-- bench_solver:end -->"
+
+def markers(form: str) -> tuple[str, str]:
+    """BENCHMARKS.md section markers: one section per form (the gaussian one keeps the plain name)."""
+    tag = "bench_solver" if form == "gaussian" else f"bench_solver:{form}"
+    return f"<!-- {tag}:start -->", f"<!-- {tag}:end -->"
 
 
 def _time(fn, repeats: int) -> float:
@@ -54,9 +59,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
     parser.add_argument("--no-write", action="store_true", help="print only, do not update BENCHMARKS.md")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = parser.parse_args(argv)
     if args.max_cvx_batch < 1:
         raise ValueError(f"--max-cvx-batch: expected a positive int, got {args.max_cvx_batch}")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads: expected a positive int, got {args.threads}")
+        torch.set_num_threads(args.threads)
 
     sizes = (100, 1000) if args.quick else (100, 1000, 10000)
     Js = (1, 3, 8)
@@ -78,13 +88,17 @@ def main(argv: list[str] | None = None) -> None:
                         t0 = time.perf_counter()
                         cvx(*sub)
                         t_cvx = (time.perf_counter() - t0) * B / nb
-                    # fraction of the batch the native solver sends to the interior-point fallback
-                    from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates
-
-                    opt = closed_form_candidates(*batch.args, form=args.form, rho=rho, feas_tol=1e-9 if dtype == torch.float64 else 1e-5)[3]
-                rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, 1.0 - float(opt.double().mean())))
+                    # shares of the batch solved by the pair stage and sent to the interior point
+                    tol = 1e-9 if dtype == torch.float64 else 1e-5
+                    opt = closed_form_candidates(*batch.args, form=args.form, rho=rho, feas_tol=tol)[3]
+                    found = parallel_pair_candidates(
+                        *batch.args, form=args.form, rho=rho, feas_tol=tol, par_tol=1e-12 if dtype == torch.float64 else 1e-6
+                    )[3]
+                pair = float((~opt & found).double().mean())
+                ipm = float((~opt & ~found).double().mean())
+                rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, pair, ipm))
                 r = rows[-1]
-                print(f"{r[0]:8s} J={J} B={B:6d}  native {r[3]:9.3f} ms  cvxpylayers {r[4]:10.1f} ms{'*' if r[5] else ' '}  ratio {r[4] / r[3]:8.0f}x  fallback {100 * r[6]:.1f}%", flush=True)
+                print(f"{r[0]:8s} J={J} B={B:6d}  native {r[3]:9.3f} ms  cvxpylayers {r[4]:10.1f} ms{'*' if r[5] else ' '}  ratio {r[4] / r[3]:8.0f}x  pairs {100 * r[6]:.1f}%  IPM {100 * r[7]:.1f}%", flush=True)
 
     import cvxpy
     import cvxpylayers
@@ -94,14 +108,15 @@ def main(argv: list[str] | None = None) -> None:
         f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={rho:g}: forward solve of one batch, ms "
         f"(native: median of {repeats} after a warm-up; cvxpylayers: one run).",
         "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
-        "(`tests/instance_suite.py: unicycle_instances`, m = 2). `fallback` is the share of instances the "
-        "native solver sends to its interior-point fallback.",
+        "(`tests/instance_suite.py: unicycle_instances`, m = 2). `pairs` and `IPM` are the shares of instances the "
+        "native solver leaves to its parallel-pair closed form and to its interior-point fallback (the rest: "
+        "the single-row closed form).",
         "",
-        "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio | fallback |",
-        "|---|---|---|---|---|---|---|",
+        "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio | pairs | IPM |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for dt, J, B, tn, tc, scaled, fb in rows:
-        lines.append(f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {100 * fb:.1f}% |")
+    for dt, J, B, tn, tc, scaled, pair, ipm in rows:
+        lines.append(f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {100 * pair:.1f}% | {100 * ipm:.1f}% |")
     if any(r[5] for r in rows):
         lines.append("")
         lines.append(f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B.")
@@ -120,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     if not args.no_write:
         path = ROOT / "BENCHMARKS.md"
         text = path.read_text() if path.exists() else "# Benchmarks\n"
+        START, END = markers(args.form)
         section = f"{START}\n{table}\n{END}"
         if START in text and END in text:
             text = re.sub(re.escape(START) + r".*?" + re.escape(END), lambda _: section, text, flags=re.S)

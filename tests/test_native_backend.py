@@ -19,6 +19,7 @@ from reference import reference_solve
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
+from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates, parallel_pair_candidates
 
 RHO = 1e4
 F64 = torch.float64
@@ -303,3 +304,98 @@ def test_is_the_default_backend():
     layer = SafeDistributionLayer(2, 1)
     assert isinstance(layer.solver, NativeSafeDistribution)
     assert math.isclose(layer.solver.slack_penalty, 1e4)
+
+
+def _parallel_instances(B: int, m: int, form: str, seed: int) -> Batch:
+    """Three rows, ``a_1 = kappa a_0`` (``|kappa|`` in [0.5, 2], either sign) both violated at
+    ``(mu0, P0)`` by up to 0.5, row 2 random and satisfied by a margin in [0.3, 1.3]."""
+    g = torch.Generator().manual_seed(seed)
+    base = random_instances(B, 3, m, seed=seed, violated=(2, 2), form=form)
+    A = base.A.clone()
+    sign = torch.where(torch.rand(B, generator=g) < 0.5, -1.0, 1.0).to(F64)
+    A[:, 1] = ((0.5 + 1.5 * torch.rand(B, generator=g, dtype=F64)) * sign)[:, None] * A[:, 0]
+    margin = -0.5 * torch.rand(B, 3, generator=g, dtype=F64)
+    margin[:, 2] = 0.3 + torch.rand(B, generator=g, dtype=F64)
+    b = (A @ base.mu0[..., None]).squeeze(-1) - spread(A, base.P0, base.c, form) - margin
+    return Batch(A, b, base.mu0, base.P0, base.c, "parallel")
+
+
+def _stages(batch: Batch, form: str):
+    """``(single-row optimal (B,), pair outputs, pair found (B,))`` in float64."""
+    opt = closed_form_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9)[3]
+    *pair, found = parallel_pair_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+    return opt, pair, found
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_parallel_pairs_against_references(form):
+    """Two active parallel rows: the pair stage's certified candidates equal the per-instance cvxpy
+    solve (1e-6) and the interior point (1e-6, every instance), the stage handles >= 10 instances the
+    single-row closed form cannot, and the solver returns them."""
+    batch = _parallel_instances(400, 3, form, seed=5)
+    opt, (pm, pP, ps), found = _stages(batch, form)
+    new = found & ~opt
+    assert int(new.sum()) >= 10, int(new.sum())
+    solver = NativeSafeDistribution(3, 3, form=form, slack_penalty=RHO)
+    im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+    sel = new & conv
+    assert int(sel.sum()) >= 10
+    ok = _close(pm, im, 1e-6) & _close(pP, iP, 1e-6) & _close(ps, is_, 1e-6)
+    assert bool(ok[sel].all()), (sel & ~ok).nonzero().squeeze(-1).tolist()
+    for i in new.nonzero().squeeze(-1)[:6].tolist():
+        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form)
+        assert int((ref["dual"] > 1e-6).sum()) == 2  # really two active rows
+        torch.testing.assert_close(pm[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(pP[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(ps[i], torch.as_tensor(ref["slack"]), rtol=1e-6, atol=1e-6)
+    mean, scale, slack, conv = solver(*batch.args)
+    assert bool(conv.all())
+    for x, y in zip((mean, scale, slack), (pm, pP, ps)):
+        torch.testing.assert_close(x[new], y[new], rtol=0, atol=0)
+
+
+def test_unicycle_paper_fallbacks_are_parallel_pairs():
+    """Paper form, unicycle rows (all parallel), the benchmark's batch: every instance the single-row
+    closed form leaves is a certified pair (8+ of them), equal to the per-instance cvxpy solve."""
+    batch = unicycle_instances(1000, 3, seed=103)
+    opt, (pm, pP, ps), found = _stages(batch, "paper")
+    assert int((~opt).sum()) >= 8 and bool(found[~opt].all())
+    for i in (~opt).nonzero().squeeze(-1)[:4].tolist():
+        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), "paper")
+        torch.testing.assert_close(pm[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(pP[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
+
+
+def test_pair_stage_rejects_non_parallel_rows():
+    """Generic rows are never parallel: the stage finds nothing, so those instances keep the IPM."""
+    for form in ("gaussian", "paper"):
+        batch = random_instances(300, 4, 3, seed=61, violated=(2, 4), form=form)
+        assert not bool(_stages(batch, form)[2].any())
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_pair_stage_gradients(form):
+    """On pair instances: finite differences w.r.t. b, mu0, P0, c (A fixed, so the stage is used), and
+    the same VJPs as the interior point's implicit derivative (used when A requires grad) to 1e-5."""
+    batch = _parallel_instances(400, 3, form, seed=5)
+    opt, _, found = _stages(batch, form)
+    idx = (found & ~opt).nonzero().squeeze(-1)[:3]
+    A, b, mu0, P0, c = (t[idx] for t in batch.args)
+    solver = NativeSafeDistribution(3, 3, form=form, slack_penalty=RHO)
+
+    def f(b, mu0, P0, c):
+        return solver(A, b, mu0, P0, c)[:3]
+
+    inputs = tuple(t.clone().requires_grad_(True) for t in (b, mu0, P0, c))
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    g = torch.Generator().manual_seed(1)
+    W = [torch.randn(o.shape, generator=g, dtype=F64) for o in f(*inputs)]
+    grads = []
+    for a_grad in (False, True):  # True: A requires grad -> interior point + implicit derivative
+        inp = [t.clone().requires_grad_(True) for t in (A, b, mu0, P0, c)]
+        inp[0].requires_grad_(a_grad)
+        out = solver(*inp)[:3]
+        loss = sum((o * w).sum() for o, w in zip(out, W))
+        grads.append(torch.autograd.grad(loss, inp[1:]))
+    for gp, gi in zip(*grads):
+        torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)

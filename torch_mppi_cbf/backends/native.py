@@ -14,24 +14,28 @@ exactly, in two stages:
    problem with that row alone (a greedy allocation of the margin to the scale, the mean and the slack
    by their rates). A candidate that satisfies every other row is the global optimum. This covers all
    instances with at most one active row, i.e. almost every instance a controller produces.
-2. **Interior point** (:mod:`.native_ipm`): the remaining instances (two or more active rows,
+2. **Parallel pairs** (:func:`.native_closed_form.parallel_pair_candidates`): two active rows with
+   ``a_i = kappa a_j`` (all the unicycle's rows are parallel), a two-variable problem solved in closed
+   form and certified by its KKT multipliers; used when ``A`` carries no gradient (see there).
+3. **Interior point** (:mod:`.native_ipm`): the remaining instances (two or more active rows,
    contradicting rows) are solved by a batched primal-dual interior-point method on the conic form.
 
-Derivatives: closed-form instances are differentiated by autograd through the closed-form
-expressions; interior-point instances by implicit differentiation at the solution (one Newton step of
-the KKT system whose value is zero and whose derivative is the implicit-function derivative). Where the
+Derivatives: closed-form instances (single rows and parallel pairs) are differentiated by autograd
+through the closed-form expressions; interior-point instances by implicit differentiation at the
+solution (one Newton step of the KKT system whose value is zero and whose derivative is the
+implicit-function derivative). Where the
 active set changes (a row becomes active, the scale reaches its capacity, the mean coordinate
 ``argmax_k |a_jk|`` switches), the solution is continuous but not differentiable; the closed form then
 returns the one-sided derivative of the branch it selected (ties resolved by the lowest index, the
 ``torch.minimum`` / ``clamp`` convention at a kink), the interior point a smoothed generalised
 derivative (the central-path derivative at the final barrier parameter).
 
-Host synchronisation: ``fallback="compact"`` (default) gathers the interior-point instances with one
-index compaction (``nonzero``: one host synchronisation for the fallback size, skipped entirely when
-the batch needs no fallback), runs the IPM on them only, with an early-exit test every few iterations
-(more synchronisations, only while the fallback runs), and scatters back. ``fallback="dense"`` runs the
-IPM on the whole batch with a fixed iteration budget and selects per instance with ``torch.where``:
-zero host synchronisations (for CUDA graphs / fully asynchronous pipelines), at the cost of the IPM
+Host synchronisation: ``fallback="compact"`` (default) tests whether every instance is solved by the
+closed form (one host synchronisation; nothing more when it is), else gathers the remaining instances
+with one index compaction, runs the pair stage on them and the IPM on those it leaves, with an
+early-exit test every few iterations (more synchronisations, only while the fallback runs), and
+scatters back. ``fallback="dense"`` runs the pair stage and the IPM on the whole batch with a fixed
+iteration budget and selects per instance with ``torch.where``: zero host synchronisations (for CUDA graphs / fully asynchronous pipelines), at the cost of the IPM
 on every instance.
 """
 
@@ -40,7 +44,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .native_closed_form import closed_form_candidates
+from .native_closed_form import closed_form_candidates, parallel_pair_candidates
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, strictly_feasible_start
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS"]
@@ -116,21 +120,42 @@ class NativeSafeDistribution(nn.Module):
             ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` (differentiable with respect to all
             five inputs, dtype and device of ``A``) and ``converged (B,)`` bool.
         """
-        feas_tol = 1e-9 if A.dtype == torch.float64 else 1e-5
+        f64 = A.dtype == torch.float64
+        feas_tol = 1e-9 if f64 else 1e-5
         mean, scale, slack, optimal = closed_form_candidates(
             A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol
         )
+        # the pair stage's derivative is exact except with respect to A (see its docstring)
+        pairs = not (torch.is_grad_enabled() and A.requires_grad)
+
+        def pair(A, b, mu0, P0, c):
+            return parallel_pair_candidates(
+                A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=1e-12 if f64 else 1e-6
+            )
+
         if self.fallback == "dense":
+            if pairs:
+                pm, pP, ps, found = pair(A, b, mu0, P0, c)
+                use = (~optimal & found)[:, None]
+                mean, slack = torch.where(use, pm, mean), torch.where(use, ps, slack)
+                scale = torch.where(use[..., None], pP, scale)
+                optimal = optimal | found
             mi, Pi, si, conv = self._ipm(A, b, mu0, P0, c, check_every=0)
             keep = optimal[:, None]
             mean = torch.where(keep, mean, mi)
             scale = torch.where(keep[..., None], scale, Pi)
             slack = torch.where(keep, slack, si)
             return mean, scale, slack, optimal | conv
-        need = (~optimal).nonzero().squeeze(-1)  # the one host synchronisation of "compact"
         converged = torch.ones_like(optimal)
-        if need.numel() == 0:
+        if bool(optimal.all()):  # the one host synchronisation of "compact" when no fallback is needed
             return mean, scale, slack, converged
+        need = (~optimal).nonzero().squeeze(-1)
+        if pairs:
+            pm, pP, ps, found = pair(A[need], b[need], mu0[need], P0[need], c[need])
+            hit, need = need[found], need[~found]
+            mean, scale, slack = mean.index_put((hit,), pm[found]), scale.index_put((hit,), pP[found]), slack.index_put((hit,), ps[found])
+            if need.numel() == 0:
+                return mean, scale, slack, converged
         mi, Pi, si, conv = self._ipm(A[need], b[need], mu0[need], P0[need], c[need], check_every=4)
         mean = mean.index_put((need,), mi)
         scale = scale.index_put((need,), Pi)
