@@ -28,8 +28,8 @@ demo: install
 		--samples 200 --horizon 20 --seeds 0:3 --out $(DEMO_OUT)
 
 bench: install
-	$(PY) -m pip install -e ".[bench]"
 	$(PY) scripts/bench_solver.py
+	$(PY) scripts/bench_solver.py --form paper
 	$(PY) scripts/bench_controllers.py
 
 reproduce: install

@@ -53,6 +53,30 @@ def _time(fn, repeats: int) -> float:
     return statistics.median(runs)
 
 
+def _cvx_default_time(form: str, rho: float) -> float:
+    """Seconds for one B=1000, J=3 float64 batch through the cvxpylayers backend at diffcp's default SCS settings."""
+    import torch_mppi_cbf.backends.cvxpylayers_backend as cvx_mod
+
+    batch = unicycle_instances(1000, 3, seed=103, dtype=torch.float64)
+    layer = CvxpyLayersSafeDistribution(2, 3, form=form, norm="fro", slack_penalty=rho)
+    saved = cvx_mod.SOLVER_ARGS
+    cvx_mod.SOLVER_ARGS = {"solve_method": "SCS"}
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            layer(*batch.args)
+            return time.perf_counter() - t0
+    finally:
+        cvx_mod.SOLVER_ARGS = saved
+
+
+def _cvx_solver_args() -> str:
+    from torch_mppi_cbf.backends.cvxpylayers_backend import SOLVER_ARGS
+
+    return ", ".join(f"{k}={v}" for k, v in SOLVER_ARGS.items())
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
@@ -60,6 +84,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
     parser.add_argument("--no-write", action="store_true", help="print only, do not update BENCHMARKS.md")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--sizes", default=None, help="comma-separated batch sizes (default 100,1000,10000; --quick 100,1000)")
+    parser.add_argument("--Js", default="1,3,8", help="comma-separated constraint counts (default 1,3,8)")
     args = parser.parse_args(argv)
     if args.max_cvx_batch < 1:
         raise ValueError(f"--max-cvx-batch: expected a positive int, got {args.max_cvx_batch}")
@@ -69,7 +95,9 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
 
     sizes = (100, 1000) if args.quick else (100, 1000, 10000)
-    Js = (1, 3, 8)
+    if args.sizes is not None:
+        sizes = tuple(int(v) for v in args.sizes.split(","))
+    Js = tuple(int(v) for v in args.Js.split(","))
     repeats = 3 if args.quick else 7
     rho = 1e4
     rows = []
@@ -106,7 +134,9 @@ def main(argv: list[str] | None = None) -> None:
 
     lines = [
         f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={rho:g}: forward solve of one batch, ms "
-        f"(native: median of {repeats} after a warm-up; cvxpylayers: one run).",
+        f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
+        f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
+        "faster and less exact).",
         "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
         "(`tests/instance_suite.py: unicycle_instances`, m = 2). `pairs` and `IPM` are the shares of instances the "
         "native solver leaves to its parallel-pair closed form and to its interior-point fallback (the rest: "
@@ -117,6 +147,15 @@ def main(argv: list[str] | None = None) -> None:
     ]
     for dt, J, B, tn, tc, scaled, pair, ipm in rows:
         lines.append(f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {100 * pair:.1f}% | {100 * ipm:.1f}% |")
+    # The same comparison against cvxpylayers at diffcp's default SCS accuracy (faster, less exact).
+    ref = next((r for r in rows if r[0] == "float64" and r[1] == 3 and r[2] == 1000), None)
+    t_default = _cvx_default_time(args.form, rho) if ref is not None else None
+    lines += [] if ref is None else [
+        "",
+        f"Against cvxpylayers at diffcp's default SCS settings (`solve_method='SCS'`, SCS's default eps), float64, "
+        f"J = 3, B = 1000: {t_default * 1e3:.1f} ms, i.e. {t_default * 1e3 / ref[3]:.0f}x the native time of the "
+        "table (measured in the same run).",
+    ]
     if any(r[5] for r in rows):
         lines.append("")
         lines.append(f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B.")

@@ -1,0 +1,59 @@
+"""The benchmark and experiment scripts run (in their smallest modes) and print what they claim."""
+
+from __future__ import annotations
+
+import re
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _load(name: str) -> dict:
+    return runpy.run_path(str(SCRIPTS / name), run_name="script_under_test")
+
+
+def test_bench_solver_smoke(capsys):
+    _load("bench_solver.py")["main"](["--sizes", "16", "--Js", "1,3", "--max-cvx-batch", "16", "--no-write", "--threads", "1"])
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\| (float32|float64) \| (\d) \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \|", out, flags=re.M)
+    assert {(r[0], r[1]) for r in rows} == {(d, j) for d in ("float32", "float64") for j in ("1", "3")}
+    for _, _, native_ms, cvx_ms, ratio in rows:
+        assert float(native_ms) > 0 and float(cvx_ms) > 0
+        assert int(ratio) == round(float(cvx_ms) / float(native_ms))
+
+
+def test_forms_monte_carlo_quick(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["forms_monte_carlo.py", "--quick"])
+    table = _load("forms_monte_carlo.py")["main"]()
+    rows = [line.split("|")[1:-1] for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert len(rows) == 10
+    for label, form, spread, measured, se, predicted in ([c.strip() for c in r] for r in rows):
+        measured, se, predicted = float(measured), float(se), float(predicted)
+        if float(spread) == 0.0:  # scale collapsed along a: every sample sits on the boundary
+            assert measured == 0.0, label
+            continue
+        assert abs(measured - predicted) <= 4 * max(se, 1e-12), (label, form)
+        if form == "gaussian":
+            assert predicted == pytest.approx(0.002)
+
+
+def test_check_cuda_runs_without_cuda(capsys):
+    import torch
+
+    code = _load("check_cuda.py")["main"]()
+    assert code == 0
+    if not torch.cuda.is_available():
+        assert "CUDA is not available" in capsys.readouterr().out
+
+
+def test_tune_alpha_tiny(capsys):
+    _load("tune_alpha.py")["main"](
+        ["--controllers", "mppi-cbf", "--scenarios", "single", "--alphas", "5", "--lambdas", "1",
+         "--samples", "8", "--seeds", "2", "--max-steps", "5", "--horizon", "5"]
+    )
+    out = capsys.readouterr().out
+    assert "mppi-cbf" in out and "single" in out
