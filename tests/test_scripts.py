@@ -23,7 +23,11 @@ def test_bench_solver_smoke(capsys):
     assert {(r[0], r[1]) for r in rows} == {(d, j) for d in ("float32", "float64") for j in ("1", "3")}
     for _, _, native_ms, cvx_ms, ratio in rows:
         assert float(native_ms) > 0 and float(cvx_ms) > 0
-        assert int(ratio) == round(float(cvx_ms) / float(native_ms))
+        # the printed times are rounded (native to 3 decimals), the ratio is taken before rounding
+        shown = float(cvx_ms) / float(native_ms)
+        lo = (float(cvx_ms) - 0.05) / (float(native_ms) + 0.0005)
+        hi = (float(cvx_ms) + 0.05) / (float(native_ms) - 0.0005)
+        assert lo - 0.5 <= int(ratio) <= hi + 0.5, (ratio, shown)
 
 
 def test_forms_monte_carlo_quick(monkeypatch, capsys):
