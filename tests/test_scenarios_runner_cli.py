@@ -127,6 +127,7 @@ def _write(tmp_path, data) -> str:
         (lambda d: d.update(max_steps=20.5), r"'max_steps': expected a positive integer"),
         (lambda d: d.update(max_steps=0), r"'max_steps': expected a positive integer"),
         (lambda d: d.update(speed=2.0), r"'speed': unknown field"),
+        (lambda d: d.update(goal=[2.2, 2.1]), r"'goal': inside obstacles\[0\]"),
     ],
 )
 def test_scenario_file_errors_name_the_field(tmp_path, edit, match):
@@ -444,3 +445,17 @@ def test_run_episode_real_mppi_seeded_and_samples():
     assert states.shape == (16, 6, 3) and costs.shape == (16,)
     # The recorded rollouts start at the executed state of that step.
     torch.testing.assert_close(states[:, 0].double(), a.states[2].expand(16, 3), rtol=0, atol=1e-5)
+
+
+def test_cli_start_inside_obstacle_warns_and_runs(tmp_path, capsys):
+    data = single().to_dict()
+    data["start"] = [2.2, 2.0, 0.0]  # the obstacle's centre
+    path = tmp_path / "inside.json"
+    path.write_text(json.dumps(data))
+    out = tmp_path / "o"
+    argv = ["run", "--scenario", str(path), "--controller", "mppi-cbf", "--samples", "8", "--horizon", "4",
+            "--seeds", "0:1", "--max-steps", "3", "--quiet", "--out", str(out)]
+    assert cli.main(argv) == 0
+    assert "warning: the start [2.2, 2.0] is inside an obstacle" in capsys.readouterr().err
+    rec = json.loads((out / "metrics.json").read_text())["records"][0]
+    assert rec["collided"] is True and rec["min_barrier"] == pytest.approx(-0.25)

@@ -167,6 +167,13 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
 
     seeds = parse_seeds(args.seeds)
     scenario = _scenario(args)
+    h0 = float(scenario.min_barrier(scenario.start_tensor()[:2]))
+    if h0 < 0:
+        print(
+            f"warning: the start {list(scenario.start[:2])} is inside an obstacle (min_j h_j = {h0:.4g} < 0): every "
+            "episode counts as collided; the controllers keep running and report their slack",
+            file=sys.stderr,
+        )
     for name in ("samples", "horizon"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name}: expected a positive integer, got {getattr(args, name)}")

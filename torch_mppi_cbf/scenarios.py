@@ -76,7 +76,8 @@ class Scenario:
     Raises:
         ValueError: naming the field, for a wrong length, a non-numeric or non-finite entry, a
             non-positive radius, ``dt`` or ``goal_tolerance``, a negative ``v_des``, or a
-            non-positive or non-integer ``max_steps``.
+            non-positive or non-integer ``max_steps``, or a goal inside an obstacle. A start inside an
+            obstacle is allowed (the episode then counts as collided; the CLI warns).
 
     Example:
         >>> s = Scenario(start=(0, 0, 0), goal=(4, 4), obstacles=[(2.2, 2.0, 0.5)])
@@ -119,6 +120,13 @@ class Scenario:
         steps = self.max_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"Scenario field 'max_steps': expected a positive integer, got {steps!r}")
+        # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
+        # (A start inside one is allowed: the controllers must keep running and report it.)
+        gx, gy = self.goal
+        for i, (ox, oy, r) in enumerate(rows):
+            h = (gx - ox) ** 2 + (gy - oy) ** 2 - r**2
+            if h < 0:
+                raise ValueError(f"Scenario field 'goal': inside obstacles[{i}] (h = {h:.4g} < 0), unreachable without collision")
 
     # ------------------------------------------------------------------ construction / serialisation
     @classmethod
