@@ -337,9 +337,9 @@ class _SolverTimer:
         self._seconds = 0.0
         self._tic = 0.0
         self.layers = [m for m in ctrl.modules() if isinstance(m, SafeDistributionLayer)]
-        for layer in self.layers:
-            layer.register_forward_pre_hook(self._start)
-            layer.register_forward_hook(self._stop)
+        for layer in self.layers:  # hook the backend module: every solve goes through it
+            layer.solver.register_forward_pre_hook(self._start)
+            layer.solver.register_forward_hook(self._stop)
 
     def _start(self, module, args) -> None:
         self._tic = time.perf_counter()

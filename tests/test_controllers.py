@@ -316,3 +316,34 @@ def test_bench_script_quick_runs(capsys):
     mod = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "bench_controllers.py"), run_name="bench")
     mod["main"](["--quick", "--threads", "1"])
     assert "MPPI-CBF / MPPI" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("condition", ["continuous", "discrete"])
+def test_mppi_cbf_rollout_statuses_match_per_step_layer_solves(condition):
+    # The rollout calls the layer's unchecked entry point and computes the status once after the loop;
+    # recompute every step's problem from the recorded states and solve it with the public, checked
+    # layer call. A cheap slack (rho = 0.01) next to the passage makes some solves use it.
+    s = 1.2 / math.sqrt(2.0)
+    narrow = CircleObstacles([[2.0 - s, 2.0 + s], [2.0, 2.0], [2.0 + s, 2.0 - s]], [0.5, 0.5, 0.5])
+    ctrl = _make(MPPICBF, K=64, T=6, barrier=narrow, condition=condition, seed=0, u_init=[2.0, 0.0], slack_penalty=1e-2).double()
+    x = torch.tensor([1.9, 1.9, 0.8], dtype=D)
+    ctrl(x)  # sets the batch; the second call starts from a non-trivial nominal
+    U = ctrl.nominal.clone()
+    ctrl(x)
+    last = ctrl.last
+    A, b, _ = ctrl._cbf_rows(last.states[:, :-1], U.expand(64, 6, 2))
+    sol = ctrl.layer(A.reshape(-1, 3, 2), b.reshape(-1, 3), torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
+    assert torch.equal(last.status.reshape(-1), sol.status)
+    torch.testing.assert_close(last.slack.reshape(-1, 3), sol.slack, rtol=1e-9, atol=1e-12)
+    assert bool((last.status == Status.INFEASIBLE.value).any()) and bool((last.status == Status.SOLVED.value).any())
+
+
+def test_drift_free_tracks_the_zero_drift():
+    class Drift(Unicycle):
+        def f(self, x):
+            return torch.ones_like(x)
+
+    assert Unicycle().drift_free and SingleIntegrator2D().drift_free and not Drift().drift_free
+    obs = CircleObstacles([[2.2, 2.0]], [0.5])
+    x = torch.tensor([[1.0, 0.5, 0.3]], dtype=D)
+    assert float(obs.lie_derivatives(x, Drift())[1].abs().min()) > 0.1  # the override is not skipped

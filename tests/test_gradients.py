@@ -67,3 +67,23 @@ def test_shield_rejects_more_rows_than_it_enumerates():
     centres = [[3.0 + i, 3.0] for i in range(11)]
     with pytest.raises(ValueError, match=r"barrier: ShieldedMPPI enumerates 2\^J active sets and supports J <= 10, got J=11"):
         ShieldedMPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles(centres, [0.4] * 11))
+
+
+def test_detach_method_allows_truncated_backprop_with_attached_nominal():
+    ctrl = _make(MPPICBF, detach_nominal=False)
+    for x in STATES:
+        u = ctrl(torch.tensor(x, dtype=torch.float64))
+        ctrl.zero_grad()
+        u[0].backward()  # would raise "backward through the graph a second time" without detach_()
+        assert torch.isfinite(ctrl.log_alpha.grad)
+        ctrl.detach_()
+        assert ctrl.nominal.grad_fn is None
+
+
+@pytest.mark.parametrize("name, value", [("alpha", 1e39), ("alpha", 0.0), ("c", 1e31), ("c", -1.0)])
+def test_gains_out_of_range_are_rejected(name, value):
+    with pytest.raises(ValueError, match=rf"{name}: expected a finite float > 0 and < 1e\+30"):
+        _make(MPPICBF, **{name: value})
+    ctrl = _make(MPPICBF)
+    with pytest.raises(ValueError, match=rf"{name}: expected a finite float > 0 and < 1e\+30"):
+        setattr(ctrl, name, value)

@@ -236,3 +236,10 @@ def test_status_reports_infeasibility(layer):
     assert sol.status.tolist() == [Status.SOLVED, Status.INFEASIBLE]
     torch.testing.assert_close(sol.slack[1], torch.tensor([0.3, 0.0], dtype=A.dtype), rtol=0, atol=1e-6)
     torch.testing.assert_close(sol.slack[0], torch.zeros(2, dtype=A.dtype), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"c": True}, r"c: expected a finite float > 0"), ({"slack_penalty": True}, r"slack_penalty: expected a finite float > 0")])
+def test_bools_are_not_numbers(kwargs, match):
+    A = torch.tensor([[[1.0, 0.0]]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=match):
+        solve_safe_distribution(A, torch.zeros(1, 1, dtype=torch.float64), **kwargs)

@@ -108,9 +108,14 @@ class CircleObstacles(Barrier):
         return h, torch.cat((2.0 * d, pad), -1)
 
     def lie_derivatives(self, x, dynamics):
-        # Only the position rows of f and G matter: dh/dx is zero elsewhere.
+        # Only the position rows of f and G matter: dh/dx is zero elsewhere. Without drift L_f h is
+        # zero; skipping it saves a multiply-reduce per horizon step of the controllers.
         d = x[..., None, :2] - self.centers
         h = (d * d).sum(-1) - self.radii**2
-        lfh = 2.0 * (d * dynamics.f(x)[..., None, :2]).sum(-1)
-        lgh = 2.0 * d @ dynamics.G(x)[..., :2, :]
+        g = 2.0 * d  # dh/dp, (..., J, 2)
+        if dynamics.drift_free:
+            lfh = h.new_zeros(()).expand(h.shape)
+        else:
+            lfh = (g * dynamics.f(x)[..., None, :2]).sum(-1)
+        lgh = g @ dynamics.G(x)[..., :2, :]
         return h, lfh, lgh

@@ -21,6 +21,11 @@ from torch import nn
 __all__ = ["ControlAffineDynamics", "Unicycle", "SingleIntegrator2D"]
 
 
+def _zero_drift(self, x: torch.Tensor) -> torch.Tensor:
+    """Drift ``f(x) = 0``: ``(..., n) -> (..., n)``."""
+    return torch.zeros_like(x)
+
+
 class ControlAffineDynamics(nn.Module):
     """Base class of ``dx = f(x) dt + G(x) u dt`` (paper eq. ``dynamics`` without the noise term).
 
@@ -48,6 +53,12 @@ class ControlAffineDynamics(nn.Module):
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Drift ``f(x)``: ``(..., n) -> (..., n)``."""
         raise NotImplementedError
+
+    @property
+    def drift_free(self) -> bool:
+        """``f`` is identically zero (the class uses the shared zero drift, not an override), so
+        ``L_f h = 0`` and barriers may skip computing it."""
+        return type(self).f is _zero_drift
 
     def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802 - the paper's symbol
         """Input matrix ``G(x)``: ``(..., n) -> (..., n, m)``."""
@@ -91,8 +102,7 @@ class Unicycle(ControlAffineDynamics):
     def __init__(self, dt: float = 0.05) -> None:
         super().__init__(3, 2, dt)
 
-    def f(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.zeros_like(x)
+    f = _zero_drift
 
     def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
         th = x[..., 2]
@@ -103,9 +113,10 @@ class Unicycle(ControlAffineDynamics):
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         # Same as the base Euler step, written out: avoids building G for (K, n, m) batches in the hot loop.
+        # One stack and one fused update instead of three: fewer ops per horizon step, same arithmetic.
         th, v, w = x[..., 2], u[..., 0], u[..., 1]
-        dt = self.dt
-        return torch.stack((x[..., 0] + v * th.cos() * dt, x[..., 1] + v * th.sin() * dt, th + w * dt), -1)
+        vc, vs = v * th.cos(), v * th.sin()
+        return x + torch.stack((vc, vs, w.expand(vc.shape)), -1) * self.dt
 
     def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return u[..., 0]
@@ -124,8 +135,7 @@ class SingleIntegrator2D(ControlAffineDynamics):
     def __init__(self, dt: float = 0.05) -> None:
         super().__init__(2, 2, dt)
 
-    def f(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.zeros_like(x)
+    f = _zero_drift
 
     def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
         eye = torch.eye(2, dtype=x.dtype, device=x.device)

@@ -171,7 +171,7 @@ class SafeDistributionLayer(nn.Module):
         _check_choice("form", form, FORMS)
         _check_choice("norm", norm, NORMS)
         _check_choice("backend", backend, BACKENDS)
-        if not (isinstance(slack_penalty, (int, float)) and math.isfinite(slack_penalty) and slack_penalty > 0):
+        if not (isinstance(slack_penalty, (int, float)) and not isinstance(slack_penalty, bool) and math.isfinite(slack_penalty) and slack_penalty > 0):
             raise ValueError(f"slack_penalty: expected a finite float > 0, got {slack_penalty!r}")
         if backend == "native" and norm != "fro":
             raise ValueError(f"norm: backend='native' supports norm='fro' only, got {norm!r}; use backend='cvxpylayers'")
@@ -213,16 +213,34 @@ class SafeDistributionLayer(nn.Module):
             ValueError: wrong shapes, non-finite values, ``delta`` outside (0, 0.5), ``c <= 0``.
         """
         A, b, mu0, P0, c = self._prepare(A, b, mu0, P0, c, delta, validate)
+        mean, scale, slack, converged = self._solve(A, b, mu0, P0, c)
+        feasible, status = self._status(slack, b, converged)
+        return SafeDistribution(mean, scale, slack, feasible, status)
+
+    def _solve(
+        self, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Hot path for inputs already checked and broadcast (``A (B, J, m)``, ``b (B, J)``,
+        ``mu0 (B, m)``, ``P0 (B, m, m)``, ``c (B,)``, one dtype and device): ``mean``, ``scale``,
+        ``slack >= 0`` and ``converged``, without the status (the controllers compute it once for
+        the whole horizon with :meth:`_status`)."""
         mean, scale, slack, converged = self.solver(A, b, mu0, P0, c)
-        slack = slack.clamp_min(0.0)
-        tol = feasibility_tolerance(A.dtype)
-        feasible = (slack <= tol * (1.0 + b.detach().abs())).all(-1)
+        return mean, scale, slack.clamp_min(0.0), converged
+
+    @staticmethod
+    def _status(
+        slack: torch.Tensor, b: torch.Tensor, converged: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``feasible (...)`` and int64 :class:`Status` ``(...)`` from ``slack (..., J)``, ``b (..., J)``
+        and ``converged (...)``: slack below ``tol * (1 + |b_j|)`` counts as zero."""
+        tol = feasibility_tolerance(slack.dtype)
+        feasible = (slack.detach() <= tol * (1.0 + b.detach().abs())).all(-1)
         status = torch.where(
             converged,
             torch.where(feasible, Status.SOLVED.value, Status.INFEASIBLE.value),
             Status.INACCURATE.value,
         ).to(torch.int64)
-        return SafeDistribution(mean, scale, slack, feasible, status)
+        return feasible, status
 
     def _prepare(self, A, b, mu0, P0, c, delta, validate):
         if not isinstance(A, torch.Tensor) or not A.is_floating_point():
@@ -250,7 +268,7 @@ class SafeDistributionLayer(nn.Module):
         if c is None:
             c = c_default
         elif validate and not isinstance(c, torch.Tensor):
-            if not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            if not (isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and c > 0):
                 raise ValueError(f"c: expected a finite float > 0, got {c!r}")
         c = _as_tensor("c", c, dtype, device)
         if c.shape not in ((), (B,)):
@@ -328,7 +346,7 @@ def solve_safe_distribution(
     _check_choice("norm", norm, NORMS)
     _check_choice("backend", backend, BACKENDS)
     chance_constant(delta)  # validates delta even when c is given
-    if not (isinstance(slack_penalty, (int, float)) and math.isfinite(slack_penalty) and slack_penalty > 0):
+    if not (isinstance(slack_penalty, (int, float)) and not isinstance(slack_penalty, bool) and math.isfinite(slack_penalty) and slack_penalty > 0):
         raise ValueError(f"slack_penalty: expected a finite float > 0, got {slack_penalty!r}")
     if not isinstance(A, torch.Tensor) or A.dim() != 3:
         raise ValueError(f"A: expected a tensor of shape (B, J, m), got {_shape(A) if isinstance(A, torch.Tensor) else type(A).__name__}")

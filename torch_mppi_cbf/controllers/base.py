@@ -115,6 +115,16 @@ class Diagnostics:
         return self.max_slack
 
 
+# Upper bound on the gains alpha and c: exp(log_alpha) and alpha * h must stay finite in float32.
+GAIN_MAX = 1e30
+
+
+def _check_gain(name: str, value) -> float:
+    if not (_is_real(value) and 0 < value < GAIN_MAX):
+        raise ValueError(f"{name}: expected a finite float > 0 and < {GAIN_MAX:g}, got {value!r}")
+    return float(value)
+
+
 def _is_real(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -155,7 +165,9 @@ class SamplingController(nn.Module):
         slack_penalty: rho of the safe-distribution program.
         u_init: ``(m,)`` value appended to the shifted nominal, default zeros.
         detach_nominal: detach the nominal sequence between calls (default), so each call's graph
-            (action w.r.t. ``alpha``, ``c``) is independent of the previous ones.
+            (action w.r.t. ``alpha``, ``c``) is independent of the previous ones. With False the graph
+            spans calls (backpropagation through the closed loop): backpropagate once over the window,
+            or call :meth:`detach_` after each backward.
         seed: seed of the controller's own generator (reproducible runs).
         generator: a ``torch.Generator`` to draw from instead (exclusive with ``seed``).
         num_envs: fix the batch ``E``; by default it is taken from the first call after construction
@@ -216,10 +228,9 @@ class SamplingController(nn.Module):
         self.lambda_ = float(lambda_)
         c_default = chance_constant(delta)  # validates delta
         self.delta = float(delta)
-        if not (_is_real(alpha) and alpha > 0):
-            raise ValueError(f"alpha: expected a finite float > 0, got {alpha!r}")
-        if c is not None and not (_is_real(c) and c > 0):
-            raise ValueError(f"c: expected None or a finite float > 0, got {c!r}")
+        _check_gain("alpha", alpha)
+        if c is not None:
+            _check_gain("c", c)
         if not (_is_real(gamma) and 0 < gamma <= 1):
             raise ValueError(f"gamma: expected a float in (0, 1], got {gamma!r}")
         self.gamma = float(gamma)
@@ -275,8 +286,7 @@ class SamplingController(nn.Module):
 
     @alpha.setter
     def alpha(self, value: float) -> None:
-        if not (_is_real(value) and value > 0):
-            raise ValueError(f"alpha: expected a finite float > 0, got {value!r}")
+        value = _check_gain("alpha", value)
         with torch.no_grad():
             self.log_alpha.fill_(math.log(value))
 
@@ -287,8 +297,7 @@ class SamplingController(nn.Module):
 
     @c.setter
     def c(self, value: float) -> None:
-        if not (_is_real(value) and value > 0):
-            raise ValueError(f"c: expected a finite float > 0, got {value!r}")
+        value = _check_gain("c", value)
         with torch.no_grad():
             self.log_c.fill_(math.log(value))
 
@@ -316,6 +325,16 @@ class SamplingController(nn.Module):
         self._batch = (self.num_envs,) if self.num_envs is not None else None
         self.nominal = self.u_init.expand(*(self._batch or ()), self.horizon, self.control_dim).clone()
         self.last = None
+
+    def detach_(self) -> "SamplingController":
+        """Cut the graph carried by the nominal sequence (truncated backpropagation through time).
+
+        With ``detach_nominal=False`` each call's action depends on the previous calls through the
+        nominal, so a ``backward()`` per call would traverse (already freed) graphs of earlier calls:
+        either backpropagate once through the whole window, or call ``detach_()`` after each backward.
+        """
+        self.nominal = self.nominal.detach()
+        return self
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # The nominal's shape depends on the batch seen so far; adopt the saved one.
@@ -436,7 +455,9 @@ class SamplingController(nn.Module):
             q = q + self.penalty(nxt)
         return q.sum(-1)
 
-    def _cbf_rows(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _cbf_rows(
+        self, x: torch.Tensor, u: torch.Tensor, alpha: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         r"""Linear CBF condition on a perturbation ``d`` of the control ``u``: ``A d >= b``.
 
         * ``condition="continuous"`` (paper): ``L_f h + L_g h (u + d) >= -alpha h``, so
@@ -448,13 +469,16 @@ class SamplingController(nn.Module):
         Args:
             x: ``(..., n)`` states.
             u: ``(..., m)`` controls around which the perturbation is taken.
+            alpha: ``()`` the class-K gain, default :attr:`alpha` (callers in the horizon loop pass it
+                once computed).
 
         Returns:
             ``A (..., J, m)``, ``b (..., J)`` and ``h(x) (..., J)``.
         """
         if self.condition == "continuous":
             h, lfh, lgh = self.barrier.lie_derivatives(x, self.dynamics)
-            b = -self.alpha * h - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
+            alpha = self.alpha if alpha is None else alpha
+            b = -alpha * h - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
             return lgh, b, h
         dyn = self.dynamics
         h = self.barrier(x)

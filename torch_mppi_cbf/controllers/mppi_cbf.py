@@ -34,7 +34,7 @@ class MPPICBF(SamplingController):
     drawn by reparameterisation, ``delta u = mu + P eps``, so the action is differentiable w.r.t. ``alpha``
     and ``c`` through the layer, the samples and the weights. The state is propagated with
     ``x_{t+1} = step(x_t, U_t + delta u)``; after the loop the weights ``exp(-(S - min S)/lambda)`` update
-    ``U`` (eq. ``update_law``) and the sequence is shifted (Algorithm 1's last lines). The cost is the
+    ``U`` (eq. ``update_law`` / ``discrete_update_law``) and the sequence is shifted (Algorithm 1's last lines). The cost is the
     paper's eq. ``sim_cost_function`` (no penalty unless ``collision_penalty > 0``).
 
     Each safe-distribution solve's slack and status land in ``ctrl.last.slack (K, T, J)`` and
@@ -67,27 +67,36 @@ class MPPICBF(SamplingController):
     def _rollout(self, x, U, eps):
         E, K, T, m = eps.shape
         J, B = self.num_constraints, E * K
+        # Loop invariants, computed and broadcast to the solver's batch once per call: the loop body is
+        # overhead-bound (B small tensors per op), so every op saved there counts T times.
         P0 = self.noise_scale
-        mu0 = P0.new_zeros(m)
-        c = self.c
+        mu0 = P0.new_zeros(()).expand(B, m)
+        P0 = P0.expand(B, m, m)
+        c = self.c.expand(B)
+        alpha = self.alpha
+        eps = eps.reshape(B, T, m, 1)
+        layer = self.layer
         xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
-        states, dus, slacks, statuses = [xt], [], [], []
+        states, dus, slacks, bs, convs = [xt], [], [], [], []
         for t in range(T):
             ut = U[:, None, t]  # (E, 1, m)
-            A, b, _ = self._cbf_rows(xt, ut)
-            A = torch.nan_to_num(A, nan=0.0, posinf=0.0, neginf=0.0)
-            b = torch.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0)
-            sol = self.layer(A.reshape(B, J, m), b.reshape(B, J), mu0, P0, c, validate=False)
-            du = sol.mean + (sol.scale @ eps[:, :, t].reshape(B, m, 1)).squeeze(-1)  # reparameterised
-            du = du.reshape(E, K, m)
+            A, b, _ = self._cbf_rows(xt, ut, alpha)
+            # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
+            bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+            A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, J, m)
+            b = torch.where(bad, 0.0, b).reshape(B, J)
+            # the layer's checked entry point minus the checks and the status (computed after the loop)
+            mean, scale, slack, converged = layer._solve(A, b, mu0, P0, c)
+            du = (mean + (scale @ eps[:, t]).squeeze(-1)).reshape(E, K, m)  # reparameterised
             xt = self.dynamics.step(xt, ut + du)
             states.append(xt)
             dus.append(du)
-            slacks.append(sol.slack)
-            statuses.append(sol.status)
+            slacks.append(slack)
+            bs.append(b.detach())
+            convs.append(converged)
         states = torch.stack(states, 2)
         du = torch.stack(dus, 2)  # (E, K, T, m)
         S = self._running_cost(states, U.unsqueeze(1) + du)
-        slack = torch.stack(slacks, 1).reshape(E, K, T, J)
-        status = torch.stack(statuses, 1).reshape(E, K, T)
-        return states, du, S, status, slack
+        slack = torch.stack(slacks, 1)  # (B, T, J)
+        _, status = layer._status(slack, torch.stack(bs, 1), torch.stack(convs, 1))
+        return states, du, S, status.reshape(E, K, T), slack.reshape(E, K, T, J)
