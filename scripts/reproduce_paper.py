@@ -55,7 +55,7 @@ Modes (the test asserts that these lines match the code):
 The full run is 960 episodes. It prints an estimate of its duration at the start (from timing one episode
 per controller type) and the measured duration at the end. Measured on 2 shared CPU cores with
 ``--workers 2`` and the controller defaults of 2026-12-13 (alpha 5, lambda 1): ``--quick`` 48 episodes in
-29-48 s, ``--smoke`` 17 episodes in 10 s, the full run 4.2 min with ``--workers 2`` on an otherwise idle
+29-48 s, ``--smoke`` 17 episodes in 10 s, the full run 3.5-4.2 min with ``--workers 2`` on an otherwise idle
 machine (12.7 min with ``--workers 1`` while other jobs shared the cores).
 """
 
