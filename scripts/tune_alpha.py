@@ -14,9 +14,13 @@ if any executed state has ``min_j h_j < 0``. The seeds of one configuration run 
 environments of one batched controller (each with its own noise and nominal); finished environments
 are frozen.
 
-Example:
-    python scripts/tune_alpha.py --controllers mppi-cbf --alphas 0.5,1,2,5 --lambdas 1,10,100 \\
-        --samples 50,100 --seeds 10
+The sweeps behind the defaults (README, "Defaults chosen by measurement")::
+
+    python scripts/tune_alpha.py --controllers mppi-cbf --alphas 0.5,1,2,5,10 --lambdas 1,10,100 --samples 50,100 --seeds 10
+    python scripts/tune_alpha.py --controllers mppi-cbf --scenarios narrow --alphas 5,10 --lambdas 1,10 --samples 100 --seeds 10
+    python scripts/tune_alpha.py --controllers mppi-cbf --scenarios single --alphas 5,10 --lambdas 1,10 --samples 200,500 --seeds 10
+    python scripts/tune_alpha.py --controllers mppi,shield --alphas 5 --lambdas 1,10 --samples 50,100 --seeds 10
+    python scripts/tune_alpha.py --controllers mppi-cbf --condition discrete --alphas 5 --lambdas 1 --gammas 0.1,0.3,0.6 --samples 50 --seeds 10
 """
 
 from __future__ import annotations
