@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import math
 import time
 
 import torch
@@ -36,18 +35,16 @@ from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
+from torch_mppi_cbf.scenarios import Scenario
 
 GOAL = (4.0, 4.0)
 CONTROLLERS = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF}
 
 
 def obstacles(name: str) -> tuple[list[list[float]], list[float]]:
-    if name == "single":
-        return [[2.2, 2.0]], [0.5]
-    if name == "narrow":
-        s = 1.2 / math.sqrt(2.0)  # centre spacing 1.2 along the direction (1, -1) / sqrt(2)
-        return [[2.0 - s, 2.0 + s], [2.0, 2.0], [2.0 + s, 2.0 - s]], [0.5, 0.5, 0.5]
-    raise ValueError(f"scenario: must be one of {{'single', 'narrow'}}, got {name!r}")
+    """Centres and radii of the built-in scenario ``name`` (:meth:`Scenario.builtin`)."""
+    rows = Scenario.builtin(name).obstacles
+    return [[x, y] for x, y, _ in rows], [r for _, _, r in rows]
 
 
 @torch.no_grad()
