@@ -12,7 +12,6 @@ from torch import nn
 
 from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI, project_halfspaces
-from torch_mppi_cbf.controllers.shielded import _subset_masks
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.safe_distribution import Status
@@ -114,7 +113,7 @@ def test_mppi_cbf_samples_are_safe_where_mppi_samples_are_not():
     # recompute A, b of the applied control from the recorded states and the nominal.
     st, du = cbf.last.states, cbf.last.perturbations
     nominal = torch.full((10, 2), 0.0) + torch.tensor([2.0, 0.0])
-    A, b, _ = cbf._cbf_rows(st[:, :-1], nominal.expand(200, 10, 2))
+    A, b, _ = cbf.rows(st[:, :-1], nominal.expand(200, 10, 2))
     # Where the scale collapses along a row the sample sits on the boundary: allow float32 rounding.
     holds = ((A @ du.unsqueeze(-1)).squeeze(-1) >= b - 1e-5 * (1 + b.abs())).all(-1)
     assert float(holds.double().mean()) >= 0.98
@@ -150,7 +149,7 @@ def test_project_halfspaces_matches_cvxpy_including_parallel_and_infeasible_rows
     r = torch.randn(E, J, generator=gen, dtype=D)
     A[-1] = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], dtype=D)  # x >= 1 and x <= -1: infeasible
     r[-1] = torch.tensor([1.0, 1.0, 0.5], dtype=D)
-    d, lam = project_halfspaces(A, r, _subset_masks(J))
+    d, viol = project_halfspaces(A, r)
     infeasible = 0
     for e in range(E - 1):
         z = cp.Variable(m)
@@ -158,16 +157,39 @@ def test_project_halfspaces_matches_cvxpy_including_parallel_and_infeasible_rows
         prob.solve(solver=cp.CLARABEL)
         if prob.status == cp.OPTIMAL:
             np.testing.assert_allclose(d[e].numpy(), z.value, atol=1e-6)
-            assert bool((A[e] @ d[e] >= r[e] - 1e-8).all())
+            assert bool((A[e] @ d[e] >= r[e] - 1e-8).all()) and float(viol[e].max()) < 1e-8
         else:  # parallel rows can contradict: the softened problem (rho = 1e6) in cvxpy
             s = cp.Variable(J)
             cp.Problem(cp.Minimize(1e6 * cp.sum_squares(s) + cp.sum_squares(z)), [A[e].numpy() @ z + s >= r[e].numpy()]).solve(solver=cp.CLARABEL)
             np.testing.assert_allclose(d[e].numpy(), z.value, atol=1e-6)
             infeasible += 1
+            assert float(viol[e].max()) > 1e-3  # reported
     assert infeasible >= 1  # the case is exercised
-    assert bool((lam >= 0).all())
+    assert bool((viol >= 0).all()) and float(viol[-1].max()) > 0.9
     # Infeasible pair: x stays at the middle (0), y >= 0.5 holds.
     np.testing.assert_allclose(d[-1].numpy(), [0.0, 0.5], atol=1e-6)
+
+
+def test_project_halfspaces_many_rows_matches_cvxpy():
+    """J = 20 rows in m = 2 and m = 3 (beyond an enumeration of 2^J supports): the least-norm feasible
+    point of the primal active sets of at most m rows is the QP's optimum (per-instance cvxpy)."""
+    gen = torch.Generator().manual_seed(1)
+    for m in (2, 3):
+        E, J = 16, 20
+        A = torch.randn(E, J, m, generator=gen, dtype=D)
+        z0 = 2.0 * torch.randn(E, m, 1, generator=gen, dtype=D)  # a feasible point by construction
+        r = (A @ z0).squeeze(-1) - torch.rand(E, J, generator=gen, dtype=D)
+        d, viol = project_halfspaces(A, r)
+        active = 0
+        for e in range(E):
+            z = cp.Variable(m)
+            prob = cp.Problem(cp.Minimize(cp.sum_squares(z)), [A[e].numpy() @ z >= r[e].numpy()])
+            prob.solve(solver=cp.CLARABEL)
+            assert prob.status == cp.OPTIMAL
+            np.testing.assert_allclose(d[e].numpy(), z.value, atol=1e-6)
+            assert float(viol[e].max()) < 1e-8
+            active += int(((A[e].numpy() @ z.value - r[e].numpy()) < 1e-7).sum())
+        assert active >= E  # the projection is not the trivial d = 0
 
 
 @pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
@@ -255,11 +277,11 @@ def test_discrete_and_continuous_rows_against_hand_formulas():
     o = torch.tensor([1.0, 0.5], dtype=D)
     h = lambda p: ((p - o) ** 2).sum() - 0.09  # noqa: E731
     xp = x + 0.05 * u
-    A, b, _ = ctrl._cbf_rows(x, u)
+    A, b, _ = ctrl.rows(x, u)
     torch.testing.assert_close(A[0], 2 * (xp - o) * 0.05)
     torch.testing.assert_close(b[0], 0.8 * h(x) - h(xp))
     cont = _make(MPPICBF, dyn=dyn, barrier=obs, alpha=1.5, seed=0).double()
-    A, b, _ = cont._cbf_rows(x, u)
+    A, b, _ = cont.rows(x, u)
     torch.testing.assert_close(A[0], 2 * (x - o))
     torch.testing.assert_close(b[0], -1.5 * h(x) - A[0] @ u)
     # Both conditions drive the controller (general rows with two non-zero entries).
@@ -274,7 +296,7 @@ def test_state_dict_round_trip():
     dst.load_state_dict(src.state_dict())
     assert torch.equal(dst.nominal, src.nominal) and dst.nominal.shape == (2, 8, 2)
     torch.testing.assert_close(dst.alpha, torch.tensor(3.0))
-    assert set(src.state_dict()) == {"noise_sigma", "u_init", "nominal", "log_alpha", "log_c"} | {
+    assert set(src.state_dict()) == {"noise_sigma", "u_init", "u_min", "u_max", "nominal", "log_alpha", "log_c"} | {
         k for k in src.state_dict() if k.startswith(("dynamics.", "cost.", "barrier.", "layer."))
     }
 
@@ -331,7 +353,7 @@ def test_mppi_cbf_rollout_statuses_match_per_step_layer_solves(condition):
     U = ctrl.nominal.clone()
     ctrl(x)
     last = ctrl.last
-    A, b, _ = ctrl._cbf_rows(last.states[:, :-1], U.expand(64, 6, 2))
+    A, b, _ = ctrl.rows(last.states[:, :-1], U.expand(64, 6, 2))
     sol = ctrl.layer(A.reshape(-1, 3, 2), b.reshape(-1, 3), torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
     assert torch.equal(last.status.reshape(-1), sol.status)
     torch.testing.assert_close(last.slack.reshape(-1, 3), sol.slack, rtol=1e-9, atol=1e-12)

@@ -63,12 +63,6 @@ def test_detach_nominal_false_carries_the_graph_across_calls():
     assert ctrl.nominal.requires_grad and ctrl.nominal.grad_fn is not None
 
 
-def test_shield_rejects_more_rows_than_it_enumerates():
-    centres = [[3.0 + i, 3.0] for i in range(11)]
-    with pytest.raises(ValueError, match=r"barrier: ShieldedMPPI enumerates 2\^J active sets and supports J <= 10, got J=11"):
-        ShieldedMPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles(centres, [0.4] * 11))
-
-
 def test_detach_method_allows_truncated_backprop_with_attached_nominal():
     ctrl = _make(MPPICBF, detach_nominal=False)
     for x in STATES:

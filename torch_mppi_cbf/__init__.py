@@ -1,12 +1,13 @@
 """torch_mppi_cbf: MPPI-CBF (safe sampling-based control) in PyTorch.
 
 The public API: the safe-distribution program (:func:`solve_safe_distribution`,
-:class:`SafeDistributionLayer`), the building blocks (dynamics, barriers, costs), the three controllers of
-the paper (:class:`MPPI`, :class:`ShieldedMPPI`, :class:`MPPICBF`), and the scenario runner used by the
-command line ``torch-mppi-cbf``.
+:class:`SafeDistributionLayer`), the building blocks (dynamics, barriers, the CBF condition rows, costs,
+the executed :class:`Plant`), the three controllers of the paper (:class:`MPPI`, :class:`ShieldedMPPI`,
+:class:`MPPICBF`), and the scenario runner used by the command line ``torch-mppi-cbf``.
 """
 
-from .barriers import Barrier as Barrier, CircleObstacles as CircleObstacles
+from .barriers import Barrier as Barrier, BarrierUnion as BarrierUnion, CircleObstacles as CircleObstacles
+from .conditions import CONDITIONS as CONDITIONS, Rows as Rows, cbf_rows as cbf_rows
 from .controllers import (
     MPPI as MPPI,
     MPPICBF as MPPICBF,
@@ -19,6 +20,8 @@ from .dynamics import (
     SingleIntegrator2D as SingleIntegrator2D,
     Unicycle as Unicycle,
 )
+from .plant import Plant as Plant
+from .projection import project_halfspaces as project_halfspaces
 from .runner import EpisodeResult as EpisodeResult, build_controller as build_controller, run_episode as run_episode
 from .safe_distribution import (
     SafeDistribution as SafeDistribution,

@@ -26,6 +26,7 @@ invalid value (``error: ...`` on stderr, no traceback).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -132,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--alpha", type=float, default=None, help="CBF gain (default: the controller's)")
     run.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
     run.add_argument("--gap", type=float, default=None, help="surface gap of the narrow scenario (default 0.2)")
+    run.add_argument("--disturbance", type=float, default=None, metavar="SIGMA",
+                     help="std of the Gaussian disturbance on each applied control channel (overrides the "
+                     "scenario's 'disturbance'; 0 = deterministic plant)")
     run.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller dtype")
     run.add_argument(
         "--threads",
@@ -149,14 +153,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _scenario(args: argparse.Namespace) -> Scenario:
     if args.scenario == "narrow":
-        return Scenario.builtin("narrow", **({} if args.gap is None else {"gap": args.gap}))
-    if args.gap is not None:
+        scenario = Scenario.builtin("narrow", **({} if args.gap is None else {"gap": args.gap}))
+    elif args.gap is not None:
         raise ValueError(f"--gap: only applies to --scenario narrow, got --scenario {args.scenario!r}")
-    if args.scenario in BUILTIN_SCENARIOS:
-        return Scenario.builtin(args.scenario)
-    if not args.scenario.endswith(".json"):
+    elif args.scenario in BUILTIN_SCENARIOS:
+        scenario = Scenario.builtin(args.scenario)
+    elif not args.scenario.endswith(".json"):
         raise ValueError(f"--scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {args.scenario!r}")
-    return Scenario.from_json(args.scenario)
+    else:
+        scenario = Scenario.from_json(args.scenario)
+    if args.disturbance is not None:
+        if not (math.isfinite(args.disturbance) and args.disturbance >= 0):
+            raise ValueError(f"--disturbance: expected a finite number >= 0, got {args.disturbance}")
+        scenario = dataclasses.replace(scenario, disturbance=args.disturbance)
+    return scenario
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
@@ -200,6 +210,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "max_steps": max_steps,
         "gap": args.gap,
         "dtype": args.dtype,
+        "disturbance": list(scenario.disturbance),
     }
 
     def make(seed: int):

@@ -81,6 +81,7 @@ class CollisionPenalty(nn.Module):
         self.barrier = barrier
         self.weight = _positive_float("weight", weight, allow_zero=True)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(..., n) -> (...)``; piecewise constant, so it carries no gradient."""
-        return self.weight * (self.barrier(x).amin(-1) < 0).to(x.dtype)
+    def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        """``(..., n) -> (...)`` at time ``t`` (for a time-varying barrier); piecewise constant, so it
+        carries no gradient."""
+        return self.weight * (self.barrier(x, t).amin(-1) < 0).to(x.dtype)

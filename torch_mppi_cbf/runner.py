@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Protocol
 import torch
 from torch import nn
 
+from .plant import plant_seed
 from .scenarios import Scenario
 
 __all__ = [
@@ -207,8 +208,10 @@ def run_episode(
     r"""Run ``controller`` in closed loop on ``scenario`` from its start state.
 
     Each step: stop if ``||p_t - p_d|| <= goal_tolerance``; else ``u_t = controller(x_t)`` and
-    ``x_{t+1} = plant(x_t, u_t)`` (default: the scenario's ``Unicycle(dt).step``, the Euler step of
-    eq. ``dynamics``, in float64). The loop also stops at ``max_steps`` or at a non-finite action or
+    ``x_{t+1} = plant(x_t, u_t)`` (default: the scenario's :meth:`~torch_mppi_cbf.scenarios.Scenario.plant`,
+    the Euler(-Maruyama) step of eq. ``dynamics`` in float64 with the scenario's ``disturbance``, its
+    generator seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of ``seed``, independent of the
+    controller's). The loop also stops at ``max_steps`` or at a non-finite action or
     state (recorded as :attr:`EpisodeResult.failure`, ``reached = False``). A collision does not stop
     the episode; it is recorded.
 
@@ -223,8 +226,10 @@ def run_episode(
         record_samples_at: control steps ``t`` whose sample rollouts to keep (Fig. ``single_plot``:
             ``t = 0.35 s / dt = 7``).
         seed: if given, reseed the global ``torch`` generator and call ``controller.reset(seed=seed)``
-            (the contract's reseed of the controller's own generator) instead of ``controller.reset()``.
-        plant: ``(x (n,), u (m,)) -> x'`` overriding the simulated system (e.g. model mismatch).
+            (the contract's reseed of the controller's own generator) instead of ``controller.reset()``;
+            it also seeds the default plant's disturbance (``None``: drawn from the OS).
+        plant: ``(x (n,), u (m,)) -> x'`` overriding the simulated system (e.g. model mismatch, or a
+            :class:`~torch_mppi_cbf.plant.Plant` of its own).
         on_step: called with the number of executed steps after each step (progress bars).
 
     Returns:
@@ -241,7 +246,7 @@ def run_episode(
     if any(t < 0 for t in record_at):
         raise ValueError(f"record_samples_at: expected step indices >= 0, got {sorted(record_at)}")
     if plant is None:
-        plant = scenario.dynamics().double().step
+        plant = scenario.plant(None if seed is None else plant_seed(seed))
     reset = getattr(controller, "reset", None)
     if seed is not None:
         torch.manual_seed(seed)  # for controllers that draw from the global generator

@@ -213,26 +213,41 @@ class SafeDistributionLayer(nn.Module):
             ValueError: wrong shapes, non-finite values, ``delta`` outside (0, 0.5), ``c <= 0``.
         """
         A, b, mu0, P0, c = self._prepare(A, b, mu0, P0, c, delta, validate)
-        mean, scale, slack, converged = self._solve(A, b, mu0, P0, c)
-        feasible, status = self._status(slack, b, converged)
+        mean, scale, slack, converged = self.solve_prepared(A, b, mu0, P0, c)
+        feasible, status = self.status(slack, b, converged)
         return SafeDistribution(mean, scale, slack, feasible, status)
 
-    def _solve(
+    def solve_prepared(
         self, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Hot path for inputs already checked and broadcast (``A (B, J, m)``, ``b (B, J)``,
-        ``mu0 (B, m)``, ``P0 (B, m, m)``, ``c (B,)``, one dtype and device): ``mean``, ``scale``,
-        ``slack >= 0`` and ``converged``, without the status (the controllers compute it once for
-        the whole horizon with :meth:`_status`)."""
+        """The fast path, for callers that have already validated and broadcast their inputs.
+
+        The controllers, the tuning rollout and compiled rollouts call this once per horizon step: no
+        checks, no host synchronisation added by the layer (the backend's own behaviour aside, see
+        :class:`~torch_mppi_cbf.backends.native.NativeSafeDistribution`'s ``fallback``), and no status,
+        which the caller computes once for the whole horizon with :meth:`status`.
+
+        Args:
+            A: ``(B, J, m)`` rows; every entry finite.
+            b: ``(B, J)``.
+            mu0: ``(B, m)``.
+            P0: ``(B, m, m)``.
+            c: ``(B,)``, positive.
+            (one dtype and device for all five)
+
+        Returns:
+            ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J) >= 0`` and ``converged (B,)`` bool.
+        """
         mean, scale, slack, converged = self.solver(A, b, mu0, P0, c)
         return mean, scale, slack.clamp_min(0.0), converged
 
     @staticmethod
-    def _status(
+    def status(
         slack: torch.Tensor, b: torch.Tensor, converged: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``feasible (...)`` and int64 :class:`Status` ``(...)`` from ``slack (..., J)``, ``b (..., J)``
-        and ``converged (...)``: slack below ``tol * (1 + |b_j|)`` counts as zero."""
+        and ``converged (...)``: slack below ``tol * (1 + |b_j|)`` (:func:`feasibility_tolerance`) counts
+        as zero. Synchronisation-free (tensor ops only)."""
         tol = feasibility_tolerance(slack.dtype)
         feasible = (slack.detach() <= tol * (1.0 + b.detach().abs())).all(-1)
         status = torch.where(

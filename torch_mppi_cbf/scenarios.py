@@ -3,7 +3,7 @@ r"""Simulation scenarios of the paper's Sec. V: a unicycle, circular obstacles, 
 A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON form::
 
     {"start": [x, y, theta], "goal": [x, y], "obstacles": [[x, y, r], ...],
-     "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200}
+     "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200, "disturbance": 0.0}
 
 and factories for the model pieces the controllers need: :meth:`Scenario.dynamics` (the unicycle of
 Sec. V-A, eq. ``dynamics``), :meth:`Scenario.barrier` (``h_j = ||p - o_j||^2 - r_j^2``, Sec. V-B) and
@@ -29,6 +29,8 @@ from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Any
 
 import torch
+
+from .plant import check_disturbance
 
 __all__ = ["Scenario", "BUILTIN_SCENARIOS", "single", "narrow"]
 
@@ -70,6 +72,10 @@ class Scenario:
         dt: time step ``Delta t`` of eq. ``discrete_update_law`` (s), ``> 0``.
         goal_tolerance: the episode is reached when ``||p - p_d|| <= goal_tolerance``, ``> 0``.
         max_steps: episode length limit (control steps), a positive integer.
+        disturbance: standard deviation of the Gaussian disturbance added to each applied control
+            channel at every step (the paper's ``G dW`` term, :mod:`torch_mppi_cbf.plant`): a number or one
+            per channel, finite and ``>= 0``; stored as one float per channel. Default 0, the
+            deterministic plant.
 
     Sequences are stored as tuples of floats, so a scenario is hashable and compares by value.
 
@@ -92,6 +98,7 @@ class Scenario:
     dt: float = 0.05
     goal_tolerance: float = 0.1
     max_steps: int = 200
+    disturbance: float | tuple[float, ...] = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
@@ -120,6 +127,7 @@ class Scenario:
         steps = self.max_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"Scenario field 'max_steps': expected a positive integer, got {steps!r}")
+        set_(self, "disturbance", check_disturbance(self.disturbance, 2, name="Scenario field 'disturbance'"))
         # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
         # (A start inside one is allowed: the controllers must keep running and report it.)
         gx, gy = self.goal
@@ -195,6 +203,7 @@ class Scenario:
         d["start"] = list(self.start)
         d["goal"] = list(self.goal)
         d["obstacles"] = [list(o) for o in self.obstacles]
+        d["disturbance"] = list(self.disturbance)
         return d
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
@@ -244,6 +253,13 @@ class Scenario:
 
         obs = self.obstacle_tensor(torch.get_default_dtype())
         return CircleObstacles(obs[:, :2], obs[:, 2])
+
+    def plant(self, seed: int | None = None):
+        """The executed system: :class:`~torch_mppi_cbf.plant.Plant` of the unicycle (float64) with this
+        scenario's ``disturbance``, its generator seeded by ``seed``."""
+        from .plant import Plant
+
+        return Plant(self.dynamics().double(), self.disturbance, seed=seed)
 
     def cost(self):
         """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2``."""

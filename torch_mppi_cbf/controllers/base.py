@@ -1,12 +1,12 @@
-r"""Machinery shared by the sampling controllers: options, buffers, noise, the MPPI update law.
+r"""Machinery shared by the sampling controllers: options, buffers, noise, constraint rows, the MPPI update law.
 
-Every controller of this package runs, per call ``u = ctrl(x)`` and for ``E`` independent environments
+Every controller of this package runs, per call ``u = ctrl(x, t)`` and for ``E`` independent environments
 at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeezed):
 
 1. draw ``eps ~ N(0, I)`` of shape ``(E, K, T, m)`` from the controller's generator;
 2. roll out ``K`` perturbed copies of the nominal sequence ``U (E, T, m)`` (:meth:`SamplingController._rollout`,
-   the only Python loop is over the horizon), giving perturbations ``delta u (E, K, T, m)`` and costs
-   ``S (E, K)``;
+   the only Python loop is over the horizon; horizon step ``k`` is evaluated at time ``t + k dt``), giving
+   perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)``;
 3. apply the update law, paper eq. ``discrete_update_law``,
 
    .. math::
@@ -16,22 +16,33 @@ at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeeze
 
    where subtracting ``min S`` (Algorithm 1's ``beta``) is the log-sum-exp shift that keeps the weights
    finite for any ``lambda``;
-4. output ``U_0`` (filtered by :class:`~torch_mppi_cbf.controllers.ShieldedMPPI`), then shift the
-   sequence, ``U_i <- U_{i+1}``, ``U_{T-1} <- u_init`` (Algorithm 1's last lines).
+4. output ``U_0`` (filtered by :class:`~torch_mppi_cbf.controllers.ShieldedMPPI`, and by MPPI-CBF when it
+   knows a disturbance), then shift the sequence, ``U_i <- U_{i+1}``, ``U_{T-1} <- u_init`` (Algorithm 1's
+   last lines).
 
 If anything non-finite appears in the update, the environment keeps its previous nominal (reported in
 ``ctrl.last.fallback``), so actions are never NaN.
+
+**Time.** ``ctrl(x, t)`` takes the current time ``t`` in seconds (a float, or a tensor ``()`` / ``(E,)``).
+Without ``t`` the controller uses its own clock: 0 at construction and after :meth:`~SamplingController.reset`,
+advanced by ``dynamics.dt`` after every call. Only time-varying barriers (moving obstacles) read it.
+
+**Constraint rows** (:meth:`SamplingController.rows`): the CBF condition (:mod:`torch_mppi_cbf.conditions`)
+of every barrier row, then one row per finite action limit, all as ``A d >= b`` on the perturbation ``d``
+of the applied control.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from ..barriers import Barrier
+from ..conditions import CONDITIONS, RELATIVE_DEGREE, Rows, cbf_rows, chance_margin, check_gain, limit_rows
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
 from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS, chance_constant
@@ -45,12 +56,12 @@ __all__ = [
     "SamplingController",
 ]
 
-CONDITIONS = ("continuous", "discrete")
-
 # Chosen by measurement with scripts/tune_alpha.py (table in the project report / BENCHMARKS.md).
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
+VOID_ROW_TOL = 1e-9
+"""A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,13 +79,16 @@ class Diagnostics:
         weights: ``(E, K)`` normalised weights of eq. ``discrete_update_law``.
         status: ``(E, K, T)`` int64 :class:`~torch_mppi_cbf.Status` of each safe-distribution solve
             (zeros for controllers that solve none).
-        slack: ``(E, K, T, J)`` slack of each solve (zeros for controllers that solve none).
+        slack: ``(E, K, T, J)`` slack of each solve (zeros for controllers that solve none); ``J`` counts
+            the barrier rows and then the action-limit rows.
         nominal: ``(E, T, m)`` the updated sequence before the shift; ``nominal[..., 0, :]`` is the
             unfiltered action.
         action: ``(E, m)`` the returned action.
         fallback: ``(E,)`` bool, the update was non-finite and the previous nominal was used.
-        filter_slack: ``(E, J)`` violation of the shield's QP constraint (``None`` without a shield).
-        filter_status: ``(E,)`` int64 status of the shield's QP (``None`` without a shield).
+        filter_slack: ``(E, J)`` violation of the action filter's constraints (``None`` without a filter).
+        filter_status: ``(E,)`` int64 status of the action filter (``None`` without a filter).
+        time: ``(E,)`` time of the call (horizon step ``k`` is at ``time + k dt``).
+        dt: the dynamics' time step.
     """
 
     states: torch.Tensor
@@ -89,6 +103,8 @@ class Diagnostics:
     filter_slack: torch.Tensor | None = None
     filter_status: torch.Tensor | None = None
     barrier: Barrier | None = field(default=None, repr=False)
+    time: torch.Tensor | None = None
+    dt: float = 0.0
 
     @property
     def ess(self) -> torch.Tensor:
@@ -97,15 +113,22 @@ class Diagnostics:
 
     @property
     def safe_fraction(self) -> torch.Tensor:
-        """``(E,)`` fraction of samples whose predicted states (steps ``1..T``) all have ``min_j h_j >= 0``."""
-        h = self.barrier(self.states[..., 1:, :].detach())  # (E, K, T, J)
+        """``(E,)`` fraction of samples whose predicted states (steps ``1..T``) all have ``min_j h_j >= 0``
+        (each at its predicted time)."""
+        states = self.states[..., 1:, :].detach()  # (E, K, T, n)
+        t = None
+        if self.barrier.time_varying and self.time is not None:
+            T = states.shape[-2]
+            steps = torch.arange(1, T + 1, dtype=states.dtype, device=states.device) * self.dt
+            t = self.time.to(states.dtype)[..., None, None] + steps  # (E, 1, T)
+        h = self.barrier(states, t)  # (E, K, T, J)
         return (h.amin(-1).amin(-1) >= 0).to(h.dtype).mean(-1)
 
     @property
     def max_slack(self) -> torch.Tensor:
-        """``()`` largest slack of any solve in the step (the shield's QP included)."""
+        """``()`` largest slack of any solve in the step (the action filter's included)."""
         s = self.slack.detach().amax() if self.slack.numel() else self.slack.new_zeros(())
-        if self.filter_slack is not None:
+        if self.filter_slack is not None and self.filter_slack.numel():
             s = torch.maximum(s, self.filter_slack.detach().amax())
         return s
 
@@ -113,16 +136,6 @@ class Diagnostics:
     def min_slack_violation(self) -> torch.Tensor:
         """Alias of :attr:`max_slack` (the contract's name for logging)."""
         return self.max_slack
-
-
-# Upper bound on the gains alpha and c: exp(log_alpha) and alpha * h must stay finite in float32.
-GAIN_MAX = 1e30
-
-
-def _check_gain(name: str, value) -> float:
-    if not (_is_real(value) and 0 < value < GAIN_MAX):
-        raise ValueError(f"{name}: expected a finite float > 0 and < {GAIN_MAX:g}, got {value!r}")
-    return float(value)
 
 
 def _is_real(value) -> bool:
@@ -141,8 +154,54 @@ def _choice(name: str, value, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _limits(u_min, u_max, m: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(m,)`` lower and upper limits (``-inf`` / ``inf`` where absent), validated."""
+    out = []
+    for name, value, fill in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
+        if value is None:
+            out.append(torch.full((m,), fill, dtype=dtype))
+            continue
+        try:
+            t = torch.as_tensor(value, dtype=dtype)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name}: expected {m} numbers (+-inf allowed), got {value!r}") from err
+        if t.dim() == 0:
+            t = t.expand(m)
+        if t.shape != (m,):
+            raise ValueError(f"{name}: expected shape ({m},) (one limit per control channel), got {tuple(t.shape)}")
+        if bool(torch.isnan(t).any()) or bool((t == -fill).any()):
+            raise ValueError(f"{name}: expected numbers or {fill} (no limit), got {t.tolist()}")
+        out.append(t.clone())
+    lo, hi = out
+    if bool((lo > hi).any()):
+        raise ValueError(f"u_min, u_max: expected u_min <= u_max per channel, got {lo.tolist()} and {hi.tolist()}")
+    return lo, hi
+
+
+def _disturbance_factor(value, m: int, dtype: torch.dtype) -> torch.Tensor | None:
+    """``(m, m)`` factor ``L`` of the disturbance ``w = L eps`` from ``(m,)`` standard deviations or ``(m, m)``."""
+    if value is None:
+        return None
+    try:
+        t = torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"disturbance_sigma: expected ({m},) standard deviations or an ({m}, {m}) factor, got {value!r}") from err
+    if t.dim() == 0:
+        t = t.expand(m)
+    if t.shape == (m,):
+        if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+            raise ValueError(f"disturbance_sigma: expected finite standard deviations >= 0, got {t.tolist()}")
+        return torch.diag(t)
+    if t.shape != (m, m):
+        raise ValueError(f"disturbance_sigma: expected shape ({m},) or ({m}, {m}), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError("disturbance_sigma: expected finite values, got NaN or inf")
+    return t.clone()
+
+
 class SamplingController(nn.Module):
-    """Base class of :class:`MPPI`, :class:`ShieldedMPPI` and :class:`MPPICBF` (module docstring).
+    """Base class of :class:`MPPI`, :class:`ShieldedMPPI`, :class:`MPPICBF` and :class:`FilteredMPPI`
+    (module docstring).
 
     Args:
         dynamics: control-affine model, state ``(n,)``, control ``(m,)``.
@@ -153,13 +212,25 @@ class SamplingController(nn.Module):
         lambda_: temperature ``lambda > 0`` of eq. ``discrete_update_law``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations, default identity (paper).
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.
-        alpha: linear class-K gain, ``alpha(h) = alpha h`` (learnable, log-parametrised).
+        alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised,
+            :attr:`log_alpha`), or an ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per
+            row (``alpha(h) = k(h, x) h``, learnable with the module's parameters, :attr:`alpha_net`).
+            For ``condition="hocbf"`` the gain of ``psi_1 = dh/dt + L_f h + alpha h``.
+        alpha2: the second gain of ``condition="hocbf"`` (``L_f psi_1 + L_g psi_1 u >= -alpha2 psi_1``),
+            a float or a module like ``alpha``; default ``alpha``'s float value (or ``DEFAULT_ALPHA``).
         c: trust-region constant (learnable, log-parametrised), default ``Phi^{-1}(1 - delta)``.
         gamma: decay ``gamma in (0, 1]`` of ``condition="discrete"``.
         form: ``"gaussian"`` or ``"paper"`` chance constraint (see :mod:`torch_mppi_cbf.safe_distribution`).
         backend: ``"native"`` or ``"cvxpylayers"`` safe-distribution solver.
-        condition: ``"continuous"`` (the paper's ``L_f h + L_g h v >= -alpha h``) or ``"discrete"``
-            (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next state).
+        condition: ``"continuous"`` (the paper's ``dh/dt + L_f h + L_g h v >= -alpha h``), ``"discrete"``
+            (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next state) or ``"hocbf"``
+            (relative degree two, :func:`~torch_mppi_cbf.conditions.hocbf_rows`).
+        u_min, u_max: ``(m,)`` action limits (``-inf`` / ``inf`` allowed; default none). MPPI clamps the
+            sampled and returned controls; MPPI-CBF and the shield add them as rows of their program and
+            the returned action always respects them.
+        disturbance_sigma: ``(m,)`` standard deviations or an ``(m, m)`` factor ``L`` of a disturbance
+            ``w = L eps`` on the applied control (the executed plant's); used by the shield and MPPI-CBF
+            (see there). Default none.
         collision_penalty: weight of the indicator ``1[min_j h_j(x) < 0]`` added to the running cost;
             default per controller (``1e4`` for MPPI and the shield, ``0`` for MPPI-CBF).
         slack_penalty: rho of the safe-distribution program.
@@ -174,10 +245,19 @@ class SamplingController(nn.Module):
             or :meth:`reset` (``(n,)`` -> single, ``(E, n)`` -> ``E``).
 
     Raises:
-        ValueError: an unknown option or an invalid value, naming the argument.
+        ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
+            structurally void for the condition (relative degree two with a first-order condition, or
+            one with ``condition="hocbf"``).
     """
 
     _default_collision_penalty: float = 1e4
+    _uses_cbf: bool = True
+    """The controller imposes the CBF condition (MPPI only penalises collisions)."""
+    _OPTIONS = (
+        "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form",
+        "backend", "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty",
+        "u_init", "detach_nominal", "seed", "generator", "num_envs",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -190,12 +270,16 @@ class SamplingController(nn.Module):
         lambda_: float = DEFAULT_LAMBDA,
         noise_sigma=None,
         delta: float = 0.002,
-        alpha: float = DEFAULT_ALPHA,
+        alpha=DEFAULT_ALPHA,
+        alpha2=None,
         c: float | None = None,
         gamma: float = DEFAULT_GAMMA,
         form: str = "gaussian",
         backend: str = DEFAULT_BACKEND,
         condition: str = "continuous",
+        u_min=None,
+        u_max=None,
+        disturbance_sigma=None,
         collision_penalty: float | None = None,
         slack_penalty: float = 1e4,
         u_init=None,
@@ -208,9 +292,8 @@ class SamplingController(nn.Module):
         super().__init__()
         if unknown:
             raise ValueError(
-                f"{type(self).__name__}: unknown option(s) {sorted(unknown)}; valid options are num_samples, "
-                "horizon, lambda_, noise_sigma, delta, alpha, c, gamma, form, backend, condition, "
-                "collision_penalty, slack_penalty, u_init, detach_nominal, seed, generator, num_envs"
+                f"{type(self).__name__}: unknown option(s) {sorted(unknown)}; valid options are "
+                + ", ".join(self._options())
             )
         if not isinstance(dynamics, ControlAffineDynamics):
             raise ValueError(f"dynamics: expected a ControlAffineDynamics, got {type(dynamics).__name__}")
@@ -220,7 +303,7 @@ class SamplingController(nn.Module):
             raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
         self.dynamics, self.cost, self.barrier = dynamics, cost, barrier
         n, m = dynamics.state_dim, dynamics.control_dim
-        self.state_dim, self.control_dim, self.num_constraints = n, m, barrier.num_constraints
+        self.state_dim, self.control_dim = n, m
         self.num_samples = _positive_int("num_samples", num_samples)
         self.horizon = _positive_int("horizon", horizon)
         if not (_is_real(lambda_) and lambda_ > 0):
@@ -228,9 +311,8 @@ class SamplingController(nn.Module):
         self.lambda_ = float(lambda_)
         c_default = chance_constant(delta)  # validates delta
         self.delta = float(delta)
-        _check_gain("alpha", alpha)
         if c is not None:
-            _check_gain("c", c)
+            check_gain("c", c)
         if not (_is_real(gamma) and 0 < gamma <= 1):
             raise ValueError(f"gamma: expected a float in (0, 1], got {gamma!r}")
         self.gamma = float(gamma)
@@ -260,6 +342,17 @@ class SamplingController(nn.Module):
         self.num_envs = num_envs
 
         dtype = torch.get_default_dtype()
+        # Class-K gains: a learnable log-parametrised scalar, or a module k(h, x) > 0 per row.
+        self.log_alpha, self.alpha_net = self._gain_param("alpha", alpha, dtype)
+        self.log_alpha2, self.alpha2_net = None, None
+        if self.condition == "hocbf":
+            if alpha2 is None:
+                alpha2 = alpha if not isinstance(alpha, nn.Module) else DEFAULT_ALPHA
+            self.log_alpha2, self.alpha2_net = self._gain_param("alpha2", alpha2, dtype)
+        elif alpha2 is not None:
+            raise ValueError(f"alpha2: only used with condition='hocbf', got condition={self.condition!r}")
+        self._check_relative_degree()
+
         sigma = torch.eye(m, dtype=dtype) if noise_sigma is None else torch.as_tensor(noise_sigma, dtype=dtype)
         if sigma.shape != (m, m):
             raise ValueError(f"noise_sigma: expected an ({m}, {m}) covariance, got shape {tuple(sigma.shape)}")
@@ -270,25 +363,83 @@ class SamplingController(nn.Module):
         u0 = torch.zeros(m, dtype=dtype) if u_init is None else torch.as_tensor(u_init, dtype=dtype)
         if u0.shape != (m,) or not bool(torch.isfinite(u0).all()):
             raise ValueError(f"u_init: expected a finite tensor of shape ({m},), got shape {tuple(u0.shape)}")
+        lo, hi = _limits(u_min, u_max, m, dtype)
+        if bool(((u0 < lo) | (u0 > hi)).any()):
+            raise ValueError(f"u_init: expected within [u_min, u_max] = [{lo.tolist()}, {hi.tolist()}], got {u0.tolist()}")
+        self.has_limits = bool(torch.isfinite(lo).any() or torch.isfinite(hi).any())
+        self.register_buffer("u_min", lo)
+        self.register_buffer("u_max", hi)
+        self.register_buffer("_lo_idx", torch.isfinite(lo).nonzero().flatten(), persistent=False)
+        self.register_buffer("_hi_idx", torch.isfinite(hi).nonzero().flatten(), persistent=False)
+        self.num_barrier_rows = barrier.num_constraints
+        self.num_constraints = barrier.num_constraints + int(self._lo_idx.numel() + self._hi_idx.numel())
+        self.register_buffer("disturbance_scale", _disturbance_factor(disturbance_sigma, m, dtype))
         self.register_buffer("noise_sigma", sigma)
         self.register_buffer("u_init", u0)
         self._batch: tuple[int, ...] | None = (num_envs,) if num_envs is not None else None
         self.register_buffer("nominal", u0.expand(*(self._batch or ()), self.horizon, m).clone())
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha), dtype=dtype))
+        self.register_buffer("clock", torch.zeros(self._batch or (), dtype=dtype), persistent=False)
         self.log_c = nn.Parameter(torch.tensor(math.log(c if c is not None else c_default), dtype=dtype))
+        self._void_checks = 3  # calls left on which void barrier rows are looked for (then never: no sync)
         self.last: Diagnostics | None = None
+
+    @classmethod
+    def _options(cls) -> tuple[str, ...]:
+        return cls._OPTIONS + getattr(cls, "_EXTRA_OPTIONS", ())
+
+    @staticmethod
+    def _gain_param(name: str, value, dtype):
+        if isinstance(value, nn.Module):
+            return None, value
+        value = check_gain(name, value)
+        return nn.Parameter(torch.tensor(math.log(value), dtype=dtype)), None
+
+    def _check_relative_degree(self) -> None:
+        """Structural check (an error here; the rollout warns where only the states show it)."""
+        if not self._uses_cbf:
+            return
+        need = RELATIVE_DEGREE[self.condition]
+        got = getattr(self.dynamics, "position_relative_degree", None)
+        if got is None or not getattr(self.barrier, "position_only", False):
+            return
+        if need == 1 and got >= 2:
+            raise ValueError(
+                f"barrier: rows 0..{self.barrier.num_constraints - 1} have L_g h = 0 for {type(self.dynamics).__name__} "
+                f"(the control enters the position only through its derivatives: relative degree {got}); the "
+                f"condition {self.condition!r} would be void. Use condition='hocbf' (the higher-order CBF)."
+            )
+        if need == 2 and got == 1:
+            raise ValueError(
+                f"condition: 'hocbf' needs relative degree two, but {type(self.dynamics).__name__} has L_g h != 0 "
+                "for this barrier (relative degree one); use condition='continuous' or 'discrete'"
+            )
 
     # ----------------------------------------------------------------- parameters and derived tensors
     @property
-    def alpha(self) -> torch.Tensor:
-        """``()`` class-K gain ``exp(log_alpha) > 0``; assign a float to set it."""
-        return self.log_alpha.exp()
+    def alpha(self) -> torch.Tensor | None:
+        """``()`` class-K gain ``exp(log_alpha) > 0`` (``None`` for a learned gain); assign a float to set it."""
+        return None if self.log_alpha is None else self.log_alpha.exp()
 
     @alpha.setter
     def alpha(self, value: float) -> None:
-        value = _check_gain("alpha", value)
+        value = check_gain("alpha", value)
+        if self.log_alpha is None:
+            raise ValueError("alpha: this controller's gain is a module (alpha_net); set its parameters instead")
         with torch.no_grad():
             self.log_alpha.fill_(math.log(value))
+
+    @property
+    def alpha2(self) -> torch.Tensor | None:
+        """``()`` second gain of ``condition="hocbf"`` (``None`` otherwise or when learned)."""
+        return None if self.log_alpha2 is None else self.log_alpha2.exp()
+
+    @alpha2.setter
+    def alpha2(self, value: float) -> None:
+        value = check_gain("alpha2", value)
+        if self.log_alpha2 is None:
+            raise ValueError("alpha2: only a scalar gain of condition='hocbf' can be set")
+        with torch.no_grad():
+            self.log_alpha2.fill_(math.log(value))
 
     @property
     def c(self) -> torch.Tensor:
@@ -297,7 +448,7 @@ class SamplingController(nn.Module):
 
     @c.setter
     def c(self, value: float) -> None:
-        value = _check_gain("c", value)
+        value = check_gain("c", value)
         with torch.no_grad():
             self.log_c.fill_(math.log(value))
 
@@ -305,6 +456,19 @@ class SamplingController(nn.Module):
     def noise_scale(self) -> torch.Tensor:
         """``(m, m)`` lower Cholesky factor ``L`` of ``noise_sigma`` (recomputed on every read, never stale)."""
         return torch.linalg.cholesky(self.noise_sigma)
+
+    def class_k(self):
+        """The class-K terms ``(alpha, alpha2)`` as callables ``(h, x) -> (..., J)`` (gains read once)."""
+        return self._class_k(self.log_alpha, self.alpha_net), self._class_k(self.log_alpha2, self.alpha2_net)
+
+    @staticmethod
+    def _class_k(log_gain, net):
+        if net is not None:
+            return lambda h, x: net(h, x) * h
+        if log_gain is None:
+            return None
+        k = log_gain.exp()
+        return lambda h, x: k * h
 
     def extra_repr(self) -> str:
         return (
@@ -314,7 +478,7 @@ class SamplingController(nn.Module):
 
     # ----------------------------------------------------------------------------------- state handling
     def reset(self, seed: int | None = None) -> None:
-        """Nominal sequence back to ``u_init``; with ``seed``, also reseed the generator.
+        """Nominal sequence back to ``u_init``, clock to 0; with ``seed``, also reseed the generator.
 
         Unless ``num_envs`` was given, the batch shape is taken again from the next call.
         """
@@ -324,6 +488,7 @@ class SamplingController(nn.Module):
             self._seed, self._generator = seed, None
         self._batch = (self.num_envs,) if self.num_envs is not None else None
         self.nominal = self.u_init.expand(*(self._batch or ()), self.horizon, self.control_dim).clone()
+        self.clock = self.clock.new_zeros(self._batch or ())
         self.last = None
 
     def detach_(self) -> "SamplingController":
@@ -342,6 +507,7 @@ class SamplingController(nn.Module):
         if isinstance(saved, torch.Tensor) and saved.shape != self.nominal.shape and saved.dim() >= 2:
             self.nominal = self.nominal.new_empty(saved.shape)
             self._batch = tuple(saved.shape[:-2])
+            self.clock = self.clock.new_zeros(self._batch)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _generator_on(self, device: torch.device) -> torch.Generator:
@@ -376,6 +542,7 @@ class SamplingController(nn.Module):
         if self._batch is None:
             self._batch = batch
             self.nominal = self.u_init.expand(*batch, self.horizon, self.control_dim).clone()
+            self.clock = self.clock.new_zeros(batch)
         elif batch != self._batch:
             want = f"({n},)" if self._batch == () else f"({self._batch[0]}, {n})"
             raise ValueError(
@@ -384,48 +551,70 @@ class SamplingController(nn.Module):
             )
         return x.reshape(-1, n), batch == ()
 
+    def _prepare_time(self, t, E: int) -> torch.Tensor:
+        """``(E,)`` times of the call: ``t`` (float, ``()`` or ``(E,)``) or the clock."""
+        ref = self.noise_sigma
+        if t is None:
+            return self.clock.reshape(-1).expand(E)
+        try:
+            tt = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"t: expected a number or a tensor of shape () or ({E},), got {type(t).__name__}") from err
+        if tt.shape not in ((), (E,)):
+            raise ValueError(f"t: expected a number or a tensor of shape () or ({E},), got shape {tuple(tt.shape)}")
+        if not bool(torch.isfinite(tt.detach()).all()):
+            raise ValueError("t: expected a finite time, got NaN or inf")
+        return tt.expand(E)
+
     # --------------------------------------------------------------------------------------- forward
-    def forward(self, x) -> torch.Tensor:
+    def forward(self, x, t=None) -> torch.Tensor:
         """One control step.
 
         Args:
             x: state ``(n,)`` or ``(E, n)`` (converted to the module's dtype and device).
+            t: current time in seconds (float or tensor ``()`` / ``(E,)``); default the controller's
+                clock (module docstring).
 
         Returns:
             action ``(m,)`` or ``(E, m)``; differentiable w.r.t. ``alpha`` and ``c`` where they enter.
 
         Raises:
-            ValueError: wrong shape, non-finite state, or a batch other than the controller's.
+            ValueError: wrong shape, non-finite state or time, or a batch other than the controller's.
         """
         x, single = self._prepare_state(x)
         E, K, T, m = x.shape[0], self.num_samples, self.horizon, self.control_dim
+        time = self._prepare_time(t, E)
         U = self.nominal.reshape(E, T, m)
         eps = torch.randn(
             (E, K, T, m), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
         )
-        states, du, S, status, slack = self._rollout(x, U, eps)
+        states, du, S, status, slack = self._rollout(x, U, eps, time)
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
         du = torch.where(torch.isfinite(du), du, 0.0)
         U_new = U + torch.einsum("ek,ektm->etm", w, du)
         ok = torch.isfinite(U_new).flatten(1).all(-1)  # all-infinite costs give NaN weights
         U_new = torch.where(ok[:, None, None], U_new, U)
-        action, filter_slack, filter_status = self._filter(x, U_new[:, 0])
+        action, filter_slack, filter_status = self._filter(x, U_new[:, 0], time)
         shifted = torch.cat((U_new[:, 1:], self.u_init.expand(E, 1, m)), 1)
         self.nominal = (shifted.detach() if self.detach_nominal else shifted).reshape(self.nominal.shape)
+        self.clock = (time.detach() + self.dynamics.dt).reshape(self.clock.shape)
+        if self._void_checks > 0:
+            self._void_checks -= 1
+            self._warn_void_rows(states, time)
         pick = (lambda t: t[0]) if single else (lambda t: t)
         opt = (lambda t: None if t is None else pick(t))
         self.last = Diagnostics(
             states=pick(states), perturbations=pick(du), costs=pick(S), weights=pick(w),
             status=pick(status), slack=pick(slack), nominal=pick(U_new), action=pick(action),
             fallback=pick(~ok), filter_slack=opt(filter_slack), filter_status=opt(filter_status),
-            barrier=self.barrier,
+            barrier=self.barrier, time=pick(time), dt=self.dynamics.dt,
         )  # fmt: skip
         return pick(action)
 
     # ------------------------------------------------------------------------------ hooks and helpers
     def _rollout(
-        self, x: torch.Tensor, U: torch.Tensor, eps: torch.Tensor
+        self, x: torch.Tensor, U: torch.Tensor, eps: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Roll out ``K`` samples per environment.
 
@@ -433,6 +622,7 @@ class SamplingController(nn.Module):
             x: ``(E, n)`` start states.
             U: ``(E, T, m)`` nominal sequences.
             eps: ``(E, K, T, m)`` standard-normal draws.
+            t: ``(E,)`` times of the start states.
 
         Returns:
             states ``(E, K, T+1, n)``, perturbations ``(E, K, T, m)``, costs ``(E, K)``,
@@ -440,48 +630,86 @@ class SamplingController(nn.Module):
         """
         raise NotImplementedError
 
-    def _filter(self, x: torch.Tensor, u: torch.Tensor):
-        """Post-process the action ``(E, m)``; returns ``(action, filter_slack, filter_status)``."""
-        return u, None, None
+    def _filter(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor):
+        """Post-process the action ``(E, m)`` at times ``t (E,)``; returns ``(action, filter_slack, filter_status)``."""
+        return self.clamp(u), None, None
 
-    def _running_cost(self, states: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def clamp(self, u: torch.Tensor) -> torch.Tensor:
+        """``u`` clamped to ``[u_min, u_max]`` (the identity without limits)."""
+        if not self.has_limits:
+            return u
+        return torch.minimum(torch.maximum(u, self.u_min), self.u_max)
+
+    def _running_cost(self, states: torch.Tensor, v: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
         """``S = sum_t q(x_{t+1}, v_t) (+ penalty)`` for states ``(E, K, T+1, n)``, controls ``(E, K, T, m)``.
 
-        Evaluated once on the whole rollout (not inside the horizon loop).
+        Evaluated once on the whole rollout (not inside the horizon loop); ``t (E,)`` places the
+        collision penalty of a time-varying barrier at each predicted state's time.
         """
         nxt = states[:, :, 1:]
         q = self.cost(nxt, v, self.dynamics)
         if self.penalty is not None:
-            q = q + self.penalty(nxt)
+            q = q + self.penalty(nxt, self._horizon_times(t, nxt, 1))
         return q.sum(-1)
 
-    def _cbf_rows(
-        self, x: torch.Tensor, u: torch.Tensor, alpha: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        r"""Linear CBF condition on a perturbation ``d`` of the control ``u``: ``A d >= b``.
+    def _horizon_times(self, t: torch.Tensor | None, states: torch.Tensor, first: int):
+        """Times ``(E, 1, T)`` of the predicted states ``(E, K, T, n)`` (steps ``first..first+T-1``), or
+        ``None`` for a static barrier."""
+        if t is None or not self.barrier.time_varying:
+            return None
+        T = states.shape[-2]
+        steps = torch.arange(first, first + T, dtype=states.dtype, device=states.device) * self.dynamics.dt
+        return t[:, None, None] + steps
 
-        * ``condition="continuous"`` (paper): ``L_f h + L_g h (u + d) >= -alpha h``, so
-          ``A = L_g h(x)`` and ``b = -alpha h - L_f h - A u``.
-        * ``condition="discrete"``: ``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next
-          state ``x^+ = step(x, u)``: ``h(x^+) + \nabla h(x^+) G(x) dt\, d >= (1 - gamma) h(x)``, so
-          ``A = \nabla h(x^+) G(x) dt`` and ``b = (1 - gamma) h(x) - h(x^+)``.
+    def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None) -> Rows:
+        r"""Constraint rows ``A d >= b`` on a perturbation ``d`` of the control ``u`` (module docstring).
+
+        The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.conditions.cbf_rows`), then one row per
+        finite action limit (:func:`~torch_mppi_cbf.conditions.limit_rows`).
 
         Args:
             x: ``(..., n)`` states.
-            u: ``(..., m)`` controls around which the perturbation is taken.
-            alpha: ``()`` the class-K gain, default :attr:`alpha` (callers in the horizon loop pass it
-                once computed).
+            u: ``(..., m)`` controls around which the perturbation is taken (broadcastable to ``x``).
+            t: time of ``x`` (``None``, float, or tensor broadcastable to ``x.shape[:-1]``).
+            class_k: ``(alpha, alpha2)`` from :meth:`class_k` (callers in the horizon loop pass it once
+                computed); default computed here.
 
         Returns:
-            ``A (..., J, m)``, ``b (..., J)`` and ``h(x) (..., J)``.
+            :class:`~torch_mppi_cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
+            (``J = J_b`` barrier rows plus the limit rows).
         """
-        if self.condition == "continuous":
-            h, lfh, lgh = self.barrier.lie_derivatives(x, self.dynamics)
-            alpha = self.alpha if alpha is None else alpha
-            b = -alpha * h - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
-            return lgh, b, h
-        dyn = self.dynamics
-        h = self.barrier(x)
-        hp, dhp = self.barrier.jacobian(dyn.step(x, u))
-        A = (dhp @ dyn.G(x)) * dyn.dt
-        return A, (1.0 - self.gamma) * h - hp, h
+        alpha, alpha2 = self.class_k() if class_k is None else class_k
+        A, b, h = cbf_rows(self.condition, self.barrier, self.dynamics, x, u, t, alpha=alpha, alpha2=alpha2, gamma=self.gamma)
+        if self.has_limits:
+            shape = torch.broadcast_shapes(A.shape[:-2], u.shape[:-1])
+            Al, bl = limit_rows(u.expand(*shape, u.shape[-1]), self.u_min, self.u_max, self._lo_idx, self._hi_idx)
+            A = torch.cat((A.expand(*shape, *A.shape[-2:]), Al), -2)
+            b = torch.cat((b.expand(*shape, b.shape[-1]), bl), -1)
+        return Rows(A, b, h)
+
+    def disturbance_margin(self, A: torch.Tensor) -> torch.Tensor:
+        """``c ||L_w^T a_j||`` (or its square, ``form="paper"``) of the disturbance on the applied control,
+        ``(..., J)``: zero without ``disturbance_sigma``."""
+        if self.disturbance_scale is None:
+            return A.new_zeros(()).expand(A.shape[:-1])
+        return chance_margin(A, self.disturbance_scale, self.c, self.form)
+
+    def _warn_void_rows(self, states: torch.Tensor, t: torch.Tensor) -> None:
+        """Warn once if a barrier row is void (``L_g h = 0``) at every predicted state of a call while the
+        condition needs relative degree one (the structural case is an error at construction)."""
+        if not self._uses_cbf or RELATIVE_DEGREE[self.condition] != 1:
+            return
+        with torch.no_grad():
+            xs = states.detach()
+            h, _, lgh = self.barrier.lie_derivatives(xs, self.dynamics, self._horizon_times(t, xs, 0))
+            void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1]).all(0)
+        if bool(void.any()):
+            self._void_checks = 0
+            rows = void.nonzero().flatten().tolist()
+            warnings.warn(
+                f"{type(self).__name__}: barrier row(s) {rows} have L_g h = 0 at every predicted state of this "
+                f"call: the {self.condition!r} CBF condition is void there (relative degree > 1). Use "
+                "condition='hocbf' (the higher-order CBF) for barriers of relative degree two.",
+                RuntimeWarning,
+                stacklevel=3,
+            )

@@ -6,6 +6,7 @@ import torch
 
 from ..safe_distribution import SafeDistributionLayer
 from .base import SamplingController
+from .shielded import chance_rows, filter_action
 
 __all__ = ["MPPICBF"]
 
@@ -13,29 +14,48 @@ __all__ = ["MPPICBF"]
 class MPPICBF(SamplingController):
     r"""MPPI sampling from CBF-constrained Gaussians (paper Sec. IV-C, Algorithm 1).
 
-    At each horizon step ``t`` and for all ``E K`` samples at once, the CBF condition on the *applied*
-    control ``v = U_t + delta u`` (:meth:`~torch_mppi_cbf.controllers.base.SamplingController._cbf_rows`)
+    At each horizon step ``k`` (time ``t_k = t + k dt``) and for all ``E K`` samples at once, the constraint
+    rows on the *applied* control ``v = U_k + delta u`` (:meth:`~torch_mppi_cbf.controllers.base.SamplingController.rows`:
+    the CBF condition of :mod:`torch_mppi_cbf.conditions`, e.g. the paper's
 
     .. math::
 
-        L_g h(x_t)\,\delta u \ge -\alpha h(x_t) - L_f h(x_t) - L_g h(x_t)\,U_t =: b_t
-        \qquad (A_t = L_g h(x_t))
+        L_g h(x_k)\,\delta u \ge -\alpha h(x_k) - \partial_t h - L_f h(x_k) - L_g h(x_k)\,U_k =: b_k
+        \qquad (A_k = L_g h(x_k)),
 
-    defines the safe-distribution program (eq. ``convex_opt`` / ``SDP for MPPI_CBF``, solved in one
-    batched :class:`~torch_mppi_cbf.SafeDistributionLayer` call of ``B = E K`` problems)
+    then the action limits ``u_min <= U_k + delta u <= u_max`` as rows ``+-e_i``) define the safe-distribution
+    program (eq. ``convex_opt`` / ``SDP for MPPI_CBF``, solved in one batched
+    :class:`~torch_mppi_cbf.SafeDistributionLayer` call of ``B = E K`` problems)
 
     .. math::
 
         \min_{\mu, P, s} \|\mu - \mu_0\|_1 + \|P - P_0\|_F + \rho \textstyle\sum_j s_j
-        \ \text{s.t.}\ A_{t,j}\mu - b_{t,j} + s_j \ge c\,\|P^\top A_{t,j}^\top\|
-        \ (\text{or } c\|P^\top A_{t,j}^\top\|^2 \text{ for form="paper"}),
+        \ \text{s.t.}\ A_{k,j}\mu - b_{k,j} + s_j \ge c\,\|P^\top A_{k,j}^\top\|
+        \ (\text{or } c\|P^\top A_{k,j}^\top\|^2 \text{ for form="paper"}),
 
     with ``mu_0 = 0`` and ``P_0 = chol(noise_sigma)`` (the paper's ``N(0, Sigma_0)``). The perturbation is
     drawn by reparameterisation, ``delta u = mu + P eps``, so the action is differentiable w.r.t. ``alpha``
     and ``c`` through the layer, the samples and the weights. The state is propagated with
-    ``x_{t+1} = step(x_t, U_t + delta u)``; after the loop the weights ``exp(-(S - min S)/lambda)`` update
-    ``U`` (eq. ``update_law`` / ``discrete_update_law``) and the sequence is shifted (Algorithm 1's last lines). The cost is the
-    paper's eq. ``sim_cost_function`` (no penalty unless ``collision_penalty > 0``).
+    ``x_{k+1} = step(x_k, v)`` (``v`` clamped to the limits, the actuator's saturation); after the loop the
+    weights ``exp(-(S - min S)/lambda)`` update ``U`` (eq. ``update_law``) and the sequence is shifted
+    (Algorithm 1's last lines). The cost is the paper's eq. ``sim_cost_function`` (no penalty unless
+    ``collision_penalty > 0``).
+
+    **A known disturbance** (``disturbance_sigma = L_w``: the executed control is ``u + w``, ``w = L_w eps``):
+
+    * every barrier row of the samples' program is tightened by ``c ||L_w^T a_j||`` (its square for the
+      paper form), so a sample's applied control satisfies the condition under the disturbance with
+      probability at least ``1 - delta`` per row (``a^T(delta u + w)`` has standard deviation
+      ``sqrt(||P^T a||^2 + ||L_w^T a||^2) <= ||P^T a|| + ||L_w^T a||``: conservative);
+    * the returned action ``U_0`` (a weighted mean of samples, which need not satisfy the chance
+      constraint itself) is projected onto ``{u : a_j^T u >= b_j + c ||L_w^T a_j||}`` and the limits, the
+      chance-constrained CBF-QP of the shield (:func:`~torch_mppi_cbf.controllers.shielded.filter_action`).
+
+    Guaranteed: per barrier row and per control step, the executed action satisfies the (continuous-time,
+    linear-in-``u``) CBF condition with probability ``>= 1 - delta`` under the Gaussian disturbance, where
+    that QP is feasible (else ``ctrl.last.filter_status`` is INFEASIBLE and the least-violating action is
+    executed). Not guaranteed: the condition over a whole Euler step (it is imposed at the step's start),
+    jointly over rows or over time (no union bound is taken), or for a disturbance other than the one given.
 
     Each safe-distribution solve's slack and status land in ``ctrl.last.slack (K, T, J)`` and
     ``ctrl.last.status (K, T)``. Non-finite rows (a sample whose state blew up) are replaced by the void
@@ -43,6 +63,7 @@ class MPPICBF(SamplingController):
 
     Args:
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
+        filter_penalty: rho of the softened action QP (with ``disturbance_sigma``), default ``1e6``.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -53,9 +74,14 @@ class MPPICBF(SamplingController):
     """
 
     _default_collision_penalty = 0.0
+    _EXTRA_OPTIONS = ("filter_penalty",)
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, filter_penalty: float = 1e6, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        if not (isinstance(filter_penalty, (int, float)) and not isinstance(filter_penalty, bool)
+                and 0 < filter_penalty < float("inf")):
+            raise ValueError(f"filter_penalty: expected a finite float > 0, got {filter_penalty!r}")
+        self.filter_penalty = float(filter_penalty)
         self.layer = SafeDistributionLayer(
             self.control_dim,
             self.num_constraints,
@@ -64,39 +90,50 @@ class MPPICBF(SamplingController):
             backend=self.backend,
         )
 
-    def _rollout(self, x, U, eps):
+    def _rollout(self, x, U, eps, t):
         E, K, T, m = eps.shape
-        J, B = self.num_constraints, E * K
+        J, Jb, B = self.num_constraints, self.num_barrier_rows, E * K
         # Loop invariants, computed and broadcast to the solver's batch once per call: the loop body is
         # overhead-bound (B small tensors per op), so every op saved there counts T times.
         P0 = self.noise_scale
         mu0 = P0.new_zeros(()).expand(B, m)
         P0 = P0.expand(B, m, m)
         c = self.c.expand(B)
-        alpha = self.alpha
+        class_k = self.class_k()
         eps = eps.reshape(B, T, m, 1)
         layer = self.layer
+        dist = self.disturbance_scale is not None
+        moving = self.barrier.time_varying
+        te = t[:, None]  # (E, 1): time of the samples' start states
         xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
         states, dus, slacks, bs, convs = [xt], [], [], [], []
-        for t in range(T):
-            ut = U[:, None, t]  # (E, 1, m)
-            A, b, _ = self._cbf_rows(xt, ut, alpha)
+        for k in range(T):
+            ut = U[:, None, k]  # (E, 1, m)
+            A, b, _ = self.rows(xt, ut, te + k * self.dynamics.dt if moving else None, class_k=class_k)
+            if dist:  # the executed control carries the disturbance: tighten the barrier rows
+                b = torch.cat((b[..., :Jb] + self.disturbance_margin(A[..., :Jb, :]), b[..., Jb:]), -1)
             # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
             bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
             A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, J, m)
             b = torch.where(bad, 0.0, b).reshape(B, J)
-            # the layer's checked entry point minus the checks and the status (computed after the loop)
-            mean, scale, slack, converged = layer._solve(A, b, mu0, P0, c)
-            du = (mean + (scale @ eps[:, t]).squeeze(-1)).reshape(E, K, m)  # reparameterised
-            xt = self.dynamics.step(xt, ut + du)
+            mean, scale, slack, converged = layer.solve_prepared(A, b, mu0, P0, c)
+            du = (mean + (scale @ eps[:, k]).squeeze(-1)).reshape(E, K, m)  # reparameterised
+            v = self.clamp(ut + du)  # the actuator saturates (the limit rows make it rare)
+            xt = self.dynamics.step(xt, v)
             states.append(xt)
-            dus.append(du)
+            dus.append(v - ut if self.has_limits else du)
             slacks.append(slack)
             bs.append(b.detach())
             convs.append(converged)
         states = torch.stack(states, 2)
         du = torch.stack(dus, 2)  # (E, K, T, m)
-        S = self._running_cost(states, U.unsqueeze(1) + du)
+        S = self._running_cost(states, U.unsqueeze(1) + du, t)
         slack = torch.stack(slacks, 1)  # (B, T, J)
-        _, status = layer._status(slack, torch.stack(bs, 1), torch.stack(convs, 1))
+        _, status = layer.status(slack, torch.stack(bs, 1), torch.stack(convs, 1))
         return states, du, S, status.reshape(E, K, T), slack.reshape(E, K, T, J)
+
+    def _filter(self, x, u, t):
+        if self.disturbance_scale is None:
+            return self.clamp(u), None, None
+        A, r = chance_rows(self, x, u, t, self.disturbance_scale)
+        return filter_action(self, A, r, u, self.filter_penalty)

@@ -1,0 +1,231 @@
+r"""CBF conditions as linear rows on a control perturbation: ``A d >= b`` (one module for every controller).
+
+Every controller of the package, the tuning API and the safe-distribution program consume the same
+thing: for a state ``x``, a time ``t`` and a control ``u`` around which the perturbation ``d`` is taken,
+rows ``A (..., J, m)``, ``b (..., J)`` such that the condition on the applied control ``u + d`` is
+``A d >= b``. The program never needs to know which condition made its rows. With ``alpha(h)`` the
+class-K term (a callable ``(h, x) -> alpha(h)``; the controllers' default is the paper's linear
+``alpha h``, Definition ``def:CBF``; a learned gain ``k(h, x) h`` is also accepted):
+
+* ``"continuous"`` (the paper's): ``dh/dt + L_f h + L_g h (u + d) >= -alpha(h)``, so ``A = L_g h`` and
+  ``b = -alpha(h) - dh/dt - L_f h - A u``.
+* ``"discrete"``: ``h(x_{t+1}, t + dt) >= (1 - gamma) h(x_t, t)`` linearised around the nominal next
+  state ``x^+ = step(x, u)``: ``A = grad h(x^+, t + dt) G(x) dt``, ``b = (1 - gamma) h(x, t) - h(x^+, t + dt)``.
+* ``"hocbf"``: the high-order (exponential) CBF for barriers of relative degree two (:func:`hocbf_rows`).
+
+:func:`limit_rows` turns action limits ``u_min <= u + d <= u_max`` into rows of the same kind, and
+:func:`chance_margin` the spread ``c ||L^T a_j||`` of a Gaussian disturbance ``L w`` on the applied control.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import torch
+from .barriers import Barrier
+from .dynamics import ControlAffineDynamics
+
+__all__ = [
+    "CONDITIONS",
+    "GAIN_MAX",
+    "check_gain",
+    "Rows",
+    "cbf_rows",
+    "continuous_rows",
+    "discrete_rows",
+    "hocbf_rows",
+    "limit_rows",
+    "chance_margin",
+]
+
+CONDITIONS = ("continuous", "discrete", "hocbf")
+RELATIVE_DEGREE = {"continuous": 1, "discrete": 1, "hocbf": 2}
+"""Relative degree of the barrier each condition needs (``L_g h != 0`` for 1; ``L_g h = 0``, ``L_g L_f h != 0`` for 2)."""
+
+
+class Rows(NamedTuple):
+    """Linear rows ``A d >= b`` on the perturbation ``d`` of the applied control, and ``h`` at ``(x, t)``."""
+
+    A: torch.Tensor
+    b: torch.Tensor
+    h: torch.Tensor
+
+
+GAIN_MAX = 1e30
+"""Upper bound on a scalar gain: ``exp(log_alpha)`` and ``alpha h`` must stay finite in float32."""
+
+
+def check_gain(name: str, value) -> float:
+    """``value`` as a float in ``(0, GAIN_MAX)``, or a ValueError naming ``name``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not (ok and 0 < value < GAIN_MAX):
+        raise ValueError(f"{name}: expected a finite float > 0 and < {GAIN_MAX:g}, got {value!r}")
+    return float(value)
+
+
+ClassKFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def continuous_rows(
+    barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, alpha: ClassKFn
+) -> Rows:
+    """The paper's condition ``dh/dt + L_f h + L_g h (u + d) >= -alpha(h)`` (module docstring).
+
+    Args:
+        barrier: ``J`` rows.
+        dynamics: control-affine model.
+        x: ``(..., n)`` states.
+        u: ``(..., m)`` controls (broadcastable against ``x``'s leading dimensions).
+        t: time (``None``, float or tensor broadcastable to ``x.shape[:-1]``).
+        alpha: class-K term ``(h, x) -> (..., J)``.
+
+    Returns:
+        :class:`Rows` ``A = L_g h``, ``b = -alpha(h) - dh/dt - L_f h - A u``, ``h``.
+    """
+    h, lfh, lgh = barrier.lie_derivatives(x, dynamics, t)
+    b = -alpha(h, x) - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
+    return Rows(lgh, b, h)
+
+
+def discrete_rows(
+    barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, gamma: float
+) -> Rows:
+    """``h(x^+, t + dt) + grad h(x^+, t + dt) G(x) dt d >= (1 - gamma) h(x, t)``, ``x^+ = step(x, u)``."""
+    h = barrier(x, t)
+    tn = None if t is None and not barrier.time_varying else _plus(t, dynamics.dt)
+    hp, dhp = barrier.jacobian(dynamics.step(x, u), tn)
+    A = (dhp @ dynamics.G(x)) * dynamics.dt
+    return Rows(A, (1.0 - gamma) * h - hp, h)
+
+
+def hocbf_rows(
+    barrier: Barrier,
+    dynamics: ControlAffineDynamics,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    t,
+    alpha1: ClassKFn,
+    alpha2: ClassKFn,
+) -> Rows:
+    r"""High-order CBF for relative degree two (exponential CBF; Nguyen & Sreenath 2016, Xiao & Belta 2019).
+
+    With ``L_g h = 0``, the first derivative of ``h`` along the system does not depend on ``u``; define
+
+    .. math::
+
+        \psi_1(x, t) = \partial_t h + L_f h + \alpha_1(h),
+
+    and require the CBF condition of ``psi_1``, which is affine in ``u``:
+
+    .. math::
+
+        \partial_t \psi_1 + L_f \psi_1 + L_g \psi_1\,(u + d) \ge -\alpha_2(\psi_1),
+
+    so ``A = L_g psi_1 = grad psi_1^T G`` and ``b = -alpha_2(psi_1) - dpsi_1/dt - L_f psi_1 - A u``. If
+    ``h(x_0) >= 0`` and ``psi_1(x_0) >= 0``, both sets ``{h >= 0}`` and ``{psi_1 >= 0}`` are forward invariant.
+    ``grad psi_1`` involves second derivatives of ``h`` and the Jacobian of the drift: the barrier's
+    :meth:`~torch_mppi_cbf.barriers.Barrier.hocbf_terms` when it has one (analytic, circles), else autograd
+    through :meth:`~torch_mppi_cbf.barriers.Barrier.lie_derivatives`.
+
+    Returns:
+        :class:`Rows` ``(A, b, h)`` (``h`` the barrier itself, not ``psi_1``).
+    """
+    terms = getattr(barrier, "hocbf_terms", None)
+    if terms is not None:
+        h, psi, dpsi_drift, lg_psi = terms(x, dynamics, t, alpha1)
+    else:
+        h, psi, dpsi_drift, lg_psi = _hocbf_autograd(barrier, dynamics, x, t, alpha1)
+    b = -alpha2(psi, x) - dpsi_drift - (lg_psi @ u.unsqueeze(-1)).squeeze(-1)
+    return Rows(lg_psi, b, h)
+
+
+def _hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, t, alpha1: ClassKFn):
+    """``h, psi_1, dpsi_1/dt + L_f psi_1, L_g psi_1`` by autograd (``x`` and ``t`` as independent inputs)."""
+    create_graph = torch.is_grad_enabled()
+    J = barrier.num_constraints
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True) if not x.requires_grad else x
+        tg = None
+        if barrier.time_varying:
+            tt = torch.as_tensor(0.0 if t is None else t, dtype=x.dtype, device=x.device).expand(x.shape[:-1])
+            tg = tt.detach().clone().requires_grad_(True)
+        h, lfh, _ = barrier.lie_derivatives(xg, dynamics, tg if tg is not None else t)
+        psi = lfh + alpha1(h, xg)
+        inputs = (xg,) if tg is None else (xg, tg)
+        grads = [torch.autograd.grad(psi[..., j].sum(), inputs, create_graph=True, retain_graph=True) for j in range(J)]
+    dpsi = torch.stack([g[0] for g in grads], -2)  # (..., J, n)
+    drift = (dpsi @ dynamics.f(x).unsqueeze(-1)).squeeze(-1)
+    if tg is not None:
+        drift = drift + torch.stack([g[1] for g in grads], -1)
+    lg_psi = dpsi @ dynamics.G(x)
+    out = (h, psi, drift, lg_psi)
+    return out if create_graph else tuple(o.detach() for o in out)
+
+
+def _plus(t, dt: float):
+    return dt if t is None else t + dt
+
+
+def cbf_rows(
+    condition: str,
+    barrier: Barrier,
+    dynamics: ControlAffineDynamics,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    t=None,
+    *,
+    alpha: ClassKFn | None = None,
+    alpha2: ClassKFn | None = None,
+    gamma: float = 0.3,
+) -> Rows:
+    """Rows of ``condition`` (one of :data:`CONDITIONS`) at ``(x, t)`` around ``u`` (module docstring).
+
+    Raises:
+        ValueError: an unknown condition, or a missing gain it needs.
+    """
+    if condition == "continuous":
+        if alpha is None:
+            raise ValueError("alpha: the continuous condition needs a class-K gain")
+        return continuous_rows(barrier, dynamics, x, u, t, alpha)
+    if condition == "discrete":
+        return discrete_rows(barrier, dynamics, x, u, t, gamma)
+    if condition == "hocbf":
+        if alpha is None or alpha2 is None:
+            raise ValueError("alpha, alpha2: the hocbf condition needs both class-K gains")
+        return hocbf_rows(barrier, dynamics, x, u, t, alpha, alpha2)
+    raise ValueError(f"condition: must be one of {set(CONDITIONS)}, got {condition!r}")
+
+
+def limit_rows(
+    u: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, lo_idx: torch.Tensor, hi_idx: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Action limits ``u_min <= u + d <= u_max`` as rows ``A d >= b``, for the finite limits only.
+
+    ``d_k >= u_min_k - u_k`` (row ``e_k``) for ``k`` in ``lo_idx`` and ``-d_k >= u_k - u_max_k`` (row
+    ``-e_k``) for ``k`` in ``hi_idx``.
+
+    Args:
+        u: ``(..., m)`` controls around which ``d`` is taken.
+        lower, upper: ``(m,)`` limits (``-inf`` / ``inf`` where absent).
+        lo_idx, hi_idx: ``(L,)``, ``(H,)`` int64 channels with a finite lower / upper limit.
+
+    Returns:
+        ``A (..., L + H, m)`` and ``b (..., L + H)``.
+    """
+    m = u.shape[-1]
+    eye = torch.eye(m, dtype=u.dtype, device=u.device)
+    A = torch.cat((eye[lo_idx], -eye[hi_idx]), 0)  # (L + H, m)
+    b = torch.cat((lower[lo_idx] - u[..., lo_idx], u[..., hi_idx] - upper[hi_idx]), -1)
+    return A.expand(*b.shape[:-1], *A.shape), b
+
+
+def chance_margin(A: torch.Tensor, scale: torch.Tensor, c, form: str = "gaussian") -> torch.Tensor:
+    """Margin ``c ||scale^T a_j||`` (``form="gaussian"``) or ``c ||scale^T a_j||^2`` (``"paper"``): ``(..., J)``.
+
+    With ``w = scale eps``, ``eps ~ N(0, I)``, added to the applied control, ``a_j^T w`` is normal with
+    standard deviation ``||scale^T a_j||``, so ``a_j^T (u + w) >= b_j`` holds with probability
+    ``1 - delta`` iff ``a_j^T u >= b_j + c ||scale^T a_j||`` with ``c = Phi^{-1}(1 - delta)``.
+    """
+    spread = torch.linalg.vector_norm(A @ scale, dim=-1)
+    return c * (spread if form == "gaussian" else spread.square())
