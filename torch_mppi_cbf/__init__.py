@@ -1,7 +1,7 @@
 """torch_mppi_cbf: MPPI-CBF (safe sampling-based control) in PyTorch.
 
 The public API: the safe-distribution program (:func:`solve_safe_distribution`,
-:class:`SafeDistributionLayer`), the building blocks (dynamics, barriers, the CBF condition rows, costs,
+:class:`SafeDistributionLayer`), the building blocks (dynamics, barriers and obstacle shapes, the CBF condition rows, costs,
 the executed :class:`Plant`), the three controllers of the paper (:class:`MPPI`, :class:`ShieldedMPPI`,
 :class:`MPPICBF`), and the scenario runner used by the command line ``torch-mppi-cbf``.
 """
@@ -31,5 +31,11 @@ from .safe_distribution import (
     solve_safe_distribution as solve_safe_distribution,
 )
 from .scenarios import Scenario as Scenario
+from .shapes import (
+    BoxObstacles as BoxObstacles,
+    EllipseObstacles as EllipseObstacles,
+    PlanarShapes as PlanarShapes,
+    Walls as Walls,
+)
 
 __version__ = "0.1.0"

@@ -17,6 +17,8 @@ writes
 
   (see :func:`summarize` for the statistics; non-finite numbers are written as ``null``),
 * ``OUT/trajectories.png`` (executed trajectories, one per seed) and ``OUT/costs.png`` (running cost),
+* with ``--gif``, ``OUT/episode_<seed>.gif`` (the episode animated, every second state, moving obstacles
+  included),
 * a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.tb`).
 
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
@@ -146,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--plot-samples-at", type=int, default=None, metavar="STEP",
                      help="also plot the sample rollouts of control step STEP (OUT/samples_<seed>.png)")
+    run.add_argument("--gif", action="store_true", help="also write each episode as an animation (every second state), OUT/episode_<seed>.gif")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--out", required=True, help="output directory")
     return parser
@@ -172,7 +175,7 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from .plotting import plot_costs, plot_samples, plot_trajectories
+    from .plotting import plot_animation, plot_costs, plot_samples, plot_trajectories
     from .tb import episode_writer, log_episode
 
     seeds = parse_seeds(args.seeds)
@@ -258,7 +261,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             states, costs = result.samples[args.plot_samples_at]
             plot_samples(scenario, states, costs, os.path.join(args.out, f"samples_{seed}.png"),
                          f"{args.controller}: samples at t = {args.plot_samples_at * scenario.dt:.2f} s, seed {seed}",
-                         executed=result.states[: args.plot_samples_at + 1])
+                         executed=result.states[: args.plot_samples_at + 1], time=args.plot_samples_at * scenario.dt)
+        if args.gif:
+            plot_animation(scenario, result, os.path.join(args.out, f"episode_{seed}.gif"),
+                           f"{args.controller}, {args.scenario}, seed {seed}", stride=2)
     bar.close()
 
     metrics = {"config": config, "records": records, "summary": summarize(records)}

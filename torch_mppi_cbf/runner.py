@@ -133,7 +133,8 @@ class EpisodeResult:
         states: ``(S+1, n)`` executed states, the start included (float64, CPU).
         actions: ``(S, m)`` applied actions.
         step_costs: ``(S,)`` running cost ``q(x_t, u_t)`` of eq. ``sim_cost_function`` (:func:`running_cost`).
-        min_barrier: ``(S+1,)`` ``min_j h_j(x_t)`` of every executed state.
+        min_barrier: ``(S+1,)`` ``min_j h_j(x_t, t dt)`` of every executed state, each at its time
+            (:meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`: state ``t`` is at time ``t dt``).
         safe_fraction: ``(S,)`` fraction of the controller's samples whose rollout stayed safe
             (``ctrl.last.safe_fraction``; NaN if the controller reports none).
         ess: ``(S,)`` effective sample size of the MPPI weights (``ctrl.last.ess``; NaN if none).
@@ -142,12 +143,15 @@ class EpisodeResult:
         step_ms: ``(S,)`` wall-clock time of each control call (ms).
         ms_per_step: mean of ``step_ms`` (NaN for ``S = 0``).
         reached: the final position is within ``goal_tolerance`` of the goal (and no failure).
-        collided: some executed state, the start included, has ``min_j h_j < 0``.
+        collided: some executed state, the start included, is inside an obstacle at its time
+            (``clearance < 0``, equivalently ``min_j h_j < 0``).
         steps: ``S``.
         failure: ``None``, or why the episode stopped early (a non-finite action or state: a bug,
             recorded rather than raised so a batch of episodes survives it).
         samples: ``{t: (states (K, T+1, n), costs (K,))}`` sample rollouts of the control calls at the
             requested steps ``t`` (those reached).
+        clearance: ``(S+1,)`` signed distance (m) of every executed state to the nearest obstacle at its
+            time (:meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`), negative inside.
     """
 
     states: torch.Tensor
@@ -164,6 +168,7 @@ class EpisodeResult:
     steps: int
     failure: str | None = None
     samples: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+    clearance: torch.Tensor | None = None
 
     @property
     def success(self) -> bool:
@@ -174,6 +179,11 @@ class EpisodeResult:
     def min_barrier_overall(self) -> float:
         """``min_t min_j h_j(x_t)`` over the executed states (the start included)."""
         return float(self.min_barrier.min())
+
+    @property
+    def min_clearance(self) -> float:
+        """``min_t`` :attr:`clearance` (m) over the executed states, the start included (NaN if not recorded)."""
+        return math.nan if self.clearance is None else float(self.clearance.min())
 
     @property
     def mean_safe_fraction(self) -> float:
@@ -214,6 +224,11 @@ def run_episode(
     controller's). The loop also stops at ``max_steps`` or at a non-finite action or
     state (recorded as :attr:`EpisodeResult.failure`, ``reached = False``). A collision does not stop
     the episode; it is recorded.
+
+    Time: state ``x_t`` is at time ``t dt`` (the start at 0). The controller is called as ``controller(x_t)``
+    and keeps its own clock (the package's controllers start it at 0 on ``reset`` and advance it by
+    ``dt`` per call, so it matches); the bookkeeping (``min_barrier``, ``clearance``, ``collided``, the
+    writer's ``min_barrier``) evaluates moving obstacles at each state's time.
 
     Args:
         controller: ``(n,) -> (m,)``; ``controller.reset()`` is called first if it exists, and
@@ -293,7 +308,7 @@ def run_episode(
             samples[t] = (diag.states.detach().to("cpu").clone(), diag.costs.detach().to("cpu").clone())
         if writer is not None:
             cost = float(running_cost(scenario, x, u))
-            h = float(scenario.min_barrier(x[:2]))
+            h = float(scenario.min_barrier(x[:2], t * scenario.dt))
             for tag, value in (
                 ("cost", cost),
                 ("min_barrier", h),
@@ -313,7 +328,9 @@ def run_episode(
 
     state_t = torch.stack(states)
     action_t = torch.stack(actions) if actions else torch.zeros(0, 2, dtype=torch.float64)
-    min_h = scenario.min_barrier(state_t[:, :2])
+    times = torch.arange(len(states), dtype=torch.float64) * scenario.dt
+    min_h = scenario.min_barrier(state_t[:, :2], times)
+    clearance = scenario.clearance(state_t[:, :2], times)
     step_ms_t = torch.tensor(step_ms, dtype=torch.float64)
     return EpisodeResult(
         states=state_t,
@@ -326,8 +343,9 @@ def run_episode(
         step_ms=step_ms_t,
         ms_per_step=float(step_ms_t.mean()) if step_ms else math.nan,
         reached=reached and failure is None,
-        collided=bool((min_h < 0).any()),
+        collided=bool((clearance < 0).any()),
         steps=len(actions),
         failure=failure,
         samples=samples,
+        clearance=clearance,
     )

@@ -1,4 +1,4 @@
-r"""Simulation scenarios of the paper's Sec. V: a unicycle, circular obstacles, a goal.
+r"""Simulation scenarios of the paper's Sec. V: a unicycle, obstacles (circles, walls, boxes, ellipses), a goal.
 
 A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON form::
 
@@ -6,8 +6,25 @@ A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON fo
      "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200, "disturbance": 0.0}
 
 and factories for the model pieces the controllers need: :meth:`Scenario.dynamics` (the unicycle of
-Sec. V-A, eq. ``dynamics``), :meth:`Scenario.barrier` (``h_j = ||p - o_j||^2 - r_j^2``, Sec. V-B) and
-:meth:`Scenario.cost` (the running cost eq. ``sim_cost_function``).
+Sec. V-A, eq. ``dynamics``), :meth:`Scenario.barrier` (``h_j = ||p - o_j||^2 - r_j^2`` for circles, Sec.
+V-B, and the shapes of :mod:`torch_mppi_cbf.shapes`) and :meth:`Scenario.cost` (the running cost eq.
+``sim_cost_function``).
+
+**Obstacles.** Each entry of ``"obstacles"`` is either the original ``[x, y, r]`` (a static circle) or an
+object with a ``"type"`` (angles in radians, counter-clockwise; ``velocity`` optional, constant, m/s;
+the obstacle's centre at time ``t`` is ``center + velocity t``)::
+
+    {"type": "circle", "center": [x, y], "radius": r, "velocity": [vx, vy]}
+    {"type": "wall", "point": [x, y], "normal": [nx, ny]}          # safe side: where the normal points
+    {"type": "box", "center": [x, y], "size": [w, h], "angle": a, "velocity": [vx, vy]}
+    {"type": "ellipse", "center": [x, y], "axes": [a, b], "angle": a, "velocity": [vx, vy]}
+
+``size`` is the box's full width and height along its own axes, ``axes`` the ellipse's semi-axes. A
+static circle is stored as the tuple ``(x, y, r)`` whichever form it came in (``to_dict`` writes
+``[x, y, r]``); the other obstacles as records :class:`Circle` (moving), :class:`Wall`, :class:`Box`,
+:class:`Ellipse`. The episode bookkeeping evaluates them in closed form at each state's time
+(:meth:`Scenario.min_barrier`, :meth:`Scenario.clearance`), independently of the controllers' barrier
+modules.
 
 Built-ins (:meth:`Scenario.builtin`):
 
@@ -18,6 +35,10 @@ Built-ins (:meth:`Scenario.builtin`):
   narrow passage ("the distance between each circle is much smaller comparing to the radius"); ours is
   three circles of radius ``0.5`` centred on the line ``x + y = 4`` (across the straight path from the
   start to the target), the middle one at ``(2, 2)``.
+* ``"crossing"``: :func:`crossing`, a circle crossing the straight path at speed, timed to hit a robot
+  that ignores it.
+* ``"corridor"``: :func:`corridor`, two walls and a cross wall (two boxes) with an off-centre doorway.
+* ``"boxes"``: :func:`boxes`, a walled room cluttered with boxes (some rotated) and an ellipse.
 """
 
 from __future__ import annotations
@@ -26,15 +47,29 @@ import json
 import math
 import os
 from dataclasses import MISSING, asdict, dataclass, fields
-from typing import Any
+from typing import Any, Callable, ClassVar
 
 import torch
 
 from .plant import check_disturbance
+from .shapes import box_signed_distance, ellipse_signed_distance
 
-__all__ = ["Scenario", "BUILTIN_SCENARIOS", "single", "narrow"]
+__all__ = [
+    "Scenario",
+    "BUILTIN_SCENARIOS",
+    "OBSTACLE_TYPES",
+    "Circle",
+    "Wall",
+    "Box",
+    "Ellipse",
+    "single",
+    "narrow",
+    "crossing",
+    "corridor",
+    "boxes",
+]
 
-BUILTIN_SCENARIOS = ("single", "narrow")
+BUILTIN_SCENARIOS = ("single", "narrow", "crossing", "corridor", "boxes")
 
 
 def _number(name: str, value: Any) -> float:
@@ -60,14 +95,224 @@ def _vector(name: str, value: Any, length: int, what: str) -> tuple[float, ...]:
     return tuple(_number(f"{name}[{i}]", v) for i, v in enumerate(value))
 
 
+# ---------------------------------------------------------------------------------------------- obstacles
+def _point(name: str, value: Any) -> tuple[float, float]:
+    return _vector(name, value, 2, "[x, y]")
+
+
+def _radius(name: str, value: Any) -> float:
+    r = _number(name, value)
+    if r <= 0:
+        raise ValueError(f"Scenario field {name!r}: expected a radius > 0, got {r!r}")
+    return r
+
+
+def _extents(name: str, value: Any) -> tuple[float, float]:
+    v = _vector(name, value, 2, "[w, h] or [a, b]")
+    if min(v) <= 0:
+        raise ValueError(f"Scenario field {name!r}: expected two numbers > 0, got {list(v)!r}")
+    return v
+
+
+def _normal(name: str, value: Any) -> tuple[float, float]:
+    v = _vector(name, value, 2, "[nx, ny]")
+    if v == (0.0, 0.0):
+        raise ValueError(f"Scenario field {name!r}: expected a non-zero normal, got {list(v)!r}")
+    return v
+
+
+def _velocity(name: str, value: Any) -> tuple[float, float] | None:
+    return None if value is None else _vector(name, value, 2, "[vx, vy]")
+
+
+class Obstacle:
+    """Base of the obstacle records (:class:`Circle`, :class:`Wall`, :class:`Box`, :class:`Ellipse`).
+
+    Frozen dataclasses of floats, validated on construction (the message names ``<type>.<field>``, or
+    ``obstacles[i].<field>`` when read as a scenario entry), with the JSON form :meth:`to_dict` and the
+    closed-form geometry the episode bookkeeping uses: :meth:`barrier_value` (the barrier of
+    :meth:`Scenario.barrier`, evaluated here without the controllers' modules) and :meth:`signed_distance`
+    (the exact Euclidean signed distance, m, negative inside). Positions are ``(..., 2)`` tensors, times
+    ``t`` tensors broadcastable to ``positions.shape[:-1]``.
+    """
+
+    type: ClassVar[str]
+    _CHECKS: ClassVar[dict[str, Callable[[str, Any], Any]]]
+    velocity: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        for name, check in self._CHECKS.items():
+            object.__setattr__(self, name, check(f"{self.type}.{name}", getattr(self, name)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``{"type": ..., field: value}`` (lists for pairs; no ``velocity`` when static)."""
+        out: dict[str, Any] = {"type": self.type}
+        for name in self._CHECKS:
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    def _offset(self, positions: torch.Tensor, t: torch.Tensor, anchor: tuple[float, float]) -> torch.Tensor:
+        """``p - (anchor + velocity t)``: ``(..., 2)``."""
+        a = positions.new_tensor(anchor)
+        if self.velocity is not None:
+            a = a + positions.new_tensor(self.velocity) * t.unsqueeze(-1)
+        return positions - a
+
+    def _local(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Offset from the centre in the obstacle's own frame, ``R(angle)^T (p - c(t))``."""
+        d = self._offset(positions, t, self.center)
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        return torch.stack((c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0]), -1)
+
+    def barrier_value(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``h(p, t)`` of this obstacle's barrier row: ``(...)``."""
+        raise NotImplementedError
+
+    def signed_distance(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Exact signed Euclidean distance to the obstacle (m), negative inside: ``(...)``."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Circle(Obstacle):
+    """A disc of ``radius`` around ``center + velocity t``; ``h = ||p - c(t)||^2 - r^2`` (Sec. V-B).
+
+    Example:
+        >>> Circle(center=(0, 0), radius=0.5, velocity=(1, 0)).to_dict()
+        {'type': 'circle', 'center': [0.0, 0.0], 'radius': 0.5, 'velocity': [1.0, 0.0]}
+    """
+
+    type: ClassVar[str] = "circle"
+    _CHECKS: ClassVar[dict] = {"center": _point, "radius": _radius, "velocity": _velocity}
+    center: tuple[float, float]
+    radius: float
+    velocity: tuple[float, float] | None = None
+
+    def barrier_value(self, positions, t):
+        d = self._offset(positions, t, self.center)
+        return (d * d).sum(-1) - self.radius**2
+
+    def signed_distance(self, positions, t):
+        return torch.linalg.vector_norm(self._offset(positions, t, self.center), dim=-1) - self.radius
+
+
+@dataclass(frozen=True)
+class Wall(Obstacle):
+    """The half-plane wall through ``point``; the safe side is where ``normal`` points. ``h = n^T (p - q)``
+    with the unit normal (the signed distance to the wall's line).
+
+    Example:
+        >>> Wall(point=(0, 1), normal=(0, -2)).signed_distance(torch.tensor([0.0, 0.25]), torch.tensor(0.0))
+        tensor(0.7500)
+    """
+
+    type: ClassVar[str] = "wall"
+    _CHECKS: ClassVar[dict] = {"point": _point, "normal": _normal}
+    point: tuple[float, float]
+    normal: tuple[float, float]
+
+    def barrier_value(self, positions, t):
+        n = positions.new_tensor(self.normal)
+        return (self._offset(positions, t, self.point) * n).sum(-1) / torch.linalg.vector_norm(n)
+
+    signed_distance = barrier_value
+
+
+@dataclass(frozen=True)
+class Box(Obstacle):
+    """A ``size = (w, h)`` rectangle centred at ``center + velocity t``, its width axis at ``angle`` (radians,
+    counter-clockwise). ``h`` is the exact signed distance (:class:`~torch_mppi_cbf.shapes.BoxObstacles`)."""
+
+    type: ClassVar[str] = "box"
+    _CHECKS: ClassVar[dict] = {"center": _point, "size": _extents, "angle": _number, "velocity": _velocity}
+    center: tuple[float, float]
+    size: tuple[float, float]
+    angle: float = 0.0
+    velocity: tuple[float, float] | None = None
+
+    def barrier_value(self, positions, t):
+        return box_signed_distance(self._local(positions, t), 0.5 * positions.new_tensor(self.size))
+
+    signed_distance = barrier_value
+
+
+@dataclass(frozen=True)
+class Ellipse(Obstacle):
+    """An ellipse of semi-axes ``axes = (a, b)`` centred at ``center + velocity t``, its ``a`` axis at
+    ``angle``. ``h = a b (l_x^2 / a^2 + l_y^2 / b^2 - 1)`` (:class:`~torch_mppi_cbf.shapes.EllipseObstacles`);
+    the signed distance is the exact one (:func:`~torch_mppi_cbf.shapes.ellipse_signed_distance`)."""
+
+    type: ClassVar[str] = "ellipse"
+    _CHECKS: ClassVar[dict] = {"center": _point, "axes": _extents, "angle": _number, "velocity": _velocity}
+    center: tuple[float, float]
+    axes: tuple[float, float]
+    angle: float = 0.0
+    velocity: tuple[float, float] | None = None
+
+    def barrier_value(self, positions, t):
+        (a, b), loc = self.axes, self._local(positions, t)
+        return (b / a) * loc[..., 0].square() + (a / b) * loc[..., 1].square() - a * b
+
+    def signed_distance(self, positions, t):
+        return ellipse_signed_distance(self._local(positions, t), positions.new_tensor(self.axes))
+
+
+_TYPES: dict[str, type[Obstacle]] = {cls.type: cls for cls in (Circle, Wall, Box, Ellipse)}
+OBSTACLE_TYPES = tuple(_TYPES)
+"""The ``"type"`` values of the obstacle objects."""
+
+
+def _obstacle(value: Any, name: str) -> tuple[float, float, float] | Obstacle:
+    """One ``obstacles`` entry, validated (errors name ``name`` and the field); a static circle as ``(x, y, r)``."""
+    if isinstance(value, Obstacle):
+        value = value.to_dict()
+    if isinstance(value, dict):
+        if "type" not in value:
+            raise ValueError(f"Scenario field '{name}.type': missing (one of {list(OBSTACLE_TYPES)})")
+        kind = value["type"]
+        if kind not in _TYPES:
+            raise ValueError(f"Scenario field '{name}.type': must be one of {list(OBSTACLE_TYPES)}, got {kind!r}")
+        cls = _TYPES[kind]
+        known = list(cls._CHECKS)
+        unknown = sorted(set(value) - {"type", *known})
+        if unknown:
+            raise ValueError(f"Scenario field '{name}.{unknown[0]}': unknown field; valid fields are {['type', *known]}")
+        missing = [f.name for f in fields(cls) if f.default is MISSING and f.name not in value]
+        if missing:
+            raise ValueError(f"Scenario field '{name}.{missing[0]}': missing (a {kind} needs {['type', *known]})")
+        record = cls(**{k: cls._CHECKS[k](f"{name}.{k}", v) for k, v in value.items() if k != "type"})
+        if isinstance(record, Circle) and record.velocity is None:
+            return (*record.center, record.radius)
+        return record
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(
+            f"Scenario field {name!r}: expected [x, y, r] or an object with a 'type' (one of "
+            f"{list(OBSTACLE_TYPES)}), got {value!r}"
+        )
+    x, y, r = _vector(name, value, 3, "[x, y, r]")
+    if r <= 0:
+        raise ValueError(f"Scenario field {name!r}: expected a radius r > 0, got {r!r}")
+    return (x, y, r)
+
+
+def _record(entry: tuple[float, float, float] | Obstacle) -> Obstacle:
+    return Circle(center=entry[:2], radius=entry[2]) if isinstance(entry, tuple) else entry
+
+
 @dataclass(frozen=True)
 class Scenario:
-    """A unicycle navigation problem among circular obstacles (paper Sec. V).
+    """A unicycle navigation problem among obstacles (paper Sec. V; module docstring for the obstacle kinds).
 
     Attributes:
         start: ``(3,)`` initial state ``(x, y, theta)``.
         goal: ``(2,)`` target position ``p_d``.
-        obstacles: ``(N, 3)`` circles ``(x, y, r)``, ``r > 0``, ``N >= 1``.
+        obstacles: ``N >= 1`` obstacles: static circles ``(x, y, r)``, ``r > 0``, and records
+            :class:`Circle` (moving), :class:`Wall`, :class:`Box`, :class:`Ellipse` (given as records,
+            ``[x, y, r]`` lists or JSON objects with a ``"type"``).
         v_des: desired speed ``v_d`` of eq. ``sim_cost_function``.
         dt: time step ``Delta t`` of eq. ``discrete_update_law`` (s), ``> 0``.
         goal_tolerance: the episode is reached when ``||p - p_d|| <= goal_tolerance``, ``> 0``.
@@ -82,7 +327,8 @@ class Scenario:
     Raises:
         ValueError: naming the field, for a wrong length, a non-numeric or non-finite entry, a
             non-positive radius, ``dt`` or ``goal_tolerance``, a negative ``v_des``, or a
-            non-positive or non-integer ``max_steps``, or a goal inside an obstacle. A start inside an
+            non-positive or non-integer ``max_steps``, or a goal inside an obstacle (at ``t = 0``). Errors in
+            an obstacle name its index and field, e.g. ``'obstacles[3].radius'``. A start inside an
             obstacle is allowed (the episode then counts as collided; the CLI warns).
 
     Example:
@@ -93,7 +339,7 @@ class Scenario:
 
     start: tuple[float, float, float]
     goal: tuple[float, float]
-    obstacles: tuple[tuple[float, float, float], ...]
+    obstacles: tuple[tuple[float, float, float] | Obstacle, ...]
     v_des: float = 2.0
     dt: float = 0.05
     goal_tolerance: float = 0.1
@@ -108,14 +354,10 @@ class Scenario:
         if isinstance(obstacles, torch.Tensor):
             obstacles = obstacles.tolist()
         if isinstance(obstacles, (str, bytes)) or not hasattr(obstacles, "__len__"):
-            raise ValueError(f"Scenario field 'obstacles': expected a list of [x, y, r] rows, got {obstacles!r}")
+            raise ValueError(f"Scenario field 'obstacles': expected a list of obstacles ([x, y, r] or objects), got {obstacles!r}")
         if len(obstacles) == 0:
-            raise ValueError("Scenario field 'obstacles': expected at least one [x, y, r] row, got none")
-        rows = tuple(_vector(f"obstacles[{i}]", o, 3, "[x, y, r]") for i, o in enumerate(obstacles))
-        for i, (_, _, r) in enumerate(rows):
-            if r <= 0:
-                raise ValueError(f"Scenario field 'obstacles[{i}]': expected a radius r > 0, got {r!r}")
-        set_(self, "obstacles", rows)
+            raise ValueError("Scenario field 'obstacles': expected at least one [x, y, r] row or obstacle object, got none")
+        set_(self, "obstacles", tuple(_obstacle(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)))
         set_(self, "v_des", _number("v_des", self.v_des))
         if self.v_des < 0:
             raise ValueError(f"Scenario field 'v_des': expected a speed >= 0, got {self.v_des!r}")
@@ -130,11 +372,13 @@ class Scenario:
         set_(self, "disturbance", check_disturbance(self.disturbance, 2, name="Scenario field 'disturbance'"))
         # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
         # (A start inside one is allowed: the controllers must keep running and report it.)
-        gx, gy = self.goal
-        for i, (ox, oy, r) in enumerate(rows):
-            h = (gx - ox) ** 2 + (gy - oy) ** 2 - r**2
-            if h < 0:
-                raise ValueError(f"Scenario field 'goal': inside obstacles[{i}] (h = {h:.4g} < 0), unreachable without collision")
+        h = self.barrier_values(self.goal_tensor(), 0.0)
+        for i in range(h.shape[-1]):
+            if h[i] < 0:
+                raise ValueError(
+                    f"Scenario field 'goal': inside obstacles[{i}] (h = {float(h[i]):.4g} < 0) at t = 0, "
+                    "unreachable without collision"
+                )
 
     # ------------------------------------------------------------------ construction / serialisation
     @classmethod
@@ -182,12 +426,12 @@ class Scenario:
 
     @classmethod
     def builtin(cls, name: str, **kwargs: Any) -> Scenario:
-        """A built-in scenario by name (``"single"`` or ``"narrow"``); ``kwargs`` go to its factory.
+        """A built-in scenario by name (one of :data:`BUILTIN_SCENARIOS`); ``kwargs`` go to its factory.
 
         Raises:
             ValueError: for an unknown name.
         """
-        factories = {"single": single, "narrow": narrow}
+        factories = {"single": single, "narrow": narrow, "crossing": crossing, "corridor": corridor, "boxes": boxes}
         if name not in factories:
             raise ValueError(f"scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {name!r}")
         return factories[name](**kwargs)
@@ -202,7 +446,7 @@ class Scenario:
         d = asdict(self)
         d["start"] = list(self.start)
         d["goal"] = list(self.goal)
-        d["obstacles"] = [list(o) for o in self.obstacles]
+        d["obstacles"] = [list(o) if isinstance(o, tuple) else o.to_dict() for o in self.obstacles]
         d["disturbance"] = list(self.disturbance)
         return d
 
@@ -228,18 +472,61 @@ class Scenario:
     def obstacle_tensor(
         self, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
     ) -> torch.Tensor:
-        """``(N, 3)`` rows ``(x, y, r)``."""
+        """``(N, 3)`` rows ``(x, y, r)`` of a scene of static circles only.
+
+        Raises:
+            ValueError: the scene has an obstacle of another kind or a moving one (use
+                :meth:`obstacle_records`).
+        """
+        for i, o in enumerate(self.obstacles):
+            if not isinstance(o, tuple):
+                raise ValueError(f"obstacle_tensor: needs static circles only; obstacles[{i}] is a {'moving ' * (o.velocity is not None)}{o.type}")
         return torch.tensor(self.obstacles, dtype=dtype, device=device)
 
-    def min_barrier(self, positions: torch.Tensor) -> torch.Tensor:
-        r"""``min_j h_j(p) = min_j ||p - o_j||^2 - r_j^2`` (Sec. V-B) for positions ``(..., 2)`` -> ``(...)``.
+    def obstacle_records(self) -> tuple[Obstacle, ...]:
+        """Every obstacle as a record (static circles as :class:`Circle` without velocity), in order."""
+        return tuple(_record(o) for o in self.obstacles)
 
-        Computed here in closed form (not through :class:`~torch_mppi_cbf.barriers.CircleObstacles`)
-        so that the episode bookkeeping is independent of the controllers' model.
+    @property
+    def time_varying(self) -> bool:
+        """Some obstacle moves (its barrier depends on time)."""
+        return any(o.velocity is not None for o in self.obstacle_records())
+
+    def _per_obstacle(self, method: str, positions: torch.Tensor, t) -> torch.Tensor:
+        t = positions.new_zeros(()) if t is None else torch.as_tensor(t, dtype=positions.dtype, device=positions.device)
+        return torch.stack([getattr(o, method)(positions, t) for o in self.obstacle_records()], -1)
+
+    def barrier_values(self, positions: torch.Tensor, t=None) -> torch.Tensor:
+        r"""``h_j(p, t)`` of every obstacle, in the order of :attr:`obstacles`: ``(..., 2) -> (..., N)``.
+
+        Closed forms (:class:`Obstacle`'s :meth:`~Obstacle.barrier_value`): circles ``||p - o_j(t)||^2 -
+        r_j^2`` (Sec. V-B), walls ``n_j^T (p - q_j)``, boxes their exact signed distance, ellipses ``a b
+        (||l / (a, b)||^2 - 1)``; evaluated here, not through the controllers' barrier modules, so that
+        the episode bookkeeping is independent of the controllers' model.
+
+        Args:
+            positions: ``(..., 2)``.
+            t: time in seconds (``None``: 0), a float or a tensor broadcastable to ``positions.shape[:-1]``.
         """
-        obs = self.obstacle_tensor(positions.dtype, positions.device)
-        d2 = (positions[..., None, :] - obs[:, :2]).square().sum(-1)
-        return (d2 - obs[:, 2].square()).amin(-1)
+        return self._per_obstacle("barrier_value", positions, t)
+
+    def min_barrier(self, positions: torch.Tensor, t=None) -> torch.Tensor:
+        r"""``min_j h_j(p, t)`` (:meth:`barrier_values`) for positions ``(..., 2)`` at times ``t`` -> ``(...)``.
+
+        For static circles ``min_j ||p - o_j||^2 - r_j^2`` (Sec. V-B). Its sign is the collision test;
+        its units differ between kinds (m^2 for circles and ellipses, m for walls and boxes): see
+        :meth:`clearance` for a distance.
+        """
+        return self.barrier_values(positions, t).amin(-1)
+
+    def clearance(self, positions: torch.Tensor, t=None) -> torch.Tensor:
+        r"""Signed Euclidean distance (m) to the nearest obstacle, negative inside one: ``(..., 2) -> (...)``.
+
+        Exact geometry per obstacle (:meth:`Obstacle.signed_distance`: ``||p - o(t)|| - r`` for circles,
+        the wall's line distance, the box's signed distance, the ellipse's by a root search), so its sign
+        agrees with :meth:`min_barrier`'s.
+        """
+        return self._per_obstacle("signed_distance", positions, t).amin(-1)
 
     def dynamics(self):
         """The unicycle of Sec. V-A with this scenario's ``dt`` (``Unicycle(dt)``)."""
@@ -248,11 +535,38 @@ class Scenario:
         return Unicycle(dt=self.dt)
 
     def barrier(self):
-        """``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2`` (Sec. V-B), in the default dtype."""
+        """The scene's barrier in the default dtype: ``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2``
+        (Sec. V-B) for a scene of static circles; in general the rows of every kind stacked
+        (:func:`~torch_mppi_cbf.shapes.union`), in the order static circles, moving circles, walls, static
+        boxes, moving boxes, static ellipses, moving ellipses (each group in the order of :attr:`obstacles`).
+        """
         from .barriers import CircleObstacles
+        from .shapes import BoxObstacles, EllipseObstacles, Walls, union
 
-        obs = self.obstacle_tensor(torch.get_default_dtype())
-        return CircleObstacles(obs[:, :2], obs[:, 2])
+        records = self.obstacle_records()
+        dtype = torch.get_default_dtype()
+
+        def group(cls: type[Obstacle], moving: bool) -> list:
+            return [o for o in records if isinstance(o, cls) and (o.velocity is not None) == moving]
+
+        def tensor(rows: list, name: str) -> torch.Tensor:
+            return torch.tensor([getattr(o, name) for o in rows], dtype=dtype)
+
+        def velocities(rows: list, moving: bool) -> torch.Tensor | None:
+            return tensor(rows, "velocity") if moving else None
+
+        parts = []
+        for moving in (False, True):
+            if rows := group(Circle, moving):
+                parts.append(CircleObstacles(tensor(rows, "center"), tensor(rows, "radius"), velocities=velocities(rows, moving)))
+        if rows := group(Wall, False):
+            parts.append(Walls(tensor(rows, "point"), tensor(rows, "normal")))
+        for cls, shape, extent in ((Box, BoxObstacles, "size"), (Ellipse, EllipseObstacles, "axes")):
+            for moving in (False, True):
+                if rows := group(cls, moving):
+                    parts.append(shape(tensor(rows, "center"), tensor(rows, extent), tensor(rows, "angle"),
+                                       velocities=velocities(rows, moving)))
+        return union(parts)
 
     def plant(self, seed: int | None = None):
         """The executed system: :class:`~torch_mppi_cbf.plant.Plant` of the unicycle (float64) with this
@@ -297,3 +611,78 @@ def narrow(gap: float = 0.2, radius: float = 0.5) -> Scenario:
     step = (2.0 * radius + gap) / math.sqrt(2.0)  # centre spacing along the unit direction (1, -1)/sqrt(2)
     obstacles = tuple((2.0 + k * step, 2.0 - k * step, radius) for k in (-1, 0, 1))
     return Scenario(start=(0.0, 0.0, 0.0), goal=(4.0, 4.0), obstacles=obstacles, v_des=2.0, dt=0.05)
+
+
+def crossing(speed: float = 3.0, radius: float = 0.8, meet: float = 0.8) -> Scenario:
+    r"""A circle crossing the straight path at ``speed``, timed to hit a robot that ignores it.
+
+    Start ``(0, 0, 0)``, goal ``(8, 0)``, ``v_des = 2``, ``dt = 0.05``. The circle of ``radius`` starts at
+    ``(4, -speed meet)`` and moves at ``(0, speed)``: it crosses the straight path at ``(4, 0)`` at
+    ``t = meet``. The package's controllers drive at about 5 m/s on an open field (the position term of
+    eq. ``sim_cost_function`` outweighs ``v_des``) and pass ``x = 4`` at ``t = 0.75 .. 0.8 s`` there, so a
+    robot blind to the obstacle meets it (``scripts/bench_obstacles.py`` measures this: MPPI-CBF built
+    without the moving obstacle collides on every seed).
+
+    Raises:
+        ValueError: if ``speed``, ``radius`` or ``meet`` is not a finite number ``> 0``.
+    """
+    speed, meet = _number("speed", speed), _number("meet", meet)
+    if speed <= 0 or meet <= 0:
+        raise ValueError(f"speed, meet: expected numbers > 0, got {speed!r}, {meet!r}")
+    radius = _radius("radius", radius)
+    obstacle = Circle(center=(4.0, -speed * meet), radius=radius, velocity=(0.0, speed))
+    return Scenario(start=(0.0, 0.0, 0.0), goal=(8.0, 0.0), obstacles=(obstacle,), v_des=2.0, dt=0.05)
+
+
+def corridor(door_center: float = 0.2, door_width: float = 0.8) -> Scenario:
+    r"""A corridor between two walls, closed by a cross wall with a doorway.
+
+    Walls ``y <= 1`` and ``y >= -1`` (half-planes); at ``x = 4`` a cross wall of thickness ``0.2`` made of
+    two boxes that leave a doorway of ``door_width`` centred at ``y = door_center`` (the default leaves
+    the straight path ``y = 0`` only ``0.2`` from the lower jamb). Start ``(0, 0, 0)``, goal ``(8, 0)``,
+    ``v_des = 2``, ``dt = 0.05``.
+
+    Raises:
+        ValueError: if the doorway does not fit inside the corridor.
+    """
+    door_center = _number("door_center", door_center)
+    door_width = _number("door_width", door_width)
+    lo, hi = door_center - door_width / 2, door_center + door_width / 2
+    if not (door_width > 0 and -1.0 < lo and hi < 1.0):
+        raise ValueError(
+            f"door_center, door_width: expected a doorway of width > 0 inside the corridor -1 < y < 1, got [{lo}, {hi}]"
+        )
+    jamb = 1.5  # the cross wall's boxes run into the side walls
+    obstacles = (
+        Wall(point=(0.0, 1.0), normal=(0.0, -1.0)),
+        Wall(point=(0.0, -1.0), normal=(0.0, 1.0)),
+        Box(center=(4.0, (lo - jamb) / 2), size=(0.2, lo + jamb)),
+        Box(center=(4.0, (hi + jamb) / 2), size=(0.2, jamb - hi)),
+    )
+    return Scenario(start=(0.0, 0.0, 0.0), goal=(8.0, 0.0), obstacles=obstacles, v_des=2.0, dt=0.05)
+
+
+def boxes() -> Scenario:
+    r"""A walled room ``[-1, 9] x [-3, 3]`` cluttered with seven boxes (five rotated) and an ellipse.
+
+    Start ``(0, 0, 0)``, goal ``(8, 0)``, ``v_des = 2``, ``dt = 0.05``. The boxes block the straight path
+    (the first at ``x = 2``); neighbouring obstacles are at least ``0.46`` apart (the narrowest gap is
+    between the ellipse and the box at ``(6.8, 1.1)``).
+    """
+    room = (
+        Wall(point=(-1.0, 0.0), normal=(1.0, 0.0)),
+        Wall(point=(9.0, 0.0), normal=(-1.0, 0.0)),
+        Wall(point=(0.0, -3.0), normal=(0.0, 1.0)),
+        Wall(point=(0.0, 3.0), normal=(0.0, -1.0)),
+    )
+    clutter = (
+        Box(center=(2.0, 0.1), size=(0.8, 0.8), angle=0.3),
+        Box(center=(3.4, -1.3), size=(1.2, 0.6), angle=-0.5),
+        Box(center=(3.8, 1.3), size=(0.6, 1.4)),
+        Box(center=(5.4, -0.1), size=(0.7, 0.7), angle=math.pi / 4),
+        Box(center=(6.8, 1.1), size=(1.0, 0.5), angle=0.4),
+        Box(center=(7.0, -1.3), size=(0.6, 0.9)),
+        Box(center=(1.2, -1.9), size=(1.0, 0.4), angle=0.2),
+        Ellipse(center=(5.6, 2.0), axes=(0.8, 0.35), angle=-0.3),
+    )
+    return Scenario(start=(0.0, 0.0, 0.0), goal=(8.0, 0.0), obstacles=room + clutter, v_des=2.0, dt=0.05)

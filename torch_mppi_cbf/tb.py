@@ -2,9 +2,10 @@
 
 :func:`episode_writer` opens ``<root>/<seed>`` (the CLI uses ``root = OUT/tb``). Pass the writer to
 :func:`~torch_mppi_cbf.runner.run_episode`, which writes the per-step scalars ``cost`` (eq.
-``sim_cost_function``), ``min_barrier``, ``safe_sample_fraction``, ``ess``, ``ms_per_step`` (wall clock)
-and ``solver_ms`` (solver time, when the controller reports it) against the control step; then
-:func:`log_episode` adds the episode summary under ``episode/``.
+``sim_cost_function``), ``min_barrier`` (``min_j h_j(x_t, t dt)``, moving obstacles at the state's time),
+``safe_sample_fraction``, ``ess``, ``ms_per_step`` (wall clock) and ``solver_ms`` (solver time, when the
+controller reports it) against the control step; then :func:`log_episode` adds the episode summary under
+``episode/``.
 
 Experiment code only: the controllers never import this module.
 """
@@ -41,7 +42,7 @@ def episode_writer(root: str | os.PathLike[str], seed: int, config: dict[str, An
 
 
 def log_episode(writer: SummaryWriter, result: EpisodeResult) -> None:
-    """Write the episode summary: ``episode/{reached,collided,steps,total_cost,min_barrier,...}``.
+    """Write the episode summary: ``episode/{reached,collided,steps,total_cost,min_barrier,min_clearance,...}``.
 
     Scalars that are NaN (e.g. no step executed, or no safe fraction reported) are left out.
     """
@@ -51,6 +52,7 @@ def log_episode(writer: SummaryWriter, result: EpisodeResult) -> None:
         "episode/steps": float(result.steps),
         "episode/total_cost": result.total_cost,
         "episode/min_barrier": result.min_barrier_overall,
+        "episode/min_clearance": result.min_clearance,
         "episode/safe_sample_fraction": result.mean_safe_fraction,
         "episode/ms_per_step": result.ms_per_step,
     }

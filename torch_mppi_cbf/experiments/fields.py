@@ -11,6 +11,21 @@ field on every machine and Python version.
 
 A gap of ``min_gap`` between surfaces does not promise a passage: obstacles can still wall the corridor
 off, which the benchmark then shows as timeouts or deadlocks of every controller.
+
+**Obstacle kinds** (all off by default, so the default fields are circles exactly as before). Each
+placed obstacle is a circle of radius ``r`` as above; the shares ``box_fraction``, ``ellipse_fraction``
+and ``moving_fraction`` of the ``N`` obstacles (rounded to whole obstacles, chosen at random) become
+instead
+
+* a box inscribed in that circle (half-diagonal ``r``), its sides in the ratio ``k``;
+* an ellipse of semi-axes ``(r, k r)``;
+* a circle of radius ``r`` moving at constant velocity, direction uniform, speed uniform in
+  ``speed_range`` (m/s);
+
+with ``k`` uniform in ``aspect_range`` and the box or ellipse rotated by an angle uniform in
+``[0, pi)``. Every shape fits in its circle, so the gaps and clearances above hold at ``t = 0`` (a moving
+circle may later pass anywhere). The kinds are drawn from a second generator, ``random.Random(f"{seed}:kinds")``,
+so the placement (centres, bounding radii) of a seed is the same with or without them.
 """
 
 from __future__ import annotations
@@ -21,7 +36,7 @@ import os
 import random
 from dataclasses import asdict, dataclass
 
-from ..scenarios import Scenario
+from ..scenarios import Box, Circle, Ellipse, Scenario
 
 __all__ = ["FieldSpec", "cluttered_field", "export_fields"]
 
@@ -43,6 +58,10 @@ class FieldSpec:
         v_des, dt, goal_tolerance: as in :class:`~torch_mppi_cbf.scenarios.Scenario`.
         max_steps: episode step limit (default: 3 times the straight-line time at ``v_des``).
         max_tries: placement attempts per obstacle before giving up.
+        box_fraction, ellipse_fraction, moving_fraction: shares of the obstacles that are boxes, ellipses
+            and moving circles (module docstring); each in ``[0, 1]``, their sum at most 1. Default 0.
+        aspect_range: ``(k_min, k_max)`` in ``(0, 1]``: side ratio of the boxes, axis ratio of the ellipses.
+        speed_range: ``(s_min, s_max)``, ``0 <= s_min <= s_max``: speeds of the moving circles (m/s).
     """
 
     num_obstacles: int = 20
@@ -60,6 +79,11 @@ class FieldSpec:
     goal_tolerance: float = 0.1
     max_steps: int | None = None
     max_tries: int = 10_000
+    box_fraction: float = 0.0
+    ellipse_fraction: float = 0.0
+    moving_fraction: float = 0.0
+    aspect_range: tuple[float, float] = (0.3, 1.0)
+    speed_range: tuple[float, float] = (0.3, 1.5)
 
     def __post_init__(self) -> None:
         n = self.num_obstacles
@@ -73,6 +97,18 @@ class FieldSpec:
         for name in ("band", "margin", "min_gap", "start_clearance", "goal_clearance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}")
+        shares = ("box_fraction", "ellipse_fraction", "moving_fraction")
+        for name in shares:
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: expected a number in [0, 1], got {getattr(self, name)!r}")
+        if sum(getattr(self, name) for name in shares) > 1.0 + 1e-12:
+            raise ValueError(f"{', '.join(shares)}: expected a sum <= 1, got {[getattr(self, n) for n in shares]}")
+        lo, hi = self.aspect_range
+        if not 0 < lo <= hi <= 1:
+            raise ValueError(f"aspect_range: expected 0 < k_min <= k_max <= 1, got {self.aspect_range!r}")
+        lo, hi = self.speed_range
+        if not 0 <= lo <= hi < math.inf:
+            raise ValueError(f"speed_range: expected 0 <= s_min <= s_max (finite), got {self.speed_range!r}")
 
     @property
     def steps(self) -> int:
@@ -100,7 +136,9 @@ def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Sc
         **overrides: fields of ``spec`` to replace, e.g. ``num_obstacles=16``.
 
     Returns:
-        The scenario; its ``obstacles`` are ``num_obstacles`` rows ``(x, y, r)`` in placement order.
+        The scenario; its ``obstacles`` are ``num_obstacles`` entries in placement order: rows ``(x, y, r)``
+        and, with the kind options, :class:`~torch_mppi_cbf.scenarios.Box`,
+        :class:`~torch_mppi_cbf.scenarios.Ellipse` and moving :class:`~torch_mppi_cbf.scenarios.Circle` records.
 
     Raises:
         ValueError: invalid parameters, or an obstacle that could not be placed in ``max_tries`` attempts
@@ -110,6 +148,9 @@ def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Sc
         >>> sc = cluttered_field(0, num_obstacles=5)
         >>> len(sc.obstacles), sc.goal
         (5, (8.0, 0.0))
+        >>> mixed = cluttered_field(0, num_obstacles=5, box_fraction=0.4, moving_fraction=0.2)
+        >>> sorted(o.type for o in mixed.obstacle_records())
+        ['box', 'box', 'circle', 'circle', 'circle']
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed: expected an int, got {seed!r}")
@@ -145,8 +186,41 @@ def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Sc
                 f"cluttered_field: could not place obstacle {i} of {spec.num_obstacles} in {spec.max_tries} tries "
                 f"(seed {seed}); lower num_obstacles or min_gap"
             )
-    return Scenario(start=spec.start, goal=spec.goal, obstacles=tuple(placed), v_des=spec.v_des, dt=spec.dt,
-                    goal_tolerance=spec.goal_tolerance, max_steps=spec.steps)
+    return Scenario(start=spec.start, goal=spec.goal, obstacles=_kinds(placed, seed, spec), v_des=spec.v_des,
+                    dt=spec.dt, goal_tolerance=spec.goal_tolerance, max_steps=spec.steps)
+
+
+def _kinds(placed: list[tuple[float, float, float]], seed: int, spec: FieldSpec) -> tuple:
+    """Turn the shares of :class:`FieldSpec` into boxes, ellipses and moving circles (module docstring)."""
+    n = len(placed)
+    counts = [int(round(f * n)) for f in (spec.box_fraction, spec.ellipse_fraction, spec.moving_fraction)]
+    if not any(counts):
+        return tuple(placed)
+    rng = random.Random(f"{seed}:kinds")
+    order = list(range(n))
+    rng.shuffle(order)
+    kind = {}
+    for label, count in zip(("box", "ellipse", "moving"), counts):
+        for _ in range(count):
+            if order:
+                kind[order.pop()] = label
+    out: list = []
+    for i, (x, y, r) in enumerate(placed):
+        label = kind.get(i)
+        if label == "moving":
+            heading, speed = rng.uniform(0.0, 2.0 * math.pi), rng.uniform(*spec.speed_range)
+            velocity = (round(speed * math.cos(heading), 6), round(speed * math.sin(heading), 6))
+            out.append(Circle(center=(x, y), radius=r, velocity=velocity))
+        elif label is not None:
+            k, angle = rng.uniform(*spec.aspect_range), round(rng.uniform(0.0, math.pi), 6)
+            if label == "box":
+                w = 2.0 * r / math.sqrt(1.0 + k * k)  # half-diagonal r: the box fits in its circle
+                out.append(Box(center=(x, y), size=(round(w, 6), round(k * w, 6)), angle=angle))
+            else:
+                out.append(Ellipse(center=(x, y), axes=(r, round(k * r, 6)), angle=angle))
+        else:
+            out.append((x, y, r))
+    return tuple(out)
 
 
 def export_fields(directory: str | os.PathLike[str], seeds, spec: FieldSpec | None = None, **overrides) -> list[str]:

@@ -1,0 +1,154 @@
+"""MPPI, the shield and MPPI-CBF on the built-in obstacle scenes (issue #12): success, collisions, steps,
+clearance over seeds; the table of ``docs/obstacles.md``.
+
+Every scene of :data:`torch_mppi_cbf.scenarios.BUILTIN_SCENARIOS` (``crossing``, ``corridor``, ``boxes``
+and the paper's ``single`` and ``narrow``) with each controller of the CLI at ``K`` samples and horizon
+``T``, deterministic plant, one episode per seed (:func:`torch_mppi_cbf.runner.run_episode`; the seed
+drives the controller's sampling). The row ``blind`` is MPPI without its collision penalty, a robot that
+ignores every obstacle: it shows where a scene's obstacles are in the way. The table goes to
+``docs/obstacles.md`` between ``<!-- bench_obstacles:start -->`` and ``<!-- bench_obstacles:end -->``
+(the file is created if missing), with a figure of the MPPI-CBF runs (``--figure``).
+
+Example:
+    python scripts/bench_obstacles.py                       # K = 100, T = 20, seeds 0..9
+    python scripts/bench_obstacles.py --quick --no-write    # smoke test (K = 8, T = 4, 5 steps, seed 0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import platform
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torch_mppi_cbf.runner import build_controller, run_episode
+from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Scenario
+
+START, END = "<!-- bench_obstacles:start -->", "<!-- bench_obstacles:end -->"
+CONTROLLERS = {"mppi": ("mppi", {}), "shield": ("shield", {}), "mppi-cbf": ("mppi-cbf", {}),
+               "blind": ("mppi", {"collision_penalty": 0.0})}
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a rate ``k / n``."""
+    p, d = k / n, 1 + z * z / n
+    c, h = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def run(scenes, controllers, seeds, K, T, max_steps):
+    """``{(scene, controller): [EpisodeResult per seed]}``."""
+    out = {}
+    for scene in scenes:
+        sc = Scenario.builtin(scene)
+        for label in controllers:
+            name, options = CONTROLLERS[label]
+            results = []
+            for seed in seeds:
+                ctrl = build_controller(name, sc, samples=K, horizon=T, seed=seed, **options)
+                results.append(run_episode(ctrl, sc, seed=seed, max_steps=max_steps))
+            out[scene, label] = results
+            r = results
+            print(f"{scene:9s} {label:9s} success {sum(x.success for x in r)}/{len(r)} collided "
+                  f"{sum(x.collided for x in r)}/{len(r)} min clearance {min(x.min_clearance for x in r):.3f}", flush=True)
+    return out
+
+
+def table(results) -> str:
+    head = ("| scene | controller | episodes | success | collided (95% CI) | stalled | median steps | "
+            "worst min clearance (m) | median min clearance (m) | ms/step |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for (scene, label), r in results.items():
+        n = len(r)
+        hit = sum(x.collided for x in r)
+        lo, hi = wilson(hit, n)
+        stalled = sum(not x.reached and not x.collided for x in r)
+        ok = [x.steps for x in r if x.success]
+        clear = [x.min_clearance for x in r]
+        lines.append(
+            f"| {scene} | {label} | {n} | {sum(x.success for x in r)} | {hit} ({100 * lo:.0f}-{100 * hi:.0f}%) | "
+            f"{stalled} | {statistics.median(ok) if ok else '-'} | {min(clear):.3f} | {statistics.median(clear):.3f} | "
+            f"{statistics.median(x.ms_per_step for x in r):.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def figure(results, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from torch_mppi_cbf.plotting import plot_trajectories
+
+    scenes = [s for s in ("crossing", "corridor", "boxes") if (s, "mppi-cbf") in results]
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.6), squeeze=False)
+    for ax, scene in zip(axes[0], scenes):
+        r = results[scene, "mppi-cbf"]
+        plot_trajectories(Scenario.builtin(scene), r, None, f"MPPI-CBF, {scene}", labels=[f"seed {i}" for i in range(len(r))], ax=ax)
+        ax.get_legend().remove()
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+
+
+def write_section(path: Path, body: str) -> None:
+    """Replace the marked section of ``path`` by ``body`` (append it, or create the file, if missing)."""
+    text = path.read_text() if path.exists() else "# Obstacles beyond static circles\n"
+    section = f"{START}\n{body}\n{END}"
+    marked = re.compile(re.escape(START) + ".*?" + re.escape(END), re.S)
+    text = marked.sub(lambda _: section, text) if marked.search(text) else text.rstrip("\n") + "\n\n" + section + "\n"
+    path.write_text(text)
+
+
+def main(argv=None) -> str:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenes", default=",".join(BUILTIN_SCENARIOS))
+    p.add_argument("--controllers", default=",".join(CONTROLLERS))
+    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1")
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--max-steps", type=int, default=None, help="default: each scene's (200)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--output", default="docs/obstacles.md")
+    p.add_argument("--figure", default=None, help="PNG of the MPPI-CBF runs on crossing, corridor and boxes")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--quick", action="store_true", help="K=8, T=4, 5 steps, seed 0 (smoke test)")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    scenes, controllers = a.scenes.split(","), a.controllers.split(",")
+    for name, valid, given in (("--scenes", BUILTIN_SCENARIOS, scenes), ("--controllers", tuple(CONTROLLERS), controllers)):
+        bad = [g for g in given if g not in valid]
+        if bad:
+            raise SystemExit(f"{name}: must be among {list(valid)}, got {bad}")
+    K, T, n, steps = (8, 4, 1, 5) if a.quick else (a.samples, a.horizon, a.seeds, a.max_steps)
+    tic = time.perf_counter()
+    results = run(scenes, controllers, range(n), K, T, steps)
+    minutes = (time.perf_counter() - tic) / 60
+    cmd = "python scripts/bench_obstacles.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    body = (
+        f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, step limit "
+        f"{steps if steps is not None else 'of each scene (200)'}; `{cmd.strip()}` "
+        f"({datetime.date.today()}, {minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
+        f"thread(s), torch {torch.__version__}, Python {platform.python_version()}).\n\n"
+        f"{table(results)}\n\n"
+        "success: reached the goal without a collision; collided: some executed state inside an obstacle at its "
+        "time (exact geometry, `Scenario.clearance`); stalled: neither reached nor collided within the step limit; "
+        "median steps over the successful episodes; min clearance: the signed distance (m) to the nearest obstacle, "
+        "minimised over the episode, then the worst and the median over the episodes; blind: MPPI without its "
+        "collision penalty (it ignores the obstacles)."
+    )
+    print(body)
+    if not a.no_write:
+        write_section(Path(a.output), body)
+        if a.figure:
+            figure(results, Path(a.figure))
+    return body
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,443 @@
+r"""Obstacle shapes beyond circles: half-plane walls, boxes and ellipses, as analytic barriers.
+
+Every class implements the interface of :class:`~torch_mppi_cbf.barriers.Barrier` (``h(x, t)``,
+:meth:`~PlanarShapes.jacobian`, :meth:`~PlanarShapes.partial_t`, :meth:`~PlanarShapes.lie_derivatives`,
+environment dimensions :attr:`~PlanarShapes.batch_shape`, padding rows with ``mask``), with analytic
+derivatives. ``h_j`` depends on the state only through the position ``p = x[..., :2]``, relative to the
+shape's anchor point ``a_j(t) = a_j + v_j t`` (static with ``velocities=None``, else moving at constant
+velocity: ``dh_j/dt = -dh_j/dp . v_j``). With ``d = p - a_j(t)`` and, for the rotated shapes, the local
+coordinates ``l = R(theta_j)^T d``:
+
+* :class:`Walls`, half-planes: ``h_j = n_j^T (p - q_j)`` with the unit normal ``n_j`` (normalised here);
+  the safe side is where the normal points. This is the exact signed distance to the wall's line.
+* :class:`BoxObstacles`, boxes of size ``w x h`` rotated by ``theta``: ``h_j`` is the **exact signed
+  distance** to the box (:func:`box_signed_distance`), positive outside. It is continuously differentiable
+  everywhere outside the box (the distance to a convex set has the gradient ``(p - pi(p)) / ||p - pi(p)||``,
+  ``pi`` the nearest point, which is continuous there), with ``||grad h|| = 1`` at every distance, so
+  the gradient stays sane far away; it is not differentiable only at the four corners and on the box's
+  inner medial axis (its diagonals near the corners), where the one-sided gradient used here is an
+  element of the Clarke gradient. No C^1 function with a non-vanishing gradient can have a box (with its
+  corners) as its zero set, so the alternative would have been a smoothed box that is *not* the box; the
+  exact distance keeps ``sign(h)`` equal to the collision test.
+* :class:`EllipseObstacles`, ellipses of semi-axes ``(a, b)`` rotated by ``theta``:
+  ``h_j = a b (l_x^2 / a^2 + l_y^2 / b^2 - 1)``: smooth, zero set exactly the ellipse, and for ``a = b = r``
+  exactly the circle barrier ``||p - o||^2 - r^2`` of
+  :class:`~torch_mppi_cbf.barriers.CircleObstacles` (same units, m^2).
+
+**Scale and alpha.** The conditions of :mod:`torch_mppi_cbf.conditions` with a linear class-K term
+``alpha h`` are homogeneous in ``h`` (both sides scale with it, as do the chance margins ``c ||L^T a_j||``
+of the Gaussian form), so a positive factor on ``h`` does not change the controllers; what matters is
+``h / ||grad h||``, which near the boundary is the distance to it for every shape here (to first order),
+as for the circles. So one ``alpha`` means the same on every shape near contact: the clearance may decay
+at most like ``exp(-alpha t)``. Far away the distance barriers (walls, boxes) allow approach at rate
+``alpha * distance``, the quadratic ones (circles, ellipses) about half that. A learned, non-linear gain
+``alpha_net(h, x)`` (or the ``"paper"`` chance form) sees the units: m for walls and boxes, m^2 for
+circles and ellipses.
+
+Parameters may carry leading environment dimensions (anchors ``(*batch, N, 2)``): a batch of scenes
+with states ``(*batch, ..., n)``, padded with ``mask`` False rows (value
+:data:`~torch_mppi_cbf.barriers.PAD_VALUE`, zero derivatives), as for the circles. Several kinds in one
+scene are one barrier: :class:`~torch_mppi_cbf.barriers.BarrierUnion` (see :func:`union`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .barriers import PAD_VALUE, Barrier, BarrierUnion, align, as_time
+from .dynamics import ControlAffineDynamics
+
+__all__ = [
+    "PlanarShapes",
+    "Walls",
+    "BoxObstacles",
+    "EllipseObstacles",
+    "box_signed_distance",
+    "ellipse_signed_distance",
+    "union",
+]
+
+
+def _tensor(name: str, value, dtype: torch.dtype) -> torch.Tensor:
+    try:
+        return torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{name}: expected a tensor of numbers, got {type(value).__name__}") from err
+
+
+def _finite(name: str, value: torch.Tensor) -> None:
+    if not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+
+
+def _to_local(d: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """``R(theta)^T d``: world offsets ``(..., 2)`` into the shape's frame (``cos``, ``sin`` ``(...)``)."""
+    return torch.stack((cos * d[..., 0] + sin * d[..., 1], cos * d[..., 1] - sin * d[..., 0]), -1)
+
+
+def _to_world(g: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """``R(theta) g``: a gradient in the shape's frame back to world coordinates."""
+    return torch.stack((cos * g[..., 0] - sin * g[..., 1], sin * g[..., 0] + cos * g[..., 1]), -1)
+
+
+def box_signed_distance(local: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    r"""Signed Euclidean distance from points to an axis-aligned box centred at the origin.
+
+    With ``q = |l| - s`` (per axis, ``s`` the half sizes): ``||max(q, 0)|| + min(max(q_x, q_y), 0)``,
+    positive outside, zero on the boundary, minus the distance to the boundary inside.
+
+    Args:
+        local: ``(..., 2)`` points ``l`` in the box's frame.
+        half: ``(..., 2)`` half sizes ``s > 0`` (broadcastable).
+
+    Returns:
+        ``(...)`` signed distances.
+
+    Example:
+        >>> box_signed_distance(torch.tensor([[3.0, 0.0], [3.0, 2.0], [0.0, 0.5]]), torch.tensor([1.0, 1.0]))
+        tensor([ 2.0000,  2.2361, -0.5000])
+    """
+    q = local.abs() - half
+    return torch.linalg.vector_norm(q.clamp_min(0.0), dim=-1) + q.amax(-1).clamp_max(0.0)
+
+
+def _box_gradient(local: torch.Tensor, half: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Signed distance and its gradient w.r.t. ``local`` (outside: unit vector from the nearest point;
+    inside and on the boundary: the normal of the nearest face)."""
+    sign = torch.where(local >= 0, 1.0, -1.0)
+    q = local.abs() - half
+    qp = q.clamp_min(0.0)
+    out = torch.linalg.vector_norm(qp, dim=-1)
+    h = out + q.amax(-1).clamp_max(0.0)
+    g_out = qp / out.clamp_min(torch.finfo(out.dtype).tiny).unsqueeze(-1)
+    x_face = (q[..., 0] >= q[..., 1]).to(local.dtype)
+    g_in = torch.stack((x_face, 1.0 - x_face), -1)
+    g = torch.where((out > 0).unsqueeze(-1), g_out, g_in) * sign
+    return h, g
+
+
+def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int = 8) -> torch.Tensor:
+    r"""Exact signed Euclidean distance from points to an axis-aligned ellipse centred at the origin.
+
+    The nearest boundary point ``e(phi) = (a cos phi, b sin phi)`` minimises ``||l - e(phi)||^2``; the
+    minimiser is found on a grid of 256 angles and refined by ``iters`` safeguarded Newton steps on
+    ``phi`` (steps clamped to the grid spacing), in the points' dtype. Geometry for bookkeeping and
+    tests (collision and clearance), independent of :class:`EllipseObstacles`' barrier.
+
+    Args:
+        local: ``(..., 2)`` points in the ellipse's frame.
+        axes: ``(..., 2)`` semi-axes ``(a, b) > 0`` (broadcastable).
+        iters: Newton steps.
+
+    Returns:
+        ``(...)`` signed distances (negative inside).
+
+    Example:
+        >>> ellipse_signed_distance(torch.tensor([[3.0, 0.0], [0.0, 0.0], [0.0, 2.0]], dtype=torch.float64),
+        ...                         torch.tensor([2.0, 1.0], dtype=torch.float64))
+        tensor([ 1., -1.,  1.], dtype=torch.float64)
+    """
+    local, axes = torch.broadcast_tensors(local, axes)
+    a, b = axes[..., 0:1], axes[..., 1:2]
+    x, y = local[..., 0:1], local[..., 1:2]
+    n = 256
+    step = 2.0 * torch.pi / n
+    grid = torch.arange(n, dtype=local.dtype, device=local.device) * step
+    d2 = (x - a * grid.cos()).square() + (y - b * grid.sin()).square()
+    phi = grid[d2.argmin(-1)].unsqueeze(-1)
+    for _ in range(iters):
+        c, s = phi.cos(), phi.sin()
+        ex, ey = x - a * c, y - b * s  # l - e(phi)
+        f1 = ex * a * s - ey * b * c  # d/dphi of ||l - e||^2 / 2
+        f2 = (a * s).square() + (b * c).square() + ex * a * c + ey * b * s
+        newton = f1 / torch.where(f2 > 0, f2, 1.0)
+        phi = phi - torch.where(f2 > 0, newton, f1.sign() * step).clamp(-step, step)
+    dist = torch.hypot(x - a * phi.cos(), y - b * phi.sin()).squeeze(-1)
+    inside = (x / a).square() + (y / b).square() < 1.0
+    return torch.where(inside.squeeze(-1), -dist, dist)
+
+
+class PlanarShapes(Barrier):
+    r"""Base class: ``N`` planar shapes, each anchored at ``a_j(t) = a_j + v_j t`` (module docstring).
+
+    A subclass implements :meth:`_value` (``h (..., N)`` from the offsets ``d = p - a_j(t)``) and
+    :meth:`_gradient` (``h`` and ``dh/dd (..., N, 2)``); this class provides the interface: time, the
+    Jacobian (``dh/dx = [dh/dd, 0]``), ``dh/dt = -dh/dd . v``, the Lie derivatives with only the position
+    rows of ``f`` and ``G`` (``dh/dt + L_f h = dh/dd . (f_p - v)``, ``L_g h = dh/dd G_p``), environment
+    dimensions and padding.
+
+    Args:
+        anchors: ``(N, 2)`` or ``(*batch, N, 2)`` anchor points at ``t = 0``.
+        velocities: optional, same shape: constant velocities (a time-varying barrier).
+        mask: optional bool ``(*batch, N)``: the real rows (default all).
+        name: the argument name of ``anchors`` in error messages.
+
+    Raises:
+        ValueError: wrong shapes or non-finite values, naming the argument.
+    """
+
+    position_only = True
+    """``h`` depends on ``x`` only through the position ``x[..., :2]``."""
+
+    def __init__(self, anchors, *, velocities=None, mask=None, name: str = "centers") -> None:
+        super().__init__()
+        dtype = torch.get_default_dtype()
+        anchors = _tensor(name, anchors, dtype)
+        if anchors.dim() < 2 or anchors.shape[-1] != 2 or anchors.shape[-2] < 1:
+            raise ValueError(f"{name}: expected shape (N, 2) or (*batch, N, 2) with N >= 1, got {tuple(anchors.shape)}")
+        _finite(name, anchors)
+        rows = anchors.shape[:-1]
+        if mask is None:
+            mask = torch.ones(rows, dtype=torch.bool)
+        else:
+            mask = torch.as_tensor(mask)
+            if mask.dtype != torch.bool or mask.shape != rows:
+                raise ValueError(f"mask: expected a bool tensor of shape {tuple(rows)}, got {mask.dtype} {tuple(mask.shape)}")
+        if velocities is not None:
+            velocities = _tensor("velocities", velocities, dtype)
+            if velocities.shape != anchors.shape:
+                raise ValueError(f"velocities: expected shape {tuple(anchors.shape)}, got {tuple(velocities.shape)}")
+            _finite("velocities", velocities)
+        self.register_buffer("anchors", anchors)
+        self.register_buffer("velocities", velocities)
+        self.register_buffer("mask", mask)
+        self.time_varying = velocities is not None
+        self._padded = not bool(mask.all())
+        self.num_constraints = int(anchors.shape[-2])
+        self._batch_dims = anchors.dim() - 2
+
+    def _parameter(self, name: str, value, event: tuple[int, ...], *, positive: bool = False, pad: float = 1.0):
+        """``value`` validated as ``(*batch, N, *event)``; padding rows set to ``pad`` (finite, harmless)."""
+        t = _tensor(name, value, self.anchors.dtype)
+        want = tuple(self.mask.shape) + event
+        if t.shape != want:
+            raise ValueError(f"{name}: expected shape {want}, got {tuple(t.shape)}")
+        _finite(name, t)
+        m = self.mask.reshape(*self.mask.shape, *([1] * len(event)))
+        if positive and not bool((t > 0).logical_or(~m).all()):
+            raise ValueError(f"{name}: expected all > 0, got min {float(t[self.mask].min())}")
+        return torch.where(m, t, pad)
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.anchors.shape[: self._batch_dims])
+
+    def _align(self, param: torch.Tensor, x: torch.Tensor, event_dims: int) -> torch.Tensor:
+        return align(param, x, self._batch_dims, event_dims)
+
+    def _offset(self, x: torch.Tensor, t) -> torch.Tensor:
+        """``d = p - a_j(t)``: ``(..., N, 2)``."""
+        anchors = self._align(self.anchors, x, 2)
+        if self.velocities is not None:
+            tt = as_time(t, x)
+            tt = tt.reshape(*tt.shape, 1, 1) if tt.dim() else tt
+            anchors = anchors + self._align(self.velocities, x, 2) * tt
+        return x[..., None, :2] - anchors
+
+    def _masked(self, x: torch.Tensor, h: torch.Tensor, *others: torch.Tensor):
+        """Padding rows: ``h = PAD_VALUE``, the derivatives ``others`` (``(..., N, *event)``) zero."""
+        if not self._padded:
+            return (h, *others)
+        m = self._align(self.mask, x, 1)
+        h = torch.where(m, h, PAD_VALUE)
+        return (h, *(torch.where(m.reshape(*m.shape, *([1] * (o.dim() - h.dim()))), o, 0.0) for o in others))
+
+    def _value(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """``h (..., N)`` from the offsets ``d (..., N, 2)`` (``x`` aligns the parameters)."""
+        raise NotImplementedError
+
+    def _gradient(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``h (..., N)`` and ``dh/dd (..., N, 2)``."""
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        return self._masked(x, self._value(x, self._offset(x, t)))[0]
+
+    def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
+        h, g = self._gradient(x, self._offset(x, t))
+        rest = g.new_zeros(()).expand(*g.shape[:-1], x.shape[-1] - 2)
+        return self._masked(x, h, torch.cat((g, rest), -1))
+
+    def partial_t(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        if self.velocities is None:
+            return x.new_zeros(()).expand(*x.shape[:-1], self.num_constraints)
+        h, g = self._gradient(x, self._offset(x, t))
+        return self._masked(x, h, -(g * self._align(self.velocities, x, 2)).sum(-1))[1]
+
+    def lie_derivatives(
+        self, x: torch.Tensor, dynamics: ControlAffineDynamics, t=None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        h, g = self._gradient(x, self._offset(x, t))
+        if dynamics.drift_free and self.velocities is None:
+            drift = h.new_zeros(()).expand(h.shape)
+        else:
+            fp = 0.0 if dynamics.drift_free else dynamics.f(x)[..., None, :2]
+            if self.velocities is not None:
+                fp = fp - self._align(self.velocities, x, 2)
+            drift = (g * fp).sum(-1)
+        lgh = g @ dynamics.G(x)[..., :2, :]
+        return self._masked(x, h, drift, lgh)
+
+
+class Walls(PlanarShapes):
+    r"""Half-plane walls ``h_j(p, t) = n_j^T (p - q_j(t))``, ``n_j`` the unit normal (the safe side is where it
+    points), ``q_j(t) = q_j + v_j t`` a point on the wall's line: the signed distance to the line.
+
+    Args:
+        points: ``(N, 2)`` or ``(*batch, N, 2)`` points ``q_j`` on the walls.
+        normals: same shape, non-zero (normalised here).
+        velocities: optional, same shape: the walls translate at constant velocity.
+        mask: optional bool ``(*batch, N)``: the real rows.
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a zero normal (of a real row).
+
+    Example:
+        >>> w = Walls([[0.0, 1.0]], [[0.0, -2.0]])  # the wall y = 1, safe below it
+        >>> w(torch.tensor([3.0, 0.25, 0.0]))
+        tensor([0.7500])
+    """
+
+    def __init__(self, points, normals, *, velocities=None, mask=None) -> None:
+        super().__init__(points, velocities=velocities, mask=mask, name="points")
+        normals = self._parameter("normals", normals, (2,))
+        norm = torch.linalg.vector_norm(normals, dim=-1, keepdim=True)
+        if not bool((norm > 0).all()):
+            raise ValueError("normals: expected non-zero vectors, got a zero normal")
+        self.register_buffer("normals", normals / norm)
+
+    def _value(self, x, d):
+        return (d * self._align(self.normals, x, 2)).sum(-1)
+
+    def _gradient(self, x, d):
+        n = self._align(self.normals, x, 2)
+        return (d * n).sum(-1), n.expand(d.shape)
+
+
+class _Rotated(PlanarShapes):
+    """Shapes with a size parameter and an orientation ``theta`` (local frame ``l = R(theta)^T d``)."""
+
+    def __init__(self, centers, extents, angles, *, velocities, mask, extents_name: str) -> None:
+        super().__init__(centers, velocities=velocities, mask=mask, name="centers")
+        self.register_buffer("extents", self._parameter(extents_name, extents, (2,), positive=True))
+        if angles is None:
+            angles = torch.zeros(self.mask.shape)
+        self.register_buffer("angles", self._parameter("angles", angles, (), pad=0.0))
+
+    def _frame(self, x: torch.Tensor, d: torch.Tensor):
+        """``l (..., N, 2)``, ``cos``, ``sin (..., N)`` and the extents ``(..., N, 2)`` aligned with ``x``."""
+        theta = self._align(self.angles, x, 1)
+        cos, sin = theta.cos(), theta.sin()
+        return _to_local(d, cos, sin), cos, sin, self._align(self.extents, x, 2)
+
+
+class BoxObstacles(_Rotated):
+    r"""Boxes (rectangles), ``h_j`` the exact signed distance to box ``j`` (module docstring for why).
+
+    With ``l = R(theta_j)^T (p - c_j(t))`` and the half sizes ``s_j = size_j / 2``:
+    ``h_j = ||max(|l| - s_j, 0)|| + min(max_i (|l_i| - s_{j,i}), 0)`` (:func:`box_signed_distance`),
+    ``dh_j/dp = R(theta_j) g`` with ``g = sign(l) max(|l| - s, 0) / ||max(|l| - s, 0)||`` outside and the
+    nearest face's normal ``sign(l_i) e_i`` inside or on the boundary.
+
+    Args:
+        centers: ``(N, 2)`` or ``(*batch, N, 2)`` box centres ``c_j`` (at ``t = 0``).
+        sizes: same shape: full side lengths ``(w, h) > 0`` along the box's own axes.
+        angles: optional ``(*batch, N)`` rotations ``theta_j`` (radians, counter-clockwise; default 0,
+            axis-aligned).
+        velocities: optional, same shape as ``centers``: the boxes translate at constant velocity.
+        mask: optional bool ``(*batch, N)``: the real rows.
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a size ``<= 0`` (of a real row).
+
+    Example:
+        >>> boxes = BoxObstacles([[0.0, 0.0]], [[2.0, 1.0]])
+        >>> boxes(torch.tensor([[3.0, 0.0], [0.0, 0.25]]))
+        tensor([[ 2.0000],
+                [-0.2500]])
+    """
+
+    def __init__(self, centers, sizes, angles=None, *, velocities=None, mask=None) -> None:
+        super().__init__(centers, sizes, angles, velocities=velocities, mask=mask, extents_name="sizes")
+
+    def _value(self, x, d):
+        local, _, _, sizes = self._frame(x, d)
+        return box_signed_distance(local, 0.5 * sizes)
+
+    def _gradient(self, x, d):
+        local, cos, sin, sizes = self._frame(x, d)
+        h, g = _box_gradient(local, 0.5 * sizes)
+        return h, _to_world(g, cos, sin)
+
+
+class EllipseObstacles(_Rotated):
+    r"""Ellipses, ``h_j = a_j b_j (l_x^2 / a_j^2 + l_y^2 / b_j^2 - 1)`` with ``l = R(theta_j)^T (p - c_j(t))``.
+
+    The zero set is exactly the ellipse of semi-axes ``(a_j, b_j)``; the factor ``a_j b_j`` makes a circle
+    (``a = b = r``) give the circle barrier ``||p - c||^2 - r^2``. ``dh_j/dp = R(theta_j) (2 (b/a) l_x,
+    2 (a/b) l_y)``.
+
+    Args:
+        centers: ``(N, 2)`` or ``(*batch, N, 2)`` centres ``c_j`` (at ``t = 0``).
+        axes: same shape: semi-axes ``(a, b) > 0`` along the ellipse's own axes.
+        angles: optional ``(*batch, N)`` rotations ``theta_j`` of the ``a`` axis (radians,
+            counter-clockwise; default 0).
+        velocities: optional, same shape as ``centers``: the ellipses translate at constant velocity.
+        mask: optional bool ``(*batch, N)``: the real rows.
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a semi-axis ``<= 0`` (of a real row).
+
+    Example:
+        >>> ell = EllipseObstacles([[0.0, 0.0]], [[2.0, 1.0]])
+        >>> ell(torch.tensor([[2.0, 0.0], [0.0, 2.0]]))
+        tensor([[0.],
+                [6.]])
+    """
+
+    def __init__(self, centers, axes, angles=None, *, velocities=None, mask=None) -> None:
+        super().__init__(centers, axes, angles, velocities=velocities, mask=mask, extents_name="axes")
+
+    def _value(self, x, d):
+        local, _, _, axes = self._frame(x, d)
+        a, b = axes[..., 0], axes[..., 1]
+        return (b / a) * local[..., 0].square() + (a / b) * local[..., 1].square() - a * b
+
+    def _gradient(self, x, d):
+        local, cos, sin, axes = self._frame(x, d)
+        a, b = axes[..., 0], axes[..., 1]
+        wx, wy = (b / a) * local[..., 0], (a / b) * local[..., 1]
+        h = wx * local[..., 0] + wy * local[..., 1] - a * b
+        return h, _to_world(2.0 * torch.stack((wx, wy), -1), cos, sin)
+
+
+class _Union(BarrierUnion):
+    # BarrierUnion.lie_derivatives broadcasts the parts' full shapes, J included, which fails for two parts
+    # with different J > 1 (e.g. 3 circles and 2 walls); this broadcasts the leading dimensions only.
+    # To be removed once barriers.BarrierUnion does the same.
+    def lie_derivatives(self, x, dynamics, t=None):
+        hs, fs, gs = zip(*(b.lie_derivatives(x, dynamics, t) for b in self.parts))
+        lead = torch.broadcast_shapes(*(h.shape[:-1] for h in hs))
+        return (
+            torch.cat([h.expand(*lead, h.shape[-1]) for h in hs], -1),
+            torch.cat([f.expand(*lead, f.shape[-1]) for f in fs], -1),
+            torch.cat([g.expand(*lead, *g.shape[-2:]) for g in gs], -2),
+        )
+
+
+def union(barriers) -> Barrier:
+    """One barrier from several (rows stacked, :class:`~torch_mppi_cbf.barriers.BarrierUnion`); a single part
+    is returned as it is.
+
+    Raises:
+        ValueError: as :class:`~torch_mppi_cbf.barriers.BarrierUnion`.
+
+    Example:
+        >>> u = union([Walls([[0.0, 1.0], [0.0, -1.0]], [[0.0, -1.0], [0.0, 1.0]]), BoxObstacles([[4.0, 0.0]], [[1.0, 1.0]])])
+        >>> u.num_constraints, u(torch.tensor([1.0, 0.0])).tolist()
+        (3, [1.0, 1.0, 2.5])
+    """
+    barriers = list(barriers)
+    if len(barriers) == 1 and isinstance(barriers[0], Barrier):
+        return barriers[0]
+    return _Union(barriers)
