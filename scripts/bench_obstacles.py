@@ -87,10 +87,19 @@ def figure(results, path: Path) -> None:
 
     scenes = [s for s in ("crossing", "corridor", "boxes") if (s, "mppi-cbf") in results]
     fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.6), squeeze=False)
+    snapshots = [0.0, 0.4, 0.8, 1.2]  # crossing: the circle and every robot at these times
     for ax, scene in zip(axes[0], scenes):
         r = results[scene, "mppi-cbf"]
-        plot_trajectories(Scenario.builtin(scene), r, None, f"MPPI-CBF, {scene}", labels=[f"seed {i}" for i in range(len(r))], ax=ax)
+        sc = Scenario.builtin(scene)
+        plot_trajectories(sc, r, None, f"MPPI-CBF, {scene}", labels=[f"seed {i}" for i in range(len(r))],
+                          obstacle_times=snapshots, ax=ax)
         ax.get_legend().remove()
+        if sc.time_varying:
+            for k, t in enumerate(snapshots):
+                xy = torch.stack([x.states[min(round(t / sc.dt), x.steps), :2] for x in r])
+                ax.plot(xy[:, 0], xy[:, 1], "o", color="black", alpha=0.15 + 0.85 * k / (len(snapshots) - 1),
+                        markersize=3, zorder=6)
+            ax.set_title(f"MPPI-CBF, {scene} (robots and circle at t = {', '.join(map(str, snapshots))} s)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=70)
     plt.close(fig)

@@ -192,9 +192,10 @@ def test_corridor_doorway_and_walls():
     ys = torch.linspace(-1.195, 1.195, 240, dtype=DT)  # midpoints of a 0.01 grid
     at_door = s.clearance(torch.stack((torch.full_like(ys, 4.0), ys), -1))
     free = ys[at_door > 0]
-    # the cross wall is closed except for the doorway [-0.2, 0.6]
-    assert float(free.min()) == pytest.approx(-0.195) and float(free.max()) == pytest.approx(0.595)
-    assert float(s.clearance(torch.tensor([4.0, 0.0], dtype=DT))) == pytest.approx(0.2)  # 0.2 m from the jamb
+    # the cross wall is closed except for the doorway [0.2, 0.8], above the straight path
+    assert float(free.min()) == pytest.approx(0.205) and float(free.max()) == pytest.approx(0.795)
+    assert float(s.clearance(torch.tensor([4.0, 0.0], dtype=DT))) == pytest.approx(-0.1)  # inside the lower jamb
+    assert float(s.clearance(torch.tensor([4.0, 0.5], dtype=DT))) == pytest.approx(0.3)  # the doorway's middle
     # between the cross wall and the ends, the corridor is 2 m wide
     assert float(s.clearance(torch.tensor([2.0, 0.0], dtype=DT))) == pytest.approx(1.0)
 

@@ -95,7 +95,7 @@ def test_box_cases_cover_faces_corners_and_inside():
     local = x[:, None, :2] - bar.anchors
     c, s = bar.angles.cos(), bar.angles.sin()
     l = torch.stack((c * local[..., 0] + s * local[..., 1], c * local[..., 1] - s * local[..., 0]), -1)
-    q = l.abs() - bar.extents / 2
+    q = l.abs() - bar.extents  # the half sizes
     inside = (q < 0).all(-1)
     corner = (q > 0).all(-1)
     face = ~inside & ~corner
@@ -188,8 +188,8 @@ def test_per_environment_parameters_with_padding(kind):
     E, K = 3, 5
     counts = [N, 1, 2 if N > 2 else 1]
     mask = torch.tensor([[j < c for j in range(N)] for c in counts])
-    params = {"walls": ("anchors", "normals"), "boxes": ("anchors", "extents", "angles"),
-              "ellipses": ("anchors", "extents", "angles")}[kind]
+    params = {"walls": ("anchors", "normals"), "boxes": ("anchors", "sizes", "angles"),
+              "ellipses": ("anchors", "axes", "angles")}[kind]
     tensors = [getattr(full, p) for p in params]
     # each environment gets the shapes shifted by e (so the environments differ), padded rows garbage
     batched = []
@@ -306,3 +306,60 @@ def test_dynamics_without_position_rows_is_not_special():
     x = _states(30)[0][:, :2]
     _, _, lgh = bar.lie_derivatives(x, Planar(), None)
     torch.testing.assert_close(lgh, bar.jacobian(x)[1])
+
+
+class DoubleIntegrator(ControlAffineDynamics):
+    """``x = (p, v)``, ``dp = v``, ``dv = u``: the position has relative degree two."""
+
+    def __init__(self):
+        super().__init__(4, 2, 0.05)
+
+    def f(self, x):
+        return torch.cat((x[..., 2:], torch.zeros_like(x[..., 2:])), -1)
+
+    def G(self, x):
+        return torch.cat((torch.zeros(2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype))).expand(*x.shape[:-1], 4, 2)
+
+
+class AutogradOnly(Barrier):
+    """The same ``h`` with every derivative from the base class's autograd (an independent reference)."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.num_constraints, self.time_varying = inner, inner.num_constraints, inner.time_varying
+
+    def forward(self, x, t=None):
+        return self.inner(x, t)
+
+
+@pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])
+@pytest.mark.parametrize("kind", sorted(SHAPES))
+def test_hocbf_rows_through_the_analytic_derivatives(kind, moving):
+    """The relative-degree-two condition differentiates the analytic Lie derivatives once more (autograd
+    in conditions.hocbf_rows). Against finite differences of ``psi_1 = dh/dt + L_f h + alpha_1 h`` along
+    the drift and the input directions; static shapes also against autograd through ``h`` alone."""
+    from torch_mppi_cbf.conditions import hocbf_rows
+
+    bar, dyn = SHAPES[kind](moving).double(), DoubleIntegrator().double()
+    g = torch.Generator().manual_seed(5)
+    x = torch.cat((_states(200)[0][:, :2], torch.randn(200, 2, generator=g, dtype=DT)), -1)
+    t = torch.rand(200, generator=g, dtype=DT)
+    u = torch.randn(200, 2, generator=g, dtype=DT)
+    a1, a2 = (lambda h, x: 2.0 * h), (lambda h, x: 3.0 * h)
+    A, b, h = hocbf_rows(bar, dyn, x, u, t, a1, a2)
+    assert float(A.detach().abs().amax()) > 0.1  # the rows are not void
+
+    def psi(y, s):
+        hh, drift, _ = bar.lie_derivatives(y, dyn, s)
+        return drift + a1(hh, y)
+
+    eps = 1e-6
+    f, G = dyn.f(x), dyn.G(x)
+    drift_fd = (psi(x + eps * f, t + eps) - psi(x - eps * f, t - eps)) / (2 * eps)
+    A_fd = torch.stack([(psi(x + eps * G[..., k], t) - psi(x - eps * G[..., k], t)) / (2 * eps) for k in range(2)], -1)
+    torch.testing.assert_close(A, A_fd, rtol=1e-5, atol=1e-5)
+    b_fd = -a2(psi(x, t), x) - drift_fd - (A_fd @ u.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(b, b_fd, rtol=1e-5, atol=1e-5)
+    if not moving:
+        for ours, ref in zip((A, b, h), hocbf_rows(AutogradOnly(bar), dyn, x, u, t, a1, a2)):
+            torch.testing.assert_close(ours, ref, rtol=1e-9, atol=1e-9)

@@ -113,11 +113,12 @@ def draw_scenario(ax: Axes, scenario: Scenario, times: Sequence[float] = (0.0,))
     """Obstacles (dark, to scale; walls hatched), the goal (blue disc of radius ``goal_tolerance``), the start.
 
     Moving obstacles are drawn at each of ``times`` (s), fading towards the earlier ones, the last one
-    solid, with the dashed track of their centre from the first time to the last. Walls are their
+    solid, with the dashed track of their centre from the first time to the last (not at all for empty
+    ``times``). Walls are their
     unsafe half-plane, clipped to the axes (they do not enlarge the data limits; the foot of the start
     and the goal on each wall's line does, so the wall shows). Sets equal aspect.
     """
-    times = [float(t) for t in times] or [0.0]
+    times = [float(t) for t in times]
     ends = np.array([scenario.start[:2], scenario.goal], dtype=float)
     for o in scenario.obstacle_records():
         if isinstance(o, Wall):
@@ -126,7 +127,7 @@ def draw_scenario(ax: Axes, scenario: Scenario, times: Sequence[float] = (0.0,))
             ax.update_datalim(ends - ((ends - np.asarray(o.point)) @ n)[:, None] * n)
         elif o.velocity is None:
             ax.add_patch(obstacle_patch(o, **OBSTACLE_STYLE))
-        else:
+        elif times:
             for i, t in enumerate(times):
                 fade = 1.0 if i == len(times) - 1 else 0.15 + 0.45 * i / max(len(times) - 1, 1)
                 ax.add_patch(obstacle_patch(o, t, **{**OBSTACLE_STYLE, "facecolor": "tab:red", "alpha": fade}))
@@ -149,6 +150,7 @@ def plot_trajectories(
     title: str = "",
     *,
     labels: Sequence[str] | None = None,
+    obstacle_times: Sequence[float] | None = None,
     ax: Axes | None = None,
 ) -> Figure:
     """Executed trajectories over the scenario, one line per episode.
@@ -159,13 +161,14 @@ def plot_trajectories(
         path: where to save (PNG by extension), or ``None``.
         title: axes title.
         labels: one legend label per result (default: ``"run i"``).
+        obstacle_times: times (s) at which to draw the moving obstacles (:func:`draw_scenario`); default
+            six times from the start to the end of the longest episode.
         ax: draw here instead of a new figure.
 
     Returns:
         The figure. The first colliding state of an episode (``min_j h_j(x_t, t) < 0``, state ``t`` at
         time ``t dt``) is marked with a red cross; an episode that failed (non-finite action) ends with a
-        black square. Moving obstacles are drawn at six times from the start to the end of the longest
-        episode.
+        black square.
 
     Raises:
         ValueError: if ``labels`` does not match ``results`` in length.
@@ -173,8 +176,10 @@ def plot_trajectories(
     if labels is not None and len(labels) != len(results):
         raise ValueError(f"labels: expected {len(results)} labels (one per result), got {len(labels)}")
     fig, ax = _axes(ax)
-    steps = max((len(res.states if isinstance(res, EpisodeResult) else res) - 1 for res in results), default=0)
-    draw_scenario(ax, scenario, np.linspace(0.0, steps * scenario.dt, 6) if scenario.time_varying else (0.0,))
+    if obstacle_times is None:
+        steps = max((len(res.states if isinstance(res, EpisodeResult) else res) - 1 for res in results), default=0)
+        obstacle_times = np.linspace(0.0, steps * scenario.dt, 6)
+    draw_scenario(ax, scenario, obstacle_times)
     collision_labelled = False
     for i, res in enumerate(results):
         states = res.states if isinstance(res, EpisodeResult) else res
@@ -347,16 +352,18 @@ def plot_animation(
     draw_scenario(ax, scenario, ())  # moving obstacles are drawn per frame below
     moving = [o for o in scenario.obstacle_records() if o.velocity is not None]
     patches = [ax.add_patch(obstacle_patch(o, 0.0, **{**OBSTACLE_STYLE, "facecolor": "tab:red"})) for o in moving]
-    for o in moving:  # the tracks fix the data limits of every frame
+    ax.plot(states[:, 0], states[:, 1], color="tab:orange", linewidth=0.8, alpha=0.3, zorder=3)
+    # the frame is the scene at t = 0 and the executed path; moving obstacles may leave it
+    ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="box")  # fixed limits: the axes box, not the limits, keeps the aspect
+    ax.set_autoscale_on(False)
+    for o in moving:
         track = np.array([_center(o, 0.0), _center(o, (len(states) - 1) * dt)])
         ax.plot(track[:, 0], track[:, 1], linestyle="--", color="tab:red", linewidth=1.0, zorder=2)
-    ax.plot(states[:, 0], states[:, 1], color="tab:orange", linewidth=0.8, alpha=0.3, zorder=3)
     (trail,) = ax.plot([], [], color="tab:orange", linewidth=1.5, zorder=3)
     (robot,) = ax.plot([], [], marker="o", color="tab:orange", markeredgecolor="black", linestyle="none", zorder=5)
-    heading = ax.quiver([states[0, 0]], [states[0, 1]], [1.0], [0.0], color="black", scale=12, width=0.006,
-                        zorder=6, visible=states.shape[1] >= 3)
-    ax.autoscale_view()
-    ax.set_autoscale_on(False)
+    heading = ax.quiver([states[0, 0]], [states[0, 1]], [1.0], [0.0], color="black", angles="xy", scale_units="xy",
+                        scale=2.0, width=0.006, zorder=6, visible=states.shape[1] >= 3)  # 0.5 m long
     ax.legend(fontsize="small", loc="best")
 
     def draw(k: int):

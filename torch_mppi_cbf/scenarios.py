@@ -630,17 +630,17 @@ def crossing(speed: float = 3.0, radius: float = 0.8, meet: float = 0.8) -> Scen
     if speed <= 0 or meet <= 0:
         raise ValueError(f"speed, meet: expected numbers > 0, got {speed!r}, {meet!r}")
     radius = _radius("radius", radius)
-    obstacle = Circle(center=(4.0, -speed * meet), radius=radius, velocity=(0.0, speed))
+    obstacle = Circle(center=(4.0, round(-speed * meet, 9)), radius=radius, velocity=(0.0, speed))
     return Scenario(start=(0.0, 0.0, 0.0), goal=(8.0, 0.0), obstacles=(obstacle,), v_des=2.0, dt=0.05)
 
 
-def corridor(door_center: float = 0.2, door_width: float = 0.8) -> Scenario:
+def corridor(door_center: float = 0.5, door_width: float = 0.6) -> Scenario:
     r"""A corridor between two walls, closed by a cross wall with a doorway.
 
     Walls ``y <= 1`` and ``y >= -1`` (half-planes); at ``x = 4`` a cross wall of thickness ``0.2`` made of
-    two boxes that leave a doorway of ``door_width`` centred at ``y = door_center`` (the default leaves
-    the straight path ``y = 0`` only ``0.2`` from the lower jamb). Start ``(0, 0, 0)``, goal ``(8, 0)``,
-    ``v_des = 2``, ``dt = 0.05``.
+    two boxes that leave a doorway of ``door_width`` centred at ``y = door_center``. The default doorway,
+    ``0.2 < y < 0.8``, is off the straight path ``y = 0``: the lower jamb blocks it, so a robot must
+    steer up through the door. Start ``(0, 0, 0)``, goal ``(8, 0)``, ``v_des = 2``, ``dt = 0.05``.
 
     Raises:
         ValueError: if the doorway does not fit inside the corridor.

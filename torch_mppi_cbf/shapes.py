@@ -70,16 +70,6 @@ def _finite(name: str, value: torch.Tensor) -> None:
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
 
 
-def _to_local(d: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """``R(theta)^T d``: world offsets ``(..., 2)`` into the shape's frame (``cos``, ``sin`` ``(...)``)."""
-    return torch.stack((cos * d[..., 0] + sin * d[..., 1], cos * d[..., 1] - sin * d[..., 0]), -1)
-
-
-def _to_world(g: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """``R(theta) g``: a gradient in the shape's frame back to world coordinates."""
-    return torch.stack((cos * g[..., 0] - sin * g[..., 1], sin * g[..., 0] + cos * g[..., 1]), -1)
-
-
 def box_signed_distance(local: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     r"""Signed Euclidean distance from points to an axis-aligned box centred at the origin.
 
@@ -104,16 +94,14 @@ def box_signed_distance(local: torch.Tensor, half: torch.Tensor) -> torch.Tensor
 def _box_gradient(local: torch.Tensor, half: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Signed distance and its gradient w.r.t. ``local`` (outside: unit vector from the nearest point;
     inside and on the boundary: the normal of the nearest face)."""
-    sign = torch.where(local >= 0, 1.0, -1.0)
     q = local.abs() - half
     qp = q.clamp_min(0.0)
-    out = torch.linalg.vector_norm(qp, dim=-1)
-    h = out + q.amax(-1).clamp_max(0.0)
-    g_out = qp / out.clamp_min(torch.finfo(out.dtype).tiny).unsqueeze(-1)
-    x_face = (q[..., 0] >= q[..., 1]).to(local.dtype)
-    g_in = torch.stack((x_face, 1.0 - x_face), -1)
-    g = torch.where((out > 0).unsqueeze(-1), g_out, g_in) * sign
-    return h, g
+    out = torch.linalg.vector_norm(qp, dim=-1, keepdim=True)
+    qmax = q.amax(-1, keepdim=True)
+    h = (out + qmax.clamp_max(0.0)).squeeze(-1)
+    # inside or on the boundary (out = 0): the nearest face's axis, (q == max q); outside: qp / ||qp||
+    g = torch.where(out > 0, qp / out.clamp_min(torch.finfo(out.dtype).tiny), (q >= qmax).to(q.dtype))
+    return h, g.copysign(local)  # the sign of each local coordinate (+ at 0)
 
 
 def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int = 8) -> torch.Tensor:
@@ -315,20 +303,28 @@ class Walls(PlanarShapes):
 
 
 class _Rotated(PlanarShapes):
-    """Shapes with a size parameter and an orientation ``theta`` (local frame ``l = R(theta)^T d``)."""
+    """Shapes with half extents ``e`` along their own axes, rotated by ``theta``: the local frame is
+    ``l = R(theta)^T d``. The angles are the buffer; ``R`` is computed from them in the dtype of the call
+    (exactly orthonormal in float64 after ``.double()``)."""
 
-    def __init__(self, centers, extents, angles, *, velocities, mask, extents_name: str) -> None:
+    def __init__(self, centers, extents, angles, *, velocities, mask, extents_name: str, scale: float) -> None:
         super().__init__(centers, velocities=velocities, mask=mask, name="centers")
-        self.register_buffer("extents", self._parameter(extents_name, extents, (2,), positive=True))
+        self.register_buffer("extents", scale * self._parameter(extents_name, extents, (2,), positive=True))
         if angles is None:
             angles = torch.zeros(self.mask.shape)
         self.register_buffer("angles", self._parameter("angles", angles, (), pad=0.0))
 
     def _frame(self, x: torch.Tensor, d: torch.Tensor):
-        """``l (..., N, 2)``, ``cos``, ``sin (..., N)`` and the extents ``(..., N, 2)`` aligned with ``x``."""
+        """``l (..., N, 2)``, ``R (..., N, 2, 2)`` and the half extents ``(..., N, 2)`` aligned with ``x``."""
         theta = self._align(self.angles, x, 1)
-        cos, sin = theta.cos(), theta.sin()
-        return _to_local(d, cos, sin), cos, sin, self._align(self.extents, x, 2)
+        c, s = theta.cos(), theta.sin()
+        R = torch.stack((c, -s, s, c), -1).unflatten(-1, (2, 2))
+        return (d.unsqueeze(-2) @ R).squeeze(-2), R, self._align(self.extents, x, 2)  # l^T = d^T R
+
+
+def _world(g: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """``R g``: a gradient in the shape's frame back to world coordinates."""
+    return (R @ g.unsqueeze(-1)).squeeze(-1)
 
 
 class BoxObstacles(_Rotated):
@@ -358,16 +354,21 @@ class BoxObstacles(_Rotated):
     """
 
     def __init__(self, centers, sizes, angles=None, *, velocities=None, mask=None) -> None:
-        super().__init__(centers, sizes, angles, velocities=velocities, mask=mask, extents_name="sizes")
+        super().__init__(centers, sizes, angles, velocities=velocities, mask=mask, extents_name="sizes", scale=0.5)
+
+    @property
+    def sizes(self) -> torch.Tensor:
+        """``(*batch, N, 2)`` full side lengths (the buffer ``extents`` holds the half sizes)."""
+        return 2.0 * self.extents
 
     def _value(self, x, d):
-        local, _, _, sizes = self._frame(x, d)
-        return box_signed_distance(local, 0.5 * sizes)
+        local, _, half = self._frame(x, d)
+        return box_signed_distance(local, half)
 
     def _gradient(self, x, d):
-        local, cos, sin, sizes = self._frame(x, d)
-        h, g = _box_gradient(local, 0.5 * sizes)
-        return h, _to_world(g, cos, sin)
+        local, R, half = self._frame(x, d)
+        h, g = _box_gradient(local, half)
+        return h, _world(g, R)
 
 
 class EllipseObstacles(_Rotated):
@@ -396,19 +397,21 @@ class EllipseObstacles(_Rotated):
     """
 
     def __init__(self, centers, axes, angles=None, *, velocities=None, mask=None) -> None:
-        super().__init__(centers, axes, angles, velocities=velocities, mask=mask, extents_name="axes")
+        super().__init__(centers, axes, angles, velocities=velocities, mask=mask, extents_name="axes", scale=1.0)
+
+    @property
+    def axes(self) -> torch.Tensor:
+        """``(*batch, N, 2)`` semi-axes ``(a, b)`` (the buffer ``extents``)."""
+        return self.extents
 
     def _value(self, x, d):
-        local, _, _, axes = self._frame(x, d)
-        a, b = axes[..., 0], axes[..., 1]
-        return (b / a) * local[..., 0].square() + (a / b) * local[..., 1].square() - a * b
+        local, _, ab = self._frame(x, d)
+        return ((ab.flip(-1) / ab) * local.square()).sum(-1) - ab.prod(-1)  # (b/a) l_x^2 + (a/b) l_y^2 - a b
 
     def _gradient(self, x, d):
-        local, cos, sin, axes = self._frame(x, d)
-        a, b = axes[..., 0], axes[..., 1]
-        wx, wy = (b / a) * local[..., 0], (a / b) * local[..., 1]
-        h = wx * local[..., 0] + wy * local[..., 1] - a * b
-        return h, _to_world(2.0 * torch.stack((wx, wy), -1), cos, sin)
+        local, R, ab = self._frame(x, d)
+        wl = (ab.flip(-1) / ab) * local
+        return (wl * local).sum(-1) - ab.prod(-1), _world(2.0 * wl, R)
 
 
 class _Union(BarrierUnion):
