@@ -80,6 +80,34 @@ def table(results) -> str:
     return "\n".join(lines)
 
 
+def crossing_times(results) -> str:
+    """When the blind robots pass ``x = 4`` on ``crossing`` (where the circle crosses at ``t = 0.8 s``)."""
+    runs = results.get(("crossing", "blind"))
+    if not runs:
+        return ""
+    dt = Scenario.builtin("crossing").dt
+    times = [dt * int((r.states[:, 0] >= 4.0).nonzero()[0]) for r in runs if bool((r.states[:, 0] >= 4.0).any())]
+    if not times:
+        return ""
+    return (f"On `crossing` the blind robots pass x = 4 at t = {min(times):.2f} .. {max(times):.2f} s "
+            f"({len(times)} of {len(runs)} get there), the circle crosses (4, 0) at t = 0.80 s.\n\n")
+
+
+def stalls(results) -> str:
+    """Where the stalled episodes (neither reached nor collided) of MPPI-CBF ended."""
+    lines = []
+    for (scene, label), runs in results.items():
+        sc = Scenario.builtin(scene)
+        for seed, r in enumerate(runs):
+            if label == "mppi-cbf" and not r.reached and not r.collided:
+                end = r.states[-1]
+                h = sc.barrier_values(end[:2], r.steps * sc.dt)
+                still = float((end[:2] - r.states[max(0, r.steps - 100), :2]).norm())
+                lines.append(f"{scene} seed {seed}: ends at ({end[0]:.2f}, {end[1]:.2f}), clearance {float(r.clearance[-1]):.1e} m "
+                             f"to obstacles[{int(h.argmin())}], moved {still:.4f} m in its last 100 steps")
+    return ("MPPI-CBF stalls: " + "; ".join(lines) + ".\n\n") if lines else ""
+
+
 def figure(results, path: Path) -> None:
     import matplotlib.pyplot as plt
 
@@ -145,6 +173,8 @@ def main(argv=None) -> str:
         f"({datetime.date.today()}, {minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
         f"thread(s), torch {torch.__version__}, Python {platform.python_version()}).\n\n"
         f"{table(results)}\n\n"
+        f"{crossing_times(results)}"
+        f"{stalls(results)}"
         "success: reached the goal without a collision; collided: some executed state inside an obstacle at its "
         "time (exact geometry, `Scenario.clearance`); stalled: neither reached nor collided within the step limit; "
         "median steps over the successful episodes; min clearance: the signed distance (m) to the nearest obstacle, "

@@ -80,6 +80,15 @@ def _box_corners(o: Box, t: float) -> np.ndarray:
     return np.asarray(_center(o, t)) + local @ np.array([[c, s], [-s, c]])
 
 
+def _extent(o: Obstacle) -> float:
+    """Radius of a circle around the obstacle's centre that contains it (0 for walls)."""
+    if isinstance(o, CircleObstacle):
+        return o.radius
+    if isinstance(o, Box):
+        return 0.5 * float(np.hypot(*o.size))
+    return max(o.axes) if isinstance(o, EllipseObstacle) else 0.0
+
+
 def _wall_polygon(o: Wall) -> np.ndarray:
     """The unsafe side as a rectangle of half-width :data:`WALL_REACH` along the wall."""
     n = np.asarray(o.normal) / np.linalg.norm(o.normal)
@@ -315,6 +324,7 @@ def plot_animation(
     """One episode as an animated GIF (matplotlib's ``PillowWriter``): frame ``k`` shows the executed path
     up to state ``k``, the robot there (with its heading for a unicycle state) and every moving obstacle
     at time ``k dt``; the whole path is drawn faintly, and the static obstacles as in :func:`draw_scenario`.
+    The view is the scene at ``t = 0`` and the path, grown by twice the size of the largest moving obstacle.
 
     Args:
         scenario: obstacles, start, goal and ``dt``.
@@ -353,8 +363,13 @@ def plot_animation(
     moving = [o for o in scenario.obstacle_records() if o.velocity is not None]
     patches = [ax.add_patch(obstacle_patch(o, 0.0, **{**OBSTACLE_STYLE, "facecolor": "tab:red"})) for o in moving]
     ax.plot(states[:, 0], states[:, 1], color="tab:orange", linewidth=0.8, alpha=0.3, zorder=3)
-    # the frame is the scene at t = 0 and the executed path; moving obstacles may leave it
+    # the frame: the scene at t = 0 and the executed path, grown by twice the largest moving obstacle
+    # (so that one passing near the path shows); moving obstacles may leave it
     ax.autoscale_view()
+    grow = 2.0 * max((_extent(o) for o in moving), default=0.0)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ax.set_xlim(x0 - grow, x1 + grow)
+    ax.set_ylim(y0 - grow, y1 + grow)
     ax.set_aspect("equal", adjustable="box")  # fixed limits: the axes box, not the limits, keeps the aspect
     ax.set_autoscale_on(False)
     for o in moving:
