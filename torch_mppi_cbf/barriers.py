@@ -93,6 +93,9 @@ class Barrier(nn.Module):
     num_constraints: int
     time_varying: bool = False
     """``h`` depends on ``t`` (the CBF condition then carries ``dh/dt``)."""
+    position_only: bool = False
+    """``h`` depends on the state only through the position ``x[..., :2]`` (obstacles): its relative degree
+    is then the model's ``position_relative_degree``, which the controllers check at construction."""
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -191,6 +194,8 @@ class CircleObstacles(Barrier):
         tensor([0.7500])
     """
 
+    position_only = True
+
     def __init__(self, centers, radii, *, velocities=None, mask=None) -> None:
         super().__init__()
         dtype = torch.get_default_dtype()
@@ -279,6 +284,47 @@ class CircleObstacles(Barrier):
             lfh = (g * fp).sum(-1)
         lgh = g @ dynamics.G(x)[..., :2, :]
         return self._pad(x, h, lfh, lgh)
+
+    def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):
+        r"""Analytic terms of the high-order CBF (:func:`~torch_mppi_cbf.conditions.hocbf_rows`) with
+        ``alpha_1(h) = gain h``, for a control-affine model whose control does not enter the position
+        (``G_p = 0``). With ``d = p - o(t)``, ``w = f_p(x) - v_o``:
+
+        .. math::
+
+            \psi_1 = 2 d^	op w + k h,\qquad
+            
+abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,\qquad
+            \partial_t\psi_1 = -2 v_o^	op w - 2k\,d^	op v_o ,
+
+        ``E = [I_2\ 0]`` the position selector, ``df_p/dx`` from :meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.drift_jacobian`.
+
+        Returns:
+            ``h``, ``psi_1``, ``dpsi_1/dt + L_f psi_1`` (``(..., J)``) and ``L_g psi_1`` (``(..., J, m)``).
+        """
+        d = self._offset(x, t)  # (..., J, 2)
+        h = (d * d).sum(-1) - align(self.radii, x, self._batch_dims, 1).square()
+        f = dynamics.f(x)
+        w = f[..., None, :2]
+        vo = None
+        if self.velocities is not None:
+            vo = align(self.velocities, x, self._batch_dims, 2)
+            w = w - vo
+        psi = 2.0 * (d * w).sum(-1) + gain * h
+        Jfp = dynamics.drift_jacobian(x)[..., :2, :]  # (..., 2, n)
+        grad = 2.0 * (d @ Jfp)  # (..., J, n)
+        n = x.shape[-1]
+        pos = 2.0 * (w + gain * d)  # (..., J, 2)
+        grad = grad + torch.cat((pos, pos.new_zeros(()).expand(*pos.shape[:-1], n - 2)), -1)
+        drift = (grad @ f.unsqueeze(-1)).squeeze(-1)
+        if vo is not None:
+            drift = drift - 2.0 * (vo * w).sum(-1) - 2.0 * gain * (d * vo).sum(-1)
+        lg = grad @ dynamics.G(x)
+        if self._padded:
+            m = align(self.mask, x, self._batch_dims, 1)
+            h, psi = torch.where(m, h, PAD_VALUE), torch.where(m, psi, PAD_VALUE)
+            drift, lg = torch.where(m, drift, 0.0), torch.where(m[..., None], lg, 0.0)
+        return h, psi, drift, lg
 
 
 class BarrierUnion(Barrier):

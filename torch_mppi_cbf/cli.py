@@ -36,6 +36,8 @@ from typing import Any, Sequence
 
 import torch
 
+from .conditions import CONDITIONS
+from .dynamics import MODELS
 from .runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
 from .scenarios import BUILTIN_SCENARIOS, Scenario
 
@@ -131,6 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="chance-constraint form of the safe-distribution program")
     run.add_argument("--backend", default="native", choices=("native", "cvxpylayers"))
     run.add_argument("--alpha", type=float, default=None, help="CBF gain (default: the controller's)")
+    run.add_argument("--condition", default="continuous", choices=CONDITIONS,
+                     help="CBF condition: the paper's continuous one, discrete, or hocbf (relative degree two)")
+    run.add_argument("--alpha2", type=float, default=None, help="second gain of --condition hocbf (default: alpha)")
+    run.add_argument("--dynamics", default=None, choices=sorted(MODELS),
+                     help="robot model (overrides the scenario's; the start keeps its position and heading)")
     run.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
     run.add_argument("--gap", type=float, default=None, help="surface gap of the narrow scenario (default 0.2)")
     run.add_argument("--disturbance", type=float, default=None, metavar="SIGMA",
@@ -162,6 +169,8 @@ def _scenario(args: argparse.Namespace) -> Scenario:
         raise ValueError(f"--scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {args.scenario!r}")
     else:
         scenario = Scenario.from_json(args.scenario)
+    if args.dynamics is not None and args.dynamics != scenario.model[0]:
+        scenario = scenario.with_dynamics(args.dynamics)  # limits are per model: the file's do not carry over
     if args.disturbance is not None:
         if not (math.isfinite(args.disturbance) and args.disturbance >= 0):
             raise ValueError(f"--disturbance: expected a finite number >= 0, got {args.disturbance}")
@@ -209,13 +218,20 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "alpha": args.alpha,
         "max_steps": max_steps,
         "gap": args.gap,
+        "condition": args.condition,
+        "alpha2": args.alpha2,
+        "dynamics": scenario.to_dict()["dynamics"],
         "dtype": args.dtype,
         "disturbance": list(scenario.disturbance),
     }
 
     def make(seed: int):
+        extra = {"condition": args.condition}
+        if args.alpha2 is not None:
+            extra["alpha2"] = args.alpha2
         return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon,
-                                form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype)
+                                form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype,
+                                **extra)
 
     # Build the first controller before writing anything: invalid options fail without partial output.
     first = make(seeds[0])

@@ -35,6 +35,9 @@ __all__ = [
     "continuous_rows",
     "discrete_rows",
     "hocbf_rows",
+    "hocbf_autograd",
+    "lie_derivatives",
+    "LinearClassK",
     "limit_rows",
     "chance_margin",
 ]
@@ -67,6 +70,35 @@ def check_gain(name: str, value) -> float:
 ClassKFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
+class LinearClassK:
+    """The linear class-K term ``alpha(h) = gain h`` (``gain`` a scalar tensor, e.g. ``exp(log_alpha)``).
+
+    Analytic paths (the circles' high-order CBF) read :attr:`gain`; any other callable ``(h, x)`` is
+    differentiated by autograd.
+    """
+
+    __slots__ = ("gain",)
+
+    def __init__(self, gain: torch.Tensor) -> None:
+        self.gain = gain
+
+    def __call__(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self.gain * h
+
+
+def lie_derivatives(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t):
+    """``h``, ``dh/dt + L_f h`` and ``L_g h`` at ``(x, t)``; for a model that is not control-affine, with the
+    parts ``(f_u, G_u)`` of its linearisation around ``u`` (:meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.affine_parts`)."""
+    if dynamics.control_affine:
+        return barrier.lie_derivatives(x, dynamics, t)
+    f, G = dynamics.affine_parts(x, u)
+    h, dh = barrier.jacobian(x, t)
+    drift = (dh @ f.unsqueeze(-1)).squeeze(-1)
+    if barrier.time_varying:
+        drift = drift + barrier.partial_t(x, t)
+    return h, drift, dh @ G
+
+
 def continuous_rows(
     barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, alpha: ClassKFn
 ) -> Rows:
@@ -83,7 +115,7 @@ def continuous_rows(
     Returns:
         :class:`Rows` ``A = L_g h``, ``b = -alpha(h) - dh/dt - L_f h - A u``, ``h``.
     """
-    h, lfh, lgh = barrier.lie_derivatives(x, dynamics, t)
+    h, lfh, lgh = lie_derivatives(barrier, dynamics, x, u, t)
     b = -alpha(h, x) - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
     return Rows(lgh, b, h)
 
@@ -95,7 +127,7 @@ def discrete_rows(
     h = barrier(x, t)
     tn = None if t is None and not barrier.time_varying else _plus(t, dynamics.dt)
     hp, dhp = barrier.jacobian(dynamics.step(x, u), tn)
-    A = (dhp @ dynamics.G(x)) * dynamics.dt
+    A = (dhp @ dynamics.affine_parts(x, u)[1]) * dynamics.dt
     return Rows(A, (1.0 - gamma) * h - hp, h)
 
 
@@ -125,41 +157,49 @@ def hocbf_rows(
     so ``A = L_g psi_1 = grad psi_1^T G`` and ``b = -alpha_2(psi_1) - dpsi_1/dt - L_f psi_1 - A u``. If
     ``h(x_0) >= 0`` and ``psi_1(x_0) >= 0``, both sets ``{h >= 0}`` and ``{psi_1 >= 0}`` are forward invariant.
     ``grad psi_1`` involves second derivatives of ``h`` and the Jacobian of the drift: the barrier's
-    :meth:`~torch_mppi_cbf.barriers.Barrier.hocbf_terms` when it has one (analytic, circles), else autograd
-    through :meth:`~torch_mppi_cbf.barriers.Barrier.lie_derivatives`.
+    :meth:`~torch_mppi_cbf.barriers.CircleObstacles.hocbf_terms` when it has one (analytic: circles, with
+    a control-affine model and a linear ``alpha_1``), else autograd through the barrier's Jacobian and the
+    model's :meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.affine_parts` around ``u``.
 
     Returns:
         :class:`Rows` ``(A, b, h)`` (``h`` the barrier itself, not ``psi_1``).
     """
     terms = getattr(barrier, "hocbf_terms", None)
-    if terms is not None:
-        h, psi, dpsi_drift, lg_psi = terms(x, dynamics, t, alpha1)
+    if terms is not None and dynamics.control_affine and isinstance(alpha1, LinearClassK):
+        h, psi, dpsi_drift, lg_psi = terms(x, dynamics, t, alpha1.gain)
     else:
-        h, psi, dpsi_drift, lg_psi = _hocbf_autograd(barrier, dynamics, x, t, alpha1)
+        h, psi, dpsi_drift, lg_psi = hocbf_autograd(barrier, dynamics, x, u, t, alpha1)
     b = -alpha2(psi, x) - dpsi_drift - (lg_psi @ u.unsqueeze(-1)).squeeze(-1)
     return Rows(lg_psi, b, h)
 
 
-def _hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, t, alpha1: ClassKFn):
-    """``h, psi_1, dpsi_1/dt + L_f psi_1, L_g psi_1`` by autograd (``x`` and ``t`` as independent inputs)."""
+def hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, alpha1: ClassKFn):
+    """``h, psi_1, dpsi_1/dt + L_f psi_1, L_g psi_1`` (``(..., J)``, ``(..., J, m)``) by autograd, with ``x``
+    and ``t`` independent inputs and the model's parts linearised around ``u`` (the reference the analytic
+    :meth:`~torch_mppi_cbf.barriers.CircleObstacles.hocbf_terms` is tested against)."""
     create_graph = torch.is_grad_enabled()
     J = barrier.num_constraints
+    shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     with torch.enable_grad():
-        xg = x.detach().requires_grad_(True) if not x.requires_grad else x
+        xg = x.expand(*shape, x.shape[-1])
+        xg = xg if xg.requires_grad else xg.detach().requires_grad_(True)
         tg = None
         if barrier.time_varying:
-            tt = torch.as_tensor(0.0 if t is None else t, dtype=x.dtype, device=x.device).expand(x.shape[:-1])
+            tt = torch.as_tensor(0.0 if t is None else t, dtype=x.dtype, device=x.device).expand(shape)
             tg = tt.detach().clone().requires_grad_(True)
-        h, lfh, _ = barrier.lie_derivatives(xg, dynamics, tg if tg is not None else t)
-        psi = lfh + alpha1(h, xg)
+        f, G = dynamics.affine_parts(xg, u)
+        h, dh = barrier.jacobian(xg, tg if tg is not None else t)
+        psi = (dh @ f.unsqueeze(-1)).squeeze(-1) + alpha1(h, xg)
+        if tg is not None:
+            psi = psi + barrier.partial_t(xg, tg)
         inputs = (xg,) if tg is None else (xg, tg)
-        grads = [torch.autograd.grad(psi[..., j].sum(), inputs, create_graph=True, retain_graph=True) for j in range(J)]
-    dpsi = torch.stack([g[0] for g in grads], -2)  # (..., J, n)
-    drift = (dpsi @ dynamics.f(x).unsqueeze(-1)).squeeze(-1)
+        grads = [torch.autograd.grad(psi[..., j].sum(), inputs, create_graph=True, retain_graph=True, allow_unused=True)
+                 for j in range(J)]
+    dpsi = torch.stack([torch.zeros_like(xg) if g[0] is None else g[0] for g in grads], -2)  # (..., J, n)
+    drift = (dpsi @ f.unsqueeze(-1)).squeeze(-1)
     if tg is not None:
-        drift = drift + torch.stack([g[1] for g in grads], -1)
-    lg_psi = dpsi @ dynamics.G(x)
-    out = (h, psi, drift, lg_psi)
+        drift = drift + torch.stack([torch.zeros_like(tg) if g[1] is None else g[1] for g in grads], -1)
+    out = (h, psi, drift, dpsi @ G)
     return out if create_graph else tuple(o.detach() for o in out)
 
 

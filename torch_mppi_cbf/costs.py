@@ -14,7 +14,7 @@ from torch import nn
 from .barriers import Barrier
 from .dynamics import ControlAffineDynamics
 
-__all__ = ["GoalCost", "CollisionPenalty"]
+__all__ = ["GoalCost", "CollisionPenalty", "FunctionCost"]
 
 
 def _positive_float(name: str, value, *, allow_zero: bool = False) -> float:
@@ -85,3 +85,27 @@ class CollisionPenalty(nn.Module):
         """``(..., n) -> (...)`` at time ``t`` (for a time-varying barrier); piecewise constant, so it
         carries no gradient."""
         return self.weight * (self.barrier(x, t).amin(-1) < 0).to(x.dtype)
+
+
+class FunctionCost(nn.Module):
+    """A plain running cost ``fn(x, u) -> (...)`` (pytorch_mppi's ``running_cost(state, action)``) as a cost module.
+
+    The controllers call costs as ``cost(x, u, dynamics)`` on whole rollouts, ``x (E, K, T, n)`` and
+    ``u (E, K, T, m)``: ``fn`` must broadcast over leading dimensions (a function written for ``(K, n)``
+    states with ``...`` indexing does). Plain callables given as a controller's ``cost`` are wrapped in
+    this class.
+
+    Example:
+        >>> cost = FunctionCost(lambda x, u: (x**2).sum(-1) + 0.1 * (u**2).sum(-1))
+        >>> cost(torch.ones(4, 3), torch.ones(4, 2), None)
+        tensor([3.2000, 3.2000, 3.2000, 3.2000])
+    """
+
+    def __init__(self, fn) -> None:
+        super().__init__()
+        if not callable(fn):
+            raise ValueError(f"cost: expected a callable fn(x, u) or an nn.Module cost(x, u, dynamics), got {type(fn).__name__}")
+        self.fn = fn
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics=None) -> torch.Tensor:
+        return self.fn(x, u)

@@ -9,6 +9,21 @@ simulate its drift with the perturbation folded into the applied control,
 
 which is Algorithm 1's "simulate discrete dynamic" line. All methods broadcast over leading batch
 dimensions: states are ``(..., n)``, controls ``(..., m)``.
+
+Models (each constructible with ``dt=`` alone): :class:`Unicycle` (the paper's), :class:`SingleIntegrator2D`,
+:class:`DoubleIntegrator2D`, :class:`DynamicUnicycle`, :class:`KinematicBicycle`, and
+:class:`FunctionDynamics` for a plain ``step(x, u) -> x_next`` function (pytorch_mppi style).
+
+**Relative degree.** Position barriers (obstacles) see the control directly only if it enters the
+position's derivative: :attr:`ControlAffineDynamics.position_relative_degree` is 1 for the unicycle, the
+single integrator and the kinematic bicycle, 2 for the double integrator, the dynamic unicycle and the
+bicycle with speed as a state (the first-order CBF condition is then void, ``L_g h = 0``: use
+``condition="hocbf"``), ``None`` where unknown.
+
+**Not control-affine models** (:attr:`ControlAffineDynamics.control_affine` False: the bicycle's steering
+angle, a user's step function): the CBF conditions use :meth:`ControlAffineDynamics.affine_parts`, the
+linearisation ``F(x, u') ~ f_u(x) + G_u(x) u'`` around the control ``u`` the perturbation is taken about
+(exact for control-affine models, first order otherwise).
 """
 
 from __future__ import annotations
@@ -18,7 +33,17 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["ControlAffineDynamics", "Unicycle", "SingleIntegrator2D"]
+__all__ = [
+    "ControlAffineDynamics",
+    "Unicycle",
+    "SingleIntegrator2D",
+    "DoubleIntegrator2D",
+    "DynamicUnicycle",
+    "KinematicBicycle",
+    "FunctionDynamics",
+    "MODELS",
+    "make_dynamics",
+]
 
 
 def _zero_drift(self, x: torch.Tensor) -> torch.Tensor:
@@ -40,6 +65,11 @@ class ControlAffineDynamics(nn.Module):
     Raises:
         ValueError: ``dt`` not a finite positive number.
     """
+
+    position_relative_degree: int | None = None
+    """Relative degree of a position barrier ``h(p)`` (module docstring); ``None``: unknown."""
+    control_affine: bool = True
+    """``f`` and ``G`` are exact (False: :meth:`affine_parts` linearises around a control)."""
 
     def __init__(self, state_dim: int, control_dim: int, dt: float) -> None:
         super().__init__()
@@ -67,6 +97,27 @@ class ControlAffineDynamics(nn.Module):
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Euler step ``x + (f(x) + G(x) u) dt``: ``(..., n), (..., m) -> (..., n)``."""
         return x + (self.f(x) + (self.G(x) @ u.unsqueeze(-1)).squeeze(-1)) * self.dt
+
+    def affine_parts(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``f_u (..., n)`` and ``G_u (..., n, m)`` with ``dx/dt ~ f_u + G_u u'`` near ``u' = u``.
+
+        For a control-affine model ``(f(x), G(x))`` whatever ``u``; otherwise the first-order
+        linearisation around ``u`` (see the module docstring).
+        """
+        return self.f(x), self.G(x)
+
+    def drift_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """``df/dx (..., n, n)`` (autograd, one backward pass per state coordinate; models override it
+        analytically). Used by the high-order CBF's analytic path."""
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            f = self.f(xg)
+            if not f.requires_grad:  # a constant drift (e.g. zero)
+                return x.new_zeros(()).expand(*x.shape, x.shape[-1])
+            rows = [torch.autograd.grad(f[..., i].sum(), xg, retain_graph=True, allow_unused=True)[0]
+                    for i in range(f.shape[-1])]
+        rows = [torch.zeros_like(x) if r is None else r for r in rows]
+        return torch.stack(rows, -2)
 
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """Planar position ``(..., n) -> (..., 2)`` (the first two coordinates)."""
@@ -98,6 +149,8 @@ class Unicycle(ControlAffineDynamics):
         >>> dyn.step(torch.zeros(3), torch.tensor([2.0, 1.0]))
         tensor([0.1000, 0.0000, 0.0500])
     """
+
+    position_relative_degree = 1
 
     def __init__(self, dt: float = 0.05) -> None:
         super().__init__(3, 2, dt)
@@ -132,6 +185,8 @@ class SingleIntegrator2D(ControlAffineDynamics):
         dt: time step, default 0.05 s.
     """
 
+    position_relative_degree = 1
+
     def __init__(self, dt: float = 0.05) -> None:
         super().__init__(2, 2, dt)
 
@@ -146,3 +201,277 @@ class SingleIntegrator2D(ControlAffineDynamics):
 
     def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(u, dim=-1)
+
+
+def _positive(name: str, value) -> float:
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
+    return float(value)
+
+
+class DoubleIntegrator2D(ControlAffineDynamics):
+    r"""Planar double integrator: ``x = (p_x, p_y, v_x, v_y)``, ``u = (a_x, a_y)`` (acceleration).
+
+    ``f = (v_x, v_y, 0, 0)``, ``G = [[0, 0], [0, 0], [1, 0], [0, 1]]``: position barriers have relative
+    degree two (``condition="hocbf"``). The speed of the cost is ``||v||``.
+
+    Args:
+        dt: time step, default 0.05 s.
+
+    Example:
+        >>> DoubleIntegrator2D().step(torch.tensor([0.0, 0.0, 1.0, 0.0]), torch.tensor([0.0, 2.0]))
+        tensor([0.0500, 0.0000, 1.0000, 0.1000])
+    """
+
+    position_relative_degree = 2
+
+    def __init__(self, dt: float = 0.05) -> None:
+        super().__init__(4, 2, dt)
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat((x[..., 2:4], torch.zeros_like(x[..., 2:4])), -1)
+
+    def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
+        eye = torch.eye(2, dtype=x.dtype, device=x.device)
+        return torch.cat((torch.zeros_like(eye), eye), 0).expand(*x.shape[:-1], 4, 2)
+
+    def drift_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        J = torch.zeros(4, 4, dtype=x.dtype, device=x.device)
+        J[0, 2] = J[1, 3] = 1.0
+        return J.expand(*x.shape[:-1], 4, 4)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        v = x[..., 2:4]
+        return x + torch.cat((v, u.expand(v.shape)), -1) * self.dt
+
+    def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.vector_norm(x[..., 2:4], dim=-1)
+
+
+class DynamicUnicycle(ControlAffineDynamics):
+    r"""Unicycle with speed as a state: ``x = (p_x, p_y, theta, v)``, ``u = (a, omega)``.
+
+    .. math:: \dot p_x = v\cos\theta,\quad \dot p_y = v\sin\theta,\quad \dot\theta = \omega,\quad \dot v = a ,
+
+    so ``f = (v cos theta, v sin theta, 0, 0)`` and ``G = [[0, 0], [0, 0], [0, 1], [1, 0]]``: position
+    barriers have relative degree two. The speed of the cost is the state ``v``.
+
+    Args:
+        dt: time step, default 0.05 s.
+
+    Example:
+        >>> DynamicUnicycle().step(torch.tensor([0.0, 0.0, 0.0, 2.0]), torch.tensor([1.0, 0.5]))
+        tensor([0.1000, 0.0000, 0.0250, 2.0500])
+    """
+
+    position_relative_degree = 2
+
+    def __init__(self, dt: float = 0.05) -> None:
+        super().__init__(4, 2, dt)
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        th, v = x[..., 2], x[..., 3]
+        zero = torch.zeros_like(v)
+        return torch.stack((v * th.cos(), v * th.sin(), zero, zero), -1)
+
+    def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
+        G = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        G[3, 0] = G[2, 1] = 1.0
+        return G.expand(*x.shape[:-1], 4, 2)
+
+    def drift_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        th, v = x[..., 2], x[..., 3]
+        c, s = th.cos(), th.sin()
+        zero = torch.zeros_like(v)
+        row0 = torch.stack((zero, zero, -v * s, c), -1)
+        row1 = torch.stack((zero, zero, v * c, s), -1)
+        zrow = torch.zeros_like(row0)
+        return torch.stack((row0, row1, zrow, zrow), -2)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        th, v = x[..., 2], x[..., 3]
+        a, w = u[..., 0], u[..., 1]
+        vc, vs = v * th.cos(), v * th.sin()
+        shape = vc.shape
+        return x + torch.stack((vc, vs, w.expand(shape), a.expand(shape)), -1) * self.dt
+
+    def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x[..., 3]
+
+
+class KinematicBicycle(ControlAffineDynamics):
+    r"""Kinematic bicycle (rear-axle reference), wheelbase ``L``, steering angle ``delta``.
+
+    * ``speed_state=False``: ``x = (p_x, p_y, theta)``, ``u = (v, delta)``;
+    * ``speed_state=True``: ``x = (p_x, p_y, theta, v)``, ``u = (a, delta)``;
+
+    .. math:: \dot p_x = v\cos\theta,\quad \dot p_y = v\sin\theta,\quad
+              \dot\theta = \frac{v}{L}\tan\delta\quad(,\ \dot v = a).
+
+    Not control-affine in ``delta`` (:attr:`control_affine` False): :meth:`step` is the exact Euler step,
+    and the CBF conditions use :meth:`affine_parts`, the linearisation around the nominal control
+    (``d theta_dot / d delta = v sec^2(delta) / L``), exact to first order in the perturbation. ``f`` and
+    ``G`` are that linearisation at ``u = 0``. Position barriers have relative degree 1 (``speed_state``
+    False: ``v`` is a control) or 2 (``speed_state`` True). The speed of the cost is ``v``.
+
+    Args:
+        dt: time step, default 0.05 s.
+        wheelbase: ``L > 0``, default 0.5 m.
+        speed_state: whether the speed is a state (default False).
+
+    Example:
+        >>> KinematicBicycle().step(torch.zeros(3), torch.tensor([2.0, 0.0]))
+        tensor([0.1000, 0.0000, 0.0000])
+    """
+
+    control_affine = False
+
+    def __init__(self, dt: float = 0.05, wheelbase: float = 0.5, speed_state: bool = False) -> None:
+        if not isinstance(speed_state, bool):
+            raise ValueError(f"speed_state: expected a bool, got {speed_state!r}")
+        super().__init__(4 if speed_state else 3, 2, dt)
+        self.wheelbase = _positive("wheelbase", wheelbase)
+        self.speed_state = speed_state
+        self.position_relative_degree = 2 if speed_state else 1
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", wheelbase={self.wheelbase}, speed_state={self.speed_state}"
+
+    def _v(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x[..., 3] if self.speed_state else u[..., 0]
+
+    def rate(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``dx/dt = F(x, u)``: ``(..., n)``."""
+        th, v, delta = x[..., 2], self._v(x, u), u[..., 1]
+        parts = [v * th.cos(), v * th.sin(), v * delta.tan() / self.wheelbase]
+        if self.speed_state:
+            parts.append(u[..., 0].expand(parts[0].shape))
+        shape = torch.broadcast_shapes(*(p.shape for p in parts))
+        return torch.stack([p.expand(shape) for p in parts], -1)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x + self.rate(x, u) * self.dt
+
+    def affine_parts(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        th, v, delta = x[..., 2], self._v(x, u), u[..., 1]
+        F = self.rate(x, u)
+        zero = torch.zeros_like(F[..., 0])
+        sec2 = 1.0 + delta.tan().square()
+        d_delta = (v * sec2 / self.wheelbase).expand(zero.shape)  # d theta_dot / d delta
+        if self.speed_state:  # u = (a, delta)
+            cols = [torch.stack((zero, zero, zero, zero + 1.0), -1), torch.stack((zero, zero, d_delta, zero), -1)]
+        else:  # u = (v, delta)
+            d_v = (delta.tan() / self.wheelbase).expand(zero.shape)
+            cols = [torch.stack((th.cos().expand(zero.shape), th.sin().expand(zero.shape), d_v), -1),
+                    torch.stack((zero, zero, d_delta), -1)]
+        G = torch.stack(cols, -1)  # (..., n, 2)
+        return F - (G @ u.expand(*F.shape[:-1], 2).unsqueeze(-1)).squeeze(-1), G
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return self.affine_parts(x, x.new_zeros(2))[0]
+
+    def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
+        return self.affine_parts(x, x.new_zeros(2))[1]
+
+    def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self._v(x, u)
+
+
+class FunctionDynamics(ControlAffineDynamics):
+    r"""A plain step function ``step(x, u) -> x_next`` as a model (bring your own, as pytorch_mppi users do).
+
+    The function must broadcast over leading dimensions (``x (..., n)``, ``u (..., m)``) and be
+    differentiable. The rollouts call it as given; the CBF conditions need the control-affine parts,
+    obtained by autograd around the control ``u`` the perturbation is taken about:
+    ``F(x, u) = (step(x, u) - x) / dt``, ``G_u = dF/du``, ``f_u = F(x, u) - G_u u``. Exact for control-affine
+    models (then ``G_u`` does not depend on ``u``); a first-order linearisation otherwise.
+    ``f``/``G`` are the parts at ``u = 0``.
+
+    Args:
+        step: ``(x (..., n), u (..., m)) -> (..., n)``.
+        state_dim, control_dim: ``n``, ``m``.
+        dt: the step's duration.
+        speed: optional ``(x, u) -> (...)`` for the cost's velocity term (default ``||u||``).
+        position_relative_degree: declare it if known (default ``None``: the controllers then check
+            ``L_g h`` on the states they meet and warn when a row is void).
+
+    Example:
+        >>> dyn = FunctionDynamics(lambda x, u: x + 0.1 * u, 2, 2, dt=0.1)
+        >>> f, G = dyn.affine_parts(torch.zeros(2), torch.ones(2))
+        >>> f, G
+        (tensor([0., 0.]), tensor([[1., 0.],
+                [0., 1.]]))
+    """
+
+    control_affine = False
+
+    def __init__(self, step, state_dim: int, control_dim: int, dt: float, *, speed=None,
+                 position_relative_degree: int | None = None) -> None:
+        if not callable(step):
+            raise ValueError(f"step: expected a callable step(x, u) -> x_next, got {type(step).__name__}")
+        for name, v in (("state_dim", state_dim), ("control_dim", control_dim)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected a positive int, got {v!r}")
+        if speed is not None and not callable(speed):
+            raise ValueError(f"speed: expected a callable speed(x, u) or None, got {type(speed).__name__}")
+        if position_relative_degree not in (None, 1, 2):
+            raise ValueError(f"position_relative_degree: expected 1, 2 or None, got {position_relative_degree!r}")
+        super().__init__(state_dim, control_dim, dt)
+        self._step, self._speed = step, speed
+        self.position_relative_degree = position_relative_degree
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self._step(x, u)
+
+    def affine_parts(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        x = x.expand(*shape, x.shape[-1])
+        create = torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
+        with torch.enable_grad():
+            ug = u.expand(*shape, u.shape[-1])
+            ug = ug if ug.requires_grad else ug.detach().requires_grad_(True)
+            F = (self._step(x, ug) - x) / self.dt
+            cols = [torch.autograd.grad(F[..., i].sum(), ug, create_graph=create, retain_graph=True, allow_unused=True)[0]
+                    for i in range(self.state_dim)]
+        G = torch.stack([torch.zeros_like(ug) if c is None else c for c in cols], -2)  # (..., n, m)
+        f = F - (G @ ug.unsqueeze(-1)).squeeze(-1)
+        return (f, G) if create else (f.detach(), G.detach())
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return self.affine_parts(x, x.new_zeros(self.control_dim))[0]
+
+    def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
+        return self.affine_parts(x, x.new_zeros(self.control_dim))[1]
+
+    def speed(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if self._speed is not None:
+            return self._speed(x, u)
+        return torch.linalg.vector_norm(u, dim=-1)
+
+
+MODELS = {
+    "unicycle": Unicycle,
+    "single-integrator": SingleIntegrator2D,
+    "double-integrator": DoubleIntegrator2D,
+    "dynamic-unicycle": DynamicUnicycle,
+    "bicycle": KinematicBicycle,
+}
+"""The models a scenario names (its ``"dynamics"`` field), with the keyword parameters of each class."""
+
+
+def make_dynamics(name: str, dt: float, **params) -> ControlAffineDynamics:
+    """The model ``name`` of :data:`MODELS` with time step ``dt`` and its parameters (e.g. ``wheelbase``).
+
+    Raises:
+        ValueError: an unknown name or parameter.
+    """
+    if name not in MODELS:
+        raise ValueError(f"dynamics: must be one of {set(MODELS)}, got {name!r}")
+    cls = MODELS[name]
+    import inspect
+
+    allowed = [p for p in inspect.signature(cls).parameters if p != "dt"]
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise ValueError(f"dynamics {name!r}: unknown parameter(s) {unknown}; valid: {allowed}")
+    return cls(dt=dt, **params)

@@ -68,6 +68,8 @@ class Plant:
         seed: seed of the plant's generator (``None``: drawn from the OS; use :func:`plant_seed` to
             derive it from an episode seed).
         dtype: the dtype states are stepped in (default float64, the runner's bookkeeping precision).
+        u_min, u_max: actuator limits (``m`` numbers, ``+-inf`` for none, or ``None``): the commanded
+            control saturates there before the disturbance is added.
 
     Raises:
         ValueError: an invalid ``disturbance`` or ``seed``.
@@ -79,10 +81,19 @@ class Plant:
         tensor([0.1000, 0.0000, 0.0000], dtype=torch.float64)
     """
 
-    def __init__(self, dynamics, disturbance=0.0, *, seed: int | None = None, dtype: torch.dtype = torch.float64) -> None:
+    def __init__(self, dynamics, disturbance=0.0, *, seed: int | None = None, dtype: torch.dtype = torch.float64,
+                 u_min=None, u_max=None) -> None:
         self.dynamics = dynamics
         m = dynamics.control_dim
         self.disturbance = check_disturbance(disturbance, m)
+        lims = []
+        for name, value, fill in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
+            t = torch.full((m,), fill, dtype=dtype) if value is None else torch.as_tensor(value, dtype=dtype)
+            if t.shape != (m,) or bool(torch.isnan(t).any()):
+                raise ValueError(f"{name}: expected {m} numbers (+-inf allowed) or None, got {value!r}")
+            lims.append(t)
+        self.u_min, self.u_max = lims
+        self.limited = bool(torch.isfinite(self.u_min).any() or torch.isfinite(self.u_max).any())
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise ValueError(f"seed: expected an int or None, got {seed!r}")
         self.dtype = dtype
@@ -107,8 +118,11 @@ class Plant:
         return (eps * self._sigma.to(torch.float64)).to(dtype=like.dtype, device=like.device)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``x' = step(x, u + w)``: ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``; one draw of ``w`` per state."""
+        """``x' = step(sat(u) + w)``: ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``; one draw of ``w`` per state,
+        ``sat`` the clamp to the actuator limits."""
         w = self.noise(tuple(u.shape[:-1]), u)
+        if self.limited:
+            u = torch.minimum(torch.maximum(u, self.u_min.to(u)), self.u_max.to(u))
         return self.dynamics.step(x, u + w)
 
     __call__ = step

@@ -67,8 +67,8 @@ def build_controller(
         name: ``"mppi"`` (:class:`~torch_mppi_cbf.controllers.mppi.MPPI`, Sec. IV-A), ``"shield"``
             (:class:`~torch_mppi_cbf.controllers.shielded.ShieldedMPPI`, Sec. IV-B, eq. ``simple_QP``) or
             ``"mppi-cbf"`` (:class:`~torch_mppi_cbf.controllers.mppi_cbf.MPPICBF`, Algorithm 1).
-        scenario: provides the dynamics (``Unicycle(dt)``), cost (``GoalCost``) and barrier
-            (``CircleObstacles``).
+        scenario: provides the dynamics (its model, the unicycle by default), cost (``GoalCost``), barrier
+            and action limits (``u_min``/``u_max``, when it has them).
         samples: number of samples ``K`` (positive).
         horizon: horizon ``T`` (positive).
         form: chance-constraint form of the safe-distribution program (``"gaussian"`` or ``"paper"``).
@@ -99,6 +99,9 @@ def build_controller(
     else:
         from .controllers.mppi_cbf import MPPICBF as cls
     kwargs: dict[str, Any] = dict(num_samples=samples, horizon=horizon, form=form, backend=backend, seed=seed)
+    for key in ("u_min", "u_max"):  # the scenario's actuator limits
+        if getattr(scenario, key, None) is not None:
+            kwargs[key] = list(getattr(scenario, key))
     if alpha is not None:
         kwargs["alpha"] = alpha
     kwargs.update(options)
@@ -111,7 +114,8 @@ def build_controller(
 def running_cost(scenario: Scenario, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     r"""Eq. ``sim_cost_function`` of the executed steps: ``q_t = 10 ||p_d - p_t||^2 + (v_d - v_t)^2``.
 
-    Closed form for the unicycle (``v = u[..., 0]``), independent of the controllers' cost modules.
+    Closed form with the scenario model's speed (the unicycle's ``v = u[..., 0]``), independent of the
+    controllers' cost modules.
 
     Args:
         scenario: provides ``p_d`` and ``v_d``.
@@ -122,7 +126,8 @@ def running_cost(scenario: Scenario, states: torch.Tensor, actions: torch.Tensor
         ``(S,)`` running costs.
     """
     goal = scenario.goal_tensor(states.dtype, states.device)
-    return W_POS * (goal - states[..., :2]).square().sum(-1) + W_VEL * (scenario.v_des - actions[..., 0]).square()
+    speed = scenario.dynamics().speed(states, actions) if actions.shape[0] else actions.new_zeros(0)
+    return W_POS * (goal - states[..., :2]).square().sum(-1) + W_VEL * (scenario.v_des - speed).square()
 
 
 @dataclass(frozen=True)
@@ -312,7 +317,7 @@ def run_episode(
             on_step(len(actions))
 
     state_t = torch.stack(states)
-    action_t = torch.stack(actions) if actions else torch.zeros(0, 2, dtype=torch.float64)
+    action_t = torch.stack(actions) if actions else torch.zeros(0, scenario.dynamics().control_dim, dtype=torch.float64)
     min_h = scenario.min_barrier(state_t[:, :2])
     step_ms_t = torch.tensor(step_ms, dtype=torch.float64)
     return EpisodeResult(

@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from .dynamics import MODELS, make_dynamics
 from .plant import check_disturbance
 
 __all__ = ["Scenario", "BUILTIN_SCENARIOS", "single", "narrow"]
@@ -76,6 +77,13 @@ class Scenario:
             channel at every step (the paper's ``G dW`` term, :mod:`torch_mppi_cbf.plant`): a number or one
             per channel, finite and ``>= 0``; stored as one float per channel. Default 0, the
             deterministic plant.
+        model: the robot model, JSON key ``"dynamics"``: a name of :data:`~torch_mppi_cbf.dynamics.MODELS`
+            (``"unicycle"``, the default and the paper's; ``"dynamic-unicycle"``, ``"double-integrator"``,
+            ``"bicycle"``, ``"single-integrator"``) or an object ``{"type": name, **parameters}`` (e.g.
+            ``{"type": "bicycle", "wheelbase": 0.4, "speed_state": true}``). The start's length is the
+            model's state dimension. Stored as ``(name, ((parameter, value), ...))``.
+        u_min, u_max: action limits, one number per control channel (JSON ``null`` for no limit in a
+            channel, stored as ``-inf`` / ``inf``), or ``None``. The controllers and the plant respect them.
 
     Sequences are stored as tuples of floats, so a scenario is hashable and compares by value.
 
@@ -99,10 +107,20 @@ class Scenario:
     goal_tolerance: float = 0.1
     max_steps: int = 200
     disturbance: float | tuple[float, ...] = 0.0
+    model: Any = "unicycle"
+    u_min: tuple[float, ...] | None = None
+    u_max: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
-        set_(self, "start", _vector("start", self.start, 3, "[x, y, theta]"))
+        set_(self, "model", _model_spec(self.model))
+        dt = _number("dt", self.dt)
+        if dt <= 0:
+            raise ValueError(f"Scenario field 'dt': expected a number > 0, got {dt!r}")
+        set_(self, "dt", dt)
+        dyn = self.dynamics()
+        n, m = dyn.state_dim, dyn.control_dim
+        set_(self, "start", _vector("start", self.start, n, STATE_NAMES.get(self.model[0], f"(a {n}-state)")))
         set_(self, "goal", _vector("goal", self.goal, 2, "[x, y]"))
         obstacles = self.obstacles
         if isinstance(obstacles, torch.Tensor):
@@ -127,7 +145,16 @@ class Scenario:
         steps = self.max_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"Scenario field 'max_steps': expected a positive integer, got {steps!r}")
-        set_(self, "disturbance", check_disturbance(self.disturbance, 2, name="Scenario field 'disturbance'"))
+        set_(self, "disturbance", check_disturbance(self.disturbance, m, name="Scenario field 'disturbance'"))
+        for name, fill in (("u_min", -math.inf), ("u_max", math.inf)):
+            value = getattr(self, name)
+            if value is not None:
+                if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != m:
+                    raise ValueError(f"Scenario field {name!r}: expected {m} numbers or null (one per control channel), got {value!r}")
+                value = tuple(fill if v is None or v == fill else _number(f"{name}[{i}]", v) for i, v in enumerate(value))
+            set_(self, name, value)
+        if self.u_min is not None and self.u_max is not None and any(a > b for a, b in zip(self.u_min, self.u_max)):
+            raise ValueError(f"Scenario field 'u_min': expected u_min <= u_max per channel, got {self.u_min} and {self.u_max}")
         # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
         # (A start inside one is allowed: the controllers must keep running and report it.)
         gx, gy = self.goal
@@ -154,6 +181,9 @@ class Scenario:
         missing = [k for k in required if k not in data]
         if missing:
             raise ValueError(f"Scenario field {missing[0]!r}: missing (required fields: {required})")
+        data = dict(data)
+        if "dynamics" in data:
+            data["model"] = data.pop("dynamics")
         return cls(**data)
 
     @classmethod
@@ -194,8 +224,8 @@ class Scenario:
 
     @staticmethod
     def field_names() -> list[str]:
-        """The JSON keys, in order."""
-        return [f.name for f in fields(Scenario)]
+        """The JSON keys, in order (the field ``model`` is the key ``"dynamics"``)."""
+        return ["dynamics" if f.name == "model" else f.name for f in fields(Scenario)]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (lists, not tuples); :meth:`from_dict` inverts it exactly."""
@@ -204,6 +234,12 @@ class Scenario:
         d["goal"] = list(self.goal)
         d["obstacles"] = [list(o) for o in self.obstacles]
         d["disturbance"] = list(self.disturbance)
+        name, params = self.model
+        del d["model"]
+        d["dynamics"] = name if not params else {"type": name, **dict(params)}
+        for key in ("u_min", "u_max"):
+            v = getattr(self, key)
+            d[key] = None if v is None else [x if math.isfinite(x) else None for x in v]
         return d
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
@@ -242,10 +278,29 @@ class Scenario:
         return (d2 - obs[:, 2].square()).amin(-1)
 
     def dynamics(self):
-        """The unicycle of Sec. V-A with this scenario's ``dt`` (``Unicycle(dt)``)."""
-        from .dynamics import Unicycle
+        """The robot model (:attr:`model`) with this scenario's ``dt``; by default the unicycle of Sec. V-A."""
+        name, params = self.model
+        return make_dynamics(name, self.dt, **dict(params))
 
-        return Unicycle(dt=self.dt)
+    def with_dynamics(self, model, *, u_min=None, u_max=None) -> Scenario:
+        """The same scene for another robot model: the start keeps its position (and its heading where both
+        models have one); other state entries (speeds) start at 0. ``u_min``/``u_max`` as the fields.
+
+        Example:
+            >>> Scenario.builtin("single").with_dynamics("double-integrator").start
+            (0.0, 0.0, 0.0, 0.0)
+        """
+        spec = _model_spec(model)
+        target = make_dynamics(spec[0], self.dt, **dict(spec[1]))
+        start = [0.0] * target.state_dim
+        start[:2] = self.start[:2]
+        if self.model[0] in HEADED and spec[0] in HEADED:
+            start[2] = self.start[2]
+        d = self.to_dict()
+        d.update(start=start, dynamics=model, u_min=u_min, u_max=u_max)
+        if len(self.disturbance) != target.control_dim:
+            d["disturbance"] = self.disturbance[0]
+        return Scenario.from_dict(d)
 
     def barrier(self):
         """``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2`` (Sec. V-B), in the default dtype."""
@@ -259,13 +314,43 @@ class Scenario:
         scenario's ``disturbance``, its generator seeded by ``seed``."""
         from .plant import Plant
 
-        return Plant(self.dynamics().double(), self.disturbance, seed=seed)
+        return Plant(self.dynamics().double(), self.disturbance, seed=seed, u_min=self.u_min, u_max=self.u_max)
 
     def cost(self):
         """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2``."""
         from .costs import GoalCost
 
         return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des)
+
+
+STATE_NAMES = {
+    "unicycle": "[x, y, theta]",
+    "single-integrator": "[x, y]",
+    "double-integrator": "[x, y, vx, vy]",
+    "dynamic-unicycle": "[x, y, theta, v]",
+}
+HEADED = ("unicycle", "dynamic-unicycle", "bicycle")
+"""Models whose third state entry is the heading."""
+
+
+def _model_spec(value) -> tuple[str, tuple[tuple[str, Any], ...]]:
+    """``"name"``, ``{"type": name, **params}`` or an already normalised ``(name, params)``, validated."""
+    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str):
+        name, params = value[0], dict(value[1])
+    elif isinstance(value, str):
+        name, params = value, {}
+    elif isinstance(value, dict):
+        if "type" not in value:
+            raise ValueError(f"Scenario field 'dynamics': expected a name or an object with a 'type', got {value!r}")
+        params = dict(value)
+        name = params.pop("type")
+    else:
+        raise ValueError(f"Scenario field 'dynamics': expected one of {sorted(MODELS)} or an object {{'type': ...}}, got {value!r}")
+    try:
+        make_dynamics(name, 0.05, **params)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"Scenario field 'dynamics': {exc}") from None
+    return name, tuple(sorted(params.items()))
 
 
 def single() -> Scenario:

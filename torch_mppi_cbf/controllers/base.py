@@ -42,8 +42,18 @@ import torch
 from torch import nn
 
 from ..barriers import Barrier
-from ..conditions import CONDITIONS, RELATIVE_DEGREE, Rows, cbf_rows, chance_margin, check_gain, limit_rows
-from ..costs import CollisionPenalty
+from ..conditions import (
+    CONDITIONS,
+    RELATIVE_DEGREE,
+    LinearClassK,
+    Rows,
+    cbf_rows,
+    chance_margin,
+    check_gain,
+    lie_derivatives,
+    limit_rows,
+)
+from ..costs import CollisionPenalty, FunctionCost
 from ..dynamics import ControlAffineDynamics
 from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS, chance_constant
 
@@ -204,8 +214,13 @@ class SamplingController(nn.Module):
     (module docstring).
 
     Args:
-        dynamics: control-affine model, state ``(n,)``, control ``(m,)``.
-        cost: running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`.
+        dynamics: the model, state ``(n,)``, control ``(m,)``: a :class:`~torch_mppi_cbf.dynamics.ControlAffineDynamics`
+            (the package's models, or :class:`~torch_mppi_cbf.dynamics.FunctionDynamics` around a plain
+            ``step(x, u)`` function).
+        cost: running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a
+            plain function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in
+            :class:`~torch_mppi_cbf.costs.FunctionCost`). Evaluated once on the whole rollout
+            ``(E, K, T, n)``, so it must broadcast over leading dimensions.
         barrier: the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.barriers.Barrier`, ``J`` rows).
         num_samples: ``K``.
         horizon: ``T``.
@@ -298,7 +313,9 @@ class SamplingController(nn.Module):
         if not isinstance(dynamics, ControlAffineDynamics):
             raise ValueError(f"dynamics: expected a ControlAffineDynamics, got {type(dynamics).__name__}")
         if not isinstance(cost, nn.Module):
-            raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics), got {type(cost).__name__}")
+            if not callable(cost):
+                raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics) or a callable fn(x, u), got {type(cost).__name__}")
+            cost = FunctionCost(cost)
         if not isinstance(barrier, Barrier):
             raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
         self.dynamics, self.cost, self.barrier = dynamics, cost, barrier
@@ -467,8 +484,7 @@ class SamplingController(nn.Module):
             return lambda h, x: net(h, x) * h
         if log_gain is None:
             return None
-        k = log_gain.exp()
-        return lambda h, x: k * h
+        return LinearClassK(log_gain.exp())
 
     def extra_repr(self) -> str:
         return (
@@ -701,7 +717,9 @@ class SamplingController(nn.Module):
             return
         with torch.no_grad():
             xs = states.detach()
-            h, _, lgh = self.barrier.lie_derivatives(xs, self.dynamics, self._horizon_times(t, xs, 0))
+            u = self.nominal.reshape(-1, self.horizon, self.control_dim)
+            u = torch.cat((u, u[:, -1:]), 1).reshape(*xs.shape[:1], 1, self.horizon + 1, self.control_dim)
+            h, _, lgh = lie_derivatives(self.barrier, self.dynamics, xs, u, self._horizon_times(t, xs, 0))
             void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1]).all(0)
         if bool(void.any()):
             self._void_checks = 0

@@ -1,0 +1,215 @@
+"""Robot models beyond the kinematic unicycle, the high-order CBF, relative-degree checks, bring-your-own step."""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import pytest
+import torch
+
+from torch_mppi_cbf import MPPI, MPPICBF, CircleObstacles, GoalCost, Scenario, ShieldedMPPI
+from torch_mppi_cbf.conditions import LinearClassK, hocbf_autograd, hocbf_rows, lie_derivatives
+from torch_mppi_cbf.dynamics import (
+    DoubleIntegrator2D,
+    DynamicUnicycle,
+    FunctionDynamics,
+    KinematicBicycle,
+    SingleIntegrator2D,
+    Unicycle,
+    make_dynamics,
+)
+
+D = torch.float64
+
+
+def _rand(*shape, seed=0):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=D)
+
+
+@pytest.mark.parametrize(
+    "dyn, x, u, expected",
+    [
+        (DoubleIntegrator2D(dt=0.1), [1.0, 2.0, 0.5, -1.0], [2.0, -3.0], [1.05, 1.9, 0.7, -1.3]),
+        (DynamicUnicycle(dt=0.1), [1.0, 2.0, math.pi / 2, 2.0], [1.0, 0.5], [1.0, 2.2, math.pi / 2 + 0.05, 2.1]),
+        (KinematicBicycle(dt=0.1, wheelbase=0.5), [0.0, 0.0, 0.0], [2.0, math.atan(0.25)], [0.2, 0.0, 0.1]),
+        (KinematicBicycle(dt=0.1, wheelbase=0.5, speed_state=True), [0.0, 0.0, 0.0, 2.0], [1.0, math.atan(0.25)],
+         [0.2, 0.0, 0.1, 2.1]),
+    ],
+)
+def test_euler_steps_by_hand(dyn, x, u, expected):
+    out = dyn.double().step(torch.tensor(x, dtype=D), torch.tensor(u, dtype=D))
+    torch.testing.assert_close(out, torch.tensor(expected, dtype=D), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dyn", [DoubleIntegrator2D(), DynamicUnicycle(), Unicycle(), SingleIntegrator2D()])
+def test_control_affine_models_f_G_step_and_drift_jacobian(dyn):
+    n, m = dyn.state_dim, dyn.control_dim
+    x, u = _rand(7, n), _rand(7, m, seed=1)
+    # the (possibly hand-written) step is the Euler step of f + G u
+    torch.testing.assert_close(dyn.step(x, u), x + (dyn.f(x) + (dyn.G(x) @ u.unsqueeze(-1)).squeeze(-1)) * dyn.dt)
+    # analytic drift Jacobian against autograd (the base class's) and central differences
+    auto = type(dyn).__mro__[1].drift_jacobian(dyn, x) if type(dyn).drift_jacobian is not Unicycle.drift_jacobian else None
+    ref = torch.func.vmap(torch.func.jacrev(dyn.f))(x)
+    torch.testing.assert_close(dyn.drift_jacobian(x), ref)
+    if auto is not None:
+        torch.testing.assert_close(auto, ref)
+    e = 1e-6
+    fd = torch.stack([(dyn.f(x + e * torch.eye(n, dtype=D)[i]) - dyn.f(x - e * torch.eye(n, dtype=D)[i])) / (2 * e)
+                      for i in range(n)], -1)
+    torch.testing.assert_close(dyn.drift_jacobian(x), fd, rtol=1e-6, atol=1e-8)
+    assert dyn.speed(x, u).shape == (7,)
+
+
+@pytest.mark.parametrize("speed_state", [False, True])
+def test_bicycle_linearisation_is_the_jacobian_around_the_control(speed_state):
+    dyn = KinematicBicycle(wheelbase=0.4, speed_state=speed_state).double()
+    n = dyn.state_dim
+    x, u = _rand(6, n), 0.4 * _rand(6, 2, seed=2)
+    x[:, 3:] = x[:, 3:].abs() + 0.5
+    f, G = dyn.affine_parts(x, u)
+    F = lambda uu: dyn.rate(x, uu)  # noqa: E731
+    torch.testing.assert_close(f + (G @ u.unsqueeze(-1)).squeeze(-1), F(u))  # exact at u
+    e = 1e-6
+    fd = torch.stack([(F(u + e * torch.eye(2, dtype=D)[k]) - F(u - e * torch.eye(2, dtype=D)[k])) / (2 * e) for k in range(2)], -1)
+    torch.testing.assert_close(G, fd, rtol=1e-6, atol=1e-8)
+    assert dyn.position_relative_degree == (2 if speed_state else 1) and not dyn.control_affine
+    # a step function wrapper linearises the same way by autograd
+    wrapped = FunctionDynamics(dyn.step, n, 2, dyn.dt)
+    f2, G2 = wrapped.affine_parts(x, u)
+    torch.testing.assert_close(G2, G)
+    torch.testing.assert_close(f2, f)
+
+
+def test_function_dynamics_of_a_control_affine_model_is_exact():
+    dyn = DynamicUnicycle().double()
+    wrapped = FunctionDynamics(dyn.step, 4, 2, dyn.dt, speed=dyn.speed)
+    x = _rand(5, 4)
+    for u in (torch.zeros(5, 2, dtype=D), _rand(5, 2, seed=3)):
+        f, G = wrapped.affine_parts(x, u)
+        torch.testing.assert_close(f, dyn.f(x))
+        torch.testing.assert_close(G, dyn.G(x))
+    with pytest.raises(ValueError, match="step: expected a callable"):
+        FunctionDynamics(None, 4, 2, 0.05)
+    with pytest.raises(ValueError, match="position_relative_degree"):
+        FunctionDynamics(dyn.step, 4, 2, 0.05, position_relative_degree=3)
+
+
+@pytest.mark.parametrize("dyn", [DoubleIntegrator2D(), DynamicUnicycle()])
+@pytest.mark.parametrize("moving", [False, True])
+def test_hocbf_analytic_terms_match_autograd_and_finite_differences(dyn, moving):
+    dyn = dyn.double()
+    vel = [[0.3, -0.2], [0.0, 0.5]] if moving else None
+    obs = CircleObstacles([[1.0, 0.5], [-0.5, 2.0]], [0.3, 0.6], velocities=vel).double()
+    n = dyn.state_dim
+    x, t, u = _rand(5, n), torch.rand(5, dtype=D), _rand(5, 2, seed=4)
+    k1 = torch.tensor(1.7, dtype=D)
+    analytic = obs.hocbf_terms(x, dyn, t, k1)
+    auto = hocbf_autograd(obs, dyn, x, u, t, LinearClassK(k1))
+    for a, b in zip(analytic, auto):
+        torch.testing.assert_close(a, b)
+    # psi_1 along the flow: d/ds psi_1(x + s (f + G u), t + s) at s = 0 equals drift + L_g psi_1 u
+    h, psi, drift, lg = analytic
+    xdot = dyn.f(x) + (dyn.G(x) @ u.unsqueeze(-1)).squeeze(-1)
+    e = 1e-6
+    psi_at = lambda s: obs.hocbf_terms(x + s * xdot, dyn, t + s, k1)[1]  # noqa: E731
+    fd = (psi_at(e) - psi_at(-e)) / (2 * e)
+    torch.testing.assert_close(drift + (lg @ u.unsqueeze(-1)).squeeze(-1), fd, rtol=1e-6, atol=1e-6)
+    # psi_1 = dh/dt + L_f h + k1 h, and h is relative degree two (L_g h = 0)
+    h2, lfh, lgh = obs.lie_derivatives(x, dyn, t)
+    torch.testing.assert_close(psi, lfh + k1 * h2)
+    assert float(lgh.abs().max()) == 0.0
+    # the rows: A = L_g psi_1, b = -alpha2 psi_1 - drift - A u
+    A, b, _ = hocbf_rows(obs, dyn, x, u, t, LinearClassK(k1), LinearClassK(torch.tensor(2.5, dtype=D)))
+    torch.testing.assert_close(A, lg)
+    torch.testing.assert_close(b, -2.5 * psi - drift - (lg @ u.unsqueeze(-1)).squeeze(-1))
+    assert float(A.abs().min()) > 0  # the second-order rows are not void
+
+
+def test_relative_degree_two_with_a_first_order_condition_is_an_error():
+    obs = CircleObstacles([[1.0, 0.0]], [0.3])
+    for dyn in (DoubleIntegrator2D(), DynamicUnicycle(), KinematicBicycle(speed_state=True)):
+        for cls in (MPPICBF, ShieldedMPPI):
+            with pytest.raises(ValueError, match=r"barrier: rows 0\.\.0 have L_g h = 0 .* Use condition='hocbf'"):
+                cls(dyn, GoalCost([2.0, 0.0]), obs)
+        MPPI(dyn, GoalCost([2.0, 0.0]), obs)  # MPPI only penalises collisions: fine
+        MPPICBF(dyn, GoalCost([2.0, 0.0]), obs, condition="hocbf")
+    with pytest.raises(ValueError, match="condition: 'hocbf' needs relative degree two"):
+        MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, condition="hocbf")
+    with pytest.raises(ValueError, match="alpha2: only used with condition='hocbf'"):
+        MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, alpha2=2.0)
+
+
+def test_void_rows_of_an_unknown_model_warn_once():
+    """A double integrator given as a plain step function: the structure is unknown, the rollout shows
+    L_g h = 0 at every state, the controller warns once (naming the row and the hocbf condition)."""
+    di = DoubleIntegrator2D()
+    user = FunctionDynamics(di.step, 4, 2, di.dt, speed=di.speed)
+    ctrl = MPPICBF(user, GoalCost([2.0, 0.0]), CircleObstacles([[1.0, 0.0]], [0.3]), num_samples=8, horizon=4, seed=0)
+    x = torch.tensor([0.0, 0.0, 1.0, 0.0])
+    with pytest.warns(RuntimeWarning, match=r"barrier row\(s\) \[0\] have L_g h = 0 .*condition='hocbf'"):
+        ctrl(x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ctrl(x)  # once
+    # with the high-order condition the same user model gets real rows (autograd second derivatives)
+    hocbf = MPPICBF(user, GoalCost([2.0, 0.0]), CircleObstacles([[1.0, 0.0]], [0.3]), num_samples=8, horizon=4,
+                    seed=0, condition="hocbf")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hocbf(x)
+    ref = MPPICBF(di, GoalCost([2.0, 0.0]), CircleObstacles([[1.0, 0.0]], [0.3]), num_samples=8, horizon=4,
+                  seed=0, condition="hocbf")
+    first = hocbf.last.action
+    torch.testing.assert_close(first, ref(x), rtol=1e-4, atol=1e-5)  # autograd vs analytic circles, same draws
+
+
+@pytest.mark.parametrize("name", ["double-integrator", "dynamic-unicycle"])
+def test_hocbf_controllers_keep_the_double_integrator_out_of_the_obstacle(name):
+    """Heading at v = 1.5 straight at an obstacle 0.8 m ahead (braking distance 0.56 m at |a| <= 2, and
+    psi_1(x_0) = 2 d.v + alpha_1 h > 0 with alpha_1 = 4): MPPI-CBF and the shield with the high-order
+    condition stay outside (h >= 0) for 30 steps; the first-order condition could not even be constructed."""
+    sc = Scenario(start=(0.0, 0.0, 0.0, 0.0), goal=(3.0, 0.0), obstacles=[(1.2, 0.0, 0.4)], model=name,
+                  u_min=[-2.0, -2.0], u_max=[2.0, 2.0])
+    dyn = sc.dynamics()
+    x0 = torch.tensor([0.0, 0.0, 1.5, 0.0] if name == "double-integrator" else [0.0, 0.0, 0.0, 1.5])
+    for cls in (MPPICBF, ShieldedMPPI):
+        ctrl = cls(dyn, sc.cost(), sc.barrier(), num_samples=32, horizon=8, seed=0, condition="hocbf",
+                   u_min=sc.u_min, u_max=sc.u_max, noise_sigma=0.25 * torch.eye(2), alpha=4.0, alpha2=4.0)
+        x, hmin = x0.clone(), math.inf
+        for _ in range(30):
+            u = ctrl(x)
+            assert bool((u.abs() <= 2.0 + 1e-6).all())
+            x = dyn.step(x, u.detach())
+            hmin = min(hmin, float(sc.min_barrier(x[:2])))
+        assert hmin >= 0.0, (cls.__name__, hmin)
+
+
+def test_scenario_dynamics_and_limits_fields(tmp_path):
+    sc = Scenario(start=(0, 0, 0.3, 1.0), goal=(4, 4), obstacles=[(2, 2, 0.5)],
+                  model={"type": "dynamic-unicycle"}, u_min=[-2, None], u_max=[2, 1.5])
+    assert sc.model == ("dynamic-unicycle", ()) and sc.u_min == (-2.0, -math.inf)
+    d = sc.to_dict()
+    assert d["dynamics"] == "dynamic-unicycle" and d["u_min"] == [-2.0, None]
+    path = tmp_path / "s.json"
+    sc.to_json(path)
+    assert Scenario.from_json(path) == sc and json.loads(path.read_text())["u_max"] == [2.0, 1.5]
+    bike = Scenario.from_dict({**d, "start": [0, 0, 0], "dynamics": {"type": "bicycle", "wheelbase": 0.3}, "u_min": None,
+                               "u_max": None})
+    assert isinstance(bike.dynamics(), KinematicBicycle) and bike.dynamics().wheelbase == 0.3
+    assert isinstance(make_dynamics("double-integrator", 0.1), DoubleIntegrator2D)
+    for data, match in [
+        ({**d, "start": [0, 0, 0]}, r"'start': expected 4 numbers \[x, y, theta, v\]"),
+        ({**d, "dynamics": "hovercraft"}, "Scenario field 'dynamics': dynamics: must be one of"),
+        ({**d, "dynamics": {"type": "bicycle", "mass": 3}}, r"unknown parameter\(s\) \['mass'\]"),
+        ({**d, "u_min": [0, 0, 0]}, "Scenario field 'u_min': expected 2 numbers or null"),
+        ({**d, "u_min": [3, 0]}, "expected u_min <= u_max"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            Scenario.from_dict(data)
+    di = Scenario.builtin("narrow").with_dynamics("double-integrator", u_min=[-2, -2], u_max=[2, 2])
+    assert di.start == (0.0, 0.0, 0.0, 0.0) and di.obstacles == Scenario.builtin("narrow").obstacles
+    plant = di.plant(seed=0)
+    x = plant.step(torch.zeros(4, dtype=D), torch.tensor([5.0, -5.0], dtype=D))  # saturates at +-2
+    torch.testing.assert_close(x, torch.tensor([0.0, 0.0, 0.1, -0.1], dtype=D))
