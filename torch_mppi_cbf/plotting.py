@@ -36,7 +36,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Ellipse, Patch, Polygon  # noqa: E402
 
 from .runner import EpisodeResult  # noqa: E402
-from .scenarios import Box, Obstacle, Scenario, Wall  # noqa: E402
+from .scenarios import HEADED, Box, Obstacle, Scenario, Wall  # noqa: E402
 from .scenarios import Circle as CircleObstacle  # noqa: E402
 from .scenarios import Ellipse as EllipseObstacle  # noqa: E402
 
@@ -322,7 +322,8 @@ def plot_animation(
     dpi: int = 72,
 ) -> str:
     """One episode as an animated GIF (matplotlib's ``PillowWriter``): frame ``k`` shows the executed path
-    up to state ``k``, the robot there (with its heading for a unicycle state) and every moving obstacle
+    up to state ``k``, the robot there (with its heading, ``x[2]``, for the scenario's models that have one,
+    :data:`~torch_mppi_cbf.scenarios.HEADED`) and every moving obstacle
     at time ``k dt``; the whole path is drawn faintly, and the static obstacles as in :func:`draw_scenario`.
     The view is the scene at ``t = 0`` and the path, grown by twice the size of the largest moving obstacle.
 
@@ -377,8 +378,9 @@ def plot_animation(
         ax.plot(track[:, 0], track[:, 1], linestyle="--", color="tab:red", linewidth=1.0, zorder=2)
     (trail,) = ax.plot([], [], color="tab:orange", linewidth=1.5, zorder=3)
     (robot,) = ax.plot([], [], marker="o", color="tab:orange", markeredgecolor="black", linestyle="none", zorder=5)
+    headed = scenario.model[0] in HEADED and states.shape[1] >= 3
     heading = ax.quiver([states[0, 0]], [states[0, 1]], [1.0], [0.0], color="black", angles="xy", scale_units="xy",
-                        scale=2.0, width=0.006, zorder=6, visible=states.shape[1] >= 3)  # 0.5 m long
+                        scale=2.0, width=0.006, zorder=6, visible=headed)  # 0.5 m long
     ax.legend(fontsize="small", loc="best")
 
     def draw(k: int):
@@ -387,7 +389,7 @@ def plot_animation(
         trail.set_data(states[: k + 1, 0], states[: k + 1, 1])
         robot.set_data(states[k : k + 1, 0], states[k : k + 1, 1])
         heading.set_offsets(states[k : k + 1, :2])
-        if states.shape[1] >= 3:
+        if headed:
             heading.set_UVC(np.cos(states[k, 2]), np.sin(states[k, 2]))
         ax.set_title(f"{title}{', ' if title else ''}t = {k * dt:.2f} s")
 

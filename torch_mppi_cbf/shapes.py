@@ -417,7 +417,11 @@ class EllipseObstacles(_Rotated):
 class _Union(BarrierUnion):
     # BarrierUnion.lie_derivatives broadcasts the parts' full shapes, J included, which fails for two parts
     # with different J > 1 (e.g. 3 circles and 2 walls); this broadcasts the leading dimensions only.
-    # To be removed once barriers.BarrierUnion does the same.
+    # To be removed once barriers.BarrierUnion does the same (and says it is position_only when its parts are).
+    @property
+    def position_only(self) -> bool:
+        return all(p.position_only for p in self.parts)
+
     def lie_derivatives(self, x, dynamics, t=None):
         hs, fs, gs = zip(*(b.lie_derivatives(x, dynamics, t) for b in self.parts))
         lead = torch.broadcast_shapes(*(h.shape[:-1] for h in hs))
