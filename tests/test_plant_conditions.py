@@ -178,3 +178,19 @@ def test_controller_clock_and_time_argument():
     assert not torch.allclose(ua, ub)
     with pytest.raises(ValueError, match="t: expected a finite time"):
         a(x, t=float("inf"))
+
+
+def test_hocbf_autograd_of_a_moving_autograd_barrier_matches_the_analytic_circles():
+    """The default partial_t keeps the graph to t, so the high-order rows of a barrier known only by
+    its forward contain d^2 h / dt^2 (here 2 ||v_o||^2): the autograd path equals the analytic circles."""
+    from torch_mppi_cbf.conditions import LinearClassK, hocbf_autograd
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    args = ([[1.0, 0.5], [-0.5, 2.0]], [0.3, 0.6], [[0.4, -0.2], [0.0, 1.0]])
+    dyn = DoubleIntegrator2D().double()
+    x, u, t = torch.randn(6, 4, dtype=D), torch.randn(6, 2, dtype=D), torch.rand(6, dtype=D)
+    k = LinearClassK(torch.tensor(1.3, dtype=D))
+    ref = CircleObstacles(*args[:2], velocities=args[2]).double().hocbf_terms(x, dyn, t, k.gain)
+    got = hocbf_autograd(_AutogradCircle(*args), dyn, x, u, t, k)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b)

@@ -244,13 +244,16 @@ def test_union_of_kinds_stacks_rows():
     assert union([single]) is single
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="barriers.BarrierUnion.lie_derivatives broadcasts the full row shapes (J included): "
-                   "parts with different J > 1 fail; shapes.union works around it (see shapes._Union)")
 def test_barrier_union_lie_derivatives_with_parts_of_different_sizes():
-    u = BarrierUnion([p.double() for p in _mixed_parts()])
+    parts = [p.double() for p in _mixed_parts()]
+    u = BarrierUnion(parts)
     x, t = _states(5)
-    u.lie_derivatives(x, Unicycle().double(), t)
+    got = u.lie_derivatives(x, Unicycle().double(), t)
+    each = [p.lie_derivatives(x, Unicycle().double(), t) for p in parts]
+    for k in range(3):
+        ref = torch.cat([e[k].expand(*x.shape[:-1], *e[k].shape[-(2 if k == 2 else 1):]) for e in each], -2 if k == 2 else -1)
+        torch.testing.assert_close(got[k], ref)
+    assert u.position_only and len({p.num_constraints for p in parts}) > 1
 
 
 @pytest.mark.parametrize(

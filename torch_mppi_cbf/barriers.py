@@ -130,7 +130,8 @@ class Barrier(nn.Module):
         tt = as_time(t, x).expand(x.shape[:-1])
         create_graph = torch.is_grad_enabled() and (x.requires_grad or tt.requires_grad)
         with torch.enable_grad():
-            tg = tt.detach().clone().requires_grad_(True)
+            # keep a caller's graph to t (the high-order CBF differentiates dh/dt again in t)
+            tg = tt if tt.requires_grad else tt.detach().clone().requires_grad_(True)
             h = self(x, tg)
             rows = [
                 torch.autograd.grad(h[..., j].sum(), tg, create_graph=create_graph, retain_graph=True)[0]
@@ -364,6 +365,11 @@ class BarrierUnion(Barrier):
     def batch_shape(self) -> tuple[int, ...]:
         return self.parts[0].batch_shape
 
+    @property
+    def position_only(self) -> bool:
+        """Every part depends on the position only (then the union does)."""
+        return all(p.position_only for p in self.parts)
+
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
         return torch.cat([b(x, t) for b in self.parts], -1)
 
@@ -376,9 +382,9 @@ class BarrierUnion(Barrier):
 
     def lie_derivatives(self, x, dynamics, t=None):
         hs, fs, gs = zip(*(b.lie_derivatives(x, dynamics, t) for b in self.parts))
-        shape = torch.broadcast_shapes(*(h.shape for h in hs))
+        lead = torch.broadcast_shapes(*(h.shape[:-1] for h in hs))  # the leading dims only: parts differ in J
         return (
-            torch.cat([h.expand(shape[:-1] + h.shape[-1:]) for h in hs], -1),
-            torch.cat([f.expand(shape[:-1] + f.shape[-1:]) for f in fs], -1),
-            torch.cat([g.expand(shape[:-1] + g.shape[-2:]) for g in gs], -2),
+            torch.cat([h.expand(*lead, h.shape[-1]) for h in hs], -1),
+            torch.cat([f.expand(*lead, f.shape[-1]) for f in fs], -1),
+            torch.cat([g.expand(*lead, *g.shape[-2:]) for g in gs], -2),
         )

@@ -414,24 +414,6 @@ class EllipseObstacles(_Rotated):
         return (wl * local).sum(-1) - ab.prod(-1), _world(2.0 * wl, R)
 
 
-class _Union(BarrierUnion):
-    # BarrierUnion.lie_derivatives broadcasts the parts' full shapes, J included, which fails for two parts
-    # with different J > 1 (e.g. 3 circles and 2 walls); this broadcasts the leading dimensions only.
-    # To be removed once barriers.BarrierUnion does the same (and says it is position_only when its parts are).
-    @property
-    def position_only(self) -> bool:
-        return all(p.position_only for p in self.parts)
-
-    def lie_derivatives(self, x, dynamics, t=None):
-        hs, fs, gs = zip(*(b.lie_derivatives(x, dynamics, t) for b in self.parts))
-        lead = torch.broadcast_shapes(*(h.shape[:-1] for h in hs))
-        return (
-            torch.cat([h.expand(*lead, h.shape[-1]) for h in hs], -1),
-            torch.cat([f.expand(*lead, f.shape[-1]) for f in fs], -1),
-            torch.cat([g.expand(*lead, *g.shape[-2:]) for g in gs], -2),
-        )
-
-
 def union(barriers) -> Barrier:
     """One barrier from several (rows stacked, :class:`~torch_mppi_cbf.barriers.BarrierUnion`); a single part
     is returned as it is.
@@ -447,4 +429,4 @@ def union(barriers) -> Barrier:
     barriers = list(barriers)
     if len(barriers) == 1 and isinstance(barriers[0], Barrier):
         return barriers[0]
-    return _Union(barriers)
+    return BarrierUnion(barriers)
