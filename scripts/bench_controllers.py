@@ -23,12 +23,12 @@ from pathlib import Path
 import torch
 
 from torch_mppi_cbf.barriers import CircleObstacles
-from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
-CONTROLLERS = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF}
+CONTROLLERS = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF, "filtered": FilteredMPPI}
 
 
 def narrow() -> CircleObstacles:

@@ -3,7 +3,7 @@
 The public API: the safe-distribution program (:func:`solve_safe_distribution`,
 :class:`SafeDistributionLayer`), the building blocks (dynamics, barriers, the CBF condition rows, costs,
 the executed :class:`Plant`), the three controllers of the paper (:class:`MPPI`, :class:`ShieldedMPPI`,
-:class:`MPPICBF`), and the scenario runner used by the command line ``torch-mppi-cbf``.
+:class:`MPPICBF`), MPPI over CBF-filtered rollouts (:class:`FilteredMPPI`), and the scenario runner used by the command line ``torch-mppi-cbf``.
 """
 
 from .barriers import Barrier as Barrier, BarrierUnion as BarrierUnion, CircleObstacles as CircleObstacles
@@ -12,6 +12,7 @@ from .controllers import (
     MPPI as MPPI,
     MPPICBF as MPPICBF,
     Diagnostics as Diagnostics,
+    FilteredMPPI as FilteredMPPI,
     ShieldedMPPI as ShieldedMPPI,
 )
 from .costs import CollisionPenalty as CollisionPenalty, GoalCost as GoalCost

@@ -1,7 +1,8 @@
 r"""Closed-loop episodes: build a controller for a :class:`~torch_mppi_cbf.scenarios.Scenario` and run it.
 
-:func:`build_controller` maps a name (``"mppi"``, ``"shield"``, ``"mppi-cbf"``) to the controller of the
-paper's Sec. IV-A, IV-B or IV-C with the scenario's dynamics, cost and barrier. :func:`run_episode`
+:func:`build_controller` maps a name (``"mppi"``, ``"shield"``, ``"mppi-cbf"``, ``"filtered"``) to the controller
+of the paper's Sec. IV-A, IV-B or IV-C, or to MPPI over CBF-filtered rollouts, with the scenario's dynamics,
+cost and barrier. :func:`run_episode`
 applies it in closed loop to the simulated unicycle (Euler step of eq. ``dynamics``) and returns an
 :class:`EpisodeResult` with the executed trajectory and the per-step diagnostics the experiments of
 Sec. V report (running cost eq. ``sim_cost_function``, barrier margin, safe-sample fraction, ESS,
@@ -33,8 +34,9 @@ __all__ = [
     "running_cost",
 ]
 
-CONTROLLERS = ("mppi", "shield", "mppi-cbf")
-"""Controller names: MPPI (Sec. IV-A), shielded MPPI (Sec. IV-B), MPPI-CBF (Sec. IV-C, Algorithm 1)."""
+CONTROLLERS = ("mppi", "shield", "mppi-cbf", "filtered")
+"""Controller names: MPPI (Sec. IV-A), shielded MPPI (Sec. IV-B), MPPI-CBF (Sec. IV-C, Algorithm 1), MPPI over
+CBF-filtered rollouts (Guaranteed-Safe MPPI style)."""
 
 W_POS = 10.0
 W_VEL = 1.0
@@ -66,7 +68,8 @@ def build_controller(
     Args:
         name: ``"mppi"`` (:class:`~torch_mppi_cbf.controllers.mppi.MPPI`, Sec. IV-A), ``"shield"``
             (:class:`~torch_mppi_cbf.controllers.shielded.ShieldedMPPI`, Sec. IV-B, eq. ``simple_QP``) or
-            ``"mppi-cbf"`` (:class:`~torch_mppi_cbf.controllers.mppi_cbf.MPPICBF`, Algorithm 1).
+            ``"mppi-cbf"`` (:class:`~torch_mppi_cbf.controllers.mppi_cbf.MPPICBF`, Algorithm 1) or ``"filtered"``
+            (:class:`~torch_mppi_cbf.controllers.filtered.FilteredMPPI`, per-sample CBF-filtered rollouts).
         scenario: provides the dynamics (``Unicycle(dt)``), cost (``GoalCost``) and barrier
             (``CircleObstacles``).
         samples: number of samples ``K`` (positive).
@@ -96,8 +99,10 @@ def build_controller(
         from .controllers.mppi import MPPI as cls
     elif name == "shield":
         from .controllers.shielded import ShieldedMPPI as cls
-    else:
+    elif name == "mppi-cbf":
         from .controllers.mppi_cbf import MPPICBF as cls
+    else:
+        from .controllers.filtered import FilteredMPPI as cls
     kwargs: dict[str, Any] = dict(num_samples=samples, horizon=horizon, form=form, backend=backend, seed=seed)
     if alpha is not None:
         kwargs["alpha"] = alpha

@@ -1,4 +1,5 @@
-"""Sampling-based controllers of the paper: MPPI (Sec. IV-A), shielded MPPI (Sec. IV-B), MPPI-CBF (Sec. IV-C)."""
+"""Sampling-based controllers of the paper: MPPI (Sec. IV-A), shielded MPPI (Sec. IV-B), MPPI-CBF (Sec. IV-C); and
+MPPI over per-sample CBF-filtered rollouts (Guaranteed-Safe MPPI style)."""
 
 from .base import (
     CONDITIONS as CONDITIONS,
@@ -8,6 +9,7 @@ from .base import (
     Diagnostics as Diagnostics,
     SamplingController as SamplingController,
 )
+from .filtered import FilteredMPPI as FilteredMPPI, min_norm_correction as min_norm_correction
 from .mppi import MPPI as MPPI
 from .mppi_cbf import MPPICBF as MPPICBF
 from .shielded import ShieldedMPPI as ShieldedMPPI, project_halfspaces as project_halfspaces

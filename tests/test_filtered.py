@@ -1,0 +1,316 @@
+"""FilteredMPPI (per-sample CBF-filtered rollouts) and its exact projection min_norm_correction."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+
+from torch_mppi_cbf import FilteredMPPI as TopLevelFilteredMPPI
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, FilteredMPPI, min_norm_correction
+from torch_mppi_cbf.controllers.filtered import FALLBACK_SHARE
+from torch_mppi_cbf.costs import GoalCost
+from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.projection import project_halfspaces
+from torch_mppi_cbf.runner import CONTROLLERS, build_controller, run_episode
+from torch_mppi_cbf.safe_distribution import Status
+from torch_mppi_cbf.scenarios import Scenario
+
+D = torch.float64
+NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)])  # h = 0.27, heading straight at the obstacle
+
+
+def _make(cls=FilteredMPPI, K=32, T=8, barrier=None, dyn=None, **kw):
+    barrier = barrier or CircleObstacles([[2.2, 2.0]], [0.5])  # fresh: .double() converts modules in place
+    return cls(dyn or Unicycle(), GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw)
+
+
+def _qp(A: np.ndarray, r: np.ndarray):
+    """Per-instance reference: ``min ||d||^2 s.t. A d >= r`` (cvxpy, Clarabel); ``None`` if infeasible."""
+    d = cp.Variable(A.shape[1])
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(d)), [A @ d >= r])
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    return d.value if prob.status == cp.OPTIMAL else None
+
+
+def _random_rows(gen, E, J, m, parallel=0, duplicate=0, contradict=0):
+    """Rows around a feasible point ``z0`` (``0`` often infeasible); the first ``parallel`` instances act on the
+    first input only (unicycle-like), the last ``duplicate`` repeat a row scaled, and instances
+    ``parallel .. parallel + contradict`` get two opposite rows ``a d >= 1``, ``-a d >= 1`` (infeasible)."""
+    A = torch.randn(E, J, m, generator=gen, dtype=D)
+    A[:parallel, :, 1:] = 0.0
+    z0 = 3.0 * torch.randn(E, m, 1, generator=gen, dtype=D)
+    r = (A @ z0).squeeze(-1) - 0.5 * torch.rand(E, J, generator=gen, dtype=D)
+    if J > 1 and duplicate:
+        A[-duplicate:, 1], r[-duplicate:, 1] = 3.0 * A[-duplicate:, 0], 3.0 * r[-duplicate:, 0]
+    if J > 1 and contradict:
+        bad = slice(parallel, parallel + contradict)
+        A[bad, 1], r[bad, :2] = -A[bad, 0], 1.0
+    return A, r
+
+
+@pytest.mark.parametrize("m, J", [(2, 1), (2, 2), (2, 3), (2, 6), (2, 12), (3, 4), (1, 5)])
+def test_min_norm_correction_matches_a_per_instance_qp(m, J):
+    gen = torch.Generator().manual_seed(10 * m + J)
+    E = 24
+    A, r = _random_rows(gen, E, J, m, parallel=6 if m > 1 else 0, duplicate=4, contradict=3)
+    d, feasible, exact = min_norm_correction(A, r)
+    assert bool(exact.all()) and bool(torch.isfinite(d).all())
+    active = infeasible = 0
+    for e in range(E):
+        ref = _qp(A[e].numpy(), r[e].numpy())
+        if ref is None:
+            infeasible += 1
+            assert not bool(feasible[e])  # reported, and the point is one of the candidates (finite)
+            continue
+        assert bool(feasible[e])
+        np.testing.assert_allclose(d[e].numpy(), ref, atol=1e-6)
+        active += int(np.linalg.norm(ref) > 1e-6)
+    assert active >= E // 6  # many instances need a real correction (not d = 0)
+    assert infeasible == (3 if J > 1 else 0)  # exactly the contradictory instances
+
+
+def test_infeasible_instances_are_reported_and_least_violating_among_candidates():
+    # 1: x >= 1 and x <= -1 contradict (y >= 0.5 does not): d = 0 leaves 1 + 1 + 0.25 in squared violations,
+    #    each facet point 4, so 0 is returned. 2: x >= 3 and x <= 2.8: the facet points x = 3 or x = 2.8
+    #    (0.2^2) beat 0 (3^2), and y >= 0 holds there.
+    A = torch.tensor([[[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]], dtype=D).repeat(2, 1, 1)
+    r = torch.tensor([[1.0, 1.0, 0.5], [3.0, -2.8, 0.0]], dtype=D)
+    d, feasible, exact = min_norm_correction(A, r)
+    assert not bool(feasible.any()) and bool(exact.all())
+    torch.testing.assert_close(d[0], torch.zeros(2, dtype=D))
+    assert min(abs(float(d[1, 0]) - 3.0), abs(float(d[1, 0]) - 2.8)) < 1e-12 and abs(float(d[1, 1])) < 1e-12
+
+
+def test_min_norm_correction_agrees_with_project_halfspaces_and_skips_void_rows():
+    gen = torch.Generator().manual_seed(3)
+    A, r = _random_rows(gen, 64, 5, 2, parallel=8)
+    d, feasible, _ = min_norm_correction(A, r)
+    d_ref, viol = project_halfspaces(A, r)
+    ok = viol.amax(-1) < 1e-9
+    assert bool((feasible == ok).all()) and int(ok.sum()) > 32
+    torch.testing.assert_close(d[ok], d_ref[ok], atol=1e-8, rtol=0)
+    # a zero row (L_g h = 0) and a flagged one are skipped: no NaN, the rest is solved as without them
+    A2, r2 = A.clone(), r.clone()
+    A2[:, 0], r2[:, 0] = 0.0, 1.0
+    void = torch.zeros(64, 5, dtype=torch.bool)
+    void[:, 1] = True
+    d2, feasible2, _ = min_norm_correction(A2, r2, void)
+    d3, feasible3, _ = min_norm_correction(A[:, 2:], r[:, 2:])
+    assert bool(torch.isfinite(d2).all()) and bool((feasible2 == feasible3).all())
+    torch.testing.assert_close(d2, d3)
+
+
+def test_screening_is_exact_where_certified_and_reports_the_rest():
+    gen = torch.Generator().manual_seed(4)
+    B = 256
+    A, r = _random_rows(gen, B, 20, 2)
+    r = r - 3.0 * torch.rand(B, 20, generator=gen, dtype=D)  # many rows far from binding
+    d_full, ok_full, _ = min_norm_correction(A, r)
+    assert int(ok_full.sum()) > B // 2
+    for k in (1, 3):
+        d, ok, exact = min_norm_correction(A, r, screen=k)
+        both = exact & ok_full
+        torch.testing.assert_close(d[both], d_full[both], atol=1e-9, rtol=0)
+        assert bool((ok[ok_full]).all())  # a relaxation of a feasible problem is feasible
+    # One screened row, by hand: the closed form on the row of largest r_j / ||a_j||, certified iff it
+    # satisfies every row. Only ceil(B / FALLBACK_SHARE) uncertified instances are re-solved on all rows;
+    # the others are reported (exact False) and are not the optimum.
+    n = A.norm(dim=-1)
+    top = (r / n).argmax(-1)
+    a, rt = A[torch.arange(B), top], r[torch.arange(B), top]
+    d1 = (rt.clamp_min(0.0) / a.square().sum(-1))[:, None] * a
+    uncertified = ((r - (A @ d1.unsqueeze(-1)).squeeze(-1)) > 1e-9 * (1 + r.abs())).any(-1)
+    budget = math.ceil(B / FALLBACK_SHARE)
+    assert int(uncertified.sum()) > budget  # the budget is exceeded in this batch
+    d, _, exact = min_norm_correction(A, r, screen=1)
+    assert int((~exact).sum()) == int(uncertified.sum()) - budget
+    assert bool(uncertified[~exact].all())
+    torch.testing.assert_close(d[~exact], d1[~exact])
+    lost = ~exact & ok_full
+    assert int(lost.sum()) > 0 and float((d[lost] - d_full[lost]).norm(dim=-1).min()) > 1e-6
+
+
+def test_one_row_closed_form_of_the_paper():
+    # Single integrator: L_g h = 2 (p - o)^T, general rows. At the first horizon step all samples share x0, so
+    # each filtered control is v + max(0, -(L_g h v + alpha h)) L_g h^T / ||L_g h||^2 with v = U_0 + L eps_0.
+    dyn, obs = SingleIntegrator2D(), CircleObstacles([[1.0, 0.5]], [0.3])
+    ctrl = _make(dyn=dyn, barrier=obs, K=64, T=3, alpha=2.0, seed=7, u_init=[1.5, 0.4]).double()
+    x = torch.tensor([0.45, 0.3], dtype=D)
+    ctrl(x)
+    eps = torch.randn((1, 64, 3, 2), generator=torch.Generator().manual_seed(7), dtype=D)[0]
+    v = torch.tensor([1.5, 0.4], dtype=D) + eps[:, 0]  # noise_sigma = I
+    g = 2.0 * (x - torch.tensor([1.0, 0.5], dtype=D))
+    h = float(((x - torch.tensor([1.0, 0.5], dtype=D)) ** 2).sum() - 0.09)
+    lift = (-(v @ g + 2.0 * h)).clamp_min(0.0)
+    expected = v + lift[:, None] * g / g.square().sum()
+    torch.testing.assert_close(ctrl.last.nominal.new_tensor([1.5, 0.4]) + ctrl.last.perturbations[:, 0], expected)
+    assert int((lift > 1e-3).sum()) >= 10 and int((lift == 0).sum()) >= 5  # both branches occur
+
+
+def test_filtered_samples_are_safe_where_mppi_samples_are_not():
+    kw = dict(K=200, T=10, u_init=[2.0, 0.0], seed=0)
+    mppi, filt = _make(MPPI, **kw), _make(**kw)
+    mppi(NEAR), filt(NEAR)
+    assert float(mppi.last.safe_fraction) < 0.5
+    last = filt.last
+    assert bool((last.status == Status.SOLVED.value).all()) and float(last.max_slack) < 1e-4
+    assert float(last.safe_fraction) == 1.0
+    # Every filtered control satisfies the CBF condition at the recorded state it was applied in:
+    # around the applied control the rows need no correction, b(x_k, v_k) <= 0.
+    v = torch.tensor([2.0, 0.0]) + last.perturbations
+    A, b, _ = filt.rows(last.states[:, :-1], v)
+    assert float(b.detach().max()) <= 1e-5
+    raw = torch.randn((1, 200, 10, 2), generator=torch.Generator().manual_seed(0))[0]
+    A0, b0, _ = filt.rows(last.states[:, :-1], torch.tensor([2.0, 0.0]) + raw)
+    assert float((b0 > 1e-3).double().mean()) > 0.2  # the raw samples would violate it often
+
+
+def test_update_law_uses_the_filtered_perturbations():
+    ctrl = _make(seed=1, u_init=[2.0, 0.0], lambda_=10.0).double()
+    x = NEAR.double()
+    ctrl(x)
+    U = ctrl.nominal.clone()
+    ctrl(ctrl.dynamics.step(x, ctrl.last.action))
+    last = ctrl.last
+    # the rollout used the filtered controls U + du: states and costs recomputed from them
+    v = U + last.perturbations
+    xs = [last.states[:, 0]]
+    for k in range(8):
+        xs.append(ctrl.dynamics.step(xs[-1], v[:, k]))
+    torch.testing.assert_close(torch.stack(xs, 1), last.states)
+    torch.testing.assert_close(ctrl._running_cost(last.states[None], v[None])[0], last.costs)
+    w = torch.softmax(-(last.costs - last.costs.min()) / 10.0, 0)
+    torch.testing.assert_close(last.nominal, U + (w[:, None, None] * last.perturbations).sum(0))
+    # ... and they differ from the raw draws L eps (the filter was active)
+    raw_gen = torch.Generator().manual_seed(1)
+    torch.randn((1, 32, 8, 2), generator=raw_gen, dtype=D)
+    raw = torch.randn((1, 32, 8, 2), generator=raw_gen, dtype=D)[0]
+    assert float((last.perturbations.detach() - raw).abs().max()) > 0.1
+    # convexity: the returned action satisfies the continuous condition at x like every sample's first step
+    A, b, _ = ctrl.rows(last.states[0, 0], last.action)
+    assert float(b.max()) <= 1e-9
+
+
+def test_seeds_reproduce_and_environments_are_independent():
+    x = torch.tensor([0.5, 0.2, 0.4])
+    a = [_make(seed=s)(x) for s in (3, 3, 4)]
+    assert torch.equal(a[0], a[1]) and not torch.allclose(a[0], a[2])
+    g = torch.Generator().manual_seed(3)
+    assert torch.equal(_make(generator=g)(x), a[0])
+    xs = torch.stack((torch.zeros(3), NEAR, torch.tensor([3.0, 1.0, 1.0])))
+    u = _make(seed=5)(xs)
+    xs2 = xs.clone()
+    xs2[1] = torch.tensor([2.5, 1.0, -0.5])
+    ctrl = _make(seed=5)
+    u2 = ctrl(xs2)
+    torch.testing.assert_close(u2[[0, 2]], u[[0, 2]], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(u2[1], u[1])
+    assert ctrl.last.status.shape == (3, 32, 8) and ctrl.last.slack.shape == (3, 32, 8, 1)
+    assert ctrl.last.safe_fraction.shape == (3,)
+    torch.testing.assert_close(_make(seed=5)(xs[1:2])[0], _make(seed=5)(xs[1]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_float32_and_float64(dtype):
+    ctrl = _make(seed=2, u_init=[2.0, 0.0]).to(dtype)
+    u = ctrl(NEAR)
+    assert u.dtype == dtype and ctrl.last.states.dtype == dtype and bool(torch.isfinite(u).all())
+    assert bool((ctrl.last.status == Status.SOLVED.value).all()) and float(ctrl.last.safe_fraction) == 1.0
+
+
+def test_gradient_in_alpha_is_finite_and_matches_finite_differences():
+    ctrl = _make(seed=0, u_init=[2.0, 0.0], T=6).double()
+    x = NEAR.double()
+    ctrl(x)[0].backward()
+    g = float(ctrl.log_alpha.grad)
+    assert math.isfinite(g) and abs(g) > 1e-6  # the filter is active: alpha moves the action
+    vals = []
+    for s in (1e-6, -1e-6):
+        c2 = _make(seed=0, u_init=[2.0, 0.0], T=6).double()
+        c2.alpha = float(ctrl.alpha.detach()) * math.exp(s)
+        vals.append(float(c2(x)[0].detach()))
+    assert abs(g - (vals[0] - vals[1]) / 2e-6) < 1e-4 * (1 + abs(g))
+
+
+class _DoubleIntegrator(ControlAffineDynamics):
+    """``x = (p, v)``, ``u`` = acceleration: position barriers have relative degree two."""
+
+    def __init__(self):
+        super().__init__(4, 2, 0.05)
+
+    def f(self, x):
+        return torch.cat((x[..., 2:], torch.zeros_like(x[..., 2:])), -1)
+
+    def G(self, x):  # noqa: N802
+        z, e = torch.zeros(2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype)
+        return torch.cat((z, e), 0).expand(*x.shape[:-1], 4, 2)
+
+    def speed(self, x, u):
+        return torch.linalg.vector_norm(x[..., 2:], dim=-1)
+
+
+@pytest.mark.parametrize(
+    "case", ["discrete", "hocbf", "moving", "limits", "margin"],
+)
+def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
+    kw: dict = dict(K=48, T=6, seed=0)
+    x, t = NEAR, None
+    if case == "discrete":
+        kw.update(dyn=SingleIntegrator2D(), condition="discrete", u_init=[2.0, 2.0])
+        x = torch.tensor([1.2, 1.1])
+    elif case == "hocbf":
+        kw.update(dyn=_DoubleIntegrator(), condition="hocbf", alpha=2.0, alpha2=2.0, u_init=[1.0, 1.0])
+        x = torch.tensor([1.2, 1.1, 1.0, 1.0])
+    elif case == "moving":
+        kw.update(barrier=CircleObstacles([[3.2, 2.0]], [0.5], velocities=[[-1.0, 0.0]]), u_init=[2.0, 0.0])
+        t = 1.0  # the obstacle is at (2.2, 2.0) now and keeps coming
+    elif case == "limits":
+        kw.update(u_min=[-0.5, -1.0], u_max=[2.5, 1.0], u_init=[2.0, 0.0])
+    else:
+        kw.update(chance_margin=True, u_init=[2.0, 0.0])
+    ctrl = _make(**kw)
+    u = ctrl(x, t)
+    last = ctrl.last
+    assert bool(torch.isfinite(u).all()) and int((last.status == Status.SOLVED.value).sum()) >= 0.95 * last.status.numel()
+    U = torch.tensor(kw["u_init"])
+    v = U + last.perturbations
+    times = None if t is None else t + 0.05 * torch.arange(6.0)
+    A, b, void = ctrl.filter_rows(last.states[:, :-1], v, times, scale=ctrl.margin_scale())
+    solved = last.status == Status.SOLVED.value
+    assert float(b[solved].max()) <= 1e-4 and not bool(void.any())
+    corrected = (last.perturbations - torch.randn((1, 48, 6, 2), generator=torch.Generator().manual_seed(0))[0]).norm(dim=-1)
+    assert float(corrected.max()) > 1e-2  # the filter acted in this configuration
+    if case == "limits":
+        assert bool(((v >= ctrl.u_min - 1e-6) & (v <= ctrl.u_max + 1e-6)).all())
+        assert bool(((u >= ctrl.u_min) & (u <= ctrl.u_max)).all())
+    if case == "margin":  # tighter than the plain condition by c ||L^T a||
+        A0, b0, _ = ctrl.filter_rows(last.states[:, :-1], v)
+        torch.testing.assert_close(b - b0, ctrl.c.detach() * A0[..., 0, :].norm(dim=-1, keepdim=True))
+
+
+def test_void_rows_do_not_produce_nan_and_are_reported():
+    ctrl = _make(seed=0)
+    x = torch.tensor([2.2, 2.0, 0.3])  # the obstacle's centre: L_g h = 0 while -alpha h > 0
+    u = ctrl(x)
+    assert bool(torch.isfinite(u).all()) and bool(torch.isfinite(ctrl.last.perturbations).all())
+    first = ctrl.last.status[:, 0]
+    assert bool((first == Status.INFEASIBLE.value).all())
+    torch.testing.assert_close(ctrl.last.slack[:, 0, 0], (ctrl.alpha * 0.25).detach().expand(32), rtol=1e-4, atol=1e-5)
+
+
+def test_registered_in_the_runner_cli_and_top_level():
+    assert "filtered" in CONTROLLERS and TopLevelFilteredMPPI is FilteredMPPI
+    scenario = Scenario.builtin("single")
+    ctrl = build_controller("filtered", scenario, samples=16, horizon=6, chance_margin=True)
+    assert isinstance(ctrl, FilteredMPPI) and ctrl.chance_margin
+    res = run_episode(ctrl, scenario, max_steps=5, seed=0)
+    assert res.steps == 5 and not res.collided and bool(torch.isfinite(res.safe_fraction).all())
+    with pytest.raises(ValueError, match="screen: expected a positive int or None"):
+        _make(screen=0)
+    with pytest.raises(ValueError, match="chance_margin: expected a bool"):
+        _make(chance_margin=1)
