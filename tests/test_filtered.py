@@ -74,15 +74,17 @@ def test_min_norm_correction_matches_a_per_instance_qp(m, J):
     assert infeasible == (3 if J > 1 else 0)  # exactly the contradictory instances
 
 
-def test_infeasible_instances_are_reported_and_least_violating_among_candidates():
-    # 1: x >= 1 and x <= -1 contradict (y >= 0.5 does not): d = 0 leaves 1 + 1 + 0.25 in squared violations,
-    #    each facet point 4, so 0 is returned. 2: x >= 3 and x <= 2.8: the facet points x = 3 or x = 2.8
-    #    (0.2^2) beat 0 (3^2), and y >= 0 holds there.
+def test_infeasible_instances_are_reported_and_least_violating_among_facet_points():
+    # 1: x >= 1 and x <= -1 contradict, y >= 0.5 does not: every facet point violates by 2 in squares 4, and
+    #    the facets x = +-1 also meet y >= 0.5. 2: x >= 3 and x <= 2.8: the facet points x = 3 or x = 2.8 violate
+    #    by 0.2, and y >= 0 holds there.
     A = torch.tensor([[[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]], dtype=D).repeat(2, 1, 1)
     r = torch.tensor([[1.0, 1.0, 0.5], [3.0, -2.8, 0.0]], dtype=D)
     d, feasible, exact = min_norm_correction(A, r)
     assert not bool(feasible.any()) and bool(exact.all())
-    torch.testing.assert_close(d[0], torch.zeros(2, dtype=D))
+    viol = (r - (A @ d.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+    torch.testing.assert_close(viol.square().sum(-1), torch.tensor([4.0, 0.04], dtype=D))
+    assert abs(abs(float(d[0, 0])) - 1.0) < 1e-12 and abs(float(d[0, 1]) - 0.5) < 1e-12
     assert min(abs(float(d[1, 0]) - 3.0), abs(float(d[1, 0]) - 2.8)) < 1e-12 and abs(float(d[1, 1])) < 1e-12
 
 
@@ -280,16 +282,16 @@ def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
     U = torch.tensor(kw["u_init"])
     v = U + last.perturbations
     times = None if t is None else t + 0.05 * torch.arange(6.0)
-    A, b, void = ctrl.filter_rows(last.states[:, :-1], v, times, scale=ctrl.margin_scale())
+    A, b = ctrl.filter_rows(last.states[:, :-1], v, times, scale=ctrl.margin_scale())
     solved = last.status == Status.SOLVED.value
-    assert float(b[solved].max()) <= 1e-4 and not bool(void.any())
+    assert float(b[solved].max()) <= 1e-4 and float(A[..., 0, :].norm(dim=-1).min()) > 1e-3  # rows not void
     corrected = (last.perturbations - torch.randn((1, 48, 6, 2), generator=torch.Generator().manual_seed(0))[0]).norm(dim=-1)
     assert float(corrected.max()) > 1e-2  # the filter acted in this configuration
     if case == "limits":
         assert bool(((v >= ctrl.u_min - 1e-6) & (v <= ctrl.u_max + 1e-6)).all())
         assert bool(((u >= ctrl.u_min) & (u <= ctrl.u_max)).all())
     if case == "margin":  # tighter than the plain condition by c ||L^T a||
-        A0, b0, _ = ctrl.filter_rows(last.states[:, :-1], v)
+        A0, b0 = ctrl.filter_rows(last.states[:, :-1], v)
         torch.testing.assert_close(b - b0, ctrl.c.detach() * A0[..., 0, :].norm(dim=-1, keepdim=True))
 
 
@@ -314,3 +316,21 @@ def test_registered_in_the_runner_cli_and_top_level():
         _make(screen=0)
     with pytest.raises(ValueError, match="chance_margin: expected a bool"):
         _make(chance_margin=1)
+
+
+@pytest.mark.parametrize("options", [{}, {"screen": 2, "u_min": [-1.0, -2.0], "u_max": [3.0, 2.0], "chance_margin": True}])
+def test_horizon_loop_does_not_synchronise(monkeypatch, options):
+    """No ``.item()``, ``bool(tensor)``, ``nonzero()`` or ``.tolist()`` in the rollout (what torch.compile(fullgraph=True)
+    and CUDA graphs need): they raise while it runs."""
+    ctrl = _make(barrier=CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4]), **options)
+    args = (NEAR[None], torch.full((1, 8, 2), 0.5), torch.randn(1, 32, 8, 2), torch.zeros(1))
+
+    def sync(*_, **__):
+        raise AssertionError("host synchronisation in the horizon loop")
+
+    with monkeypatch.context() as mp:
+        for name in ("__bool__", "item", "nonzero", "tolist", "__int__", "__float__"):
+            mp.setattr(torch.Tensor, name, sync)
+        mp.setattr(torch, "nonzero", sync)
+        states, du, S, status, slack = ctrl._rollout(*args)
+    assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).any())

@@ -9,11 +9,10 @@ The projection, :func:`min_norm_correction`, is exact for any number of rows ``J
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from ..conditions import chance_margin
 from ..safe_distribution import Status, feasibility_tolerance
-from .base import VOID_ROW_TOL, SamplingController
+from .base import SamplingController
 
 __all__ = ["FilteredMPPI", "min_norm_correction"]
 
@@ -40,7 +39,9 @@ def _complement(u: torch.Tensor) -> torch.Tensor:
     return H[..., 1:]
 
 
-def _facets(A: torch.Tensor, r: torch.Tensor, tol_r: torch.Tensor, tol: float, line: torch.Tensor | None = None):
+def _facets(
+    A: torch.Tensor, r: torch.Tensor, tol_r: torch.Tensor, tol: float, line: torch.Tensor | None = None, top: bool = False
+):
     """Exact ``argmin ||d||`` s.t. ``A d >= r`` for ``A (..., J, m)``, ``r (..., J)``, by recursion over facets.
 
     If ``0`` is infeasible the optimum lies on the boundary, so on a facet ``{a_j^T d = r_j}``; on that
@@ -50,13 +51,13 @@ def _facets(A: torch.Tensor, r: torch.Tensor, tol_r: torch.Tensor, tol: float, l
     is ``0`` clamped to ``[max r_i/a_i (a_i > 0), min r_i/a_i (a_i < 0)]``, ignoring rows with
     ``|a_i| <= tol`` (parallel to the line), and the point is then *verified* against every row
     (``r_i - a_i z <= tol_r_i``), so a candidate is accepted only if it is feasible. The least norm over
-    ``0`` and the accepted facet points is the optimum.
+    ``0`` and the accepted facet points is the optimum; if none is accepted, the facet point with the least
+    sum of squared violations is returned.
 
     ``line`` (``(..., J)`` bool) says the rows are already unit (or zero where False), as at the top level.
 
-    Returns ``d (..., m)``, ``ok (...)`` (some candidate is feasible: the halfspaces intersect), and, for
-    the infeasible fallback, the facet candidates ``cand (..., J, m)`` with their violations of every row
-    ``viol (..., J, J)`` (``m = 1``: ``cand`` is ``d`` and ``viol`` its violations ``(..., J)``).
+    Returns ``d (..., m)``, ``ok (...)`` (the halfspaces intersect) and the violations ``(..., J)`` of ``d``
+    (``None`` with ``top``: only the sub-problems need them).
     """
     m = A.shape[-1]
     if m == 1:
@@ -66,7 +67,7 @@ def _facets(A: torch.Tensor, r: torch.Tensor, tol_r: torch.Tensor, tol: float, l
         hi = torch.where(a < -tol, q, torch.inf).amin(-1, keepdim=True)
         z = torch.minimum(lo.clamp_min(0.0), hi)  # (..., 1)
         viol = (r - a * z).clamp_min(0.0)
-        return z, (viol <= tol_r).all(-1), (z, viol)
+        return z, (viol <= tol_r).all(-1), viol
     if line is None:  # a sub-problem's rows are not unit
         n = torch.linalg.vector_norm(A, dim=-1)
         line = n > tol  # a row (nearly) parallel to the whole current subspace has no facet here
@@ -85,38 +86,37 @@ def _facets(A: torch.Tensor, r: torch.Tensor, tol_r: torch.Tensor, tol: float, l
         sub_A = (A.unsqueeze(-3).unsqueeze(-1) * T.unsqueeze(-3)).sum(-2)  # (..., J_facet, J_row, m-1)
     sub_r = r.unsqueeze(-2) - rho.unsqueeze(-1) * cos  # r_i - a_i^T p_j
     sub_tol = tol_r.unsqueeze(-2) + (tol * rho.abs()).unsqueeze(-1)
-    z, sub_ok, (_, viol) = _facets(sub_A, sub_r, sub_tol, tol)
+    z, found, viol = _facets(sub_A, sub_r, sub_tol, tol)  # (..., J, m-1), (..., J), (..., J, J)
+    found = found & line
     walk = z * T if m == 2 else (T * z.unsqueeze(-2)).sum(-1)
     cand = rho.unsqueeze(-1) * unit + walk  # (..., J, m)
-    found = sub_ok & line
-    key = (rho.square() + z.square().sum(-1)).masked_fill(~found, torch.inf)
+    any_found = found.any(-1, keepdim=True)
+    norm = torch.where(found, rho.square() + z.square().sum(-1), torch.inf)
+    key = torch.where(any_found, norm, viol.square().sum(-1))  # none feasible: the least squared violation
     best = key.argmin(-1, keepdim=True)
     d = cand.gather(-2, best.unsqueeze(-1).expand(*best.shape, m)).squeeze(-2)
-    zero_ok = (r <= tol_r).all(-1)
-    return d.masked_fill(zero_ok.unsqueeze(-1), 0.0), zero_ok | found.any(-1), (cand, viol)
-
-
-def _solve(An: torch.Tensor, rn: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_facets` on unit rows ``An (..., J, m)``, ``rn (..., J)``, with the infeasible fallback: among 0 and
-    the facet points, the least sum of squared violations. Returns ``d (..., m)``, ``feasible (...)``."""
-    J, m = An.shape[-2:]
-    if J == 1:  # the closed form
-        return rn.clamp_min(0.0) * An[..., 0, :], torch.ones_like(rn[..., 0], dtype=torch.bool)
-    d, ok, (cand, viol) = _facets(An, rn, tol * (1.0 + rn.abs()), tol, line=An.abs().amax(-1) > 0)
-    if m == 1:  # the facets are points
-        cand = (rn / An[..., 0].masked_fill(An[..., 0] == 0, 1.0)).unsqueeze(-1)
-    if m != 2:
-        viol = (rn.unsqueeze(-2) - (cand.unsqueeze(-2) * An.unsqueeze(-3)).sum(-1)).clamp_min(0.0)
-    score = viol.square().sum(-1)  # (..., J) per facet point
-    best = score.argmin(-1, keepdim=True)
-    d_soft = cand.gather(-2, best.unsqueeze(-1).expand(*best.shape, m)).squeeze(-2)
-    at_zero = rn.clamp_min(0.0).square().sum(-1, keepdim=True) <= score.gather(-1, best)
-    d_soft = d_soft.masked_fill(at_zero, 0.0)
-    return torch.where(ok.unsqueeze(-1), d, d_soft), ok
+    zero_ok = (r <= tol_r).all(-1, keepdim=True)
+    ok = (zero_ok | any_found).squeeze(-1)
+    if top:
+        return d.masked_fill(zero_ok, 0.0), ok, None
+    viol = viol.gather(-2, best.unsqueeze(-1).expand(*best.shape, J)).squeeze(-2)
+    return d.masked_fill(zero_ok, 0.0), ok, viol.masked_fill(zero_ok, 0.0)
 
 
 FALLBACK_SHARE = 8
 """With screening, up to ``ceil(B / FALLBACK_SHARE)`` uncertified instances per call are re-solved on all rows."""
+
+VOID_CORRECTION = 1e9
+"""A row ``a^T d >= r`` with ``||a|| VOID_CORRECTION <= 1 + |r|`` is void (``L_g h = 0`` up to rounding: relative
+degree two, or a state at an obstacle's centre): it would ask for corrections beyond ``1e9``; it is skipped."""
+
+
+def _solve(An: torch.Tensor, rn: torch.Tensor, keep: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_facets` on unit rows (zero where not ``keep``): ``d (..., m)``, ``feasible (...)``."""
+    if An.shape[-2] == 1:  # the closed form
+        return rn.clamp_min(0.0) * An[..., 0, :], torch.ones_like(rn[..., 0], dtype=torch.bool)
+    d, ok, _ = _facets(An, rn, tol * (1.0 + rn.abs()), tol, line=keep, top=True)
+    return d, ok
 
 
 def min_norm_correction(
@@ -145,10 +145,11 @@ def min_norm_correction(
     synchronisation); any beyond that keep ``d_k`` and are reported with ``exact`` False. Cost ``O(k^m + J m)``
     per instance instead of ``O(J^m)``. Far obstacles have very negative ``r_j / ||a_j||`` and cannot bind.
 
-    Rows flagged ``void`` (or with ``a_j = 0``, or non-finite) are skipped: no correction can change them.
-    Where the other halfspaces do not intersect, ``feasible`` is False and ``d`` is the candidate (``0`` or
-    a facet point) with the least sum of squared violation distances ``sum_j max(0, r_j - a_j^T d)^2 /
-    ||a_j||^2``: least violating among those candidates, not necessarily overall.
+    Rows flagged ``void``, void rows (``||a_j|| VOID_CORRECTION <= 1 + |r_j|``: ``L_g h = 0`` up to rounding) and
+    non-finite rows are skipped: no correction can change them. Where the other halfspaces do not
+    intersect, ``feasible`` is False and ``d`` is the facet point with the least sum of squared violation
+    distances ``sum_j max(0, r_j - a_j^T d)^2 / ||a_j||^2`` (least violating among the facet points, not
+    necessarily overall; in one dimension the nearer end of the empty interval).
 
     Args:
         A: ``(..., J, m)`` rows.
@@ -173,30 +174,29 @@ def min_norm_correction(
     true = torch.ones(batch, dtype=torch.bool, device=A.device)
     if m == 0 or J == 0:
         return A.new_zeros(*batch, m), true, true
-    info = torch.finfo(A.dtype)
-    tol = _PARALLEL * info.eps
+    tol = _PARALLEL * torch.finfo(A.dtype).eps
     n = torch.linalg.vector_norm(A, dim=-1)
-    skip = ~((n > info.tiny**0.5) & torch.isfinite(n) & torch.isfinite(r))  # also keeps r / n finite
+    keep = (n * VOID_CORRECTION > 1.0 + r.abs()) & (n < torch.inf)  # False for NaN too
     if void is not None:
-        skip = skip | void
-    inv = n.clamp_min(info.tiny**0.5).reciprocal().masked_fill(skip, 0.0)
+        keep = keep & ~void
+    inv = torch.where(keep, n.clamp_min(1.0 / VOID_CORRECTION).reciprocal(), 0.0)
     # a skipped row becomes 0 >= -1: always satisfied, never a facet
-    An = torch.where(skip.unsqueeze(-1), 0.0, A * inv.unsqueeze(-1))
-    rn = torch.where(skip, -1.0, r * inv)
+    An = torch.where(keep.unsqueeze(-1), A * inv.unsqueeze(-1), 0.0)
+    rn = torch.where(keep, r * inv, -1.0)
     if screen is None or screen >= J:
-        d, ok = _solve(An, rn, tol)
+        d, ok = _solve(An, rn, keep, tol)
         return d, ok, true
     if not isinstance(screen, int) or isinstance(screen, bool) or screen < 1:
         raise ValueError(f"screen: expected a positive int or None, got {screen!r}")
-    An, rn = An.reshape(-1, J, m), rn.reshape(-1, J)
+    An, rn, keep = An.reshape(-1, J, m), rn.reshape(-1, J), keep.reshape(-1, J)
     B = An.shape[0]
     idx = rn.topk(screen, -1).indices  # (B, k)
-    d, ok = _solve(An.gather(1, idx.unsqueeze(-1).expand(B, screen, m)), rn.gather(1, idx), tol)
+    d, ok = _solve(An.gather(1, idx.unsqueeze(-1).expand(B, screen, m)), rn.gather(1, idx), keep.gather(1, idx), tol)
     slack = rn - (An @ d.unsqueeze(-1)).squeeze(-1)
     certified = ~ok | (slack <= tol * (1.0 + rn.abs())).all(-1)  # infeasible screened: infeasible overall
     F = min(B, -(-B // FALLBACK_SHARE))
     redo = (~certified).to(rn.dtype).topk(F).indices  # (F,): the uncertified first
-    d_f, ok_f = _solve(An[redo], rn[redo], tol)
+    d_f, ok_f = _solve(An[redo], rn[redo], keep[redo], tol)
     use = ~certified[redo]
     d = d.index_put((redo,), torch.where(use.unsqueeze(-1), d_f, d[redo]))
     ok = ok.index_put((redo,), torch.where(use, ok_f, ok[redo]))
@@ -228,7 +228,7 @@ class FilteredMPPI(SamplingController):
         {\|L_g h\|^2}\, L_g h^\top ;
 
     for several rows the exact projection onto their intersection, :func:`min_norm_correction` (``O(J^2)``
-    per sample for two inputs; by default screened to the ``screen = 4`` rows closest to binding, with an
+    per sample for two inputs; with ``screen = k`` first on the ``k`` rows closest to binding, with an
     optimality certificate and an exact re-solve of uncertified samples). The exact projection is used rather
     than a composite barrier (the smooth minimum ``-(1/k) log sum exp(-k h_j)`` as one row) because it
     costs a few batched tensor ops per step, keeps each row's own condition (the composite is conservative by
@@ -267,8 +267,10 @@ class FilteredMPPI(SamplingController):
     Args:
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
         chance_margin: tighten the barrier rows by the chance margin (above); default False.
-        screen: rows screened per sample (:func:`min_norm_correction`), a positive int or ``None`` (all
-            rows, ``O(J^2)``); default 4.
+        screen: rows screened per sample (:func:`min_norm_correction`), a positive int, or ``None`` (default:
+            all rows, ``O(J^2)``). Screening pays where ``E K J^2`` is large (many samples among many
+            obstacles); for small batches the extra ops cost more than they save (measured, see the report
+            of ``scripts/compare_filtered.py``).
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -282,7 +284,7 @@ class FilteredMPPI(SamplingController):
 
     _EXTRA_OPTIONS = ("chance_margin", "screen")
 
-    def __init__(self, *args, chance_margin: bool = False, screen: int | None = 4, **kwargs) -> None:
+    def __init__(self, *args, chance_margin: bool = False, screen: int | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         if not isinstance(chance_margin, bool):
             raise ValueError(f"chance_margin: expected a bool, got {chance_margin!r}")
@@ -298,18 +300,13 @@ class FilteredMPPI(SamplingController):
         return self.noise_scale if self.chance_margin else None
 
     def filter_rows(self, x: torch.Tensor, v: torch.Tensor, t=None, *, class_k=None, scale=None):
-        """The filter's rows on a correction ``d`` of ``v``: ``A (..., J, m)``, ``b (..., J)`` (``scale``: the
-        margin's factor, added to the barrier rows; non-finite rows replaced by ``0 >= 0``) and ``void (..., J)``
-        (barrier rows with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)``, the base's test)."""
-        A, b, h = self.rows(x, v, t, class_k=class_k)
+        """The filter's rows on a correction ``d`` of ``v``: ``A (..., J, m)``, ``b (..., J)``; with ``scale`` (the
+        margin's factor, :meth:`margin_scale`) the barrier rows carry the chance margin."""
+        A, b, _ = self.rows(x, v, t, class_k=class_k)
+        if scale is None:
+            return A, b
         Jb = self.num_barrier_rows
-        if scale is not None:
-            b = torch.cat((b[..., :Jb] + chance_margin(A[..., :Jb, :], scale, self.c, self.form), b[..., Jb:]), -1)
-        bad = ~torch.isfinite(b + A.sum(-1))  # NaN and inf propagate into the sum
-        A = torch.where(bad.unsqueeze(-1), 0.0, A)
-        b = torch.where(bad, 0.0, b)
-        void = A[..., :Jb, :].abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())
-        return A, b, nn.functional.pad(void, (0, b.shape[-1] - Jb))
+        return A, torch.cat((b[..., :Jb] + chance_margin(A[..., :Jb, :], scale, self.c, self.form), b[..., Jb:]), -1)
 
     def _rollout(self, x, U, eps, t):
         E, K, T, m = eps.shape
@@ -317,24 +314,28 @@ class FilteredMPPI(SamplingController):
         class_k, scale = self.class_k(), self.margin_scale()
         moving = self.barrier.time_varying
         te = t[:, None]  # (E, 1)
-        tol = feasibility_tolerance(x.dtype)
         xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
-        states, dus, slacks, stats = [xt], [], [], []
+        states, dus, rows, exacts = [xt], [], [], []
         for k in range(T):
             ut = U[:, None, k]  # (E, 1, m)
             v = ut + du[:, :, k]
-            tk = te + k * self.dynamics.dt if moving else None
-            A, b, void = self.filter_rows(xt, v, tk, class_k=class_k, scale=scale)
-            d, _, exact = min_norm_correction(A, b, void, screen=self.screen)
+            A, b = self.filter_rows(xt, v, te + k * self.dynamics.dt if moving else None, class_k=class_k, scale=scale)
+            d, _, exact = min_norm_correction(A, b, screen=self.screen)
             vf = self.clamp(v + d)
-            slack = (b - (A * (vf - v).unsqueeze(-2)).sum(-1)).clamp_min(0.0)
-            held = (slack.detach() <= tol * (1.0 + b.detach().abs())).all(-1)
-            stats.append(torch.where(exact, torch.where(held, Status.SOLVED.value, Status.INFEASIBLE.value), Status.INACCURATE.value))
-            slacks.append(slack)
             xt = self.dynamics.step(xt, vf)
             states.append(xt)
             dus.append(vf - ut)
+            rows.append((A, b, vf - v))
+            exacts.append(exact)
         states = torch.stack(states, 2)
         du = torch.stack(dus, 2)  # (E, K, T, m)
         S = self._running_cost(states, U.unsqueeze(1) + du, t)
-        return states, du, S, torch.stack(stats, 2).to(torch.int64), torch.stack(slacks, 2)
+        # Diagnostics once per rollout: the residual violation of every row after the clamp (a non-finite
+        # row, from a sample whose state blew up, counts as void, as in MPPI-CBF; its cost is non-finite).
+        A, b, dv = (torch.stack(z, 2) for z in zip(*rows))  # (E, K, T, J, m), (E, K, T, J), (E, K, T, m)
+        slack = torch.nan_to_num((b - (A * dv.unsqueeze(-2)).sum(-1)).clamp_min(0.0), nan=0.0, posinf=0.0)
+        tol = feasibility_tolerance(x.dtype)
+        held = (slack.detach() <= tol * (1.0 + b.detach().abs())).all(-1)
+        status = torch.where(held, Status.SOLVED.value, Status.INFEASIBLE.value)
+        status = torch.where(torch.stack(exacts, 2), status, Status.INACCURATE.value)
+        return states, du, S, status.to(torch.int64), slack
