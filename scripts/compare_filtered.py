@@ -6,9 +6,15 @@ cluttered fields ``cluttered_field(0 .. --fields - 1)`` (episode seed 0 each), a
 (``Scenario.disturbance``; the controllers are not told about it). One torch thread. Prints one row per
 (scene family, K, disturbance, controller); ``--out`` also writes one JSON line per episode.
 
+``--projection`` instead times the per-sample filter's projection, :func:`~torch_mppi_cbf.controllers.min_norm_correction`
+(all rows, and screened to 4 rows), against :func:`~torch_mppi_cbf.projection.project_halfspaces` on ``B`` instances
+of ``J`` rows: the rows FilteredMPPI builds on ``cluttered_field(0)`` (unicycle: every barrier row acts on the
+speed only) and random general rows, and reports their largest disagreement.
+
 Example:
     python scripts/compare_filtered.py                 # the full grid (K = 30, 100; disturbance 0 and 1)
-    python scripts/compare_filtered.py --quick         # smoke test: K = 16, T = 5, 15 steps, one scene each
+    python scripts/compare_filtered.py --quick         # smoke test: K = 8, T = 3, 5 steps, one scene each
+    python scripts/compare_filtered.py --projection    # projection timings (B = 100, 1000; J = 3, 20)
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ import time
 
 import torch
 
+from torch_mppi_cbf.controllers import min_norm_correction
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.projection import project_halfspaces
 from torch_mppi_cbf.runner import build_controller, run_episode
 from torch_mppi_cbf.scenarios import Scenario
 
@@ -37,6 +45,54 @@ def scenes(fields: int, seeds: int):
         yield "clutter", f"cluttered_field({f})", cluttered_field(f), 0
 
 
+def rollout_rows(B: int, J: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` instances of the filter's rows at FilteredMPPI's sampled states on a field of ``J`` obstacles."""
+    scenario = cluttered_field(0, num_obstacles=J)
+    ctrl = build_controller("filtered", scenario, samples=-(-B // 20), horizon=20, u_init=[2.0, 0.0])
+    x = scenario.start_tensor().float()
+    with torch.no_grad():
+        for _ in range(20):  # drive into the field: rows near obstacles
+            x = ctrl.dynamics.step(x, ctrl(x))
+        last = ctrl.last  # the filter's input: the sampled states with raw controls U + L eps (noise_sigma = I)
+        v = last.nominal + torch.randn(last.perturbations.shape, generator=torch.Generator().manual_seed(0))
+        A, b = ctrl.filter_rows(last.states[:, :-1], v)
+    return A.reshape(-1, J, 2)[:B], b.reshape(-1, J)[:B]
+
+
+def time_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - tic)
+    return 1e3 * statistics.median(times)
+
+
+def projection_table(quick: bool) -> None:
+    gen = torch.Generator().manual_seed(0)
+    print("| rows | B | J | all rows (ms) | screen=4 (ms) | project_halfspaces (ms) | max diff (feasible) | corrected | infeasible |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for B in (16,) if quick else (100, 1000):
+        for J in (3,) if quick else (3, 20):
+            for kind in ("unicycle", "random"):
+                if kind == "unicycle":
+                    A, r = rollout_rows(B, J)
+                else:
+                    A = torch.randn(B, J, 2, generator=gen)
+                    r = (A @ (2.0 * torch.randn(B, 2, 1, generator=gen))).squeeze(-1) - torch.rand(B, J, generator=gen)
+                reps = 3 if quick else 20
+                full = time_ms(lambda: min_norm_correction(A, r), reps)
+                screened = time_ms(lambda: min_norm_correction(A, r, screen=4), reps)
+                ref = time_ms(lambda: project_halfspaces(A, r), 1 if J > 10 else reps)
+                d, ok, _ = min_norm_correction(A, r)
+                d_ref, viol = project_halfspaces(A.double(), r.double())
+                diff = float((d.double() - d_ref)[ok].norm(dim=-1).max()) if bool(ok.any()) else float("nan")
+                moved = int((d.norm(dim=-1) > 1e-6).sum())
+                print(f"| {kind} | {B} | {J} | {full:.3f} | {screened:.3f} | {ref:.2f} | {diff:.1e} | {moved} | "
+                      f"{int((~ok).sum())} |", flush=True)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--controllers", default="mppi,shield,mppi-cbf,filtered")
@@ -47,13 +103,19 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, default=3, help="episode seeds of each built-in scenario")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
     p.add_argument("--out", default=None, help="JSON lines, one per episode")
-    p.add_argument("--quick", action="store_true", help="K=16, T=5, 15 steps, one seed, one field")
+    p.add_argument("--quick", action="store_true", help="K=8, T=3, 5 steps, one seed, one field")
+    p.add_argument("--projection", action="store_true", help="time the projections instead (module docstring)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
+    if a.projection:
+        print(f"# {platform.node()} {platform.machine()}, torch {torch.__version__}, 1 thread, float32, median of 20 "
+              "calls (project_halfspaces at J = 20: one call)")
+        projection_table(a.quick)
+        return
     names = a.controllers.split(",")
-    Ks = [16] if a.quick else [int(k) for k in a.samples.split(",")]
+    Ks = [8] if a.quick else [int(k) for k in a.samples.split(",")]
     sigmas = [float(s) for s in a.disturbance.split(",")]
-    T, max_steps = (5, 15) if a.quick else (a.horizon, a.max_steps)
+    T, max_steps = (3, 5) if a.quick else (a.horizon, a.max_steps)
     fields, seeds = (1, 1) if a.quick else (a.fields, a.seeds)
     out = open(a.out, "w") if a.out else None
     print(f"# {platform.node()} {platform.machine()}, torch {torch.__version__}, 1 thread, T={T}, "

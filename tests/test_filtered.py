@@ -334,3 +334,18 @@ def test_horizon_loop_does_not_synchronise(monkeypatch, options):
         mp.setattr(torch, "nonzero", sync)
         states, du, S, status, slack = ctrl._rollout(*args)
     assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).any())
+
+
+def test_compare_script_quick_runs(capsys, tmp_path):
+    import runpy
+    from pathlib import Path
+
+    mod = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "compare_filtered.py"), run_name="compare")
+    mod["main"](["--quick", "--out", str(tmp_path / "episodes.jsonl")])
+    out = capsys.readouterr().out
+    assert "| clutter | 8 | 1 | filtered | 1 |" in out and "| single | 8 | 0 | mppi-cbf | 1 |" in out
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * 3 * 4  # disturbances x scenes x controllers
+    mod["main"](["--projection", "--quick"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| unicycle", "| random"))]
+    assert len(rows) == 2 and all(float(row.split("|")[7]) < 1e-4 for row in rows)  # agrees with project_halfspaces

@@ -77,7 +77,7 @@ def _facets(
         unit, rho = A, r
     J = A.shape[-2]
     if m == 2:  # one batched matmul gives both u_j^T a_i and t_j^T a_i
-        T = torch.stack((-unit[..., 1], unit[..., 0]), -1)  # (..., J, 2) each facet's direction
+        T = _complement(unit)[..., 0]  # (..., J, 2) each facet's direction
         cs = torch.cat((unit, T), -2) @ A.mT  # (..., 2J, J)
         cos, sub_A = cs[..., :J, :], cs[..., J:, :].unsqueeze(-1)
     else:
