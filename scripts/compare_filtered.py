@@ -11,8 +11,13 @@ cluttered fields ``cluttered_field(0 .. --fields - 1)`` (episode seed 0 each), a
 of ``J`` rows: the rows FilteredMPPI builds on ``cluttered_field(0)`` (unicycle: every barrier row acts on the
 speed only) and random general rows, and reports their largest disagreement.
 
+``--timing`` instead times one control call of each controller (and FilteredMPPI with ``screen=k``) along a
+closed-loop run on ``narrow`` and ``cluttered_field(0)``, the controllers interleaved call by call so that a
+shared machine's load hits them alike: median wall-clock and CPU (thread) time per call, and the ratio to MPPI.
+
 Example:
     python scripts/compare_filtered.py                 # the full grid (K = 30, 100; disturbance 0 and 1)
+    python scripts/compare_filtered.py --timing        # ms per control step, K = 30, 100, 1000
     python scripts/compare_filtered.py --quick         # smoke test: K = 8, T = 3, 5 steps, one scene each
     python scripts/compare_filtered.py --projection    # projection timings (B = 100, 1000; J = 3, 20)
 """
@@ -93,10 +98,39 @@ def projection_table(quick: bool) -> None:
                       f"{int((~ok).sum())} |", flush=True)
 
 
+SPEED_SCENES = (("narrow", Scenario.builtin("narrow")), ("cluttered_field(0)", cluttered_field(0)))
+
+
+def timing_table(names: list[str], Ks: list[int], T: int, repeats: int, screens: list[int]) -> None:
+    variants = [(n, {}) for n in names] + [("filtered", {"screen": k}) for k in screens if "filtered" in names]
+    print("| scene | K | controller | ms/step (wall) | ms/step (CPU) | CPU / MPPI |")
+    print("|---|---|---|---|---|---|")
+    for scene, scenario in SPEED_SCENES:
+        for K in Ks:
+            ctrls = [build_controller(n, scenario, samples=K, horizon=T, **kw) for n, kw in variants]
+            xs = [scenario.start_tensor().float() for _ in ctrls]
+            wall: list[list[float]] = [[] for _ in ctrls]
+            cpu: list[list[float]] = [[] for _ in ctrls]
+            with torch.no_grad():
+                for i in range(repeats + 2):  # two warm-up calls
+                    for c, ctrl in enumerate(ctrls):
+                        t0, c0 = time.perf_counter(), time.thread_time()
+                        u = ctrl(xs[c])
+                        if i >= 2:
+                            wall[c].append(time.perf_counter() - t0)
+                            cpu[c].append(time.thread_time() - c0)
+                        xs[c] = ctrl.dynamics.step(xs[c], u)
+            base = statistics.median(cpu[0])
+            for (n, kw), w, c in zip(variants, wall, cpu):
+                label = n + "".join(f" {k}={v}" for k, v in kw.items())
+                print(f"| {scene} | {K} | {label} | {1e3 * statistics.median(w):.2f} | {1e3 * statistics.median(c):.2f} | "
+                      f"{statistics.median(c) / base:.2f} |", flush=True)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--controllers", default="mppi,shield,mppi-cbf,filtered")
-    p.add_argument("--samples", default="30,100")
+    p.add_argument("--samples", default="30,100", help="K values (the grid's; with --timing e.g. 30,100,1000)")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--disturbance", default="0,1", help="plant disturbance std per channel, comma-separated")
     p.add_argument("--fields", type=int, default=10, help="cluttered fields 0 .. N-1")
@@ -105,12 +139,23 @@ def main(argv=None) -> None:
     p.add_argument("--out", default=None, help="JSON lines, one per episode")
     p.add_argument("--quick", action="store_true", help="K=8, T=3, 5 steps, one seed, one field")
     p.add_argument("--projection", action="store_true", help="time the projections instead (module docstring)")
+    p.add_argument("--timing", action="store_true", help="time the control steps instead (module docstring)")
+    p.add_argument("--repeats", type=int, default=20, help="timed calls per controller with --timing")
+    p.add_argument("--screens", default="4", help="with --timing, also FilteredMPPI(screen=k) for these k")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     if a.projection:
         print(f"# {platform.node()} {platform.machine()}, torch {torch.__version__}, 1 thread, float32, median of 20 "
               "calls (project_halfspaces at J = 20: one call)")
         projection_table(a.quick)
+        return
+    if a.timing:
+        T, repeats = (3, 2) if a.quick else (a.horizon, a.repeats)
+        print(f"# {platform.node()} {platform.machine()}, torch {torch.__version__}, 1 thread, float32, T={T}, "
+              f"median of {repeats} calls after 2 warm-up, controllers interleaved")
+        screens = [int(k) for k in a.screens.split(",")] if a.screens else []
+        timing_table(a.controllers.split(","), [8] if a.quick else [int(k) for k in a.samples.split(",")], T, repeats,
+                     screens)
         return
     names = a.controllers.split(",")
     Ks = [8] if a.quick else [int(k) for k in a.samples.split(",")]

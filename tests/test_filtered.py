@@ -195,7 +195,7 @@ def test_update_law_uses_the_filtered_perturbations():
     assert float((last.perturbations.detach() - raw).abs().max()) > 0.1
     # convexity: the returned action satisfies the continuous condition at x like every sample's first step
     A, b, _ = ctrl.rows(last.states[0, 0], last.action)
-    assert float(b.max()) <= 1e-9
+    assert float(b.detach().max()) <= 1e-9
 
 
 def test_seeds_reproduce_and_environments_are_independent():
@@ -305,15 +305,28 @@ def test_void_rows_do_not_produce_nan_and_are_reported():
     torch.testing.assert_close(ctrl.last.slack[:, 0, 0], (ctrl.alpha * 0.25).detach().expand(32), rtol=1e-4, atol=1e-5)
 
 
-def test_registered_in_the_runner_cli_and_top_level():
+def test_registered_in_the_runner_cli_and_top_level(tmp_path):
     assert "filtered" in CONTROLLERS and TopLevelFilteredMPPI is FilteredMPPI
     scenario = Scenario.builtin("single")
     ctrl = build_controller("filtered", scenario, samples=16, horizon=6, chance_margin=True)
     assert isinstance(ctrl, FilteredMPPI) and ctrl.chance_margin
     res = run_episode(ctrl, scenario, max_steps=5, seed=0)
     assert res.steps == 5 and not res.collided and bool(torch.isfinite(res.safe_fraction).all())
-    with pytest.raises(ValueError, match="screen: expected a positive int or None"):
+    # the CLI (--controller filtered), its metrics and TensorBoard scalars
+    import json
+
+    from torch_mppi_cbf import cli
+
+    rc = cli.main(["run", "--scenario", "narrow", "--controller", "filtered", "--samples", "8", "--horizon", "4",
+                   "--seeds", "0:1", "--max-steps", "4", "--quiet", "--out", str(tmp_path)])
+    assert rc == 0
+    rec = json.loads((tmp_path / "metrics.json").read_text())["records"][0]
+    assert rec["steps"] == 4 and rec["safe_sample_fraction"] == 1.0
+    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb").rglob("*"))
+    with pytest.raises(ValueError, match="screen: expected a positive int, None or 'auto'"):
         _make(screen=0)
+    auto = _make(barrier=CircleObstacles(torch.rand(20, 2) * 5, torch.full((20,), 0.2)))
+    assert auto.screen_rows(100) is None and auto.screen_rows(1000) == 2 and _make().screen_rows(10**6) is None
     with pytest.raises(ValueError, match="chance_margin: expected a bool"):
         _make(chance_margin=1)
 
@@ -349,3 +362,25 @@ def test_compare_script_quick_runs(capsys, tmp_path):
     mod["main"](["--projection", "--quick"])
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| unicycle", "| random"))]
     assert len(rows) == 2 and all(float(row.split("|")[7]) < 1e-4 for row in rows)  # agrees with project_halfspaces
+    mod["main"](["--timing", "--quick"])
+    assert "| cluttered_field(0) | 8 | filtered screen=4 |" in capsys.readouterr().out
+
+
+def test_screened_rollouts_match_the_full_projection():
+    from torch_mppi_cbf.experiments.fields import cluttered_field
+
+    scenario = cluttered_field(1)
+    x = torch.tensor([2.0, 0.3, 0.0])  # among the obstacles
+    runs = {}
+    for screen in ("auto", None):
+        ctrl = build_controller("filtered", scenario, samples=200, horizon=5, screen=screen, u_init=[2.0, 0.0])
+        with torch.no_grad():
+            runs[screen] = (ctrl(x), ctrl.last, ctrl.screen_rows(200))
+    (u_a, last_a, k_a), (u_f, last_f, k_f) = runs["auto"], runs[None]
+    assert k_a == 2 and k_f is None  # E K J^2 = 200 * 20^2 >= 2^16: screened
+    assert not bool((last_a.status == Status.INACCURATE.value).any())
+    torch.testing.assert_close(last_a.perturbations, last_f.perturbations, atol=1e-5, rtol=0)
+    torch.testing.assert_close(u_a, u_f, atol=1e-5, rtol=0)
+    raw = torch.randn((1, 200, 5, 2), generator=torch.Generator().manual_seed(0))[0]  # build_controller's seed 0
+    corrected = ((last_f.perturbations - raw).norm(dim=-1) > 1e-3).sum()
+    assert int(corrected) >= 20  # the filter corrected many samples here

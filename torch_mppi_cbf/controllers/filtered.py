@@ -106,6 +106,12 @@ def _facets(
 FALLBACK_SHARE = 8
 """With screening, up to ``ceil(B / FALLBACK_SHARE)`` uncertified instances per call are re-solved on all rows."""
 
+AUTO_SCREEN = 2
+AUTO_SCREEN_ENTRIES = 2**16
+"""``screen="auto"`` of :class:`FilteredMPPI`: screen to ``AUTO_SCREEN`` rows where a horizon step's problems hold at
+least ``AUTO_SCREEN_ENTRIES`` row pairs (``E K J^2``); below that the full solve costs fewer ops (measured with
+``scripts/compare_filtered.py --timing``)."""
+
 VOID_CORRECTION = 1e9
 """A row ``a^T d >= r`` with ``||a|| VOID_CORRECTION <= 1 + |r|`` is void (``L_g h = 0`` up to rounding: relative
 degree two, or a state at an obstacle's centre): it would ask for corrections beyond ``1e9``; it is skipped."""
@@ -267,10 +273,10 @@ class FilteredMPPI(SamplingController):
     Args:
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
         chance_margin: tighten the barrier rows by the chance margin (above); default False.
-        screen: rows screened per sample (:func:`min_norm_correction`), a positive int, or ``None`` (default:
-            all rows, ``O(J^2)``). Screening pays where ``E K J^2`` is large (many samples among many
-            obstacles); for small batches the extra ops cost more than they save (measured, see the report
-            of ``scripts/compare_filtered.py``).
+        screen: rows screened per sample (:func:`min_norm_correction`): a positive int, ``None`` (all rows,
+            ``O(J^2)``) or ``"auto"`` (default): ``AUTO_SCREEN = 2`` rows where ``E K J^2 >= 2^16`` (many samples
+            among many obstacles), else all rows. Screening pays only for large batches: for small ones its
+            extra ops (the certificate, the fixed-size re-solve) cost more than the ``J^2`` work they save.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -284,14 +290,21 @@ class FilteredMPPI(SamplingController):
 
     _EXTRA_OPTIONS = ("chance_margin", "screen")
 
-    def __init__(self, *args, chance_margin: bool = False, screen: int | None = None, **kwargs) -> None:
+    def __init__(self, *args, chance_margin: bool = False, screen: int | str | None = "auto", **kwargs) -> None:
         super().__init__(*args, **kwargs)
         if not isinstance(chance_margin, bool):
             raise ValueError(f"chance_margin: expected a bool, got {chance_margin!r}")
-        if screen is not None and (not isinstance(screen, int) or isinstance(screen, bool) or screen < 1):
-            raise ValueError(f"screen: expected a positive int or None, got {screen!r}")
+        if screen not in (None, "auto") and (not isinstance(screen, int) or isinstance(screen, bool) or screen < 1):
+            raise ValueError(f"screen: expected a positive int, None or 'auto', got {screen!r}")
         self.chance_margin = chance_margin
         self.screen = screen
+
+    def screen_rows(self, batch: int) -> int | None:
+        """The ``screen`` of :func:`min_norm_correction` for ``batch = E K`` problems per horizon step."""
+        if self.screen != "auto":
+            return self.screen
+        J = self.num_constraints
+        return AUTO_SCREEN if J > AUTO_SCREEN and batch * J * J >= AUTO_SCREEN_ENTRIES else None
 
     def margin_scale(self) -> torch.Tensor | None:
         """``(m, m)`` factor ``L`` of the chance margin: the disturbance's, else (``chance_margin``) the noise's, else None."""
@@ -311,7 +324,7 @@ class FilteredMPPI(SamplingController):
     def _rollout(self, x, U, eps, t):
         E, K, T, m = eps.shape
         du = eps @ self.noise_scale.mT  # (E, K, T, m), covariance L L^T
-        class_k, scale = self.class_k(), self.margin_scale()
+        class_k, scale, screen = self.class_k(), self.margin_scale(), self.screen_rows(E * K)
         moving = self.barrier.time_varying
         te = t[:, None]  # (E, 1)
         xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
@@ -320,7 +333,7 @@ class FilteredMPPI(SamplingController):
             ut = U[:, None, k]  # (E, 1, m)
             v = ut + du[:, :, k]
             A, b = self.filter_rows(xt, v, te + k * self.dynamics.dt if moving else None, class_k=class_k, scale=scale)
-            d, _, exact = min_norm_correction(A, b, screen=self.screen)
+            d, _, exact = min_norm_correction(A, b, screen=screen)
             vf = self.clamp(v + d)
             xt = self.dynamics.step(xt, vf)
             states.append(xt)
