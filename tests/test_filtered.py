@@ -259,6 +259,7 @@ class _DoubleIntegrator(ControlAffineDynamics):
 @pytest.mark.parametrize(
     "case", ["discrete", "hocbf", "moving", "limits", "margin"],
 )
+@torch.no_grad()  # hocbf's autograd rows keep a graph otherwise
 def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
     kw: dict = dict(K=48, T=6, seed=0)
     x, t = NEAR, None
