@@ -7,17 +7,18 @@ cluttered fields ``cluttered_field(0 .. --fields - 1)`` (episode seed 0 each), a
 (scene family, K, disturbance, controller); ``--out`` also writes one JSON line per episode.
 
 ``--projection`` instead times the per-sample filter's projection, :func:`~torch_mppi_cbf.controllers.min_norm_correction`
-(all rows, and screened to 4 rows), against :func:`~torch_mppi_cbf.projection.project_halfspaces` on ``B`` instances
+(all rows, and screened to ``AUTO_SCREEN = 2`` rows), against :func:`~torch_mppi_cbf.projection.project_halfspaces` on ``B`` instances
 of ``J`` rows: the rows FilteredMPPI builds on ``cluttered_field(0)`` (unicycle: every barrier row acts on the
 speed only) and random general rows, and reports their largest disagreement.
 
-``--timing`` instead times one control call of each controller (and FilteredMPPI with ``screen=k``) along a
-closed-loop run on ``narrow`` and ``cluttered_field(0)``, the controllers interleaved call by call so that a
-shared machine's load hits them alike: median wall-clock and CPU (thread) time per call, and the ratio to MPPI.
+``--timing`` instead times one control call of each controller (FilteredMPPI with its default ``screen="auto"``
+and with ``screen=k`` for each ``k`` of ``--screens``) along a closed-loop run on ``narrow`` and
+``cluttered_field(0)``, the controllers interleaved call by call so that a shared machine's load hits them
+alike: median wall-clock and CPU (thread) time per call, and the CPU-time ratio to MPPI.
 
 Example:
     python scripts/compare_filtered.py                 # the full grid (K = 30, 100; disturbance 0 and 1)
-    python scripts/compare_filtered.py --timing        # ms per control step, K = 30, 100, 1000
+    python scripts/compare_filtered.py --timing --samples 30,100,1000   # ms per control step
     python scripts/compare_filtered.py --quick         # smoke test: K = 8, T = 3, 5 steps, one scene each
     python scripts/compare_filtered.py --projection    # projection timings (B = 100, 1000; J = 3, 20)
 """
@@ -35,6 +36,7 @@ import time
 import torch
 
 from torch_mppi_cbf.controllers import min_norm_correction
+from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN
 from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.projection import project_halfspaces
 from torch_mppi_cbf.runner import build_controller, run_episode
@@ -76,7 +78,8 @@ def time_ms(fn, repeats: int) -> float:
 
 def projection_table(quick: bool) -> None:
     gen = torch.Generator().manual_seed(0)
-    print("| rows | B | J | all rows (ms) | screen=4 (ms) | project_halfspaces (ms) | max diff (feasible) | corrected | infeasible |")
+    print(f"| rows | B | J | all rows (ms) | screen={AUTO_SCREEN} (ms) | project_halfspaces (ms) | max diff (feasible) | "
+          "corrected | infeasible |")
     print("|---|---|---|---|---|---|---|---|---|")
     for B in (16,) if quick else (100, 1000):
         for J in (3,) if quick else (3, 20):
@@ -88,7 +91,7 @@ def projection_table(quick: bool) -> None:
                     r = (A @ (2.0 * torch.randn(B, 2, 1, generator=gen))).squeeze(-1) - torch.rand(B, J, generator=gen)
                 reps = 3 if quick else 20
                 full = time_ms(lambda: min_norm_correction(A, r), reps)
-                screened = time_ms(lambda: min_norm_correction(A, r, screen=4), reps)
+                screened = time_ms(lambda: min_norm_correction(A, r, screen=AUTO_SCREEN), reps)
                 ref = time_ms(lambda: project_halfspaces(A, r), 1 if J > 10 else reps)
                 d, ok, _ = min_norm_correction(A, r)
                 d_ref, viol = project_halfspaces(A.double(), r.double())
@@ -141,7 +144,8 @@ def main(argv=None) -> None:
     p.add_argument("--projection", action="store_true", help="time the projections instead (module docstring)")
     p.add_argument("--timing", action="store_true", help="time the control steps instead (module docstring)")
     p.add_argument("--repeats", type=int, default=20, help="timed calls per controller with --timing")
-    p.add_argument("--screens", default="4", help="with --timing, also FilteredMPPI(screen=k) for these k")
+    p.add_argument("--screens", default="none,2", help="with --timing, also FilteredMPPI(screen=k) for these k "
+                   "('none': all rows; the default row is screen='auto')")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     if a.projection:
@@ -153,7 +157,7 @@ def main(argv=None) -> None:
         T, repeats = (3, 2) if a.quick else (a.horizon, a.repeats)
         print(f"# {platform.node()} {platform.machine()}, torch {torch.__version__}, 1 thread, float32, T={T}, "
               f"median of {repeats} calls after 2 warm-up, controllers interleaved")
-        screens = [int(k) for k in a.screens.split(",")] if a.screens else []
+        screens = [None if k == "none" else int(k) for k in a.screens.split(",")] if a.screens else []
         timing_table(a.controllers.split(","), [8] if a.quick else [int(k) for k in a.samples.split(",")], T, repeats,
                      screens)
         return
