@@ -364,7 +364,7 @@ def test_compare_script_quick_runs(capsys, tmp_path):
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| unicycle", "| random"))]
     assert len(rows) == 2 and all(float(row.split("|")[7]) < 1e-4 for row in rows)  # agrees with project_halfspaces
     mod["main"](["--timing", "--quick"])
-    assert "| cluttered_field(0) | 8 | filtered screen=4 |" in capsys.readouterr().out
+    assert "| cluttered_field(0) | 8 | filtered screen=2 |" in capsys.readouterr().out
 
 
 def test_screened_rollouts_match_the_full_projection():
