@@ -107,10 +107,11 @@ FALLBACK_SHARE = 8
 """With screening, up to ``ceil(B / FALLBACK_SHARE)`` uncertified instances per call are re-solved on all rows."""
 
 AUTO_SCREEN = 2
+AUTO_SCREEN_ROWS = 8
 AUTO_SCREEN_ENTRIES = 2**16
-"""``screen="auto"`` of :class:`FilteredMPPI`: screen to ``AUTO_SCREEN`` rows where a horizon step's problems hold at
-least ``AUTO_SCREEN_ENTRIES`` row pairs (``E K J^2``); below that the full solve costs fewer ops (measured with
-``scripts/compare_filtered.py --timing``)."""
+"""``screen="auto"`` of :class:`FilteredMPPI`: screen to ``AUTO_SCREEN`` rows where there are at least
+``AUTO_SCREEN_ROWS`` rows and a horizon step's problems hold at least ``AUTO_SCREEN_ENTRIES`` row pairs
+(``E K J^2``); otherwise the full solve costs fewer ops (measured with ``scripts/compare_filtered.py --timing``)."""
 
 VOID_CORRECTION = 1e9
 """A row ``a^T d >= r`` with ``||a|| VOID_CORRECTION <= 1 + |r|`` is void (``L_g h = 0`` up to rounding: relative
@@ -149,7 +150,9 @@ def min_norm_correction(
     checked in ``O(J m)``: such instances are exact. Up to ``ceil(B / FALLBACK_SHARE)`` instances (of the ``B``
     in the batch) that fail the check are re-solved on all rows (a fixed-size gather, still without
     synchronisation); any beyond that keep ``d_k`` and are reported with ``exact`` False. Cost ``O(k^m + J m)``
-    per instance instead of ``O(J^m)``. Far obstacles have very negative ``r_j / ||a_j||`` and cannot bind.
+    per instance plus ``O(J^m)`` for the re-solved eighth, instead of ``O(J^m)`` for all. Far obstacles have very
+    negative ``r_j / ||a_j||`` and cannot bind. Where the screened rows do not intersect, neither do all
+    rows: ``feasible`` is False and the screened problem's least-violating point is returned.
 
     Rows flagged ``void``, void rows (``||a_j|| VOID_CORRECTION <= 1 + |r_j|``: ``L_g h = 0`` up to rounding) and
     non-finite rows are skipped: no correction can change them. Where the other halfspaces do not
@@ -165,9 +168,9 @@ def min_norm_correction(
             all rows.
 
     Returns:
-        ``d (..., m)``, ``feasible (...)`` bool (the non-void halfspaces intersect; with screening, the
-        screened ones) and ``exact (...)`` bool (``d`` is the optimum over all rows, or the least-violating
-        candidate where infeasible; False only for uncertified screened instances beyond the budget).
+        ``d (..., m)``, ``feasible (...)`` bool (the non-void halfspaces intersect) and ``exact (...)`` bool
+        (``d`` is the optimum over all rows where feasible; False only for uncertified screened instances
+        beyond the re-solve budget).
 
     Example:
         >>> A = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])  # x >= 1, y >= 1, x + y >= 1
@@ -175,6 +178,8 @@ def min_norm_correction(
         >>> d, feasible, exact
         (tensor([[1., 1.]]), tensor([True]), tensor([True]))
     """
+    if screen is not None and (not isinstance(screen, int) or isinstance(screen, bool) or screen < 1):
+        raise ValueError(f"screen: expected a positive int or None, got {screen!r}")
     J, m = A.shape[-2:]
     batch = A.shape[:-2]
     true = torch.ones(batch, dtype=torch.bool, device=A.device)
@@ -192,8 +197,6 @@ def min_norm_correction(
     if screen is None or screen >= J:
         d, ok = _solve(An, rn, keep, tol)
         return d, ok, true
-    if not isinstance(screen, int) or isinstance(screen, bool) or screen < 1:
-        raise ValueError(f"screen: expected a positive int or None, got {screen!r}")
     An, rn, keep = An.reshape(-1, J, m), rn.reshape(-1, J), keep.reshape(-1, J)
     B = An.shape[0]
     idx = rn.topk(screen, -1).indices  # (B, k)
@@ -236,10 +239,12 @@ class FilteredMPPI(SamplingController):
     for several rows the exact projection onto their intersection, :func:`min_norm_correction` (``O(J^2)``
     per sample for two inputs; with ``screen = k`` first on the ``k`` rows closest to binding, with an
     optimality certificate and an exact re-solve of uncertified samples). The exact projection is used rather
-    than a composite barrier (the smooth minimum ``-(1/k) log sum exp(-k h_j)`` as one row) because it
-    costs a few batched tensor ops per step, keeps each row's own condition (the composite is conservative by
-    up to ``log(J) / k`` and needs ``k`` tuned) and consumes rows only, so every condition and the limit rows
-    work unchanged.
+    than a composite barrier (the smooth minimum ``-(1/k) log sum exp(-k h_j)`` as one row) because it keeps
+    each row's own condition (the composite is conservative by up to ``log(J) / k``, needs ``k`` tuned, and
+    its single row need not be satisfiable together with the limit rows) and consumes rows only, so every
+    condition and the limit rows work unchanged. Its price: about 70 small batched tensor ops per horizon
+    step (one row: the closed form, about 20), which in eager PyTorch costs about as much as MPPI-CBF's
+    closed-form safe-distribution program (``scripts/compare_filtered.py --timing``).
 
     The update law (eq. ``discrete_update_law``) weighs the filtered perturbations
     ``delta u^f = v^f - U_k`` (``ctrl.last.perturbations``), and the cost (with MPPI's indicator penalty,
@@ -274,9 +279,10 @@ class FilteredMPPI(SamplingController):
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
         chance_margin: tighten the barrier rows by the chance margin (above); default False.
         screen: rows screened per sample (:func:`min_norm_correction`): a positive int, ``None`` (all rows,
-            ``O(J^2)``) or ``"auto"`` (default): ``AUTO_SCREEN = 2`` rows where ``E K J^2 >= 2^16`` (many samples
-            among many obstacles), else all rows. Screening pays only for large batches: for small ones its
-            extra ops (the certificate, the fixed-size re-solve) cost more than the ``J^2`` work they save.
+            ``O(J^2)``) or ``"auto"`` (default): ``AUTO_SCREEN = 2`` rows where ``J >= 8`` and
+            ``E K J^2 >= 2^16`` (many samples among many obstacles), else all rows. Screening pays only for
+            large batches: for small ones its extra ops (the certificate, the fixed-size re-solve) cost more
+            than the ``J^2`` work they save.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -304,7 +310,7 @@ class FilteredMPPI(SamplingController):
         if self.screen != "auto":
             return self.screen
         J = self.num_constraints
-        return AUTO_SCREEN if J > AUTO_SCREEN and batch * J * J >= AUTO_SCREEN_ENTRIES else None
+        return AUTO_SCREEN if J >= AUTO_SCREEN_ROWS and batch * J * J >= AUTO_SCREEN_ENTRIES else None
 
     def margin_scale(self) -> torch.Tensor | None:
         """``(m, m)`` factor ``L`` of the chance margin: the disturbance's, else (``chance_margin``) the noise's, else None."""
