@@ -241,7 +241,7 @@ class FilteredMPPI(SamplingController):
     optimality certificate and an exact re-solve of uncertified samples). The exact projection is used rather
     than a composite barrier (the smooth minimum ``-(1/k) log sum exp(-k h_j)`` as one row) because it keeps
     each row's own condition (the composite is conservative by up to ``log(J) / k``, needs ``k`` tuned, and
-    its single row need not be satisfiable together with the limit rows) and consumes rows only, so every
+    with action limits still leaves a projection onto several rows) and consumes rows only, so every
     condition and the limit rows work unchanged. Its price: about 70 small batched tensor ops per horizon
     step (one row: the closed form, about 20), which in eager PyTorch costs about as much as MPPI-CBF's
     closed-form safe-distribution program (``scripts/compare_filtered.py --timing``).
