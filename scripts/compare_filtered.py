@@ -3,7 +3,7 @@
 Scenes: the built-in ``single`` and ``narrow`` scenarios (``--seeds`` controller/plant seeds each) and the
 cluttered fields ``cluttered_field(0 .. --fields - 1)`` (episode seed 0 each), at every ``K`` of
 ``--samples``, with the deterministic plant and with the Gaussian disturbance of ``--disturbance``
-(``Scenario.disturbance``; the controllers are not told about it). One torch thread. Prints one row per
+(``Scenario.disturbance``; the controllers are told about it only with ``--aware``). One torch thread. Prints one row per
 (scene family, K, disturbance, controller); ``--out`` also writes one JSON line per episode.
 
 ``--projection`` instead times the per-sample filter's projection, :func:`~torch_mppi_cbf.controllers.min_norm_correction`
@@ -140,6 +140,8 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, default=3, help="episode seeds of each built-in scenario")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the scenario's)")
     p.add_argument("--out", default=None, help="JSON lines, one per episode")
+    p.add_argument("--aware", action="store_true", help="tell the shield, MPPI-CBF and FilteredMPPI the disturbance "
+                   "(disturbance_sigma: chance margins and, for MPPI-CBF, its action filter)")
     p.add_argument("--quick", action="store_true", help="K=8, T=3, 5 steps, one seed, one field")
     p.add_argument("--projection", action="store_true", help="time the projections instead (module docstring)")
     p.add_argument("--timing", action="store_true", help="time the control steps instead (module docstring)")
@@ -178,9 +180,11 @@ def main(argv=None) -> None:
             for family, scene, scenario, seed in scenes(fields, seeds):
                 scenario = dataclasses.replace(scenario, disturbance=sigma)
                 for name in names:
-                    ctrl = build_controller(name, scenario, samples=K, horizon=T)
+                    told = dict(disturbance_sigma=sigma) if a.aware and sigma > 0 and name != "mppi" else {}
+                    ctrl = build_controller(name, scenario, samples=K, horizon=T, **told)
                     res = run_episode(ctrl, scenario, seed=seed, max_steps=max_steps)
-                    rec = dict(family=family, scene=scene, seed=seed, K=K, T=T, disturbance=sigma, controller=name, reached=res.reached,
+                    rec = dict(family=family, scene=scene, seed=seed, K=K, T=T, disturbance=sigma, controller=name,
+                               told=bool(told), reached=res.reached,
                                collided=res.collided, steps=res.steps, ms_per_step=res.ms_per_step,
                                min_barrier=res.min_barrier_overall, failure=res.failure)
                     records.setdefault((family, name), []).append(rec)
