@@ -117,6 +117,7 @@ def test_screening_is_exact_where_certified_and_reports_the_rest():
     for k in (1, 3):
         d, ok, exact = min_norm_correction(A, r, screen=k)
         both = exact & ok_full
+        assert int((both & (d_full.norm(dim=-1) > 1e-6)).sum()) > B // 4  # many corrected, certified instances
         torch.testing.assert_close(d[both], d_full[both], atol=1e-9, rtol=0)
         assert bool((ok[ok_full]).all())  # a relaxation of a feasible problem is feasible
     # One screened row, by hand: the closed form on the row of largest r_j / ||a_j||, certified iff it
