@@ -190,6 +190,7 @@ def main(argv=None) -> None:
                     records.setdefault((family, name), []).append(rec)
                     if out:
                         out.write(json.dumps(rec) + "\n")
+                        out.flush()
             for (family, name), rs in records.items():
                 ok = [r for r in rs if r["reached"] and not r["collided"]]
                 timeout = sum(not r["reached"] and not r["collided"] for r in rs)
