@@ -35,7 +35,7 @@ import time
 
 import torch
 
-from torch_mppi_cbf.controllers import min_norm_correction
+from torch_mppi_cbf.projection import min_norm_correction
 from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN
 from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.projection import project_halfspaces

@@ -11,8 +11,9 @@ import torch
 
 from torch_mppi_cbf import FilteredMPPI as TopLevelFilteredMPPI
 from torch_mppi_cbf.barriers import CircleObstacles
-from torch_mppi_cbf.controllers import MPPI, FilteredMPPI, min_norm_correction
-from torch_mppi_cbf.controllers.filtered import FALLBACK_SHARE
+from torch_mppi_cbf.controllers import MPPI, FilteredMPPI
+from torch_mppi_cbf.projection import min_norm_correction
+from torch_mppi_cbf.projection import FALLBACK_SHARE
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.projection import project_halfspaces

@@ -22,7 +22,7 @@ from .dynamics import (
     Unicycle as Unicycle,
 )
 from .plant import Plant as Plant
-from .projection import project_halfspaces as project_halfspaces
+from .projection import min_norm_correction as min_norm_correction, project_halfspaces as project_halfspaces
 from .runner import EpisodeResult as EpisodeResult, build_controller as build_controller, run_episode as run_episode
 from .safe_distribution import (
     SafeDistribution as SafeDistribution,

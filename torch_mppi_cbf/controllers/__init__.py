@@ -9,7 +9,7 @@ from .base import (
     Diagnostics as Diagnostics,
     SamplingController as SamplingController,
 )
-from .filtered import FilteredMPPI as FilteredMPPI, min_norm_correction as min_norm_correction
+from .filtered import FilteredMPPI as FilteredMPPI
 from .mppi import MPPI as MPPI
 from .mppi_cbf import MPPICBF as MPPICBF
 from .shielded import ShieldedMPPI as ShieldedMPPI, project_halfspaces as project_halfspaces
