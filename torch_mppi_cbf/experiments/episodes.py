@@ -1,0 +1,560 @@
+r"""Running episodes into records: one robot (:func:`run_single`) or ``E`` environments of one batched
+controller (:func:`run_batch`), under the same :class:`Rules` and with the same record.
+
+**Rules.** An episode ends when the robot reaches the goal (``||p - p_d|| <= goal_tolerance``), at the
+step limit, at a non-finite action or state, and, if the rules say so, at the first collision
+(``min_j h_j(x_t) < 0``) or the first stall. A *stall* at step ``s`` is little progress over a window:
+
+.. math::
+
+    s \ge W \quad\text{and}\quad d_{s-W} - d_s < \Delta, \qquad d_t = \|p_t - p_d\| ,
+
+with ``W = stall_window`` steps (default 40, 2 s at ``dt = 0.05``) and ``Delta = stall_progress`` (default
+0.25 m; a robot at ``v_des = 2`` covers 4 m in 2 s). An episode that ends unreached with the stall
+condition holding at its last step is a **deadlock**. Stopping at the first event is the same as
+truncating a longer episode there (the states up to it do not depend on what follows), which is how a
+single-robot episode, run by :func:`torch_mppi_cbf.runner.run_episode`, gets the same rules.
+
+**Batches.** :func:`run_batch` builds one controller over ``E`` environments (per-environment obstacles:
+:class:`~torch_mppi_cbf.barriers.CircleObstacles` with centres ``(E, N, 2)`` padded by a mask) and steps
+them together; an environment whose episode ended is frozen (its state no longer changes, its later
+actions are discarded). Each environment's plant draws its disturbance from its own generator, seeded
+with :func:`~torch_mppi_cbf.plant.plant_seed` of its episode's seed, so its disturbance does not depend
+on the batch. The controller's sampling noise does: one generator (seeded with the batch's first
+episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an environment's samples differ from a
+``E = 1`` run. With ``E = 1`` the batch reproduces :func:`~torch_mppi_cbf.runner.run_episode` exactly.
+The time per step of a batch is the batch's, not one robot's latency.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
+
+import torch
+
+from ..barriers import CircleObstacles
+from ..plant import plant_seed
+from ..runner import EpisodeResult, run_episode, running_cost
+from ..scenarios import Scenario
+from .grid import Episode
+from .records import EpisodeRecord, rounded
+
+__all__ = ["Rules", "SceneBatch", "SolverTimer", "controller_params", "run_single", "run_batch", "stall_step",
+           "make_record", "error_record"]
+
+
+@dataclass(frozen=True)
+class Rules:
+    """When an episode stops besides the goal and the step limit, and what counts as a deadlock.
+
+    Attributes:
+        stop_on_collision: stop at the first state with ``min_j h_j < 0``.
+        stop_on_stall: stop at the first stall (module docstring).
+        stall_window: ``W`` (steps).
+        stall_progress: ``Delta`` (m).
+
+    Raises:
+        ValueError: a non-positive window or a negative progress.
+    """
+
+    stop_on_collision: bool = False
+    stop_on_stall: bool = False
+    stall_window: int = 40
+    stall_progress: float = 0.25
+
+    def __post_init__(self) -> None:
+        w = self.stall_window
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ValueError(f"stall_window: expected a positive integer, got {w!r}")
+        if not (isinstance(self.stall_progress, (int, float)) and math.isfinite(self.stall_progress)
+                and self.stall_progress >= 0):
+            raise ValueError(f"stall_progress: expected a finite number >= 0, got {self.stall_progress!r}")
+
+    def describe(self) -> str:
+        """One sentence for tables."""
+        stops = [s for s, on in (("collision", self.stop_on_collision), ("stall", self.stop_on_stall)) if on]
+        return (f"deadlock: not reached and the distance to the goal decreased by less than {self.stall_progress:g} m "
+                f"over the last {self.stall_window} steps; episodes stop at "
+                + ", ".join(["the goal", "the step limit"] + [f"the first {s}" for s in stops]))
+
+
+def goal_distance(states: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``||p - p_d||`` of states ``(..., n)`` (position first) -> ``(...)``."""
+    return torch.linalg.vector_norm(states[..., :2] - goal, dim=-1)
+
+
+def stall_step(distances: torch.Tensor, rules: Rules) -> int | None:
+    """The first step ``s`` with ``s >= W`` and ``d_{s-W} - d_s < Delta`` (``None`` if none); ``distances (S+1,)``."""
+    W = rules.stall_window
+    if distances.numel() <= W:
+        return None
+    hit = (distances[:-W] - distances[W:]) < rules.stall_progress  # index i: s = i + W
+    idx = hit.nonzero()
+    return int(idx[0]) + W if idx.numel() else None
+
+
+def clearance(scenario: Scenario, positions: torch.Tensor) -> torch.Tensor:
+    """``min_j (||p - o_j|| - r_j)`` for positions ``(..., 2)``: the distance to the nearest obstacle surface."""
+    obs = scenario.obstacle_tensor(positions.dtype, positions.device)
+    d = torch.linalg.vector_norm(positions[..., None, :] - obs[:, :2], dim=-1)
+    return (d - obs[:, 2]).amin(-1)
+
+
+def truncate(result: EpisodeResult, end: int) -> EpisodeResult:
+    """``result`` cut after ``end`` executed steps (as if the episode had stopped there)."""
+    if end >= result.steps:
+        return result
+    ms = result.step_ms[:end]
+    return EpisodeResult(
+        states=result.states[: end + 1], actions=result.actions[:end], step_costs=result.step_costs[:end],
+        min_barrier=result.min_barrier[: end + 1], safe_fraction=result.safe_fraction[:end], ess=result.ess[:end],
+        solver_ms=result.solver_ms[:end], step_ms=ms, ms_per_step=float(ms.mean()) if end else math.nan,
+        reached=False, collided=bool((result.min_barrier[: end + 1] < 0).any()), steps=end, failure=None,
+        samples={t: s for t, s in result.samples.items() if t < end},
+    )  # fmt: skip
+
+
+def apply_rules(result: EpisodeResult, scenario: Scenario, rules: Rules) -> tuple[EpisodeResult, bool]:
+    """``(result truncated at the first stopping event of the rules, deadlocked)``."""
+    d = goal_distance(result.states, scenario.goal_tensor(result.states.dtype))
+    end = result.steps
+    if rules.stop_on_collision:
+        hit = (result.min_barrier < 0).nonzero()
+        if hit.numel():
+            end = min(end, int(hit[0]))
+    if rules.stop_on_stall:
+        s = stall_step(d, rules)
+        if s is not None:
+            end = min(end, s)
+    result = truncate(result, end)
+    W = rules.stall_window
+    deadlocked = (not result.reached and result.failure is None and result.steps >= W
+                  and bool(d[result.steps - W] - d[result.steps] < rules.stall_progress))
+    return result, deadlocked
+
+
+def controller_params(ctrl: torch.nn.Module) -> dict[str, Any]:
+    """The gains a record was produced with (``--resume`` reuses a record only if they still match)."""
+    out: dict[str, Any] = {}
+    for name in ("alpha", "c", "lambda_", "gamma", "delta", "slack_penalty", "condition", "backend", "form"):
+        value = getattr(ctrl, name, None)
+        if isinstance(value, torch.Tensor):
+            value = float(value.detach())
+        if isinstance(value, float):
+            value = float(f"{value:.6g}")  # equal across processes, robust to float32 round trips
+        if value is not None:
+            out[name] = value
+    penalty = getattr(ctrl, "penalty", None)
+    out["collision_penalty"] = float(getattr(penalty, "weight", 0.0)) if penalty is not None else 0.0
+    dist = getattr(ctrl, "disturbance_scale", None)
+    if isinstance(dist, torch.Tensor):
+        out["disturbance_sigma"] = [float(f"{v:.6g}") for v in dist.diagonal().tolist()]
+    return out
+
+
+class SolverTimer:
+    """Wraps a controller so its ``last`` diagnostics also report ``solver_ms``.
+
+    ``solver_ms`` is the wall-clock time spent inside the controller's
+    :class:`~torch_mppi_cbf.SafeDistributionLayer` submodules during the call (forward pre/post hooks on
+    the backend module, which every solve goes through); controllers without one report none (NaN in
+    the record, left out of TensorBoard).
+    """
+
+    def __init__(self, ctrl: torch.nn.Module) -> None:
+        from ..safe_distribution import SafeDistributionLayer
+
+        self.ctrl = ctrl
+        self.last: Any = None
+        self._seconds = 0.0
+        self._tic = 0.0
+        self.layers = [m for m in ctrl.modules() if isinstance(m, SafeDistributionLayer)]
+        for layer in self.layers:
+            layer.solver.register_forward_pre_hook(self._start)
+            layer.solver.register_forward_hook(self._stop)
+
+    def _start(self, module, args) -> None:
+        self._tic = time.perf_counter()
+
+    def _stop(self, module, args, output) -> None:
+        self._seconds += time.perf_counter() - self._tic
+
+    def reset(self, seed: int | None = None) -> None:
+        self.ctrl.reset(seed=seed)
+        self.last = None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self._seconds = 0.0
+        u = self.ctrl(x)
+        self.last = _DiagView(self.ctrl.last, 1e3 * self._seconds if self.layers else None)
+        return u
+
+
+class _DiagView:
+    """The controller's diagnostics with a ``solver_ms`` attribute added (read-only delegation)."""
+
+    def __init__(self, diag: Any, solver_ms: float | None) -> None:
+        self._diag, self.solver_ms = diag, solver_ms
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._diag, name)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _nanmean(t: torch.Tensor) -> float | None:
+    t = t[torch.isfinite(t)]
+    return float(t.mean()) if t.numel() else None
+
+
+def _outcome(result: EpisodeResult, deadlocked: bool) -> str:
+    # Precedence: a collision is one even if a failure stopped the episode afterwards.
+    if result.collided:
+        return "collision"
+    if result.success:
+        return "success"
+    if result.failure is not None:
+        return "failure"
+    return "deadlock" if deadlocked else "timeout"
+
+
+def _base(episode: Episode, max_steps: int, params: dict[str, Any], rules: Rules, executor: dict[str, Any]) -> dict:
+    d = episode.disturbance
+    return {"key": episode.setup_key, "scene": episode.scene.as_dict(), "config": episode.config.as_dict(),
+            "disturbance": list(d) if isinstance(d, tuple) else d, "seed": episode.seed, "max_steps": max_steps,
+            "params": params,
+            "rules": asdict(rules), "executor": executor}
+
+
+def _requests(episode: Episode) -> dict[str, Any]:
+    keep = episode.keep
+    return {"sample_steps": list(keep.sample_steps), "last_samples": keep.last_samples,
+            "trajectory": keep.trajectory, "positions_kept": keep.positions}
+
+
+def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
+                executor: dict[str, Any]) -> EpisodeRecord:
+    """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.runner.run_episode` or
+    :func:`run_batch`), after the :class:`Rules` (truncation, deadlock)."""
+    result, deadlocked = apply_rules(result, scenario, rules)
+    outcome = _outcome(result, deadlocked)
+    data: dict[str, Any] = _requests(episode)
+    keep = episode.keep
+    if keep.trajectory:
+        data["states"] = rounded(result.states)
+        data["step_costs"] = rounded(result.step_costs)
+    if keep.positions:
+        data["positions"] = rounded(result.states[:, :2])
+    if keep.sample_steps:
+        wanted = {t for t in keep.sample_steps if t in result.samples}
+        if keep.last_samples and len(wanted) < len(keep.sample_steps) and result.samples:
+            wanted.add(max(result.samples))
+        data["samples"] = {str(t): {"states": rounded(result.samples[t][0].double()),
+                                    "costs": rounded(result.samples[t][1].double())} for t in sorted(wanted)}
+    return EpisodeRecord(
+        **_base(episode, episode.steps(scenario), params, rules, executor), outcome=outcome,
+        reached=bool(result.reached), collided=bool(result.collided), deadlocked=outcome == "deadlock",
+        timed_out=outcome == "timeout", steps=int(result.steps),
+        min_barrier=_finite(result.min_barrier_overall),
+        min_clearance=_finite(float(clearance(scenario, result.states[:, :2]).min())),
+        safe_fraction=_finite(result.mean_safe_fraction), ess=_nanmean(result.ess),
+        solver_ms=_nanmean(result.solver_ms), ms_per_step=_finite(result.ms_per_step),
+        total_cost=_finite(result.total_cost), failure=result.failure, data=data,
+    )  # fmt: skip
+
+
+def error_record(episode: Episode, exc: BaseException, rules: Rules, executor: dict[str, Any]) -> EpisodeRecord:
+    """The record of an episode that raised (a broken configuration must not lose the rest of a sweep)."""
+    try:
+        steps = episode.steps()
+    except Exception:  # the scene itself may be what fails
+        steps = episode.max_steps or 0
+    return EpisodeRecord(**_base(episode, steps, {}, rules, executor), outcome="error", reached=False,
+                         collided=False, deadlocked=False, timed_out=False, steps=0,
+                         error="".join(traceback.format_exception_only(type(exc), exc)).strip(),
+                         data=_requests(episode))
+
+
+def run_single(episode: Episode, rules: Rules = Rules()) -> EpisodeRecord:
+    """Run one episode with its own controller through :func:`~torch_mppi_cbf.runner.run_episode`.
+
+    The controller is built with the episode's seed; :func:`~torch_mppi_cbf.runner.run_episode` reseeds
+    it and the global generator with it and seeds the plant with ``plant_seed(seed)``. With
+    ``keep.tensorboard`` the run ``<root>/<key>/<seed>`` is emptied first and then gets the per-step
+    scalars and the episode summary. An exception becomes the record's ``error``.
+    """
+    executor = {"batch_size": 1}
+    try:
+        scenario = episode.scenario()
+        max_steps = episode.steps(scenario)
+        ctrl = episode.config.build(scenario, episode.seed, scenario.disturbance)
+        params = controller_params(ctrl)
+        timed = SolverTimer(ctrl)
+        writer = None
+        keep = episode.keep
+        if keep.tensorboard is not None:
+            from ..tb import episode_writer
+
+            root = os.path.join(keep.tensorboard, episode.setup_key)
+            shutil.rmtree(os.path.join(root, str(episode.seed)), ignore_errors=True)
+            writer = episode_writer(root, episode.seed, {**episode.config.as_dict(), "scene": episode.scene.key,
+                                                         "disturbance": list(scenario.disturbance),
+                                                         "seed": episode.seed, "max_steps": max_steps, **params})
+        # All steps are recorded when the last call may be needed; the record keeps only the wanted ones.
+        record_at = range(max_steps) if keep.last_samples else keep.sample_steps
+        try:
+            with torch.no_grad():  # evaluation: no gradient w.r.t. alpha / c is needed
+                result = run_episode(timed, scenario, max_steps=max_steps, writer=writer, record_samples_at=record_at,
+                                     seed=episode.seed)
+            if writer is not None:
+                from ..tb import log_episode
+
+                log_episode(writer, apply_rules(result, scenario, rules)[0])
+        finally:
+            if writer is not None:
+                writer.close()
+        return make_record(episode, scenario, result, params, rules, executor)
+    except Exception as exc:
+        return error_record(episode, exc, rules, executor)
+
+
+class SceneBatch:
+    """``E`` scenes as one controller's world: shared dynamics and cost, per-environment obstacles.
+
+    Quacks like a :class:`~torch_mppi_cbf.scenarios.Scenario` for
+    :func:`~torch_mppi_cbf.runner.build_controller` (``dynamics()``, ``cost()``, ``barrier()``).
+
+    Args:
+        scenarios: the scenes; they must share the goal, ``v_des``, ``dt`` and ``goal_tolerance`` (one
+            cost and one model for the batch); starts and obstacles may differ.
+
+    Raises:
+        ValueError: an empty list or scenes that do not share those fields.
+    """
+
+    SHARED = ("goal", "v_des", "dt", "goal_tolerance")
+
+    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+        if not scenarios:
+            raise ValueError("scenarios: expected at least one scenario, got none")
+        first = scenarios[0]
+        for i, sc in enumerate(scenarios):
+            for name in self.SHARED:
+                if getattr(sc, name) != getattr(first, name):
+                    raise ValueError(f"scenarios[{i}]: {name} {getattr(sc, name)!r} differs from scenarios[0]'s "
+                                     f"{getattr(first, name)!r}; a batch shares one cost and one model")
+        self.scenarios = list(scenarios)
+
+    def __len__(self) -> int:
+        return len(self.scenarios)
+
+    def dynamics(self):
+        return self.scenarios[0].dynamics()
+
+    def cost(self):
+        return self.scenarios[0].cost()
+
+    def obstacles(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Centres ``(E, N, 2)``, radii ``(E, N)`` and mask ``(E, N)``, padded to the largest ``N``."""
+        E, N = len(self.scenarios), max(len(sc.obstacles) for sc in self.scenarios)
+        centers = torch.zeros(E, N, 2, dtype=dtype)
+        radii = torch.ones(E, N, dtype=dtype)
+        mask = torch.zeros(E, N, dtype=torch.bool)
+        for e, sc in enumerate(self.scenarios):
+            o = sc.obstacle_tensor(dtype)
+            centers[e, : len(o)], radii[e, : len(o)], mask[e, : len(o)] = o[:, :2], o[:, 2], True
+        return centers, radii, mask
+
+    def barrier(self):
+        """The scenes' circles, per environment (one scene: its own, unbatched barrier)."""
+        if len(self.scenarios) == 1:
+            return self.scenarios[0].barrier()
+        centers, radii, mask = self.obstacles(torch.get_default_dtype())
+        return CircleObstacles(centers, radii, mask=mask)
+
+    def min_barrier(self, states: torch.Tensor) -> torch.Tensor:
+        """``(E,)`` ``min_j h_j`` of states ``(E, n)`` over each environment's own obstacles (float64 closed form)."""
+        centers, radii, mask = self.obstacles(states.dtype)
+        d2 = (states[:, None, :2] - centers).square().sum(-1)
+        return torch.where(mask, d2 - radii.square(), torch.inf).amin(-1)
+
+
+def _check_batch(episodes: Sequence[Episode]) -> None:
+    if not episodes:
+        raise ValueError("episodes: expected at least one episode, got none")
+    first = episodes[0]
+    for i, ep in enumerate(episodes):
+        if ep.config != first.config or ep.disturbance != first.disturbance:
+            raise ValueError(f"episodes[{i}]: a batch runs one controller configuration and one disturbance; got "
+                             f"{ep.config.key} / {ep.disturbance!r} after {first.config.key} / {first.disturbance!r}")
+
+
+COMPACT_MIN = 4
+"""Batches hold at least this many environments before they are compacted."""
+
+
+def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: bool = True) -> list[EpisodeRecord]:
+    """Run ``E = len(episodes)`` episodes of one configuration and disturbance as one batched controller.
+
+    See the module docstring. Sample rollouts and TensorBoard runs are not kept for batched episodes.
+    An exception (the whole batch's) becomes every record's ``error``.
+
+    With ``compact`` (default), once at most half of the controller's environments (of at least
+    :data:`COMPACT_MIN`) are still running, the controller is rebuilt for the running ones only: their
+    nominal sequences and clocks carry over, its generator is seeded afresh with a seed derived from the
+    batch seed and the step (so the run stays reproducible), and the finished environments stop costing
+    compute. The records' ``executor`` lists the compactions (``[step, environments, seed]``) and
+    ``full_batch_ms``, the mean time per step while the controller held all ``E`` environments.
+    Controllers without per-environment ``nominal`` and ``clock`` buffers or a ``num_envs`` option are
+    not compacted.
+
+    Raises:
+        ValueError: episodes of different configurations or disturbances.
+    """
+    _check_batch(episodes)
+    seed = episodes[0].seed
+    E = len(episodes)
+    executor = {"batch_size": E, "controller_seed": seed, "batch_seeds": [ep.seed for ep in episodes]}
+    try:
+        scenarios = [ep.scenario() for ep in episodes]
+        world = SceneBatch(scenarios)
+        limits = torch.tensor([ep.steps(sc) for ep, sc in zip(episodes, scenarios)])
+        disturbance = scenarios[0].disturbance
+        cfg = episodes[0].config
+
+        def make(subset: Sequence[Scenario], seed_: int, **extra: Any):
+            return cfg.build(world if len(subset) == E else SceneBatch(subset), seed_, disturbance, **extra)
+
+        ctrl = make(scenarios, seed)
+        params = controller_params(ctrl)
+        results, info = _batch_loop(ctrl, make, world, [sc.plant(plant_seed(ep.seed))
+                                                        for ep, sc in zip(episodes, scenarios)],
+                                    limits, seed, rules, compact)
+        executor.update(info)
+        return [make_record(ep, sc, res, params, rules, {**executor, "batch_index": e})
+                for e, (ep, sc, res) in enumerate(zip(episodes, scenarios, results))]
+    except Exception as exc:
+        return [error_record(ep, exc, rules, {**executor, "batch_index": e}) for e, ep in enumerate(episodes)]
+
+
+def _compactable(ctrl) -> bool:
+    return isinstance(getattr(ctrl, "nominal", None), torch.Tensor) and isinstance(getattr(ctrl, "clock", None),
+                                                                                  torch.Tensor)
+
+
+@torch.no_grad()
+def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, seed: int, rules: Rules,
+                compact: bool) -> tuple[list[EpisodeResult], dict[str, Any]]:
+    scenarios = world.scenarios
+    E = len(scenarios)
+    timed = SolverTimer(ctrl)
+    torch.manual_seed(seed)  # as run_episode: for controllers that draw from the global generator
+    timed.reset(seed=seed)
+    compact = compact and E >= COMPACT_MIN and _compactable(ctrl)
+    held = torch.arange(E)  # the environments the controller holds, in its order
+    goal = scenarios[0].goal_tensor()
+    tol = scenarios[0].goal_tolerance
+    dyn = plants[0].dynamics
+    x = torch.stack([sc.start_tensor() for sc in scenarios])  # (E, n) float64
+    m = dyn.control_dim
+    dist = goal_distance(x, goal)
+    h = world.min_barrier(x)
+    done = dist <= tol
+    if rules.stop_on_collision:
+        done |= h < 0
+    done |= limits <= 0
+    steps = torch.zeros(E, dtype=torch.long)
+    failures: list[str | None] = [None] * E
+    xs, us, dists = [x], [], [dist]
+    safe, ess, solver, ms_hist = [], [], [], []
+    compactions: list[list[int]] = []
+    full_ms: list[float] = []
+    k = 0
+    while not bool(done.all()):
+        active = ~done
+        tic = time.perf_counter()
+        u_held = timed(x[held])
+        u_held = torch.as_tensor(u_held).detach().to("cpu", torch.float64).reshape(len(held), m)
+        ms = 1e3 * (time.perf_counter() - tic)
+        if len(held) == E:
+            full_ms.append(ms)
+        u = x.new_zeros(E, m).index_copy(0, held, u_held)  # environments not held are finished
+        ok_u = torch.isfinite(u).all(-1)
+        w = torch.stack([p.noise((), u[e]) for e, p in enumerate(plants)])
+        x_new = dyn.step(x, torch.where(ok_u[:, None], u, 0.0) + w).detach().to("cpu", torch.float64)
+        ok_x = torch.isfinite(x_new).all(-1)
+        for e in (active & ~(ok_u & ok_x)).nonzero().flatten().tolist():  # rare: a bug, recorded per env
+            failures[e] = (f"non-finite action {u[e].tolist()} at step {k}" if not ok_u[e] else
+                           f"non-finite state {x_new[e].tolist()} at step {k + 1}")
+        moved = active & ok_u & ok_x
+        x = torch.where(moved[:, None], x_new, x)
+        steps = steps + moved.long()
+        diag = timed.last
+        safe.append(_per_env(diag, "safe_fraction", held, E))
+        ess.append(_per_env(diag, "ess", held, E))
+        solver.append(torch.full((E,), math.nan if diag.solver_ms is None else diag.solver_ms, dtype=torch.float64))
+        ms_hist.append(ms)
+        us.append(u)
+        xs.append(x)
+        dist = goal_distance(x, goal)
+        dists.append(dist)
+        ended = (active & ~moved) | (moved & (dist <= tol)) | (steps >= limits)
+        if rules.stop_on_collision:
+            ended |= moved & (world.min_barrier(x) < 0)
+        if rules.stop_on_stall and k + 1 >= rules.stall_window:
+            ended |= moved & (dists[k + 1 - rules.stall_window] - dist < rules.stall_progress)
+        done = done | ended
+        k += 1
+        running = (~done)[held]
+        if compact and len(held) >= COMPACT_MIN and 0 < int(running.sum()) <= len(held) // 2:
+            pos = running.nonzero().flatten()
+            seed_k = (seed * 1_000_003 + k) % (2**31 - 1)
+            try:
+                new = make([scenarios[e] for e in held[pos].tolist()], seed_k, num_envs=len(pos))
+            except ValueError:  # a controller without the num_envs option: keep the full batch
+                compact = False
+                continue
+            new.reset(seed=seed_k)
+            new.nominal.copy_(ctrl.nominal[pos])  # the warm start of the running environments carries over
+            new.clock.copy_(ctrl.clock[pos])
+            ctrl, timed, held = new, SolverTimer(new), held[pos]
+            compactions.append([k, len(pos), seed_k])
+    info = {"compactions": compactions, "full_batch_ms": sum(full_ms) / len(full_ms) if full_ms else None}
+    results = [_env_result(scenarios[e], e, int(steps[e]), xs, us, safe, ess, solver, ms_hist, failures[e])
+               for e in range(E)]
+    return results, info
+
+
+def _per_env(diag: Any, name: str, held: torch.Tensor, E: int) -> torch.Tensor:
+    """``(E,)`` diagnostic of the held environments (NaN for the others)."""
+    out = torch.full((E,), math.nan, dtype=torch.float64)
+    value = getattr(diag, name, None)
+    if value is None:
+        return out
+    return out.index_copy(0, held, torch.as_tensor(value).detach().to("cpu", torch.float64).reshape(len(held)))
+
+
+def _env_result(scenario: Scenario, e: int, S: int, xs, us, safe, ess, solver, ms_hist, failure) -> EpisodeResult:
+    """Environment ``e``'s :class:`~torch_mppi_cbf.runner.EpisodeResult` from the batch histories (its first
+    ``S`` steps: an environment is active from the start until its episode ends)."""
+    states = torch.stack([x[e] for x in xs[: S + 1]])
+    actions = torch.stack([u[e] for u in us[:S]]) if S else torch.zeros(0, 2, dtype=torch.float64)
+    step_ms = torch.tensor(ms_hist[:S], dtype=torch.float64)
+    min_h = scenario.min_barrier(states[:, :2])
+    goal = scenario.goal_tensor()
+    col = lambda hist: torch.stack([h[e] for h in hist[:S]]) if S else torch.zeros(0, dtype=torch.float64)  # noqa: E731
+    return EpisodeResult(
+        states=states, actions=actions, step_costs=running_cost(scenario, states[:-1], actions), min_barrier=min_h,
+        safe_fraction=col(safe), ess=col(ess), solver_ms=col(solver), step_ms=step_ms,
+        ms_per_step=float(step_ms.mean()) if S else math.nan,
+        reached=failure is None and bool(goal_distance(states[-1], goal) <= scenario.goal_tolerance),
+        collided=bool((min_h < 0).any()), steps=S, failure=failure,
+    )  # fmt: skip

@@ -1,0 +1,81 @@
+"""Markdown tables of sweep statistics, and the marked sections of README / docs pages they go into."""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+__all__ = ["markdown_table", "num", "rate_cell", "steps_cell", "replace_section", "read_section_bounds"]
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub Markdown table.
+
+    Raises:
+        ValueError: a row whose length differs from the header's.
+
+    Example:
+        >>> print(markdown_table(["a", "b"], [["1", "2"]]))
+        | a | b |
+        |---|---|
+        | 1 | 2 |
+    """
+    for i, row in enumerate(rows):
+        if len(row) != len(header):
+            raise ValueError(f"rows[{i}]: expected {len(header)} cells, got {len(row)}")
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def num(x: float | None, fmt: str = ".2f") -> str:
+    """``format(x, fmt)``, ``"-"`` for ``None``."""
+    return "-" if x is None else format(x, fmt)
+
+
+def rate_cell(stat: dict[str, Any], *, interval: bool = True) -> str:
+    """``"0.95 [0.76, 0.99] 19/20"`` from a rate of :func:`~torch_mppi_cbf.experiments.stats.summarize`
+    (``{"rate", "count", "n", "ci95"}``); without ``interval`` just ``"0.95"``."""
+    if not interval:
+        return f"{stat['rate']:.2f}"
+    lo, hi = stat["ci95"]
+    return f"{stat['rate']:.2f} [{lo:.2f}, {hi:.2f}] {stat['count']}/{stat['n']}"
+
+
+def steps_cell(s: dict[str, Any]) -> str:
+    """``"45 [44, 46.25]"``: median [IQR] of the steps of successful episodes, ``"-"`` if none."""
+    if s["steps_median"] is None:
+        return "-"
+    return f"{s['steps_median']:g} [{s['steps_q1']:g}, {s['steps_q3']:g}]"
+
+
+def read_section_bounds(path: str | os.PathLike[str], start: str, end: str, *, name: str = "--readme") -> tuple[str, str]:
+    """``path``'s text before the marker ``start`` and after the marker ``end``.
+
+    Raises:
+        ValueError: naming ``name``, if ``path`` cannot be read or lacks exactly one ordered pair of markers.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            old = fh.read()
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot read {path!r} ({exc.strerror})") from None
+    starts, ends = old.count(start), old.count(end)
+    if starts != 1 or ends != 1 or old.index(start) > old.index(end):
+        raise ValueError(f"{name}: expected {path!r} to contain one {start!r} followed by one "
+                         f"{end!r}, got {starts} start and {ends} end marker(s)")
+    head, rest = old.split(start)
+    return head, rest.split(end)[1]
+
+
+def replace_section(path: str | os.PathLike[str], start: str, end: str, text: str, *, name: str = "--readme") -> None:
+    """Replace what lies between the markers ``start`` and ``end`` in ``path`` by ``text`` (nothing else
+    of the file changes).
+
+    Raises:
+        ValueError: as :func:`read_section_bounds`.
+    """
+    head, tail = read_section_bounds(path, start, end, name=name)
+    with open(os.fspath(path), "w", encoding="utf-8") as fh:
+        fh.write(head + start + "\n" + text.rstrip("\n") + "\n" + end + tail)
