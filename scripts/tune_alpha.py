@@ -1,18 +1,16 @@
 """Sweep alpha (and lambda_, gamma) of the controllers on the paper's scenarios; prints a success table.
 
 Chooses the defaults ``DEFAULT_ALPHA`` / ``DEFAULT_LAMBDA`` / ``DEFAULT_GAMMA`` of
-:mod:`torch_mppi_cbf.controllers.base` by measurement. Scenarios (paper Sec. V-B, V-C): start
-``(0, 0)`` with heading 0, goal ``(4, 4)``, ``v_des = 2``, ``dt = 0.05``, goal tolerance 0.1, at most
-200 steps;
+:mod:`torch_mppi_cbf.controllers.base` by measurement. Scenarios: :meth:`Scenario.builtin` ``single`` and
+``narrow`` (paper Sec. V-B, V-C: start ``(0, 0)`` heading 0, goal ``(4, 4)``, ``v_des = 2``, ``dt = 0.05``,
+goal tolerance 0.1), at most ``--max-steps`` steps.
 
-* ``single``: one obstacle at ``(2.2, 2.0)``, radius 0.5;
-* ``narrow``: three radius-0.5 circles centred on the line ``x + y = 4``, the middle one at ``(2, 2)``,
-  0.2 apart (centre spacing 1.2 along the line).
-
-An episode: ``u = ctrl(x); x = dyn.step(x, u)`` until ``||p - goal|| <= tol`` or the step limit; collided
-if any executed state has ``min_j h_j < 0``. The seeds of one configuration run as ``E`` independent
-environments of one batched controller (each with its own noise and nominal); finished environments
-are frozen.
+The grid (controller x scenario x K x alpha x lambda x gamma, seeds ``--seed .. --seed + --seeds - 1``)
+runs on the experiment engine (:mod:`torch_mppi_cbf.experiments`): the seeds of one configuration are
+``E`` environments of one batched controller (``loop="batch"``), its generator seeded with the first
+seed; each environment's plant is seeded with its own seed. An episode stops at the goal, the step limit
+or a deadlock (less than 0.25 m of progress towards the goal over 40 steps); a collision is recorded, not
+stopped. Rates come with Wilson 95 % intervals.
 
 The sweeps behind the defaults (README, "Defaults chosen by measurement")::
 
@@ -27,47 +25,18 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import time
+import os
+import tempfile
 
 import torch
 
-from torch_mppi_cbf.barriers import CircleObstacles
-from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
-from torch_mppi_cbf.costs import GoalCost
-from torch_mppi_cbf.dynamics import Unicycle
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.experiments import ControllerConfig, Grid, Rules, Scene, cases, make_executor, run_sweep, summarize
+from torch_mppi_cbf.experiments.executors import EXECUTORS
+from torch_mppi_cbf.experiments.stats import group
+from torch_mppi_cbf.experiments.tables import markdown_table, num, rate_cell
 
-GOAL = (4.0, 4.0)
-CONTROLLERS = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF}
-
-
-def obstacles(name: str) -> tuple[list[list[float]], list[float]]:
-    """Centres and radii of the built-in scenario ``name`` (:meth:`Scenario.builtin`)."""
-    rows = Scenario.builtin(name).obstacles
-    return [[x, y] for x, y, _ in rows], [r for _, _, r in rows]
-
-
-@torch.no_grad()
-def run_batch(ctrl, dyn, barrier, E: int, max_steps: int = 200, tol: float = 0.1):
-    """Run ``E`` environments to the goal; returns reached (E,), collided (E,), steps (E,), ms/step."""
-    goal = torch.tensor(GOAL)
-    x = torch.zeros(E, 3)
-    done = torch.zeros(E, dtype=torch.bool)
-    collided = torch.zeros(E, dtype=torch.bool)
-    steps = torch.full((E,), max_steps)
-    t0 = time.perf_counter()
-    k = 0
-    for k in range(max_steps):
-        u = ctrl(x)
-        x = torch.where(done[:, None], x, dyn.step(x, u))
-        collided |= ~done & (barrier(x).amin(-1) < 0)
-        arrived = ~done & (torch.linalg.vector_norm(x[:, :2] - goal, dim=-1) <= tol)
-        steps = torch.where(arrived, k + 1, steps)
-        done |= arrived
-        if bool(done.all()):
-            break
-    ms = (time.perf_counter() - t0) / (k + 1) * 1e3
-    return done, collided, steps, ms
+HEADER = ("controller", "scenario", "K", "alpha", "lambda", "gamma", "success", "collision", "deadlock", "timeout",
+          "steps (median of successes)", "ms/step (batch of E)")
 
 
 def main(argv=None) -> None:
@@ -81,34 +50,39 @@ def main(argv=None) -> None:
     p.add_argument("--samples", default="50,100")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--seeds", type=int, default=10, help="number of environments (seeds) per configuration")
-    p.add_argument("--seed", type=int, default=0, help="generator seed of the batched controller")
+    p.add_argument("--seed", type=int, default=0, help="first seed (it also seeds the batched controller)")
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: in this process)")
+    p.add_argument("--executor", default="local", choices=EXECUTORS)
+    p.add_argument("--out", default=None, help="directory for episodes.jsonl (default: a temporary one)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     floats = lambda s: [float(v) for v in s.split(",")]  # noqa: E731
-    dyn = Unicycle(dt=0.05)
-    cost = GoalCost(torch.tensor(GOAL), v_des=2.0)
-    print(f"# tune_alpha: T={a.horizon}, {a.seeds} seeds (envs), condition={a.condition}, max_steps={a.max_steps}")
-    print("| controller | scenario | K | alpha | lambda | gamma | success | collision | stalled | steps (median of reached) | ms/step (batch) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, scen, K, alpha, lam, gamma in itertools.product(
-        a.controllers.split(","), a.scenarios.split(","), [int(k) for k in a.samples.split(",")],
-        floats(a.alphas), floats(a.lambdas), floats(a.gammas),
-    ):  # fmt: skip
-        barrier = CircleObstacles(*obstacles(scen))
-        ctrl = CONTROLLERS[name](
-            dyn, cost, barrier, num_samples=K, horizon=a.horizon, alpha=alpha, lambda_=lam,
-            gamma=gamma, condition=a.condition, seed=a.seed,
-        )  # fmt: skip
-        reached, collided, steps, ms = run_batch(ctrl, dyn, barrier, a.seeds, a.max_steps)
-        ok = reached & ~collided
-        med = int(steps[reached].median()) if bool(reached.any()) else float("nan")
-        print(
-            f"| {name} | {scen} | {K} | {alpha:g} | {lam:g} | {gamma:g} | {ok.float().mean():.2f} | "
-            f"{collided.float().mean():.2f} | {(~reached).float().mean():.2f} | {med} | {ms:.1f} |",
-            flush=True,
-        )
+    configs = [
+        ControllerConfig(name, K, a.horizon, options={"alpha": alpha, "lambda_": lam, "gamma": gamma,
+                                                      "condition": a.condition})
+        for name, K, alpha, lam, gamma in itertools.product(
+            a.controllers.split(","), [int(k) for k in a.samples.split(",")], floats(a.alphas), floats(a.lambdas),
+            floats(a.gammas))
+    ]  # fmt: skip
+    scenes = [Scene(name) for name in a.scenarios.split(",")]
+    grid = Grid(configs, cases(scenes, range(a.seed, a.seed + a.seeds)), max_steps=a.max_steps)
+    rules = Rules(stop_on_stall=True)
+    print(f"# tune_alpha: T={a.horizon}, {a.seeds} seeds (envs), condition={a.condition}, max_steps={a.max_steps}; "
+          + rules.describe())
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(a.out or tmp, "episodes.jsonl")
+        result = run_sweep(grid.episodes(), path, rules=rules, executor=make_executor(a.executor, workers=a.workers),
+                           loop="batch", batch_size=a.seeds, progress=False)
+    rows = []
+    for recs in group(result.of(grid.episodes()), lambda r: r.key).values():
+        s, r, opts = summarize(recs), recs[0], recs[0].config["options"]
+        rows.append([r.config["controller"], r.scene["key"], str(r.config["samples"]), f"{opts['alpha']:g}",
+                     f"{opts['lambda_']:g}", f"{opts['gamma']:g}", rate_cell(s["success"]), rate_cell(s["collision"]),
+                     rate_cell(s["deadlock"]), rate_cell(s["timeout"]), num(s["steps_median"], "g"),
+                     num(s["ms_per_step"], ".1f")])
+    print(markdown_table(HEADER, rows), flush=True)
 
 
 if __name__ == "__main__":

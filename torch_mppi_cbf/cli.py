@@ -13,7 +13,8 @@ writes
        "records": [{"seed", "reached", "collided", "steps", "min_barrier",
                     "safe_sample_fraction", "ms_per_step"}, ...],
        "summary": {"success_rate", "collision_rate", "median_steps",
-                   "mean_safe_sample_fraction", "median_ms_per_step"}}
+                   "mean_safe_sample_fraction", "median_ms_per_step",
+                   "episodes", "successes", "collisions", "success_ci95", "collision_ci95"}}
 
   (see :func:`summarize` for the statistics; non-finite numbers are written as ``null``),
 * ``OUT/trajectories.png`` (executed trajectories, one per seed) and ``OUT/costs.png`` (running cost),
@@ -36,13 +37,15 @@ from typing import Any, Sequence
 
 import torch
 
+from .experiments import stats
 from .runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
 from .scenarios import BUILTIN_SCENARIOS, Scenario
 
 __all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser"]
 
 RECORD_KEYS = ("seed", "reached", "collided", "steps", "min_barrier", "safe_sample_fraction", "ms_per_step")
-SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sample_fraction", "median_ms_per_step")
+SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sample_fraction", "median_ms_per_step",
+                "episodes", "successes", "collisions", "success_ci95", "collision_ci95")
 
 
 def parse_seeds(text: str) -> range:
@@ -86,7 +89,7 @@ def record_of(seed: int, result: EpisodeResult) -> dict[str, Any]:
 
 
 def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Summary statistics over episode records (:func:`record_of`).
+    """Summary statistics over episode records (:func:`record_of`), from :mod:`torch_mppi_cbf.experiments.stats`.
 
     * ``success_rate``: fraction of episodes that reached the goal and did not collide.
     * ``collision_rate``: fraction of episodes that collided.
@@ -95,8 +98,10 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     * ``mean_safe_sample_fraction``: mean over episodes of their ``safe_sample_fraction`` (those
       that report one; ``None`` if none does).
     * ``median_ms_per_step``: median over episodes of ``ms_per_step`` (``None`` if none).
+    * ``episodes``, ``successes``, ``collisions``: the counts behind the rates, and ``success_ci95``,
+      ``collision_ci95``: their Wilson 95 % intervals ``[low, high]``.
 
-    Medians of an even count are the mean of the two middle values (:func:`statistics.median`).
+    Medians of an even count are the mean of the two middle values.
 
     Raises:
         ValueError: for an empty ``records``.
@@ -105,14 +110,18 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError("records: expected at least one episode record, got none")
     n = len(records)
     success = [r for r in records if r["reached"] and not r["collided"]]
-    safe = [r["safe_sample_fraction"] for r in records if r["safe_sample_fraction"] is not None]
-    ms = [r["ms_per_step"] for r in records if r["ms_per_step"] is not None]
+    ok, hit = stats.rate(len(success), n), stats.rate(sum(bool(r["collided"]) for r in records), n)
     return {
-        "success_rate": len(success) / n,
-        "collision_rate": sum(bool(r["collided"]) for r in records) / n,
-        "median_steps": statistics.median(r["steps"] for r in success) if success else None,
-        "mean_safe_sample_fraction": statistics.fmean(safe) if safe else None,
-        "median_ms_per_step": statistics.median(ms) if ms else None,
+        "success_rate": ok.value,
+        "collision_rate": hit.value,
+        "median_steps": stats.median(r["steps"] for r in success),
+        "mean_safe_sample_fraction": stats.mean(r["safe_sample_fraction"] for r in records),
+        "median_ms_per_step": stats.median(r["ms_per_step"] for r in records),
+        "episodes": n,
+        "successes": ok.count,
+        "collisions": hit.count,
+        "success_ci95": [ok.low, ok.high],
+        "collision_ci95": [hit.low, hit.high],
     }
 
 
