@@ -3,11 +3,14 @@ PYTHON ?= python3
 VENV ?= .venv
 # CPU build of torch; override (e.g. `make test TORCH_VERSION=2.14.1`) to use another.
 TORCH_VERSION ?= 2.13.0
+# Optional extras of the install (pyproject.toml): `make test EXTRAS=dev,distributed` adds Ray (CI does).
+EXTRAS ?= dev
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed-stamp
+comma := ,
+STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 DEMO_OUT ?= runs/demo
 
-.PHONY: install test demo bench reproduce reproduce-quick clean
+.PHONY: install test demo bench reproduce reproduce-quick clutter clutter-quick clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -15,7 +18,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --upgrade pip
 	$(PY) -m pip install "torch==$(TORCH_VERSION)"
-	$(PY) -m pip install -e ".[dev]"
+	$(PY) -m pip install -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -37,6 +40,12 @@ reproduce: install
 
 reproduce-quick: install
 	$(PY) scripts/reproduce_paper.py --quick --out runs/paper-quick
+
+clutter: install
+	$(PY) scripts/bench_clutter.py --update-docs
+
+clutter-quick: install
+	$(PY) scripts/bench_clutter.py --quick --out runs/clutter-quick
 
 clean:
 	rm -rf $(VENV) *.egg-info
