@@ -60,12 +60,14 @@ from torch_mppi_cbf.experiments import (PLANT, ControllerConfig, Episode, Keep, 
                                         summarize)
 from torch_mppi_cbf.experiments.board import write_scalars
 from torch_mppi_cbf.experiments.compute import calibrate_samples, latency_ms
+from torch_mppi_cbf.experiments.engine import script_main
 from torch_mppi_cbf.experiments.executors import EXECUTORS
 from torch_mppi_cbf.experiments.fields import FieldSpec, cluttered_field, describe, export_fields
 from torch_mppi_cbf.experiments.grid import field_cases
 from torch_mppi_cbf.experiments.records import EpisodeRecord, json_safe
 from torch_mppi_cbf.experiments.stats import group, median
-from torch_mppi_cbf.experiments.tables import markdown_table, num, rate_cell, read_section_bounds, replace_section, steps_cell
+from torch_mppi_cbf.experiments.tables import (braces, markdown_table, num, rate_cell, read_section_bounds,
+                                               replace_section, steps_cell)
 from torch_mppi_cbf.runner import CONTROLLERS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -86,10 +88,6 @@ def configs(samples: int) -> list[ControllerConfig]:
         base = ControllerConfig(name, samples, 20)
         out += [base] + [base.replace(**v) for v in VARIANTS.get(name, [])]
     return out
-
-
-def _set(values) -> str:
-    return "{" + ", ".join(f"{v:g}" for v in values) + "}"
 
 
 @dataclass(frozen=True)
@@ -114,10 +112,10 @@ class Mode:
         label = "full" if self.name == "full" else f"--{self.name}"
         known = "" if self.known_fields is None else (
             f"; known disturbance at d > 0: {self.known_fields} fields"
-            + ("" if self.known_samples is None else f" at K {_set(self.known_samples)}"))
-        return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {_set(self.samples)} (core "
-                f"{_set(self.core_samples)}); disturbances {_set(self.disturbances)} (core "
-                f"{_set(self.core_disturbances)}){known}; latency fields {self.latency_fields}; equal compute at K "
+            + ("" if self.known_samples is None else f" at K {braces(self.known_samples)}"))
+        return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {braces(self.samples)} (core "
+                f"{braces(self.core_samples)}); disturbances {braces(self.disturbances)} (core "
+                f"{braces(self.core_disturbances)}){known}; latency fields {self.latency_fields}; equal compute at K "
                 f"{self.equal_samples}")
 
     def fields_of(self, samples: int, d: float, cfg: ControllerConfig | None = None) -> int:
@@ -430,7 +428,8 @@ def run(args: argparse.Namespace) -> int:
                     cal = None
             if cal is None:
                 cal = calibrate_samples(ControllerConfig("mppi", 100, 20), target, lat_cases,
-                                        os.path.join(out, "calibration.jsonl"), ladder=mode.ladder, rules=RULES)
+                                        os.path.join(out, "calibration.jsonl"), ladder=mode.ladder, rules=RULES,
+                                        max_steps=min(30, mode.max_steps or 30))
                 cal["target_key"] = target_cfg.key
                 with open(cal_path, "w", encoding="utf-8") as fh:
                     json.dump(cal, fh, indent=1)
@@ -509,20 +508,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns 0, 1 (an episode raised), 2 (invalid argument) or 130 (interrupted)."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else 2
-    try:
-        return run(args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: rerun with --resume --out {args.out} to continue", file=sys.stderr)
-        return 130
+    """Entry point; returns 0, 1 (an episode raised), 2 (invalid argument: ``error: ...`` on stderr) or 130
+    (interrupted; ``--resume`` continues)."""
+    return script_main(build_parser(), run, argv)
 
 
 if __name__ == "__main__":

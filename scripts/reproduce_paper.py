@@ -81,15 +81,15 @@ import json
 import os
 import sys
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import torch
 
 from torch_mppi_cbf.experiments import ControllerConfig, Keep, Scene, Setup, make_executor, summarize
-from torch_mppi_cbf.experiments.engine import Sweep, estimate_seconds
+from torch_mppi_cbf.experiments.engine import Sweep, estimate_seconds, script_main
 from torch_mppi_cbf.experiments.executors import EXECUTORS
 from torch_mppi_cbf.experiments.records import EpisodeRecord, json_safe
-from torch_mppi_cbf.experiments.tables import (markdown_table, num, rate_cell, read_section_bounds,
+from torch_mppi_cbf.experiments.tables import (braces, markdown_table, num, rate_cell, read_section_bounds,
                                                replace_section, steps_cell)
 from torch_mppi_cbf.scenarios import Scenario
 
@@ -121,10 +121,6 @@ def five_controllers(scenario: str, gap: float | None, samples: int, d: float) -
     return [setup(scenario, gap, c, f, samples, t, d) for c, f, t in (
         ("mppi", "gaussian", 20), ("mppi", "gaussian", 40), ("shield", "gaussian", 20),
         ("mppi-cbf", "gaussian", 20), ("mppi-cbf", "paper", 20))]
-
-
-def _set(values: Iterable[Any]) -> str:
-    return "{" + ", ".join(f"{v:g}" for v in values) + "}"
 
 
 def _gap(s: Setup) -> float | None:
@@ -169,9 +165,9 @@ class Plan:
     def describe(self) -> str:
         """One line, as in the module docstring."""
         label = "full" if self.name == "full" else f"--{self.name}"
-        return (f"{label}: seeds 0..{self.seeds - 1}; single N {_set(self.single_samples)}; samples figure N "
-                f"{self.samples_figure_samples}; narrow figures N {_set(self.narrow_samples)}; efficiency N "
-                f"{_set(self.efficiency_samples)}; gaps {_set(self.gaps)} at N {self.gap_samples}; "
+        return (f"{label}: seeds 0..{self.seeds - 1}; single N {braces(self.single_samples)}; samples figure N "
+                f"{self.samples_figure_samples}; narrow figures N {braces(self.narrow_samples)}; efficiency N "
+                f"{braces(self.efficiency_samples)}; gaps {braces(self.gaps)} at N {self.gap_samples}; "
                 f"max_steps {self.max_steps}")
 
     # -- the setups of each figure and table
@@ -576,19 +572,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns 0, 1 (an episode raised), 2 (invalid argument: ``error: ...`` on stderr) or 130
     (interrupted; ``--resume`` continues)."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else 2
-    try:
-        return run(args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # the finished episodes are already in episodes.jsonl
-        print(f"\ninterrupted: rerun with --resume --out {args.out} to continue", file=sys.stderr)
-        return 130
+    return script_main(build_parser(), run, argv)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 import torch
 
+from torch_mppi_cbf.experiments.tables import parse_markdown_tables
+
 from torch_mppi_cbf.experiments.episodes import run_single
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -139,17 +141,7 @@ def smoke(tmp_path_factory):
     return out, res
 
 
-def _tables(text: str) -> list[list[list[str]]]:
-    """Markdown tables of ``text`` as lists of rows (header first), separator rows dropped."""
-    tables, current = [], []
-    for line in text.splitlines() + [""]:
-        if line.startswith("|"):
-            if not re.fullmatch(r"\|(---\|)+", line):
-                current.append([c.strip() for c in line.strip("|").split("|")])
-        elif current:
-            tables.append(current)
-            current = []
-    return tables
+_tables = parse_markdown_tables
 
 
 def _episodes(out) -> list[dict]:

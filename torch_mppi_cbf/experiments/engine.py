@@ -35,7 +35,8 @@ from .executors import LocalExecutor
 from .grid import Episode
 from .records import EpisodeRecord, RecordLog, latest, load_records
 
-__all__ = ["LOOPS", "Task", "Sweep", "SweepResult", "execute", "plan_tasks", "record_matches", "run_sweep", "estimate_seconds"]
+__all__ = ["LOOPS", "Task", "Sweep", "SweepResult", "execute", "plan_tasks", "record_matches", "run_sweep",
+           "estimate_seconds", "script_main"]
 
 LOOPS = ("single", "batch")
 
@@ -278,3 +279,21 @@ def estimate_seconds(episodes: Sequence[Episode], workers: int, log=print) -> fl
             f" -> {len(group)} episodes ~ {seconds:.0f} s")
         total += seconds
     return total / max(1, min(workers, os.cpu_count() or 1))
+
+
+def script_main(parser, run: Callable[[Any], int], argv: Sequence[str] | None = None) -> int:
+    """The entry point of a sweep script: parse ``argv``, ``run(args)``; returns its code, 2 for a usage error
+    or a ``ValueError`` (``error: ...`` on stderr, no traceback), 130 when interrupted (the finished episodes
+    are in the results file: ``--resume`` continues)."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse already printed its message; return instead of exiting
+        return int(exc.code) if isinstance(exc.code, int) else 2
+    try:
+        return run(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: rerun with --resume --out {getattr(args, 'out', 'OUT')} to continue", file=sys.stderr)
+        return 130

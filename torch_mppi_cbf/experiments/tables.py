@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+import re
+from typing import Any, Iterable, Sequence
 
-__all__ = ["markdown_table", "num", "rate_cell", "steps_cell", "replace_section", "read_section_bounds"]
+__all__ = ["markdown_table", "parse_markdown_tables", "num", "braces", "rate_cell", "steps_cell", "replace_section",
+           "read_section_bounds"]
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -26,6 +28,29 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def parse_markdown_tables(text: str) -> list[list[list[str]]]:
+    """The Markdown tables of ``text`` as lists of rows of stripped cells (header first, separators dropped).
+
+    Example:
+        >>> parse_markdown_tables(chr(10).join(["x", "| a | b |", "|---|---|", "| 1 | 2 |"]))
+        [[['a', 'b'], ['1', '2']]]
+    """
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            if not re.fullmatch(r"\|(---\|)+", line.strip()):
+                current.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def braces(values: Iterable[float]) -> str:
+    """``{10, 0.5}``: numbers in braces, ``:g`` formatted."""
+    return "{" + ", ".join(f"{v:g}" for v in values) + "}"
 
 
 def num(x: float | None, fmt: str = ".2f") -> str:
