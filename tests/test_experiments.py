@@ -265,6 +265,36 @@ def test_stall_is_a_deadlock_at_the_first_window_without_progress(monkeypatch):
     assert run_batch([ep.replace(max_steps=5)], rules)[0].outcome == "timeout"
 
 
+def test_collision_causes_from_the_condition_at_the_executed_action(monkeypatch):
+    """Straight at 2 m/s into a circle at x = 2 (r = 0.55), deterministic plant. At the step that enters
+    (x = 1.4 -> 1.5), h = 0.36 - 0.3025 and dh/dt = 2 (x - 2) v = -2.4: the condition dh/dt >= -alpha h is
+    violated for alpha = 5 (residual -2.11) and holds for alpha = 100 (residual 3.35), where the Euler step
+    crosses anyway."""
+    from torch_mppi_cbf.controllers import MPPI
+
+    class StraightMPPI(MPPI):  # a controller with the library's rows that always drives straight on
+        def forward(self, x, t=None):
+            return x.new_tensor([2.0, 0.0]).expand(*x.shape[:-1], 2)
+
+    def build(self, world, seed, disturbance, **extra):
+        return StraightMPPI(world.dynamics(), world.cost(), world.barrier(), num_samples=2, horizon=2,
+                            alpha=dict(self.options)["alpha"])
+
+    monkeypatch.setattr(grid_mod.ControllerConfig, "build", build)
+    monkeypatch.setitem(grid_mod.SCENES, "line", lambda: _line(obstacles=((2.0, 0.0, 0.55),)))
+    h14 = 0.6**2 - 0.55**2
+    for alpha, cause, residual in ((5.0, "condition violated", 2 * -0.6 * 2 + 5 * h14),
+                                   (100.0, "Euler step", 2 * -0.6 * 2 + 100 * h14)):
+        ep = Episode(Scene("line"), ControllerConfig("mppi", 2, 2, options={"alpha": alpha}), 0, 0.0, 40,
+                     Keep(diagnostics=True))
+        rec = run_batch([ep], Rules(stop_on_collision=True))[0]
+        diag = rec.data["diagnostics"]
+        assert rec.outcome == "collision" and diag["cause"] == cause
+        at = diag["at_collision"]
+        assert at["step"] == 14 and at["residual"] == pytest.approx(residual, abs=1e-4)
+        assert at["h"] == pytest.approx(h14, abs=1e-9) and at["h_det"] < 0 and at["spread"] == 0.0
+
+
 def test_scene_batch_pads_obstacles():
     a, b = _line(), _line(obstacles=((2.0, 0.0, 0.5), (3.0, 1.0, 0.2)))
     world = episodes_mod.SceneBatch([a, b])

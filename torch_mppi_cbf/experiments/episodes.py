@@ -24,6 +24,17 @@ on the batch. The controller's sampling noise does: one generator (seeded with t
 episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an environment's samples differ from a
 ``E = 1`` run. With ``E = 1`` the batch reproduces :func:`~torch_mppi_cbf.runner.run_episode` exactly.
 The time per step of a batch is the batch's, not one robot's latency.
+
+**Diagnostics** (``Keep(diagnostics=True)``, batched episodes): at every step, the CBF condition rows of
+the controller (:meth:`~torch_mppi_cbf.controllers.base.SamplingController.rows`) at the *executed*
+action ``u`` give each row's residual ``r_j = -b_j`` (the condition holds at ``u`` iff ``r_j >= 0``); the
+row with the least residual is the critical one, with its disturbance spread ``||sigma * a_j||`` (the
+standard deviation of ``a_j^T w``). The state the step would reach without the disturbance gives
+``h_det``. A collision entering at step ``t`` is then attributed to its step ``t - 1``:
+``"disturbance"`` (``h_det >= 0``: without the disturbance the state would have stayed outside; the
+record says whether the action also broke the condition there), else ``"condition violated"`` (the
+disturbance-free step enters, and the executed action broke the CBF condition, some ``r_j < 0``), else
+``"Euler step"`` (the condition held at the start of the step, the discrete step crossed anyway).
 """
 
 from __future__ import annotations
@@ -237,16 +248,18 @@ def _base(episode: Episode, max_steps: int, params: dict[str, Any], rules: Rules
 def _requests(episode: Episode) -> dict[str, Any]:
     keep = episode.keep
     return {"sample_steps": list(keep.sample_steps), "last_samples": keep.last_samples,
-            "trajectory": keep.trajectory, "positions_kept": keep.positions}
+            "trajectory": keep.trajectory, "positions_kept": keep.positions, "diagnostics_kept": keep.diagnostics}
 
 
 def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
-                executor: dict[str, Any]) -> EpisodeRecord:
+                executor: dict[str, Any], diagnostics: dict[str, Any] | None = None) -> EpisodeRecord:
     """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.runner.run_episode` or
-    :func:`run_batch`), after the :class:`Rules` (truncation, deadlock)."""
+    :func:`run_batch`), after the :class:`Rules` (truncation, deadlock); ``diagnostics`` go to its data."""
     result, deadlocked = apply_rules(result, scenario, rules)
     outcome = _outcome(result, deadlocked)
     data: dict[str, Any] = _requests(episode)
+    if diagnostics is not None:
+        data["diagnostics"] = diagnostics
     keep = episode.keep
     if keep.trajectory:
         data["states"] = rounded(result.states)
@@ -435,11 +448,13 @@ def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: b
 
         ctrl = make(scenarios, seed)
         params = controller_params(ctrl)
-        results, info = _batch_loop(ctrl, make, world, [sc.plant(plant_seed(ep.seed))
-                                                        for ep, sc in zip(episodes, scenarios)],
-                                    limits, seed, rules, compact)
+        diagnose = any(ep.keep.diagnostics for ep in episodes)
+        results, info, diags = _batch_loop(ctrl, make, world, [sc.plant(plant_seed(ep.seed))
+                                                               for ep, sc in zip(episodes, scenarios)],
+                                           limits, seed, rules, compact, diagnose)
         executor.update(info)
-        return [make_record(ep, sc, res, params, rules, {**executor, "batch_index": e})
+        return [make_record(ep, sc, res, params, rules, {**executor, "batch_index": e},
+                            diags[e] if ep.keep.diagnostics else None)
                 for e, (ep, sc, res) in enumerate(zip(episodes, scenarios, results))]
     except Exception as exc:
         return [error_record(ep, exc, rules, {**executor, "batch_index": e}) for e, ep in enumerate(episodes)]
@@ -452,7 +467,7 @@ def _compactable(ctrl) -> bool:
 
 @torch.no_grad()
 def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, seed: int, rules: Rules,
-                compact: bool) -> tuple[list[EpisodeResult], dict[str, Any]]:
+                compact: bool, diagnose: bool = False) -> tuple[list[EpisodeResult], dict[str, Any], list]:
     scenarios = world.scenarios
     E = len(scenarios)
     timed = SolverTimer(ctrl)
@@ -477,6 +492,9 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
     safe, ess, solver, ms_hist = [], [], [], []
     compactions: list[list[int]] = []
     full_ms: list[float] = []
+    sigma = torch.tensor([p.disturbance for p in plants], dtype=torch.float64)  # (E, m)
+    diagnose = diagnose and hasattr(ctrl, "rows") and hasattr(ctrl, "num_barrier_rows")
+    steps_diag: list[dict[str, torch.Tensor]] = []
     k = 0
     while not bool(done.all()):
         active = ~done
@@ -489,7 +507,10 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
         u = x.new_zeros(E, m).index_copy(0, held, u_held)  # environments not held are finished
         ok_u = torch.isfinite(u).all(-1)
         w = torch.stack([p.noise((), u[e]) for e, p in enumerate(plants)])
-        x_new = dyn.step(x, torch.where(ok_u[:, None], u, 0.0) + w).detach().to("cpu", torch.float64)
+        u_ok = torch.where(ok_u[:, None], u, 0.0)
+        x_new = dyn.step(x, u_ok + w).detach().to("cpu", torch.float64)
+        if diagnose:
+            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, u_ok, held, sigma))
         ok_x = torch.isfinite(x_new).all(-1)
         for e in (active & ~(ok_u & ok_x)).nonzero().flatten().tolist():  # rare: a bug, recorded per env
             failures[e] = (f"non-finite action {u[e].tolist()} at step {k}" if not ok_u[e] else
@@ -530,7 +551,64 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
     info = {"compactions": compactions, "full_batch_ms": sum(full_ms) / len(full_ms) if full_ms else None}
     results = [_env_result(scenarios[e], e, int(steps[e]), xs, us, safe, ess, solver, ms_hist, failures[e])
                for e in range(E)]
-    return results, info
+    diags = [_env_diagnostics(steps_diag, e, results[e], rules) if diagnose else None for e in range(E)]
+    return results, info, diags
+
+
+DIAG_TOL = 1e-6
+"""A residual below ``-DIAG_TOL (1 + |b|)`` counts as a violated condition (not solver round-off)."""
+
+
+def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Tensor, held: torch.Tensor,
+                      sigma: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per environment ``(E,)``: the critical row's residual, its disturbance spread, ``h`` now and at the
+    disturbance-free next state, the share of infeasible sample programs at horizon step 0, the action
+    filter's infeasibility (module docstring)."""
+    E = x.shape[0]
+    ref = ctrl.noise_sigma if isinstance(getattr(ctrl, "noise_sigma", None), torch.Tensor) else x
+    xh, uh = x[held].to(ref.dtype), u[held].to(ref.dtype)
+    diag = ctrl.last
+    t = getattr(diag, "time", None) if getattr(ctrl.barrier, "time_varying", False) else None
+    A, b, _ = ctrl.rows(xh, uh, t)
+    Jb = ctrl.num_barrier_rows
+    res = -b[..., :Jb].double()
+    tol = DIAG_TOL * (1.0 + b[..., :Jb].double().abs())
+    j = res.argmin(-1)
+    a = A[torch.arange(len(held)), j, :].double()
+    spread = torch.linalg.vector_norm(a * sigma[held], dim=-1)
+    status = getattr(diag, "status", None)
+    infeasible = ((status[..., 0] == 1).double().mean(-1) if isinstance(status, torch.Tensor) and status.dim() == 3
+                  else torch.full((len(held),), math.nan, dtype=torch.float64))
+    fstat = getattr(diag, "filter_status", None)
+    filt = (fstat == 1).double() if isinstance(fstat, torch.Tensor) else torch.zeros(len(held), dtype=torch.float64)
+
+    def full(v: torch.Tensor) -> torch.Tensor:
+        return torch.full((E,), math.nan, dtype=torch.float64).index_copy(0, held, v.detach().to("cpu", torch.float64))
+
+    return {"residual": full(res.gather(-1, j[:, None]).squeeze(-1)), "violated": full((res < -tol).any(-1).double()),
+            "spread": full(spread), "h": world.min_barrier(x), "h_det": world.min_barrier(dyn.step(x, u)),
+            "infeasible": full(infeasible), "filter_infeasible": full(filt)}
+
+
+def _env_diagnostics(steps: list[dict[str, torch.Tensor]], e: int, result: EpisodeResult, rules: Rules) -> dict[str, Any]:
+    """Environment ``e``'s diagnostics over its executed steps, and the cause of its collision if any."""
+    S = result.steps
+    if S == 0:
+        return {"steps": 0, "cause": None}
+    col = {name: torch.stack([d[name][e] for d in steps[:S]]) for name in steps[0]}
+    hit = (result.min_barrier[1:] < 0).nonzero()
+    cause, at = None, None
+    if result.min_barrier[0] >= 0 and hit.numel():
+        t = int(hit[0])  # the step whose action and disturbance took the state inside
+        at = {name: _finite(float(v[t])) for name, v in col.items()}
+        cause = ("disturbance" if col["h_det"][t] >= 0 else "condition violated" if col["violated"][t] > 0
+                 else "Euler step")
+        at["step"] = t
+    return {"steps": S, "cause": cause, "at_collision": at,
+            "violated_steps": int(col["violated"].nansum()), "worst_residual": _finite(float(col["residual"].min())),
+            "infeasible_share": _finite(float(col["infeasible"].nanmean())) if col["infeasible"].isfinite().any() else None,
+            "filter_infeasible_steps": int(col["filter_infeasible"].nansum()),
+            "spread_mean": _finite(float(col["spread"].nanmean()))}
 
 
 def _per_env(diag: Any, name: str, held: torch.Tensor, E: int) -> torch.Tensor:

@@ -194,6 +194,8 @@ class Keep:
         last_samples: also keep the last control call's rollouts if a ``sample_steps`` entry is not reached.
         tensorboard: TensorBoard root; a single-robot episode writes its per-step scalars to
             ``<root>/<key>/<seed>`` (``None``: none).
+        diagnostics: per-step CBF diagnostics and the cause of a collision (batched episodes only; see
+            :func:`~torch_mppi_cbf.experiments.episodes.run_batch`).
     """
 
     trajectory: bool = False
@@ -201,12 +203,14 @@ class Keep:
     sample_steps: tuple[int, ...] = ()
     last_samples: bool = False
     tensorboard: str | None = None
+    diagnostics: bool = False
 
     def merge(self, other: Keep) -> Keep:
         """Everything either keeps."""
         return Keep(self.trajectory or other.trajectory, self.positions or other.positions,
                     tuple(sorted(set(self.sample_steps) | set(other.sample_steps))),
-                    self.last_samples or other.last_samples, self.tensorboard or other.tensorboard)
+                    self.last_samples or other.last_samples, self.tensorboard or other.tensorboard,
+                    self.diagnostics or other.diagnostics)
 
 
 def _disturbance(value) -> float | tuple[float, ...]:
