@@ -81,13 +81,39 @@ VARIANTS: dict[str, list[dict[str, Any]]] = {
 MARKERS = {name: (f"<!-- clutter{name}:start -->", f"<!-- clutter{name}:end -->") for name in ("", "-headline", "-speed")}
 
 
-def configs(samples: int) -> list[ControllerConfig]:
-    """Every controller of the runner at ``K = samples``, T = 20, then its :data:`VARIANTS`."""
+def configs(samples: int, controllers: Sequence[str] | None = None, extra: Sequence[tuple[str, tuple]] = (),
+            variants: bool = True) -> list[ControllerConfig]:
+    """Every controller of the runner (or of ``controllers``) at ``K = samples``, T = 20, then its
+    :data:`VARIANTS` (unless ``variants`` is false) and the ``extra`` ``(controller, options)`` variants
+    (``--variant``)."""
     out = []
-    for name in CONTROLLERS:
+    for name in controllers or CONTROLLERS:
         base = ControllerConfig(name, samples, 20)
-        out += [base] + [base.replace(**v) for v in VARIANTS.get(name, [])]
+        out += [base] + ([base.replace(**v) for v in VARIANTS.get(name, [])] if variants else [])
+        out += [base.replace(options=opts) for ctrl, opts in extra if ctrl == name]
     return out
+
+
+def parse_variant(text: str) -> tuple[str, tuple]:
+    """``"mppi-cbf:condition=discrete,gamma=0.3"`` -> ``("mppi-cbf", (("condition", "discrete"), ("gamma", 0.3)))``.
+
+    Raises:
+        ValueError: naming ``--variant``, for an unknown controller or a malformed option.
+    """
+    name, _, opts = text.partition(":")
+    if name not in CONTROLLERS or not opts:
+        raise ValueError(f"--variant: expected CONTROLLER:key=value,... with a controller of {set(CONTROLLERS)}, "
+                         f"got {text!r}")
+    pairs = []
+    for item in opts.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--variant: expected key=value, got {item!r} in {text!r}")
+        try:
+            pairs.append((key, float(value)))
+        except ValueError:
+            pairs.append((key, value))  # a string option (condition=discrete, disturbance_sigma=plant*0.5)
+    return name, tuple(pairs)
 
 
 @dataclass(frozen=True)
@@ -107,12 +133,32 @@ class Mode:
     known_samples: tuple[int, ...] | None = None
     ladder: tuple[int, ...] = (300, 1000, 3000, 10_000, 30_000, 100_000)
     max_steps: int | None = None
+    first_field: int = 0
+    controllers: tuple[str, ...] | None = None
+    extra: tuple[tuple[str, tuple], ...] = ()
+    variants: bool = True
+
+    def configs(self, samples: int) -> list[ControllerConfig]:
+        """:func:`configs` of this mode's controllers and extra variants."""
+        return configs(samples, self.controllers, self.extra, self.variants)
+
+    def cases(self, count: int) -> list:
+        """``count`` fields from ``first_field`` (field ``i`` with seed ``i``)."""
+        return field_cases(count, self.first_field)
 
     def describe(self) -> str:
         label = "full" if self.name == "full" else f"--{self.name}"
         known = "" if self.known_fields is None else (
             f"; known disturbance at d > 0: {self.known_fields} fields"
             + ("" if self.known_samples is None else f" at K {braces(self.known_samples)}"))
+        if self.first_field:
+            known += f"; fields from seed {self.first_field}"
+        if self.controllers:
+            known += f"; controllers {', '.join(self.controllers)}"
+        if not self.variants:
+            known += "; no default variants"
+        for ctrl, opts in self.extra:
+            known += f"; variant {ctrl}: " + ", ".join(f"{k}={v}" for k, v in opts)
         return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {braces(self.samples)} (core "
                 f"{braces(self.core_samples)}); disturbances {braces(self.disturbances)} (core "
                 f"{braces(self.core_disturbances)}){known}; latency fields {self.latency_fields}; equal compute at K "
@@ -122,7 +168,7 @@ class Mode:
         """Fields of a cell; the known-disturbance variant at ``d > 0`` may run on fewer (its solver cost)."""
         core = samples in self.core_samples and d in self.core_disturbances
         n = self.fields if core else self.rest_fields
-        if cfg is not None and d > 0 and PLANT in dict(cfg.options).values():
+        if cfg is not None and d > 0 and cfg.knows_disturbance:
             if self.known_samples is not None and samples not in self.known_samples:
                 return 0
             if self.known_fields is not None:
@@ -130,9 +176,9 @@ class Mode:
         return n
 
     def episodes(self) -> list[Episode]:
-        keep = Keep(positions=True)
+        keep = Keep(positions=True, diagnostics=True)
         return [Episode(scene, cfg, seed, d, self.max_steps, keep) for k in self.samples for d in self.disturbances
-                for cfg in configs(k) for scene, seed in field_cases(self.fields_of(k, d, cfg))]
+                for cfg in self.configs(k) for scene, seed in self.cases(self.fields_of(k, d, cfg))]
 
 
 MODES = {
@@ -156,7 +202,7 @@ def _mode(args: argparse.Namespace) -> Mode:
     for name in ("fields", "rest_fields", "latency_fields", "max_steps", "equal_samples"):
         value = getattr(args, name)
         if value is not None:
-            if value < 1:
+            if value < (0 if name == "latency_fields" else 1):
                 raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, got {value}")
             changes[name] = value
     if args.fields is not None and args.rest_fields is None:
@@ -167,6 +213,20 @@ def _mode(args: argparse.Namespace) -> Mode:
         changes["known_fields"] = args.known_fields
     if args.known_samples is not None:
         changes["known_samples"] = _ints(args.known_samples)
+    if args.first_field is not None:
+        if args.first_field < 0:
+            raise ValueError(f"--first-field: expected an integer >= 0, got {args.first_field}")
+        changes["first_field"] = args.first_field
+    if args.controllers is not None:
+        names = tuple(args.controllers.split(","))
+        unknown = sorted(set(names) - set(CONTROLLERS))
+        if unknown:
+            raise ValueError(f"--controllers: must be among {set(CONTROLLERS)}, got {unknown}")
+        changes["controllers"] = names
+    if args.variant:
+        changes["extra"] = tuple(parse_variant(v) for v in args.variant)
+    if args.no_variants:
+        changes["variants"] = False
     if args.samples is not None:
         changes["samples"] = changes["core_samples"] = _ints(args.samples)
     if args.disturbances is not None:
@@ -192,7 +252,7 @@ def tables(mode: Mode, stats: dict, latency: dict, equal: dict | None) -> str:
     """One table per disturbance: every configuration (and the equal-compute MPPI row)."""
     parts = []
     for d in mode.disturbances:
-        rows = [_row(cfg, stats[(cfg.key, d)], latency.get(cfg.key)) for k in mode.samples for cfg in configs(k)
+        rows = [_row(cfg, stats[(cfg.key, d)], latency.get(cfg.key)) for k in mode.samples for cfg in mode.configs(k)
                 if (cfg.key, d) in stats]
         if equal is not None and (equal["config"].key, d) in stats:
             rows.append(_row(equal["config"], stats[(equal["config"].key, d)], latency.get(equal["config"].key),
@@ -205,7 +265,7 @@ def tables(mode: Mode, stats: dict, latency: dict, equal: dict | None) -> str:
 def headline(mode: Mode, stats: dict, equal: dict | None) -> str:
     """Success / collision at K = ``equal_samples`` per controller (rows) and disturbance (columns)."""
     k = mode.equal_samples if mode.equal_samples in mode.samples else mode.samples[0]
-    cfgs = configs(k) + ([equal["config"]] if equal is not None else [])
+    cfgs = mode.configs(k) + ([equal["config"]] if equal is not None else [])
     rows = []
     for cfg in cfgs:
         name = cfg.base_name + (f" (equal compute, K={cfg.samples})" if equal and cfg == equal["config"] else
@@ -225,7 +285,7 @@ def goals(mode: Mode, stats: dict) -> str:
 
     rows = []
     for k in mode.samples:
-        cbf = [c for c in configs(k) if c.controller == "mppi-cbf"]
+        cbf = [c for c in mode.configs(k) if c.controller == "mppi-cbf"]
         for c in cbf:
             s = get(c, 0.0)
             if s:
@@ -235,7 +295,7 @@ def goals(mode: Mode, stats: dict) -> str:
         if k not in mode.samples or 1.0 not in mode.disturbances:
             continue
         # MPPI T = 40 is a variant of the baseline, not a sixth; cells that did not run are left out
-        five = [c for c in configs(k) if c.horizon == 20 and get(c, 1.0)]
+        five = [c for c in configs(k, mode.controllers) if c.horizon == 20 and get(c, 1.0)]
         top = max(get(c, 1.0)["success_rate"] for c in five)
         best = [c.base_name for c in five if get(c, 1.0)["success_rate"] == top]
         cbf = ControllerConfig("mppi-cbf", k, 20)
@@ -244,7 +304,9 @@ def goals(mode: Mode, stats: dict) -> str:
                      f"best: {' = '.join(best)}", "yes" if get(cbf, 1.0)["success_rate"] == top else
                      ("MPPI-CBF variant only" if any("MPPI-CBF" in b for b in best) else "**no**")])
     for k in mode.samples:
-        known = next(c for c in configs(k) if c.options)
+        known = next((c for c in configs(k, mode.controllers) if c.knows_disturbance), None)
+        if known is None:
+            continue
         mppi = ControllerConfig("mppi", k, 20)
         base = get(ControllerConfig("mppi-cbf", k, 20), 0.0)  # MPPI-CBF in the deterministic benchmark
         for d, cap in ((1.0, 0.02), (2.0, 0.10)):
@@ -262,10 +324,33 @@ def goals(mode: Mode, stats: dict) -> str:
     return markdown_table(["goal", "configuration", "measured", "met"], rows)
 
 
+CAUSES = ("disturbance", "condition violated", "Euler step")
+
+
+def causes_table(mode: Mode, records: Sequence[EpisodeRecord]) -> str:
+    """Per configuration and disturbance, the collisions by cause (:mod:`torch_mppi_cbf.experiments.episodes`):
+    and how often the executed action broke the CBF condition (share of steps, all episodes)."""
+    rows = []
+    by = group(records, lambda r: (r.config["key"], r.disturbance))
+    for (key, d), recs in by.items():
+        diags = [r.data.get("diagnostics") for r in recs if r.data.get("diagnostics")]
+        if not diags:
+            continue
+        cols = [sum(x["cause"] == c for x in diags) for c in CAUSES]
+        steps = sum(x["steps"] for x in diags)
+        violated = sum(x["violated_steps"] for x in diags)
+        inf = [x["infeasible_share"] for x in diags if x.get("infeasible_share") is not None]
+        rows.append([recs[0].config["name"], str(recs[0].config["samples"]), str(recs[0].config["horizon"]), f"{d:g}",
+                     str(sum(r.collided for r in recs)), *map(str, cols),
+                     num(violated / steps if steps else None, ".3f"), num(median(inf), ".3f") if inf else "-"])
+    return markdown_table(("controller", "K", "T", "disturbance", "collisions", *CAUSES,
+                           "steps breaking the condition", "infeasible programs (median share)"), rows)
+
+
 def speed_table(mode: Mode, stats: dict, latency: dict, equal: dict | None) -> str:
     """Latency (E = 1) against the batched cost per environment."""
     rows = []
-    cfgs = [c for k in mode.samples for c in configs(k)] + ([equal["config"]] if equal else [])
+    cfgs = [c for k in mode.samples for c in mode.configs(k)] + ([equal["config"]] if equal else [])
     for cfg in cfgs:
         s = stats.get((cfg.key, 0.0))
         if s is None:
@@ -295,15 +380,17 @@ def figures(mode: Mode, out: str, records: Sequence[EpisodeRecord], equal: dict 
     k = mode.equal_samples if mode.equal_samples in mode.samples else mode.samples[0]
     by = {(r.config["key"], r.disturbance, r.seed): r for r in records}
     shown = min(4, mode.fields_of(k, mode.disturbances[0]))
+    seeds = [seed for _, seed in mode.cases(shown)]
     for d in mode.disturbances:
         cols = min(2, shown)
         rows = (shown + cols - 1) // cols
         fig, axes = plt.subplots(rows, cols, figsize=(8 * cols, 5.2 * rows), squeeze=False)
-        for i, ax in enumerate(axes.flat):
-            if i >= shown:
+        for n, ax in enumerate(axes.flat):
+            if n >= shown:
                 ax.axis("off")
                 continue
-            cfgs = [c for c in configs(k) if (c.key, d, i) in by]
+            i = seeds[n]
+            cfgs = [c for c in mode.configs(k) if (c.key, d, i) in by]
             plot_trajectories(cluttered_field(i), [_positions(by[(c.key, d, i)]) for c in cfgs], ax=ax,
                               labels=[f"{c.base_name}, T={c.horizon}: {by[(c.key, d, i)].outcome}" for c in cfgs],
                               title=f"field {i}, K = {k}, disturbance {d:g}")
@@ -357,6 +444,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "--quick: 0)")
     p.add_argument("--known-samples", default=None, help="K of the known-disturbance variant at disturbance > 0")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the field's, 240)")
+    p.add_argument("--first-field", type=int, default=None, help="first field seed (default 0; e.g. 1000 for tuning "
+                   "fields disjoint from the benchmark's)")
+    p.add_argument("--controllers", default=None, help="only these controllers (comma separated)")
+    p.add_argument("--variant", action="append", default=[], metavar="CONTROLLER:key=value,...",
+                   help="an extra variant, e.g. mppi-cbf:condition=discrete,gamma=0.3 (repeatable)")
+    p.add_argument("--no-variants", action="store_true", help="leave out the default VARIANTS (MPPI T = 40, ...)")
     p.add_argument("--batch-size", type=int, default=100, help="environments per batched controller (default 100)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--executor", default="local", choices=EXECUTORS)
@@ -405,8 +498,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"grid: {main.ran} episodes run, {main.reused} reused, {main.duration_s / 60:.1f} min", flush=True)
 
         # Latency: single robots (E = 1), deterministic plant, in this process one after the other.
-        lat_cases = field_cases(mode.latency_fields)
-        lat_cfgs = [c for k in mode.samples for c in configs(k)]
+        lat_cases = mode.cases(mode.latency_fields)
+        lat_cfgs = [c for k in mode.samples for c in mode.configs(k)]
         lat_eps = [Episode(scene, c, seed, 0.0, mode.max_steps) for c in lat_cfgs for scene, seed in lat_cases]
         lat = run_sweep(lat_eps, os.path.join(out, "latency.jsonl"), rules=RULES, loop="batch", batch_size=1,
                         resume=args.resume, progress=progress, command=command)
@@ -418,7 +511,7 @@ def run(args: argparse.Namespace) -> int:
         equal = None
         target_cfg = ControllerConfig("mppi-cbf", mode.equal_samples, 20)
         target = latency.get(target_cfg.key)
-        if target is not None:
+        if target is not None and "mppi" in (mode.controllers or CONTROLLERS):
             cal_path = os.path.join(out, "calibration.json")
             cal = None
             if args.resume and os.path.exists(cal_path):
@@ -434,8 +527,8 @@ def run(args: argparse.Namespace) -> int:
                 with open(cal_path, "w", encoding="utf-8") as fh:
                     json.dump(cal, fh, indent=1)
             eq_cfg = ControllerConfig("mppi", int(cal["samples"]), 20)
-            eq_eps = [Episode(scene, eq_cfg, seed, d, mode.max_steps, Keep(positions=True))
-                      for d in mode.core_disturbances for scene, seed in field_cases(mode.fields)]
+            eq_eps = [Episode(scene, eq_cfg, seed, d, mode.max_steps, Keep(positions=True, diagnostics=True))
+                      for d in mode.core_disturbances for scene, seed in mode.cases(mode.fields)]
             eq = run_sweep(eq_eps, os.path.join(out, "equal_compute.jsonl"), rules=RULES, executor=executor,
                            loop="batch", batch_size=args.batch_size, max_batch_samples=200_000, resume=args.resume,
                            progress=progress, command=command)
@@ -449,7 +542,7 @@ def run(args: argparse.Namespace) -> int:
              group(records, lambda r: (r.config["key"], r.disturbance)).items()}
     paths = figures(mode, out, main.of(episodes), equal)
     # TensorBoard: a run per controller variant, each metric against K, one curve per disturbance.
-    cfg_of = {c.key: c for k in mode.samples for c in configs(k)} | ({equal["config"].key: equal["config"]} if equal else {})
+    cfg_of = {c.key: c for k in mode.samples for c in mode.configs(k)} | ({equal["config"].key: equal["config"]} if equal else {})
     points: dict[str, list] = {}
     for (key, d), s in stats.items():
         cfg = cfg_of[key]
@@ -479,7 +572,11 @@ def run(args: argparse.Namespace) -> int:
                  + ", ".join(f"{k}: {ms:.1f}" for k, ms in c["ladder"]) + ")"
                  + ("." if c["bracket"] else ": the target lies beyond the ladder, which was clipped at its end."))
     body = (meta + "\n\n" + tables(mode, stats, latency, equal) + "\n\n**Goals of issue #8.**\n\n"
-            + goals(mode, stats) + "\n")
+            + goals(mode, stats) + "\n\n**Collisions by cause** (at the step that entered the obstacle: "
+            "`disturbance` = the disturbance-free step would have stayed outside; `condition violated` = the "
+            "executed action broke the CBF condition; `Euler step` = the condition held, the discrete step "
+            "crossed), and the share of steps whose executed action broke the CBF condition "
+            "(`torch_mppi_cbf.experiments.episodes`):\n\n" + causes_table(mode, records) + "\n")
     speed = ("Clutter benchmark, time per control step: a single robot (E = 1, the latency) against the batched "
              "run of the benchmark (E fields in one controller), deterministic plant. " + meta.split(". Rates")[0]
              + ".\n\n" + speed_table(mode, stats, latency, equal) + "\n")

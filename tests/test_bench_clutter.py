@@ -47,7 +47,20 @@ def test_modes_and_the_controller_list():
     episodes = full.episodes()
     assert len(episodes) == len({(e.setup_key, e.seed) for e in episodes}) == 3 * 4 * 100 * len(cfgs)
     quick = bc.MODES["quick"]
-    assert all(not (e.config.options and e.disturbance > 0) for e in quick.episodes())  # its solver cost
+    assert all(not (e.config.knows_disturbance and e.disturbance > 0) for e in quick.episodes())  # its solver cost
+    # Exploration: tuning fields disjoint from the benchmark's, one controller, extra variants.
+    assert bc.parse_variant("mppi-cbf:condition=discrete,gamma=0.3") == (
+        "mppi-cbf", (("condition", "discrete"), ("gamma", 0.3)))
+    args = bc.build_parser().parse_args(["--first-field", "1000", "--fields", "3", "--samples", "30", "--disturbances",
+                                         "1", "--controllers", "mppi-cbf", "--no-variants", "--variant",
+                                         "mppi-cbf:disturbance_sigma=plant*0.5"])
+    explore = bc._mode(args).episodes()
+    assert {e.seed for e in explore} == {1000, 1001, 1002} and {e.config.key for e in explore} == {
+        "mppi-cbf-gaussian_N30_T20", "mppi-cbf-gaussian_N30_T20_dsig-plantx0.5"}
+    half = next(e for e in explore if e.config.options)
+    assert half.config.resolved_options((1.0, 1.0)) == {"disturbance_sigma": [0.5, 0.5]}
+    with pytest.raises(ValueError, match="--variant: expected CONTROLLER:key=value"):
+        bc.parse_variant("pid:gain=1")
 
 
 @pytest.fixture(scope="module")

@@ -31,7 +31,7 @@ __all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Epi
 
 PLANT = "plant"
 """Option value that resolves to the episode's disturbance (``disturbance_sigma=PLANT``: the controller
-knows the true disturbance)."""
+knows the true disturbance; ``"plant*0.5"``: half of it)."""
 
 SCENES: dict[str, Callable[..., Scenario]] = {
     "single": single,
@@ -60,7 +60,19 @@ def _text(value: Any) -> str:
         return f"{value:g}"
     if isinstance(value, tuple):
         return ",".join(_text(v) for v in value)
-    return str(value)
+    return str(value).replace("*", "x")
+
+
+def _plant_factor(value: Any) -> float | None:
+    """1 for :data:`PLANT`, the factor of ``"plant*<factor>"``, else ``None``."""
+    if value == PLANT:
+        return 1.0
+    if isinstance(value, str) and value.startswith(PLANT + "*"):
+        try:
+            return float(value[len(PLANT) + 1:])
+        except ValueError:
+            raise ValueError(f"options: expected {PLANT!r} or '{PLANT}*<number>', got {value!r}") from None
+    return None
 
 
 def _params(params: dict[str, Any] | Iterable[tuple[str, Any]]) -> tuple[tuple[str, Any], ...]:
@@ -165,10 +177,20 @@ class ControllerConfig:
         """A copy with ``changes`` (e.g. ``samples=100``)."""
         return dataclasses.replace(self, **changes)
 
+    @property
+    def knows_disturbance(self) -> bool:
+        """Some option is :data:`PLANT` (or ``"plant*<factor>"``)."""
+        return any(_plant_factor(v) is not None for _, v in self.options)
+
     def resolved_options(self, disturbance: Sequence[float]) -> dict[str, Any]:
-        """The options with :data:`PLANT` replaced by ``disturbance`` (a list per channel)."""
-        return {k: (list(disturbance) if v == PLANT else (list(v) if isinstance(v, tuple) else v))
-                for k, v in self.options}
+        """The options with :data:`PLANT` replaced by ``disturbance`` (a list per channel), and
+        ``"plant*<factor>"`` by the disturbance times the factor."""
+        out = {}
+        for k, v in self.options:
+            factor = _plant_factor(v)
+            out[k] = ([factor * float(d) for d in disturbance] if factor is not None else
+                      list(v) if isinstance(v, tuple) else v)
+        return out
 
     def build(self, scenario, seed: int | None, disturbance: Sequence[float] = (0.0, 0.0), **extra: Any):
         """The controller for ``scenario`` (a :class:`~torch_mppi_cbf.scenarios.Scenario`, or any object
