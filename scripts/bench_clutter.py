@@ -229,11 +229,18 @@ def _mode(args: argparse.Namespace) -> Mode:
         changes["variants"] = False
     if args.samples is not None:
         changes["samples"] = changes["core_samples"] = _ints(args.samples)
-    if args.disturbances is not None:
-        ds = _floats(args.disturbances)
+    if args.core_samples is not None:
+        changes["core_samples"] = _ints(args.core_samples)
+    for name in ("disturbances", "core_disturbances"):
+        text = getattr(args, name)
+        if text is None:
+            continue
+        ds = _floats(text)
         if any(not (math.isfinite(d) and d >= 0) for d in ds):
-            raise ValueError(f"--disturbances: expected finite numbers >= 0, got {args.disturbances}")
-        changes["disturbances"] = changes["core_disturbances"] = ds
+            raise ValueError(f"--{name.replace('_', '-')}: expected finite numbers >= 0, got {text}")
+        changes[name] = ds
+        if name == "disturbances" and args.core_disturbances is None:
+            changes["core_disturbances"] = ds
     return dataclasses.replace(mode, **changes)
 
 
@@ -437,6 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rest-fields", type=int, default=None, help="fields of the other cells (default: --fields)")
     p.add_argument("--samples", default=None, help="K values, comma separated (all core)")
     p.add_argument("--disturbances", default=None, help="plant disturbances, comma separated (all core)")
+    p.add_argument("--core-samples", default=None, help="the K of the core cells (default: all of --samples)")
+    p.add_argument("--core-disturbances", default=None, help="the disturbances of the core cells (default: all)")
     p.add_argument("--latency-fields", type=int, default=None, help="fields of the E = 1 latency runs")
     p.add_argument("--equal-samples", type=int, default=None, help="MPPI-CBF's K that the equal-compute MPPI matches")
     p.add_argument("--known-fields", type=int, default=None,
