@@ -536,8 +536,10 @@ def run(args: argparse.Namespace) -> int:
                 with open(cal_path, "w", encoding="utf-8") as fh:
                     json.dump(cal, fh, indent=1)
             eq_cfg = ControllerConfig("mppi", int(cal["samples"]), 20)
+            # The fields and plants of the MPPI-CBF cells it is compared with.
             eq_eps = [Episode(scene, eq_cfg, seed, d, mode.max_steps, Keep(positions=True, diagnostics=True))
-                      for d in mode.core_disturbances for scene, seed in mode.cases(mode.fields)]
+                      for d in mode.disturbances
+                      for scene, seed in mode.cases(mode.fields_of(mode.equal_samples, d, target_cfg))]
             eq = run_sweep(eq_eps, os.path.join(out, "equal_compute.jsonl"), rules=RULES, executor=executor,
                            loop="batch", batch_size=args.batch_size, max_batch_samples=200_000, resume=args.resume,
                            progress=progress, command=command)
