@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from .barriers import Barrier
+from .barriers import Barrier, align
 from .dynamics import ControlAffineDynamics
 
 __all__ = ["GoalCost", "CollisionPenalty"]
@@ -33,8 +33,12 @@ class GoalCost(nn.Module):
     where ``p(x)`` is :meth:`ControlAffineDynamics.position` and ``v`` :meth:`ControlAffineDynamics.speed`
     (the unicycle's forward speed including the sampled perturbation).
 
+    Per-environment goals: ``goal`` of shape ``(E, 2)`` gives environment ``e`` the target ``goal[e]``; the
+    states then carry the environment dimension first, ``x (E, ..., n)`` (as for a per-environment
+    barrier, :func:`~torch_mppi_cbf.barriers.align`), e.g. the controllers' samples ``(E, K, T, n)``.
+
     Args:
-        goal: ``(2,)`` target position ``p_d``.
+        goal: ``(2,)`` target position ``p_d``, or ``(E, 2)``: one per environment.
         v_des: desired speed ``v_d`` (paper: 2).
         w_pos: position weight (paper: 10).
         w_vel: speed weight (paper: 1).
@@ -43,13 +47,18 @@ class GoalCost(nn.Module):
         >>> from torch_mppi_cbf.dynamics import Unicycle
         >>> GoalCost(torch.tensor([4.0, 4.0]))(torch.zeros(3), torch.tensor([2.0, 0.0]), Unicycle())
         tensor(320.)
+        >>> two = GoalCost(torch.tensor([[4.0, 4.0], [1.0, 0.0]]))  # E = 2 environments, one goal each
+        >>> two(torch.zeros(2, 5, 3), torch.tensor([2.0, 0.0]), Unicycle()).shape  # x (E, K, n)
+        torch.Size([2, 5])
     """
 
     def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0) -> None:
         super().__init__()
         goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
-        if goal.shape != (2,) or not bool(torch.isfinite(goal).all()):
-            raise ValueError(f"goal: expected a finite tensor of shape (2,), got shape {tuple(goal.shape)}")
+        if goal.dim() not in (1, 2) or goal.shape[-1] != 2 or goal.shape[0] < 1:
+            raise ValueError(f"goal: expected a tensor of shape (2,) or (E, 2), got shape {tuple(goal.shape)}")
+        if not bool(torch.isfinite(goal).all()):
+            raise ValueError("goal: expected finite values, got NaN or inf")
         if not (isinstance(v_des, (int, float)) and math.isfinite(v_des)):
             raise ValueError(f"v_des: expected a finite float, got {v_des!r}")
         self.register_buffer("goal", goal)
@@ -57,12 +66,18 @@ class GoalCost(nn.Module):
         self.w_pos = _positive_float("w_pos", w_pos, allow_zero=True)
         self.w_vel = _positive_float("w_vel", w_vel, allow_zero=True)
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """``(E,)`` for per-environment goals, else ``()``."""
+        return tuple(self.goal.shape[:-1])
+
     def extra_repr(self) -> str:
-        return f"v_des={self.v_des}, w_pos={self.w_pos}, w_vel={self.w_vel}"
+        batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
+        return f"v_des={self.v_des}, w_pos={self.w_pos}, w_vel={self.w_vel}{batch}"
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics: ControlAffineDynamics) -> torch.Tensor:
-        """``q(x, u)``: ``(..., n), (..., m) -> (...)``."""
-        e = self.goal - dynamics.position(x)
+        """``q(x, u)``: ``(..., n), (..., m) -> (...)``; ``x (E, ..., n)`` for per-environment goals."""
+        e = align(self.goal, x, self.goal.dim() - 1, 1) - dynamics.position(x)
         return self.w_pos * (e * e).sum(-1) + self.w_vel * (self.v_des - dynamics.speed(x, u)) ** 2
 
 

@@ -1,0 +1,294 @@
+"""Learn MPPI-CBF's class-K gain alpha and trust-region constant c by gradient through the closed loop (issue 9).
+
+Training scenes: random cluttered fields of the package's generator (``cluttered_field(seed)``, seeds
+``0 .. F-1``, 20 obstacles) plus the built-in ``single`` and ``narrow``. Held-out scenes: fields with seeds
+``1000 ..`` (never trained on), each run with the held-out controller seeds ``10000 ..`` (training uses
+``0 ..``). Training (:func:`torch_mppi_cbf.tuning.fit`): Adam on ``log alpha`` and ``log c`` (or the
+weights of a learned gain, ``--gain mlp``, :class:`~torch_mppi_cbf.tuning.ClassKNet`), cosine-annealed
+learning rate, truncated backpropagation through episodes of all training scenes at once, windows of
+``--window`` control steps, loss ``w_cost cost + w_safety safety + w_progress progress``
+(:mod:`torch_mppi_cbf.tuning`). Evaluation before and after (and for a grid of scalar alphas with
+``--grid``): full held-out episodes (:func:`~torch_mppi_cbf.tuning.evaluate`; deadlocked = not reached and
+less than 0.25 m closer to the goal over the last 40 steps).
+
+Writes, under ``--out`` (default ``runs/tune``, ``runs/tune/mlp`` with ``--gain mlp``): TensorBoard scalars
+(``tb/``: loss terms, alpha, c, gradient norms per iteration), ``loss.png`` (the loss curve and the
+gains), ``episodes.jsonl`` (one record per held-out episode) and ``summary.json`` (``before``, ``after``
+and ``grid`` blocks with alpha, c, success / collision / deadlock / timeout rates, Wilson 95% intervals and
+median steps; the configuration, the command, machine, versions and duration).
+
+The full runs (each about 25 to 40 minutes on 2 shared cores, one torch thread; the held-out grid adds about
+one minute per alpha)::
+
+    python scripts/tune.py                      # scalar alpha, c from alpha0 = 0.5
+    python scripts/tune.py --gain mlp --grid 0.5,1,2,5,10,20
+    python scripts/tune.py --quick              # smoke test, well under a minute
+    python scripts/tune.py --bench-step         # time one tuning step, write BENCHMARKS.md's tune_step section
+
+``lambda_`` is not learned: it is a plain float option of the controllers, not a parameter (a learnable
+``log_lambda`` belongs in the controller base class), and at the default ``lambda = 1`` the weights are
+nearly one-hot on these costs, so its gradient is tiny and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.safe_distribution import chance_constant
+from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit
+
+HELDOUT_FIELD_SEED, HELDOUT_CTRL_SEED = 1000, 10_000
+BENCH_START, BENCH_END = "<!-- tune_step:start -->", "<!-- tune_step:end -->"
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--gain", choices=("scalar", "mlp"), default="scalar", help="scalar alpha or a learned gain k(h, x)")
+    p.add_argument("--alpha0", type=float, default=0.5, help="starting alpha (the MLP's starting gain)")
+    p.add_argument("--c0", type=float, default=chance_constant(0.002), help="starting c (default Phi^-1(1 - 0.002))")
+    p.add_argument("--iterations", type=int, default=40)
+    p.add_argument("--lr", type=float, default=0.3, help="Adam learning rate of log alpha, log c (and the MLP's log scale)")
+    p.add_argument("--lr-net", type=float, default=0.03, help="Adam learning rate of the MLP's weights")
+    p.add_argument("--window", type=int, default=20, help="control steps per iteration")
+    p.add_argument("--episode-steps", type=int, default=160, help="training episode length")
+    p.add_argument("--weights", default="0.001,1,1", help="cost,safety,progress weights of the loss")
+    p.add_argument("--samples", type=int, default=30)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--train-fields", type=int, default=14, help="training fields (plus single and narrow)")
+    p.add_argument("--heldout-fields", type=int, default=24)
+    p.add_argument("--heldout-seeds", type=int, default=2, help="controller seeds per held-out field")
+    p.add_argument("--grid", default="", help="comma-separated scalar alphas to evaluate on the held-out set")
+    p.add_argument("--out", default=None, help="output directory (default runs/tune, runs/tune/mlp for --gain mlp)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
+    p.add_argument("--bench-step", action="store_true", help="time one tuning step (E=16, H=20, K=64, T=20) and exit")
+    p.add_argument("--bench-output", default="BENCHMARKS.md")
+    a = p.parse_args(argv)
+    if a.out is None:
+        a.out = "runs/tune" if a.gain == "scalar" else "runs/tune/mlp"
+    if a.quick:
+        a.iterations, a.window, a.episode_steps, a.samples, a.horizon = 3, 4, 8, 8, 8
+        a.train_fields, a.heldout_fields, a.heldout_seeds = 1, 2, 1
+    return a
+
+
+def scenes_of(a) -> tuple[SceneBatch, SceneBatch]:
+    """Training scenes (fields, single, narrow) and held-out fields (step limit cut short with --quick)."""
+    dense = {} if not a.quick else {"num_obstacles": 6, "max_steps": 12}
+    train = [cluttered_field(s, **dense) for s in range(a.train_fields)]
+    train += [Scenario.builtin("single"), Scenario.builtin("narrow")]
+    held = [cluttered_field(HELDOUT_FIELD_SEED + s, **dense) for s in range(a.heldout_fields)]
+    if a.quick:
+        train = [dataclasses.replace(s, max_steps=12) for s in train]
+    return SceneBatch.from_scenarios(train), SceneBatch.from_scenarios(held)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """95% Wilson score interval of a rate ``k / n``."""
+    if n == 0:
+        return [math.nan, math.nan]
+    p, d = k / n, 1 + z * z / n
+    mid, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return [round(mid - half, 4), round(mid + half, 4)]
+
+
+def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> dict:
+    """Evaluate the gains on every held-out field and controller seed; appends episode records."""
+    outcomes = []
+    for s in range(a.heldout_seeds):
+        ctrl = held.controller(num_samples=a.samples, horizon=a.horizon, alpha=gain, c=c)
+        ev = evaluate(ctrl, held, seed=HELDOUT_CTRL_SEED + s)
+        outcomes.append(ev)
+        for e in range(held.num_envs):
+            records.append({
+                "phase": label, "field_seed": HELDOUT_FIELD_SEED + e, "controller_seed": HELDOUT_CTRL_SEED + s,
+                "reached": bool(ev.reached[e]), "collided": bool(ev.collided[e]), "deadlocked": bool(ev.deadlocked[e]),
+                "timed_out": bool(ev.timed_out[e]), "steps": int(ev.steps[e]), "min_barrier": float(ev.min_barrier[e]),
+            })  # fmt: skip
+    cat = lambda name: torch.cat([getattr(ev, name) for ev in outcomes])  # noqa: E731
+    success, n = cat("reached") & ~cat("collided"), len(outcomes) * held.num_envs
+    steps = cat("steps")[success]
+    block = {"alpha": gain if isinstance(gain, float) else None, "gain": "scalar" if isinstance(gain, float) else "mlp", "c": c}
+    for key, flag in (("success", success), ("collision", cat("collided")), ("deadlock", cat("deadlocked")), ("timeout", cat("timed_out"))):
+        k = int(flag.sum())
+        block[f"{key}_rate"], block[f"{key}_ci95"] = k / n, wilson(k, n)
+    block.update(episodes=n, median_steps=float(steps.double().median()) if steps.numel() else None,
+                 min_barrier=float(cat("min_barrier").min()))  # fmt: skip
+    print(f"[{label}] " + ", ".join(f"{k}={v}" for k, v in block.items()), flush=True)
+    return block
+
+
+def plot(records: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = [r["iteration"] for r in records]
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(8, 3), dpi=100)
+    for key in ("loss", "progress", "safety"):
+        ax.plot(it, [r[key] for r in records], label=key)
+    ax.plot(it, [r["cost_weighted"] for r in records], label="cost (weighted)")
+    ax.set_xlabel("iteration (window of control steps)")
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    ax2.plot(it, [r["alpha"] for r in records], label="alpha (MLP: its scale)")
+    ax2.plot(it, [r["c"] for r in records], label="c")
+    ax2.set_xlabel("iteration")
+    ax2.set_yscale("log")
+    ax2.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def bench_step(a) -> None:
+    """Time the forward and the backward of one tuning step (E=16, H=20, K=64, T=20), float32 and float64."""
+    scenes = SceneBatch.from_scenarios([cluttered_field(s) for s in range(16)])
+    E, H, K, T, repeats = 16, 20, 64, 20, 3
+    if a.quick:
+        scenes, E, H, K, T, repeats = SceneBatch.from_scenarios([cluttered_field(0, num_obstacles=4)]), 1, 2, 8, 4, 1
+    rows = []
+    for dtype in (torch.float32, torch.float64):
+        default = torch.get_default_dtype()
+        torch.set_default_dtype(dtype)
+        try:
+            ctrl = scenes.controller(num_samples=K, horizon=T, alpha=2.0)
+        finally:
+            torch.set_default_dtype(default)
+        fwd, bwd = [], []
+        for r in range(repeats):
+            loop = ClosedLoop(ctrl, scenes, seed=r)
+            t0 = time.perf_counter()
+            loss = loop.run(H).loss(cost=1e-3)
+            t1 = time.perf_counter()
+            loss.backward()
+            fwd.append(t1 - t0)
+            bwd.append(time.perf_counter() - t1)
+        rows.append((str(dtype).replace("torch.", ""), statistics.median(fwd), statistics.median(bwd)))
+        print(f"tune step {rows[-1][0]}: forward {rows[-1][1]:.2f} s, backward {rows[-1][2]:.2f} s", flush=True)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    lines = [
+        f"One tuning step: forward (`ClosedLoop.run`, E={E} cluttered fields of 20 obstacles, H={H} control steps of "
+        f"MPPI-CBF with K={K}, T={T}, native backend) and backward of `Rollout.loss`, median of {repeats}.",
+        "",
+        f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
+        f"load average {load:.1f} at the end (shared machine)",
+        f"- versions: python {platform.python_version()}, torch {torch.__version__}",
+        f"- date: {datetime.date.today().isoformat()}",
+        f"- command: `python scripts/tune.py {' '.join(sys.argv[1:] if a.argv is None else a.argv)}`",
+        "",
+        "| dtype | forward (s) | backward (s) | step (s) | per control step (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [f"| {d} | {f:.2f} | {b:.2f} | {f + b:.2f} | {(f + b) / H * 1e3:.0f} |" for d, f, b in rows]
+    body = "\n".join(lines)
+    print(body)
+    if not a.quick:
+        path = Path(a.bench_output)
+        text = path.read_text() if path.exists() else "# Benchmarks\n"
+        section = f"{BENCH_START}\n{body}\n{BENCH_END}"
+        if BENCH_START in text and BENCH_END in text:
+            head, rest = text.split(BENCH_START, 1)
+            text = head + section + rest.split(BENCH_END, 1)[1]
+        else:
+            text = text.rstrip("\n") + "\n\n" + section + "\n"
+        path.write_text(text)
+
+
+def main(argv=None) -> dict | None:
+    a = parse(argv)
+    a.argv = argv
+    torch.set_num_threads(a.threads)
+    if a.bench_step:
+        bench_step(a)
+        return None
+    started, t0 = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train, held = scenes_of(a)
+    w_cost, w_safety, w_progress = (float(v) for v in a.weights.split(","))
+    episodes: list[dict] = []
+
+    if a.gain == "scalar":
+        ctrl = train.controller(num_samples=a.samples, horizon=a.horizon, alpha=a.alpha0, c=a.c0)
+        groups = [{"params": [ctrl.log_alpha, ctrl.log_c]}]
+        gain_now = lambda: float(ctrl.alpha.detach())  # noqa: E731
+        gain_value = gain_now
+    else:
+        net = ClassKNet(init_gain=a.alpha0)
+        ctrl = train.controller(num_samples=a.samples, horizon=a.horizon, alpha=net, c=a.c0)
+        groups = [{"params": [net.log_scale, ctrl.log_c]}, {"params": list(net.net.parameters()), "lr": a.lr_net}]
+        gain_now = lambda: net  # noqa: E731
+        gain_value = lambda: float(net.log_scale.detach().exp())  # noqa: E731
+    before = held_out(a, held, "before", gain_now() if a.gain == "mlp" else a.alpha0, a.c0, episodes)
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(out / "tb"))
+    opt = torch.optim.Adam(groups, lr=a.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.iterations, eta_min=a.lr / 10)
+    log_params = {"log_alpha": ctrl.log_alpha if a.gain == "scalar" else net.log_scale, "log_c": ctrl.log_c}
+
+    def on_iteration(r: dict) -> None:
+        r.update(alpha=gain_value(), c=float(ctrl.c.detach()), cost_weighted=w_cost * r["cost"])
+        for name, p in log_params.items():
+            r[f"grad_{name}"] = float(p.grad) if p.grad is not None else 0.0
+        for key in ("loss", "cost", "safety", "progress", "active", "alpha", "c", "grad_norm", "grad_log_alpha", "grad_log_c"):
+            writer.add_scalar(f"train/{key}", r[key], r["iteration"])
+        print(f"it {r['iteration']:3d} ep {r['episode']} step {r['step']:3d}: loss {r['loss']:.4f} (cost {r['cost']:.1f}, "
+              f"safety {r['safety']:.4f}, progress {r['progress']:.3f}), alpha {r['alpha']:.3f}, c {r['c']:.3f}, "
+              f"|grad| {r['grad_norm']:.3g}, {time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+
+    records = fit(ctrl, train, opt, iterations=a.iterations, window=a.window, episode_steps=a.episode_steps,
+                  weights=dict(cost=w_cost, safety=w_safety, progress=w_progress), scheduler=sched,
+                  callback=on_iteration)  # fmt: skip
+    writer.close()
+    train_s = time.perf_counter() - t0
+    after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
+    grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
+    plot(records, out / "loss.png", f"MPPI-CBF tuning ({a.gain} gain, alpha0 = {a.alpha0:g})")
+    if a.gain == "mlp":
+        torch.save(net.state_dict(), out / "gain.pt")
+    with open(out / "episodes.jsonl", "w", encoding="utf-8") as fh:
+        fh.writelines(json.dumps(r) + "\n" for r in episodes)
+    summary = {
+        "schema": 1,
+        "command": "python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv)),
+        "before": before,
+        "after": after,
+        "grid": grid,
+        "config": {k: v for k, v in vars(a).items() if k != "argv"},
+        "train_fields": list(range(a.train_fields)) + ["single", "narrow"],
+        "heldout_fields": [HELDOUT_FIELD_SEED + s for s in range(a.heldout_fields)],
+        "heldout_controller_seeds": [HELDOUT_CTRL_SEED + s for s in range(a.heldout_seeds)],
+        "deadlock": "not reached and less than 0.25 m closer to the goal over the last 40 steps",
+        "train_seconds": round(train_s, 1),
+        "total_seconds": round(time.perf_counter() - t0, 1),
+        "started": started,
+        "machine": f"{platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}",
+        "versions": {"python": platform.python_version(), "torch": torch.__version__},
+        "history": records,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out / 'summary.json'}, {out / 'loss.png'} ({summary['total_seconds']:.0f} s)")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,221 @@
+"""The tuning API: the differentiable closed loop against finite differences and the other backend, truncation,
+repeated backward passes, finished environments, the learned gain, per-environment goals, the evaluation."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import runpy
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle, run_episode
+from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, rollout
+
+# Two scenes with different obstacle counts (padding), starts and goals; the second one with a disturbance
+# (the stochastic plant). Both head at an obstacle close ahead, so the CBF rows are active.
+SCENES = (
+    Scenario(start=(0.0, 0.0, 0.0), goal=(4.0, 0.0), obstacles=[(0.9, 0.05, 0.5)]),
+    Scenario(start=(0.0, 0.0, 0.7), goal=(3.0, 3.0), obstacles=[(0.8, 0.7, 0.4), (0.2, 1.5, 0.3)], disturbance=0.5),
+)
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+WEIGHTS = dict(cost=1e-2, safety=1.0, progress=1.0)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: these loops run many tiny ops, which two threads on a loaded machine slow ~10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _controller(scenes: SceneBatch, **kw):
+    opts = dict(num_samples=12, horizon=5, alpha=1.0)
+    opts.update(kw)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # built in float64 (not converted: the gains stay exact)
+    try:
+        return scenes.controller(**opts)
+    finally:
+        torch.set_default_dtype(default)
+
+
+def _objective(log_alpha: float, log_c: float, steps: int, bptt: str, **kw) -> torch.Tensor:
+    scenes = SceneBatch.from_scenarios(SCENES)
+    ctrl = _controller(scenes, **kw)
+    with torch.no_grad():
+        ctrl.log_alpha.fill_(log_alpha)
+        ctrl.log_c.fill_(log_c)
+    return ctrl, rollout(ctrl, scenes, steps, seed=3, bptt=bptt)
+
+
+def _grad(steps: int, bptt: str, **kw):
+    ctrl, r = _objective(0.0, 1.0, steps, bptt, **kw)
+    return torch.autograd.grad(r.loss(**WEIGHTS), (ctrl.log_alpha, ctrl.log_c)), r
+
+
+def test_full_bptt_gradient_matches_central_differences_and_truncation_drops_paths():
+    (g_alpha, g_c), r = _grad(3, "full")
+    assert r.actions.dtype == torch.float64 and not r.reached.any() and r.active.all()
+    assert abs(float(g_alpha)) > 1e-3 and abs(float(g_c)) > 1e-3  # both gains matter here
+
+    def f(la: float, lc: float) -> float:
+        with torch.no_grad():  # same seeds: the controller's and every plant's noise are identical
+            return float(_objective(la, lc, 3, "full")[1].loss(**WEIGHTS))
+
+    eps = 1e-5
+    fd_alpha = (f(eps, 1.0) - f(-eps, 1.0)) / (2 * eps)
+    fd_c = (f(0.0, 1.0 + eps) - f(0.0, 1.0 - eps)) / (2 * eps)
+    assert float(g_alpha) == pytest.approx(fd_alpha, rel=1e-5, abs=1e-8)
+    assert float(g_c) == pytest.approx(fd_c, rel=1e-5, abs=1e-8)
+
+    # the truncated gradient lacks the paths through the handed-over nominals: measurably different
+    (t_alpha, t_c), _ = _grad(3, "truncated")
+    assert abs(float(t_alpha) - fd_alpha) > 1e-3 * abs(fd_alpha) + 1e-6
+    assert abs(float(t_c) - fd_c) > 1e-3 * abs(fd_c) + 1e-6
+    # with one control step there is no handed-over nominal: both are the same gradient
+    (a1, c1), _ = _grad(1, "full")
+    (b1, d1), _ = _grad(1, "truncated")
+    assert float(a1) == float(b1) and float(c1) == float(d1) and float(a1) != 0.0
+
+
+def test_native_and_cvxpylayers_backends_give_the_same_closed_loop_gradient():
+    scenes = SceneBatch.from_scenarios(SCENES[:1])
+    grads = []
+    for backend in ("native", "cvxpylayers"):
+        ctrl = _controller(scenes, num_samples=4, horizon=2, backend=backend)
+        r = rollout(ctrl, scenes, 2, seed=1, bptt="full")
+        grads.append(torch.stack(torch.autograd.grad(r.loss(**WEIGHTS), (ctrl.log_alpha, ctrl.log_c))))
+    native, cvx = grads
+    assert (native.abs() > 1e-4).all()
+    torch.testing.assert_close(cvx, native, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("bptt", ["truncated", "full"])
+def test_two_rollouts_and_two_backward_passes(bptt):
+    scenes = SceneBatch.from_scenarios(SCENES)
+    ctrl = _controller(scenes)
+    grads = []
+    for seed in (0, 1):
+        r = rollout(ctrl, scenes, 2, seed=seed, bptt=bptt)
+        ctrl.zero_grad()
+        r.loss().backward()
+        grads.append(ctrl.log_alpha.grad.clone())
+    assert all(torch.isfinite(g) and g != 0 for g in grads) and grads[0] != grads[1]
+    # windows of one episode: each run starts from detached states and nominal
+    loop = ClosedLoop(ctrl, scenes, seed=0)
+    for _ in range(2):
+        ctrl.zero_grad()
+        loop.run(2, bptt=bptt).loss().backward()
+        assert torch.isfinite(ctrl.log_c.grad)
+    assert loop.t == 4
+
+
+def test_finished_environments_stop_contributing():
+    at_goal = Scenario(start=(4.0, 4.0, 0.0), goal=(4.0, 4.0), obstacles=[(2.2, 2.0, 0.5)])
+    scenes = SceneBatch.from_scenarios([SCENES[0], at_goal])
+    ctrl = _controller(scenes)
+    r = rollout(ctrl, scenes, 3, seed=0)
+    assert r.active[0].all() and not r.active[1].any() and r.reached.tolist() == [False, True]
+    assert (r.states[1] == r.states[1, :1]).all()  # frozen at the goal
+    for term in (r.cost, r.safety, r.progress):
+        assert term[0] != 0 and term[1] == 0
+    grads = torch.autograd.grad(r.cost[1] + r.safety[1] + r.progress[1], (ctrl.log_alpha, ctrl.log_c), allow_unused=True)
+    assert all(g is None or g == 0 for g in grads)
+
+
+def test_learned_gain_starts_as_the_scalar_and_gets_gradients():
+    scenes = SceneBatch.from_scenarios(SCENES)
+    scalar = _controller(scenes, alpha=2.0)
+    r_s = rollout(scalar, scenes, 2, seed=0)
+    r_s.loss(**WEIGHTS).backward()
+    net = ClassKNet(init_gain=2.0).double()
+    learned = _controller(scenes, alpha=net)
+    assert learned.alpha_net is net and learned.log_alpha is None
+    r_n = rollout(learned, scenes, 2, seed=0)
+    r_n.loss(**WEIGHTS).backward()
+    # the last layer starts at zero: k = kappa = 2 everywhere, the same closed loop and gain gradient (up to
+    # the rounding of exp(log 2) softplus(0) / ln 2 against exp(log 2), ~1e-16, amplified along the loop)
+    torch.testing.assert_close(r_n.states, r_s.states, rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(net.log_scale.grad, scalar.log_alpha.grad, rtol=1e-6, atol=1e-9)
+    assert net.net[-1].weight.grad.abs().sum() > 0
+    # once the output layer is non-zero the hidden layers learn too
+    with torch.no_grad():
+        net.net[-1].weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(0))
+    net.zero_grad()
+    rollout(learned, scenes, 2, seed=0).loss(**WEIGHTS).backward()
+    assert net.net[0].weight.grad.abs().sum() > 0
+    h = torch.tensor([[-0.2, 0.0, 0.3, 5.0, 1e6]], dtype=torch.float64)
+    assert (net(h, torch.zeros(1, 3, dtype=torch.float64)) > 0).all()
+
+
+def test_goal_cost_per_environment_goals_match_one_cost_per_goal():
+    goals = torch.tensor([[4.0, 4.0], [1.0, -2.0], [0.0, 3.0]])
+    x, u = torch.randn(3, 5, 7, 3), torch.randn(3, 5, 7, 2)
+    batched = GoalCost(goals, v_des=1.5)(x, u, Unicycle())
+    for e in range(3):
+        torch.testing.assert_close(batched[e], GoalCost(goals[e], v_des=1.5)(x[e], u[e], Unicycle()))
+    with pytest.raises(ValueError, match=r"goal: expected a tensor of shape \(2,\) or \(E, 2\), got shape \(2, 3\)"):
+        GoalCost(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="goal: expected finite values"):
+        GoalCost([float("nan"), 0.0])
+
+
+def test_scene_batch_and_closed_loop_validation():
+    other_dt = dataclasses.replace(SCENES[0], dt=0.1)
+    with pytest.raises(ValueError, match=r"scenarios: expected one dt for the batch"):
+        SceneBatch.from_scenarios([SCENES[0], other_dt])
+    with pytest.raises(ValueError, match="scenarios: expected at least one Scenario"):
+        SceneBatch.from_scenarios([])
+    scenes = SceneBatch.from_scenarios(SCENES)
+    ctrl = _controller(scenes)
+    with pytest.raises(ValueError, match="controller: built for num_envs=2, the scenes have E = 1"):
+        ClosedLoop(ctrl, SceneBatch.from_scenarios(SCENES[:1]), seed=0)
+    with pytest.raises(ValueError, match="plant_seeds: expected 2 ints"):
+        ClosedLoop(ctrl, scenes, seed=0, plant_seeds=[1])
+    with pytest.raises(ValueError, match="bptt: must be one of"):
+        ClosedLoop(ctrl, scenes, seed=0).run(2, bptt="none")
+    with pytest.raises(ValueError, match="steps: expected a positive int"):
+        ClosedLoop(ctrl, scenes, seed=0).run(0)
+
+
+def test_evaluate_reproduces_run_episode_and_tells_deadlock_from_timeout():
+    noisy = Scenario(start=(0, 0, 0), goal=(2, 0), obstacles=[(1.0, 0.25, 0.3)], max_steps=60, disturbance=0.5)
+    scenes = SceneBatch.from_scenarios([noisy])
+    torch.set_default_dtype(torch.float64)
+    try:  # the same controller for one scene (unbatched barrier and goal)
+        single = MPPICBF(noisy.dynamics(), noisy.cost(), noisy.barrier(), num_samples=16, horizon=20)
+    finally:
+        torch.set_default_dtype(torch.float32)
+    ref = run_episode(single, noisy, seed=4)
+    ev = evaluate(_controller(scenes, num_samples=16, horizon=20, alpha=single.alpha.item()), scenes, seed=4)
+    assert ref.success and ev.success.tolist() == [True] and int(ev.steps[0]) == ref.steps
+    torch.testing.assert_close(ev.states[0, : ref.steps + 1], ref.states, rtol=0, atol=1e-12)
+
+    # a wall across the way (stalls in front of it) and a free run cut short by its step limit
+    wall = Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(1.2, y, 0.5) for y in (-1.8, -0.9, 0.0, 0.9, 1.8)], max_steps=40)
+    short = Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(2.0, 3.0, 0.5)], max_steps=15)
+    scenes = SceneBatch.from_scenarios([wall, short])
+    ev = evaluate(_controller(scenes, num_samples=16, horizon=10, alpha=5.0), scenes, seed=0, deadlock_window=20)
+    assert ev.steps.tolist() == [40, 15] and not ev.reached.any() and not ev.collided.any()
+    assert ev.deadlocked.tolist() == [True, False] and ev.timed_out.tolist() == [False, True]
+    assert ev.summary()["deadlock_rate"] == 0.5
+
+
+def test_tune_script_quick(tmp_path):
+    summary = runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")["main"](["--quick", "--out", str(tmp_path)])
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["command"].startswith("python scripts/tune.py --quick")
+    for block in ("before", "after"):
+        for key in ("alpha", "c", "success_rate", "collision_rate", "deadlock_rate", "median_steps"):
+            assert key in on_disk[block]
+    assert on_disk["before"]["alpha"] == 0.5 and on_disk["after"]["alpha"] == pytest.approx(summary["history"][-1]["alpha"])
+    assert on_disk["after"]["alpha"] != 0.5 and len(on_disk["history"]) == 3  # three Adam steps moved it
+    assert (tmp_path / "loss.png").stat().st_size > 0 and any((tmp_path / "tb").iterdir())
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * on_disk["before"]["episodes"]

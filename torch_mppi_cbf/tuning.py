@@ -1,0 +1,644 @@
+r"""Gradient-based tuning through the closed loop: a differentiable rollout of ``E`` scenes at once, its loss
+terms, a batched evaluation and a learned class-K gain.
+
+The pieces a user puts in their own training loop::
+
+    scenes = SceneBatch.from_scenarios([cluttered_field(s) for s in range(8)])
+    ctrl = scenes.controller(num_samples=30, alpha=0.5)             # MPPICBF with one row set per scene
+    opt = torch.optim.Adam([ctrl.log_alpha, ctrl.log_c], lr=0.05)
+    for it in range(100):
+        r = rollout(ctrl, scenes, steps=20, seed=it)                 # differentiable closed loop
+        loss = r.loss(cost=1e-2, safety=1.0, progress=1.0)
+        opt.zero_grad(); loss.backward(); opt.step()
+
+**The closed loop** (:class:`ClosedLoop`, :func:`rollout`). ``E`` environments (:class:`SceneBatch`: one
+scene each, their obstacles padded to a common count, their own starts, goals and disturbances) are
+controlled by one controller built for the batch (per-environment barrier ``(E, N, 2)`` and goals
+``(E, 2)``). Each control step ``t``
+
+.. math::
+
+    u_t = \pi_\theta(x_t),\qquad
+    x_{t+1} = \begin{cases} \mathrm{step}(x_t, u_t + w_t) & \text{environment active} \\
+                            x_t & \text{finished (at the goal) or out of steps} \end{cases},
+    \qquad w_t \sim \mathcal N(0, \operatorname{diag}\sigma_e^2),
+
+where ``pi_theta`` is the controller (``theta``: ``log_alpha``, ``log_c``, or a learned gain's weights) and
+``w`` the executed plant's disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per
+environment seeded per episode; zero for a deterministic scene). The gradient of a loss with respect to
+``theta`` flows through the reparameterised samples ``delta u = mu + P eps``, the safe-distribution layer
+(``mu``, ``P`` as functions of ``alpha``, ``c``), the importance weights ``w_k(S)``, the executed actions and
+the dynamics ``x_{t+1}(x_t, u_t)`` (the plant's noise carries no gradient).
+
+**Truncation.** By default (``bptt="truncated"``) the controller's nominal sequence is detached between
+control steps: ``u_t`` depends on ``theta`` through step ``t``'s sampling and update and through the
+executed states, but not through the nominals the previous steps handed over. ``bptt="full"`` keeps the
+nominal attached too (the total derivative of the closed loop, what finite differences measure). A run
+starts from detached states and a detached nominal, so a second rollout and a second ``backward()`` never
+reach a freed graph.
+
+**Loss terms** (:class:`Rollout`, each ``(E,)``, finished environments contribute nothing after they
+finish): with ``a_{e,t}`` the activity mask (environment ``e`` neither at the goal nor out of steps before
+step ``t``), ``S`` the number of steps, ``p`` the position, ``g_e`` the goal,
+
+* running cost (the controllers' own, eq. ``sim_cost_function``, at the state each action leads to):
+  ``cost_e = (1/S) sum_t a_{e,t} q(x_{e,t+1}, u_{e,t})``;
+* safety, a smooth barrier penalty of scale ``s`` (:data:`SAFETY_SCALE`):
+  ``safety_e = (1/S) sum_t a_{e,t} sum_j softplus(-h_j(x_{e,t+1}) / s)``; padding rows (``h = PAD_VALUE``)
+  add nothing;
+* progress, the share of the achievable progress toward the goal the rollout did not make:
+  ``progress_e = relu(1 - (d_{e,0} - d_{e,S}) / min(d_{e,0} - tol_e, v_des S dt))``, ``d_{e,t} = ||p_{e,t} - g_e||``;
+  zero for a robot that covers the distance a straight run at ``v_des`` would (or reaches the goal),
+  one for a stalled robot: it punishes stalling, which the running cost alone barely does over a short
+  window.
+
+:meth:`Rollout.loss` combines them (mean over the environments of the weighted sum).
+
+**Evaluation** (:func:`evaluate`): full episodes of a batch of scenes without gradient, to the goal or
+each scene's step limit, with the outcome flags of the benchmarks: reached, collided (some executed state
+with ``min_j h_j < 0``, computed by :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`, independent
+of the controller), deadlocked (not reached, and the distance to the goal decreased by less than
+``deadlock_progress`` metres over the last ``deadlock_window`` steps: stalled), timed out (the rest of
+the unreached).
+
+**A learned class-K gain** (:class:`ClassKNet`): ``alpha(h) = k(h, x) h`` with a small network ``k > 0``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .barriers import CircleObstacles, align
+from .controllers.base import SamplingController
+from .plant import Plant, plant_seed
+from .scenarios import Scenario
+
+__all__ = [
+    "BPTT",
+    "SAFETY_SCALE",
+    "ClassKNet",
+    "ClosedLoop",
+    "Evaluation",
+    "Rollout",
+    "SceneBatch",
+    "evaluate",
+    "fit",
+    "rollout",
+]
+
+BPTT = ("truncated", "full")
+SAFETY_SCALE = 0.05
+"""Default scale ``s`` of the safety term ``softplus(-h / s)`` (``h`` in m^2: ``h = d^2 - r^2``)."""
+DEADLOCK_WINDOW = 40
+DEADLOCK_PROGRESS = 0.25
+"""Default deadlock test: less than 0.25 m closer to the goal over the last 40 steps (2 s at dt = 0.05)."""
+
+
+# ------------------------------------------------------------------------------------------ scenes
+@dataclass(frozen=True, eq=False)
+class SceneBatch:
+    """``E`` scenes stacked for one batched controller.
+
+    Attributes:
+        scenarios: the ``E`` :class:`~torch_mppi_cbf.scenarios.Scenario` s.
+        start: ``(E, 3)`` start states (float64).
+        goal: ``(E, 2)`` goals.
+        goal_tolerance: ``(E,)``.
+        max_steps: ``(E,)`` int64 step limits.
+        disturbance: ``(E, m)`` standard deviations of the plants' disturbance.
+        centers, radii, mask: ``(E, N, 2)``, ``(E, N)``, ``(E, N)`` obstacles, padded to the largest ``N``
+            (mask False on padding rows).
+        dt, v_des: shared by every scene.
+    """
+
+    scenarios: tuple[Scenario, ...]
+    start: torch.Tensor
+    goal: torch.Tensor
+    goal_tolerance: torch.Tensor
+    max_steps: torch.Tensor
+    disturbance: torch.Tensor
+    centers: torch.Tensor
+    radii: torch.Tensor
+    mask: torch.Tensor
+    dt: float
+    v_des: float
+
+    @classmethod
+    def from_scenarios(cls, scenarios: Sequence[Scenario]) -> SceneBatch:
+        """Stack scenes; obstacles are padded to the largest count.
+
+        Raises:
+            ValueError: no scene, a non-:class:`Scenario`, or scenes that differ in ``dt`` or ``v_des``
+                (one controller and one cost serve the batch).
+
+        Example:
+            >>> b = SceneBatch.from_scenarios([Scenario.builtin("single"), Scenario.builtin("narrow")])
+            >>> b.num_envs, tuple(b.centers.shape), b.mask.tolist()
+            (2, (2, 3, 2), [[True, False, False], [True, True, True]])
+        """
+        scenarios = tuple(scenarios)
+        if not scenarios:
+            raise ValueError("scenarios: expected at least one Scenario, got none")
+        for i, s in enumerate(scenarios):
+            if not isinstance(s, Scenario):
+                raise ValueError(f"scenarios[{i}]: expected a Scenario, got {type(s).__name__}")
+        for name in ("dt", "v_des"):
+            values = sorted({getattr(s, name) for s in scenarios})
+            if len(values) > 1:
+                raise ValueError(f"scenarios: expected one {name} for the batch (one controller), got {values}")
+        E, N = len(scenarios), max(len(s.obstacles) for s in scenarios)
+        obstacles = torch.zeros(E, N, 3, dtype=torch.float64)
+        mask = torch.zeros(E, N, dtype=torch.bool)
+        for e, s in enumerate(scenarios):
+            obstacles[e, : len(s.obstacles)] = s.obstacle_tensor()
+            mask[e, : len(s.obstacles)] = True
+        f64 = lambda rows: torch.tensor(rows, dtype=torch.float64)  # noqa: E731
+        return cls(
+            scenarios=scenarios,
+            start=f64([s.start for s in scenarios]),
+            goal=f64([s.goal for s in scenarios]),
+            goal_tolerance=f64([s.goal_tolerance for s in scenarios]),
+            max_steps=torch.tensor([s.max_steps for s in scenarios]),
+            disturbance=f64([s.disturbance for s in scenarios]),
+            centers=obstacles[..., :2].contiguous(),
+            radii=torch.where(mask, obstacles[..., 2], 1.0),
+            mask=mask,
+            dt=scenarios[0].dt,
+            v_des=scenarios[0].v_des,
+        )
+
+    @property
+    def num_envs(self) -> int:
+        """``E``."""
+        return len(self.scenarios)
+
+    @property
+    def stochastic(self) -> bool:
+        """Some scene has a disturbance."""
+        return bool((self.disturbance > 0).any())
+
+    def dynamics(self):
+        """The scenes' unicycle (``Unicycle(dt)``)."""
+        return self.scenarios[0].dynamics()
+
+    def barrier(self) -> CircleObstacles:
+        """Per-environment circles: centres ``(E, N, 2)``, padding rows masked (default dtype)."""
+        dtype = torch.get_default_dtype()
+        return CircleObstacles(self.centers.to(dtype), self.radii.to(dtype), mask=self.mask)
+
+    def cost(self):
+        """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)``."""
+        from .costs import GoalCost
+
+        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des)
+
+    def controller(self, cls=None, **options) -> SamplingController:
+        """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``.
+
+        Args:
+            cls: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` subclass (default
+                :class:`~torch_mppi_cbf.MPPICBF`).
+            **options: its options (``num_samples``, ``alpha``, ...).
+        """
+        if cls is None:
+            from .controllers.mppi_cbf import MPPICBF as cls
+        return cls(self.dynamics(), self.cost(), self.barrier(), num_envs=self.num_envs, **options)
+
+
+# ------------------------------------------------------------------------------------------ rollout
+@dataclass(frozen=True, eq=False)
+class Rollout:
+    """``S`` control steps of ``E`` environments (module docstring for the loss terms).
+
+    Attributes:
+        states: ``(E, S+1, n)`` executed states (the window's start included).
+        actions: ``(E, S, m)`` the controller's actions (the plant adds its disturbance to them).
+        h: ``(E, S+1, J)`` barrier rows at the executed states (padding rows :data:`~torch_mppi_cbf.barriers.PAD_VALUE`).
+        active: ``(E, S)`` bool, environment not finished (goal or step limit) before step ``t``.
+        reached: ``(E,)`` bool, at the goal at the end.
+        cost, safety, progress: ``(E,)`` the loss terms.
+    """
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    h: torch.Tensor
+    active: torch.Tensor
+    reached: torch.Tensor
+    cost: torch.Tensor
+    safety: torch.Tensor
+    progress: torch.Tensor
+
+    @property
+    def steps(self) -> torch.Tensor:
+        """``(E,)`` number of active steps."""
+        return self.active.sum(-1)
+
+    @property
+    def collided(self) -> torch.Tensor:
+        """``(E,)`` bool, some executed state has ``min_j h_j < 0``."""
+        return (self.h.detach().amin(-1) < 0).any(-1)
+
+    def loss(self, cost: float = 1.0, safety: float = 1.0, progress: float = 1.0) -> torch.Tensor:
+        """``()`` mean over environments of ``cost * cost_e + safety * safety_e + progress * progress_e``."""
+        return (cost * self.cost + safety * self.safety + progress * self.progress).mean()
+
+
+class ClosedLoop:
+    """A batch of episodes, advanced window by window (truncated backpropagation through an episode).
+
+    Constructing it resets the controller with ``seed`` and seeds one plant generator per environment.
+    :meth:`run` advances every environment ``steps`` control steps and returns the window's
+    :class:`Rollout`; call it under ``torch.no_grad()`` to advance without a graph (for instance to reach
+    the later parts of an episode before a differentiable window).
+
+    Args:
+        controller: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` for the batch (e.g.
+            :meth:`SceneBatch.controller`), whose barrier and cost hold the scenes.
+        scenes: the :class:`SceneBatch`.
+        seed: the controller's generator seed for this batch of episodes (it draws every environment's
+            samples, so an environment's noise depends on the whole batch's seed).
+        plant_seeds: ``E`` seeds of the plants' generators; default ``plant_seed(seed) + e`` (for
+            ``E = 1`` the plant :func:`~torch_mppi_cbf.runner.run_episode` builds for ``seed``).
+        safety_scale: ``s`` of the safety term.
+
+    Raises:
+        ValueError: a controller that is not a ``SamplingController`` or whose batch, state or dynamics
+            do not match the scenes; wrong ``plant_seeds``; a non-positive ``safety_scale``.
+    """
+
+    def __init__(
+        self,
+        controller: SamplingController,
+        scenes: SceneBatch,
+        *,
+        seed: int,
+        plant_seeds: Sequence[int] | None = None,
+        safety_scale: float = SAFETY_SCALE,
+    ) -> None:
+        if not isinstance(controller, SamplingController):
+            raise ValueError(f"controller: expected a SamplingController, got {type(controller).__name__}")
+        if not isinstance(scenes, SceneBatch):
+            raise ValueError(f"scenes: expected a SceneBatch, got {type(scenes).__name__}")
+        E = scenes.num_envs
+        if controller.num_envs not in (None, E):
+            raise ValueError(f"controller: built for num_envs={controller.num_envs}, the scenes have E = {E}")
+        if controller.barrier.batch_shape not in ((), (E,)):
+            raise ValueError(
+                f"controller: its barrier has environment batch {controller.barrier.batch_shape}, the scenes E = {E}"
+            )
+        if controller.state_dim != scenes.start.shape[-1] or abs(controller.dynamics.dt - scenes.dt) > 1e-12:
+            raise ValueError(
+                f"controller: expected state dimension {scenes.start.shape[-1]} and dt = {scenes.dt}, got "
+                f"{controller.state_dim} and {controller.dynamics.dt}"
+            )
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ValueError(f"seed: expected an int, got {seed!r}")
+        if plant_seeds is None:
+            plant_seeds = [(plant_seed(seed) + e) % (2**63 - 1) for e in range(E)]
+        plant_seeds = list(plant_seeds)
+        if len(plant_seeds) != E or any(isinstance(s, bool) or not isinstance(s, int) for s in plant_seeds):
+            raise ValueError(f"plant_seeds: expected {E} ints, got {plant_seeds!r}")
+        if not (isinstance(safety_scale, (int, float)) and math.isfinite(safety_scale) and safety_scale > 0):
+            raise ValueError(f"safety_scale: expected a finite float > 0, got {safety_scale!r}")
+        self.controller, self.scenes, self.safety_scale = controller, scenes, float(safety_scale)
+        ref = controller.noise_sigma
+        self.dtype, self.device = ref.dtype, ref.device
+        self.dynamics = scenes.dynamics().to(ref.device, ref.dtype)
+        self.plants = [Plant(self.dynamics, scenes.disturbance[e].tolist(), seed=s, dtype=ref.dtype)
+                       for e, s in enumerate(plant_seeds)]  # fmt: skip
+        self.stochastic = any(p.stochastic for p in self.plants)
+        as_ref = lambda t: t.to(ref.device, ref.dtype)  # noqa: E731
+        self.goal, self.tol = as_ref(scenes.goal), as_ref(scenes.goal_tolerance)
+        self.limit = scenes.max_steps.to(ref.device)
+        self.barrier = scenes.barrier().to(ref.device, ref.dtype)
+        controller.reset(seed=seed)
+        self.x = as_ref(scenes.start)
+        self.t = 0
+
+    def distance(self, x: torch.Tensor) -> torch.Tensor:
+        """``(E, ...)`` distance of positions ``x (E, ..., n)`` to each environment's goal."""
+        return torch.linalg.vector_norm(x[..., :2] - align(self.goal, x, 1, 1), dim=-1)
+
+    def finished(self, x: torch.Tensor | None = None, t: int | None = None) -> torch.Tensor:
+        """``(E,)`` bool: at the goal, or out of steps at step ``t`` (default: the current state and step)."""
+        x = self.x if x is None else x
+        t = self.t if t is None else t
+        return (self.distance(x.detach()) <= self.tol) | (self.limit <= t)
+
+    def run(self, steps: int, *, bptt: str = "truncated") -> Rollout:
+        """Advance ``steps`` control steps (module docstring); returns the window's :class:`Rollout`.
+
+        Raises:
+            ValueError: ``steps`` not a positive int, or an unknown ``bptt``.
+        """
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps: expected a positive int, got {steps!r}")
+        if bptt not in BPTT:
+            raise ValueError(f"bptt: must be one of {set(BPTT)}, got {bptt!r}")
+        ctrl = self.controller
+        ctrl.detach_()  # the previous window's graph ends here
+        x = self.x.detach()
+        xs, us, act = [x], [], []
+        keep = ctrl.detach_nominal
+        ctrl.detach_nominal = bptt == "truncated"
+        try:
+            for _ in range(steps):
+                active = ~self.finished(x)
+                u = ctrl(x)
+                if self.stochastic:
+                    w = torch.stack([p.noise((), x) for p in self.plants])
+                    u_exec = u + w
+                else:
+                    u_exec = u
+                x = torch.where(active[:, None], self.dynamics.step(x, u_exec), x)
+                self.t += 1
+                xs.append(x)
+                us.append(u)
+                act.append(active)
+        finally:
+            ctrl.detach_nominal = keep
+        if bptt == "full":
+            ctrl.detach_()
+        self.x = x
+        states, actions, active = torch.stack(xs, 1), torch.stack(us, 1), torch.stack(act, 1)
+        return self._losses(states, actions, active)
+
+    def _losses(self, states: torch.Tensor, actions: torch.Tensor, active: torch.Tensor) -> Rollout:
+        S = actions.shape[1]
+        a = active.to(states.dtype)
+        h = self.barrier(states)  # (E, S+1, J)
+        nxt = states[:, 1:]
+        q = self.controller.cost(nxt, actions, self.dynamics)  # (E, S): q(x_{t+1}, u_t)
+        cost = (a * q).sum(-1) / S
+        safety = (a * F.softplus(-h[:, 1:] / self.safety_scale).sum(-1)).sum(-1) / S
+        d = self.distance(states)
+        reach = torch.clamp(torch.minimum(d[:, 0] - self.tol, torch.full_like(self.tol, self.scenes.v_des * S * self.scenes.dt)),
+                            min=1e-6)  # fmt: skip
+        progress = torch.where(active[:, 0], F.relu(1.0 - (d[:, 0] - d[:, -1]) / reach), 0.0)
+        reached = d[:, -1].detach() <= self.tol
+        return Rollout(states, actions, h, active, reached, cost, safety, progress)
+
+
+def rollout(
+    controller: SamplingController,
+    scenes: SceneBatch,
+    steps: int,
+    *,
+    seed: int,
+    bptt: str = "truncated",
+    plant_seeds: Sequence[int] | None = None,
+    safety_scale: float = SAFETY_SCALE,
+) -> Rollout:
+    """``steps`` differentiable control steps of every scene from its start (:class:`ClosedLoop`).
+
+    Example:
+        >>> from torch_mppi_cbf.scenarios import Scenario
+        >>> scenes = SceneBatch.from_scenarios([Scenario.builtin("single"), Scenario.builtin("narrow")])
+        >>> ctrl = scenes.controller(num_samples=8, horizon=5, alpha=0.5)
+        >>> r = rollout(ctrl, scenes, steps=3, seed=0)
+        >>> r.states.shape, r.loss().requires_grad
+        (torch.Size([2, 4, 3]), True)
+        >>> r.loss().backward(); bool(ctrl.log_alpha.grad != 0)
+        True
+    """
+    loop = ClosedLoop(controller, scenes, seed=seed, plant_seeds=plant_seeds, safety_scale=safety_scale)
+    return loop.run(steps, bptt=bptt)
+
+
+def fit(
+    controller: SamplingController,
+    scenes: SceneBatch,
+    optimizer: torch.optim.Optimizer,
+    *,
+    iterations: int,
+    window: int = 20,
+    episode_steps: int | None = None,
+    weights: dict[str, float] | None = None,
+    seed: int = 0,
+    bptt: str = "truncated",
+    scheduler=None,
+    bounds: dict | None = None,
+    callback=None,
+) -> list[dict[str, float]]:
+    """A training loop: truncated backpropagation through episodes of the whole batch, window by window.
+
+    Each iteration advances the current batch of episodes (:class:`ClosedLoop`) by ``window`` control
+    steps, takes the loss ``Rollout.loss(**weights)`` of that window and one ``optimizer`` step. A new
+    batch of episodes (the scenes' starts, the next seed ``seed, seed + 1, ...``) begins when every
+    environment finished or after ``episode_steps`` steps. Windows after the first start where the
+    previous one ended (with the parameters updated since), so the whole episode, the slow approach
+    to a cluster and the stall in front of it included, is trained on without a gradient-free burn-in.
+
+    Args:
+        controller: built for ``scenes`` (its parameters are what ``optimizer`` updates).
+        scenes: the training :class:`SceneBatch`.
+        optimizer: over the parameters to learn (e.g. ``[ctrl.log_alpha, ctrl.log_c]``).
+        iterations: optimizer steps.
+        window: control steps per iteration.
+        episode_steps: length of an episode batch (default the scenes' largest ``max_steps``).
+        weights: keyword arguments of :meth:`Rollout.loss` (default all 1).
+        seed: the first episode batch's seed.
+        bptt: ``"truncated"`` or ``"full"`` (within a window).
+        scheduler: a learning-rate scheduler of ``optimizer``, stepped after every optimizer step.
+        bounds: ``{parameter: (low, high)}`` (``None`` for no bound on a side): the parameter is clamped
+            into the interval after every optimizer step (projected gradient), e.g. ``{ctrl.log_c:
+            (math.log(c_min), None)}``.
+        callback: called with each iteration's record (e.g. to log it).
+
+    Returns:
+        One record per iteration: ``iteration``, ``episode``, ``step`` (the window's first control step),
+        ``loss``, ``cost``, ``safety``, ``progress``, ``active`` (share of active environment-steps),
+        ``grad_norm`` (of every parameter the optimizer holds, before the step).
+
+    Raises:
+        ValueError: non-positive ``iterations``, ``window`` or ``episode_steps``.
+    """
+    for name, v in (("iterations", iterations), ("window", window), ("episode_steps", episode_steps)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"{name}: expected a positive int, got {v!r}")
+    episode_steps = int(scenes.max_steps.max()) if episode_steps is None else episode_steps
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    weights = dict(weights or {})
+    episode, loop, records = 0, None, []
+    for it in range(iterations):
+        if loop is None or loop.t >= episode_steps or bool(loop.finished().all()):
+            loop = ClosedLoop(controller, scenes, seed=seed + episode)
+            episode += 1
+        start = loop.t
+        r = loop.run(window, bptt=bptt)
+        loss = r.loss(**weights)
+        optimizer.zero_grad()
+        loss.backward()
+        grads = [p.grad.detach().reshape(-1) for p in params if p.grad is not None]
+        grad_norm = float(torch.linalg.vector_norm(torch.cat(grads))) if grads else 0.0
+        optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
+        with torch.no_grad():
+            for p, (lo, hi) in (bounds or {}).items():
+                p.clamp_(min=lo, max=hi)
+        record = {
+            "iteration": it, "episode": episode - 1, "step": start, "loss": float(loss.detach()),
+            "cost": float(r.cost.detach().mean()), "safety": float(r.safety.detach().mean()),
+            "progress": float(r.progress.detach().mean()),
+            "active": float(r.active.double().mean()), "grad_norm": grad_norm,
+        }  # fmt: skip
+        records.append(record)
+        if callback is not None:
+            callback(record)
+    return records
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """Outcomes of full episodes of a batch (module docstring for the definitions).
+
+    Attributes:
+        reached, collided, deadlocked, timed_out: ``(E,)`` bool.
+        steps: ``(E,)`` int64 control steps executed (to the goal or the limit).
+        min_barrier: ``(E,)`` least ``min_j h_j`` over each episode's executed states.
+        states: ``(E, S+1, n)`` executed states (frozen after an environment finished).
+    """
+
+    reached: torch.Tensor
+    collided: torch.Tensor
+    deadlocked: torch.Tensor
+    timed_out: torch.Tensor
+    steps: torch.Tensor
+    min_barrier: torch.Tensor
+    states: torch.Tensor
+
+    @property
+    def success(self) -> torch.Tensor:
+        """``(E,)`` reached without collision."""
+        return self.reached & ~self.collided
+
+    def summary(self) -> dict[str, float | int]:
+        """Rates over the batch and the median steps of the successful episodes (NaN if none)."""
+        rate = lambda b: float(b.double().mean())  # noqa: E731
+        ok = self.steps[self.success]
+        return {
+            "episodes": int(self.reached.numel()),
+            "success_rate": rate(self.success),
+            "collision_rate": rate(self.collided),
+            "deadlock_rate": rate(self.deadlocked),
+            "timeout_rate": rate(self.timed_out),
+            "median_steps": float(ok.double().median()) if ok.numel() else math.nan,
+        }
+
+
+@torch.no_grad()
+def evaluate(
+    controller: SamplingController,
+    scenes: SceneBatch,
+    *,
+    seed: int,
+    plant_seeds: Sequence[int] | None = None,
+    deadlock_window: int = DEADLOCK_WINDOW,
+    deadlock_progress: float = DEADLOCK_PROGRESS,
+    chunk: int = 10,
+) -> Evaluation:
+    """Full episodes of every scene (to the goal or its ``max_steps``), without gradient.
+
+    Args:
+        controller, scenes, seed, plant_seeds: as :class:`ClosedLoop`.
+        deadlock_window: ``W`` steps of the deadlock test.
+        deadlock_progress: ``X`` metres: an unreached episode is deadlocked if its distance to the goal
+            decreased by less than ``X`` over its last ``W`` steps.
+        chunk: steps advanced between checks whether every environment finished.
+
+    Returns:
+        The :class:`Evaluation`.
+
+    Raises:
+        ValueError: as :class:`ClosedLoop`, or a non-positive ``deadlock_window`` / negative
+            ``deadlock_progress``.
+    """
+    if isinstance(deadlock_window, bool) or not isinstance(deadlock_window, int) or deadlock_window < 1:
+        raise ValueError(f"deadlock_window: expected a positive int, got {deadlock_window!r}")
+    if not (isinstance(deadlock_progress, (int, float)) and math.isfinite(deadlock_progress) and deadlock_progress >= 0):
+        raise ValueError(f"deadlock_progress: expected a finite float >= 0, got {deadlock_progress!r}")
+    loop = ClosedLoop(controller, scenes, seed=seed, plant_seeds=plant_seeds)
+    states, steps = [loop.x[:, None]], torch.zeros(scenes.num_envs, dtype=torch.int64)
+    while not bool(loop.finished().all()):
+        r = loop.run(chunk)
+        states.append(r.states[:, 1:])
+        steps += r.steps.cpu()
+    xs = torch.cat(states, 1).to("cpu", torch.float64)
+    E = scenes.num_envs
+    min_h = torch.stack([scenes.scenarios[e].min_barrier(xs[e, : int(steps[e]) + 1, :2]).amin() for e in range(E)])
+    d = torch.linalg.vector_norm(xs[..., :2] - scenes.goal[:, None], dim=-1)  # (E, S+1)
+    idx = torch.arange(E)
+    last, before = d[idx, steps], d[idx, torch.clamp(steps - deadlock_window, min=0)]
+    reached = last <= scenes.goal_tolerance
+    deadlocked = ~reached & (before - last < deadlock_progress)
+    return Evaluation(reached, min_h < 0, deadlocked, ~reached & ~deadlocked, steps, min_h, xs)
+
+
+# ------------------------------------------------------------------------------------------ learned gain
+class ClassKNet(nn.Module):
+    r"""A learned class-K gain ``k(h, x) > 0`` per barrier row: ``alpha(h) = k(h, x) h``.
+
+    .. math::
+
+        k(h, x)_j = \kappa\,\frac{\operatorname{softplus}(\mathrm{MLP}(\phi_j))}{\ln 2}, \qquad
+        \kappa = e^{\log\kappa},
+
+    with row features ``phi_j`` computed from ``h`` alone (``sq(v) = v / (1 + |v|)``, and ``h`` of a padding
+    row ignored because it is huge):
+
+    1. ``sq(h_j / h_s)``: the row's own barrier value (near or far from its obstacle);
+    2. ``sq(min_k h_k / h_s)``: the nearest obstacle's value (shared by the rows);
+    3. ``sq((h_j - min_k h_k) / h_s)``: how far the row is from being the nearest;
+    4. ``log(1 + sum_k exp(-max(h_k, 0) / h_s))``: a soft count of the obstacles within about ``h_s``.
+
+    ``x`` is accepted (the controllers call ``k(h, x)``) but not used: positions, headings and goals differ
+    between scenes, and a gain meant for unseen scenes should depend on what the barrier says about the
+    surroundings, not on where they are. ``k`` is positive and bounded on bounded features, so
+    ``alpha(h) = k h`` is an admissible class-K term in the comparison sense used by the CBF condition
+    (``-k h >= -k_max h`` for ``h >= 0``). The last layer starts at zero, so ``k = kappa = init_gain``
+    everywhere at the start (the scalar gain it is compared with).
+
+    Args:
+        hidden: width of the two hidden layers.
+        init_gain: ``kappa`` at the start.
+        h_scale: ``h_s`` (m^2).
+
+    Example:
+        >>> k = ClassKNet(init_gain=2.0)
+        >>> k(torch.tensor([[0.1, 1.0, 1e6]]), torch.zeros(1, 3))
+        tensor([[2., 2., 2.]], grad_fn=<DivBackward0>)
+    """
+
+    def __init__(self, hidden: int = 16, init_gain: float = 1.0, h_scale: float = 0.5) -> None:
+        super().__init__()
+        if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
+            raise ValueError(f"hidden: expected a positive int, got {hidden!r}")
+        for name, v in (("init_gain", init_gain), ("h_scale", h_scale)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a finite float > 0, got {v!r}")
+        self.h_scale = float(h_scale)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(init_gain)))
+        self.net = nn.Sequential(nn.Linear(4, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def features(self, h: torch.Tensor) -> torch.Tensor:
+        """``(..., J) -> (..., J, 4)`` the row features ``phi`` (class docstring)."""
+        sq = lambda v: v / (1.0 + v.abs())  # noqa: E731
+        z = h / self.h_scale
+        zmin = z.amin(-1, keepdim=True)
+        count = torch.log1p(torch.exp(-F.relu(z)).sum(-1, keepdim=True))
+        return torch.stack(torch.broadcast_tensors(sq(z), sq(zmin), sq(z - zmin), count), -1)
+
+    def forward(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``k(h, x)``: ``h (..., J)``, ``x (..., n)`` -> ``(..., J)`` positive gains."""
+        phi = self.features(h.to(self.log_scale.dtype))
+        return self.log_scale.exp() * F.softplus(self.net(phi).squeeze(-1)) / math.log(2.0)
