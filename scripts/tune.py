@@ -61,16 +61,23 @@ def parse(argv):
     p.add_argument("--gain", choices=("scalar", "mlp"), default="scalar", help="scalar alpha or a learned gain k(h, x)")
     p.add_argument("--alpha0", type=float, default=0.5, help="starting alpha (the MLP's starting gain)")
     p.add_argument("--c0", type=float, default=chance_constant(0.002), help="starting c (default Phi^-1(1 - 0.002))")
-    p.add_argument("--iterations", type=int, default=40)
-    p.add_argument("--lr", type=float, default=0.3, help="Adam learning rate of log alpha, log c (and the MLP's log scale)")
+    p.add_argument("--c-min", type=float, default=chance_constant(0.05),
+                   help="lower bound of c (default Phi^-1(0.95): at least 95%% per-row confidence)")
+    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate of log alpha, log c (and the MLP's log scale)")
     p.add_argument("--lr-net", type=float, default=0.03, help="Adam learning rate of the MLP's weights")
-    p.add_argument("--window", type=int, default=20, help="control steps per iteration")
+    p.add_argument("--window", type=int, default=10, help="control steps per iteration")
     p.add_argument("--episode-steps", type=int, default=160, help="training episode length")
-    p.add_argument("--weights", default="0.001,1,1", help="cost,safety,progress weights of the loss")
+    p.add_argument("--min-active", type=float, default=0.25, help="new training episodes below this share of running scenes")
+    p.add_argument("--max-grad-norm", type=float, default=0.3, help="gradient clipping norm")
+    p.add_argument("--gain-penalty", type=float, default=0.01, help="weight of the mean gain in the loss")
+    p.add_argument("--weights", default="0.001,0.1,1", help="cost,safety,progress weights of the loss")
     p.add_argument("--samples", type=int, default=30)
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--train-fields", type=int, default=14, help="training fields (plus single and narrow)")
     p.add_argument("--heldout-fields", type=int, default=24)
+    p.add_argument("--heldout-base", type=int, default=HELDOUT_FIELD_SEED,
+                   help="first held-out field seed (e.g. 500 for a validation set)")
     p.add_argument("--heldout-seeds", type=int, default=2, help="controller seeds per held-out field")
     p.add_argument("--grid", default="", help="comma-separated scalar alphas to evaluate on the held-out set")
     p.add_argument("--out", default=None, help="output directory (default runs/tune, runs/tune/mlp for --gain mlp)")
@@ -79,6 +86,8 @@ def parse(argv):
     p.add_argument("--bench-step", action="store_true", help="time one tuning step (E=16, H=20, K=64, T=20) and exit")
     p.add_argument("--bench-output", default="BENCHMARKS.md")
     a = p.parse_args(argv)
+    if not 0 < a.c_min <= a.c0:
+        p.error(f"--c-min: expected 0 < c_min <= c0 = {a.c0:g}, got {a.c_min:g}")
     if a.out is None:
         a.out = "runs/tune" if a.gain == "scalar" else "runs/tune/mlp"
     if a.quick:
@@ -92,7 +101,7 @@ def scenes_of(a) -> tuple[SceneBatch, SceneBatch]:
     dense = {} if not a.quick else {"num_obstacles": 6, "max_steps": 12}
     train = [cluttered_field(s, **dense) for s in range(a.train_fields)]
     train += [Scenario.builtin("single"), Scenario.builtin("narrow")]
-    held = [cluttered_field(HELDOUT_FIELD_SEED + s, **dense) for s in range(a.heldout_fields)]
+    held = [cluttered_field(a.heldout_base + s, **dense) for s in range(a.heldout_fields)]
     if a.quick:
         train = [dataclasses.replace(s, max_steps=12) for s in train]
     return SceneBatch.from_scenarios(train), SceneBatch.from_scenarios(held)
@@ -116,7 +125,7 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
         outcomes.append(ev)
         for e in range(held.num_envs):
             records.append({
-                "phase": label, "field_seed": HELDOUT_FIELD_SEED + e, "controller_seed": HELDOUT_CTRL_SEED + s,
+                "phase": label, "field_seed": a.heldout_base + e, "controller_seed": HELDOUT_CTRL_SEED + s,
                 "reached": bool(ev.reached[e]), "collided": bool(ev.collided[e]), "deadlocked": bool(ev.deadlocked[e]),
                 "timed_out": bool(ev.timed_out[e]), "steps": int(ev.steps[e]), "min_barrier": float(ev.min_barrier[e]),
             })  # fmt: skip
@@ -133,7 +142,8 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
     return block
 
 
-def plot(records: list[dict], path: Path, title: str) -> None:
+def plot(records: list[dict], weights: dict[str, float], path: Path, title: str) -> None:
+    """The loss per window (thin) and its mean per training episode (bold), its weighted terms, the gains."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,13 +151,18 @@ def plot(records: list[dict], path: Path, title: str) -> None:
 
     it = [r["iteration"] for r in records]
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(8, 3), dpi=100)
-    for key in ("loss", "progress", "safety"):
-        ax.plot(it, [r[key] for r in records], label=key)
-    ax.plot(it, [r["cost_weighted"] for r in records], label="cost (weighted)")
-    ax.set_xlabel("iteration (window of control steps)")
+    for key, color in (("loss", "k"), ("cost", "C0"), ("safety", "C1"), ("progress", "C2")):
+        w = 1.0 if key == "loss" else weights[key]
+        ax.plot(it, [w * r[key] for r in records], color=color, lw=0.6, alpha=0.5 if key == "loss" else 0.8,
+                label=key if key == "loss" else f"{w:g} x {key}")  # fmt: skip
+    episodes = sorted({r["episode"] for r in records})
+    mid = [statistics.mean(r["iteration"] for r in records if r["episode"] == e) for e in episodes]
+    ax.plot(mid, [statistics.mean(r["loss"] for r in records if r["episode"] == e) for e in episodes], "k-o",
+            lw=2, ms=3, label="loss, episode mean")  # fmt: skip
+    ax.set_xlabel("iteration (one window of control steps)")
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
-    ax2.plot(it, [r["alpha"] for r in records], label="alpha (MLP: its scale)")
+    ax2.plot(it, [r["alpha"] for r in records], label="alpha (MLP: its scale kappa)")
     ax2.plot(it, [r["c"] for r in records], label="c")
     ax2.set_xlabel("iteration")
     ax2.set_yscale("log")
@@ -246,7 +261,7 @@ def main(argv=None) -> dict | None:
     log_params = {"log_alpha": ctrl.log_alpha if a.gain == "scalar" else net.log_scale, "log_c": ctrl.log_c}
 
     def on_iteration(r: dict) -> None:
-        r.update(alpha=gain_value(), c=float(ctrl.c.detach()), cost_weighted=w_cost * r["cost"])
+        r.update(alpha=gain_value(), c=float(ctrl.c.detach()))
         for name, p in log_params.items():
             r[f"grad_{name}"] = float(p.grad) if p.grad is not None else 0.0
         for key in ("loss", "cost", "safety", "progress", "active", "alpha", "c", "grad_norm", "grad_log_alpha", "grad_log_c"):
@@ -256,13 +271,15 @@ def main(argv=None) -> dict | None:
               f"|grad| {r['grad_norm']:.3g}, {time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
 
     records = fit(ctrl, train, opt, iterations=a.iterations, window=a.window, episode_steps=a.episode_steps,
-                  weights=dict(cost=w_cost, safety=w_safety, progress=w_progress), scheduler=sched,
+                  min_active=a.min_active, weights=dict(cost=w_cost, safety=w_safety, progress=w_progress),
+                  scheduler=sched, bounds={ctrl.log_c: (math.log(a.c_min), None)}, max_grad_norm=a.max_grad_norm,
+                  gain_penalty=a.gain_penalty,
                   callback=on_iteration)  # fmt: skip
     writer.close()
     train_s = time.perf_counter() - t0
     after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
     grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
-    plot(records, out / "loss.png", f"MPPI-CBF tuning ({a.gain} gain, alpha0 = {a.alpha0:g})")
+    plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", f"MPPI-CBF tuning ({a.gain} gain, alpha0 = {a.alpha0:g})")
     if a.gain == "mlp":
         torch.save(net.state_dict(), out / "gain.pt")
     with open(out / "episodes.jsonl", "w", encoding="utf-8") as fh:
@@ -275,7 +292,7 @@ def main(argv=None) -> dict | None:
         "grid": grid,
         "config": {k: v for k, v in vars(a).items() if k != "argv"},
         "train_fields": list(range(a.train_fields)) + ["single", "narrow"],
-        "heldout_fields": [HELDOUT_FIELD_SEED + s for s in range(a.heldout_fields)],
+        "heldout_fields": [a.heldout_base + s for s in range(a.heldout_fields)],
         "heldout_controller_seeds": [HELDOUT_CTRL_SEED + s for s in range(a.heldout_seeds)],
         "deadlock": "not reached and less than 0.25 m closer to the goal over the last 40 steps",
         "train_seconds": round(train_s, 1),

@@ -13,7 +13,7 @@ import torch
 
 from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle, run_episode
 from torch_mppi_cbf.scenarios import Scenario
-from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, rollout
+from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, mean_gain, rollout
 
 # Two scenes with different obstacle counts (padding), starts and goals; the second one with a disturbance
 # (the stochastic plant). Both head at an obstacle close ahead, so the CBF rows are active.
@@ -150,6 +150,12 @@ def test_learned_gain_starts_as_the_scalar_and_gets_gradients():
     net.zero_grad()
     rollout(learned, scenes, 2, seed=0).loss(**WEIGHTS).backward()
     assert net.net[0].weight.grad.abs().sum() > 0
+    # the gain penalty: alpha for a scalar; for the net the mean k over the near rows it used
+    torch.testing.assert_close(mean_gain(scalar, r_s), torch.tensor(2.0, dtype=torch.float64))
+    k = net(r_n.h[:, :-1], r_n.states[:, :-1])
+    near = (r_n.h[:, :-1] < 1.0) & r_n.active[..., None]
+    assert 0 < near.sum() < near.numel()  # some rows near, some not: the mask matters
+    torch.testing.assert_close(mean_gain(learned, r_n), k[near].mean())
     h = torch.tensor([[-0.2, 0.0, 0.3, 5.0, 1e6]], dtype=torch.float64)
     assert (net(h, torch.zeros(1, 3, dtype=torch.float64)) > 0).all()
 
@@ -160,9 +166,9 @@ def test_goal_cost_per_environment_goals_match_one_cost_per_goal():
     batched = GoalCost(goals, v_des=1.5)(x, u, Unicycle())
     for e in range(3):
         torch.testing.assert_close(batched[e], GoalCost(goals[e], v_des=1.5)(x[e], u[e], Unicycle()))
-    with pytest.raises(ValueError, match=r"goal: expected a tensor of shape \(2,\) or \(E, 2\), got shape \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"goal: expected a finite tensor of shape \(2,\) or \(E, 2\), got shape \(2, 3\)"):
         GoalCost(torch.zeros(2, 3))
-    with pytest.raises(ValueError, match="goal: expected finite values"):
+    with pytest.raises(ValueError, match="goal: expected a finite tensor .* got NaN or inf"):
         GoalCost([float("nan"), 0.0])
 
 
@@ -219,3 +225,14 @@ def test_tune_script_quick(tmp_path):
     assert (tmp_path / "loss.png").stat().st_size > 0 and any((tmp_path / "tb").iterdir())
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 * on_disk["before"]["episodes"]
+
+
+def test_tune_bench_step_quick(tmp_path, capsys):
+    bench = tmp_path / "BENCHMARKS.md"
+    runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")["main"](
+        ["--bench-step", "--quick", "--bench-output", str(bench)]
+    )
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| float")]
+    assert [r.split("|")[1].strip() for r in rows] == ["float32", "float64"]
+    assert all(float(r.split("|")[4]) > 0 for r in rows) and not bench.exists()  # --quick only prints

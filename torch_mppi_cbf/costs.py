@@ -56,9 +56,9 @@ class GoalCost(nn.Module):
         super().__init__()
         goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
         if goal.dim() not in (1, 2) or goal.shape[-1] != 2 or goal.shape[0] < 1:
-            raise ValueError(f"goal: expected a tensor of shape (2,) or (E, 2), got shape {tuple(goal.shape)}")
+            raise ValueError(f"goal: expected a finite tensor of shape (2,) or (E, 2), got shape {tuple(goal.shape)}")
         if not bool(torch.isfinite(goal).all()):
-            raise ValueError("goal: expected finite values, got NaN or inf")
+            raise ValueError("goal: expected a finite tensor of shape (2,) or (E, 2), got NaN or inf")
         if not (isinstance(v_des, (int, float)) and math.isfinite(v_des)):
             raise ValueError(f"v_des: expected a finite float, got {v_des!r}")
         self.register_buffer("goal", goal)

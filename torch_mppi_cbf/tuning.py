@@ -5,11 +5,13 @@ The pieces a user puts in their own training loop::
 
     scenes = SceneBatch.from_scenarios([cluttered_field(s) for s in range(8)])
     ctrl = scenes.controller(num_samples=30, alpha=0.5)             # MPPICBF with one row set per scene
-    opt = torch.optim.Adam([ctrl.log_alpha, ctrl.log_c], lr=0.05)
-    for it in range(100):
-        r = rollout(ctrl, scenes, steps=20, seed=it)                 # differentiable closed loop
-        loss = r.loss(cost=1e-2, safety=1.0, progress=1.0)
+    opt = torch.optim.Adam([ctrl.log_alpha, ctrl.log_c], lr=0.2)
+    for it in range(60):
+        r = rollout(ctrl, scenes, steps=10, seed=it)                 # differentiable closed loop
+        loss = r.loss(cost=1e-3, safety=0.1, progress=1.0) + 0.01 * mean_gain(ctrl, r)
         opt.zero_grad(); loss.backward(); opt.step()
+
+:func:`fit` is that loop over whole episodes, window by window (``scripts/tune.py`` uses it).
 
 **The closed loop** (:class:`ClosedLoop`, :func:`rollout`). ``E`` environments (:class:`SceneBatch`: one
 scene each, their obstacles padded to a common count, their own starts, goals and disturbances) are
@@ -62,6 +64,10 @@ of the controller), deadlocked (not reached, and the distance to the goal decrea
 the unreached).
 
 **A learned class-K gain** (:class:`ClassKNet`): ``alpha(h) = k(h, x) h`` with a small network ``k > 0``.
+
+Measured behaviour of these losses on cluttered fields (``docs/tuning.md``): beyond a few units of
+``alpha`` the loss is flat (the CBF rows are inactive along most of a trajectory), so a price on the gain
+(:func:`mean_gain`) is what keeps an optimizer from drifting to large gains.
 """
 
 from __future__ import annotations
@@ -89,6 +95,7 @@ __all__ = [
     "SceneBatch",
     "evaluate",
     "fit",
+    "mean_gain",
     "rollout",
 ]
 
@@ -411,6 +418,26 @@ def rollout(
     return loop.run(steps, bptt=bptt)
 
 
+def mean_gain(controller: SamplingController, r: Rollout, h_near: float = 1.0) -> torch.Tensor:
+    r"""``()`` the mean class-K gain the rollout used: ``alpha`` for a scalar gain; for a learned gain
+    ``k(h, x)`` the mean of ``k_j(h(x_t), x_t)`` over the active steps' executed states and the rows with
+    ``h_j < h_near`` (the obstacles near enough to matter; padding rows never are).
+
+    As a loss term (``w * mean_gain``, :func:`fit`'s ``gain_penalty``) it prefers the smallest gain that
+    does not cost progress. Beyond a few units the CBF rows are inactive along most of a trajectory, so the
+    rollout's loss is flat in ``alpha`` (its gradient vanishes) and an optimizer without a price on the
+    gain drifts to gains that pass obstacles grazing and stall in front of clusters. The price is linear
+    in the gain: its pull on ``log alpha``, ``w alpha``, is negligible at small gains (where the
+    progress term's gradient must win) and grows in the flat region.
+    """
+    if controller.alpha_net is None:
+        return controller.alpha
+    x, h = r.states[:, :-1], r.h[:, :-1]
+    near = (h.detach() < h_near) & r.active[..., None]
+    k = controller.alpha_net(h, x)
+    return torch.where(near, k, 0.0).sum() / near.sum().clamp(min=1)
+
+
 def fit(
     controller: SamplingController,
     scenes: SceneBatch,
@@ -419,21 +446,27 @@ def fit(
     iterations: int,
     window: int = 20,
     episode_steps: int | None = None,
+    min_active: float = 0.25,
     weights: dict[str, float] | None = None,
     seed: int = 0,
     bptt: str = "truncated",
     scheduler=None,
     bounds: dict | None = None,
+    max_grad_norm: float | None = None,
+    gain_penalty: float = 0.0,
     callback=None,
 ) -> list[dict[str, float]]:
     """A training loop: truncated backpropagation through episodes of the whole batch, window by window.
 
     Each iteration advances the current batch of episodes (:class:`ClosedLoop`) by ``window`` control
     steps, takes the loss ``Rollout.loss(**weights)`` of that window and one ``optimizer`` step. A new
-    batch of episodes (the scenes' starts, the next seed ``seed, seed + 1, ...``) begins when every
-    environment finished or after ``episode_steps`` steps. Windows after the first start where the
+    batch of episodes (the scenes' starts, the next seed ``seed, seed + 1, ...``) begins when fewer than
+    ``min_active`` of the environments are still running or after ``episode_steps`` steps (a window
+    of a few stragglers gives a gradient of a few scenes, and Adam keeps moving along its momentum on
+    the near-zero gradients of an almost finished batch). Windows after the first start where the
     previous one ended (with the parameters updated since), so the whole episode, the slow approach
     to a cluster and the stall in front of it included, is trained on without a gradient-free burn-in.
+    The loss of a window is ``Rollout.loss(**weights) + gain_penalty * mean_gain(controller, rollout)``.
 
     Args:
         controller: built for ``scenes`` (its parameters are what ``optimizer`` updates).
@@ -442,6 +475,7 @@ def fit(
         iterations: optimizer steps.
         window: control steps per iteration.
         episode_steps: length of an episode batch (default the scenes' largest ``max_steps``).
+        min_active: share of running environments below which a new episode batch begins.
         weights: keyword arguments of :meth:`Rollout.loss` (default all 1).
         seed: the first episode batch's seed.
         bptt: ``"truncated"`` or ``"full"`` (within a window).
@@ -449,16 +483,27 @@ def fit(
         bounds: ``{parameter: (low, high)}`` (``None`` for no bound on a side): the parameter is clamped
             into the interval after every optimizer step (projected gradient), e.g. ``{ctrl.log_c:
             (math.log(c_min), None)}``.
+        max_grad_norm: clip the gradient of the optimizer's parameters to this norm before each step
+            (``torch.nn.utils.clip_grad_norm_``). The closed loop's gradient is heavy-tailed: a window
+            whose trajectories pass near a switching point (a row becoming active, an obstacle passed on
+            the other side) can give a gradient a hundred times the typical one, which would dominate
+            Adam's moments for many steps.
+        gain_penalty: weight of :func:`mean_gain` in the loss.
         callback: called with each iteration's record (e.g. to log it).
 
     Returns:
         One record per iteration: ``iteration``, ``episode``, ``step`` (the window's first control step),
         ``loss``, ``cost``, ``safety``, ``progress``, ``active`` (share of active environment-steps),
-        ``grad_norm`` (of every parameter the optimizer holds, before the step).
+        ``grad_norm`` (of every parameter the optimizer holds, before clipping).
 
     Raises:
-        ValueError: non-positive ``iterations``, ``window`` or ``episode_steps``.
+        ValueError: non-positive ``iterations``, ``window``, ``episode_steps`` or ``max_grad_norm``;
+            ``min_active`` outside ``(0, 1]``.
     """
+    if not (isinstance(min_active, (int, float)) and 0 < min_active <= 1):
+        raise ValueError(f"min_active: expected a share in (0, 1], got {min_active!r}")
+    if max_grad_norm is not None and not (isinstance(max_grad_norm, (int, float)) and max_grad_norm > 0):
+        raise ValueError(f"max_grad_norm: expected a float > 0 or None, got {max_grad_norm!r}")
     for name, v in (("iterations", iterations), ("window", window), ("episode_steps", episode_steps)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"{name}: expected a positive int, got {v!r}")
@@ -467,16 +512,20 @@ def fit(
     weights = dict(weights or {})
     episode, loop, records = 0, None, []
     for it in range(iterations):
-        if loop is None or loop.t >= episode_steps or bool(loop.finished().all()):
+        if loop is None or loop.t >= episode_steps or float((~loop.finished()).double().mean()) < min_active:
             loop = ClosedLoop(controller, scenes, seed=seed + episode)
             episode += 1
         start = loop.t
         r = loop.run(window, bptt=bptt)
         loss = r.loss(**weights)
+        if gain_penalty:
+            loss = loss + gain_penalty * mean_gain(controller, r)
         optimizer.zero_grad()
         loss.backward()
         grads = [p.grad.detach().reshape(-1) for p in params if p.grad is not None]
         grad_norm = float(torch.linalg.vector_norm(torch.cat(grads))) if grads else 0.0
+        if max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
         optimizer.step()
         if scheduler is not None:
             scheduler.step()
