@@ -85,6 +85,7 @@ def parse(argv):
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
     p.add_argument("--bench-step", action="store_true", help="time one tuning step (E=16, H=20, K=64, T=20) and exit")
     p.add_argument("--bench-output", default="BENCHMARKS.md")
+    p.add_argument("--replot", metavar="SUMMARY", help="redraw loss.png next to a summary.json from its history and exit")
     a = p.parse_args(argv)
     if not 0 < a.c_min <= a.c0:
         p.error(f"--c-min: expected 0 < c_min <= c0 = {a.c0:g}, got {a.c_min:g}")
@@ -142,8 +143,9 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
     return block
 
 
-def plot(records: list[dict], weights: dict[str, float], path: Path, title: str) -> None:
-    """The loss per window (thin) and its mean per training episode (bold), its weighted terms, the gains."""
+def plot(records: list[dict], weights: dict[str, float], path: Path, gain: str, alpha0: float) -> None:
+    """The loss per window (thin) and its mean per completed training episode (bold), its weighted terms, the
+    gains (the last episode, cut short by the iteration budget, is left out of the means)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -155,14 +157,14 @@ def plot(records: list[dict], weights: dict[str, float], path: Path, title: str)
         w = 1.0 if key == "loss" else weights[key]
         ax.plot(it, [w * r[key] for r in records], color=color, lw=0.6, alpha=0.5 if key == "loss" else 0.8,
                 label=key if key == "loss" else f"{w:g} x {key}")  # fmt: skip
-    episodes = sorted({r["episode"] for r in records})
+    episodes = sorted({r["episode"] for r in records})[:-1] or [0]
     mid = [statistics.mean(r["iteration"] for r in records if r["episode"] == e) for e in episodes]
     ax.plot(mid, [statistics.mean(r["loss"] for r in records if r["episode"] == e) for e in episodes], "k-o",
             lw=2, ms=3, label="loss, episode mean")  # fmt: skip
     ax.set_xlabel("iteration (one window of control steps)")
     ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
-    ax2.plot(it, [r["alpha"] for r in records], label="alpha (MLP: its scale kappa)")
+    ax.set_title(f"MPPI-CBF tuning ({gain} gain, alpha0 = {alpha0:g})", fontsize=9)
+    ax2.plot(it, [r["alpha"] for r in records], label="alpha" if gain == "scalar" else "kappa (the MLP's scale)")
     ax2.plot(it, [r["c"] for r in records], label="c")
     ax2.set_xlabel("iteration")
     ax2.set_yscale("log")
@@ -233,6 +235,12 @@ def main(argv=None) -> dict | None:
     if a.bench_step:
         bench_step(a)
         return None
+    if a.replot:
+        saved = json.loads(Path(a.replot).read_text())
+        cfg = saved["config"]
+        weights = dict(zip(("cost", "safety", "progress"), (float(v) for v in cfg["weights"].split(","))))
+        plot(saved["history"], weights, Path(a.replot).parent / "loss.png", cfg["gain"], cfg["alpha0"])
+        return saved
     started, t0 = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -279,7 +287,7 @@ def main(argv=None) -> dict | None:
     train_s = time.perf_counter() - t0
     after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
     grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
-    plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", f"MPPI-CBF tuning ({a.gain} gain, alpha0 = {a.alpha0:g})")
+    plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", a.gain, a.alpha0)
     if a.gain == "mlp":
         torch.save(net.state_dict(), out / "gain.pt")
     with open(out / "episodes.jsonl", "w", encoding="utf-8") as fh:

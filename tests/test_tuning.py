@@ -13,7 +13,7 @@ import torch
 
 from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle, run_episode
 from torch_mppi_cbf.scenarios import Scenario
-from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, mean_gain, rollout
+from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit, mean_gain, rollout
 
 # Two scenes with different obstacle counts (padding), starts and goals; the second one with a disturbance
 # (the stochastic plant). Both head at an obstacle close ahead, so the CBF rows are active.
@@ -236,3 +236,20 @@ def test_tune_bench_step_quick(tmp_path, capsys):
     rows = [line for line in out.splitlines() if line.startswith("| float")]
     assert [r.split("|")[1].strip() for r in rows] == ["float32", "float64"]
     assert all(float(r.split("|")[4]) > 0 for r in rows) and not bench.exists()  # --quick only prints
+
+
+def test_fit_restarts_episodes_clips_and_projects():
+    at_goal = Scenario(start=(4.0, 4.0, 0.0), goal=(4.0, 4.0), obstacles=[(2.2, 2.0, 0.5)])
+    scenes = SceneBatch.from_scenarios([SCENES[0], at_goal])
+    ctrl = _controller(scenes, num_samples=8, horizon=4)
+    opt = torch.optim.SGD([ctrl.log_alpha, ctrl.log_c], lr=10.0)
+    low = float(ctrl.log_c.detach()) + 0.5  # above the start and beyond what a clipped step reaches: projected onto it
+    records = fit(ctrl, scenes, opt, iterations=3, window=2, min_active=0.6, weights=WEIGHTS,
+                  bounds={ctrl.log_c: (low, None)}, max_grad_norm=1e-3)  # fmt: skip
+    # half the scenes start finished (< min_active): every iteration begins a new batch of episodes
+    assert [r["episode"] for r in records] == [0, 1, 2] and all(r["step"] == 0 for r in records)
+    assert float(ctrl.log_c.detach()) == pytest.approx(low, abs=1e-12)
+    assert abs(float(ctrl.log_alpha.detach())) <= 3 * 10.0 * 1e-3 + 1e-12  # clipped: lr * 1e-3 per step at most
+    assert all(r["grad_norm"] > 1e-3 for r in records)  # the clipping was active
+    with pytest.raises(ValueError, match="min_active: expected a share in"):
+        fit(ctrl, scenes, opt, iterations=1, min_active=0.0)
