@@ -278,13 +278,14 @@ def main(argv=None) -> dict | None:
               f"safety {r['safety']:.4f}, progress {r['progress']:.3f}), alpha {r['alpha']:.3f}, c {r['c']:.3f}, "
               f"|grad| {r['grad_norm']:.3g}, {time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
 
+    t_fit = time.perf_counter()
     records = fit(ctrl, train, opt, iterations=a.iterations, window=a.window, episode_steps=a.episode_steps,
                   min_active=a.min_active, weights=dict(cost=w_cost, safety=w_safety, progress=w_progress),
                   scheduler=sched, bounds={ctrl.log_c: (math.log(a.c_min), None)}, max_grad_norm=a.max_grad_norm,
                   gain_penalty=a.gain_penalty,
                   callback=on_iteration)  # fmt: skip
     writer.close()
-    train_s = time.perf_counter() - t0
+    train_s = time.perf_counter() - t_fit
     after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
     grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
     plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", a.gain, a.alpha0)
@@ -294,7 +295,7 @@ def main(argv=None) -> dict | None:
         fh.writelines(json.dumps(r) + "\n" for r in episodes)
     summary = {
         "schema": 1,
-        "command": "python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv)),
+        "command": ("python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv))).rstrip(),
         "before": before,
         "after": after,
         "grid": grid,
