@@ -442,6 +442,95 @@ def ipm_solve(
     return x, s, z, converged
 
 
+def _kkt_matrix(G: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones) -> torch.Tensor:
+    """``(B, n + 2M, n + 2M)`` Jacobian of ``F = (G^T z + q, G x + s - h, s o z)`` in ``(x, z, s)``:
+    ``[[0, G^T, 0], [G, 0, I], [0, Arw(s), Arw(z)]]`` (``Arw(v) y = v o y``, the Jordan product)."""
+    B, M, n = G.shape
+    S, head, tail, jsign, hidx = cones.consts(G.dtype, G.device)
+    same = S @ S.T  # (M, M) entries of one cone
+    to_head = same * head[None, :]  # [i, j] = 1 if j is the head of the cone of i
+
+    def arrow(v):  # (B, M, M) with arrow(v) y = v o y
+        v0 = v[..., hidx] @ S.T
+        return head[:, None] * same * v[:, None, :] + torch.diag_embed(tail * v0) + (tail * v)[..., None] * to_head
+
+    eye = torch.eye(M, dtype=G.dtype, device=G.device).expand(B, M, M)
+    return torch.cat(
+        [
+            torch.cat([G.new_zeros(B, n, n), G.mT, G.new_zeros(B, n, M)], -1),
+            torch.cat([G, G.new_zeros(B, M, M), eye], -1),
+            torch.cat([G.new_zeros(B, M, n), arrow(s), arrow(z)], -1),
+        ],
+        1,
+    )
+
+
+def _factor(Jf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """LU of ``Jf (B, N, N)`` and ``(B,)`` bool: the factorisation is usable (no zero pivot, finite,
+    pivots above ``N eps`` of the largest). Unusable instances are factorised as the identity, so that
+    solves (and their derivatives) stay finite; callers mask their result."""
+    N = Jf.shape[-1]
+    with torch.no_grad():
+        LU, piv, info = torch.linalg.lu_factor_ex(Jf.detach())
+        d = LU.diagonal(dim1=-2, dim2=-1).abs()
+        ok = (info == 0) & torch.isfinite(LU).flatten(1).all(-1)
+        ok = ok & (d.amin(-1) > N * torch.finfo(Jf.dtype).eps * d.amax(-1))
+        # the identity's factorisation: LU = I, pivots 1..N (LAPACK's 1-based convention)
+        LU = torch.where(ok[:, None, None], LU, torch.eye(N, dtype=Jf.dtype, device=Jf.device))
+        piv = torch.where(ok[:, None], piv, torch.arange(1, N + 1, dtype=piv.dtype, device=piv.device))
+    return LU, piv, ok
+
+
+def _kkt_merit(G, h, q, x, s, z, cones) -> torch.Tensor:
+    """``(B,)`` largest of the relative residuals of ``F`` (as :func:`ipm_solve` measures them, with the
+    norm of ``s o z`` in place of the gap, which can be negative off the cone)."""
+    hn = torch.linalg.vector_norm(h, dim=-1).clamp_min(1.0)
+    qn = torch.linalg.vector_norm(q).clamp_min(1.0)
+    rx = torch.linalg.vector_norm((G.mT @ z.unsqueeze(-1)).squeeze(-1) + q, dim=-1) / qn
+    rz = torch.linalg.vector_norm((G @ x.unsqueeze(-1)).squeeze(-1) + s - h, dim=-1) / hn
+    rc = torch.linalg.vector_norm(cones.prod(s, z), dim=-1) / hn
+    merit = torch.maximum(torch.maximum(rx, rz), rc)
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(s).all(-1) & torch.isfinite(z).all(-1)
+    return torch.where(finite, merit, torch.full_like(merit, float("inf")))
+
+
+def polish(
+    G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor,
+    cones: Cones, steps: int = 2,
+):
+    r"""Refine an interior-point solution by Newton steps on the optimality conditions (all detached).
+
+    The interior point stops where rounding in its NT-scaled normal equations stalls it (measured: the
+    gap ``s^T z`` near ``1e-7`` on paper-form instances with two active rows, the solution then ~1e-8
+    from the optimum, and a different batch composition stalls it elsewhere at that level). The
+    optimality conditions ``F = (G^T z + q, G x + s - h, s o z) = 0`` have a nonsingular Jacobian at a
+    strictly complementary solution, so full Newton steps from there converge quadratically (to
+    ~1e-15). A step is kept only where it lowers the residual and leaves ``s`` and ``z`` in the cone
+    up to ``1e-9 (1 + max |.|)``; where the Jacobian is singular (a degenerate instance) the point is
+    returned unchanged.
+
+    Returns:
+        ``x, s, z`` and the ``(B,)`` merit of the returned point.
+    """
+    merit = _kkt_merit(G, h, q, x, s, z, cones)
+    n, M = G.shape[2], G.shape[1]
+    for _ in range(steps):
+        LU, piv, ok = _factor(_kkt_matrix(G, s, z, cones))
+        F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
+        F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+        rhs = -torch.cat([F1, F2, cones.prod(s, z)], -1)
+        d = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)
+        xn, zn, sn = x + d[:, :n], z + d[:, n : n + M], s + d[:, n + M :]
+        mn = _kkt_merit(G, h, q, xn, sn, zn, cones)
+        slack_s = 1e-9 * (1.0 + sn.abs().amax(-1))
+        slack_z = 1e-9 * (1.0 + zn.abs().amax(-1))
+        keep = ok & (mn < merit) & (cones.min_eig(sn) >= -slack_s) & (cones.min_eig(zn) >= -slack_z)
+        k = keep.unsqueeze(-1)
+        x, s, z = torch.where(k, xn, x), torch.where(k, sn, s), torch.where(k, zn, z)
+        merit = torch.where(keep, mn, merit)
+    return x, s, z, merit
+
+
 def implicit_step(
     G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones
 ) -> torch.Tensor:
@@ -453,32 +542,15 @@ def implicit_step(
     detached and ``F`` differentiable has value ~0 and derivative ``-J_F^{-1} dF/dtheta``, the
     implicit-function derivative (OptNet). ``J_F`` is nonsingular and well conditioned at a strictly
     complementary solution, unlike the NT-scaled normal equations at tiny ``mu``, so it is solved
-    densely (size ``n + 2M``, at most 195, for the interior-point instances only). The returned
-    tensor equals ``x`` in value.
+    densely (size ``n + 2M``, at most 195, for the interior-point instances only). At a degenerate
+    solution (``J_F`` singular: no strict complementarity, where the solution is not differentiable)
+    the derivative is set to zero rather than to the non-finite result of a singular solve. The
+    returned tensor equals ``x`` in value.
     """
     B, M, n = G.shape
-    Gd = G.detach()
-    S, head, tail, jsign, hidx = cones.consts(G.dtype, G.device)
-    same = S @ S.T  # (M, M) entries of one cone
-    to_head = same * head[None, :]  # [i, j] = 1 if j is the head of the cone of i
-
-    def arrow(v):  # (B, M, M) with arrow(v) y = v o y
-        v0 = v[..., hidx] @ S.T
-        return head[:, None] * same * v[:, None, :] + torch.diag_embed(tail * v0) + (tail * v)[..., None] * to_head
-
-    zero_nn = G.new_zeros(B, n, n)
-    eye = torch.eye(M, dtype=G.dtype, device=G.device).expand(B, M, M)
-    Jf = torch.cat(
-        [
-            torch.cat([zero_nn, Gd.mT, G.new_zeros(B, n, M)], -1),
-            torch.cat([Gd, G.new_zeros(B, M, M), eye], -1),
-            torch.cat([G.new_zeros(B, M, n), arrow(s), arrow(z)], -1),
-        ],
-        1,
-    )
+    LU, piv, ok = _factor(_kkt_matrix(G.detach(), s, z, cones))
     F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
     F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
     rhs = -torch.cat([F1, F2, G.new_zeros(B, M)], -1)
-    LU, piv, _ = torch.linalg.lu_factor_ex(Jf)
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
-    return x + (dx - dx.detach())
+    return x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
