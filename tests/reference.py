@@ -8,12 +8,22 @@ norm ``cp.sigma_max``. Used by the tests of both backends.
 Solved with SCS at ``eps = 1e-12`` rather than Clarabel: on one-row instances with a closed-form optimum,
 SCS is within 1e-12 of it, while Clarabel (even at 1e-9 tolerances) stops up to 2e-5 away in the paper
 form, which is too coarse for 1e-6 comparisons (measured; see the cvxpylayers backend's notes).
+
+``1e-12`` is at the rounding floor of SCS's scaled residuals: on some instances they stall just above
+it and SCS stops at ``max_iters`` with ``optimal_inaccurate`` (measured: a paper-form instance with two
+active parallel rows, 200,000 iterations at 1e-12 without reaching it, while 1e-11 converges in 1,075
+iterations to within 3e-12 of the closed-form optimum). The solve therefore tries ``eps`` 1e-12, then
+1e-11, then 1e-10 (each warm-started from the last), and returns the first that SCS reports optimal,
+with the ``eps`` used; it never returns an inaccurate solution.
 """
 
 from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
+
+# SCS tolerances tried in turn (module docstring): the first that SCS reports optimal is used.
+SCS_EPS = (1e-12, 1e-11, 1e-10)
 
 
 def reference_solve(
@@ -39,11 +49,16 @@ def reference_solve(
         form: ``"gaussian"`` or ``"paper"``.
         norm: ``"fro"`` or ``"spectral"``.
         slack_penalty: rho.
-        solver: ``"SCS"`` (default, eps 1e-12) or ``"CLARABEL"`` (tolerances 1e-9; coarser, see above).
+        solver: ``"SCS"`` (default, eps 1e-12 or the next that converges) or ``"CLARABEL"`` (tolerances
+            1e-9; coarser, see above).
 
     Returns:
-        ``dict(mean (m,), scale (m, m), slack (J,), value float, dual (J,))``; ``dual`` holds the
-        multipliers of the chance constraints (``> 0`` on active rows).
+        ``dict(mean (m,), scale (m, m), slack (J,), value float, dual (J,), eps)``; ``dual`` holds the
+        multipliers of the chance constraints (``> 0`` on active rows), ``eps`` the SCS tolerance used
+        (None for Clarabel).
+
+    Raises:
+        RuntimeError: no tolerance gave an optimal solution.
     """
     A, b, mu0, P0 = (np.asarray(x, dtype=np.float64) for x in (A, b, mu0, P0))
     J, m = A.shape
@@ -55,8 +70,14 @@ def reference_solve(
         chance.append(rhs <= A[j] @ mu - b[j] + s[j])
     dist = cp.norm(P - P0, "fro") if norm == "fro" else cp.sigma_max(P - P0)
     problem = cp.Problem(cp.Minimize(cp.norm1(mu - mu0) + dist + slack_penalty * cp.sum(s)), [*chance, s >= 0])
+    eps_used = None
     if solver == "SCS":
-        problem.solve(solver="SCS", eps=1e-12, max_iters=200_000)
+        for eps in SCS_EPS:
+            # measured need at 1e-12: <= ~2,200 iterations where it converges at all
+            problem.solve(solver="SCS", eps=eps, max_iters=20_000, warm_start=eps_used is not None)
+            eps_used = eps
+            if problem.status == cp.OPTIMAL:
+                break
     else:
         problem.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
     if problem.status != cp.OPTIMAL:
@@ -67,6 +88,7 @@ def reference_solve(
         "slack": s.value,
         "value": float(problem.value),
         "dual": np.array([float(np.squeeze(con.dual_value)) for con in chance]),
+        "eps": eps_used,
     }
 
 
