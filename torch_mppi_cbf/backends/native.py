@@ -8,35 +8,47 @@ Solves, for every problem of a batch (paper eq. ``convex_opt``; ``SDP for MPPI_C
     \quad\text{s.t.}\quad a_j^\top\mu - b_j + s_j \ge c\,\|P^\top a_j\| \ (\text{gaussian})
     \ \text{or}\ c\,\|P^\top a_j\|^2 \ (\text{paper}),\qquad s \ge 0,
 
-exactly, in two stages:
+exactly, in stages; each certifies its result (a relaxation's optimum that is feasible is optimal, or a
+converged interior point), and an instance goes on to the next stage only if it is not certified:
 
-1. **Closed form** (:mod:`.native_closed_form`): the no-change point and, per row, the optimum of the
-   problem with that row alone (a greedy allocation of the margin to the scale, the mean and the slack
-   by their rates). A candidate that satisfies every other row is the global optimum. This covers all
-   instances with at most one active row, i.e. almost every instance a controller produces.
-2. **Parallel pairs** (:func:`.native_closed_form.parallel_pair_candidates`): two active rows with
-   ``a_i = kappa a_j`` (all the unicycle's rows are parallel), a two-variable problem solved in closed
-   form and certified by its KKT multipliers; used when ``A`` carries no gradient (see there).
-3. **Interior point** (:mod:`.native_ipm`): the remaining instances (two or more active rows,
-   contradicting rows) are solved by a batched primal-dual interior-point method on the conic form.
+1. **Parallel rows** (:mod:`.native_rank_one`): the rows parallel to the row of largest norm (all the
+   unicycle's rows are) reduce the program exactly to a two-variable convex program in
+   ``(u^T mu, ||P^T u||)``, solved in closed form for any number of rows, slack included (infeasible
+   instances: robots inside an obstacle, contradicting rows). The controllers' unicycle batches end
+   here.
+2. **Single row** (:mod:`.native_closed_form`): per row, the optimum of the program with that row alone
+   (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
+   satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
+3. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
+   primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
+   (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
+   first (:func:`screen_rows`), so it runs on fewer rows.
 
-Derivatives: closed-form instances (single rows and parallel pairs) are differentiated by autograd
-through the closed-form expressions; interior-point instances by implicit differentiation at the
-solution (one Newton step of the KKT system whose value is zero and whose derivative is the
-implicit-function derivative). Where the
-active set changes (a row becomes active, the scale reaches its capacity, the mean coordinate
-``argmax_k |a_jk|`` switches), the solution is continuous but not differentiable; the closed form then
-returns the one-sided derivative of the branch it selected (ties resolved by the lowest index, the
-``torch.minimum`` / ``clamp`` convention at a kink), the interior point a smoothed generalised
-derivative (the central-path derivative at the final barrier parameter).
+Derivatives: closed-form instances are differentiated by autograd through the closed-form expressions
+of the selected structure; interior-point instances by implicit differentiation at the solution (one
+Newton step of the KKT system whose value is zero and whose derivative is the implicit-function
+derivative). When ``A`` requires grad, parallel-row instances with two or more rows in their structure
+go to the next stages (the rank-one derivative misses changes of ``A`` that break the parallelism; see
+:mod:`.native_rank_one`). Where the active set changes, the solution is continuous but not
+differentiable; the closed forms then return the one-sided derivative of the branch they selected, the
+interior point a smoothed generalised derivative (the central-path derivative at the final barrier
+parameter).
 
-Host synchronisation: ``fallback="compact"`` (default) tests whether every instance is solved by the
-closed form (one host synchronisation; nothing more when it is), else gathers the remaining instances
-with one index compaction, runs the pair stage on them and the IPM on those it leaves, with an
-early-exit test every few iterations (more synchronisations, only while the fallback runs), and
-scatters back. ``fallback="dense"`` runs the pair stage and the IPM on the whole batch with a fixed
-iteration budget and selects per instance with ``torch.where``: zero host synchronisations (for CUDA graphs / fully asynchronous pipelines), at the cost of the IPM
-on every instance.
+Host synchronisation (``fallback``):
+
+* ``"compact"`` (default): one host synchronisation (``found.all()``) when the first stage certifies the
+  whole batch, the common case; otherwise the remaining instances are gathered by index and passed on,
+  with a synchronisation per stage and the interior point's early-exit tests.
+* ``"dense"``: every stage on the whole batch, the interior point with a fixed iteration budget,
+  selection with ``torch.where``: no host synchronisation, at the cost of the interior point on every
+  instance.
+* ``"bounded"``: no host synchronisation either, and the interior point only on a fixed-size buffer:
+  the first ``capacity`` instances left by the closed forms (a stable ``argsort`` of the need mask,
+  no boolean indexing) are gathered, solved with a fixed iteration budget and scattered back.
+  Instances beyond the capacity are reported not converged (status INACCURATE) and get the
+  better of the closed-form candidates, made feasible with slack (finite, feasible, not optimal).
+  Fixed shapes and no data-dependent Python branches: ``torch.compile(fullgraph=True)`` takes it
+  whole.
 """
 
 from __future__ import annotations
@@ -44,12 +56,83 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .native_closed_form import closed_form_candidates, parallel_pair_candidates
-from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, strictly_feasible_start
+from .native_closed_form import closed_form_candidates
+from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
+from .native_rank_one import rank_one_candidates
 
-__all__ = ["NativeSafeDistribution", "FALLBACKS"]
+__all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
-FALLBACKS = ("compact", "dense")
+FALLBACKS = ("compact", "dense", "bounded")
+A_GRADS = ("exact", "parallel")
+
+
+def _positive_int(name: str, value) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name}: expected a positive int, got {value!r}")
+    return value
+
+
+def feasible_completion(A, b, mean, scale, c, *, form: str) -> torch.Tensor:
+    r"""``(B, J)`` the least slack with which ``(mean, scale)`` is feasible,
+    ``s_j = max(0, b_j + c phi(P^T a_j) - a_j^T mu)`` (its cost is then an upper bound on the optimum).
+
+    Differentiable in all inputs (the square root is floored: zero derivative at ``P^T a_j = 0``).
+    """
+    tiny = torch.finfo(A.dtype).tiny
+    AP = A @ scale  # (B, J, m): row j is (P^T a_j)^T
+    wsq = AP.square().sum(-1)
+    spread = c[:, None] * (wsq if form == "paper" else wsq.clamp_min(tiny).sqrt())
+    return (b + spread - (A @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+
+
+def _pick(mask: torch.Tensor, new, old):
+    """Per instance ``new`` where ``mask (B,)`` else ``old`` (tuples of ``(B, ...)`` tensors)."""
+    return tuple(torch.where(mask.view(-1, *([1] * (n.dim() - 1))), n, o) for n, o in zip(new, old))
+
+
+def _detach_where(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``t`` with the instances where ``mask (B,)`` detached (no derivative flows to them)."""
+    return torch.where(mask.view(-1, *([1] * (t.dim() - 1))), t.detach(), t)
+
+
+def _cost(mean, scale, slack, mu0, P0, rho: float) -> torch.Tensor:
+    return (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
+
+
+@torch.no_grad()
+def screen_rows(A, b, mu0, P0, c, bound: torch.Tensor, *, form: str) -> torch.Tensor:
+    r"""``(B, J)`` bool: rows that cannot bind at the optimum, given an upper bound on its cost.
+
+    Any point of cost at most ``C`` (the optimum, and the optimum of the program without any set of
+    rows, a relaxation) has ``delta_mu + delta_P <= C`` (``delta_mu = ||mu - mu0||_1``,
+    ``delta_P = ||P - P0||_F``; the slack costs are nonnegative). Row ``j``'s margin
+    ``g_j = a_j^T mu - b_j - c phi(P^T a_j)`` then satisfies, by Hoelder and ``||(P - P0)^T a|| <=
+    ||a||_2 delta_P``,
+
+    * gaussian: ``g_j >= g_j0 - ||a||_inf delta_mu - c ||a||_2 delta_P >= g_j0 - max(||a||_inf, c ||a||_2) C``;
+    * paper: ``r^2 - r0^2 <= ||a||_2 delta_P (2 r0 + ||a||_2 delta_P)`` (``r0 = ||P0^T a_j||``), so
+      ``g_j >= g_j0 - max(||a||_inf C, c ||a||_2 C (2 r0 + ||a||_2 C))`` (the loss is convex in the split
+      of ``C`` between ``delta_mu`` and ``delta_P``, so its maximum is at an end).
+
+    A row whose margin at ``(mu0, P0)`` exceeds that loss strictly holds at the optimum of the program
+    without it, which is therefore the optimum of the program with it: dropping the row changes nothing.
+    Zero rows are not screened (they decouple; see :mod:`.native_closed_form`).
+
+    Args:
+        A, b, mu0, P0, c: the batch.
+        bound: ``(B,)`` the cost ``C`` of any feasible point.
+        form: ``"gaussian"`` or ``"paper"``.
+    """
+    r0sq = (A @ P0).square().sum(-1)  # (B, J)
+    g0 = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b - c[:, None] * (r0sq if form == "paper" else r0sq.sqrt())
+    an = A.norm(dim=-1)
+    ainf = A.abs().amax(-1)
+    C = bound[:, None]
+    if form == "gaussian":
+        loss = torch.maximum(ainf, c[:, None] * an) * C
+    else:
+        loss = torch.maximum(ainf * C, c[:, None] * an * C * (2.0 * r0sq.sqrt() + an * C))
+    return (g0 > loss) & (an > 0)
 
 
 class NativeSafeDistribution(nn.Module):
@@ -61,9 +144,18 @@ class NativeSafeDistribution(nn.Module):
         form: ``"gaussian"`` or ``"paper"``.
         norm: must be ``"fro"``.
         slack_penalty: rho > 0.
-        fallback: ``"compact"`` (IPM on the instances that need it; default) or ``"dense"`` (IPM on the
-            whole batch, no host synchronisation).
+        fallback: ``"compact"`` (default), ``"dense"`` or ``"bounded"`` (module docstring).
         max_iter: interior-point iteration budget (default 40; the fallback always runs in float64).
+        capacity: ``fallback="bounded"``: instances the interior point takes per call (default 32).
+        max_rows: rows entering the parallel-row closed form (default 4; see :mod:`.native_rank_one`).
+        screen: drop the rows that cannot bind (:func:`screen_rows`) before the interior point
+            (``fallback="compact"`` only; the other modes keep fixed shapes). Never changes the solution.
+        a_grad: when ``A`` requires grad, how parallel-row instances with two or more rows in their
+            structure are differentiated: ``"exact"`` (default) by the interior point's implicit
+            derivative (exact for every change of ``A``; where it does not exist, a degenerate point, the
+            rank-one derivative is kept), ``"parallel"`` by the rank-one derivative, exact for changes of
+            ``A`` that keep the rows parallel (the unicycle's rows ``[L_g h_j, 0]`` stay so whatever the
+            state: its controllers lose nothing with it, and skip the interior point).
 
     Example:
         >>> solver = NativeSafeDistribution(2, 1, form="gaussian", slack_penalty=1e4)
@@ -84,6 +176,10 @@ class NativeSafeDistribution(nn.Module):
         slack_penalty: float = 1e4,
         fallback: str = "compact",
         max_iter: int | None = None,
+        capacity: int = 32,
+        max_rows: int = 4,
+        screen: bool = True,
+        a_grad: str = "exact",
     ) -> None:
         super().__init__()
         if form not in ("gaussian", "paper"):
@@ -94,15 +190,23 @@ class NativeSafeDistribution(nn.Module):
             raise ValueError(f"fallback: must be one of {set(FALLBACKS)}, got {fallback!r}")
         if max_iter is not None and (not isinstance(max_iter, int) or max_iter < 1):
             raise ValueError(f"max_iter: expected a positive int or None, got {max_iter!r}")
-        self.m, self.J, self.form, self.norm = m, J, form, norm
+        if not isinstance(screen, bool):
+            raise ValueError(f"screen: expected a bool, got {screen!r}")
+        if a_grad not in A_GRADS:
+            raise ValueError(f"a_grad: must be one of {set(A_GRADS)}, got {a_grad!r}")
+        self.a_grad = a_grad
+        self.m, self.J, self.form, self.norm = _positive_int("m", m), _positive_int("J", J), form, norm
         self.slack_penalty = float(slack_penalty)
         self.fallback = fallback
         self.max_iter = max_iter
-        self.layout = ConeLayout(m, J, form)
-        self.cones = Cones(self.layout)
+        self.capacity = _positive_int("capacity", capacity)
+        self.max_rows = _positive_int("max_rows", max_rows)
+        self.screen = screen
+        self._cones: dict[int, Cones] = {}
 
     def extra_repr(self) -> str:
-        return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}"
+        extra = f", capacity={self.capacity}" if self.fallback == "bounded" else ""
+        return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
     def forward(
         self, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor
@@ -120,69 +224,202 @@ class NativeSafeDistribution(nn.Module):
             ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` (differentiable with respect to all
             five inputs, dtype and device of ``A``) and ``converged (B,)`` bool.
         """
-        f64 = A.dtype == torch.float64
-        feas_tol = 1e-9 if f64 else 1e-5
-        mean, scale, slack, optimal = closed_form_candidates(
-            A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol
-        )
-        # the pair stage's derivative is exact except with respect to A (see its docstring)
-        pairs = not (torch.is_grad_enabled() and A.requires_grad)
+        if self.fallback == "compact":
+            return self._compact(A, b, mu0, P0, c)
+        return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
 
-        def pair(A, b, mu0, P0, c):
-            return parallel_pair_candidates(
-                A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=1e-12 if f64 else 1e-6
-            )
+    # ------------------------------------------------------------------------------------ stages
+    STAGES = ("rank-one", "rank-one, second pass", "single row", "interior point")
 
-        if self.fallback == "dense":
-            if pairs:
-                pm, pP, ps, found = pair(A, b, mu0, P0, c)
-                use = (~optimal & found)[:, None]
-                mean, slack = torch.where(use, pm, mean), torch.where(use, ps, slack)
-                scale = torch.where(use[..., None], pP, scale)
-                optimal = optimal | found
-            mi, Pi, si, conv = self._ipm(A, b, mu0, P0, c, check_every=0)
-            keep = optimal[:, None]
-            mean = torch.where(keep, mean, mi)
-            scale = torch.where(keep[..., None], scale, Pi)
-            slack = torch.where(keep, slack, si)
-            return mean, scale, slack, optimal | conv
-        converged = torch.ones_like(optimal)
-        if bool(optimal.all()):  # the one host synchronisation of "compact" when no fallback is needed
-            return mean, scale, slack, converged
-        need = (~optimal).nonzero().squeeze(-1)
-        if pairs:
-            pm, pP, ps, found = pair(A[need], b[need], mu0[need], P0[need], c[need])
-            hit, need = need[found], need[~found]
-            mean, scale, slack = mean.index_put((hit,), pm[found]), scale.index_put((hit,), pP[found]), slack.index_put((hit,), ps[found])
-            if need.numel() == 0:
+    @torch.no_grad()
+    def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
+        """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
+        :attr:`STAGES`; the second rank-one pass runs only when ``J > max_rows``). For reports and tests."""
+        stage = torch.full((A.shape[0],), 3, dtype=torch.long, device=A.device)
+        r, found = self._rank_one(A, b, mu0, P0, c)
+        stage[found] = 0
+        rest = (~found).nonzero().squeeze(-1)
+        if rest.numel() and self.J > self.max_rows:
+            _, found2 = self._rank_one(*(t[rest] for t in (A, b, mu0, P0, c)), prefer=r.slack[rest] > 0)
+            stage[rest[found2]] = 1
+            rest = rest[~found2]
+        if rest.numel():
+            stage[rest[self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]]] = 2
+        return stage
+
+    def _tols(self, dtype):
+        f64 = dtype == torch.float64
+        return (1e-9, 1e-12) if f64 else (1e-5, 1e-6)
+
+    def _rank_one(self, A, b, mu0, P0, c, with_cost=False, prefer=None):
+        feas_tol, par_tol = self._tols(A.dtype)
+        # a second pass (prefer given) takes twice the rows, those the first pass's point violated first
+        K = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows)
+        r = rank_one_candidates(
+            A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
+            max_rows=K, prefer=prefer, with_cost=with_cost,
+        )  # fmt: skip
+        # the rank-one derivative misses changes of A that break the parallelism of a multi-row structure
+        found = r.found & ~r.multi if r.multi is not None and self.a_grad == "exact" else r.found
+        return r, found
+
+    def _single(self, A, b, mu0, P0, c):
+        return closed_form_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=self._tols(A.dtype)[0])
+
+    def _compact(self, A, b, mu0, P0, c):
+        r, found = self._rank_one(A, b, mu0, P0, c)
+        converged = torch.ones_like(found)
+        if bool(found.all()):  # the one host synchronisation of "compact" when the first stage suffices
+            return r.mean, r.scale, r.slack, converged
+        mean, scale, slack = r.mean, r.scale, r.slack
+        rest = (~found).nonzero().squeeze(-1)
+        sub = tuple(t.index_select(0, rest) for t in (A, b, mu0, P0, c))
+        if self.J > self.max_rows:  # a second rank-one pass with the rows the first one's point violated
+            r2, found2 = self._rank_one(*sub, prefer=r.slack.index_select(0, rest) > 0)
+            mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), r2[:3]))
+            if bool(found2.all()):
                 return mean, scale, slack, converged
-        mi, Pi, si, conv = self._ipm(A[need], b[need], mu0[need], P0[need], c[need], check_every=4)
-        mean = mean.index_put((need,), mi)
-        scale = scale.index_put((need,), Pi)
-        slack = slack.index_put((need,), si)
-        converged = converged.index_put((need,), conv)
-        return mean, scale, slack, converged
+            rest = rest[~found2]
+            sub = tuple(t[~found2] for t in sub)
+        sm, sP, ss, opt = self._single(*sub)
+        mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), (sm, sP, ss)))
+        if bool(opt.all()):
+            return mean, scale, slack, converged
+        keep = ~opt
+        need = rest[keep]
+        sub = tuple(t[keep] for t in sub)
+        rows = None
+        if self.screen:
+            with torch.no_grad():
+                pm, pP = sm[keep], sP[keep]
+                ps = feasible_completion(sub[0], sub[1], pm, pP, sub[4], form=self.form)
+                rows = self._ipm_rows(*sub, _cost(pm, pP, ps, sub[2], sub[3], self.slack_penalty))
+        mi, Pi, si, conv, gok = self._ipm_full(*sub, check_every=4, rows=rows)
+        # rank-one optima sent here for their derivative w.r.t. A (a_grad="exact"): where the implicit
+        # derivative does not exist (a degenerate point), keep the rank-one point and its derivative
+        rk = ((r.found & ~found).index_select(0, need) & ~gok)
+        mi, Pi, si = _pick(rk, tuple(t.index_select(0, need) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
+        mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), (mi, Pi, si)))
+        return mean, scale, slack, converged.index_put((need,), conv | rk)
 
-    def _ipm(self, A, b, mu0, P0, c, *, check_every: int):
-        """Interior point on a (sub)batch: ``mean, scale, slack`` (differentiable) and ``converged``."""
-        lay = self.layout
+    def _fixed(self, A, b, mu0, P0, c, *, bounded: bool):
+        """``"dense"`` and ``"bounded"``: fixed shapes, no host synchronisation."""
+        B = A.shape[0]
+        rho = self.slack_penalty
+        second = self.J > self.max_rows
+        r, found = self._rank_one(A, b, mu0, P0, c, with_cost=True)
+        routed = r.found & ~found  # rank-one optima that want the implicit derivative (a_grad="exact")
+        mean, scale, slack, cost = r.mean, r.scale, r.slack, r.cost
+        if second and not bounded:
+            r2, found2 = self._rank_one(A, b, mu0, P0, c, with_cost=True, prefer=r.slack > 0)
+            mean, scale, slack, cost = _pick(found2 & ~found, (r2.mean, r2.scale, r2.slack, r2.cost), (mean, scale, slack, cost))
+            found = found | found2
+        sm, sP, ss, opt = self._single(A, b, mu0, P0, c)
+        # where nothing is certified: the better closed-form point, made feasible by slack
+        ss = torch.where(opt[:, None], ss, feasible_completion(A, b, sm, sP, c, form=self.form))
+        with torch.no_grad():
+            use_single = ~found & (opt | (_cost(sm, sP, ss, mu0, P0, rho) < cost))
+        mean, scale, slack = _pick(use_single, (sm, sP, ss), (mean, scale, slack))
+        closed = found | opt
+        need = ~closed
+        if not bounded:
+            # the interior point on every instance; the data of the instances it does not serve are
+            # detached, so that a degenerate one (say, a zero row with b = 0) cannot send a non-finite
+            # derivative through the unselected branch
+            data = [_detach_where(~need, t) for t in (A, b, mu0, P0, c)]
+            mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
+            rk = routed & ~gok  # no implicit derivative there: keep the rank-one point (see _compact)
+            mi, Pi, si = _pick(rk, (r.mean, r.scale, r.slack), (mi, Pi, si))
+            mean, scale, slack = _pick(need, (mi, Pi, si), (mean, scale, slack))
+            return mean, scale, slack, closed | (need & (conv | rk))
+        F = min(self.capacity, B)
+        # the first F instances that need more, in order, without a host synchronisation
+        idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
+        valid = need.index_select(0, idx)  # (F,) the slot holds an instance that needs it
+        data = [_detach_where(~valid, t.index_select(0, idx)) for t in (A, b, mu0, P0, c)]
+        cur = [t.index_select(0, idx) for t in (mean, scale, slack)]
+        done = torch.zeros_like(valid)
+        if second:  # the second rank-one pass, on the buffer
+            r2, found2 = self._rank_one(*data, prefer=r.slack.index_select(0, idx) > 0)
+            cur = _pick(found2, r2[:3], cur)
+            done = found2
+        mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
+        rk = routed.index_select(0, idx) & ~gok  # no implicit derivative there: keep the rank-one point
+        mi, Pi, si = _pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
+        cur = _pick(valid & ~done, (mi, Pi, si), cur)
+        mean, scale, slack = (t.index_copy(0, idx, v) for t, v in zip((mean, scale, slack), cur))
+        served = torch.zeros_like(need).index_copy(0, idx, valid & (done | conv | rk))
+        return mean, scale, slack, closed | served
+
+    @torch.no_grad()
+    def _ipm_rows(self, A, b, mu0, P0, c, bound):
+        """``(B', J')`` indices of the rows the interior point keeps (compact mode): the rows not screened
+        out, most pressing first, padded with screened rows (harmless: they hold strictly)."""
+        scr = screen_rows(A, b, mu0, P0, c, bound, form=self.form)
+        live = A.abs().amax(-1) > 0
+        keep = live & ~scr
+        Jk = max(1, int(keep.sum(-1).max()))
+        if Jk >= self.J:
+            return None
+        # order: kept rows first (by index), then the others
+        order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)
+        return order[:, :Jk]
+
+    def _cones_for(self, J: int) -> Cones:
+        if J not in self._cones:
+            self._cones[J] = Cones(ConeLayout(self.m, J, self.form))
+        return self._cones[J]
+
+    def _ipm(self, A, b, mu0, P0, c, *, check_every: int, rows: torch.Tensor | None = None):
+        """Interior point (+ polish) on a (sub)batch: ``mean, scale, slack`` (differentiable) and ``converged``."""
+        return self._ipm_full(A, b, mu0, P0, c, check_every=check_every, rows=rows)[:4]
+
+    def _ipm_full(self, A, b, mu0, P0, c, *, check_every: int, rows: torch.Tensor | None = None):
+        """:meth:`_ipm` and ``(B,)`` bool: the implicit derivative exists (True where none is needed).
+
+        ``rows (B, J')``: solve with these rows only (the others were screened out: zero slack). Zero rows
+        decouple: they enter as the void row ``0 >= -1`` and get ``s_j = max(0, b_j - a_j^T mean)`` after.
+        """
         dtype = A.dtype
+        Afull, bfull = A, b
+        if rows is not None:
+            A = A.gather(1, rows[..., None].expand(-1, -1, A.shape[-1]))
+            b = b.gather(1, rows)
+        Jk = A.shape[1]
+        cones = self._cones_for(Jk)
+        lay = cones.lay
         # The fallback runs in float64 whatever the input dtype: the NT-scaled normal equations lose
         # about half the digits near the solution, which float32 cannot spare (the closed form, the hot
         # path, stays in the input dtype). Results and gradients are cast back.
         A, b, mu0, P0, c = (t.to(torch.float64) for t in (A, b, mu0, P0, c))
+        with torch.no_grad():
+            zero = A.abs().amax(-1) == 0  # (B, Jk)
+        bv = torch.where(zero, -1.0, b)
         settings = default_settings(torch.float64, check_every)
         if self.max_iter is not None:
             settings = type(settings)(self.max_iter, settings.feastol, settings.gaptol, settings.converged_tol, check_every)
-        G, h, q = build_problem(lay, A, b, mu0, P0, c, self.slack_penalty)
+        G, h, q = build_problem(lay, A, bv, mu0, P0, c, self.slack_penalty)
         with torch.no_grad():
-            start = strictly_feasible_start(lay, A.detach(), b.detach(), mu0.detach(), P0.detach(), c.detach(), self.slack_penalty)
-            x, s, z, conv = ipm_solve(G.detach(), h.detach(), q, start, self.cones, settings)
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c)):
-            x = implicit_step(G, h, q, x, s, z, self.cones)
+            start = strictly_feasible_start(lay, A.detach(), bv.detach(), mu0.detach(), P0.detach(), c.detach(), self.slack_penalty)
+            x, s, z, conv = ipm_solve(G.detach(), h.detach(), q, start, cones, settings)
+            x, s, z, merit = polish(G.detach(), h.detach(), q, x, s, z, cones)
+            conv = conv | (merit <= settings.converged_tol)
+        grad_ok = torch.ones_like(conv)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (A, bv, mu0, P0, c)):
+            x, grad_ok = implicit_step(G, h, q, x, s, z, cones, return_ok=True)
         m = lay.m
         B = A.shape[0]
         mean = mu0 + x[:, :m]
         scale = P0 + x[:, lay.o_D : lay.o_D + m * m].reshape(B, m, m)
         slack = x[:, lay.o_s :]
-        return mean.to(dtype), scale.to(dtype), slack.to(dtype), conv
+        # zero rows: the decoupled slack, written in a_j (derivative -mean with respect to a_j)
+        slack = torch.where(zero, (b - (A @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0), slack)
+        mean, scale, slack = mean.to(dtype), scale.to(dtype), slack.to(dtype)
+        if rows is not None:
+            slack = torch.zeros_like(bfull).scatter(1, rows, slack)
+            # rows screened out hold strictly; zero rows among them still need their decoupled slack
+            zfull = Afull.abs().amax(-1) == 0
+            dropped = torch.ones_like(zfull).scatter(1, rows, False)
+            zs = (bfull - (Afull @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+            slack = torch.where(zfull & dropped, zs, slack)
+        return mean, scale, slack, conv, grad_ok

@@ -532,8 +532,9 @@ def polish(
 
 
 def implicit_step(
-    G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones
-) -> torch.Tensor:
+    G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones,
+    return_ok: bool = False,
+):
     """``x`` carrying the implicit-function derivative of the solution with respect to ``(G, h)``.
 
     ``x, s, z`` are the detached solver output; ``G, h`` carry the graph of the problem data. With
@@ -545,7 +546,8 @@ def implicit_step(
     densely (size ``n + 2M``, at most 195, for the interior-point instances only). At a degenerate
     solution (``J_F`` singular: no strict complementarity, where the solution is not differentiable)
     the derivative is set to zero rather than to the non-finite result of a singular solve. The
-    returned tensor equals ``x`` in value.
+    returned tensor equals ``x`` in value; with ``return_ok``, also the ``(B,)`` mask of the instances
+    whose derivative was computed.
     """
     B, M, n = G.shape
     LU, piv, ok = _factor(_kkt_matrix(G.detach(), s, z, cones))
@@ -553,4 +555,5 @@ def implicit_step(
     F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
     rhs = -torch.cat([F1, F2, G.new_zeros(B, M)], -1)
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
-    return x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
+    x = x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
+    return (x, ok) if return_ok else x

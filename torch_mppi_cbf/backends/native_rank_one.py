@@ -1,0 +1,385 @@
+r"""Closed form of the safe-distribution program with parallel rows: any number of rows, either sign,
+slack (infeasible instances) included.
+
+**Reduction.** Let the rows be parallel, ``a_j = k_j u`` with ``||u||_2 = 1`` and signed ``k_j`` (all the
+unicycle's rows are: ``A_j = [L_g h_j, 0]``, only the speed enters). Then the mean enters only through
+``y = u^T mu`` and the scale only through ``r = ||P^T u||`` (``||P^T a_j|| = |k_j| r``). By Hoelder,
+``||mu - mu0||_1 >= |y - y0| / ||u||_inf`` and ``||P - P0||_F >= ||(P - P0)^T u|| >= r0 - r``
+(``y0 = u^T mu0``, ``r0 = ||v||``, ``v = P0^T u``), with equality for the moves
+
+.. math::
+
+    \mu = \mu_0 + e_{k^*} \frac{y - y_0}{u_{k^*}}\ \ (k^* = \arg\max_k |u_k|), \qquad
+    P = P_0 - \Bigl(1 - \frac{r}{r_0}\Bigr) u v^\top ,
+
+so the program is exactly the two-variable convex program, in ``xi = r^q`` (``q = 1`` gaussian,
+``q = 2`` paper) and ``y``,
+
+.. math::
+
+    \min_{y,\ 0 \le \xi \le r_0^q}\ F(y, \xi) = \frac{|y - y_0|}{\|u\|_\infty} + r_0 - \xi^{1/q}
+      + \rho \sum_j \bigl(b_j + c |k_j|^q \xi - k_j y\bigr)_+
+
+(the optimal slack of row ``j`` is the positive part; increasing ``r`` beyond ``r0`` only costs).
+``-xi^{1/q}`` is convex (linear for ``q = 1``), so ``F`` is convex, and piecewise linear in ``y``.
+
+**Closed form.** Row ``j``'s zero-slack line is ``y = beta_j + gamma_j xi`` with ``beta_j = b_j / k_j``,
+``gamma_j = c |k_j|^q / k_j``; add the line ``y = y0``. For fixed ``xi``, ``F`` is piecewise linear in ``y``
+with kinks on these lines, so ``H(xi) = min_y F(y, xi) - (r0 - xi^{1/q})`` is attained on a line, and the
+minimising line (hence ``H``, affine along it) changes only where two lines cross: ``H`` is polyhedral
+convex with breakpoints among the pairwise crossings ``xi_pq``. The minimiser of the convex
+``G(xi) = H(xi) + r0 - xi^{1/q}`` on ``[0, r0^q]`` is therefore a crossing, a bound, or (paper form only:
+``-sqrt(xi)`` is strictly convex) a stationary point inside a piece of slope ``s > 0``,
+``xi = 1 / (4 s^2)``. Evaluating ``F`` on every line at every such ``xi`` (``O(L^2)`` candidates for ``L``
+lines, each ``O(L)``) and taking the least value is exact: the candidate set contains a minimiser.
+The selection runs in float64 whatever the input dtype (the costs compared are of size
+``rho * slack``, whose float32 rounding exceeds the differences between candidates).
+
+**Rows used, certificate.** The direction ``u`` is that of the row of largest norm; the ``max_rows`` rows
+parallel to it of least margin per unit norm at ``(mu0, P0)`` (``prefer``-red rows first) enter the
+reduced program, the others (non-parallel rows included) are dropped. The reduced optimum is that of a relaxation, so if it
+satisfies every dropped row (checked in the full space, relative tolerance ``feas_tol``) it is the
+global optimum: ``found`` reports exactly that. Where it does not, the returned point is still
+feasible (its slack covers the violated rows), just not certified.
+
+**Derivatives.** The selected candidate is recomputed differentiably from its structure (which lines
+and bound define it, which rows carry slack), so autograd gives the derivative of the active-set
+equations. With respect to ``b, mu0, P0, c`` and to changes of ``A`` that keep the rows parallel it is
+exact. When ``A`` requires grad, ``u`` is taken from a row that enters the structure, so the derivative
+is exact in every direction of ``A`` when at most one row enters (the solution is then that row's
+single-row closed form). When two or more rows enter (``multi``), a change of ``A`` that breaks the
+parallelism moves the solution off the rank-one family, which this derivative misses: callers that
+need the derivative with respect to ``A`` solve those instances otherwise (see :mod:`.native`).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["RankOne", "rank_one_candidates"]
+
+
+class RankOne(NamedTuple):
+    """Output of :func:`rank_one_candidates`; every instance gets a finite, feasible point."""
+
+    mean: torch.Tensor
+    """``(B, m)``."""
+    scale: torch.Tensor
+    """``(B, m, m)``."""
+    slack: torch.Tensor
+    """``(B, J)``: where not ``found``, the least slack that makes ``(mean, scale)`` feasible."""
+    found: torch.Tensor
+    """``(B,)`` bool: the point is certified optimal."""
+    multi: torch.Tensor
+    """``(B,)`` bool: two or more rows enter the solution's structure (see the module docstring)."""
+    cost: torch.Tensor
+    """``(B,)`` objective value of the returned point (detached)."""
+
+
+class _Tables(NamedTuple):
+    """Constant candidate layout for ``K`` kept rows (``L = K + 1`` lines; line 0 is ``y = y0``).
+
+    Per instance ``Z = [y0, beta_1..beta_K, 0, gamma_1..gamma_K, r0^q]`` (``2L + 1`` rows); a candidate's
+    ``xi = num / den`` and its line ``y = beta_l + gamma_l xi`` are rows of ``M Z + bias`` (one matmul).
+    Gaussian candidates: every line at ``xi = 0`` and at ``xi = r0^q``, then every crossing on its first
+    line. Paper: the breakpoints (the two bounds, then the crossings), each with every line.
+    """
+
+    M: torch.Tensor  # (R, 2L + 1) float64
+    bias: torch.Tensor  # (R, 1)
+    kind: torch.Tensor  # (P,) long: 0 xi = 0, 1 xi = r0^q, 2 crossing
+    lp: torch.Tensor  # (P,) line of y
+    l1: torch.Tensor  # (P,) the crossing's lines (0 where not a crossing)
+    l2: torch.Tensor
+
+
+@functools.lru_cache(maxsize=64)
+def _tables(K: int, paper: bool, device: torch.device) -> _Tables:
+    # plain Python, then one tensor per table (torch.compile traces this as constants)
+    L = K + 1
+    pairs = list(itertools.combinations(range(L), 2))
+    nz = 2 * L + 1
+    XI0, B0, G0 = 2 * L, 0, L  # columns: xi0, beta_l = l, gamma_l = L + l
+    # breakpoints: xi = 0, xi = r0^q, crossings xi_pq = (beta_q - beta_p) / (gamma_p - gamma_q), as
+    # (numerator {column: coefficient}, denominator {column: coefficient} or None for 1, kind, p, q)
+    bps = [({}, None, 0, 0, 0), ({XI0: 1.0}, None, 1, 0, 0)]
+    bps += [({B0 + q: 1.0, B0 + p: -1.0}, {G0 + p: 1.0, G0 + q: -1.0}, 2, p, q) for p, q in pairs]
+    if paper:
+        rows, lines = bps, [0] * len(bps)
+    else:
+        rows = [bps[0]] * L + [bps[1]] * L + bps[2:]
+        lines = list(range(L)) * 2 + [p for p, _ in pairs]
+
+    def dense(coef: dict) -> list[float]:
+        return [coef.get(col, 0.0) for col in range(nz)]
+
+    num = [dense(r[0]) for r in rows]
+    den = [dense(r[1] or {}) for r in rows]
+    bden = [[0.0 if r[1] else 1.0] for r in rows]
+    zero = [[0.0] for _ in rows]
+    if paper:
+        M, bias = num + den, zero + bden
+    else:
+        M = num + den + [dense({B0 + l: 1.0}) for l in lines] + [dense({G0 + l: 1.0}) for l in lines]
+        bias = zero + bden + zero + zero
+
+    def f64(x):
+        return torch.tensor(x, dtype=torch.float64, device=device)
+
+    def long(x):
+        return torch.tensor(x, dtype=torch.long, device=device)
+
+    return _Tables(f64(M), f64(bias), long([r[2] for r in rows]), long(lines), long([r[3] for r in rows]), long([r[4] for r in rows]))
+
+
+@torch.no_grad()
+def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structure: bool):
+    """The reduced program's minimiser and its structure (batch-last, float64, no gradient).
+
+    Args:
+        k, b, inc, tol: ``(K, B)`` kept rows (``inc``: the row enters); ``c, y0, r0sq, w (B,)``.
+
+    Returns:
+        ``xi, y (B,)`` the minimiser; ``V (K, B)`` rows with positive slack; with ``structure``, the tuple
+        ``kind (B,)`` (0: ``xi = 0``, 1: ``xi = r0^q``, 2: crossing of lines ``l1, l2``, 3: stationary
+        point), ``lp, l1, l2 (B,)`` the lines (0: ``y = y0``, ``i >= 1``: kept row ``i - 1``) and
+        ``sigma (B,)`` the sign of ``y - y0`` (else None).
+    """
+    K, B = k.shape
+    L = K + 1
+    T = _tables(K, paper, k.device)
+    ke = torch.where(inc, k, 0.0)  # rows that do not enter: (-1 + 0 xi - 0 y)_+ = 0, line y = y0
+    ae = c * (ke.square() if paper else ke.abs())
+    be = torch.where(inc, b, -1.0)
+    ks = torch.where(inc, k, 1.0)
+    xi0 = r0sq if paper else r0sq.sqrt()
+    Z = torch.cat([y0[None], torch.where(inc, b / ks, y0), torch.zeros_like(y0)[None], ae / ks, xi0[None]], 0)
+    W = torch.addmm(T.bias, T.M, Z)
+    rw = 1.0 / w
+
+    def cost(X, Y):  # F - r0 at points (X, Y) (P, B), F = |y - y0| / w + r0 - xi^(1/q) + rho sum_j pen_j^+
+        pen = torch.addcmul(torch.addcmul(be, ke, Y[:, None], value=-1.0), ae, X[:, None]).clamp_min_(0.0)
+        root = X.sqrt() if paper else X
+        return torch.addcmul(-root, (Y - y0).abs_(), rw).add_(pen.sum(1), alpha=rho)
+
+    def ratio(num, den):  # xi = num / den in [0, r0^q]; parallel lines (den = 0) give a duplicate point
+        return torch.minimum((num / den).nan_to_num_(0.0).clamp_min_(0.0), xi0)
+
+    if not paper:
+        # F is piecewise linear: a minimiser is a vertex of the lines and the bounds
+        P = T.kind.numel()
+        num, den, bl, gl = W.view(4, P, B).unbind(0)
+        X = ratio(num, den)
+        Y = torch.addcmul(bl, gl, X)
+        best = cost(X, Y).min(0).indices[None]
+        xi, y = X.gather(0, best)[0], Y.gather(0, best)[0]
+        V = inc & (torch.addcmul(torch.addcmul(be, ke, y, value=-1.0), ae, xi) > tol)
+        if not structure:
+            return xi, y, V, None
+        best = best[0]
+        kind, lp, l1, l2 = T.kind[best], T.lp[best], T.l1[best], T.l2[best]
+        return xi, y, V, (kind, lp, l1, l2, torch.sign(y - y0))
+    # paper: every line at every breakpoint (for H), then the stationary point of each piece
+    N = T.kind.numel()
+    num, den = W.view(2, N, B).unbind(0)
+    Xb = ratio(num, den)  # (N, B) breakpoints
+    bet, gam = Z[:L], Z[L : 2 * L]
+    Yb = torch.addcmul(bet, gam, Xb[:, None])  # (N, L, B): every line at every breakpoint
+    Fb = cost(Xb[:, None].expand(N, L, B).reshape(N * L, B), Yb.view(N * L, B)).view(N, L, B)
+    # H = min over lines of F + xi^(1/2) is affine between consecutive breakpoints, and
+    # G = H + r0 - sqrt(xi) is stationary where its slope s equals 1 / (2 sqrt(xi))
+    H = Fb.amin(1).add_(Xb.sqrt())
+    xs, order = Xb.sort(0)
+    Hs = H.gather(0, order)
+    dx = xs[1:] - xs[:-1]
+    slope = (Hs[1:] - Hs[:-1]) / dx
+    xst = (0.25 / slope.square()).nan_to_num_(0.0)
+    # outside its piece (or s <= 0) the stationary point is not a minimiser of the piece; clamped it
+    # is a breakpoint, already a candidate
+    xst = torch.where((slope > 0) & (xst > xs[:-1]) & (xst < xs[1:]), xst, 0.0)
+    Ys = torch.addcmul(bet, gam, xst[:, None])  # (N - 1, L, B)
+    Fs = cost(xst[:, None].expand(N - 1, L, B).reshape(-1, B), Ys.reshape(-1, B))
+    best = torch.cat([Fb.view(N * L, B), Fs], 0).min(0).indices  # ties -> breakpoints first
+    n, lp = best // L, best % L
+    xi = torch.cat([Xb, xst], 0).gather(0, n[None])[0]
+    y = torch.cat([Yb.view(N * L, B), Ys.reshape(-1, B)], 0).gather(0, best[None])[0]
+    stat = n >= N
+    n = n.clamp_max(N - 1)
+    kind = torch.where(stat, 3, T.kind[n])
+    l1, l2 = T.l1[n], T.l2[n]
+    sigma = torch.sign(y - y0)
+    V = inc & (torch.addcmul(torch.addcmul(be, ke, y, value=-1.0), ae, xi) > tol)
+    # the stationary point from the analytic slope along line lp with the rows V carrying slack,
+    # sigma gamma_lp / ||u||_inf + rho sum_V (a_j - k_j gamma_lp) (the difference quotient above only
+    # located it)
+    g = gam.gather(0, lp[None])[0]
+    s = sigma * g * rw + rho * torch.where(V, ae - ke * g, 0.0).sum(0)
+    xs = torch.where(stat, 0.25 / s.square(), xi)
+    y = torch.where(stat, bet.gather(0, lp[None])[0] + g * xs, y)
+    xi = xs
+    return xi, y, V, (kind, lp, l1, l2, sigma) if structure else None
+
+
+def rank_one_candidates(
+    A: torch.Tensor,
+    b: torch.Tensor,
+    mu0: torch.Tensor,
+    P0: torch.Tensor,
+    c: torch.Tensor,
+    *,
+    form: str,
+    rho: float,
+    feas_tol: float,
+    par_tol: float,
+    max_rows: int = 4,
+    prefer: torch.Tensor | None = None,
+    with_cost: bool = False,
+) -> RankOne:
+    """Optimum of the program over the rows parallel to its row of largest norm (module docstring).
+
+    Args:
+        A: ``(B, J, m)``.
+        b: ``(B, J)``.
+        mu0: ``(B, m)``.
+        P0: ``(B, m, m)``.
+        c: ``(B,)``.
+        form: ``"gaussian"`` or ``"paper"``.
+        rho: slack penalty.
+        feas_tol: relative tolerance of the test "the point satisfies the dropped rows".
+        par_tol: rows count as parallel to ``u`` when ``||a_j - (a_j^T u) u|| <= par_tol ||a_j||``.
+        max_rows: at most this many rows enter the reduced program (``O(max_rows^3)`` work per instance).
+        prefer: ``(B, J)`` bool, rows to keep before the others (a second pass gives the rows an earlier
+            point violated), when ``J > max_rows``.
+        with_cost: also return the objective value of the returned point.
+
+    Returns:
+        :class:`RankOne` (``multi`` is None unless ``A`` requires grad, ``cost`` None unless asked for).
+    """
+    B, J, m = A.shape
+    dtype, device = A.dtype, A.device
+    paper = form == "paper"
+    tiny = torch.finfo(dtype).tiny
+    f64 = torch.float64
+    grad_A = torch.is_grad_enabled() and A.requires_grad
+    track = torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c))
+    # batch-innermost layout, as in native_closed_form
+    a, bt, mu, P = _batch_last(A, b, mu0, P0)  # (J, m, B), (J, B), (m, B), (m, m, B)
+    an2 = a.square().sum(1)  # (J, B)
+    live = an2 > 0
+    v = (a.unsqueeze(2) * P).sum(1)  # (J, m, B) v_j = P0^T a_j
+    Amu0 = (a * mu).sum(1)
+    with torch.no_grad():
+        jd = an2.max(0).indices  # direction: the row of largest norm
+    u = _unit_row(a, an2, jd, tiny)  # (m, B)
+    k = (a * u).sum(1)  # (J, B) a_j^T u
+    y0 = (u * mu).sum(0)
+    vu = (u.unsqueeze(1) * P).sum(0)  # (m, B) P0^T u
+    r0sq = vu.square().sum(0)
+    with torch.no_grad():
+        w, kstar = u.abs().max(0)
+        par = live & ((a - k.unsqueeze(1) * u).square().sum(1) <= par_tol**2 * an2)
+        tolb = torch.where(live, feas_tol * (1.0 + bt.abs()), torch.inf)  # zero rows: never "violated"
+        if J > max_rows:  # keep the parallel rows of least margin per unit norm (reduced coordinates)
+            ka = k.abs()
+            tau = (k * y0 - bt - c * (ka.square() * r0sq if paper else ka * r0sq.sqrt())) / ka.clamp_min(tiny)
+            if prefer is not None:
+                tau = tau.masked_fill(prefer.T, -torch.inf)
+            keep = tau.masked_fill(~par, torch.inf).topk(max_rows, dim=0, largest=False).indices  # (K, B)
+            gk = lambda t: t.gather(0, keep)  # noqa: E731
+        else:
+            keep = None
+            gk = lambda t: t  # noqa: E731
+        xi_s, y_s, Vk, struct = _select(
+            gk(k).to(f64), gk(bt).to(f64), gk(par), *(t.to(f64) for t in (c, y0, r0sq, w.clamp_min(tiny))),
+            gk(tolb).to(f64), paper=paper, rho=rho, structure=track,
+        )  # fmt: skip
+        V = Vk if keep is None else torch.zeros_like(live).scatter(0, keep, Vk)  # (J, B)
+
+    multi = None
+    if not track:
+        xi, y = xi_s.to(dtype), y_s.to(dtype)
+    else:
+        kind, lp, l1, l2, sigma = struct
+        with torch.no_grad():
+            # lines -> rows (-1: the line y = y0); the rows that enter the structure
+            lines = torch.stack([lp, torch.where(kind == 2, l1, 0), torch.where(kind == 2, l2, 0)], 0)  # (3, B)
+            rows = lines - 1 if keep is None else torch.cat([torch.full_like(keep[:1], -1), keep], 0).gather(0, lines)
+            inv = V | (torch.arange(J, device=device)[:, None, None] == rows).any(1)  # (J, B)
+        if grad_A:  # u from a row of the structure: one-row structures are then exact in every direction of A
+            with torch.no_grad():
+                multi = inv.sum(0) >= 2
+                row = torch.where(inv.any(0), inv.to(dtype).max(0).indices, jd)
+                sgn = torch.sign(k.gather(0, row[None])[0])
+                sgn = torch.where(sgn != 0, sgn, 1.0)
+            u = _unit_row(a, an2, row, tiny) * sgn
+            k = (a * u).sum(1)
+            y0 = (u * mu).sum(0)
+            vu = (u.unsqueeze(1) * P).sum(0)
+            r0sq = vu.square().sum(0)
+        # the selected candidate from its structure: xi = 0 | r0^q | crossing of lines l1, l2 | stationary
+        ka = c * (k.square() if paper else k.abs())  # (J, B) coefficient of xi
+        ks = torch.where(k != 0, k, 1.0)
+        beta = torch.cat([y0[None], bt / ks], 0)  # (J + 1, B), line 0 first
+        gamma = torch.cat([torch.zeros_like(y0)[None], ka / ks], 0)
+        bl, gl = beta.gather(0, rows + 1), gamma.gather(0, rows + 1)  # (3, B): lines lp, l1, l2
+        xi = (bl[2] - bl[1]) / torch.where(kind == 2, gl[1] - gl[2], 1.0)
+        xi0 = r0sq if paper else r0sq.clamp_min(tiny).sqrt()
+        xi = torch.where(kind == 1, xi0, torch.where(kind == 0, 0.0, xi))
+        if paper:  # along line lp, rows V carrying slack: slope sigma gamma / ||u||_inf + rho sum_V (a - k gamma)
+            uk = u.gather(0, kstar[None])[0].abs()
+            slope = sigma * gl[0] / torch.where(uk > 0, uk, 1.0) + rho * torch.where(V, ka - k * gl[0], 0.0).sum(0)
+            xi = torch.where(kind == 3, 0.25 / torch.where(kind == 3, slope, 1.0).square(), xi)
+        y = bl[0] + gl[0] * xi
+    # mean move e_{k*} (y - y0) / u_{k*} (zero where no row is live: u = 0)
+    with torch.no_grad():
+        pick = (kstar == _arange(m, device)[:, None]) & (u != 0)  # (m, B)
+    d = torch.where(pick, (y - y0) / torch.where(pick, u, 1.0), 0.0)  # (m, B)
+    # share of P0^T u removed, 1 - r / r0 (r0 = 0 forces r = 0, and then P0^T u = 0: no move)
+    # (the floors: sqrt has an infinite derivative at 0; zero derivative is the subgradient used there)
+    f = 1.0 - ((xi / r0sq.clamp_min(tiny)).clamp_min(tiny).sqrt() if paper else xi * r0sq.clamp_min(tiny).rsqrt())
+    mean = mu0 + d.T
+    scale = P0 - (f * u).T.unsqueeze(-1) * vu.T.unsqueeze(1)
+
+    # every row in the full space: margin a_j^T mean - b_j - c phi(P^T a_j), P^T a_j = v_j - f k_j P0^T u;
+    # for a zero row the margin is a_j^T mean - b_j (the floor under the square root has zero derivative)
+    wsq = (v - (f * k).unsqueeze(1) * vu).square().sum(1)
+    spread = c * (wsq if paper else wsq.clamp_min(tiny).sqrt())
+    Amean = Amu0 + (a * d).sum(1)
+    margin = Amean - bt - spread  # (J, B)
+    with torch.no_grad():
+        tol = torch.add(tolb, Amu0.abs() + spread, alpha=feas_tol)
+        found = (margin.masked_fill(V, 0.0) + tol >= 0).all(0)
+        # slack: the rows V where certified, all violated rows otherwise; zero rows: max(0, b_j - a_j^T mean)
+        zero = ~(V | ~found | ~live)
+    slack = (-margin).clamp_min(0.0).masked_fill(zero, 0.0)
+    cost = None
+    if with_cost:
+        with torch.no_grad():
+            cost = d.abs().sum(0) + f.abs() * r0sq.sqrt() + rho * slack.sum(0)
+    return RankOne(mean, scale, slack.T.contiguous(), found, multi, cost)
+
+
+@functools.lru_cache(maxsize=16)
+def _arange(m: int, device: torch.device) -> torch.Tensor:
+    return torch.arange(m, device=device)
+
+
+def _onehot(idx: torch.Tensor, m: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(B, m)`` one-hot of ``idx (B,)`` (``torch.nn.functional.one_hot`` checks the range on the host)."""
+    return (idx[:, None] == _arange(m, idx.device)).to(dtype)
+
+
+def _unit_row(a: torch.Tensor, an2: torch.Tensor, row: torch.Tensor, tiny: float) -> torch.Tensor:
+    """``(m, B)`` row ``row (B,)`` of ``a (J, m, B)`` normalised (zero for a zero row)."""
+    J, m, B = a.shape
+    n2 = an2.gather(0, row[None])
+    return a.gather(0, row.view(1, 1, B).expand(1, m, B))[0] * n2.clamp_min(tiny).rsqrt()
+
+
+def _batch_last(A, b, mu0, P0):
+    """``a (J, m, B)``, ``b (J, B)``, ``mu0 (m, B)``, ``P0 (m, m, B)``: the batch-innermost layout."""
+    return A.permute(1, 2, 0).contiguous(), b.mT.contiguous(), mu0.mT.contiguous(), P0.permute(1, 2, 0).contiguous()
