@@ -11,6 +11,10 @@ Two families, both in float64 numpy-free torch (deterministic for a given seed):
   violated rows at ``(mu0, P0)`` and optional contradicting pairs and zero rows (infeasible
   instances), and a random ``c`` so that the greedy order of the closed form (scale vs mean vs slack)
   takes every branch.
+* :func:`controller_mix` - the problems the MPPI-CBF controller itself solves in cluttered fields
+  (:func:`rollout_pool`: the ``(A, b, mu0, P0, c)`` it hands to its solver, captured by a forward
+  pre-hook on ``ctrl.layer.solver``), stratified by kind to a fixed composition and cached under
+  ``tests/data/`` (regenerate with ``python tests/instance_suite.py --write-mix``).
 
 Ties (non-unique optima) have probability zero in both families: the entries of the random rows are
 continuous, so ``|a_jk|`` never tie and ``c ||a||_2 != ||a||_inf``; the unicycle rows are ``[a, 0]``
@@ -23,7 +27,11 @@ to an active-set change (a row whose residual is neither clearly zero nor clearl
 
 from __future__ import annotations
 
+import argparse
+import collections
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -177,6 +185,58 @@ def random_instances(
     return Batch(A.to(dtype), b.to(dtype), mu0.to(dtype), P0.to(dtype), c.to(dtype), family="random")
 
 
+def parallel_instances(
+    B: int,
+    J: int,
+    m: int,
+    *,
+    seed: int = 0,
+    form: str = "gaussian",
+    infeasible: float = 0.3,
+    extra: int = 0,
+    dtype: torch.dtype = torch.float64,
+) -> Batch:
+    """Rows parallel to one random direction ``u`` (``a_j = k_j u``, ``|k_j|`` in ``[0.3, 2]``, either sign),
+    several violated at ``(mu0, P0)``, some instances infeasible, plus ``extra`` random non-parallel rows.
+
+    Each parallel row is violated at ``(mu0, P0)`` by up to 1.5 with probability 0.6 (else it holds by
+    0.05..1). A share ``infeasible`` of the instances gets a lower row (``k > 0``) and an upper row
+    (``k < 0``) that no mean satisfies together even with the scale collapsed (``b_i / k_i - b_j / k_j``
+    in ``[0.2, 1]``), so that slack is needed. The ``extra`` rows come last and hold at ``(mu0, P0)``
+    by 2..4 (they may still bind once the mean moves: the certificate's dropped rows).
+
+    Returns:
+        :class:`Batch` with ``family="parallel"``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+
+    def U(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
+
+    u = torch.randn(B, m, generator=g, dtype=f64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    k = U(B, J, lo=0.3, hi=2.0) * torch.where(torch.rand(B, J, generator=g) < 0.5, -1.0, 1.0).to(f64)
+    k[:, 0], k[:, 1] = k[:, 0].abs(), -k[:, 1].abs()  # a lower and an upper row in every instance
+    A = k[..., None] * u[:, None, :]
+    mu0 = 0.3 * torch.randn(B, m, generator=g, dtype=f64)
+    P0 = 0.4 * torch.eye(m, dtype=f64) + 0.15 * torch.randn(B, m, m, generator=g, dtype=f64)
+    c = U(B, lo=0.5, hi=3.5)
+    margin = torch.where(torch.rand(B, J, generator=g) < 0.6, -U(B, J, lo=0.0, hi=1.5), U(B, J, lo=0.05, hi=1.0))
+    r0 = (A @ P0).norm(dim=-1)
+    spread = c[:, None] * (r0.square() if form == "paper" else r0)
+    b = (A @ mu0[..., None]).squeeze(-1) - spread - margin
+    pick = U(B) < infeasible
+    b[:, 1] = torch.where(pick, k[:, 1] * (b[:, 0] / k[:, 0] - U(B, lo=0.2, hi=1.0)), b[:, 1])
+    if extra:
+        E = torch.randn(B, extra, m, generator=g, dtype=f64)
+        rE = (E @ P0).norm(dim=-1)
+        sE = c[:, None] * (rE.square() if form == "paper" else rE)
+        bE = (E @ mu0[..., None]).squeeze(-1) - sE - U(B, extra, lo=2.0, hi=4.0)
+        A, b = torch.cat([A, E], 1), torch.cat([b, bE], 1)
+    return Batch(A.to(dtype), b.to(dtype), mu0.to(dtype), P0.to(dtype), c.to(dtype), family="parallel")
+
+
 def suite(form: str, dtype: torch.dtype = torch.float64) -> list[Batch]:
     """The fixed test suite for ``form``: 2,200 instances in 8 batches of fixed ``(m, J)``.
 
@@ -205,6 +265,15 @@ def spread(A: torch.Tensor, P: torch.Tensor, c: torch.Tensor, form: str) -> torc
     return c[:, None] * (r.square() if form == "paper" else r)
 
 
+def active_rows(batch: Batch, mean: torch.Tensor, scale: torch.Tensor, slack: torch.Tensor, form: str, tight: float = 1e-7) -> torch.Tensor:
+    """``(B,)`` number of live rows active at a solution (residual ``a^T mu - b + s - spread`` below
+    ``tight (1 + |b|)``), rows with slack included."""
+    A, b = batch.A, batch.b
+    resid = (A @ mean[..., None]).squeeze(-1) - b + slack - spread(A, scale, batch.c, form)
+    live = A.abs().amax(-1) > 0
+    return ((resid <= tight * (1.0 + b.abs())) & live).sum(-1)
+
+
 def classify(batch: Batch, mean: torch.Tensor, scale: torch.Tensor, slack: torch.Tensor, form: str,
              tight: float = 1e-7, clear: float = 1e-4) -> tuple[list[str], torch.Tensor]:
     """Kind of each instance from a reference solution, and a mask of the clear-cut ones.
@@ -229,3 +298,197 @@ def classify(batch: Batch, mean: torch.Tensor, scale: torch.Tensor, slack: torch
             kinds.append(("inactive", "single")[int(n_active[i])] if int(n_active[i]) < 2 else "multi")
     clear_cut = ~(ambiguous & live).any(-1)
     return kinds, clear_cut
+
+
+# ----------------------------------------------------------------------------------------------------
+# Instances from controller rollouts in cluttered fields
+
+DATA = Path(__file__).resolve().parent / "data"
+# Target composition of a stratified mix: shares of B per kind (classified from a solution). "multi" is
+# feasible with two or more active rows; an infeasible instance has its slack row and the row that
+# contradicts it active, so the instances with two or more active rows are "multi" + "infeasible" (35%),
+# and 15% are infeasible. In the gaussian form parallel rows bind together only with slack (see
+# tests/test_native_backend.py::test_gaussian_parallel_rows_bind_together_only_with_slack), so a
+# shortfall of "multi" is made up with "infeasible" (SPILL).
+MIX_SHARES = {"inactive": 0.25, "single": 0.40, "multi": 0.20, "infeasible": 0.15}
+SPILL = {"multi": "infeasible"}
+# Pools per (J, form): fields, environments per field, control steps (the controller solves
+# horizon * samples * envs problems per step).
+MIX_POOL = {3: dict(fields=16, envs=8, steps=5), 20: dict(fields=4, envs=8, steps=5)}
+
+
+def cluttered_field(J: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A cluttered field of ``J`` circles between a start near the origin and a goal beyond them.
+
+    The circles' centres are uniform in a box ``[0.5, 0.5 + W] x [-H/2, H/2]`` with
+    ``W = 0.9 sqrt(J) + 0.5`` and ``H = 0.5 sqrt(J) + 1.2`` (about one circle per 0.4 m^2 whatever ``J``:
+    three circles make a tight cluster, twenty a dense corridor), radii uniform in ``[0.3, 0.6]``;
+    circles may overlap, which makes pockets and walls that squeeze the robot between obstacles.
+
+    Returns:
+        ``centres (J, 2)``, ``radii (J,)``, ``goal (2,)`` and the box ``(W, H)`` (float64).
+    """
+    g = torch.Generator().manual_seed(10_000 + seed)
+    f64 = torch.float64
+    W, H = 0.9 * math.sqrt(J) + 0.5, 0.5 * math.sqrt(J) + 1.2
+    x = 0.5 + W * torch.rand(J, generator=g, dtype=f64)
+    y = H * (torch.rand(J, generator=g, dtype=f64) - 0.5)
+    radii = 0.3 + 0.3 * torch.rand(J, generator=g, dtype=f64)
+    return torch.stack([x, y], -1), radii, torch.tensor([W + 1.5, 0.0], dtype=f64), torch.tensor([W, H], dtype=f64)
+
+
+def rollout_pool(
+    J: int, *, form: str, seed: int = 0, fields: int = 6, envs: int = 8, steps: int = 5, samples: int = 32, horizon: int = 8
+) -> Batch:
+    """Every safe-distribution problem the MPPI-CBF controller solves in ``fields`` cluttered fields.
+
+    Per field (:func:`cluttered_field`), one :class:`~torch_mppi_cbf.MPPICBF` (unicycle, goal cost, the
+    field's circles as barriers, ``form``, float64) drives ``envs`` robots for ``steps`` control steps.
+    Half of the robots start inside an obstacle (at 20-90% of its radius from the centre), the others
+    at random points of the field's box, all with random headings, so that rollouts start and run
+    inside obstacles and between them (``h < 0``: rows that need the speed, contradicting rows,
+    infeasible instances). The problems are captured by a forward pre-hook on ``ctrl.layer.solver``
+    (the only thing this depends on: that the controller hands its problems to that module),
+    ``samples * envs`` per horizon step.
+
+    Returns:
+        :class:`Batch` (``m = 2``) with ``family="rollout"``.
+    """
+    from torch_mppi_cbf import CircleObstacles, GoalCost, MPPICBF, Unicycle
+
+    captured: list[tuple[torch.Tensor, ...]] = []
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        for f in range(fields):
+            fs = 1000 * seed + f
+            centres, radii, goal, L = cluttered_field(J, fs)
+            g = torch.Generator().manual_seed(20_000 + fs)
+            ctrl = MPPICBF(
+                Unicycle(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
+                form=form, seed=fs, num_envs=envs,
+            )  # fmt: skip
+            hook = ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().clone() for a in args)))
+            inside = torch.rand(envs, generator=g) < 0.5
+            which = torch.randint(0, J, (envs,), generator=g)
+            ang = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64)
+            rad = radii[which] * (0.2 + 0.7 * torch.rand(envs, generator=g, dtype=torch.float64))
+            p_in = centres[which] + rad[:, None] * torch.stack([ang.cos(), ang.sin()], -1)
+            box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
+            p_out = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
+            p = torch.where(inside[:, None], p_in, p_out)
+            theta = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
+            x = torch.cat([p, theta[:, None]], -1)
+            with torch.no_grad():
+                for _ in range(steps):
+                    x = ctrl.dynamics.step(x, ctrl(x))
+            hook.remove()
+    finally:
+        torch.set_default_dtype(saved)
+    A, b, mu0, P0, c = (torch.cat([cap[i] for cap in captured]) for i in range(5))
+    return Batch(A, b, mu0, P0, c, family="rollout")
+
+
+def _classify_native(batch: Batch, form: str, chunk: int = 4096) -> tuple[list[str], torch.Tensor]:
+    """Kinds (:func:`classify`) of a pool from the native solver's solution (for the stratification only:
+    the tests check the composition against independent references)."""
+    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+
+    _, J, m = batch.A.shape
+    solver = NativeSafeDistribution(m, J, form=form)
+    kinds, clear = [], []
+    with torch.no_grad():
+        for i in range(0, len(batch), chunk):
+            part = Batch(*(t[i : i + chunk] for t in batch.args), family=batch.family)
+            mean, scale, slack, conv = solver(*part.args)
+            k, cl = classify(part, mean, scale, slack, form)
+            kinds += k
+            clear.append(cl & conv)
+    return kinds, torch.cat(clear)
+
+
+def stratify(kinds: list[str], clear: torch.Tensor, B: int, shares: dict[str, float], seed: int, spill: dict[str, str] | None = None) -> torch.Tensor:
+    """Indices of ``B`` clear-cut instances with the kinds in the proportions ``shares``, in a seeded random
+    order. A kind short of instances gives all it has; its shortfall goes to ``spill[kind]`` as far as
+    that has instances, then to the kinds with instances to spare, largest share first."""
+    g = torch.Generator().manual_seed(seed)
+    pools = {k: [i for i, (kk, c) in enumerate(zip(kinds, clear.tolist())) if kk == k and c] for k in shares}
+    want = {k: int(round(B * s)) for k, s in shares.items()}
+    want[max(shares, key=shares.get)] += B - sum(want.values())
+    take = {k: min(want[k], len(pools[k])) for k in shares}
+    for k, to in (spill or {}).items():
+        extra = want[k] - take[k]
+        take[to] = min(take[to] + extra, len(pools[to]))
+    short = B - sum(take.values())
+    while short > 0:
+        spare = [k for k in sorted(shares, key=lambda k: -shares[k]) if len(pools[k]) > take[k]]
+        if not spare:
+            raise ValueError(f"stratify: the pool has only {sum(take.values())} clear-cut instances, asked for {B}")
+        for k in spare:
+            n = min(len(pools[k]) - take[k], short)
+            take[k] += n
+            short -= n
+            if short == 0:
+                break
+    idx = []
+    for k in shares:
+        pool = torch.tensor(pools[k], dtype=torch.long)
+        idx.append(pool[torch.randperm(len(pool), generator=g)[: take[k]]])
+    idx = torch.cat(idx)
+    return idx[torch.randperm(len(idx), generator=g)]
+
+
+def mix_path(J: int, form: str) -> Path:
+    return DATA / f"mix_J{J}_{form}.pt"
+
+
+def controller_mix(J: int, form: str, *, B: int = 1000, seed: int = 0, cache: bool = True) -> Batch:
+    """``B`` instances the MPPI-CBF controller solves in cluttered fields, stratified by kind.
+
+    The pool is :func:`rollout_pool` with ``MIX_POOL[J]``; every instance is classified from the native
+    solver's solution (:func:`classify`: active rows, slack; instances near an active-set change are
+    left out) and :func:`stratify` draws ``B`` of them with the shares ``MIX_SHARES`` (the shares
+    actually obtained are in the cached file's ``"shares"``). The result is cached in
+    ``tests/data/mix_J{J}_{form}.pt`` (float64, under 1 MB) and read from there when present and
+    ``cache`` is true; ``python tests/instance_suite.py --write-mix`` regenerates all four files.
+
+    Returns:
+        :class:`Batch` (``m = 2``, ``family="rollout"``).
+    """
+    path = mix_path(J, form)
+    if cache and path.exists():
+        data = torch.load(path, weights_only=True)
+        if data["B"] >= B:
+            return Batch(*(data[k][:B] for k in ("A", "b", "mu0", "P0", "c")), family="rollout")
+    pool = rollout_pool(J, form=form, seed=seed, **MIX_POOL[J])
+    kinds, clear = _classify_native(pool, form)
+    idx = stratify(kinds, clear, B, MIX_SHARES, seed, SPILL)
+    batch = Batch(*(t[idx].contiguous() for t in pool.args), family="rollout")
+    counts = collections.Counter(kinds[i] for i in idx.tolist())
+    pool_counts = collections.Counter(k for k, c in zip(kinds, clear.tolist()) if c)
+    DATA.mkdir(exist_ok=True)
+    torch.save(
+        {
+            "A": batch.A, "b": batch.b, "mu0": batch.mu0, "P0": batch.P0, "c": batch.c, "B": B, "J": J, "form": form,
+            "seed": seed, "pool": MIX_POOL[J], "pool_size": len(pool), "pool_kinds": dict(pool_counts),
+            "shares": {k: counts[k] / B for k in MIX_SHARES},
+            "command": "python tests/instance_suite.py --write-mix",
+        },
+        path,
+    )  # fmt: skip
+    return batch
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes under tests/data/.")
+    parser.add_argument("--write-mix", action="store_true", help="rebuild tests/data/mix_J{3,20}_{gaussian,paper}.pt")
+    parser.add_argument("--J", default="3,20")
+    parser.add_argument("--forms", default="gaussian,paper")
+    args = parser.parse_args()
+    if not args.write_mix:
+        parser.error("nothing to do: pass --write-mix")
+    for J in (int(v) for v in args.J.split(",")):
+        for form in args.forms.split(","):
+            controller_mix(J, form, cache=False)
+            data = torch.load(mix_path(J, form), weights_only=True)
+            print(f"J={J} {form}: pool {data['pool_size']} ({data['pool_kinds']}), shares {data['shares']}")

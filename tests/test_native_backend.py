@@ -14,12 +14,13 @@ import warnings
 import pytest
 import torch
 
-from instance_suite import KINDS, Batch, classify, random_instances, spread, suite, unicycle_instances
+from instance_suite import KINDS, Batch, active_rows, classify, parallel_instances, random_instances, spread, suite, unicycle_instances
 from reference import reference_solve
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates, parallel_pair_candidates
+from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates
+from torch_mppi_cbf.backends.native_rank_one import rank_one_candidates
 
 RHO = 1e4
 F64 = torch.float64
@@ -276,6 +277,15 @@ def test_zero_rows_no_nan(form, b_zero_row):
         torch.testing.assert_close(mean[0].detach(), torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
         grads = torch.autograd.grad((mean.sum() + scale.sum() + slack.sum()), (A, b, mu0, P0, c))
         assert all(bool(torch.isfinite(g).all()) for g in grads)
+    # the interior point itself on these instances (an all-zero instance with b_j = 0 was degenerate for
+    # it: zero rows now enter as void rows) gives the same values and finite gradients
+    solver = NativeSafeDistribution(2, 2, form=form)
+    im, iP, is_, conv = solver._ipm(A, b, mu0, P0, c, check_every=0)
+    assert bool(conv.all())
+    torch.testing.assert_close(is_, slack, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(im, mean, rtol=1e-8, atol=1e-8)
+    grads = torch.autograd.grad((im.sum() + iP.sum() + is_.sum()), (A, b, mu0, P0, c))
+    assert all(bool(torch.isfinite(g).all()) for g in grads)
 
 
 def test_empty_and_single_batch():
@@ -298,6 +308,14 @@ def test_bad_options():
         NativeSafeDistribution(2, 1, form="lmi")
     with pytest.raises(ValueError, match="max_iter: expected a positive int"):
         NativeSafeDistribution(2, 1, form="gaussian", max_iter=0)
+    with pytest.raises(ValueError, match="capacity: expected a positive int, got 0"):
+        NativeSafeDistribution(2, 1, form="gaussian", fallback="bounded", capacity=0)
+    with pytest.raises(ValueError, match="max_rows: expected a positive int, got 1.5"):
+        NativeSafeDistribution(2, 1, form="gaussian", max_rows=1.5)
+    with pytest.raises(ValueError, match="screen: expected a bool, got 1"):
+        NativeSafeDistribution(2, 1, form="gaussian", screen=1)
+    with pytest.raises(ValueError, match="fallback: must be one of .*'bounded'"):
+        NativeSafeDistribution(2, 1, form="gaussian", fallback="sparse")
 
 
 def test_is_the_default_backend():
@@ -306,82 +324,130 @@ def test_is_the_default_backend():
     assert math.isclose(layer.solver.slack_penalty, 1e4)
 
 
-def _parallel_instances(B: int, m: int, form: str, seed: int) -> Batch:
-    """Three rows, ``a_1 = kappa a_0`` (``|kappa|`` in [0.5, 2], either sign) both violated at
-    ``(mu0, P0)`` by up to 0.5, row 2 random and satisfied by a margin in [0.3, 1.3]."""
-    g = torch.Generator().manual_seed(seed)
-    base = random_instances(B, 3, m, seed=seed, violated=(2, 2), form=form)
-    A = base.A.clone()
-    sign = torch.where(torch.rand(B, generator=g) < 0.5, -1.0, 1.0).to(F64)
-    A[:, 1] = ((0.5 + 1.5 * torch.rand(B, generator=g, dtype=F64)) * sign)[:, None] * A[:, 0]
-    margin = -0.5 * torch.rand(B, 3, generator=g, dtype=F64)
-    margin[:, 2] = 0.3 + torch.rand(B, generator=g, dtype=F64)
-    b = (A @ base.mu0[..., None]).squeeze(-1) - spread(A, base.P0, base.c, form) - margin
-    return Batch(A, b, base.mu0, base.P0, base.c, "parallel")
-
-
-def _stages(batch: Batch, form: str):
-    """``(single-row optimal (B,), pair outputs, pair found (B,))`` in float64."""
+def _stages(batch: Batch, form: str, max_rows: int = 4):
+    """``(single-row optimal (B,), rank-one outputs)`` in float64."""
     opt = closed_form_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9)[3]
-    *pair, found = parallel_pair_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
-    return opt, pair, found
+    r1 = rank_one_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12, max_rows=max_rows)
+    return opt, r1
+
+
+def _ipm(batch: Batch, form: str):
+    """The interior point (+ polish) on every instance and every row: an algorithm independent of the
+    closed forms."""
+    _, J, m = batch.A.shape
+    return NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)._ipm(*batch.args, check_every=4)
+
+
+def _active(ref) -> int:
+    return int((ref["dual"] > 1e-6).sum())
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
-def test_parallel_pairs_against_references(form):
-    """Two active parallel rows: the pair stage's certified candidates equal the per-instance cvxpy
-    solve (1e-6) and the interior point (1e-6, every instance), the stage handles >= 10 instances the
-    single-row closed form cannot, and the solver returns them."""
-    batch = _parallel_instances(400, 3, form, seed=5)
-    opt, (pm, pP, ps), found = _stages(batch, form)
-    new = found & ~opt
-    assert int(new.sum()) >= 10, int(new.sum())
-    solver = NativeSafeDistribution(3, 3, form=form, slack_penalty=RHO)
-    im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
-    sel = new & conv
-    assert int(sel.sum()) >= 10
-    ok = _close(pm, im, 1e-6) & _close(pP, iP, 1e-6) & _close(ps, is_, 1e-6)
+def test_rank_one_many_rows_with_slack_against_references(form):
+    """Five parallel rows of either sign (plus one non-parallel row), infeasible instances included: the
+    rank-one closed form certifies instances the single-row form cannot, with two or more active rows
+    and with slack, and equals the cvxpylayers backend (1e-6) and the per-instance cvxpy solve (1e-6).
+
+    (Not the interior point: with the scale collapsed onto ``u`` and two rows active, every row cone is at
+    its vertex and the duals are not unique, so it converges only to ~1e-5 there and cannot be polished.)"""
+    batch = parallel_instances(300, 5, 3, seed=5, form=form, infeasible=0.35, extra=1)
+    opt, r1 = _stages(batch, form, max_rows=6)
+    new = r1.found & ~opt
+    assert int(new.sum()) >= 60, int(new.sum())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rm, rP, rs, rc = _cvx(form, 3, 6)(*batch.args)
+    sel = r1.found & rc
+    ok = _close(r1.mean, rm, 1e-6) & _close(r1.scale, rP, 1e-6) & _close(r1.slack, rs, 1e-6)
     assert bool(ok[sel].all()), (sel & ~ok).nonzero().squeeze(-1).tolist()
-    for i in new.nonzero().squeeze(-1)[:6].tolist():
+    kinds, _ = classify(batch, rm, rP, rs, form)
+    two = active_rows(batch, rm, rP, rs, form) >= 2
+    assert int((new & rc & two).sum()) >= 40
+    assert sum(1 for k, n in zip(kinds, (new & rc).tolist()) if n and k == "infeasible") >= 20
+    if form == "paper":  # feasible ones too (gaussian: see test_gaussian_parallel_rows_bind_together_only_with_slack)
+        assert sum(1 for k, n in zip(kinds, (new & rc).tolist()) if n and k == "multi") >= 3
+    checked = collections.Counter()
+    for i in new.nonzero().squeeze(-1).tolist():
+        kind = kinds[i]
+        if checked[kind] >= 3 or kind not in ("multi", "infeasible"):
+            continue
         ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form)
-        assert int((ref["dual"] > 1e-6).sum()) == 2  # really two active rows
-        torch.testing.assert_close(pm[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
-        torch.testing.assert_close(pP[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
-        torch.testing.assert_close(ps[i], torch.as_tensor(ref["slack"]), rtol=1e-6, atol=1e-6)
-    mean, scale, slack, conv = solver(*batch.args)
-    assert bool(conv.all())
-    for x, y in zip((mean, scale, slack), (pm, pP, ps)):
-        torch.testing.assert_close(x[new], y[new], rtol=0, atol=0)
+        if kind == "multi":
+            assert _active(ref) >= 2
+        else:
+            assert ref["slack"].max() > 1e-3
+        for x, key in ((r1.mean, "mean"), (r1.scale, "scale"), (r1.slack, "slack")):
+            torch.testing.assert_close(x[i], torch.as_tensor(ref[key]), rtol=1e-6, atol=1e-6)
+        checked[kind] += 1
+    assert checked["infeasible"] >= 3 and (form == "gaussian" or checked["multi"] >= 1), dict(checked)
 
 
-def test_unicycle_paper_fallbacks_are_parallel_pairs():
-    """Paper form, unicycle rows (all parallel), the benchmark's batch: every instance the single-row
-    closed form leaves is a certified pair (8+ of them), equal to the per-instance cvxpy solve."""
-    batch = unicycle_instances(1000, 3, seed=103)
-    opt, (pm, pP, ps), found = _stages(batch, "paper")
-    assert int((~opt).sum()) >= 8 and bool(found[~opt].all())
-    for i in (~opt).nonzero().squeeze(-1)[:4].tolist():
-        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), "paper")
-        torch.testing.assert_close(pm[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
-        torch.testing.assert_close(pP[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
+def test_gaussian_parallel_rows_bind_together_only_with_slack():
+    """Gaussian form, parallel rows, ``c ||u||_2 > ||u||_inf``: shrinking the scale buys margin at rate
+    ``c`` per unit cost against ``||u||_inf`` for the mean, so from any point where a lower and an upper
+    row both bind, moving along one of them towards ``y = y0`` (shrinking the scale) pays: two rows bind
+    together at the optimum only when a row needs slack. Checked on the cvxpylayers solutions of the
+    parallel family: every instance with two active rows is infeasible."""
+    batch = parallel_instances(200, 4, 2, seed=9, form="gaussian", infeasible=0.3)
+    batch = Batch(batch.A, batch.b, batch.mu0, batch.P0, batch.c.clamp_min(1.0), "parallel")  # c >= 1 >= ||u||_inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rm, rP, rs, rc = _cvx("gaussian", 2, 4)(*batch.args)
+    kinds, clear = classify(batch, rm, rP, rs, "gaussian")
+    two = (active_rows(batch, rm, rP, rs, "gaussian") >= 2) & clear & rc
+    assert int(two.sum()) >= 20
+    assert all(kinds[i] == "infeasible" for i in two.nonzero().squeeze(-1).tolist())
 
 
-def test_pair_stage_rejects_non_parallel_rows():
-    """Generic rows are never parallel: the stage finds nothing, so those instances keep the IPM."""
+def test_unicycle_batches_end_in_the_rank_one_stage():
+    """Unicycle rows (all parallel), the benchmark's batches with robots inside obstacles: the rank-one
+    stage certifies every instance (J = 3), among them two-row and infeasible ones, equal to the
+    per-instance cvxpy solve."""
     for form in ("gaussian", "paper"):
-        batch = random_instances(300, 4, 3, seed=61, violated=(2, 4), form=form)
-        assert not bool(_stages(batch, form)[2].any())
+        batch = unicycle_instances(1000, 3, seed=103, gap=(-0.5, 1.0))
+        opt, r1 = _stages(batch, form)
+        assert bool(r1.found.all())
+        hard = (~opt).nonzero().squeeze(-1)
+        assert hard.numel() >= 30, hard.numel()
+        for i in hard[:3].tolist():
+            ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form)
+            torch.testing.assert_close(r1.mean[i], torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
+            torch.testing.assert_close(r1.scale[i], torch.as_tensor(ref["scale"]), rtol=1e-6, atol=1e-6)
+            torch.testing.assert_close(r1.slack[i], torch.as_tensor(ref["slack"]), rtol=1e-6, atol=1e-6)
+
+
+def test_rank_one_certifies_only_optima_on_generic_rows():
+    """Generic (non-parallel) rows: the stage reduces to the row of largest norm alone, and whatever it
+    certifies is the optimum (the interior point's, 1e-8); it certifies no instance with two active rows."""
+    for form in ("gaussian", "paper"):
+        batch = random_instances(300, 4, 3, seed=61, violated=(1, 4), form=form)
+        _, r1 = _stages(batch, form)
+        im, iP, is_, conv = _ipm(batch, form)
+        sel = r1.found & conv
+        assert int(sel.sum()) >= 10
+        ok = _close(r1.mean, im, 1e-8) & _close(r1.scale, iP, 1e-8) & _close(r1.slack, is_, 1e-8)
+        assert bool(ok[sel].all())
+        kinds, _ = classify(batch, im, iP, is_, form)
+        assert not any(k == "multi" for k, f in zip(kinds, r1.found.tolist()) if f)
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
-def test_pair_stage_gradients(form):
-    """On pair instances: finite differences w.r.t. b, mu0, P0, c (A fixed, so the stage is used), and
-    the same VJPs as the interior point's implicit derivative (used when A requires grad) to 1e-5."""
-    batch = _parallel_instances(400, 3, form, seed=5)
-    opt, _, found = _stages(batch, form)
-    idx = (found & ~opt).nonzero().squeeze(-1)[:3]
+def test_rank_one_gradients(form):
+    """Rank-one instances with two or more rows in the structure (A fixed, so the stage is used): finite
+    differences w.r.t. b, mu0, P0, c; where the interior point's implicit derivative exists (no row cone at
+    its vertex), the same VJPs as it to 1e-5 (with A requiring grad these instances go to it). One-row
+    structures use the stage with A requiring grad too: its derivative w.r.t. A equals the interior point's."""
+    batch = parallel_instances(400, 4, 3, seed=7, form=form, infeasible=0.3)
+    opt, r1 = _stages(batch, form)
+    im, iP, is_, conv = _ipm(batch, form)
+    kinds, clear = classify(batch, r1.mean, r1.scale, r1.slack, form, clear=1e-3)
+    resid = (batch.A @ r1.mean[..., None]).squeeze(-1) - batch.b + r1.slack - spread(batch.A, r1.scale, batch.c, form)
+    vertex = (((batch.A @ r1.scale).norm(dim=-1) < 1e-6) & (resid < 1e-6)).any(-1)  # gaussian cone vertex
+    cand = clear & r1.found & ~opt
+    multi = [i for i in cand.nonzero().squeeze(-1).tolist() if kinds[i] in ("multi", "infeasible")]
+    solver = NativeSafeDistribution(3, 4, form=form, slack_penalty=RHO)
+    idx = torch.tensor(multi[:3])
     A, b, mu0, P0, c = (t[idx] for t in batch.args)
-    solver = NativeSafeDistribution(3, 3, form=form, slack_penalty=RHO)
 
     def f(b, mu0, P0, c):
         return solver(A, b, mu0, P0, c)[:3]
@@ -389,13 +455,30 @@ def test_pair_stage_gradients(form):
     inputs = tuple(t.clone().requires_grad_(True) for t in (b, mu0, P0, c))
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
     g = torch.Generator().manual_seed(1)
-    W = [torch.randn(o.shape, generator=g, dtype=F64) for o in f(*inputs)]
+    smooth = [i for i in multi if not bool(vertex[i]) and bool(conv[i])][:3]
+    assert len(smooth) >= (3 if form == "paper" else 1), len(smooth)
+    idx = torch.tensor(smooth)
+    sub = [t[idx] for t in batch.args]
+    W = [torch.randn(s_, generator=g, dtype=F64) for s_ in ((len(smooth), 3), (len(smooth), 3, 3), (len(smooth), 4))]
     grads = []
-    for a_grad in (False, True):  # True: A requires grad -> interior point + implicit derivative
-        inp = [t.clone().requires_grad_(True) for t in (A, b, mu0, P0, c)]
+    for a_grad in (False, True):  # True: A requires grad -> these instances go to the interior point
+        inp = [t.clone().requires_grad_(True) for t in sub]
         inp[0].requires_grad_(a_grad)
         out = solver(*inp)[:3]
         loss = sum((o * w).sum() for o, w in zip(out, W))
         grads.append(torch.autograd.grad(loss, inp[1:]))
+    for gp, gi in zip(*grads):
+        torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)
+    # one-row structures with A requiring grad: rank-one vs the interior point, every input
+    one = [i for i in (clear & conv & ~vertex & r1.found).nonzero().squeeze(-1).tolist() if kinds[i] == "single"][:6]
+    assert len(one) == 6
+    idx = torch.tensor(one)
+    sub = [t[idx] for t in batch.args]
+    W = [torch.randn(s_, generator=g, dtype=F64) for s_ in ((len(one), 3), (len(one), 3, 3), (len(one), 4))]
+    grads = []
+    for use_ipm in (False, True):
+        inp = [t.clone().requires_grad_(True) for t in sub]
+        out = solver._ipm(*inp, check_every=4)[:3] if use_ipm else solver(*inp)[:3]
+        grads.append(torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, W)), inp))
     for gp, gi in zip(*grads):
         torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)
