@@ -1,20 +1,36 @@
-"""Benchmark: native vs cvxpylayers safe-distribution solver, ms per batch (the solver table of BENCHMARKS.md).
+"""Benchmark: native vs cvxpylayers safe-distribution solver, ms per batch (the solver tables of BENCHMARKS.md).
 
-Instances are the rows the MPPI-CBF controller builds for the unicycle near circular obstacles
-(``tests/instance_suite.py: unicycle_instances``, the robot 0.05-1.5 m outside the nearest obstacle,
-c = Phi^{-1}(0.998)). Both backends are timed on the forward solve of the same batch (inputs not requiring
-grad), native as the median of several runs after a warm-up, cvxpylayers once. For B above
-``--max-cvx-batch`` the cvxpylayers time is measured on the first ``--max-cvx-batch`` instances and scaled
-linearly in B (it solves the instances one by one); such cells are marked ``*``.
+Two suites (``--suite``):
+
+* ``mix``: the problems the MPPI-CBF controller solves in cluttered fields
+  (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``: J = 3 and J = 20, B = 1000,
+  stratified so that at least 30% have two or more active rows and at least 5% are infeasible; the
+  shares measured are printed).
+* ``unicycle`` (default): unicycle rows near circular obstacles (``tests/instance_suite.py: unicycle_instances``,
+  the robot 0.05-1.5 m outside the nearest obstacle), J in ``--Js``, B in ``--sizes``.
+
+Both backends are timed on the forward solve of the same batch (inputs not requiring grad), native as
+the median of several runs after a warm-up, cvxpylayers once (it converts to float64 whatever the input
+dtype, so the mix times it once per (J, form), on the float64 batch, and both dtypes are compared with
+that time). For B above ``--max-cvx-batch`` the cvxpylayers time is measured on the first
+``--max-cvx-batch`` instances and scaled linearly in B (it solves the instances one by one); such cells
+are marked ``*``. The stage columns are the shares of instances each stage of the native solver
+certifies (``NativeSafeDistribution.stage_of``).
+
+``--compile`` measures instead ``torch.compile(fullgraph=True)`` of the native solver with
+``fallback="bounded"`` on the mix: graph breaks (``torch._dynamo.explain``), compile time, and compiled
+vs eager time.
 
 Usage::
 
-    python scripts/bench_solver.py [--quick] [--max-cvx-batch 1000] [--form gaussian] [--threads N] [--no-write]
+    python scripts/bench_solver.py [--suite mix|unicycle] [--form gaussian|paper] [--quick] [--max-cvx-batch 1000]
+                                   [--threads N] [--clock wall|process] [--sizes ...] [--Js ...] [--compile] [--no-write]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import datetime
 import os
 import pathlib
@@ -30,27 +46,48 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from instance_suite import unicycle_instances  # noqa: E402
+from instance_suite import active_rows, classify, controller_mix, unicycle_instances  # noqa: E402
 
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
-from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates, parallel_pair_candidates  # noqa: E402
+
+RHO = 1e4
 
 
-def markers(form: str) -> tuple[str, str]:
-    """BENCHMARKS.md section markers: one section per form (the gaussian one keeps the plain name)."""
-    tag = "bench_solver" if form == "gaussian" else f"bench_solver:{form}"
+def markers(form: str, suite: str = "unicycle") -> tuple[str, str]:
+    """BENCHMARKS.md section markers: one section per suite and form (the unicycle gaussian one keeps the
+    plain name)."""
+    if suite == "unicycle":
+        tag = "bench_solver" if form == "gaussian" else f"bench_solver:{form}"
+    else:
+        tag = f"bench_solver:{suite}:{form}"
     return f"<!-- {tag}:start -->", f"<!-- {tag}:end -->"
+
+
+# wall-clock (time.perf_counter) or the CPU time of the process (time.process_time: on a shared machine
+# it does not count the time the process waits for a core; with one torch thread and SCS's one thread it
+# is the work done); set by --clock
+CLOCK = time.perf_counter
 
 
 def _time(fn, repeats: int) -> float:
     fn()  # warm-up
     runs = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        runs.append(time.perf_counter() - t0)
+        runs.append(CLOCK() - t0)
     return statistics.median(runs)
+
+
+def _cvx_time(cvx, args, nb: int) -> float:
+    """Seconds for the first ``nb`` instances through the cvxpylayers backend (one run)."""
+    sub = [t[:nb] for t in args]
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = CLOCK()
+        cvx(*sub)
+        return CLOCK() - t0
 
 
 def _cvx_default_time(form: str, rho: float) -> float:
@@ -64,9 +101,9 @@ def _cvx_default_time(form: str, rho: float) -> float:
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             layer(*batch.args)
-            return time.perf_counter() - t0
+            return CLOCK() - t0
     finally:
         cvx_mod.SOLVER_ARGS = saved
 
@@ -77,111 +114,224 @@ def _cvx_solver_args() -> str:
     return ", ".join(f"{k}={v}" for k, v in SOLVER_ARGS.items())
 
 
+def _stage_shares(native: NativeSafeDistribution, args) -> list[float]:
+    stage = native.stage_of(*args)
+    return [float((stage == i).double().mean()) for i in range(len(native.STAGES))]
+
+
+def _provenance(argv, threads_note: str = "") -> list[str]:
+    import cvxpy
+    import cvxpylayers
+    import diffcp
+
+    load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    clock = "wall-clock" if CLOCK is time.perf_counter else "CPU time of the process (time.process_time)"
+    return [
+        f"Times: {clock}.",
+        "",
+        f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
+        f"(torch threads {torch.get_num_threads()}{threads_note}), load average (1/5/15 min) at the end {load} (shared machine). "
+        f"Versions: python {platform.python_version()}, torch {torch.__version__}, "
+        f"cvxpy {cvxpy.__version__}, cvxpylayers {cvxpylayers.__version__}, diffcp {diffcp.__version__}. "
+        f"Date: {datetime.date.today().isoformat()}.",
+        "",
+        "Command: `" + " ".join(["python scripts/bench_solver.py", *(argv if argv is not None else sys.argv[1:])]) + "`",
+    ]
+
+
+def _write(table: str, form: str, suite: str) -> None:
+    path = ROOT / "BENCHMARKS.md"
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    START, END = markers(form, suite)
+    section = f"{START}\n{table}\n{END}"
+    if START in text and END in text:
+        text = re.sub(re.escape(START) + r".*?" + re.escape(END), lambda _: section, text, flags=re.S)
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    path.write_text(text)
+    print(f"\nwrote {path}")
+
+
+def _row_line(r) -> str:
+    dt, J, B, tn, tc, scaled, shares = r
+    st = " | ".join(f"{100 * s:.1f}%" for s in shares)
+    return f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {st} |"
+
+
+STAGE_HEAD = "| rank-one | rank-one, 2nd pass | single row | IPM |"
+
+
+def run_unicycle(args, argv) -> str:
+    sizes = (100, 1000) if args.quick else (100, 1000, 10000)
+    if args.sizes is not None:
+        sizes = tuple(int(v) for v in args.sizes.split(","))
+    Js = tuple(int(v) for v in args.Js.split(","))
+    repeats = 3 if args.quick else 7
+    rows = []
+    for dtype in (torch.float32, torch.float64):
+        for J in Js:
+            native = NativeSafeDistribution(2, J, form=args.form, slack_penalty=RHO)
+            cvx = CvxpyLayersSafeDistribution(2, J, form=args.form, norm="fro", slack_penalty=RHO)
+            for B in sizes:
+                batch = unicycle_instances(B, J, seed=100 + J, dtype=dtype)
+                with torch.no_grad():
+                    t_nat = _time(lambda: native(*batch.args), repeats)
+                    nb = min(B, args.max_cvx_batch)
+                    t_cvx = _cvx_time(cvx, batch.args, nb) * B / nb
+                    shares = _stage_shares(native, batch.args)
+                rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, shares))
+                print(_row_line(rows[-1]), flush=True)
+    lines = [
+        f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={RHO:g}: forward solve of one batch, ms "
+        f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
+        f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
+        "faster and less exact).",
+        "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
+        "(`tests/instance_suite.py: unicycle_instances`, m = 2). The stage columns are the shares of instances "
+        "each stage of the native solver certifies.",
+        "",
+        "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio " + STAGE_HEAD,
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    lines += [_row_line(r) for r in rows]
+    ref = next((r for r in rows if r[0] == "float64" and r[1] == 3 and r[2] == 1000), None)
+    if ref is not None:
+        t_default = _cvx_default_time(args.form, RHO)
+        lines += [
+            "",
+            f"Against cvxpylayers at diffcp's default SCS settings (`solve_method='SCS'`, SCS's default eps), float64, "
+            f"J = 3, B = 1000: {t_default * 1e3:.1f} ms, i.e. {t_default * 1e3 / ref[3]:.0f}x the native time of the "
+            "table (measured in the same run).",
+        ]
+    if any(r[5] for r in rows):
+        lines += ["", f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B."]
+    return "\n".join(lines + [""] + _provenance(argv))
+
+
+def _composition(batch, form) -> str:
+    """Kinds of the mix from the interior point's solution (an algorithm independent of the closed forms)."""
+    _, J, m = batch.A.shape
+    with torch.no_grad():
+        mean, scale, slack, _ = NativeSafeDistribution(m, J, form=form)._ipm(*batch.args, check_every=4)
+    kinds, _ = classify(batch, mean, scale, slack, form)
+    two = float((active_rows(batch, mean, scale, slack, form) >= 2).double().mean())
+    n = collections.Counter(kinds)
+    B = len(batch)
+    return (f"J = {J}: {100 * two:.1f}% with two or more active rows, {100 * n['infeasible'] / B:.1f}% infeasible "
+            f"(inactive {100 * n['inactive'] / B:.1f}%, one row {100 * n['single'] / B:.1f}%, "
+            f"two or more without slack {100 * n['multi'] / B:.1f}%)")  # fmt: skip
+
+
+def run_mix(args, argv) -> str:
+    Js = (3, 20) if args.Js == "1,3,8" else tuple(int(v) for v in args.Js.split(","))
+    B = 1000 if args.sizes is None else int(args.sizes.split(",")[0])
+    repeats = 3 if args.quick else 7
+    rows, comp = [], []
+    for J in Js:
+        base = controller_mix(J, args.form, B=B)
+        comp.append(_composition(base, args.form))
+        cvx = CvxpyLayersSafeDistribution(2, J, form=args.form, norm="fro", slack_penalty=RHO)
+        nb = min(B, args.max_cvx_batch)
+        t_cvx = _cvx_time(cvx, base.args, nb) * B / nb
+        for dtype in (torch.float32, torch.float64):
+            batch = base.to(dtype)
+            native = NativeSafeDistribution(2, J, form=args.form, slack_penalty=RHO)
+            with torch.no_grad():
+                t_nat = _time(lambda: native(*batch.args), repeats)
+                shares = _stage_shares(native, batch.args)
+            rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, shares))
+            print(_row_line(rows[-1]), flush=True)
+    lines = [
+        f"Safe-distribution solver on the controller mix, form={args.form!r}, norm='fro', rho={RHO:g}: forward solve "
+        f"of one batch, ms (native: median of {repeats} after a warm-up, `fallback='compact'`; cvxpylayers: one run "
+        f"of this library's cvxpylayers backend on the float64 batch, diffcp with solver arguments {_cvx_solver_args()}; "
+        "both dtypes are compared with that one time).",
+        "Instances: the problems the MPPI-CBF controller solves in cluttered fields, stratified "
+        "(`tests/instance_suite.py: controller_mix`, cached in `tests/data/`). Composition, from the interior "
+        "point's solution: " + "; ".join(comp) + ". The stage columns are the shares of instances each stage of "
+        "the native solver certifies.",
+        "",
+        "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio " + STAGE_HEAD,
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    lines += [_row_line(r) for r in rows]
+    if any(r[5] for r in rows):
+        lines += ["", f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B."]
+    return "\n".join(lines + [""] + _provenance(argv))
+
+
+def run_compile(args, argv) -> str:
+    """``torch.compile(fullgraph=True)`` of the bounded mode on the mix: graph breaks, compile time, speed."""
+    import torch._dynamo
+
+    Js = (3, 20) if args.Js == "1,3,8" else tuple(int(v) for v in args.Js.split(","))
+    repeats = 3 if args.quick else 7
+    out = []
+    for J in Js:
+        batch = controller_mix(J, args.form, B=1000)
+        for dtype in (torch.float32, torch.float64):
+            data = batch.to(dtype).args
+            native = NativeSafeDistribution(2, J, form=args.form, fallback="bounded", capacity=args.capacity)
+            torch._dynamo.reset()
+            explain = torch._dynamo.explain(native)(*data)
+            fn = torch.compile(native, fullgraph=True)
+            with torch.no_grad():
+                t0 = time.perf_counter()  # compilation: wall-clock (it may use worker processes)
+                res = fn(*data)
+                t_compile = time.perf_counter() - t0
+                t_comp = _time(lambda: fn(*data), repeats)
+                t_eager = _time(lambda: native(*data), repeats)
+                ref = native(*data)
+            diff = max(float((x - y).abs().max()) for x, y in zip(res[:3], ref[:3]))
+            out.append((str(dtype).replace("torch.", ""), J, explain.graph_count, explain.graph_break_count, t_compile, t_eager * 1e3, t_comp * 1e3, diff))
+            print(out[-1], flush=True)
+    lines = [
+        f"`torch.compile(fullgraph=True)` of the native solver, `fallback='bounded'` (capacity {args.capacity}), "
+        f"form={args.form!r}, on the controller mix (B = 1000): graphs and graph breaks from `torch._dynamo.explain`, "
+        "the first call's time (compilation included), and eager vs compiled time per call (median of "
+        f"{repeats} after a warm-up); `max |diff|` is the largest difference of mean, scale and slack to eager.",
+        "",
+        "| dtype | J | graphs | graph breaks | first call (s) | eager (ms) | compiled (ms) | speed-up | max diff |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for dt, J, g, gb, tc, te, tp, d in out:
+        lines.append(f"| {dt} | {J} | {g} | {gb} | {tc:.1f} | {te:.3f} | {tp:.3f} | {te / tp:.1f}x | {d:.1e} |")
+    return "\n".join(lines + [""] + _provenance(argv))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--suite", choices=("unicycle", "mix"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
     parser.add_argument("--no-write", action="store_true", help="print only, do not update BENCHMARKS.md")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    parser.add_argument("--sizes", default=None, help="comma-separated batch sizes (default 100,1000,10000; --quick 100,1000)")
-    parser.add_argument("--Js", default="1,3,8", help="comma-separated constraint counts (default 1,3,8)")
+    parser.add_argument("--sizes", default=None, help="comma-separated batch sizes (default 100,1000,10000; --quick 100,1000; mix: 1000)")
+    parser.add_argument("--Js", default="1,3,8", help="comma-separated constraint counts (default 1,3,8; mix: 3,20)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile measurements of fallback='bounded' on the mix")
+    parser.add_argument("--capacity", type=int, default=32, help="--compile: the bounded mode's capacity")
+    parser.add_argument("--clock", choices=("wall", "process"), default="wall",
+                        help="wall-clock, or the process's CPU time (robust on a loaded shared machine; use with --threads 1)")
     args = parser.parse_args(argv)
+    global CLOCK
+    CLOCK = time.perf_counter if args.clock == "wall" else time.process_time
     if args.max_cvx_batch < 1:
         raise ValueError(f"--max-cvx-batch: expected a positive int, got {args.max_cvx_batch}")
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads: expected a positive int, got {args.threads}")
         torch.set_num_threads(args.threads)
-
-    sizes = (100, 1000) if args.quick else (100, 1000, 10000)
-    if args.sizes is not None:
-        sizes = tuple(int(v) for v in args.sizes.split(","))
-    Js = tuple(int(v) for v in args.Js.split(","))
-    repeats = 3 if args.quick else 7
-    rho = 1e4
-    rows = []
-    for dtype in (torch.float32, torch.float64):
-        for J in Js:
-            native = NativeSafeDistribution(2, J, form=args.form, slack_penalty=rho)
-            cvx = CvxpyLayersSafeDistribution(2, J, form=args.form, norm="fro", slack_penalty=rho)
-            for B in sizes:
-                batch = unicycle_instances(B, J, seed=100 + J, dtype=dtype)
-                with torch.no_grad():
-                    t_nat = _time(lambda: native(*batch.args), repeats)
-                    nb = min(B, args.max_cvx_batch)
-                    sub = [t[:nb] for t in batch.args]
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        t0 = time.perf_counter()
-                        cvx(*sub)
-                        t_cvx = (time.perf_counter() - t0) * B / nb
-                    # shares of the batch solved by the pair stage and sent to the interior point
-                    tol = 1e-9 if dtype == torch.float64 else 1e-5
-                    opt = closed_form_candidates(*batch.args, form=args.form, rho=rho, feas_tol=tol)[3]
-                    found = parallel_pair_candidates(
-                        *batch.args, form=args.form, rho=rho, feas_tol=tol, par_tol=1e-12 if dtype == torch.float64 else 1e-6
-                    )[3]
-                pair = float((~opt & found).double().mean())
-                ipm = float((~opt & ~found).double().mean())
-                rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, pair, ipm))
-                r = rows[-1]
-                print(f"{r[0]:8s} J={J} B={B:6d}  native {r[3]:9.3f} ms  cvxpylayers {r[4]:10.1f} ms{'*' if r[5] else ' '}  ratio {r[4] / r[3]:8.0f}x  pairs {100 * r[6]:.1f}%  IPM {100 * r[7]:.1f}%", flush=True)
-
-    import cvxpy
-    import cvxpylayers
-    import diffcp
-
-    lines = [
-        f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={rho:g}: forward solve of one batch, ms "
-        f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
-        f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
-        "faster and less exact).",
-        "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
-        "(`tests/instance_suite.py: unicycle_instances`, m = 2). `pairs` and `IPM` are the shares of instances the "
-        "native solver leaves to its parallel-pair closed form and to its interior-point fallback (the rest: "
-        "the single-row closed form).",
-        "",
-        "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio | pairs | IPM |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for dt, J, B, tn, tc, scaled, pair, ipm in rows:
-        lines.append(f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {100 * pair:.1f}% | {100 * ipm:.1f}% |")
-    # The same comparison against cvxpylayers at diffcp's default SCS accuracy (faster, less exact).
-    ref = next((r for r in rows if r[0] == "float64" and r[1] == 3 and r[2] == 1000), None)
-    t_default = _cvx_default_time(args.form, rho) if ref is not None else None
-    lines += [] if ref is None else [
-        "",
-        f"Against cvxpylayers at diffcp's default SCS settings (`solve_method='SCS'`, SCS's default eps), float64, "
-        f"J = 3, B = 1000: {t_default * 1e3:.1f} ms, i.e. {t_default * 1e3 / ref[3]:.0f}x the native time of the "
-        "table (measured in the same run).",
-    ]
-    if any(r[5] for r in rows):
-        lines.append("")
-        lines.append(f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B.")
-    lines += [
-        "",
-        f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
-        f"(torch threads {torch.get_num_threads()}). Versions: python {platform.python_version()}, torch {torch.__version__}, "
-        f"cvxpy {cvxpy.__version__}, cvxpylayers {cvxpylayers.__version__}, diffcp {diffcp.__version__}. "
-        f"Date: {datetime.date.today().isoformat()}.",
-        "",
-        "Command: `" + " ".join(["python scripts/bench_solver.py", *(argv if argv is not None else sys.argv[1:])]) + "`",
-    ]
-    table = "\n".join(lines)
+    if args.compile:
+        table, suite = run_compile(args, argv), "compile"
+    elif args.suite == "mix":
+        table, suite = run_mix(args, argv), "mix"
+    else:
+        table, suite = run_unicycle(args, argv), "unicycle"
     print()
     print(table)
     if not args.no_write:
-        path = ROOT / "BENCHMARKS.md"
-        text = path.read_text() if path.exists() else "# Benchmarks\n"
-        START, END = markers(args.form)
-        section = f"{START}\n{table}\n{END}"
-        if START in text and END in text:
-            text = re.sub(re.escape(START) + r".*?" + re.escape(END), lambda _: section, text, flags=re.S)
-        else:
-            text = text.rstrip("\n") + "\n\n" + section + "\n"
-        path.write_text(text)
-        print(f"\nwrote {path}")
+        _write(table, args.form, suite)
 
 
 if __name__ == "__main__":

@@ -152,10 +152,10 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
     K, B = k.shape
     L = K + 1
     T = _tables(K, paper, k.device)
-    ke = torch.where(inc, k, 0.0)  # rows that do not enter: (-1 + 0 xi - 0 y)_+ = 0, line y = y0
+    ke = k * inc  # rows that do not enter: (-1 + 0 xi - 0 y)_+ = 0, line y = y0
     ae = c * (ke.square() if paper else ke.abs())
     be = torch.where(inc, b, -1.0)
-    ks = torch.where(inc, k, 1.0)
+    ks = ke + ~inc
     xi0 = r0sq if paper else r0sq.sqrt()
     Z = torch.cat([y0[None], torch.where(inc, b / ks, y0), torch.zeros_like(y0)[None], ae / ks, xi0[None]], 0)
     W = torch.addmm(T.bias, T.M, Z)
@@ -273,16 +273,16 @@ def rank_one_candidates(
     v = (a.unsqueeze(2) * P).sum(1)  # (J, m, B) v_j = P0^T a_j
     Amu0 = (a * mu).sum(1)
     with torch.no_grad():
-        jd = an2.max(0).indices  # direction: the row of largest norm
-    u = _unit_row(a, an2, jd, tiny)  # (m, B)
+        an2max, jd = an2.max(0)  # direction: the row of largest norm
+    u = _unit_row(a, an2max, jd, tiny)  # (m, B)
     k = (a * u).sum(1)  # (J, B) a_j^T u
     y0 = (u * mu).sum(0)
     vu = (u.unsqueeze(1) * P).sum(0)  # (m, B) P0^T u
     r0sq = vu.square().sum(0)
     with torch.no_grad():
         w, kstar = u.abs().max(0)
-        par = live & ((a - k.unsqueeze(1) * u).square().sum(1) <= par_tol**2 * an2)
-        tolb = torch.where(live, feas_tol * (1.0 + bt.abs()), torch.inf)  # zero rows: never "violated"
+        par = live & (torch.addcmul(a, k.unsqueeze(1), u, value=-1.0).square().sum(1) <= par_tol**2 * an2)
+        tolb = bt.abs().mul_(feas_tol).add_(feas_tol)  # feas_tol (1 + |b_j|)
         if J > max_rows:  # keep the parallel rows of least margin per unit norm (reduced coordinates)
             ka = k.abs()
             tau = (k * y0 - bt - c * (ka.square() * r0sq if paper else ka * r0sq.sqrt())) / ka.clamp_min(tiny)
@@ -293,9 +293,10 @@ def rank_one_candidates(
         else:
             keep = None
             gk = lambda t: t  # noqa: E731
+        to64 = (lambda t: t) if dtype == f64 else (lambda t: t.to(f64))  # noqa: E731
         xi_s, y_s, Vk, struct = _select(
-            gk(k).to(f64), gk(bt).to(f64), gk(par), *(t.to(f64) for t in (c, y0, r0sq, w.clamp_min(tiny))),
-            gk(tolb).to(f64), paper=paper, rho=rho, structure=track,
+            to64(gk(k)), to64(gk(bt)), gk(par), *(to64(t) for t in (c, y0, r0sq, w.clamp_min(tiny))),
+            to64(gk(tolb)), paper=paper, rho=rho, structure=track,
         )  # fmt: skip
         V = Vk if keep is None else torch.zeros_like(live).scatter(0, keep, Vk)  # (J, B)
 
@@ -315,7 +316,7 @@ def rank_one_candidates(
                 row = torch.where(inv.any(0), inv.to(dtype).max(0).indices, jd)
                 sgn = torch.sign(k.gather(0, row[None])[0])
                 sgn = torch.where(sgn != 0, sgn, 1.0)
-            u = _unit_row(a, an2, row, tiny) * sgn
+            u = _unit_row(a, an2.gather(0, row[None])[0], row, tiny) * sgn
             k = (a * u).sum(1)
             y0 = (u * mu).sum(0)
             vu = (u.unsqueeze(1) * P).sum(0)
@@ -334,32 +335,34 @@ def rank_one_candidates(
             slope = sigma * gl[0] / torch.where(uk > 0, uk, 1.0) + rho * torch.where(V, ka - k * gl[0], 0.0).sum(0)
             xi = torch.where(kind == 3, 0.25 / torch.where(kind == 3, slope, 1.0).square(), xi)
         y = bl[0] + gl[0] * xi
-    # mean move e_{k*} (y - y0) / u_{k*} (zero where no row is live: u = 0)
+    # mean move e_{k*} (y - y0) / u_{k*} (u = 0 only where no row is live, and then y = y0)
     with torch.no_grad():
-        pick = (kstar == _arange(m, device)[:, None]) & (u != 0)  # (m, B)
-    d = torch.where(pick, (y - y0) / torch.where(pick, u, 1.0), 0.0)  # (m, B)
+        ek = kstar == _arange(m, device)[:, None]  # (m, B) e_{k*}
+    dy = (y - y0) / ((u * ek).sum(0) + (w == 0))
+    d = ek * dy  # (m, B)
     # share of P0^T u removed, 1 - r / r0 (r0 = 0 forces r = 0, and then P0^T u = 0: no move)
     # (the floors: sqrt has an infinite derivative at 0; zero derivative is the subgradient used there)
     f = 1.0 - ((xi / r0sq.clamp_min(tiny)).clamp_min(tiny).sqrt() if paper else xi * r0sq.clamp_min(tiny).rsqrt())
     mean = mu0 + d.T
-    scale = P0 - (f * u).T.unsqueeze(-1) * vu.T.unsqueeze(1)
+    scale = torch.addcmul(P0, (f * u).T.unsqueeze(-1), vu.T.unsqueeze(1), value=-1.0)
 
     # every row in the full space: margin a_j^T mean - b_j - c phi(P^T a_j), P^T a_j = v_j - f k_j P0^T u;
     # for a zero row the margin is a_j^T mean - b_j (the floor under the square root has zero derivative)
-    wsq = (v - (f * k).unsqueeze(1) * vu).square().sum(1)
+    wsq = torch.addcmul(v, (f * k).unsqueeze(1), vu, value=-1.0).square().sum(1)
     spread = c * (wsq if paper else wsq.clamp_min(tiny).sqrt())
     Amean = Amu0 + (a * d).sum(1)
     margin = Amean - bt - spread  # (J, B)
     with torch.no_grad():
+        free = V | ~live  # rows whose slack is the positive part of -margin when certified
         tol = torch.add(tolb, Amu0.abs() + spread, alpha=feas_tol)
-        found = (margin.masked_fill(V, 0.0) + tol >= 0).all(0)
-        # slack: the rows V where certified, all violated rows otherwise; zero rows: max(0, b_j - a_j^T mean)
-        zero = ~(V | ~found | ~live)
-    slack = (-margin).clamp_min(0.0).masked_fill(zero, 0.0)
+        found = ((margin + tol >= 0) | free).all(0)
+        # slack: the rows V (and zero rows: max(0, b_j - a_j^T mean)) where certified, all violated rows otherwise
+        keep_s = free | ~found
+    slack = (-margin).clamp_min(0.0) * keep_s
     cost = None
     if with_cost:
         with torch.no_grad():
-            cost = d.abs().sum(0) + f.abs() * r0sq.sqrt() + rho * slack.sum(0)
+            cost = dy.abs() + f.abs() * r0sq.sqrt() + rho * slack.sum(0)
     return RankOne(mean, scale, slack.T.contiguous(), found, multi, cost)
 
 
@@ -373,10 +376,9 @@ def _onehot(idx: torch.Tensor, m: int, dtype: torch.dtype) -> torch.Tensor:
     return (idx[:, None] == _arange(m, idx.device)).to(dtype)
 
 
-def _unit_row(a: torch.Tensor, an2: torch.Tensor, row: torch.Tensor, tiny: float) -> torch.Tensor:
-    """``(m, B)`` row ``row (B,)`` of ``a (J, m, B)`` normalised (zero for a zero row)."""
+def _unit_row(a: torch.Tensor, n2: torch.Tensor, row: torch.Tensor, tiny: float) -> torch.Tensor:
+    """``(m, B)`` row ``row (B,)`` of ``a (J, m, B)``, of squared norm ``n2 (B,)``, normalised (zero for a zero row)."""
     J, m, B = a.shape
-    n2 = an2.gather(0, row[None])
     return a.gather(0, row.view(1, 1, B).expand(1, m, B))[0] * n2.clamp_min(tiny).rsqrt()
 
 

@@ -1,0 +1,269 @@
+"""The native solver on the problems the MPPI-CBF controller solves in cluttered fields (issue 10).
+
+The mixes (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``) are stratified so that
+at least 30% of the instances have two or more active rows and at least 5% are infeasible. References:
+the cvxpylayers backend on a seeded subset of each mix (it takes milliseconds per instance: 200
+instances at J = 3, 60 at J = 20) and the per-instance cvxpy solve (``tests/reference.py``) on a few
+instances of each kind. The composition of a whole mix is counted on the native solution, which the
+subset ties to the reference (same kinds, same solution to 1e-5). Also here: the ``bounded`` fallback
+against ``compact``, screening, and gradients of the closed-form stages.
+
+``torch.compile`` checks take minutes on a small CPU: they run only with ``TORCH_MPPI_CBF_COMPILE=1``
+(``scripts/bench_solver.py --compile`` measures them).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import warnings
+
+import pytest
+import torch
+
+from instance_suite import Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
+from reference import reference_solve
+from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.backends.native import NativeSafeDistribution, screen_rows
+
+RHO = 1e4
+F64 = torch.float64
+# instances of each mix compared with the cvxpylayers backend
+SUBSET = {3: 200, 20: 60}
+MIXES = [(3, "gaussian"), (3, "paper"), (20, "gaussian"), (20, "paper")]
+
+
+def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(B,)`` every entry within ``tol (1 + |y|)``."""
+    return ((x - y).abs() <= tol * (1.0 + y.abs())).reshape(x.shape[0], -1).all(-1)
+
+
+def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
+    return Batch(*(t[idx] for t in batch.args), family=batch.family)
+
+
+@pytest.fixture(scope="module", params=MIXES, ids=[f"J{J}-{f}" for J, f in MIXES])
+def mix(request):
+    """A cached mix, the native solution, and the cvxpylayers solution of a seeded subset."""
+    J, form = request.param
+    if not mix_path(J, form).exists():
+        pytest.fail(f"missing {mix_path(J, form)}: run python tests/instance_suite.py --write-mix")
+    batch = controller_mix(J, form)
+    with torch.no_grad():
+        nat = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.args)
+    idx = torch.randperm(len(batch), generator=torch.Generator().manual_seed(J))[: SUBSET[J]]
+    sub = _sub(batch, idx)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = CvxpyLayersSafeDistribution(2, J, form=form, norm="fro", slack_penalty=RHO)(*sub.args)
+    return J, form, batch, nat, idx, sub, ref
+
+
+def test_mix_composition(mix):
+    """What the mix claims: >= 30% with two or more active rows and >= 5% infeasible (counted on the native
+    solution of every instance), and on the subset the cvxpylayers solution gives the same kinds and
+    the same shares to within sampling error."""
+    J, form, batch, nat, idx, sub, ref = mix
+    two = active_rows(batch, *nat[:3], form) >= 2
+    kinds, clear = classify(batch, *nat[:3], form)
+    n = collections.Counter(kinds)
+    assert float(two.double().mean()) >= 0.30, (float(two.double().mean()), dict(n))
+    assert n["infeasible"] >= 0.05 * len(batch), dict(n)
+    rkinds, rclear = classify(sub, *ref[:3], form)
+    both = (rclear & clear[idx] & ref[3]).tolist()
+    assert sum(both) >= 0.9 * len(idx)
+    assert [k for k, b in zip(rkinds, both) if b] == [kinds[i] for i, b in zip(idx.tolist(), both) if b]
+    rtwo = active_rows(sub, *ref[:3], form) >= 2
+    assert float(rtwo.double().mean()) >= 0.30 - 3 * (0.25 / len(idx)) ** 0.5  # three standard errors
+    assert sum(k == "infeasible" for k in rkinds) >= 0.05 * len(idx)
+
+
+def test_mix_matches_cvxpylayers(mix):
+    """Mean, scale and slack agree with the cvxpylayers backend to 1e-5 on the subset (infeasible
+    instances included), and every native instance is converged."""
+    J, form, batch, nat, idx, sub, ref = mix
+    assert bool(nat[3].all())
+    rm, rP, rs, rc = ref
+    nm, nP, ns = (t[idx] for t in nat[:3])
+    ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
+    assert int(rc.sum()) >= 0.95 * len(idx)
+    bad = (rc & ~ok).nonzero().squeeze(-1).tolist()
+    assert not bad, f"J={J} {form}: disagree on subset instances {bad[:10]}"
+    kinds, _ = classify(sub, rm, rP, rs, form)
+    compared = collections.Counter(k for k, c in zip(kinds, rc.tolist()) if c)
+    assert compared["infeasible"] >= 5 and compared["single"] >= 10, dict(compared)
+
+
+def test_mix_against_per_instance_cvxpy(mix):
+    """Two instances of each kind with two or more active rows (and one with one row) equal the
+    per-instance cvxpy solve to 1e-6."""
+    J, form, batch, nat, idx, sub, ref = mix
+    kinds, clear = classify(batch, *nat[:3], form)
+    checked = collections.Counter()
+    for i, (k, c) in enumerate(zip(kinds, clear.tolist())):
+        if not c or checked[k] >= (1 if k in ("single", "inactive") else 2):
+            continue
+        r = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form)
+        if k in ("multi", "infeasible"):
+            assert int((r["dual"] > 1e-6).sum()) >= 2
+        for x, key in zip(nat[:3], ("mean", "scale", "slack")):
+            torch.testing.assert_close(x[i], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+        checked[k] += 1
+    assert checked["infeasible"] == 2 and checked["single"] == 1, dict(checked)
+
+
+def test_mix_ends_in_the_closed_forms(mix):
+    """Where the mixes' instances end: in the gaussian form none needs the interior point (the rank-one
+    stage certifies them, a second pass with the rows the first one's point violated for the few J = 20
+    ones it leaves), so the benchmark's native time is that of the closed forms. In the paper's form the
+    J = 3 mix ends in the closed forms too; at J = 20 a few instances (2.4% of this mix when measured) go
+    to the interior point, which the benchmark's time includes."""
+    J, form, batch, nat, idx, sub, ref = mix
+    stage = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO).stage_of(*batch.args)
+    if form == "paper" and J == 20:
+        assert float((stage >= 2).double().mean()) <= 0.05, collections.Counter(stage.tolist())
+        assert float((stage <= 1).double().mean()) >= 0.95
+        return
+    assert int((stage >= 2).sum()) == 0, collections.Counter(stage.tolist())
+    assert float((stage <= 1).double().mean()) >= 0.98
+
+
+def test_mix_float32(mix):
+    """float32 in, float32 out, within 1e-3 relative of float64 (the selection of the rank-one stage runs in
+    float64 whatever the input dtype)."""
+    J, form, batch, nat, *_ = mix
+    with torch.no_grad():
+        m32, P32, s32, c32 = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.to(torch.float32).args)
+    assert m32.dtype == torch.float32 and bool(c32.all())
+    ok = _close(m32.double(), nat[0], 1e-3) & _close(P32.double(), nat[1], 1e-3) & _close(s32.double(), nat[2], 1e-3)
+    assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()[:10]
+
+
+def _needs_ipm(form: str) -> Batch:
+    """Random rows with two to four violated: most instances need the interior point."""
+    return random_instances(60, 4, 3, seed=71, violated=(2, 4), contradict=0.2, zero_rows=0.1, form=form)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_bounded_matches_compact(form):
+    """``fallback="bounded"``: with the capacity above the instances the closed forms leave, the same
+    solution as ``"compact"`` (1e-9); with a capacity of 5, the first 5 such instances (in batch order)
+    are served and converged, the others are not converged (status INACCURATE), finite and feasible
+    (the better closed-form point made feasible by slack)."""
+    batch = _needs_ipm(form)
+    compact = NativeSafeDistribution(3, 4, form=form)
+    need = compact.stage_of(*batch.args) == 3
+    assert int(need.sum()) >= 20
+    out_c = compact(*batch.args)
+    out_b = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=64)(*batch.args)
+    for x, y in zip(out_c[:3], out_b[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+    assert bool(out_b[3].all())
+    mean, scale, slack, conv = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=5)(*batch.args)
+    served = need.nonzero().squeeze(-1)[:5]
+    left = need.nonzero().squeeze(-1)[5:]
+    assert bool(conv[served].all()) and not bool(conv[left].any()) and bool(conv[~need].all())
+    for x, y in zip((mean, scale, slack), out_c[:3]):
+        torch.testing.assert_close(x[~need], y[~need], rtol=0, atol=0)
+        torch.testing.assert_close(x[served], y[served], rtol=1e-9, atol=1e-9)
+    assert all(bool(torch.isfinite(t).all()) for t in (mean, scale, slack))
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
+    assert bool((resid[left] >= -1e-9 * (1 + batch.b[left].abs())).all())
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_screening_never_changes_the_solution(form):
+    """Rows screened out before the interior point (``screen_rows``: the margin at ``(mu0, P0)`` exceeds what
+    any point cheaper than a feasible one can lose) leave the solution unchanged (1e-9 against the same
+    solver without screening), and screening does drop rows here."""
+    batch = random_instances(80, 8, 3, seed=81, violated=(2, 3), form=form)
+    on = NativeSafeDistribution(3, 8, form=form, screen=True)
+    off = NativeSafeDistribution(3, 8, form=form, screen=False)
+    need = on.stage_of(*batch.args) == 3
+    assert int(need.sum()) >= 20
+    sub = _sub(batch, need.nonzero().squeeze(-1))
+    for x, y in zip(on(*sub.args), off(*sub.args)):
+        torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+    # the bound used by the solver (the single-row point made feasible) screens rows out here
+    bound = torch.full((len(sub),), 0.0, dtype=F64)
+    nat = off(*sub.args)
+    cost = (nat[0] - sub.mu0).abs().sum(-1) + (nat[1] - sub.P0).flatten(1).norm(dim=-1) + RHO * nat[2].sum(-1)
+    bound = cost * (1 + 1e-9)  # the optimum itself is a feasible point
+    scr = screen_rows(*sub.args, bound, form=form)
+    assert int(scr.sum()) >= 10  # about 5% of the rows of these instances
+    # and no screened row is active at the optimum
+    resid = (sub.A @ nat[0][..., None]).squeeze(-1) - sub.b + nat[2] - spread(sub.A, nat[1], sub.c, form)
+    assert bool((resid[scr] > 0).all())
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_mix_gradients_match_cvxpylayers(form):
+    """Vector-Jacobian products w.r.t. A, b, mu0, P0, c on J = 3 mix instances of each kind agree with
+    diffcp's to 1e-4 relative, with A requiring grad (the controllers' case: two-row structures then go
+    to the interior point and its implicit derivative) and without (the rank-one derivative, w.r.t. b,
+    mu0, P0, c)."""
+    batch = controller_mix(3, form)
+    with torch.no_grad():
+        mean, scale, slack, _ = NativeSafeDistribution(2, 3, form=form)(*batch.args)
+    kinds, clear = classify(batch, mean, scale, slack, form, clear=1e-3)
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
+    vertex = (((batch.A @ scale).norm(dim=-1) < 1e-6) & (resid < 1e-6)).any(-1)  # gaussian cone vertex: not differentiable
+    pick = []
+    for kind in ("single", "multi", "infeasible"):
+        pick += [i for i, (k, c, v) in enumerate(zip(kinds, clear.tolist(), vertex.tolist())) if k == kind and c and not v][:4]
+    idx = torch.tensor(pick)
+    sub = _sub(batch, idx)
+    B = len(idx)
+    g = torch.Generator().manual_seed(3)
+    W = [torch.randn(B, *s, generator=g, dtype=F64) for s in ((2,), (2, 2), (3,))]
+    for a_grad in (True, False):
+        grads = []
+        for solver in (NativeSafeDistribution(2, 3, form=form), CvxpyLayersSafeDistribution(2, 3, form=form, norm="fro", slack_penalty=RHO)):
+            inp = [t.clone().requires_grad_(True) for t in sub.args]
+            inp[0].requires_grad_(a_grad)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                out = solver(*inp)
+            loss = sum((o * w).sum() for o, w in zip(out[:3], W))
+            grads.append(torch.autograd.grad(loss, inp[0 if a_grad else 1 :]))
+        for gn, gc in zip(*grads):
+            d = (gn - gc).reshape(B, -1).abs().amax(-1)
+            scale_ = gc.reshape(B, -1).abs().amax(-1) + 1.0
+            assert bool((d <= 1e-4 * scale_).all()), (form, a_grad, (d / scale_).tolist())
+    # every kind in the paper's form; in the gaussian form the mix's multi-row and infeasible instances sit
+    # at the cone's vertex (the scale collapses along the rows: not differentiable), singles only
+    assert len(pick) >= (12 if form == "paper" else 4), [kinds[i] for i in pick]
+
+
+@pytest.mark.skipif(os.environ.get("TORCH_MPPI_CBF_COMPILE") != "1", reason="minutes on a small CPU; set TORCH_MPPI_CBF_COMPILE=1")
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_bounded_mode_compiles_without_graph_breaks(form):
+    """``torch.compile(fullgraph=True)`` takes ``fallback="bounded"`` whole (no graph break, hence no host
+    synchronisation) and gives the eager result: on the J = 3 mix (closed forms only) and on random rows
+    that fill the interior point's buffer."""
+    import torch._dynamo
+
+    for m, J, args in ((2, 3, controller_mix(3, form).args), (3, 4, _needs_ipm(form).args)):
+        solver = NativeSafeDistribution(m, J, form=form, fallback="bounded", capacity=16)
+        torch._dynamo.reset()
+        explain = torch._dynamo.explain(solver)(*args)
+        assert explain.graph_break_count == 0, explain.break_reasons
+        out = torch.compile(solver, fullgraph=True)(*args)
+        for x, y in zip(out, solver(*args)):
+            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+
+
+def test_bench_solver_mix_smoke(capsys):
+    """``scripts/bench_solver.py --suite mix`` in its smallest mode prints a row per (dtype, J) with stage shares."""
+    import re
+    import runpy
+    from pathlib import Path
+
+    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "scripts" / "bench_solver.py"), run_name="script_under_test")["main"]
+    main(["--suite", "mix", "--sizes", "16", "--Js", "3", "--max-cvx-batch", "16", "--no-write", "--threads", "1", "--quick"])
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\| (float32|float64) \| 3 \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \|", out, flags=re.M)
+    assert {r[0] for r in rows} == {"float32", "float64"}
+    for r in rows:
+        assert abs(sum(float(v) for v in r[4:]) - 100.0) < 0.5
+    assert "with two or more active rows" in out
