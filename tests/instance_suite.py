@@ -354,7 +354,7 @@ def rollout_pool(
     Returns:
         :class:`Batch` (``m = 2``) with ``family="rollout"``.
     """
-    from torch_mppi_cbf import CircleObstacles, GoalCost, MPPICBF, Unicycle
+    from torch_mppi_cbf import MPPICBF, CircleObstacles, GoalCost, Unicycle
 
     captured: list[tuple[torch.Tensor, ...]] = []
     saved = torch.get_default_dtype()
@@ -479,14 +479,65 @@ def controller_mix(J: int, form: str, *, B: int = 1000, seed: int = 0, cache: bo
     return batch
 
 
+def suite_ref_path(form: str) -> Path:
+    return DATA / f"suite_ref_{form}.pt"
+
+
+def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor, ...]]:
+    """The cvxpylayers backend's solution (``mean, scale, slack, converged``) of each batch of :func:`suite`.
+
+    Solving the 2,200 instances one by one through diffcp takes about 30 s per form on a small CPU, so the
+    solutions are cached in ``tests/data/suite_ref_{form}.pt`` together with the instances they solve:
+    the cache is used only where its instances are bitwise those :func:`suite` builds now (otherwise the
+    reference is solved again, live). ``python tests/instance_suite.py --write-suite-ref`` rewrites both.
+    """
+    import warnings
+
+    from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+
+    batches = suite(form)
+    path = suite_ref_path(form)
+    if cache and path.exists():
+        data = torch.load(path, weights_only=True)
+        same = len(data["inputs"]) == len(batches) and all(
+            len(x) == len(batch.args) and all(torch.equal(u, v) for u, v in zip(x, batch.args))
+            for x, batch in zip(data["inputs"], batches)
+        )
+        if same:
+            return [tuple(r) for r in data["solutions"]]
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate" on a few instances
+        for batch in batches:
+            _, J, m = batch.A.shape
+            layer = CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=1e4)
+            with torch.no_grad():
+                out.append(tuple(t.detach() for t in layer(*batch.args)))
+    if not cache:
+        DATA.mkdir(exist_ok=True)
+        torch.save(
+            {"inputs": [list(b.args) for b in batches], "solutions": [list(r) for r in out], "form": form,
+             "command": "python tests/instance_suite.py --write-suite-ref"},
+            path,
+        )  # fmt: skip
+    return out
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes under tests/data/.")
+    parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes and suite references under tests/data/.")
     parser.add_argument("--write-mix", action="store_true", help="rebuild tests/data/mix_J{3,20}_{gaussian,paper}.pt")
+    parser.add_argument("--write-suite-ref", action="store_true", help="rebuild tests/data/suite_ref_{gaussian,paper}.pt")
     parser.add_argument("--J", default="3,20")
     parser.add_argument("--forms", default="gaussian,paper")
     args = parser.parse_args()
+    if not (args.write_mix or args.write_suite_ref):
+        parser.error("nothing to do: pass --write-mix or --write-suite-ref")
+    if args.write_suite_ref:
+        for form in args.forms.split(","):
+            suite_reference(form, cache=False)
+            print(f"suite reference {form}: {suite_ref_path(form)}")
     if not args.write_mix:
-        parser.error("nothing to do: pass --write-mix")
+        raise SystemExit(0)
     for J in (int(v) for v in args.J.split(",")):
         for form in args.forms.split(","):
             controller_mix(J, form, cache=False)

@@ -13,9 +13,20 @@ import warnings
 
 import pytest
 import torch
-
-from instance_suite import KINDS, Batch, active_rows, classify, parallel_instances, random_instances, spread, suite, unicycle_instances
+from instance_suite import (
+    KINDS,
+    Batch,
+    active_rows,
+    classify,
+    parallel_instances,
+    random_instances,
+    spread,
+    suite,
+    suite_reference,
+    unicycle_instances,
+)
 from reference import reference_solve
+
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
@@ -40,16 +51,14 @@ def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
 
 @pytest.fixture(scope="module", params=["gaussian", "paper"])
 def solved_suite(request):
-    """The fixed suite solved by the cvxpylayers backend (the reference) and the native one."""
+    """The fixed suite solved by the cvxpylayers backend (the reference; cached with its instances, see
+    ``instance_suite.suite_reference``) and the native one."""
     form = request.param
     out = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate" on a few instances
-        for batch in suite(form):
-            _, J, m = batch.A.shape
-            ref = _cvx(form, m, J)(*batch.args)
-            nat = NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)(*batch.args)
-            out.append((batch, ref, nat))
+    for batch, ref in zip(suite(form), suite_reference(form)):
+        _, J, m = batch.A.shape
+        nat = NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)(*batch.args)
+        out.append((batch, ref, nat))
     return form, out
 
 
