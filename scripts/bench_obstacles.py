@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
+import os
 import platform
 import re
 import statistics
@@ -28,12 +29,13 @@ from pathlib import Path
 
 import torch
 
+from torch_mppi_cbf.runner import CONTROLLERS as RUNNER_CONTROLLERS
 from torch_mppi_cbf.runner import build_controller, run_episode
 from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Scenario
 
 START, END = "<!-- bench_obstacles:start -->", "<!-- bench_obstacles:end -->"
-CONTROLLERS = {"mppi": ("mppi", {}), "shield": ("shield", {}), "mppi-cbf": ("mppi-cbf", {}),
-               "blind": ("mppi", {"collision_penalty": 0.0})}
+# every controller of the runner with its defaults, and MPPI without its collision penalty
+CONTROLLERS = {**{name: (name, {}) for name in RUNNER_CONTROLLERS}, "blind": ("mppi", {"collision_penalty": 0.0})}
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -171,7 +173,8 @@ def main(argv=None) -> str:
         f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, step limit "
         f"{steps if steps is not None else 'of each scene (200)'}; `{cmd.strip()}` "
         f"({datetime.date.today()}, {minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
-        f"thread(s), torch {torch.__version__}, Python {platform.python_version()}).\n\n"
+        f"thread(s), load average {os.getloadavg()[0]:.1f} at the end on the shared machine, torch {torch.__version__}, "
+        f"Python {platform.python_version()}).\n\n"
         f"{table(results)}\n\n"
         f"{crossing_times(results)}"
         f"{stalls(results)}"
