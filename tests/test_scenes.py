@@ -16,7 +16,7 @@ from torch_mppi_cbf import cli
 from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.experiments.fields import FieldSpec, cluttered_field
 from torch_mppi_cbf.plotting import _box_corners, plot_animation, plot_samples, plot_trajectories
-from torch_mppi_cbf.runner import build_controller, run_episode
+from torch_mppi_cbf.runner import CONTROLLERS, build_controller, run_episode
 from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Box, Circle, Ellipse, Scenario, Wall, crossing
 
 DT = torch.float64
@@ -324,7 +324,7 @@ def test_bench_obstacles_quick(tmp_path, capsys):
     header, body = [c.strip() for c in rows[0]], rows[1:]
     assert header[:3] == ["scene", "controller", "episodes"]
     assert {r[0].strip() for r in body} == set(BUILTIN_SCENARIOS)
-    assert {r[1].strip() for r in body} == {"mppi", "shield", "mppi-cbf", "blind"}
+    assert {r[1].strip() for r in body} == {*CONTROLLERS, "blind"}
     for r in body:
         assert int(r[2]) == 1
     assert "bench_obstacles.py --quick" in text
