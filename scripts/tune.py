@@ -41,6 +41,7 @@ import os
 import platform
 import shlex
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -80,6 +81,8 @@ def parse(argv):
                    help="first held-out field seed (e.g. 500 for a validation set)")
     p.add_argument("--heldout-seeds", type=int, default=2, help="controller seeds per held-out field")
     p.add_argument("--grid", default="", help="comma-separated scalar alphas to evaluate on the held-out set")
+    p.add_argument("--grid-c", type=float, default=None,
+                   help="c of the grid's alphas (default the tuned c: the grid then differs from the tuned gains in alpha only)")
     p.add_argument("--out", default=None, help="output directory (default runs/tune, runs/tune/mlp for --gain mlp)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
@@ -89,6 +92,14 @@ def parse(argv):
     a = p.parse_args(argv)
     if not 0 < a.c_min <= a.c0:
         p.error(f"--c-min: expected 0 < c_min <= c0 = {a.c0:g}, got {a.c_min:g}")
+    if a.grid_c is not None and not (math.isfinite(a.grid_c) and a.grid_c > 0):
+        p.error(f"--grid-c: expected a finite c > 0, got {a.grid_c:g}")
+    try:
+        grid = [float(v) for v in a.grid.split(",") if v.strip()]
+    except ValueError:
+        p.error(f"--grid: expected comma-separated floats, got {a.grid!r}")
+    if any(not (math.isfinite(g) and g > 0) for g in grid):
+        p.error(f"--grid: expected positive alphas, got {a.grid!r}")
     if a.out is None:
         a.out = "runs/tune" if a.gain == "scalar" else "runs/tune/mlp"
     if a.quick:
@@ -141,6 +152,16 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
                  min_barrier=float(cat("min_barrier").min()))  # fmt: skip
     print(f"[{label}] " + ", ".join(f"{k}={v}" for k, v in block.items()), flush=True)
     return block
+
+
+def commit() -> str:
+    """The checkout's ``git describe --always --dirty`` (``"unknown"`` outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
 def plot(records: list[dict], weights: dict[str, float], path: Path, gain: str, alpha0: float) -> None:
@@ -287,7 +308,8 @@ def main(argv=None) -> dict | None:
     writer.close()
     train_s = time.perf_counter() - t_fit
     after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
-    grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
+    grid_c = float(ctrl.c.detach()) if a.grid_c is None else a.grid_c
+    grid = [held_out(a, held, f"grid alpha={g:g}", g, grid_c, episodes) for g in (float(v) for v in a.grid.split(",") if v.strip())]
     plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", a.gain, a.alpha0)
     if a.gain == "mlp":
         torch.save(net.state_dict(), out / "gain.pt")
@@ -307,6 +329,7 @@ def main(argv=None) -> dict | None:
         "train_seconds": round(train_s, 1),
         "total_seconds": round(time.perf_counter() - t0, 1),
         "started": started,
+        "commit": commit(),
         "machine": f"{platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}",
         "versions": {"python": platform.python_version(), "torch": torch.__version__},
         "history": records,
