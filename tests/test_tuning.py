@@ -95,6 +95,20 @@ def test_native_and_cvxpylayers_backends_give_the_same_closed_loop_gradient():
     assert (native.abs() > 1e-4).all()
     torch.testing.assert_close(cvx, native, rtol=1e-4, atol=1e-7)
 
+    # and both are the derivative of this closed loop: central differences of the (native) objective
+    def f(la: float, lc: float) -> float:
+        ctrl = _controller(scenes, num_samples=4, horizon=2)
+        with torch.no_grad():
+            ctrl.log_alpha.fill_(la)
+            ctrl.log_c.fill_(lc)
+            return float(rollout(ctrl, scenes, 2, seed=1, bptt="full").loss(**WEIGHTS))
+
+    la, lc, eps = float(ctrl.log_alpha.detach()), float(ctrl.log_c.detach()), 1e-5
+    fd = torch.tensor([(f(la + eps, lc) - f(la - eps, lc)) / (2 * eps), (f(la, lc + eps) - f(la, lc - eps)) / (2 * eps)],
+                      dtype=torch.float64)  # fmt: skip
+    torch.testing.assert_close(native, fd, rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(cvx, fd, rtol=1e-4, atol=1e-7)
+
 
 @pytest.mark.parametrize("bptt", ["truncated", "full"])
 def test_two_rollouts_and_two_backward_passes(bptt):
@@ -178,6 +192,13 @@ def test_scene_batch_and_closed_loop_validation():
         SceneBatch.from_scenarios([SCENES[0], other_dt])
     with pytest.raises(ValueError, match="scenarios: expected at least one Scenario"):
         SceneBatch.from_scenarios([])
+    with pytest.raises(ValueError, match=r"scenarios: expected one model for the batch"):
+        SceneBatch.from_scenarios([SCENES[0], SCENES[0].with_dynamics("double-integrator")])
+    with pytest.raises(ValueError, match=r"scenarios: expected one u_max for the batch"):
+        SceneBatch.from_scenarios([SCENES[0], dataclasses.replace(SCENES[0], u_max=(1.0, 1.0))])
+    box = Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[{"type": "box", "center": [2, 0], "size": [1, 1]}])
+    with pytest.raises(ValueError, match=r"scenarios\[1\]: a SceneBatch holds static circles only"):
+        SceneBatch.from_scenarios([SCENES[0], box])
     scenes = SceneBatch.from_scenarios(SCENES)
     ctrl = _controller(scenes)
     with pytest.raises(ValueError, match="controller: built for num_envs=2, the scenes have E = 1"):
@@ -188,6 +209,23 @@ def test_scene_batch_and_closed_loop_validation():
         ClosedLoop(ctrl, scenes, seed=0).run(2, bptt="none")
     with pytest.raises(ValueError, match="steps: expected a positive int"):
         ClosedLoop(ctrl, scenes, seed=0).run(0)
+
+
+def test_actuator_limits_reach_the_controller_and_saturate_the_executed_plant():
+    limited = [dataclasses.replace(s, u_min=(0.0, -1.0), u_max=(0.8, 1.0)) for s in SCENES]
+    scenes = SceneBatch.from_scenarios(limited)
+    assert scenes.limited and scenes.u_max.tolist() == [0.8, 1.0]
+    ctrl = _controller(scenes)
+    assert ctrl.u_min.tolist() == [0.0, -1.0] and ctrl.u_max.tolist() == [0.8, 1.0]  # the scenes' limits by default
+    # a controller without limits commands more than the actuators deliver: the executed (deterministic)
+    # robot moves at the saturated speed, dt * 0.8 per step
+    free = SceneBatch.from_scenarios([Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(2.0, 3.0, 0.5)], u_max=(0.8, 1.0))])
+    wide = _controller(free, u_min=None, u_max=None, u_init=[2.0, 0.0])
+    assert not torch.isfinite(wide.u_max).any()
+    r = rollout(wide, free, 3, seed=0)
+    assert (r.actions[0, :, 0] > 0.8).all()
+    moved = torch.linalg.vector_norm(r.states[0, 1:, :2] - r.states[0, :-1, :2], dim=-1)
+    torch.testing.assert_close(moved, torch.full_like(moved, 0.8 * SCENES[0].dt), rtol=1e-9, atol=1e-12)
 
 
 def test_evaluate_reproduces_run_episode_and_tells_deadlock_from_timeout():

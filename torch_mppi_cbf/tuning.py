@@ -21,13 +21,14 @@ controlled by one controller built for the batch (per-environment barrier ``(E, 
 .. math::
 
     u_t = \pi_\theta(x_t),\qquad
-    x_{t+1} = \begin{cases} \mathrm{step}(x_t, u_t + w_t) & \text{environment active} \\
+    x_{t+1} = \begin{cases} \mathrm{step}(x_t, \mathrm{sat}(u_t) + w_t) & \text{environment active} \\
                             x_t & \text{finished (at the goal) or out of steps} \end{cases},
     \qquad w_t \sim \mathcal N(0, \operatorname{diag}\sigma_e^2),
 
-where ``pi_theta`` is the controller (``theta``: ``log_alpha``, ``log_c``, or a learned gain's weights) and
-``w`` the executed plant's disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per
-environment seeded per episode; zero for a deterministic scene). The gradient of a loss with respect to
+where ``pi_theta`` is the controller (``theta``: ``log_alpha``, ``log_c``, or a learned gain's weights),
+``sat`` the clamp to the scenes' actuator limits (none by default) and ``w`` the executed plant's
+disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per environment seeded per episode; zero
+for a deterministic scene). The gradient of a loss with respect to
 ``theta`` flows through the reparameterised samples ``delta u = mu + P eps``, the safe-distribution layer
 (``mu``, ``P`` as functions of ``alpha``, ``c``), the importance weights ``w_k(S)``, the executed actions and
 the dynamics ``x_{t+1}(x_t, u_t)`` (the plant's noise carries no gradient).
@@ -122,6 +123,8 @@ class SceneBatch:
         centers, radii, mask: ``(E, N, 2)``, ``(E, N)``, ``(E, N)`` obstacles, padded to the largest ``N``
             (mask False on padding rows).
         dt, v_des: shared by every scene.
+        u_min, u_max: ``(m,)`` actuator limits shared by every scene (``-inf`` / ``+inf`` where none): the
+            controller's limits and the executed plant's saturation.
     """
 
     scenarios: tuple[Scenario, ...]
@@ -135,14 +138,17 @@ class SceneBatch:
     mask: torch.Tensor
     dt: float
     v_des: float
+    u_min: torch.Tensor
+    u_max: torch.Tensor
 
     @classmethod
     def from_scenarios(cls, scenarios: Sequence[Scenario]) -> SceneBatch:
         """Stack scenes; obstacles are padded to the largest count.
 
         Raises:
-            ValueError: no scene, a non-:class:`Scenario`, or scenes that differ in ``dt`` or ``v_des``
-                (one controller and one cost serve the batch).
+            ValueError: no scene, a non-:class:`Scenario`, scenes that differ in ``dt``, ``v_des``, robot
+                ``model`` or actuator limits ``u_min`` / ``u_max`` (one controller and one cost serve the
+                batch), or a scene with an obstacle other than a static circle.
 
         Example:
             >>> b = SceneBatch.from_scenarios([Scenario.builtin("single"), Scenario.builtin("narrow")])
@@ -155,16 +161,21 @@ class SceneBatch:
         for i, s in enumerate(scenarios):
             if not isinstance(s, Scenario):
                 raise ValueError(f"scenarios[{i}]: expected a Scenario, got {type(s).__name__}")
-        for name in ("dt", "v_des"):
-            values = sorted({getattr(s, name) for s in scenarios})
+        for name in ("dt", "v_des", "model", "u_min", "u_max"):
+            values = list(dict.fromkeys(getattr(s, name) for s in scenarios))
             if len(values) > 1:
                 raise ValueError(f"scenarios: expected one {name} for the batch (one controller), got {values}")
         E, N = len(scenarios), max(len(s.obstacles) for s in scenarios)
         obstacles = torch.zeros(E, N, 3, dtype=torch.float64)
         mask = torch.zeros(E, N, dtype=torch.bool)
         for e, s in enumerate(scenarios):
-            obstacles[e, : len(s.obstacles)] = s.obstacle_tensor()
+            try:
+                obstacles[e, : len(s.obstacles)] = s.obstacle_tensor()
+            except ValueError as err:
+                raise ValueError(f"scenarios[{e}]: a SceneBatch holds static circles only ({err})") from None
             mask[e, : len(s.obstacles)] = True
+        m = scenarios[0].dynamics().control_dim
+        limit = lambda v, fill: torch.tensor(v if v is not None else (fill,) * m, dtype=torch.float64)  # noqa: E731
         f64 = lambda rows: torch.tensor(rows, dtype=torch.float64)  # noqa: E731
         return cls(
             scenarios=scenarios,
@@ -178,6 +189,8 @@ class SceneBatch:
             mask=mask,
             dt=scenarios[0].dt,
             v_des=scenarios[0].v_des,
+            u_min=limit(scenarios[0].u_min, -math.inf),
+            u_max=limit(scenarios[0].u_max, math.inf),
         )
 
     @property
@@ -191,8 +204,13 @@ class SceneBatch:
         return bool((self.disturbance > 0).any())
 
     def dynamics(self):
-        """The scenes' unicycle (``Unicycle(dt)``)."""
+        """The scenes' robot model (by default ``Unicycle(dt)``)."""
         return self.scenarios[0].dynamics()
+
+    @property
+    def limited(self) -> bool:
+        """The scenes have actuator limits."""
+        return bool(torch.isfinite(self.u_min).any() or torch.isfinite(self.u_max).any())
 
     def barrier(self) -> CircleObstacles:
         """Per-environment circles: centres ``(E, N, 2)``, padding rows masked (default dtype)."""
@@ -206,7 +224,8 @@ class SceneBatch:
         return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des)
 
     def controller(self, cls=None, **options) -> SamplingController:
-        """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``.
+        """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``, with the scenes'
+        actuator limits as its ``u_min`` / ``u_max`` unless ``options`` set them.
 
         Args:
             cls: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` subclass (default
@@ -215,6 +234,8 @@ class SceneBatch:
         """
         if cls is None:
             from .controllers.mppi_cbf import MPPICBF as cls
+        if self.limited:
+            options = {"u_min": self.u_min.tolist(), "u_max": self.u_max.tolist(), **options}
         return cls(self.dynamics(), self.cost(), self.barrier(), num_envs=self.num_envs, **options)
 
 
@@ -319,6 +340,7 @@ class ClosedLoop:
         self.dynamics = scenes.dynamics().to(ref.device, ref.dtype)
         self.plants = [Plant(self.dynamics, scenes.disturbance[e].tolist(), seed=s, dtype=ref.dtype)
                        for e, s in enumerate(plant_seeds)]  # fmt: skip
+        self.u_min, self.u_max = scenes.u_min.to(ref.device, ref.dtype), scenes.u_max.to(ref.device, ref.dtype)
         self.stochastic = any(p.stochastic for p in self.plants)
         as_ref = lambda t: t.to(ref.device, ref.dtype)  # noqa: E731
         self.goal, self.tol = as_ref(scenes.goal), as_ref(scenes.goal_tolerance)
@@ -358,11 +380,9 @@ class ClosedLoop:
             for _ in range(steps):
                 active = ~self.finished(x)
                 u = ctrl(x)
+                u_exec = torch.minimum(torch.maximum(u, self.u_min), self.u_max)  # the actuators saturate
                 if self.stochastic:
-                    w = torch.stack([p.noise((), x) for p in self.plants])
-                    u_exec = u + w
-                else:
-                    u_exec = u
+                    u_exec = u_exec + torch.stack([p.noise((), x) for p in self.plants])
                 x = torch.where(active[:, None], self.dynamics.step(x, u_exec), x)
                 self.t += 1
                 xs.append(x)
