@@ -89,6 +89,7 @@ def parse(argv):
     p.add_argument("--bench-step", action="store_true", help="time one tuning step (E=16, H=20, K=64, T=20) and exit")
     p.add_argument("--bench-output", default="BENCHMARKS.md")
     p.add_argument("--replot", metavar="SUMMARY", help="redraw loss.png next to a summary.json from its history and exit")
+    p.add_argument("--table", metavar="SUMMARY", nargs="+", help="print the held-out results of summary.json files as a markdown table and exit")
     a = p.parse_args(argv)
     if not 0 < a.c_min <= a.c0:
         p.error(f"--c-min: expected 0 < c_min <= c0 = {a.c0:g}, got {a.c_min:g}")
@@ -195,6 +196,22 @@ def plot(records: list[dict], weights: dict[str, float], path: Path, gain: str, 
     plt.close(fig)
 
 
+def table(paths: list[str]) -> str:
+    """The held-out blocks (before, after, grid) of ``summary.json`` files as one markdown table."""
+    pct = lambda b, key: f"{b[key + '_rate']:.2f} [{b[key + '_ci95'][0]:.2f}, {b[key + '_ci95'][1]:.2f}]"  # noqa: E731
+    lines = ["| run | gains | alpha | c | success [95% CI] | collision | deadlock | timeout | median steps |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for path in paths:
+        saved = json.loads(Path(path).read_text())
+        blocks = [("before", saved["before"]), ("after", saved["after"])] + [("grid", g) for g in saved["grid"]]
+        for name, b in blocks:
+            alpha = f"{b['alpha']:.3g}" if b["alpha"] is not None else "MLP k(h)"
+            steps = "-" if b["median_steps"] is None else f"{b['median_steps']:g}"
+            lines.append(f"| {saved['config']['gain']} run | {name} | {alpha} | {b['c']:.3g} | {pct(b, 'success')} | "
+                         f"{pct(b, 'collision')} | {pct(b, 'deadlock')} | {pct(b, 'timeout')} | {steps} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def bench_step(a) -> None:
     """Time the forward and the backward of one tuning step (E=16, H=20, K=64, T=20), float32 and float64."""
     scenes = SceneBatch.from_scenarios([cluttered_field(s) for s in range(16)])
@@ -255,6 +272,9 @@ def main(argv=None) -> dict | None:
     torch.set_num_threads(a.threads)
     if a.bench_step:
         bench_step(a)
+        return None
+    if a.table:
+        print(table(a.table))
         return None
     if a.replot:
         saved = json.loads(Path(a.replot).read_text())

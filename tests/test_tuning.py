@@ -263,6 +263,10 @@ def test_tune_script_quick(tmp_path):
     assert (tmp_path / "loss.png").stat().st_size > 0 and any((tmp_path / "tb").iterdir())
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 * on_disk["before"]["episodes"]
+    script = runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")
+    rows = script["table"]([str(tmp_path / "summary.json")]).splitlines()[2:]
+    assert [r.split("|")[2].strip() for r in rows] == ["before", "after"]
+    assert rows[1].split("|")[3].strip() == f"{on_disk['after']['alpha']:.3g}"
 
 
 def test_tune_bench_step_quick(tmp_path, capsys):
