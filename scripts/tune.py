@@ -17,13 +17,15 @@ gains), ``episodes.jsonl`` (one record per held-out episode) and ``summary.json`
 and ``grid`` blocks with alpha, c, success / collision / deadlock / timeout rates, Wilson 95% intervals and
 median steps; the configuration, the command, machine, versions and duration).
 
-The full runs (each about 25 to 40 minutes on 2 shared cores, one torch thread; the held-out grid adds about
-one minute per alpha)::
+The full runs (measured on 2 shared cores at load average 8 to 12, one torch thread: the scalar run 15
+minutes, 10 of them training; the held-out grid adds 1 to 3 minutes per alpha, 31 minutes with the grid
+below; the MLP run 21 minutes)::
 
-    python scripts/tune.py                      # scalar alpha, c from alpha0 = 0.5
-    python scripts/tune.py --gain mlp --grid 0.5,1,2,5,10,20
-    python scripts/tune.py --quick              # smoke test, well under a minute
-    python scripts/tune.py --bench-step         # time one tuning step, write BENCHMARKS.md's tune_step section
+    python scripts/tune.py --grid 0.5,1,2,5,10,20   # scalar alpha, c from alpha0 = 0.5, then a grid of alphas
+    python scripts/tune.py --gain mlp               # the learned gain, same scenes, budget and held-out set
+    python scripts/tune.py --table runs/tune/summary.json runs/tune/mlp/summary.json   # docs/tuning.md's table
+    python scripts/tune.py --quick                  # smoke test, well under a minute
+    python scripts/tune.py --bench-step             # time one tuning step, write BENCHMARKS.md's tune_step section
 
 ``lambda_`` is not learned: it is a plain float option of the controllers, not a parameter (a learnable
 ``log_lambda`` belongs in the controller base class), and at the default ``lambda = 1`` the weights are
@@ -282,7 +284,7 @@ def main(argv=None) -> dict | None:
         weights = dict(zip(("cost", "safety", "progress"), (float(v) for v in cfg["weights"].split(","))))
         plot(saved["history"], weights, Path(a.replot).parent / "loss.png", cfg["gain"], cfg["alpha0"])
         return saved
-    started, t0 = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
+    started, t0, revision = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter(), commit()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     train, held = scenes_of(a)
@@ -349,7 +351,7 @@ def main(argv=None) -> dict | None:
         "train_seconds": round(train_s, 1),
         "total_seconds": round(time.perf_counter() - t0, 1),
         "started": started,
-        "commit": commit(),
+        "commit": revision,
         "machine": f"{platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}",
         "versions": {"python": platform.python_version(), "torch": torch.__version__},
         "history": records,
