@@ -51,6 +51,7 @@ from pathlib import Path
 import torch
 
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.safe_distribution import chance_constant
 from torch_mppi_cbf.scenarios import Scenario
 from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit
@@ -122,15 +123,6 @@ def scenes_of(a) -> tuple[SceneBatch, SceneBatch]:
     return SceneBatch.from_scenarios(train), SceneBatch.from_scenarios(held)
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
-    """95% Wilson score interval of a rate ``k / n``."""
-    if n == 0:
-        return [math.nan, math.nan]
-    p, d = k / n, 1 + z * z / n
-    mid, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return [round(mid - half, 4), round(mid + half, 4)]
-
-
 def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> dict:
     """Evaluate the gains on every held-out field and controller seed; appends episode records."""
     outcomes = []
@@ -150,7 +142,7 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
     block = {"alpha": gain if isinstance(gain, float) else None, "gain": "scalar" if isinstance(gain, float) else "mlp", "c": c}
     for key, flag in (("success", success), ("collision", cat("collided")), ("deadlock", cat("deadlocked")), ("timeout", cat("timed_out"))):
         k = int(flag.sum())
-        block[f"{key}_rate"], block[f"{key}_ci95"] = k / n, wilson(k, n)
+        block[f"{key}_rate"], block[f"{key}_ci95"] = k / n, [round(v, 4) for v in wilson_interval(k, n)]
     block.update(episodes=n, median_steps=float(steps.double().median()) if steps.numel() else None,
                  min_barrier=float(cat("min_barrier").min()))  # fmt: skip
     print(f"[{label}] " + ", ".join(f"{k}={v}" for k, v in block.items()), flush=True)
@@ -161,7 +153,7 @@ def commit() -> str:
     """The checkout's ``git describe --always --dirty`` (``"unknown"`` outside a git checkout)."""
     try:
         out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=10)  # fmt: skip
+                             capture_output=True, text=True, timeout=10, check=False)  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return out.stdout.strip() if out.returncode == 0 else "unknown"
