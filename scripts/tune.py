@@ -86,6 +86,8 @@ def parse(argv):
     p.add_argument("--grid", default="", help="comma-separated scalar alphas to evaluate on the held-out set")
     p.add_argument("--grid-c", type=float, default=None,
                    help="c of the grid's alphas (default the tuned c: the grid then differs from the tuned gains in alpha only)")
+    p.add_argument("--grid-only", action="store_true",
+                   help="no training: evaluate the --grid alphas at --grid-c on the held-out set, write grid.json and exit")
     p.add_argument("--out", default=None, help="output directory (default runs/tune, runs/tune/mlp for --gain mlp)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
@@ -104,6 +106,8 @@ def parse(argv):
         p.error(f"--grid: expected comma-separated floats, got {a.grid!r}")
     if any(not (math.isfinite(g) and g > 0) for g in grid):
         p.error(f"--grid: expected positive alphas, got {a.grid!r}")
+    if a.grid_only and (not grid or a.grid_c is None):
+        p.error("--grid-only: needs --grid and --grid-c")
     if a.out is None:
         a.out = "runs/tune" if a.gain == "scalar" else "runs/tune/mlp"
     if a.quick:
@@ -197,11 +201,12 @@ def table(paths: list[str]) -> str:
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for path in paths:
         saved = json.loads(Path(path).read_text())
-        blocks = [("before", saved["before"]), ("after", saved["after"])] + [("grid", g) for g in saved["grid"]]
+        blocks = [(k, saved[k]) for k in ("before", "after") if k in saved] + [("grid", g) for g in saved["grid"]]
         for name, b in blocks:
             alpha = f"{b['alpha']:.3g}" if b["alpha"] is not None else "MLP k(h)"
             steps = "-" if b["median_steps"] is None else f"{b['median_steps']:g}"
-            lines.append(f"| {saved['config']['gain']} run | {name} | {alpha} | {b['c']:.3g} | {pct(b, 'success')} | "
+            run = "grid only" if saved["config"].get("grid_only") else f"{saved['config']['gain']} run"
+            lines.append(f"| {run} | {name} | {alpha} | {b['c']:.3g} | {pct(b, 'success')} | "
                          f"{pct(b, 'collision')} | {pct(b, 'deadlock')} | {pct(b, 'timeout')} | {steps} |")  # fmt: skip
     return "\n".join(lines)
 
@@ -282,6 +287,18 @@ def main(argv=None) -> dict | None:
     train, held = scenes_of(a)
     w_cost, w_safety, w_progress = (float(v) for v in a.weights.split(","))
     episodes: list[dict] = []
+    command = ("python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv))).rstrip()
+    if a.grid_only:
+        grid = [held_out(a, held, f"grid alpha={g:g}", g, a.grid_c, episodes) for g in (float(v) for v in a.grid.split(",") if v.strip())]
+        with open(out / "grid_episodes.jsonl", "w", encoding="utf-8") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in episodes)
+        saved = {"schema": 1, "command": command, "grid": grid, "config": {k: v for k, v in vars(a).items() if k != "argv"},
+                 "heldout_fields": [a.heldout_base + s for s in range(a.heldout_fields)],
+                 "heldout_controller_seeds": [HELDOUT_CTRL_SEED + s for s in range(a.heldout_seeds)],
+                 "total_seconds": round(time.perf_counter() - t0, 1), "started": started, "commit": revision}  # fmt: skip
+        (out / "grid.json").write_text(json.dumps(saved, indent=2) + "\n")
+        print(f"wrote {out / 'grid.json'} ({saved['total_seconds']:.0f} s)")
+        return saved
 
     if a.gain == "scalar":
         ctrl = train.controller(num_samples=a.samples, horizon=a.horizon, alpha=a.alpha0, c=a.c0)
@@ -331,7 +348,7 @@ def main(argv=None) -> dict | None:
         fh.writelines(json.dumps(r) + "\n" for r in episodes)
     summary = {
         "schema": 1,
-        "command": ("python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv))).rstrip(),
+        "command": command,
         "before": before,
         "after": after,
         "grid": grid,
