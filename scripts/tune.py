@@ -23,7 +23,8 @@ below; the MLP run 21 minutes)::
 
     python scripts/tune.py --grid 0.5,1,2,5,10,20   # scalar alpha, c from alpha0 = 0.5, then a grid of alphas
     python scripts/tune.py --gain mlp               # the learned gain, same scenes, budget and held-out set
-    python scripts/tune.py --table runs/tune/summary.json runs/tune/mlp/summary.json   # docs/tuning.md's table
+    python scripts/tune.py --grid-only --grid 2,5,10 --grid-c 1.6452726125717163 --out runs/tune/grid_c1645
+    python scripts/tune.py --table runs/tune/summary.json runs/tune/mlp/summary.json runs/tune/grid_c1645/grid.json
     python scripts/tune.py --quick                  # smoke test, well under a minute
     python scripts/tune.py --bench-step             # time one tuning step, write BENCHMARKS.md's tune_step section
 

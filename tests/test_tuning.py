@@ -267,6 +267,12 @@ def test_tune_script_quick(tmp_path):
     rows = script["table"]([str(tmp_path / "summary.json")]).splitlines()[2:]
     assert [r.split("|")[2].strip() for r in rows] == ["before", "after"]
     assert rows[1].split("|")[3].strip() == f"{on_disk['after']['alpha']:.3g}"
+    # the grid alone, at a given c
+    only = script["main"](["--quick", "--grid-only", "--grid", "5", "--grid-c", "2.0", "--out", str(tmp_path / "grid")])
+    assert [(g["alpha"], g["c"], g["episodes"]) for g in only["grid"]] == [(5.0, 2.0, 2)]
+    assert json.loads((tmp_path / "grid" / "grid.json").read_text())["grid"] == only["grid"]
+    with pytest.raises(SystemExit):
+        script["main"](["--quick", "--grid-only", "--grid", "5"])  # no --grid-c
 
 
 def test_tune_bench_step_quick(tmp_path, capsys):
