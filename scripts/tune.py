@@ -17,13 +17,16 @@ gains), ``episodes.jsonl`` (one record per held-out episode) and ``summary.json`
 and ``grid`` blocks with alpha, c, success / collision / deadlock / timeout rates, Wilson 95% intervals and
 median steps; the configuration, the command, machine, versions and duration).
 
-The full runs (each about 25 to 40 minutes on 2 shared cores, one torch thread; the held-out grid adds about
-one minute per alpha)::
+The full runs (measured on 2 shared cores at load average 8 to 12, one torch thread: the scalar run 15
+minutes, 10 of them training; the held-out grid adds 1 to 3 minutes per alpha, 31 minutes with the grid
+below; the MLP run 21 minutes)::
 
-    python scripts/tune.py                      # scalar alpha, c from alpha0 = 0.5
-    python scripts/tune.py --gain mlp --grid 0.5,1,2,5,10,20
-    python scripts/tune.py --quick              # smoke test, well under a minute
-    python scripts/tune.py --bench-step         # time one tuning step, write BENCHMARKS.md's tune_step section
+    python scripts/tune.py --grid 0.5,1,2,5,10,20   # scalar alpha, c from alpha0 = 0.5, then a grid of alphas
+    python scripts/tune.py --gain mlp               # the learned gain, same scenes, budget and held-out set
+    python scripts/tune.py --grid-only --grid 2,5,10 --grid-c 1.6452726125717163 --out runs/tune/grid_c1645
+    python scripts/tune.py --table runs/tune/summary.json runs/tune/mlp/summary.json runs/tune/grid_c1645/grid.json
+    python scripts/tune.py --quick                  # smoke test, well under a minute
+    python scripts/tune.py --bench-step             # time one tuning step, write BENCHMARKS.md's tune_step section
 
 ``lambda_`` is not learned: it is a plain float option of the controllers, not a parameter (a learnable
 ``log_lambda`` belongs in the controller base class), and at the default ``lambda = 1`` the weights are
@@ -41,6 +44,7 @@ import os
 import platform
 import shlex
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -48,6 +52,7 @@ from pathlib import Path
 import torch
 
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.safe_distribution import chance_constant
 from torch_mppi_cbf.scenarios import Scenario
 from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit
@@ -80,15 +85,30 @@ def parse(argv):
                    help="first held-out field seed (e.g. 500 for a validation set)")
     p.add_argument("--heldout-seeds", type=int, default=2, help="controller seeds per held-out field")
     p.add_argument("--grid", default="", help="comma-separated scalar alphas to evaluate on the held-out set")
+    p.add_argument("--grid-c", type=float, default=None,
+                   help="c of the grid's alphas (default the tuned c: the grid then differs from the tuned gains in alpha only)")
+    p.add_argument("--grid-only", action="store_true",
+                   help="no training: evaluate the --grid alphas at --grid-c on the held-out set, write grid.json and exit")
     p.add_argument("--out", default=None, help="output directory (default runs/tune, runs/tune/mlp for --gain mlp)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
     p.add_argument("--bench-step", action="store_true", help="time one tuning step (E=16, H=20, K=64, T=20) and exit")
     p.add_argument("--bench-output", default="BENCHMARKS.md")
     p.add_argument("--replot", metavar="SUMMARY", help="redraw loss.png next to a summary.json from its history and exit")
+    p.add_argument("--table", metavar="SUMMARY", nargs="+", help="print the held-out results of summary.json files as a markdown table and exit")
     a = p.parse_args(argv)
     if not 0 < a.c_min <= a.c0:
         p.error(f"--c-min: expected 0 < c_min <= c0 = {a.c0:g}, got {a.c_min:g}")
+    if a.grid_c is not None and not (math.isfinite(a.grid_c) and a.grid_c > 0):
+        p.error(f"--grid-c: expected a finite c > 0, got {a.grid_c:g}")
+    try:
+        grid = [float(v) for v in a.grid.split(",") if v.strip()]
+    except ValueError:
+        p.error(f"--grid: expected comma-separated floats, got {a.grid!r}")
+    if any(not (math.isfinite(g) and g > 0) for g in grid):
+        p.error(f"--grid: expected positive alphas, got {a.grid!r}")
+    if a.grid_only and (not grid or a.grid_c is None):
+        p.error("--grid-only: needs --grid and --grid-c")
     if a.out is None:
         a.out = "runs/tune" if a.gain == "scalar" else "runs/tune/mlp"
     if a.quick:
@@ -106,15 +126,6 @@ def scenes_of(a) -> tuple[SceneBatch, SceneBatch]:
     if a.quick:
         train = [dataclasses.replace(s, max_steps=12) for s in train]
     return SceneBatch.from_scenarios(train), SceneBatch.from_scenarios(held)
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
-    """95% Wilson score interval of a rate ``k / n``."""
-    if n == 0:
-        return [math.nan, math.nan]
-    p, d = k / n, 1 + z * z / n
-    mid, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return [round(mid - half, 4), round(mid + half, 4)]
 
 
 def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> dict:
@@ -136,11 +147,21 @@ def held_out(a, held: SceneBatch, label: str, gain, c: float, records: list) -> 
     block = {"alpha": gain if isinstance(gain, float) else None, "gain": "scalar" if isinstance(gain, float) else "mlp", "c": c}
     for key, flag in (("success", success), ("collision", cat("collided")), ("deadlock", cat("deadlocked")), ("timeout", cat("timed_out"))):
         k = int(flag.sum())
-        block[f"{key}_rate"], block[f"{key}_ci95"] = k / n, wilson(k, n)
+        block[f"{key}_rate"], block[f"{key}_ci95"] = k / n, [round(v, 4) for v in wilson_interval(k, n)]
     block.update(episodes=n, median_steps=float(steps.double().median()) if steps.numel() else None,
                  min_barrier=float(cat("min_barrier").min()))  # fmt: skip
     print(f"[{label}] " + ", ".join(f"{k}={v}" for k, v in block.items()), flush=True)
     return block
+
+
+def commit() -> str:
+    """The checkout's ``git describe --always --dirty`` (``"unknown"`` outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=10, check=False)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
 def plot(records: list[dict], weights: dict[str, float], path: Path, gain: str, alpha0: float) -> None:
@@ -172,6 +193,23 @@ def plot(records: list[dict], weights: dict[str, float], path: Path, gain: str, 
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def table(paths: list[str]) -> str:
+    """The held-out blocks (before, after, grid) of ``summary.json`` files as one markdown table."""
+    pct = lambda b, key: f"{b[key + '_rate']:.2f} [{b[key + '_ci95'][0]:.2f}, {b[key + '_ci95'][1]:.2f}]"  # noqa: E731
+    lines = ["| run | gains | alpha | c | success [95% CI] | collision | deadlock | timeout | median steps |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for path in paths:
+        saved = json.loads(Path(path).read_text())
+        blocks = [(k, saved[k]) for k in ("before", "after") if k in saved] + [("grid", g) for g in saved["grid"]]
+        for name, b in blocks:
+            alpha = f"{b['alpha']:.3g}" if b["alpha"] is not None else "MLP k(h)"
+            steps = "-" if b["median_steps"] is None else f"{b['median_steps']:g}"
+            run = "grid only" if saved["config"].get("grid_only") else f"{saved['config']['gain']} run"
+            lines.append(f"| {run} | {name} | {alpha} | {b['c']:.3g} | {pct(b, 'success')} | "
+                         f"{pct(b, 'collision')} | {pct(b, 'deadlock')} | {pct(b, 'timeout')} | {steps} |")  # fmt: skip
+    return "\n".join(lines)
 
 
 def bench_step(a) -> None:
@@ -235,18 +273,33 @@ def main(argv=None) -> dict | None:
     if a.bench_step:
         bench_step(a)
         return None
+    if a.table:
+        print(table(a.table))
+        return None
     if a.replot:
         saved = json.loads(Path(a.replot).read_text())
         cfg = saved["config"]
         weights = dict(zip(("cost", "safety", "progress"), (float(v) for v in cfg["weights"].split(","))))
         plot(saved["history"], weights, Path(a.replot).parent / "loss.png", cfg["gain"], cfg["alpha0"])
         return saved
-    started, t0 = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
+    started, t0, revision = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter(), commit()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     train, held = scenes_of(a)
     w_cost, w_safety, w_progress = (float(v) for v in a.weights.split(","))
     episodes: list[dict] = []
+    command = ("python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv))).rstrip()
+    if a.grid_only:
+        grid = [held_out(a, held, f"grid alpha={g:g}", g, a.grid_c, episodes) for g in (float(v) for v in a.grid.split(",") if v.strip())]
+        with open(out / "grid_episodes.jsonl", "w", encoding="utf-8") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in episodes)
+        saved = {"schema": 1, "command": command, "grid": grid, "config": {k: v for k, v in vars(a).items() if k != "argv"},
+                 "heldout_fields": [a.heldout_base + s for s in range(a.heldout_fields)],
+                 "heldout_controller_seeds": [HELDOUT_CTRL_SEED + s for s in range(a.heldout_seeds)],
+                 "total_seconds": round(time.perf_counter() - t0, 1), "started": started, "commit": revision}  # fmt: skip
+        (out / "grid.json").write_text(json.dumps(saved, indent=2) + "\n")
+        print(f"wrote {out / 'grid.json'} ({saved['total_seconds']:.0f} s)")
+        return saved
 
     if a.gain == "scalar":
         ctrl = train.controller(num_samples=a.samples, horizon=a.horizon, alpha=a.alpha0, c=a.c0)
@@ -287,7 +340,8 @@ def main(argv=None) -> dict | None:
     writer.close()
     train_s = time.perf_counter() - t_fit
     after = held_out(a, held, "after", gain_now(), float(ctrl.c.detach()), episodes)
-    grid = [held_out(a, held, f"grid alpha={g:g}", g, a.c0, episodes) for g in (float(v) for v in a.grid.split(",") if v)]
+    grid_c = float(ctrl.c.detach()) if a.grid_c is None else a.grid_c
+    grid = [held_out(a, held, f"grid alpha={g:g}", g, grid_c, episodes) for g in (float(v) for v in a.grid.split(",") if v.strip())]
     plot(records, dict(cost=w_cost, safety=w_safety, progress=w_progress), out / "loss.png", a.gain, a.alpha0)
     if a.gain == "mlp":
         torch.save(net.state_dict(), out / "gain.pt")
@@ -295,7 +349,7 @@ def main(argv=None) -> dict | None:
         fh.writelines(json.dumps(r) + "\n" for r in episodes)
     summary = {
         "schema": 1,
-        "command": ("python scripts/tune.py " + " ".join(shlex.quote(v) for v in (sys.argv[1:] if argv is None else argv))).rstrip(),
+        "command": command,
         "before": before,
         "after": after,
         "grid": grid,
@@ -307,6 +361,7 @@ def main(argv=None) -> dict | None:
         "train_seconds": round(train_s, 1),
         "total_seconds": round(time.perf_counter() - t0, 1),
         "started": started,
+        "commit": revision,
         "machine": f"{platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}",
         "versions": {"python": platform.python_version(), "torch": torch.__version__},
         "history": records,
