@@ -169,13 +169,21 @@ def test_void_rows_of_an_unknown_model_warn_once():
 def test_hocbf_controllers_keep_the_double_integrator_out_of_the_obstacle(name):
     """Heading at v = 1.5 straight at an obstacle 0.8 m ahead (braking distance 0.56 m at |a| <= 2, and
     psi_1(x_0) = 2 d.v + alpha_1 h > 0 with alpha_1 = 4): MPPI-CBF and the shield with the high-order
-    condition stay outside (h >= 0) for 30 steps; the first-order condition could not even be constructed."""
+    condition stay outside (h >= 0) for 30 steps, where coasting enters the obstacle; the first-order condition
+    could not even be constructed. Horizon 4: safety comes from the condition at every step, not from the
+    look-ahead (and each horizon step of MPPI-CBF is a solve of K programs with active limit rows)."""
     sc = Scenario(start=(0.0, 0.0, 0.0, 0.0), goal=(3.0, 0.0), obstacles=[(1.2, 0.0, 0.4)], model=name,
                   u_min=[-2.0, -2.0], u_max=[2.0, 2.0])
     dyn = sc.dynamics()
     x0 = torch.tensor([0.0, 0.0, 1.5, 0.0] if name == "double-integrator" else [0.0, 0.0, 0.0, 1.5])
+    coast = x0.clone()
+    for _ in range(30):
+        coast = dyn.step(coast, torch.zeros(2))
+        if float(sc.min_barrier(coast[:2])) < 0:
+            break
+    assert float(sc.min_barrier(coast[:2])) < 0  # without control the robot hits the obstacle within 30 steps
     for cls in (MPPICBF, ShieldedMPPI):
-        ctrl = cls(dyn, sc.cost(), sc.barrier(), num_samples=32, horizon=8, seed=0, condition="hocbf",
+        ctrl = cls(dyn, sc.cost(), sc.barrier(), num_samples=32, horizon=4, seed=0, condition="hocbf",
                    u_min=sc.u_min, u_max=sc.u_max, noise_sigma=0.25 * torch.eye(2), alpha=4.0, alpha2=4.0)
         x, hmin = x0.clone(), math.inf
         for _ in range(30):
@@ -213,3 +221,52 @@ def test_scenario_dynamics_and_limits_fields(tmp_path):
     plant = di.plant(seed=0)
     x = plant.step(torch.zeros(4, dtype=D), torch.tensor([5.0, -5.0], dtype=D))  # saturates at +-2
     torch.testing.assert_close(x, torch.tensor([0.0, 0.0, 0.1, -0.1], dtype=D))
+
+
+def _load_bench():
+    import importlib.util
+    import pathlib
+    import sys
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "bench_models.py"
+    spec = importlib.util.spec_from_file_location("bench_models", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_models"] = module  # dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_models_quick_table_matches_its_records(tmp_path):
+    """scripts/bench_models.py --quick end to end: the modes its docstring states, every (model, scene,
+    controller) row against the raw records, the scenes' models and limits, --collect reproducing the table."""
+    from torch_mppi_cbf.experiments import load_records, wilson_interval
+    from torch_mppi_cbf.experiments.tables import parse_markdown_tables
+
+    bm = _load_bench()
+    for mode in bm.MODES.values():
+        assert f"* {mode.describe()}\n" in bm.__doc__
+    threads = torch.get_num_threads()
+    try:
+        assert bm.main(["--quick", "--out", str(tmp_path / "q"), "--quiet"]) == 0
+        assert bm.main(["--quick", "--collect", str(tmp_path / "q" / "episodes.jsonl"), "--out", str(tmp_path / "c")]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    records = load_records(tmp_path / "q" / "episodes.jsonl")
+    quick = bm.MODES["quick"]
+    assert len(records) == len(bm.MODELS) * len(bm.SCENES) * len(quick.controllers) * quick.seeds
+    assert all(r.error is None and r.steps <= 4 for r in records)
+    table = parse_markdown_tables((tmp_path / "q" / "tables.md").read_text())[0]
+    assert tuple(table[0]) == bm.HEADER and len(table) == 1 + len(records) // quick.seeds
+    for row in table[1:]:
+        recs = [r for r in records if (r.scene["params"]["dynamics"], r.scene["name"], r.config["name"]) == tuple(row[:3])]
+        k, n = sum(r.outcome == "success" for r in recs), len(recs)
+        lo, hi = wilson_interval(k, n)
+        assert n == quick.seeds and row[3] == f"{k / n:.2f} [{lo:.2f}, {hi:.2f}] {k}/{n}"
+        assert row[4].endswith(f"{sum(r.collided for r in recs)}/{n}")
+    sc = bm.MODES["quick"].cases("double-integrator", "narrow")[0][0].scenario()
+    assert sc.model[0] == "double-integrator" and sc.u_min == (-2.0, -2.0) and sc.u_max == (2.0, 2.0)
+    assert sc.obstacles == Scenario.builtin("narrow").obstacles
+    # the table of --collect is the table of the run
+    collected = parse_markdown_tables((tmp_path / "c" / "tables.md").read_text())[0]
+    assert [r[:8] for r in collected] == [r[:8] for r in table]
+    assert bm.main(["--quick", "--seeds", "0"]) == 2

@@ -18,6 +18,10 @@ from .controllers import (
 from .costs import CollisionPenalty as CollisionPenalty, GoalCost as GoalCost
 from .dynamics import (
     ControlAffineDynamics as ControlAffineDynamics,
+    DoubleIntegrator2D as DoubleIntegrator2D,
+    DynamicUnicycle as DynamicUnicycle,
+    FunctionDynamics as FunctionDynamics,
+    KinematicBicycle as KinematicBicycle,
     SingleIntegrator2D as SingleIntegrator2D,
     Unicycle as Unicycle,
 )

@@ -353,7 +353,7 @@ class SceneBatch:
         ValueError: an empty list or scenes that do not share those fields.
     """
 
-    SHARED = ("goal", "v_des", "dt", "goal_tolerance")
+    SHARED = ("goal", "v_des", "dt", "goal_tolerance", "model", "u_min", "u_max")
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         if not scenarios:
@@ -365,6 +365,7 @@ class SceneBatch:
                     raise ValueError(f"scenarios[{i}]: {name} {getattr(sc, name)!r} differs from scenarios[0]'s "
                                      f"{getattr(first, name)!r}; a batch shares one cost and one model")
         self.scenarios = list(scenarios)
+        self.u_min, self.u_max = first.u_min, first.u_max  # the batch's action limits (build_controller reads them)
 
     def __len__(self) -> int:
         return len(self.scenarios)
@@ -478,6 +479,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
     goal = scenarios[0].goal_tensor()
     tol = scenarios[0].goal_tolerance
     dyn = plants[0].dynamics
+    lo, hi = (plants[0].u_min, plants[0].u_max) if plants[0].limited else (None, None)
     x = torch.stack([sc.start_tensor() for sc in scenarios])  # (E, n) float64
     m = dyn.control_dim
     dist = goal_distance(x, goal)
@@ -508,6 +510,8 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
         ok_u = torch.isfinite(u).all(-1)
         w = torch.stack([p.noise((), u[e]) for e, p in enumerate(plants)])
         u_ok = torch.where(ok_u[:, None], u, 0.0)
+        if lo is not None:  # the actuator saturates, as Plant.step (the controllers' actions respect the limits)
+            u_ok = torch.minimum(torch.maximum(u_ok, lo), hi)
         x_new = dyn.step(x, u_ok + w).detach().to("cpu", torch.float64)
         if diagnose:
             steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, u_ok, held, sigma))

@@ -41,6 +41,11 @@ SCENES: dict[str, Callable[..., Scenario]] = {
 }
 """Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``."""
 
+MODEL_PARAMS = ("dynamics", "u_min", "u_max")
+"""Scene parameters every factory accepts: the robot model and its action limits
+(:meth:`~torch_mppi_cbf.scenarios.Scenario.with_dynamics`), e.g. ``Scene("narrow", dynamics="double-integrator",
+u_min=(-2, -2), u_max=(2, 2))``."""
+
 OPTION_KEYS = {"disturbance_sigma": "dsig-", "collision_penalty": "penalty"}
 """Short names of options in configuration keys (``_dsig-plant``: the true disturbance is known)."""
 
@@ -113,8 +118,15 @@ class Scene:
         return self.name + "".join(f"-{k}{_text(v)}" for k, v in self.params)
 
     def scenario(self) -> Scenario:
-        """The :class:`~torch_mppi_cbf.scenarios.Scenario` (built afresh: scenes are cheap)."""
-        return SCENES[self.name](**dict(self.params))
+        """The :class:`~torch_mppi_cbf.scenarios.Scenario` (built afresh: scenes are cheap), for the model
+        and limits of :data:`MODEL_PARAMS` when given."""
+        params = dict(self.params)
+        model = {k: params.pop(k) for k in MODEL_PARAMS if k in params}
+        scenario = SCENES[self.name](**params)
+        if not model:
+            return scenario
+        limits = {k: list(v) if isinstance(v, tuple) else v for k, v in model.items() if k != "dynamics"}
+        return scenario.with_dynamics(model.get("dynamics", scenario.model), **limits)
 
     def as_dict(self) -> dict[str, Any]:
         return {"name": self.name, "params": dict(self.params), "key": self.key}

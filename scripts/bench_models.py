@@ -1,0 +1,275 @@
+#!/usr/bin/env python
+r"""Robots of relative degree two under the high-order CBF: the table of docs/models.md (issue #11, item 6).
+
+    python scripts/bench_models.py                  # the full table (see docs/models.md for its duration)
+    python scripts/bench_models.py --quick          # K = 8, T = 5, 2 seeds, 4 steps: seconds (the test runs it)
+    python scripts/bench_models.py --first-seed 100 --seeds 5 --variant mppi-cbf:alpha=2,alpha2=2
+                                                    # exploration on a validation set (seeds / fields >= 100)
+    python scripts/bench_models.py --update-docs    # also write the table into docs/models.md
+    python scripts/bench_models.py --collect a/episodes.jsonl,b/episodes.jsonl --update-docs
+                                                    # the table from runs made side by side (no new episodes)
+
+**Models** (:data:`MODELS`): the dynamic unicycle ``(x, y, theta, v)``, control ``(a, omega)``, ``|a|, |omega|
+<= 2``, and the planar double integrator ``(x, y, v_x, v_y)``, control ``(a_x, a_y)``, ``|a_x|, |a_y| <= 2``,
+both starting at rest. **Scenes**: ``single`` and ``narrow`` (gap 0.2 m) with seeds ``s0 .. s0 + N - 1``,
+and the cluttered fields ``s0 .. s0 + N - 1`` (:func:`torch_mppi_cbf.experiments.fields.cluttered_field`),
+field ``i`` with seed ``i``. **Controllers** (:data:`CONFIGS`, K = 100, T = 20, noise std 0.5 per channel):
+MPPI with the indicator penalty (clamping its samples and action to the limits), the CBF shield and
+MPPI-CBF, both with ``condition="hocbf"`` (alpha = alpha2 = 5) and the limits as rows of their program.
+``--variant NAME:key=value,...`` adds a configuration (e.g. other gains). The program's limit rows make
+MPPI-CBF's solves go to the interior point at nearly every horizon step (two or more active non-parallel
+rows), too slow for the full table on 2 cores: the full run has MPPI-CBF with the limits as the plant's
+saturation only (``mppi-cbf``), and ``--controllers ...,mppi-cbf-rows`` adds the limit-row configuration.
+
+**Episodes** stop at the goal, the first collision, a deadlock (less than 0.25 m of progress over 40
+steps) or the step limit; the N episodes of a configuration and scene kind run as the environments of
+one batched controller (:func:`~torch_mppi_cbf.experiments.episodes.run_batch`), so **ms/step** is the
+time of one control step of that batch (E = N robots), not one robot's latency.
+
+Modes (the test asserts that these lines match the code):
+
+* full: K 100, T 20; seeds 10 from 0; step limit: the scenario's; controllers mppi, shield, mppi-cbf
+* --quick: K 8, T 5; seeds 2 from 0; step limit: 4; controllers mppi, shield, mppi-cbf
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import torch
+
+from torch_mppi_cbf.experiments import ControllerConfig, Episode, Rules, Scene, run_sweep, summarize
+from torch_mppi_cbf.experiments.engine import script_main
+from torch_mppi_cbf.experiments.records import json_safe, load_records, provenance
+from torch_mppi_cbf.experiments.stats import group
+from torch_mppi_cbf.experiments.tables import markdown_table, num, rate_cell, replace_section, steps_cell
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RULES = Rules(stop_on_collision=True, stop_on_stall=True, stall_window=40, stall_progress=0.25)
+LIMIT = 2.0
+MODELS = {"dynamic-unicycle": "|a|, |omega| <= 2", "double-integrator": "|a_x|, |a_y| <= 2"}
+"""The models and their limits (``u_min = -2``, ``u_max = 2`` on both channels)."""
+SCENES = ("single", "narrow", "field")
+NOISE_STD = 0.5
+HOCBF = {"condition": "hocbf"}
+CONFIGS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "mppi": ("mppi", {}, "MPPI (penalty)"),
+    "shield": ("shield", HOCBF, "shield (hocbf)"),
+    "mppi-cbf": ("mppi-cbf", {**HOCBF, "u_min": None, "u_max": None}, "MPPI-CBF (hocbf, limits by saturation)"),
+    "mppi-cbf-rows": ("mppi-cbf", HOCBF, "MPPI-CBF (hocbf, limit rows)"),
+}
+"""Name -> (runner controller, options beside K, T and the noise, label). The limits come from the scene:
+``mppi-cbf`` drops them from its program (the plant still saturates), ``mppi-cbf-rows`` has them as rows
+(too slow for the full run on 2 cores: docs/models.md)."""
+MARKERS = ("<!-- models:start -->", "<!-- models:end -->")
+HEADER = ("model", "scene", "controller", "success", "collision", "deadlock", "timeout", "steps (success)",
+          "ms/step (batch)", "min clearance (m)")
+
+
+@dataclass(frozen=True)
+class Mode:
+    """What a run covers."""
+
+    name: str
+    samples: int
+    horizon: int
+    seeds: int
+    first_seed: int = 0
+    max_steps: int | None = None
+    controllers: tuple[str, ...] = ("mppi", "shield", "mppi-cbf")
+    scenes: tuple[str, ...] = SCENES
+    models: tuple[str, ...] = tuple(MODELS)
+    extra: tuple[tuple[str, tuple], ...] = ()
+
+    def describe(self) -> str:
+        label = "full" if self.name == "full" else f"--{self.name}"
+        text = (f"{label}: K {self.samples}, T {self.horizon}; seeds {self.seeds} from {self.first_seed}; step limit: "
+                f"{'the scenario' + chr(39) + 's' if self.max_steps is None else self.max_steps}; controllers "
+                + ", ".join(self.controllers))
+        for ctrl, opts in self.extra:
+            text += f"; variant {ctrl}: " + ", ".join(f"{k}={v}" for k, v in opts)
+        if self.models != tuple(MODELS):
+            text += "; models " + ", ".join(self.models)
+        if self.scenes != SCENES:
+            text += "; scenes " + ", ".join(self.scenes)
+        return text
+
+    def configs(self) -> list[ControllerConfig]:
+        noise = ((NOISE_STD**2, 0.0), (0.0, NOISE_STD**2))
+        def config(name: str, extra: tuple = ()) -> ControllerConfig:
+            ctrl, opts, label = CONFIGS[name]
+            label += "".join(f", {k}={v:g}" if isinstance(v, float) else f", {k}={v}" for k, v in extra)
+            return ControllerConfig(ctrl, self.samples, self.horizon, options={"noise_sigma": noise, **opts, **dict(extra)},
+                                    label=label)
+
+        return [config(c) for c in self.controllers] + [config(c, o) for c, o in self.extra]
+
+    def cases(self, model: str, kind: str) -> list[tuple[Scene, int]]:
+        lim = dict(dynamics=model, u_min=(-LIMIT, -LIMIT), u_max=(LIMIT, LIMIT))
+        seeds = range(self.first_seed, self.first_seed + self.seeds)
+        if kind == "field":
+            return [(Scene("field", seed=i, **lim), i) for i in seeds]
+        return [(Scene(kind, **lim), i) for i in seeds]
+
+    def episodes(self) -> list[Episode]:
+        """Model-, then scene-, then configuration-major: the N episodes of a (model, scene, configuration)
+        are consecutive, so batches of N hold one scene kind (one goal)."""
+        return [Episode(scene, cfg, seed, 0.0, self.max_steps) for model in self.models for kind in self.scenes
+                for cfg in self.configs() for scene, seed in self.cases(model, kind)]
+
+
+MODES = {"full": Mode("full", 100, 20, 10),
+         "quick": Mode("quick", 8, 5, 2, max_steps=4)}
+
+
+def parse_variant(text: str) -> tuple[str, tuple]:
+    """``"mppi-cbf:alpha=2,alpha2=2"`` -> ``("mppi-cbf", (("alpha", 2.0), ("alpha2", 2.0)))``.
+
+    Raises:
+        ValueError: naming ``--variant``, for an unknown controller or a malformed option.
+    """
+    name, _, opts = text.partition(":")
+    if name not in CONFIGS or not opts:
+        raise ValueError(f"--variant: expected CONTROLLER:key=value,... with a controller of {set(CONFIGS)}, got {text!r}")
+    pairs = []
+    for item in opts.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--variant: expected key=value, got {item!r} in {text!r}")
+        try:
+            pairs.append((key, float(value)))
+        except ValueError:
+            pairs.append((key, value))
+    return name, tuple(pairs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="the reduced mode (see the module docstring)")
+    p.add_argument("--seeds", type=int, help="seeds (and fields) per configuration")
+    p.add_argument("--first-seed", type=int, help="first seed / field (exploration: use a set disjoint from 0..9)")
+    p.add_argument("--max-steps", type=int, help="step limit (default: the scenario's)")
+    p.add_argument("--controllers", help="comma-separated subset of " + ",".join(CONFIGS))
+    p.add_argument("--models", help="comma-separated subset of " + ",".join(MODELS))
+    p.add_argument("--scenes", help="comma-separated subset of " + ",".join(SCENES))
+    p.add_argument("--variant", action="append", default=[], help="CONTROLLER:key=value,... an extra configuration")
+    p.add_argument("--out", default=os.path.join(ROOT, "runs", "models"), help="output folder")
+    p.add_argument("--resume", action="store_true", help="reuse the episodes of --out")
+    p.add_argument("--collect", help="comma-separated episodes.jsonl files: the table from their records, no run")
+    p.add_argument("--update-docs", action="store_true", help="write the table into docs/models.md")
+    p.add_argument("--docs", default=os.path.join(ROOT, "docs", "models.md"), help=argparse.SUPPRESS)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _mode(args: argparse.Namespace) -> Mode:
+    mode = MODES["quick" if args.quick else "full"]
+    changes: dict[str, Any] = {}
+    for name, low in (("seeds", 1), ("first_seed", 0), ("max_steps", 1)):
+        value = getattr(args, name)
+        if value is not None:
+            if value < low:
+                raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= {low}, got {value}")
+            changes[name] = value
+    if args.controllers is not None:
+        names = tuple(args.controllers.split(","))
+        unknown = sorted(set(names) - set(CONFIGS))
+        if unknown:
+            raise ValueError(f"--controllers: must be among {set(CONFIGS)}, got {unknown}")
+        changes["controllers"] = names
+    for name, valid in (("scenes", SCENES), ("models", tuple(MODELS))):
+        if getattr(args, name) is not None:
+            names = tuple(getattr(args, name).split(","))
+            unknown = sorted(set(names) - set(valid))
+            if unknown:
+                raise ValueError(f"--{name}: must be among {set(valid)}, got {unknown}")
+            changes[name] = names
+    if args.variant:
+        changes["extra"] = tuple(parse_variant(v) for v in args.variant)
+    return dataclasses.replace(mode, **changes)
+
+
+def table(records: Sequence) -> tuple[str, dict]:
+    """The Markdown table (a row per model, scene kind and configuration) and its statistics."""
+    stats = {k: summarize(v) for k, v in group(records, lambda r: (r.scene["params"]["dynamics"], r.scene["name"],
+                                                                   r.config["name"])).items()}
+    rows = [[model, kind, name, rate_cell(s["success"]), rate_cell(s["collision"]), rate_cell(s["deadlock"]),
+             rate_cell(s["timeout"]), steps_cell(s), num(s["ms_per_step"], ".0f"), num(s["min_clearance_worst"], ".3f")]
+            for (model, kind, name), s in stats.items()]
+    return markdown_table(HEADER, rows), stats
+
+
+def run(args: argparse.Namespace) -> int:
+    mode = _mode(args)
+    torch.set_num_threads(1)
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    episodes = mode.episodes()
+    command = " ".join(["python scripts/bench_models.py"] + _argv(args))
+    if args.collect:
+        # The table from finished runs (e.g. one per controller subset, run side by side): no new episodes.
+        found = {r.ident: r for path in args.collect.split(",") for r in load_records(path) if r.error is None}
+        records = [found[ep.ident] for ep in episodes if ep.ident in found]
+        if not records:
+            raise ValueError(f"--collect: no records of this mode's episodes in {args.collect!r}")
+        prov, errors = provenance(command), 0
+        timing = (f"collected from {len(records)} of the {len(episodes)} episodes in {args.collect}, run side by side "
+                  f"on {prov['machine']['platform']}")
+        missing = sorted({(dict(ep.scene.params)["dynamics"], ep.scene.name, ep.config.base_name) for ep in episodes
+                          if ep.ident not in found})
+    else:
+        res = run_sweep(episodes, os.path.join(out, "episodes.jsonl"), rules=RULES, loop="batch",
+                        batch_size=mode.seeds, resume=args.resume, progress=not args.quiet, command=command)
+        records, prov, errors, missing = res.of(episodes), res.provenance, res.errors, []
+        timing = (f"{prov['start_time']} to {prov.get('end_time', '?')}, {res.duration_s / 60:.1f} min on "
+                  f"{prov['machine']['platform']}")
+    text, stats = table(records)
+    meta = (f"Measured with `{command}` ({mode.describe()}; {len(records)} episodes), {timing}, "
+            f"{prov['machine']['cpus']} CPUs shared with other jobs, one torch thread; versions: "
+            + ", ".join(f"{k} {v}" for k, v in prov["versions"].items()) + ". " + RULES.describe()
+            + ". Rates with Wilson 95 % intervals and counts; steps: median [IQR] over successful episodes; ms/step: "
+            f"median over the configuration's episodes of the mean time of a control step of their batch "
+            f"(E = {mode.seeds} robots in one controller); min clearance: the worst over the episodes.")
+    if missing:
+        meta += " Not reached in the time available: " + "; ".join(" / ".join(m) for m in missing) + "."
+    body = meta + "\n\n" + text + "\n"
+    with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as fh:
+        fh.write("# Robot models under the high-order CBF\n\n" + body)
+    with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as fh:
+        json.dump(json_safe({"mode": dataclasses.asdict(mode), "describe": mode.describe(), "provenance": prov,
+                             "missing": missing, "stats": {"|".join(k): s for k, s in stats.items()}}),
+                  fh, indent=1, allow_nan=False)
+        fh.write("\n")
+    if args.update_docs:
+        replace_section(args.docs, *MARKERS, body, name="--update-docs")
+    print(body)
+    if errors:
+        print(f"error: {errors} episode(s) raised an exception (see {out}/episodes.jsonl)", file=sys.stderr)
+    return 1 if errors else 0
+
+
+def _argv(args: argparse.Namespace) -> list[str]:
+    """The arguments of this run that change what it measures (for the table's command line)."""
+    out = ["--quick"] if args.quick else []
+    for name in ("seeds", "first_seed", "max_steps", "controllers", "models", "scenes"):
+        v = getattr(args, name)
+        if v is not None:
+            out += [f"--{name.replace('_', '-')}", str(v)]
+    for v in args.variant:
+        out += ["--variant", v]
+    return out + (["--collect", args.collect] if args.collect else [])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns 0, 1 (an episode raised), 2 (invalid argument) or 130 (interrupted)."""
+    return script_main(build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
