@@ -135,18 +135,17 @@ def parse_variant(text: str) -> tuple[str, tuple]:
         ValueError: naming ``--variant``, for an unknown controller or a malformed option.
     """
     name, _, opts = text.partition(":")
-    if name not in CONFIGS or not opts:
-        raise ValueError(f"--variant: expected CONTROLLER:key=value,... with a controller of {set(CONFIGS)}, got {text!r}")
-    pairs = []
-    for item in opts.split(","):
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ValueError(f"--variant: expected key=value, got {item!r} in {text!r}")
-        try:
-            pairs.append((key, float(value)))
-        except ValueError:
-            pairs.append((key, value))
-    return name, tuple(pairs)
+    items = [item.partition("=") for item in opts.split(",")] if opts else []
+    if name not in CONFIGS or not items or any(not k or not eq for k, eq, _ in items):
+        raise ValueError(f"--variant: expected NAME:key=value,... with a name of {set(CONFIGS)}, got {text!r}")
+    return name, tuple((k, _number_or_text(v)) for k, _, v in items)
+
+
+def _number_or_text(value: str) -> float | str:
+    try:
+        return float(value)
+    except ValueError:
+        return value  # e.g. form=paper
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,13 +176,7 @@ def _mode(args: argparse.Namespace) -> Mode:
             if value < low:
                 raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= {low}, got {value}")
             changes[name] = value
-    if args.controllers is not None:
-        names = tuple(args.controllers.split(","))
-        unknown = sorted(set(names) - set(CONFIGS))
-        if unknown:
-            raise ValueError(f"--controllers: must be among {set(CONFIGS)}, got {unknown}")
-        changes["controllers"] = names
-    for name, valid in (("scenes", SCENES), ("models", tuple(MODELS))):
+    for name, valid in (("controllers", tuple(CONFIGS)), ("scenes", SCENES), ("models", tuple(MODELS))):
         if getattr(args, name) is not None:
             names = tuple(getattr(args, name).split(","))
             unknown = sorted(set(names) - set(valid))

@@ -236,7 +236,7 @@ def _load_bench():
     return module
 
 
-def test_bench_models_quick_table_matches_its_records(tmp_path):
+def test_bench_models_quick_table_matches_its_records(tmp_path, capsys):
     """scripts/bench_models.py --quick end to end: the modes its docstring states, every (model, scene,
     controller) row against the raw records, the scenes' models and limits, --collect reproducing the table."""
     from torch_mppi_cbf.experiments import load_records, wilson_interval
@@ -270,3 +270,8 @@ def test_bench_models_quick_table_matches_its_records(tmp_path):
     collected = parse_markdown_tables((tmp_path / "c" / "tables.md").read_text())[0]
     assert [r[:8] for r in collected] == [r[:8] for r in table]
     assert bm.main(["--quick", "--seeds", "0"]) == 2
+    assert bm.main(["--quick", "--controllers", "pid"]) == 2
+    assert "error: --controllers: must be among" in capsys.readouterr().err
+    assert bm.parse_variant("mppi-cbf:alpha=2,form=paper") == ("mppi-cbf", (("alpha", 2.0), ("form", "paper")))
+    with pytest.raises(ValueError, match="--variant: expected NAME:key=value"):
+        bm.parse_variant("mppi-cbf:alpha")
