@@ -137,10 +137,13 @@ class Mode:
     controllers: tuple[str, ...] | None = None
     extra: tuple[tuple[str, tuple], ...] = ()
     variants: bool = True
+    skip: tuple[str, ...] = ()
 
     def configs(self, samples: int) -> list[ControllerConfig]:
-        """:func:`configs` of this mode's controllers and extra variants."""
-        return configs(samples, self.controllers, self.extra, self.variants)
+        """:func:`configs` of this mode's controllers and extra variants, less those named in ``skip``
+        (``--skip``, by table name, e.g. ``MPPI-CBF (paper)``)."""
+        return [c for c in configs(samples, self.controllers, self.extra, self.variants) if c.name not in self.skip
+                and c.base_name not in self.skip]
 
     def cases(self, count: int) -> list:
         """``count`` fields from ``first_field`` (field ``i`` with seed ``i``)."""
@@ -157,6 +160,8 @@ class Mode:
             known += f"; controllers {', '.join(self.controllers)}"
         if not self.variants:
             known += "; no default variants"
+        if self.skip:
+            known += "; without " + ", ".join(self.skip)
         for ctrl, opts in self.extra:
             known += f"; variant {ctrl}: " + ", ".join(f"{k}={v}" for k, v in opts)
         return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {braces(self.samples)} (core "
@@ -227,6 +232,12 @@ def _mode(args: argparse.Namespace) -> Mode:
         changes["extra"] = tuple(parse_variant(v) for v in args.variant)
     if args.no_variants:
         changes["variants"] = False
+    if args.skip:
+        names = {n for k in mode.samples for c in mode.configs(k) for n in (c.name, c.base_name)}
+        unknown = sorted(set(args.skip) - names)
+        if unknown:
+            raise ValueError(f"--skip: expected configuration names of the grid ({sorted(names)}), got {unknown}")
+        changes["skip"] = tuple(args.skip)
     if args.samples is not None:
         changes["samples"] = changes["core_samples"] = _ints(args.samples)
     if args.core_samples is not None:
@@ -459,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", action="append", default=[], metavar="CONTROLLER:key=value,...",
                    help="an extra variant, e.g. mppi-cbf:condition=discrete,gamma=0.3 (repeatable)")
     p.add_argument("--no-variants", action="store_true", help="leave out the default VARIANTS (MPPI T = 40, ...)")
+    p.add_argument("--skip", action="append", default=[], metavar="NAME",
+                   help="leave out a configuration by its table name, e.g. 'MPPI-CBF (paper)' or 'MPPI, T=40' "
+                   "(repeatable)")
     p.add_argument("--batch-size", type=int, default=100, help="environments per batched controller (default 100)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--executor", default="local", choices=EXECUTORS)

@@ -47,8 +47,10 @@ each row over the seeds 0..S-1:
   none), minimum barrier value ``min_t min_j h_j(x_t)`` (worst and median over seeds), fraction of safe
   samples (mean over control steps and seeds), ms per control step (median over seeds of the episode mean).
 * Table 2 (sample efficiency, the paper's central claim): narrow passage, N in {10, 20, 50, 100, 200, 500},
-  MPPI (T = 20 and T = 40), the shield (T = 20), MPPI-CBF gaussian and paper (T = 20).
-* Table 3: gap of the narrow passage in {0.1, 0.2, 0.4}, N = 50, the same five configurations.
+  MPPI (T = 20 and T = 40), the shield (T = 20), MPPI-CBF gaussian and paper (T = 20), and (not in the
+  paper) MPPI over CBF-filtered rollouts (``filtered``, :class:`~torch_mppi_cbf.controllers.filtered.FilteredMPPI`,
+  T = 20).
+* Table 3: gap of the narrow passage in {0.1, 0.2, 0.4}, N = 50, the same six configurations.
 
 Also ``OUT/summary.json`` (all table data, machine-readable), ``OUT/episodes.jsonl`` (one
 :class:`~torch_mppi_cbf.experiments.records.EpisodeRecord` per episode with the run's provenance, the
@@ -69,7 +71,7 @@ Modes (the test asserts that these lines match the code):
 * --quick: seeds 0..1; single N {50, 10}; samples figure N 50; narrow figures N {10, 50}; efficiency N {10, 50}; gaps {0.1, 0.2, 0.4} at N 50; max_steps 60
 * --smoke: seeds 0..0; single N {10}; samples figure N 10; narrow figures N {10}; efficiency N {10}; gaps {0.1, 0.2, 0.4} at N 10; max_steps 12
 
-The full run is 1920 episodes (960 per plant). It prints an estimate of its duration at the start (from
+The full run is 2240 episodes (1120 per plant). It prints an estimate of its duration at the start (from
 timing one episode per controller type) and the measured duration at the end; see docs/results.md for
 the measured durations.
 """
@@ -116,11 +118,15 @@ def setup(scenario: str, gap: float | None, controller: str, form: str, samples:
     return Setup(scene, ControllerConfig(controller, samples, horizon, form), disturbance)
 
 
-def five_controllers(scenario: str, gap: float | None, samples: int, d: float) -> list[Setup]:
-    """Table 2/3's configurations: MPPI T=20 and T=40, the shield, MPPI-CBF gaussian and paper (T=20)."""
-    return [setup(scenario, gap, c, f, samples, t, d) for c, f, t in (
-        ("mppi", "gaussian", 20), ("mppi", "gaussian", 40), ("shield", "gaussian", 20),
-        ("mppi-cbf", "gaussian", 20), ("mppi-cbf", "paper", 20))]
+COMPARED = (("mppi", "gaussian", 20), ("mppi", "gaussian", 40), ("shield", "gaussian", 20),
+            ("mppi-cbf", "gaussian", 20), ("mppi-cbf", "paper", 20), ("filtered", "gaussian", 20))
+"""Table 2/3's ``(controller, form, T)``: the paper's five, and MPPI over CBF-filtered rollouts (not in the paper)."""
+
+
+def compared_controllers(scenario: str, gap: float | None, samples: int, d: float) -> list[Setup]:
+    """Table 2/3's configurations (:data:`COMPARED`): MPPI T=20 and T=40, the shield, MPPI-CBF gaussian and
+    paper, the filtered rollouts (T=20)."""
+    return [setup(scenario, gap, c, f, samples, t, d) for c, f, t in COMPARED]
 
 
 def _gap(s: Setup) -> float | None:
@@ -188,12 +194,12 @@ class Plan:
         return single["mppi-cbf"] + single["mppi"] + self.narrow_setups(d)
 
     def table_efficiency(self, d: float = 0.0) -> list[Setup]:
-        """Table 2: narrow passage, five configurations x N."""
-        return [s for n in self.efficiency_samples for s in five_controllers("narrow", NARROW_GAP, n, d)]
+        """Table 2: narrow passage, the six configurations of :data:`COMPARED` x N."""
+        return [s for n in self.efficiency_samples for s in compared_controllers("narrow", NARROW_GAP, n, d)]
 
     def table_gap(self, d: float = 0.0) -> list[Setup]:
-        """Table 3: five configurations x gap at N = gap_samples."""
-        return [s for g in self.gaps for s in five_controllers("narrow", g, self.gap_samples, d)]
+        """Table 3: the six configurations x gap at N = gap_samples."""
+        return [s for g in self.gaps for s in compared_controllers("narrow", g, self.gap_samples, d)]
 
     def all_setups(self, disturbances: Sequence[float] = (0.0,)) -> list[Setup]:
         """Every distinct setup, in first-use order."""
@@ -259,7 +265,7 @@ def _pivot(plan: Plan, stats: dict[str, dict[str, Any]], d: float, samples: Sequ
     """Table 2's pivot: success / collision per configuration (rows) and N (columns)."""
     eff = plan.table_efficiency(d)
     rows = []
-    for proto in five_controllers("narrow", NARROW_GAP, plan.efficiency_samples[0], d):
+    for proto in compared_controllers("narrow", NARROW_GAP, plan.efficiency_samples[0], d):
         c = proto.config
         seeds = stats[proto.key]["seeds"]
         row = [c.controller, "-" if c.controller == "mppi" else c.form, str(c.horizon), f"{NARROW_GAP:g}",

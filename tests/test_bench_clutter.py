@@ -37,6 +37,7 @@ def test_modes_and_the_controller_list():
     for mode in bc.MODES.values():
         assert f"* {mode.describe()}\n" in bc.__doc__
     cfgs = bc.configs(100)
+    cfgs_30 = bc.configs(30)
     # Every controller of the runner at its defaults, then the variants: a new controller joins by itself.
     assert [c for c in cfgs if c.horizon == 20 and c.form == "gaussian" and not c.options] == [
         bc.ControllerConfig(name, 100, 20) for name in CONTROLLERS]
@@ -61,6 +62,13 @@ def test_modes_and_the_controller_list():
     assert half.config.resolved_options((1.0, 1.0)) == {"disturbance_sigma": [0.5, 0.5]}
     with pytest.raises(ValueError, match="--variant: expected CONTROLLER:key=value"):
         bc.parse_variant("pid:gain=1")
+    # --skip leaves out configurations by their table name (the paper form: its solver cost at 20 rows).
+    skip = bc._mode(bc.build_parser().parse_args(["--samples", "30", "--skip", "MPPI-CBF (paper)", "--skip",
+                                                  "MPPI, T=40"]))
+    assert [c.key for c in skip.configs(30)] == [c.key for c in cfgs_30 if c.form != "paper" and c.horizon == 20]
+    assert "without MPPI-CBF (paper), MPPI, T=40" in skip.describe()
+    with pytest.raises(ValueError, match="--skip: expected configuration names"):
+        bc._mode(bc.build_parser().parse_args(["--skip", "MPPI-CBF (papr)"]))
 
 
 @pytest.fixture(scope="module")

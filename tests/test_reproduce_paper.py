@@ -1,6 +1,6 @@
 """scripts/reproduce_paper.py: the plan of every mode, the tables, an end-to-end --smoke run.
 
-The end-to-end run (``--smoke``, 34 short episodes, 17 per plant, on 2 spawned workers) is made once per module; the
+The end-to-end run (``--smoke``, 40 short episodes, 20 per plant, on 2 spawned workers) is made once per module; the
 tests then check its files, recompute the table statistics from the raw episode records, rerun one
 episode in this process to check reproducibility across processes, and resume it.
 """
@@ -55,25 +55,26 @@ def test_modes_are_what_the_docstring_says():
         "--quick: seeds 0..1; single N {50, 10}; samples figure N 50; narrow figures N {10, 50}; "
         "efficiency N {10, 50}; gaps {0.1, 0.2, 0.4} at N 50; max_steps 60")
     S = rp.setup
-    five = lambda gap, n, d=0.0: [S("narrow", gap, "mppi", "gaussian", n, 20, d), S("narrow", gap, "mppi", "gaussian", n, 40, d),
-                                  S("narrow", gap, "shield", "gaussian", n, 20, d),
-                                  S("narrow", gap, "mppi-cbf", "gaussian", n, 20, d),
-                                  S("narrow", gap, "mppi-cbf", "paper", n, 20, d)]  # fmt: skip
+    compared = lambda gap, n, d=0.0: [S("narrow", gap, "mppi", "gaussian", n, 20, d), S("narrow", gap, "mppi", "gaussian", n, 40, d),
+                                      S("narrow", gap, "shield", "gaussian", n, 20, d),
+                                      S("narrow", gap, "mppi-cbf", "gaussian", n, 20, d),
+                                      S("narrow", gap, "mppi-cbf", "paper", n, 20, d),
+                                      S("narrow", gap, "filtered", "gaussian", n, 20, d)]  # fmt: skip
     assert quick.table_main() == [
         S("single", None, "mppi-cbf", "gaussian", 50, 20), S("single", None, "mppi-cbf", "gaussian", 10, 20),
         S("single", None, "mppi", "gaussian", 50, 20), S("single", None, "mppi", "gaussian", 10, 20),
         S("narrow", 0.2, "mppi", "gaussian", 10, 40), S("narrow", 0.2, "mppi-cbf", "gaussian", 10, 20),
         S("narrow", 0.2, "mppi", "gaussian", 50, 40), S("narrow", 0.2, "mppi-cbf", "gaussian", 50, 20)]
-    assert quick.table_efficiency() == five(0.2, 10) + five(0.2, 50)
-    assert quick.table_gap() == five(0.1, 50) + five(0.2, 50) + five(0.4, 50)
-    assert quick.table_efficiency(1.0) == five(0.2, 10, 1.0) + five(0.2, 50, 1.0)
+    assert quick.table_efficiency() == compared(0.2, 10) + compared(0.2, 50)
+    assert quick.table_gap() == compared(0.1, 50) + compared(0.2, 50) + compared(0.4, 50)
+    assert quick.table_efficiency(1.0) == compared(0.2, 10, 1.0) + compared(0.2, 50, 1.0)
     # Shared episodes are run once: 4 single + 2 narrow-figure configurations inside Table 2, Table 3's gap
     # 0.2 row inside Table 2; the stochastic plant doubles every table.
-    assert len(quick.all_setups()) == 24 and len(quick.all_setups((0.0, 1.0))) == 48
+    assert len(quick.all_setups()) == 28 and len(quick.all_setups((0.0, 1.0))) == 56
     jobs = rp.episode_jobs(quick)
-    assert len(jobs) == 48 == len({j.ident for j in jobs})
+    assert len(jobs) == 56 == len({j.ident for j in jobs})
     both = rp.episode_jobs(quick, disturbances=(0.0, 1.0))
-    assert len(both) == 96 == len({j.ident for j in both})
+    assert len(both) == 112 == len({j.ident for j in both})
     assert {j.setup_key for j in both} - {j.setup_key for j in jobs} == {s.key for s in quick.all_setups((1.0,))}
     assert all(k.endswith("_dist1") for k in {s.key for s in quick.all_setups((1.0,))})
 
@@ -82,7 +83,7 @@ def test_full_plan_matches_the_brief():
     full = rp.PLANS["full"]
     assert full.seeds == 20 and full.max_steps == 200
     assert sorted(c.config.samples for c in full.table_efficiency()) == sorted(
-        [n for n in (10, 20, 50, 100, 200, 500) for _ in range(5)])
+        [n for n in (10, 20, 50, 100, 200, 500) for _ in range(6)])
     assert {rp._gap(s) for s in full.table_gap()} == {0.1, 0.2, 0.4}
     assert {s.config.samples for s in full.table_gap()} == {50}
     jobs = rp.episode_jobs(full, disturbances=(0.0, rp.DISTURBANCE))
@@ -172,7 +173,7 @@ def test_smoke_writes_every_figure_and_table(smoke):
                 st = summary["configs"][s.key]["stats"]
                 assert row[7] == f"{st['success_rate']:.2f} [{st['success']['ci95'][0]:.2f}, " \
                                  f"{st['success']['ci95'][1]:.2f}] {st['successes']}/1"
-        assert pivot[0] == ["controller", "form", "T", "gap", "seeds", "N=10"] and len(pivot) == 6
+        assert pivot[0] == ["controller", "form", "T", "gap", "seeds", "N=10"] and len(pivot) == 7
     assert summary["tables"]["main"] == [s.key for s in plan.table_main()]
     assert summary["tables"]["main_dist1"] == [s.key for s in plan.table_main(1.0)]
     assert "### Stochastic plant, disturbance 1 per control channel" in (out / "tables.md").read_text()
@@ -182,7 +183,7 @@ def test_smoke_statistics_match_the_episode_records(smoke):
     out, _ = smoke
     plan = rp.PLANS["smoke"]
     records = _episodes(out)
-    assert len(records) == len(rp.episode_jobs(plan, disturbances=(0.0, 1.0))) == 34
+    assert len(records) == len(rp.episode_jobs(plan, disturbances=(0.0, 1.0))) == 40
     summary = json.loads((out / "summary.json").read_text())
     for key, entry in summary["configs"].items():
         recs = [r for r in records if r["key"] == key]
@@ -248,10 +249,10 @@ def test_resume_reuses_every_episode(smoke, tmp_path):
     before = json.loads((copy / "summary.json").read_text())
     res = _run("--smoke", "--out", str(copy), "--resume", "--quiet")
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "34 reused" in res.stdout and "0 to run" in res.stdout and "Estimating" not in res.stdout
+    assert "40 reused" in res.stdout and "0 to run" in res.stdout and "Estimating" not in res.stdout
     after = json.loads((copy / "summary.json").read_text())
     assert after["configs"] == before["configs"]
-    assert len(_episodes(copy)) == 34
+    assert len(_episodes(copy)) == 40
     # A record made with other gains is not reused.
     lines = (copy / "episodes.jsonl").read_text().splitlines()
     first = next(i for i, line in enumerate(lines) if json.loads(line)["type"] == "episode")
