@@ -50,6 +50,7 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import sys
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -130,6 +131,7 @@ class Mode:
     latency_fields: int
     equal_samples: int
     known_fields: int | None = None
+    equal_fields: int | None = None
     known_samples: tuple[int, ...] | None = None
     ladder: tuple[int, ...] = (300, 1000, 3000, 10_000, 30_000, 100_000)
     max_steps: int | None = None
@@ -162,6 +164,8 @@ class Mode:
             known += "; no default variants"
         if self.skip:
             known += "; without " + ", ".join(self.skip)
+        if self.equal_fields is not None:
+            known += f"; equal compute on {self.equal_fields} fields"
         for ctrl, opts in self.extra:
             known += f"; variant {ctrl}: " + ", ".join(f"{k}={v}" for k, v in opts)
         return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {braces(self.samples)} (core "
@@ -179,6 +183,12 @@ class Mode:
             if self.known_fields is not None:
                 n = min(n, self.known_fields)
         return n
+
+    def equal_fields_of(self, d: float, target: ControllerConfig) -> int:
+        """Fields of the equal-compute MPPI at disturbance ``d``: those of the cell it is compared with, or
+        the first ``equal_fields`` of them (``--equal-fields``: its large K is slow in a batch)."""
+        n = self.fields_of(self.equal_samples, d, target)
+        return n if self.equal_fields is None else min(n, self.equal_fields)
 
     def episodes(self) -> list[Episode]:
         keep = Keep(positions=True, diagnostics=True)
@@ -204,7 +214,7 @@ def _ints(text: str) -> tuple[int, ...]:
 def _mode(args: argparse.Namespace) -> Mode:
     mode = MODES["quick" if args.quick else "full"]
     changes: dict[str, Any] = {}
-    for name in ("fields", "rest_fields", "latency_fields", "max_steps", "equal_samples"):
+    for name in ("fields", "rest_fields", "latency_fields", "max_steps", "equal_samples", "equal_fields"):
         value = getattr(args, name)
         if value is not None:
             if value < (0 if name == "latency_fields" else 1):
@@ -286,8 +296,9 @@ def headline(mode: Mode, stats: dict, equal: dict | None) -> str:
     cfgs = mode.configs(k) + ([equal["config"]] if equal is not None else [])
     rows = []
     for cfg in cfgs:
-        name = cfg.base_name + (f" (equal compute, K={cfg.samples})" if equal and cfg == equal["config"] else
-                                f", T={cfg.horizon}" if cfg.controller == "mppi" else "")
+        name = cfg.base_name + (f" (equal compute, K={cfg.samples}" + (
+            f", {equal['fields']} fields)" if equal["fields"] != mode.fields_of(k, mode.disturbances[0]) else ")")
+            if equal and cfg == equal["config"] else f", T={cfg.horizon}" if cfg.controller == "mppi" else "")
         rows.append([name] + [f"{stats[(cfg.key, d)]['success_rate']:.2f} / {stats[(cfg.key, d)]['collision_rate']:.2f}"
                               f" / {stats[(cfg.key, d)]['deadlock_rate']:.2f}" if (cfg.key, d) in stats else "-"
                               for d in mode.disturbances])
@@ -459,6 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--core-disturbances", default=None, help="the disturbances of the core cells (default: all)")
     p.add_argument("--latency-fields", type=int, default=None, help="fields of the E = 1 latency runs")
     p.add_argument("--equal-samples", type=int, default=None, help="MPPI-CBF's K that the equal-compute MPPI matches")
+    p.add_argument("--equal-fields", type=int, default=None,
+                   help="fields of the equal-compute MPPI (default: those of the MPPI-CBF cells it is compared with)")
     p.add_argument("--known-fields", type=int, default=None,
                    help="fields of the known-disturbance variant at disturbance > 0 (default: as the others; "
                    "--quick: 0)")
@@ -508,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     out = args.out
     os.makedirs(out, exist_ok=True)
-    command = " ".join(["python", "scripts/bench_clutter.py"] + sys.argv[1:])
+    command = shlex.join(["python", "scripts/bench_clutter.py"] + sys.argv[1:])
     progress = not args.quiet
     episodes = mode.episodes()
     print(f"{mode.describe()}\n{len(episodes)} episodes; {RULES.describe()}", flush=True)
@@ -553,14 +566,15 @@ def run(args: argparse.Namespace) -> int:
             # The fields and plants of the MPPI-CBF cells it is compared with.
             eq_eps = [Episode(scene, eq_cfg, seed, d, mode.max_steps, Keep(positions=True, diagnostics=True))
                       for d in mode.disturbances
-                      for scene, seed in mode.cases(mode.fields_of(mode.equal_samples, d, target_cfg))]
+                      for scene, seed in mode.cases(mode.equal_fields_of(d, target_cfg))]
             eq = run_sweep(eq_eps, os.path.join(out, "equal_compute.jsonl"), rules=RULES, executor=executor,
                            loop="batch", batch_size=args.batch_size, max_batch_samples=200_000, resume=args.resume,
                            progress=progress, command=command)
             durations["equal_compute"] = eq.duration_s
             latency[eq_cfg.key] = latency_ms(eq_cfg, lat_cases, os.path.join(out, "latency_equal.jsonl"),
                                              max_steps=mode.max_steps, rules=RULES, resume=args.resume)
-            equal = {"config": eq_cfg, "calibration": cal, "records": eq.of(eq_eps)}
+            equal = {"config": eq_cfg, "calibration": cal, "records": eq.of(eq_eps),
+                     "fields": mode.equal_fields_of(mode.disturbances[0], target_cfg)}
 
     records = main.of(episodes) + (equal["records"] if equal else [])
     stats = {key: summarize(recs) for key, recs in

@@ -69,6 +69,11 @@ def test_modes_and_the_controller_list():
     assert "without MPPI-CBF (paper), MPPI, T=40" in skip.describe()
     with pytest.raises(ValueError, match="--skip: expected configuration names"):
         bc._mode(bc.build_parser().parse_args(["--skip", "MPPI-CBF (papr)"]))
+    # --equal-fields: the equal-compute MPPI on the first fields of the cells it is compared with.
+    eq = bc._mode(bc.build_parser().parse_args(["--fields", "20", "--equal-fields", "5"]))
+    target = bc.ControllerConfig("mppi-cbf", eq.equal_samples, 20)
+    assert [eq.equal_fields_of(d, target) for d in (0.0, 1.0)] == [5, 5] and "equal compute on 5 fields" in eq.describe()
+    assert bc._mode(bc.build_parser().parse_args(["--fields", "3", "--equal-fields", "5"])).equal_fields_of(0.0, target) == 3
 
 
 @pytest.fixture(scope="module")
