@@ -261,5 +261,5 @@ def test_resume_reuses_every_episode(smoke, tmp_path):
     lines[first] = json.dumps(rec)
     (copy / "episodes.jsonl").write_text("\n".join(lines) + "\n")
     res = _run("--smoke", "--out", str(copy), "--resume", "--quiet")
-    assert res.returncode == 0 and "33 reused" in res.stdout and "1 to run" in res.stdout
+    assert res.returncode == 0 and "39 reused" in res.stdout and "1 to run" in res.stdout
     assert math.isfinite(json.loads((copy / "summary.json").read_text())["meta"]["duration_s"])
