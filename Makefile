@@ -10,7 +10,7 @@ comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 DEMO_OUT ?= runs/demo
 
-.PHONY: install test demo bench reproduce reproduce-quick clutter clutter-quick clean
+.PHONY: install test demo bench reproduce reproduce-quick clutter clutter-quick mutants clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -47,5 +47,13 @@ clutter: install
 clutter-quick: install
 	$(PY) scripts/bench_clutter.py --quick --out runs/clutter-quick
 
+# Mutation testing (docs/mutation.md; [tool.mutmut] in pyproject.toml): slow, not part of `make test`.
+# One module: `make mutants MUTANTS='torch_mppi_cbf.costs*'`; survivors: `.venv/bin/mutmut results`.
+MUTANTS ?=
+MUTANT_JOBS ?= 2
+mutants: install
+	OMP_NUM_THREADS=1 nice -n 10 $(VENV)/bin/mutmut run --max-children $(MUTANT_JOBS) $(MUTANTS)
+	$(VENV)/bin/mutmut results
+
 clean:
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV) *.egg-info mutants

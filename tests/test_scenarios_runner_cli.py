@@ -342,7 +342,10 @@ def _scalars(run_dir: str) -> dict[str, list[float]]:
 
 
 def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
+    options = []
+
     def fake_build(name, scenario, *, samples, horizon, seed, **kw):
+        options.append((name, samples, horizon, seed, kw))
         return ProportionalController(scenario, K=samples, T=horizon, noise=0.2)
 
     monkeypatch.setattr(cli, "build_controller", fake_build)
@@ -372,6 +375,9 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
     for tag in ("cost", "min_barrier", "safe_sample_fraction", "ess", "ms_per_step"):
         assert len(sc[tag]) == recs[1]["steps"], tag
     assert sc["episode/steps"] == [recs[1]["steps"]]
+    # the defaults of the options reach the builder, one controller per seed
+    defaults = dict(form="gaussian", backend="native", alpha=None, dtype=None, condition="continuous")
+    assert options == [("mppi", 5, 3, seed, defaults) for seed in (2, 3, 4)]
     assert min(sc["min_barrier"]) == pytest.approx(recs[1]["min_barrier"], rel=1e-6)
     assert statistics.fmean(sc["safe_sample_fraction"]) == pytest.approx(recs[1]["safe_sample_fraction"])
 
@@ -459,3 +465,61 @@ def test_cli_start_inside_obstacle_warns_and_runs(tmp_path, capsys):
     assert "warning: the start [2.2, 2.0] is inside an obstacle" in capsys.readouterr().err
     rec = json.loads((out / "metrics.json").read_text())["records"][0]
     assert rec["collided"] is True and rec["min_barrier"] == pytest.approx(-0.25)
+
+
+@pytest.mark.parametrize(
+    "argv, expect",
+    [
+        (["--controller", "mppi", "--form", "paper", "--backend", "cvxpylayers", "--alpha", "2.5", "--condition",
+          "discrete", "--dtype", "float64", "--disturbance", "0.1", "--seeds", "1:3"],
+         dict(form="paper", backend="cvxpylayers", alpha=2.5, condition="discrete", dtype=torch.float64,
+              disturbance=[0.1, 0.1], dynamics="unicycle", obstacles=1)),
+        (["--controller", "mppi-cbf", "--form", "paper", "--scenario", "narrow", "--gap", "0.3", "--seeds", "0:1"],
+         dict(form="paper", backend="native", alpha=None, condition="continuous", dtype=torch.float32,
+              disturbance=[0.0, 0.0], dynamics="unicycle", obstacles=3)),
+        (["--controller", "shield", "--dynamics", "double-integrator", "--condition", "hocbf", "--alpha2", "3.0",
+          "--alpha", "1.5", "--seeds", "4:5"],
+         dict(form="gaussian", backend="native", alpha=1.5, alpha2=3.0, condition="hocbf", dtype=torch.float32,
+              disturbance=[0.0, 0.0], dynamics="double-integrator", obstacles=1)),
+    ],
+)
+def test_cli_options_reach_the_controllers_and_metrics(tmp_path, monkeypatch, capsys, argv, expect):
+    """The options are in the controllers the CLI builds (the real ones) and in ``metrics.json``'s config."""
+    built = []
+
+    def recording_build(*args, **kw):
+        ctrl = build_controller(*args, **kw)
+        built.append((kw["seed"], ctrl))
+        return ctrl
+
+    monkeypatch.setattr(cli, "build_controller", recording_build)
+    out = tmp_path / "o"
+    base = ["--samples", "3", "--horizon", "2", "--max-steps", "1", "--quiet", "--out", str(out)]
+    scenario = [] if "--scenario" in argv else ["--scenario", "single"]
+    assert cli.main(["run", *argv, *scenario, *base]) == 0, capsys.readouterr().err
+    seeds = cli.parse_seeds(argv[argv.index("--seeds") + 1])
+    assert [seed for seed, _ in built] == list(seeds)
+    names = {"mppi": "MPPI", "mppi-cbf": "MPPICBF", "shield": "ShieldedMPPI"}
+    for _, ctrl in built:
+        assert type(ctrl).__name__ == names[argv[1]]
+        assert (ctrl.num_samples, ctrl.horizon, ctrl.form, ctrl.backend) == (3, 2, expect["form"], expect["backend"])
+        assert ctrl.condition == expect["condition"] and ctrl.noise_sigma.dtype == expect["dtype"]
+        assert ctrl.num_barrier_rows == expect["obstacles"]
+        if expect["alpha"] is not None:
+            assert float(ctrl.alpha.detach()) == pytest.approx(expect["alpha"])
+        if "alpha2" in expect:
+            assert float(ctrl.alpha2.detach()) == pytest.approx(expect["alpha2"])
+        if argv[1] == "mppi-cbf":
+            assert (ctrl.layer.form, ctrl.layer.backend) == (expect["form"], expect["backend"])
+        assert type(ctrl.dynamics).__name__ == {"unicycle": "Unicycle", "double-integrator": "DoubleIntegrator2D"}[expect["dynamics"]]
+    metrics = json.loads((out / "metrics.json").read_text())
+    config = metrics["config"]
+    assert config["seeds"] == [seeds.start, seeds.stop] and (config["samples"], config["horizon"]) == (3, 2)
+    assert config["controller"] == argv[1] and config["max_steps"] == 1
+    assert (config["form"], config["backend"], config["alpha"], config["condition"]) == (
+        expect["form"], expect["backend"], expect["alpha"], expect["condition"])
+    assert config["dtype"] == ("float64" if expect["dtype"] == torch.float64 else None)
+    assert config["disturbance"] == expect["disturbance"] and config["alpha2"] == expect.get("alpha2")
+    assert config["dynamics"] == expect["dynamics"] and len(config["scenario_spec"]["obstacles"]) == expect["obstacles"]
+    assert config["gap"] == (0.3 if "--gap" in argv else None)
+    assert [r["seed"] for r in metrics["records"]] == list(seeds) and all(r["steps"] == 1 for r in metrics["records"])

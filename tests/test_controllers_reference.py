@@ -1,0 +1,366 @@
+"""The controllers against independent references (issue 13).
+
+Every check recomputes what a controller did from what it recorded (``ctrl.last``) with code that does not
+go through the controller: the Euler rollout written out, the costs from ``GoalCost`` and
+``CollisionPenalty``, the perturbations from the draws, the safe-distribution and shield programs per
+instance in cvxpy, the violation rate of the samples by Monte Carlo against ``delta``. Each case asserts
+that it is what it claims (a collision penalised, a row active, a filter moving the action, a nominal
+that differs between environments), so that a wrong controller fails.
+
+The draws are injected through the documented rollout hook ``_rollout(x, U, eps, t)`` (``_feed``): two
+controllers then see the same ``eps`` whatever their batch or dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+
+from reference import reference_solve
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
+from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
+from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
+
+D = torch.float64
+ALL = (MPPI, ShieldedMPPI, MPPICBF)
+# A correlated sampling covariance: its Cholesky factor L is lower triangular, so L != L^T.
+SIGMA = [[0.5, 0.3], [0.3, 0.4]]
+SMALL_SIGMA = [[0.05, 0.03], [0.03, 0.04]]
+# Close to the obstacle (h = 0.27) and heading straight at it (unicycle).
+NEAR = (1.6, 1.6, math.atan2(0.4, 0.6))
+# Three circles for the single integrator: near (0, 0) the first two bind when driving along (1.5, 1.5).
+OBS3 = ([[1.0, 0.2], [0.2, 1.0], [-1.5, -1.5]], [0.6, 0.5, 0.3])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: a control step is many tiny ops, which two threads on a loaded machine slow ~10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _feed(ctrl, draws: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Make ``ctrl`` use ``draws`` (one ``(E, K, T, m)`` tensor per call, in turn) instead of its own
+    generator's; returns the list, which each call empties by one."""
+    rollout = ctrl._rollout
+
+    def fed(x, U, eps, t):
+        mine = draws.pop(0)
+        assert mine.shape == eps.shape
+        return rollout(x, U, mine.to(eps), t)
+
+    ctrl._rollout = fed
+    return draws
+
+
+def _unicycle_euler(x: torch.Tensor, v: torch.Tensor, dt: float) -> torch.Tensor:
+    """``x + dt (v cos th, v sin th, w)`` written out."""
+    return x + dt * torch.stack((v[..., 0] * x[..., 2].cos(), v[..., 0] * x[..., 2].sin(), v[..., 1]), -1)
+
+
+def _si_ctrl(cls, obs=OBS3, **kw):
+    opts = dict(num_samples=16, horizon=4, noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.5], seed=0)
+    opts.update(kw)
+    return cls(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*obs), **opts).double()
+
+
+# ------------------------------------------------------------------------------------ rollout and update
+@pytest.mark.parametrize("cls, penalty", [(MPPI, None), (ShieldedMPPI, None), (MPPICBF, None), (MPPICBF, 50.0)])
+def test_rollout_costs_and_update_against_references(cls, penalty):
+    """States are the Euler rollout of nominal + perturbation, costs are GoalCost + CollisionPenalty at
+    ``x_{t+1}`` (weight 1e4 for MPPI and the shield, 0 by default for MPPI-CBF), perturbations are
+    ``L eps`` (MPPI) or ``mu + P eps`` of the per-step safe distribution (MPPI-CBF), and the nominal is
+    updated by the softmax weights of those costs, then shifted: over two calls, the second from a
+    nominal that is not ``u_init``."""
+    K, T, lam = 32, 8, 30.0
+    dyn = Unicycle()
+    barrier = CircleObstacles([[2.2, 2.0]], [0.5])
+    goal = GoalCost([4.0, 4.0])
+    extra = {} if penalty is None else {"collision_penalty": penalty}
+    ctrl = cls(dyn, goal, barrier, num_samples=K, horizon=T, lambda_=lam, noise_sigma=SIGMA, u_init=[2.0, 0.0],
+               seed=0, **extra).double()  # fmt: skip
+    weight = {MPPI: 1e4, ShieldedMPPI: 1e4, MPPICBF: 0.0}[cls] if penalty is None else penalty
+    gen = torch.Generator().manual_seed(7)
+    draws = _feed(ctrl, [torch.randn(K, T, 2, generator=gen, dtype=D)[None] for _ in range(2)])
+    eps_all = [d[0].clone() for d in draws]
+    L = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))  # SIGMA in the float32 it was given as
+    # MPPI-CBF's samples avoid the obstacle: its penalty case starts inside it (h = -0.15)
+    x = torch.tensor(NEAR if penalty is None else (2.0, 1.75, 0.3), dtype=D)
+    collided = 0
+    for call in range(2):
+        U = ctrl.nominal.clone()
+        u = ctrl(x)
+        last, eps = ctrl.last, eps_all[call]
+        st, du = last.states, last.perturbations
+        v = U + du  # applied controls (no limits)
+        assert torch.equal(st[:, 0], x.expand(K, 3))
+        torch.testing.assert_close(st[:, 1:], _unicycle_euler(st[:, :-1], v, dyn.dt), rtol=0, atol=1e-12)
+        if cls is MPPICBF:
+            # per-step programs rebuilt from the recorded states, solved by the public, checked layer
+            A, b, _ = ctrl.rows(st[:, :-1], U.expand(K, T, 2))
+            sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+            ref = sol.mean + (sol.scale @ eps.reshape(-1, 2, 1)).squeeze(-1)
+            torch.testing.assert_close(du.reshape(-1, 2), ref.detach(), rtol=0, atol=1e-9)
+            shrunk = torch.linalg.matrix_norm(sol.scale - L) > 1e-3
+            assert bool(shrunk.any())  # the programs really moved the distribution
+        else:
+            torch.testing.assert_close(du, eps @ L.T, rtol=0, atol=1e-12)
+        unsafe = (barrier(st[:, 1:]).amin(-1) < 0).to(D)
+        collided += int(unsafe.sum())
+        S = (goal(st[:, 1:], v, dyn) + CollisionPenalty(barrier, weight)(st[:, 1:])).sum(-1)
+        torch.testing.assert_close(last.costs, S, rtol=1e-12, atol=1e-9)
+        w = torch.softmax(-(S - S.min()) / lam, 0)
+        torch.testing.assert_close(last.weights, w, rtol=1e-9, atol=1e-12)
+        nominal = U + (w[:, None, None] * du).sum(0)
+        torch.testing.assert_close(last.nominal, nominal, rtol=0, atol=1e-12)
+        torch.testing.assert_close(ctrl.nominal, torch.cat((nominal[1:], ctrl.u_init[None])), rtol=0, atol=1e-12)
+        if cls is not ShieldedMPPI:
+            torch.testing.assert_close(u, nominal[0], rtol=0, atol=1e-12)
+        # the running cost at x_t instead of x_{t+1} gives other costs
+        assert float((goal(st[:, :-1], v, dyn).sum(-1) - S).abs().max()) > 1.0
+        x = dyn.step(x, u.detach())
+    assert not draws  # both calls used the injected draws
+    if weight:
+        assert collided > 0  # the penalty really entered some costs
+    if cls is MPPI:  # MPPI's rollouts hit the obstacle: the penalty is what the weights see
+        assert bool((last.costs > 1e4).any())
+
+
+# --------------------------------------------------------------------- batches, dtypes and their reruns
+@pytest.mark.parametrize("cls", ALL)
+def test_batch_matches_its_single_environment_reruns_over_several_calls(cls):
+    """E = 3 environments over three calls equal three E = 1 controllers given the same draws: each
+    environment keeps its own nominal (which differ after the first call)."""
+    E, K, T, calls = 3, 16, 5, 3
+    gen = torch.Generator().manual_seed(3)
+    draws = [torch.randn(E, K, T, 2, generator=gen, dtype=D) for _ in range(calls)]
+    make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
+                       horizon=T, noise_sigma=SIGMA, seed=0).double()  # fmt: skip
+    batch = make()
+    _feed(batch, list(draws))
+    singles = [make() for _ in range(E)]
+    for e, ctrl in enumerate(singles):
+        _feed(ctrl, [d[e : e + 1] for d in draws])
+    xs = torch.tensor([[0.0, 0.0, 0.0], list(NEAR), [3.0, 1.0, 1.0]], dtype=D)
+    xe = xs.clone()
+    for call in range(calls):
+        u = batch(xs)
+        for e, ctrl in enumerate(singles):
+            ue = ctrl(xe[e : e + 1])[0]
+            torch.testing.assert_close(u[e], ue, rtol=0, atol=1e-9)
+            torch.testing.assert_close(batch.nominal[e], ctrl.nominal[0], rtol=0, atol=1e-9)
+            xe[e] = ctrl.dynamics.step(xe[e], ue.detach())
+        xs = batch.dynamics.step(xs, u.detach())
+        if call == 0:
+            assert float((batch.nominal[0] - batch.nominal[1]).abs().max()) > 1e-2  # distinct nominals
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_float32_matches_float64_on_the_same_draws(cls):
+    K, T = 16, 6
+    gen = torch.Generator().manual_seed(5)
+    draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D) for _ in range(2)]
+    make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
+                       horizon=T, noise_sigma=SIGMA, lambda_=30.0, u_init=[1.0, 0.0], seed=0)  # fmt: skip
+    c32, c64 = make(), make().double()
+    _feed(c32, list(draws)), _feed(c64, list(draws))
+    x32 = torch.tensor([NEAR])
+    x64 = x32.double()
+    for _ in range(2):
+        u32, u64 = c32(x32), c64(x32)  # a float32 state is converted to the module's dtype
+        assert u32.dtype == torch.float32 and u64.dtype == D and c64.last.states.dtype == D
+        torch.testing.assert_close(u32.double(), u64, rtol=0, atol=2e-4)
+        torch.testing.assert_close(c32.last.costs.double(), c64.last.costs, rtol=1e-4, atol=1e-3)
+        x64 = c64.dynamics.step(x64, u64.detach())
+        x32 = x64.float()
+    assert float(u64.detach().abs().max()) > 0.1  # not the trivial zero action
+
+
+# --------------------------------------------------------------------- the samples' chance constraint
+def test_mppi_cbf_sample_violation_rate_is_delta_with_a_partly_reduced_scale():
+    """Per row, ``Pr(a^T du < b) <= delta`` with equality where the chance constraint is active. Here the
+    single integrator at rest near the obstacle, a correlated ``noise_sigma`` and ``delta = 0.05``: the
+    program shrinks the scale along the row to about 2/3 (neither untouched nor collapsed), and the
+    Monte Carlo rate of K = 4000 samples is checked two-sided against ``delta``. With ``P`` in place of
+    ``P^T`` the rate would be 0.13; with half of ``c``, about 0.2."""
+    K, delta = 4000, 0.05
+    obs = CircleObstacles([[1.0, 0.0]], [0.5])
+    ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 1.0]), obs, num_samples=K, horizon=1, delta=delta,
+                   noise_sigma=SIGMA, seed=0).double()  # fmt: skip
+    c = NormalDist().inv_cdf(1 - delta)
+    assert ctrl.delta == delta and abs(float(ctrl.c) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
+    x = torch.tensor([0.35, 0.1], dtype=D)
+    ctrl(x)
+    A, b, _ = (t.detach() for t in ctrl.rows(x, torch.zeros(2, dtype=D)))  # the nominal is u_init = 0
+    ref = reference_solve(A.numpy(), b.numpy(), np.zeros(2), np.linalg.cholesky(ctrl.noise_sigma.numpy()), c)
+    a, b = A[0], b[0]
+    P0 = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    mu, P = torch.tensor(ref["mean"]), torch.tensor(ref["scale"])
+    sd, sd0 = float(torch.linalg.vector_norm(P.T @ a)), float(torch.linalg.vector_norm(P0.T @ a))
+    assert ref["dual"][0] > 1e-3 and abs(float(a @ mu - b) - c * sd) < 1e-6  # the row is active ...
+    assert 0.5 * sd0 < sd < 0.8 * sd0  # ... and the scale along it only partly reduced
+    du = ctrl.last.perturbations[:, 0]
+    rate = float(((du @ a) < b).double().mean())
+    tol = 4.5 * math.sqrt(delta * (1 - delta) / K)
+    assert abs(rate - delta) < tol, rate
+    transposed = NormalDist().cdf(-float(a @ mu - b) / float(torch.linalg.vector_norm(P @ a)))
+    assert abs(transposed - delta) > 2 * tol  # the orientation of the scale is visible here
+
+
+def test_controller_delta_and_c():
+    make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
+    assert abs(float(make().c) - NormalDist().inv_cdf(1 - 0.002)) < 1e-6 and make().delta == 0.002
+    assert abs(float(make(delta=0.1).c) - NormalDist().inv_cdf(0.9)) < 1e-6
+    assert abs(float(make(delta=0.1, c=0.7).c) - 0.7) < 1e-6  # c given overrides delta
+    assert make(delta=0.1).layer.slack_penalty == 1e4 and make(slack_penalty=3.0).layer.slack_penalty == 3.0
+
+
+# ------------------------------------------------------------------------------------------- the shield
+def _shield_reference(x, u_mppi, L, alpha, c, gamma, dt, form, condition):
+    """The chance-constrained CBF-QP of eq. ``simple_QP`` for the single integrator in cvxpy; returns the
+    action and the constraint residuals there."""
+    centers, radii = (np.array(t) for t in OBS3)
+    h = lambda p: ((p - centers) ** 2).sum(-1) - radii**2  # noqa: E731
+    if condition == "continuous":  # L_g h u >= -alpha h (no drift, static circles)
+        A = 2 * (x - centers)
+        lhs = lambda u: A @ u  # noqa: E731
+        rhs = -alpha * h(x)
+    else:  # h(x+) + grad h(x+) dt (u - u_mppi) >= (1 - gamma) h(x), x+ = x + dt u_mppi
+        xp = x + dt * u_mppi
+        A = 2 * (xp - centers) * dt
+        lhs = lambda u: h(xp) + A @ (u - u_mppi)  # noqa: E731
+        rhs = (1 - gamma) * h(x)
+    spread = np.linalg.norm(A @ L, axis=-1)  # ||L^T a_j||
+    rhs = rhs + c * (spread if form == "gaussian" else spread**2)
+    u = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_mppi)), [lhs(u) >= rhs])
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert prob.status == cp.OPTIMAL
+    return u.value, lhs(u.value) - rhs
+
+
+@pytest.mark.parametrize("condition", ["continuous", "discrete"])
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_shield_matches_cvxpy_with_three_rows_correlated_noise_and_two_environments(form, condition):
+    ctrl = _si_ctrl(ShieldedMPPI, form=form, condition=condition, delta=0.05)
+    X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
+    u = ctrl(X)
+    u_mppi = ctrl.last.nominal[:, 0]
+    assert bool((ctrl.last.filter_status == Status.SOLVED.value).all())
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    active = 0
+    for e in range(2):
+        ref, res = _shield_reference(X[e].numpy(), u_mppi[e].detach().numpy(), L, float(ctrl.alpha), float(ctrl.c),
+                                     ctrl.gamma, ctrl.dynamics.dt, form, condition)  # fmt: skip
+        assert float((u[e] - u_mppi[e]).norm()) > 0.1  # the filter moves this environment's action
+        np.testing.assert_allclose(u[e].detach().numpy(), ref, atol=1e-6)
+        assert res.min() > -1e-7
+        active += int((np.abs(res) < 1e-6).sum())
+    assert active >= 2  # rows really bind at the reference
+
+
+# ---------------------------------------------------------- MPPI-CBF's form and backend, on the same draws
+def test_mppi_cbf_paper_form_and_cvxpylayers_backend_on_the_same_draws():
+    K, T = 3, 2
+    gen = torch.Generator().manual_seed(11)
+    draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D)]
+    X = torch.tensor([0.1, 0.1], dtype=D)
+    out = {}
+    for key, kw in {"native": {}, "paper": {"form": "paper"}, "cvxpylayers": {"backend": "cvxpylayers"}}.items():
+        ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, **kw)
+        assert (ctrl.layer.form, ctrl.layer.backend) == (kw.get("form", "gaussian"), kw.get("backend", "native"))
+        _feed(ctrl, list(draws))
+        out[key] = (ctrl(X).detach(), ctrl.last, ctrl)
+    # the cvxpylayers backend solves the same programs as the native one
+    torch.testing.assert_close(out["cvxpylayers"][1].perturbations, out["native"][1].perturbations, rtol=0, atol=2e-5)
+    torch.testing.assert_close(out["cvxpylayers"][0], out["native"][0], rtol=0, atol=2e-5)
+    # the paper form: every sample is mu + P eps of its own program, solved per instance in cvxpy
+    _, last, ctrl = out["paper"]
+    U = ctrl.u_init.expand(K, T, 2)
+    A, b, _ = (t.detach() for t in ctrl.rows(last.states[:, :-1], U))
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    for k in range(K):
+        for t in range(T):
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c), form="paper")
+            du = ref["mean"] + ref["scale"] @ draws[0][0, k, t].numpy()
+            np.testing.assert_allclose(last.perturbations[k, t].detach().numpy(), du, atol=1e-5)
+    assert float((out["paper"][1].perturbations - out["native"][1].perturbations).abs().max()) > 1e-2  # the form matters
+
+
+def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
+    """rho = 0.5 next to the obstacles: cheaper to pay slack than to move, so the solves use slack; each
+    step's solution equals the per-instance reference at rho = 0.5 (and not the one at 1e4)."""
+    rho = 0.5
+    ctrl = _si_ctrl(MPPICBF, num_samples=2, horizon=2, slack_penalty=rho)
+    x = torch.tensor([0.4, 0.3], dtype=D)
+    ctrl(x)
+    last = ctrl.last
+    A, b, _ = (t.detach() for t in ctrl.rows(last.states[:, :-1], ctrl.u_init.expand(2, 2, 2)))
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    used = 0
+    for k in range(2):
+        for t in range(2):
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c), slack_penalty=rho)
+            np.testing.assert_allclose(last.slack[k, t].detach().numpy(), np.maximum(ref["slack"], 0), atol=1e-5)
+            hard = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c))
+            used += int(ref["slack"].max() > 1e-3 and np.abs(ref["slack"] - hard["slack"]).max() > 1e-3)
+    assert used >= 1  # rho changes the solution here
+    assert bool((last.status == Status.INFEASIBLE.value).any())
+
+
+# ---------------------------------------------------------------------------- statuses of the solves
+def test_native_non_convergence_is_reported_as_inaccurate():
+    """Two binding circles (general rows): the programs need the interior point; with a budget of one
+    iteration the ones it does not finish are INACCURATE, exactly those the solver reports not converged."""
+    ctrl = _si_ctrl(MPPICBF)
+    X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
+    ctrl(X)
+    assert bool((ctrl.last.status == Status.SOLVED.value).all())
+    ctrl.layer.solver.max_iter = 1
+    U = ctrl.nominal.clone()
+    u = ctrl(X)
+    last = ctrl.last
+    assert bool(torch.isfinite(u).all())
+    A, b, _ = ctrl.rows(last.states[:, :, :-1], U[:, None].expand(2, 16, 4, 2))
+    n = 2 * 16 * 4
+    A, b = A.detach().reshape(n, 3, 2), b.detach().reshape(n, 3)
+    P0, c = ctrl.noise_scale.expand(n, 2, 2), ctrl.c.detach().expand(n)
+    *_, converged = ctrl.layer.solver(A, b, torch.zeros(n, 2, dtype=D), P0, c)
+    inaccurate = last.status.reshape(-1) == Status.INACCURATE.value
+    assert torch.equal(inaccurate, ~converged)
+    assert 0 < int(inaccurate.sum()) < n  # some finish in one iteration, most do not
+
+
+def test_feasibility_threshold_at_the_boundary():
+    """Slack up to ``tol (1 + |b|)`` counts as zero (tol 1e-6 in float64, 1e-3 in float32)."""
+    for dtype, tol in ((D, 1e-6), (torch.float32, 1e-3)):
+        assert feasibility_tolerance(dtype) == tol
+        b = torch.tensor([[0.0], [3.0], [0.0], [3.0]], dtype=dtype)
+        bound = tol * (1 + b.abs())
+        slack = bound * torch.tensor([[0.999], [0.999], [1.001], [1.001]], dtype=dtype)
+        feasible, status = SafeDistributionLayer.status(slack, b, torch.ones(4, dtype=torch.bool))
+        assert feasible.tolist() == [True, True, False, False]
+        assert status.tolist() == [Status.SOLVED, Status.SOLVED, Status.INFEASIBLE, Status.INFEASIBLE]
+        _, status = SafeDistributionLayer.status(slack, b, torch.tensor([True, False, True, False]))
+        assert status.tolist() == [Status.SOLVED, Status.INACCURATE, Status.INFEASIBLE, Status.INACCURATE]
+
+
+# -------------------------------------------------------------------------------------------- devices
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device for the generator")
+@pytest.mark.parametrize("cls", ALL)
+def test_generator_on_another_device_seeds_the_controllers(cls):
+    """A CUDA generator drives a CPU controller: it seeds one on the CPU, reproducibly."""
+    make = lambda g: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=16,  # noqa: E731
+                         horizon=4, generator=g)  # fmt: skip
+    x = torch.tensor([0.5, 0.2, 0.4])
+    a, b, c = (make(torch.Generator(device="cuda").manual_seed(s))(x) for s in (1, 1, 2))
+    assert a.device.type == "cpu" and torch.equal(a, b) and not torch.allclose(a, c)
