@@ -65,19 +65,6 @@ def test_seeds_reproduce_and_differ(cls):
 
 
 @pytest.mark.parametrize("cls", ALL)
-def test_float32_float64_and_conversion(cls):
-    x32 = torch.tensor([0.5, 0.2, 0.4])
-    u32 = _make(cls, seed=1)(x32)
-    ctrl = _make(cls, seed=1).double()
-    assert ctrl.nominal.dtype == D and ctrl.noise_sigma.dtype == D and ctrl.barrier.centers.dtype == D
-    u64 = ctrl(x32)  # a float32 state is converted to the module's dtype
-    assert u32.dtype == torch.float32 and u64.dtype == D
-    assert ctrl.last.states.dtype == D
-    assert bool(torch.isfinite(u64).all()) and bool(torch.isfinite(u32).all())
-    assert abs(float(ctrl.last.weights.detach().sum()) - 1.0) < 1e-12
-
-
-@pytest.mark.parametrize("cls", ALL)
 def test_batch_of_independent_environments(cls):
     xs = torch.tensor([[0.0, 0.0, 0.0], [1.6, 1.6, 0.6], [3.0, 1.0, 1.0]])
     ctrl = _make(cls, seed=5)

@@ -24,6 +24,7 @@ import torch
 from reference import reference_solve
 from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
+from torch_mppi_cbf.controllers.shielded import filter_action
 from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
@@ -166,12 +167,14 @@ def test_batch_matches_its_single_environment_reruns_over_several_calls(cls):
 
 @pytest.mark.parametrize("cls", ALL)
 def test_float32_matches_float64_on_the_same_draws(cls):
+    """``.double()`` converts every buffer; float32 and float64 controllers agree on the same draws."""
     K, T = 16, 6
     gen = torch.Generator().manual_seed(5)
     draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D) for _ in range(2)]
     make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
                        horizon=T, noise_sigma=SIGMA, lambda_=30.0, u_init=[1.0, 0.0], seed=0)  # fmt: skip
     c32, c64 = make(), make().double()
+    assert c64.nominal.dtype == D and c64.noise_sigma.dtype == D and c64.barrier.centers.dtype == D
     _feed(c32, list(draws)), _feed(c64, list(draws))
     x32 = torch.tensor([NEAR])
     x64 = x32.double()
@@ -180,6 +183,7 @@ def test_float32_matches_float64_on_the_same_draws(cls):
         assert u32.dtype == torch.float32 and u64.dtype == D and c64.last.states.dtype == D
         torch.testing.assert_close(u32.double(), u64, rtol=0, atol=2e-4)
         torch.testing.assert_close(c32.last.costs.double(), c64.last.costs, rtol=1e-4, atol=1e-3)
+        assert abs(float(c64.last.weights.detach().sum()) - 1.0) < 1e-12
         x64 = c64.dynamics.step(x64, u64.detach())
         x32 = x64.float()
     assert float(u64.detach().abs().max()) > 0.1  # not the trivial zero action
@@ -197,7 +201,7 @@ def test_mppi_cbf_sample_violation_rate_is_delta_with_a_partly_reduced_scale():
     ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 1.0]), obs, num_samples=K, horizon=1, delta=delta,
                    noise_sigma=SIGMA, seed=0).double()  # fmt: skip
     c = NormalDist().inv_cdf(1 - delta)
-    assert ctrl.delta == delta and abs(float(ctrl.c) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
+    assert ctrl.delta == delta and abs(float(ctrl.c.detach()) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
     x = torch.tensor([0.35, 0.1], dtype=D)
     ctrl(x)
     A, b, _ = (t.detach() for t in ctrl.rows(x, torch.zeros(2, dtype=D)))  # the nominal is u_init = 0
@@ -259,7 +263,7 @@ def test_shield_matches_cvxpy_with_three_rows_correlated_noise_and_two_environme
     L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
     active = 0
     for e in range(2):
-        ref, res = _shield_reference(X[e].numpy(), u_mppi[e].detach().numpy(), L, float(ctrl.alpha), float(ctrl.c),
+        ref, res = _shield_reference(X[e].numpy(), u_mppi[e].detach().numpy(), L, float(ctrl.alpha.detach()), float(ctrl.c.detach()),
                                      ctrl.gamma, ctrl.dynamics.dt, form, condition)  # fmt: skip
         assert float((u[e] - u_mppi[e]).norm()) > 0.1  # the filter moves this environment's action
         np.testing.assert_allclose(u[e].detach().numpy(), ref, atol=1e-6)
@@ -290,7 +294,7 @@ def test_mppi_cbf_paper_form_and_cvxpylayers_backend_on_the_same_draws():
     L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
     for k in range(K):
         for t in range(T):
-            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c), form="paper")
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()), form="paper")
             du = ref["mean"] + ref["scale"] @ draws[0][0, k, t].numpy()
             np.testing.assert_allclose(last.perturbations[k, t].detach().numpy(), du, atol=1e-5)
     assert float((out["paper"][1].perturbations - out["native"][1].perturbations).abs().max()) > 1e-2  # the form matters
@@ -309,9 +313,9 @@ def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
     used = 0
     for k in range(2):
         for t in range(2):
-            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c), slack_penalty=rho)
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()), slack_penalty=rho)
             np.testing.assert_allclose(last.slack[k, t].detach().numpy(), np.maximum(ref["slack"], 0), atol=1e-5)
-            hard = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c))
+            hard = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()))
             used += int(ref["slack"].max() > 1e-3 and np.abs(ref["slack"] - hard["slack"]).max() > 1e-3)
     assert used >= 1  # rho changes the solution here
     assert bool((last.status == Status.INFEASIBLE.value).any())
@@ -364,3 +368,91 @@ def test_generator_on_another_device_seeds_the_controllers(cls):
     x = torch.tensor([0.5, 0.2, 0.4])
     a, b, c = (make(torch.Generator(device="cuda").manual_seed(s))(x) for s in (1, 1, 2))
     assert a.device.type == "cpu" and torch.equal(a, b) and not torch.allclose(a, c)
+
+
+def test_shield_filters_at_the_time_of_the_call_for_moving_obstacles():
+    """A moving circle ``c(t) = c0 + v t``: the QP at time ``t`` has ``L_g h u >= -alpha h - dh/dt`` with
+    ``h = ||p - c(t)||^2 - r^2`` and ``dh/dt = -2 (p - c(t)) . v`` (cvxpy), and differs from the one at 0."""
+    c0, v, r = np.array([0.9, 0.2]), np.array([-0.4, 0.3]), 0.4
+    obs = CircleObstacles([c0.tolist()], [r], velocities=[v.tolist()])
+    x = torch.tensor([0.1, 0.1], dtype=D)
+    L = None
+    actions = {}
+    for t in (0.0, 0.8):
+        ctrl = ShieldedMPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=8, horizon=3,
+                            noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.0], seed=0).double()  # fmt: skip
+        u = ctrl(x, t).detach()
+        u_mppi = ctrl.last.nominal[0].detach().numpy()
+        L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+        d = x.numpy() - (c0 + v * t)
+        a = 2 * d
+        rhs = -float(ctrl.alpha.detach()) * (d @ d - r**2) + 2 * d @ v + float(ctrl.c.detach()) * np.linalg.norm(a @ L)
+        z = cp.Variable(2)
+        cp.Problem(cp.Minimize(cp.sum_squares(z - u_mppi)), [a @ z >= rhs]).solve(solver=cp.CLARABEL)
+        assert float(np.linalg.norm(u.numpy() - u_mppi)) > 0.1  # the filter is active
+        np.testing.assert_allclose(u.numpy(), z.value, atol=1e-6)
+        actions[t] = u
+    assert float((actions[0.0] - actions[0.8]).abs().max()) > 1e-2
+
+
+def test_unknown_option_lists_the_controller_specific_options():
+    for cls in (ShieldedMPPI, MPPICBF):
+        with pytest.raises(ValueError, match=r"unknown option\(s\) \['bogus'\]; valid options are .*filter_penalty"):
+            cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), bogus=1)
+
+
+def test_load_state_dict_adopts_the_saved_batch():
+    make = lambda **kw: MPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=4,  # noqa: E731
+                             horizon=3, seed=0, **kw)  # fmt: skip
+    batched, single = make(), make()
+    batched(torch.zeros(2, 3)), single(torch.zeros(3))
+    for src, x, other in ((batched, torch.zeros(2, 3), torch.zeros(3, 3)), (single, torch.zeros(3), torch.zeros(2, 3))):
+        dst = make(num_envs=5)  # a batch the saved state replaces
+        dst.load_state_dict(src.state_dict())
+        assert torch.equal(dst.nominal, src.nominal) and dst.clock.shape == src.nominal.shape[:-2]
+        assert dst(x).shape == x.shape[:-1] + (2,)  # runs on the saved batch ...
+        with pytest.raises(ValueError, match="the batch of this controller"):
+            dst(other)  # ... and only on it
+    # the same batch: the state is loaded in place and the clock is kept
+    batched.load_state_dict(single.state_dict() | {"nominal": torch.ones(2, 3, 2)})
+    assert torch.equal(batched.nominal, torch.ones(2, 3, 2)) and torch.allclose(batched.clock, torch.full((2,), 0.05))
+    missing = {k: v for k, v in single.state_dict().items() if k != "nominal"}
+    assert "nominal" in single.load_state_dict(missing, strict=False).missing_keys
+
+
+def test_filter_action_status_threshold_penalty_and_non_finite_rows():
+    """The action QP on hand-made halfspaces ``d_1 >= a`` and ``d_1 <= a - g`` (contradictory by ``g``):
+    the least-violating point's slack decides SOLVED (``<= 1e-6 (1 + |r|)`` in float64) or INFEASIBLE, per
+    environment; the softening weight is the one given; an environment with a NaN row keeps its action
+    and leaves the others alone."""
+    ctrl = _si_ctrl(ShieldedMPPI, obs=([[1.0, 0.0]], [0.5]))
+    A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=D).expand(4, 2, 2).clone()
+    A[3, 0, 0] = math.nan
+    r = torch.tensor([[3.0, -(3.0 - 2e-6)], [3.0, -(3.0 - 6e-6)], [1.0, -2.0], [1.0, -2.0]], dtype=D)
+    u = torch.tensor([0.0, 0.5], dtype=D).expand(4, 2)
+    out, slack, status = filter_action(ctrl, A, r, u, 1e6)
+    bound = 1e-6 * (1 + r.abs())
+    assert 0.3 * bound[0, 0] < slack[0, 0] <= bound[0, 0]  # within tolerance, not far below it
+    assert bound[1, 0] < slack[1, 0] < 1.2 * bound[1, 0]  # just beyond it
+    assert status.shape == (4,) and status.tolist() == [Status.SOLVED, Status.INFEASIBLE, Status.SOLVED, Status.INFEASIBLE]
+    torch.testing.assert_close(out[2], torch.tensor([1.0, 0.5], dtype=D))  # the feasible projection
+    torch.testing.assert_close(out[3], u[3])  # the NaN row: the action is kept
+    # rho = 10: min d^2 + 10 (3 - d)^2 gives d = 30/11, the slack 3/11
+    out, slack, status = filter_action(ctrl, A[:1], r[:1], u[:1], 10.0)
+    torch.testing.assert_close(out[0], torch.tensor([30 / 11, 0.5], dtype=D))
+    torch.testing.assert_close(slack[0], torch.tensor([3 / 11, 0.0], dtype=D))
+    assert status.tolist() == [Status.INFEASIBLE]
+
+
+def test_shield_margin_uses_the_disturbance_when_given():
+    """With ``disturbance_sigma`` the shield's margin is ``c ||L_w^T a_j||`` of the disturbance, not of the
+    sampling covariance."""
+    x, u = torch.tensor([[0.1, 0.1]], dtype=D), torch.tensor([[1.5, 1.5]], dtype=D)
+    for dist in (None, [0.3, 0.05]):
+        ctrl = _si_ctrl(ShieldedMPPI, disturbance_sigma=dist)
+        A, b, _ = ctrl.rows(x, u)
+        Af, rf = ctrl.filter_rows(x, u)
+        L = np.linalg.cholesky(ctrl.noise_sigma.numpy()) if dist is None else np.diag(dist)
+        margin = float(ctrl.c.detach()) * np.linalg.norm(A[0].detach().numpy() @ L, axis=-1)
+        torch.testing.assert_close(Af, A)
+        np.testing.assert_allclose((rf - b)[0].detach().numpy(), margin, rtol=1e-6)
