@@ -456,3 +456,84 @@ def test_shield_margin_uses_the_disturbance_when_given():
         margin = float(ctrl.c.detach()) * np.linalg.norm(A[0].detach().numpy() @ L, axis=-1)
         torch.testing.assert_close(Af, A)
         np.testing.assert_allclose((rf - b)[0].detach().numpy(), margin, rtol=1e-6)
+
+
+def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
+    """Action limits and a known disturbance: each step's program has the barrier rows tightened by
+    ``c ||L_w^T a_j||`` and the limit rows ``+-e_i`` (written out here, not from ``ctrl.rows``), the applied
+    control is the clamped ``U + mu + P eps`` and the states its Euler rollout; the returned action is the
+    projection of ``U_0`` onto the tightened halfspaces and the limits (cvxpy)."""
+    K, T, lo, hi = 4, 2, [-0.5, -0.5], [1.6, 1.5]
+    Lw = np.diag([0.2, 0.1])
+    # a cheap slack (rho = 0.05): the programs give up the limit rows' margin, so samples get clamped
+    ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, u_min=lo, u_max=hi, disturbance_sigma=[0.2, 0.1], slack_penalty=0.05)
+    gen = torch.Generator().manual_seed(2)
+    draws = _feed(ctrl, [torch.randn(1, K, T, 2, generator=gen, dtype=D)])
+    eps = draws[0][0].clone()
+    x = torch.tensor([0.1, 0.1], dtype=D)
+    u = ctrl(x).detach()
+    last = ctrl.last
+    st, du = last.states.detach(), last.perturbations.detach()
+    U = ctrl.u_init.expand(T, 2)
+    centers, radii = (torch.tensor(t, dtype=D) for t in OBS3)
+    alpha, c = float(ctrl.alpha.detach()), float(ctrl.c.detach())
+    P0 = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    clamped = 0
+    for k in range(K):
+        for t in range(T):
+            p = st[k, t]
+            a = 2 * (p - centers)  # (3, 2) barrier rows on the perturbation of U_t
+            h = ((p - centers) ** 2).sum(-1) - radii**2
+            b = -alpha * h - a @ U[t] + c * torch.linalg.vector_norm(a @ torch.tensor(Lw), dim=-1)
+            eye = torch.eye(2, dtype=D)
+            A = torch.cat((a, eye, -eye))
+            b = torch.cat((b, torch.tensor(lo, dtype=D) - U[t], U[t] - torch.tensor(hi, dtype=D)))
+            ref = reference_solve(A.numpy(), b.numpy(), np.zeros(2), P0.numpy(), c, slack_penalty=0.05)
+            v = U[t] + torch.tensor(ref["mean"] + ref["scale"] @ eps[k, t].numpy())
+            v_clamped = v.clamp(ctrl.u_min, ctrl.u_max)
+            clamped += int(float((v - v_clamped).abs().max()) > 1e-9)
+            torch.testing.assert_close(du[k, t], v_clamped - U[t], rtol=0, atol=1e-5)
+            torch.testing.assert_close(st[k, t + 1], p + ctrl.dynamics.dt * (U[t] + du[k, t]), rtol=0, atol=1e-12)
+    # the action: the projection of the updated U_0 onto the chance-constrained halfspaces and the limits
+    a = 2 * (x - centers).numpy()
+    h = (((x - centers) ** 2).sum(-1) - radii**2).numpy()
+    rhs = -alpha * h + c * np.linalg.norm(a @ Lw, axis=-1)
+    u0 = last.nominal[0].detach().numpy()
+    assert (a @ u0 - rhs).min() < -0.1  # U_0 (the samples paid slack) violates them: the filter is active
+    z = cp.Variable(2)
+    cons = [a @ z >= rhs, z >= lo, z <= hi]
+    cp.Problem(cp.Minimize(cp.sum_squares(z - u0)), cons).solve(solver=cp.CLARABEL, tol_gap_abs=1e-10,
+                                                                 tol_gap_rel=1e-10, tol_feas=1e-10)  # fmt: skip
+    np.testing.assert_allclose(u.numpy(), z.value, atol=1e-6)
+    assert last.filter_status.tolist() == Status.SOLVED
+    assert clamped >= 1  # some sampled controls hit a limit and were clamped
+
+
+def test_mppi_with_limits_and_a_moving_obstacle_against_references():
+    """MPPI clamps the sampled controls to the limits (the update uses the clamped perturbations) and
+    penalises a predicted state colliding with the obstacle where the obstacle is at that state's time."""
+    K, T, lo, hi, t0 = 64, 6, [-1.0, -1.0], [1.8, 1.2], 0.7
+    obs = CircleObstacles([[1.1, 0.5]], [0.4], velocities=[[-0.5, 0.0]])
+    goal = GoalCost([3.0, 1.0])
+    ctrl = MPPI(SingleIntegrator2D(), goal, obs, num_samples=K, horizon=T, noise_sigma=SIGMA, u_init=[1.5, 0.5],
+                u_min=lo, u_max=hi, seed=0).double()  # fmt: skip
+    gen = torch.Generator().manual_seed(4)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    x = torch.tensor([0.2, 0.3], dtype=D)
+    ctrl(x, t0)
+    last = ctrl.last
+    L = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    U = ctrl.u_init.expand(T, 2)
+    v = (U + eps[0] @ L.T).clamp(ctrl.u_min, ctrl.u_max)  # the limits in the float32 they were given as
+    assert float((v - (U + eps[0] @ L.T)).abs().max()) > 0.1  # clamping happened
+    torch.testing.assert_close(last.perturbations, v - U, rtol=0, atol=1e-12)
+    st = last.states
+    torch.testing.assert_close(st[:, 1:], st[:, :-1] + ctrl.dynamics.dt * v, rtol=0, atol=1e-12)
+    times = t0 + ctrl.dynamics.dt * torch.arange(1, T + 1, dtype=D)
+    hit = obs(st[:, 1:], times.expand(K, T)).amin(-1) < 0
+    hit_static = obs(st[:, 1:], torch.full((K, T), t0, dtype=D)).amin(-1) < 0
+    assert bool((hit != hit_static).any())  # where the obstacle is when matters here
+    S = (goal(st[:, 1:], v, ctrl.dynamics) + 1e4 * hit.to(D)).sum(-1)
+    torch.testing.assert_close(last.costs, S, rtol=1e-12, atol=1e-9)
+    assert last.status.dtype == torch.int64 and last.status.shape == (K, T) and not bool(last.status.any())
