@@ -537,3 +537,42 @@ def test_mppi_with_limits_and_a_moving_obstacle_against_references():
     S = (goal(st[:, 1:], v, ctrl.dynamics) + 1e4 * hit.to(D)).sum(-1)
     torch.testing.assert_close(last.costs, S, rtol=1e-12, atol=1e-9)
     assert last.status.dtype == torch.int64 and last.status.shape == (K, T) and not bool(last.status.any())
+
+
+def test_collision_penalty_boundary_dtype_time_and_weight():
+    """``weight 1[min_j h_j(x, t) < 0]``: the boundary ``h = 0`` is safe, the result has the states' dtype,
+    the time moves the obstacle, and a negative weight is an error naming it."""
+    obs = CircleObstacles([[0.0, 0.0]], [1.0], velocities=[[1.0, 0.0]])
+    pen = CollisionPenalty(obs, 7.0)
+    x = torch.tensor([[1.0, 0.0], [0.5, 0.0], [2.0, 0.0]], dtype=D)  # on the boundary, inside, outside at t = 0
+    out = pen(x, torch.zeros(3, dtype=D))
+    assert out.dtype == D and out.tolist() == [0.0, 7.0, 0.0]
+    assert pen(x, torch.full((3,), 1.5, dtype=D)).tolist() == [7.0, 0.0, 7.0]  # the centre is at (1.5, 0)
+    with pytest.raises(ValueError, match="weight: expected a finite float >= 0"):
+        CollisionPenalty(obs, -1.0)
+
+
+def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
+    """Each horizon step's program is built at its time ``t + k dt`` (moving obstacle): the samples are
+    ``mu + P eps`` of the programs at those times, which differ from the programs at the call's time."""
+    K, T, t0 = 6, 3, 0.7
+    obs = ([[0.9, 0.3]], [0.4])
+    ctrl = _si_ctrl(MPPICBF, obs=obs, num_samples=K, horizon=T, u_init=[1.0, 0.5])
+    ctrl.barrier = CircleObstacles(*obs, velocities=[[-0.8, 0.2]]).double()
+    gen = torch.Generator().manual_seed(9)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    ctrl(torch.tensor([0.1, 0.1], dtype=D), t0)
+    st, du = ctrl.last.states.detach(), ctrl.last.perturbations.detach()
+    U = ctrl.u_init.expand(K, T, 2)
+    L = ctrl.noise_scale
+    times = t0 + ctrl.dynamics.dt * torch.arange(T, dtype=D)
+
+    def samples(tt):
+        A, b, _ = (v.detach() for v in ctrl.rows(st[:, :-1], U, tt))
+        sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+        return (sol.mean + (sol.scale @ eps[0].reshape(-1, 2, 1)).squeeze(-1)).detach()
+
+    ref = samples(times.expand(K, T))
+    torch.testing.assert_close(du.reshape(-1, 2), ref, rtol=0, atol=1e-9)
+    assert float((ref - samples(torch.full((K, T), t0, dtype=D))).abs().max()) > 1e-3  # the times matter here
