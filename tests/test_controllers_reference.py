@@ -556,9 +556,9 @@ def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
     """Each horizon step's program is built at its time ``t + k dt`` (moving obstacle): the samples are
     ``mu + P eps`` of the programs at those times, which differ from the programs at the call's time."""
     K, T, t0 = 6, 3, 0.7
-    obs = ([[0.9, 0.3]], [0.4])
-    ctrl = _si_ctrl(MPPICBF, obs=obs, num_samples=K, horizon=T, u_init=[1.0, 0.5])
-    ctrl.barrier = CircleObstacles(*obs, velocities=[[-0.8, 0.2]]).double()
+    obs = CircleObstacles([[0.9, 0.3]], [0.4], velocities=[[-0.8, 0.2]])
+    ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
+                   u_init=[1.0, 0.5], seed=0).double()  # fmt: skip
     gen = torch.Generator().manual_seed(9)
     eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
     _feed(ctrl, [eps.clone()])
