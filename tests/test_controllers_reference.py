@@ -576,3 +576,38 @@ def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
     ref = samples(times.expand(K, T))
     torch.testing.assert_close(du.reshape(-1, 2), ref, rtol=0, atol=1e-9)
     assert float((ref - samples(torch.full((K, T), t0, dtype=D))).abs().max()) > 1e-3  # the times matter here
+
+
+class _BlowUp(SingleIntegrator2D):
+    """The single integrator, except that a control with ``u_1 > 0.6`` throws the state to ``1e200``
+    (finite, but ``h = ||p - o||^2 - r^2`` overflows to inf there)."""
+
+    def step(self, x, u):
+        return torch.where((u[..., 1:] > 0.6), torch.full_like(x, 1e200), super().step(x, u))
+
+
+def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
+    """A sample whose state blew up (finite rows ``A`` but ``b = -inf``) gets the void row ``0 >= 0``: its
+    later solves are SOLVED without slack, its cost is non-finite and its weight zero, the other samples
+    are the per-step programs' ``mu + P eps``, and the action is finite."""
+    K, T = 16, 3
+    obs = CircleObstacles(*OBS3)
+    ctrl = MPPICBF(_BlowUp(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
+                   u_init=[1.5, 0.5], seed=0).double()  # fmt: skip
+    gen = torch.Generator().manual_seed(1)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    u = ctrl(torch.tensor([0.1, 0.1], dtype=D))
+    last = ctrl.last
+    assert bool(torch.isfinite(u).all())
+    blown = (last.states[:, 1] == 1e200).all(-1)
+    assert 0 < int(blown.sum()) < K  # some samples blew up at the first step, not all
+    A, b, _ = (v.detach() for v in ctrl.rows(last.states[:, 1], ctrl.u_init.expand(K, 2)))
+    assert bool(torch.isfinite(A[blown]).all()) and not bool(torch.isfinite(b[blown]).any())  # the case claimed
+    assert bool((last.status[blown, 1:] == Status.SOLVED.value).all()) and float(last.slack[blown].abs().max()) < 1e-12
+    assert not bool(torch.isfinite(last.costs[blown]).any()) and float(last.weights[blown].abs().max()) == 0.0
+    ok = ~blown
+    A, b, _ = (v.detach() for v in ctrl.rows(last.states[ok, 1], ctrl.u_init.expand(int(ok.sum()), 2)))
+    sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
+    ref = sol.mean + (sol.scale @ eps[0, ok, 1].unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(last.perturbations[ok, 1].detach(), ref.detach(), rtol=0, atol=1e-9)
