@@ -606,6 +606,9 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
     assert bool(torch.isfinite(A[blown]).all()) and not bool(torch.isfinite(b[blown]).any())  # the case claimed
     assert bool((last.status[blown, 1:] == Status.SOLVED.value).all()) and float(last.slack[blown].abs().max()) < 1e-12
     assert not bool(torch.isfinite(last.costs[blown]).any()) and float(last.weights[blown].abs().max()) == 0.0
+    # void rows leave the nominal distribution: the blown samples' later perturbations are P0 eps
+    P0 = ctrl.noise_scale
+    torch.testing.assert_close(last.perturbations[blown, 1:].detach(), eps[0, blown, 1:] @ P0.T, rtol=0, atol=1e-9)
     ok = ~blown
     A, b, _ = (v.detach() for v in ctrl.rows(last.states[ok, 1], ctrl.u_init.expand(int(ok.sum()), 2)))
     sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
