@@ -614,3 +614,20 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
     sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
     ref = sol.mean + (sol.scale @ eps[0, ok, 1].unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(last.perturbations[ok, 1].detach(), ref.detach(), rtol=0, atol=1e-9)
+
+
+def test_mppi_cbf_collision_penalty_at_the_predicted_times():
+    """MPPI-CBF with a collision penalty, starting inside a moving obstacle (the programs use slack): the
+    penalty of each predicted state is taken where the obstacle is at that state's time."""
+    K, T, t0 = 16, 4, 0.3
+    obs = CircleObstacles([[0.3, 0.2]], [0.3], velocities=[[2.0, 0.0]])
+    goal = GoalCost([3.0, 3.0])
+    ctrl = MPPICBF(SingleIntegrator2D(), goal, obs, num_samples=K, horizon=T, noise_sigma=SIGMA, u_init=[1.0, 0.0],
+                   collision_penalty=100.0, seed=0).double()  # fmt: skip
+    ctrl(torch.tensor([0.85, 0.25], dtype=D), t0)
+    last = ctrl.last
+    st, v = last.states.detach(), ctrl.u_init + last.perturbations.detach()
+    times = (t0 + ctrl.dynamics.dt * torch.arange(1, T + 1, dtype=D)).expand(K, T)
+    hit = obs(st[:, 1:], times).amin(-1) < 0
+    assert bool((hit != (obs(st[:, 1:], torch.full((K, T), t0, dtype=D)).amin(-1) < 0)).any())  # time matters
+    torch.testing.assert_close(last.costs.detach(), (goal(st[:, 1:], v, ctrl.dynamics) + 100.0 * hit.to(D)).sum(-1))
