@@ -631,3 +631,13 @@ def test_mppi_cbf_collision_penalty_at_the_predicted_times():
     hit = obs(st[:, 1:], times).amin(-1) < 0
     assert bool((hit != (obs(st[:, 1:], torch.full((K, T), t0, dtype=D)).amin(-1) < 0)).any())  # time matters
     torch.testing.assert_close(last.costs.detach(), (goal(st[:, 1:], v, ctrl.dynamics) + 100.0 * hit.to(D)).sum(-1))
+
+
+@pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
+def test_filter_penalty_is_validated_and_kept(cls):
+    make = lambda p: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), filter_penalty=p)  # noqa: E731
+    assert make(0.5).filter_penalty == 0.5 and make(3).filter_penalty == 3.0 and make(1e6).filter_penalty == 1e6
+    assert isinstance(make(3).filter_penalty, float)
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "1e6", None):
+        with pytest.raises(ValueError, match="filter_penalty: expected a finite float > 0"):
+            make(bad)
