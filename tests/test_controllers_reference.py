@@ -641,3 +641,13 @@ def test_filter_penalty_is_validated_and_kept(cls):
     for bad in (0.0, -1.0, math.inf, math.nan, True, "1e6", None):
         with pytest.raises(ValueError, match="filter_penalty: expected a finite float > 0"):
             make(bad)
+
+
+def test_goal_cost_per_environment_goals_against_the_formula():
+    """``q = w_pos ||p_d[e] - p||^2 + w_vel (v_d - v)^2`` with one goal per environment, states ``(E, K, n)``."""
+    goals = torch.tensor([[4.0, 4.0], [1.0, -2.0]], dtype=D)
+    cost = GoalCost(goals, v_des=1.5, w_pos=3.0, w_vel=0.5).double()
+    x = torch.tensor([[[0.0, 1.0, 0.3], [2.0, 2.0, 0.0]], [[1.0, 0.0, 1.0], [0.0, 0.0, 0.0]]], dtype=D)
+    u = torch.tensor([0.5, 0.1], dtype=D)
+    ref = 3.0 * ((goals[:, None] - x[..., :2]) ** 2).sum(-1) + 0.5 * (1.5 - 0.5) ** 2
+    torch.testing.assert_close(cost(x, u, Unicycle()), ref, rtol=0, atol=1e-12)
