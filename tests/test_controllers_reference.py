@@ -493,6 +493,8 @@ def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
             v_clamped = v.clamp(ctrl.u_min, ctrl.u_max)
             clamped += int(float((v - v_clamped).abs().max()) > 1e-9)
             torch.testing.assert_close(du[k, t], v_clamped - U[t], rtol=0, atol=1e-5)
+            # the slack shows the tightening (with a cheap slack the samples themselves may not)
+            np.testing.assert_allclose(last.slack[k, t].detach().numpy(), np.maximum(ref["slack"], 0), atol=1e-5)
             torch.testing.assert_close(st[k, t + 1], p + ctrl.dynamics.dt * (U[t] + du[k, t]), rtol=0, atol=1e-12)
     # the action: the projection of the updated U_0 onto the chance-constrained halfspaces and the limits
     a = 2 * (x - centers).numpy()
