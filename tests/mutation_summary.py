@@ -14,13 +14,13 @@ import json
 from collections import Counter
 from pathlib import Path
 
-from mutmut.stats import status_by_exit_code
-
 COLUMNS = ("killed", "survived", "timeout", "no tests", "not checked")
 
 
 def summarize(root: Path = Path("mutants")) -> tuple[dict[str, Counter], list[str]]:
     """``{module: Counter(status)}`` and the surviving mutants' names."""
+    from mutmut.stats import status_by_exit_code  # the dev extra's mutmut: imported only when run
+
     table, survivors = {}, []
     for meta in sorted(root.rglob("*.py.meta")):
         codes = json.loads(meta.read_text())["exit_code_by_key"]
