@@ -1,0 +1,655 @@
+"""The controllers against independent references (issue 13).
+
+Every check recomputes what a controller did from what it recorded (``ctrl.last``) with code that does not
+go through the controller: the Euler rollout written out, the costs from ``GoalCost`` and
+``CollisionPenalty``, the perturbations from the draws, the safe-distribution and shield programs per
+instance in cvxpy, the violation rate of the samples by Monte Carlo against ``delta``. Each case asserts
+that it is what it claims (a collision penalised, a row active, a filter moving the action, a nominal
+that differs between environments), so that a wrong controller fails.
+
+The draws are injected through the documented rollout hook ``_rollout(x, U, eps, t)`` (``_feed``): two
+controllers then see the same ``eps`` whatever their batch or dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+
+from reference import reference_solve
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
+from torch_mppi_cbf.controllers.shielded import filter_action
+from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
+from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
+
+D = torch.float64
+ALL = (MPPI, ShieldedMPPI, MPPICBF)
+# A correlated sampling covariance: its Cholesky factor L is lower triangular, so L != L^T.
+SIGMA = [[0.5, 0.3], [0.3, 0.4]]
+SMALL_SIGMA = [[0.05, 0.03], [0.03, 0.04]]
+# Close to the obstacle (h = 0.27) and heading straight at it (unicycle).
+NEAR = (1.6, 1.6, math.atan2(0.4, 0.6))
+# Three circles for the single integrator: near (0, 0) the first two bind when driving along (1.5, 1.5).
+OBS3 = ([[1.0, 0.2], [0.2, 1.0], [-1.5, -1.5]], [0.6, 0.5, 0.3])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: a control step is many tiny ops, which two threads on a loaded machine slow ~10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _feed(ctrl, draws: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Make ``ctrl`` use ``draws`` (one ``(E, K, T, m)`` tensor per call, in turn) instead of its own
+    generator's; returns the list, which each call empties by one."""
+    rollout = ctrl._rollout
+
+    def fed(x, U, eps, t):
+        mine = draws.pop(0)
+        assert mine.shape == eps.shape
+        return rollout(x, U, mine.to(eps), t)
+
+    ctrl._rollout = fed
+    return draws
+
+
+def _unicycle_euler(x: torch.Tensor, v: torch.Tensor, dt: float) -> torch.Tensor:
+    """``x + dt (v cos th, v sin th, w)`` written out."""
+    return x + dt * torch.stack((v[..., 0] * x[..., 2].cos(), v[..., 0] * x[..., 2].sin(), v[..., 1]), -1)
+
+
+def _si_ctrl(cls, obs=OBS3, **kw):
+    opts = dict(num_samples=16, horizon=4, noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.5], seed=0)
+    opts.update(kw)
+    return cls(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*obs), **opts).double()
+
+
+# ------------------------------------------------------------------------------------ rollout and update
+@pytest.mark.parametrize("cls, penalty", [(MPPI, None), (ShieldedMPPI, None), (MPPICBF, None), (MPPICBF, 50.0)])
+def test_rollout_costs_and_update_against_references(cls, penalty):
+    """States are the Euler rollout of nominal + perturbation, costs are GoalCost + CollisionPenalty at
+    ``x_{t+1}`` (weight 1e4 for MPPI and the shield, 0 by default for MPPI-CBF), perturbations are
+    ``L eps`` (MPPI) or ``mu + P eps`` of the per-step safe distribution (MPPI-CBF), and the nominal is
+    updated by the softmax weights of those costs, then shifted: over two calls, the second from a
+    nominal that is not ``u_init``."""
+    K, T, lam = 32, 8, 30.0
+    dyn = Unicycle()
+    barrier = CircleObstacles([[2.2, 2.0]], [0.5])
+    goal = GoalCost([4.0, 4.0])
+    extra = {} if penalty is None else {"collision_penalty": penalty}
+    ctrl = cls(dyn, goal, barrier, num_samples=K, horizon=T, lambda_=lam, noise_sigma=SIGMA, u_init=[2.0, 0.0],
+               seed=0, **extra).double()  # fmt: skip
+    weight = {MPPI: 1e4, ShieldedMPPI: 1e4, MPPICBF: 0.0}[cls] if penalty is None else penalty
+    gen = torch.Generator().manual_seed(7)
+    draws = _feed(ctrl, [torch.randn(K, T, 2, generator=gen, dtype=D)[None] for _ in range(2)])
+    eps_all = [d[0].clone() for d in draws]
+    L = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))  # SIGMA in the float32 it was given as
+    # MPPI-CBF's samples avoid the obstacle: its penalty case starts inside it (h = -0.15)
+    x = torch.tensor(NEAR if penalty is None else (2.0, 1.75, 0.3), dtype=D)
+    collided = 0
+    for call in range(2):
+        U = ctrl.nominal.clone()
+        u = ctrl(x)
+        last, eps = ctrl.last, eps_all[call]
+        st, du = last.states, last.perturbations
+        v = U + du  # applied controls (no limits)
+        assert torch.equal(st[:, 0], x.expand(K, 3))
+        torch.testing.assert_close(st[:, 1:], _unicycle_euler(st[:, :-1], v, dyn.dt), rtol=0, atol=1e-12)
+        if cls is MPPICBF:
+            # per-step programs rebuilt from the recorded states, solved by the public, checked layer
+            A, b, _ = ctrl.rows(st[:, :-1], U.expand(K, T, 2))
+            sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+            ref = sol.mean + (sol.scale @ eps.reshape(-1, 2, 1)).squeeze(-1)
+            torch.testing.assert_close(du.reshape(-1, 2), ref.detach(), rtol=0, atol=1e-9)
+            shrunk = torch.linalg.matrix_norm(sol.scale - L) > 1e-3
+            assert bool(shrunk.any())  # the programs really moved the distribution
+        else:
+            torch.testing.assert_close(du, eps @ L.T, rtol=0, atol=1e-12)
+        unsafe = (barrier(st[:, 1:]).amin(-1) < 0).to(D)
+        collided += int(unsafe.sum())
+        S = (goal(st[:, 1:], v, dyn) + CollisionPenalty(barrier, weight)(st[:, 1:])).sum(-1)
+        torch.testing.assert_close(last.costs, S, rtol=1e-12, atol=1e-9)
+        w = torch.softmax(-(S - S.min()) / lam, 0)
+        torch.testing.assert_close(last.weights, w, rtol=1e-9, atol=1e-12)
+        nominal = U + (w[:, None, None] * du).sum(0)
+        torch.testing.assert_close(last.nominal, nominal, rtol=0, atol=1e-12)
+        torch.testing.assert_close(ctrl.nominal, torch.cat((nominal[1:], ctrl.u_init[None])), rtol=0, atol=1e-12)
+        if cls is not ShieldedMPPI:
+            torch.testing.assert_close(u, nominal[0], rtol=0, atol=1e-12)
+        # the running cost at x_t instead of x_{t+1} gives other costs
+        assert float((goal(st[:, :-1], v, dyn).sum(-1) - S).abs().max()) > 1.0
+        x = dyn.step(x, u.detach())
+    assert not draws  # both calls used the injected draws
+    if weight:
+        assert collided > 0  # the penalty really entered some costs
+    if cls is MPPI:  # MPPI's rollouts hit the obstacle: the penalty is what the weights see
+        assert bool((last.costs > 1e4).any())
+
+
+# --------------------------------------------------------------------- batches, dtypes and their reruns
+@pytest.mark.parametrize("cls", ALL)
+def test_batch_matches_its_single_environment_reruns_over_several_calls(cls):
+    """E = 3 environments over three calls equal three E = 1 controllers given the same draws: each
+    environment keeps its own nominal (which differ after the first call)."""
+    E, K, T, calls = 3, 16, 5, 3
+    gen = torch.Generator().manual_seed(3)
+    draws = [torch.randn(E, K, T, 2, generator=gen, dtype=D) for _ in range(calls)]
+    make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
+                       horizon=T, noise_sigma=SIGMA, seed=0).double()  # fmt: skip
+    batch = make()
+    _feed(batch, list(draws))
+    singles = [make() for _ in range(E)]
+    for e, ctrl in enumerate(singles):
+        _feed(ctrl, [d[e : e + 1] for d in draws])
+    xs = torch.tensor([[0.0, 0.0, 0.0], list(NEAR), [3.0, 1.0, 1.0]], dtype=D)
+    xe = xs.clone()
+    for call in range(calls):
+        u = batch(xs)
+        for e, ctrl in enumerate(singles):
+            ue = ctrl(xe[e : e + 1])[0]
+            torch.testing.assert_close(u[e], ue, rtol=0, atol=1e-9)
+            torch.testing.assert_close(batch.nominal[e], ctrl.nominal[0], rtol=0, atol=1e-9)
+            xe[e] = ctrl.dynamics.step(xe[e], ue.detach())
+        xs = batch.dynamics.step(xs, u.detach())
+        if call == 0:
+            assert float((batch.nominal[0] - batch.nominal[1]).abs().max()) > 1e-2  # distinct nominals
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_float32_matches_float64_on_the_same_draws(cls):
+    """``.double()`` converts every buffer; float32 and float64 controllers agree on the same draws."""
+    K, T = 16, 6
+    gen = torch.Generator().manual_seed(5)
+    draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D) for _ in range(2)]
+    make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
+                       horizon=T, noise_sigma=SIGMA, lambda_=30.0, u_init=[1.0, 0.0], seed=0)  # fmt: skip
+    c32, c64 = make(), make().double()
+    assert c64.nominal.dtype == D and c64.noise_sigma.dtype == D and c64.barrier.centers.dtype == D
+    _feed(c32, list(draws)), _feed(c64, list(draws))
+    x32 = torch.tensor([NEAR])
+    x64 = x32.double()
+    for _ in range(2):
+        u32, u64 = c32(x32), c64(x32)  # a float32 state is converted to the module's dtype
+        assert u32.dtype == torch.float32 and u64.dtype == D and c64.last.states.dtype == D
+        torch.testing.assert_close(u32.double(), u64, rtol=0, atol=2e-4)
+        torch.testing.assert_close(c32.last.costs.double(), c64.last.costs, rtol=1e-4, atol=1e-3)
+        assert abs(float(c64.last.weights.detach().sum()) - 1.0) < 1e-12
+        x64 = c64.dynamics.step(x64, u64.detach())
+        x32 = x64.float()
+    assert float(u64.detach().abs().max()) > 0.1  # not the trivial zero action
+
+
+# --------------------------------------------------------------------- the samples' chance constraint
+def test_mppi_cbf_sample_violation_rate_is_delta_with_a_partly_reduced_scale():
+    """Per row, ``Pr(a^T du < b) <= delta`` with equality where the chance constraint is active. Here the
+    single integrator at rest near the obstacle, a correlated ``noise_sigma`` and ``delta = 0.05``: the
+    program shrinks the scale along the row to about 2/3 (neither untouched nor collapsed), and the
+    Monte Carlo rate of K = 4000 samples is checked two-sided against ``delta``. With ``P`` in place of
+    ``P^T`` the rate would be 0.13; with half of ``c``, about 0.2."""
+    K, delta = 4000, 0.05
+    obs = CircleObstacles([[1.0, 0.0]], [0.5])
+    ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 1.0]), obs, num_samples=K, horizon=1, delta=delta,
+                   noise_sigma=SIGMA, seed=0).double()  # fmt: skip
+    c = NormalDist().inv_cdf(1 - delta)
+    assert ctrl.delta == delta and abs(float(ctrl.c.detach()) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
+    x = torch.tensor([0.35, 0.1], dtype=D)
+    ctrl(x)
+    A, b, _ = (t.detach() for t in ctrl.rows(x, torch.zeros(2, dtype=D)))  # the nominal is u_init = 0
+    ref = reference_solve(A.numpy(), b.numpy(), np.zeros(2), np.linalg.cholesky(ctrl.noise_sigma.numpy()), c)
+    a, b = A[0], b[0]
+    P0 = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    mu, P = torch.tensor(ref["mean"]), torch.tensor(ref["scale"])
+    sd, sd0 = float(torch.linalg.vector_norm(P.T @ a)), float(torch.linalg.vector_norm(P0.T @ a))
+    assert ref["dual"][0] > 1e-3 and abs(float(a @ mu - b) - c * sd) < 1e-6  # the row is active ...
+    assert 0.5 * sd0 < sd < 0.8 * sd0  # ... and the scale along it only partly reduced
+    du = ctrl.last.perturbations[:, 0]
+    rate = float(((du @ a) < b).double().mean())
+    tol = 4.5 * math.sqrt(delta * (1 - delta) / K)
+    assert abs(rate - delta) < tol, rate
+    transposed = NormalDist().cdf(-float(a @ mu - b) / float(torch.linalg.vector_norm(P @ a)))
+    assert abs(transposed - delta) > 2 * tol  # the orientation of the scale is visible here
+
+
+def test_controller_delta_and_c():
+    make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
+    assert abs(float(make().c) - NormalDist().inv_cdf(1 - 0.002)) < 1e-6 and make().delta == 0.002
+    assert abs(float(make(delta=0.1).c) - NormalDist().inv_cdf(0.9)) < 1e-6
+    assert abs(float(make(delta=0.1, c=0.7).c) - 0.7) < 1e-6  # c given overrides delta
+    assert make(delta=0.1).layer.slack_penalty == 1e4 and make(slack_penalty=3.0).layer.slack_penalty == 3.0
+
+
+# ------------------------------------------------------------------------------------------- the shield
+def _shield_reference(x, u_mppi, L, alpha, c, gamma, dt, form, condition):
+    """The chance-constrained CBF-QP of eq. ``simple_QP`` for the single integrator in cvxpy; returns the
+    action and the constraint residuals there."""
+    centers, radii = (np.array(t) for t in OBS3)
+    h = lambda p: ((p - centers) ** 2).sum(-1) - radii**2  # noqa: E731
+    if condition == "continuous":  # L_g h u >= -alpha h (no drift, static circles)
+        A = 2 * (x - centers)
+        lhs = lambda u: A @ u  # noqa: E731
+        rhs = -alpha * h(x)
+    else:  # h(x+) + grad h(x+) dt (u - u_mppi) >= (1 - gamma) h(x), x+ = x + dt u_mppi
+        xp = x + dt * u_mppi
+        A = 2 * (xp - centers) * dt
+        lhs = lambda u: h(xp) + A @ (u - u_mppi)  # noqa: E731
+        rhs = (1 - gamma) * h(x)
+    spread = np.linalg.norm(A @ L, axis=-1)  # ||L^T a_j||
+    rhs = rhs + c * (spread if form == "gaussian" else spread**2)
+    u = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_mppi)), [lhs(u) >= rhs])
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert prob.status == cp.OPTIMAL
+    return u.value, lhs(u.value) - rhs
+
+
+@pytest.mark.parametrize("condition", ["continuous", "discrete"])
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_shield_matches_cvxpy_with_three_rows_correlated_noise_and_two_environments(form, condition):
+    ctrl = _si_ctrl(ShieldedMPPI, form=form, condition=condition, delta=0.05)
+    X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
+    u = ctrl(X)
+    u_mppi = ctrl.last.nominal[:, 0]
+    assert bool((ctrl.last.filter_status == Status.SOLVED.value).all())
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    active = 0
+    for e in range(2):
+        ref, res = _shield_reference(X[e].numpy(), u_mppi[e].detach().numpy(), L, float(ctrl.alpha.detach()), float(ctrl.c.detach()),
+                                     ctrl.gamma, ctrl.dynamics.dt, form, condition)  # fmt: skip
+        assert float((u[e] - u_mppi[e]).norm()) > 0.1  # the filter moves this environment's action
+        np.testing.assert_allclose(u[e].detach().numpy(), ref, atol=1e-6)
+        assert res.min() > -1e-7
+        active += int((np.abs(res) < 1e-6).sum())
+    assert active >= 2  # rows really bind at the reference
+
+
+# ---------------------------------------------------------- MPPI-CBF's form and backend, on the same draws
+def test_mppi_cbf_paper_form_and_cvxpylayers_backend_on_the_same_draws():
+    K, T = 3, 2
+    gen = torch.Generator().manual_seed(11)
+    draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D)]
+    X = torch.tensor([0.1, 0.1], dtype=D)
+    out = {}
+    for key, kw in {"native": {}, "paper": {"form": "paper"}, "cvxpylayers": {"backend": "cvxpylayers"}}.items():
+        ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, **kw)
+        assert (ctrl.layer.form, ctrl.layer.backend) == (kw.get("form", "gaussian"), kw.get("backend", "native"))
+        _feed(ctrl, list(draws))
+        out[key] = (ctrl(X).detach(), ctrl.last, ctrl)
+    # the cvxpylayers backend solves the same programs as the native one
+    torch.testing.assert_close(out["cvxpylayers"][1].perturbations, out["native"][1].perturbations, rtol=0, atol=2e-5)
+    torch.testing.assert_close(out["cvxpylayers"][0], out["native"][0], rtol=0, atol=2e-5)
+    # the paper form: every sample is mu + P eps of its own program, solved per instance in cvxpy
+    _, last, ctrl = out["paper"]
+    U = ctrl.u_init.expand(K, T, 2)
+    A, b, _ = (t.detach() for t in ctrl.rows(last.states[:, :-1], U))
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    for k in range(K):
+        for t in range(T):
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()), form="paper")
+            du = ref["mean"] + ref["scale"] @ draws[0][0, k, t].numpy()
+            np.testing.assert_allclose(last.perturbations[k, t].detach().numpy(), du, atol=1e-5)
+    assert float((out["paper"][1].perturbations - out["native"][1].perturbations).abs().max()) > 1e-2  # the form matters
+
+
+def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
+    """rho = 0.5 next to the obstacles: cheaper to pay slack than to move, so the solves use slack; each
+    step's solution equals the per-instance reference at rho = 0.5 (and not the one at 1e4)."""
+    rho = 0.5
+    ctrl = _si_ctrl(MPPICBF, num_samples=2, horizon=2, slack_penalty=rho)
+    x = torch.tensor([0.4, 0.3], dtype=D)
+    ctrl(x)
+    last = ctrl.last
+    A, b, _ = (t.detach() for t in ctrl.rows(last.states[:, :-1], ctrl.u_init.expand(2, 2, 2)))
+    L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+    used = 0
+    for k in range(2):
+        for t in range(2):
+            ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()), slack_penalty=rho)
+            np.testing.assert_allclose(last.slack[k, t].detach().numpy(), np.maximum(ref["slack"], 0), atol=1e-5)
+            hard = reference_solve(A[k, t].numpy(), b[k, t].numpy(), np.zeros(2), L, float(ctrl.c.detach()))
+            used += int(ref["slack"].max() > 1e-3 and np.abs(ref["slack"] - hard["slack"]).max() > 1e-3)
+    assert used >= 1  # rho changes the solution here
+    assert bool((last.status == Status.INFEASIBLE.value).any())
+
+
+# ---------------------------------------------------------------------------- statuses of the solves
+def test_native_non_convergence_is_reported_as_inaccurate():
+    """Two binding circles (general rows): the programs need the interior point; with a budget of one
+    iteration the ones it does not finish are INACCURATE, exactly those the solver reports not converged."""
+    ctrl = _si_ctrl(MPPICBF)
+    X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
+    ctrl(X)
+    assert bool((ctrl.last.status == Status.SOLVED.value).all())
+    ctrl.layer.solver.max_iter = 1
+    U = ctrl.nominal.clone()
+    u = ctrl(X)
+    last = ctrl.last
+    assert bool(torch.isfinite(u).all())
+    A, b, _ = ctrl.rows(last.states[:, :, :-1], U[:, None].expand(2, 16, 4, 2))
+    n = 2 * 16 * 4
+    A, b = A.detach().reshape(n, 3, 2), b.detach().reshape(n, 3)
+    P0, c = ctrl.noise_scale.expand(n, 2, 2), ctrl.c.detach().expand(n)
+    *_, converged = ctrl.layer.solver(A, b, torch.zeros(n, 2, dtype=D), P0, c)
+    inaccurate = last.status.reshape(-1) == Status.INACCURATE.value
+    assert torch.equal(inaccurate, ~converged)
+    assert 0 < int(inaccurate.sum()) < n  # some finish in one iteration, most do not
+
+
+def test_feasibility_threshold_at_the_boundary():
+    """Slack up to ``tol (1 + |b|)`` counts as zero (tol 1e-6 in float64, 1e-3 in float32)."""
+    for dtype, tol in ((D, 1e-6), (torch.float32, 1e-3)):
+        assert feasibility_tolerance(dtype) == tol
+        b = torch.tensor([[0.0], [3.0], [0.0], [3.0]], dtype=dtype)
+        bound = tol * (1 + b.abs())
+        slack = bound * torch.tensor([[0.999], [0.999], [1.001], [1.001]], dtype=dtype)
+        feasible, status = SafeDistributionLayer.status(slack, b, torch.ones(4, dtype=torch.bool))
+        assert feasible.tolist() == [True, True, False, False]
+        assert status.tolist() == [Status.SOLVED, Status.SOLVED, Status.INFEASIBLE, Status.INFEASIBLE]
+        _, status = SafeDistributionLayer.status(slack, b, torch.tensor([True, False, True, False]))
+        assert status.tolist() == [Status.SOLVED, Status.INACCURATE, Status.INFEASIBLE, Status.INACCURATE]
+
+
+# -------------------------------------------------------------------------------------------- devices
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device for the generator")
+@pytest.mark.parametrize("cls", ALL)
+def test_generator_on_another_device_seeds_the_controllers(cls):
+    """A CUDA generator drives a CPU controller: it seeds one on the CPU, reproducibly."""
+    make = lambda g: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=16,  # noqa: E731
+                         horizon=4, generator=g)  # fmt: skip
+    x = torch.tensor([0.5, 0.2, 0.4])
+    a, b, c = (make(torch.Generator(device="cuda").manual_seed(s))(x) for s in (1, 1, 2))
+    assert a.device.type == "cpu" and torch.equal(a, b) and not torch.allclose(a, c)
+
+
+def test_shield_filters_at_the_time_of_the_call_for_moving_obstacles():
+    """A moving circle ``c(t) = c0 + v t``: the QP at time ``t`` has ``L_g h u >= -alpha h - dh/dt`` with
+    ``h = ||p - c(t)||^2 - r^2`` and ``dh/dt = -2 (p - c(t)) . v`` (cvxpy), and differs from the one at 0."""
+    c0, v, r = np.array([0.9, 0.2]), np.array([-0.4, 0.3]), 0.4
+    obs = CircleObstacles([c0.tolist()], [r], velocities=[v.tolist()])
+    x = torch.tensor([0.1, 0.1], dtype=D)
+    L = None
+    actions = {}
+    for t in (0.0, 0.8):
+        ctrl = ShieldedMPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=8, horizon=3,
+                            noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.0], seed=0).double()  # fmt: skip
+        u = ctrl(x, t).detach()
+        u_mppi = ctrl.last.nominal[0].detach().numpy()
+        L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
+        d = x.numpy() - (c0 + v * t)
+        a = 2 * d
+        rhs = -float(ctrl.alpha.detach()) * (d @ d - r**2) + 2 * d @ v + float(ctrl.c.detach()) * np.linalg.norm(a @ L)
+        z = cp.Variable(2)
+        cp.Problem(cp.Minimize(cp.sum_squares(z - u_mppi)), [a @ z >= rhs]).solve(solver=cp.CLARABEL)
+        assert float(np.linalg.norm(u.numpy() - u_mppi)) > 0.1  # the filter is active
+        np.testing.assert_allclose(u.numpy(), z.value, atol=1e-6)
+        actions[t] = u
+    assert float((actions[0.0] - actions[0.8]).abs().max()) > 1e-2
+
+
+def test_unknown_option_lists_the_controller_specific_options():
+    for cls in (ShieldedMPPI, MPPICBF):
+        with pytest.raises(ValueError, match=r"unknown option\(s\) \['bogus'\]; valid options are .*filter_penalty"):
+            cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), bogus=1)
+
+
+def test_load_state_dict_adopts_the_saved_batch():
+    make = lambda **kw: MPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=4,  # noqa: E731
+                             horizon=3, seed=0, **kw)  # fmt: skip
+    batched, single = make(), make()
+    batched(torch.zeros(2, 3)), single(torch.zeros(3))
+    for src, x, other in ((batched, torch.zeros(2, 3), torch.zeros(3, 3)), (single, torch.zeros(3), torch.zeros(2, 3))):
+        dst = make(num_envs=5)  # a batch the saved state replaces
+        dst.load_state_dict(src.state_dict())
+        assert torch.equal(dst.nominal, src.nominal) and dst.clock.shape == src.nominal.shape[:-2]
+        assert dst(x).shape == x.shape[:-1] + (2,)  # runs on the saved batch ...
+        with pytest.raises(ValueError, match="the batch of this controller"):
+            dst(other)  # ... and only on it
+    # the same batch: the state is loaded in place and the clock is kept
+    batched.load_state_dict(single.state_dict() | {"nominal": torch.ones(2, 3, 2)})
+    assert torch.equal(batched.nominal, torch.ones(2, 3, 2)) and torch.allclose(batched.clock, torch.full((2,), 0.05))
+    missing = {k: v for k, v in single.state_dict().items() if k != "nominal"}
+    assert "nominal" in single.load_state_dict(missing, strict=False).missing_keys
+
+
+def test_filter_action_status_threshold_penalty_and_non_finite_rows():
+    """The action QP on hand-made halfspaces ``d_1 >= a`` and ``d_1 <= a - g`` (contradictory by ``g``):
+    the least-violating point's slack decides SOLVED (``<= 1e-6 (1 + |r|)`` in float64) or INFEASIBLE, per
+    environment; the softening weight is the one given; an environment with a NaN row keeps its action
+    and leaves the others alone."""
+    ctrl = _si_ctrl(ShieldedMPPI, obs=([[1.0, 0.0]], [0.5]))
+    A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=D).expand(4, 2, 2).clone()
+    A[3, 0, 0] = math.nan
+    r = torch.tensor([[3.0, -(3.0 - 2e-6)], [3.0, -(3.0 - 6e-6)], [1.0, -2.0], [1.0, -2.0]], dtype=D)
+    u = torch.tensor([0.0, 0.5], dtype=D).expand(4, 2)
+    out, slack, status = filter_action(ctrl, A, r, u, 1e6)
+    bound = 1e-6 * (1 + r.abs())
+    assert 0.3 * bound[0, 0] < slack[0, 0] <= bound[0, 0]  # within tolerance, not far below it
+    assert bound[1, 0] < slack[1, 0] < 1.2 * bound[1, 0]  # just beyond it
+    assert status.shape == (4,) and status.tolist() == [Status.SOLVED, Status.INFEASIBLE, Status.SOLVED, Status.INFEASIBLE]
+    torch.testing.assert_close(out[2], torch.tensor([1.0, 0.5], dtype=D))  # the feasible projection
+    torch.testing.assert_close(out[3], u[3])  # the NaN row: the action is kept
+    # rho = 10: min d^2 + 10 (3 - d)^2 gives d = 30/11, the slack 3/11
+    out, slack, status = filter_action(ctrl, A[:1], r[:1], u[:1], 10.0)
+    torch.testing.assert_close(out[0], torch.tensor([30 / 11, 0.5], dtype=D))
+    torch.testing.assert_close(slack[0], torch.tensor([3 / 11, 0.0], dtype=D))
+    assert status.tolist() == [Status.INFEASIBLE]
+
+
+def test_shield_margin_uses_the_disturbance_when_given():
+    """With ``disturbance_sigma`` the shield's margin is ``c ||L_w^T a_j||`` of the disturbance, not of the
+    sampling covariance."""
+    x, u = torch.tensor([[0.1, 0.1]], dtype=D), torch.tensor([[1.5, 1.5]], dtype=D)
+    for dist in (None, [0.3, 0.05]):
+        ctrl = _si_ctrl(ShieldedMPPI, disturbance_sigma=dist)
+        A, b, _ = ctrl.rows(x, u)
+        Af, rf = ctrl.filter_rows(x, u)
+        L = np.linalg.cholesky(ctrl.noise_sigma.numpy()) if dist is None else np.diag(dist)
+        margin = float(ctrl.c.detach()) * np.linalg.norm(A[0].detach().numpy() @ L, axis=-1)
+        torch.testing.assert_close(Af, A)
+        np.testing.assert_allclose((rf - b)[0].detach().numpy(), margin, rtol=1e-6)
+
+
+def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
+    """Action limits and a known disturbance: each step's program has the barrier rows tightened by
+    ``c ||L_w^T a_j||`` and the limit rows ``+-e_i`` (written out here, not from ``ctrl.rows``), the applied
+    control is the clamped ``U + mu + P eps`` and the states its Euler rollout; the returned action is the
+    projection of ``U_0`` onto the tightened halfspaces and the limits (cvxpy)."""
+    K, T, lo, hi = 4, 2, [-0.5, -0.5], [1.6, 1.5]
+    Lw = np.diag([0.2, 0.1])
+    # a cheap slack (rho = 0.05): the programs give up the limit rows' margin, so samples get clamped
+    ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, u_min=lo, u_max=hi, disturbance_sigma=[0.2, 0.1], slack_penalty=0.05)
+    gen = torch.Generator().manual_seed(2)
+    draws = _feed(ctrl, [torch.randn(1, K, T, 2, generator=gen, dtype=D)])
+    eps = draws[0][0].clone()
+    x = torch.tensor([0.1, 0.1], dtype=D)
+    u = ctrl(x).detach()
+    last = ctrl.last
+    st, du = last.states.detach(), last.perturbations.detach()
+    U = ctrl.u_init.expand(T, 2)
+    centers, radii = (torch.tensor(t, dtype=D) for t in OBS3)
+    alpha, c = float(ctrl.alpha.detach()), float(ctrl.c.detach())
+    P0 = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    clamped = 0
+    for k in range(K):
+        for t in range(T):
+            p = st[k, t]
+            a = 2 * (p - centers)  # (3, 2) barrier rows on the perturbation of U_t
+            h = ((p - centers) ** 2).sum(-1) - radii**2
+            b = -alpha * h - a @ U[t] + c * torch.linalg.vector_norm(a @ torch.tensor(Lw), dim=-1)
+            eye = torch.eye(2, dtype=D)
+            A = torch.cat((a, eye, -eye))
+            b = torch.cat((b, torch.tensor(lo, dtype=D) - U[t], U[t] - torch.tensor(hi, dtype=D)))
+            ref = reference_solve(A.numpy(), b.numpy(), np.zeros(2), P0.numpy(), c, slack_penalty=0.05)
+            v = U[t] + torch.tensor(ref["mean"] + ref["scale"] @ eps[k, t].numpy())
+            v_clamped = v.clamp(ctrl.u_min, ctrl.u_max)
+            clamped += int(float((v - v_clamped).abs().max()) > 1e-9)
+            torch.testing.assert_close(du[k, t], v_clamped - U[t], rtol=0, atol=1e-5)
+            # the slack shows the tightening (with a cheap slack the samples themselves may not)
+            np.testing.assert_allclose(last.slack[k, t].detach().numpy(), np.maximum(ref["slack"], 0), atol=1e-5)
+            torch.testing.assert_close(st[k, t + 1], p + ctrl.dynamics.dt * (U[t] + du[k, t]), rtol=0, atol=1e-12)
+    # the action: the projection of the updated U_0 onto the chance-constrained halfspaces and the limits
+    a = 2 * (x - centers).numpy()
+    h = (((x - centers) ** 2).sum(-1) - radii**2).numpy()
+    rhs = -alpha * h + c * np.linalg.norm(a @ Lw, axis=-1)
+    u0 = last.nominal[0].detach().numpy()
+    assert (a @ u0 - rhs).min() < -0.1  # U_0 (the samples paid slack) violates them: the filter is active
+    z = cp.Variable(2)
+    cons = [a @ z >= rhs, z >= lo, z <= hi]
+    cp.Problem(cp.Minimize(cp.sum_squares(z - u0)), cons).solve(solver=cp.CLARABEL, tol_gap_abs=1e-10,
+                                                                 tol_gap_rel=1e-10, tol_feas=1e-10)  # fmt: skip
+    np.testing.assert_allclose(u.numpy(), z.value, atol=1e-6)
+    assert last.filter_status.tolist() == Status.SOLVED
+    assert clamped >= 1  # some sampled controls hit a limit and were clamped
+
+
+def test_mppi_with_limits_and_a_moving_obstacle_against_references():
+    """MPPI clamps the sampled controls to the limits (the update uses the clamped perturbations) and
+    penalises a predicted state colliding with the obstacle where the obstacle is at that state's time."""
+    K, T, lo, hi, t0 = 64, 6, [-1.0, -1.0], [1.8, 1.2], 0.7
+    obs = CircleObstacles([[1.1, 0.5]], [0.4], velocities=[[-0.5, 0.0]])
+    goal = GoalCost([3.0, 1.0])
+    ctrl = MPPI(SingleIntegrator2D(), goal, obs, num_samples=K, horizon=T, noise_sigma=SIGMA, u_init=[1.5, 0.5],
+                u_min=lo, u_max=hi, seed=0).double()  # fmt: skip
+    gen = torch.Generator().manual_seed(4)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    x = torch.tensor([0.2, 0.3], dtype=D)
+    ctrl(x, t0)
+    last = ctrl.last
+    L = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
+    U = ctrl.u_init.expand(T, 2)
+    v = (U + eps[0] @ L.T).clamp(ctrl.u_min, ctrl.u_max)  # the limits in the float32 they were given as
+    assert float((v - (U + eps[0] @ L.T)).abs().max()) > 0.1  # clamping happened
+    torch.testing.assert_close(last.perturbations, v - U, rtol=0, atol=1e-12)
+    st = last.states
+    torch.testing.assert_close(st[:, 1:], st[:, :-1] + ctrl.dynamics.dt * v, rtol=0, atol=1e-12)
+    times = t0 + ctrl.dynamics.dt * torch.arange(1, T + 1, dtype=D)
+    hit = obs(st[:, 1:], times.expand(K, T)).amin(-1) < 0
+    hit_static = obs(st[:, 1:], torch.full((K, T), t0, dtype=D)).amin(-1) < 0
+    assert bool((hit != hit_static).any())  # where the obstacle is when matters here
+    S = (goal(st[:, 1:], v, ctrl.dynamics) + 1e4 * hit.to(D)).sum(-1)
+    torch.testing.assert_close(last.costs, S, rtol=1e-12, atol=1e-9)
+    assert last.status.dtype == torch.int64 and last.status.shape == (K, T) and not bool(last.status.any())
+
+
+def test_collision_penalty_boundary_dtype_time_and_weight():
+    """``weight 1[min_j h_j(x, t) < 0]``: the boundary ``h = 0`` is safe, the result has the states' dtype,
+    the time moves the obstacle, and a negative weight is an error naming it."""
+    obs = CircleObstacles([[0.0, 0.0]], [1.0], velocities=[[1.0, 0.0]])
+    pen = CollisionPenalty(obs, 7.0)
+    x = torch.tensor([[1.0, 0.0], [0.5, 0.0], [2.0, 0.0]], dtype=D)  # on the boundary, inside, outside at t = 0
+    out = pen(x, torch.zeros(3, dtype=D))
+    assert out.dtype == D and out.tolist() == [0.0, 7.0, 0.0]
+    assert pen(x, torch.full((3,), 1.5, dtype=D)).tolist() == [7.0, 0.0, 7.0]  # the centre is at (1.5, 0)
+    with pytest.raises(ValueError, match="weight: expected a finite float >= 0"):
+        CollisionPenalty(obs, -1.0)
+
+
+def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
+    """Each horizon step's program is built at its time ``t + k dt`` (moving obstacle): the samples are
+    ``mu + P eps`` of the programs at those times, which differ from the programs at the call's time."""
+    K, T, t0 = 6, 3, 0.7
+    obs = CircleObstacles([[0.9, 0.3]], [0.4], velocities=[[-0.8, 0.2]])
+    ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
+                   u_init=[1.0, 0.5], seed=0).double()  # fmt: skip
+    gen = torch.Generator().manual_seed(9)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    ctrl(torch.tensor([0.1, 0.1], dtype=D), t0)
+    st, du = ctrl.last.states.detach(), ctrl.last.perturbations.detach()
+    U = ctrl.u_init.expand(K, T, 2)
+    L = ctrl.noise_scale
+    times = t0 + ctrl.dynamics.dt * torch.arange(T, dtype=D)
+
+    def samples(tt):
+        A, b, _ = (v.detach() for v in ctrl.rows(st[:, :-1], U, tt))
+        sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+        return (sol.mean + (sol.scale @ eps[0].reshape(-1, 2, 1)).squeeze(-1)).detach()
+
+    ref = samples(times.expand(K, T))
+    torch.testing.assert_close(du.reshape(-1, 2), ref, rtol=0, atol=1e-9)
+    assert float((ref - samples(torch.full((K, T), t0, dtype=D))).abs().max()) > 1e-3  # the times matter here
+
+
+class _BlowUp(SingleIntegrator2D):
+    """The single integrator, except that a control with ``u_1 > 0.6`` throws the state to ``1e200``
+    (finite, but ``h = ||p - o||^2 - r^2`` overflows to inf there)."""
+
+    def step(self, x, u):
+        return torch.where((u[..., 1:] > 0.6), torch.full_like(x, 1e200), super().step(x, u))
+
+
+def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
+    """A sample whose state blew up (finite rows ``A`` but ``b = -inf``) gets the void row ``0 >= 0``: its
+    later solves are SOLVED without slack, its cost is non-finite and its weight zero, the other samples
+    are the per-step programs' ``mu + P eps``, and the action is finite."""
+    K, T = 16, 3
+    obs = CircleObstacles(*OBS3)
+    ctrl = MPPICBF(_BlowUp(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
+                   u_init=[1.5, 0.5], seed=0).double()  # fmt: skip
+    gen = torch.Generator().manual_seed(1)
+    eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
+    _feed(ctrl, [eps.clone()])
+    u = ctrl(torch.tensor([0.1, 0.1], dtype=D))
+    last = ctrl.last
+    assert bool(torch.isfinite(u).all())
+    blown = (last.states[:, 1] == 1e200).all(-1)
+    assert 0 < int(blown.sum()) < K  # some samples blew up at the first step, not all
+    A, b, _ = (v.detach() for v in ctrl.rows(last.states[:, 1], ctrl.u_init.expand(K, 2)))
+    assert bool(torch.isfinite(A[blown]).all()) and not bool(torch.isfinite(b[blown]).any())  # the case claimed
+    assert bool((last.status[blown, 1:] == Status.SOLVED.value).all()) and float(last.slack[blown].abs().max()) < 1e-12
+    assert not bool(torch.isfinite(last.costs[blown]).any()) and float(last.weights[blown].abs().max()) == 0.0
+    # void rows leave the nominal distribution: the blown samples' later perturbations are P0 eps
+    P0 = ctrl.noise_scale
+    torch.testing.assert_close(last.perturbations[blown, 1:].detach(), eps[0, blown, 1:] @ P0.T, rtol=0, atol=1e-9)
+    ok = ~blown
+    A, b, _ = (v.detach() for v in ctrl.rows(last.states[ok, 1], ctrl.u_init.expand(int(ok.sum()), 2)))
+    sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
+    ref = sol.mean + (sol.scale @ eps[0, ok, 1].unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(last.perturbations[ok, 1].detach(), ref.detach(), rtol=0, atol=1e-9)
+
+
+def test_mppi_cbf_collision_penalty_at_the_predicted_times():
+    """MPPI-CBF with a collision penalty, starting inside a moving obstacle (the programs use slack): the
+    penalty of each predicted state is taken where the obstacle is at that state's time."""
+    K, T, t0 = 16, 4, 0.3
+    obs = CircleObstacles([[0.3, 0.2]], [0.3], velocities=[[2.0, 0.0]])
+    goal = GoalCost([3.0, 3.0])
+    ctrl = MPPICBF(SingleIntegrator2D(), goal, obs, num_samples=K, horizon=T, noise_sigma=SIGMA, u_init=[1.0, 0.0],
+                   collision_penalty=100.0, seed=0).double()  # fmt: skip
+    ctrl(torch.tensor([0.85, 0.25], dtype=D), t0)
+    last = ctrl.last
+    st, v = last.states.detach(), ctrl.u_init + last.perturbations.detach()
+    times = (t0 + ctrl.dynamics.dt * torch.arange(1, T + 1, dtype=D)).expand(K, T)
+    hit = obs(st[:, 1:], times).amin(-1) < 0
+    assert bool((hit != (obs(st[:, 1:], torch.full((K, T), t0, dtype=D)).amin(-1) < 0)).any())  # time matters
+    torch.testing.assert_close(last.costs.detach(), (goal(st[:, 1:], v, ctrl.dynamics) + 100.0 * hit.to(D)).sum(-1))
+
+
+@pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
+def test_filter_penalty_is_validated_and_kept(cls):
+    make = lambda p: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), filter_penalty=p)  # noqa: E731
+    assert make(0.5).filter_penalty == 0.5 and make(3).filter_penalty == 3.0 and make(1e6).filter_penalty == 1e6
+    assert isinstance(make(3).filter_penalty, float)
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "1e6", None):
+        with pytest.raises(ValueError, match="filter_penalty: expected a finite float > 0"):
+            make(bad)
+
+
+def test_goal_cost_per_environment_goals_against_the_formula():
+    """``q = w_pos ||p_d[e] - p||^2 + w_vel (v_d - v)^2`` with one goal per environment, states ``(E, K, n)``."""
+    goals = torch.tensor([[4.0, 4.0], [1.0, -2.0]], dtype=D)
+    cost = GoalCost(goals, v_des=1.5, w_pos=3.0, w_vel=0.5).double()
+    x = torch.tensor([[[0.0, 1.0, 0.3], [2.0, 2.0, 0.0]], [[1.0, 0.0, 1.0], [0.0, 0.0, 0.0]]], dtype=D)
+    u = torch.tensor([0.5, 0.1], dtype=D)
+    ref = 3.0 * ((goals[:, None] - x[..., :2]) ** 2).sum(-1) + 0.5 * (1.5 - 0.5) ** 2
+    torch.testing.assert_close(cost(x, u, Unicycle()), ref, rtol=0, atol=1e-12)
