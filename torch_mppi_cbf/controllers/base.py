@@ -35,10 +35,12 @@ of the applied control.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..barriers import Barrier
@@ -70,6 +72,10 @@ __all__ = [
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
+COST_CHUNK_ELEMENTS = 2**19
+"""Eager rollouts evaluate the running cost on chunks of horizon steps of about this many ``E K (J + n + m)``
+entries (chosen by timing MPPI on the unicycle, J = 3, K = 10^3..10^5, against 2^16 and 2^22): whole rollouts for small batches, single
+steps for large ones."""
 VOID_ROW_TOL = 1e-9
 """A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
 
@@ -146,6 +152,34 @@ class Diagnostics:
     def min_slack_violation(self) -> torch.Tensor:
         """Alias of :attr:`max_slack` (the contract's name for logging)."""
         return self.max_slack
+
+
+def perturb(eps: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """``L eps`` for draws ``eps (..., m)``: ``factor`` is ``L (m, m)`` or the diagonal ``(m,)`` of a diagonal
+    ``L`` (:meth:`SamplingController.noise_factor`); a shape branch, so compiled graphs specialise on it."""
+    return eps * factor if factor.dim() == 1 else F.linear(eps, factor)
+
+
+def available_memory(device: torch.device | str = "cpu") -> int | None:
+    """Bytes available for new tensors on ``device``: ``MemAvailable`` of ``/proc/meminfo`` (else
+    ``os.sysconf`` free pages) for the CPU, free plus cached-unused memory for CUDA; ``None`` if unknown."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device))
+    if device.type != "cpu":
+        return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def _is_real(value) -> bool:
@@ -258,6 +292,9 @@ class SamplingController(nn.Module):
         generator: a ``torch.Generator`` to draw from instead (exclusive with ``seed``).
         num_envs: fix the batch ``E``; by default it is taken from the first call after construction
             or :meth:`reset` (``(n,)`` -> single, ``(E, n)`` -> ``E``).
+        compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the
+            first call per shape, dtype and device, then cached; see ``docs/controllers.md`` for the
+            compile time and when it pays). Default False (eager).
 
     Raises:
         ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
@@ -268,10 +305,16 @@ class SamplingController(nn.Module):
     _default_collision_penalty: float = 1e4
     _uses_cbf: bool = True
     """The controller imposes the CBF condition (MPPI only penalises collisions)."""
+    _reports: bool = True
+    """The horizon step reports a status and slack per sample (MPPI solves nothing: zeros)."""
+    _step_workspace: int = 32
+    """Temporaries of one horizon step alive at once, in units of a sample's per-step data
+    ``J (m + 1) + m^2 + n + m`` (:meth:`memory_estimate`; calibrated against the peaks that
+    ``scripts/bench_controllers.py`` measures)."""
     _OPTIONS = (
         "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form",
         "backend", "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty",
-        "u_init", "detach_nominal", "seed", "generator", "num_envs",
+        "u_init", "detach_nominal", "seed", "generator", "num_envs", "compile",
     )  # fmt: skip
 
     def __init__(
@@ -302,6 +345,7 @@ class SamplingController(nn.Module):
         seed: int | None = None,
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
+        compile: bool = False,  # noqa: A002 (the option's name)
         **unknown,
     ) -> None:
         super().__init__()
@@ -357,6 +401,9 @@ class SamplingController(nn.Module):
         if num_envs is not None:
             _positive_int("num_envs", num_envs)
         self.num_envs = num_envs
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile: expected a bool, got {compile!r}")
+        self.compile_rollout = compile
 
         dtype = torch.get_default_dtype()
         # Class-K gains: a learnable log-parametrised scalar, or a module k(h, x) > 0 per row.
@@ -399,10 +446,41 @@ class SamplingController(nn.Module):
         self.log_c = nn.Parameter(torch.tensor(math.log(c if c is not None else c_default), dtype=dtype))
         self._void_checks = 3  # calls left on which void barrier rows are looked for (then never: no sync)
         self.last: Diagnostics | None = None
+        self._check_memory(num_envs or 1, torch.device("cpu"), dtype)
 
     @classmethod
     def _options(cls) -> tuple[str, ...]:
         return cls._OPTIONS + getattr(cls, "_EXTRA_OPTIONS", ())
+
+    def memory_estimate(self, num_envs: int = 1, dtype: torch.dtype | None = None) -> int:
+        """Bytes one control step needs (without autograd): what the rollout keeps for the update law and
+        :attr:`last` (draws ``eps`` and perturbations ``(E, K, T, m)``, states ``(E, K, T+1, n)``, status and
+        slack ``(E, K, T, J)`` where solved) plus one horizon step's temporaries (``_step_workspace`` times a
+        sample's per-step data). With gradients (``alpha``, ``c`` learned) every step's temporaries are
+        kept for the backward pass: about ``T`` times the second part.
+
+        Args:
+            num_envs: ``E``.
+            dtype: default the module's.
+        """
+        E, K, T = num_envs, self.num_samples, self.horizon
+        n, m, J = self.state_dim, self.control_dim, self.num_constraints
+        size = (dtype or self.noise_sigma.dtype).itemsize
+        kept = E * K * (2 * T * m + (T + 1) * n) * size
+        if self._reports:
+            kept += E * K * T * (8 + J * size)
+        return kept + E * K * self._step_workspace * (J * (m + 1) + m * m + n + m) * size
+
+    def _check_memory(self, num_envs: int, device: torch.device, dtype: torch.dtype) -> None:
+        need, free = self.memory_estimate(num_envs, dtype), available_memory(device)
+        if free is not None and need > free:
+            gib = 2.0**30
+            raise ValueError(
+                f"num_samples, horizon: K={self.num_samples}, T={self.horizon} with E={num_envs} environment(s) "
+                f"(n={self.state_dim}, m={self.control_dim}, J={self.num_constraints}, {dtype}) need about "
+                f"{need / gib:.3g} GiB per control step, more than the {free / gib:.3g} GiB available on {device}; "
+                "reduce num_samples, horizon or num_envs"
+            )
 
     @staticmethod
     def _gain_param(name: str, value, dtype):
@@ -556,6 +634,7 @@ class SamplingController(nn.Module):
         x = x.to(dtype=ref.dtype, device=ref.device)
         batch = tuple(x.shape[:-1])
         if self._batch is None:
+            self._check_memory(max(1, math.prod(batch)), x.device, x.dtype)
             self._batch = batch
             self.nominal = self.u_init.expand(*batch, self.horizon, self.control_dim).clone()
             self.clock = self.clock.new_zeros(batch)
@@ -607,8 +686,9 @@ class SamplingController(nn.Module):
         states, du, S, status, slack = self._rollout(x, U, eps, time)
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
-        du = torch.where(torch.isfinite(du), du, 0.0)
-        U_new = U + torch.einsum("ek,ektm->etm", w, du)
+        du = torch.nan_to_num(du, nan=0.0, posinf=0.0, neginf=0.0)  # one pass (the same as a where on isfinite)
+        # sum_k w_k du_k as a batched (1, K) @ (K, m) per (e, t) on the rollout's time-major buffer (no copy)
+        U_new = U + (w[:, None, None, :] @ du.transpose(1, 2)).squeeze(-2)
         ok = torch.isfinite(U_new).flatten(1).all(-1)  # all-infinite costs give NaN weights
         U_new = torch.where(ok[:, None, None], U_new, U)
         action, filter_slack, filter_status = self._filter(x, U_new[:, 0], time)
@@ -628,11 +708,18 @@ class SamplingController(nn.Module):
         )  # fmt: skip
         return pick(action)
 
-    # ------------------------------------------------------------------------------ hooks and helpers
+    # ------------------------------------------------------------------------------ the horizon loop
     def _rollout(
         self, x: torch.Tensor, U: torch.Tensor, eps: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Roll out ``K`` samples per environment.
+        """Roll out ``K`` samples per environment: the one horizon loop every controller shares.
+
+        Each step ``k`` (:meth:`_step`) samples the applied controls (:meth:`_sample_step`, the controller's
+        own part), advances the model and adds the running cost ``q(x_{k+1}, v_k)`` (plus the penalty) to
+        ``S``: the cost is accumulated inside the loop on ``(E, K, n)`` tensors that stay in cache, never
+        on the whole ``(E, K, T, n)`` rollout. States, perturbations, status and slack are written into
+        preallocated buffers (no list of ``T`` tensors and no stack: one copy each). With ``compile=True``
+        the step runs as one ``torch.compile(fullgraph=True)`` graph (:meth:`_compiled_step`).
 
         Args:
             x: ``(E, n)`` start states.
@@ -644,7 +731,93 @@ class SamplingController(nn.Module):
             states ``(E, K, T+1, n)``, perturbations ``(E, K, T, m)``, costs ``(E, K)``,
             status ``(E, K, T)`` and slack ``(E, K, T, J)``.
         """
+        E, K, T, m = eps.shape
+        n, J, dt = x.shape[-1], self.num_constraints, self.dynamics.dt
+        compiled = self._compiled_step() if self.compile_rollout else None
+        inv = self._loop_invariants(E * K)
+        moving = self.barrier.time_varying
+        te = t[:, None]  # (E, 1): time of the samples' start states
+        xt = x.unsqueeze(1).expand(E, K, n)
+        # time-major buffers (E, T, K, .): each step writes one contiguous block (a strided write into
+        # (E, K, T, .) touches a cache line per sample); the returned views are (E, K, T, .)
+        states = x.new_empty(E, T + 1, K, n)
+        du = x.new_empty(E, T, K, m)
+        if self._reports:
+            status = torch.zeros((E, T, K), dtype=torch.int64, device=x.device)
+            slack = x.new_zeros(E, T, K, J)
+        states[:, 0] = xt
+        S = x.new_zeros(E, K)
+        # eager: the cost of a chunk of steps at once, right after them (still in cache): one evaluation
+        # of the whole rollout for small batches (fewest ops), one per step for large ones (least traffic)
+        chunk = max(1, min(T, COST_CHUNK_ELEMENTS // (E * K * (self.num_barrier_rows + n + m))))
+        start = 0
+        for k in range(T):
+            tk = te + k * dt if moving else None
+            if compiled is not None:
+                xt, du_k, S, status_k, slack_k = compiled(xt, U[:, None, k], eps[:, :, k], tk, S, inv)
+            else:
+                v, du_k, status_k, slack_k = self._sample_step(xt, U[:, None, k], eps[:, :, k], tk, inv)
+                xt = self.dynamics.step(xt, v)
+            states[:, k + 1] = xt
+            du[:, k] = du_k
+            if self._reports:
+                status[:, k] = status_k
+                slack[:, k] = slack_k
+            if compiled is None and (k + 1 - start == chunk or k == T - 1):
+                steps = torch.arange(start + 1, k + 2, dtype=x.dtype, device=x.device) * dt
+                times = te[:, :, None] + steps[:, None] if moving else None  # (E, c, 1)
+                S = S + self._stage_cost(states[:, start + 1 : k + 2], U[:, start : k + 1, None] + du[:, start : k + 1], times).sum(1)
+                start = k + 1
+        if not self._reports:  # nothing is solved: views of one zero, no memory
+            status = torch.zeros((), dtype=torch.int64, device=x.device).expand(E, K, T)
+            slack = x.new_zeros(()).expand(E, K, T, J)
+        else:
+            status, slack = status.transpose(1, 2), slack.transpose(1, 2)
+        return states.transpose(1, 2), du.transpose(1, 2), S, status, slack
+
+    def _step(self, xt, ut, eps_k, tk, S, inv):
+        """One horizon step: ``(x_{k+1}, delta u_k, S + q(x_{k+1}, v_k), status_k, slack_k)``.
+
+        ``xt (E, K, n)``, ``ut (E, 1, m)``, ``eps_k (E, K, m)``, ``tk (E, 1)`` or ``None`` (static barrier),
+        ``S (E, K)``, ``inv`` the tensors of :meth:`_loop_invariants`. Free of host synchronisation.
+        """
+        v, du_k, status_k, slack_k = self._sample_step(xt, ut, eps_k, tk, inv)
+        xt = self.dynamics.step(xt, v)
+        return xt, du_k, S + self._stage_cost(xt, v, None if tk is None else tk + self.dynamics.dt), status_k, slack_k
+
+    def _compiled_step(self):
+        """:meth:`_step` under ``torch.compile(fullgraph=True, dynamic=False)``, created once per controller;
+        torch compiles it once per shape, dtype and device (and grad mode) and caches each graph."""
+        fn = self.__dict__.get("_compiled")
+        if fn is None:
+            fn = self.__dict__["_compiled"] = torch.compile(self._step, fullgraph=True, dynamic=False)
+        return fn
+
+    def _loop_invariants(self, batch: int) -> tuple:
+        """Tensors the horizon step needs, computed once per call for ``batch = E K`` samples."""
+        return (self.noise_factor(),)
+
+    def noise_factor(self) -> torch.Tensor:
+        """:attr:`noise_scale` ``L``, or its diagonal ``(m,)`` where ``L`` is diagonal (then ``L eps`` is one
+        elementwise product: an ``(E K, m) @ (m, m)`` matmul costs far more for small ``m``); see :func:`perturb`.
+        One host synchronisation, once per call, outside the horizon loop."""
+        L = self.noise_scale
+        d = torch.diagonal(L)
+        return d if bool((L == torch.diag(d)).all()) else L
+
+    def _sample_step(self, xt, ut, eps_k, tk, inv):
+        """The controller's part of a horizon step: applied controls ``v (E, K, m)``, perturbations
+        ``delta u_k (E, K, m)`` (what the update law weighs), and ``status_k (E, K)``, ``slack_k (E, K, J)``
+        (``None`` for controllers that solve nothing)."""
         raise NotImplementedError
+
+    def _stage_cost(self, nxt: torch.Tensor, v: torch.Tensor, t: torch.Tensor | None) -> torch.Tensor:
+        """``q(x_{k+1}, v_k) (+ penalty at x_{k+1})``, ``(...)``, the time ``t`` (broadcastable) placing the penalty
+        of a time-varying barrier."""
+        q = self.cost(nxt, v, self.dynamics)
+        if self.penalty is not None:
+            q = q + self.penalty(nxt, t)
+        return q
 
     def _filter(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor):
         """Post-process the action ``(E, m)`` at times ``t (E,)``; returns ``(action, filter_slack, filter_status)``."""
@@ -657,16 +830,11 @@ class SamplingController(nn.Module):
         return torch.minimum(torch.maximum(u, self.u_min), self.u_max)
 
     def _running_cost(self, states: torch.Tensor, v: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
-        """``S = sum_t q(x_{t+1}, v_t) (+ penalty)`` for states ``(E, K, T+1, n)``, controls ``(E, K, T, m)``.
-
-        Evaluated once on the whole rollout (not inside the horizon loop); ``t (E,)`` places the
-        collision penalty of a time-varying barrier at each predicted state's time.
-        """
+        """``S = sum_t q(x_{t+1}, v_t) (+ penalty)`` for states ``(E, K, T+1, n)``, controls ``(E, K, T, m)``, on the
+        whole rollout at once: the reference the loop's accumulated cost (:meth:`_rollout`) is checked against.
+        ``t (E,)`` places the collision penalty of a time-varying barrier at each predicted state's time."""
         nxt = states[:, :, 1:]
-        q = self.cost(nxt, v, self.dynamics)
-        if self.penalty is not None:
-            q = q + self.penalty(nxt, self._horizon_times(t, nxt, 1))
-        return q.sum(-1)
+        return self._stage_cost(nxt, v, self._horizon_times(t, nxt, 1)).sum(-1)
 
     def _horizon_times(self, t: torch.Tensor | None, states: torch.Tensor, first: int):
         """Times ``(E, 1, T)`` of the predicted states ``(E, K, T, n)`` (steps ``first..first+T-1``), or

@@ -13,7 +13,7 @@ import torch
 from ..conditions import chance_margin
 from ..projection import min_norm_correction
 from ..safe_distribution import Status, feasibility_tolerance
-from .base import SamplingController
+from .base import SamplingController, perturb
 
 __all__ = ["FilteredMPPI"]
 
@@ -139,34 +139,20 @@ class FilteredMPPI(SamplingController):
         Jb = self.num_barrier_rows
         return A, torch.cat((b[..., :Jb] + chance_margin(A[..., :Jb, :], scale, self.c, self.form), b[..., Jb:]), -1)
 
-    def _rollout(self, x, U, eps, t):
-        E, K, T, m = eps.shape
-        du = eps @ self.noise_scale.mT  # (E, K, T, m), covariance L L^T
-        class_k, scale, screen = self.class_k(), self.margin_scale(), self.screen_rows(E * K)
-        moving = self.barrier.time_varying
-        te = t[:, None]  # (E, 1)
-        xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
-        states, dus, rows, exacts = [xt], [], [], []
-        for k in range(T):
-            ut = U[:, None, k]  # (E, 1, m)
-            v = ut + du[:, :, k]
-            A, b = self.filter_rows(xt, v, te + k * self.dynamics.dt if moving else None, class_k=class_k, scale=scale)
-            d, _, exact = min_norm_correction(A, b, screen=screen)
-            vf = self.clamp(v + d)
-            xt = self.dynamics.step(xt, vf)
-            states.append(xt)
-            dus.append(vf - ut)
-            rows.append((A, b, vf - v))
-            exacts.append(exact)
-        states = torch.stack(states, 2)
-        du = torch.stack(dus, 2)  # (E, K, T, m)
-        S = self._running_cost(states, U.unsqueeze(1) + du, t)
-        # Diagnostics once per rollout: the residual violation of every row after the clamp (a non-finite
-        # row, from a sample whose state blew up, counts as void, as in MPPI-CBF; its cost is non-finite).
-        A, b, dv = (torch.stack(z, 2) for z in zip(*rows))  # (E, K, T, J, m), (E, K, T, J), (E, K, T, m)
-        slack = torch.nan_to_num((b - (A * dv.unsqueeze(-2)).sum(-1)).clamp_min(0.0), nan=0.0, posinf=0.0)
-        tol = feasibility_tolerance(x.dtype)
-        held = (slack.detach() <= tol * (1.0 + b.detach().abs())).all(-1)
+    def _loop_invariants(self, batch):
+        return self.noise_factor(), self.margin_scale()
+
+    def _sample_step(self, xt, ut, eps_k, tk, inv):
+        L, scale = inv
+        E, K, _ = eps_k.shape
+        v = ut + perturb(eps_k, L)  # (E, K, m), covariance L L^T
+        A, b = self.filter_rows(xt, v, tk, class_k=self.class_k(), scale=scale)
+        d, _, exact = min_norm_correction(A, b, screen=self.screen_rows(E * K))
+        vf = self.clamp(v + d)
+        # the residual violation of every row after the clamp (a non-finite row, from a sample whose state
+        # blew up, counts as void, as in MPPI-CBF; its cost is non-finite)
+        slack = torch.nan_to_num((b - (A * (vf - v).unsqueeze(-2)).sum(-1)).clamp_min(0.0), nan=0.0, posinf=0.0)
+        held = (slack.detach() <= feasibility_tolerance(xt.dtype) * (1.0 + b.detach().abs())).all(-1)
         status = torch.where(held, Status.SOLVED.value, Status.INFEASIBLE.value)
-        status = torch.where(torch.stack(exacts, 2), status, Status.INACCURATE.value)
-        return states, du, S, status.to(torch.int64), slack
+        status = torch.where(exact, status, Status.INACCURATE.value)
+        return vf, vf - ut, status, slack

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import SamplingController
+from .base import SamplingController, perturb
 
 __all__ = ["MPPI"]
 
@@ -35,20 +35,11 @@ class MPPI(SamplingController):
     """
 
     _uses_cbf = False  # the barrier enters only the penalty: no relative-degree requirement
+    _reports = False  # nothing is solved: status and slack are zeros
 
-    def _rollout(self, x, U, eps, t):
-        E, K, T, m = eps.shape
-        du = eps @ self.noise_scale.mT  # (E, K, T, m), covariance L L^T
-        v = self.clamp(U.unsqueeze(1) + du)
-        if self.has_limits:
-            du = v - U.unsqueeze(1)
-        xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
-        states = [xt]
-        for k in range(T):
-            xt = self.dynamics.step(xt, v[:, :, k])
-            states.append(xt)
-        states = torch.stack(states, 2)
-        S = self._running_cost(states, v, t)
-        zero = x.new_zeros(())
-        status = torch.zeros((), dtype=torch.int64, device=x.device).expand(E, K, T)
-        return states, du, S, status, zero.expand(E, K, T, self.num_constraints)
+    def _sample_step(self, xt, ut, eps_k, tk, inv):
+        (L,) = inv
+        du = perturb(eps_k, L)  # (E, K, m), covariance L L^T
+        v = self.clamp(ut + du)
+        # with limits the update weighs the clamped perturbations, as pytorch_mppi does
+        return v, (v - ut if self.has_limits else du), None, None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..backends.native import NativeSafeDistribution
 from ..safe_distribution import SafeDistributionLayer
 from .base import SamplingController
 from .shielded import chance_rows, filter_action
@@ -61,6 +62,12 @@ class MPPICBF(SamplingController):
     ``ctrl.last.status (K, T)``. Non-finite rows (a sample whose state blew up) are replaced by the void
     constraint ``0 >= 0`` before the solve; that sample's cost is then non-finite and its weight zero.
 
+    **Compiled** (``compile=True``): the native solver runs with ``fallback="bounded"`` (no host
+    synchronisation: the closed forms for the whole batch, the interior point on a fixed buffer of
+    ``capacity = 32`` instances they leave; beyond it a feasible, not optimal point with status INACCURATE),
+    so each horizon step is one graph. Eager (default) uses ``fallback="compact"``. Both give the same
+    samples wherever the closed forms or the buffer serve every instance (the unicycle: always).
+
     Args:
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
         filter_penalty: rho of the softened action QP (with ``disturbance_sigma``), default ``1e6``.
@@ -89,48 +96,37 @@ class MPPICBF(SamplingController):
             slack_penalty=self.slack_penalty,
             backend=self.backend,
         )
+        if self.compile_rollout:
+            if self.backend != "native":
+                raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
+            # The compiled step must not synchronise: the native solver's fixed-shape mode, which runs the
+            # interior point on a fixed buffer of the instances the closed forms leave (none for the unicycle).
+            self.layer.solver = NativeSafeDistribution(
+                self.control_dim, self.num_constraints, form=self.form, slack_penalty=self.slack_penalty, fallback="bounded"
+            )
 
-    def _rollout(self, x, U, eps, t):
-        E, K, T, m = eps.shape
-        J, Jb, B = self.num_constraints, self.num_barrier_rows, E * K
-        # Loop invariants, computed and broadcast to the solver's batch once per call: the loop body is
-        # overhead-bound (B small tensors per op), so every op saved there counts T times.
+    def _loop_invariants(self, batch):
+        # Computed and broadcast to the solver's batch once per call: the step is overhead-bound in eager
+        # mode (B small tensors per op), so every op saved there counts T times.
         P0 = self.noise_scale
-        mu0 = P0.new_zeros(()).expand(B, m)
-        P0 = P0.expand(B, m, m)
-        c = self.c.expand(B)
-        class_k = self.class_k()
-        eps = eps.reshape(B, T, m, 1)
-        layer = self.layer
-        dist = self.disturbance_scale is not None
-        moving = self.barrier.time_varying
-        te = t[:, None]  # (E, 1): time of the samples' start states
-        xt = x.unsqueeze(1).expand(E, K, x.shape[-1])
-        states, dus, slacks, bs, convs = [xt], [], [], [], []
-        for k in range(T):
-            ut = U[:, None, k]  # (E, 1, m)
-            A, b, _ = self.rows(xt, ut, te + k * self.dynamics.dt if moving else None, class_k=class_k)
-            if dist:  # the executed control carries the disturbance: tighten the barrier rows
-                b = torch.cat((b[..., :Jb] + self.disturbance_margin(A[..., :Jb, :]), b[..., Jb:]), -1)
-            # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
-            bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
-            A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, J, m)
-            b = torch.where(bad, 0.0, b).reshape(B, J)
-            mean, scale, slack, converged = layer.solve_prepared(A, b, mu0, P0, c)
-            du = (mean + (scale @ eps[:, k]).squeeze(-1)).reshape(E, K, m)  # reparameterised
-            v = self.clamp(ut + du)  # the actuator saturates (the limit rows make it rare)
-            xt = self.dynamics.step(xt, v)
-            states.append(xt)
-            dus.append(v - ut if self.has_limits else du)
-            slacks.append(slack)
-            bs.append(b.detach())
-            convs.append(converged)
-        states = torch.stack(states, 2)
-        du = torch.stack(dus, 2)  # (E, K, T, m)
-        S = self._running_cost(states, U.unsqueeze(1) + du, t)
-        slack = torch.stack(slacks, 1)  # (B, T, J)
-        _, status = layer.status(slack, torch.stack(bs, 1), torch.stack(convs, 1))
-        return states, du, S, status.reshape(E, K, T), slack.reshape(E, K, T, J)
+        return P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), self.c.expand(batch)
+
+    def _sample_step(self, xt, ut, eps_k, tk, inv):
+        mu0, P0, c = inv
+        E, K, m = eps_k.shape
+        J, Jb, B = self.num_constraints, self.num_barrier_rows, E * K
+        A, b, _ = self.rows(xt, ut, tk, class_k=self.class_k())
+        if self.disturbance_scale is not None:  # the executed control carries the disturbance: tighten the barrier rows
+            b = torch.cat((b[..., :Jb] + self.disturbance_margin(A[..., :Jb, :]), b[..., Jb:]), -1)
+        # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
+        bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+        A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, J, m)
+        b = torch.where(bad, 0.0, b).reshape(B, J)
+        mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c)
+        du = (mean + (scale @ eps_k.reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
+        v = self.clamp(ut + du)  # the actuator saturates (the limit rows make it rare)
+        _, status = self.layer.status(slack, b, converged)
+        return v, (v - ut if self.has_limits else du), status.reshape(E, K), slack.reshape(E, K, J)
 
     def _filter(self, x, u, t):
         if self.disturbance_scale is None:

@@ -1,0 +1,155 @@
+"""The shared horizon loop (issue 10): cost accumulated in the loop, the ``compile`` option, the memory check.
+
+``torch.compile`` itself takes minutes on a small CPU: the checks that really compile run only with
+``TORCH_MPPI_CBF_COMPILE=1`` (as in ``tests/test_solver_mix.py``); the fast tests run the compiled code
+path (the step with its cost inside, the solver's ``fallback="bounded"``) with ``torch.compile`` replaced
+by the identity, which is what the compiled graph computes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import runpy
+from pathlib import Path
+
+import pytest
+import torch
+
+import torch_mppi_cbf.controllers.base as base
+from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
+from torch_mppi_cbf.costs import GoalCost
+from torch_mppi_cbf.dynamics import Unicycle
+from torch_mppi_cbf.safe_distribution import Status
+
+D = torch.float64
+ALL = (MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)
+SCRIPTS = Path(__file__).parents[1] / "scripts"
+NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)], dtype=D)
+
+
+def _make(cls, K=24, T=6, barrier=None, **kw):
+    barrier = barrier or CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4])
+    return cls(Unicycle(), GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw).double()
+
+
+@pytest.fixture
+def no_compile(monkeypatch):
+    """``torch.compile`` as the identity: the compiled code path, run eagerly."""
+    monkeypatch.setattr(torch, "compile", lambda fn, **_: fn)
+
+
+@pytest.mark.parametrize("chunk", [1, 2**40])
+@pytest.mark.parametrize("cls", ALL)
+def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk):
+    """``S`` accumulated in the loop (per step or per chunk of steps) equals the cost of the whole recorded
+    rollout, evaluated at once (with a moving obstacle, so the penalty's times matter, and action limits)."""
+    monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", chunk)
+    moving = CircleObstacles([[2.2, 2.0], [1.0, 2.5]], [0.5, 0.3], velocities=[[-0.5, 0.0], [0.0, -0.8]])
+    ctrl = _make(cls, barrier=moving, seed=3, u_min=[-1.0, -2.0], u_max=[2.5, 2.0], u_init=[2.0, 0.0], collision_penalty=50.0)
+    x = torch.stack((NEAR, torch.tensor([0.2, 0.1, 0.3], dtype=D)))
+    ctrl(x, t=0.3)
+    U = ctrl.nominal.clone()
+    ctrl(x, t=0.35)
+    last = ctrl.last
+    ref = ctrl._running_cost(last.states, U.unsqueeze(1) + last.perturbations, last.time)
+    torch.testing.assert_close(last.costs, ref, rtol=1e-12, atol=1e-9)
+    if cls in (MPPI, ShieldedMPPI):  # their samples pay the penalty, at each predicted state's own time
+        assert not torch.allclose(ref, ctrl._running_cost(last.states, U.unsqueeze(1) + last.perturbations, last.time * 0))
+    # the recorded states are the rollout of the recorded controls
+    v = (U.unsqueeze(1) + last.perturbations).clamp(ctrl.u_min, ctrl.u_max)
+    torch.testing.assert_close(last.states[:, :, 1:], ctrl.dynamics.step(last.states[:, :, :-1], v), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
+    """``compile=True`` (its Python run as is) gives the eager action on the same seed, call after call."""
+    eager, comp = _make(cls, seed=5, u_init=[2.0, 0.0]), _make(cls, seed=5, u_init=[2.0, 0.0], compile=True)
+    x = NEAR.clone()
+    for _ in range(3):
+        u_e, u_c = eager(x), comp(x)
+        torch.testing.assert_close(u_c, u_e, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(comp.last.costs, eager.last.costs, rtol=1e-10, atol=1e-10)
+        assert torch.equal(comp.last.status, eager.last.status)
+        x = eager.dynamics.step(x, u_e)
+    if cls is MPPICBF:
+        assert comp.layer.solver.fallback == "bounded" and eager.layer.solver.fallback == "compact"
+        assert bool((eager.last.status == Status.SOLVED.value).all()) and float(eager.last.max_slack) == 0.0
+
+
+def test_compiled_mppi_cbf_step_does_not_synchronise(no_compile, monkeypatch):
+    """With ``compile=True`` MPPI-CBF's horizon loop has no ``.item()``, ``bool(tensor)``, ``nonzero()``:
+    they raise while it runs (the eager ``fallback="compact"`` synchronises once per step, so this is what
+    ``fullgraph=True`` needs)."""
+    ctrl = _make(MPPICBF, compile=True, u_min=[-1.0, -2.0], u_max=[3.0, 2.0])
+    args = (NEAR[None], torch.full((1, 6, 2), 0.5, dtype=D), torch.randn(1, 24, 6, 2, dtype=D), torch.zeros(1, dtype=D))
+
+    def sync(*_, **__):
+        raise AssertionError("host synchronisation in the horizon loop")
+
+    with monkeypatch.context() as mp:
+        for name in ("__bool__", "item", "nonzero", "tolist", "__int__", "__float__"):
+            mp.setattr(torch.Tensor, name, sync)
+        mp.setattr(torch, "nonzero", sync)
+        states, du, S, status, slack = ctrl._rollout(*args)
+    assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).all())
+    assert bool((slack == 0).all()) and states.shape == (1, 24, 7, 3)
+    eager = _make(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0])
+    with pytest.raises(AssertionError, match="host synchronisation"), monkeypatch.context() as mp:
+        mp.setattr(torch.Tensor, "__bool__", sync)
+        eager._rollout(*args)
+
+
+def test_compile_option_is_validated():
+    with pytest.raises(ValueError, match="compile: expected a bool, got 'yes'"):
+        _make(MPPI, compile="yes")
+    with pytest.raises(ValueError, match="compile: expected a bool, got 1"):
+        _make(FilteredMPPI, compile=1)
+    with pytest.raises(ValueError, match="compile: needs backend='native'"):
+        _make(MPPICBF, compile=True, backend="cvxpylayers")
+
+
+@pytest.mark.parametrize("cls", [MPPI, MPPICBF])
+def test_configuration_that_cannot_fit_is_refused_with_the_memory_it_needs(cls):
+    with pytest.raises(ValueError, match=r"K=100000000, T=1000 .* need about [0-9.e+]+ GiB per control step, more than"):
+        cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=10**8, horizon=1000)
+    # the estimate is at least what the tensors kept for the update law take: eps, perturbations, states
+    ctrl = cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=1000, horizon=10)
+    assert ctrl.memory_estimate(4) >= 4 * 1000 * (2 * 10 * 2 + 11 * 3) * 4
+    # a batch given at the first call is checked too (num_envs unknown at construction)
+    big = cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=10**6, horizon=100)
+    free = base.available_memory("cpu")
+    envs = int(free // big.memory_estimate(1)) + 1
+    with pytest.raises(ValueError, match=f"with E={envs} environment"):
+        big(torch.zeros(envs, 3))
+
+
+def test_bench_controllers_quick_runs_side_by_side(capsys, tmp_path):
+    pytest.importorskip("pytorch_mppi")
+    mod = runpy.run_path(str(SCRIPTS / "bench_controllers.py"), run_name="bench")
+    mod["main"](["--quick", "--threads", "1", "--png", str(tmp_path / "k.png")])
+    out = capsys.readouterr().out
+    assert "pytorch_mppi" in out and "MPPI-CBF / MPPI" in out and "peak MiB" in out
+    assert (tmp_path / "k.png").stat().st_size > 0
+
+
+def test_check_memory_quick_runs(capsys, tmp_path):
+    mod = runpy.run_path(str(SCRIPTS / "check_memory.py"), run_name="check")
+    assert mod["main"](["--quick", "--output", str(tmp_path / "B.md")]) == 0
+    out = capsys.readouterr().out
+    assert "RSS" in out and "flat" in out
+    assert "<!-- memory:start -->" in (tmp_path / "B.md").read_text()
+
+
+@pytest.mark.skipif(os.environ.get("TORCH_MPPI_CBF_COMPILE") != "1", reason="compiling takes minutes: TORCH_MPPI_CBF_COMPILE=1")
+@pytest.mark.parametrize("cls", ALL)
+def test_compiled_rollout_matches_eager(cls):
+    """Really compiled (``fullgraph=True``: a graph break would raise): the same action on the same seed."""
+    eager, comp = _make(cls, seed=7, u_init=[2.0, 0.0]), _make(cls, seed=7, u_init=[2.0, 0.0], compile=True)
+    x = NEAR.clone()
+    with torch.no_grad():
+        for _ in range(2):
+            u_e, u_c = eager(x), comp(x)
+            torch.testing.assert_close(u_c, u_e, rtol=1e-9, atol=1e-9)
+            x = eager.dynamics.step(x, u_e)
