@@ -1,54 +1,127 @@
-"""Milliseconds per control step of MPPI, shielded MPPI and MPPI-CBF (narrow passage, T = 20).
+"""Milliseconds per command of this library's MPPI, MPPI-CBF, shield and filtered MPPI, side by side with
+pytorch_mppi 0.9.1 on the identical problem (issue 10), eager and compiled, with the peak memory of a step.
 
-Writes the table to BENCHMARKS.md between ``<!-- bench_controllers:start -->`` and
-``<!-- bench_controllers:end -->`` (the file is created if missing; only that section is replaced) and
-prints the MPPI-CBF / MPPI ratio per K.
+The problem: the unicycle (``dt = 0.05``), the paper's goal cost (:class:`~torch_mppi_cbf.costs.GoalCost`),
+``J`` circles of ``cluttered_field(0, num_obstacles=J)`` (start ``(0, 0, 0)``, goal ``(8, 0)``), identity
+noise, ``lambda = 1``, the same ``K``, ``T`` and dtype for every controller. pytorch_mppi gets the same
+dynamics (``Unicycle.step``) and running cost ``GoalCost + 10^4 1[min_j h_j < 0]`` (MPPI's indicator
+penalty); it adds its own perturbation cost ``lambda U^T Sigma^-1 eps`` (part of its algorithm). Each
+controller runs its own closed loop from the start (the state changes every call), under
+``torch.no_grad()``; the median of the timed calls after the warm-up is reported.
+
+Peak memory: the largest total size of the tensors allocated during one control step and alive at once
+(a dispatch mode that follows every storage; CPU has no allocator statistics), next to
+:meth:`~torch_mppi_cbf.controllers.SamplingController.memory_estimate`.
+
+Compiled (``compile=True``, ``torch.compile(fullgraph=True)`` of the horizon step): compile time (wall and
+process CPU seconds of the first call), the compiled step time, and the number of calls after which the
+compilation pays (compile time / time saved per call). pytorch_mppi's own ``.compile()`` is timed beside.
+
+Writes BENCHMARKS.md between ``<!-- bench_controllers:start -->`` and ``<!-- bench_controllers:end -->``
+(only that section) and a PNG of time against K (``docs/bench_controllers.png``).
 
 Example:
-    python scripts/bench_controllers.py --samples 100,1000,10000 --repeats 20
-    python scripts/bench_controllers.py --quick   # smoke test, does not touch BENCHMARKS.md
+    python scripts/bench_controllers.py                     # the full grid (about 25 min on 2 cores)
+    python scripts/bench_controllers.py --quick --no-write  # smoke test
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import math
+import importlib.metadata
+import os
 import platform
 import statistics
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 
-from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
-from torch_mppi_cbf.costs import GoalCost
-from torch_mppi_cbf.dynamics import Unicycle
+from torch_mppi_cbf.costs import CollisionPenalty
+from torch_mppi_cbf.experiments.fields import cluttered_field
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
-CONTROLLERS = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF, "filtered": FilteredMPPI}
+CONTROLLERS = {"mppi": MPPI, "mppi-cbf": MPPICBF, "shield": ShieldedMPPI, "filtered": FilteredMPPI}
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+MIB = 2.0**20
 
 
-def narrow() -> CircleObstacles:
-    s = 1.2 / math.sqrt(2.0)
-    return CircleObstacles([[2.0 - s, 2.0 + s], [2.0, 2.0], [2.0 + s, 2.0 - s]], [0.5, 0.5, 0.5])
+class PeakMemory(TorchDispatchMode):
+    """Peak bytes of the storages created while active and alive at once (views counted once)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.refs: dict[int, int] = {}
+        self.size: dict[int, int] = {}
+        self.live = self.peak = 0
+
+    def _drop(self, ptr: int) -> None:
+        self.refs[ptr] -= 1
+        if not self.refs[ptr]:
+            del self.refs[ptr]
+            self.live -= self.size.pop(ptr)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_flatten(out)[0]:
+            if isinstance(t, torch.Tensor) and (ptr := t.untyped_storage().data_ptr()):
+                if ptr not in self.refs:
+                    self.refs[ptr], self.size[ptr] = 0, t.untyped_storage().nbytes()
+                    self.live += self.size[ptr]
+                    self.peak = max(self.peak, self.live)
+                self.refs[ptr] += 1
+                weakref.finalize(t, self._drop, ptr)
+        return out
+
+
+def problem(J: int, dtype: torch.dtype):
+    sc = cluttered_field(0, num_obstacles=J)
+    return sc.dynamics(), sc.cost().to(dtype), sc.barrier().to(dtype), sc.start_tensor().to(dtype)
+
+
+def make(name: str, J: int, K: int, T: int, dtype, compile: bool = False):  # noqa: A002
+    """``(step_fn, reset_state, ctrl)`` for one controller of the benchmark."""
+    dyn, cost, barrier, x0 = problem(J, dtype)
+    if name == "pytorch_mppi":
+        from pytorch_mppi import MPPI as TheirMPPI
+
+        penalty = CollisionPenalty(barrier, 1e4)
+        ctrl = TheirMPPI(dyn.step, lambda x, u: cost(x, u, dyn) + penalty(x), 3, torch.eye(2, dtype=dtype),
+                         num_samples=K, horizon=T, lambda_=1.0)  # fmt: skip
+        if compile:
+            ctrl.compile()
+        return ctrl.command, dyn, x0, None
+    ctrl = CONTROLLERS[name](dyn, cost, barrier, num_samples=K, horizon=T, seed=0, compile=compile).to(dtype)
+    return ctrl, dyn, x0, ctrl
 
 
 @torch.no_grad()
-def time_controller(cls, K: int, T: int, repeats: int, warmup: int, backend: str) -> float:
-    """Median ms of one call along a closed-loop run from the start (states change every call)."""
-    dyn = Unicycle()
-    ctrl = cls(dyn, GoalCost([4.0, 4.0]), narrow(), num_samples=K, horizon=T, seed=0, backend=backend)
-    x = torch.zeros(3)
+def run(name, J, K, T, dtype, repeats, warmup, *, compile=False, memory=False):  # noqa: A002
+    """Median ms per command, the first call's wall and CPU seconds, and the peak MiB of one step."""
+    fn, dyn, x, ctrl = make(name, J, K, T, dtype, compile)
+    w0, c0 = time.perf_counter(), time.process_time()
+    x = dyn.step(x, fn(x))
+    first = (time.perf_counter() - w0, time.process_time() - c0)
     times = []
-    for i in range(warmup + repeats):
+    for i in range(max(0, warmup - 1) + repeats):
         t0 = time.perf_counter()
-        u = ctrl(x)
+        u = fn(x)
         times.append((time.perf_counter() - t0) * 1e3)
         x = dyn.step(x, u)
-    return statistics.median(times[warmup:])
+    peak = None
+    if memory:
+        if ctrl is not None:
+            ctrl.last = None  # what the previous call kept is not this step's
+        with PeakMemory() as pm:
+            fn(x)
+        peak = pm.peak / MIB
+    return statistics.median(times[max(0, warmup - 1) :]), first, peak
 
 
 def write_section(path: Path, body: str) -> None:
@@ -62,43 +135,127 @@ def write_section(path: Path, body: str) -> None:
     path.write_text(text)
 
 
+def plot(rows, path: Path, T: int, J: int, dtype: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sel = sorted((r for r in rows if (r["T"], r["J"], r["dtype"]) == (T, J, dtype)), key=lambda r: r["K"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in ("pytorch_mppi", *CONTROLLERS):
+        ax.loglog([r["K"] for r in sel], [r[name] for r in sel], marker="o", label=name)
+    ax.set_xlabel("K (samples)")
+    ax.set_ylabel("ms per command (median)")
+    ax.set_title(f"unicycle, T={T}, J={J}, {dtype}, eager, 1 thread")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--samples", default="100,1000,10000")
-    p.add_argument("--horizon", type=int, default=20)
-    p.add_argument("--repeats", type=int, default=20, help="timed calls (median reported)")
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    p.add_argument("--backend", default="native", choices=("native", "cvxpylayers"))
+    p.add_argument("--samples", default="100,1000,10000,100000")
+    p.add_argument("--horizons", default="20,40")
+    p.add_argument("--obstacles", default="3,20", help="J values")
+    p.add_argument("--dtypes", default="float32,float64")
+    p.add_argument("--repeats", type=int, default=10, help="timed calls (median reported)")
+    p.add_argument("--repeats-large", type=int, default=3, help="timed calls at K >= 10^5")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--compiled", default="1000:20:3:float32,10000:20:3:float32",
+                   help="K:T:J:dtype configurations also run with compile=True ('' for none)")  # fmt: skip
+    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1: the machine is shared)")
     p.add_argument("--output", default="BENCHMARKS.md")
-    p.add_argument("--quick", action="store_true", help="K=16, T=4, 2 calls; prints only")
+    p.add_argument("--png", default=None, help="PNG of time against K (default docs/bench_controllers.png; --quick: none)")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--quick", action="store_true", help="K=16, T=4, J=3, float32, 2 calls; prints only")
     a = p.parse_args(argv)
-    if a.threads is not None:
-        torch.set_num_threads(a.threads)
-    Ks = [16] if a.quick else [int(k) for k in a.samples.split(",")]
-    T, repeats, warmup = (4, 2, 1) if a.quick else (a.horizon, a.repeats, a.warmup)
-    rows = {}
-    for K in Ks:
-        rows[K] = {name: time_controller(cls, K, T, repeats, warmup, a.backend) for name, cls in CONTROLLERS.items()}
-        r = rows[K]
-        print(f"K={K}: " + ", ".join(f"{n} {v:.2f} ms" for n, v in r.items()) + f"; MPPI-CBF/MPPI = {r['mppi-cbf'] / r['mppi']:.2f}", flush=True)
+    torch.set_num_threads(a.threads)
+    if a.quick:
+        a.samples, a.horizons, a.obstacles, a.dtypes, a.repeats, a.warmup, a.compiled = "16", "4", "3", "float32", 2, 1, ""
+    Ks, Ts, Js = ([int(v) for v in s.split(",")] for s in (a.samples, a.horizons, a.obstacles))
+    dts = a.dtypes.split(",")
+    load0, t_start = os.getloadavg(), time.perf_counter()
+    rows = []
+    for dt in dts:
+        for T in Ts:
+            for J in Js:
+                for K in Ks:
+                    reps = a.repeats_large if K >= 100_000 else a.repeats
+                    r = {"dtype": dt, "T": T, "J": J, "K": K, "peak": {}}
+                    for name in ("pytorch_mppi", *CONTROLLERS):
+                        r[name], _, peak = run(name, J, K, T, DTYPES[dt], reps, a.warmup, memory=name != "pytorch_mppi")
+                        if peak is not None:
+                            r["peak"][name] = peak
+                    r["estimate"] = make("mppi-cbf", J, K, T, DTYPES[dt])[3].memory_estimate(1, DTYPES[dt]) / MIB
+                    rows.append(r)
+                    th = r["pytorch_mppi"]
+                    print(f"{dt} T={T} J={J} K={K}: " + ", ".join(f"{n} {r[n]:.2f} ms" for n in ("pytorch_mppi", *CONTROLLERS))
+                          + f"; MPPI / pytorch_mppi = {r['mppi'] / th:.2f}, MPPI-CBF / pytorch_mppi = {r['mppi-cbf'] / th:.2f}",
+                          flush=True)  # fmt: skip
+    compiled = []
+    for spec in filter(None, a.compiled.split(",")):
+        K, T, J, dt = spec.split(":")
+        K, T, J = int(K), int(T), int(J)
+        reps = a.repeats_large if K >= 100_000 else a.repeats
+        for name in ("pytorch_mppi", *CONTROLLERS):
+            eager, _, _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup)
+            comp, (wall, cpu), _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup, compile=True)
+            pays = wall * 1e3 / (eager - comp) if eager > comp else float("inf")
+            compiled.append((dt, T, J, K, name, wall, cpu, eager, comp, pays))
+            print(f"compiled {name} {dt} T={T} J={J} K={K}: compile {wall:.0f} s wall ({cpu:.0f} s CPU), "
+                  f"eager {eager:.2f} ms, compiled {comp:.2f} ms", flush=True)  # fmt: skip
+    minutes = (time.perf_counter() - t_start) / 60
+    load1 = os.getloadavg()
+    try:
+        theirs = importlib.metadata.version("pytorch-mppi")
+    except importlib.metadata.PackageNotFoundError:
+        theirs = "not installed"
     lines = [
-        f"Controller step time, narrow passage (3 obstacles), T={T}, median of {repeats} calls after {warmup} warm-up, "
-        f"backend={a.backend!r}.",
+        f"Controller step time against pytorch_mppi {theirs}: unicycle, `cluttered_field(0, num_obstacles=J)`, GoalCost, "
+        f"identity noise, lambda = 1, median of {a.repeats} calls ({a.repeats_large} at K >= 10^5) after {a.warmup} "
+        "warm-up, closed loop from the start, `torch.no_grad()`, eager. Ratios are measured side by side in one run.",
         "",
-        f"- machine: {platform.machine()} {platform.processor() or ''} ({platform.system()}), torch threads {torch.get_num_threads()}",
-        f"- versions: python {platform.python_version()}, torch {torch.__version__}",
-        f"- date: {datetime.date.today().isoformat()}",
+        f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}; "
+        f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (shared machine: absolute times are noisy)",
+        f"- versions: python {platform.python_version()}, torch {torch.__version__}, pytorch_mppi {theirs}",
+        f"- date: {datetime.date.today().isoformat()}, run time {minutes:.1f} min",
         f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
-        "| K | MPPI (ms) | shield (ms) | MPPI-CBF (ms) | MPPI-CBF / MPPI |",
-        "|---|---|---|---|---|",
+        "| dtype | T | J | K | pytorch_mppi (ms) | MPPI (ms) | MPPI-CBF (ms) | shield (ms) | filtered (ms) | MPPI / pytorch_mppi "
+        "| MPPI-CBF / pytorch_mppi | MPPI-CBF / MPPI | peak MiB MPPI / MPPI-CBF / filtered | estimate MiB MPPI-CBF |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for K, r in rows.items():
-        lines.append(f"| {K} | {r['mppi']:.2f} | {r['shield']:.2f} | {r['mppi-cbf']:.2f} | {r['mppi-cbf'] / r['mppi']:.2f} |")
+    for r in rows:
+        th, pk = r["pytorch_mppi"], r["peak"]
+        lines.append(
+            f"| {r['dtype']} | {r['T']} | {r['J']} | {r['K']} | {th:.2f} | {r['mppi']:.2f} | {r['mppi-cbf']:.2f} | {r['shield']:.2f} "
+            f"| {r['filtered']:.2f} | {r['mppi'] / th:.2f} | {r['mppi-cbf'] / th:.2f} | {r['mppi-cbf'] / r['mppi']:.2f} "
+            f"| {pk['mppi']:.1f} / {pk['mppi-cbf']:.1f} / {pk['filtered']:.1f} | {r['estimate']:.1f} |"
+        )
+    if compiled:
+        lines += [
+            "",
+            "Compiled (`compile=True`: the horizon step under `torch.compile(fullgraph=True)`; pytorch_mppi: its "
+            "`.compile()` of dynamics and cost). Compile = the first call (wall / process CPU seconds); pays after = "
+            "compile wall time / time saved per call.",
+            "",
+            "| dtype | T | J | K | controller | compile (s wall / CPU) | eager (ms) | compiled (ms) | speed-up | pays after (calls) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for dt, T, J, K, name, wall, cpu, eager, comp, pays in compiled:
+            lines.append(f"| {dt} | {T} | {J} | {K} | {name} | {wall:.0f} / {cpu:.0f} | {eager:.2f} | {comp:.2f} | {eager / comp:.2f} | "
+                         + ("never" if pays == float("inf") else f"{pays:.0f}") + " |")  # fmt: skip
+    png = a.png or (None if a.quick or a.no_write else "docs/bench_controllers.png")
+    if png:
+        plot(rows, Path(png), Ts[0], Js[0], dts[0])
+        lines += ["", f"![time against K, T={Ts[0]}, J={Js[0]}, {dts[0]}]({os.path.relpath(png, Path(a.output).parent)})"]
     body = "\n".join(lines)
     print(body)
-    if not a.quick:
+    if not (a.quick or a.no_write):
         write_section(Path(a.output), body)
 
 

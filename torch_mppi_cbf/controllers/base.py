@@ -687,8 +687,11 @@ class SamplingController(nn.Module):
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
         du = torch.nan_to_num(du, nan=0.0, posinf=0.0, neginf=0.0)  # one pass (the same as a where on isfinite)
-        # sum_k w_k du_k as a batched (1, K) @ (K, m) per (e, t) on the rollout's time-major buffer (no copy)
-        U_new = U + (w[:, None, None, :] @ du.transpose(1, 2)).squeeze(-2)
+        # sum_k w_k du_k as one batched product on the layout the rollout made (time-major or not): no copy
+        if du.is_contiguous():
+            U_new = U + (w[:, None, :] @ du.reshape(E, K, T * m)).reshape(E, T, m)
+        else:
+            U_new = U + (w[:, None, None, :] @ du.transpose(1, 2)).squeeze(-2)
         ok = torch.isfinite(U_new).flatten(1).all(-1)  # all-infinite costs give NaN weights
         U_new = torch.where(ok[:, None, None], U_new, U)
         action, filter_slack, filter_status = self._filter(x, U_new[:, 0], time)
@@ -741,39 +744,49 @@ class SamplingController(nn.Module):
         # time-major buffers (E, T, K, .): each step writes one contiguous block (a strided write into
         # (E, K, T, .) touches a cache line per sample); the returned views are (E, K, T, .)
         states = x.new_empty(E, T + 1, K, n)
-        du = x.new_empty(E, T, K, m)
+        # open-loop samples (MPPI: they do not depend on the state) are drawn for the whole horizon at once
+        # in eager mode: a few passes over (E, K, T, m) instead of a few small ops per step
+        pre = None if compiled is not None else self._open_loop_samples(U, eps, inv)
+        if pre is None:
+            du = x.new_empty(E, T, K, m)
+        else:
+            v_all, du = pre  # (E, K, T, m)
         if self._reports:
             status = torch.zeros((E, T, K), dtype=torch.int64, device=x.device)
             slack = x.new_zeros(E, T, K, J)
         states[:, 0] = xt
         S = x.new_zeros(E, K)
         # eager: the cost of a chunk of steps at once, right after them (still in cache): one evaluation
-        # of the whole rollout for small batches (fewest ops), one per step for large ones (least traffic)
+        # of the whole rollout for small batches (fewest ops), a step at a time for large ones (least traffic)
         chunk = max(1, min(T, COST_CHUNK_ELEMENTS // (E * K * (self.num_barrier_rows + n + m))))
         start = 0
         for k in range(T):
             tk = te + k * dt if moving else None
             if compiled is not None:
                 xt, du_k, S, status_k, slack_k = compiled(xt, U[:, None, k], eps[:, :, k], tk, S, inv)
+            elif pre is not None:
+                xt = self.dynamics.step(xt, v_all[:, :, k])
             else:
                 v, du_k, status_k, slack_k = self._sample_step(xt, U[:, None, k], eps[:, :, k], tk, inv)
                 xt = self.dynamics.step(xt, v)
             states[:, k + 1] = xt
-            du[:, k] = du_k
+            if pre is None:
+                du[:, k] = du_k
             if self._reports:
                 status[:, k] = status_k
                 slack[:, k] = slack_k
             if compiled is None and (k + 1 - start == chunk or k == T - 1):
                 steps = torch.arange(start + 1, k + 2, dtype=x.dtype, device=x.device) * dt
                 times = te[:, :, None] + steps[:, None] if moving else None  # (E, c, 1)
-                S = S + self._stage_cost(states[:, start + 1 : k + 2], U[:, start : k + 1, None] + du[:, start : k + 1], times).sum(1)
+                vs = v_all[:, :, start : k + 1].transpose(1, 2) if pre is not None else U[:, start : k + 1, None] + du[:, start : k + 1]
+                S = S + self._stage_cost(states[:, start + 1 : k + 2], vs, times).sum(1)
                 start = k + 1
         if not self._reports:  # nothing is solved: views of one zero, no memory
             status = torch.zeros((), dtype=torch.int64, device=x.device).expand(E, K, T)
             slack = x.new_zeros(()).expand(E, K, T, J)
         else:
             status, slack = status.transpose(1, 2), slack.transpose(1, 2)
-        return states.transpose(1, 2), du.transpose(1, 2), S, status, slack
+        return states.transpose(1, 2), (du if pre is not None else du.transpose(1, 2)), S, status, slack
 
     def _step(self, xt, ut, eps_k, tk, S, inv):
         """One horizon step: ``(x_{k+1}, delta u_k, S + q(x_{k+1}, v_k), status_k, slack_k)``.
@@ -804,6 +817,11 @@ class SamplingController(nn.Module):
         L = self.noise_scale
         d = torch.diagonal(L)
         return d if bool((L == torch.diag(d)).all()) else L
+
+    def _open_loop_samples(self, U, eps, inv):
+        """Eager only: ``(v, delta u)``, both ``(E, K, T, m)``, for controllers whose samples do not depend on the
+        state (drawn for the whole horizon at once); ``None`` (the default): per step, :meth:`_sample_step`."""
+        return None
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
         """The controller's part of a horizon step: applied controls ``v (E, K, m)``, perturbations

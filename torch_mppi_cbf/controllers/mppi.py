@@ -37,6 +37,12 @@ class MPPI(SamplingController):
     _uses_cbf = False  # the barrier enters only the penalty: no relative-degree requirement
     _reports = False  # nothing is solved: status and slack are zeros
 
+    def _open_loop_samples(self, U, eps, inv):
+        (L,) = inv
+        du = perturb(eps, L)  # (E, K, T, m), covariance L L^T
+        v = self.clamp(U.unsqueeze(1) + du)
+        return v, (v - U.unsqueeze(1) if self.has_limits else du)
+
     def _sample_step(self, xt, ut, eps_k, tk, inv):
         (L,) = inv
         du = perturb(eps_k, L)  # (E, K, m), covariance L L^T
