@@ -101,18 +101,22 @@ def make(name: str, J: int, K: int, T: int, dtype, compile: bool = False):  # no
     return ctrl, dyn, x0, ctrl
 
 
+CLOCK = {"wall": time.perf_counter, "process": time.process_time}
+clock = time.perf_counter
+
+
 @torch.no_grad()
 def run(name, J, K, T, dtype, repeats, warmup, *, compile=False, memory=False):  # noqa: A002
-    """Median ms per command, the first call's wall and CPU seconds, and the peak MiB of one step."""
+    """Median ms per command (``--clock``), the first call's wall and CPU seconds, and the peak MiB of one step."""
     fn, dyn, x, ctrl = make(name, J, K, T, dtype, compile)
     w0, c0 = time.perf_counter(), time.process_time()
     x = dyn.step(x, fn(x))
     first = (time.perf_counter() - w0, time.process_time() - c0)
     times = []
     for i in range(max(0, warmup - 1) + repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         u = fn(x)
-        times.append((time.perf_counter() - t0) * 1e3)
+        times.append((clock() - t0) * 1e3)
         x = dyn.step(x, u)
     peak = None
     if memory:
@@ -156,58 +160,8 @@ def plot(rows, path: Path, T: int, J: int, dtype: str) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--samples", default="100,1000,10000,100000")
-    p.add_argument("--horizons", default="20,40")
-    p.add_argument("--obstacles", default="3,20", help="J values")
-    p.add_argument("--dtypes", default="float32,float64")
-    p.add_argument("--repeats", type=int, default=10, help="timed calls (median reported)")
-    p.add_argument("--repeats-large", type=int, default=3, help="timed calls at K >= 10^5")
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--compiled", default="1000:20:3:float32,10000:20:3:float32",
-                   help="K:T:J:dtype configurations also run with compile=True ('' for none)")  # fmt: skip
-    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1: the machine is shared)")
-    p.add_argument("--output", default="BENCHMARKS.md")
-    p.add_argument("--png", default=None, help="PNG of time against K (default docs/bench_controllers.png; --quick: none)")
-    p.add_argument("--no-write", action="store_true", help="print only")
-    p.add_argument("--quick", action="store_true", help="K=16, T=4, J=3, float32, 2 calls; prints only")
-    a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    if a.quick:
-        a.samples, a.horizons, a.obstacles, a.dtypes, a.repeats, a.warmup, a.compiled = "16", "4", "3", "float32", 2, 1, ""
-    Ks, Ts, Js = ([int(v) for v in s.split(",")] for s in (a.samples, a.horizons, a.obstacles))
-    dts = a.dtypes.split(",")
-    load0, t_start = os.getloadavg(), time.perf_counter()
-    rows = []
-    for dt in dts:
-        for T in Ts:
-            for J in Js:
-                for K in Ks:
-                    reps = a.repeats_large if K >= 100_000 else a.repeats
-                    r = {"dtype": dt, "T": T, "J": J, "K": K, "peak": {}}
-                    for name in ("pytorch_mppi", *CONTROLLERS):
-                        r[name], _, peak = run(name, J, K, T, DTYPES[dt], reps, a.warmup, memory=name != "pytorch_mppi")
-                        if peak is not None:
-                            r["peak"][name] = peak
-                    r["estimate"] = make("mppi-cbf", J, K, T, DTYPES[dt])[3].memory_estimate(1, DTYPES[dt]) / MIB
-                    rows.append(r)
-                    th = r["pytorch_mppi"]
-                    print(f"{dt} T={T} J={J} K={K}: " + ", ".join(f"{n} {r[n]:.2f} ms" for n in ("pytorch_mppi", *CONTROLLERS))
-                          + f"; MPPI / pytorch_mppi = {r['mppi'] / th:.2f}, MPPI-CBF / pytorch_mppi = {r['mppi-cbf'] / th:.2f}",
-                          flush=True)  # fmt: skip
-    compiled = []
-    for spec in filter(None, a.compiled.split(",")):
-        K, T, J, dt = spec.split(":")
-        K, T, J = int(K), int(T), int(J)
-        reps = a.repeats_large if K >= 100_000 else a.repeats
-        for name in ("pytorch_mppi", *CONTROLLERS):
-            eager, _, _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup)
-            comp, (wall, cpu), _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup, compile=True)
-            pays = wall * 1e3 / (eager - comp) if eager > comp else float("inf")
-            compiled.append((dt, T, J, K, name, wall, cpu, eager, comp, pays))
-            print(f"compiled {name} {dt} T={T} J={J} K={K}: compile {wall:.0f} s wall ({cpu:.0f} s CPU), "
-                  f"eager {eager:.2f} ms, compiled {comp:.2f} ms", flush=True)  # fmt: skip
+def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
+    """Print the tables (and write them to BENCHMARKS.md and the PNG unless --quick / --no-write)."""
     minutes = (time.perf_counter() - t_start) / 60
     load1 = os.getloadavg()
     try:
@@ -217,12 +171,13 @@ def main(argv=None) -> None:
     lines = [
         f"Controller step time against pytorch_mppi {theirs}: unicycle, `cluttered_field(0, num_obstacles=J)`, GoalCost, "
         f"identity noise, lambda = 1, median of {a.repeats} calls ({a.repeats_large} at K >= 10^5) after {a.warmup} "
-        "warm-up, closed loop from the start, `torch.no_grad()`, eager. Ratios are measured side by side in one run.",
+        f"warm-up, {a.clock} clock, closed loop from the start, `torch.no_grad()`, eager. Ratios are measured side by side in one run.",
         "",
         f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (shared machine: absolute times are noisy)",
         f"- versions: python {platform.python_version()}, torch {torch.__version__}, pytorch_mppi {theirs}",
         f"- date: {datetime.date.today().isoformat()}, run time {minutes:.1f} min",
+        "- n/a / nan: not run in this configuration (--skip-large)" if a.skip_large else "- every controller ran at every K",
         f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
         "| dtype | T | J | K | pytorch_mppi (ms) | MPPI (ms) | MPPI-CBF (ms) | shield (ms) | filtered (ms) | MPPI / pytorch_mppi "
@@ -234,7 +189,7 @@ def main(argv=None) -> None:
         lines.append(
             f"| {r['dtype']} | {r['T']} | {r['J']} | {r['K']} | {th:.2f} | {r['mppi']:.2f} | {r['mppi-cbf']:.2f} | {r['shield']:.2f} "
             f"| {r['filtered']:.2f} | {r['mppi'] / th:.2f} | {r['mppi-cbf'] / th:.2f} | {r['mppi-cbf'] / r['mppi']:.2f} "
-            f"| {pk['mppi']:.1f} / {pk['mppi-cbf']:.1f} / {pk['filtered']:.1f} | {r['estimate']:.1f} |"
+            f"| {' / '.join(f'{pk[n]:.1f}' if n in pk else 'n/a' for n in ('mppi', 'mppi-cbf', 'filtered'))} | {r['estimate']:.1f} |"
         )
     if compiled:
         lines += [
@@ -257,6 +212,72 @@ def main(argv=None) -> None:
     print(body)
     if not (a.quick or a.no_write):
         write_section(Path(a.output), body)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--samples", default="100,1000,10000,100000")
+    p.add_argument("--horizons", default="20,40")
+    p.add_argument("--obstacles", default="3,20", help="J values")
+    p.add_argument("--dtypes", default="float32,float64")
+    p.add_argument("--repeats", type=int, default=10, help="timed calls (median reported)")
+    p.add_argument("--repeats-large", type=int, default=3, help="timed calls at K >= 10^5")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--compiled", default="1000:20:3:float32,10000:20:3:float32",
+                   help="K:T:J:dtype configurations also run with compile=True ('' for none)")  # fmt: skip
+    p.add_argument("--skip-large", default="", help="controllers not run at K >= 10^5 (n/a in the table), e.g. mppi-cbf,filtered")
+    p.add_argument("--compiled-controllers", default="pytorch_mppi,mppi,mppi-cbf,shield,filtered")
+    p.add_argument("--clock", default="wall", choices=tuple(CLOCK),
+                   help="per-call time: wall (perf_counter) or process CPU time (steadier on a loaded machine)")
+    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1: the machine is shared)")
+    p.add_argument("--output", default="BENCHMARKS.md")
+    p.add_argument("--png", default=None, help="PNG of time against K (default docs/bench_controllers.png; --quick: none)")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--quick", action="store_true", help="K=16, T=4, J=3, float32, 2 calls; prints only")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    global clock
+    clock = CLOCK[a.clock]
+    if a.quick:
+        a.samples, a.horizons, a.obstacles, a.dtypes, a.repeats, a.warmup, a.compiled = "16", "4", "3", "float32", 2, 1, ""
+    Ks, Ts, Js = ([int(v) for v in s.split(",")] for s in (a.samples, a.horizons, a.obstacles))
+    dts = a.dtypes.split(",")
+    load0, t_start = os.getloadavg(), time.perf_counter()
+    rows = []
+    for dt in dts:
+        for T in Ts:
+            for J in Js:
+                for K in Ks:
+                    reps = a.repeats_large if K >= 100_000 else a.repeats
+                    r = {"dtype": dt, "T": T, "J": J, "K": K, "peak": {}}
+                    for name in ("pytorch_mppi", *CONTROLLERS):
+                        if K >= 100_000 and name in a.skip_large.split(","):
+                            r[name] = float("nan")
+                            continue
+                        r[name], _, peak = run(name, J, K, T, DTYPES[dt], reps, a.warmup, memory=name != "pytorch_mppi")
+                        if peak is not None:
+                            r["peak"][name] = peak
+                    r["estimate"] = make("mppi-cbf", J, K, T, DTYPES[dt])[3].memory_estimate(1, DTYPES[dt]) / MIB
+                    rows.append(r)
+                    th = r["pytorch_mppi"]
+                    print(f"{dt} T={T} J={J} K={K}: " + ", ".join(f"{n} {r[n]:.2f} ms" for n in ("pytorch_mppi", *CONTROLLERS))
+                          + f"; MPPI / pytorch_mppi = {r['mppi'] / th:.2f}, MPPI-CBF / pytorch_mppi = {r['mppi-cbf'] / th:.2f}",
+                          flush=True)  # fmt: skip
+    report(a, argv, rows, [], Ts, Js, dts, load0, t_start)  # the eager tables first: a long compile cannot lose them
+    compiled = []
+    for spec in filter(None, a.compiled.split(",")):
+        K, T, J, dt = spec.split(":")
+        K, T, J = int(K), int(T), int(J)
+        reps = a.repeats_large if K >= 100_000 else a.repeats
+        for name in a.compiled_controllers.split(","):
+            eager, _, _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup)
+            comp, (wall, cpu), _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup, compile=True)
+            pays = wall * 1e3 / (eager - comp) if eager > comp else float("inf")
+            compiled.append((dt, T, J, K, name, wall, cpu, eager, comp, pays))
+            print(f"compiled {name} {dt} T={T} J={J} K={K}: compile {wall:.0f} s wall ({cpu:.0f} s CPU), "
+                  f"eager {eager:.2f} ms, compiled {comp:.2f} ms", flush=True)  # fmt: skip
+    if compiled:
+        report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ Writes one line to BENCHMARKS.md between ``<!-- memory:start -->`` and ``<!-- me
 
 Example:
     python scripts/check_memory.py              # 10^4 calls
-    python scripts/check_memory.py --quick      # 300 calls, prints and writes to --output
+    python scripts/check_memory.py --quick      # 120 calls, prints only (unless --output)
 """
 
 from __future__ import annotations
@@ -59,11 +59,11 @@ def main(argv=None) -> int:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--obstacles", type=int, default=3)
     p.add_argument("--tolerance", type=float, default=8.0, help="allowed RSS growth after the warm-up, MiB")
-    p.add_argument("--output", default="BENCHMARKS.md")
-    p.add_argument("--quick", action="store_true", help="300 calls, RSS every 50")
+    p.add_argument("--output", default=None, help="file for the memory section (default BENCHMARKS.md; --quick: none)")
+    p.add_argument("--quick", action="store_true", help="120 calls, RSS every 20")
     a = p.parse_args(argv)
     if a.quick:
-        a.calls, a.every = 300, 50
+        a.calls, a.every = 120, 20
     torch.set_num_threads(1)
     sc = cluttered_field(0, num_obstacles=a.obstacles)
     dyn = sc.dynamics()
@@ -98,7 +98,9 @@ def main(argv=None) -> int:
         f"1 thread; {seconds:.0f} s; {datetime.date.today().isoformat()}",
         f"- command: `python scripts/check_memory.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
     ])  # fmt: skip
-    write_section(Path(a.output), body)
+    output = a.output or (None if a.quick else "BENCHMARKS.md")
+    if output:
+        write_section(Path(output), body)
     return 0 if flat else 1
 
 
