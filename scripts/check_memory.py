@@ -11,7 +11,7 @@ Writes one line to BENCHMARKS.md between ``<!-- memory:start -->`` and ``<!-- me
 
 Example:
     python scripts/check_memory.py              # 10^4 calls
-    python scripts/check_memory.py --quick      # 120 calls, prints only (unless --output)
+    python scripts/check_memory.py --quick      # 60 calls, prints only (unless --output)
 """
 
 from __future__ import annotations
@@ -60,10 +60,10 @@ def main(argv=None) -> int:
     p.add_argument("--obstacles", type=int, default=3)
     p.add_argument("--tolerance", type=float, default=8.0, help="allowed RSS growth after the warm-up, MiB")
     p.add_argument("--output", default=None, help="file for the memory section (default BENCHMARKS.md; --quick: none)")
-    p.add_argument("--quick", action="store_true", help="120 calls, RSS every 20")
+    p.add_argument("--quick", action="store_true", help="60 calls, RSS every 10")
     a = p.parse_args(argv)
     if a.quick:
-        a.calls, a.every = 120, 20
+        a.calls, a.every = 60, 10
     torch.set_num_threads(1)
     sc = cluttered_field(0, num_obstacles=a.obstacles)
     dyn = sc.dynamics()

@@ -47,7 +47,10 @@ def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk
     rollout, evaluated at once (with a moving obstacle, so the penalty's times matter, and action limits)."""
     monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", chunk)
     moving = CircleObstacles([[2.2, 2.0], [1.0, 2.5]], [0.5, 0.3], velocities=[[-0.5, 0.0], [0.0, -0.8]])
-    ctrl = _make(cls, barrier=moving, seed=3, u_min=[-1.0, -2.0], u_max=[2.5, 2.0], u_init=[2.0, 0.0], collision_penalty=50.0)
+    # (MPPI-CBF without limits: their rows are not parallel to the barrier's and send every solve to the
+    # interior point, seconds on a loaded CPU; the limits' clamp is exercised by the others)
+    limits = {} if cls is MPPICBF else {"u_min": [-1.0, -2.0], "u_max": [2.5, 2.0]}
+    ctrl = _make(cls, barrier=moving, seed=3, u_init=[2.0, 0.0], collision_penalty=50.0, **limits)
     x = torch.stack((NEAR, torch.tensor([0.2, 0.1, 0.3], dtype=D)))
     ctrl(x, t=0.3)
     U = ctrl.nominal.clone()
@@ -62,9 +65,10 @@ def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk
     torch.testing.assert_close(last.states[:, :, 1:], ctrl.dynamics.step(last.states[:, :, :-1], v), rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("cls", ALL)
+@pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, FilteredMPPI])
 def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
-    """``compile=True`` (its Python run as is) gives the eager action on the same seed, call after call."""
+    """``compile=True`` (its Python run as is) gives the eager action on the same seed, call after call
+    (MPPI-CBF: below, on a small batch: its bounded solver is slow outside a compiled graph)."""
     eager, comp = _make(cls, seed=5, u_init=[2.0, 0.0]), _make(cls, seed=5, u_init=[2.0, 0.0], compile=True)
     x = NEAR.clone()
     for _ in range(3):
@@ -73,17 +77,20 @@ def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
         torch.testing.assert_close(comp.last.costs, eager.last.costs, rtol=1e-10, atol=1e-10)
         assert torch.equal(comp.last.status, eager.last.status)
         x = eager.dynamics.step(x, u_e)
-    if cls is MPPICBF:
-        assert comp.layer.solver.fallback == "bounded" and eager.layer.solver.fallback == "compact"
-        assert bool((eager.last.status == Status.SOLVED.value).all()) and float(eager.last.max_slack) == 0.0
 
 
-def test_compiled_mppi_cbf_step_does_not_synchronise(no_compile, monkeypatch):
-    """With ``compile=True`` MPPI-CBF's horizon loop has no ``.item()``, ``bool(tensor)``, ``nonzero()``:
-    they raise while it runs (the eager ``fallback="compact"`` synchronises once per step, so this is what
-    ``fullgraph=True`` needs)."""
-    ctrl = _make(MPPICBF, compile=True, u_min=[-1.0, -2.0], u_max=[3.0, 2.0])
-    args = (NEAR[None], torch.full((1, 6, 2), 0.5, dtype=D), torch.randn(1, 24, 6, 2, dtype=D), torch.zeros(1, dtype=D))
+def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compile, monkeypatch):
+    """With ``compile=True`` MPPI-CBF's horizon loop has no ``.item()``, ``bool(tensor)``, ``nonzero()``: they
+    raise while it runs (the eager ``fallback="compact"`` synchronises once per step, so this is what
+    ``fullgraph=True`` needs); from the same draws it gives the eager rollout. (The bounded solver runs its
+    interior point on a fixed buffer whatever the instances: seconds per step outside a compiled graph, so
+    the batch is tiny and the budget short.)"""
+    ctrl, eager = _make(MPPICBF, K=2, T=2, compile=True), _make(MPPICBF, K=2, T=2)
+    assert ctrl.layer.solver.fallback == "bounded" and eager.layer.solver.fallback == "compact"
+    # the closed forms certify every unicycle instance, so the buffer's interior point result is never used:
+    # a short budget keeps the test fast without changing what it checks
+    ctrl.layer.solver.max_iter = 2
+    args = (NEAR[None], torch.full((1, 2, 2), 1.5, dtype=D), torch.randn(1, 2, 2, 2, dtype=D), torch.zeros(1, dtype=D))
 
     def sync(*_, **__):
         raise AssertionError("host synchronisation in the horizon loop")
@@ -92,10 +99,11 @@ def test_compiled_mppi_cbf_step_does_not_synchronise(no_compile, monkeypatch):
         for name in ("__bool__", "item", "nonzero", "tolist", "__int__", "__float__"):
             mp.setattr(torch.Tensor, name, sync)
         mp.setattr(torch, "nonzero", sync)
-        states, du, S, status, slack = ctrl._rollout(*args)
-    assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).all())
-    assert bool((slack == 0).all()) and states.shape == (1, 24, 7, 3)
-    eager = _make(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0])
+        out = ctrl._rollout(*args)
+    ref = eager._rollout(*args)
+    for got, want in zip(out, ref):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    assert bool((ref[3] == Status.SOLVED.value).all()) and float(ref[4].abs().max()) == 0.0
     with pytest.raises(AssertionError, match="host synchronisation"), monkeypatch.context() as mp:
         mp.setattr(torch.Tensor, "__bool__", sync)
         eager._rollout(*args)

@@ -750,7 +750,7 @@ class SamplingController(nn.Module):
         if pre is None:
             du = x.new_empty(E, T, K, m)
         else:
-            v_all, du = pre  # (E, K, T, m)
+            v_all, du = pre  # (E, T, K, m)
         if self._reports:
             status = torch.zeros((E, T, K), dtype=torch.int64, device=x.device)
             slack = x.new_zeros(E, T, K, J)
@@ -765,7 +765,7 @@ class SamplingController(nn.Module):
             if compiled is not None:
                 xt, du_k, S, status_k, slack_k = compiled(xt, U[:, None, k], eps[:, :, k], tk, S, inv)
             elif pre is not None:
-                xt = self.dynamics.step(xt, v_all[:, :, k])
+                xt = self.dynamics.step(xt, v_all[:, k])
             else:
                 v, du_k, status_k, slack_k = self._sample_step(xt, U[:, None, k], eps[:, :, k], tk, inv)
                 xt = self.dynamics.step(xt, v)
@@ -778,7 +778,7 @@ class SamplingController(nn.Module):
             if compiled is None and (k + 1 - start == chunk or k == T - 1):
                 steps = torch.arange(start + 1, k + 2, dtype=x.dtype, device=x.device) * dt
                 times = te[:, :, None] + steps[:, None] if moving else None  # (E, c, 1)
-                vs = v_all[:, :, start : k + 1].transpose(1, 2) if pre is not None else U[:, start : k + 1, None] + du[:, start : k + 1]
+                vs = v_all[:, start : k + 1] if pre is not None else U[:, start : k + 1, None] + du[:, start : k + 1]
                 S = S + self._stage_cost(states[:, start + 1 : k + 2], vs, times).sum(1)
                 start = k + 1
         if not self._reports:  # nothing is solved: views of one zero, no memory
@@ -786,7 +786,7 @@ class SamplingController(nn.Module):
             slack = x.new_zeros(()).expand(E, K, T, J)
         else:
             status, slack = status.transpose(1, 2), slack.transpose(1, 2)
-        return states.transpose(1, 2), (du if pre is not None else du.transpose(1, 2)), S, status, slack
+        return states.transpose(1, 2), du.transpose(1, 2), S, status, slack
 
     def _step(self, xt, ut, eps_k, tk, S, inv):
         """One horizon step: ``(x_{k+1}, delta u_k, S + q(x_{k+1}, v_k), status_k, slack_k)``.
@@ -819,7 +819,7 @@ class SamplingController(nn.Module):
         return d if bool((L == torch.diag(d)).all()) else L
 
     def _open_loop_samples(self, U, eps, inv):
-        """Eager only: ``(v, delta u)``, both ``(E, K, T, m)``, for controllers whose samples do not depend on the
+        """Eager only: ``(v, delta u)``, both time-major ``(E, T, K, m)``, for controllers whose samples do not depend on the
         state (drawn for the whole horizon at once); ``None`` (the default): per step, :meth:`_sample_step`."""
         return None
 

@@ -39,9 +39,10 @@ class MPPI(SamplingController):
 
     def _open_loop_samples(self, U, eps, inv):
         (L,) = inv
-        du = perturb(eps, L)  # (E, K, T, m), covariance L L^T
-        v = self.clamp(U.unsqueeze(1) + du)
-        return v, (v - U.unsqueeze(1) if self.has_limits else du)
+        # time-major (one transposing copy): each step then reads a contiguous block, not a cache line per sample
+        du = perturb(eps.transpose(1, 2).contiguous(), L)  # (E, T, K, m), covariance L L^T
+        v = self.clamp(U.unsqueeze(2) + du)
+        return v, (v - U.unsqueeze(2) if self.has_limits else du)
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
         (L,) = inv

@@ -89,6 +89,8 @@ class MPPICBF(SamplingController):
                 and 0 < filter_penalty < float("inf")):
             raise ValueError(f"filter_penalty: expected a finite float > 0, got {filter_penalty!r}")
         self.filter_penalty = float(filter_penalty)
+        if self.compile_rollout and self.backend != "native":
+            raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
         self.layer = SafeDistributionLayer(
             self.control_dim,
             self.num_constraints,
@@ -97,8 +99,6 @@ class MPPICBF(SamplingController):
             backend=self.backend,
         )
         if self.compile_rollout:
-            if self.backend != "native":
-                raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
             # The compiled step must not synchronise: the native solver's fixed-shape mode, which runs the
             # interior point on a fixed buffer of the instances the closed forms leave (none for the unicycle).
             self.layer.solver = NativeSafeDistribution(
