@@ -154,10 +154,10 @@ class Diagnostics:
         return self.max_slack
 
 
-def perturb(eps: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
-    """``L eps`` for draws ``eps (..., m)``: ``factor`` is ``L (m, m)`` or the diagonal ``(m,)`` of a diagonal
-    ``L`` (:meth:`SamplingController.noise_factor`); a shape branch, so compiled graphs specialise on it."""
-    return eps * factor if factor.dim() == 1 else F.linear(eps, factor)
+def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
+    """``L eps`` for draws ``eps (..., m)`` and a factor ``L (m, m)``: ``F.linear`` (the least overhead for
+    small batches; as fast as a matmul for large ones)."""
+    return F.linear(eps, L)
 
 
 def available_memory(device: torch.device | str = "cpu") -> int | None:
@@ -808,15 +808,7 @@ class SamplingController(nn.Module):
 
     def _loop_invariants(self, batch: int) -> tuple:
         """Tensors the horizon step needs, computed once per call for ``batch = E K`` samples."""
-        return (self.noise_factor(),)
-
-    def noise_factor(self) -> torch.Tensor:
-        """:attr:`noise_scale` ``L``, or its diagonal ``(m,)`` where ``L`` is diagonal (then ``L eps`` is one
-        elementwise product: an ``(E K, m) @ (m, m)`` matmul costs far more for small ``m``); see :func:`perturb`.
-        One host synchronisation, once per call, outside the horizon loop."""
-        L = self.noise_scale
-        d = torch.diagonal(L)
-        return d if bool((L == torch.diag(d)).all()) else L
+        return (self.noise_scale,)
 
     def _open_loop_samples(self, U, eps, inv):
         """Eager only: ``(v, delta u)``, both time-major ``(E, T, K, m)``, for controllers whose samples do not depend on the

@@ -140,7 +140,7 @@ class FilteredMPPI(SamplingController):
         return A, torch.cat((b[..., :Jb] + chance_margin(A[..., :Jb, :], scale, self.c, self.form), b[..., Jb:]), -1)
 
     def _loop_invariants(self, batch):
-        return self.noise_factor(), self.margin_scale()
+        return self.noise_scale, self.margin_scale()
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
         L, scale = inv
