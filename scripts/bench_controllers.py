@@ -222,7 +222,7 @@ def main(argv=None) -> None:
     p.add_argument("--dtypes", default="float32,float64")
     p.add_argument("--repeats", type=int, default=10, help="timed calls (median reported)")
     p.add_argument("--repeats-large", type=int, default=3, help="timed calls at K >= 10^5")
-    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--warmup", type=int, default=3, help="untimed calls (>= 3: the CBF controllers check for void rows on their first 3 calls)")
     p.add_argument("--compiled", default="1000:20:3:float32,10000:20:3:float32",
                    help="K:T:J:dtype configurations also run with compile=True ('' for none)")  # fmt: skip
     p.add_argument("--skip-large", default="", help="controllers not run at K >= 10^5 (n/a in the table), e.g. mppi-cbf,filtered")
