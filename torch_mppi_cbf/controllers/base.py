@@ -74,7 +74,8 @@ DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
 COST_CHUNK_ELEMENTS = 2**19
 """Eager rollouts evaluate the running cost on chunks of horizon steps of about this many ``E K (J + n + m)``
-entries (chosen by timing MPPI on the unicycle, J = 3, K = 10^3..10^5, against 2^16 and 2^22): whole rollouts for small batches, single
+entries (chosen by timing MPPI on the unicycle, J = 3, on the loaded 2-core machine: budgets 1, 2^16, 4e5, 4e6 at
+K = 10^3 and 10^4, and 4e5, 4e6, 4e7 at K = 10^5): whole rollouts for small batches, single
 steps for large ones."""
 VOID_ROW_TOL = 1e-9
 """A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
@@ -253,8 +254,9 @@ class SamplingController(nn.Module):
             ``step(x, u)`` function).
         cost: running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a
             plain function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in
-            :class:`~torch_mppi_cbf.costs.FunctionCost`). Evaluated once on the whole rollout
-            ``(E, K, T, n)``, so it must broadcast over leading dimensions.
+            :class:`~torch_mppi_cbf.costs.FunctionCost`). Evaluated inside the horizon loop on chunks
+            of steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when compiled), so it must broadcast over
+            leading dimensions and treat each state independently.
         barrier: the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.barriers.Barrier`, ``J`` rows).
         num_samples: ``K``.
         horizon: ``T``.
