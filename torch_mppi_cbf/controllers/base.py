@@ -778,8 +778,9 @@ class SamplingController(nn.Module):
                 status[:, k] = status_k
                 slack[:, k] = slack_k
             if compiled is None and (k + 1 - start == chunk or k == T - 1):
-                steps = torch.arange(start + 1, k + 2, dtype=x.dtype, device=x.device) * dt
-                times = te[:, :, None] + steps[:, None] if moving else None  # (E, c, 1)
+                times = None
+                if moving:  # (E, c, 1): the predicted states' times
+                    times = te[:, :, None] + torch.arange(start + 1, k + 2, dtype=x.dtype, device=x.device)[:, None] * dt
                 vs = v_all[:, start : k + 1] if pre is not None else U[:, start : k + 1, None] + du[:, start : k + 1]
                 S = S + self._stage_cost(states[:, start + 1 : k + 2], vs, times).sum(1)
                 start = k + 1
