@@ -276,8 +276,7 @@ def main(argv=None) -> None:
             compiled.append((dt, T, J, K, name, wall, cpu, eager, comp, pays))
             print(f"compiled {name} {dt} T={T} J={J} K={K}: compile {wall:.0f} s wall ({cpu:.0f} s CPU), "
                   f"eager {eager:.2f} ms, compiled {comp:.2f} ms", flush=True)  # fmt: skip
-    if compiled:
-        report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start)
+            report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start)  # after each: a stuck compile loses nothing
 
 
 if __name__ == "__main__":
