@@ -105,10 +105,11 @@ class CollisionPenalty(nn.Module):
 class FunctionCost(nn.Module):
     """A plain running cost ``fn(x, u) -> (...)`` (pytorch_mppi's ``running_cost(state, action)``) as a cost module.
 
-    The controllers call costs as ``cost(x, u, dynamics)`` on whole rollouts, ``x (E, K, T, n)`` and
-    ``u (E, K, T, m)``: ``fn`` must broadcast over leading dimensions (a function written for ``(K, n)``
-    states with ``...`` indexing does). Plain callables given as a controller's ``cost`` are wrapped in
-    this class.
+    The controllers call costs as ``cost(x, u, dynamics)`` inside their horizon loop, on chunks of steps
+    ``x (E, c, K, n)``, ``u (E, c, K, m)`` (one step ``(E, K, n)`` when compiled; the whole rollout
+    ``(E, K, T, n)`` in ``_running_cost``): ``fn`` must treat each state independently and broadcast over
+    leading dimensions (a function written for ``(K, n)`` states with ``...`` indexing does). Plain
+    callables given as a controller's ``cost`` are wrapped in this class.
 
     Example:
         >>> cost = FunctionCost(lambda x, u: (x**2).sum(-1) + 0.1 * (u**2).sum(-1))
