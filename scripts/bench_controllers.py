@@ -45,6 +45,7 @@ from torch.utils._pytree import tree_flatten
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import CollisionPenalty
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
 CONTROLLERS = {"mppi": MPPI, "mppi-cbf": MPPICBF, "shield": ShieldedMPPI, "filtered": FilteredMPPI}
@@ -128,15 +129,6 @@ def run(name, J, K, T, dtype, repeats, warmup, *, compile=False, memory=False): 
     return statistics.median(times[max(0, warmup - 1) :]), first, peak
 
 
-def write_section(path: Path, body: str) -> None:
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = f"{START}\n{body}\n{END}"
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 def plot(rows, path: Path, T: int, J: int, dtype: str) -> None:
@@ -211,7 +203,7 @@ def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
     body = "\n".join(lines)
     print(body)
     if not (a.quick or a.no_write):
-        write_section(Path(a.output), body)
+        write_section(a.output, START, END, body)
 
 
 def main(argv=None) -> None:

@@ -21,7 +21,6 @@ import datetime
 import math
 import os
 import platform
-import re
 import statistics
 import sys
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from torch_mppi_cbf.experiments.tables import write_section
 from torch_mppi_cbf.runner import CONTROLLERS as RUNNER_CONTROLLERS
 from torch_mppi_cbf.runner import build_controller, run_episode
 from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Scenario
@@ -135,13 +135,6 @@ def figure(results, path: Path) -> None:
     plt.close(fig)
 
 
-def write_section(path: Path, body: str) -> None:
-    """Replace the marked section of ``path`` by ``body`` (append it, or create the file, if missing)."""
-    text = path.read_text() if path.exists() else "# Obstacles beyond static circles\n"
-    section = f"{START}\n{body}\n{END}"
-    marked = re.compile(re.escape(START) + ".*?" + re.escape(END), re.S)
-    text = marked.sub(lambda _: section, text) if marked.search(text) else text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 def main(argv=None) -> str:
@@ -186,7 +179,7 @@ def main(argv=None) -> str:
     )
     print(body)
     if not a.no_write:
-        write_section(Path(a.output), body)
+        write_section(a.output, START, END, body)
         if a.figure:
             figure(results, Path(a.figure))
     return body

@@ -21,12 +21,12 @@ import datetime
 import platform
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 from torch_mppi_cbf.controllers import MPPICBF
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- memory:start -->", "<!-- memory:end -->"
 
@@ -40,15 +40,6 @@ def rss_mib() -> float:
     raise RuntimeError("VmRSS not found in /proc/self/status")
 
 
-def write_section(path: Path, body: str) -> None:
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = f"{START}\n{body}\n{END}"
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 def main(argv=None) -> int:
@@ -100,7 +91,7 @@ def main(argv=None) -> int:
     ])  # fmt: skip
     output = a.output or (None if a.quick else "BENCHMARKS.md")
     if output:
-        write_section(Path(output), body)
+        write_section(output, START, END, body)
     return 0 if flat else 1
 
 

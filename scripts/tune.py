@@ -53,6 +53,7 @@ import torch
 
 from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.stats import wilson_interval
+from torch_mppi_cbf.experiments.tables import write_section
 from torch_mppi_cbf.safe_distribution import chance_constant
 from torch_mppi_cbf.scenarios import Scenario
 from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit
@@ -255,15 +256,7 @@ def bench_step(a) -> None:
     body = "\n".join(lines)
     print(body)
     if not a.quick:
-        path = Path(a.bench_output)
-        text = path.read_text() if path.exists() else "# Benchmarks\n"
-        section = f"{BENCH_START}\n{body}\n{BENCH_END}"
-        if BENCH_START in text and BENCH_END in text:
-            head, rest = text.split(BENCH_START, 1)
-            text = head + section + rest.split(BENCH_END, 1)[1]
-        else:
-            text = text.rstrip("\n") + "\n\n" + section + "\n"
-        path.write_text(text)
+        write_section(a.bench_output, BENCH_START, BENCH_END, body)
 
 
 def main(argv=None) -> dict | None:

@@ -360,3 +360,16 @@ def test_ray_executor_gives_the_same_records(tmp_path):
     key = lambda r: (r.ident, r.outcome, r.steps, r.min_barrier, r.total_cost)  # noqa: E731
     assert [key(r) for r in remote.of(eps)] == [key(r) for r in local.of(eps)] and remote.errors == 0
     assert len(load_records(tmp_path / "ray.jsonl")) == 2
+
+
+def test_write_section_replaces_appends_and_creates(tmp_path):
+    from torch_mppi_cbf.experiments.tables import write_section
+
+    path = tmp_path / "B.md"
+    write_section(path, "<!-- a:start -->", "<!-- a:end -->", "one\n")
+    assert path.read_text() == "# Benchmarks\n\n<!-- a:start -->\none\n<!-- a:end -->\n"
+    path.write_text("# B\nintro\n<!-- a:start -->\nold\n<!-- a:end -->\ntail\n")
+    write_section(path, "<!-- a:start -->", "<!-- a:end -->", "new")
+    assert path.read_text() == "# B\nintro\n<!-- a:start -->\nnew\n<!-- a:end -->\ntail\n"
+    write_section(path, "<!-- b:start -->", "<!-- b:end -->", "two")
+    assert path.read_text().endswith("tail\n\n<!-- b:start -->\ntwo\n<!-- b:end -->\n")

@@ -104,3 +104,19 @@ def replace_section(path: str | os.PathLike[str], start: str, end: str, text: st
     head, tail = read_section_bounds(path, start, end, name=name)
     with open(os.fspath(path), "w", encoding="utf-8") as fh:
         fh.write(head + start + "\n" + text.rstrip("\n") + "\n" + end + tail)
+
+
+def write_section(path: str | os.PathLike[str], start: str, end: str, text: str, *, title: str = "# Benchmarks") -> None:
+    """Put ``text`` between the markers ``start`` and ``end`` in ``path``: replaced where the markers are,
+    appended as a new section where they are not (the file is created with ``title`` if missing). What the
+    benchmark scripts use for their sections of ``BENCHMARKS.md`` and the docs pages."""
+    path = os.fspath(path)
+    old = open(path, encoding="utf-8").read() if os.path.exists(path) else title + "\n"
+    section = f"{start}\n{text.rstrip(chr(10))}\n{end}"
+    if start in old and end in old:
+        head, rest = old.split(start, 1)
+        new = head + section + rest.split(end, 1)[1]
+    else:
+        new = old.rstrip("\n") + "\n\n" + section + "\n"
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(new)
