@@ -48,6 +48,7 @@ from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
+COMPILED_MARKERS = ("<!-- bench_controllers:compiled:start -->", "<!-- bench_controllers:compiled:end -->")
 CONTROLLERS = {"mppi": MPPI, "mppi-cbf": MPPICBF, "shield": ShieldedMPPI, "filtered": FilteredMPPI}
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 MIB = 2.0**20
@@ -98,7 +99,9 @@ def make(name: str, J: int, K: int, T: int, dtype, compile: bool = False):  # no
         if compile:
             ctrl.compile()
         return ctrl.command, dyn, x0, None
-    ctrl = CONTROLLERS[name](dyn, cost, barrier, num_samples=K, horizon=T, seed=0, compile=compile).to(dtype)
+    # compiled MPPI-CBF: closed forms only in the graph (every unicycle instance is certified by them)
+    extra = {"compile_capacity": 0} if compile and name == "mppi-cbf" else {}
+    ctrl = CONTROLLERS[name](dyn, cost, barrier, num_samples=K, horizon=T, seed=0, compile=compile, **extra).to(dtype)
     return ctrl, dyn, x0, ctrl
 
 
@@ -206,6 +209,33 @@ def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
         write_section(a.output, START, END, body)
 
 
+def report_compiled(a, argv, compiled, load0, t_start) -> None:
+    """``--compiled-only``: the compiled table alone, in its own section of BENCHMARKS.md."""
+    minutes = (time.perf_counter() - t_start) / 60
+    lines = [
+        "Compiled controllers (`python scripts/bench_controllers.py --compiled-only ...`): `compile=True` runs the horizon "
+        "step under `torch.compile(fullgraph=True)`; MPPI-CBF with `compile_capacity=0` (the solver's closed forms only "
+        "in the graph). Compile = the first call (wall / process CPU seconds); pays after = compile wall time / time "
+        f"saved per call; median of {a.repeats} calls after {a.warmup} warm-up, {a.clock} clock.",
+        "",
+        f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}; "
+        f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (shared machine)",
+        f"- versions: python {platform.python_version()}, torch {torch.__version__}; date {datetime.date.today().isoformat()}, "
+        f"run time {minutes:.1f} min",
+        f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
+        "",
+        "| dtype | T | J | K | controller | compile (s wall / CPU) | eager (ms) | compiled (ms) | speed-up | pays after (calls) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for dt, T, J, K, name, wall, cpu, eager, comp, pays in compiled:
+        lines.append(f"| {dt} | {T} | {J} | {K} | {name} | {wall:.0f} / {cpu:.0f} | {eager:.2f} | {comp:.2f} | {eager / comp:.2f} | "
+                     + ("never" if pays == float("inf") else f"{pays:.0f}") + " |")  # fmt: skip
+    body = "\n".join(lines)
+    print(body)
+    if not (a.quick or a.no_write):
+        write_section(a.output, *COMPILED_MARKERS, body)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", default="100,1000,10000,100000")
@@ -226,6 +256,8 @@ def main(argv=None) -> None:
     p.add_argument("--png", default=None, help="PNG of time against K (default docs/bench_controllers.png; --quick: none)")
     p.add_argument("--no-write", action="store_true", help="print only")
     p.add_argument("--quick", action="store_true", help="K=16, T=4, J=3, float32, 2 calls; prints only")
+    p.add_argument("--compiled-only", action="store_true",
+                   help="only the --compiled configurations, to their own section of --output")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     global clock
@@ -236,7 +268,7 @@ def main(argv=None) -> None:
     dts = a.dtypes.split(",")
     load0, t_start = os.getloadavg(), time.perf_counter()
     rows = []
-    for dt in dts:
+    for dt in [] if a.compiled_only else dts:
         for T in Ts:
             for J in Js:
                 for K in Ks:
@@ -255,7 +287,8 @@ def main(argv=None) -> None:
                     print(f"{dt} T={T} J={J} K={K}: " + ", ".join(f"{n} {r[n]:.2f} ms" for n in ("pytorch_mppi", *CONTROLLERS))
                           + f"; MPPI / pytorch_mppi = {r['mppi'] / th:.2f}, MPPI-CBF / pytorch_mppi = {r['mppi-cbf'] / th:.2f}",
                           flush=True)  # fmt: skip
-    report(a, argv, rows, [], Ts, Js, dts, load0, t_start)  # the eager tables first: a long compile cannot lose them
+    if not a.compiled_only:
+        report(a, argv, rows, [], Ts, Js, dts, load0, t_start)  # the eager tables first: a long compile cannot lose them
     compiled = []
     for spec in filter(None, a.compiled.split(",")):
         K, T, J, dt = spec.split(":")
@@ -268,7 +301,10 @@ def main(argv=None) -> None:
             compiled.append((dt, T, J, K, name, wall, cpu, eager, comp, pays))
             print(f"compiled {name} {dt} T={T} J={J} K={K}: compile {wall:.0f} s wall ({cpu:.0f} s CPU), "
                   f"eager {eager:.2f} ms, compiled {comp:.2f} ms", flush=True)  # fmt: skip
-            report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start)  # after each: a stuck compile loses nothing
+            if a.compiled_only:
+                report_compiled(a, argv, compiled, load0, t_start)
+            else:
+                report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start)  # after each: a stuck compile loses nothing
 
 
 if __name__ == "__main__":

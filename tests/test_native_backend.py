@@ -317,8 +317,10 @@ def test_bad_options():
         NativeSafeDistribution(2, 1, form="lmi")
     with pytest.raises(ValueError, match="max_iter: expected a positive int"):
         NativeSafeDistribution(2, 1, form="gaussian", max_iter=0)
-    with pytest.raises(ValueError, match="capacity: expected a positive int, got 0"):
-        NativeSafeDistribution(2, 1, form="gaussian", fallback="bounded", capacity=0)
+    with pytest.raises(ValueError, match="capacity: expected an int >= 0, got -1"):
+        NativeSafeDistribution(2, 1, form="gaussian", fallback="bounded", capacity=-1)
+    with pytest.raises(ValueError, match="capacity: expected an int >= 0, got True"):
+        NativeSafeDistribution(2, 1, form="gaussian", fallback="bounded", capacity=True)
     with pytest.raises(ValueError, match="max_rows: expected a positive int, got 1.5"):
         NativeSafeDistribution(2, 1, form="gaussian", max_rows=1.5)
     with pytest.raises(ValueError, match="screen: expected a bool, got 1"):

@@ -149,7 +149,7 @@ def test_bounded_matches_compact(form):
     """``fallback="bounded"``: with the capacity above the instances the closed forms leave, the same
     solution as ``"compact"`` (1e-9); with a capacity of 5, the first 5 such instances (in batch order)
     are served and converged, the others are not converged (status INACCURATE), finite and feasible
-    (the better closed-form point made feasible by slack)."""
+    (the better closed-form point made feasible by slack); with a capacity of 0, all of them."""
     batch = _needs_ipm(form)
     compact = NativeSafeDistribution(3, 4, form=form)
     need = compact.stage_of(*batch.args) == 3
@@ -169,6 +169,15 @@ def test_bounded_matches_compact(form):
     assert all(bool(torch.isfinite(t).all()) for t in (mean, scale, slack))
     resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
     assert bool((resid[left] >= -1e-9 * (1 + batch.b[left].abs())).all())
+    # capacity 0: no interior point at all; the instances the closed forms certify are untouched, the others
+    # are not converged, finite and feasible
+    mean, scale, slack, conv = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=0)(*batch.args)
+    assert not bool(conv[need].any()) and bool(conv[~need].all())
+    for x, y in zip((mean, scale, slack), out_c[:3]):
+        torch.testing.assert_close(x[~need], y[~need], rtol=0, atol=0)
+    assert all(bool(torch.isfinite(t).all()) for t in (mean, scale, slack))
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
+    assert bool((resid[need] >= -1e-9 * (1 + batch.b[need].abs())).all())
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])

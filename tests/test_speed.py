@@ -65,10 +65,11 @@ def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk
     torch.testing.assert_close(last.states[:, :, 1:], ctrl.dynamics.step(last.states[:, :, :-1], v), rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, FilteredMPPI])
+@pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, FilteredMPPI, MPPICBF])
 def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
     """``compile=True`` (its Python run as is) gives the eager action on the same seed, call after call
-    (MPPI-CBF: below, on a small batch: its bounded solver is slow outside a compiled graph)."""
+    (MPPI-CBF with its default ``compile_capacity=0``: the closed forms certify every unicycle instance, so
+    its statuses are those of the eager solver too)."""
     eager, comp = _make(cls, seed=5, u_init=[2.0, 0.0]), _make(cls, seed=5, u_init=[2.0, 0.0], compile=True)
     x = NEAR.clone()
     for _ in range(3):
@@ -82,10 +83,10 @@ def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
 def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compile, monkeypatch):
     """With ``compile=True`` MPPI-CBF's horizon loop has no ``.item()``, ``bool(tensor)``, ``nonzero()``: they
     raise while it runs (the eager ``fallback="compact"`` synchronises once per step, so this is what
-    ``fullgraph=True`` needs); from the same draws it gives the eager rollout. (The bounded solver runs its
-    interior point on a fixed buffer whatever the instances: seconds per step outside a compiled graph, so
-    the batch is tiny and the budget short.)"""
-    ctrl, eager = _make(MPPICBF, K=2, T=2, compile=True), _make(MPPICBF, K=2, T=2)
+    ``fullgraph=True`` needs); from the same draws it gives the eager rollout. Checked with an interior-point
+    buffer (``compile_capacity=4``), which runs its fixed budget whatever the instances: seconds per step
+    outside a compiled graph, so the batch is tiny and the budget short."""
+    ctrl, eager = _make(MPPICBF, K=2, T=2, compile=True, compile_capacity=4), _make(MPPICBF, K=2, T=2)
     assert ctrl.layer.solver.fallback == "bounded" and eager.layer.solver.fallback == "compact"
     # the closed forms certify every unicycle instance, so the buffer's interior point result is never used:
     # a short budget keeps the test fast without changing what it checks

@@ -48,7 +48,8 @@ Host synchronisation (``fallback``):
   Instances beyond the capacity are reported not converged (status INACCURATE) and get the
   better of the closed-form candidates, made feasible with slack (finite, feasible, not optimal).
   Fixed shapes and no data-dependent Python branches: ``torch.compile(fullgraph=True)`` takes it
-  whole.
+  whole. ``capacity=0`` leaves the interior point out altogether (closed forms only: the smallest graph,
+  exact wherever they certify every instance, e.g. the unicycle's parallel rows).
 """
 
 from __future__ import annotations
@@ -146,7 +147,8 @@ class NativeSafeDistribution(nn.Module):
         slack_penalty: rho > 0.
         fallback: ``"compact"`` (default), ``"dense"`` or ``"bounded"`` (module docstring).
         max_iter: interior-point iteration budget (default 40; the fallback always runs in float64).
-        capacity: ``fallback="bounded"``: instances the interior point takes per call (default 32).
+        capacity: ``fallback="bounded"``: instances the interior point takes per call (default 32; 0: no
+            interior point, closed forms only).
         max_rows: rows entering the parallel-row closed form (default 4; see :mod:`.native_rank_one`).
         screen: drop the rows that cannot bind (:func:`screen_rows`) before the interior point
             (``fallback="compact"`` only; the other modes keep fixed shapes). Never changes the solution.
@@ -199,7 +201,9 @@ class NativeSafeDistribution(nn.Module):
         self.slack_penalty = float(slack_penalty)
         self.fallback = fallback
         self.max_iter = max_iter
-        self.capacity = _positive_int("capacity", capacity)
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 0:
+            raise ValueError(f"capacity: expected an int >= 0, got {capacity!r}")
+        self.capacity = capacity
         self.max_rows = _positive_int("max_rows", max_rows)
         self.screen = screen
         self._cones: dict[int, Cones] = {}
@@ -333,6 +337,8 @@ class NativeSafeDistribution(nn.Module):
             mean, scale, slack = _pick(need, (mi, Pi, si), (mean, scale, slack))
             return mean, scale, slack, closed | (need & (conv | rk))
         F = min(self.capacity, B)
+        if F == 0:  # closed forms only: the instances they leave keep the feasible closed-form point
+            return mean, scale, slack, closed
         # the first F instances that need more, in order, without a host synchronisation
         idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
         valid = need.index_select(0, idx)  # (F,) the slot holds an instance that needs it

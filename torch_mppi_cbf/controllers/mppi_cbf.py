@@ -64,13 +64,20 @@ class MPPICBF(SamplingController):
 
     **Compiled** (``compile=True``): the native solver runs with ``fallback="bounded"`` (no host
     synchronisation: the closed forms for the whole batch, the interior point on a fixed buffer of
-    ``capacity = 32`` instances they leave; beyond it a feasible, not optimal point with status INACCURATE),
+    ``compile_capacity`` instances they leave; beyond it a feasible, not optimal point with status INACCURATE),
     so each horizon step is one graph. Eager (default) uses ``fallback="compact"``. Both give the same
     samples wherever the closed forms or the buffer serve every instance (the unicycle: always).
+    ``compile_capacity`` sets that buffer; ``compile_capacity=0`` leaves the interior point out of the graph
+    (closed forms only: the instances they leave get the feasible closed-form point, status INACCURATE),
+    which is what makes the compile affordable on a CPU (the interior point's fixed iteration budget is
+    most of the graph).
 
     Args:
         *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
         filter_penalty: rho of the softened action QP (with ``disturbance_sigma``), default ``1e6``.
+        compile_capacity: with ``compile=True``, the instances per horizon step the interior point takes
+            (default 0: closed forms only, see above; a capacity > 0 puts the interior point's fixed
+            iteration budget in the graph, whose compile did not finish in 30 minutes on a 2-core CPU).
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -81,10 +88,13 @@ class MPPICBF(SamplingController):
     """
 
     _default_collision_penalty = 0.0
-    _EXTRA_OPTIONS = ("filter_penalty",)
+    _EXTRA_OPTIONS = ("filter_penalty", "compile_capacity")
 
-    def __init__(self, *args, filter_penalty: float = 1e6, **kwargs) -> None:
+    def __init__(self, *args, filter_penalty: float = 1e6, compile_capacity: int = 0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        if not isinstance(compile_capacity, int) or isinstance(compile_capacity, bool) or compile_capacity < 0:
+            raise ValueError(f"compile_capacity: expected an int >= 0, got {compile_capacity!r}")
+        self.compile_capacity = compile_capacity
         if not (isinstance(filter_penalty, (int, float)) and not isinstance(filter_penalty, bool)
                 and 0 < filter_penalty < float("inf")):
             raise ValueError(f"filter_penalty: expected a finite float > 0, got {filter_penalty!r}")
@@ -102,7 +112,8 @@ class MPPICBF(SamplingController):
             # The compiled step must not synchronise: the native solver's fixed-shape mode, which runs the
             # interior point on a fixed buffer of the instances the closed forms leave (none for the unicycle).
             self.layer.solver = NativeSafeDistribution(
-                self.control_dim, self.num_constraints, form=self.form, slack_penalty=self.slack_penalty, fallback="bounded"
+                self.control_dim, self.num_constraints, form=self.form, slack_penalty=self.slack_penalty,
+                fallback="bounded", capacity=compile_capacity,
             )
 
     def _loop_invariants(self, batch):
