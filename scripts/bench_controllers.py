@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib.metadata
+import importlib.util
 import os
 import platform
 import statistics
@@ -48,6 +49,8 @@ from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
+HAVE_THEIRS = importlib.util.find_spec("pytorch_mppi") is not None
+"""pytorch_mppi (the ``[bench]`` extra) installed: without it its column is ``nan`` (the rest still runs)."""
 COMPILED_MARKERS = ("<!-- bench_controllers:compiled:start -->", "<!-- bench_controllers:compiled:end -->")
 CONTROLLERS = {"mppi": MPPI, "mppi-cbf": MPPICBF, "shield": ShieldedMPPI, "filtered": FilteredMPPI}
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -275,7 +278,7 @@ def main(argv=None) -> None:
                     reps = a.repeats_large if K >= 100_000 else a.repeats
                     r = {"dtype": dt, "T": T, "J": J, "K": K, "peak": {}}
                     for name in ("pytorch_mppi", *CONTROLLERS):
-                        if K >= 100_000 and name in a.skip_large.split(","):
+                        if (K >= 100_000 and name in a.skip_large.split(",")) or (name == "pytorch_mppi" and not HAVE_THEIRS):
                             r[name] = float("nan")
                             continue
                         r[name], _, peak = run(name, J, K, T, DTYPES[dt], reps, a.warmup, memory=name != "pytorch_mppi")
@@ -295,6 +298,8 @@ def main(argv=None) -> None:
         K, T, J = int(K), int(T), int(J)
         reps = a.repeats_large if K >= 100_000 else a.repeats
         for name in a.compiled_controllers.split(","):
+            if name == "pytorch_mppi" and not HAVE_THEIRS:
+                continue
             eager, _, _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup)
             comp, (wall, cpu), _ = run(name, J, K, T, DTYPES[dt], reps, a.warmup, compile=True)
             pays = wall * 1e3 / (eager - comp) if eager > comp else float("inf")

@@ -318,15 +318,6 @@ def test_bad_input_errors():
         ctrl.alpha = -1.0
 
 
-def test_bench_script_quick_runs(capsys):
-    import runpy
-    from pathlib import Path
-
-    mod = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "bench_controllers.py"), run_name="bench")
-    mod["main"](["--quick", "--threads", "1"])
-    assert "MPPI-CBF / MPPI" in capsys.readouterr().out
-
-
 @pytest.mark.parametrize("condition", ["continuous", "discrete"])
 def test_mppi_cbf_rollout_statuses_match_per_step_layer_solves(condition):
     # The rollout calls the layer's unchecked entry point and computes the status once after the loop;

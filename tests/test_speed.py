@@ -135,7 +135,7 @@ def test_configuration_that_cannot_fit_is_refused_with_the_memory_it_needs(cls):
 
 
 def test_bench_controllers_quick_runs_side_by_side(capsys, tmp_path):
-    pytest.importorskip("pytorch_mppi")
+    """The benchmark's quick mode (with pytorch_mppi's column where the ``[bench]`` extra is installed)."""
     mod = runpy.run_path(str(SCRIPTS / "bench_controllers.py"), run_name="bench")
     mod["main"](["--quick", "--threads", "1", "--png", str(tmp_path / "k.png")])
     out = capsys.readouterr().out
