@@ -158,6 +158,16 @@ def plot(rows, path: Path, T: int, J: int, dtype: str) -> None:
     plt.close(fig)
 
 
+def compiled_table(compiled) -> list[str]:
+    """Markdown lines of the compiled table: ``(dtype, T, J, K, name, wall, cpu, eager, compiled, pays)`` rows."""
+    lines = ["| dtype | T | J | K | controller | compile (s wall / CPU) | eager (ms) | compiled (ms) | speed-up | pays after (calls) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for dt, T, J, K, name, wall, cpu, eager, comp, pays in compiled:
+        lines.append(f"| {dt} | {T} | {J} | {K} | {name} | {wall:.0f} / {cpu:.0f} | {eager:.2f} | {comp:.2f} | {eager / comp:.2f} | "
+                     + ("never" if pays == float("inf") else f"{pays:.0f}") + " |")  # fmt: skip
+    return lines
+
+
 def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
     """Print the tables (and write them to BENCHMARKS.md and the PNG unless --quick / --no-write)."""
     minutes = (time.perf_counter() - t_start) / 60
@@ -196,12 +206,7 @@ def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
             "`.compile()` of dynamics and cost). Compile = the first call (wall / process CPU seconds); pays after = "
             "compile wall time / time saved per call.",
             "",
-            "| dtype | T | J | K | controller | compile (s wall / CPU) | eager (ms) | compiled (ms) | speed-up | pays after (calls) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for dt, T, J, K, name, wall, cpu, eager, comp, pays in compiled:
-            lines.append(f"| {dt} | {T} | {J} | {K} | {name} | {wall:.0f} / {cpu:.0f} | {eager:.2f} | {comp:.2f} | {eager / comp:.2f} | "
-                         + ("never" if pays == float("inf") else f"{pays:.0f}") + " |")  # fmt: skip
+        ] + compiled_table(compiled)
     png = a.png or (None if a.quick or a.no_write else "docs/bench_controllers.png")
     if png:
         plot(rows, Path(png), Ts[0], Js[0], dts[0])
@@ -227,12 +232,7 @@ def report_compiled(a, argv, compiled, load0, t_start) -> None:
         f"run time {minutes:.1f} min",
         f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
-        "| dtype | T | J | K | controller | compile (s wall / CPU) | eager (ms) | compiled (ms) | speed-up | pays after (calls) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for dt, T, J, K, name, wall, cpu, eager, comp, pays in compiled:
-        lines.append(f"| {dt} | {T} | {J} | {K} | {name} | {wall:.0f} / {cpu:.0f} | {eager:.2f} | {comp:.2f} | {eager / comp:.2f} | "
-                     + ("never" if pays == float("inf") else f"{pays:.0f}") + " |")  # fmt: skip
+    ] + compiled_table(compiled)
     body = "\n".join(lines)
     print(body)
     if not (a.quick or a.no_write):
