@@ -275,3 +275,97 @@ def test_bench_models_quick_table_matches_its_records(tmp_path, capsys):
     assert bm.parse_variant("mppi-cbf:alpha=2,form=paper") == ("mppi-cbf", (("alpha", 2.0), ("form", "paper")))
     with pytest.raises(ValueError, match="--variant: expected NAME:key=value"):
         bm.parse_variant("mppi-cbf:alpha")
+
+
+@pytest.mark.parametrize("dyn", [Unicycle(), SingleIntegrator2D(), DoubleIntegrator2D(), DynamicUnicycle(),
+                                 KinematicBicycle(wheelbase=0.4), KinematicBicycle(wheelbase=0.4, speed_state=True)],
+                         ids=lambda d: f"{type(d).__name__}-{d.state_dim}")
+def test_models_on_two_batch_dimensions_against_single_state_autograd(dyn):
+    """The controllers call the models on ``(E, K, n)`` batches: every part on a ``(2, 3, n)`` batch equals the
+    single-state references (autograd Jacobians of the drift and of the rate in the control, the Euler step)."""
+    dyn = dyn.double()
+    n, m = dyn.state_dim, dyn.control_dim
+    x, u = _rand(2, 3, n, seed=4), 0.4 * _rand(2, 3, m, seed=5)
+    x[..., 3:] = x[..., 3:].abs() + 0.5
+    rate = dyn.rate if isinstance(dyn, KinematicBicycle) else (
+        lambda xx, uu: dyn.f(xx) + dyn.G(xx) @ uu)
+    f_u, G_u = dyn.affine_parts(x, u)
+    f, G, J, step = dyn.f(x), dyn.G(x), dyn.drift_jacobian(x), dyn.step(x, u)
+    assert f_u.shape == f.shape == step.shape == (2, 3, n) and G_u.shape == G.shape == (2, 3, n, m)
+    assert J.shape == (2, 3, n, n)
+    for i in range(2):
+        for j in range(3):
+            xi, ui = x[i, j], u[i, j]
+            G_ref = torch.func.jacrev(lambda uu: rate(xi, uu))(ui)
+            torch.testing.assert_close(G_u[i, j], G_ref)
+            torch.testing.assert_close(f_u[i, j], rate(xi, ui) - G_ref @ ui)
+            torch.testing.assert_close(G[i, j], torch.func.jacrev(lambda uu: rate(xi, uu))(torch.zeros(m, dtype=D)))
+            torch.testing.assert_close(f[i, j], rate(xi, torch.zeros(m, dtype=D)))
+            torch.testing.assert_close(J[i, j], torch.func.jacrev(dyn.f)(xi))
+            torch.testing.assert_close(step[i, j], xi + rate(xi, ui) * dyn.dt)
+
+
+def test_function_dynamics_speed_and_dimension_validation():
+    """The default speed is ``||u||`` over the control axis (closed form on a ``(2, 3, m)`` batch); a given speed
+    function gets ``(x, u)``; ``state_dim``/``control_dim`` must be positive ints, named in the error."""
+    x, u = _rand(2, 3, 4), _rand(2, 3, 2, seed=6)
+    dyn = FunctionDynamics(lambda xx, uu: xx, 4, 2, 0.1)
+    torch.testing.assert_close(dyn.speed(x, u), (u[..., 0] ** 2 + u[..., 1] ** 2).sqrt())
+    given = FunctionDynamics(lambda xx, uu: xx, 4, 2, 0.1, speed=lambda xx, uu: uu[..., 1] - xx[..., 0])
+    torch.testing.assert_close(given.speed(x, u), u[..., 1] - x[..., 0])
+    step = lambda xx, uu: xx  # noqa: E731
+    for bad in (0, -1, 2.0, True):  # 1 is valid: the scalar model of the next test
+        with pytest.raises(ValueError, match="^state_dim: expected a positive int"):
+            FunctionDynamics(step, bad, 2, 0.1)
+        with pytest.raises(ValueError, match="^control_dim: expected a positive int"):
+            FunctionDynamics(step, 4, bad, 0.1)
+
+
+def test_function_dynamics_broadcasts_the_control_batch_and_keeps_its_declarations():
+    """``affine_parts`` broadcasts a control batch with more dimensions than the state (``x (3, n)``,
+    ``u (2, 3, m)``) against the exact parts of the wrapped control-affine model; one-dimensional models and the
+    declared relative degree 1 or 2 are kept."""
+    dyn = DynamicUnicycle().double()
+    wrapped = FunctionDynamics(dyn.step, 4, 2, dyn.dt)
+    x, u = _rand(3, 4, seed=7), _rand(2, 3, 2, seed=8)
+    f, G = wrapped.affine_parts(x, u)
+    torch.testing.assert_close(f, dyn.f(x).expand(2, 3, 4))
+    torch.testing.assert_close(G, dyn.G(x).expand(2, 3, 4, 2))
+    for degree in (1, 2):
+        assert FunctionDynamics(dyn.step, 4, 2, dyn.dt, position_relative_degree=degree).position_relative_degree == degree
+    scalar = FunctionDynamics(lambda xx, uu: xx + 0.1 * xx * uu, 1, 1, 0.1)  # dx/dt = x u: G = x
+    xs = _rand(5, 1, seed=9)
+    torch.testing.assert_close(scalar.affine_parts(xs, _rand(5, 1, seed=10))[1], xs.unsqueeze(-1))
+
+
+def test_defaults_wheelbase_validation_and_double_integrator_speed():
+    """The documented defaults (the paper's ``dt = 0.05`` s, wheelbase 0.5 m: a bicycle turning at steering
+    ``atan(0.25)`` and speed 2 turns at ``2 * 0.25 / 0.5 = 1`` rad/s); ``wheelbase`` must be a finite float > 0
+    and is named in the error; the double integrator's speed is ``||(v_x, v_y)||``."""
+    for dyn in (DynamicUnicycle(), KinematicBicycle(), KinematicBicycle(speed_state=True), DoubleIntegrator2D()):
+        assert dyn.dt == 0.05
+    rate = KinematicBicycle().double().rate(torch.zeros(3, dtype=D), torch.tensor([2.0, math.atan(0.25)], dtype=D))
+    torch.testing.assert_close(rate, torch.tensor([2.0, 0.0, 1.0], dtype=D))
+    for bad in (0, 0.0, -0.5, math.inf, math.nan, True, "0.5"):
+        with pytest.raises(ValueError, match="^wheelbase: expected a finite float > 0"):
+            KinematicBicycle(wheelbase=bad)
+    x = _rand(5, 4, seed=11)
+    torch.testing.assert_close(DoubleIntegrator2D().speed(x, _rand(5, 2)), (x[:, 2] ** 2 + x[:, 3] ** 2).sqrt())
+
+
+def test_function_dynamics_parts_are_detached_or_differentiable_in_the_control():
+    """Without inputs that require grad the parts carry no graph; with a control that requires grad, ``G_u`` of
+    a bicycle (``d theta_dot / d delta = v sec^2(delta) / L``) is differentiable in ``u`` with the closed-form
+    derivatives ``sec^2(delta) / L`` in ``v`` and ``2 v sec^2(delta) tan(delta) / L`` in ``delta``."""
+    bike = KinematicBicycle(wheelbase=0.4).double()
+    wrapped = FunctionDynamics(bike.step, 3, 2, bike.dt)
+    x, u = _rand(4, 3, seed=12), 0.4 * _rand(4, 2, seed=13)
+    f, G = wrapped.affine_parts(x, u)
+    assert not f.requires_grad and not G.requires_grad
+    u = u.requires_grad_(True)
+    f, G = wrapped.affine_parts(x, u)
+    assert G.requires_grad and f.requires_grad
+    grad = torch.autograd.grad(G[:, 2, 1].sum(), u)[0]
+    v, delta = u[:, 0].detach(), u[:, 1].detach()
+    sec2 = 1 + delta.tan() ** 2
+    torch.testing.assert_close(grad, torch.stack((sec2 / 0.4, 2 * v * sec2 * delta.tan() / 0.4), -1))
