@@ -369,3 +369,29 @@ def test_function_dynamics_parts_are_detached_or_differentiable_in_the_control()
     v, delta = u[:, 0].detach(), u[:, 1].detach()
     sec2 = 1 + delta.tan() ** 2
     torch.testing.assert_close(grad, torch.stack((sec2 / 0.4, 2 * v * sec2 * delta.tan() / 0.4), -1))
+
+
+def test_make_dynamics_lists_the_model_parameters_without_dt():
+    """An unknown parameter names the model's own keyword parameters (``dt`` is the separate argument)."""
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['radius'\]; valid: \['wheelbase', 'speed_state'\]$"):
+        make_dynamics("bicycle", 0.1, radius=1.0)
+    with pytest.raises(ValueError, match=r"valid: \[\]$"):
+        make_dynamics("unicycle", 0.1, wheelbase=1.0)
+    assert make_dynamics("bicycle", 0.1, wheelbase=0.3).wheelbase == 0.3
+
+
+def test_jacobians_of_parts_that_do_not_depend_on_their_argument_are_zero():
+    """A learned constant (a parameter, so the output requires grad without depending on the argument): the
+    autograd drift Jacobian and the autograd ``G_u`` are zero, not an error."""
+    p = torch.nn.Parameter(torch.tensor([1.0, -2.0], dtype=D))
+
+    class Drifting(SingleIntegrator2D):
+        def f(self, x):
+            return p.expand(x.shape)
+
+    x = _rand(3, 2, seed=14)
+    torch.testing.assert_close(Drifting().drift_jacobian(x), torch.zeros(3, 2, 2, dtype=D))
+    wrapped = FunctionDynamics(lambda xx, uu: xx + 0.1 * p, 2, 2, 0.1)
+    f, G = wrapped.affine_parts(x, _rand(3, 2, seed=15))
+    torch.testing.assert_close(G, torch.zeros(3, 2, 2, dtype=D))
+    torch.testing.assert_close(f, p.detach().expand(3, 2))
