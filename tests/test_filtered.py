@@ -387,3 +387,36 @@ def test_screened_rollouts_match_the_full_projection():
     raw = torch.randn((1, 200, 5, 2), generator=torch.Generator().manual_seed(0))[0]  # build_controller's seed 0
     corrected = ((last_f.perturbations - raw).norm(dim=-1) > 1e-3).sum()
     assert int(corrected) >= 20  # the filter corrected many samples here
+
+
+def test_screen_validation_and_the_auto_thresholds_at_equality():
+    """``screen`` accepts any int >= 1 and rejects bools and floats; ``"auto"`` screens from exactly
+    ``AUTO_SCREEN_ROWS`` rows and ``E K J^2 = AUTO_SCREEN_ENTRIES`` on (the docstring's "at least")."""
+    from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN, AUTO_SCREEN_ENTRIES, AUTO_SCREEN_ROWS
+
+    assert _make(screen=1).screen_rows(10) == 1
+    for bad in (True, 2.5, 0):
+        with pytest.raises(ValueError, match="screen: expected a positive int, None or 'auto'"):
+            _make(screen=bad)
+    J = AUTO_SCREEN_ROWS
+    auto = _make(barrier=CircleObstacles(torch.arange(2.0 * J).reshape(J, 2) + 10.0, torch.full((J,), 0.2)))
+    assert auto.num_constraints == J
+    edge = AUTO_SCREEN_ENTRIES // (J * J)
+    assert edge * J * J == AUTO_SCREEN_ENTRIES  # the batch that meets the threshold exactly
+    assert auto.screen_rows(edge) == AUTO_SCREEN and auto.screen_rows(edge - 1) is None
+
+
+def test_filter_rows_are_those_of_the_moving_obstacle_at_the_given_time():
+    """A moving obstacle's rows at time ``t`` (continuous condition ``L_g h d >= -alpha h - L_g h v - dh/dt``)
+    are those of a static obstacle at its position ``c + w t``, less ``dh/dt`` (central differences in t)."""
+    moving = _make(barrier=CircleObstacles([[3.2, 2.0]], [0.5], velocities=[[-1.0, 0.0]]), condition="continuous").double()
+    static = _make(barrier=CircleObstacles([[3.2 - 1.5, 2.0]], [0.5]), condition="continuous").double()
+    x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=torch.float64)
+    v = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=torch.float64)
+    t, e = torch.tensor(1.5, dtype=torch.float64), 1e-6
+    A_m, b_m = moving.filter_rows(x, v, t)
+    A_s, b_s = static.filter_rows(x, v)
+    torch.testing.assert_close(A_m, A_s)
+    dh_dt = (moving.barrier(x, t + e) - moving.barrier(x, t - e)) / (2 * e)
+    assert bool((dh_dt.abs() > 0.1).all())  # the obstacle's motion matters here
+    torch.testing.assert_close(b_m, b_s - dh_dt, rtol=1e-6, atol=1e-8)
