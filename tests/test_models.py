@@ -377,7 +377,8 @@ def test_make_dynamics_lists_the_model_parameters_without_dt():
         make_dynamics("bicycle", 0.1, radius=1.0)
     with pytest.raises(ValueError, match=r"valid: \[\]$"):
         make_dynamics("unicycle", 0.1, wheelbase=1.0)
-    assert make_dynamics("bicycle", 0.1, wheelbase=0.3).wheelbase == 0.3
+    made = make_dynamics("bicycle", 0.1, wheelbase=0.3)
+    assert made.wheelbase == 0.3 and made.dt == 0.1
 
 
 def test_jacobians_of_parts_that_do_not_depend_on_their_argument_are_zero():
