@@ -420,3 +420,19 @@ def test_filter_rows_are_those_of_the_moving_obstacle_at_the_given_time():
     dh_dt = (moving.barrier(x, t + e) - moving.barrier(x, t - e)) / (2 * e)
     assert bool((dh_dt.abs() > 0.1).all())  # the obstacle's motion matters here
     torch.testing.assert_close(b_m, b_s - dh_dt, rtol=1e-6, atol=1e-8)
+
+
+def test_filter_rows_chance_margin_of_the_paper_form():
+    """With ``chance_margin`` the barrier rows carry ``c ||L^T a_j||^2`` for ``form="paper"`` (closed form on the
+    noise covariance ``Sigma = 0.3 I``, so ``L = sqrt(0.3) I``: ``0.3 c ||a_j||^2``), not the gaussian
+    ``c ||L^T a_j||``."""
+    ctrl = _make(form="paper", chance_margin=True, noise_sigma=[[0.3, 0.0], [0.0, 0.3]], condition="continuous").double()
+    x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=torch.float64)
+    v = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=torch.float64)
+    A, b = ctrl.filter_rows(x, v)
+    _, b_m = ctrl.filter_rows(x, v, scale=ctrl.margin_scale())
+    L = ctrl.margin_scale()  # sqrt(0.3) I, computed in float32 before .double()
+    torch.testing.assert_close(L, 0.3**0.5 * torch.eye(2, dtype=torch.float64), rtol=1e-6, atol=0)
+    margin = ctrl.c * L[0, 0] ** 2 * A[..., 0, :].square().sum(-1)
+    assert bool((margin - ctrl.c * 0.3**0.5 * A[..., 0, :].norm(dim=-1)).abs().min() > 1e-3)  # the forms differ here
+    torch.testing.assert_close(b_m[..., 0], b[..., 0] + margin)
