@@ -40,13 +40,7 @@ NEAR = (1.6, 1.6, math.atan2(0.4, 0.6))
 OBS3 = ([[1.0, 0.2], [0.2, 1.0], [-1.5, -1.5]], [0.6, 0.5, 0.3])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: a control step is many tiny ops, which two threads on a loaded machine slow ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _feed(ctrl, draws: list[torch.Tensor]) -> list[torch.Tensor]:

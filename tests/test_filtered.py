@@ -335,19 +335,13 @@ def test_registered_in_the_runner_cli_and_top_level(tmp_path):
 
 
 @pytest.mark.parametrize("options", [{}, {"screen": 2, "u_min": [-1.0, -2.0], "u_max": [3.0, 2.0], "chance_margin": True}])
-def test_horizon_loop_does_not_synchronise(monkeypatch, options):
+def test_horizon_loop_does_not_synchronise(forbid_sync, options):
     """No ``.item()``, ``bool(tensor)``, ``nonzero()`` or ``.tolist()`` in the rollout (what torch.compile(fullgraph=True)
     and CUDA graphs need): they raise while it runs."""
     ctrl = _make(barrier=CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4]), **options)
     args = (NEAR[None], torch.full((1, 8, 2), 0.5), torch.randn(1, 32, 8, 2), torch.zeros(1))
 
-    def sync(*_, **__):
-        raise AssertionError("host synchronisation in the horizon loop")
-
-    with monkeypatch.context() as mp:
-        for name in ("__bool__", "item", "nonzero", "tolist", "__int__", "__float__"):
-            mp.setattr(torch.Tensor, name, sync)
-        mp.setattr(torch, "nonzero", sync)
+    with forbid_sync():
         states, du, S, status, slack = ctrl._rollout(*args)
     assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).any())
 

@@ -80,7 +80,7 @@ def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
         x = eager.dynamics.step(x, u_e)
 
 
-def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compile, monkeypatch):
+def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compile, forbid_sync):
     """With ``compile=True`` MPPI-CBF's horizon loop has no ``.item()``, ``bool(tensor)``, ``nonzero()``: they
     raise while it runs (the eager ``fallback="compact"`` synchronises once per step, so this is what
     ``fullgraph=True`` needs); from the same draws it gives the eager rollout. Checked with an interior-point
@@ -93,20 +93,13 @@ def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compil
     ctrl.layer.solver.max_iter = 2
     args = (NEAR[None], torch.full((1, 2, 2), 1.5, dtype=D), torch.randn(1, 2, 2, 2, dtype=D), torch.zeros(1, dtype=D))
 
-    def sync(*_, **__):
-        raise AssertionError("host synchronisation in the horizon loop")
-
-    with monkeypatch.context() as mp:
-        for name in ("__bool__", "item", "nonzero", "tolist", "__int__", "__float__"):
-            mp.setattr(torch.Tensor, name, sync)
-        mp.setattr(torch, "nonzero", sync)
+    with forbid_sync():
         out = ctrl._rollout(*args)
     ref = eager._rollout(*args)
     for got, want in zip(out, ref):
         torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
     assert bool((ref[3] == Status.SOLVED.value).all()) and float(ref[4].abs().max()) == 0.0
-    with pytest.raises(AssertionError, match="host synchronisation"), monkeypatch.context() as mp:
-        mp.setattr(torch.Tensor, "__bool__", sync)
+    with pytest.raises(AssertionError, match="host synchronisation"), forbid_sync():
         eager._rollout(*args)
 
 

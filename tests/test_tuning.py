@@ -25,13 +25,7 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 WEIGHTS = dict(cost=1e-2, safety=1.0, progress=1.0)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: these loops run many tiny ops, which two threads on a loaded machine slow ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _controller(scenes: SceneBatch, **kw):
