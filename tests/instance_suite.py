@@ -237,6 +237,68 @@ def parallel_instances(
     return Batch(A.to(dtype), b.to(dtype), mu0.to(dtype), P0.to(dtype), c.to(dtype), family="parallel")
 
 
+def axis_instances(
+    B: int,
+    J: int,
+    *,
+    seed: int = 0,
+    infeasible: float = 0.2,
+    extra: int = 0,
+    c_range: tuple[float, float] = (0.5, 3.5),
+    form: str = "gaussian",
+    dtype: torch.dtype = torch.float64,
+) -> Batch:
+    """Rows on the coordinate axes of ``m = 2``, as action limits (``+-e_k``) and the unicycle's ``[a, 0]``
+    rows are: ``a_j = k_j e_{axis_j}`` with ``|k_j|`` in ``[0.3, 2]`` and either sign, plus ``extra`` random
+    rows off the axes.
+
+    Rows 0 and 1 lie on different axes and are violated at ``(mu0, P0)`` (two saturated channels: two
+    active rows that are not parallel); each further axis row is violated by up to 1.5 with probability 0.6
+    (else it holds by 0.05..1). A share ``infeasible`` of the instances (``J >= 3``) gets row 2 on row 0's
+    axis with the opposite sign and a right-hand side that no mean satisfies together with row 0
+    (``b_0 / k_0 - b_2 / k_2`` in ``[0.2, 1]`` above the feasible range), so that slack is needed. The
+    ``extra`` rows come last and hold at ``(mu0, P0)`` by 2..4 (they may still bind once the mean moves).
+
+    Returns:
+        :class:`Batch` with ``family="axis"``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+
+    def U(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
+
+    axis = torch.randint(0, 2, (B, J), generator=g)
+    axis[:, 1] = 1 - axis[:, 0]
+    k = U(B, J, lo=0.3, hi=2.0) * torch.where(torch.rand(B, J, generator=g) < 0.5, -1.0, 1.0).to(f64)
+    pick = (U(B) < infeasible) & (J >= 3)
+    if J >= 3:
+        axis[:, 2] = torch.where(pick, axis[:, 0], axis[:, 2])
+        k[:, 2] = torch.where(pick, -torch.sign(k[:, 0]) * k[:, 2].abs(), k[:, 2])
+    A = k[..., None] * torch.nn.functional.one_hot(axis, 2).to(f64)
+    mu0 = 0.3 * torch.randn(B, 2, generator=g, dtype=f64)
+    P0 = 0.4 * torch.eye(2, dtype=f64) + 0.15 * torch.randn(B, 2, 2, generator=g, dtype=f64)
+    c = U(B, lo=c_range[0], hi=c_range[1])
+    violated = torch.rand(B, J, generator=g) < 0.6
+    violated[:, :2] = True
+    margin = torch.where(violated, -U(B, J, lo=0.05, hi=1.5), U(B, J, lo=0.05, hi=1.0))
+    r0 = (A @ P0).norm(dim=-1)
+    spread_ = c[:, None] * (r0.square() if form == "paper" else r0)
+    b = (A @ mu0[..., None]).squeeze(-1) - spread_ - margin
+    if J >= 3:
+        # rows 0 and 2 on one axis with opposite signs: y >= b_0 / k_0 and y <= b_2 / k_2 (k_2 < 0 when
+        # k_0 > 0); with the scale collapsed they need b_2 / k_2 >= b_0 / k_0 (k_0 > 0), so put it below
+        s0 = torch.sign(k[:, 0])
+        b[:, 2] = torch.where(pick, k[:, 2] * (b[:, 0] / k[:, 0] - s0 * U(B, lo=0.2, hi=1.0)), b[:, 2])
+    if extra:
+        E = torch.randn(B, extra, 2, generator=g, dtype=f64)
+        rE = (E @ P0).norm(dim=-1)
+        sE = c[:, None] * (rE.square() if form == "paper" else rE)
+        bE = (E @ mu0[..., None]).squeeze(-1) - sE - U(B, extra, lo=2.0, hi=4.0)
+        A, b = torch.cat([A, E], 1), torch.cat([b, bE], 1)
+    return Batch(A.to(dtype), b.to(dtype), mu0.to(dtype), P0.to(dtype), c.to(dtype), family="axis")
+
+
 def suite(form: str, dtype: torch.dtype = torch.float64) -> list[Batch]:
     """The fixed test suite for ``form``: 2,200 instances in 8 batches of fixed ``(m, J)``.
 

@@ -152,7 +152,7 @@ def test_bounded_matches_compact(form):
     (the better closed-form point made feasible by slack); with a capacity of 0, all of them."""
     batch = _needs_ipm(form)
     compact = NativeSafeDistribution(3, 4, form=form)
-    need = compact.stage_of(*batch.args) == 3
+    need = compact.stage_of(*batch.args) == compact.STAGES.index("interior point")
     assert int(need.sum()) >= 20
     out_c = compact(*batch.args)
     out_b = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=64)(*batch.args)
@@ -188,7 +188,7 @@ def test_screening_never_changes_the_solution(form):
     batch = random_instances(80, 8, 3, seed=81, violated=(2, 3), form=form)
     on = NativeSafeDistribution(3, 8, form=form, screen=True)
     off = NativeSafeDistribution(3, 8, form=form, screen=False)
-    need = on.stage_of(*batch.args) == 3
+    need = on.stage_of(*batch.args) == on.STAGES.index("interior point")
     assert int(need.sum()) >= 20
     sub = _sub(batch, need.nonzero().squeeze(-1))
     for x, y in zip(on(*sub.args), off(*sub.args)):

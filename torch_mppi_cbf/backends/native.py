@@ -19,7 +19,10 @@ converged interior point), and an instance goes on to the next stage only if it 
 2. **Single row** (:mod:`.native_closed_form`): per row, the optimum of the program with that row alone
    (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
    satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
-3. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
+3. **Axis-aligned rows** (:mod:`.native_axis`, gaussian form, ``m = 2``): the program over the rows that
+   lie on a coordinate axis (action limits, the unicycle's rows), any number of them active, in closed
+   form; certified where it satisfies the other rows. Covers two saturated channels at once.
+4. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows.
@@ -57,6 +60,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .native_axis import axis_candidates
 from .native_closed_form import closed_form_candidates
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
 from .native_rank_one import rank_one_candidates
@@ -233,13 +237,13 @@ class NativeSafeDistribution(nn.Module):
         return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
 
     # ------------------------------------------------------------------------------------ stages
-    STAGES = ("rank-one", "rank-one, second pass", "single row", "interior point")
+    STAGES = ("rank-one", "rank-one, second pass", "single row", "axis-aligned", "interior point")
 
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
         :attr:`STAGES`; the second rank-one pass runs only when ``J > max_rows``). For reports and tests."""
-        stage = torch.full((A.shape[0],), 3, dtype=torch.long, device=A.device)
+        stage = torch.full((A.shape[0],), 4, dtype=torch.long, device=A.device)
         r, found = self._rank_one(A, b, mu0, P0, c)
         stage[found] = 0
         rest = (~found).nonzero().squeeze(-1)
@@ -248,7 +252,11 @@ class NativeSafeDistribution(nn.Module):
             stage[rest[found2]] = 1
             rest = rest[~found2]
         if rest.numel():
-            stage[rest[self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]]] = 2
+            opt = self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]
+            stage[rest[opt]] = 2
+            rest = rest[~opt]
+        if rest.numel() and self._use_axis(A):
+            stage[rest[self._axis(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 3
         return stage
 
     def _tols(self, dtype):
@@ -269,6 +277,16 @@ class NativeSafeDistribution(nn.Module):
 
     def _single(self, A, b, mu0, P0, c):
         return closed_form_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=self._tols(A.dtype)[0])
+
+    def _use_axis(self, A) -> bool:
+        """The axis-aligned stage applies: gaussian form, ``m = 2``, and no exact derivative in ``A`` wanted."""
+        grad_A = torch.is_grad_enabled() and A.requires_grad
+        return self.form == "gaussian" and self.m == 2 and not (grad_A and self.a_grad == "exact")
+
+    def _axis(self, A, b, mu0, P0, c):
+        feas_tol, par_tol = self._tols(A.dtype)
+        return axis_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
+                               max_rows=self.max_rows)
 
     def _compact(self, A, b, mu0, P0, c):
         r, found = self._rank_one(A, b, mu0, P0, c)
@@ -292,10 +310,19 @@ class NativeSafeDistribution(nn.Module):
         keep = ~opt
         need = rest[keep]
         sub = tuple(t[keep] for t in sub)
+        pm, pP = sm[keep], sP[keep]
+        if self._use_axis(A):
+            ax = self._axis(*sub)
+            mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), ax[:3]))
+            if bool(ax.found.all()):
+                return mean, scale, slack, converged
+            keep = ~ax.found
+            need = need[keep]
+            sub = tuple(t[keep] for t in sub)
+            pm, pP = ax.mean[keep], ax.scale[keep]
         rows = None
         if self.screen:
             with torch.no_grad():
-                pm, pP = sm[keep], sP[keep]
                 ps = feasible_completion(sub[0], sub[1], pm, pP, sub[4], form=self.form)
                 rows = self._ipm_rows(*sub, _cost(pm, pP, ps, sub[2], sub[3], self.slack_penalty))
         mi, Pi, si, conv, gok = self._ipm_full(*sub, check_every=4, rows=rows)
@@ -322,9 +349,17 @@ class NativeSafeDistribution(nn.Module):
         # where nothing is certified: the better closed-form point, made feasible by slack
         ss = torch.where(opt[:, None], ss, feasible_completion(A, b, sm, sP, c, form=self.form))
         with torch.no_grad():
-            use_single = ~found & (opt | (_cost(sm, sP, ss, mu0, P0, rho) < cost))
+            cost_single = _cost(sm, sP, ss, mu0, P0, rho)
+            use_single = ~found & (opt | (cost_single < cost))
+            cost = torch.where(use_single, cost_single, cost)
         mean, scale, slack = _pick(use_single, (sm, sP, ss), (mean, scale, slack))
         closed = found | opt
+        if self._use_axis(A):
+            ax = self._axis(A, b, mu0, P0, c)
+            with torch.no_grad():
+                use_axis = ~closed & (ax.found | (ax.cost < cost))
+            mean, scale, slack = _pick(use_axis, ax[:3], (mean, scale, slack))
+            closed = closed | ax.found
         need = ~closed
         if not bounded:
             # the interior point on every instance; the data of the instances it does not serve are
