@@ -12,9 +12,9 @@ import warnings
 
 import pytest
 import torch
-
 from instance_suite import Batch, axis_instances, classify, spread
 from reference import reference_solve
+
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_axis import axis_candidates
@@ -89,7 +89,7 @@ def test_axis_stage_when_slack_is_cheap_or_c_below_one(rho, c_range):
     sub = _sub(batch, idx)
     with torch.no_grad():
         nat = solver(*sub.args)
-    kinds, clear = classify(sub, *nat[:3], "gaussian")
+    _, clear = classify(sub, *nat[:3], "gaussian")
     ref = _cvxpylayers(sub, rho)
     for x, y in zip(nat[:3], ref[:3]):
         torch.testing.assert_close(x[clear], y[clear], rtol=1e-6, atol=1e-6)
@@ -117,7 +117,7 @@ def test_axis_stage_derivatives_against_finite_differences_and_the_interior_poin
     inputs = tuple(t.clone().requires_grad_(True) for t in (b, mu0, P0, c))
     assert torch.autograd.gradcheck(lambda *a: loss(solver, *a), inputs, eps=1e-7, atol=1e-5, rtol=1e-4)
     g_axis = torch.autograd.grad(loss(solver, *inputs), inputs)
-    ipm = lambda A_, *a: solver._ipm_full(A_, *a, check_every=4)  # noqa: E731
+    ipm = lambda A_, *a: solver._ipm_full(A_, *a, check_every=4)
     g_ipm = torch.autograd.grad(loss(ipm, *inputs), inputs)
     # where slack is needed, the axis rows of the scale collapse to zero: the apex of their cones, where the
     # interior point's implicit derivative is not the derivative (the finite differences above are the
