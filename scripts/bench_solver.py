@@ -8,6 +8,10 @@ Two suites (``--suite``):
   shares measured are printed).
 * ``unicycle`` (default): unicycle rows near circular obstacles (``tests/instance_suite.py: unicycle_instances``,
   the robot 0.05-1.5 m outside the nearest obstacle), J in ``--Js``, B in ``--sizes``.
+* ``limits``: action limits on both channels of ``m = 2`` (``tests/instance_suite.py: axis_instances``: rows
+  on the coordinate axes, two of them violated on different axes, 20% of the instances with a contradicting
+  pair, and one row off the axes that holds at the nominal), J in ``--Js`` (default 4 and 8, the last row off
+  the axes).
 
 Both backends are timed on the forward solve of the same batch (inputs not requiring grad), native as
 the median of several runs after a warm-up, cvxpylayers once (it converts to float64 whatever the input
@@ -46,7 +50,7 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from instance_suite import active_rows, classify, controller_mix, unicycle_instances  # noqa: E402
+from instance_suite import active_rows, axis_instances, classify, controller_mix, unicycle_instances  # noqa: E402
 
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
@@ -158,14 +162,20 @@ def _row_line(r) -> str:
     return f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {st} |"
 
 
-STAGE_HEAD = "| rank-one | rank-one, 2nd pass | single row | IPM |"
+STAGE_HEAD = "| rank-one | rank-one, more rows | single row | axis-aligned | IPM |"
+STAGE_RULE = "|---" * 5 + "|"
 
 
-def run_unicycle(args, argv) -> str:
+def _limit_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
+    return axis_instances(B, J - 1, extra=1, seed=seed, dtype=dtype)
+
+
+def run_unicycle(args, argv, limits: bool = False) -> str:
     sizes = (100, 1000) if args.quick else (100, 1000, 10000)
     if args.sizes is not None:
         sizes = tuple(int(v) for v in args.sizes.split(","))
-    Js = tuple(int(v) for v in args.Js.split(","))
+    Js = tuple(int(v) for v in ("4,8" if limits and args.Js == "1,3,8" else args.Js).split(","))
+    make = _limit_instances if limits else unicycle_instances
     repeats = 3 if args.quick else 7
     rows = []
     for dtype in (torch.float32, torch.float64):
@@ -173,7 +183,7 @@ def run_unicycle(args, argv) -> str:
             native = NativeSafeDistribution(2, J, form=args.form, slack_penalty=RHO)
             cvx = CvxpyLayersSafeDistribution(2, J, form=args.form, norm="fro", slack_penalty=RHO)
             for B in sizes:
-                batch = unicycle_instances(B, J, seed=100 + J, dtype=dtype)
+                batch = make(B, J, seed=100 + J, dtype=dtype)
                 with torch.no_grad():
                     t_nat = _time(lambda: native(*batch.args), repeats)
                     nb = min(B, args.max_cvx_batch)
@@ -186,12 +196,16 @@ def run_unicycle(args, argv) -> str:
         f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
         f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
         "faster and less exact).",
-        "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
-        "(`tests/instance_suite.py: unicycle_instances`, m = 2). The stage columns are the shares of instances "
+        ("Instances: action limits on both channels, rows on the coordinate axes, two violated on different axes, "
+         "20% with a contradicting pair, the last row off the axes (`tests/instance_suite.py: axis_instances`, m = 2). "
+         if limits else
+         "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
+         "(`tests/instance_suite.py: unicycle_instances`, m = 2). ")
+        + "The stage columns are the shares of instances "
         "each stage of the native solver certifies.",
         "",
         "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio " + STAGE_HEAD,
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---" + STAGE_RULE,
     ]
     lines += [_row_line(r) for r in rows]
     ref = next((r for r in rows if r[0] == "float64" and r[1] == 3 and r[2] == 1000), None)
@@ -252,7 +266,7 @@ def run_mix(args, argv) -> str:
         "the native solver certifies.",
         "",
         "| dtype | J | B | native (ms) | cvxpylayers (ms) | ratio " + STAGE_HEAD,
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---" + STAGE_RULE,
     ]
     lines += [_row_line(r) for r in rows]
     if any(r[5] for r in rows):
@@ -301,7 +315,7 @@ def run_compile(args, argv) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=("unicycle", "mix"), default="unicycle")
+    parser.add_argument("--suite", choices=("unicycle", "mix", "limits"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
@@ -326,6 +340,8 @@ def main(argv: list[str] | None = None) -> None:
         table, suite = run_compile(args, argv), "compile"
     elif args.suite == "mix":
         table, suite = run_mix(args, argv), "mix"
+    elif args.suite == "limits":
+        table, suite = run_unicycle(args, argv, limits=True), "limits"
     else:
         table, suite = run_unicycle(args, argv), "unicycle"
     print()

@@ -113,19 +113,18 @@ def test_mix_against_per_instance_cvxpy(mix):
 
 
 def test_mix_ends_in_the_closed_forms(mix):
-    """Where the mixes' instances end: in the gaussian form none needs the interior point (the rank-one
-    stage certifies them, a second pass with the rows the first one's point violated for the few J = 20
-    ones it leaves), so the benchmark's native time is that of the closed forms. In the paper's form the
-    J = 3 mix ends in the closed forms too; at J = 20 a few instances (2.4% of this mix when measured) go
-    to the interior point, which the benchmark's time includes."""
+    """Where the mixes' instances end: none needs the interior point, in either form. The rank-one stage
+    certifies them, with further passes (twice the rows each, those the last point violated first) for the
+    J = 20 ones its first pass leaves: in the paper form most of them (before those passes went up to J,
+    2.4% of this J = 20 mix went to the interior point), so the benchmark's native time is that of the closed
+    forms."""
     J, form, batch, nat, idx, sub, ref = mix
     stage = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO).stage_of(*batch.args)
-    if form == "paper" and J == 20:
-        assert float((stage >= 2).double().mean()) <= 0.05, collections.Counter(stage.tolist())
-        assert float((stage <= 1).double().mean()) >= 0.95
-        return
     assert int((stage >= 2).sum()) == 0, collections.Counter(stage.tolist())
-    assert float((stage <= 1).double().mean()) >= 0.98
+    if form == "paper" and J == 20:
+        assert float((stage == 1).double().mean()) >= 0.5  # the further passes do serve this mix
+        return
+    assert float((stage == 0).double().mean()) >= 0.98
 
 
 def test_mix_float32(mix):

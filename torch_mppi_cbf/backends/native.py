@@ -15,7 +15,8 @@ converged interior point), and an instance goes on to the next stage only if it 
    unicycle's rows are) reduce the program exactly to a two-variable convex program in
    ``(u^T mu, ||P^T u||)``, solved in closed form for any number of rows, slack included (infeasible
    instances: robots inside an obstacle, contradicting rows). The controllers' unicycle batches end
-   here.
+   here. The first pass takes the ``max_rows`` rows of least margin; where its point violates a dropped
+   row, further passes take twice the rows (those violated first) up to ``J``.
 2. **Single row** (:mod:`.native_closed_form`): per row, the optimum of the program with that row alone
    (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
    satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
@@ -237,20 +238,22 @@ class NativeSafeDistribution(nn.Module):
         return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
 
     # ------------------------------------------------------------------------------------ stages
-    STAGES = ("rank-one", "rank-one, second pass", "single row", "axis-aligned", "interior point")
+    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "interior point")
 
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
-        :attr:`STAGES`; the second rank-one pass runs only when ``J > max_rows``). For reports and tests."""
+        :attr:`STAGES`; the further rank-one passes run only when ``J > max_rows``). For reports and tests."""
         stage = torch.full((A.shape[0],), 4, dtype=torch.long, device=A.device)
         r, found = self._rank_one(A, b, mu0, P0, c)
         stage[found] = 0
         rest = (~found).nonzero().squeeze(-1)
-        if rest.numel() and self.J > self.max_rows:
-            _, found2 = self._rank_one(*(t[rest] for t in (A, b, mu0, P0, c)), prefer=r.slack[rest] > 0)
+        K, slack = self.max_rows, r.slack[rest]
+        while rest.numel() and K < self.J:
+            K = min(self.J, 2 * K)
+            r2, found2 = self._rank_one(*(t[rest] for t in (A, b, mu0, P0, c)), prefer=slack > 0, rows=K)
             stage[rest[found2]] = 1
-            rest = rest[~found2]
+            rest, slack = rest[~found2], r2.slack[~found2]
         if rest.numel():
             opt = self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]
             stage[rest[opt]] = 2
@@ -263,14 +266,21 @@ class NativeSafeDistribution(nn.Module):
         f64 = dtype == torch.float64
         return (1e-9, 1e-12) if f64 else (1e-5, 1e-6)
 
-    def _rank_one(self, A, b, mu0, P0, c, with_cost=False, prefer=None):
+    def _rank_one(self, A, b, mu0, P0, c, with_cost=False, prefer=None, rows=None):
         feas_tol, par_tol = self._tols(A.dtype)
-        # a second pass (prefer given) takes twice the rows, those the first pass's point violated first
-        K = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows)
-        r = rank_one_candidates(
-            A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
-            max_rows=K, prefer=prefer, with_cost=with_cost,
-        )  # fmt: skip
+        # a further pass (prefer given) takes more rows (default twice), those an earlier point violated first
+        K = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows) if rows is None else rows
+        kw = dict(form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=K, with_cost=with_cost)
+        # the candidates take O(K^3) memory per instance: passes with many rows run in chunks of at most
+        # ~2^24 candidate entries (the instances they serve are few: those the earlier passes left)
+        per = (K + 1) ** 2 * K
+        chunk = max(1, 2**24 // per)
+        if A.shape[0] <= chunk or prefer is None:
+            r = rank_one_candidates(A, b, mu0, P0, c, prefer=prefer, **kw)
+        else:
+            parts = [rank_one_candidates(*(t[i : i + chunk] for t in (A, b, mu0, P0, c)), prefer=prefer[i : i + chunk], **kw)
+                     for i in range(0, A.shape[0], chunk)]  # fmt: skip
+            r = type(parts[0])(*(None if parts[0][k] is None else torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
         # the rank-one derivative misses changes of A that break the parallelism of a multi-row structure
         found = r.found & ~r.multi if r.multi is not None and self.a_grad == "exact" else r.found
         return r, found
@@ -296,12 +306,15 @@ class NativeSafeDistribution(nn.Module):
         mean, scale, slack = r.mean, r.scale, r.slack
         rest = (~found).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, rest) for t in (A, b, mu0, P0, c))
-        if self.J > self.max_rows:  # a second rank-one pass with the rows the first one's point violated
-            r2, found2 = self._rank_one(*sub, prefer=r.slack.index_select(0, rest) > 0)
+        # further rank-one passes, twice the rows each time up to J, with the rows the last point violated first
+        K, prev = self.max_rows, r.slack.index_select(0, rest)
+        while K < self.J:
+            K = min(self.J, 2 * K)
+            r2, found2 = self._rank_one(*sub, prefer=prev > 0, rows=K)
             mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), r2[:3]))
             if bool(found2.all()):
                 return mean, scale, slack, converged
-            rest = rest[~found2]
+            rest, prev = rest[~found2], r2.slack[~found2]
             sub = tuple(t[~found2] for t in sub)
         sm, sP, ss, opt = self._single(*sub)
         mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), (sm, sP, ss)))

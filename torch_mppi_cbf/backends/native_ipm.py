@@ -388,8 +388,15 @@ def ipm_solve(
         best = tuple(torch.where(bx, new, old) for new, old in zip((x, s, z), best))
         ok = (pres <= settings.feastol) & (dres <= settings.feastol) & (relgap <= settings.gaptol)
         done = done | ok | ~finite
-        if settings.check_every and it % settings.check_every == 0 and bool(done.all()):
-            break
+        if settings.check_every and it % settings.check_every == 0:
+            # an instance whose best merit is converged but stalled (less than halved since the last
+            # check: the rounding floor of the scaled normal equations, module docstring) is done too:
+            # further iterations would not change the best iterate it returns (the polish finishes it)
+            if it > 0:
+                done = done | ((best_merit > 0.5 * checked) & (best_merit <= settings.converged_tol))
+            checked = best_merit
+            if bool(done.all()):
+                break
         mu = gap / deg
         scaling, lam = cones.nt_scaling(s, z)
         Gs = cones.apply_winv_mat(scaling, G)  # (B, M, n) = W^{-1} G
