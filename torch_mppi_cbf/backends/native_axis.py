@@ -170,7 +170,7 @@ def axis_candidates(
     xs = kinks.gather(-1, order)
     Fk, _ = cost_on_lines(xs)
     with torch.no_grad():
-        lk = Fk.argmin(-1, keepdim=True)
+        lk = Fk.min(-1, keepdim=True).indices  # (argmin is several times slower on the CPU)
     Vs = Fk.gather(-1, lk).squeeze(-1)  # (B, m, N) V_k at the sorted kinks
     dx = xs[..., 1:] - xs[..., :-1]
     with torch.no_grad():
@@ -200,12 +200,12 @@ def axis_candidates(
                         (v1.mT + Vs[:, 0].unsqueeze(-1)).flatten(1)], 1)  # fmt: skip
     total = cand_v + (cand_d0.square() + cand_d1.square()).clamp_min(tiny).sqrt()
     with torch.no_grad():
-        best = total.argmin(1, keepdim=True)  # ties -> kink pairs first
+        best = total.min(1, keepdim=True).indices  # ties -> kink pairs first
     delta = torch.stack([cand_d0.gather(1, best), cand_d1.gather(1, best)], 1)  # (B, m, 1)
     r = R0 - delta
     Fr, Yr = cost_on_lines(r)
     with torch.no_grad():
-        lr = Fr.argmin(-1, keepdim=True)
+        lr = Fr.min(-1, keepdim=True).indices
     y = Yr.gather(-1, lr).squeeze(-1).squeeze(-1)  # (B, m)
     r = r.squeeze(-1)
 
