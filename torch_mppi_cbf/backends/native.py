@@ -293,10 +293,10 @@ class NativeSafeDistribution(nn.Module):
         grad_A = torch.is_grad_enabled() and A.requires_grad
         return self.form == "gaussian" and self.m == 2 and not (grad_A and self.a_grad == "exact")
 
-    def _axis(self, A, b, mu0, P0, c):
+    def _axis(self, A, b, mu0, P0, c, adaptive: bool = True):
         feas_tol, par_tol = self._tols(A.dtype)
         return axis_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
-                               max_rows=self.max_rows)
+                               max_rows=self.max_rows, adaptive=adaptive)
 
     def _compact(self, A, b, mu0, P0, c):
         r, found = self._rank_one(A, b, mu0, P0, c)
@@ -368,7 +368,7 @@ class NativeSafeDistribution(nn.Module):
         mean, scale, slack = _pick(use_single, (sm, sP, ss), (mean, scale, slack))
         closed = found | opt
         if self._use_axis(A):
-            ax = self._axis(A, b, mu0, P0, c)
+            ax = self._axis(A, b, mu0, P0, c, adaptive=False)  # fixed shapes: no host synchronisation
             with torch.no_grad():
                 use_axis = ~closed & (ax.found | (ax.cost < cost))
             mean, scale, slack = _pick(use_axis, ax[:3], (mean, scale, slack))

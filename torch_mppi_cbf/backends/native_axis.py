@@ -46,7 +46,9 @@ move; the unicycle's zero entry is structural). A change of ``A`` off the axes m
 family, which the derivative misses: :mod:`.native` does not use the stage when ``A`` requires grad and
 ``a_grad="exact"``.
 
-Cost: about 90 tensor operations for the whole batch, whatever ``J``.
+Cost: about twice the operations of the rank-one stage's first pass (735 against 394 profiler events, B = 1000),
+for the whole batch whatever ``J``; with ``adaptive`` only as many rows per axis as the batch has (two for
+action limits), which keeps the candidate tensors small.
 """
 
 from __future__ import annotations
@@ -97,6 +99,7 @@ def axis_candidates(
     feas_tol: float,
     par_tol: float,
     max_rows: int = 4,
+    adaptive: bool = False,
 ) -> AxisCandidate:
     """Optimum of the gaussian program over its axis-aligned rows (module docstring), ``m = 2``.
 
@@ -110,6 +113,8 @@ def axis_candidates(
         feas_tol: relative tolerance of the test "the point satisfies the dropped rows".
         par_tol: a row lies on axis ``k`` when ``||a_j - a_jk e_k|| <= par_tol ||a_j||``.
         max_rows: rows per axis entering the reduced program.
+        adaptive: take only as many rows per axis as the batch has on one axis (at most ``max_rows``): one
+            host synchronisation, and much less work for action limits (two rows per axis).
 
     Returns:
         :class:`AxisCandidate` in the dtype of ``A``.
@@ -121,8 +126,6 @@ def axis_candidates(
     f64 = torch.float64
     A, b, mu0, P0, c = (t.to(f64) for t in (A, b, mu0, P0, c))
     tiny = torch.finfo(f64).tiny
-    K = min(J, max_rows)
-    L = K + 1
     arange_m = torch.arange(m, device=device)
 
     with torch.no_grad():
@@ -130,10 +133,14 @@ def axis_candidates(
         live = an2 > 0
         amax, axis = A.detach().abs().max(-1)  # (B, J); ties -> lowest index
         aligned = live & (an2 - amax.square() <= par_tol**2 * an2)
+        on = aligned.unsqueeze(1) & (axis.unsqueeze(1) == arange_m[:, None])  # (B, m, J)
+    K = min(J, max_rows)
+    if adaptive:
+        K = max(1, min(K, int(on.sum(-1).amax())))
+    L = K + 1
     alpha = A.gather(-1, axis.unsqueeze(-1)).squeeze(-1)  # (B, J) signed coefficient on the axis
     r0 = P0.square().sum(-1).clamp_min(tiny).sqrt()  # (B, m): norms of the rows of P0
     with torch.no_grad():
-        on = aligned.unsqueeze(1) & (axis.unsqueeze(1) == arange_m[:, None])  # (B, m, J)
         ka = alpha.abs().clamp_min(tiny)
         tau = (alpha * mu0.gather(1, axis) - b) / ka - c[:, None] * r0.gather(1, axis)  # margin per unit norm
         top = torch.where(on, tau.unsqueeze(1), torch.inf).topk(K, dim=-1, largest=False)
