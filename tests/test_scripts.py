@@ -61,3 +61,19 @@ def test_tune_alpha_tiny(capsys):
     )
     out = capsys.readouterr().out
     assert "mppi-cbf" in out and "single" in out
+
+
+def test_step_times_prints_each_step_and_the_stage_shares(capsys):
+    """``scripts/step_times.py``: one line per control step with its time and the shares of the step's programs
+    per stage of the native solver (summing to 100%), and the mean of the step times."""
+    _load("step_times.py")["main"](["--envs", "2", "--steps", "3", "--samples", "8", "--horizon", "3"])
+    out = capsys.readouterr().out
+    lines = re.findall(r"^(\d+) \| (\d+) \| (.*)$", out, flags=re.M)
+    assert [int(k) for k, _, _ in lines] == [0, 1, 2]
+    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+
+    for _, _, shares in lines:
+        values = [float(v.strip().rstrip("%")) for v in shares.split("|")]
+        assert len(values) == len(NativeSafeDistribution.STAGES) and abs(sum(values) - 100.0) <= 0.3
+    mean = float(re.search(r"^mean (\d+) ms per control step over 3 steps$", out, flags=re.M).group(1))
+    assert abs(mean - sum(int(ms) for _, ms, _ in lines) / 3) <= 1.0
