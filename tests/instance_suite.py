@@ -61,6 +61,16 @@ class Batch:
         return self.A.shape[0]
 
 
+def _seeded(seed: int):
+    """A seeded generator and ``U(*shape, lo, hi)``: float64 uniform draws from it (the families' sampler)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def U(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    return g, U
+
+
 def unicycle_instances(
     B: int,
     J: int,
@@ -93,11 +103,8 @@ def unicycle_instances(
     Returns:
         :class:`Batch` with ``m = 2``.
     """
-    g = torch.Generator().manual_seed(seed)
+    g, U = _seeded(seed)
     f64 = torch.float64
-
-    def U(*shape, lo=0.0, hi=1.0):
-        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
 
     r = U(B, J, lo=0.4, hi=1.0)
     # first obstacle at the origin; the robot at distance r_0 + gap in a random direction
@@ -152,11 +159,8 @@ def random_instances(
     Returns:
         :class:`Batch`.
     """
-    g = torch.Generator().manual_seed(seed)
+    g, U = _seeded(seed)
     f64 = torch.float64
-
-    def U(*shape, lo=0.0, hi=1.0):
-        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
 
     A = torch.randn(B, J, m, generator=g, dtype=f64)
     mu0 = 0.5 * torch.randn(B, m, generator=g, dtype=f64)
@@ -208,11 +212,8 @@ def parallel_instances(
     Returns:
         :class:`Batch` with ``family="parallel"``.
     """
-    g = torch.Generator().manual_seed(seed)
+    g, U = _seeded(seed)
     f64 = torch.float64
-
-    def U(*shape, lo=0.0, hi=1.0):
-        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
 
     u = torch.randn(B, m, generator=g, dtype=f64)
     u = u / u.norm(dim=-1, keepdim=True)
@@ -262,11 +263,8 @@ def axis_instances(
     Returns:
         :class:`Batch` with ``family="axis"``.
     """
-    g = torch.Generator().manual_seed(seed)
+    g, U = _seeded(seed)
     f64 = torch.float64
-
-    def U(*shape, lo=0.0, hi=1.0):
-        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=f64)
 
     axis = torch.randint(0, 2, (B, J), generator=g)
     axis[:, 1] = 1 - axis[:, 0]
