@@ -430,3 +430,65 @@ def test_filter_rows_chance_margin_of_the_paper_form():
     margin = ctrl.c * L[0, 0] ** 2 * A[..., 0, :].square().sum(-1)
     assert bool((margin - ctrl.c * 0.3**0.5 * A[..., 0, :].norm(dim=-1)).abs().min() > 1e-3)  # the forms differ here
     torch.testing.assert_close(b_m[..., 0], b[..., 0] + margin)
+
+
+class _GivenRows(FilteredMPPI):
+    """A FilteredMPPI whose filter rows are given (``given = (A, b)``), to place each sample's residual."""
+
+    given: tuple[torch.Tensor, torch.Tensor]
+
+    def filter_rows(self, x, v, t=None, *, class_k=None, scale=None):
+        return self.given
+
+
+def _given_rows_step(A, b, **kw):
+    """One horizon step of :class:`_GivenRows` at ``v = 0`` (``u = 0``, ``eps = 0``) for rows ``A (1, K, J, 2)``."""
+    K, J = b.shape[-2:]
+    ctrl = _GivenRows(SingleIntegrator2D(), GoalCost([4.0, 4.0]), CircleObstacles(torch.arange(2.0 * J).reshape(J, 2), torch.full((J,), 0.1)),
+                      num_samples=K, horizon=2, **kw).double()
+    ctrl.given = (A, b)
+    zeros = torch.zeros(1, K, 2, dtype=D)
+    return ctrl._sample_step(zeros, zeros[:, :1], zeros, None, ctrl._loop_invariants(K))
+
+
+def test_sample_step_slack_and_status_at_the_feasibility_threshold():
+    """Residual ``max(0, b - A (v^f - v))`` per sample and row, non-finite rows void (slack 0), status SOLVED iff every
+    row's residual is at most ``1e-6 (1 + |b_j|)`` (float64). Rows ``d_1 >= 1``, ``-d_1 >= s - 1`` contradict by ``s``:
+    the least-violating point leaves ``s`` on one of them, whose ``|b_j|`` is 1 or ``1 - s``, so the threshold is
+    ``2e-6`` up to ``1e-12``; ``s = 1.5e-6`` is within it, ``2.5e-6`` is not."""
+    s = torch.tensor([0.0, 1.5e-6, 2.5e-6, 0.1, 0.0, 0.0], dtype=D)
+    A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=D).expand(1, 6, 2, 2).clone()
+    b = torch.stack((torch.ones(6, dtype=D), s - 1.0), -1)[None]
+    A[0, 0, 1], b[0, 0] = torch.tensor([0.0, 1.0], dtype=D), torch.tensor([0.5, -1.0], dtype=D)  # feasible: d = (0.5, 0)
+    b[0, 4, 0], b[0, 5, 0] = torch.inf, torch.nan  # a blown-up sample's rows: skipped
+    vf, du, status, slack = _given_rows_step(A, b)
+    torch.testing.assert_close(du, vf)  # u = 0
+    torch.testing.assert_close(vf[0, 0], torch.tensor([0.5, 0.0], dtype=D))
+    torch.testing.assert_close(vf[0, 4:], torch.tensor([[0.0, 0.0], [0.0, 0.0]], dtype=D))  # -d_1 >= -1 holds at 0
+    torch.testing.assert_close(slack.amax(-1)[0], s, rtol=0, atol=1e-12)
+    assert float(slack[0, 4, 0]) == 0.0 and float(slack[0, 5, 0]) == 0.0 and bool((slack >= 0).all())
+    residual = (b - (A @ vf.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+    torch.testing.assert_close(slack[0, :4], residual[0, :4], rtol=0, atol=1e-15)
+    assert status[0, :5].tolist() == [Status.SOLVED.value] * 2 + [Status.INFEASIBLE.value] * 2 + [Status.SOLVED.value]
+
+
+def test_sample_step_screens_large_batches_and_reports_uncertified_samples():
+    """``screen="auto"`` at ``E K J^2 = 1 * 1024 * 8^2 = 2^16`` screens to 2 rows: the samples it certifies (and the
+    re-solved share) get the full projection (status not INACCURATE), the others keep the screened point,
+    which violates some row, and are reported INACCURATE; ``screen=None`` gives the full projection everywhere."""
+    gen = torch.Generator().manual_seed(0)
+    K, J = 1024, 8
+    A, b = _random_rows(gen, K, J, 2)  # feasible everywhere (around a point z0), many rows near binding
+    A, b = A[None], b[None]
+    d_full, feasible, _ = min_norm_correction(A, b)
+    assert bool(feasible.all())
+    runs = {screen: _given_rows_step(A, b, screen=screen) for screen in ("auto", None)}
+    vf, _, status, slack = runs[None]
+    assert bool((status == Status.SOLVED.value).all())
+    torch.testing.assert_close(vf, d_full)
+    vf, _, status, slack = runs["auto"]
+    reported = status == Status.INACCURATE.value
+    assert int(reported.sum()) > K // 4  # screening left many samples uncertified in this batch
+    torch.testing.assert_close(vf[~reported], d_full[~reported])
+    assert bool((slack[reported].amax(-1) > 1e-6).all())  # not the optimum: a row is violated
+    assert bool((status[~reported] == Status.SOLVED.value).all())
