@@ -647,3 +647,23 @@ def test_goal_cost_per_environment_goals_against_the_formula():
     u = torch.tensor([0.5, 0.1], dtype=D)
     ref = 3.0 * ((goals[:, None] - x[..., :2]) ** 2).sum(-1) + 0.5 * (1.5 - 0.5) ** 2
     torch.testing.assert_close(cost(x, u, Unicycle()), ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_disturbance_margin_closed_form_and_zero_without_a_disturbance(form):
+    """``disturbance_margin(A)`` is ``c ||L_w^T a_j||`` (its square for ``form="paper"``) per row, ``(..., J)``, with
+    the disturbance's factor ``L_w`` (a full ``(m, m)`` one here); without ``disturbance_sigma``, zeros of that shape."""
+    Lw = np.array([[0.3, 0.0], [0.2, 0.1]])
+    A = torch.tensor([[[[1.0, -2.0], [0.5, 0.4]]] * 3] * 2, dtype=D) * torch.arange(1.0, 4.0, dtype=D)[:, None, None]
+    assert A.shape == (2, 3, 2, 2)
+    ctrl = _si_ctrl(MPPICBF, disturbance_sigma=Lw.tolist(), form=form, c=1.7)
+    # the controller holds L_w and c in float32 before .double(): the reference uses the values it holds
+    L, c = ctrl.disturbance_scale.numpy(), float(ctrl.c.detach())
+    np.testing.assert_allclose(L, Lw, rtol=1e-7, atol=0)
+    assert abs(c - 1.7) < 1e-6
+    spread = np.linalg.norm(A.numpy() @ L, axis=-1)
+    ref = c * (spread if form == "gaussian" else spread**2)
+    assert np.abs(spread - spread**2).min() > 0.05  # the forms differ on these rows
+    np.testing.assert_allclose(ctrl.disturbance_margin(A).detach().numpy(), ref, rtol=1e-12)
+    none = _si_ctrl(MPPICBF, form=form).disturbance_margin(A)
+    assert none.shape == (2, 3, 2) and bool((none == 0).all())
