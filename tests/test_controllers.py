@@ -347,3 +347,22 @@ def test_drift_free_tracks_the_zero_drift():
     obs = CircleObstacles([[2.2, 2.0]], [0.5])
     x = torch.tensor([[1.0, 0.5, 0.3]], dtype=D)
     assert float(obs.lie_derivatives(x, Drift())[1].abs().min()) > 0.1  # the override is not skipped
+
+
+def test_reset_restores_a_fresh_controller_and_keeps_a_fixed_batch():
+    """``reset(seed)`` makes the controller a fresh one built with that seed (same nominal, clock, no diagnostics,
+    same actions); with ``num_envs`` the batch stays fixed across the reset (nominal ``(E, T, m)``, another batch
+    rejected); the seed is validated."""
+    xs = torch.tensor([[0.5, 0.2, 0.4], [1.0, 0.0, 0.0]])
+    ctrl, fresh = _make(MPPI, K=8, T=3, num_envs=2, seed=1), _make(MPPI, K=8, T=3, num_envs=2, seed=4)
+    ctrl(xs, t=2.0)
+    ctrl.reset(seed=4)
+    assert ctrl.last is None and ctrl.nominal.shape == (2, 3, 2) and torch.equal(ctrl.clock, torch.zeros(2))
+    torch.testing.assert_close(ctrl.nominal, fresh.nominal, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"x: expected shape \(2, 3\)"):
+        ctrl(xs[0])
+    torch.testing.assert_close(ctrl(xs), fresh(xs), rtol=0, atol=0)
+    torch.testing.assert_close(ctrl.clock, fresh.clock, rtol=0, atol=0)
+    for bad in (1.5, True, "3"):
+        with pytest.raises(ValueError, match="seed: expected an int or None"):
+            ctrl.reset(seed=bad)

@@ -575,20 +575,25 @@ def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
 
 
 class _BlowUp(SingleIntegrator2D):
-    """The single integrator, except that a control with ``u_1 > 0.6`` throws the state to ``1e200``
-    (finite, but ``h = ||p - o||^2 - r^2`` overflows to inf there)."""
+    """The single integrator, except that a control with ``u_1 > 0.6`` throws the state to ``to``: ``1e200``
+    (finite, but ``h = ||p - o||^2 - r^2`` overflows to inf there) or ``inf`` (the rows ``A`` too are non-finite)."""
+
+    def __init__(self, to: float = 1e200):
+        super().__init__()
+        self.to = to
 
     def step(self, x, u):
-        return torch.where((u[..., 1:] > 0.6), torch.full_like(x, 1e200), super().step(x, u))
+        return torch.where((u[..., 1:] > 0.6), torch.full_like(x, self.to), super().step(x, u))
 
 
-def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
-    """A sample whose state blew up (finite rows ``A`` but ``b = -inf``) gets the void row ``0 >= 0``: its
-    later solves are SOLVED without slack, its cost is non-finite and its weight zero, the other samples
-    are the per-step programs' ``mu + P eps``, and the action is finite."""
+@pytest.mark.parametrize("to", [1e200, math.inf])
+def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up(to):
+    """A sample whose state blew up (finite rows ``A`` but ``b = -inf``, or a non-finite ``A`` too) gets the void
+    row ``0 >= 0``: its later solves are SOLVED without slack, its cost is non-finite and its weight zero, the
+    other samples (in the same batched solve) are the per-step programs' ``mu + P eps``, and the action is finite."""
     K, T = 16, 3
     obs = CircleObstacles(*OBS3)
-    ctrl = MPPICBF(_BlowUp(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
+    ctrl = MPPICBF(_BlowUp(to), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
                    u_init=[1.5, 0.5], seed=0).double()  # fmt: skip
     gen = torch.Generator().manual_seed(1)
     eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
@@ -596,10 +601,11 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
     u = ctrl(torch.tensor([0.1, 0.1], dtype=D))
     last = ctrl.last
     assert bool(torch.isfinite(u).all())
-    blown = (last.states[:, 1] == 1e200).all(-1)
+    blown = (last.states[:, 1] == to).all(-1)
     assert 0 < int(blown.sum()) < K  # some samples blew up at the first step, not all
     A, b, _ = (v.detach() for v in ctrl.rows(last.states[:, 1], ctrl.u_init.expand(K, 2)))
-    assert bool(torch.isfinite(A[blown]).all()) and not bool(torch.isfinite(b[blown]).any())  # the case claimed
+    assert not bool(torch.isfinite(b[blown]).any())  # the case claimed: b non-finite, A finite only for 1e200
+    assert bool(torch.isfinite(A[blown]).all()) if to < math.inf else not bool(torch.isfinite(A[blown]).all(-1).any())
     assert bool((last.status[blown, 1:] == Status.SOLVED.value).all()) and float(last.slack[blown].abs().max()) < 1e-12
     assert not bool(torch.isfinite(last.costs[blown]).any()) and float(last.weights[blown].abs().max()) == 0.0
     # void rows leave the nominal distribution: the blown samples' later perturbations are P0 eps
@@ -610,6 +616,7 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up():
     sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
     ref = sol.mean + (sol.scale @ eps[0, ok, 1].unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(last.perturbations[ok, 1].detach(), ref.detach(), rtol=0, atol=1e-9)
+    assert float((ref.detach() - eps[0, ok, 1] @ P0.T).abs().max()) > 1e-3  # their programs are not void
 
 
 def test_mppi_cbf_collision_penalty_at_the_predicted_times():
@@ -667,3 +674,49 @@ def test_disturbance_margin_closed_form_and_zero_without_a_disturbance(form):
     np.testing.assert_allclose(ctrl.disturbance_margin(A).detach().numpy(), ref, rtol=1e-12)
     none = _si_ctrl(MPPICBF, form=form).disturbance_margin(A)
     assert none.shape == (2, 3, 2) and bool((none == 0).all())
+
+
+def test_compile_capacity_is_validated_and_sets_the_compiled_solver():
+    """``compile_capacity`` (default 0) is kept and becomes the capacity of the compiled step's bounded native
+    solver; ``compile=True`` needs the native backend. (Construction only: nothing is compiled before a call.)"""
+    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+
+    make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
+    for kw, capacity in (({}, 0), ({"compile_capacity": 5}, 5)):
+        ctrl = make(compile=True, **kw)
+        assert ctrl.compile_capacity == capacity and isinstance(ctrl.layer.solver, NativeSafeDistribution)
+        assert ctrl.layer.solver.fallback == "bounded" and ctrl.layer.solver.capacity == capacity
+    assert make(compile_capacity=3).compile_capacity == 3
+    for bad in (-1, True, 2.5, "3", None):
+        with pytest.raises(ValueError, match="compile_capacity: expected an int >= 0"):
+            make(compile_capacity=bad)
+    with pytest.raises(ValueError, match="compile: needs backend='native'"):
+        make(compile=True, backend="cvxpylayers")
+
+
+def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
+    """With a known disturbance MPPI-CBF filters its action: the projection of ``U_0`` onto
+    ``L_g h u >= -alpha h - dh/dt + c ||L_w^T a||`` with the moving circle where it is at the call's time
+    ``t`` (``h = ||p - c(t)||^2 - r^2``, ``dh/dt = -2 (p - c(t)) . v``; cvxpy), not where it was at 0."""
+    c0, w, r, t = np.array([0.9, 0.2]), np.array([-0.4, 0.3]), 0.4, 0.8
+    Lw = np.diag([0.2, 0.1])
+    obs = CircleObstacles([c0.tolist()], [r], velocities=[w.tolist()])
+    ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=8, horizon=3, noise_sigma=SMALL_SIGMA,
+                   u_init=[1.5, 1.0], disturbance_sigma=[0.2, 0.1], slack_penalty=0.05, seed=0).double()  # fmt: skip
+    x = torch.tensor([0.1, 0.1], dtype=D)
+    u = ctrl(x, t).detach().numpy()
+    u0 = ctrl.last.nominal[0].detach().numpy()
+    alpha, c = float(ctrl.alpha.detach()), float(ctrl.c.detach())
+    projections = []
+    for time in (t, 0.0):
+        d = x.numpy() - (c0 + w * time)
+        a = 2 * d
+        rhs = -alpha * (d @ d - r**2) + 2 * d @ w + c * np.linalg.norm(a @ Lw)
+        z = cp.Variable(2)
+        cp.Problem(cp.Minimize(cp.sum_squares(z - u0)), [a @ z >= rhs]).solve(solver=cp.CLARABEL, tol_gap_abs=1e-10,
+                                                                           tol_gap_rel=1e-10, tol_feas=1e-10)  # fmt: skip
+        projections.append(z.value)
+    assert float(np.linalg.norm(u - u0)) > 0.1  # the filter is active
+    assert float(np.linalg.norm(projections[0] - projections[1])) > 1e-2  # the obstacle's motion matters
+    np.testing.assert_allclose(u, projections[0], atol=1e-6)
+    assert ctrl.last.filter_status.tolist() == Status.SOLVED
