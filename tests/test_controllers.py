@@ -366,3 +366,51 @@ def test_reset_restores_a_fresh_controller_and_keeps_a_fixed_batch():
     for bad in (1.5, True, "3"):
         with pytest.raises(ValueError, match="seed: expected an int or None"):
             ctrl.reset(seed=bad)
+
+
+class _StateGain(nn.Module):
+    """A class-K gain module ``k(h, x) = 1 + h^2 + x_0^2 > 0`` (depends on both arguments)."""
+
+    def forward(self, h, x):
+        return 1.0 + h.square() + x[..., :1].square()
+
+
+def test_gain_modules_enter_the_rows_as_k_h_x_times_h():
+    """``alpha`` as a module: the continuous rows' ``b = -k(h, x) h - L_f h - L_g h u`` (against the float gain
+    ``alpha = 1``: ``b_1 + h - k(h, x) h``, same ``A``); ``alpha2`` as a module of constant gain 3 gives the hocbf
+    rows of ``alpha2 = 3.0``."""
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=D)
+    u = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=D)
+    net, one = _make(MPPICBF, alpha=_StateGain()).double(), _make(MPPICBF, alpha=1.0).double()
+    A, b, h = (v.detach() for v in net.rows(x, u))
+    A1, b1, _ = (v.detach() for v in one.rows(x, u))
+    torch.testing.assert_close(A, A1)
+    torch.testing.assert_close(b, b1 + h - (1.0 + h.square() + x[:, :1].square()) * h, rtol=1e-12, atol=1e-12)
+
+    class Three(nn.Module):
+        def forward(self, h, x):
+            return torch.full_like(h, 3.0)
+
+    xd = torch.tensor([[1.2, 1.1, 1.0, 1.0], [0.5, 0.5, -0.3, 0.8]], dtype=D)
+    rows = [_make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=a2).double().rows(xd, u)
+            for a2 in (Three(), 3.0)]  # fmt: skip
+    for net_part, float_part in zip(rows[0], rows[1]):  # the float alpha2 is held as log(3) in float32: rtol 1e-6
+        torch.testing.assert_close(net_part.detach(), float_part.detach(), rtol=1e-6, atol=1e-12)
+    two = _make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=2.0).double().rows(xd, u)
+    assert float((two.b - rows[1].b).abs().max()) > 1e-3  # alpha2 matters in these rows
+
+
+def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
+    """``rows(x (n,), u (K, m))`` with action limits: the rows of ``x`` repeated ``K`` times (barrier rows, then
+    the limit rows ``+-e_i``)."""
+    ctrl = _make(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0]).double()
+    x = torch.tensor([1.6, 1.6, 0.5], dtype=D)
+    u = torch.tensor([[1.0, 0.2], [0.5, -0.3], [2.0, 1.0]], dtype=D)
+    A, b, _ = ctrl.rows(x, u)
+    A_ref, b_ref, _ = ctrl.rows(x.expand(3, 3), u)
+    assert A.shape == (3, 5, 2) and b.shape == (3, 5)
+    torch.testing.assert_close(A.detach(), A_ref.detach())
+    torch.testing.assert_close(b.detach(), b_ref.detach())
+    torch.testing.assert_close(b[:, 1:].detach(), torch.cat((torch.tensor([-1.0, -2.0]) - u, u - torch.tensor([3.0, 2.0])), -1))

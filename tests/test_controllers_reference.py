@@ -682,10 +682,13 @@ def test_compile_capacity_is_validated_and_sets_the_compiled_solver():
     from torch_mppi_cbf.backends.native import NativeSafeDistribution
 
     make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
-    for kw, capacity in (({}, 0), ({"compile_capacity": 5}, 5)):
-        ctrl = make(compile=True, **kw)
-        assert ctrl.compile_capacity == capacity and isinstance(ctrl.layer.solver, NativeSafeDistribution)
-        assert ctrl.layer.solver.fallback == "bounded" and ctrl.layer.solver.capacity == capacity
+    for kw, capacity in (({}, 0), ({"compile_capacity": 5, "form": "paper", "slack_penalty": 50.0}, 5)):
+        ctrl = make(compile=True, u_min=[-1.0, -2.0], **kw)  # J = 1 barrier row + 2 limit rows
+        solver = ctrl.layer.solver
+        assert ctrl.compile_capacity == capacity and isinstance(solver, NativeSafeDistribution)
+        assert solver.fallback == "bounded" and solver.capacity == capacity
+        assert (solver.m, solver.J, solver.form) == (2, 3, kw.get("form", "gaussian"))
+        assert solver.slack_penalty == kw.get("slack_penalty", 1e4)
     assert make(compile_capacity=3).compile_capacity == 3
     for bad in (-1, True, 2.5, "3", None):
         with pytest.raises(ValueError, match="compile_capacity: expected an int >= 0"):

@@ -111,3 +111,22 @@ def test_goal_cost_and_collision_penalty():
         GoalCost([1.0, 2.0], w_pos=-1.0)
     with pytest.raises(ValueError, match="dt: expected a finite float > 0"):
         Unicycle(dt=0.0)
+
+
+def test_goal_cost_zero_weights_one_environment_dtype_and_validation():
+    """Zero weights are allowed (each term alone against the formula ``10 ||p_d - p||^2``, ``(v_d - v)^2``), a
+    ``(1, 2)`` goal is one environment, the goal is held in the default dtype, and each bad weight is named."""
+    dyn = Unicycle()
+    x, u = torch.tensor([[1.0, 2.0, 0.3]]), torch.tensor([[0.5, 1.0]])
+    torch.testing.assert_close(GoalCost([4.0, 4.0], w_vel=0.0)(x, u, dyn), torch.tensor([130.0]))
+    torch.testing.assert_close(GoalCost([4.0, 4.0], w_pos=0.0)(x, u, dyn), torch.tensor([2.25]))
+    one = GoalCost([[4.0, 4.0]])
+    assert one.batch_shape == (1,)
+    torch.testing.assert_close(one(x[None], u, dyn), torch.tensor([[132.25]]))  # x (E = 1, K = 1, n)
+    cost = GoalCost(torch.tensor([4.0, 4.0], dtype=torch.float64))
+    assert cost.goal.dtype == torch.get_default_dtype() and cost(x, u, dyn).dtype == x.dtype
+    for name, bad in (("w_pos", math.inf), ("w_pos", math.nan), ("w_vel", -1.0), ("w_vel", True), ("w_vel", "1")):
+        with pytest.raises(ValueError, match=f"^{name}: expected a finite float >= 0"):
+            GoalCost([1.0, 2.0], **{name: bad})
+    with pytest.raises(ValueError, match="^weight: expected a finite float >= 0"):
+        CollisionPenalty(CircleObstacles([[2.2, 2.0]], [0.5]), weight=math.inf)
