@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.barriers import Barrier, CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI, project_halfspaces
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
@@ -414,3 +414,40 @@ def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
     torch.testing.assert_close(A.detach(), A_ref.detach())
     torch.testing.assert_close(b.detach(), b_ref.detach())
     torch.testing.assert_close(b[:, 1:].detach(), torch.cat((torch.tensor([-1.0, -2.0]) - u, u - torch.tensor([3.0, 2.0])), -1))
+
+
+@pytest.mark.parametrize("cls", [MPPI, MPPICBF])
+def test_compile_true_runs_the_step_through_torch_compile(monkeypatch, cls):
+    """``compile=True`` hands the horizon step to ``torch.compile(fullgraph=True)`` (recorded here and run as is)
+    and gives the eager rollout: action, costs and int64 statuses, with a moving obstacle (times per step)."""
+    calls = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: calls.append(kw) or fn)
+    moving = lambda: CircleObstacles([[2.2, 2.0]], [0.5], velocities=[[-0.5, 0.0]])  # noqa: E731
+    runs = [_make(cls, K=8, T=3, barrier=moving(), seed=2, u_init=[2.0, 0.0], compile=c).double() for c in (False, True)]
+    out = [ctrl(NEAR.double(), t=0.4) for ctrl in runs]
+    assert len(calls) == 1 and calls[0].get("fullgraph") is True
+    torch.testing.assert_close(out[1], out[0], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(runs[1].last.costs, runs[0].last.costs, rtol=1e-9, atol=1e-9)
+    assert runs[0].last.status.dtype == runs[1].last.status.dtype == torch.int64
+
+
+class _NearlyVoid(Barrier):
+    """Three rows on the single integrator (``L_g h = dh/dx``): ``h_0 = 3e-9 p_x + 5`` (``|L_g h| = 3e-9``, under
+    ``VOID_ROW_TOL (1 + |h|) = 6e-9``: void), ``h_1 = 6.5e-9 p_x + 5`` (over it: not void) and ``h_2 = p_y + 5``."""
+
+    num_constraints = 3
+
+    def forward(self, x, t=None):
+        return torch.stack((3e-9 * x[..., 0] + 5.0, 6.5e-9 * x[..., 0] + 5.0, x[..., 1] + 5.0), -1)
+
+
+def test_void_row_warning_names_exactly_the_rows_under_the_threshold():
+    """The void-row warning (relative degree > 1 at every predicted state) compares each row's own ``max |L_g h|``
+    with ``VOID_ROW_TOL (1 + |h|)``: here only row 0."""
+    from torch_mppi_cbf.controllers import FilteredMPPI
+    from torch_mppi_cbf.controllers.base import VOID_ROW_TOL
+
+    assert VOID_ROW_TOL == 1e-9  # the thresholds of _NearlyVoid's rows
+    ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _NearlyVoid(), num_samples=8, horizon=3, seed=0).double()
+    with pytest.warns(RuntimeWarning, match=r"barrier row\(s\) \[0\] have L_g h = 0"):
+        ctrl(torch.tensor([0.1, 0.2], dtype=D))
