@@ -396,3 +396,23 @@ def test_jacobians_of_parts_that_do_not_depend_on_their_argument_are_zero():
     f, G = wrapped.affine_parts(x, _rand(3, 2, seed=15))
     torch.testing.assert_close(G, torch.zeros(3, 2, 2, dtype=D))
     torch.testing.assert_close(f, p.detach().expand(3, 2))
+
+
+def test_a_batch_of_bicycles_gives_each_environment_its_own_run():
+    """A model that is not control-affine (the kinematic bicycle: rows from its linearisation around the nominal,
+    also in the first calls' void-row check) in a batch of E = 2 environments: each environment's action is that of
+    its own E = 1 controller on the same draws."""
+    x = torch.tensor([[0.0, 0.0, 0.3], [1.0, 0.5, -0.2]], dtype=D)
+    make = lambda: MPPICBF(KinematicBicycle(wheelbase=0.4), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),  # noqa: E731
+                           num_samples=8, horizon=3, u_init=[1.0, 0.0]).double()  # fmt: skip
+    eps = torch.randn(2, 8, 3, 2, generator=torch.Generator().manual_seed(0), dtype=D)
+    batch = make()
+    rollout = batch._rollout
+    batch._rollout = lambda x_, U, e, t: rollout(x_, U, eps, t)
+    u = batch(x)
+    for k in range(2):
+        one = make()
+        rollout_k = one._rollout
+        one._rollout = lambda x_, U, e, t, k=k: rollout_k(x_, U, eps[k : k + 1], t)
+        torch.testing.assert_close(u[k], one(x[k]), rtol=1e-9, atol=1e-12)
+    assert float((u[0] - u[1]).abs().max()) > 1e-3  # the environments differ
