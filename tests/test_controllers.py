@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from torch_mppi_cbf.barriers import Barrier, CircleObstacles
-from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI, project_halfspaces
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI, project_halfspaces
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.safe_distribution import Status
@@ -444,10 +444,65 @@ class _NearlyVoid(Barrier):
 def test_void_row_warning_names_exactly_the_rows_under_the_threshold():
     """The void-row warning (relative degree > 1 at every predicted state) compares each row's own ``max |L_g h|``
     with ``VOID_ROW_TOL (1 + |h|)``: here only row 0."""
-    from torch_mppi_cbf.controllers import FilteredMPPI
     from torch_mppi_cbf.controllers.base import VOID_ROW_TOL
 
     assert VOID_ROW_TOL == 1e-9  # the thresholds of _NearlyVoid's rows
     ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _NearlyVoid(), num_samples=8, horizon=3, seed=0).double()
     with pytest.warns(RuntimeWarning, match=r"barrier row\(s\) \[0\] have L_g h = 0"):
         ctrl(torch.tensor([0.1, 0.2], dtype=D))
+
+
+def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_the_call_batch(monkeypatch):
+    """A state given as a list or an integer tensor is converted (the float state's action on the same seed), a bool
+    or a non-numeric one is refused; the first call's memory check is that of its own batch (E = 1 fits where the
+    available memory lies between the estimates of E = 1 and E = 2)."""
+    from torch_mppi_cbf.controllers import base
+
+    ref = _make(MPPI, K=8, T=3, seed=0)(torch.tensor([1.0, 0.0, 0.0]))
+    for x in ([1.0, 0.0, 0.0], [1, 0, 0], torch.tensor([1, 0, 0]), torch.tensor([1, 0, 0], dtype=torch.int32)):
+        torch.testing.assert_close(_make(MPPI, K=8, T=3, seed=0)(x), ref, rtol=0, atol=0)
+    for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
+        with pytest.raises(ValueError, match=match):
+            _make(MPPI, K=8, T=3)(bad)
+    ctrl = _make(MPPI, K=8, T=3, seed=0)
+    one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
+    assert one < two
+    monkeypatch.setattr(base, "available_memory", lambda device="cpu": (one + two) // 2)
+    torch.testing.assert_close(ctrl(torch.tensor([1.0, 0.0, 0.0])), ref, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="with E=2 environment"):
+        _make(MPPI, K=8, T=3)(torch.zeros(2, 3))
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_update_law_with_a_one_step_horizon(cls):
+    """``T = 1`` (the perturbations' layout is then contiguous): ``U <- U + sum_k w_k du_k`` with the recorded
+    weights and perturbations, the weights ``softmax(-(S - min S) / lambda)`` of the recorded costs."""
+    ctrl = _make(cls, K=8, T=1, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
+    ctrl(NEAR.double())
+    last = ctrl.last
+    w = torch.softmax(-(last.costs - last.costs.min()) / 0.5, 0)
+    torch.testing.assert_close(last.weights, w)
+    torch.testing.assert_close(last.nominal, ctrl.u_init + (w[:, None, None] * last.perturbations).sum(0))
+    assert float((last.nominal - ctrl.u_init).abs().max()) > 1e-3  # the update moved the nominal
+
+
+@pytest.mark.parametrize("cls", [MPPI, FilteredMPPI])
+def test_cost_accumulated_in_chunks_that_do_not_divide_the_horizon(monkeypatch, cls):
+    """The eager rollout adds the running cost per chunk of steps; with chunks of 2 steps over a horizon of 3 the
+    cost is still ``sum_t q(x_{t+1}, v_t) + penalty`` of the recorded rollout (``GoalCost`` and ``CollisionPenalty``
+    written out per step)."""
+    from torch_mppi_cbf.controllers import base
+    from torch_mppi_cbf.costs import CollisionPenalty
+
+    ctrl = _make(cls, K=8, T=3, seed=1, u_init=[2.0, 0.0], collision_penalty=50.0).double()
+    E, K, J, n, m = 1, 8, 1, 3, 2
+    monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", 2 * E * K * (J + n + m))  # chunks of 2 steps
+    ctrl(NEAR.double())
+    last = ctrl.last
+    v = ctrl.u_init + last.perturbations
+    goal, pen = GoalCost([4.0, 4.0]).double(), CollisionPenalty(ctrl.barrier, 50.0)
+    assert ctrl.num_barrier_rows == J
+    paid = sum(pen(last.states[:, t + 1]) for t in range(3))
+    ref = sum(goal(last.states[:, t + 1], v[:, t], ctrl.dynamics) for t in range(3)) + paid
+    torch.testing.assert_close(last.costs, ref, rtol=1e-12, atol=1e-9)
+    assert cls is FilteredMPPI or float(paid.max()) > 0  # MPPI's samples pay the penalty here
