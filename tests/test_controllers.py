@@ -474,16 +474,20 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
 
 
 @pytest.mark.parametrize("cls", ALL)
-def test_update_law_with_a_one_step_horizon(cls):
-    """``T = 1`` (the perturbations' layout is then contiguous): ``U <- U + sum_k w_k du_k`` with the recorded
-    weights and perturbations, the weights ``softmax(-(S - min S) / lambda)`` of the recorded costs."""
-    ctrl = _make(cls, K=8, T=1, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
-    ctrl(NEAR.double())
-    last = ctrl.last
-    w = torch.softmax(-(last.costs - last.costs.min()) / 0.5, 0)
-    torch.testing.assert_close(last.weights, w)
-    torch.testing.assert_close(last.nominal, ctrl.u_init + (w[:, None, None] * last.perturbations).sum(0))
-    assert float((last.nominal - ctrl.u_init).abs().max()) > 1e-3  # the update moved the nominal
+def test_update_law_where_the_perturbations_are_contiguous(cls):
+    """``T = 1`` or ``K = 1`` (the perturbations' layout is then contiguous), two environments:
+    ``U <- U + sum_k w_k du_k`` per environment with the recorded weights and perturbations, the weights
+    ``softmax(-(S - min S) / lambda)`` of the recorded costs."""
+    xs = torch.stack((NEAR, torch.tensor([0.5, 0.2, 0.4]))).double()
+    for K, T in ((8, 1), (1, 3)):
+        ctrl = _make(cls, K=K, T=T, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
+        ctrl(xs)
+        last = ctrl.last
+        assert last.perturbations.shape == (2, K, T, 2) and last.nominal.shape == (2, T, 2)
+        w = torch.softmax(-(last.costs - last.costs.amin(-1, keepdim=True)) / 0.5, -1)
+        torch.testing.assert_close(last.weights, w)
+        torch.testing.assert_close(last.nominal, ctrl.u_init + (w[..., None, None] * last.perturbations).sum(1))
+        assert float((last.nominal - ctrl.u_init).abs().max()) > 1e-3  # the update moved the nominal
 
 
 @pytest.mark.parametrize("cls", [MPPI, FilteredMPPI])

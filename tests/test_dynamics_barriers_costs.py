@@ -120,6 +120,8 @@ def test_goal_cost_zero_weights_one_environment_dtype_and_validation():
     x, u = torch.tensor([[1.0, 2.0, 0.3]]), torch.tensor([[0.5, 1.0]])
     torch.testing.assert_close(GoalCost([4.0, 4.0], w_vel=0.0)(x, u, dyn), torch.tensor([130.0]))
     torch.testing.assert_close(GoalCost([4.0, 4.0], w_pos=0.0)(x, u, dyn), torch.tensor([2.25]))
+    # the defaults are the paper's v_d = 2, w_pos = 10, w_vel = 1: 10 (4^2 + 4^2) + (2 - 0)^2
+    torch.testing.assert_close(GoalCost([4.0, 4.0])(torch.zeros(3), torch.zeros(2), dyn), torch.tensor(324.0))
     one = GoalCost([[4.0, 4.0]])
     assert one.batch_shape == (1,)
     torch.testing.assert_close(one(x[None], u, dyn), torch.tensor([[132.25]]))  # x (E = 1, K = 1, n)
@@ -128,5 +130,8 @@ def test_goal_cost_zero_weights_one_environment_dtype_and_validation():
     for name, bad in (("w_pos", math.inf), ("w_pos", math.nan), ("w_vel", -1.0), ("w_vel", True), ("w_vel", "1")):
         with pytest.raises(ValueError, match=f"^{name}: expected a finite float >= 0"):
             GoalCost([1.0, 2.0], **{name: bad})
+    for bad in (math.inf, math.nan, "2"):
+        with pytest.raises(ValueError, match="^v_des: expected a finite float"):
+            GoalCost([1.0, 2.0], v_des=bad)
     with pytest.raises(ValueError, match="^weight: expected a finite float >= 0"):
         CollisionPenalty(CircleObstacles([[2.2, 2.0]], [0.5]), weight=math.inf)
