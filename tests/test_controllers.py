@@ -510,3 +510,57 @@ def test_cost_accumulated_in_chunks_that_do_not_divide_the_horizon(monkeypatch, 
     ref = sum(goal(last.states[:, t + 1], v[:, t], ctrl.dynamics) for t in range(3)) + paid
     torch.testing.assert_close(last.costs, ref, rtol=1e-12, atol=1e-9)
     assert cls is FilteredMPPI or float(paid.max()) > 0  # MPPI's samples pay the penalty here
+
+
+def test_detach_nominal_false_keeps_the_graph_across_calls():
+    """``detach_nominal=False``: the nominal after a call carries the graph of the action w.r.t. ``alpha`` (default:
+    detached); ``detach_()`` cuts it."""
+    x = NEAR.double()
+    for detach in (True, False):
+        ctrl = _make(MPPICBF, K=8, T=3, seed=0, u_init=[2.0, 0.0], detach_nominal=detach).double()
+        ctrl(x)
+        assert ctrl.nominal.requires_grad is (not detach)
+    assert not ctrl.detach_().nominal.requires_grad
+
+
+def test_safe_fraction_of_a_moving_obstacle_at_the_predicted_times():
+    """``last.safe_fraction`` of a moving obstacle: the fraction of samples whose predicted states ``x_k``
+    (k = 1..T) all have ``h(x_k, t + k dt) >= 0``, with the call's time ``t`` and the model's ``dt`` recorded."""
+    obs = CircleObstacles([[2.6, 2.0]], [0.5], velocities=[[-8.0, 0.0]])
+    ctrl = _make(MPPI, K=16, T=4, barrier=obs, seed=0, u_init=[2.0, 0.0]).double()
+    ctrl(NEAR.double(), t=0.05)
+    last = ctrl.last
+    assert float(last.time) == 0.05 and last.dt == ctrl.dynamics.dt
+    times = 0.05 + ctrl.dynamics.dt * torch.arange(1, 5, dtype=D)
+    frac = (obs(last.states[:, 1:], times.expand(16, 4)).amin(-1) >= 0).all(-1).double().mean()
+    static = (obs(last.states[:, 1:], torch.full((16, 4), 0.05, dtype=D)).amin(-1) >= 0).all(-1).double().mean()
+    assert float(frac) != float(static)  # the obstacle's motion over the horizon matters here
+    torch.testing.assert_close(last.safe_fraction, frac)
+
+
+class _VoidFromTimeOne(Barrier):
+    """``h = a(t) p_x + 5`` on the single integrator, ``a(t) = 1`` before ``t = 1`` and ``3e-9`` from then on: the
+    row is void (``L_g h = a``) at every predicted state of a call from ``t = 1`` on, and only there."""
+
+    num_constraints = 1
+    time_varying = True
+
+    def forward(self, x, t=None):
+        t = torch.zeros((), dtype=x.dtype) if t is None else torch.as_tensor(t, dtype=x.dtype)
+        return (torch.where(t < 1.0, 1.0, 3e-9) * x[..., 0] + 5.0 + 0.0 * t).unsqueeze(-1)  # (0 t: dh/dt = 0 by autograd)
+
+
+@pytest.mark.parametrize("times, warns", [((0.0, 0.0, 5.0), True), ((0.0, 0.0, 0.0, 5.0), False)])
+def test_void_rows_are_looked_for_on_the_first_three_calls_at_their_times(times, warns):
+    """The void-row check runs on the first three calls only (then never: no host synchronisation), each at its
+    own predicted times: a row void from ``t = 1`` on warns on the third call at ``t = 5``, not on the fourth."""
+    import warnings
+
+    ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _VoidFromTimeOne(), num_samples=8, horizon=3, seed=0).double()
+    x = torch.tensor([0.1, 0.2], dtype=D)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for t in times:
+            ctrl(x, t)
+    void = [w for w in caught if "have L_g h = 0" in str(w.message)]
+    assert len(void) == int(warns)
