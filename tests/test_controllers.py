@@ -464,6 +464,8 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
         with pytest.raises(ValueError, match=match):
             _make(MPPI, K=8, T=3)(bad)
+    free = base.available_memory()  # the CPU's by default (/proc/meminfo here)
+    assert isinstance(free, int) and free > 0
     ctrl = _make(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two
