@@ -464,10 +464,14 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
         with pytest.raises(ValueError, match=match):
             _make(MPPI, K=8, T=3)(bad)
+    def meminfo():
+        with open("/proc/meminfo") as f:
+            return int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) * 1024
+
+    before = meminfo()
     free = base.available_memory()  # the CPU's by default: MemAvailable of /proc/meminfo (Linux)
-    with open("/proc/meminfo") as f:
-        meminfo = int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) * 1024
-    assert isinstance(free, int) and abs(free - meminfo) <= 2**28  # (read a moment apart: within 256 MiB)
+    after = meminfo()
+    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
     ctrl = _make(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two
