@@ -472,6 +472,17 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     free = base.available_memory()  # the CPU's by default: MemAvailable of /proc/meminfo (Linux)
     after = meminfo()
     assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
+    # without /proc/meminfo (not Linux): the free physical pages
+    import os
+
+    def no_meminfo(*args, **kwargs):
+        raise OSError("no /proc/meminfo")
+
+    pages = lambda: os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")  # noqa: E731
+    monkeypatch.setattr(base, "open", no_meminfo, raising=False)
+    before, free, after = pages(), base.available_memory("cpu"), pages()
+    monkeypatch.undo()
+    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
     ctrl = _make(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two
