@@ -418,17 +418,25 @@ def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
 
 @pytest.mark.parametrize("cls", [MPPI, MPPICBF])
 def test_compile_true_runs_the_step_through_torch_compile(monkeypatch, cls):
-    """``compile=True`` hands the horizon step to ``torch.compile(fullgraph=True)`` (recorded here and run as is)
-    and gives the eager rollout: action, costs and int64 statuses, with a moving obstacle (times per step)."""
+    """``compile=True`` hands the horizon step to ``torch.compile(fullgraph=True, dynamic=False)`` once per controller
+    (recorded here and run as is) and gives the eager rollout, call after call: action, costs and int64 statuses,
+    with a moving obstacle (times per step) and with a static one (and action limits for MPPI)."""
     calls = []
-    monkeypatch.setattr(torch, "compile", lambda fn, **kw: calls.append(kw) or fn)
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: calls.append((fn, kw)) or fn)
     moving = lambda: CircleObstacles([[2.2, 2.0]], [0.5], velocities=[[-0.5, 0.0]])  # noqa: E731
-    runs = [_make(cls, K=8, T=3, barrier=moving(), seed=2, u_init=[2.0, 0.0], compile=c).double() for c in (False, True)]
-    out = [ctrl(NEAR.double(), t=0.4) for ctrl in runs]
-    assert len(calls) == 1 and calls[0].get("fullgraph") is True
-    torch.testing.assert_close(out[1], out[0], rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(runs[1].last.costs, runs[0].last.costs, rtol=1e-9, atol=1e-9)
-    assert runs[0].last.status.dtype == runs[1].last.status.dtype == torch.int64
+    # (MPPI-CBF without limits: their rows send its solves to the interior point, which compile_capacity=0 leaves out)
+    limits = {"u_min": [-1.0, -1.0], "u_max": [2.2, 1.0]} if cls is MPPI else {}
+    for barrier, limits in ((moving, {}), (lambda: CircleObstacles([[2.2, 2.0]], [0.5]), limits)):
+        calls.clear()
+        runs = [_make(cls, K=8, T=3, barrier=barrier(), seed=2, u_init=[2.0, 0.0], compile=c, **limits).double()
+                for c in (False, True)]  # fmt: skip
+        for t in (0.4, 0.45):
+            out = [ctrl(NEAR.double(), t=t) for ctrl in runs]
+            torch.testing.assert_close(out[1], out[0], rtol=1e-9, atol=1e-12)
+            torch.testing.assert_close(runs[1].last.costs, runs[0].last.costs, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(runs[1].last.perturbations, runs[0].last.perturbations, rtol=1e-9, atol=1e-12)
+            assert runs[0].last.status.dtype == runs[1].last.status.dtype == torch.int64
+        assert len(calls) == 1 and calls[0][0] == runs[1]._step and calls[0][1] == {"fullgraph": True, "dynamic": False}
 
 
 class _NearlyVoid(Barrier):
