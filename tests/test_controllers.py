@@ -10,8 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from torch_mppi_cbf.barriers import CircleObstacles
-from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI, project_halfspaces
+from torch_mppi_cbf.barriers import Barrier, CircleObstacles
+from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI, project_halfspaces
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.safe_distribution import Status
@@ -347,3 +347,247 @@ def test_drift_free_tracks_the_zero_drift():
     obs = CircleObstacles([[2.2, 2.0]], [0.5])
     x = torch.tensor([[1.0, 0.5, 0.3]], dtype=D)
     assert float(obs.lie_derivatives(x, Drift())[1].abs().min()) > 0.1  # the override is not skipped
+
+
+def test_reset_restores_a_fresh_controller_and_keeps_a_fixed_batch():
+    """``reset(seed)`` makes the controller a fresh one built with that seed (same nominal, clock, no diagnostics,
+    same actions); with ``num_envs`` the batch stays fixed across the reset (nominal ``(E, T, m)``, another batch
+    rejected); the seed is validated."""
+    xs = torch.tensor([[0.5, 0.2, 0.4], [1.0, 0.0, 0.0]])
+    ctrl, fresh = _make(MPPI, K=8, T=3, num_envs=2, seed=1), _make(MPPI, K=8, T=3, num_envs=2, seed=4)
+    ctrl(xs, t=2.0)
+    ctrl.reset(seed=4)
+    assert ctrl.last is None and ctrl.nominal.shape == (2, 3, 2) and torch.equal(ctrl.clock, torch.zeros(2))
+    torch.testing.assert_close(ctrl.nominal, fresh.nominal, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"x: expected shape \(2, 3\)"):
+        ctrl(xs[0])
+    torch.testing.assert_close(ctrl(xs), fresh(xs), rtol=0, atol=0)
+    torch.testing.assert_close(ctrl.clock, fresh.clock, rtol=0, atol=0)
+    for bad in (1.5, True, "3"):
+        with pytest.raises(ValueError, match="seed: expected an int or None"):
+            ctrl.reset(seed=bad)
+
+
+class _StateGain(nn.Module):
+    """A class-K gain module ``k(h, x) = 1 + h^2 + x_0^2 > 0`` (depends on both arguments)."""
+
+    def forward(self, h, x):
+        return 1.0 + h.square() + x[..., :1].square()
+
+
+def test_gain_modules_enter_the_rows_as_k_h_x_times_h():
+    """``alpha`` as a module: the continuous rows' ``b = -k(h, x) h - L_f h - L_g h u`` (against the float gain
+    ``alpha = 1``: ``b_1 + h - k(h, x) h``, same ``A``); ``alpha2`` as a module of constant gain 3 gives the hocbf
+    rows of ``alpha2 = 3.0``."""
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=D)
+    u = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=D)
+    net, one = _make(MPPICBF, alpha=_StateGain()).double(), _make(MPPICBF, alpha=1.0).double()
+    A, b, h = (v.detach() for v in net.rows(x, u))
+    A1, b1, _ = (v.detach() for v in one.rows(x, u))
+    torch.testing.assert_close(A, A1)
+    torch.testing.assert_close(b, b1 + h - (1.0 + h.square() + x[:, :1].square()) * h, rtol=1e-12, atol=1e-12)
+
+    class Three(nn.Module):
+        def forward(self, h, x):
+            return torch.full_like(h, 3.0)
+
+    xd = torch.tensor([[1.2, 1.1, 1.0, 1.0], [0.5, 0.5, -0.3, 0.8]], dtype=D)
+    rows = [_make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=a2).double().rows(xd, u)
+            for a2 in (Three(), 3.0)]  # fmt: skip
+    for net_part, float_part in zip(rows[0], rows[1]):  # the float alpha2 is held as log(3) in float32: rtol 1e-6
+        torch.testing.assert_close(net_part.detach(), float_part.detach(), rtol=1e-6, atol=1e-12)
+    two = _make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=2.0).double().rows(xd, u)
+    assert float((two.b - rows[1].b).abs().max()) > 1e-3  # alpha2 matters in these rows
+
+
+def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
+    """``rows(x (n,), u (K, m))`` with action limits: the rows of ``x`` repeated ``K`` times (barrier rows, then
+    the limit rows ``+-e_i``)."""
+    ctrl = _make(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0]).double()
+    x = torch.tensor([1.6, 1.6, 0.5], dtype=D)
+    u = torch.tensor([[1.0, 0.2], [0.5, -0.3], [2.0, 1.0]], dtype=D)
+    A, b, _ = ctrl.rows(x, u)
+    A_ref, b_ref, _ = ctrl.rows(x.expand(3, 3), u)
+    assert A.shape == (3, 5, 2) and b.shape == (3, 5)
+    torch.testing.assert_close(A.detach(), A_ref.detach())
+    torch.testing.assert_close(b.detach(), b_ref.detach())
+    torch.testing.assert_close(b[:, 1:].detach(), torch.cat((torch.tensor([-1.0, -2.0]) - u, u - torch.tensor([3.0, 2.0])), -1))
+
+
+@pytest.mark.parametrize("cls", [MPPI, MPPICBF])
+def test_compile_true_runs_the_step_through_torch_compile(monkeypatch, cls):
+    """``compile=True`` hands the horizon step to ``torch.compile(fullgraph=True, dynamic=False)`` once per controller
+    (recorded here and run as is) and gives the eager rollout, call after call: action, costs and int64 statuses,
+    with a moving obstacle (times per step) and with a static one (and action limits for MPPI)."""
+    calls = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: calls.append((fn, kw)) or fn)
+    moving = lambda: CircleObstacles([[2.2, 2.0]], [0.5], velocities=[[-0.5, 0.0]])  # noqa: E731
+    # (MPPI-CBF without limits: their rows send its solves to the interior point, which compile_capacity=0 leaves out)
+    limits = {"u_min": [-1.0, -1.0], "u_max": [2.2, 1.0]} if cls is MPPI else {}
+    for barrier, limits in ((moving, {}), (lambda: CircleObstacles([[2.2, 2.0]], [0.5]), limits)):
+        calls.clear()
+        runs = [_make(cls, K=8, T=3, barrier=barrier(), seed=2, u_init=[2.0, 0.0], compile=c, **limits).double()
+                for c in (False, True)]  # fmt: skip
+        for t in (0.4, 0.45):
+            out = [ctrl(NEAR.double(), t=t) for ctrl in runs]
+            torch.testing.assert_close(out[1], out[0], rtol=1e-9, atol=1e-12)
+            torch.testing.assert_close(runs[1].last.costs, runs[0].last.costs, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(runs[1].last.perturbations, runs[0].last.perturbations, rtol=1e-9, atol=1e-12)
+            assert runs[0].last.status.dtype == runs[1].last.status.dtype == torch.int64
+        assert len(calls) == 1 and calls[0][0] == runs[1]._step and calls[0][1] == {"fullgraph": True, "dynamic": False}
+
+
+class _NearlyVoid(Barrier):
+    """Three rows on the single integrator (``L_g h = dh/dx``): ``h_0 = 3e-9 p_x + 5`` (``|L_g h| = 3e-9``, under
+    ``VOID_ROW_TOL (1 + |h|) = 6e-9``: void), ``h_1 = 6.5e-9 p_x + 5`` (over it: not void) and ``h_2 = p_y + 5``."""
+
+    num_constraints = 3
+
+    def forward(self, x, t=None):
+        return torch.stack((3e-9 * x[..., 0] + 5.0, 6.5e-9 * x[..., 0] + 5.0, x[..., 1] + 5.0), -1)
+
+
+def test_void_row_warning_names_exactly_the_rows_under_the_threshold():
+    """The void-row warning (relative degree > 1 at every predicted state) compares each row's own ``max |L_g h|``
+    with ``VOID_ROW_TOL (1 + |h|)``: here only row 0."""
+    from torch_mppi_cbf.controllers.base import VOID_ROW_TOL
+
+    assert VOID_ROW_TOL == 1e-9  # the thresholds of _NearlyVoid's rows
+    ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _NearlyVoid(), num_samples=8, horizon=3, seed=0).double()
+    with pytest.warns(RuntimeWarning, match=r"barrier row\(s\) \[0\] have L_g h = 0"):
+        ctrl(torch.tensor([0.1, 0.2], dtype=D))
+
+
+def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_the_call_batch(monkeypatch):
+    """A state given as a list or an integer tensor is converted (the float state's action on the same seed), a bool
+    or a non-numeric one is refused; the first call's memory check is that of its own batch (E = 1 fits where the
+    available memory lies between the estimates of E = 1 and E = 2)."""
+    from torch_mppi_cbf.controllers import base
+
+    ref = _make(MPPI, K=8, T=3, seed=0)(torch.tensor([1.0, 0.0, 0.0]))
+    for x in ([1.0, 0.0, 0.0], [1, 0, 0], torch.tensor([1, 0, 0]), torch.tensor([1, 0, 0], dtype=torch.int32)):
+        torch.testing.assert_close(_make(MPPI, K=8, T=3, seed=0)(x), ref, rtol=0, atol=0)
+    for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
+        with pytest.raises(ValueError, match=match):
+            _make(MPPI, K=8, T=3)(bad)
+    def meminfo():
+        with open("/proc/meminfo") as f:
+            return int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) * 1024
+
+    before = meminfo()
+    free = base.available_memory()  # the CPU's by default: MemAvailable of /proc/meminfo (Linux)
+    after = meminfo()
+    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
+    # without /proc/meminfo (not Linux): the free physical pages
+    import os
+
+    def no_meminfo(*args, **kwargs):
+        raise OSError("no /proc/meminfo")
+
+    pages = lambda: os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")  # noqa: E731
+    monkeypatch.setattr(base, "open", no_meminfo, raising=False)
+    before, free, after = pages(), base.available_memory("cpu"), pages()
+    monkeypatch.undo()
+    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
+    ctrl = _make(MPPI, K=8, T=3, seed=0)
+    one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
+    assert one < two
+    monkeypatch.setattr(base, "available_memory", lambda device="cpu": (one + two) // 2)
+    torch.testing.assert_close(ctrl(torch.tensor([1.0, 0.0, 0.0])), ref, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="with E=2 environment"):
+        _make(MPPI, K=8, T=3)(torch.zeros(2, 3))
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_update_law_where_the_perturbations_are_contiguous(cls):
+    """``T = 1`` or ``K = 1`` (the perturbations' layout is then contiguous), two environments:
+    ``U <- U + sum_k w_k du_k`` per environment with the recorded weights and perturbations, the weights
+    ``softmax(-(S - min S) / lambda)`` of the recorded costs."""
+    xs = torch.stack((NEAR, torch.tensor([0.5, 0.2, 0.4]))).double()
+    for K, T in ((8, 1), (1, 3)):
+        ctrl = _make(cls, K=K, T=T, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
+        ctrl(xs)
+        last = ctrl.last
+        assert last.perturbations.shape == (2, K, T, 2) and last.nominal.shape == (2, T, 2)
+        w = torch.softmax(-(last.costs - last.costs.amin(-1, keepdim=True)) / 0.5, -1)
+        torch.testing.assert_close(last.weights, w)
+        torch.testing.assert_close(last.nominal, ctrl.u_init + (w[..., None, None] * last.perturbations).sum(1))
+        assert float((last.nominal - ctrl.u_init).abs().max()) > 1e-3  # the update moved the nominal
+
+
+@pytest.mark.parametrize("cls", [MPPI, FilteredMPPI])
+def test_cost_accumulated_in_chunks_that_do_not_divide_the_horizon(monkeypatch, cls):
+    """The eager rollout adds the running cost per chunk of steps; with chunks of 2 steps over a horizon of 3 the
+    cost is still ``sum_t q(x_{t+1}, v_t) + penalty`` of the recorded rollout (``GoalCost`` and ``CollisionPenalty``
+    written out per step)."""
+    from torch_mppi_cbf.controllers import base
+    from torch_mppi_cbf.costs import CollisionPenalty
+
+    ctrl = _make(cls, K=8, T=3, seed=1, u_init=[2.0, 0.0], collision_penalty=50.0).double()
+    E, K, J, n, m = 1, 8, 1, 3, 2
+    monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", 2 * E * K * (J + n + m))  # chunks of 2 steps
+    ctrl(NEAR.double())
+    last = ctrl.last
+    v = ctrl.u_init + last.perturbations
+    goal, pen = GoalCost([4.0, 4.0]).double(), CollisionPenalty(ctrl.barrier, 50.0)
+    assert ctrl.num_barrier_rows == J
+    paid = sum(pen(last.states[:, t + 1]) for t in range(3))
+    ref = sum(goal(last.states[:, t + 1], v[:, t], ctrl.dynamics) for t in range(3)) + paid
+    torch.testing.assert_close(last.costs, ref, rtol=1e-12, atol=1e-9)
+    assert cls is FilteredMPPI or float(paid.max()) > 0  # MPPI's samples pay the penalty here
+
+
+def test_detach_nominal_false_keeps_the_graph_across_calls():
+    """``detach_nominal=False``: the nominal after a call carries the graph of the action w.r.t. ``alpha`` (default:
+    detached); ``detach_()`` cuts it."""
+    x = NEAR.double()
+    for detach in (True, False):
+        ctrl = _make(MPPICBF, K=8, T=3, seed=0, u_init=[2.0, 0.0], detach_nominal=detach).double()
+        ctrl(x)
+        assert ctrl.nominal.requires_grad is (not detach)
+    assert not ctrl.detach_().nominal.requires_grad
+
+
+def test_safe_fraction_of_a_moving_obstacle_at_the_predicted_times():
+    """``last.safe_fraction`` of a moving obstacle: the fraction of samples whose predicted states ``x_k``
+    (k = 1..T) all have ``h(x_k, t + k dt) >= 0``, with the call's time ``t`` and the model's ``dt`` recorded."""
+    obs = CircleObstacles([[2.6, 2.0]], [0.5], velocities=[[-8.0, 0.0]])
+    ctrl = _make(MPPI, K=16, T=4, barrier=obs, seed=0, u_init=[2.0, 0.0]).double()
+    ctrl(NEAR.double(), t=0.05)
+    last = ctrl.last
+    assert float(last.time) == 0.05 and last.dt == ctrl.dynamics.dt
+    times = 0.05 + ctrl.dynamics.dt * torch.arange(1, 5, dtype=D)
+    frac = (obs(last.states[:, 1:], times.expand(16, 4)).amin(-1) >= 0).all(-1).double().mean()
+    static = (obs(last.states[:, 1:], torch.full((16, 4), 0.05, dtype=D)).amin(-1) >= 0).all(-1).double().mean()
+    assert float(frac) != float(static)  # the obstacle's motion over the horizon matters here
+    torch.testing.assert_close(last.safe_fraction, frac)
+
+
+class _VoidFromTimeOne(Barrier):
+    """``h = a(t) p_x + 5`` on the single integrator, ``a(t) = 1`` before ``t = 1`` and ``3e-9`` from then on: the
+    row is void (``L_g h = a``) at every predicted state of a call from ``t = 1`` on, and only there."""
+
+    num_constraints = 1
+    time_varying = True
+
+    def forward(self, x, t=None):
+        t = torch.zeros((), dtype=x.dtype) if t is None else torch.as_tensor(t, dtype=x.dtype)
+        return (torch.where(t < 1.0, 1.0, 3e-9) * x[..., 0] + 5.0 + 0.0 * t).unsqueeze(-1)  # (0 t: dh/dt = 0 by autograd)
+
+
+@pytest.mark.parametrize("times, warns", [((0.0, 0.0, 5.0), True), ((0.0, 0.0, 0.0, 5.0), False)])
+def test_void_rows_are_looked_for_on_the_first_three_calls_at_their_times(times, warns):
+    """The void-row check runs on the first three calls only (then never: no host synchronisation), each at its
+    own predicted times: a row void from ``t = 1`` on warns on the third call at ``t = 5``, not on the fourth."""
+    import warnings
+
+    ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _VoidFromTimeOne(), num_samples=8, horizon=3, seed=0).double()
+    x = torch.tensor([0.1, 0.2], dtype=D)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for t in times:
+            ctrl(x, t)
+    void = [w for w in caught if "have L_g h = 0" in str(w.message)]
+    assert len(void) == int(warns)
