@@ -16,10 +16,11 @@ and the cluttered fields ``s0 .. s0 + N - 1`` (:func:`torch_mppi_cbf.experiments
 field ``i`` with seed ``i``. **Controllers** (:data:`CONFIGS`, K = 100, T = 20, noise std 0.5 per channel):
 MPPI with the indicator penalty (clamping its samples and action to the limits), the CBF shield and
 MPPI-CBF, both with ``condition="hocbf"`` (alpha = alpha2 = 5) and the limits as rows of their program.
-``--variant NAME:key=value,...`` adds a configuration (e.g. other gains). The program's limit rows make
-MPPI-CBF's solves go to the interior point at nearly every horizon step (two or more active non-parallel
-rows), too slow for the full table on 2 cores: the full run has MPPI-CBF with the limits as the plant's
-saturation only (``mppi-cbf``), and ``--controllers ...,mppi-cbf-rows`` adds the limit-row configuration.
+``--variant NAME:key=value,...`` adds a configuration (e.g. other gains). With the limits as rows of its
+program, MPPI-CBF's programs where a CBF row binds together with a limit go to the native solver's interior
+point near obstacles (those where only limits bind have a closed form), too slow for the full table on 2
+cores: the full run has MPPI-CBF with the limits as the plant's saturation only (``mppi-cbf``), and
+``--controllers ...,mppi-cbf-rows`` adds the limit-row configuration (docs/models.md).
 
 **Episodes** stop at the goal, the first collision, a deadlock (less than 0.25 m of progress over 40
 steps) or the step limit; the N episodes of a configuration and scene kind run as the environments of

@@ -42,7 +42,11 @@ def main(argv=None) -> None:
     p.add_argument("--controller", default="mppi-cbf", choices=("mppi", "shield", "mppi-cbf"))
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    torch.set_grad_enabled(False)
+    with torch.no_grad():  # evaluation (a context: main() called from a test must not change the grad mode)
+        run(a)
+
+
+def run(a: argparse.Namespace) -> None:
     lim = dict(dynamics=a.model, u_min=(-LIMIT, -LIMIT), u_max=(LIMIT, LIMIT))
     name, _, seed = a.scene.partition(":")
     scene = Scene(name, seed=int(seed or 0), **lim) if name == "field" else Scene(name, **lim)

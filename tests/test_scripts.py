@@ -66,7 +66,10 @@ def test_tune_alpha_tiny(capsys):
 def test_step_times_prints_each_step_and_the_stage_shares(capsys):
     """``scripts/step_times.py``: one line per control step with its time and the shares of the step's programs
     per stage of the native solver (summing to 100%), and the mean of the step times."""
+    import torch
+
     _load("step_times.py")["main"](["--envs", "2", "--steps", "3", "--samples", "8", "--horizon", "3"])
+    assert torch.is_grad_enabled()  # the script's no_grad is a context, not a global change
     out = capsys.readouterr().out
     lines = re.findall(r"^(\d+) \| (\d+) \| (.*)$", out, flags=re.M)
     assert [int(k) for k, _, _ in lines] == [0, 1, 2]
