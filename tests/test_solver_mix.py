@@ -21,7 +21,7 @@ import warnings
 import pytest
 import torch
 
-from instance_suite import Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
+from instance_suite import DATA, Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
 from reference import reference_solve
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution, screen_rows
@@ -275,3 +275,33 @@ def test_bench_solver_mix_smoke(capsys):
     for r in rows:
         assert abs(sum(float(v) for v in r[4:]) - 100.0) < 0.5
     assert "with two or more active rows" in out
+
+
+def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
+    """The interior point's early exit for converged instances whose merit has stalled (less than halved since
+    the last check) returns the same points and flags as the full iteration budget (1e-9). The instances
+    (``tests/data/ipm_stall.pt``: four gaussian programs of the double integrator with limit rows on ``narrow``,
+    ``m = 2``, ``J = 7``) are ones that never reach the strict tolerances: without the stall exit they run to
+    the iteration limit, with it they stop earlier (counted)."""
+    import torch_mppi_cbf.backends.native_ipm as ipm
+
+    data = torch.load(DATA / "ipm_stall.pt")
+    args = tuple(data[k] for k in ("A", "b", "mu0", "P0", "c"))
+    solver = NativeSafeDistribution(2, 7, form="gaussian", slack_penalty=RHO)
+    iterations = []
+    scaling = ipm.Cones.nt_scaling
+
+    def counted(self, *a):
+        iterations[-1] += 1
+        return scaling(self, *a)
+
+    monkeypatch.setattr(ipm.Cones, "nt_scaling", counted)
+    out = []
+    for check in (4, 0):  # early exit, then the full budget
+        iterations.append(0)
+        with torch.no_grad():
+            out.append(solver._ipm_full(*args, check_every=check))
+    assert iterations[1] == 40 and iterations[0] < 40, iterations
+    for x, y in zip(out[0][:3], out[1][:3]):
+        torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+    assert bool((out[0][3] == out[1][3]).all()) and bool(out[1][3].all())
