@@ -268,8 +268,10 @@ class NativeSafeDistribution(nn.Module):
 
     def _rank_one(self, A, b, mu0, P0, c, with_cost=False, prefer=None, rows=None):
         feas_tol, par_tol = self._tols(A.dtype)
-        # a further pass (prefer given) takes more rows (default twice), those an earlier point violated first
-        K = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows) if rows is None else rows
+        # a further pass (prefer given) takes more rows (``rows``; default twice), those an earlier point violated first
+        if rows is None:
+            rows = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows)
+        K = rows
         kw = dict(form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=K, with_cost=with_cost)
         # the candidates take O(K^3) memory per instance: passes with many rows run in chunks of at most
         # ~2^24 candidate entries (the instances they serve are few: those the earlier passes left)

@@ -216,7 +216,7 @@ def axis_candidates(
     y = Yr.gather(-1, lr).squeeze(-1).squeeze(-1)  # (B, m)
     r = r.squeeze(-1)
 
-    mean = mu0 + (y - y0)
+    mean = y  # the mean moves only along the axes: y_k is its coordinate k
     with torch.no_grad():
         shrink_ok = r0 > torch.finfo(f64).tiny ** 0.5
     f = _safe_div(r, r0, shrink_ok, 1.0)  # row k of P scaled by r_k / r_0k
