@@ -297,6 +297,55 @@ def axis_instances(
     return Batch(A.to(dtype), b.to(dtype), mu0.to(dtype), P0.to(dtype), c.to(dtype), family="axis")
 
 
+def limit_instances(
+    B: int,
+    n_cbf: int,
+    *,
+    seed: int = 0,
+    u_max: float = 2.0,
+    on_limit: float = 0.25,
+    form: str = "gaussian",
+    dtype: torch.dtype = torch.float64,
+) -> Batch:
+    """Programs of a robot with action limits near obstacles (``m = 2``), as MPPI-CBF with limit rows
+    meets them: ``n_cbf`` CBF rows off the axes and the four limit rows on the perturbation ``d``.
+
+    Limits ``|u_k + d_k| <= u_max`` of a nominal ``u`` in ``[-u_max, u_max]^2`` give the rows ``-e_k d >= u_k -
+    u_max`` and ``e_k d >= -u_max - u_k``; a share ``on_limit`` of the instances has one channel of the
+    nominal exactly on a limit (a saturated nominal: no margin at the mean, the scale must collapse along
+    that axis). The sampling mean is ``mu0 = 0``, the scale ``P0 = sigma I`` plus a small random part
+    (``sigma`` in ``[0.3, 1]``). CBF rows have norm ``0.5..3.5``; row 0, and row 1 with probability 0.6,
+    is violated at ``(0, P0)`` with a positive margin at the mean (``e0 = a^T mu0 - b`` a share ``0.05..0.9``
+    of ``c ||P0^T a||``: near an obstacle, not inside it), the others hold by ``0.1..5``.
+
+    Returns:
+        :class:`Batch` with ``family="limits"``, rows ordered CBF rows first, then ``+e_0, -e_0, +e_1, -e_1``.
+    """
+    g, U = _seeded(seed)
+    f64 = torch.float64
+    ang = U(B, n_cbf, lo=0.0, hi=2 * torch.pi)
+    Ac = U(B, n_cbf, lo=0.5, hi=3.5)[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
+    sigma = U(B, lo=0.3, hi=1.0)
+    P0 = sigma[:, None, None] * torch.eye(2, dtype=f64) + 0.1 * sigma[:, None, None] * torch.randn(B, 2, 2, generator=g, dtype=f64)
+    c = U(B, lo=1.5, hi=3.0)
+    r0 = (Ac @ P0).norm(dim=-1)
+    spread_ = c[:, None] * (r0.square() if form == "paper" else r0)
+    press = torch.rand(B, n_cbf, generator=g) < 0.6
+    press[:, 0] = True
+    e0 = torch.where(press, U(B, n_cbf, lo=0.05, hi=0.9) * spread_, spread_ + U(B, n_cbf, lo=0.1, hi=5.0))
+    bc = -e0  # mu0 = 0
+    u = U(B, 2, lo=-u_max, hi=u_max)
+    sat = U(B) < on_limit
+    k = torch.randint(0, 2, (B,), generator=g)
+    side = torch.where(torch.rand(B, generator=g) < 0.5, -1.0, 1.0).to(f64)
+    u = torch.where(sat[:, None] & (torch.arange(2)[None] == k[:, None]), side[:, None] * u_max, u)
+    eye = torch.eye(2, dtype=f64)
+    Al = torch.stack([eye[0], -eye[0], eye[1], -eye[1]]).expand(B, 4, 2)
+    bl = torch.stack([-u_max - u[:, 0], u[:, 0] - u_max, -u_max - u[:, 1], u[:, 1] - u_max], -1)
+    A, b = torch.cat([Ac, Al], 1), torch.cat([bc, bl], 1)
+    return Batch(A.to(dtype), b.to(dtype), torch.zeros(B, 2, dtype=dtype), P0.to(dtype), c.to(dtype), family="limits")
+
+
 def suite(form: str, dtype: torch.dtype = torch.float64) -> list[Batch]:
     """The fixed test suite for ``form``: 2,200 instances in 8 batches of fixed ``(m, J)``.
 

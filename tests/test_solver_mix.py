@@ -184,7 +184,8 @@ def test_screening_never_changes_the_solution(form):
     """Rows screened out before the interior point (``screen_rows``: the margin at ``(mu0, P0)`` exceeds what
     any point cheaper than a feasible one can lose) leave the solution unchanged (1e-9 against the same
     solver without screening), and screening does drop rows here."""
-    batch = random_instances(80, 8, 3, seed=81, violated=(2, 3), form=form)
+    # (200 instances: about half of them reach the interior point, the scale-only stage certifies a third)
+    batch = random_instances(200, 8, 3, seed=81, violated=(2, 3), form=form)
     on = NativeSafeDistribution(3, 8, form=form, screen=True)
     off = NativeSafeDistribution(3, 8, form=form, screen=False)
     need = on.stage_of(*batch.args) == on.STAGES.index("interior point")
@@ -198,7 +199,7 @@ def test_screening_never_changes_the_solution(form):
     cost = (nat[0] - sub.mu0).abs().sum(-1) + (nat[1] - sub.P0).flatten(1).norm(dim=-1) + RHO * nat[2].sum(-1)
     bound = cost * (1 + 1e-9)  # the optimum itself is a feasible point
     scr = screen_rows(*sub.args, bound, form=form)
-    assert int(scr.sum()) >= 10  # about 5% of the rows of these instances
+    assert int(scr.sum()) >= 10  # about 1.5 % of the rows of these instances
     # and no screened row is active at the optimum
     resid = (sub.A @ nat[0][..., None]).squeeze(-1) - sub.b + nat[2] - spread(sub.A, nat[1], sub.c, form)
     assert bool((resid[scr] > 0).all())

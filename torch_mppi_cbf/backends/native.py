@@ -23,7 +23,13 @@ converged interior point), and an instance goes on to the next stage only if it 
 3. **Axis-aligned rows** (:mod:`.native_axis`, gaussian form, ``m = 2``): the program over the rows that
    lie on a coordinate axis (action limits, the unicycle's rows), any number of them active, in closed
    form; certified where it satisfies the other rows. Covers two saturated channels at once.
-4. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
+4. **Scale only** (:mod:`.native_scale`, any ``m``, both forms): the optimum where the mean stays and no
+   slack is used, only the scale shrinks, found by projected Newton steps on the ``J`` multipliers of the
+   squared rows (``P = (I + A^T diag(kappa) A)^{-1} P0``), rows with no margin at the mean collapsing the
+   scale exactly; certified by the KKT conditions of the full program (the mean's and the slack's
+   multipliers within their bounds). Covers the programs of robots with limit rows near obstacles: a CBF
+   row off the axes binding with a limit or with another obstacle's row.
+5. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows.
@@ -65,6 +71,7 @@ from .native_axis import axis_candidates
 from .native_closed_form import closed_form_candidates
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
 from .native_rank_one import rank_one_candidates
+from .native_scale import scale_candidates
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
@@ -238,13 +245,14 @@ class NativeSafeDistribution(nn.Module):
         return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
 
     # ------------------------------------------------------------------------------------ stages
-    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "interior point")
+    SCALE_ITERS = 12  # Newton steps of the scale-only stage (measured: 8 certify every recorded program)
+    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "scale only", "interior point")
 
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
         :attr:`STAGES`; the further rank-one passes run only when ``J > max_rows``). For reports and tests."""
-        stage = torch.full((A.shape[0],), 4, dtype=torch.long, device=A.device)
+        stage = torch.full((A.shape[0],), len(self.STAGES) - 1, dtype=torch.long, device=A.device)
         r, found = self._rank_one(A, b, mu0, P0, c)
         stage[found] = 0
         rest = (~found).nonzero().squeeze(-1)
@@ -259,7 +267,11 @@ class NativeSafeDistribution(nn.Module):
             stage[rest[opt]] = 2
             rest = rest[~opt]
         if rest.numel() and self._use_axis(A):
-            stage[rest[self._axis(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 3
+            ax = self._axis(*(t[rest] for t in (A, b, mu0, P0, c))).found
+            stage[rest[ax]] = 3
+            rest = rest[~ax]
+        if rest.numel():
+            stage[rest[self._scale(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 4
         return stage
 
     def _tols(self, dtype):
@@ -300,6 +312,11 @@ class NativeSafeDistribution(nn.Module):
         return axis_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
                                max_rows=self.max_rows, adaptive=adaptive)
 
+    def _scale(self, A, b, mu0, P0, c, check_every: int = 4):
+        feas_tol, par_tol = self._tols(A.dtype)
+        return scale_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=feas_tol,
+                                par_tol=par_tol, iters=self.SCALE_ITERS, check_every=check_every)
+
     def _compact(self, A, b, mu0, P0, c):
         r, found = self._rank_one(A, b, mu0, P0, c)
         converged = torch.ones_like(found)
@@ -335,6 +352,14 @@ class NativeSafeDistribution(nn.Module):
             need = need[keep]
             sub = tuple(t[keep] for t in sub)
             pm, pP = ax.mean[keep], ax.scale[keep]
+        sc = self._scale(*sub)
+        mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), sc[:3]))
+        if bool(sc.found.all()):
+            return mean, scale, slack, converged
+        keep = ~sc.found
+        need = need[keep]
+        sub = tuple(t[keep] for t in sub)
+        pm, pP = pm[keep], pP[keep]
         rows = None
         if self.screen:
             with torch.no_grad():
@@ -373,19 +398,22 @@ class NativeSafeDistribution(nn.Module):
             ax = self._axis(A, b, mu0, P0, c, adaptive=False)  # fixed shapes: no host synchronisation
             with torch.no_grad():
                 use_axis = ~closed & (ax.found | (ax.cost < cost))
+                cost = torch.where(use_axis, ax.cost, cost)
             mean, scale, slack = _pick(use_axis, ax[:3], (mean, scale, slack))
             closed = closed | ax.found
         need = ~closed
         if not bounded:
-            # the interior point on every instance; the data of the instances it does not serve are
-            # detached, so that a degenerate one (say, a zero row with b = 0) cannot send a non-finite
-            # derivative through the unselected branch
+            # the scale-only stage (fixed iterations) and the interior point on every instance; the data
+            # of the instances they do not serve are detached, so that a degenerate one (say, a zero row
+            # with b = 0) cannot send a non-finite derivative through the unselected branch
             data = [_detach_where(~need, t) for t in (A, b, mu0, P0, c)]
+            sc = self._scale(*data, check_every=0)
             mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
             rk = routed & ~gok  # no implicit derivative there: keep the rank-one point (see _compact)
             mi, Pi, si = _pick(rk, (r.mean, r.scale, r.slack), (mi, Pi, si))
+            mi, Pi, si = _pick(sc.found, sc[:3], (mi, Pi, si))
             mean, scale, slack = _pick(need, (mi, Pi, si), (mean, scale, slack))
-            return mean, scale, slack, closed | (need & (conv | rk))
+            return mean, scale, slack, closed | (need & (sc.found | conv | rk))
         F = min(self.capacity, B)
         if F == 0:  # closed forms only: the instances they leave keep the feasible closed-form point
             return mean, scale, slack, closed
@@ -399,6 +427,9 @@ class NativeSafeDistribution(nn.Module):
             r2, found2 = self._rank_one(*data, prefer=r.slack.index_select(0, idx) > 0)
             cur = _pick(found2, r2[:3], cur)
             done = found2
+        sc = self._scale(*data, check_every=0)  # the scale-only stage on the buffer, fixed iterations
+        cur = _pick(sc.found & ~done, sc[:3], cur)
+        done = done | sc.found
         mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
         rk = routed.index_select(0, idx) & ~gok  # no implicit derivative there: keep the rank-one point
         mi, Pi, si = _pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))

@@ -1,0 +1,165 @@
+"""The native solver's scale-only stage (``backends/native_scale.py``): rows off the axes binding together.
+
+References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
+point of the same solver, central finite differences (``gradcheck``). Each case is checked to be what it
+claims: the instances end in the scale stage (``stage_of``), have two or more active rows that are not
+parallel, have a nominal on its limit (the collapse), or need the mean to move (refused).
+"""
+
+from __future__ import annotations
+
+import collections
+import warnings
+
+import pytest
+import torch
+from instance_suite import Batch, limit_instances, random_instances, spread
+from reference import reference_solve
+
+from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.backends.native import NativeSafeDistribution
+from torch_mppi_cbf.backends.native_scale import scale_candidates
+
+RHO = 1e4
+SCALE = NativeSafeDistribution.STAGES.index("scale only")
+IPM = NativeSafeDistribution.STAGES.index("interior point")
+F64 = torch.float64
+
+
+def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
+    return Batch(*(t[idx] for t in batch.args), family=batch.family)
+
+
+def _active(batch: Batch, mean, scale, slack, form: str) -> torch.Tensor:
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
+    return resid <= 1e-7 * (1.0 + batch.b.abs())
+
+
+def _not_parallel(batch: Batch, act: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` two active rows that are not on one line."""
+    u = batch.A / batch.A.norm(dim=-1, keepdim=True)
+    cos = (u @ u.mT).abs()
+    pair = act.unsqueeze(-1) & act.unsqueeze(-2) & (cos < 1.0 - 1e-6)
+    return pair.flatten(1).any(-1)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_scale_stage_ends_limit_programs_and_matches_cvxpy(form):
+    """Programs of a robot with limits near obstacles (two CBF rows and four limit rows): most end in the
+    scale stage (before it they went to the interior point), with two or more active rows that are not
+    parallel and, for a saturated nominal, a collapsed axis; there the solution equals the cvxpylayers
+    backend's (1e-6) and, on a few of each kind, the per-instance cvxpy solve (1e-6)."""
+    batch = limit_instances(120, 2, seed=7, form=form)
+    solver = NativeSafeDistribution(2, 6, form=form, slack_penalty=RHO)
+    stage = solver.stage_of(*batch.args)
+    assert int((stage == SCALE).sum()) >= 0.4 * len(batch), collections.Counter(stage.tolist())
+    sub = _sub(batch, (stage == SCALE).nonzero().squeeze(-1))
+    with torch.no_grad():
+        mean, scale, slack, ok = solver(*sub.args)
+    assert bool(ok.all())
+    torch.testing.assert_close(mean, sub.mu0, rtol=0, atol=0)  # the mean stays, no slack
+    assert float(slack.abs().max()) == 0.0
+    act = _active(sub, mean, scale, slack, form)
+    multi = _not_parallel(sub, act)
+    e0 = (sub.A @ sub.mu0[..., None]).squeeze(-1) - sub.b
+    collapsed = (e0[:, 2:] == 0).any(-1) & act[:, 2:].any(-1)
+    # (paper form: a row with no margin at the mean has no multiplier, c ||P^T a||^2 <= 0 has a vanishing
+    # gradient on its boundary, and the optimum moves the mean: the stage refuses those)
+    assert int(multi.sum()) >= 10, int(multi.sum())
+    assert int(collapsed.sum()) >= 3 if form == "gaussian" else int(collapsed.sum()) == 0, int(collapsed.sum())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = CvxpyLayersSafeDistribution(2, 6, form=form, norm="fro", slack_penalty=RHO)(*sub.args)
+    for x, y in zip((mean, scale, slack), ref[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+    for kind in (multi & ~collapsed, collapsed):
+        for i in kind.nonzero().squeeze(-1)[:2].tolist():
+            r = reference_solve(*(t[i].numpy() for t in sub.args[:4]), float(sub.c[i]), form)
+            assert int((r["dual"] > 1e-6).sum()) >= 2
+            for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
+                torch.testing.assert_close(x[i], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+
+
+def test_scale_stage_any_m_and_refusals():
+    """``m = 3`` random instances: the certified ones equal the interior point's solution (1e-8); the refused
+    ones are those where the mean moves or slack is used (the interior point's solution leaves the mean or
+    has slack on every refused instance it converges on), so a refusal is never a missed optimum here."""
+    batch = random_instances(120, 5, 3, seed=41, violated=(2, 3), form="gaussian")
+    solver = NativeSafeDistribution(3, 5, form="gaussian", slack_penalty=RHO)
+    with torch.no_grad():
+        sc = scale_candidates(*batch.args, form="gaussian", rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+    assert bool(conv.all())
+    found = sc.found
+    assert 10 <= int(found.sum()) <= len(batch) - 10, int(found.sum())
+    torch.testing.assert_close(sc.scale[found], iP[found], rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(sc.mean[found], im[found], rtol=0, atol=1e-9)
+    moved = ((im - batch.mu0).abs().amax(-1) > 1e-7) | (is_.amax(-1) > 1e-7)
+    assert bool(moved[~found].all())
+    # every returned point is feasible (slack where it is not certified) and costs at least the optimum
+    resid = (batch.A @ sc.mean[..., None]).squeeze(-1) - batch.b + sc.slack - spread(batch.A, sc.scale, batch.c, "gaussian")
+    assert float(resid.min()) >= -1e-9
+    opt = (im - batch.mu0).abs().sum(-1) + (iP - batch.P0).flatten(1).norm(dim=-1) + RHO * is_.sum(-1)
+    assert bool((sc.cost >= opt - 1e-8).all())
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_scale_stage_gradcheck(form):
+    """Finite differences (all five inputs) on an instance with two active rows off the axes and on one whose
+    nominal sits on a limit (the collapsed axis: a linear constraint on the scale; gaussian form only, the
+    paper form's optimum moves the mean there)."""
+    A = torch.tensor([[[1.3, -0.4], [0.3, 1.1], [0.0, -1.0]]], dtype=F64)
+    P0 = torch.tensor([[[0.6, 0.1], [-0.05, 0.5]]], dtype=F64)
+    mu0 = torch.zeros(1, 2, dtype=F64)
+    c = torch.tensor([2.0], dtype=F64)
+    r0 = (A @ P0).norm(dim=-1)
+    phi = r0.square() if form == "paper" else r0
+    for e0_limit in (3.0, 0.0) if form == "gaussian" else (3.0,):
+        e0 = torch.stack([0.4 * c * phi[:, 0], 0.5 * c * phi[:, 1], torch.full_like(c, e0_limit)], -1)
+        b = -e0
+        args = (A, b, mu0, P0, c)
+        with torch.no_grad():
+            r = scale_candidates(*args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+        assert bool(r.found.all())
+        act = _active(Batch(*args, family="limits"), r.mean, r.scale, r.slack, form)[0]
+        # two rows off the axes bind; with the axis collapsed the scale has one direction left, in which
+        # only the tighter CBF row binds (beside the limit)
+        assert act.tolist() == [True, True, False] if e0_limit else (bool(act[2]) and int(act[:2].sum()) == 1)
+
+        if e0_limit:
+            def f(A, b, mu0, P0, c):
+                out = scale_candidates(A, b, mu0, P0, c, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+                return out.mean, out.scale, out.slack
+
+            inp = [t.clone().requires_grad_(True) for t in args]
+        else:
+            # at e0 = 0 the solution is not differentiable in the limit row's margin (b_2, and mu0 through
+            # it): one side needs the mean to move. Every other input is checked.
+            def f(A, b01, P0, c, b=b):
+                b_ = torch.cat([b01, b[:, 2:]], -1)
+                out = scale_candidates(A, b_, mu0, P0, c, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+                return out.mean, out.scale, out.slack
+
+            inp = [t.clone().requires_grad_(True) for t in (A, b[:, :2], P0, c)]
+        assert torch.autograd.gradcheck(f, inp, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_scale_stage_float32_and_fixed_modes():
+    """float32 data: the stage computes in float64 and agrees with the float64 solve to float32 rounding; the
+    fixed-shape mode (``bounded``: the stage runs on its buffer before the interior point) certifies the
+    same instances and returns the same solution."""
+    batch = limit_instances(60, 2, seed=8)
+    compact = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
+    on = compact.stage_of(*batch.args) == SCALE
+    assert int(on.sum()) >= 20
+    with torch.no_grad():
+        ref = compact(*batch.args)
+        f32 = compact(*(t.float() for t in batch.args))
+        for fb in ("bounded",):
+            out = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO, fallback=fb, capacity=64)(*batch.args)
+            assert bool(out[3][on].all())
+            for x, y in zip(out[:3], ref[:3]):
+                torch.testing.assert_close(x[on], y[on], rtol=1e-9, atol=1e-9)
+    assert f32[0].dtype == torch.float32 and bool(f32[3].all())
+    for x, y in zip(f32[:3], ref[:3]):
+        torch.testing.assert_close(x[on].double(), y[on], rtol=1e-4, atol=1e-5)

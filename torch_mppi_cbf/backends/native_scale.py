@@ -1,0 +1,279 @@
+r"""The safe-distribution program when only the scale moves: a dual Newton method, any ``m``, both forms.
+
+Near an obstacle, a robot with action limits meets programs where two or three rows that are not
+parallel (a CBF row off the axes and a limit, or two obstacles' rows) bind together: none of the closed
+forms of :mod:`.native_rank_one`, :mod:`.native_closed_form` and :mod:`.native_axis` covers them. Measured
+on the programs of MPPI-CBF rollouts of the double integrator and the dynamic unicycle with limit rows
+(``scripts/step_times.py``), at their optimum the mean stays at ``mu0`` and no slack is used: only the
+scale shrinks. This stage solves that case exactly, and certifies it.
+
+**The scale-only program.** With ``mu = mu0`` and ``s = 0``, the program is the projection of ``P0`` onto
+``{P : ||P^T a_j|| <= r_j}`` with ``r_j = e_j / c`` (gaussian) or ``r_j^2 = e_j / c`` (paper), ``e_j =
+a_j^T mu0 - b_j >= 0`` the margin at the mean. Squaring objective and constraints keeps the minimiser:
+
+.. math::
+
+    \min_P\ \tfrac12 \|P - P_0\|_F^2 \quad\text{s.t.}\quad \tfrac12 \|P^\top a_j\|^2 \le \tfrac12 t_j ,
+    \qquad t_j = r_j^2 .
+
+For multipliers ``kappa >= 0`` the Lagrangian's minimiser is ``P(kappa) = (I + K)^{-1} P0`` with ``K =
+A^T diag(kappa) A``, and the dual function is ``phi(kappa) = 1/2 tr(P0 P0^T) - 1/2 tr((I + K)^{-1} P0 P0^T)
+- 1/2 sum_j kappa_j t_j``, concave, with
+
+.. math::
+
+    \partial_j \phi = \tfrac12 (\|y_j\|^2 - t_j), \qquad
+    \partial_i \partial_j \phi = -(y_i^\top y_j)\,(a_i^\top (I + K)^{-1} a_j), \qquad y_j = P(\kappa)^\top a_j
+
+(the Hessian is minus a Hadamard product of two Gram matrices: negative semidefinite). It is maximised
+over ``kappa >= 0`` by projected Newton steps (Bertsekas 1982: rows at zero with a negative gradient stay
+there, Newton on the others), each with the best of a few step lengths along the projected arc (the
+zero step among them, so ``phi`` never decreases), from the single-row multipliers ``kappa_j = (||P0^T
+a_j|| / r_j - 1)_+ / ||a_j||^2`` (exact when one row binds). Newton converges quadratically once the
+active rows are found. ``J`` dual variables whatever ``m``: one ``(J, J)`` solve and one ``(m, m)``
+inverse per step.
+
+**Certificate.** The point ``(mu0, P(kappa), 0)`` is optimal for the full program if the KKT conditions
+hold with the multipliers of the unsquared rows. Stationarity in ``P`` of ``||P - P0||_F + sum_j lambda_j
+c phi(||P^T a_j||)`` with ``P - P0 = -K P = -sum_j kappa_j a_j y_j^T`` gives ``lambda_j = kappa_j ||y_j|| /
+(c ||P - P0||_F)`` (gaussian) or ``kappa_j / (2 c ||P - P0||_F)`` (paper). The mean stays iff ``0`` is in
+the subdifferential of ``||mu - mu0||_1 - lambda^T A mu`` at ``mu0``: ``||A^T lambda||_inf <= 1``; no slack
+iff ``lambda_j <= rho``. With every row satisfied and complementary (``kappa_j > 0`` only on active rows),
+the point is the global optimum (the program is convex), ``found``; elsewhere the returned point is made
+feasible by slack, not certified, and the next stage takes the instance. A row with ``e_j < 0`` (the mean
+must move or slack is needed) or a row that must collapse the scale (``r_j = 0``, ``kappa_j`` unbounded)
+is never certified here.
+
+**Derivatives.** At the returned ``kappa`` the active rows satisfy ``g_F(kappa; A, b, mu0, P0, c) = 0``.
+One more Newton step on them, with the data's autograd graph and the Hessian detached, has value ~0 and
+the implicit-function derivative as its derivative; ``P = (I + K)^{-1} P0`` is then differentiable in all
+five inputs, with respect to any change of ``A`` (not only those that keep a structure). Where the active
+set changes, the one-sided derivative of the active set found.
+
+Runs in float64 whatever the input dtype (as the interior point, which it spares: the targets ``t_j`` are
+squares); results are cast back.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["ScaleCandidate", "scale_candidates"]
+
+_STEPS = (1.0, 0.5, 0.25, 0.125, 1.0 / 32, 1.0 / 256, 0.0)  # step lengths tried along the projected arc
+
+
+class ScaleCandidate(NamedTuple):
+    """Output of :func:`scale_candidates`; every instance gets a finite, feasible point."""
+
+    mean: torch.Tensor
+    """``(B, m)``: ``mu0``."""
+    scale: torch.Tensor
+    """``(B, m, m)``."""
+    slack: torch.Tensor
+    """``(B, J)``: where not ``found``, the least slack that makes ``(mean, scale)`` feasible."""
+    found: torch.Tensor
+    """``(B,)`` bool: the point is certified optimal."""
+    cost: torch.Tensor
+    """``(B,)`` objective value of the returned point (detached)."""
+
+
+def _inverse(K: torch.Tensor) -> torch.Tensor:
+    """``(I + K)^{-1}`` for symmetric positive semidefinite ``K (..., m, m)`` (explicit for ``m = 2``: a
+    batched LAPACK call per matrix costs more than the formula on this CPU)."""
+    if K.shape[-1] == 2:
+        a, bb, d = 1.0 + K[..., 0, 0], K[..., 0, 1], 1.0 + K[..., 1, 1]
+        det = a * d - bb * bb  # >= 1
+        return torch.stack([torch.stack([d, -bb], -1), torch.stack([-bb, a], -1)], -2) / det[..., None, None]
+    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+    return torch.linalg.inv_ex(eye + K)[0]
+
+
+def _gram(A: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
+    """``K = A^T diag(kappa) A``, ``(..., m, m)`` for ``A (B, J, m)`` and ``kappa (B, ..., J)``."""
+    At = A.mT
+    while At.dim() < kappa.dim() + 1:
+        At = At.unsqueeze(1)
+    return (At * kappa.unsqueeze(-2)) @ At.mT
+
+
+def scale_candidates(
+    A: torch.Tensor,
+    b: torch.Tensor,
+    mu0: torch.Tensor,
+    P0: torch.Tensor,
+    c: torch.Tensor,
+    *,
+    form: str,
+    rho: float,
+    feas_tol: float,
+    par_tol: float,
+    iters: int = 30,
+    check_every: int = 0,
+) -> ScaleCandidate:
+    """The scale-only optimum of every instance (module docstring) and whether it is certified.
+
+    Args:
+        A: ``(B, J, m)``.
+        b: ``(B, J)``.
+        mu0: ``(B, m)``.
+        P0: ``(B, m, m)``.
+        c: ``(B,)``, positive.
+        form: ``"gaussian"`` or ``"paper"``.
+        rho: slack penalty.
+        feas_tol: relative feasibility tolerance of the certificate.
+        par_tol: rows with ``|cos| >= 1 - par_tol`` lie on one line.
+        iters: Newton steps (at most).
+        check_every: ``k > 0``: stop when every instance is certified, tested every ``k`` steps (a host
+            synchronisation each); ``0``: always ``iters`` steps, no synchronisation.
+
+    Returns:
+        :class:`ScaleCandidate` in the dtype of ``A``.
+    """
+    dtype = A.dtype
+    f64 = torch.float64
+    A, b, mu0, P0, c = (t.to(f64) for t in (A, b, mu0, P0, c))
+    B, J, m = A.shape
+    tiny = torch.finfo(f64).tiny
+    paper = form == "paper"
+    Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)
+    e0 = Amu0 - b  # (B, J) margin at the mean
+    with torch.no_grad():
+        live = A.abs().amax(-1) > 0
+        # rows with no margin at the mean (a nominal on its limit): the scale collapses along them
+        ztol = feas_tol * (1.0 + b.abs() + Amu0.abs())
+        Z = live & (e0.abs() <= ztol)
+        newton_rows = live & ~Z
+    # the collapse is the linear constraint a_j^T P = 0: project onto it (Pi = I - A_Z^+ A_Z) and solve
+    # the rest in the projected data (a_k^T Pi, Pi P0), module docstring
+    AZ = A * Z.unsqueeze(-1)
+    GZ = AZ.mT @ AZ  # (B, m, m): sum over Z of a_j a_j^T
+    with torch.no_grad():
+        ev, U = torch.linalg.eigh(GZ)
+        pos = ev > feas_tol * ev.abs().amax(-1, keepdim=True).clamp_min(tiny)
+        Gp = (U * torch.where(pos, 1.0 / torch.where(pos, ev, 1.0), 0.0).unsqueeze(-2)) @ U.mT  # pseudo-inverse
+        N = torch.eye(m, dtype=f64, device=A.device) - GZ @ Gp  # onto the null space of G_Z
+    # its derivative at constant rank, written around the detached value (eigh's own backward is not
+    # finite at repeated eigenvalues, e.g. G_Z = 0)
+    dG = GZ - GZ.detach()
+    GZp = Gp - Gp @ dG @ Gp + N @ dG @ Gp @ Gp + Gp @ Gp @ dG @ N
+    AZp = GZp @ AZ.mT  # (B, m, J) = A_Z^+
+    Pi = torch.eye(m, dtype=f64, device=A.device) - GZp @ GZ
+    Ap, Pp = A @ Pi, Pi @ P0
+    r_tgt = e0 / c[:, None]  # r_j (gaussian) or r_j^2 (paper)
+    t = torch.where(newton_rows, r_tgt.clamp_min(0.0) if paper else r_tgt.clamp_min(0.0).square(), 0.0)
+    with torch.no_grad():
+        # ||P^T a|| <= r depends on the line of a only: of rows on one line (after the projection; the
+        # collapse makes every row of m = 2 parallel), only the tightest, r_j / ||a_j||, can bind; the
+        # others stay out of the Newton system (its Hessian would be singular)
+        an = Ap.norm(dim=-1)
+        newton_rows = newton_rows & (an > feas_tol * A.norm(dim=-1))
+        u = Ap / an.clamp_min(tiny).unsqueeze(-1)
+        same_line = (u @ u.mT).abs() >= 1.0 - par_tol
+        rhat = torch.where(newton_rows, t.sqrt() / an.clamp_min(tiny), torch.inf)
+        idx = torch.arange(J, device=A.device)
+        tighter = (rhat.unsqueeze(-1) < rhat.unsqueeze(-2)) | ((rhat.unsqueeze(-1) == rhat.unsqueeze(-2)) & (idx[:, None] < idx[None, :]))
+        dominated = (same_line & tighter & newton_rows.unsqueeze(-1)).any(-2)  # [i, j]: row i dominates row j
+        newton_rows = newton_rows & ~dominated
+    t = torch.where(newton_rows, t, 0.0)
+
+    def grad_hess(kappa, A, t, P0):
+        M = _inverse(_gram(A, kappa))
+        Y = A @ M @ P0  # (B, J, m): row j is y_j^T
+        g = 0.5 * (Y.square().sum(-1) - t)
+        H = -(Y @ Y.mT) * (A @ M @ A.mT)
+        return g, H
+
+    eye = torch.eye(J, dtype=f64, device=A.device)
+
+    def newton(g, H, free, reg=1e-12):
+        """``(-H_FF + reg max diag I)^{-1} g_F`` on the free rows ``F``, zero elsewhere; ``g (B, [k,] J)``."""
+        pair = free.unsqueeze(-1) & free.unsqueeze(-2)
+        Hn = torch.where(pair, -H, 0.0)
+        Hn = Hn + eye * (torch.where(free, 0.0, 1.0) + reg * Hn.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)).unsqueeze(-1)
+        if g.dim() == 3:
+            step = torch.linalg.solve_ex(Hn.unsqueeze(1), g.unsqueeze(-1))[0].squeeze(-1)
+        else:
+            step = torch.linalg.solve_ex(Hn, g.unsqueeze(-1))[0].squeeze(-1)
+        mask = free if g.dim() == 2 else free.unsqueeze(1)
+        return torch.where(mask, step, 0.0).nan_to_num(0.0, 0.0, 0.0)
+
+    with torch.no_grad():
+        Ad, Pd, td = Ap.detach(), Pp.detach(), t.detach()
+        S = Pd @ Pd.mT
+        r = td.sqrt()
+        kappa = torch.zeros_like(td)
+        steps = torch.tensor(_STEPS, dtype=f64, device=A.device)
+        for it in range(iters):
+            g, H = grad_hess(kappa, Ad, td, Pd)
+            free = newton_rows & ((kappa > 0) | (g > 0))
+            # Newton on r_j / ||y_j|| = 1 (linear in kappa for one row) and on g = 0, both along the arc
+            yn = (2.0 * g + td).clamp_min(0.0).sqrt()
+            w = torch.where(r > 0, yn.square() * (yn / r.clamp_min(tiny) - 1.0), g)
+            # (several rows free but not all binding make H nearly singular: a damped Newton step and a
+            # diagonal (Jacobi) step keep the ascent going until the free set is the binding one)
+            gf = torch.where(free, g, 0.0)
+            jacobi = gf / (-H.diagonal(dim1=-2, dim2=-1)).clamp_min(tiny)
+            d = torch.cat([newton(torch.stack([torch.where(free, w, 0.0), gf], 1), H, free), newton(gf, H, free, 1e-3).unsqueeze(1),
+                           jacobi.unsqueeze(1)], 1)  # (B, 4, J)  # fmt: skip
+            trial = (kappa[:, None, None] + steps[:, None] * d.unsqueeze(2)).flatten(1, 2).clamp_min(0.0)  # (B, 2T, J)
+            Mt = _inverse(_gram(Ad, trial))
+            phi = -0.5 * (Mt * S.unsqueeze(1)).sum((-1, -2)) - 0.5 * (trial * td.unsqueeze(1)).sum(-1)
+            phi = torch.where(torch.isfinite(phi), phi, -torch.inf)
+            best = phi.max(1, keepdim=True).indices  # ties: the longest step
+            kappa = trial.gather(1, best.unsqueeze(-1).expand(B, 1, J)).squeeze(1)
+            if check_every and (it + 1) % check_every == 0:
+                P = _inverse(_gram(Ad, kappa)) @ Pd
+                if bool(_certify(kappa, P, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol)[0].all()):
+                    break
+        g, H = grad_hess(kappa, Ad, td, Pd)
+        free = newton_rows & (kappa > 0)
+
+    # one Newton step with the data's graph: value ~kappa, derivative the implicit one (module docstring)
+    g_graph = grad_hess(kappa, Ap, t, Pp)[0] if torch.is_grad_enabled() else g
+    kappa = (kappa + newton(torch.where(free, g_graph, 0.0), H, free)).clamp_min(0.0)
+    scale = _inverse(_gram(Ap, kappa)) @ Pp
+    mean = mu0
+    with torch.no_grad():
+        found = _certify(kappa, scale, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol)[0]
+    # zero rows decouple (slack max(0, b_j), written in a_j as the other stages do); elsewhere the slack
+    # that makes an uncertified point feasible
+    Amean = (A @ mean.unsqueeze(-1)).squeeze(-1)
+    wsq = (A @ scale).square().sum(-1)
+    spread = c[:, None] * (wsq if paper else wsq.clamp_min(tiny).sqrt())
+    slack = torch.where(~live, (b - Amean).clamp_min(0.0), torch.where(found.unsqueeze(-1), 0.0, (b + spread - Amean).clamp_min(0.0)))
+    with torch.no_grad():
+        cost = (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
+    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+
+
+@torch.no_grad()
+def _certify(kappa, scale, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol):
+    """``(B,)`` the KKT certificate of ``(mu0, scale, 0)`` (module docstring) and the ``(B, J)`` margins."""
+    Y = A @ scale
+    rn = Y.norm(dim=-1)
+    spread = c[:, None] * (rn.square() if paper else rn)
+    margin = e0 - spread
+    tol = feas_tol * (1.0 + b.abs() + Amu0.abs() + spread)
+    D = scale - P0
+    nD = D.flatten(1).norm(dim=-1).clamp_min(torch.finfo(A.dtype).tiny)[:, None]
+    cc = c[:, None]
+    lam = kappa / (2.0 * cc * nD) if paper else kappa * rn / (cc * nD)
+    # the collapsed rows' multipliers: the least lambda_j with lambda_j c w_j = v_j, ||w_j|| <= 1, where
+    # sum_Z a_j v_j^T = -(D / ||D|| + sum_k lambda_k grad_P of row k) (stationarity in P at the vertex)
+    c3 = c[:, None, None]
+    dk = (2.0 * c3 * Y) if paper else c3 * Y / rn.clamp_min(torch.finfo(A.dtype).tiny).unsqueeze(-1)
+    R = D / nD.unsqueeze(-1) + A.mT @ (lam.unsqueeze(-1) * dk)  # (B, m, m)
+    V = -(AZp.mT @ R)  # (B, J, m), zero outside Z
+    lam = torch.where(Z, V.norm(dim=-1) / cc, lam)
+    # paper form: c ||y||^2 <= 0 has no multiplier (its gradient vanishes on it; the optimum moves the mean)
+    collapse_ok = ~(Z.any(-1)) if paper else torch.ones_like(Z[:, 0])
+    feasible = ((margin + tol >= 0) | ~live).all(-1)
+    complementary = ((lam == 0) | (margin <= tol)).all(-1)
+    stationary = (R + A.mT @ V).flatten(1).abs().amax(-1) <= 1e-7
+    mean_stays = (A.mT @ lam.unsqueeze(-1)).squeeze(-1).abs().amax(-1) <= 1.0 + 1e-9
+    no_slack = (lam <= rho).all(-1)
+    finite = torch.isfinite(scale).flatten(1).all(-1) & torch.isfinite(lam).all(-1)
+    return feasible & complementary & stationary & mean_stays & no_slack & finite & collapse_ok, margin
