@@ -1,6 +1,6 @@
 """Benchmark: native vs cvxpylayers safe-distribution solver, ms per batch (the solver tables of BENCHMARKS.md).
 
-Two suites (``--suite``):
+Suites (``--suite``):
 
 * ``mix``: the problems the MPPI-CBF controller solves in cluttered fields
   (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``: J = 3 and J = 20, B = 1000,
@@ -12,6 +12,9 @@ Two suites (``--suite``):
   on the coordinate axes, two of them violated on different axes, 20% of the instances with a contradicting
   pair, and one row off the axes that holds at the nominal), J in ``--Js`` (default 4 and 8, the last row off
   the axes).
+* ``cbf-limits``: a robot with action limits near obstacles (``tests/instance_suite.py: limit_instances``: CBF
+  rows off the axes, some violated, and the four limit rows, a quarter of the nominals on a limit), J in
+  ``--Js`` (default 5 and 6: one and two CBF rows).
 
 Both backends are timed on the forward solve of the same batch (inputs not requiring grad), native as
 the median of several runs after a warm-up, cvxpylayers once (it converts to float64 whatever the input
@@ -50,7 +53,7 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from instance_suite import active_rows, axis_instances, classify, controller_mix, unicycle_instances  # noqa: E402
+from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, unicycle_instances  # noqa: E402
 
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
@@ -162,20 +165,36 @@ def _row_line(r) -> str:
     return f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {st} |"
 
 
-STAGE_HEAD = "| rank-one | rank-one, more rows | single row | axis-aligned | IPM |"
-STAGE_RULE = "|---" * 5 + "|"
+STAGE_HEAD = "| " + " | ".join(NativeSafeDistribution.STAGES) + " |"
+STAGE_RULE = "|---" * len(NativeSafeDistribution.STAGES) + "|"
 
 
 def _limit_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
     return axis_instances(B, J - 1, extra=1, seed=seed, dtype=dtype)
 
 
-def run_unicycle(args, argv, limits: bool = False) -> str:
+def _cbf_limit_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
+    return limit_instances(B, J - 4, seed=seed, dtype=dtype)
+
+
+SUITE_TEXT = {
+    "unicycle": "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
+                "(`tests/instance_suite.py: unicycle_instances`, m = 2). ",
+    "limits": "Instances: action limits on both channels, rows on the coordinate axes, two violated on different axes, "
+              "20% with a contradicting pair, the last row off the axes (`tests/instance_suite.py: axis_instances`, m = 2). ",
+    "cbf-limits": "Instances: a robot with action limits |u_k| <= 2 near obstacles, J - 4 CBF rows off the axes (row 0 "
+                  "violated at the nominal scale with a positive margin at the mean, row 1 with probability 0.6) and the "
+                  "four limit rows, a quarter of the nominals on a limit (`tests/instance_suite.py: limit_instances`, m = 2). ",
+}
+
+
+def run_unicycle(args, argv, suite: str = "unicycle") -> str:
     sizes = (100, 1000) if args.quick else (100, 1000, 10000)
     if args.sizes is not None:
         sizes = tuple(int(v) for v in args.sizes.split(","))
-    Js = tuple(int(v) for v in ("4,8" if limits and args.Js == "1,3,8" else args.Js).split(","))
-    make = _limit_instances if limits else unicycle_instances
+    default_Js = {"unicycle": "1,3,8", "limits": "4,8", "cbf-limits": "5,6"}[suite]
+    Js = tuple(int(v) for v in (default_Js if args.Js == "1,3,8" else args.Js).split(","))
+    make = {"unicycle": unicycle_instances, "limits": _limit_instances, "cbf-limits": _cbf_limit_instances}[suite]
     repeats = 3 if args.quick else 7
     rows = []
     for dtype in (torch.float32, torch.float64):
@@ -196,11 +215,7 @@ def run_unicycle(args, argv, limits: bool = False) -> str:
         f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
         f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
         "faster and less exact).",
-        ("Instances: action limits on both channels, rows on the coordinate axes, two violated on different axes, "
-         "20% with a contradicting pair, the last row off the axes (`tests/instance_suite.py: axis_instances`, m = 2). "
-         if limits else
-         "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
-         "(`tests/instance_suite.py: unicycle_instances`, m = 2). ")
+        SUITE_TEXT[suite]
         + "The stage columns are the shares of instances "
         "each stage of the native solver certifies.",
         "",
@@ -315,7 +330,7 @@ def run_compile(args, argv) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=("unicycle", "mix", "limits"), default="unicycle")
+    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
@@ -340,8 +355,8 @@ def main(argv: list[str] | None = None) -> None:
         table, suite = run_compile(args, argv), "compile"
     elif args.suite == "mix":
         table, suite = run_mix(args, argv), "mix"
-    elif args.suite == "limits":
-        table, suite = run_unicycle(args, argv, limits=True), "limits"
+    elif args.suite in ("limits", "cbf-limits"):
+        table, suite = run_unicycle(args, argv, suite=args.suite), args.suite
     else:
         table, suite = run_unicycle(args, argv), "unicycle"
     print()
