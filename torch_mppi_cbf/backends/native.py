@@ -245,7 +245,7 @@ class NativeSafeDistribution(nn.Module):
         return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
 
     # ------------------------------------------------------------------------------------ stages
-    SCALE_ITERS = 12  # Newton steps of the scale-only stage (measured: 8 certify every recorded program)
+    SCALE_ITERS = 12  # Newton steps of the scale-only stage, at most
     STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "scale only", "interior point")
 
     @torch.no_grad()
@@ -326,7 +326,7 @@ class NativeSafeDistribution(nn.Module):
             ok = ~(live & (e0 < -feas_tol * (1.0 + b.abs() + Amu0.abs()))).any(-1)
         idx = ok.nonzero().squeeze(-1)
         data = tuple(t.index_select(0, idx) for t in (A, b, mu0, P0, c))
-        # a short first run (measured: 4 steps certify 97 % of what 12 do), the rest again with the full budget
+        # a short first run (most instances are certified within a few steps), the rest again with the full budget
         sc = scale_candidates(*data, check_every=0, **{**kw, "iters": check_every})
         if not bool(sc.found.all()):
             rest = (~sc.found).nonzero().squeeze(-1)

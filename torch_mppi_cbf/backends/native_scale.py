@@ -2,10 +2,10 @@ r"""The safe-distribution program when only the scale moves: a dual Newton metho
 
 Near an obstacle, a robot with action limits meets programs where two or three rows that are not
 parallel (a CBF row off the axes and a limit, or two obstacles' rows) bind together: none of the closed
-forms of :mod:`.native_rank_one`, :mod:`.native_closed_form` and :mod:`.native_axis` covers them. Measured
-on the programs of MPPI-CBF rollouts of the double integrator and the dynamic unicycle with limit rows
-(``scripts/step_times.py``), at their optimum the mean stays at ``mu0`` and no slack is used: only the
-scale shrinks. This stage solves that case exactly, and certifies it.
+forms of :mod:`.native_rank_one`, :mod:`.native_closed_form` and :mod:`.native_axis` covers them. In many of
+them (the share is what ``scripts/step_times.py`` reports for MPPI-CBF rollouts of the double integrator and
+the dynamic unicycle with limit rows) the optimum keeps the mean at ``mu0`` and uses no slack: only the scale
+shrinks. This stage solves that case exactly, and certifies it; where the mean must move it refuses.
 
 **The scale-only program.** With ``mu = mu0`` and ``s = 0``, the program is the projection of ``P0`` onto
 ``{P : ||P^T a_j|| <= r_j}`` with ``r_j = e_j / c`` (gaussian) or ``r_j^2 = e_j / c`` (paper), ``e_j =
@@ -26,23 +26,32 @@ A^T diag(kappa) A``, and the dual function is ``phi(kappa) = 1/2 tr(P0 P0^T) - 1
     \partial_i \partial_j \phi = -(y_i^\top y_j)\,(a_i^\top (I + K)^{-1} a_j), \qquad y_j = P(\kappa)^\top a_j
 
 (the Hessian is minus a Hadamard product of two Gram matrices: negative semidefinite). It is maximised
-over ``kappa >= 0`` by projected Newton steps (Bertsekas 1982: rows at zero with a negative gradient stay
-there, Newton on the others), each with the best of a few step lengths along the projected arc (the
-zero step among them, so ``phi`` never decreases), from the single-row multipliers ``kappa_j = (||P0^T
-a_j|| / r_j - 1)_+ / ||a_j||^2`` (exact when one row binds). Newton converges quadratically once the
-active rows are found. ``J`` dual variables whatever ``m``: one ``(J, J)`` solve and one ``(m, m)``
-inverse per step.
+over ``kappa >= 0`` from ``kappa = 0`` by projected Newton steps (Bertsekas 1982: rows at zero with a
+negative gradient stay there, Newton on the others): per step four directions, Newton on ``r_j / ||y_j|| = 1``
+(linear in ``kappa`` for one row, so one row is solved in one step), Newton on ``g = 0``, a damped Newton and
+a diagonal (Jacobi) step (several rows free but not all binding make the Hessian nearly singular), each with
+a few step lengths along the projected arc, the best ``phi`` kept (the zero step among them, so ``phi`` never
+decreases). Newton converges quadratically once the binding rows are found. ``J`` dual variables whatever
+``m``: ``(J, J)`` solves and ``(m, m)`` inverses per step (explicit for ``m = 2``).
+
+``||P^T a|| <= r`` depends on the line of ``a`` only, so of rows on one line only the tightest (least
+``r_j / ||a_j||``) enters the Newton system. A row with no margin at the mean (``e_j = 0``: a nominal on its
+limit) needs ``P^T a_j = 0``, a linear constraint: with ``Pi = I - A_Z^+ A_Z`` the projector onto the
+complement of those rows, the rest is the same program in the data ``(A Pi, Pi P0)`` (``||Pi X - P0||^2 =
+||Pi X - Pi P0||^2 + ||(I - Pi) P0||^2``).
 
 **Certificate.** The point ``(mu0, P(kappa), 0)`` is optimal for the full program if the KKT conditions
 hold with the multipliers of the unsquared rows. Stationarity in ``P`` of ``||P - P0||_F + sum_j lambda_j
 c phi(||P^T a_j||)`` with ``P - P0 = -K P = -sum_j kappa_j a_j y_j^T`` gives ``lambda_j = kappa_j ||y_j|| /
 (c ||P - P0||_F)`` (gaussian) or ``kappa_j / (2 c ||P - P0||_F)`` (paper). The mean stays iff ``0`` is in
 the subdifferential of ``||mu - mu0||_1 - lambda^T A mu`` at ``mu0``: ``||A^T lambda||_inf <= 1``; no slack
-iff ``lambda_j <= rho``. With every row satisfied and complementary (``kappa_j > 0`` only on active rows),
-the point is the global optimum (the program is convex), ``found``; elsewhere the returned point is made
-feasible by slack, not certified, and the next stage takes the instance. A row with ``e_j < 0`` (the mean
-must move or slack is needed) or a row that must collapse the scale (``r_j = 0``, ``kappa_j`` unbounded)
-is never certified here.
+iff ``lambda_j <= rho``. A collapsed row's multiplier is the least ``lambda_j`` with ``lambda_j c w_j = v_j``,
+``||w_j|| <= 1`` (the cone's vertex), where ``sum_Z a_j v_j^T`` balances the rest of the stationarity in ``P``
+(gaussian form; in the paper form ``c ||P^T a||^2 <= 0`` has no multiplier, its gradient vanishing there, and
+the optimum moves the mean: never certified). With every row satisfied and complementary (``kappa_j > 0``
+only on active rows), the point is the global optimum (the program is convex), ``found``; elsewhere the
+returned point is made feasible by slack, not certified, and the next stage takes the instance. A row with
+``e_j < 0`` (the mean must move or slack is needed) is never certified here.
 
 **Derivatives.** At the returned ``kappa`` the active rows satisfy ``g_F(kappa; A, b, mu0, P0, c) = 0``.
 One more Newton step on them, with the data's autograd graph and the Hessian detached, has value ~0 and
