@@ -151,7 +151,9 @@ def test_bounded_matches_compact(form):
     (the better closed-form point made feasible by slack); with a capacity of 0, all of them."""
     batch = _needs_ipm(form)
     compact = NativeSafeDistribution(3, 4, form=form)
-    need = compact.stage_of(*batch.args) == compact.STAGES.index("interior point")
+    # the instances the closed forms leave: the bounded buffer serves them with the scale-only stage and the
+    # interior point
+    need = compact.stage_of(*batch.args) >= compact.STAGES.index("scale only")
     assert int(need.sum()) >= 20
     out_c = compact(*batch.args)
     out_b = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=64)(*batch.args)
