@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torch_mppi_cbf.barriers import Barrier, CircleObstacles
+from torch_mppi_cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles, as_time
 from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
 
@@ -135,3 +135,129 @@ def test_goal_cost_zero_weights_one_environment_dtype_and_validation():
             GoalCost([1.0, 2.0], v_des=bad)
     with pytest.raises(ValueError, match="^weight: expected a finite float >= 0"):
         CollisionPenalty(CircleObstacles([[2.2, 2.0]], [0.5]), weight=math.inf)
+
+
+class _Wave(Barrier):
+    """An autograd-default barrier (no analytic overrides) with closed-form derivatives: ``v = 0.5``,
+    ``h_1 = (x_0 - v t)^2 + x_1^2 - 1``, ``h_2 = x_0 x_1 + t^2 x_0``; static (``t`` ignored) if ``moving`` is False."""
+
+    num_constraints = 2
+
+    def __init__(self, moving=True):
+        super().__init__()
+        self.time_varying = moving
+
+    def forward(self, x, t=None):
+        tt = as_time(t, x) if self.time_varying else x.new_zeros(())
+        return torch.stack(((x[..., 0] - 0.5 * tt) ** 2 + x[..., 1] ** 2 - 1, x[..., 0] * x[..., 1] + tt**2 * x[..., 0]), -1)
+
+
+def test_autograd_default_barrier_time_derivative_and_graphs_against_closed_forms():
+    """The base class's autograd ``partial_t``, ``jacobian`` and ``lie_derivatives`` against the closed forms
+    ``dh/dt = (-2 v (x_0 - v t), 2 t x_0)``, ``dh/dx``; the graph kept (to ``x`` and ``t``) only when asked."""
+    wave, dyn = _Wave(), _DriftUnicycle()
+    x = torch.tensor([[1.0, 0.5, 0.3], [0.2, -2.5, -1.0]], dtype=D)
+    t = 0.7
+    dt_ref = torch.stack((-1.0 * (x[:, 0] - 0.35), 2 * t * x[:, 0]), -1)
+    ht = wave.partial_t(x, t)
+    torch.testing.assert_close(ht, dt_ref, rtol=0, atol=1e-12)  # t in x's dtype (float64)
+    assert ht.dtype == D and not ht.requires_grad
+    torch.testing.assert_close(wave.partial_t(x), torch.stack((-1.0 * x[:, 0], 0 * x[:, 0]), -1))  # t = None: 0
+    dh_ref = torch.stack(
+        (torch.stack((2 * (x[:, 0] - 0.35), 2 * x[:, 1], 0 * x[:, 0]), -1), torch.stack((x[:, 1] + t * t, x[:, 0], 0 * x[:, 0]), -1)), -2
+    )
+    h, dh = wave.jacobian(x, t)
+    torch.testing.assert_close(dh, dh_ref)
+    assert not dh.requires_grad and not h.requires_grad
+    _, lfh, lgh = wave.lie_derivatives(x, dyn, t)
+    torch.testing.assert_close(lfh, (dh_ref @ dyn.f(x)[..., None])[..., 0] + dt_ref)
+    torch.testing.assert_close(lgh, dh_ref @ dyn.G(x))
+    # graphs: d/dx0 of sum_j dh_j/dt = -2 v + 2 t; d/dt of it = 2 v^2 + 2 x_0; d/dx of sum dh = (3, 3, 0)
+    xg = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(wave.partial_t(xg, t).sum(), xg)
+    torch.testing.assert_close(g[:, 0], torch.full((2,), -1.0 + 2 * t, dtype=D))
+    tg = torch.tensor(t, dtype=D, requires_grad=True)
+    (gt,) = torch.autograd.grad(wave.partial_t(x, tg).sum(), tg)
+    torch.testing.assert_close(gt, (0.5 + 2 * x[:, 0]).sum())
+    (gx,) = torch.autograd.grad(wave.jacobian(xg, t)[1].sum(), xg)
+    torch.testing.assert_close(gx, torch.tensor([[3.0, 3.0, 0.0]] * 2, dtype=D))
+    # a static barrier: dh/dt = 0 of shape (..., J), also for two batch dimensions
+    xs = torch.randn(2, 3, 3, dtype=D)
+    assert torch.equal(_Wave(moving=False).partial_t(xs, t), torch.zeros(2, 3, 2, dtype=D))
+    assert repr(_Wave()) == "_Wave(J=2, time-varying)" and repr(_Wave(moving=False)) == "_Wave(J=2)"
+
+
+def test_padded_moving_environment_batch_against_each_scene_alone():
+    """A per-environment batch (E = 2, N = 3; scene 1's middle row a padding row) of moving circles against each
+    scene built alone from its real rows: ``h``, ``dh/dx``, ``dh/dt``, the Lie derivatives and the high-order CBF
+    terms; a padding row is ``PAD_VALUE`` with zero derivatives; states ``(E, n)`` as well as ``(E, K, n)``."""
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    centers = torch.tensor([[[2.0, 1.0], [0.0, 3.0], [-1.0, -1.0]], [[1.0, -2.0], [9.0, 9.0], [3.0, 3.0]]], dtype=D)
+    radii = torch.tensor([[0.5, 0.7, 0.3], [0.4, 0.0, 0.6]], dtype=D)
+    vel = torch.tensor([[[0.3, 0.0], [0.0, -0.2], [0.1, 0.1]], [[-0.4, 0.2], [1.0, 1.0], [0.0, 0.5]]], dtype=D)
+    mask = torch.tensor([[True, True, True], [True, False, True]])
+    obs = CircleObstacles(centers, radii, velocities=vel, mask=mask).double()
+    assert obs.batch_shape == (2,) and obs.num_constraints == 3
+    x = torch.randn(2, 4, 4, generator=torch.Generator().manual_seed(1), dtype=D) * 2
+    t, dyn, gain = 0.6, DoubleIntegrator2D(), torch.tensor(1.5, dtype=D)
+    h, (_, dh), ht = obs(x, t), obs.jacobian(x, t), obs.partial_t(x, t)
+    lie, hocbf = obs.lie_derivatives(x, dyn, t), obs.hocbf_terms(x, dyn, t, gain)
+    lie3 = obs.lie_derivatives(x[..., :3], Unicycle(), t)  # a drift-free model: the drift term is the motion's alone
+    torch.testing.assert_close(obs(x[:, 0], t), h[:, 0])  # one state per environment, (E, n)
+    for e in range(2):
+        m = mask[e]
+        alone = CircleObstacles(centers[e, m], radii[e, m], velocities=vel[e, m]).double()
+        xe = x[e]
+        torch.testing.assert_close(h[e][:, m], alone(xe, t))
+        torch.testing.assert_close(dh[e][:, m], alone.jacobian(xe, t)[1])
+        torch.testing.assert_close(ht[e][:, m], alone.partial_t(xe, t))
+        for got, ref in zip(lie, alone.lie_derivatives(xe, dyn, t)):
+            torch.testing.assert_close(got[e][:, m], ref)
+        for got, ref in zip(lie3, alone.lie_derivatives(xe[..., :3], Unicycle(), t)):
+            torch.testing.assert_close(got[e][:, m], ref)
+        for got, ref in zip(hocbf, alone.hocbf_terms(xe, dyn, t, gain)):
+            torch.testing.assert_close(got[e][:, m], ref)
+    pad = ~mask[1]
+    for value in (h[1][:, pad], lie[0][1][:, pad], hocbf[0][1][:, pad], hocbf[1][1][:, pad]):
+        assert value.shape == (4, 1) and torch.all(value == PAD_VALUE)
+    for deriv in (dh, ht, lie[1], lie[2], lie3[1], lie3[2], hocbf[2], hocbf[3]):  # (E, K, J) or (E, K, J, n | m)
+        assert deriv.shape[:3] == (2, 4, 3) and deriv.dim() <= 4 and torch.all(deriv[1][:, pad] == 0)
+        assert deriv[1][:, ~pad].abs().amax() > 0 or deriv is lie[2]  # L_g h = 0 for the double integrator (G_p = 0)
+
+
+def test_circle_dtype_names_mask_and_union_against_its_parts():
+    """Parameters held in the default dtype; each bad argument named; a union's rows and derivatives are its
+    parts' stacked, and its validation (empty, not a Barrier, different environment batches)."""
+    obs = CircleObstacles(torch.tensor([[1.0, 2.0]], dtype=D), torch.tensor([0.5], dtype=D), velocities=torch.tensor([[0.1, 0.0]], dtype=D))
+    assert obs.centers.dtype == obs.radii.dtype == obs.velocities.dtype == torch.get_default_dtype()
+    good = dict(centers=[[1.0, 2.0]], radii=[0.5], velocities=[[0.0, 1.0]])
+    for name in good:
+        with pytest.raises(ValueError, match=f"^{name}: expected a tensor of numbers"):
+            CircleObstacles(**(good | {name: [["a", "b"]] if name != "radii" else ["a"]}))
+    with pytest.raises(ValueError, match=r"^centers: expected shape \(N, 2\)"):
+        CircleObstacles([[1.0, 2.0, 3.0]], [0.5])
+    for mask in ([1.0], [True, True]):
+        with pytest.raises(ValueError, match="^mask: expected a bool tensor of shape"):
+            CircleObstacles([[1.0, 2.0]], [0.5], mask=mask)
+    static = CircleObstacles([[0.0, 0.0], [1.0, 1.0]], [0.5, 0.5])
+    assert torch.equal(static.partial_t(torch.zeros(2, 3, 3), 0.5), torch.zeros(2, 3, 2))
+    moving = CircleObstacles([[[0.0, 0.0]], [[1.0, 1.0]]], [[0.5], [0.3]], velocities=[[[1.0, 0.0]], [[0.0, -1.0]]]).double()
+    fixed = CircleObstacles([[[2.0, 0.0], [0.0, 2.0]], [[-1.0, 0.0], [3.0, 1.0]]], [[0.5, 0.4], [0.3, 0.2]]).double()
+    union = BarrierUnion([moving, fixed])
+    assert (union.num_constraints, union.time_varying, union.batch_shape, union.position_only) == (3, True, (2,), True)
+    assert repr(union).startswith("BarrierUnion(\n  J=3, time-varying, batch_shape=(2,)")
+    x, t, dyn = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(2), dtype=D), 0.6, _DriftUnicycle()
+    assert torch.equal(union(x, t), torch.cat((moving(x, t), fixed(x, t)), -1))
+    for got, a, b, dim in zip(union.jacobian(x, t), moving.jacobian(x, t), fixed.jacobian(x, t), (-1, -2)):
+        assert torch.equal(got, torch.cat((a, b), dim))
+    assert torch.equal(union.partial_t(x, t), torch.cat((moving.partial_t(x, t), torch.zeros(2, 4, 2, dtype=D)), -1))
+    parts = zip(union.lie_derivatives(x, dyn, t), moving.lie_derivatives(x, dyn, t), fixed.lie_derivatives(x, dyn, t), (-1, -1, -2))
+    for got, a, b, dim in parts:
+        assert torch.equal(got, torch.cat((a, b), dim))
+    with pytest.raises(ValueError, match="^barriers: expected at least one Barrier, got none$"):
+        BarrierUnion([])
+    with pytest.raises(ValueError, match=r"^barriers\[1\]: expected a Barrier, got int$"):
+        BarrierUnion([moving, 3])
+    with pytest.raises(ValueError, match=r"^barriers: expected one batch_shape for all parts, got \[\(\), \(2,\)\]$"):
+        BarrierUnion([static, moving])

@@ -523,3 +523,44 @@ def test_cli_options_reach_the_controllers_and_metrics(tmp_path, monkeypatch, ca
     assert config["dynamics"] == expect["dynamics"] and len(config["scenario_spec"]["obstacles"]) == expect["obstacles"]
     assert config["gap"] == (0.3 if "--gap" in argv else None)
     assert [r["seed"] for r in metrics["records"]] == list(seeds) and all(r["steps"] == 1 for r in metrics["records"])
+
+
+def test_cli_parser_requires_its_options_and_scenario_options_build_the_scene(tmp_path, capsys):
+    """Each required option and the subcommand are usage errors when missing, ``--form``/``--backend`` take only
+    their choices; ``--gap``, ``--dynamics`` and ``--disturbance`` build the scene they name (against
+    :class:`Scenario` built directly), a file's limits kept under ``--dynamics`` of its own model."""
+    parser = cli.build_parser()
+    req = ["--scenario", "single", "--controller", "mppi", "--samples", "3", "--horizon", "2", "--seeds", "0:1", "--out", "o"]
+    for i in range(0, len(req), 2):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["run", *req[:i], *req[i + 2 :]])
+    for bad in ([], ["--form", "normal"], ["--backend", "qpth"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["run", *req, *bad] if bad else [])
+    ok = parser.parse_args(["run", *req, "--form", "gaussian", "--backend", "native"])
+    assert (ok.form, ok.backend, ok.alpha, ok.command) == ("gaussian", "native", None, "run")
+
+    def scene(*extra):
+        return cli._scenario(parser.parse_args(["run", *req[2:], *extra]))
+
+    assert scene("--scenario", "narrow", "--gap", "0.3") == Scenario.builtin("narrow", gap=0.3) != Scenario.builtin("narrow")
+    path = tmp_path / "limits.json"
+    _open_scenario(u_min=(-1.0, -0.5), u_max=(1.5, 0.5)).to_json(path)
+    assert scene("--scenario", str(path), "--dynamics", "unicycle") == Scenario.from_json(path)  # the file's limits
+    assert scene("--scenario", str(path), "--dynamics", "double-integrator") == Scenario.from_json(path).with_dynamics(
+        "double-integrator")
+    assert scene("--scenario", "single", "--disturbance", "0").disturbance == (0.0, 0.0)
+    with pytest.raises(ValueError, match="^--disturbance: expected a finite number >= 0, got -0.5"):
+        scene("--scenario", "single", "--disturbance", "-0.5")
+
+
+def test_record_of_writes_undefined_numbers_as_none():
+    """``min_barrier``, ``safe_sample_fraction``, ``ms_per_step`` are ``None`` where not finite (JSON ``null``)."""
+    from types import SimpleNamespace
+
+    undefined = SimpleNamespace(reached=False, collided=False, steps=0, min_barrier_overall=math.inf,
+                                mean_safe_fraction=math.nan, ms_per_step=-math.inf)
+    rec = cli.record_of(3, undefined)
+    assert rec == dict(seed=3, reached=False, collided=False, steps=0, min_barrier=None, safe_sample_fraction=None,
+                       ms_per_step=None)
+    assert cli.record_of(3, SimpleNamespace(**{**vars(undefined), "min_barrier_overall": 0.5}))["min_barrier"] == 0.5
