@@ -249,12 +249,13 @@ def test_circle_dtype_names_mask_and_union_against_its_parts():
     assert repr(union).startswith("BarrierUnion(\n  J=3, time-varying, batch_shape=(2,)")
     x, t, dyn = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(2), dtype=D), 0.6, _DriftUnicycle()
     assert torch.equal(union(x, t), torch.cat((moving(x, t), fixed(x, t)), -1))
-    for got, a, b, dim in zip(union.jacobian(x, t), moving.jacobian(x, t), fixed.jacobian(x, t), (-1, -2)):
-        assert torch.equal(got, torch.cat((a, b), dim))
     assert torch.equal(union.partial_t(x, t), torch.cat((moving.partial_t(x, t), torch.zeros(2, 4, 2, dtype=D)), -1))
-    parts = zip(union.lie_derivatives(x, dyn, t), moving.lie_derivatives(x, dyn, t), fixed.lie_derivatives(x, dyn, t), (-1, -1, -2))
-    for got, a, b, dim in parts:
-        assert torch.equal(got, torch.cat((a, b), dim))
+    for xs in (x, x[:, 0]):  # states (E, K, n) and (E, n)
+        for got, a, b, dim in zip(union.jacobian(xs, t), moving.jacobian(xs, t), fixed.jacobian(xs, t), (-1, -2)):
+            assert torch.equal(got, torch.cat((a, b), dim))
+        lie = (union.lie_derivatives(xs, dyn, t), moving.lie_derivatives(xs, dyn, t), fixed.lie_derivatives(xs, dyn, t))
+        for got, a, b, dim in zip(*lie, (-1, -1, -2)):
+            assert torch.equal(got, torch.cat((a, b), dim))
     with pytest.raises(ValueError, match="^barriers: expected at least one Barrier, got none$"):
         BarrierUnion([])
     with pytest.raises(ValueError, match=r"^barriers\[1\]: expected a Barrier, got int$"):

@@ -534,7 +534,7 @@ def test_cli_parser_requires_its_options_and_scenario_options_build_the_scene(tm
     for i in range(0, len(req), 2):
         with pytest.raises(SystemExit):
             parser.parse_args(["run", *req[:i], *req[i + 2 :]])
-    for bad in ([], ["--form", "normal"], ["--backend", "qpth"]):
+    for bad in ([], ["--form", "normal"], ["--backend", "qpth"], ["--condition", "cbf"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["run", *req, *bad] if bad else [])
     ok = parser.parse_args(["run", *req, "--form", "gaussian", "--backend", "native"])
