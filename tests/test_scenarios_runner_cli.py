@@ -349,12 +349,25 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
         return ProportionalController(scenario, K=samples, T=horizon, noise=0.2)
 
     monkeypatch.setattr(cli, "build_controller", fake_build)
+    from torch_mppi_cbf import plotting
+
+    plots, results, real_plot, real_run = [], [], plotting.plot_samples, cli.run_episode
+    monkeypatch.setattr(plotting, "plot_samples", lambda *a, **kw: (plots.append(kw), real_plot(*a, **kw)))
+    monkeypatch.setattr(cli, "run_episode", lambda *a, **kw: results.append(real_run(*a, **kw)) or results[-1])
     scen = tmp_path / "scen.json"
     _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 0.0, 0.3)], max_steps=300).to_json(scen)
     out = tmp_path / "out"
-    rc = cli.main(["run", "--scenario", str(scen), "--controller", "mppi", "--samples", "5", "--horizon", "3",
-                   "--seeds", "2:5", "--plot-samples-at", "1", "--out", str(out)])
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # the default --threads 1 sets one thread
+        rc = cli.main(["run", "--scenario", str(scen), "--controller", "mppi", "--samples", "5", "--horizon", "3",
+                       "--seeds", "2:5", "--plot-samples-at", "1", "--out", str(out)])
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
     assert rc == 0, capsys.readouterr().err
+    # the sample plot of step 1 (seed 2): the executed states x_0, x_1 and the time 1 * dt
+    assert torch.equal(plots[0]["executed"], results[0].states[:2]) and plots[0]["time"] == pytest.approx(0.05)
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics) == ["config", "records", "summary"]
     assert metrics["config"]["seeds"] == [2, 5] and metrics["config"]["max_steps"] == 300
@@ -564,3 +577,40 @@ def test_record_of_writes_undefined_numbers_as_none():
     assert rec == dict(seed=3, reached=False, collided=False, steps=0, min_barrier=None, safe_sample_fraction=None,
                        ms_per_step=None)
     assert cli.record_of(3, SimpleNamespace(**{**vars(undefined), "min_barrier_overall": 0.5}))["min_barrier"] == 0.5
+
+
+def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch, capsys):
+    """The smallest legal values (``--samples 1 --horizon 1``, ``--threads 0``: torch's count kept,
+    ``--plot-samples-at 0``) are accepted; a start exactly on an obstacle's boundary (``h = 0``, safe) is not warned
+    about; the record of a disturbed episode is ``run_episode``'s for the controller built with that seed; the sample
+    plot gets the executed states up to its step; the TensorBoard run holds the config."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torch_mppi_cbf import plotting
+
+    path, out = tmp_path / "edge.json", tmp_path / "o"
+    scenario = _open_scenario(obstacles=[(0.5, 0.0, 0.5)], disturbance=0.2)  # the start (0, 0) on the circle
+    scenario.to_json(path)
+    assert float(scenario.min_barrier(scenario.start_tensor()[:2])) == 0.0
+    plots, real = [], plotting.plot_samples
+    monkeypatch.setattr(plotting, "plot_samples", lambda *a, **kw: (plots.append(kw), real(*a, **kw)))
+    argv = ["run", "--scenario", str(path), "--controller", "mppi", "--samples", "1", "--horizon", "1", "--seeds", "1:2",
+            "--max-steps", "3", "--threads", "0", "--plot-samples-at", "0", "--quiet", "--out", str(out)]
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert cli.main(argv) == 0
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "warning" not in capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["scenario"] == str(path)
+    ref = run_episode(build_controller("mppi", scenario, samples=1, horizon=1, seed=1), scenario, max_steps=3, seed=1)
+    assert ref.steps == 3 and {k: v for k, v in metrics["records"][0].items() if k != "ms_per_step"} == {
+        k: v for k, v in cli.record_of(1, ref).items() if k != "ms_per_step"}
+    assert torch.equal(plots[0]["executed"], ref.states[:1]) and (out / "samples_1.png").read_bytes()[:8] == PNG_MAGIC
+    acc = EventAccumulator(str(out / "tb" / "1"))
+    acc.Reload()
+    text = acc.Tensors("config/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert json.loads(text.strip("`\n")) == json.loads(json.dumps(metrics["config"], default=str))
