@@ -547,11 +547,13 @@ def test_cli_parser_requires_its_options_and_scenario_options_build_the_scene(tm
     for i in range(0, len(req), 2):
         with pytest.raises(SystemExit):
             parser.parse_args(["run", *req[:i], *req[i + 2 :]])
-    for bad in ([], ["--form", "normal"], ["--backend", "qpth"], ["--condition", "cbf"]):
+    for bad in ([], ["--form", "normal"], ["--backend", "qpth"], ["--condition", "cbf"], ["--dynamics", "tank"],
+                ["--dtype", "float16"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["run", *req, *bad] if bad else [])
-    ok = parser.parse_args(["run", *req, "--form", "gaussian", "--backend", "native"])
-    assert (ok.form, ok.backend, ok.alpha, ok.command) == ("gaussian", "native", None, "run")
+    ok = parser.parse_args(["run", *req, "--form", "gaussian", "--backend", "native", "--dtype", "float32"])
+    assert (ok.form, ok.backend, ok.dtype, ok.alpha, ok.command) == ("gaussian", "native", "float32", None, "run")
+    assert cli.main(["--help"]) == 0 and cli.main(["run"]) == 2  # argparse's exit codes: help 0, usage error 2
 
     def scene(*extra):
         return cli._scenario(parser.parse_args(["run", *req[2:], *extra]))
