@@ -585,7 +585,8 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
     """The smallest legal values (``--samples 1 --horizon 1``, ``--threads 0``: torch's count kept,
     ``--plot-samples-at 0``) are accepted; a start exactly on an obstacle's boundary (``h = 0``, safe) is not warned
     about; the record of a disturbed episode is ``run_episode``'s for the controller built with that seed; the sample
-    plot gets the executed states up to its step; the TensorBoard run holds the config."""
+    plot gets the executed states up to its step; the plots and the ``--gif`` animation (every second state) are
+    written; the TensorBoard run holds the config."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from torch_mppi_cbf import plotting
@@ -597,7 +598,7 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
     plots, real = [], plotting.plot_samples
     monkeypatch.setattr(plotting, "plot_samples", lambda *a, **kw: (plots.append(kw), real(*a, **kw)))
     argv = ["run", "--scenario", str(path), "--controller", "mppi", "--samples", "1", "--horizon", "1", "--seeds", "1:2",
-            "--max-steps", "3", "--threads", "0", "--plot-samples-at", "0", "--quiet", "--out", str(out)]
+            "--max-steps", "3", "--threads", "0", "--plot-samples-at", "0", "--gif", "--quiet", "--out", str(out)]
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
@@ -611,7 +612,13 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
     ref = run_episode(build_controller("mppi", scenario, samples=1, horizon=1, seed=1), scenario, max_steps=3, seed=1)
     assert ref.steps == 3 and {k: v for k, v in metrics["records"][0].items() if k != "ms_per_step"} == {
         k: v for k, v in cli.record_of(1, ref).items() if k != "ms_per_step"}
-    assert torch.equal(plots[0]["executed"], ref.states[:1]) and (out / "samples_1.png").read_bytes()[:8] == PNG_MAGIC
+    assert torch.equal(plots[0]["executed"], ref.states[:1])
+    for name in ("samples_1.png", "costs.png", "trajectories.png"):
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
+    from PIL import Image
+
+    with Image.open(out / "episode_1.gif") as gif:  # every second state of x_0..x_3, and the last: x_0, x_2, x_3
+        assert gif.n_frames == 3
     acc = EventAccumulator(str(out / "tb" / "1"))
     acc.Reload()
     text = acc.Tensors("config/text_summary")[0].tensor_proto.string_val[0].decode()
