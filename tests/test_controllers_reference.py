@@ -723,3 +723,27 @@ def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
     assert float(np.linalg.norm(projections[0] - projections[1])) > 1e-2  # the obstacle's motion matters
     np.testing.assert_allclose(u, projections[0], atol=1e-6)
     assert ctrl.last.filter_status.tolist() == Status.SOLVED
+
+
+def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
+    """``u_min``/``u_max``: a scalar is every channel's limit, ``-inf``/``inf`` is no limit, equal bounds are allowed,
+    both (and the disturbance factor) are held in the default dtype; NaN, the wrong infinity and ``u_min > u_max``
+    are refused, naming the bound."""
+    def make(**kw):
+        return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=2, horizon=1, **kw)
+
+    ctrl = make(u_min=-1.0, u_max=torch.tensor([math.inf, -1.0], dtype=D), u_init=[-1.0, -1.0],
+                disturbance_sigma=torch.tensor([0.1, 0.2], dtype=D))
+    assert torch.equal(ctrl.u_min, torch.tensor([-1.0, -1.0])) and torch.equal(ctrl.u_max, torch.tensor([math.inf, -1.0]))
+    assert ctrl.u_min.dtype == ctrl.u_max.dtype == ctrl.disturbance_scale.dtype == torch.get_default_dtype()
+    assert torch.equal(ctrl.disturbance_scale, torch.diag(torch.tensor([0.1, 0.2])))
+    assert torch.equal(make(u_min=[-math.inf, -2.0]).u_min, torch.tensor([-math.inf, -2.0]))
+    for kw, match in (
+        (dict(u_min=[math.nan, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
+        (dict(u_min=[math.inf, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
+        (dict(u_max=[1.0, math.nan]), r"^u_max: expected numbers or inf \(no limit\)"),
+        (dict(u_max=[-math.inf, 1.0]), r"^u_max: expected numbers or inf \(no limit\)"),
+        (dict(u_min=[0.5, -1.0], u_max=[0.4, 1.0]), r"^u_min, u_max: expected u_min <= u_max per channel"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            make(**kw)
