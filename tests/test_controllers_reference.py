@@ -728,7 +728,8 @@ def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
 def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
     """``u_min``/``u_max``: a scalar is every channel's limit, ``-inf``/``inf`` is no limit, equal bounds are allowed,
     both (and the disturbance factor) are held in the default dtype; NaN, the wrong infinity and ``u_min > u_max``
-    are refused, naming the bound."""
+    are refused, naming the bound; ``disturbance_sigma``: a scalar, ``(m,)`` deviations or an ``(m, m)`` factor,
+    non-finite, negative, misshapen or non-numeric values refused."""
     def make(**kw):
         return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=2, horizon=1, **kw)
 
@@ -738,12 +739,21 @@ def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
     assert ctrl.u_min.dtype == ctrl.u_max.dtype == ctrl.disturbance_scale.dtype == torch.get_default_dtype()
     assert torch.equal(ctrl.disturbance_scale, torch.diag(torch.tensor([0.1, 0.2])))
     assert torch.equal(make(u_min=[-math.inf, -2.0]).u_min, torch.tensor([-math.inf, -2.0]))
+    # the disturbance: a scalar is every channel's standard deviation, an (m, m) factor is kept as given
+    assert torch.equal(make(disturbance_sigma=0.3).disturbance_scale, torch.diag(torch.tensor([0.3, 0.3])))
+    factor = [[0.1, 0.0], [0.05, 0.2]]
+    assert torch.equal(make(disturbance_sigma=factor).disturbance_scale, torch.tensor(factor))
     for kw, match in (
         (dict(u_min=[math.nan, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
         (dict(u_min=[math.inf, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
         (dict(u_max=[1.0, math.nan]), r"^u_max: expected numbers or inf \(no limit\)"),
         (dict(u_max=[-math.inf, 1.0]), r"^u_max: expected numbers or inf \(no limit\)"),
         (dict(u_min=[0.5, -1.0], u_max=[0.4, 1.0]), r"^u_min, u_max: expected u_min <= u_max per channel"),
+        (dict(disturbance_sigma=[0.1, math.nan]), r"^disturbance_sigma: expected finite standard deviations >= 0"),
+        (dict(disturbance_sigma=-0.1), r"^disturbance_sigma: expected finite standard deviations >= 0"),
+        (dict(disturbance_sigma=[[0.1, 0.0], [math.inf, 0.2]]), r"^disturbance_sigma: expected finite values"),
+        (dict(disturbance_sigma=[0.1, 0.2, 0.3]), r"^disturbance_sigma: expected shape \(2,\) or \(2, 2\)"),
+        (dict(disturbance_sigma="abc"), r"^disturbance_sigma: expected \(2,\) standard deviations"),
     ):
         with pytest.raises(ValueError, match=match):
             make(**kw)

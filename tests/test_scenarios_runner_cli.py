@@ -553,7 +553,6 @@ def test_cli_parser_requires_its_options_and_scenario_options_build_the_scene(tm
             parser.parse_args(["run", *req, *bad] if bad else [])
     ok = parser.parse_args(["run", *req, "--form", "gaussian", "--backend", "native", "--dtype", "float32"])
     assert (ok.form, ok.backend, ok.dtype, ok.alpha, ok.command) == ("gaussian", "native", "float32", None, "run")
-    assert cli.main(["--help"]) == 0 and cli.main(["run"]) == 2  # argparse's exit codes: help 0, usage error 2
 
     def scene(*extra):
         return cli._scenario(parser.parse_args(["run", *req[2:], *extra]))
@@ -623,3 +622,9 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
     acc.Reload()
     text = acc.Tensors("config/text_summary")[0].tensor_proto.string_val[0].decode()
     assert json.loads(text.strip("`\n")) == json.loads(json.dumps(metrics["config"], default=str))
+
+
+def test_cli_main_returns_argparse_exit_codes(capsys):
+    """``main`` returns instead of exiting: 0 for ``--help``, 2 for a usage error (argparse's codes)."""
+    assert cli.main(["--help"]) == 0 and "usage: torch-mppi-cbf" in capsys.readouterr().out
+    assert cli.main(["run"]) == 2 and "the following arguments are required" in capsys.readouterr().err
