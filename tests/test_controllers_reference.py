@@ -741,6 +741,7 @@ def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
     assert torch.equal(make(u_min=[-math.inf, -2.0]).u_min, torch.tensor([-math.inf, -2.0]))
     # the disturbance: a scalar is every channel's standard deviation, an (m, m) factor is kept as given
     assert torch.equal(make(disturbance_sigma=0.3).disturbance_scale, torch.diag(torch.tensor([0.3, 0.3])))
+    assert torch.equal(make(disturbance_sigma=[0.0, 0.1]).disturbance_scale, torch.diag(torch.tensor([0.0, 0.1])))
     factor = [[0.1, 0.0], [0.05, 0.2]]
     assert torch.equal(make(disturbance_sigma=factor).disturbance_scale, torch.tensor(factor))
     for kw, match in (
@@ -757,3 +758,14 @@ def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
     ):
         with pytest.raises(ValueError, match=match):
             make(**kw)
+
+
+def test_memory_estimate_counts_the_kept_tensors_and_a_step_workspace():
+    """The estimate is its documented sum, written out for MPPI (no status or slack kept): draws and perturbations
+    ``E K T m``, states ``E K (T + 1) n`` and ``8`` workspaces of ``J (m + 1) + m^2 + n + m`` per sample, times the
+    item size; so linear in ``E`` (default 1) and twice as large in float64."""
+    ctrl = MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
+    K, T, n, m, J = 5, 3, 2, 2, 3
+    per_env = K * (2 * T * m + (T + 1) * n) * 4 + K * 8 * (J * (m + 1) + m * m + n + m) * 4
+    assert ctrl.memory_estimate() == per_env and ctrl.memory_estimate(3) == 3 * per_env
+    assert ctrl.memory_estimate(2, torch.float64) == 4 * per_env
