@@ -763,9 +763,13 @@ def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
 def test_memory_estimate_counts_the_kept_tensors_and_a_step_workspace():
     """The estimate is its documented sum, written out for MPPI (no status or slack kept): draws and perturbations
     ``E K T m``, states ``E K (T + 1) n`` and ``8`` workspaces of ``J (m + 1) + m^2 + n + m`` per sample, times the
-    item size; so linear in ``E`` (default 1) and twice as large in float64."""
+    item size; so linear in ``E`` (default 1) and twice as large in float64; MPPI-CBF adds status and slack."""
     ctrl = MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
     K, T, n, m, J = 5, 3, 2, 2, 3
     per_env = K * (2 * T * m + (T + 1) * n) * 4 + K * 8 * (J * (m + 1) + m * m + n + m) * 4
     assert ctrl.memory_estimate() == per_env and ctrl.memory_estimate(3) == 3 * per_env
     assert ctrl.memory_estimate(2, torch.float64) == 4 * per_env
+    # MPPI-CBF also keeps each sample's status (8 bytes) and slack (J numbers) per step, and 32 workspaces
+    cbf = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
+    assert cbf._step_workspace == 32 and cbf.memory_estimate() == (
+        K * (2 * T * m + (T + 1) * n) * 4 + K * T * (8 + J * 4) + K * 32 * (J * (m + 1) + m * m + n + m) * 4)
