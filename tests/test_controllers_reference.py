@@ -773,3 +773,19 @@ def test_memory_estimate_counts_the_kept_tensors_and_a_step_workspace():
     cbf = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
     assert cbf._step_workspace == 32 and cbf.memory_estimate() == (
         K * (2 * T * m + (T + 1) * n) * 4 + K * T * (8 + J * 4) + K * 32 * (J * (m + 1) + m * m + n + m) * 4)
+
+
+def test_default_sizes_and_number_options_refuse_bools_floats_infinities_and_strings():
+    """``num_samples = 100``, ``horizon = 20`` by default; ``num_samples`` takes positive ints only (not ``2.5``,
+    ``True``), ``lambda_`` finite positive reals only (not ``inf``, ``True``, ``"1"``)."""
+    def make(**kw):
+        return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **kw)
+
+    ctrl = make()
+    assert (ctrl.num_samples, ctrl.horizon) == (100, 20)
+    for bad in (2.5, True, 0):
+        with pytest.raises(ValueError, match="^num_samples: expected a positive int"):
+            make(num_samples=bad)
+    for bad in (math.inf, True, "1"):
+        with pytest.raises(ValueError, match="^lambda_: "):
+            make(lambda_=bad)
