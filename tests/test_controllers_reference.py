@@ -723,3 +723,69 @@ def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
     assert float(np.linalg.norm(projections[0] - projections[1])) > 1e-2  # the obstacle's motion matters
     np.testing.assert_allclose(u, projections[0], atol=1e-6)
     assert ctrl.last.filter_status.tolist() == Status.SOLVED
+
+
+def test_action_limits_scalars_infinities_equal_bounds_dtype_and_refusals():
+    """``u_min``/``u_max``: a scalar is every channel's limit, ``-inf``/``inf`` is no limit, equal bounds are allowed,
+    both (and the disturbance factor) are held in the default dtype; NaN, the wrong infinity and ``u_min > u_max``
+    are refused, naming the bound; ``disturbance_sigma``: a scalar, ``(m,)`` deviations or an ``(m, m)`` factor,
+    non-finite, negative, misshapen or non-numeric values refused."""
+    def make(**kw):
+        return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=2, horizon=1, **kw)
+
+    ctrl = make(u_min=-1.0, u_max=torch.tensor([math.inf, -1.0], dtype=D), u_init=[-1.0, -1.0],
+                disturbance_sigma=torch.tensor([0.1, 0.2], dtype=D))
+    assert torch.equal(ctrl.u_min, torch.tensor([-1.0, -1.0])) and torch.equal(ctrl.u_max, torch.tensor([math.inf, -1.0]))
+    assert ctrl.u_min.dtype == ctrl.u_max.dtype == ctrl.disturbance_scale.dtype == torch.get_default_dtype()
+    assert torch.equal(ctrl.disturbance_scale, torch.diag(torch.tensor([0.1, 0.2])))
+    assert torch.equal(make(u_min=[-math.inf, -2.0]).u_min, torch.tensor([-math.inf, -2.0]))
+    # the disturbance: a scalar is every channel's standard deviation, an (m, m) factor is kept as given
+    assert torch.equal(make(disturbance_sigma=0.3).disturbance_scale, torch.diag(torch.tensor([0.3, 0.3])))
+    assert torch.equal(make(disturbance_sigma=[0.0, 0.1]).disturbance_scale, torch.diag(torch.tensor([0.0, 0.1])))
+    factor = [[0.1, 0.0], [0.05, 0.2]]
+    assert torch.equal(make(disturbance_sigma=factor).disturbance_scale, torch.tensor(factor))
+    for kw, match in (
+        (dict(u_min=[math.nan, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
+        (dict(u_min=[math.inf, 0.0]), r"^u_min: expected numbers or -inf \(no limit\)"),
+        (dict(u_max=[1.0, math.nan]), r"^u_max: expected numbers or inf \(no limit\)"),
+        (dict(u_max=[-math.inf, 1.0]), r"^u_max: expected numbers or inf \(no limit\)"),
+        (dict(u_min=[0.5, -1.0], u_max=[0.4, 1.0]), r"^u_min, u_max: expected u_min <= u_max per channel"),
+        (dict(disturbance_sigma=[0.1, math.nan]), r"^disturbance_sigma: expected finite standard deviations >= 0"),
+        (dict(disturbance_sigma=-0.1), r"^disturbance_sigma: expected finite standard deviations >= 0"),
+        (dict(disturbance_sigma=[[0.1, 0.0], [math.inf, 0.2]]), r"^disturbance_sigma: expected finite values"),
+        (dict(disturbance_sigma=[0.1, 0.2, 0.3]), r"^disturbance_sigma: expected shape \(2,\) or \(2, 2\)"),
+        (dict(disturbance_sigma="abc"), r"^disturbance_sigma: expected \(2,\) standard deviations"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            make(**kw)
+
+
+def test_memory_estimate_counts_the_kept_tensors_and_a_step_workspace():
+    """The estimate is its documented sum, written out for MPPI (no status or slack kept): draws and perturbations
+    ``E K T m``, states ``E K (T + 1) n`` and ``8`` workspaces of ``J (m + 1) + m^2 + n + m`` per sample, times the
+    item size; so linear in ``E`` (default 1) and twice as large in float64; MPPI-CBF adds status and slack."""
+    ctrl = MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
+    K, T, n, m, J = 5, 3, 2, 2, 3
+    per_env = K * (2 * T * m + (T + 1) * n) * 4 + K * 8 * (J * (m + 1) + m * m + n + m) * 4
+    assert ctrl.memory_estimate() == per_env and ctrl.memory_estimate(3) == 3 * per_env
+    assert ctrl.memory_estimate(2, torch.float64) == 4 * per_env
+    # MPPI-CBF also keeps each sample's status (8 bytes) and slack (J numbers) per step, and 32 workspaces
+    cbf = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=5, horizon=3)
+    assert cbf._step_workspace == 32 and cbf.memory_estimate() == (
+        K * (2 * T * m + (T + 1) * n) * 4 + K * T * (8 + J * 4) + K * 32 * (J * (m + 1) + m * m + n + m) * 4)
+
+
+def test_default_sizes_and_number_options_refuse_bools_floats_infinities_and_strings():
+    """``num_samples = 100``, ``horizon = 20`` by default; ``num_samples`` takes positive ints only (not ``2.5``,
+    ``True``), ``lambda_`` finite positive reals only (not ``inf``, ``True``, ``"1"``)."""
+    def make(**kw):
+        return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **kw)
+
+    ctrl = make()
+    assert (ctrl.num_samples, ctrl.horizon) == (100, 20)
+    for bad in (2.5, True, 0):
+        with pytest.raises(ValueError, match="^num_samples: expected a positive int"):
+            make(num_samples=bad)
+    for bad in (math.inf, True, "1"):
+        with pytest.raises(ValueError, match="^lambda_: "):
+            make(lambda_=bad)
