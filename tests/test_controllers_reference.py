@@ -789,3 +789,22 @@ def test_default_sizes_and_number_options_refuse_bools_floats_infinities_and_str
     for bad in (math.inf, True, "1"):
         with pytest.raises(ValueError, match="^lambda_: "):
             make(lambda_=bad)
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_plain_function_cost_is_the_running_cost_of_the_rollouts(cls):
+    """A plain ``fn(x, u)`` given as ``cost`` (as pytorch_mppi takes it) is the running cost: the recorded
+    costs are its sums over the recorded states and applied controls (plus the collision penalty), and a
+    non-callable is refused naming the argument."""
+    fn = lambda x, u: (x - torch.tensor([3.0, 3.0], dtype=x.dtype)).square().sum(-1) + 0.1 * u.square().sum(-1)  # noqa: E731
+    ctrl = cls(SingleIntegrator2D(), fn, CircleObstacles(*OBS3), num_samples=8, horizon=3, noise_sigma=SMALL_SIGMA,
+               u_init=[1.5, 1.5], seed=0).double()  # fmt: skip
+    x = torch.tensor([0.0, 0.0], dtype=D)
+    U = ctrl.nominal.clone()
+    ctrl(x)
+    st, v = ctrl.last.states, U + ctrl.last.perturbations
+    weight = {MPPI: 1e4, ShieldedMPPI: 1e4, MPPICBF: 0.0}[cls]
+    S = fn(st[:, 1:], v).sum(-1) + CollisionPenalty(CircleObstacles(*OBS3), weight)(st[:, 1:]).sum(-1)
+    torch.testing.assert_close(ctrl.last.costs, S, rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="cost"):
+        cls(SingleIntegrator2D(), 3.0, CircleObstacles(*OBS3))
