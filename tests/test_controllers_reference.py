@@ -808,3 +808,10 @@ def test_plain_function_cost_is_the_running_cost_of_the_rollouts(cls):
     torch.testing.assert_close(ctrl.last.costs, S, rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="cost"):
         cls(SingleIntegrator2D(), 3.0, CircleObstacles(*OBS3))
+
+
+@pytest.mark.parametrize("name, value", [("horizon", 0), ("horizon", 2.5), ("num_envs", 0), ("num_samples", -3)])
+def test_size_options_are_refused_naming_the_option(name, value):
+    """A size that is not a positive int is refused with a ValueError that starts with the option's name."""
+    with pytest.raises(ValueError, match=rf"^{name}: expected"):
+        MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **{name: value})
