@@ -26,7 +26,7 @@ from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
 from torch_mppi_cbf.controllers.shielded import filter_action
 from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
-from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.dynamics import DoubleIntegrator2D, SingleIntegrator2D, Unicycle
 from torch_mppi_cbf.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
 
 D = torch.float64
@@ -815,3 +815,27 @@ def test_size_options_are_refused_naming_the_option(name, value):
     """A size that is not a positive int is refused with a ValueError that starts with the option's name."""
     with pytest.raises(ValueError, match=rf"^{name}: expected"):
         MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **{name: value})
+
+
+def test_scalar_options_at_their_bounds_and_the_default_second_gain():
+    """Bounds of the scalar options (gamma in (0, 1], penalties, c, seed), each refusal naming its option;
+    a collision penalty below 1 is kept; ``condition="hocbf"`` without ``alpha2`` takes ``alpha`` when it is
+    a scalar and the default 5 when ``alpha`` is a module."""
+    def make(cls=MPPI, dyn=None, **kw):
+        return cls(dyn or SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **kw)
+
+    for kw, name in (({"gamma": 0.0}, "gamma"), ({"gamma": 1.5}, "gamma"), ({"collision_penalty": "x"}, "collision_penalty"),
+                     ({"slack_penalty": 0.0}, "slack_penalty"), ({"slack_penalty": "x"}, "slack_penalty"),
+                     ({"c": -1.0}, "c"), ({"seed": 1.5}, "seed")):  # fmt: skip
+        with pytest.raises(ValueError, match=rf"^{name}: "):
+            make(**kw)
+    assert make(gamma=1.0).gamma == 1.0
+    assert make(collision_penalty=0.5).penalty.weight == 0.5 and make(collision_penalty=0.0).penalty is None
+
+    class Gain(torch.nn.Module):
+        def forward(self, h, x):
+            return 3.0 * h
+
+    di = DoubleIntegrator2D()
+    assert float(make(MPPICBF, di, condition="hocbf", alpha=2.0).alpha2.detach()) == pytest.approx(2.0)
+    assert float(make(MPPICBF, di, condition="hocbf", alpha=Gain()).alpha2.detach()) == pytest.approx(5.0)
