@@ -839,3 +839,19 @@ def test_scalar_options_at_their_bounds_and_the_default_second_gain():
     di = DoubleIntegrator2D()
     assert float(make(MPPICBF, di, condition="hocbf", alpha=2.0).alpha2.detach()) == pytest.approx(2.0)
     assert float(make(MPPICBF, di, condition="hocbf", alpha=Gain()).alpha2.detach()) == pytest.approx(5.0)
+
+
+def test_tensor_options_take_the_default_dtype_and_bad_ones_are_refused():
+    """``noise_sigma`` and ``u_init`` given as float64 tensors are stored in the default dtype (the module
+    converts as a whole later); a non-symmetric ``noise_sigma``, a non-finite ``u_init`` and a bad ``alpha2``
+    are refused naming the option."""
+    def make(cls=MPPI, dyn=None, **kw):
+        return cls(dyn or SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), **kw)
+
+    ctrl = make(noise_sigma=torch.tensor(SIGMA, dtype=D), u_init=torch.tensor([0.5, 0.5], dtype=D))
+    assert ctrl.noise_sigma.dtype == ctrl.u_init.dtype == ctrl.nominal.dtype == torch.get_default_dtype()
+    for kw, name in (({"noise_sigma": [[1.0, 0.5], [0.0, 1.0]]}, "noise_sigma"), ({"u_init": [float("nan"), 0.0]}, "u_init")):
+        with pytest.raises(ValueError, match=rf"^{name}: "):
+            make(**kw)
+    with pytest.raises(ValueError, match=r"^alpha2: "):
+        make(MPPICBF, DoubleIntegrator2D(), condition="hocbf", alpha2=-1.0)
