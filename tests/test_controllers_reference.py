@@ -855,3 +855,16 @@ def test_tensor_options_take_the_default_dtype_and_bad_ones_are_refused():
             make(**kw)
     with pytest.raises(ValueError, match=r"^alpha2: "):
         make(MPPICBF, DoubleIntegrator2D(), condition="hocbf", alpha2=-1.0)
+
+
+def test_one_sided_limits_clamp_and_u_init_outside_the_limits_is_refused():
+    """Only ``u_max`` given (``u_min`` unbounded): the samples and the action are clamped to it; a ``u_init``
+    outside the limits is refused naming it."""
+    ctrl = MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=16, horizon=3,
+                noise_sigma=[[4.0, 0.0], [0.0, 4.0]], u_max=[0.5, 0.5], seed=0)  # fmt: skip
+    u = ctrl(torch.tensor([-2.0, -2.0]))
+    applied = ctrl.last.perturbations  # (K, T, m): the applied controls, the nominal being u_init = 0
+    assert bool((u <= 0.5).all()) and float(u.max()) == pytest.approx(0.5)  # the goal pulls it to the limit
+    assert bool((applied <= 0.5 + 1e-6).all())
+    with pytest.raises(ValueError, match=r"^u_init: "):
+        MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), u_init=[1.0, 0.0], u_max=[0.5, 0.5])
