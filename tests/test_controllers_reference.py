@@ -868,3 +868,22 @@ def test_one_sided_limits_clamp_and_u_init_outside_the_limits_is_refused():
     assert bool((applied <= 0.5 + 1e-6).all())
     with pytest.raises(ValueError, match=r"^u_init: "):
         MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), u_init=[1.0, 0.0], u_max=[0.5, 0.5])
+
+
+def test_memory_check_counts_one_environment_when_none_is_given(monkeypatch):
+    """Construction refuses a configuration whose estimate exceeds the free memory (here: set between the
+    one- and the two-environment estimates): accepted without ``num_envs`` (one environment), refused with
+    ``num_envs=2`` naming the sizes; no diagnostics before the first call."""
+    import torch_mppi_cbf.controllers.base as base
+
+    def make(**kw):
+        return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=64, horizon=8, **kw)
+
+    probe = make()
+    assert probe.last is None
+    one, two = probe.memory_estimate(1), probe.memory_estimate(2)
+    assert one < two
+    monkeypatch.setattr(base, "available_memory", lambda device="cpu": (one + two) // 2)
+    make()
+    with pytest.raises(ValueError, match=r"^num_samples, horizon: "):
+        make(num_envs=2)
