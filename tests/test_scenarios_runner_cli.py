@@ -628,3 +628,27 @@ def test_cli_main_returns_argparse_exit_codes(capsys):
     """``main`` returns instead of exiting: 0 for ``--help``, 2 for a usage error (argparse's codes)."""
     assert cli.main(["--help"]) == 0 and "usage: torch-mppi-cbf" in capsys.readouterr().out
     assert cli.main(["run"]) == 2 and "the following arguments are required" in capsys.readouterr().err
+
+
+def test_cli_plots_get_the_seed_labels_and_dt_and_a_stopped_episode_warns_on_stderr(tmp_path, monkeypatch, capsys):
+    """The trajectory and cost plots are given one label per seed and the scenario's dt (the cost plot's time
+    axis in seconds); an episode stopped by a non-finite action is reported on stderr, not stdout."""
+    from torch_mppi_cbf import plotting
+
+    calls = {}
+    for name in ("plot_trajectories", "plot_costs"):
+        real = getattr(plotting, name)
+        monkeypatch.setattr(plotting, name, lambda *a, _n=name, _r=real, **kw: (calls.setdefault(_n, kw), _r(*a, **kw))[1])
+    monkeypatch.setattr(cli, "build_controller", lambda name, scenario, *, samples, horizon, seed, **kw:
+                        ProportionalController(scenario, K=samples, T=horizon, nan_at=2 if seed == 1 else None))  # fmt: skip
+    scen = tmp_path / "scen.json"
+    scenario = _open_scenario(goal=(3.0, 0.0), obstacles=[(1.5, 1.0, 0.3)], max_steps=20)
+    scenario.to_json(scen)
+    rc = cli.main(["run", "--scenario", str(scen), "--controller", "mppi", "--samples", "3", "--horizon", "2",
+                   "--seeds", "0:2", "--out", str(tmp_path / "out"), "--quiet"])  # fmt: skip
+    captured = capsys.readouterr()
+    err, out = captured.err, captured.out
+    assert rc == 0
+    assert calls["plot_trajectories"]["labels"] == ["seed 0", "seed 1"] == calls["plot_costs"]["labels"]
+    assert calls["plot_costs"]["dt"] == pytest.approx(scenario.dt) and scenario.dt != 1.0
+    assert "warning: seed 1: episode stopped: non-finite action" in err and "episode stopped" not in out
