@@ -18,6 +18,7 @@ from instance_suite import (
     Batch,
     active_rows,
     classify,
+    limit_instances,
     parallel_instances,
     random_instances,
     spread,
@@ -233,6 +234,49 @@ def test_float32_matches_float64(form):
         assert m32.dtype == torch.float32 and bool(c32.all())
         ok = _close(m32.double(), m64, 1e-3) & _close(P32.double(), P64, 1e-3) & _close(s32.double(), s64, 1e-3)
         assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_solve_without_gradient_returns_ordinary_tensors(form):
+    """With no input requiring grad, compact mode solves in inference mode: the same solution as with
+    gradients on (every stage: the batch reaches the interior point), returned as ordinary tensors that
+    later autograd code and in-place updates accept."""
+    batch = random_instances(60, 4, 3, seed=52, violated=(0, 4), zero_rows=0.2, form=form)
+    solver = NativeSafeDistribution(3, 4, form=form, slack_penalty=RHO)
+    assert int((solver.stage_of(*batch.args) == len(solver.STAGES) - 1).sum()) >= 5
+    plain = solver(*batch.args)
+    grads = [t.clone().requires_grad_() for t in batch.args]
+    tracked = solver(*grads)
+    for x, y in zip(plain, tracked):
+        assert not x.is_inference() and not x.requires_grad
+        torch.testing.assert_close(x, y.detach(), rtol=0.0, atol=1e-12)
+    w = torch.ones(3, dtype=batch.A.dtype, requires_grad=True)
+    (plain[0] * w).sum().backward()  # an inference tensor could not be saved for backward
+    torch.testing.assert_close(w.grad, plain[0].sum(0))
+    plain[1].mul_(2.0)  # nor updated in place outside inference mode
+
+
+def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients():
+    """The stages' cached constants (candidate tables, cone masks) first built in an inference-mode solve
+    are ordinary tensors: a later solve with gradients through every stage uses them (an inference
+    tensor cannot be saved for backward)."""
+    from torch_mppi_cbf.backends import native_axis, native_closed_form, native_ipm, native_rank_one
+
+    for fn in (native_axis._pairs, native_closed_form._own_row, native_rank_one._tables, native_rank_one._arange):
+        fn.cache_clear()
+    batch = limit_instances(60, 1, seed=53)  # one CBF row and four limit rows: J = 5
+    for form in ("gaussian", "paper"):
+        solver = NativeSafeDistribution(2, 5, form=form, slack_penalty=RHO)
+        solver(*batch.args)  # the first solve: builds the caches, in inference mode
+        for fn in (native_rank_one._tables, native_rank_one._arange):
+            assert fn.cache_info().currsize > 0
+        # A without gradient: the axis-aligned stage serves only such solves (see NativeSafeDistribution._use_axis)
+        args = [batch.A] + [t.clone().requires_grad_() for t in batch.args[1:]]
+        mean, scale, slack, _ = solver(*args)
+        (mean.sum() + scale.sum() + slack.sum()).backward()
+        assert all(torch.isfinite(t.grad).all() for t in args[1:])
+        reached = set(solver.stage_of(*batch.args).tolist())
+        assert {0, 2, 4, 5} | ({3} if form == "gaussian" else set()) <= reached, reached  # every stage's constants
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])

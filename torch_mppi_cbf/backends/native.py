@@ -240,9 +240,15 @@ class NativeSafeDistribution(nn.Module):
             ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` (differentiable with respect to all
             five inputs, dtype and device of ``A``) and ``converged (B,)`` bool.
         """
-        if self.fallback == "compact":
+        if self.fallback != "compact":
+            return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c)):
             return self._compact(A, b, mu0, P0, c)
-        return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
+        # no derivative wanted: solve in inference mode (no autograd bookkeeping per operation, ~10% of
+        # the closed forms' time, which is set by the number of operations), returning ordinary tensors
+        with torch.inference_mode():
+            out = self._compact(A, b, mu0, P0, c)
+        return tuple(t.clone() for t in out)
 
     # ------------------------------------------------------------------------------------ stages
     SCALE_ITERS = 12  # Newton steps of the scale-only stage, at most
@@ -342,9 +348,9 @@ class NativeSafeDistribution(nn.Module):
 
     def _compact(self, A, b, mu0, P0, c):
         r, found = self._rank_one(A, b, mu0, P0, c)
-        converged = torch.ones_like(found)
         if bool(found.all()):  # the one host synchronisation of "compact" when the first stage suffices
-            return r.mean, r.scale, r.slack, converged
+            return r.mean, r.scale, r.slack, found
+        converged = torch.ones_like(found)
         mean, scale, slack = r.mean, r.scale, r.slack
         rest = (~found).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, rest) for t in (A, b, mu0, P0, c))

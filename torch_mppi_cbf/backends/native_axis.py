@@ -53,11 +53,12 @@ action limits), which keeps the candidate tensors small.
 
 from __future__ import annotations
 
-import functools
 import itertools
 from typing import NamedTuple
 
 import torch
+
+from .constants import constant_cache
 
 __all__ = ["AxisCandidate", "axis_candidates"]
 
@@ -77,7 +78,7 @@ class AxisCandidate(NamedTuple):
     """``(B,)`` objective value of the returned point (detached)."""
 
 
-@functools.lru_cache(maxsize=32)
+@constant_cache(32)
 def _pairs(L: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     p, q = zip(*itertools.combinations(range(L), 2))
     return torch.tensor(p, device=device), torch.tensor(q, device=device)

@@ -36,9 +36,10 @@ products with a one-hot of the choice rather than gathers.
 
 from __future__ import annotations
 
-import functools
 
 import torch
+
+from .constants import constant_cache
 
 
 def closed_form_candidates(
@@ -151,7 +152,7 @@ def closed_form_candidates(
     return mean.mT.contiguous(), scale.permute(2, 0, 1).contiguous(), slack.mT.contiguous(), optimal
 
 
-@functools.lru_cache(maxsize=64)
+@constant_cache(64)
 def _own_row(J: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``(J, J, 1)``: ``+inf`` on the diagonal (candidate j satisfies its own row by construction), 0 off it."""
     eye = torch.eye(J, dtype=torch.bool, device=device).unsqueeze(-1)

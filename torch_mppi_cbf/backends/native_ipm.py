@@ -172,20 +172,24 @@ class Cones:
         """``(S (M, nc) membership, head (M,) mask, tail (M,) mask, jsign (M,), hidx (nc,))``."""
         key = (dtype, device)
         if key not in self._cache:
-            M, nc = self.lay.M, len(self.dims)
-            S = torch.zeros(M, nc, dtype=dtype)
-            head = torch.zeros(M, dtype=dtype)
-            hidx = torch.zeros(nc, dtype=torch.long)
-            o = 0
-            for k, d in enumerate(self.dims):
-                S[o : o + d, k] = 1.0
-                head[o] = 1.0
-                hidx[k] = o
-                o += d
-            tail = 1.0 - head
-            jsign = head - tail
-            self._cache[key] = tuple(t.to(device) for t in (S, head, tail, jsign, hidx))
+            with torch.inference_mode(False):  # cached beyond the call: never inference tensors (see .constants)
+                self._cache[key] = self._build(dtype, device)
         return self._cache[key]
+
+    def _build(self, dtype: torch.dtype, device: torch.device):
+        M, nc = self.lay.M, len(self.dims)
+        S = torch.zeros(M, nc, dtype=dtype)
+        head = torch.zeros(M, dtype=dtype)
+        hidx = torch.zeros(nc, dtype=torch.long)
+        o = 0
+        for k, d in enumerate(self.dims):
+            S[o : o + d, k] = 1.0
+            head[o] = 1.0
+            hidx[k] = o
+            o += d
+        tail = 1.0 - head
+        jsign = head - tail
+        return tuple(t.to(device) for t in (S, head, tail, jsign, hidx))
 
     def unit(self, like: torch.Tensor) -> torch.Tensor:
         return self.consts(like.dtype, like.device)[1]

@@ -54,11 +54,13 @@ need the derivative with respect to ``A`` solve those instances otherwise (see :
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import itertools
 from typing import NamedTuple
 
 import torch
+
+from .constants import constant_cache
 
 __all__ = ["RankOne", "rank_one_candidates"]
 
@@ -90,14 +92,14 @@ class _Tables(NamedTuple):
     """
 
     M: torch.Tensor  # (R, 2L + 1) float64
-    bias: torch.Tensor  # (R, 1)
+    bias: torch.Tensor | None  # (R, 1); None for the gaussian tables (Z's row L is 1)
     kind: torch.Tensor  # (P,) long: 0 xi = 0, 1 xi = r0^q, 2 crossing
     lp: torch.Tensor  # (P,) line of y
     l1: torch.Tensor  # (P,) the crossing's lines (0 where not a crossing)
     l2: torch.Tensor
 
 
-@functools.lru_cache(maxsize=64)
+@constant_cache(64)
 def _tables(K: int, paper: bool, device: torch.device) -> _Tables:
     # plain Python, then one tensor per table (torch.compile traces this as constants)
     L = K + 1
@@ -124,8 +126,12 @@ def _tables(K: int, paper: bool, device: torch.device) -> _Tables:
     if paper:
         M, bias = num + den, zero + bden
     else:
+        # gamma_0 = 0: its column carries the constant instead (Z's row L is then 1), so that W = M Z
+        # needs no bias
         M = num + den + [dense({B0 + l: 1.0}) for l in lines] + [dense({G0 + l: 1.0}) for l in lines]
         bias = zero + bden + zero + zero
+        M = [row[:G0] + [one[0]] + row[G0 + 1 :] for row, one in zip(M, bias)]
+        bias = None
 
     def f64(x):
         return torch.tensor(x, dtype=torch.float64, device=device)
@@ -133,12 +139,11 @@ def _tables(K: int, paper: bool, device: torch.device) -> _Tables:
     def long(x):
         return torch.tensor(x, dtype=torch.long, device=device)
 
-    return _Tables(f64(M), f64(bias), long([r[2] for r in rows]), long(lines), long([r[3] for r in rows]), long([r[4] for r in rows]))
+    return _Tables(f64(M), None if bias is None else f64(bias), long([r[2] for r in rows]), long(lines), long([r[3] for r in rows]), long([r[4] for r in rows]))
 
 
-@torch.no_grad()
 def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structure: bool):
-    """The reduced program's minimiser and its structure (batch-last, float64, no gradient).
+    """The reduced program's minimiser and its structure (batch-last, float64; called without gradient).
 
     Args:
         k, b, inc, tol: ``(K, B)`` kept rows (``inc``: the row enters); ``c, y0, r0sq, w (B,)``.
@@ -157,8 +162,9 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
     be = torch.where(inc, b, -1.0)
     ks = ke + ~inc
     xi0 = r0sq if paper else r0sq.sqrt()
-    Z = torch.cat([y0[None], torch.where(inc, b / ks, y0), torch.zeros_like(y0)[None], ae / ks, xi0[None]], 0)
-    W = torch.addmm(T.bias, T.M, Z)
+    # row L: gamma_0 = 0 (paper), or the constant 1 in its place (gaussian, see _tables)
+    Z = torch.cat([y0[None], torch.where(inc, b / ks, y0), (torch.zeros_like if paper else torch.ones_like)(y0)[None], ae / ks, xi0[None]], 0)
+    W = torch.addmm(T.bias, T.M, Z) if paper else T.M @ Z
     rw = 1.0 / w
 
     def cost(X, Y):  # F - r0 at points (X, Y) (P, B), F = |y - y0| / w + r0 - xi^(1/q) + rho sum_j pen_j^+
@@ -266,20 +272,23 @@ def rank_one_candidates(
     f64 = torch.float64
     grad_A = torch.is_grad_enabled() and A.requires_grad
     track = torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c))
+    # nothing is recorded when no input requires grad: the no-grad blocks are then skipped (each costs
+    # about as much as an operation, and the time of this function is set by the number of operations)
+    nograd = torch.no_grad if track else contextlib.nullcontext
     # batch-innermost layout, as in native_closed_form
     a, bt, mu, P = _batch_last(A, b, mu0, P0)  # (J, m, B), (J, B), (m, B), (m, m, B)
     an2 = a.square().sum(1)  # (J, B)
     live = an2 > 0
     v = (a.unsqueeze(2) * P).sum(1)  # (J, m, B) v_j = P0^T a_j
     Amu0 = (a * mu).sum(1)
-    with torch.no_grad():
+    with nograd():
         an2max, jd = an2.max(0)  # direction: the row of largest norm
     u = _unit_row(a, an2max, jd, tiny)  # (m, B)
     k = (a * u).sum(1)  # (J, B) a_j^T u
     y0 = (u * mu).sum(0)
     vu = (u.unsqueeze(1) * P).sum(0)  # (m, B) P0^T u
     r0sq = vu.square().sum(0)
-    with torch.no_grad():
+    with nograd():
         w, kstar = u.abs().max(0)
         par = live & (torch.addcmul(a, k.unsqueeze(1), u, value=-1.0).square().sum(1) <= par_tol**2 * an2)
         tolb = bt.abs().mul_(feas_tol).add_(feas_tol)  # feas_tol (1 + |b_j|)
@@ -336,7 +345,7 @@ def rank_one_candidates(
             xi = torch.where(kind == 3, 0.25 / torch.where(kind == 3, slope, 1.0).square(), xi)
         y = bl[0] + gl[0] * xi
     # mean move e_{k*} (y - y0) / u_{k*} (u = 0 only where no row is live, and then y = y0)
-    with torch.no_grad():
+    with nograd():
         ek = kstar == _arange(m, device)[:, None]  # (m, B) e_{k*}
     dy = (y - y0) / ((u * ek).sum(0) + (w == 0))
     d = ek * dy  # (m, B)
@@ -352,7 +361,7 @@ def rank_one_candidates(
     spread = c * (wsq if paper else wsq.clamp_min(tiny).sqrt())
     Amean = Amu0 + (a * d).sum(1)
     margin = Amean - bt - spread  # (J, B)
-    with torch.no_grad():
+    with nograd():
         free = V | ~live  # rows whose slack is the positive part of -margin when certified
         tol = torch.add(tolb, Amu0.abs() + spread, alpha=feas_tol)
         found = ((margin + tol >= 0) | free).all(0)
@@ -366,7 +375,7 @@ def rank_one_candidates(
     return RankOne(mean, scale, slack.T.contiguous(), found, multi, cost)
 
 
-@functools.lru_cache(maxsize=16)
+@constant_cache(16)
 def _arange(m: int, device: torch.device) -> torch.Tensor:
     return torch.arange(m, device=device)
 
