@@ -75,10 +75,13 @@ def markers(form: str, suite: str = "unicycle") -> tuple[str, str]:
 # it does not count the time the process waits for a core; with one torch thread and SCS's one thread it
 # is the work done); set by --clock
 CLOCK = time.perf_counter
+WARMUP = 3
+"""Native solver: untimed calls before the timed ones."""
 
 
 def _time(fn, repeats: int) -> float:
-    fn()  # warm-up
+    for _ in range(WARMUP):  # the first calls after a pause are ~10% slower (caches, allocator)
+        fn()
     runs = []
     for _ in range(repeats):
         t0 = CLOCK()
@@ -195,7 +198,7 @@ def run_unicycle(args, argv, suite: str = "unicycle") -> str:
     default_Js = {"unicycle": "1,3,8", "limits": "4,8", "cbf-limits": "5,6"}[suite]
     Js = tuple(int(v) for v in (default_Js if args.Js == "1,3,8" else args.Js).split(","))
     make = {"unicycle": unicycle_instances, "limits": _limit_instances, "cbf-limits": _cbf_limit_instances}[suite]
-    repeats = 3 if args.quick else 7
+    repeats = 3 if args.quick else 21
     rows = []
     for dtype in (torch.float32, torch.float64):
         for J in Js:
@@ -212,7 +215,7 @@ def run_unicycle(args, argv, suite: str = "unicycle") -> str:
                 print(_row_line(rows[-1]), flush=True)
     lines = [
         f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={RHO:g}: forward solve of one batch, ms "
-        f"(native: median of {repeats} after a warm-up; cvxpylayers: one run of this library's cvxpylayers backend, "
+        f"(native: median of {repeats} after {WARMUP} warm-up calls; cvxpylayers: one run of this library's cvxpylayers backend, "
         f"diffcp with solver arguments {_cvx_solver_args()}, i.e. solved to high accuracy; looser SCS settings are "
         "faster and less exact).",
         SUITE_TEXT[suite]
@@ -254,7 +257,7 @@ def _composition(batch, form) -> str:
 def run_mix(args, argv) -> str:
     Js = (3, 20) if args.Js == "1,3,8" else tuple(int(v) for v in args.Js.split(","))
     B = 1000 if args.sizes is None else int(args.sizes.split(",")[0])
-    repeats = 3 if args.quick else 7
+    repeats = 3 if args.quick else 21
     rows, comp = [], []
     for J in Js:
         base = controller_mix(J, args.form, B=B)
@@ -272,7 +275,7 @@ def run_mix(args, argv) -> str:
             print(_row_line(rows[-1]), flush=True)
     lines = [
         f"Safe-distribution solver on the controller mix, form={args.form!r}, norm='fro', rho={RHO:g}: forward solve "
-        f"of one batch, ms (native: median of {repeats} after a warm-up, `fallback='compact'`; cvxpylayers: one run "
+        f"of one batch, ms (native: median of {repeats} after {WARMUP} warm-up calls, `fallback='compact'`; cvxpylayers: one run "
         f"of this library's cvxpylayers backend on the float64 batch, diffcp with solver arguments {_cvx_solver_args()}; "
         "both dtypes are compared with that one time).",
         "Instances: the problems the MPPI-CBF controller solves in cluttered fields, stratified "
@@ -294,7 +297,7 @@ def run_compile(args, argv) -> str:
     import torch._dynamo
 
     Js = (3, 20) if args.Js == "1,3,8" else tuple(int(v) for v in args.Js.split(","))
-    repeats = 3 if args.quick else 7
+    repeats = 3 if args.quick else 21
     out = []
     for J in Js:
         batch = controller_mix(J, args.form, B=1000)
@@ -318,7 +321,7 @@ def run_compile(args, argv) -> str:
         f"`torch.compile(fullgraph=True)` of the native solver, `fallback='bounded'` (capacity {args.capacity}), "
         f"form={args.form!r}, on the controller mix (B = 1000): graphs and graph breaks from `torch._dynamo.explain`, "
         "the first call's time (compilation included), and eager vs compiled time per call (median of "
-        f"{repeats} after a warm-up); `max |diff|` is the largest difference of mean, scale and slack to eager.",
+        f"{repeats} after {WARMUP} warm-up calls); `max |diff|` is the largest difference of mean, scale and slack to eager.",
         "",
         "| dtype | J | graphs | graph breaks | first call (s) | eager (ms) | compiled (ms) | speed-up | max diff |",
         "|---|---|---|---|---|---|---|---|---|",

@@ -83,16 +83,17 @@ class RankOne(NamedTuple):
 
 
 class _Tables(NamedTuple):
-    """Constant candidate layout for ``K`` kept rows (``L = K + 1`` lines; line 0 is ``y = y0``).
+    """Constant candidate layout for ``K`` kept rows (``L = K + 1`` lines; line 0 is ``y = y0``, line
+    ``i >= 1`` the zero-slack line of kept row ``i - 1``).
 
-    Per instance ``Z = [y0, beta_1..beta_K, 0, gamma_1..gamma_K, r0^q]`` (``2L + 1`` rows); a candidate's
-    ``xi = num / den`` and its line ``y = beta_l + gamma_l xi`` are rows of ``M Z + bias`` (one matmul).
-    Gaussian candidates: every line at ``xi = 0`` and at ``xi = r0^q``, then every crossing on its first
-    line. Paper: the breakpoints (the two bounds, then the crossings), each with every line.
+    Breakpoints in ``xi``: ``0``, ``r0^q`` and the crossings of every pair ``p < q`` of lines,
+    ``xi_pq = (beta_q - beta_p) / (gamma_p - gamma_q)``. Gaussian candidates: every line at ``xi = 0``,
+    every line at ``xi = r0^q``, then every crossing on its first line. Paper: the breakpoints (the two
+    bounds, then the crossings), each with every line.
     """
 
-    M: torch.Tensor  # (R, 2L + 1) float64
-    bias: torch.Tensor | None  # (R, 1); None for the gaussian tables (Z's row L is 1)
+    p: torch.Tensor  # (n,) long: the pairs' lines
+    q: torch.Tensor
     kind: torch.Tensor  # (P,) long: 0 xi = 0, 1 xi = r0^q, 2 crossing
     lp: torch.Tensor  # (P,) line of y
     l1: torch.Tensor  # (P,) the crossing's lines (0 where not a crossing)
@@ -104,42 +105,18 @@ def _tables(K: int, paper: bool, device: torch.device) -> _Tables:
     # plain Python, then one tensor per table (torch.compile traces this as constants)
     L = K + 1
     pairs = list(itertools.combinations(range(L), 2))
-    nz = 2 * L + 1
-    XI0, B0, G0 = 2 * L, 0, L  # columns: xi0, beta_l = l, gamma_l = L + l
-    # breakpoints: xi = 0, xi = r0^q, crossings xi_pq = (beta_q - beta_p) / (gamma_p - gamma_q), as
-    # (numerator {column: coefficient}, denominator {column: coefficient} or None for 1, kind, p, q)
-    bps = [({}, None, 0, 0, 0), ({XI0: 1.0}, None, 1, 0, 0)]
-    bps += [({B0 + q: 1.0, B0 + p: -1.0}, {G0 + p: 1.0, G0 + q: -1.0}, 2, p, q) for p, q in pairs]
+    bps = [(0, 0, 0), (1, 0, 0)] + [(2, p, q) for p, q in pairs]  # (kind, p, q)
     if paper:
         rows, lines = bps, [0] * len(bps)
     else:
         rows = [bps[0]] * L + [bps[1]] * L + bps[2:]
         lines = list(range(L)) * 2 + [p for p, _ in pairs]
 
-    def dense(coef: dict) -> list[float]:
-        return [coef.get(col, 0.0) for col in range(nz)]
-
-    num = [dense(r[0]) for r in rows]
-    den = [dense(r[1] or {}) for r in rows]
-    bden = [[0.0 if r[1] else 1.0] for r in rows]
-    zero = [[0.0] for _ in rows]
-    if paper:
-        M, bias = num + den, zero + bden
-    else:
-        # gamma_0 = 0: its column carries the constant instead (Z's row L is then 1), so that W = M Z
-        # needs no bias
-        M = num + den + [dense({B0 + l: 1.0}) for l in lines] + [dense({G0 + l: 1.0}) for l in lines]
-        bias = zero + bden + zero + zero
-        M = [row[:G0] + [one[0]] + row[G0 + 1 :] for row, one in zip(M, bias)]
-        bias = None
-
-    def f64(x):
-        return torch.tensor(x, dtype=torch.float64, device=device)
-
     def long(x):
         return torch.tensor(x, dtype=torch.long, device=device)
 
-    return _Tables(f64(M), None if bias is None else f64(bias), long([r[2] for r in rows]), long(lines), long([r[3] for r in rows]), long([r[4] for r in rows]))
+    return _Tables(long([p for p, _ in pairs]), long([q for _, q in pairs]), long([r[0] for r in rows]), long(lines),
+                   long([r[1] for r in rows]), long([r[2] for r in rows]))  # fmt: skip
 
 
 def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structure: bool):
@@ -162,9 +139,8 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
     be = torch.where(inc, b, -1.0)
     ks = ke + ~inc
     xi0 = r0sq if paper else r0sq.sqrt()
-    # row L: gamma_0 = 0 (paper), or the constant 1 in its place (gaussian, see _tables)
-    Z = torch.cat([y0[None], torch.where(inc, b / ks, y0), (torch.zeros_like if paper else torch.ones_like)(y0)[None], ae / ks, xi0[None]], 0)
-    W = torch.addmm(T.bias, T.M, Z) if paper else T.M @ Z
+    bet = torch.cat([y0[None], torch.where(inc, b / ks, y0)], 0)  # (L, B) the lines y = beta + gamma xi
+    gam = torch.cat([torch.zeros_like(y0)[None], ae / ks], 0)
     rw = 1.0 / w
 
     def cost(X, Y):  # F - r0 at points (X, Y) (P, B), F = |y - y0| / w + r0 - xi^(1/q) + rho sum_j pen_j^+
@@ -175,12 +151,13 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
     def ratio(num, den):  # xi = num / den in [0, r0^q]; parallel lines (den = 0) give a duplicate point
         return torch.minimum((num / den).nan_to_num_(0.0).clamp_min_(0.0), xi0)
 
+    # the crossings of the pairs of lines, clamped to the bounds
+    bp, gp = bet.index_select(0, T.p), gam.index_select(0, T.p)
+    Xc = ratio(bet.index_select(0, T.q) - bp, gp - gam.index_select(0, T.q))
     if not paper:
         # F is piecewise linear: a minimiser is a vertex of the lines and the bounds
-        P = T.kind.numel()
-        num, den, bl, gl = W.view(4, P, B).unbind(0)
-        X = ratio(num, den)
-        Y = torch.addcmul(bl, gl, X)
+        X = torch.cat([torch.zeros_like(bet), xi0.expand(L, B), Xc], 0)
+        Y = torch.cat([bet, torch.addcmul(bet, gam, xi0), torch.addcmul(bp, gp, Xc)], 0)
         best = cost(X, Y).min(0).indices[None]
         xi, y = X.gather(0, best)[0], Y.gather(0, best)[0]
         V = inc & (torch.addcmul(torch.addcmul(be, ke, y, value=-1.0), ae, xi) > tol)
@@ -191,9 +168,7 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
         return xi, y, V, (kind, lp, l1, l2, torch.sign(y - y0))
     # paper: every line at every breakpoint (for H), then the stationary point of each piece
     N = T.kind.numel()
-    num, den = W.view(2, N, B).unbind(0)
-    Xb = ratio(num, den)  # (N, B) breakpoints
-    bet, gam = Z[:L], Z[L : 2 * L]
+    Xb = torch.cat([torch.zeros_like(xi0)[None], xi0[None], Xc], 0)  # (N, B) breakpoints
     Yb = torch.addcmul(bet, gam, Xb[:, None])  # (N, L, B): every line at every breakpoint
     Fb = cost(Xb[:, None].expand(N, L, B).reshape(N * L, B), Yb.view(N * L, B)).view(N, L, B)
     # H = min over lines of F + xi^(1/2) is affine between consecutive breakpoints, and
