@@ -45,7 +45,7 @@ from typing import Any, Sequence
 
 import torch
 
-from torch_mppi_cbf.experiments import ControllerConfig, Episode, Rules, Scene, run_sweep, summarize
+from torch_mppi_cbf.experiments import ControllerConfig, Episode, Keep, Rules, Scene, run_sweep, summarize
 from torch_mppi_cbf.experiments.engine import script_main
 from torch_mppi_cbf.experiments.records import json_safe, load_records, provenance
 from torch_mppi_cbf.experiments.stats import group
@@ -70,7 +70,7 @@ CONFIGS: dict[str, tuple[str, dict[str, Any], str]] = {
 (too slow for the full run on 2 cores: docs/models.md)."""
 MARKERS = ("<!-- models:start -->", "<!-- models:end -->")
 HEADER = ("model", "scene", "controller", "success", "collision", "deadlock", "timeout", "steps (success)",
-          "ms/step (batch)", "min clearance (m)")
+          "ms/step (batch)", "min clearance (m)", "nearest to goal, failures (m)")
 
 
 @dataclass(frozen=True)
@@ -121,8 +121,8 @@ class Mode:
     def episodes(self) -> list[Episode]:
         """Model-, then scene-, then configuration-major: the N episodes of a (model, scene, configuration)
         are consecutive, so batches of N hold one scene kind (one goal)."""
-        return [Episode(scene, cfg, seed, 0.0, self.max_steps) for model in self.models for kind in self.scenes
-                for cfg in self.configs() for scene, seed in self.cases(model, kind)]
+        return [Episode(scene, cfg, seed, 0.0, self.max_steps, keep=Keep(positions=True)) for model in self.models
+                for kind in self.scenes for cfg in self.configs() for scene, seed in self.cases(model, kind)]
 
 
 MODES = {"full": Mode("full", 100, 20, 10),
@@ -189,12 +189,37 @@ def _mode(args: argparse.Namespace) -> Mode:
     return dataclasses.replace(mode, **changes)
 
 
+def nearest_to_goal(record) -> float | None:
+    """The least distance to the goal over an episode's kept positions (None: positions not kept)."""
+    positions = record.data.get("positions") if isinstance(record.data, dict) else None
+    if positions is None:
+        return None
+    scene = record.scene
+    goal = torch.tensor(Scene(scene["name"], **scene["params"]).scenario().goal, dtype=torch.float64)
+    return float(torch.linalg.vector_norm(torch.tensor(positions, dtype=torch.float64)[:, :2] - goal, dim=-1).min())
+
+
+def failures_cell(records: Sequence) -> str:
+    """Median [min, max] of :func:`nearest_to_goal` over the episodes that did not reach the goal: a
+    failure just outside the goal tolerance (0.1 m) is a near miss, not a stop in front of an obstacle.
+    "-" when every episode succeeded, "n/a" when a failed episode kept no positions (older runs)."""
+    failed = [nearest_to_goal(r) for r in records if not r.success]
+    if not failed:
+        return "-"
+    if any(d is None for d in failed):
+        return "n/a"
+    failed.sort()
+    mid = failed[len(failed) // 2] if len(failed) % 2 else 0.5 * (failed[len(failed) // 2 - 1] + failed[len(failed) // 2])
+    return f"{mid:.2f} [{failed[0]:.2f}, {failed[-1]:.2f}]"
+
+
 def table(records: Sequence) -> tuple[str, dict]:
     """The Markdown table (a row per model, scene kind and configuration) and its statistics."""
-    stats = {k: summarize(v) for k, v in group(records, lambda r: (r.scene["params"]["dynamics"], r.scene["name"],
-                                                                   r.config["name"])).items()}
+    groups = group(records, lambda r: (r.scene["params"]["dynamics"], r.scene["name"], r.config["name"]))
+    stats = {k: summarize(v) for k, v in groups.items()}
     rows = [[model, kind, name, rate_cell(s["success"]), rate_cell(s["collision"]), rate_cell(s["deadlock"]),
-             rate_cell(s["timeout"]), steps_cell(s), num(s["ms_per_step"], ".0f"), num(s["min_clearance_worst"], ".3f")]
+             rate_cell(s["timeout"]), steps_cell(s), num(s["ms_per_step"], ".0f"), num(s["min_clearance_worst"], ".3f"),
+             failures_cell(groups[(model, kind, name)])]
             for (model, kind, name), s in stats.items()]
     return markdown_table(HEADER, rows), stats
 
@@ -229,7 +254,9 @@ def run(args: argparse.Namespace) -> int:
             + ", ".join(f"{k} {v}" for k, v in prov["versions"].items()) + ". " + RULES.describe()
             + ". Rates with Wilson 95 % intervals and counts; steps: median [IQR] over successful episodes; ms/step: "
             f"median over the configuration's episodes of the mean time of a control step of their batch "
-            f"(E = {mode.seeds} robots in one controller); min clearance: the worst over the episodes.")
+            f"(E = {mode.seeds} robots in one controller); min clearance: the worst over the episodes; nearest to "
+            f"goal, failures: the least distance to the goal of the episodes that did not reach it (goal tolerance "
+            f"0.1 m), median [min, max] (n/a: positions not kept by that run).")
     if missing:
         meta += " Not reached in the time available: " + "; ".join(" / ".join(m) for m in missing) + "."
     body = meta + "\n\n" + text + "\n"

@@ -263,6 +263,15 @@ def test_bench_models_quick_table_matches_its_records(tmp_path, capsys):
         lo, hi = wilson_interval(k, n)
         assert n == quick.seeds and row[3] == f"{k / n:.2f} [{lo:.2f}, {hi:.2f}] {k}/{n}"
         assert row[4].endswith(f"{sum(r.collided for r in recs)}/{n}")
+        # nearest to the goal among the failures (4 steps: none reaches it), from the kept positions
+        def goal(r):
+            scene = bm.Scene("field", seed=r.seed) if row[1] == "field" else bm.Scene(row[1])
+            return torch.tensor(scene.scenario().goal, dtype=torch.float64)
+
+        near = sorted(float((torch.tensor(r.data["positions"], dtype=torch.float64) - goal(r)).norm(dim=-1).min())
+                      for r in recs if not r.success)
+        assert len(near) == n and all(len(r.data["positions"]) == r.steps + 1 for r in recs)
+        assert row[-1] == f"{(near[0] + near[1]) / 2:.2f} [{near[0]:.2f}, {near[-1]:.2f}]"
     sc = bm.MODES["quick"].cases("double-integrator", "narrow")[0][0].scenario()
     assert sc.model[0] == "double-integrator" and sc.u_min == (-2.0, -2.0) and sc.u_max == (2.0, 2.0)
     assert sc.obstacles == Scenario.builtin("narrow").obstacles
