@@ -53,6 +53,12 @@ def as_time(t, x: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(t, dtype=x.dtype, device=x.device)
 
 
+def _sqnorm(d: torch.Tensor) -> torch.Tensor:
+    """``||d||^2`` over a last dimension of size 2 (a reduction over so short a dimension is several times
+    slower on CPU than two multiplies)."""
+    return torch.addcmul(d[..., 0].square(), d[..., 1], d[..., 1])
+
+
 def align(param: torch.Tensor, x: torch.Tensor, batch_dims: int, event_dims: int) -> torch.Tensor:
     """Broadcast a barrier parameter over the sample dimensions of ``x``.
 
@@ -238,6 +244,12 @@ class CircleObstacles(Barrier):
     def _offset(self, x: torch.Tensor, t) -> torch.Tensor:
         """``p - o_j(t)``: ``(..., J, 2)``."""
         bd = self._batch_dims
+        if self.velocities is None and x.dim() > bd + 2:
+            # static obstacles: the sample dimensions as one (a view for the controllers' states); size-1
+            # dimensions with large strides, as in a step of a rollout buffer, make the broadcast several
+            # times slower on CPU
+            flat = x.reshape(*x.shape[:bd], -1, x.shape[-1])
+            return self._offset(flat, t).view(*x.shape[:-1], self.num_constraints, 2)
         centers = align(self.centers, x, bd, 2)
         if self.velocities is not None:
             tt = as_time(t, x)
@@ -254,12 +266,12 @@ class CircleObstacles(Barrier):
 
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
         d = self._offset(x, t)
-        h = (d * d).sum(-1) - align(self.radii, x, self._batch_dims, 1).square()
+        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
         return self._pad(x, h)[0]
 
     def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
         d = self._offset(x, t)
-        h = (d * d).sum(-1) - align(self.radii, x, self._batch_dims, 1).square()
+        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
         pad = x.new_zeros(1).expand(*d.shape[:-1], x.shape[-1] - 2)
         return self._pad(x, h, torch.cat((2.0 * d, pad), -1))
 
@@ -274,7 +286,7 @@ class CircleObstacles(Barrier):
         # Only the position rows of f and G matter: dh/dx is zero elsewhere. Without drift and motion
         # the drift term is zero; skipping it saves a multiply-reduce per horizon step of the controllers.
         d = self._offset(x, t)
-        h = (d * d).sum(-1) - align(self.radii, x, self._batch_dims, 1).square()
+        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
         g = 2.0 * d  # dh/dp, (..., J, 2)
         if dynamics.drift_free and self.velocities is None:
             lfh = h.new_zeros(()).expand(h.shape)
@@ -304,7 +316,7 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
             ``h``, ``psi_1``, ``dpsi_1/dt + L_f psi_1`` (``(..., J)``) and ``L_g psi_1`` (``(..., J, m)``).
         """
         d = self._offset(x, t)  # (..., J, 2)
-        h = (d * d).sum(-1) - align(self.radii, x, self._batch_dims, 1).square()
+        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
         f = dynamics.f(x)
         w = f[..., None, :2]
         vo = None

@@ -309,6 +309,9 @@ class SamplingController(nn.Module):
     """The controller imposes the CBF condition (MPPI only penalises collisions)."""
     _reports: bool = True
     """The horizon step reports a status and slack per sample (MPPI solves nothing: zeros)."""
+    _finite_perturbations: bool = False
+    """The perturbations are finite by construction (MPPI: the noise scale times normal draws, clamped to
+    the limits), so the update skips the pass that zeroes non-finite ones (a pass over ``(E, K, T, m)``)."""
     _step_workspace: int = 32
     """Temporaries of one horizon step alive at once, in units of a sample's per-step data
     ``J (m + 1) + m^2 + n + m`` (:meth:`memory_estimate`; calibrated against the peaks that
@@ -688,7 +691,8 @@ class SamplingController(nn.Module):
         states, du, S, status, slack = self._rollout(x, U, eps, time)
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
-        du = torch.nan_to_num(du, nan=0.0, posinf=0.0, neginf=0.0)  # one pass (the same as a where on isfinite)
+        if not self._finite_perturbations:
+            du = torch.nan_to_num(du, nan=0.0, posinf=0.0, neginf=0.0)  # one pass (the same as a where on isfinite)
         # sum_k w_k du_k as one batched product on the layout the rollout made (time-major or not): no copy
         if du.is_contiguous():
             U_new = U + (w[:, None, :] @ du.reshape(E, K, T * m)).reshape(E, T, m)

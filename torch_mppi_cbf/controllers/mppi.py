@@ -36,6 +36,7 @@ class MPPI(SamplingController):
 
     _uses_cbf = False  # the barrier enters only the penalty: no relative-degree requirement
     _reports = False  # nothing is solved: status and slack are zeros
+    _finite_perturbations = True  # noise scale times normal draws (a non-finite scale fails the update's check)
     _step_workspace = 8  # a step's temporaries: the model and the cost only (measured peaks, BENCHMARKS.md)
 
     def _open_loop_samples(self, U, eps, inv):
