@@ -527,7 +527,7 @@ def test_cost_accumulated_in_chunks_that_do_not_divide_the_horizon(monkeypatch, 
 
     ctrl = _make(cls, K=8, T=3, seed=1, u_init=[2.0, 0.0], collision_penalty=50.0).double()
     E, K, J, n, m = 1, 8, 1, 3, 2
-    monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", 2 * E * K * (J + n + m))  # chunks of 2 steps
+    monkeypatch.setattr(base, "COST_CHUNK_BYTES", 2 * E * K * (2 * J + n + m) * 8)  # chunks of 2 steps (float64)
     ctrl(NEAR.double())
     last = ctrl.last
     v = ctrl.u_init + last.perturbations

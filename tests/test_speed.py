@@ -45,7 +45,7 @@ def no_compile(monkeypatch):
 def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk):
     """``S`` accumulated in the loop (per step or per chunk of steps) equals the cost of the whole recorded
     rollout, evaluated at once (with a moving obstacle, so the penalty's times matter, and action limits)."""
-    monkeypatch.setattr(base, "COST_CHUNK_ELEMENTS", chunk)
+    monkeypatch.setattr(base, "COST_CHUNK_BYTES", chunk)
     moving = CircleObstacles([[2.2, 2.0], [1.0, 2.5]], [0.5, 0.3], velocities=[[-0.5, 0.0], [0.0, -0.8]])
     # (MPPI-CBF without limits: their rows are not parallel to the barrier's and send every solve to the
     # interior point, seconds on a loaded CPU; the limits' clamp is exercised by the others)

@@ -72,11 +72,12 @@ __all__ = [
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
-COST_CHUNK_ELEMENTS = 2**19
-"""Eager rollouts evaluate the running cost on chunks of horizon steps of about this many ``E K (J + n + m)``
-entries (chosen by timing MPPI on the unicycle, J = 3, on the loaded 2-core machine: budgets 1, 2^16, 4e5, 4e6 at
-K = 10^3 and 10^4, and 4e5, 4e6, 4e7 at K = 10^5): whole rollouts for small batches, single
-steps for large ones."""
+COST_CHUNK_BYTES = 2**20
+"""Eager rollouts evaluate the running cost on chunks of horizon steps whose largest temporaries take
+about this many bytes, ``E K (2 J + n + m)`` entries per step (the barrier's offsets ``p - o_j`` have two per
+row): the whole rollout at once for small batches, where fewer operations win, single steps for large
+ones, where temporaries beyond the cache cost more than the operations saved (chosen by timing MPPI on the
+unicycle, K from 10^2 to 10^4, J = 3 and 20, float32 and float64: a budget in bytes serves both dtypes)."""
 VOID_ROW_TOL = 1e-9
 """A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
 
@@ -764,7 +765,7 @@ class SamplingController(nn.Module):
         S = x.new_zeros(E, K)
         # eager: the cost of a chunk of steps at once, right after them (still in cache): one evaluation
         # of the whole rollout for small batches (fewest ops), a step at a time for large ones (least traffic)
-        chunk = max(1, min(T, COST_CHUNK_ELEMENTS // (E * K * (self.num_barrier_rows + n + m))))
+        chunk = max(1, min(T, COST_CHUNK_BYTES // (E * K * (2 * self.num_barrier_rows + n + m) * x.element_size())))
         start = 0
         for k in range(T):
             tk = te + k * dt if moving else None
