@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import itertools
+
 import pytest
 import torch
 
@@ -94,6 +96,31 @@ def test_circle_hand_values_and_validation():
         CircleObstacles([[1.0, 2.0]], [0.0])
     with pytest.raises(ValueError, match="expected finite"):
         CircleObstacles([[float("nan"), 2.0]], [0.5])
+
+
+def test_circle_values_on_strided_sample_batches_match_per_state_formula():
+    """The barrier flattens the sample dimensions of static obstacles (a view where it can, a copy where it
+    cannot): on a rollout-shaped, transposed (non-contiguous) batch and a per-step slice of it, h, its
+    Jacobian and its Lie derivatives equal ``||p - o||^2 - r^2`` and its derivatives state by state."""
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    obs = CircleObstacles([[2.2, 2.0], [0.0, 1.0], [-1.0, 0.5]], [0.5, 0.3, 0.7]).double()
+    gen = torch.Generator().manual_seed(7)
+    buf = torch.randn(2, 5, 4, 4, generator=gen, dtype=torch.float64)  # (E, T, K, n) time-major
+    for x in (buf.transpose(1, 2), buf[:, 2:3]):  # (E, K, T, n) strided; (E, 1, K, n) one step
+        h = obs(x)
+        dh = obs.jacobian(x)[1]
+        lfh, lgh = obs.lie_derivatives(x, DoubleIntegrator2D())[1:]
+        assert h.shape == (*x.shape[:-1], 3) and dh.shape == (*x.shape[:-1], 3, 4)
+        for idx in itertools.product(*(range(d) for d in x.shape[:-1])):
+            p = x[idx][:2]
+            ref = torch.stack([((p - o) ** 2).sum() - r**2 for o, r in zip(obs.centers, obs.radii)])
+            torch.testing.assert_close(h[idx], ref, rtol=1e-14, atol=1e-14)
+            grad = torch.cat([2.0 * (p - obs.centers), torch.zeros(3, 2, dtype=torch.float64)], -1)
+            torch.testing.assert_close(dh[idx], grad, rtol=1e-14, atol=1e-14)
+            # double integrator: p' = v (drift), the control enters v only: L_f h = 2 (p - o)^T v, L_g h = 0
+            torch.testing.assert_close(lfh[idx], 2.0 * (p - obs.centers) @ x[idx][2:], rtol=1e-13, atol=1e-13)
+            assert bool((lgh[idx] == 0).all())
 
 
 def test_goal_cost_and_collision_penalty():
