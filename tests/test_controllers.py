@@ -500,6 +500,20 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
         _make(MPPI, K=8, T=3)(torch.zeros(2, 3))
 
 
+def test_mppi_perturbations_are_time_major_with_the_noise_covariance():
+    """MPPI draws its open-loop perturbations for the whole horizon as ``L eps`` written time-major (the
+    recorded ``(K, T, m)`` tensor is a view of a contiguous ``(T, K, m)`` buffer); with a correlated
+    ``noise_sigma`` their covariance over K = 20000 samples is ``noise_sigma`` within sampling error."""
+    sigma = torch.tensor([[0.5, 0.2], [0.2, 0.3]], dtype=torch.float64)
+    ctrl = _make(MPPI, K=20000, T=2, seed=4, noise_sigma=sigma).double()
+    ctrl(torch.tensor([0.5, 0.2, 0.4], dtype=torch.float64))
+    du = ctrl.last.perturbations  # (K, T, m)
+    assert du.shape == (20000, 2, 2) and du.transpose(0, 1).is_contiguous()
+    for t in range(2):
+        torch.testing.assert_close(torch.cov(du[:, t].T), sigma, rtol=0.0, atol=0.03)
+        assert float(du[:, t].mean(0).abs().max()) < 0.02
+
+
 @pytest.mark.parametrize("cls", ALL)
 def test_update_law_where_the_perturbations_are_contiguous(cls):
     """``T = 1`` or ``K = 1`` (the perturbations' layout is then contiguous), two environments:

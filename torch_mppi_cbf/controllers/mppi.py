@@ -41,8 +41,9 @@ class MPPI(SamplingController):
 
     def _open_loop_samples(self, U, eps, inv):
         (L,) = inv
-        # time-major (one transposing copy): each step then reads a contiguous block, not a cache line per sample
-        du = perturb(eps.transpose(1, 2).contiguous(), L)  # (E, T, K, m), covariance L L^T
+        # time-major: each step then reads a contiguous block, not a cache line per sample (F.linear of the
+        # transposed view writes its output contiguous: the transposing copy and the product in one pass less)
+        du = perturb(eps.transpose(1, 2), L)  # (E, T, K, m), covariance L L^T
         v = self.clamp(U.unsqueeze(2) + du)
         return v, (v - U.unsqueeze(2) if self.has_limits else du)
 
