@@ -364,31 +364,19 @@ class NativeSafeDistribution(nn.Module):
                 return mean, scale, slack, converged
             rest, prev = rest[~found2], r2.slack[~found2]
             sub = tuple(t[~found2] for t in sub)
-        sm, sP, ss, opt = self._single(*sub)
-        mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), (sm, sP, ss)))
-        if bool(opt.all()):
-            return mean, scale, slack, converged
-        keep = ~opt
-        need = rest[keep]
-        sub = tuple(t[keep] for t in sub)
-        pm, pP = sm[keep], sP[keep]
-        if self._use_axis(A):
-            ax = self._axis(*sub)
-            mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), ax[:3]))
-            if bool(ax.found.all()):
+        # the closed-form stages, then the scale-only stage: each writes its points (certified or feasible)
+        # and passes the instances it does not certify on; the interior point's screening bound is the
+        # last closed-form point (the scale-only stage's uncertified point is the no-change point)
+        need, pm, pP = rest, None, None
+        stages = [(self._single, True)] + ([(self._axis, True)] if self._use_axis(A) else []) + [(self._scale, False)]
+        for stage, bound in stages:
+            out = stage(*sub)
+            mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), out[:3]))
+            if bool(out[3].all()):
                 return mean, scale, slack, converged
-            keep = ~ax.found
-            need = need[keep]
-            sub = tuple(t[keep] for t in sub)
-            pm, pP = ax.mean[keep], ax.scale[keep]
-        sc = self._scale(*sub)
-        mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), sc[:3]))
-        if bool(sc.found.all()):
-            return mean, scale, slack, converged
-        keep = ~sc.found
-        need = need[keep]
-        sub = tuple(t[keep] for t in sub)
-        pm, pP = pm[keep], pP[keep]
+            keep = ~out[3]
+            need, sub = need[keep], tuple(t[keep] for t in sub)
+            pm, pP = (out[0][keep], out[1][keep]) if bound else (pm[keep], pP[keep])
         rows = None
         if self.screen:
             with torch.no_grad():
