@@ -304,6 +304,7 @@ def limit_instances(
     seed: int = 0,
     u_max: float = 2.0,
     on_limit: float = 0.25,
+    mean_moves: float = 0.0,
     form: str = "gaussian",
     dtype: torch.dtype = torch.float64,
 ) -> Batch:
@@ -316,7 +317,10 @@ def limit_instances(
     that axis). The sampling mean is ``mu0 = 0``, the scale ``P0 = sigma I`` plus a small random part
     (``sigma`` in ``[0.3, 1]``). CBF rows have norm ``0.5..3.5``; row 0, and row 1 with probability 0.6,
     is violated at ``(0, P0)`` with a positive margin at the mean (``e0 = a^T mu0 - b`` a share ``0.05..0.9``
-    of ``c ||P0^T a||``: near an obstacle, not inside it), the others hold by ``0.1..5``.
+    of ``c ||P0^T a||``: near an obstacle, not inside it), the others hold by ``0.1..5``. In a share
+    ``mean_moves`` of the instances row 0 is violated at the mean itself (``e0 = -(0.05..1.5) ||a||``: a
+    relative-degree-two robot whose CBF row the nominal breaks, so the mean has to move; where the limits
+    leave too little room, slack is needed).
 
     Returns:
         :class:`Batch` with ``family="limits"``, rows ordered CBF rows first, then ``+e_0, -e_0, +e_1, -e_1``.
@@ -339,6 +343,10 @@ def limit_instances(
     k = torch.randint(0, 2, (B,), generator=g)
     side = torch.where(torch.rand(B, generator=g) < 0.5, -1.0, 1.0).to(f64)
     u = torch.where(sat[:, None] & (torch.arange(2)[None] == k[:, None]), side[:, None] * u_max, u)
+    if mean_moves > 0:  # drawn last: the instances of mean_moves = 0 are those of before the option
+        moves = U(B) < mean_moves
+        bc = bc.clone()
+        bc[:, 0] = torch.where(moves, U(B, lo=0.05, hi=1.5) * Ac[:, 0].norm(dim=-1), bc[:, 0])
     eye = torch.eye(2, dtype=f64)
     Al = torch.stack([eye[0], -eye[0], eye[1], -eye[1]]).expand(B, 4, 2)
     bl = torch.stack([-u_max - u[:, 0], u[:, 0] - u_max, -u_max - u[:, 1], u[:, 1] - u_max], -1)

@@ -275,8 +275,10 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         mean, scale, slack, _ = solver(*args)
         (mean.sum() + scale.sum() + slack.sum()).backward()
         assert all(torch.isfinite(t.grad).all() for t in args[1:])
-        reached = set(solver.stage_of(*batch.args).tolist())
-        assert {0, 2, 4, 5} | ({3} if form == "gaussian" else set()) <= reached, reached  # every stage's constants
+        reached = {solver.STAGES[i] for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
+        # every stage's constants: with gradients, the collapsed-row stage's programs go to the interior point
+        need = {"rank-one", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
+        assert need <= reached and reached & {"collapsed row", "interior point"}, reached
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])

@@ -29,7 +29,14 @@ converged interior point), and an instance goes on to the next stage only if it 
    scale exactly; certified by the KKT conditions of the full program (the mean's and the slack's
    multipliers within their bounds). Covers the programs of robots with limit rows near obstacles: a CBF
    row off the axes binding with a limit or with another obstacle's row.
-5. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
+5. **Collapsed row** (:mod:`.native_collapse`, gaussian form, ``m = 2``, solves without gradient only):
+   the optimum with the scale collapsed along one row (``P^T a = 0``, the mean moved to that row's
+   boundary, the row's slack allowed), the other rows binding as they may: a program in the mean and one
+   norm, solved exactly by enumerating the vertices of the rows' lines (affine in the norm) and the
+   minimisers along them; certified by the KKT conditions of the full program
+   (:func:`.native_collapse.kkt_certificate`). Covers a relative-degree-two robot's CBF row violated at
+   the nominal while a limit or another obstacle's row binds. With gradients these programs go on to:
+6. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows.
@@ -69,6 +76,7 @@ from torch import nn
 
 from .native_axis import axis_candidates
 from .native_closed_form import closed_form_candidates
+from .native_collapse import collapse_candidates
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
 from .native_rank_one import rank_one_candidates
 from .native_scale import scale_candidates
@@ -252,7 +260,7 @@ class NativeSafeDistribution(nn.Module):
 
     # ------------------------------------------------------------------------------------ stages
     SCALE_ITERS = 12  # Newton steps of the scale-only stage, at most
-    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "scale only", "interior point")
+    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "scale only", "collapsed row", "interior point")
 
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
@@ -277,7 +285,11 @@ class NativeSafeDistribution(nn.Module):
             stage[rest[ax]] = 3
             rest = rest[~ax]
         if rest.numel():
-            stage[rest[self._scale(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 4
+            sc = self._scale(*(t[rest] for t in (A, b, mu0, P0, c))).found
+            stage[rest[sc]] = 4
+            rest = rest[~sc]
+        if rest.numel() and self._use_collapse(A, b, mu0, P0, c):
+            stage[rest[self._collapse(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 5
         return stage
 
     def _tols(self, dtype):
@@ -317,6 +329,16 @@ class NativeSafeDistribution(nn.Module):
         feas_tol, par_tol = self._tols(A.dtype)
         return axis_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
                                max_rows=self.max_rows, adaptive=adaptive)
+
+    def _use_collapse(self, A, b, mu0, P0, c) -> bool:
+        """The collapsed-row stage applies: gaussian form, ``m = 2``, and no derivative wanted (it has none:
+        with gradients its programs go to the interior point, whose implicit derivative is exact)."""
+        track = torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c))
+        return self.form == "gaussian" and self.m == 2 and not track
+
+    def _collapse(self, A, b, mu0, P0, c, adaptive: bool = True):
+        feas_tol, par_tol = self._tols(A.dtype)
+        return collapse_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, adaptive=adaptive)
 
     def _scale(self, A, b, mu0, P0, c, check_every: int = 4):
         feas_tol, par_tol = self._tols(A.dtype)
@@ -369,6 +391,7 @@ class NativeSafeDistribution(nn.Module):
         # last closed-form point (the scale-only stage's uncertified point is the no-change point)
         need, pm, pP = rest, None, None
         stages = [(self._single, True)] + ([(self._axis, True)] if self._use_axis(A) else []) + [(self._scale, False)]
+        stages += [(self._collapse, False)] if self._use_collapse(A, b, mu0, P0, c) else []
         for stage, bound in stages:
             out = stage(*sub)
             mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), out[:3]))
@@ -428,6 +451,10 @@ class NativeSafeDistribution(nn.Module):
             mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
             rk = routed & ~gok  # no implicit derivative there: keep the rank-one point (see _compact)
             mi, Pi, si = _pick(rk, (r.mean, r.scale, r.slack), (mi, Pi, si))
+            if self._use_collapse(A, b, mu0, P0, c):
+                co = self._collapse(*data, adaptive=False)
+                mi, Pi, si = _pick(co.found, co[:3], (mi, Pi, si))
+                conv = conv | co.found
             mi, Pi, si = _pick(sc.found, sc[:3], (mi, Pi, si))
             mean, scale, slack = _pick(need, (mi, Pi, si), (mean, scale, slack))
             return mean, scale, slack, closed | (need & (sc.found | conv | rk))
@@ -447,6 +474,10 @@ class NativeSafeDistribution(nn.Module):
         sc = self._scale(*data, check_every=0)  # the scale-only stage on the buffer, fixed iterations
         cur = _pick(sc.found & ~done, sc[:3], cur)
         done = done | sc.found
+        if self._use_collapse(A, b, mu0, P0, c):  # the collapsed-row stage on the buffer (no derivative wanted)
+            co = self._collapse(*data, adaptive=False)
+            cur = _pick(co.found & ~done, co[:3], cur)
+            done = done | co.found
         mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
         rk = routed.index_select(0, idx) & ~gok  # no implicit derivative there: keep the rank-one point
         mi, Pi, si = _pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))

@@ -1,0 +1,176 @@
+"""The native solver's collapsed-row stage (``backends/native_collapse.py``) and its KKT certificate.
+
+References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
+point of the same solver. Each case is checked to be what it claims: the instances end in the collapsed-row
+stage (``stage_of``), the mean moves, one active row has ``P^T a = 0`` beside another active row that is not
+parallel to it, and some use slack on the collapsed row; the certificate is shown to refuse points that are
+feasible but not optimal.
+"""
+
+from __future__ import annotations
+
+import collections
+import warnings
+
+import torch
+from instance_suite import Batch, limit_instances, spread
+from reference import reference_solve
+
+from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.backends.native import NativeSafeDistribution
+from torch_mppi_cbf.backends.native_collapse import collapse_candidates, kkt_certificate
+
+RHO = 1e4
+COLLAPSE = NativeSafeDistribution.STAGES.index("collapsed row")
+F64 = torch.float64
+
+
+def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
+    return Batch(*(t[idx] for t in batch.args), family=batch.family)
+
+
+def _structure(batch: Batch, mean, scale, slack):
+    """Per instance: the mean moved, an active row with ``P^T a = 0``, two active rows not on one line, slack used."""
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, "gaussian")
+    act = resid <= 1e-7 * (1.0 + batch.b.abs())
+    vertex = act & ((batch.A @ scale).norm(dim=-1) <= 1e-9)
+    u = batch.A / batch.A.norm(dim=-1, keepdim=True)
+    pair = act.unsqueeze(-1) & act.unsqueeze(-2) & ((u @ u.mT).abs() < 1.0 - 1e-6)
+    moved = (mean - batch.mu0).abs().amax(-1) > 1e-6
+    return moved, vertex.any(-1), pair.flatten(1).any(-1), slack.amax(-1) > 1e-6
+
+
+def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
+    """Programs of a robot with limits whose CBF row the nominal breaks (the mean has to move): most end in
+    the collapsed-row stage (without it they went to the interior point), where the mean moves, a row's
+    scale is collapsed and a second, non-parallel row binds; some need slack. There the solution equals the
+    cvxpylayers backend's (1e-6), the interior point's (1e-7) and, on a few of each kind, the per-instance
+    cvxpy solve (1e-6)."""
+    batch = limit_instances(160, 2, seed=12, mean_moves=1.0)
+    solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
+    stage = solver.stage_of(*batch.args)
+    assert int((stage == COLLAPSE).sum()) >= 0.5 * len(batch), collections.Counter(stage.tolist())
+    sub = _sub(batch, (stage == COLLAPSE).nonzero().squeeze(-1))
+    with torch.no_grad():
+        mean, scale, slack, ok = solver(*sub.args)
+        im, iP, is_, conv = solver._ipm(*sub.args, check_every=4)
+    assert bool(ok.all()) and bool(conv.all())
+    moved, vertex, pair, slacked = _structure(sub, mean, scale, slack)
+    assert bool(moved.all()) and bool(vertex.all()) and int(pair.sum()) >= 0.8 * len(sub), (moved.sum(), vertex.sum(), pair.sum())
+    assert int(slacked.sum()) >= 3, int(slacked.sum())
+    for x, y in zip((mean, scale, slack), (im, iP, is_)):
+        torch.testing.assert_close(x, y, rtol=1e-7, atol=1e-7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = CvxpyLayersSafeDistribution(2, 6, form="gaussian", norm="fro", slack_penalty=RHO)(*sub.args)
+    for x, y in zip((mean, scale, slack), ref[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+    for kind in (pair & ~slacked, slacked):
+        for i in kind.nonzero().squeeze(-1)[:2].tolist():
+            r = reference_solve(*(t[i].numpy() for t in sub.args[:4]), float(sub.c[i]), "gaussian")
+            assert int((r["dual"] > 1e-6).sum()) >= 2
+            for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
+                torch.testing.assert_close(x[i], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+
+
+def test_kkt_certificate_accepts_optima_and_refuses_other_feasible_points():
+    """At the interior point's optima of a mixed batch the certificate holds (where the multipliers are
+    unique: most instances); at feasible points near them that are not optimal (the scale shrunk further,
+    the mean moved further along a feasible direction), which cost more, it fails on every instance."""
+    batch = limit_instances(120, 2, seed=13, mean_moves=0.6)
+    solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
+    with torch.no_grad():
+        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+    assert bool(conv.all())
+    args = dict(rho=RHO, feas_tol=1e-9)
+    at_opt = kkt_certificate(*batch.args, im, iP, is_, **args)
+    assert int(at_opt.sum()) >= 0.8 * len(batch), int(at_opt.sum())
+    # feasible but worse: shrink the scale by 1 % (every spread shrinks, every row still holds), where that
+    # costs more (not where the optimal scale is 0: nothing changes there)
+    def cost(mean, scale, slack):
+        return (mean - batch.mu0).abs().sum(-1) + (scale - batch.P0).flatten(1).norm(dim=-1) + RHO * slack.sum(-1)
+
+    dearer = cost(im, 0.99 * iP, is_) > cost(im, iP, is_) + 1e-6
+    assert int(dearer.sum()) >= 0.5 * len(batch), int(dearer.sum())
+    worse = kkt_certificate(*batch.args, im, 0.99 * iP, is_, **args)
+    assert int((worse & dearer).sum()) == 0, (worse & dearer).nonzero().squeeze(-1).tolist()
+    # the mean moved by 1e-3 in the first of eight directions that keeps every row (limits included) satisfied
+    dirs = torch.tensor([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=F64) * 1e-3
+    margin = (batch.A @ im[..., None]).squeeze(-1) - batch.b + is_ - spread(batch.A, iP, batch.c, "gaussian")  # (B, J)
+    gain = (margin.unsqueeze(-1) + batch.A @ dirs.T).amin(1) >= 0  # (B, 8): every row still holds
+    ok = gain.any(-1)
+    step = dirs[gain.to(torch.int8).argmax(-1)] * ok[:, None]
+    assert int(ok.sum()) >= 10, int(ok.sum())
+    moved = kkt_certificate(*batch.args, im + step, iP, is_, **args)
+    assert int((moved & ok).sum()) == 0 and bool((cost(im + step, iP, is_) > cost(im, iP, is_))[ok].all())
+
+
+def test_collapse_candidates_never_beat_the_optimum_and_stay_feasible():
+    """Every returned point (certified or not) is feasible with its slack and costs at least the interior
+    point's optimum (1e-8): the stage's enumeration evaluates feasible points only."""
+    batch = limit_instances(150, 2, seed=14, mean_moves=0.7, on_limit=0.4)
+    solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
+    with torch.no_grad():
+        co = collapse_candidates(*batch.args, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+    assert bool(conv.all())
+    resid = (batch.A @ co.mean[..., None]).squeeze(-1) - batch.b + co.slack - spread(batch.A, co.scale, batch.c, "gaussian")
+    assert float(resid.min()) >= -1e-9 and float(co.slack.min()) >= 0.0
+    opt = (im - batch.mu0).abs().sum(-1) + (iP - batch.P0).flatten(1).norm(dim=-1) + RHO * is_.sum(-1)
+    assert bool((co.cost >= opt - 1e-8 * (1.0 + opt)).all())
+    f = co.found
+    assert int(f.sum()) >= 0.4 * len(batch), int(f.sum())
+    torch.testing.assert_close(co.cost[f], opt[f], rtol=1e-9, atol=1e-9)
+
+
+def test_collapse_stage_float32_fixed_modes_and_gradients():
+    """float32 data: computed in float64, equal to the float64 solve to float32 rounding; the fixed-shape modes
+    (``dense``; ``bounded``: the stage runs on the buffer) return the same solutions; with gradients wanted the
+    stage steps aside (its programs go to the interior point): same solution, finite gradients."""
+    batch = limit_instances(60, 1, seed=15, mean_moves=1.0)
+    compact = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO)
+    on = compact.stage_of(*batch.args) == COLLAPSE
+    assert int(on.sum()) >= 25
+    with torch.no_grad():
+        ref = compact(*batch.args)
+        f32 = compact(*(t.float() for t in batch.args))
+        for fb in ("dense", "bounded"):
+            out = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO, fallback=fb, capacity=64)(*batch.args)
+            assert bool(out[3][on].all())
+            for x, y in zip(out[:3], ref[:3]):
+                torch.testing.assert_close(x[on], y[on], rtol=1e-7, atol=1e-7)
+    assert f32[0].dtype == torch.float32 and bool(f32[3].all())
+    for x, y in zip(f32[:3], ref[:3]):
+        torch.testing.assert_close(x[on].double(), y[on], rtol=1e-4, atol=1e-5)
+    grads = [t.clone().requires_grad_() for t in batch.args]
+    tracked = compact(*grads)
+    for x, y in zip(tracked[:3], ref[:3]):
+        torch.testing.assert_close(x.detach(), y, rtol=1e-7, atol=1e-7)
+    sum(t.sum() for t in tracked[:3]).backward()
+    assert all(torch.isfinite(t.grad).all() for t in grads)
+
+
+def test_collapse_stage_interior_norm_from_a_rollout():
+    """A program of an MPPI-CBF rollout of the double integrator with limit rows (three CBF rows, the four limits
+    ``|u_k| <= 2``; digits rounded): the optimum collapses the scale along the violated CBF row and keeps a
+    norm ``t = ||P||_F`` strictly between 0 and its largest value ``||n n^T P0||``, at a stationary point of the
+    reduced cost (not a breakpoint: both coordinates of the mean move, the one other active row is a limit).
+    It ends in the collapsed-row stage and equals the per-instance cvxpy solve (1e-6)."""
+    A = torch.tensor([[[-0.3158, -3.3602], [-2.0129, -1.6632], [-3.7100, 0.0339], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]], dtype=F64)
+    b = torch.tensor([[-19.807, 3.3817, -45.429, -1.8725, -1.6301, -2.1275, -2.3699]], dtype=F64)
+    mu0, P0, c = torch.zeros(1, 2, dtype=F64), 0.5 * torch.eye(2, dtype=F64)[None], torch.tensor([2.878], dtype=F64)
+    batch = Batch(A, b, mu0, P0, c, family="limits")
+    solver = NativeSafeDistribution(2, 7, form="gaussian", slack_penalty=RHO)
+    assert solver.stage_of(*batch.args).tolist() == [COLLAPSE]
+    with torch.no_grad():
+        mean, scale, slack, ok = solver(*batch.args)
+    assert bool(ok.all())
+    moved, vertex, pair, slacked = _structure(batch, mean, scale, slack)
+    assert bool(vertex[0]) and bool(pair[0]) and not bool(slacked[0])
+    assert float((mean - mu0).abs().min()) > 1e-3  # both coordinates move
+    n = torch.tensor([3.3602, -0.3158], dtype=F64) / torch.tensor([3.3602, -0.3158], dtype=F64).norm()  # normal of row 0
+    t, t0 = float(scale.norm()), float((P0[0].T @ n).norm())
+    assert 1e-3 < t < t0 - 1e-3, (t, t0)
+    r = reference_solve(*(x[0].numpy() for x in batch.args[:4]), float(c[0]), "gaussian")
+    for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
+        torch.testing.assert_close(x[0], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)

@@ -1,0 +1,287 @@
+r"""The safe-distribution program when the scale collapses along one row: closed form, ``m = 2``, gaussian form.
+
+Near an obstacle, a robot with relative degree two (the double integrator, the dynamic unicycle) meets
+programs whose CBF row is violated at the nominal: the mean has to move. Buying margin through the scale
+costs ``1 / (c ||a||)`` per unit, through the mean at least ``1 / ||a||_inf``; with ``c = 2.88 > 1`` the
+scale goes first, down to ``P^T a = 0``, and the mean moves the rest of the way, to the row's boundary
+``a^T mu = b`` (every sample on it). Meanwhile a limit row, or a second obstacle's row, binds: these are
+the programs no earlier stage covers (two non-parallel rows active, the mean moving). Measured on MPPI-CBF
+rollouts of both models with limit rows (``scripts/step_times.py``), every program that reached the
+interior point had this structure: one active row with ``P^T a = 0``.
+
+**The reduced program.** Fix the collapsed row ``a`` and let ``n`` be the unit normal of ``a`` (``m = 2``:
+``n = (-a_2, a_1) / ||a||``). ``P^T a = 0`` says ``P = n w^T``; every other row sees the scale through
+``||P^T a_i|| = |n^T a_i| ||w||`` and the objective is ``||P - P_0||_F^2 = C + ||P_0^T n - w||^2`` with
+``C = ||P_0||_F^2 - ||P_0^T n||^2``, so the best ``w`` of a given norm ``t`` is ``t P_0^T n / t_0``
+(``t_0 = ||P_0^T n||``) and the program becomes one in ``(d, t) = (mu - mu_0, ||w||)``:
+
+.. math::
+
+    \min_{d,\ 0 \le t \le t_0}\ \|d\|_1 + \sqrt{C + (t_0 - t)^2} + \rho \max(0, -(a^\top d + e_a))
+    \quad\text{s.t.}\quad a_i^\top d + e_i \ge c\,|n^\top a_i|\,t \quad (i \ne a),
+
+with ``e_i = a_i^T mu_0 - b_i`` (the collapsed row may take slack: a robot whose limits keep it from the
+boundary). For fixed ``t`` this is a linear program in ``d`` in the plane: its optimum lies on a vertex of
+the arrangement of the rows' lines ``a_i^T d = c |n^T a_i| t - e_i`` and the two axes (where ``|d|_1`` and
+the slack term change slope), so it is one of the pairwise intersections ``d(t) = d_0 + d_1 t``, affine in
+``t``. Along one candidate the cost is convex in ``t`` on the interval where the candidate is feasible, and
+piecewise ``alpha + s t + sqrt(C + (t_0 - t)^2)`` between the breakpoints where a component of ``d(t)`` or
+the slack crosses zero; its minimiser is an end of the interval, a breakpoint, or a stationary point
+``t = t_0 - s sqrt(C / (1 - s^2))`` (``0 <= s < 1``) of one piece. All of them are evaluated exactly, for
+every pair of lines and the two most violated rows as the collapsed one; the least cost over the lot is the
+reduced program's optimum.
+
+**Certificate.** The reduced program is the full one restricted to a structure, so its optimum is the full
+program's only when the structure is right: :func:`kkt_certificate` checks the KKT conditions of the full
+program at the point (any point, any ``m``): multipliers ``lambda`` of the active rows and, for the rows
+with ``P^T a_j = 0`` (the cone's vertex), subgradients ``u_j = c lambda_j v_j``, ``||v_j|| <= 1``, solved by
+least squares from stationarity in ``P`` and in the moving coordinates of the mean, then ``0 <= lambda <=
+rho`` (``lambda_j = rho`` where the slack is used), ``|A^T lambda|_k <= 1`` on the coordinates that stay,
+``||u_j|| <= c lambda_j`` and the residual at rounding level. A certified point is the global optimum (the
+program is convex); the others go on to the interior point.
+
+**Derivatives.** None: the stage runs only when no input requires grad (controllers under
+``torch.no_grad``, benchmarks); a solve with gradients sends these programs to the interior point, whose
+implicit derivative is exact. Runs in float64 whatever the input dtype; results are cast back.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from .native_axis import _pairs
+from .native_scale import ScaleCandidate
+
+__all__ = ["collapse_candidates", "kkt_certificate"]
+
+
+@torch.no_grad()
+def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_tol: float) -> torch.Tensor:
+    r"""``(B,)`` bool: ``(mean, scale, slack)`` satisfies the KKT conditions of the full program (gaussian form).
+
+    The Lagrangian ``||mu - mu0||_1 + ||P - P0||_F + rho sum s - sum_j lambda_j (a_j^T mu - b_j + s_j - c
+    ||P^T a_j||)`` is stationary in ``P`` iff ``(P - P0) / ||P - P0||_F + sum_j c lambda_j a_j yhat_j^T +
+    sum_{j collapsed} a_j u_j^T = 0`` (``yhat_j = P^T a_j / ||P^T a_j||``; at the vertex ``P^T a_j = 0``
+    the subgradient ``a_j u_j^T`` with ``||u_j|| <= c lambda_j``), in the mean iff ``(A^T lambda)_k =
+    sign(d_k)`` where ``d_k != 0`` and ``|(A^T lambda)_k| <= 1`` elsewhere, in the slack iff ``lambda_j <=
+    rho`` with equality where ``s_j > 0``. The multipliers (of the active rows only: complementarity) are
+    the least-squares solution of the equalities (a collapsed row that enters none of them gets the least
+    multiplier its subgradient and, for an axis row, the mean's bound allow); the inequalities and the residual are then checked.
+    Where the multipliers are not unique the least-squares choice may miss valid ones: a refusal, never a
+    false certificate. A point with ``P = P0`` is not certified here (its stationarity in ``P`` is an
+    inequality).
+    """
+    f64 = torch.float64
+    A, b, mu0, P0, c, mean, scale, slack = (t.to(f64) for t in (A, b, mu0, P0, c, mean, scale, slack))
+    B, J, m = A.shape
+    tiny = torch.finfo(f64).tiny
+    d, D = mean - mu0, scale - P0
+    nD = D.flatten(1).norm(dim=-1)
+    Y = A @ scale  # (B, J, m): row j is (P^T a_j)^T
+    rn = Y.norm(dim=-1)
+    an = A.norm(dim=-1)
+    live = an > 0
+    Amean = (A @ mean.unsqueeze(-1)).squeeze(-1)
+    g = Amean - b + slack - c[:, None] * rn
+    tol = feas_tol * (1.0 + b.abs() + Amean.abs() + c[:, None] * rn)
+    feasible = ((g >= -tol) | ~live).all(-1) & (slack >= -tol).all(-1)
+    active = live & (g <= tol)
+    uses_slack = slack > tol
+    coll = active & (rn <= feas_tol * (1.0 + an * P0.flatten(1).norm(dim=-1, keepdim=True)))
+    moving = d.abs() > feas_tol * (1.0 + mu0.abs())
+    # unknowns x = (lambda (J), u (J, m)); equations: P (m^2) and mean (m); lambda_j = rho where the slack
+    # is used (known: moved to the right-hand side)
+    yhat = Y / rn.clamp_min(tiny).unsqueeze(-1)
+    col_lam = (c[:, None, None, None] * A.unsqueeze(-1) * yhat.unsqueeze(-2)).flatten(2)  # (B, J, m^2): vec(c a_j yhat_j^T)
+    col_lam = torch.where(coll.unsqueeze(-1), 0.0, col_lam)
+    eye_m = torch.eye(m, dtype=f64, device=A.device)
+    col_u = (A[:, :, None, :, None] * eye_m[None, None, :, None, :]).flatten(3)  # (B, J, m [l], m^2): vec(a_j e_l^T)
+    mean_rows = torch.where(moving[:, None, :], A, 0.0)  # (B, J, m): lambda_j's entries in the mean equations
+    M_lam = torch.cat([col_lam, mean_rows], -1)  # (B, J, E): column of lambda_j
+    M_u = torch.cat([col_u, col_u.new_zeros(B, J, m, m)], -1).flatten(1, 2)  # (B, J m, E)
+    M = torch.cat([M_lam, M_u], 1).mT  # (B, E, U)
+    fixed = active & uses_slack
+    lam_fixed = torch.where(fixed, rho, 0.0).to(f64)
+    rhs = torch.cat([-(D / nD.clamp_min(tiny)[:, None, None]).flatten(1), torch.where(moving, torch.sign(d), 0.0)], -1)
+    rhs = rhs - (M_lam.mT @ lam_fixed.unsqueeze(-1)).squeeze(-1)
+    free = torch.cat([active & ~fixed, coll.unsqueeze(-1).expand(B, J, m).flatten(1)], -1)  # (B, U)
+    # least squares on the free columns, equilibrated (multipliers near rho beside subgradients near 1)
+    M = torch.where(free.unsqueeze(1), M, 0.0)
+    cn = M.norm(dim=1)  # (B, U)
+    free = free & (cn > 0)
+    Ms = M / torch.where(free, cn, 1.0).unsqueeze(1)
+    H = Ms.mT @ Ms + torch.diag_embed(torch.where(free, 1e-14, 1.0))
+    xs = torch.linalg.solve_ex(H, (Ms.mT @ rhs.unsqueeze(-1)))[0].squeeze(-1)
+    x = torch.where(free, xs / torch.where(free, cn, 1.0), 0.0)
+    res = ((M @ x.unsqueeze(-1)).squeeze(-1) - rhs).abs().amax(-1)
+    lam, U = x[:, :J] + lam_fixed, x[:, J:].reshape(B, J, m)
+    # a collapsed row in none of the mean's equations (a limit on a coordinate that stays) has its multiplier
+    # bounded below by ||u_j|| / c and, on an axis row a_j = sigma |a_jk| e_k, by |(A^T lambda)_k| <= 1
+    # (the others' share v_k on that coordinate): the least value that meets both
+    unbound = coll & ~fixed & ~(moving[:, None, :] & (A != 0)).any(-1)
+    on_axis = (A != 0).sum(-1) == 1
+    k_of = (A != 0).to(torch.int8).argmax(-1)  # (B, J) the coordinate of an axis row
+    a_k = A.gather(-1, k_of.unsqueeze(-1)).squeeze(-1)
+    v = (A.mT @ torch.where(unbound, 0.0, lam).unsqueeze(-1)).squeeze(-1)  # (B, m)
+    lower = (-1.0 - torch.sign(a_k) * v.gather(1, k_of)) / a_k.abs().clamp_min(tiny)
+    lam = torch.where(unbound, torch.maximum(U.norm(dim=-1) / c[:, None], torch.where(on_axis, lower, 0.0)), lam)
+    stationary = res <= 1e-7
+    signs = ((lam >= -1e-9) & (lam <= rho * (1.0 + 1e-9))).all(-1)
+    vertex = ((U.norm(dim=-1) <= c[:, None] * lam + 1e-9) | ~coll).all(-1)
+    stays = (((A.mT @ lam.unsqueeze(-1)).squeeze(-1).abs() <= 1.0 + 1e-9) | moving).all(-1)
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(scale).flatten(1).all(-1) & torch.isfinite(mean).all(-1)
+    return feasible & stationary & signs & vertex & stays & finite & (nD > feas_tol)
+
+
+CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, J) margins
+
+
+@torch.no_grad()
+def collapse_candidates(
+    A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, adaptive: bool = True
+) -> ScaleCandidate:
+    """The optimum of every instance with the scale collapsed along one of its ``rows`` most violated rows
+    (module docstring), and whether it is certified. ``m = 2``, gaussian form, no derivatives.
+
+    Args:
+        A: ``(B, J, 2)``.
+        b: ``(B, J)``.
+        mu0: ``(B, 2)``.
+        P0: ``(B, 2, 2)``.
+        c: ``(B,)``, positive.
+        rho: slack penalty.
+        feas_tol: relative feasibility tolerance.
+        par_tol: pairs of lines with ``|det| <= par_tol ||a_p|| ||a_q||`` are parallel (no vertex).
+        rows: how many rows (least normalised margin at ``(mu0, P0)`` first) are tried as the collapsed one,
+            one after the other: the next only on the instances the last did not certify.
+        adaptive: gather those instances by index (a host synchronisation per row); ``False``: every row on
+            every instance (fixed shapes).
+
+    Returns:
+        :class:`~torch_mppi_cbf.backends.native_scale.ScaleCandidate` in the dtype of ``A``: where not
+        ``found``, the best point found if any (feasible, slack on the collapsed row), else ``(mu0, P0)``
+        with the slack that makes it feasible.
+    """
+    if A.shape[-1] != 2:
+        raise ValueError(f"A: the collapsed-row stage needs m = 2, got m = {A.shape[-1]}")
+    kw = dict(rho=rho, feas_tol=feas_tol, par_tol=par_tol)
+
+    def run(rank, *data):  # in chunks of CHUNK instances
+        parts = [_collapse_chunk(*(t[i : i + CHUNK] for t in data), rank=rank, **kw) for i in range(0, data[0].shape[0], CHUNK)]
+        return parts[0] if len(parts) == 1 else ScaleCandidate(*(torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
+
+    data = (A, b, mu0, P0, c)
+    out = run(0, *data)
+    for rank in range(1, min(rows, A.shape[1])):  # the next row as the collapsed one, where not yet certified
+        if adaptive:
+            if bool(out.found.all()):
+                break
+            idx = (~out.found).nonzero().squeeze(-1)
+            new = run(rank, *(t.index_select(0, idx) for t in data))
+            take = new.found
+            out = ScaleCandidate(*(o.index_copy(0, idx[take], v[take]) for o, v in zip(out, new)))
+        else:
+            new = run(rank, *data)
+            take = new.found & ~out.found
+            out = ScaleCandidate(*(torch.where(take.view(-1, *([1] * (o.dim() - 1))), v, o) for o, v in zip(out, new)))
+    return out
+
+
+def _collapse_chunk(A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rank: int) -> ScaleCandidate:
+    dtype = A.dtype
+    f64 = torch.float64
+    A, b, mu0, P0, c = (t.to(f64) for t in (A, b, mu0, P0, c))
+    B, J, m = A.shape
+    dev = A.device
+    tiny = torch.finfo(f64).tiny
+    Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)
+    e = Amu0 - b  # (B, J) margin at the mean
+    an = A.norm(dim=-1)
+    live = an > 0
+    r0 = (A @ P0).norm(dim=-1)
+    R = 1
+    press = torch.where(live, (e - c[:, None] * r0) / an.clamp_min(tiny), torch.inf)
+    cand = press.topk(rank + 1, -1, largest=False).indices[:, rank:]  # (B, 1) the row of this rank
+    a = A.gather(1, cand.unsqueeze(-1).expand(B, R, m))  # (B, R, 2) the collapsed row
+    ea = e.gather(1, cand)
+    ok_row = an.gather(1, cand) > 0
+    nvec = torch.stack([-a[..., 1], a[..., 0]], -1) / an.gather(1, cand).clamp_min(tiny).unsqueeze(-1)  # (B, R, 2)
+    w0 = (nvec.unsqueeze(-2) @ P0.unsqueeze(1)).squeeze(-2)  # (B, R, 2) = P0^T n
+    t0 = w0.norm(dim=-1)  # (B, R)
+    C = (P0.square().sum((-1, -2))[:, None] - t0.square()).clamp_min(0.0)
+    na = (nvec @ A.mT).abs()  # (B, R, J): |n^T a_i|
+    # lines: the J rows and the two axes, a_l^T d = beta0 + beta1 t
+    normals = torch.cat([A, torch.eye(2, dtype=f64, device=dev).expand(B, 2, 2)], 1)  # (B, L, 2)
+    L = J + 2
+    beta0 = torch.cat([-e, e.new_zeros(B, 2)], -1)[:, None, :].expand(B, R, L)
+    beta1 = torch.cat([c[:, None, None] * na, na.new_zeros(B, R, 2)], -1)
+    line_ok = torch.cat([live, live.new_ones(B, 2)], -1)
+    ip, iq = _pairs(L, dev)
+    Np, Nq = normals[:, ip], normals[:, iq]  # (B, Q, 2)
+    det = Np[..., 0] * Nq[..., 1] - Np[..., 1] * Nq[..., 0]  # (B, Q)
+    pair_ok = (det.abs() > par_tol * Np.norm(dim=-1) * Nq.norm(dim=-1)) & line_ok[:, ip] & line_ok[:, iq]
+    idet = torch.where(pair_ok, 1.0 / torch.where(pair_ok, det, 1.0), 0.0)[:, None, :]  # (B, 1, Q)
+
+    def vertex(beta):  # (B, R, L) -> (B, R, Q, 2): the intersection of lines p and q for right-hand sides beta
+        bp, bq = beta[..., ip], beta[..., iq]
+        x = (Nq[:, None, :, 1] * bp - Np[:, None, :, 1] * bq) * idet
+        y = (Np[:, None, :, 0] * bq - Nq[:, None, :, 0] * bp) * idet
+        return torch.stack([x, y], -1)
+
+    d0, d1 = vertex(beta0), vertex(beta1)  # d(t) = d0 + d1 t
+    # every row's margin along the candidate, g0 + g1 t (the collapsed row's spread is 0); any row may take slack
+    g0 = d0 @ A.mT.unsqueeze(1) + e[:, None, None, :]  # (B, R, Q, J)
+    g1 = d1 @ A.mT.unsqueeze(1) - c[:, None, None, None] * na.unsqueeze(2)
+    ok = pair_ok.unsqueeze(1) & ok_row.unsqueeze(-1)  # (B, R, Q)
+    T0 = t0[..., None, None]
+
+    def cross(v0, v1):  # zero of v0 + v1 t (0 where v1 = 0)
+        nz = v1.abs() > tiny
+        return torch.where(nz, -v0 / torch.where(nz, v1, 1.0), 0.0)
+
+    def linear_part(t):  # |d(t)|_1 + rho sum_j max(0, -g_j(t)) at t (B, R, Q, P)
+        dt = d0.unsqueeze(-2) + d1.unsqueeze(-2) * t.unsqueeze(-1)  # (B, R, Q, P, 2)
+        g = g0.unsqueeze(-2) + g1.unsqueeze(-2) * t.unsqueeze(-1)  # (B, R, Q, P, J)
+        return dt, dt.abs().sum(-1) + rho * torch.where(live[:, None, None, None, :], (-g).clamp_min(0.0), 0.0).sum(-1)
+
+    # the breakpoints of the piecewise-linear part (a coordinate of d or a row's margin crosses zero) and the
+    # ends, sorted; on each piece the part is linear (its slope from its values at the piece's ends)
+    bp = torch.cat([torch.zeros_like(g0[..., :1]), T0.expand_as(g0[..., :1]), cross(d0, d1), cross(g0, g1)], -1)
+    bp = torch.minimum(bp.clamp_min(0.0), T0).sort(-1).values  # (B, R, Q, N)
+    ell = linear_part(bp)[1]
+    width = bp[..., 1:] - bp[..., :-1]
+    wide = width > tiny
+    slope = torch.where(wide, (ell[..., 1:] - ell[..., :-1]) / torch.where(wide, width, 1.0), 0.0)
+    # stationary point of slope t + sqrt(C + (t0 - t)^2): t = t0 - s sqrt(C / (1 - s^2)), 0 <= s < 1
+    ok_s = wide & (slope >= 0) & (slope < 1)
+    sq = torch.where(ok_s, slope, 0.0)
+    stat = torch.where(ok_s, T0 - sq * (C[..., None, None] / (1.0 - sq.square())).sqrt(), bp[..., :-1])
+    stat = torch.minimum(torch.maximum(stat, bp[..., :-1]), bp[..., 1:])
+    pts = torch.cat([bp, stat], -1)  # (B, R, Q, P)
+    dt, lin = linear_part(pts)
+    cost = lin + (C[..., None, None] + (T0 - pts).square()).sqrt()
+    cost = torch.where(ok.unsqueeze(-1) & torch.isfinite(cost), cost, torch.inf)
+    best = cost.flatten(1).argmin(-1)  # (B,)
+    any_ok = torch.isfinite(cost.flatten(1).gather(1, best[:, None]).squeeze(1))
+    Q, T = ip.numel(), pts.shape[-1]
+    r_idx = best // (Q * T)
+    ar = torch.arange(B, device=dev)
+    t = pts.flatten(1).gather(1, best[:, None]).squeeze(1)
+    d = dt.flatten(1, 3)[ar, best]  # (B, 2)
+    n, w, tz = nvec[ar, r_idx], w0[ar, r_idx], t0[ar, r_idx]
+    scale = n.unsqueeze(-1) * (torch.where(tz > tiny, t / tz.clamp_min(tiny), 0.0)[:, None] * w).unsqueeze(-2)
+    mean = mu0 + d
+    # the slack that makes the point feasible (rounding-level margins below 1e-12 of the data count as met)
+    g = (A @ mean.unsqueeze(-1)).squeeze(-1) - b - c[:, None] * (A @ scale).norm(dim=-1)
+    slack = torch.where(g < -1e-12 * (1.0 + b.abs() + Amu0.abs()), -g, 0.0)
+    slack = torch.where(live, slack, (-e).clamp_min(0.0))  # zero rows decouple: max(0, b_j)
+    mean = torch.where(any_ok[:, None], mean, mu0)
+    scale = torch.where(any_ok[:, None, None], scale, P0)
+    wsq = (A @ P0).square().sum(-1)
+    fallback_slack = (b + c[:, None] * wsq.clamp_min(tiny).sqrt() - Amu0).clamp_min(0.0)
+    slack = torch.where(any_ok[:, None], slack, fallback_slack)
+    found = any_ok & kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, rho=rho, feas_tol=feas_tol)
+    cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
+    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
