@@ -271,11 +271,17 @@ class NativeSafeDistribution(nn.Module):
         stage[found] = 0
         rest = (~found).nonzero().squeeze(-1)
         K, slack = self.max_rows, r.slack[rest]
-        while rest.numel() and K < self.J:
+        while rest.numel() and K < self.J:  # as in _compact: only where the violated rows are parallel
             K = min(self.J, 2 * K)
-            r2, found2 = self._rank_one(*(t[rest] for t in (A, b, mu0, P0, c)), prefer=slack > 0, rows=K)
-            stage[rest[found2]] = 1
-            rest, slack = rest[~found2], r2.slack[~found2]
+            hope = self._parallel_violations(A[rest], slack)
+            if not bool(hope.any()):
+                break
+            hi = hope.nonzero().squeeze(-1)
+            r2, found2 = self._rank_one(*(t[rest[hi]] for t in (A, b, mu0, P0, c)), prefer=slack[hi] > 0, rows=K)
+            stage[rest[hi[found2]]] = 1
+            slack = slack.index_copy(0, hi, r2.slack)
+            left = torch.ones_like(hope).index_fill(0, hi[found2], False)
+            rest, slack = rest[left], slack[left]
         if rest.numel():
             opt = self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]
             stage[rest[opt]] = 2
@@ -316,6 +322,17 @@ class NativeSafeDistribution(nn.Module):
         # the rank-one derivative misses changes of A that break the parallelism of a multi-row structure
         found = r.found & ~r.multi if r.multi is not None and self.a_grad == "exact" else r.found
         return r, found
+
+    @torch.no_grad()
+    def _parallel_violations(self, A, violated) -> torch.Tensor:
+        """``(B,)`` bool: every row with ``violated > 0`` is parallel to the row of largest norm (the
+        direction of the rank-one stage), so that a rank-one pass with more rows can serve the instance."""
+        par_tol = self._tols(A.dtype)[1]
+        an2 = A.square().sum(-1)
+        u = A.gather(1, an2.argmax(-1)[:, None, None].expand(-1, 1, A.shape[-1]))  # (B, 1, m)
+        u = u / u.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(A.dtype).tiny)
+        off = (A - (A * u).sum(-1, keepdim=True) * u).square().sum(-1) > par_tol**2 * an2
+        return ~((violated > 0) & off).any(-1)
 
     def _single(self, A, b, mu0, P0, c):
         return closed_form_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=self._tols(A.dtype)[0])
@@ -377,15 +394,23 @@ class NativeSafeDistribution(nn.Module):
         rest = (~found).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, rest) for t in (A, b, mu0, P0, c))
         # further rank-one passes, twice the rows each time up to J, with the rows the last point violated first
+        # (only where every row the last point violated is parallel to the stage's direction: a violated row
+        # off it is one the stage cannot take, however many rows it keeps; the later stages serve those)
         K, prev = self.max_rows, r.slack.index_select(0, rest)
         while K < self.J:
             K = min(self.J, 2 * K)
-            r2, found2 = self._rank_one(*sub, prefer=prev > 0, rows=K)
-            mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), r2[:3]))
-            if bool(found2.all()):
+            hope = self._parallel_violations(sub[0], prev)
+            if not bool(hope.any()):
+                break
+            hi = hope.nonzero().squeeze(-1)
+            r2, found2 = self._rank_one(*(t.index_select(0, hi) for t in sub), prefer=prev.index_select(0, hi) > 0, rows=K)
+            mean, scale, slack = (t.index_put((rest[hi],), v) for t, v in zip((mean, scale, slack), r2[:3]))
+            if bool(found2.all()) and bool(hope.all()):
                 return mean, scale, slack, converged
-            rest, prev = rest[~found2], r2.slack[~found2]
-            sub = tuple(t[~found2] for t in sub)
+            prev = prev.index_copy(0, hi, r2.slack)
+            left = torch.ones_like(hope).index_fill(0, hi[found2], False)
+            rest, prev = rest[left], prev[left]
+            sub = tuple(t[left] for t in sub)
         # the closed-form stages, then the scale-only stage: each writes its points (certified or feasible)
         # and passes the instances it does not certify on; the interior point's screening bound is the
         # last closed-form point (the scale-only stage's uncertified point is the no-change point)

@@ -135,15 +135,21 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     return feasible & stationary & signs & vertex & stays & finite & (nD > feas_tol)
 
 
-CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, J) margins
+CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, rows) margins
 
 
 @torch.no_grad()
 def collapse_candidates(
-    A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, adaptive: bool = True
+    A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 6,
+    adaptive: bool = True,
 ) -> ScaleCandidate:
     """The optimum of every instance with the scale collapsed along one of its ``rows`` most violated rows
     (module docstring), and whether it is certified. ``m = 2``, gaussian form, no derivatives.
+
+    The enumeration costs ``O(K^3)`` per instance for ``K`` rows, so it runs on a working set: the
+    ``max_rows`` rows of least normalised margin at ``(mu0, P0)``; the point is certified against all ``J``
+    rows (a dropped row it violates is charged its slack and fails the certificate), and where it is not,
+    a further pass takes twice the rows, up to ``J``.
 
     Args:
         A: ``(B, J, 2)``.
@@ -152,47 +158,79 @@ def collapse_candidates(
         P0: ``(B, 2, 2)``.
         c: ``(B,)``, positive.
         rho: slack penalty.
-        feas_tol: relative feasibility tolerance.
+        feas_tol: relative feasibility tolerance of the certificate.
         par_tol: pairs of lines with ``|det| <= par_tol ||a_p|| ||a_q||`` are parallel (no vertex).
-        rows: how many rows (least normalised margin at ``(mu0, P0)`` first) are tried as the collapsed one,
-            one after the other: the next only on the instances the last did not certify.
-        adaptive: gather those instances by index (a host synchronisation per row); ``False``: every row on
-            every instance (fixed shapes).
+        rows: how many rows (least normalised margin first) are tried as the collapsed one, one after the
+            other: the next only on the instances the last did not certify.
+        max_rows: rows of the first working set.
+        adaptive: gather the instances left by index for the next row and the next working set (a host
+            synchronisation each); ``False``: the first working set only, every row tried on every instance
+            (fixed shapes).
 
     Returns:
         :class:`~torch_mppi_cbf.backends.native_scale.ScaleCandidate` in the dtype of ``A``: where not
-        ``found``, the best point found if any (feasible, slack on the collapsed row), else ``(mu0, P0)``
-        with the slack that makes it feasible.
+        ``found``, the best point found if any, else ``(mu0, P0)``, with the slack that makes it feasible.
     """
     if A.shape[-1] != 2:
         raise ValueError(f"A: the collapsed-row stage needs m = 2, got m = {A.shape[-1]}")
-    kw = dict(rho=rho, feas_tol=feas_tol, par_tol=par_tol)
-
-    def run(rank, *data):  # in chunks of CHUNK instances
-        parts = [_collapse_chunk(*(t[i : i + CHUNK] for t in data), rank=rank, **kw) for i in range(0, data[0].shape[0], CHUNK)]
-        return parts[0] if len(parts) == 1 else ScaleCandidate(*(torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
-
-    data = (A, b, mu0, P0, c)
-    out = run(0, *data)
-    for rank in range(1, min(rows, A.shape[1])):  # the next row as the collapsed one, where not yet certified
-        if adaptive:
-            if bool(out.found.all()):
-                break
-            idx = (~out.found).nonzero().squeeze(-1)
-            new = run(rank, *(t.index_select(0, idx) for t in data))
-            take = new.found
-            out = ScaleCandidate(*(o.index_copy(0, idx[take], v[take]) for o, v in zip(out, new)))
-        else:
-            new = run(rank, *data)
-            take = new.found & ~out.found
-            out = ScaleCandidate(*(torch.where(take.view(-1, *([1] * (o.dim() - 1))), v, o) for o, v in zip(out, new)))
-    return out
-
-
-def _collapse_chunk(A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rank: int) -> ScaleCandidate:
     dtype = A.dtype
     f64 = torch.float64
     A, b, mu0, P0, c = (t.to(f64) for t in (A, b, mu0, P0, c))
+    B, J, _ = A.shape
+    tiny = torch.finfo(f64).tiny
+    an = A.norm(dim=-1)
+    e = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
+    press = torch.where(an > 0, (e - c[:, None] * (A @ P0).norm(dim=-1)) / an.clamp_min(tiny), torch.inf)
+    order = press.argsort(-1)  # (B, J) most pressing rows first
+    data = (A, b, mu0, P0, c)
+
+    def solve(idx, K, rank):
+        """``mean, scale, ok`` of the instances ``idx`` on their ``K`` most pressing rows."""
+        sel = order.index_select(0, idx)[:, :K]
+        sub = [t.index_select(0, idx) for t in data]
+        sub[0] = sub[0].gather(1, sel.unsqueeze(-1).expand(-1, -1, 2))
+        sub[1] = sub[1].gather(1, sel)
+        parts = [_collapse_point(*(t[i : i + CHUNK] for t in sub), rho=rho, par_tol=par_tol, rank=rank)
+                 for i in range(0, idx.numel(), CHUNK)]  # fmt: skip
+        return tuple(torch.cat(z) for z in zip(*parts))
+
+    def finish(idx, mean, scale, ok):
+        sub = [t.index_select(0, idx) for t in data]
+        Ai, bi, mu0i, P0i, ci = sub
+        Amean = (Ai @ mean.unsqueeze(-1)).squeeze(-1)
+        g = Amean - bi - ci[:, None] * (Ai @ scale).norm(dim=-1)
+        # the slack that makes the point feasible (margins within 1e-12 of the data count as met)
+        slack = torch.where(g < -1e-12 * (1.0 + bi.abs() + Amean.abs()), -g, 0.0)
+        found = ok & kkt_certificate(Ai, bi, mu0i, P0i, ci, mean, scale, slack, rho=rho, feas_tol=feas_tol)
+        return mean, scale, slack, found
+
+    everyone = torch.arange(B, device=A.device)
+    K0 = min(max_rows, J)
+    passes = [(K0, r) for r in range(min(rows, K0))]
+    K = K0
+    while adaptive and K < J:
+        K = min(J, 2 * K)
+        passes += [(K, r) for r in range(min(rows, K))]
+    mean, scale, slack, found = finish(everyone, *solve(everyone, *passes[0]))
+    for K, rank in passes[1:]:
+        if adaptive:
+            if bool(found.all()):
+                break
+            idx = (~found).nonzero().squeeze(-1)
+        else:
+            idx = everyone
+        new = finish(idx, *solve(idx, K, rank))
+        take = new[3] & ~found.index_select(0, idx)
+        mean, scale, slack = (t.index_copy(0, idx[take], v[take]) for t, v in zip((mean, scale, slack), new[:3]))
+        found = found.index_copy(0, idx[take], new[3][take])
+    cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
+    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+
+
+def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
+    """``mean, scale`` of the reduced program's optimum with the row of the given ``rank`` collapsed, and
+    ``(B,)`` whether a candidate exists (float64 in and out)."""
+    f64 = torch.float64
     B, J, m = A.shape
     dev = A.device
     tiny = torch.finfo(f64).tiny
@@ -272,16 +310,5 @@ def _collapse_chunk(A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: f
     d = dt.flatten(1, 3)[ar, best]  # (B, 2)
     n, w, tz = nvec[ar, r_idx], w0[ar, r_idx], t0[ar, r_idx]
     scale = n.unsqueeze(-1) * (torch.where(tz > tiny, t / tz.clamp_min(tiny), 0.0)[:, None] * w).unsqueeze(-2)
-    mean = mu0 + d
-    # the slack that makes the point feasible (rounding-level margins below 1e-12 of the data count as met)
-    g = (A @ mean.unsqueeze(-1)).squeeze(-1) - b - c[:, None] * (A @ scale).norm(dim=-1)
-    slack = torch.where(g < -1e-12 * (1.0 + b.abs() + Amu0.abs()), -g, 0.0)
-    slack = torch.where(live, slack, (-e).clamp_min(0.0))  # zero rows decouple: max(0, b_j)
-    mean = torch.where(any_ok[:, None], mean, mu0)
-    scale = torch.where(any_ok[:, None, None], scale, P0)
-    wsq = (A @ P0).square().sum(-1)
-    fallback_slack = (b + c[:, None] * wsq.clamp_min(tiny).sqrt() - Amu0).clamp_min(0.0)
-    slack = torch.where(any_ok[:, None], slack, fallback_slack)
-    found = any_ok & kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, rho=rho, feas_tol=feas_tol)
-    cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
-    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+    mean = torch.where(any_ok[:, None], mu0 + d, mu0)
+    return mean, torch.where(any_ok[:, None, None], scale, P0), any_ok
