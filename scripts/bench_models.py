@@ -8,6 +8,8 @@ r"""Robots of relative degree two under the high-order CBF: the table of docs/mo
     python scripts/bench_models.py --update-docs    # also write the table into docs/models.md
     python scripts/bench_models.py --collect a/episodes.jsonl,b/episodes.jsonl --update-docs
                                                     # the table from runs made side by side (no new episodes)
+    python scripts/bench_models.py --arrive 1 --models double-integrator --scenes single,narrow
+                                                    # every controller's cost with an arrival radius of 1 m
 
 **Models** (:data:`MODELS`): the dynamic unicycle ``(x, y, theta, v)``, control ``(a, omega)``, ``|a|, |omega|
 <= 2``, and the planar double integrator ``(x, y, v_x, v_y)``, control ``(a_x, a_y)``, ``|a_x|, |a_y| <= 2``,
@@ -87,6 +89,7 @@ class Mode:
     scenes: tuple[str, ...] = SCENES
     models: tuple[str, ...] = tuple(MODELS)
     extra: tuple[tuple[str, tuple], ...] = ()
+    arrive: float = 0.0
 
     def describe(self) -> str:
         label = "full" if self.name == "full" else f"--{self.name}"
@@ -99,6 +102,8 @@ class Mode:
             text += "; models " + ", ".join(self.models)
         if self.scenes != SCENES:
             text += "; scenes " + ", ".join(self.scenes)
+        if self.arrive:
+            text += f"; arrival radius {self.arrive:g} m (every controller's cost)"
         return text
 
     def configs(self) -> list[ControllerConfig]:
@@ -113,6 +118,8 @@ class Mode:
 
     def cases(self, model: str, kind: str) -> list[tuple[Scene, int]]:
         lim = dict(dynamics=model, u_min=(-LIMIT, -LIMIT), u_max=(LIMIT, LIMIT))
+        if self.arrive:
+            lim["arrive_radius"] = self.arrive
         seeds = range(self.first_seed, self.first_seed + self.seeds)
         if kind == "field":
             return [(Scene("field", seed=i, **lim), i) for i in seeds]
@@ -159,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", help="comma-separated subset of " + ",".join(MODELS))
     p.add_argument("--scenes", help="comma-separated subset of " + ",".join(SCENES))
     p.add_argument("--variant", action="append", default=[], help="CONTROLLER:key=value,... an extra configuration")
+    p.add_argument("--arrive", type=float, help="arrival radius R (m) of every controller's cost: the speed "
+                   "reference falls to 0 within R of the goal (default 0, the paper's cost)")
     p.add_argument("--out", default=os.path.join(ROOT, "runs", "models"), help="output folder")
     p.add_argument("--resume", action="store_true", help="reuse the episodes of --out")
     p.add_argument("--collect", help="comma-separated episodes.jsonl files: the table from their records, no run")
@@ -186,6 +195,10 @@ def _mode(args: argparse.Namespace) -> Mode:
             changes[name] = names
     if args.variant:
         changes["extra"] = tuple(parse_variant(v) for v in args.variant)
+    if args.arrive is not None:
+        if not args.arrive >= 0:
+            raise ValueError(f"--arrive: expected a distance >= 0, got {args.arrive}")
+        changes["arrive"] = float(args.arrive)
     return dataclasses.replace(mode, **changes)
 
 
@@ -213,9 +226,15 @@ def failures_cell(records: Sequence) -> str:
     return f"{mid:.2f} [{failed[0]:.2f}, {failed[-1]:.2f}]"
 
 
+def scene_label(scene: dict) -> str:
+    """The scene kind, with the arrival radius of the cost when one is set (``single, arrive 1 m``)."""
+    arrive = scene["params"].get("arrive_radius")
+    return scene["name"] + (f", arrive {arrive:g} m" if arrive else "")
+
+
 def table(records: Sequence) -> tuple[str, dict]:
     """The Markdown table (a row per model, scene kind and configuration) and its statistics."""
-    groups = group(records, lambda r: (r.scene["params"]["dynamics"], r.scene["name"], r.config["name"]))
+    groups = group(records, lambda r: (r.scene["params"]["dynamics"], scene_label(r.scene), r.config["name"]))
     stats = {k: summarize(v) for k, v in groups.items()}
     rows = [[model, kind, name, rate_cell(s["success"]), rate_cell(s["collision"]), rate_cell(s["deadlock"]),
              rate_cell(s["timeout"]), steps_cell(s), num(s["ms_per_step"], ".0f"), num(s["min_clearance_worst"], ".3f"),
@@ -240,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
         prov, errors = provenance(command), 0
         timing = (f"collected from {len(records)} of the {len(episodes)} episodes in {args.collect}, run side by side "
                   f"on {prov['machine']['platform']}")
-        missing = sorted({(dict(ep.scene.params)["dynamics"], ep.scene.name, ep.config.base_name) for ep in episodes
+        missing = sorted({(dict(ep.scene.params)["dynamics"], scene_label(ep.scene.as_dict()), ep.config.base_name) for ep in episodes
                           if ep.ident not in found})
     else:
         res = run_sweep(episodes, os.path.join(out, "episodes.jsonl"), rules=RULES, loop="batch",
@@ -278,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
 def _argv(args: argparse.Namespace) -> list[str]:
     """The arguments of this run that change what it measures (for the table's command line)."""
     out = ["--quick"] if args.quick else []
-    for name in ("seeds", "first_seed", "max_steps", "controllers", "models", "scenes"):
+    for name in ("seeds", "first_seed", "max_steps", "controllers", "models", "scenes", "arrive"):
         v = getattr(args, name)
         if v is not None:
             out += [f"--{name.replace('_', '-')}", str(v)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -425,3 +426,56 @@ def test_a_batch_of_bicycles_gives_each_environment_its_own_run():
         one._rollout = lambda x_, U, e, t, k=k: rollout_k(x_, U, eps[k : k + 1], t)
         torch.testing.assert_close(u[k], one(x[k]), rtol=1e-9, atol=1e-12)
     assert float((u[0] - u[1]).abs().max()) > 1e-3  # the environments differ
+
+
+def test_arrival_radius_cost_scenario_scene_batch_and_bench_option(tmp_path, capsys):
+    """The arrival option end to end: GoalCost's speed reference ``v_des min(1, d / R)`` against the closed
+    form (d = 3, 0.5, 0 with R = 1), R = 0 the paper's cost exactly, validation naming the argument; the
+    scenario field (JSON round trip, a negative radius refused by name), the scene parameter, the batched
+    scenes' shared cost (a mixed batch refused); bench_models' --arrive reaching the episodes' scenes and the
+    table's scene column."""
+    dyn = DoubleIntegrator2D(dt=0.05)
+    goal = torch.tensor([4.0, 0.0], dtype=torch.float64)
+    x = torch.tensor([[1.0, 0.0, 0.5, 0.0], [3.5, 0.0, 0.5, 0.0], [4.0, 0.0, 0.5, 0.0]], dtype=torch.float64)
+    u = torch.zeros(3, 2, dtype=torch.float64)
+    d = torch.tensor([3.0, 0.5, 0.0], dtype=torch.float64)
+    v_ref = 2.0 * torch.clamp(d / 1.0, max=1.0)
+    expected = 10.0 * d**2 + (v_ref - 0.5) ** 2
+    torch.testing.assert_close(GoalCost(goal, arrive_radius=1.0)(x, u, dyn), expected)
+    torch.testing.assert_close(GoalCost(goal, arrive_radius=0.0)(x, u, dyn), 10.0 * d**2 + (2.0 - 0.5) ** 2, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="arrive_radius"):
+        GoalCost(goal, arrive_radius=-1.0)
+    # the gradient at the goal itself is finite (the distance's square root is floored)
+    xg = x[2:].clone().requires_grad_()
+    GoalCost(goal, arrive_radius=1.0)(xg, u[2:], dyn).sum().backward()
+    assert bool(torch.isfinite(xg.grad).all())
+    # scenario field, scene parameter, batched scenes
+    s = Scenario.builtin("single").with_dynamics("double-integrator")
+    s1 = dataclasses.replace(s, arrive_radius=1.0)
+    assert Scenario.from_dict(json.loads(json.dumps(s1.to_dict()))) == s1 and s1.cost().arrive_radius == 1.0
+    assert Scenario.from_dict(s.to_dict()).arrive_radius == 0.0
+    with pytest.raises(ValueError, match="Scenario field 'arrive_radius'"):
+        dataclasses.replace(s, arrive_radius=-0.5)
+    from torch_mppi_cbf.experiments import Scene
+    from torch_mppi_cbf.tuning import SceneBatch
+
+    sc = Scene("single", arrive_radius=1.0, dynamics="double-integrator").scenario()
+    assert sc.arrive_radius == 1.0 and sc.model[0] == "double-integrator"
+    assert SceneBatch.from_scenarios([s1, s1]).cost().arrive_radius == 1.0
+    with pytest.raises(ValueError, match="arrive_radius"):
+        SceneBatch.from_scenarios([s, s1])
+    bm = _load_bench()
+    threads = torch.get_num_threads()
+    try:
+        assert bm.main(["--quick", "--arrive", "1", "--models", "double-integrator", "--scenes", "single",
+                        "--controllers", "mppi", "--out", str(tmp_path / "a"), "--quiet"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    from torch_mppi_cbf.experiments import load_records
+
+    records = load_records(tmp_path / "a" / "episodes.jsonl")
+    assert records and all(r.scene["params"]["arrive_radius"] == 1.0 for r in records)
+    text = (tmp_path / "a" / "tables.md").read_text()
+    assert "| double-integrator | single, arrive 1 m | MPPI (penalty) |" in text and "arrival radius 1 m" in text
+    assert bm.main(["--quick", "--arrive", "-1"]) == 2
+    assert "error: --arrive: expected a distance >= 0" in capsys.readouterr().err

@@ -33,6 +33,13 @@ class GoalCost(nn.Module):
     where ``p(x)`` is :meth:`ControlAffineDynamics.position` and ``v`` :meth:`ControlAffineDynamics.speed`
     (the unicycle's forward speed including the sampled perturbation).
 
+    **Arrival** (``arrive_radius = R > 0``, not in the paper): the speed reference falls linearly to zero
+    within ``R`` of the goal, ``v_d (x) = v_des min(1, ||p_d - p(x)|| / R)``. The paper's cost asks for
+    ``v_d`` at the goal itself, which a robot whose speed is a state (the double integrator, the dynamic
+    unicycle) cannot hold while stopping there: it passes the goal and circles back. A radius of the
+    braking distance at the actuator limit, ``v_des^2 / (2 a_max)`` (1 m for ``v_des = 2``, ``|a| <= 2``),
+    lets it arrive. ``R = 0`` (default) is the paper's cost.
+
     Per-environment goals: ``goal`` of shape ``(E, 2)`` gives environment ``e`` the target ``goal[e]``; the
     states then carry the environment dimension first, ``x (E, ..., n)`` (as for a per-environment
     barrier, :func:`~torch_mppi_cbf.barriers.align`), e.g. the controllers' samples ``(E, K, T, n)``.
@@ -42,6 +49,7 @@ class GoalCost(nn.Module):
         v_des: desired speed ``v_d`` (paper: 2).
         w_pos: position weight (paper: 10).
         w_vel: speed weight (paper: 1).
+        arrive_radius: ``R >= 0``, the distance within which the speed reference falls to zero (0: off).
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle
@@ -52,7 +60,7 @@ class GoalCost(nn.Module):
         torch.Size([2, 5])
     """
 
-    def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0) -> None:
+    def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0, arrive_radius: float = 0.0) -> None:
         super().__init__()
         goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
         if goal.dim() not in (1, 2) or goal.shape[-1] != 2 or goal.shape[0] < 1:
@@ -65,6 +73,7 @@ class GoalCost(nn.Module):
         self.v_des = float(v_des)
         self.w_pos = _positive_float("w_pos", w_pos, allow_zero=True)
         self.w_vel = _positive_float("w_vel", w_vel, allow_zero=True)
+        self.arrive_radius = _positive_float("arrive_radius", arrive_radius, allow_zero=True)
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -73,12 +82,18 @@ class GoalCost(nn.Module):
 
     def extra_repr(self) -> str:
         batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
-        return f"v_des={self.v_des}, w_pos={self.w_pos}, w_vel={self.w_vel}{batch}"
+        arrive = f", arrive_radius={self.arrive_radius}" if self.arrive_radius else ""
+        return f"v_des={self.v_des}, w_pos={self.w_pos}, w_vel={self.w_vel}{arrive}{batch}"
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics: ControlAffineDynamics) -> torch.Tensor:
         """``q(x, u)``: ``(..., n), (..., m) -> (...)``; ``x (E, ..., n)`` for per-environment goals."""
         e = align(self.goal, x, self.goal.dim() - 1, 1) - dynamics.position(x)
-        return self.w_pos * (e * e).sum(-1) + self.w_vel * (self.v_des - dynamics.speed(x, u)) ** 2
+        d2 = (e * e).sum(-1)
+        v_ref = self.v_des
+        if self.arrive_radius:
+            # the square root floored: no infinite derivative at the goal itself
+            v_ref = self.v_des * (d2.clamp_min(torch.finfo(d2.dtype).tiny).sqrt() / self.arrive_radius).clamp(max=1.0)
+        return self.w_pos * d2 + self.w_vel * (v_ref - dynamics.speed(x, u)) ** 2
 
 
 class CollisionPenalty(nn.Module):

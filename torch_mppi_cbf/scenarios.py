@@ -329,6 +329,9 @@ class Scenario:
             model's state dimension. Stored as ``(name, ((parameter, value), ...))``.
         u_min, u_max: action limits, one number per control channel (JSON ``null`` for no limit in a
             channel, stored as ``-inf`` / ``inf``), or ``None``. The controllers and the plant respect them.
+        arrive_radius: ``>= 0``; where positive, the cost's speed reference falls linearly to zero within
+            this distance of the goal (:class:`~torch_mppi_cbf.costs.GoalCost`, not in the paper: a robot
+            whose speed is a state can then stop at the goal). Default 0, the paper's cost.
 
     Sequences are stored as tuples of floats, so a scenario is hashable and compares by value.
 
@@ -356,6 +359,7 @@ class Scenario:
     model: Any = "unicycle"
     u_min: tuple[float, ...] | None = None
     u_max: tuple[float, ...] | None = None
+    arrive_radius: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
@@ -379,6 +383,9 @@ class Scenario:
         set_(self, "v_des", _number("v_des", self.v_des))
         if self.v_des < 0:
             raise ValueError(f"Scenario field 'v_des': expected a speed >= 0, got {self.v_des!r}")
+        set_(self, "arrive_radius", _number("arrive_radius", self.arrive_radius))
+        if self.arrive_radius < 0:
+            raise ValueError(f"Scenario field 'arrive_radius': expected a distance >= 0, got {self.arrive_radius!r}")
         for name in ("dt", "goal_tolerance"):
             value = _number(name, getattr(self, name))
             if value <= 0:
@@ -631,10 +638,11 @@ class Scenario:
         return Plant(self.dynamics().double(), self.disturbance, seed=seed, u_min=self.u_min, u_max=self.u_max)
 
     def cost(self):
-        """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2``."""
+        """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2`` (with the arrival
+        radius, if any)."""
         from .costs import GoalCost
 
-        return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des)
+        return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
 
 
 STATE_NAMES = {

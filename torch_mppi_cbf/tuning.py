@@ -122,7 +122,7 @@ class SceneBatch:
         disturbance: ``(E, m)`` standard deviations of the plants' disturbance.
         centers, radii, mask: ``(E, N, 2)``, ``(E, N)``, ``(E, N)`` obstacles, padded to the largest ``N``
             (mask False on padding rows).
-        dt, v_des: shared by every scene.
+        dt, v_des, arrive_radius: shared by every scene.
         u_min, u_max: ``(m,)`` actuator limits shared by every scene (``-inf`` / ``+inf`` where none): the
             controller's limits and the executed plant's saturation.
     """
@@ -140,13 +140,14 @@ class SceneBatch:
     v_des: float
     u_min: torch.Tensor
     u_max: torch.Tensor
+    arrive_radius: float = 0.0
 
     @classmethod
     def from_scenarios(cls, scenarios: Sequence[Scenario]) -> SceneBatch:
         """Stack scenes; obstacles are padded to the largest count.
 
         Raises:
-            ValueError: no scene, a non-:class:`Scenario`, scenes that differ in ``dt``, ``v_des``, robot
+            ValueError: no scene, a non-:class:`Scenario`, scenes that differ in ``dt``, ``v_des``, ``arrive_radius``, robot
                 ``model`` or actuator limits ``u_min`` / ``u_max`` (one controller and one cost serve the
                 batch), or a scene with an obstacle other than a static circle.
 
@@ -161,7 +162,7 @@ class SceneBatch:
         for i, s in enumerate(scenarios):
             if not isinstance(s, Scenario):
                 raise ValueError(f"scenarios[{i}]: expected a Scenario, got {type(s).__name__}")
-        for name in ("dt", "v_des", "model", "u_min", "u_max"):
+        for name in ("dt", "v_des", "arrive_radius", "model", "u_min", "u_max"):
             values = list(dict.fromkeys(getattr(s, name) for s in scenarios))
             if len(values) > 1:
                 raise ValueError(f"scenarios: expected one {name} for the batch (one controller), got {values}")
@@ -191,6 +192,7 @@ class SceneBatch:
             v_des=scenarios[0].v_des,
             u_min=limit(scenarios[0].u_min, -math.inf),
             u_max=limit(scenarios[0].u_max, math.inf),
+            arrive_radius=scenarios[0].arrive_radius,
         )
 
     @property
@@ -221,7 +223,7 @@ class SceneBatch:
         """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)``."""
         from .costs import GoalCost
 
-        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des)
+        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
 
     def controller(self, cls=None, **options) -> SamplingController:
         """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``, with the scenes'

@@ -41,6 +41,8 @@ SCENES: dict[str, Callable[..., Scenario]] = {
 }
 """Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``."""
 
+SCENARIO_PARAMS = ("arrive_radius",)
+"""Scene parameters applied to the factory's scenario as fields (e.g. ``Scene("single", arrive_radius=1.0)``)."""
 MODEL_PARAMS = ("dynamics", "u_min", "u_max")
 """Scene parameters every factory accepts: the robot model and its action limits
 (:meth:`~torch_mppi_cbf.scenarios.Scenario.with_dynamics`), e.g. ``Scene("narrow", dynamics="double-integrator",
@@ -122,7 +124,10 @@ class Scene:
         and limits of :data:`MODEL_PARAMS` when given."""
         params = dict(self.params)
         model = {k: params.pop(k) for k in MODEL_PARAMS if k in params}
+        fields_ = {k: params.pop(k) for k in SCENARIO_PARAMS if k in params}
         scenario = SCENES[self.name](**params)
+        if fields_:
+            scenario = dataclasses.replace(scenario, **fields_)
         if not model:
             return scenario
         limits = {k: list(v) if isinstance(v, tuple) else v for k, v in model.items() if k != "dynamics"}
