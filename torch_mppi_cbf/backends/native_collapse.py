@@ -57,6 +57,9 @@ from .native_scale import ScaleCandidate
 __all__ = ["collapse_candidates", "kkt_certificate"]
 
 
+MAX_ACTIVE = 8  # active rows the certificate takes (m = 2: more are degenerate; such points are refused)
+
+
 @torch.no_grad()
 def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_tol: float) -> torch.Tensor:
     r"""``(B,)`` bool: ``(mean, scale, slack)`` satisfies the KKT conditions of the full program (gaussian form).
@@ -69,8 +72,8 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     rho`` with equality where ``s_j > 0``. The multipliers (of the active rows only: complementarity) are
     the least-squares solution of the equalities (a collapsed row that enters none of them gets the least
     multiplier its subgradient and, for an axis row, the mean's bound allow); the inequalities and the residual are then checked.
-    Where the multipliers are not unique the least-squares choice may miss valid ones: a refusal, never a
-    false certificate. A point with ``P = P0`` is not certified here (its stationarity in ``P`` is an
+    Where the multipliers are not unique the least-squares choice may miss valid ones (and a point with
+    more than :data:`MAX_ACTIVE` active rows is refused): a refusal, never a false certificate. A point with ``P = P0`` is not certified here (its stationarity in ``P`` is an
     inequality).
     """
     f64 = torch.float64
@@ -91,6 +94,14 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     uses_slack = slack > tol
     coll = active & (rn <= feas_tol * (1.0 + an * P0.flatten(1).norm(dim=-1, keepdim=True)))
     moving = d.abs() > feas_tol * (1.0 + mu0.abs())
+    # only active rows carry multipliers: solve over the first MAX_ACTIVE of them (an instance with more is
+    # not certified), so that the system's size does not grow with J
+    Jc = min(J, MAX_ACTIVE)
+    few = (active.sum(-1) <= Jc) & ~(uses_slack & ~active).any(-1)  # (slack on a row that is not tight: not optimal)
+    sel = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :Jc]  # (B, Jc) active rows first
+    A, Y, rn = A.gather(1, sel.unsqueeze(-1).expand(-1, -1, m)), Y.gather(1, sel.unsqueeze(-1).expand(-1, -1, m)), rn.gather(1, sel)
+    active, coll, uses_slack = active.gather(1, sel), coll.gather(1, sel), uses_slack.gather(1, sel)
+    J = Jc
     # unknowns x = (lambda (J), u (J, m)); equations: P (m^2) and mean (m); lambda_j = rho where the slack
     # is used (known: moved to the right-hand side)
     yhat = Y / rn.clamp_min(tiny).unsqueeze(-1)
@@ -132,7 +143,7 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     vertex = ((U.norm(dim=-1) <= c[:, None] * lam + 1e-9) | ~coll).all(-1)
     stays = (((A.mT @ lam.unsqueeze(-1)).squeeze(-1).abs() <= 1.0 + 1e-9) | moving).all(-1)
     finite = torch.isfinite(x).all(-1) & torch.isfinite(scale).flatten(1).all(-1) & torch.isfinite(mean).all(-1)
-    return feasible & stationary & signs & vertex & stays & finite & (nD > feas_tol)
+    return feasible & few & stationary & signs & vertex & stays & finite & (nD > feas_tol)
 
 
 CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, rows) margins
@@ -140,7 +151,7 @@ CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, 
 
 @torch.no_grad()
 def collapse_candidates(
-    A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 6,
+    A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 5,
     adaptive: bool = True,
 ) -> ScaleCandidate:
     """The optimum of every instance with the scale collapsed along one of its ``rows`` most violated rows
