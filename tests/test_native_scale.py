@@ -163,3 +163,33 @@ def test_scale_stage_float32_and_fixed_modes():
     assert f32[0].dtype == torch.float32 and bool(f32[3].all())
     for x, y in zip(f32[:3], ref[:3]):
         torch.testing.assert_close(x[on].double(), y[on], rtol=1e-4, atol=1e-5)
+
+
+def test_scale_stage_working_set_equals_all_rows():
+    """Compact mode runs the scale stage on the SCALE_ROWS most pressing rows: with extra rows (random
+    directions, margins of 0.4 to 1.5 times their spread at P0) the solution equals the stage on all rows to
+    1e-9 on every instance, and instances where a dropped row binds at the working set's point are solved
+    again on all rows (the case occurs in this batch)."""
+    base = limit_instances(100, 2, seed=9)
+    g = torch.Generator().manual_seed(10)
+    B, extra = len(base), 6
+    ang = 2 * torch.pi * torch.rand(B, extra, generator=g, dtype=F64)
+    Ax = (0.5 + 2.0 * torch.rand(B, extra, 1, generator=g, dtype=F64)) * torch.stack([ang.cos(), ang.sin()], -1)
+    spread0 = base.c[:, None] * (Ax @ base.P0).norm(dim=-1)
+    bx = -(0.4 + 1.1 * torch.rand(B, extra, generator=g, dtype=F64)) * spread0  # margin at the mean, mu0 = 0
+    batch = Batch(torch.cat([base.A, Ax], 1), torch.cat([base.b, bx], 1), base.mu0, base.P0, base.c, family="limits")
+    J = batch.A.shape[1]
+    solver = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
+    assert J > solver.SCALE_ROWS
+    full_calls = []
+    runs = solver._scale_runs
+    solver._scale_runs = lambda data, kw, ce: (full_calls.append(data[0].shape[0]) if data[0].shape[1] == J else None) or runs(data, kw, ce)
+    with torch.no_grad():
+        ws = solver._scale(*batch.args)
+        solver.SCALE_ROWS = J  # all rows
+        ref = solver._scale(*batch.args)
+    assert sum(full_calls[:-1] or [0]) >= 1, full_calls  # the rerun on all rows happened (the last call is ref's)
+    assert int(ref.found.sum()) >= 20 and bool((ws.found == ref.found).all())
+    f = ref.found
+    for x, y in zip(ws[:3], ref[:3]):
+        torch.testing.assert_close(x[f], y[f], rtol=1e-9, atol=1e-9)

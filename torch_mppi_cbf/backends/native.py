@@ -371,12 +371,7 @@ class NativeSafeDistribution(nn.Module):
             ok = ~(live & (e0 < -feas_tol * (1.0 + b.abs() + Amu0.abs()))).any(-1)
         idx = ok.nonzero().squeeze(-1)
         data = tuple(t.index_select(0, idx) for t in (A, b, mu0, P0, c))
-        # a short first run (most instances are certified within a few steps), the rest again with the full budget
-        sc = scale_candidates(*data, check_every=0, **{**kw, "iters": check_every})
-        if not bool(sc.found.all()):
-            rest = (~sc.found).nonzero().squeeze(-1)
-            sc2 = scale_candidates(*(t.index_select(0, rest) for t in data), check_every=check_every, **kw)
-            sc = type(sc)(*(t.index_copy(0, rest, v) for t, v in zip(sc, sc2)))
+        sc = self._scale_working_set(data, kw, check_every)
         if bool(ok.all()):
             return sc
         slack = feasible_completion(A, b, mu0, P0, c, form=self.form)
@@ -384,6 +379,48 @@ class NativeSafeDistribution(nn.Module):
             cost = (self.slack_penalty * slack.sum(-1)).index_copy(0, idx, sc.cost)
         return type(sc)(mu0.index_copy(0, idx, sc.mean), P0.index_copy(0, idx, sc.scale), slack.index_copy(0, idx, sc.slack),
                         torch.zeros_like(ok).index_copy(0, idx, sc.found), cost)  # fmt: skip
+
+    SCALE_ROWS = 6  # rows of the scale-only stage's working set (compact mode)
+
+    def _scale_runs(self, data, kw, check_every: int):
+        # a short first run (most instances are certified within a few steps), the rest again with the full budget
+        sc = scale_candidates(*data, check_every=0, **{**kw, "iters": check_every})
+        if not bool(sc.found.all()):
+            rest = (~sc.found).nonzero().squeeze(-1)
+            sc2 = scale_candidates(*(t.index_select(0, rest) for t in data), check_every=check_every, **kw)
+            sc = type(sc)(*(t.index_copy(0, rest, v) for t, v in zip(sc, sc2)))
+        return sc
+
+    def _scale_working_set(self, data, kw, check_every: int):
+        """The scale-only stage on the :attr:`SCALE_ROWS` rows of least normalised margin at ``(mu0, P0)``
+        (its Newton systems grow with the rows): a point certified there is optimal for all ``J`` rows when
+        the dropped rows hold at it (their multipliers are 0); where one does not, again on all rows."""
+        A, b, mu0, P0, c = data
+        J = A.shape[1]
+        if J <= self.SCALE_ROWS:
+            return self._scale_runs(data, kw, check_every)
+        with torch.no_grad():
+            an = A.norm(dim=-1)
+            e0 = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
+            press = (e0 - c[:, None] * (A @ P0).norm(dim=-1)) / an.clamp_min(torch.finfo(A.dtype).tiny)
+            sel = torch.where(an > 0, press, torch.inf).topk(self.SCALE_ROWS, -1, largest=False).indices
+        sub = (A.gather(1, sel.unsqueeze(-1).expand(-1, -1, A.shape[-1])), b.gather(1, sel), mu0, P0, c)
+        sc = self._scale_runs(sub, kw, check_every)
+        slack = feasible_completion(A, b, sc.mean, sc.scale, c, form=self.form)  # every row, at the point
+        with torch.no_grad():
+            Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)
+            held = (slack <= kw["feas_tol"] * (1.0 + b.abs() + Amu0.abs())).all(-1)
+            again = sc.found & ~held
+        found = sc.found & held
+        slack = torch.where(found.unsqueeze(-1), 0.0, slack)
+        with torch.no_grad():
+            cost = (sc.scale - P0).flatten(1).norm(dim=-1) + self.slack_penalty * slack.sum(-1)
+        out = type(sc)(sc.mean, sc.scale, slack, found, cost.to(sc.cost.dtype))
+        if bool(again.any()):  # a dropped row binds: all rows for those
+            ai = again.nonzero().squeeze(-1)
+            full = self._scale_runs(tuple(t.index_select(0, ai) for t in data), kw, check_every)
+            out = type(sc)(*(t.index_copy(0, ai, v) for t, v in zip(out, full)))
+        return out
 
     def _compact(self, A, b, mu0, P0, c):
         r, found = self._rank_one(A, b, mu0, P0, c)
