@@ -15,6 +15,9 @@ Suites (``--suite``):
 * ``cbf-limits``: a robot with action limits near obstacles (``tests/instance_suite.py: limit_instances``: CBF
   rows off the axes, some violated, and the four limit rows, a quarter of the nominals on a limit), J in
   ``--Js`` (default 5 and 6: one and two CBF rows).
+* ``moving-mean``: the same with row 0 violated at the mean itself (``limit_instances(..., mean_moves=1)``: a
+  relative-degree-two robot whose CBF row the nominal breaks, the mean has to move; where the limits leave too
+  little room, slack), J in ``--Js`` (default 5 and 6).
 
 Both backends are timed on the forward solve of the same batch (inputs not requiring grad), native as
 the median of several runs after a warm-up, cvxpylayers once (it converts to float64 whatever the input
@@ -180,6 +183,17 @@ def _cbf_limit_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
     return limit_instances(B, J - 4, seed=seed, dtype=dtype)
 
 
+class _WithoutCollapse(NativeSafeDistribution):
+    """The native solver with its collapsed-row stage switched off (for the moving-mean comparison)."""
+
+    def _use_collapse(self, *args) -> bool:
+        return False
+
+
+def _moving_mean_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
+    return limit_instances(B, J - 4, seed=seed, dtype=dtype, mean_moves=1.0)
+
+
 SUITE_TEXT = {
     "unicycle": "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
                 "(`tests/instance_suite.py: unicycle_instances`, m = 2). ",
@@ -188,6 +202,8 @@ SUITE_TEXT = {
     "cbf-limits": "Instances: a robot with action limits |u_k| <= 2 near obstacles, J - 4 CBF rows off the axes (row 0 "
                   "violated at the nominal scale with a positive margin at the mean, row 1 with probability 0.6) and the "
                   "four limit rows, a quarter of the nominals on a limit (`tests/instance_suite.py: limit_instances`, m = 2). ",
+    "moving-mean": "Instances: as cbf-limits, but row 0 violated at the mean itself (the mean has to move; slack where the "
+                   "limits leave too little room: `tests/instance_suite.py: limit_instances(..., mean_moves=1)`, m = 2). ",
 }
 
 
@@ -195,11 +211,12 @@ def run_unicycle(args, argv, suite: str = "unicycle") -> str:
     sizes = (100, 1000) if args.quick else (100, 1000, 10000)
     if args.sizes is not None:
         sizes = tuple(int(v) for v in args.sizes.split(","))
-    default_Js = {"unicycle": "1,3,8", "limits": "4,8", "cbf-limits": "5,6"}[suite]
+    default_Js = {"unicycle": "1,3,8", "limits": "4,8", "cbf-limits": "5,6", "moving-mean": "5,6"}[suite]
     Js = tuple(int(v) for v in (default_Js if args.Js == "1,3,8" else args.Js).split(","))
-    make = {"unicycle": unicycle_instances, "limits": _limit_instances, "cbf-limits": _cbf_limit_instances}[suite]
+    make = {"unicycle": unicycle_instances, "limits": _limit_instances, "cbf-limits": _cbf_limit_instances,
+            "moving-mean": _moving_mean_instances}[suite]
     repeats = 3 if args.quick else 21
-    rows = []
+    rows, without = [], []
     for dtype in (torch.float32, torch.float64):
         for J in Js:
             native = NativeSafeDistribution(2, J, form=args.form, slack_penalty=RHO)
@@ -213,6 +230,10 @@ def run_unicycle(args, argv, suite: str = "unicycle") -> str:
                     shares = _stage_shares(native, batch.args)
                 rows.append((str(dtype).replace("torch.", ""), J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, shares))
                 print(_row_line(rows[-1]), flush=True)
+                if suite == "moving-mean":  # the same solver without its collapsed-row stage, side by side
+                    off = _WithoutCollapse(2, J, form=args.form, slack_penalty=RHO)
+                    with torch.no_grad():
+                        without.append((rows[-1][0], J, B, _time(lambda: off(*batch.args), max(3, repeats // 3)) * 1e3))
     lines = [
         f"Safe-distribution solver, form={args.form!r}, norm='fro', rho={RHO:g}: forward solve of one batch, ms "
         f"(native: median of {repeats} after {WARMUP} warm-up calls; cvxpylayers: one run of this library's cvxpylayers backend, "
@@ -226,6 +247,10 @@ def run_unicycle(args, argv, suite: str = "unicycle") -> str:
         "|---|---|---|---|---|---" + STAGE_RULE,
     ]
     lines += [_row_line(r) for r in rows]
+    if without:
+        lines += ["", "Without the collapsed-row stage (its programs then go to the interior point), same batches, same run: "
+                  + "; ".join(f"{dt}, J = {J}, B = {B}: {t:.1f} ms ({t / r[3]:.1f}x the time with it)"
+                              for (dt, J, B, t), r in zip(without, rows)) + "."]
     ref = next((r for r in rows if r[0] == "float64" and r[1] == 3 and r[2] == 1000), None)
     if ref is not None:
         t_default = _cvx_default_time(args.form, RHO)
@@ -333,7 +358,7 @@ def run_compile(args, argv) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits"), default="unicycle")
+    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits", "moving-mean"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
@@ -358,7 +383,7 @@ def main(argv: list[str] | None = None) -> None:
         table, suite = run_compile(args, argv), "compile"
     elif args.suite == "mix":
         table, suite = run_mix(args, argv), "mix"
-    elif args.suite in ("limits", "cbf-limits"):
+    elif args.suite in ("limits", "cbf-limits", "moving-mean"):
         table, suite = run_unicycle(args, argv, suite=args.suite), args.suite
     else:
         table, suite = run_unicycle(args, argv), "unicycle"
