@@ -71,6 +71,8 @@ CONFIGS: dict[str, tuple[str, dict[str, Any], str]] = {
 ``mppi-cbf`` drops them from its program (the plant still saturates), ``mppi-cbf-rows`` has them as rows
 (too slow for the full run on 2 cores: docs/models.md)."""
 MARKERS = ("<!-- models:start -->", "<!-- models:end -->")
+ARRIVE_MARKERS = ("<!-- models:arrive:start -->", "<!-- models:arrive:end -->")
+"""docs/models.md sections: the paper's cost, and every controller's cost with an arrival radius (``--arrive``)."""
 HEADER = ("model", "scene", "controller", "success", "collision", "deadlock", "timeout", "steps (success)",
           "ms/step (batch)", "min clearance (m)", "nearest to goal, failures (m)")
 
@@ -287,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
                   fh, indent=1, allow_nan=False)
         fh.write("\n")
     if args.update_docs:
-        replace_section(args.docs, *MARKERS, body, name="--update-docs")
+        replace_section(args.docs, *(ARRIVE_MARKERS if mode.arrive else MARKERS), body, name="--update-docs")
     print(body)
     if errors:
         print(f"error: {errors} episode(s) raised an exception (see {out}/episodes.jsonl)", file=sys.stderr)
