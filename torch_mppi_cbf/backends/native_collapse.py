@@ -228,12 +228,15 @@ def collapse_candidates(
             if bool(found.all()):
                 break
             idx = (~found).nonzero().squeeze(-1)
-        else:
-            idx = everyone
-        new = finish(idx, *solve(idx, K, rank))
-        take = new[3] & ~found.index_select(0, idx)
-        mean, scale, slack = (t.index_copy(0, idx[take], v[take]) for t, v in zip((mean, scale, slack), new[:3]))
-        found = found.index_copy(0, idx[take], new[3][take])
+            new = finish(idx, *solve(idx, K, rank))
+            take = new[3]
+            mean, scale, slack = (t.index_copy(0, idx[take], v[take]) for t, v in zip((mean, scale, slack), new[:3]))
+            found = found.index_copy(0, idx[take], new[3][take])
+        else:  # fixed shapes, no data-dependent indexing (compiled controllers)
+            new = finish(everyone, *solve(everyone, K, rank))
+            take = new[3] & ~found
+            mean, scale, slack = (torch.where(take.view(-1, *([1] * (v.dim() - 1))), v, t) for t, v in zip((mean, scale, slack), new[:3]))
+            found = found | take
     cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
     return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
 
