@@ -464,6 +464,11 @@ def test_arrival_radius_cost_scenario_scene_batch_and_bench_option(tmp_path, cap
     assert SceneBatch.from_scenarios([s1, s1]).cost().arrive_radius == 1.0
     with pytest.raises(ValueError, match="arrive_radius"):
         SceneBatch.from_scenarios([s, s1])
+    from torch_mppi_cbf.experiments import episodes
+
+    assert episodes.SceneBatch([s1, s1]).cost().arrive_radius == 1.0  # the episode engine's batch of scenes
+    with pytest.raises(ValueError, match="arrive_radius"):
+        episodes.SceneBatch([s, s1])
     bm = _load_bench()
     threads = torch.get_num_threads()
     try:

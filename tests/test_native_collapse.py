@@ -174,3 +174,35 @@ def test_collapse_stage_interior_norm_from_a_rollout():
     r = reference_solve(*(x[0].numpy() for x in batch.args[:4]), float(c[0]), "gaussian")
     for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
         torch.testing.assert_close(x[0], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+
+
+def test_certificate_refuses_wrong_slack_and_stage_handles_zero_rows_and_empty_batches():
+    """Slack where no row needs it (extra slack on a tight row, or on a row that holds) costs more and is
+    refused; a zero row ``0 >= b`` with ``b > 0`` needs its slack ``b`` (certified with it, refused without);
+    float32 inputs are checked the same; an empty batch returns empty tensors."""
+    batch = limit_instances(80, 1, seed=16, mean_moves=1.0)
+    solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO)
+    with torch.no_grad():
+        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+    args = dict(rho=RHO, feas_tol=1e-9)
+    ok = kkt_certificate(*batch.args, im, iP, is_, **args)
+    assert int(ok.sum()) >= 60 and bool(conv.all())
+    for j in (0, 3):  # the CBF row and a limit row: 1e-3 more slack
+        extra = is_.clone()
+        extra[:, j] += 1e-3
+        assert int((kkt_certificate(*batch.args, im, iP, extra, **args) & ok).sum()) == 0
+    f32 = kkt_certificate(*(t.float() for t in batch.args), im.float(), iP.float(), is_.float(), rho=RHO, feas_tol=1e-5)
+    assert int((f32 & ok).sum()) >= 0.9 * int(ok.sum())
+    # a zero row appended: b = 0.7 needs slack 0.7 (cost + rho 0.7), b = -0.7 none
+    for bz in (0.7, -0.7):
+        A = torch.cat([batch.A, torch.zeros(len(batch), 1, 2, dtype=F64)], 1)
+        b = torch.cat([batch.b, torch.full((len(batch), 1), bz, dtype=F64)], 1)
+        co = collapse_candidates(A, b, batch.mu0, batch.P0, batch.c, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+        assert int((co.found & ok).sum()) >= 0.9 * int(ok.sum())
+        torch.testing.assert_close(co.slack[co.found, -1], torch.full_like(co.slack[co.found, -1], max(bz, 0.0)))
+        if bz > 0:
+            no = co.slack.clone()
+            no[:, -1] = 0.0
+            assert not bool(kkt_certificate(A, b, batch.mu0, batch.P0, batch.c, co.mean, co.scale, no, **args).any())
+    empty = collapse_candidates(*(t[:0] for t in batch.args), rho=RHO, feas_tol=1e-9, par_tol=1e-12)
+    assert empty.found.shape == (0,) and empty.mean.shape == (0, 2) and empty.slack.shape == (0, 5)

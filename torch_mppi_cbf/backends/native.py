@@ -265,7 +265,9 @@ class NativeSafeDistribution(nn.Module):
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
-        :attr:`STAGES`; the further rank-one passes run only when ``J > max_rows``). For reports and tests."""
+        :attr:`STAGES`; the further rank-one passes run only when ``J > max_rows``), as a solve without
+        gradient routes it (with gradients wanted, the collapsed-row stage's programs go to the interior
+        point). For reports and tests."""
         stage = torch.full((A.shape[0],), len(self.STAGES) - 1, dtype=torch.long, device=A.device)
         r, found = self._rank_one(A, b, mu0, P0, c)
         stage[found] = 0

@@ -17,19 +17,19 @@ interior point had this structure: one active row with ``P^T a = 0``.
 
 .. math::
 
-    \min_{d,\ 0 \le t \le t_0}\ \|d\|_1 + \sqrt{C + (t_0 - t)^2} + \rho \max(0, -(a^\top d + e_a))
-    \quad\text{s.t.}\quad a_i^\top d + e_i \ge c\,|n^\top a_i|\,t \quad (i \ne a),
+    \min_{d,\ 0 \le t \le t_0}\ \|d\|_1 + \sqrt{C + (t_0 - t)^2}
+    + \rho \textstyle\sum_i \max(0, -(a_i^\top d + e_i - c\,|n^\top a_i|\,t)) ,
 
-with ``e_i = a_i^T mu_0 - b_i`` (the collapsed row may take slack: a robot whose limits keep it from the
-boundary). For fixed ``t`` this is a linear program in ``d`` in the plane: its optimum lies on a vertex of
-the arrangement of the rows' lines ``a_i^T d = c |n^T a_i| t - e_i`` and the two axes (where ``|d|_1`` and
-the slack term change slope), so it is one of the pairwise intersections ``d(t) = d_0 + d_1 t``, affine in
-``t``. Along one candidate the cost is convex in ``t`` on the interval where the candidate is feasible, and
-piecewise ``alpha + s t + sqrt(C + (t_0 - t)^2)`` between the breakpoints where a component of ``d(t)`` or
-the slack crosses zero; its minimiser is an end of the interval, a breakpoint, or a stationary point
-``t = t_0 - s sqrt(C / (1 - s^2))`` (``0 <= s < 1``) of one piece. All of them are evaluated exactly, for
-every pair of lines and the two most violated rows as the collapsed one; the least cost over the lot is the
-reduced program's optimum.
+with ``e_i = a_i^T mu_0 - b_i`` and ``n^T a = 0`` for the collapsed row itself (every row may take slack:
+a robot whose limits keep it from the boundary). For fixed ``t`` this is a piecewise-linear program in
+``d`` in the plane: its optimum lies on a vertex of the arrangement of the rows' lines ``a_i^T d = c |n^T
+a_i| t - e_i`` and the two axes (where ``|d|_1`` and the slack terms change slope), so it is one of the
+pairwise intersections ``d(t) = d_0 + d_1 t``, affine in ``t``. Along one candidate the cost is convex in
+``t`` and piecewise ``alpha + s t + sqrt(C + (t_0 - t)^2)`` between the breakpoints where a component of
+``d(t)`` or a row's margin crosses zero; its minimiser is a breakpoint (the ends ``0`` and ``t_0``
+included) or a stationary point ``t = t_0 - s sqrt(C / (1 - s^2))`` (``0 <= s < 1``) of one piece. All of
+them are evaluated exactly, for every pair of lines and each of the two rows of least normalised margin at
+``(mu_0, P_0)`` as the collapsed one; the least cost over the lot is the reduced program's optimum.
 
 **Certificate.** The reduced program is the full one restricted to a structure, so its optimum is the full
 program's only when the structure is right: :func:`kkt_certificate` checks the KKT conditions of the full
@@ -89,7 +89,9 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     Amean = (A @ mean.unsqueeze(-1)).squeeze(-1)
     g = Amean - b + slack - c[:, None] * rn
     tol = feas_tol * (1.0 + b.abs() + Amean.abs() + c[:, None] * rn)
-    feasible = ((g >= -tol) | ~live).all(-1) & (slack >= -tol).all(-1)
+    # every row, zero rows included (0 >= b_j - s_j: their slack is max(0, b_j))
+    feasible = (g >= -tol).all(-1) & (slack >= -tol).all(-1)
+    dead_ok = (live | (slack <= b.clamp_min(0.0) + tol)).all(-1)
     active = live & (g <= tol)
     uses_slack = slack > tol
     coll = active & (rn <= feas_tol * (1.0 + an * P0.flatten(1).norm(dim=-1, keepdim=True)))
@@ -97,7 +99,7 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     # only active rows carry multipliers: solve over the first MAX_ACTIVE of them (an instance with more is
     # not certified), so that the system's size does not grow with J
     Jc = min(J, MAX_ACTIVE)
-    few = (active.sum(-1) <= Jc) & ~(uses_slack & ~active).any(-1)  # (slack on a row that is not tight: not optimal)
+    few = (active.sum(-1) <= Jc) & ~(uses_slack & ~active & live).any(-1) & dead_ok  # (slack beyond a tight row: not optimal)
     sel = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :Jc]  # (B, Jc) active rows first
     A, Y, rn = A.gather(1, sel.unsqueeze(-1).expand(-1, -1, m)), Y.gather(1, sel.unsqueeze(-1).expand(-1, -1, m)), rn.gather(1, sel)
     active, coll, uses_slack = active.gather(1, sel), coll.gather(1, sel), uses_slack.gather(1, sel)
@@ -146,7 +148,12 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     return feasible & few & stationary & signs & vertex & stays & finite & (nD > feas_tol)
 
 
-CHUNK = 256  # instances per pass: the enumeration holds (chunk, pairs, points, rows) margins
+CHUNK_ENTRIES = 2**21  # per pass: the enumeration holds (chunk, pairs, points, rows) margins, O(K^4) per instance
+
+
+def _chunk(K: int) -> int:
+    """Instances per pass for a working set of ``K`` rows (``(K + 2)(K + 1) / 2`` pairs, ``2 K + 7`` points)."""
+    return max(1, CHUNK_ENTRIES // ((K + 2) * (K + 1) // 2 * (2 * K + 7) * K))
 
 
 @torch.no_grad()
@@ -154,13 +161,15 @@ def collapse_candidates(
     A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 5,
     adaptive: bool = True,
 ) -> ScaleCandidate:
-    """The optimum of every instance with the scale collapsed along one of its ``rows`` most violated rows
-    (module docstring), and whether it is certified. ``m = 2``, gaussian form, no derivatives.
+    """The optimum of every instance with the scale collapsed along one of its ``rows`` rows of least
+    normalised margin at ``(mu0, P0)`` (module docstring), and whether it is certified. ``m = 2``, gaussian
+    form, no derivatives.
 
-    The enumeration costs ``O(K^3)`` per instance for ``K`` rows, so it runs on a working set: the
-    ``max_rows`` rows of least normalised margin at ``(mu0, P0)``; the point is certified against all ``J``
-    rows (a dropped row it violates is charged its slack and fails the certificate), and where it is not,
-    a further pass takes twice the rows, up to ``J``.
+    The enumeration costs ``O(K^4)`` per instance for ``K`` rows (pairs of lines, points along each, rows
+    evaluated at each), so it runs on a working set: the ``max_rows`` rows of least normalised margin at
+    ``(mu0, P0)`` (spread included); the point is certified against all ``J`` rows (a dropped row it violates
+    is charged its slack and fails the certificate), and where a dropped row is violated, a further pass
+    takes twice the rows, up to ``J``.
 
     Args:
         A: ``(B, J, 2)``.
@@ -188,6 +197,9 @@ def collapse_candidates(
     f64 = torch.float64
     A, b, mu0, P0, c = (t.to(f64) for t in (A, b, mu0, P0, c))
     B, J, _ = A.shape
+    if B == 0:
+        empty = torch.zeros(0, dtype=torch.bool, device=A.device)
+        return ScaleCandidate(mu0.to(dtype), P0.to(dtype), b.new_zeros(0, J).to(dtype), empty, b.new_zeros(0).to(dtype))
     tiny = torch.finfo(f64).tiny
     an = A.norm(dim=-1)
     e = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
@@ -201,8 +213,9 @@ def collapse_candidates(
         sub = [t.index_select(0, idx) for t in data]
         sub[0] = sub[0].gather(1, sel.unsqueeze(-1).expand(-1, -1, 2))
         sub[1] = sub[1].gather(1, sel)
-        parts = [_collapse_point(*(t[i : i + CHUNK] for t in sub), rho=rho, par_tol=par_tol, rank=rank)
-                 for i in range(0, idx.numel(), CHUNK)]  # fmt: skip
+        n = _chunk(K)
+        parts = [_collapse_point(*(t[i : i + n] for t in sub), rho=rho, par_tol=par_tol, rank=rank)
+                 for i in range(0, idx.numel(), n)]  # fmt: skip
         return tuple(torch.cat(z) for z in zip(*parts))
 
     def finish(idx, mean, scale, ok):
@@ -216,27 +229,37 @@ def collapse_candidates(
         return mean, scale, slack, found
 
     everyone = torch.arange(B, device=A.device)
-    K0 = min(max_rows, J)
-    passes = [(K0, r) for r in range(min(rows, K0))]
-    K = K0
-    while adaptive and K < J:
-        K = min(J, 2 * K)
-        passes += [(K, r) for r in range(min(rows, K))]
-    mean, scale, slack, found = finish(everyone, *solve(everyone, *passes[0]))
-    for K, rank in passes[1:]:
+    K = min(max_rows, J)
+    mean, scale, slack, found = finish(everyone, *solve(everyone, K, 0))
+
+    def more(K, rank, need):
+        """The pass ``(K, rank)`` on the instances ``need`` (B,) bool, kept where it certifies."""
+        nonlocal mean, scale, slack, found
         if adaptive:
-            if bool(found.all()):
-                break
-            idx = (~found).nonzero().squeeze(-1)
+            idx = need.nonzero().squeeze(-1)
             new = finish(idx, *solve(idx, K, rank))
             take = new[3]
             mean, scale, slack = (t.index_copy(0, idx[take], v[take]) for t, v in zip((mean, scale, slack), new[:3]))
             found = found.index_copy(0, idx[take], new[3][take])
         else:  # fixed shapes, no data-dependent indexing (compiled controllers)
             new = finish(everyone, *solve(everyone, K, rank))
-            take = new[3] & ~found
+            take = new[3] & need
             mean, scale, slack = (torch.where(take.view(-1, *([1] * (v.dim() - 1))), v, t) for t, v in zip((mean, scale, slack), new[:3]))
             found = found | take
+
+    for rank in range(1, min(rows, K)):  # the next row as the collapsed one, where not yet certified
+        if adaptive and bool(found.all()):
+            break
+        more(K, rank, ~found)
+    while adaptive and K < J:  # a larger working set where the best point violates a dropped row
+        need = ~found & (slack.gather(1, order[:, K:]) > 0).any(-1)
+        if not bool(need.any()):
+            break
+        K = min(J, 2 * K)
+        for rank in range(min(rows, K)):
+            more(K, rank, need & ~found)
+            if not bool((need & ~found).any()):
+                break
     cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
     return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
 

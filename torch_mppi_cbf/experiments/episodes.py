@@ -346,14 +346,14 @@ class SceneBatch:
     :func:`~torch_mppi_cbf.runner.build_controller` (``dynamics()``, ``cost()``, ``barrier()``).
 
     Args:
-        scenarios: the scenes; they must share the goal, ``v_des``, ``dt`` and ``goal_tolerance`` (one
-            cost and one model for the batch); starts and obstacles may differ.
+        scenarios: the scenes; they must share the goal, ``v_des``, ``arrive_radius``, ``dt`` and
+            ``goal_tolerance`` (one cost and one model for the batch); starts and obstacles may differ.
 
     Raises:
         ValueError: an empty list or scenes that do not share those fields.
     """
 
-    SHARED = ("goal", "v_des", "dt", "goal_tolerance", "model", "u_min", "u_max")
+    SHARED = ("goal", "v_des", "arrive_radius", "dt", "goal_tolerance", "model", "u_min", "u_max")
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         if not scenarios:
