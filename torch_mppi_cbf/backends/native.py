@@ -79,7 +79,7 @@ from .native_closed_form import closed_form_candidates
 from .native_collapse import collapse_candidates
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
 from .native_rank_one import rank_one_candidates
-from .native_scale import scale_candidates
+from .native_scale import pressing_order, scale_candidates
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
@@ -401,11 +401,7 @@ class NativeSafeDistribution(nn.Module):
         J = A.shape[1]
         if J <= self.SCALE_ROWS:
             return self._scale_runs(data, kw, check_every)
-        with torch.no_grad():
-            an = A.norm(dim=-1)
-            e0 = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
-            press = (e0 - c[:, None] * (A @ P0).norm(dim=-1)) / an.clamp_min(torch.finfo(A.dtype).tiny)
-            sel = torch.where(an > 0, press, torch.inf).topk(self.SCALE_ROWS, -1, largest=False).indices
+        sel = pressing_order(A, b, mu0, P0, c)[:, : self.SCALE_ROWS]
         sub = (A.gather(1, sel.unsqueeze(-1).expand(-1, -1, A.shape[-1])), b.gather(1, sel), mu0, P0, c)
         sc = self._scale_runs(sub, kw, check_every)
         slack = feasible_completion(A, b, sc.mean, sc.scale, c, form=self.form)  # every row, at the point

@@ -47,12 +47,10 @@ implicit derivative is exact. Runs in float64 whatever the input dtype; results 
 
 from __future__ import annotations
 
-import itertools
-
 import torch
 
 from .native_axis import _pairs
-from .native_scale import ScaleCandidate
+from .native_scale import ScaleCandidate, pressing_order
 
 __all__ = ["collapse_candidates", "kkt_certificate"]
 
@@ -200,15 +198,11 @@ def collapse_candidates(
     if B == 0:
         empty = torch.zeros(0, dtype=torch.bool, device=A.device)
         return ScaleCandidate(mu0.to(dtype), P0.to(dtype), b.new_zeros(0, J).to(dtype), empty, b.new_zeros(0).to(dtype))
-    tiny = torch.finfo(f64).tiny
-    an = A.norm(dim=-1)
-    e = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b
-    press = torch.where(an > 0, (e - c[:, None] * (A @ P0).norm(dim=-1)) / an.clamp_min(tiny), torch.inf)
-    order = press.argsort(-1)  # (B, J) most pressing rows first
+    order = pressing_order(A, b, mu0, P0, c)  # (B, J) most pressing rows first
     data = (A, b, mu0, P0, c)
 
     def solve(idx, K, rank):
-        """``mean, scale, ok`` of the instances ``idx`` on their ``K`` most pressing rows."""
+        """``mean, scale, ok`` of the instances ``idx`` on their ``K`` most pressing rows (in that order)."""
         sel = order.index_select(0, idx)[:, :K]
         sub = [t.index_select(0, idx) for t in data]
         sub[0] = sub[0].gather(1, sel.unsqueeze(-1).expand(-1, -1, 2))
@@ -265,8 +259,8 @@ def collapse_candidates(
 
 
 def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
-    """``mean, scale`` of the reduced program's optimum with the row of the given ``rank`` collapsed, and
-    ``(B,)`` whether a candidate exists (float64 in and out)."""
+    """``mean, scale`` of the reduced program's optimum with row ``rank`` collapsed (the rows come sorted
+    by :func:`~.native_scale.pressing_order`), and ``(B,)`` whether a candidate exists (float64 in and out)."""
     f64 = torch.float64
     B, J, m = A.shape
     dev = A.device
@@ -275,12 +269,9 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     e = Amu0 - b  # (B, J) margin at the mean
     an = A.norm(dim=-1)
     live = an > 0
-    r0 = (A @ P0).norm(dim=-1)
     R = 1
-    press = torch.where(live, (e - c[:, None] * r0) / an.clamp_min(tiny), torch.inf)
-    cand = press.topk(rank + 1, -1, largest=False).indices[:, rank:]  # (B, 1) the row of this rank
+    cand = torch.full((B, 1), rank, dtype=torch.long, device=dev)  # (B, 1) the collapsed row
     a = A.gather(1, cand.unsqueeze(-1).expand(B, R, m))  # (B, R, 2) the collapsed row
-    ea = e.gather(1, cand)
     ok_row = an.gather(1, cand) > 0
     nvec = torch.stack([-a[..., 1], a[..., 0]], -1) / an.gather(1, cand).clamp_min(tiny).unsqueeze(-1)  # (B, R, 2)
     w0 = (nvec.unsqueeze(-2) @ P0.unsqueeze(1)).squeeze(-2)  # (B, R, 2) = P0^T n
