@@ -272,18 +272,10 @@ class NativeSafeDistribution(nn.Module):
         r, found = self._rank_one(A, b, mu0, P0, c)
         stage[found] = 0
         rest = (~found).nonzero().squeeze(-1)
-        K, slack = self.max_rows, r.slack[rest]
-        while rest.numel() and K < self.J:  # as in _compact: only where the violated rows are parallel
-            K = min(self.J, 2 * K)
-            hope = self._parallel_violations(A[rest], slack)
-            if not bool(hope.any()):
-                break
-            hi = hope.nonzero().squeeze(-1)
-            r2, found2 = self._rank_one(*(t[rest[hi]] for t in (A, b, mu0, P0, c)), prefer=slack[hi] > 0, rows=K)
-            stage[rest[hi[found2]]] = 1
-            slack = slack.index_copy(0, hi, r2.slack)
-            left = torch.ones_like(hope).index_fill(0, hi[found2], False)
-            rest, slack = rest[left], slack[left]
+        if rest.numel():
+            for pos, _, found2, left in self._rank_one_passes(tuple(t[rest] for t in (A, b, mu0, P0, c)), r.slack[rest]):
+                stage[rest[pos[found2]]] = 1
+                rest = rest[left]
         if rest.numel():
             opt = self._single(*(t[rest] for t in (A, b, mu0, P0, c)))[3]
             stage[rest[opt]] = 2
@@ -324,6 +316,28 @@ class NativeSafeDistribution(nn.Module):
         # the rank-one derivative misses changes of A that break the parallelism of a multi-row structure
         found = r.found & ~r.multi if r.multi is not None and self.a_grad == "exact" else r.found
         return r, found
+
+    def _rank_one_passes(self, sub, prev):
+        """The further rank-one passes of ``fallback="compact"`` on the instances ``sub`` the first pass left
+        (``prev (B', J)``: its points' slack): twice the rows each time up to ``J``, the rows the last point
+        violated first, and only where every such row is parallel to the stage's direction (a violated row off
+        it is one the stage cannot take, however many rows it keeps; the later stages serve those).
+
+        Yields, per pass, ``pos`` (indices into the instances left before the pass), the pass's
+        :class:`~.native_rank_one.RankOne` on them and its ``found`` (certified), and ``left`` (over the
+        instances left before the pass: still uncertified); the caller then keeps only those."""
+        K = self.max_rows
+        while K < self.J:
+            K = min(self.J, 2 * K)
+            hope = self._parallel_violations(sub[0], prev)
+            if not bool(hope.any()):
+                return
+            hi = hope.nonzero().squeeze(-1)
+            r2, found2 = self._rank_one(*(t.index_select(0, hi) for t in sub), prefer=prev.index_select(0, hi) > 0, rows=K)
+            left = torch.ones_like(hope).index_fill(0, hi[found2], False)
+            yield hi, r2, found2, left
+            prev = prev.index_copy(0, hi, r2.slack)[left]
+            sub = tuple(t[left] for t in sub)
 
     @torch.no_grad()
     def _parallel_violations(self, A, violated) -> torch.Tensor:
@@ -428,24 +442,12 @@ class NativeSafeDistribution(nn.Module):
         mean, scale, slack = r.mean, r.scale, r.slack
         rest = (~found).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, rest) for t in (A, b, mu0, P0, c))
-        # further rank-one passes, twice the rows each time up to J, with the rows the last point violated first
-        # (only where every row the last point violated is parallel to the stage's direction: a violated row
-        # off it is one the stage cannot take, however many rows it keeps; the later stages serve those)
-        K, prev = self.max_rows, r.slack.index_select(0, rest)
-        while K < self.J:
-            K = min(self.J, 2 * K)
-            hope = self._parallel_violations(sub[0], prev)
-            if not bool(hope.any()):
-                break
-            hi = hope.nonzero().squeeze(-1)
-            r2, found2 = self._rank_one(*(t.index_select(0, hi) for t in sub), prefer=prev.index_select(0, hi) > 0, rows=K)
-            mean, scale, slack = (t.index_put((rest[hi],), v) for t, v in zip((mean, scale, slack), r2[:3]))
-            if bool(found2.all()) and bool(hope.all()):
+        # further rank-one passes (see _rank_one_passes)
+        for pos, r2, _, left in self._rank_one_passes(sub, r.slack.index_select(0, rest)):
+            mean, scale, slack = (t.index_put((rest[pos],), v) for t, v in zip((mean, scale, slack), r2[:3]))
+            if not bool(left.any()):
                 return mean, scale, slack, converged
-            prev = prev.index_copy(0, hi, r2.slack)
-            left = torch.ones_like(hope).index_fill(0, hi[found2], False)
-            rest, prev = rest[left], prev[left]
-            sub = tuple(t[left] for t in sub)
+            rest, sub = rest[left], tuple(t[left] for t in sub)
         # the closed-form stages, then the scale-only stage: each writes its points (certified or feasible)
         # and passes the instances it does not certify on; the interior point's screening bound is the
         # last closed-form point (the scale-only stage's uncertified point is the no-change point)
