@@ -605,8 +605,12 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
 
     Solving the 2,200 instances one by one through diffcp takes about 30 s per form on a small CPU, so the
     solutions are cached in ``tests/data/suite_ref_{form}.pt`` together with the instances they solve:
-    the cache is used only where its instances are bitwise those :func:`suite` builds now (otherwise the
-    reference is solved again, live). ``python tests/instance_suite.py --write-suite-ref`` rewrites both.
+    the cache is used only where its instances are those :func:`suite` builds in this run to within
+    ``1e-12 (1 + |x|)`` (otherwise the reference is solved again, live). :func:`suite` builds them with
+    float64 torch ops whose last bits depend on the CPU's vector kernels (measured: up to 7e-15 apart with
+    ``ATEN_CPU_CAPABILITY=default``), and a change of 1e-12 in the data moves the solutions far less than
+    the 1e-5 at which the tests compare them. ``python tests/instance_suite.py --write-suite-ref`` rewrites
+    both.
     """
     import warnings
 
@@ -617,7 +621,8 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
     if cache and path.exists():
         data = torch.load(path, weights_only=True)
         same = len(data["inputs"]) == len(batches) and all(
-            len(x) == len(batch.args) and all(torch.equal(u, v) for u, v in zip(x, batch.args))
+            len(x) == len(batch.args)
+            and all(u.shape == v.shape and torch.allclose(u, v, rtol=1e-12, atol=1e-12) for u, v in zip(x, batch.args))
             for x, batch in zip(data["inputs"], batches)
         )
         if same:
@@ -639,6 +644,56 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
         )  # fmt: skip
     return out
 
+
+def cvxpylayers_solution(batch: Batch, form: str, *, rho: float = 1e4) -> tuple[torch.Tensor, ...]:
+    """``mean, scale, slack`` of every instance of ``batch`` from the cvxpylayers backend, and the ``(B,)`` mask
+    of the instances solved instead by the per-instance reference (``tests/reference.py``).
+
+    SCS at eps 1e-12 sits at the rounding floor of its residuals: on some instances it stops at ``max_iters``
+    (the backend then reports them not converged, with a usable or the nominal point), and which instances
+    those are depends on how its iterations round on the machine. Those instances are solved again by the
+    reference, which tries eps 1e-12, 1e-11, 1e-10 and raises if none converges, so every returned solution
+    is one that SCS reports optimal at eps <= 1e-10, whatever the machine.
+    """
+    import warnings
+
+    from reference import reference_solve
+    from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+
+    _, J, m = batch.A.shape
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate": those instances are re-solved below
+        layer = CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=rho)
+        mean, scale, slack, converged = (t.detach().clone() for t in layer(*batch.args))
+    for i in (~converged).nonzero().squeeze(-1).tolist():
+        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form, slack_penalty=rho)
+        for out, key in ((mean, "mean"), (scale, "scale"), (slack, "slack")):
+            out[i] = torch.as_tensor(ref[key], dtype=out.dtype)
+    return mean, scale, slack, ~converged
+
+
+def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` whether SCS, run alone on each problem with the settings of the cvxpylayers backend ``solver``
+    (``SOLVER_ARGS``), reaches its tolerance: diffcp neither raises nor warns ``"Solved/Inaccurate"``.
+
+    Which problems SCS stops short on at eps 1e-12 depends on how its iterations round on the machine; the
+    backend's ``converged`` must equal this on every machine (diffcp solves the problems of a batch one by
+    one, so a problem alone is solved as in the batch). ``A, b, mu0, P0`` are ``(B, J, m)``, ``(B, J)``,
+    ``(B, m)``, ``(B, m, m)``, ``c`` is ``(B,)``.
+    """
+    from torch_mppi_cbf.backends import cvxpylayers_backend as cb
+
+    A, b, mu0, P0, c = (t.detach().to(torch.float64) for t in (A, b, mu0, P0, c))
+    cA = A * (c if solver.form == "gaussian" else c.sqrt())[:, None, None]  # as the backend scales the rows
+    flags = []
+    with torch.no_grad():
+        for i in range(A.shape[0]):
+            try:
+                _, inaccurate = cb._solve(solver.layer, [t[i : i + 1] for t in (A, cA, b, mu0, P0)], cb.SOLVER_ARGS)
+            except Exception:  # noqa: BLE001 - diffcp's SolverError: not converged
+                inaccurate = True
+            flags.append(not inaccurate)
+    return torch.tensor(flags)
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes and suite references under tests/data/.")

@@ -472,25 +472,30 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
         with pytest.raises(ValueError, match=match):
             _make(MPPI, K=8, T=3)(bad)
-    def meminfo():
-        with open("/proc/meminfo") as f:
-            return int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) * 1024
-
-    before = meminfo()
-    free = base.available_memory()  # the CPU's by default: MemAvailable of /proc/meminfo (Linux)
-    after = meminfo()
-    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
-    # without /proc/meminfo (not Linux): the free physical pages
+    # The CPU's by default: MemAvailable of /proc/meminfo (Linux), read from a given file (the machine's own
+    # value moves with whatever else runs on it) ...
+    import io
     import os
 
+    def given_meminfo(path, *args, **kwargs):
+        assert path == "/proc/meminfo"
+        return io.StringIO("MemTotal:       16000000 kB\nMemFree:         1000000 kB\nMemAvailable:    8123456 kB\n")
+
+    monkeypatch.setattr(base, "open", given_meminfo, raising=False)
+    assert base.available_memory() == 8123456 * 1024
+
+    # ... without /proc/meminfo (not Linux): the free physical pages
     def no_meminfo(*args, **kwargs):
         raise OSError("no /proc/meminfo")
 
-    pages = lambda: os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")  # noqa: E731
     monkeypatch.setattr(base, "open", no_meminfo, raising=False)
-    before, free, after = pages(), base.available_memory("cpu"), pages()
+    sysconf = {"SC_AVPHYS_PAGES": 1234567, "SC_PAGE_SIZE": 4096}
+    monkeypatch.setattr(os, "sysconf", lambda name: sysconf[name])
+    assert base.available_memory("cpu") == 1234567 * 4096
     monkeypatch.undo()
-    assert isinstance(free, int) and min(before, after) - 2**22 <= free <= max(before, after) + 2**22
+    # and on this machine a number of bytes no larger than its physical memory
+    free = base.available_memory()
+    assert isinstance(free, int) and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     ctrl = _make(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two

@@ -8,14 +8,12 @@ instances end in the axis stage (``stage_of``), have two active rows on differen
 from __future__ import annotations
 
 import collections
-import warnings
 
 import pytest
 import torch
-from instance_suite import Batch, axis_instances, classify, spread
+from instance_suite import Batch, axis_instances, classify, cvxpylayers_solution, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_axis import axis_candidates
 
@@ -37,10 +35,8 @@ def _axis_batch(**kw) -> tuple[Batch, NativeSafeDistribution, torch.Tensor]:
 
 
 def _cvxpylayers(batch: Batch, rho: float = RHO):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        layer = CvxpyLayersSafeDistribution(2, batch.A.shape[1], form="gaussian", norm="fro", slack_penalty=rho)
-        return layer(*batch.args)
+    """The cvxpylayers backend's solution, the per-instance reference where SCS does not converge."""
+    return cvxpylayers_solution(batch, "gaussian", rho=rho)
 
 
 def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():

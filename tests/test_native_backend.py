@@ -18,6 +18,7 @@ from instance_suite import (
     Batch,
     active_rows,
     classify,
+    cvxpylayers_solution,
     limit_instances,
     parallel_instances,
     random_instances,
@@ -411,18 +412,16 @@ def test_rank_one_many_rows_with_slack_against_references(form):
     opt, r1 = _stages(batch, form, max_rows=6)
     new = r1.found & ~opt
     assert int(new.sum()) >= 60, int(new.sum())
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        rm, rP, rs, rc = _cvx(form, 3, 6)(*batch.args)
-    sel = r1.found & rc
+    rm, rP, rs, _ = cvxpylayers_solution(batch, form, rho=RHO)
+    sel = r1.found
     ok = _close(r1.mean, rm, 1e-6) & _close(r1.scale, rP, 1e-6) & _close(r1.slack, rs, 1e-6)
     assert bool(ok[sel].all()), (sel & ~ok).nonzero().squeeze(-1).tolist()
     kinds, _ = classify(batch, rm, rP, rs, form)
     two = active_rows(batch, rm, rP, rs, form) >= 2
-    assert int((new & rc & two).sum()) >= 40
-    assert sum(1 for k, n in zip(kinds, (new & rc).tolist()) if n and k == "infeasible") >= 20
+    assert int((new & two).sum()) >= 40
+    assert sum(1 for k, n in zip(kinds, new.tolist()) if n and k == "infeasible") >= 20
     if form == "paper":  # feasible ones too (gaussian: see test_gaussian_parallel_rows_bind_together_only_with_slack)
-        assert sum(1 for k, n in zip(kinds, (new & rc).tolist()) if n and k == "multi") >= 3
+        assert sum(1 for k, n in zip(kinds, new.tolist()) if n and k == "multi") >= 3
     checked = collections.Counter()
     for i in new.nonzero().squeeze(-1).tolist():
         kind = kinds[i]
@@ -447,11 +446,9 @@ def test_gaussian_parallel_rows_bind_together_only_with_slack():
     parallel family: every instance with two active rows is infeasible."""
     batch = parallel_instances(200, 4, 2, seed=9, form="gaussian", infeasible=0.3)
     batch = Batch(batch.A, batch.b, batch.mu0, batch.P0, batch.c.clamp_min(1.0), "parallel")  # c >= 1 >= ||u||_inf
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        rm, rP, rs, rc = _cvx("gaussian", 2, 4)(*batch.args)
+    rm, rP, rs, _ = cvxpylayers_solution(batch, "gaussian", rho=RHO)
     kinds, clear = classify(batch, rm, rP, rs, "gaussian")
-    two = (active_rows(batch, rm, rP, rs, "gaussian") >= 2) & clear & rc
+    two = (active_rows(batch, rm, rP, rs, "gaussian") >= 2) & clear
     assert int(two.sum()) >= 20
     assert all(kinds[i] == "infeasible" for i in two.nonzero().squeeze(-1).tolist())
 

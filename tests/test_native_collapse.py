@@ -10,13 +10,11 @@ feasible but not optimal.
 from __future__ import annotations
 
 import collections
-import warnings
 
 import torch
-from instance_suite import Batch, limit_instances, spread
+from instance_suite import Batch, cvxpylayers_solution, limit_instances, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_collapse import collapse_candidates, kkt_certificate
 
@@ -60,9 +58,7 @@ def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     assert int(slacked.sum()) >= 3, int(slacked.sum())
     for x, y in zip((mean, scale, slack), (im, iP, is_)):
         torch.testing.assert_close(x, y, rtol=1e-7, atol=1e-7)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = CvxpyLayersSafeDistribution(2, 6, form="gaussian", norm="fro", slack_penalty=RHO)(*sub.args)
+    ref = cvxpylayers_solution(sub, "gaussian", rho=RHO)  # the per-instance reference where SCS does not converge
     for x, y in zip((mean, scale, slack), ref[:3]):
         torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
     for kind in (pair & ~slacked, slacked):

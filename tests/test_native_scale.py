@@ -9,14 +9,12 @@ parallel, have a nominal on its limit (the collapse), or need the mean to move (
 from __future__ import annotations
 
 import collections
-import warnings
 
 import pytest
 import torch
-from instance_suite import Batch, limit_instances, random_instances, spread
+from instance_suite import Batch, cvxpylayers_solution, limit_instances, random_instances, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_scale import scale_candidates
 
@@ -67,9 +65,7 @@ def test_scale_stage_ends_limit_programs_and_matches_cvxpy(form):
     # gradient on its boundary, and the optimum moves the mean: the stage refuses those)
     assert int(multi.sum()) >= 10, int(multi.sum())
     assert int(collapsed.sum()) >= 3 if form == "gaussian" else int(collapsed.sum()) == 0, int(collapsed.sum())
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = CvxpyLayersSafeDistribution(2, 6, form=form, norm="fro", slack_penalty=RHO)(*sub.args)
+    ref = cvxpylayers_solution(sub, form, rho=RHO)  # the per-instance reference where SCS does not converge
     for x, y in zip((mean, scale, slack), ref[:3]):
         torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
     for kind in (multi & ~collapsed, collapsed):

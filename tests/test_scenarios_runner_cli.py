@@ -603,12 +603,13 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
         torch.set_num_threads(2)
         assert cli.main(argv) == 0
         assert torch.get_num_threads() == 2
+        # the reference episode on the same two threads: the same computation, compared exactly
+        ref = run_episode(build_controller("mppi", scenario, samples=1, horizon=1, seed=1), scenario, max_steps=3, seed=1)
     finally:
         torch.set_num_threads(threads)
     assert "warning" not in capsys.readouterr().err
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["config"]["scenario"] == str(path)
-    ref = run_episode(build_controller("mppi", scenario, samples=1, horizon=1, seed=1), scenario, max_steps=3, seed=1)
     assert ref.steps == 3 and {k: v for k, v in metrics["records"][0].items() if k != "ms_per_step"} == {
         k: v for k, v in cli.record_of(1, ref).items() if k != "ms_per_step"}
     assert torch.equal(plots[0]["executed"], ref.states[:1])

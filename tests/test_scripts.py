@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import runpy
 import sys
@@ -22,12 +23,14 @@ def test_bench_solver_smoke(capsys):
     rows = re.findall(r"^\| (float32|float64) \| (\d) \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \|", out, flags=re.M)
     assert {(r[0], r[1]) for r in rows} == {(d, j) for d in ("float32", "float64") for j in ("1", "3")}
     for _, _, native_ms, cvx_ms, ratio in rows:
-        assert float(native_ms) > 0 and float(cvx_ms) > 0
-        # the printed times are rounded (native to 3 decimals), the ratio is taken before rounding
-        shown = float(cvx_ms) / float(native_ms)
-        lo = (float(cvx_ms) - 0.05) / (float(native_ms) + 0.0005)
-        hi = (float(cvx_ms) + 0.05) / (float(native_ms) - 0.0005)
-        assert lo - 0.5 <= int(ratio) <= hi + 0.5, (ratio, shown)
+        # the printed times are rounded (native to 3 decimals, cvxpylayers to 1), the ratio is computed from
+        # the unrounded times: it lies between the ratios of the rounding intervals' ends (how long the solves
+        # take is the machine's business, not the test's)
+        native, cvx = float(native_ms), float(cvx_ms)
+        assert native >= 0 and cvx >= 0
+        lo = max(0.0, cvx - 0.05) / (native + 0.0005)
+        hi = (cvx + 0.05) / (native - 0.0005) if native > 0.0005 else math.inf
+        assert lo - 0.5 <= int(ratio) <= hi + 0.5, (ratio, native, cvx)
 
 
 def test_forms_monte_carlo_quick(monkeypatch, capsys):

@@ -21,7 +21,7 @@ import warnings
 import pytest
 import torch
 
-from instance_suite import DATA, Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
+from instance_suite import DATA, Batch, active_rows, classify, controller_mix, cvxpylayers_solution, mix_path, random_instances, spread
 from reference import reference_solve
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution, screen_rows
@@ -44,7 +44,8 @@ def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
 
 @pytest.fixture(scope="module", params=MIXES, ids=[f"J{J}-{f}" for J, f in MIXES])
 def mix(request):
-    """A cached mix, the native solution, and the cvxpylayers solution of a seeded subset."""
+    """A cached mix, the native solution, and the cvxpylayers solution of a seeded subset (the per-instance
+    reference on the instances where SCS does not converge: ``cvxpylayers_solution``)."""
     J, form = request.param
     if not mix_path(J, form).exists():
         pytest.fail(f"missing {mix_path(J, form)}: run python tests/instance_suite.py --write-mix")
@@ -53,9 +54,7 @@ def mix(request):
         nat = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.args)
     idx = torch.randperm(len(batch), generator=torch.Generator().manual_seed(J))[: SUBSET[J]]
     sub = _sub(batch, idx)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = CvxpyLayersSafeDistribution(2, J, form=form, norm="fro", slack_penalty=RHO)(*sub.args)
+    ref = cvxpylayers_solution(sub, form, rho=RHO)[:3]
     return J, form, batch, nat, idx, sub, ref
 
 
@@ -70,7 +69,7 @@ def test_mix_composition(mix):
     assert float(two.double().mean()) >= 0.30, (float(two.double().mean()), dict(n))
     assert n["infeasible"] >= 0.05 * len(batch), dict(n)
     rkinds, rclear = classify(sub, *ref[:3], form)
-    both = (rclear & clear[idx] & ref[3]).tolist()
+    both = (rclear & clear[idx]).tolist()
     assert sum(both) >= 0.9 * len(idx)
     assert [k for k, b in zip(rkinds, both) if b] == [kinds[i] for i, b in zip(idx.tolist(), both) if b]
     rtwo = active_rows(sub, *ref[:3], form) >= 2
@@ -79,18 +78,16 @@ def test_mix_composition(mix):
 
 
 def test_mix_matches_cvxpylayers(mix):
-    """Mean, scale and slack agree with the cvxpylayers backend to 1e-5 on the subset (infeasible
-    instances included), and every native instance is converged."""
+    """Mean, scale and slack agree with the cvxpylayers backend to 1e-5 on every instance of the subset
+    (infeasible instances included), and every native instance is converged."""
     J, form, batch, nat, idx, sub, ref = mix
     assert bool(nat[3].all())
-    rm, rP, rs, rc = ref
+    rm, rP, rs = ref
     nm, nP, ns = (t[idx] for t in nat[:3])
     ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
-    assert int(rc.sum()) >= 0.95 * len(idx)
-    bad = (rc & ~ok).nonzero().squeeze(-1).tolist()
+    bad = (~ok).nonzero().squeeze(-1).tolist()
     assert not bad, f"J={J} {form}: disagree on subset instances {bad[:10]}"
-    kinds, _ = classify(sub, rm, rP, rs, form)
-    compared = collections.Counter(k for k, c in zip(kinds, rc.tolist()) if c)
+    compared = collections.Counter(classify(sub, rm, rP, rs, form)[0])
     assert compared["infeasible"] >= 5 and compared["single"] >= 10, dict(compared)
 
 
@@ -219,9 +216,17 @@ def test_mix_gradients_match_cvxpylayers(form):
     kinds, clear = classify(batch, mean, scale, slack, form, clear=1e-3)
     resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
     vertex = (((batch.A @ scale).norm(dim=-1) < 1e-6) & (resid < 1e-6)).any(-1)  # gaussian cone vertex: not differentiable
+    # diffcp differentiates SCS's point, so only instances SCS converges on are compared (which ones it stops
+    # short on depends on how its iterations round on the machine): the first four of each kind it converges on
+    cvx = CvxpyLayersSafeDistribution(2, 3, form=form, norm="fro", slack_penalty=RHO)
     pick = []
     for kind in ("single", "multi", "infeasible"):
-        pick += [i for i, (k, c, v) in enumerate(zip(kinds, clear.tolist(), vertex.tolist())) if k == kind and c and not v][:4]
+        cand = [i for i, (k, c, v) in enumerate(zip(kinds, clear.tolist(), vertex.tolist())) if k == kind and c and not v][:12]
+        if cand:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                conv = cvx(*(t[cand] for t in batch.args))[3]
+            pick += [i for i, ok in zip(cand, conv.tolist()) if ok][:4]
     idx = torch.tensor(pick)
     sub = _sub(batch, idx)
     B = len(idx)
@@ -229,12 +234,13 @@ def test_mix_gradients_match_cvxpylayers(form):
     W = [torch.randn(B, *s, generator=g, dtype=F64) for s in ((2,), (2, 2), (3,))]
     for a_grad in (True, False):
         grads = []
-        for solver in (NativeSafeDistribution(2, 3, form=form), CvxpyLayersSafeDistribution(2, 3, form=form, norm="fro", slack_penalty=RHO)):
+        for solver in (NativeSafeDistribution(2, 3, form=form), cvx):
             inp = [t.clone().requires_grad_(True) for t in sub.args]
             inp[0].requires_grad_(a_grad)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 out = solver(*inp)
+            assert bool(out[3].all())  # the same SCS solves as the selection's
             loss = sum((o * w).sum() for o, w in zip(out[:3], W))
             grads.append(torch.autograd.grad(loss, inp[0 if a_grad else 1 :]))
         for gn, gc in zip(*grads):
