@@ -32,6 +32,34 @@ def test_plant_is_the_euler_maruyama_step_with_its_own_generator():
     assert plant_seed(3) != 3 and plant_seed(3) == plant_seed(3)
 
 
+def test_plant_of_environments_draws_each_from_its_own_generator_and_saturates():
+    """``envs=E``: environment ``e`` draws from its own generator with its own sigma (none drawn for a
+    deterministic one), exactly the draws of a one-environment plant of that seed, whatever runs beside it."""
+    dyn = Unicycle(dt=0.1)
+    x = torch.tensor([[0.3, -0.2, 0.7], [1.0, 2.0, -0.3], [0.0, 0.0, 0.0]], dtype=D)
+    u = torch.tensor([[1.0, 0.5], [3.0, -2.0], [0.5, 0.0]], dtype=D)
+    sig = [[0.5, 2.0], [0.0, 0.0], [1.0, 0.1]]
+    plant = Plant(dyn, sig, seed=[7, 8, 9], envs=3, u_min=[-1.0, -1.0], u_max=[2.0, 1.0])
+    alone = [Plant(dyn, s, seed=k, u_min=[-1.0, -1.0], u_max=[2.0, 1.0]) for s, k in zip(sig, (7, 8, 9))]
+    for _ in range(3):  # several steps: the generators advance independently
+        got = plant.step(x, u)
+        for e, p in enumerate(alone):
+            assert torch.equal(got[e], p.step(x[e], u[e])), e
+    assert torch.equal(plant.saturate(u), torch.tensor([[1.0, 0.5], [2.0, -1.0], [0.5, 0.0]], dtype=D))
+    assert plant.disturbance == ((0.5, 2.0), (0.0, 0.0), (1.0, 0.1)) and plant.stochastic
+    assert torch.equal(plant.noise((3,), x)[1], torch.zeros(2, dtype=D))  # deterministic environment
+    same = Plant(dyn, 0.5, seed=[1, 1], envs=2).noise((2, 4), x)  # one number for every environment
+    assert same.shape == (2, 4, 2) and torch.equal(same[0], same[1])
+    with pytest.raises(ValueError, match=r"shape: expected the environment dimension 3 first"):
+        plant.noise((2,), x)
+    with pytest.raises(ValueError, match=r"seed: expected 3 seeds"):
+        Plant(dyn, sig, seed=[1, 2], envs=3)
+    with pytest.raises(ValueError, match=r"disturbance: expected 3 rows"):
+        Plant(dyn, sig[:2], envs=3)
+    with pytest.raises(ValueError, match=r"envs: expected a positive integer"):
+        Plant(dyn, envs=0)
+
+
 @pytest.mark.parametrize("bad, match", [(-0.1, r"disturbance\[0\]: expected a finite number >= 0"),
                                         ([1.0], "expected a number or 2 numbers"),
                                         (float("nan"), r"disturbance\[0\]"), ("x", "expected a number or a list")])

@@ -47,7 +47,7 @@ import json
 import math
 import os
 from dataclasses import MISSING, asdict, dataclass, fields
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Sequence
 
 import torch
 
@@ -126,6 +126,11 @@ def _velocity(name: str, value: Any) -> tuple[float, float] | None:
     return None if value is None else _vector(name, value, 2, "[vx, vy]")
 
 
+def _rotate(d: torch.Tensor, c, s) -> torch.Tensor:
+    """``R(angle)^T d`` with ``c = cos(angle)``, ``s = sin(angle)``: an offset in a shape's own frame."""
+    return torch.stack((c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0]), -1)
+
+
 class Obstacle:
     """Base of the obstacle records (:class:`Circle`, :class:`Wall`, :class:`Box`, :class:`Ellipse`).
 
@@ -135,9 +140,14 @@ class Obstacle:
     :meth:`Scenario.barrier`, evaluated here without the controllers' modules) and :meth:`signed_distance`
     (the exact Euclidean signed distance, m, negative inside). Positions are ``(..., 2)`` tensors, times
     ``t`` tensors broadcastable to ``positions.shape[:-1]``.
+
+    Each kind's closed forms are written once, as functions of the offset ``d = p - a(t)`` from its
+    anchor ``a(t) = anchor + velocity t`` and of its constants (:meth:`terms`), so that a batch of scenes
+    (:class:`ObstacleTable`) evaluates the very same expressions on padded tensors of those constants.
     """
 
     type: ClassVar[str]
+    anchor_field: ClassVar[str] = "center"
     _CHECKS: ClassVar[dict[str, Callable[[str, Any], Any]]]
     velocity: tuple[float, float] | None = None
 
@@ -154,26 +164,39 @@ class Obstacle:
                 out[name] = list(value) if isinstance(value, tuple) else value
         return out
 
-    def _offset(self, positions: torch.Tensor, t: torch.Tensor, anchor: tuple[float, float]) -> torch.Tensor:
+    @property
+    def anchor(self) -> tuple[float, float]:
+        """The point ``a`` (at ``t = 0``) the closed forms measure the offset from (a centre, a wall's point)."""
+        return getattr(self, self.anchor_field)
+
+    def _offset(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``p - (anchor + velocity t)``: ``(..., 2)``."""
-        a = positions.new_tensor(anchor)
+        a = positions.new_tensor(self.anchor)
         if self.velocity is not None:
             a = a + positions.new_tensor(self.velocity) * t.unsqueeze(-1)
         return positions - a
 
-    def _local(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Offset from the centre in the obstacle's own frame, ``R(angle)^T (p - c(t))``."""
-        d = self._offset(positions, t, self.center)
-        c, s = math.cos(self.angle), math.sin(self.angle)
-        return torch.stack((c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0]), -1)
+    def terms(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The constants of this kind's closed forms, in the dtype and on the device of ``like``."""
+        raise NotImplementedError
+
+    @staticmethod
+    def value_of(d: torch.Tensor, *terms: torch.Tensor) -> torch.Tensor:
+        """``h`` from the offset ``d (..., 2)`` and the :meth:`terms` (broadcastable): ``(...)``."""
+        raise NotImplementedError
+
+    @staticmethod
+    def distance_of(d: torch.Tensor, *terms: torch.Tensor) -> torch.Tensor:
+        """The signed distance from the offset ``d (..., 2)`` and the :meth:`terms`: ``(...)``."""
+        raise NotImplementedError
 
     def barrier_value(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``h(p, t)`` of this obstacle's barrier row: ``(...)``."""
-        raise NotImplementedError
+        return self.value_of(self._offset(positions, t), *self.terms(positions))
 
     def signed_distance(self, positions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Exact signed Euclidean distance to the obstacle (m), negative inside: ``(...)``."""
-        raise NotImplementedError
+        return self.distance_of(self._offset(positions, t), *self.terms(positions))
 
 
 @dataclass(frozen=True)
@@ -191,12 +214,16 @@ class Circle(Obstacle):
     radius: float
     velocity: tuple[float, float] | None = None
 
-    def barrier_value(self, positions, t):
-        d = self._offset(positions, t, self.center)
-        return (d * d).sum(-1) - self.radius**2
+    def terms(self, like):
+        return like.new_tensor(self.radius**2), like.new_tensor(self.radius)
 
-    def signed_distance(self, positions, t):
-        return torch.linalg.vector_norm(self._offset(positions, t, self.center), dim=-1) - self.radius
+    @staticmethod
+    def value_of(d, r2, r):
+        return (d * d).sum(-1) - r2
+
+    @staticmethod
+    def distance_of(d, r2, r):
+        return torch.linalg.vector_norm(d, dim=-1) - r
 
 
 @dataclass(frozen=True)
@@ -210,15 +237,20 @@ class Wall(Obstacle):
     """
 
     type: ClassVar[str] = "wall"
+    anchor_field: ClassVar[str] = "point"
     _CHECKS: ClassVar[dict] = {"point": _point, "normal": _normal}
     point: tuple[float, float]
     normal: tuple[float, float]
 
-    def barrier_value(self, positions, t):
-        n = positions.new_tensor(self.normal)
-        return (self._offset(positions, t, self.point) * n).sum(-1) / torch.linalg.vector_norm(n)
+    def terms(self, like):
+        n = like.new_tensor(self.normal)
+        return n, torch.linalg.vector_norm(n)
 
-    signed_distance = barrier_value
+    @staticmethod
+    def value_of(d, n, norm):
+        return (d * n).sum(-1) / norm
+
+    distance_of = value_of
 
 
 @dataclass(frozen=True)
@@ -233,10 +265,14 @@ class Box(Obstacle):
     angle: float = 0.0
     velocity: tuple[float, float] | None = None
 
-    def barrier_value(self, positions, t):
-        return box_signed_distance(self._local(positions, t), 0.5 * positions.new_tensor(self.size))
+    def terms(self, like):
+        return like.new_tensor(math.cos(self.angle)), like.new_tensor(math.sin(self.angle)), 0.5 * like.new_tensor(self.size)
 
-    signed_distance = barrier_value
+    @staticmethod
+    def value_of(d, c, s, half):
+        return box_signed_distance(_rotate(d, c, s), half)
+
+    distance_of = value_of
 
 
 @dataclass(frozen=True)
@@ -252,12 +288,19 @@ class Ellipse(Obstacle):
     angle: float = 0.0
     velocity: tuple[float, float] | None = None
 
-    def barrier_value(self, positions, t):
-        (a, b), loc = self.axes, self._local(positions, t)
-        return (b / a) * loc[..., 0].square() + (a / b) * loc[..., 1].square() - a * b
+    def terms(self, like):
+        a, b = self.axes
+        return (like.new_tensor(math.cos(self.angle)), like.new_tensor(math.sin(self.angle)), like.new_tensor(b / a),
+                like.new_tensor(a / b), like.new_tensor(a * b), like.new_tensor(self.axes))
 
-    def signed_distance(self, positions, t):
-        return ellipse_signed_distance(self._local(positions, t), positions.new_tensor(self.axes))
+    @staticmethod
+    def value_of(d, c, s, ba, ab, prod, axes):
+        loc = _rotate(d, c, s)
+        return ba * loc[..., 0].square() + ab * loc[..., 1].square() - prod
+
+    @staticmethod
+    def distance_of(d, c, s, ba, ab, prod, axes):
+        return ellipse_signed_distance(_rotate(d, c, s), axes)
 
 
 _TYPES: dict[str, type[Obstacle]] = {cls.type: cls for cls in (Circle, Wall, Box, Ellipse)}
@@ -302,6 +345,124 @@ def _obstacle(value: Any, name: str) -> tuple[float, float, float] | Obstacle:
 
 def _record(entry: tuple[float, float, float] | Obstacle) -> Obstacle:
     return Circle(center=entry[:2], radius=entry[2]) if isinstance(entry, tuple) else entry
+
+
+GROUPS: tuple[tuple[type[Obstacle], bool], ...] = (
+    (Circle, False), (Circle, True), (Wall, False), (Box, False), (Box, True), (Ellipse, False), (Ellipse, True))
+"""The kinds in the order their rows are stacked in a scene's barrier: static circles, moving circles,
+walls, static boxes, moving boxes, static ellipses, moving ellipses (each group in the scene's order)."""
+
+
+def _group(records: Sequence[Obstacle], cls: type[Obstacle], moving: bool) -> list[Obstacle]:
+    return [o for o in records if type(o) is cls and (o.velocity is not None) == moving]
+
+
+_PAD = {"center": (0.0, 0.0), "point": (0.0, 0.0), "velocity": (0.0, 0.0), "radius": 1.0, "normal": (0.0, 1.0),
+        "size": (1.0, 1.0), "axes": (1.0, 1.0), "angle": 0.0}
+"""Field values of a padding row (finite and valid; the barrier modules mask the row anyway)."""
+
+
+def barrier_of(scenes: Sequence[Sequence[Obstacle]], *, batched: bool):
+    """The barrier of one scene (``batched=False``: ``scenes`` holds one scene's records) or of ``E`` scenes
+    (``batched=True``: parameters ``(E, N, ...)``, each scene's rows padded with ``mask`` False to the
+    largest count of its group), in the default dtype.
+
+    Rows of every kind stacked (:func:`~torch_mppi_cbf.shapes.union`) in the order of :data:`GROUPS`:
+    ``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2`` (Sec. V-B), walls, boxes and ellipses of
+    :mod:`torch_mppi_cbf.shapes`, moving ones with their velocities. Row ``j`` of a group is the same
+    obstacle in every environment's batch row and in that scene's own barrier.
+    """
+    from .barriers import CircleObstacles
+    from .shapes import BoxObstacles, EllipseObstacles, Walls, union
+
+    dtype = torch.get_default_dtype()
+    parts = []
+    for cls, moving in GROUPS:
+        rows = [_group(records, cls, moving) for records in scenes]
+        N = max(len(r) for r in rows)
+        if N == 0:
+            continue
+
+        def tensor(name: str) -> torch.Tensor:
+            table = [[getattr(r[j], name) if j < len(r) else _PAD[name] for j in range(N)] for r in rows]
+            return torch.tensor(table if batched else table[0], dtype=dtype)
+
+        extra: dict[str, Any] = {"velocities": tensor("velocity") if moving else None}
+        if batched:
+            extra["mask"] = torch.tensor([[j < len(r) for j in range(N)] for r in rows])
+        if cls is Circle:
+            parts.append(CircleObstacles(tensor("center"), tensor("radius"), **extra))
+        elif cls is Wall:
+            parts.append(Walls(tensor("point"), tensor("normal"), mask=extra.get("mask")))
+        else:
+            shape, extent = (BoxObstacles, "size") if cls is Box else (EllipseObstacles, "axes")
+            parts.append(shape(tensor("center"), tensor(extent), tensor("angle"), **extra))
+    return union(parts)
+
+
+class ObstacleTable:
+    """The obstacles of ``E`` scenes as padded tensors, evaluated with the records' own closed forms.
+
+    Per kind of :data:`GROUPS`: anchors ``(E, N, 2)``, velocities (moving groups), the kind's constants
+    (:meth:`Obstacle.terms`) and a mask of the real rows. :meth:`barrier_values` and :meth:`signed_distance`
+    give, per environment, the least value over its own obstacles: the same expressions as
+    :meth:`Scenario.min_barrier` and :meth:`Scenario.clearance` of each scene, on the batch at once.
+
+    Args:
+        scenes: ``E`` tuples of obstacle records (:meth:`Scenario.obstacle_records`).
+        dtype, device: of the tables.
+    """
+
+    def __init__(self, scenes: Sequence[Sequence[Obstacle]], dtype: torch.dtype = torch.float64,
+                 device: torch.device | str | None = None) -> None:
+        like = torch.zeros((), dtype=dtype, device=device)
+        self.num_envs = len(scenes)
+        self.groups = []
+        for cls, moving in GROUPS:
+            rows = [_group(records, cls, moving) for records in scenes]
+            N = max(len(r) for r in rows)
+            if N == 0:
+                continue
+            first = next(r[0] for r in rows if r)  # pads every row: valid constants, masked below
+            padded = [r + [first] * (N - len(r)) for r in rows]
+            anchors = like.new_tensor([[o.anchor for o in r] for r in padded])
+            velocities = like.new_tensor([[o.velocity for o in r] for r in padded]) if moving else None
+            per = [[o.terms(like) for o in r] for r in padded]  # E x N x (terms of the kind)
+            terms = tuple(torch.stack([torch.stack([per_o[i] for per_o in per_e]) for per_e in per])
+                          for i in range(len(per[0][0])))
+            mask = torch.tensor([[j < len(r) for j in range(N)] for r in rows], device=device)
+            self.groups.append((cls, anchors, velocities, terms, mask))
+
+    @staticmethod
+    def _aligned(param: torch.Tensor, positions: torch.Tensor, event: int) -> torch.Tensor:
+        """``param (E, N, *event)`` viewed as ``(E, 1, ..., 1, N, *event)`` against ``positions (E, ..., 2)``."""
+        extra = positions.dim() - 2
+        shape = param.shape
+        return param.reshape(shape[0], *([1] * extra), *shape[1:])
+
+    def _least(self, method: str, positions: torch.Tensor, t) -> torch.Tensor:
+        if positions.dim() < 2 or positions.shape[0] != self.num_envs or positions.shape[-1] != 2:
+            raise ValueError(f"positions: expected shape ({self.num_envs}, ..., 2), got {tuple(positions.shape)}")
+        t = positions.new_zeros(()) if t is None else torch.as_tensor(t, dtype=positions.dtype, device=positions.device)
+        out = None
+        for cls, anchors, velocities, terms, mask in self.groups:
+            a = self._aligned(anchors, positions, 2)
+            if velocities is not None:
+                a = a + self._aligned(velocities, positions, 2) * t[..., None, None]
+            d = positions[..., None, :] - a
+            values = getattr(cls, method)(d, *(self._aligned(z, positions, z.dim() - 2) for z in terms))
+            least = torch.where(self._aligned(mask, positions, 0), values, torch.inf).amin(-1)
+            out = least if out is None else torch.minimum(out, least)
+        return out
+
+    def barrier_values(self, positions: torch.Tensor, t=None) -> torch.Tensor:
+        """``(E, ...)`` ``min_j h_j(p, t)`` of each environment's obstacles, positions ``(E, ..., 2)``, ``t``
+        broadcastable to ``positions.shape[:-1]`` (``None``: 0)."""
+        return self._least("value_of", positions, t)
+
+    def signed_distance(self, positions: torch.Tensor, t=None) -> torch.Tensor:
+        """``(E, ...)`` the least signed distance (m) to each environment's obstacles (as :meth:`barrier_values`)."""
+        return self._least("distance_of", positions, t)
 
 
 @dataclass(frozen=True)
@@ -600,35 +761,10 @@ class Scenario:
         """The scene's barrier in the default dtype: ``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2``
         (Sec. V-B) for a scene of static circles; in general the rows of every kind stacked
         (:func:`~torch_mppi_cbf.shapes.union`), in the order static circles, moving circles, walls, static
-        boxes, moving boxes, static ellipses, moving ellipses (each group in the order of :attr:`obstacles`).
+        boxes, moving boxes, static ellipses, moving ellipses (each group in the order of :attr:`obstacles`;
+        :func:`barrier_of`).
         """
-        from .barriers import CircleObstacles
-        from .shapes import BoxObstacles, EllipseObstacles, Walls, union
-
-        records = self.obstacle_records()
-        dtype = torch.get_default_dtype()
-
-        def group(cls: type[Obstacle], moving: bool) -> list:
-            return [o for o in records if isinstance(o, cls) and (o.velocity is not None) == moving]
-
-        def tensor(rows: list, name: str) -> torch.Tensor:
-            return torch.tensor([getattr(o, name) for o in rows], dtype=dtype)
-
-        def velocities(rows: list, moving: bool) -> torch.Tensor | None:
-            return tensor(rows, "velocity") if moving else None
-
-        parts = []
-        for moving in (False, True):
-            if rows := group(Circle, moving):
-                parts.append(CircleObstacles(tensor(rows, "center"), tensor(rows, "radius"), velocities=velocities(rows, moving)))
-        if rows := group(Wall, False):
-            parts.append(Walls(tensor(rows, "point"), tensor(rows, "normal")))
-        for cls, shape, extent in ((Box, BoxObstacles, "size"), (Ellipse, EllipseObstacles, "axes")):
-            for moving in (False, True):
-                if rows := group(cls, moving):
-                    parts.append(shape(tensor(rows, "center"), tensor(rows, extent), tensor(rows, "angle"),
-                                       velocities=velocities(rows, moving)))
-        return union(parts)
+        return barrier_of([self.obstacle_records()], batched=False)
 
     def plant(self, seed: int | None = None):
         """The executed system: :class:`~torch_mppi_cbf.plant.Plant` of the unicycle (float64) with this

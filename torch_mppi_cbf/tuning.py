@@ -340,10 +340,8 @@ class ClosedLoop:
         ref = controller.noise_sigma
         self.dtype, self.device = ref.dtype, ref.device
         self.dynamics = scenes.dynamics().to(ref.device, ref.dtype)
-        self.plants = [Plant(self.dynamics, scenes.disturbance[e].tolist(), seed=s, dtype=ref.dtype)
-                       for e, s in enumerate(plant_seeds)]  # fmt: skip
-        self.u_min, self.u_max = scenes.u_min.to(ref.device, ref.dtype), scenes.u_max.to(ref.device, ref.dtype)
-        self.stochastic = any(p.stochastic for p in self.plants)
+        self.plant = Plant(self.dynamics, scenes.disturbance.tolist(), seed=plant_seeds, dtype=ref.dtype, envs=E,
+                           u_min=scenes.u_min, u_max=scenes.u_max)
         as_ref = lambda t: t.to(ref.device, ref.dtype)  # noqa: E731
         self.goal, self.tol = as_ref(scenes.goal), as_ref(scenes.goal_tolerance)
         self.limit = scenes.max_steps.to(ref.device)
@@ -382,10 +380,7 @@ class ClosedLoop:
             for _ in range(steps):
                 active = ~self.finished(x)
                 u = ctrl(x)
-                u_exec = torch.minimum(torch.maximum(u, self.u_min), self.u_max)  # the actuators saturate
-                if self.stochastic:
-                    u_exec = u_exec + torch.stack([p.noise((), x) for p in self.plants])
-                x = torch.where(active[:, None], self.dynamics.step(x, u_exec), x)
+                x = torch.where(active[:, None], self.plant.step(x, u), x)
                 self.t += 1
                 xs.append(x)
                 us.append(u)

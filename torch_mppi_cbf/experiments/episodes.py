@@ -50,7 +50,7 @@ from typing import Any, Sequence
 import torch
 
 from ..barriers import CircleObstacles
-from ..plant import plant_seed
+from ..plant import Plant, plant_seed
 from ..runner import EpisodeResult, run_episode, running_cost
 from ..scenarios import Scenario
 from .grid import Episode
@@ -450,9 +450,10 @@ def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: b
         ctrl = make(scenarios, seed)
         params = controller_params(ctrl)
         diagnose = any(ep.keep.diagnostics for ep in episodes)
-        results, info, diags = _batch_loop(ctrl, make, world, [sc.plant(plant_seed(ep.seed))
-                                                               for ep, sc in zip(episodes, scenarios)],
-                                           limits, seed, rules, compact, diagnose)
+        first = scenarios[0]
+        plant = Plant(first.dynamics().double(), [sc.disturbance for sc in scenarios], envs=E,
+                      seed=[plant_seed(ep.seed) for ep in episodes], u_min=first.u_min, u_max=first.u_max)
+        results, info, diags = _batch_loop(ctrl, make, world, plant, limits, seed, rules, compact, diagnose)
         executor.update(info)
         return [make_record(ep, sc, res, params, rules, {**executor, "batch_index": e},
                             diags[e] if ep.keep.diagnostics else None)
@@ -467,7 +468,7 @@ def _compactable(ctrl) -> bool:
 
 
 @torch.no_grad()
-def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, seed: int, rules: Rules,
+def _batch_loop(ctrl, make, world: SceneBatch, plant: Plant, limits: torch.Tensor, seed: int, rules: Rules,
                 compact: bool, diagnose: bool = False) -> tuple[list[EpisodeResult], dict[str, Any], list]:
     scenarios = world.scenarios
     E = len(scenarios)
@@ -478,8 +479,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
     held = torch.arange(E)  # the environments the controller holds, in its order
     goal = scenarios[0].goal_tensor()
     tol = scenarios[0].goal_tolerance
-    dyn = plants[0].dynamics
-    lo, hi = (plants[0].u_min, plants[0].u_max) if plants[0].limited else (None, None)
+    dyn = plant.dynamics
     x = torch.stack([sc.start_tensor() for sc in scenarios])  # (E, n) float64
     m = dyn.control_dim
     dist = goal_distance(x, goal)
@@ -494,7 +494,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
     safe, ess, solver, ms_hist = [], [], [], []
     compactions: list[list[int]] = []
     full_ms: list[float] = []
-    sigma = torch.tensor([p.disturbance for p in plants], dtype=torch.float64)  # (E, m)
+    sigma = torch.tensor(plant.disturbance, dtype=torch.float64)  # (E, m)
     diagnose = diagnose and hasattr(ctrl, "rows") and hasattr(ctrl, "num_barrier_rows")
     steps_diag: list[dict[str, torch.Tensor]] = []
     k = 0
@@ -508,13 +508,10 @@ def _batch_loop(ctrl, make, world: SceneBatch, plants, limits: torch.Tensor, see
             full_ms.append(ms)
         u = x.new_zeros(E, m).index_copy(0, held, u_held)  # environments not held are finished
         ok_u = torch.isfinite(u).all(-1)
-        w = torch.stack([p.noise((), u[e]) for e, p in enumerate(plants)])
         u_ok = torch.where(ok_u[:, None], u, 0.0)
-        if lo is not None:  # the actuator saturates, as Plant.step (the controllers' actions respect the limits)
-            u_ok = torch.minimum(torch.maximum(u_ok, lo), hi)
-        x_new = dyn.step(x, u_ok + w).detach().to("cpu", torch.float64)
+        x_new = plant.step(x, u_ok).detach().to("cpu", torch.float64)
         if diagnose:
-            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, u_ok, held, sigma))
+            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, plant.saturate(u_ok), held, sigma))
         ok_x = torch.isfinite(x_new).all(-1)
         for e in (active & ~(ok_u & ok_x)).nonzero().flatten().tolist():  # rare: a bug, recorded per env
             failures[e] = (f"non-finite action {u[e].tolist()} at step {k}" if not ok_u[e] else
