@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -194,6 +195,24 @@ def test_batch_of_one_reproduces_run_episode_bitwise():
         assert single.executor["batch_size"] == batch.executor["batch_size"] == 1
 
 
+@pytest.mark.parametrize("loop", ["single", "batch"])
+def test_every_field_the_generator_makes_runs_in_both_loops(tmp_path, loop):
+    """Boxes, ellipses and moving circles: the batch's barrier and bookkeeping come from the scenes (one
+    scene per environment, each kind padded), the single loop's records from the scene's closed forms."""
+    kinds = [dict(box_fraction=0.4, moving_fraction=0.2), dict(ellipse_fraction=0.5), {}]
+    cases_ = [(Scene("field", seed=i, **kw), i) for i, kw in enumerate(kinds)]
+    grid = Grid([ControllerConfig("mppi", samples=16), ControllerConfig("mppi-cbf", samples=8, horizon=5)], cases_,
+                disturbances=(0.0, 0.5), max_steps=4)
+    res = run_sweep(grid.episodes(), tmp_path / "e.jsonl", loop=loop, batch_size=3, progress=False)
+    assert res.errors == 0 and res.ran == len(grid) == 12
+    for rec, ep in zip(res.of(grid.episodes()), grid.episodes()):
+        assert rec.error is None and rec.steps == 4 and rec.executor["batch_size"] == (3 if loop == "batch" else 1)
+        sc = ep.scenario()
+        assert rec.min_clearance is not None and (rec.min_clearance < 0) == (rec.min_barrier < 0)
+        start = float(sc.clearance(sc.start_tensor()[:2]))
+        assert rec.min_clearance <= start
+
+
 def test_plant_noise_of_an_environment_does_not_depend_on_its_batch(monkeypatch):
     _stand_in(monkeypatch)
     field = lambda seed: Scene("field", seed=seed)  # noqa: E731
@@ -302,9 +321,13 @@ def test_scene_batch_pads_obstacles():
     assert bar.batch_shape == (2,) and bar.num_constraints == 2
     x = torch.tensor([[3.0, 1.0, 0.0], [3.0, 1.0, 0.0]], dtype=torch.float64)
     ref = torch.tensor([float(a.min_barrier(x[0, :2])), float(b.min_barrier(x[1, :2]))], dtype=torch.float64)
-    assert torch.allclose(world.min_barrier(x), ref)
-    with pytest.raises(ValueError, match=r"scenarios\[1\]: goal"):
-        episodes_mod.SceneBatch([a, _line(goal=(5.0, 0.0))])
+    assert torch.allclose(world.min_barrier(x[:, :2]), ref)
+    # one goal per scene: the batch's cost has per-environment goals (a shared goal was a limit of the
+    # engine's own batch of scenes, which the tuning loop's did not have)
+    other = episodes_mod.SceneBatch([a, _line(goal=(5.0, 0.0))])
+    assert other.cost().goal.tolist() == [[4.0, 0.0], [5.0, 0.0]]
+    with pytest.raises(ValueError, match=r"scenarios: expected one dt for the batch"):
+        episodes_mod.SceneBatch([a, dataclasses.replace(a, dt=0.1)])
 
 
 # ---------------------------------------------------------------------------------------------- engine

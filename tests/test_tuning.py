@@ -197,9 +197,12 @@ def test_scene_batch_and_closed_loop_validation():
         SceneBatch.from_scenarios([SCENES[0], SCENES[0].with_dynamics("double-integrator")])
     with pytest.raises(ValueError, match=r"scenarios: expected one u_max for the batch"):
         SceneBatch.from_scenarios([SCENES[0], dataclasses.replace(SCENES[0], u_max=(1.0, 1.0))])
+    # every obstacle kind batches (the tuning loop and the engine share one SceneBatch): a box scene's row
+    # beside a circle scene's, each padded where the other has none
     box = Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[{"type": "box", "center": [2, 0], "size": [1, 1]}])
-    with pytest.raises(ValueError, match=r"scenarios\[1\]: a SceneBatch holds static circles only"):
-        SceneBatch.from_scenarios([SCENES[0], box])
+    mixed = SceneBatch.from_scenarios([SCENES[0], box])
+    rows = mixed.barrier().double()(torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=torch.float64))
+    torch.testing.assert_close(rows, torch.tensor([[0.1**2 + 0.05**2 - 0.25, 1e6], [1e6, 0.5]], dtype=torch.float64))
     scenes = SceneBatch.from_scenarios(SCENES)
     ctrl = _controller(scenes)
     with pytest.raises(ValueError, match="controller: built for num_envs=2, the scenes have E = 1"):
@@ -215,7 +218,7 @@ def test_scene_batch_and_closed_loop_validation():
 def test_actuator_limits_reach_the_controller_and_saturate_the_executed_plant():
     limited = [dataclasses.replace(s, u_min=(0.0, -1.0), u_max=(0.8, 1.0)) for s in SCENES]
     scenes = SceneBatch.from_scenarios(limited)
-    assert scenes.limited and scenes.u_max.tolist() == [0.8, 1.0]
+    assert scenes.limited and list(scenes.u_max) == [0.8, 1.0]
     ctrl = _controller(scenes)
     assert ctrl.u_min.tolist() == [0.0, -1.0] and ctrl.u_max.tolist() == [0.8, 1.0]  # the scenes' limits by default
     # a controller without limits commands more than the actuators deliver: the executed (deterministic)

@@ -81,8 +81,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .barriers import CircleObstacles, align
+from .barriers import align
 from .controllers.base import SamplingController
+from .loop import SceneBatch
 from .plant import Plant, plant_seed
 from .scenarios import Scenario
 
@@ -106,139 +107,6 @@ SAFETY_SCALE = 0.05
 DEADLOCK_WINDOW = 40
 DEADLOCK_PROGRESS = 0.25
 """Default deadlock test: less than 0.25 m closer to the goal over the last 40 steps (2 s at dt = 0.05)."""
-
-
-# ------------------------------------------------------------------------------------------ scenes
-@dataclass(frozen=True, eq=False)
-class SceneBatch:
-    """``E`` scenes stacked for one batched controller.
-
-    Attributes:
-        scenarios: the ``E`` :class:`~torch_mppi_cbf.scenarios.Scenario` s.
-        start: ``(E, 3)`` start states (float64).
-        goal: ``(E, 2)`` goals.
-        goal_tolerance: ``(E,)``.
-        max_steps: ``(E,)`` int64 step limits.
-        disturbance: ``(E, m)`` standard deviations of the plants' disturbance.
-        centers, radii, mask: ``(E, N, 2)``, ``(E, N)``, ``(E, N)`` obstacles, padded to the largest ``N``
-            (mask False on padding rows).
-        dt, v_des, arrive_radius: shared by every scene.
-        u_min, u_max: ``(m,)`` actuator limits shared by every scene (``-inf`` / ``+inf`` where none): the
-            controller's limits and the executed plant's saturation.
-    """
-
-    scenarios: tuple[Scenario, ...]
-    start: torch.Tensor
-    goal: torch.Tensor
-    goal_tolerance: torch.Tensor
-    max_steps: torch.Tensor
-    disturbance: torch.Tensor
-    centers: torch.Tensor
-    radii: torch.Tensor
-    mask: torch.Tensor
-    dt: float
-    v_des: float
-    u_min: torch.Tensor
-    u_max: torch.Tensor
-    arrive_radius: float = 0.0
-
-    @classmethod
-    def from_scenarios(cls, scenarios: Sequence[Scenario]) -> SceneBatch:
-        """Stack scenes; obstacles are padded to the largest count.
-
-        Raises:
-            ValueError: no scene, a non-:class:`Scenario`, scenes that differ in ``dt``, ``v_des``, ``arrive_radius``, robot
-                ``model`` or actuator limits ``u_min`` / ``u_max`` (one controller and one cost serve the
-                batch), or a scene with an obstacle other than a static circle.
-
-        Example:
-            >>> b = SceneBatch.from_scenarios([Scenario.builtin("single"), Scenario.builtin("narrow")])
-            >>> b.num_envs, tuple(b.centers.shape), b.mask.tolist()
-            (2, (2, 3, 2), [[True, False, False], [True, True, True]])
-        """
-        scenarios = tuple(scenarios)
-        if not scenarios:
-            raise ValueError("scenarios: expected at least one Scenario, got none")
-        for i, s in enumerate(scenarios):
-            if not isinstance(s, Scenario):
-                raise ValueError(f"scenarios[{i}]: expected a Scenario, got {type(s).__name__}")
-        for name in ("dt", "v_des", "arrive_radius", "model", "u_min", "u_max"):
-            values = list(dict.fromkeys(getattr(s, name) for s in scenarios))
-            if len(values) > 1:
-                raise ValueError(f"scenarios: expected one {name} for the batch (one controller), got {values}")
-        E, N = len(scenarios), max(len(s.obstacles) for s in scenarios)
-        obstacles = torch.zeros(E, N, 3, dtype=torch.float64)
-        mask = torch.zeros(E, N, dtype=torch.bool)
-        for e, s in enumerate(scenarios):
-            try:
-                obstacles[e, : len(s.obstacles)] = s.obstacle_tensor()
-            except ValueError as err:
-                raise ValueError(f"scenarios[{e}]: a SceneBatch holds static circles only ({err})") from None
-            mask[e, : len(s.obstacles)] = True
-        m = scenarios[0].dynamics().control_dim
-        limit = lambda v, fill: torch.tensor(v if v is not None else (fill,) * m, dtype=torch.float64)  # noqa: E731
-        f64 = lambda rows: torch.tensor(rows, dtype=torch.float64)  # noqa: E731
-        return cls(
-            scenarios=scenarios,
-            start=f64([s.start for s in scenarios]),
-            goal=f64([s.goal for s in scenarios]),
-            goal_tolerance=f64([s.goal_tolerance for s in scenarios]),
-            max_steps=torch.tensor([s.max_steps for s in scenarios]),
-            disturbance=f64([s.disturbance for s in scenarios]),
-            centers=obstacles[..., :2].contiguous(),
-            radii=torch.where(mask, obstacles[..., 2], 1.0),
-            mask=mask,
-            dt=scenarios[0].dt,
-            v_des=scenarios[0].v_des,
-            u_min=limit(scenarios[0].u_min, -math.inf),
-            u_max=limit(scenarios[0].u_max, math.inf),
-            arrive_radius=scenarios[0].arrive_radius,
-        )
-
-    @property
-    def num_envs(self) -> int:
-        """``E``."""
-        return len(self.scenarios)
-
-    @property
-    def stochastic(self) -> bool:
-        """Some scene has a disturbance."""
-        return bool((self.disturbance > 0).any())
-
-    def dynamics(self):
-        """The scenes' robot model (by default ``Unicycle(dt)``)."""
-        return self.scenarios[0].dynamics()
-
-    @property
-    def limited(self) -> bool:
-        """The scenes have actuator limits."""
-        return bool(torch.isfinite(self.u_min).any() or torch.isfinite(self.u_max).any())
-
-    def barrier(self) -> CircleObstacles:
-        """Per-environment circles: centres ``(E, N, 2)``, padding rows masked (default dtype)."""
-        dtype = torch.get_default_dtype()
-        return CircleObstacles(self.centers.to(dtype), self.radii.to(dtype), mask=self.mask)
-
-    def cost(self):
-        """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)``."""
-        from .costs import GoalCost
-
-        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
-
-    def controller(self, cls=None, **options) -> SamplingController:
-        """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``, with the scenes'
-        actuator limits as its ``u_min`` / ``u_max`` unless ``options`` set them.
-
-        Args:
-            cls: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` subclass (default
-                :class:`~torch_mppi_cbf.MPPICBF`).
-            **options: its options (``num_samples``, ``alpha``, ...).
-        """
-        if cls is None:
-            from .controllers.mppi_cbf import MPPICBF as cls
-        if self.limited:
-            options = {"u_min": self.u_min.tolist(), "u_max": self.u_max.tolist(), **options}
-        return cls(self.dynamics(), self.cost(), self.barrier(), num_envs=self.num_envs, **options)
 
 
 # ------------------------------------------------------------------------------------------ rollout
@@ -396,7 +264,8 @@ class ClosedLoop:
     def _losses(self, states: torch.Tensor, actions: torch.Tensor, active: torch.Tensor) -> Rollout:
         S = actions.shape[1]
         a = active.to(states.dtype)
-        h = self.barrier(states)  # (E, S+1, J)
+        times = (self.t - S + torch.arange(S + 1, device=states.device, dtype=states.dtype)) * self.scenes.dt
+        h = self.barrier(states, times.expand(states.shape[:-1]))  # (E, S+1, J), each state at its time
         nxt = states[:, 1:]
         q = self.controller.cost(nxt, actions, self.dynamics)  # (E, S): q(x_{t+1}, u_t)
         cost = (a * q).sum(-1) / S

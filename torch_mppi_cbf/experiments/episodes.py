@@ -49,7 +49,7 @@ from typing import Any, Sequence
 
 import torch
 
-from ..barriers import CircleObstacles
+from ..loop import SceneBatch
 from ..plant import Plant, plant_seed
 from ..runner import EpisodeResult, run_episode, running_cost
 from ..scenarios import Scenario
@@ -108,13 +108,6 @@ def stall_step(distances: torch.Tensor, rules: Rules) -> int | None:
     hit = (distances[:-W] - distances[W:]) < rules.stall_progress  # index i: s = i + W
     idx = hit.nonzero()
     return int(idx[0]) + W if idx.numel() else None
-
-
-def clearance(scenario: Scenario, positions: torch.Tensor) -> torch.Tensor:
-    """``min_j (||p - o_j|| - r_j)`` for positions ``(..., 2)``: the distance to the nearest obstacle surface."""
-    obs = scenario.obstacle_tensor(positions.dtype, positions.device)
-    d = torch.linalg.vector_norm(positions[..., None, :] - obs[:, :2], dim=-1)
-    return (d - obs[:, 2]).amin(-1)
 
 
 def truncate(result: EpisodeResult, end: int) -> EpisodeResult:
@@ -251,6 +244,11 @@ def _requests(episode: Episode) -> dict[str, Any]:
             "trajectory": keep.trajectory, "positions_kept": keep.positions, "diagnostics_kept": keep.diagnostics}
 
 
+def _times(result: EpisodeResult, scenario: Scenario) -> torch.Tensor:
+    """``(S+1,)`` the times ``t dt`` of the executed states."""
+    return torch.arange(result.states.shape[0], dtype=result.states.dtype) * scenario.dt
+
+
 def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
                 executor: dict[str, Any], diagnostics: dict[str, Any] | None = None) -> EpisodeRecord:
     """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.runner.run_episode` or
@@ -277,7 +275,7 @@ def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, par
         reached=bool(result.reached), collided=bool(result.collided), deadlocked=outcome == "deadlock",
         timed_out=outcome == "timeout", steps=int(result.steps),
         min_barrier=_finite(result.min_barrier_overall),
-        min_clearance=_finite(float(clearance(scenario, result.states[:, :2]).min())),
+        min_clearance=_finite(float(scenario.clearance(result.states[:, :2], _times(result, scenario)).min())),
         safe_fraction=_finite(result.mean_safe_fraction), ess=_nanmean(result.ess),
         solver_ms=_nanmean(result.solver_ms), ms_per_step=_finite(result.ms_per_step),
         total_cost=_finite(result.total_cost), failure=result.failure, data=data,
@@ -339,68 +337,6 @@ def run_single(episode: Episode, rules: Rules = Rules()) -> EpisodeRecord:
         return error_record(episode, exc, rules, executor)
 
 
-class SceneBatch:
-    """``E`` scenes as one controller's world: shared dynamics and cost, per-environment obstacles.
-
-    Quacks like a :class:`~torch_mppi_cbf.scenarios.Scenario` for
-    :func:`~torch_mppi_cbf.runner.build_controller` (``dynamics()``, ``cost()``, ``barrier()``).
-
-    Args:
-        scenarios: the scenes; they must share the goal, ``v_des``, ``arrive_radius``, ``dt`` and
-            ``goal_tolerance`` (one cost and one model for the batch); starts and obstacles may differ.
-
-    Raises:
-        ValueError: an empty list or scenes that do not share those fields.
-    """
-
-    SHARED = ("goal", "v_des", "arrive_radius", "dt", "goal_tolerance", "model", "u_min", "u_max")
-
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
-        if not scenarios:
-            raise ValueError("scenarios: expected at least one scenario, got none")
-        first = scenarios[0]
-        for i, sc in enumerate(scenarios):
-            for name in self.SHARED:
-                if getattr(sc, name) != getattr(first, name):
-                    raise ValueError(f"scenarios[{i}]: {name} {getattr(sc, name)!r} differs from scenarios[0]'s "
-                                     f"{getattr(first, name)!r}; a batch shares one cost and one model")
-        self.scenarios = list(scenarios)
-        self.u_min, self.u_max = first.u_min, first.u_max  # the batch's action limits (build_controller reads them)
-
-    def __len__(self) -> int:
-        return len(self.scenarios)
-
-    def dynamics(self):
-        return self.scenarios[0].dynamics()
-
-    def cost(self):
-        return self.scenarios[0].cost()
-
-    def obstacles(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Centres ``(E, N, 2)``, radii ``(E, N)`` and mask ``(E, N)``, padded to the largest ``N``."""
-        E, N = len(self.scenarios), max(len(sc.obstacles) for sc in self.scenarios)
-        centers = torch.zeros(E, N, 2, dtype=dtype)
-        radii = torch.ones(E, N, dtype=dtype)
-        mask = torch.zeros(E, N, dtype=torch.bool)
-        for e, sc in enumerate(self.scenarios):
-            o = sc.obstacle_tensor(dtype)
-            centers[e, : len(o)], radii[e, : len(o)], mask[e, : len(o)] = o[:, :2], o[:, 2], True
-        return centers, radii, mask
-
-    def barrier(self):
-        """The scenes' circles, per environment (one scene: its own, unbatched barrier)."""
-        if len(self.scenarios) == 1:
-            return self.scenarios[0].barrier()
-        centers, radii, mask = self.obstacles(torch.get_default_dtype())
-        return CircleObstacles(centers, radii, mask=mask)
-
-    def min_barrier(self, states: torch.Tensor) -> torch.Tensor:
-        """``(E,)`` ``min_j h_j`` of states ``(E, n)`` over each environment's own obstacles (float64 closed form)."""
-        centers, radii, mask = self.obstacles(states.dtype)
-        d2 = (states[:, None, :2] - centers).square().sum(-1)
-        return torch.where(mask, d2 - radii.square(), torch.inf).amin(-1)
-
-
 def _check_batch(episodes: Sequence[Episode]) -> None:
     if not episodes:
         raise ValueError("episodes: expected at least one episode, got none")
@@ -445,7 +381,9 @@ def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: b
         cfg = episodes[0].config
 
         def make(subset: Sequence[Scenario], seed_: int, **extra: Any):
-            return cfg.build(world if len(subset) == E else SceneBatch(subset), seed_, disturbance, **extra)
+            # one scene: its own (unbatched) barrier and cost; else the scenes' batched ones
+            target = subset[0] if len(subset) == 1 else world if len(subset) == E else SceneBatch(subset)
+            return cfg.build(target, seed_, disturbance, **extra)
 
         ctrl = make(scenarios, seed)
         params = controller_params(ctrl)
@@ -483,7 +421,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plant: Plant, limits: torch.Tenso
     x = torch.stack([sc.start_tensor() for sc in scenarios])  # (E, n) float64
     m = dyn.control_dim
     dist = goal_distance(x, goal)
-    h = world.min_barrier(x)
+    h = world.min_barrier(x[:, :2], 0.0)
     done = dist <= tol
     if rules.stop_on_collision:
         done |= h < 0
@@ -511,7 +449,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plant: Plant, limits: torch.Tenso
         u_ok = torch.where(ok_u[:, None], u, 0.0)
         x_new = plant.step(x, u_ok).detach().to("cpu", torch.float64)
         if diagnose:
-            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, plant.saturate(u_ok), held, sigma))
+            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, plant.saturate(u_ok), held, sigma, k))
         ok_x = torch.isfinite(x_new).all(-1)
         for e in (active & ~(ok_u & ok_x)).nonzero().flatten().tolist():  # rare: a bug, recorded per env
             failures[e] = (f"non-finite action {u[e].tolist()} at step {k}" if not ok_u[e] else
@@ -530,7 +468,7 @@ def _batch_loop(ctrl, make, world: SceneBatch, plant: Plant, limits: torch.Tenso
         dists.append(dist)
         ended = (active & ~moved) | (moved & (dist <= tol)) | (steps >= limits)
         if rules.stop_on_collision:
-            ended |= moved & (world.min_barrier(x) < 0)
+            ended |= moved & (world.min_barrier(x[:, :2], (k + 1) * world.dt) < 0)
         if rules.stop_on_stall and k + 1 >= rules.stall_window:
             ended |= moved & (dists[k + 1 - rules.stall_window] - dist < rules.stall_progress)
         done = done | ended
@@ -561,7 +499,7 @@ DIAG_TOL = 1e-6
 
 
 def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Tensor, held: torch.Tensor,
-                      sigma: torch.Tensor) -> dict[str, torch.Tensor]:
+                      sigma: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
     """Per environment ``(E,)``: the critical row's residual, its disturbance spread, ``h`` now and at the
     disturbance-free next state, the share of infeasible sample programs at horizon step 0, the action
     filter's infeasibility (module docstring)."""
@@ -587,7 +525,8 @@ def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Te
         return torch.full((E,), math.nan, dtype=torch.float64).index_copy(0, held, v.detach().to("cpu", torch.float64))
 
     return {"residual": full(res.gather(-1, j[:, None]).squeeze(-1)), "violated": full((res < -tol).any(-1).double()),
-            "spread": full(spread), "h": world.min_barrier(x), "h_det": world.min_barrier(dyn.step(x, u)),
+            "spread": full(spread), "h": world.min_barrier(x[:, :2], k * world.dt),
+            "h_det": world.min_barrier(dyn.step(x, u)[:, :2], (k + 1) * world.dt),
             "infeasible": full(infeasible), "filter_infeasible": full(filt)}
 
 
@@ -625,9 +564,9 @@ def _env_result(scenario: Scenario, e: int, S: int, xs, us, safe, ess, solver, m
     """Environment ``e``'s :class:`~torch_mppi_cbf.runner.EpisodeResult` from the batch histories (its first
     ``S`` steps: an environment is active from the start until its episode ends)."""
     states = torch.stack([x[e] for x in xs[: S + 1]])
-    actions = torch.stack([u[e] for u in us[:S]]) if S else torch.zeros(0, 2, dtype=torch.float64)
+    actions = torch.stack([u[e] for u in us[:S]]) if S else torch.zeros(0, scenario.dynamics().control_dim, dtype=torch.float64)
     step_ms = torch.tensor(ms_hist[:S], dtype=torch.float64)
-    min_h = scenario.min_barrier(states[:, :2])
+    min_h = scenario.min_barrier(states[:, :2], torch.arange(S + 1, dtype=torch.float64) * scenario.dt)
     goal = scenario.goal_tensor()
     col = lambda hist: torch.stack([h[e] for h in hist[:S]]) if S else torch.zeros(0, dtype=torch.float64)  # noqa: E731
     return EpisodeResult(
