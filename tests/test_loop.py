@@ -3,12 +3,14 @@ scene's own), the core loop (against hand-computed episodes and the single-envir
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from torch_mppi_cbf.barriers import PAD_VALUE
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.loop import SceneBatch
+from torch_mppi_cbf.loop import EpisodeLog, Loop, Rules, SceneBatch
 from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, GROUPS, Scenario
 
 DT = torch.float64
@@ -66,3 +68,58 @@ def test_scene_batch_barrier_rows_are_each_scenes_own_rows_padded():
         assert bool((rows[e][:, pad] == PAD_VALUE).all())
         # and the rows' minimum is the scene's closed-form min_barrier
         torch.testing.assert_close(rows[e].amin(-1), s.min_barrier(x[e, :, :2], t[e]), rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------------ the loop
+class Straight(torch.nn.Module):
+    """Speed ``v`` along the heading for every environment held; NaN for environment ``nan_env`` from step ``nan_at``."""
+
+    def __init__(self, v=2.0, nan_env=None, nan_at=0):
+        super().__init__()
+        self.v, self.nan_env, self.nan_at, self.calls, self.last = v, nan_env, nan_at, 0, None
+
+    def reset(self, seed=None):
+        self.calls = 0
+
+    def forward(self, x):
+        u = torch.stack((torch.full_like(x[..., 0], self.v), torch.zeros_like(x[..., 0])), -1)
+        if self.nan_env is not None and self.calls >= self.nan_at:
+            u[self.nan_env] = math.nan
+        self.calls += 1
+        return u
+
+
+def _line(goal=(4.0, 0.0), obstacles=((2.0, 3.0, 0.5),), steps=100, **kw):
+    return Scenario(start=(0, 0, 0), goal=goal, obstacles=obstacles, max_steps=steps, **kw)
+
+
+def test_loop_freezes_finished_environments_and_records_why_they_ended():
+    """x_t = 0.1 t along the line (2 m/s, dt = 0.05): at the goal after 39 steps, the limit at 10, a NaN action at 3."""
+    scenes = SceneBatch([_line(), _line(steps=10), _line()])
+    loop = Loop(Straight(nan_env=2, nan_at=3), scenes, seeds=[0, 1, 2])
+    log = EpisodeLog(loop)
+    loop.advance(observers=[log])
+    assert loop.steps.tolist() == [39, 10, 3] and loop.done.all() and loop.t == 39
+    assert loop.failures[:2] == [None, None] and loop.failures[2] == "non-finite action [nan, nan] at step 3"
+    results = [log.result(loop, e) for e in range(3)]
+    assert [r.reached for r in results] == [True, False, False] and results[2].failure == loop.failures[2]
+    x = torch.arange(40, dtype=DT) * 0.1
+    torch.testing.assert_close(results[0].states[:, 0], x, rtol=0, atol=1e-12)
+    assert torch.equal(log.xs[-1][1], log.xs[10][1]) and torch.equal(log.xs[-1][2], log.xs[3][2])  # frozen
+    with pytest.raises(ValueError, match="steps: expected a positive int or None"):
+        loop.advance(0)
+
+
+def test_loop_stops_at_a_moving_obstacle_at_its_time_and_at_a_stall():
+    """A circle crossing the line: at t = 0 it is far off the robot's path, it arrives when the robot does."""
+    crossing = _line(goal=(8.0, 0.0), obstacles=[{"type": "circle", "center": [2.0, -2.0], "radius": 0.3,
+                                                  "velocity": [0.0, 2.0]}])
+    loop = Loop(Straight(), SceneBatch([crossing]), seeds=[0], rules=Rules(stop_on_collision=True))
+    loop.advance()
+    t = int(loop.steps[0])
+    p = loop.x[:, :2]
+    assert float(crossing.min_barrier(p[0], t * 0.05)) < 0 and float(crossing.min_barrier(p[0])) > 0
+    assert float(crossing.min_barrier(p[0] - torch.tensor([0.1, 0.0], dtype=DT), (t - 1) * 0.05)) >= 0
+    stall = Loop(Straight(v=0.0), SceneBatch([_line()]), seeds=[0], rules=Rules(stop_on_stall=True, stall_window=5))
+    stall.advance()
+    assert stall.steps.tolist() == [5] and Rules(stall_window=5).deadlocked(torch.full((6,), 4.0, dtype=DT), 5, False)

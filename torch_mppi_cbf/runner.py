@@ -16,12 +16,12 @@ from __future__ import annotations
 import inspect
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Protocol
 
 import torch
 from torch import nn
 
+from .loop import EpisodeResult, running_cost
 from .plant import plant_seed
 from .scenarios import Scenario
 
@@ -37,11 +37,6 @@ __all__ = [
 CONTROLLERS = ("mppi", "shield", "mppi-cbf", "filtered")
 """Controller names: MPPI (Sec. IV-A), shielded MPPI (Sec. IV-B), MPPI-CBF (Sec. IV-C, Algorithm 1), MPPI over
 CBF-filtered rollouts (Guaranteed-Safe MPPI style)."""
-
-W_POS = 10.0
-W_VEL = 1.0
-"""Weights of the running cost eq. ``sim_cost_function``: ``q = 10 ||p_d - p||^2 + (v_d - v)^2``."""
-
 
 class ScalarWriter(Protocol):
     """What :func:`run_episode` needs from a writer: ``torch.utils.tensorboard.SummaryWriter`` fits."""
@@ -114,96 +109,6 @@ def build_controller(
     if device is not None or dtype is not None:
         ctrl = ctrl.to(device=device, dtype=dtype)
     return ctrl
-
-
-def running_cost(scenario: Scenario, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    r"""Eq. ``sim_cost_function`` of the executed steps: ``q_t = 10 ||p_d - p_t||^2 + (v_d - v_t)^2``.
-
-    Closed form with the scenario model's speed (the unicycle's ``v = u[..., 0]``), independent of the
-    controllers' cost modules.
-
-    Args:
-        scenario: provides ``p_d`` and ``v_d``.
-        states: ``(S, n)`` states ``x_0 .. x_{S-1}`` (position in the first two entries).
-        actions: ``(S, m)`` actions applied in them (speed in the first entry).
-
-    Returns:
-        ``(S,)`` running costs.
-    """
-    goal = scenario.goal_tensor(states.dtype, states.device)
-    speed = scenario.dynamics().speed(states, actions) if actions.shape[0] else actions.new_zeros(0)
-    return W_POS * (goal - states[..., :2]).square().sum(-1) + W_VEL * (scenario.v_des - speed).square()
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    """One closed-loop episode (``S`` executed control steps).
-
-    Attributes:
-        states: ``(S+1, n)`` executed states, the start included (float64, CPU).
-        actions: ``(S, m)`` applied actions.
-        step_costs: ``(S,)`` running cost ``q(x_t, u_t)`` of eq. ``sim_cost_function`` (:func:`running_cost`).
-        min_barrier: ``(S+1,)`` ``min_j h_j(x_t, t dt)`` of every executed state, each at its time
-            (:meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`: state ``t`` is at time ``t dt``).
-        safe_fraction: ``(S,)`` fraction of the controller's samples whose rollout stayed safe
-            (``ctrl.last.safe_fraction``; NaN if the controller reports none).
-        ess: ``(S,)`` effective sample size of the MPPI weights (``ctrl.last.ess``; NaN if none).
-        solver_ms: ``(S,)`` time in the safe-distribution / QP solver if the controller reports it
-            (``ctrl.last.solver_ms``), else NaN.
-        step_ms: ``(S,)`` wall-clock time of each control call (ms).
-        ms_per_step: mean of ``step_ms`` (NaN for ``S = 0``).
-        reached: the final position is within ``goal_tolerance`` of the goal (and no failure).
-        collided: some executed state, the start included, is inside an obstacle at its time
-            (``clearance < 0``, equivalently ``min_j h_j < 0``).
-        steps: ``S``.
-        failure: ``None``, or why the episode stopped early (a non-finite action or state: a bug,
-            recorded rather than raised so a batch of episodes survives it).
-        samples: ``{t: (states (K, T+1, n), costs (K,))}`` sample rollouts of the control calls at the
-            requested steps ``t`` (those reached).
-        clearance: ``(S+1,)`` signed distance (m) of every executed state to the nearest obstacle at its
-            time (:meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`), negative inside.
-    """
-
-    states: torch.Tensor
-    actions: torch.Tensor
-    step_costs: torch.Tensor
-    min_barrier: torch.Tensor
-    safe_fraction: torch.Tensor
-    ess: torch.Tensor
-    solver_ms: torch.Tensor
-    step_ms: torch.Tensor
-    ms_per_step: float
-    reached: bool
-    collided: bool
-    steps: int
-    failure: str | None = None
-    samples: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
-    clearance: torch.Tensor | None = None
-
-    @property
-    def success(self) -> bool:
-        """Reached the goal without a collision."""
-        return self.reached and not self.collided
-
-    @property
-    def min_barrier_overall(self) -> float:
-        """``min_t min_j h_j(x_t)`` over the executed states (the start included)."""
-        return float(self.min_barrier.min())
-
-    @property
-    def min_clearance(self) -> float:
-        """``min_t`` :attr:`clearance` (m) over the executed states, the start included (NaN if not recorded)."""
-        return math.nan if self.clearance is None else float(self.clearance.min())
-
-    @property
-    def mean_safe_fraction(self) -> float:
-        """Mean over steps of :attr:`safe_fraction` (NaN for ``S = 0`` or when unreported)."""
-        return float(self.safe_fraction.mean()) if self.steps else math.nan
-
-    @property
-    def total_cost(self) -> float:
-        """Sum of :attr:`step_costs`."""
-        return float(self.step_costs.sum())
 
 
 def _scalar(diag: Any, name: str) -> float:

@@ -1,40 +1,38 @@
 r"""Running episodes into records: one robot (:func:`run_single`) or ``E`` environments of one batched
-controller (:func:`run_batch`), under the same :class:`Rules` and with the same record.
+controller (:func:`run_batch`), under the same :class:`~torch_mppi_cbf.loop.Rules` and with the same record.
 
-**Rules.** An episode ends when the robot reaches the goal (``||p - p_d|| <= goal_tolerance``), at the
-step limit, at a non-finite action or state, and, if the rules say so, at the first collision
-(``min_j h_j(x_t) < 0``) or the first stall. A *stall* at step ``s`` is little progress over a window:
+Both are the package's one closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with the engine's observers.
 
-.. math::
+**Rules** (:class:`~torch_mppi_cbf.loop.Rules`). An episode ends when the robot reaches the goal
+(``||p - p_d|| <= goal_tolerance``), at the step limit, at a non-finite action or state, and, if the rules
+say so, at the first collision (``min_j h_j(x_t, t) < 0``) or the first stall (less than
+``stall_progress`` metres closer to the goal over ``stall_window`` steps). An episode that ends unreached
+with the stall condition holding at its last step is a **deadlock**. Stopping at the first event is the
+same as truncating a longer episode there (the states up to it do not depend on what follows), which is
+how a single-robot episode, run by :func:`torch_mppi_cbf.runner.run_episode`, gets the same rules.
 
-    s \ge W \quad\text{and}\quad d_{s-W} - d_s < \Delta, \qquad d_t = \|p_t - p_d\| ,
-
-with ``W = stall_window`` steps (default 40, 2 s at ``dt = 0.05``) and ``Delta = stall_progress`` (default
-0.25 m; a robot at ``v_des = 2`` covers 4 m in 2 s). An episode that ends unreached with the stall
-condition holding at its last step is a **deadlock**. Stopping at the first event is the same as
-truncating a longer episode there (the states up to it do not depend on what follows), which is how a
-single-robot episode, run by :func:`torch_mppi_cbf.runner.run_episode`, gets the same rules.
-
-**Batches.** :func:`run_batch` builds one controller over ``E`` environments (per-environment obstacles:
-:class:`~torch_mppi_cbf.barriers.CircleObstacles` with centres ``(E, N, 2)`` padded by a mask) and steps
-them together; an environment whose episode ended is frozen (its state no longer changes, its later
-actions are discarded). Each environment's plant draws its disturbance from its own generator, seeded
-with :func:`~torch_mppi_cbf.plant.plant_seed` of its episode's seed, so its disturbance does not depend
-on the batch. The controller's sampling noise does: one generator (seeded with the batch's first
-episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an environment's samples differ from a
-``E = 1`` run. With ``E = 1`` the batch reproduces :func:`~torch_mppi_cbf.runner.run_episode` exactly.
-The time per step of a batch is the batch's, not one robot's latency.
+**Batches.** :func:`run_batch` builds one controller over ``E`` environments (the scenes'
+:class:`~torch_mppi_cbf.loop.SceneBatch`: one barrier of every obstacle kind with an environment
+dimension, one goal per scene) and steps them together; an environment whose episode ended is frozen (its
+state no longer changes, its later actions are discarded). Each environment's plant draws its disturbance
+from its own generator, seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of its episode's seed, so
+its disturbance does not depend on the batch. The controller's sampling noise does: one generator
+(seeded with the batch's first episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an
+environment's samples differ from a ``E = 1`` run. With ``E = 1`` the batch reproduces
+:func:`~torch_mppi_cbf.runner.run_episode` exactly. The time per step of a batch is the batch's, not one
+robot's latency.
 
 **Diagnostics** (``Keep(diagnostics=True)``, batched episodes): at every step, the CBF condition rows of
 the controller (:meth:`~torch_mppi_cbf.controllers.base.SamplingController.rows`) at the *executed*
 action ``u`` give each row's residual ``r_j = -b_j`` (the condition holds at ``u`` iff ``r_j >= 0``); the
 row with the least residual is the critical one, with its disturbance spread ``||sigma * a_j||`` (the
 standard deviation of ``a_j^T w``). The state the step would reach without the disturbance gives
-``h_det``. A collision entering at step ``t`` is then attributed to its step ``t - 1``:
-``"disturbance"`` (``h_det >= 0``: without the disturbance the state would have stayed outside; the
-record says whether the action also broke the condition there), else ``"condition violated"`` (the
-disturbance-free step enters, and the executed action broke the CBF condition, some ``r_j < 0``), else
-``"Euler step"`` (the condition held at the start of the step, the discrete step crossed anyway).
+``h_det`` (at the next state's time). A collision entering at step ``t`` is then attributed to its step
+``t - 1``: ``"disturbance"`` (``h_det >= 0``: without the disturbance the state would have stayed
+outside; the record says whether the action also broke the condition there), else ``"condition
+violated"`` (the disturbance-free step enters, and the executed action broke the CBF condition, some
+``r_j < 0``), else ``"Euler step"`` (the condition held at the start of the step, the discrete step
+crossed anyway).
 """
 
 from __future__ import annotations
@@ -44,14 +42,13 @@ import os
 import shutil
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any, Sequence
 
 import torch
 
-from ..loop import SceneBatch
-from ..plant import Plant, plant_seed
-from ..runner import EpisodeResult, run_episode, running_cost
+from ..loop import EpisodeLog, Loop, Rules, SceneBatch, Step, stall_step
+from ..runner import EpisodeResult, run_episode
 from ..scenarios import Scenario
 from .grid import Episode
 from .records import EpisodeRecord, rounded
@@ -60,54 +57,9 @@ __all__ = ["Rules", "SceneBatch", "SolverTimer", "controller_params", "run_singl
            "make_record", "error_record"]
 
 
-@dataclass(frozen=True)
-class Rules:
-    """When an episode stops besides the goal and the step limit, and what counts as a deadlock.
-
-    Attributes:
-        stop_on_collision: stop at the first state with ``min_j h_j < 0``.
-        stop_on_stall: stop at the first stall (module docstring).
-        stall_window: ``W`` (steps).
-        stall_progress: ``Delta`` (m).
-
-    Raises:
-        ValueError: a non-positive window or a negative progress.
-    """
-
-    stop_on_collision: bool = False
-    stop_on_stall: bool = False
-    stall_window: int = 40
-    stall_progress: float = 0.25
-
-    def __post_init__(self) -> None:
-        w = self.stall_window
-        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
-            raise ValueError(f"stall_window: expected a positive integer, got {w!r}")
-        if not (isinstance(self.stall_progress, (int, float)) and math.isfinite(self.stall_progress)
-                and self.stall_progress >= 0):
-            raise ValueError(f"stall_progress: expected a finite number >= 0, got {self.stall_progress!r}")
-
-    def describe(self) -> str:
-        """One sentence for tables."""
-        stops = [s for s, on in (("collision", self.stop_on_collision), ("stall", self.stop_on_stall)) if on]
-        return (f"deadlock: not reached and the distance to the goal decreased by less than {self.stall_progress:g} m "
-                f"over the last {self.stall_window} steps; episodes stop at "
-                + ", ".join(["the goal", "the step limit"] + [f"the first {s}" for s in stops]))
-
-
 def goal_distance(states: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """``||p - p_d||`` of states ``(..., n)`` (position first) -> ``(...)``."""
     return torch.linalg.vector_norm(states[..., :2] - goal, dim=-1)
-
-
-def stall_step(distances: torch.Tensor, rules: Rules) -> int | None:
-    """The first step ``s`` with ``s >= W`` and ``d_{s-W} - d_s < Delta`` (``None`` if none); ``distances (S+1,)``."""
-    W = rules.stall_window
-    if distances.numel() <= W:
-        return None
-    hit = (distances[:-W] - distances[W:]) < rules.stall_progress  # index i: s = i + W
-    idx = hit.nonzero()
-    return int(idx[0]) + W if idx.numel() else None
 
 
 def truncate(result: EpisodeResult, end: int) -> EpisodeResult:
@@ -121,6 +73,7 @@ def truncate(result: EpisodeResult, end: int) -> EpisodeResult:
         solver_ms=result.solver_ms[:end], step_ms=ms, ms_per_step=float(ms.mean()) if end else math.nan,
         reached=False, collided=bool((result.min_barrier[: end + 1] < 0).any()), steps=end, failure=None,
         samples={t: s for t, s in result.samples.items() if t < end},
+        clearance=None if result.clearance is None else result.clearance[: end + 1],
     )  # fmt: skip
 
 
@@ -137,9 +90,7 @@ def apply_rules(result: EpisodeResult, scenario: Scenario, rules: Rules) -> tupl
         if s is not None:
             end = min(end, s)
     result = truncate(result, end)
-    W = rules.stall_window
-    deadlocked = (not result.reached and result.failure is None and result.steps >= W
-                  and bool(d[result.steps - W] - d[result.steps] < rules.stall_progress))
+    deadlocked = result.failure is None and bool(rules.deadlocked(d, result.steps, result.reached))
     return result, deadlocked
 
 
@@ -244,11 +195,6 @@ def _requests(episode: Episode) -> dict[str, Any]:
             "trajectory": keep.trajectory, "positions_kept": keep.positions, "diagnostics_kept": keep.diagnostics}
 
 
-def _times(result: EpisodeResult, scenario: Scenario) -> torch.Tensor:
-    """``(S+1,)`` the times ``t dt`` of the executed states."""
-    return torch.arange(result.states.shape[0], dtype=result.states.dtype) * scenario.dt
-
-
 def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
                 executor: dict[str, Any], diagnostics: dict[str, Any] | None = None) -> EpisodeRecord:
     """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.runner.run_episode` or
@@ -275,7 +221,7 @@ def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, par
         reached=bool(result.reached), collided=bool(result.collided), deadlocked=outcome == "deadlock",
         timed_out=outcome == "timeout", steps=int(result.steps),
         min_barrier=_finite(result.min_barrier_overall),
-        min_clearance=_finite(float(scenario.clearance(result.states[:, :2], _times(result, scenario)).min())),
+        min_clearance=_finite(result.min_clearance),
         safe_fraction=_finite(result.mean_safe_fraction), ess=_nanmean(result.ess),
         solver_ms=_nanmean(result.solver_ms), ms_per_step=_finite(result.ms_per_step),
         total_cost=_finite(result.total_cost), failure=result.failure, data=data,
@@ -376,7 +322,6 @@ def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: b
     try:
         scenarios = [ep.scenario() for ep in episodes]
         world = SceneBatch(scenarios)
-        limits = torch.tensor([ep.steps(sc) for ep, sc in zip(episodes, scenarios)])
         disturbance = scenarios[0].disturbance
         cfg = episodes[0].config
 
@@ -388,13 +333,16 @@ def run_batch(episodes: Sequence[Episode], rules: Rules = Rules(), *, compact: b
         ctrl = make(scenarios, seed)
         params = controller_params(ctrl)
         diagnose = any(ep.keep.diagnostics for ep in episodes)
-        first = scenarios[0]
-        plant = Plant(first.dynamics().double(), [sc.disturbance for sc in scenarios], envs=E,
-                      seed=[plant_seed(ep.seed) for ep in episodes], u_min=first.u_min, u_max=first.u_max)
-        results, info, diags = _batch_loop(ctrl, make, world, plant, limits, seed, rules, compact, diagnose)
-        executor.update(info)
+        batch = _BatchObserver(ctrl, make, seed, E, compact, diagnose)
+        loop = Loop(SolverTimer(ctrl), world, seeds=[ep.seed for ep in episodes], rules=rules,
+                    limits=[ep.steps(sc) for ep, sc in zip(episodes, scenarios)], timed=True)
+        log = EpisodeLog(loop)
+        loop.observers += [log, batch]
+        loop.advance()
+        executor.update(batch.info())
+        results = [log.result(loop, e) for e in range(E)]
         return [make_record(ep, sc, res, params, rules, {**executor, "batch_index": e},
-                            diags[e] if ep.keep.diagnostics else None)
+                            _env_diagnostics(batch.steps, e, res) if ep.keep.diagnostics and batch.diagnose else None)
                 for e, (ep, sc, res) in enumerate(zip(episodes, scenarios, results))]
     except Exception as exc:
         return [error_record(ep, exc, rules, {**executor, "batch_index": e}) for e, ep in enumerate(episodes)]
@@ -405,105 +353,57 @@ def _compactable(ctrl) -> bool:
                                                                                   torch.Tensor)
 
 
-@torch.no_grad()
-def _batch_loop(ctrl, make, world: SceneBatch, plant: Plant, limits: torch.Tensor, seed: int, rules: Rules,
-                compact: bool, diagnose: bool = False) -> tuple[list[EpisodeResult], dict[str, Any], list]:
-    scenarios = world.scenarios
-    E = len(scenarios)
-    timed = SolverTimer(ctrl)
-    torch.manual_seed(seed)  # as run_episode: for controllers that draw from the global generator
-    timed.reset(seed=seed)
-    compact = compact and E >= COMPACT_MIN and _compactable(ctrl)
-    held = torch.arange(E)  # the environments the controller holds, in its order
-    goal = scenarios[0].goal_tensor()
-    tol = scenarios[0].goal_tolerance
-    dyn = plant.dynamics
-    x = torch.stack([sc.start_tensor() for sc in scenarios])  # (E, n) float64
-    m = dyn.control_dim
-    dist = goal_distance(x, goal)
-    h = world.min_barrier(x[:, :2], 0.0)
-    done = dist <= tol
-    if rules.stop_on_collision:
-        done |= h < 0
-    done |= limits <= 0
-    steps = torch.zeros(E, dtype=torch.long)
-    failures: list[str | None] = [None] * E
-    xs, us, dists = [x], [], [dist]
-    safe, ess, solver, ms_hist = [], [], [], []
-    compactions: list[list[int]] = []
-    full_ms: list[float] = []
-    sigma = torch.tensor(plant.disturbance, dtype=torch.float64)  # (E, m)
-    diagnose = diagnose and hasattr(ctrl, "rows") and hasattr(ctrl, "num_barrier_rows")
-    steps_diag: list[dict[str, torch.Tensor]] = []
-    k = 0
-    while not bool(done.all()):
-        active = ~done
-        tic = time.perf_counter()
-        u_held = timed(x[held])
-        u_held = torch.as_tensor(u_held).detach().to("cpu", torch.float64).reshape(len(held), m)
-        ms = 1e3 * (time.perf_counter() - tic)
-        if len(held) == E:
-            full_ms.append(ms)
-        u = x.new_zeros(E, m).index_copy(0, held, u_held)  # environments not held are finished
-        ok_u = torch.isfinite(u).all(-1)
-        u_ok = torch.where(ok_u[:, None], u, 0.0)
-        x_new = plant.step(x, u_ok).detach().to("cpu", torch.float64)
-        if diagnose:
-            steps_diag.append(_step_diagnostics(ctrl, world, dyn, x, plant.saturate(u_ok), held, sigma, k))
-        ok_x = torch.isfinite(x_new).all(-1)
-        for e in (active & ~(ok_u & ok_x)).nonzero().flatten().tolist():  # rare: a bug, recorded per env
-            failures[e] = (f"non-finite action {u[e].tolist()} at step {k}" if not ok_u[e] else
-                           f"non-finite state {x_new[e].tolist()} at step {k + 1}")
-        moved = active & ok_u & ok_x
-        x = torch.where(moved[:, None], x_new, x)
-        steps = steps + moved.long()
-        diag = timed.last
-        safe.append(_per_env(diag, "safe_fraction", held, E))
-        ess.append(_per_env(diag, "ess", held, E))
-        solver.append(torch.full((E,), math.nan if diag.solver_ms is None else diag.solver_ms, dtype=torch.float64))
-        ms_hist.append(ms)
-        us.append(u)
-        xs.append(x)
-        dist = goal_distance(x, goal)
-        dists.append(dist)
-        ended = (active & ~moved) | (moved & (dist <= tol)) | (steps >= limits)
-        if rules.stop_on_collision:
-            ended |= moved & (world.min_barrier(x[:, :2], (k + 1) * world.dt) < 0)
-        if rules.stop_on_stall and k + 1 >= rules.stall_window:
-            ended |= moved & (dists[k + 1 - rules.stall_window] - dist < rules.stall_progress)
-        done = done | ended
-        k += 1
-        running = (~done)[held]
-        if compact and len(held) >= COMPACT_MIN and 0 < int(running.sum()) <= len(held) // 2:
+class _BatchObserver:
+    """The engine's observer of a batch: per-step CBF diagnostics, the time per step of the full batch, and
+    the compaction (module docstring of :func:`run_batch`), which replaces the loop's controller."""
+
+    def __init__(self, ctrl, make, seed: int, num_envs: int, compact: bool, diagnose: bool) -> None:
+        self.ctrl, self.make, self.seed = ctrl, make, seed
+        self.compact = compact and num_envs >= COMPACT_MIN and _compactable(ctrl)
+        self.diagnose = diagnose and hasattr(ctrl, "rows") and hasattr(ctrl, "num_barrier_rows")
+        self.steps: list[dict[str, torch.Tensor]] = []
+        self.compactions: list[list[int]] = []
+        self.full_ms: list[float] = []
+
+    def info(self) -> dict[str, Any]:
+        return {"compactions": self.compactions,
+                "full_batch_ms": sum(self.full_ms) / len(self.full_ms) if self.full_ms else None}
+
+    def on_step(self, loop: Loop, step: Step) -> None:
+        E = loop.num_envs
+        if self.diagnose:
+            self.steps.append(_step_diagnostics(self.ctrl, loop, step))
+        if len(step.held) == E:
+            self.full_ms.append(step.ms)
+        held = step.held
+        running = (~loop.done)[held]
+        if self.compact and len(held) >= COMPACT_MIN and 0 < int(running.sum()) <= len(held) // 2:
             pos = running.nonzero().flatten()
-            seed_k = (seed * 1_000_003 + k) % (2**31 - 1)
+            seed_k = (self.seed * 1_000_003 + loop.t) % (2**31 - 1)
             try:
-                new = make([scenarios[e] for e in held[pos].tolist()], seed_k, num_envs=len(pos))
+                new = self.make([loop.scenes.scenarios[e] for e in held[pos].tolist()], seed_k, num_envs=len(pos))
             except ValueError:  # a controller without the num_envs option: keep the full batch
-                compact = False
-                continue
+                self.compact = False
+                return
             new.reset(seed=seed_k)
-            new.nominal.copy_(ctrl.nominal[pos])  # the warm start of the running environments carries over
-            new.clock.copy_(ctrl.clock[pos])
-            ctrl, timed, held = new, SolverTimer(new), held[pos]
-            compactions.append([k, len(pos), seed_k])
-    info = {"compactions": compactions, "full_batch_ms": sum(full_ms) / len(full_ms) if full_ms else None}
-    results = [_env_result(scenarios[e], e, int(steps[e]), xs, us, safe, ess, solver, ms_hist, failures[e])
-               for e in range(E)]
-    diags = [_env_diagnostics(steps_diag, e, results[e], rules) if diagnose else None for e in range(E)]
-    return results, info, diags
+            new.nominal.copy_(self.ctrl.nominal[pos])  # the warm start of the running environments carries over
+            new.clock.copy_(self.ctrl.clock[pos])
+            self.ctrl, loop.controller, loop.held = new, SolverTimer(new), held[pos]
+            self.compactions.append([loop.t, len(pos), seed_k])
 
 
 DIAG_TOL = 1e-6
 """A residual below ``-DIAG_TOL (1 + |b|)`` counts as a violated condition (not solver round-off)."""
 
 
-def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Tensor, held: torch.Tensor,
-                      sigma: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
-    """Per environment ``(E,)``: the critical row's residual, its disturbance spread, ``h`` now and at the
-    disturbance-free next state, the share of infeasible sample programs at horizon step 0, the action
-    filter's infeasibility (module docstring)."""
-    E = x.shape[0]
+def _step_diagnostics(ctrl, loop: Loop, step: Step) -> dict[str, torch.Tensor]:
+    """Per environment ``(E,)``: the critical row's residual at the executed (saturated, disturbance-free)
+    action, its disturbance spread, ``h`` now and at the disturbance-free next state (each at its time), the
+    share of infeasible sample programs at horizon step 0, the action filter's infeasibility (module
+    docstring)."""
+    E, held, x = loop.num_envs, step.held, step.x
+    u = loop.plant.saturate(step.u)
+    dt = loop.scenes.dt
     ref = ctrl.noise_sigma if isinstance(getattr(ctrl, "noise_sigma", None), torch.Tensor) else x
     xh, uh = x[held].to(ref.dtype), u[held].to(ref.dtype)
     diag = ctrl.last
@@ -514,7 +414,7 @@ def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Te
     tol = DIAG_TOL * (1.0 + b[..., :Jb].double().abs())
     j = res.argmin(-1)
     a = A[torch.arange(len(held)), j, :].double()
-    spread = torch.linalg.vector_norm(a * sigma[held], dim=-1)
+    spread = torch.linalg.vector_norm(a * loop.scenes.disturbance[held], dim=-1)
     status = getattr(diag, "status", None)
     infeasible = ((status[..., 0] == 1).double().mean(-1) if isinstance(status, torch.Tensor) and status.dim() == 3
                   else torch.full((len(held),), math.nan, dtype=torch.float64))
@@ -525,12 +425,12 @@ def _step_diagnostics(ctrl, world: SceneBatch, dyn, x: torch.Tensor, u: torch.Te
         return torch.full((E,), math.nan, dtype=torch.float64).index_copy(0, held, v.detach().to("cpu", torch.float64))
 
     return {"residual": full(res.gather(-1, j[:, None]).squeeze(-1)), "violated": full((res < -tol).any(-1).double()),
-            "spread": full(spread), "h": world.min_barrier(x[:, :2], k * world.dt),
-            "h_det": world.min_barrier(dyn.step(x, u)[:, :2], (k + 1) * world.dt),
+            "spread": full(spread), "h": loop.scenes.min_barrier(x[:, :2], step.k * dt),
+            "h_det": loop.scenes.min_barrier(loop.plant.dynamics.step(x, u)[:, :2], (step.k + 1) * dt),
             "infeasible": full(infeasible), "filter_infeasible": full(filt)}
 
 
-def _env_diagnostics(steps: list[dict[str, torch.Tensor]], e: int, result: EpisodeResult, rules: Rules) -> dict[str, Any]:
+def _env_diagnostics(steps: list[dict[str, torch.Tensor]], e: int, result: EpisodeResult) -> dict[str, Any]:
     """Environment ``e``'s diagnostics over its executed steps, and the cause of its collision if any."""
     S = result.steps
     if S == 0:
@@ -549,30 +449,3 @@ def _env_diagnostics(steps: list[dict[str, torch.Tensor]], e: int, result: Episo
             "infeasible_share": _finite(float(col["infeasible"].nanmean())) if col["infeasible"].isfinite().any() else None,
             "filter_infeasible_steps": int(col["filter_infeasible"].nansum()),
             "spread_mean": _finite(float(col["spread"].nanmean()))}
-
-
-def _per_env(diag: Any, name: str, held: torch.Tensor, E: int) -> torch.Tensor:
-    """``(E,)`` diagnostic of the held environments (NaN for the others)."""
-    out = torch.full((E,), math.nan, dtype=torch.float64)
-    value = getattr(diag, name, None)
-    if value is None:
-        return out
-    return out.index_copy(0, held, torch.as_tensor(value).detach().to("cpu", torch.float64).reshape(len(held)))
-
-
-def _env_result(scenario: Scenario, e: int, S: int, xs, us, safe, ess, solver, ms_hist, failure) -> EpisodeResult:
-    """Environment ``e``'s :class:`~torch_mppi_cbf.runner.EpisodeResult` from the batch histories (its first
-    ``S`` steps: an environment is active from the start until its episode ends)."""
-    states = torch.stack([x[e] for x in xs[: S + 1]])
-    actions = torch.stack([u[e] for u in us[:S]]) if S else torch.zeros(0, scenario.dynamics().control_dim, dtype=torch.float64)
-    step_ms = torch.tensor(ms_hist[:S], dtype=torch.float64)
-    min_h = scenario.min_barrier(states[:, :2], torch.arange(S + 1, dtype=torch.float64) * scenario.dt)
-    goal = scenario.goal_tensor()
-    col = lambda hist: torch.stack([h[e] for h in hist[:S]]) if S else torch.zeros(0, dtype=torch.float64)  # noqa: E731
-    return EpisodeResult(
-        states=states, actions=actions, step_costs=running_cost(scenario, states[:-1], actions), min_barrier=min_h,
-        safe_fraction=col(safe), ess=col(ess), solver_ms=col(solver), step_ms=step_ms,
-        ms_per_step=float(step_ms.mean()) if S else math.nan,
-        reached=failure is None and bool(goal_distance(states[-1], goal) <= scenario.goal_tolerance),
-        collided=bool((min_h < 0).any()), steps=S, failure=failure,
-    )  # fmt: skip
