@@ -123,3 +123,27 @@ def test_loop_stops_at_a_moving_obstacle_at_its_time_and_at_a_stall():
     stall = Loop(Straight(v=0.0), SceneBatch([_line()]), seeds=[0], rules=Rules(stop_on_stall=True, stall_window=5))
     stall.advance()
     assert stall.steps.tolist() == [5] and Rules(stall_window=5).deadlocked(torch.full((6,), 4.0, dtype=DT), 5, False)
+
+
+def test_single_and_batched_runs_record_diagnostics_at_the_controllers_precision():
+    """One loop, one conversion: a diagnostic is kept in float64 as the controller reports it. (The
+    single-robot loop rounded a scalar diagnostic to float32 and the batched one did not, so a float64
+    controller's ``ess`` and ``safe_fraction`` differed between them in the float32 rounding.)"""
+    from torch_mppi_cbf import run_episode
+    from types import SimpleNamespace
+
+    class Reporting(Straight):
+        def forward(self, x):
+            u = super().forward(x)
+            third = torch.full(x.shape[:-1], 1.0 / 3.0, dtype=DT)
+            self.last = SimpleNamespace(ess=third, safe_fraction=third)
+            return u
+
+    s = _line(steps=3)
+    single = run_episode(Reporting(), s)
+    assert single.ess.tolist() == [1.0 / 3.0] * 3 and single.safe_fraction.tolist() == [1.0 / 3.0] * 3
+    loop = Loop(Reporting(), SceneBatch([s, s]), seeds=[0, 1], limits=[3, 3])
+    log = EpisodeLog(loop)
+    loop.advance(observers=[log])
+    for e in range(2):
+        assert torch.equal(log.result(loop, e).ess, single.ess) and torch.equal(log.result(loop, e).states, single.states)

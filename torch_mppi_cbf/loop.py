@@ -58,8 +58,8 @@ import torch
 
 from .scenarios import ObstacleTable, Scenario, barrier_of
 
-__all__ = ["EpisodeLog", "EpisodeResult", "Loop", "Observer", "Rules", "SceneBatch", "Step", "reset_controller",
-           "running_cost", "stall_step"]
+__all__ = ["EpisodeLog", "EpisodeResult", "Loop", "Observer", "Rules", "SceneBatch", "Step", "episode_result",
+           "per_env", "reset_controller", "running_cost", "stall_step"]
 
 W_POS = 10.0
 W_VEL = 1.0
@@ -667,7 +667,7 @@ class Loop:
                 self.observers.remove(obs)
 
 
-def _per_env(diag: Any, name: str, step: Step, E: int, batched: bool) -> torch.Tensor:
+def per_env(diag: Any, name: str, step: Step, E: int, batched: bool) -> torch.Tensor:
     """``(E,)`` float64 diagnostic ``diag.name`` of the held environments (NaN for the others and when absent).
 
     A batched controller reports one value per held environment (or one for the batch); an unbatched one
@@ -709,7 +709,7 @@ class EpisodeLog:
         self.xs.append(step.x_next.detach().to("cpu", torch.float64))
         self.us.append(step.u.detach().to("cpu", torch.float64))
         for hist, name in ((self.safe, "safe_fraction"), (self.ess, "ess"), (self.solver, "solver_ms")):
-            hist.append(_per_env(step.diag, name, step, E, loop.batched))
+            hist.append(per_env(step.diag, name, step, E, loop.batched))
         self.ms.append(step.ms)
         if step.k in self.record_at and step.diag is not None and bool(step.moved[0]) and not loop.batched:
             self.samples[step.k] = (step.diag.states.detach().to("cpu").clone(), step.diag.costs.detach().to("cpu").clone())

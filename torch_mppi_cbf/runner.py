@@ -13,16 +13,13 @@ This module is experiment code: the controllers never import it.
 
 from __future__ import annotations
 
-import inspect
 import math
-import time
 from typing import Any, Callable, Iterable, Protocol
 
 import torch
 from torch import nn
 
-from .loop import EpisodeResult, running_cost
-from .plant import plant_seed
+from .loop import EpisodeLog, EpisodeResult, Loop, SceneBatch, Step, per_env, running_cost
 from .scenarios import Scenario
 
 __all__ = [
@@ -111,12 +108,39 @@ def build_controller(
     return ctrl
 
 
-def _scalar(diag: Any, name: str) -> float:
-    """A scalar diagnostic ``diag.name`` as float, NaN when absent."""
-    value = getattr(diag, name, None)
-    if value is None:
-        return math.nan
-    return float(torch.as_tensor(value).detach().float().mean())
+class _Writer:
+    """Observer: the per-step TensorBoard scalars of :func:`run_episode` (``global_step = t``)."""
+
+    def __init__(self, writer: ScalarWriter, scenario: Scenario) -> None:
+        self.writer, self.scenario = writer, scenario
+
+    def on_step(self, loop: Loop, step: Step) -> None:
+        if not bool(step.moved[0]):
+            return
+        x, u, t = step.x[0].to("cpu", torch.float64), step.u[0].to("cpu", torch.float64), step.k
+        scalars = {name: float(per_env(step.diag, name, step, 1, False)[0])
+                   for name in ("safe_fraction", "ess", "solver_ms")}
+        for tag, value in (
+            ("cost", float(running_cost(self.scenario, x, u))),
+            ("min_barrier", float(self.scenario.min_barrier(x[:2], t * self.scenario.dt))),
+            ("safe_sample_fraction", scalars["safe_fraction"]),
+            ("ess", scalars["ess"]),
+            ("ms_per_step", step.ms),
+            ("solver_ms", scalars["solver_ms"]),
+        ):
+            if math.isfinite(value):
+                self.writer.add_scalar(tag, value, t)
+
+
+class _Progress:
+    """Observer: ``on_step(executed steps)`` after each executed step."""
+
+    def __init__(self, fn: Callable[[int], Any]) -> None:
+        self.fn = fn
+
+    def on_step(self, loop: Loop, step: Step) -> None:
+        if bool(step.moved[0]):
+            self.fn(int(loop.steps[0]))
 
 
 def run_episode(
@@ -132,13 +156,14 @@ def run_episode(
 ) -> EpisodeResult:
     r"""Run ``controller`` in closed loop on ``scenario`` from its start state.
 
-    Each step: stop if ``||p_t - p_d|| <= goal_tolerance``; else ``u_t = controller(x_t)`` and
-    ``x_{t+1} = plant(x_t, u_t)`` (default: the scenario's :meth:`~torch_mppi_cbf.scenarios.Scenario.plant`,
-    the Euler(-Maruyama) step of eq. ``dynamics`` in float64 with the scenario's ``disturbance``, its
-    generator seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of ``seed``, independent of the
-    controller's). The loop also stops at ``max_steps`` or at a non-finite action or
-    state (recorded as :attr:`EpisodeResult.failure`, ``reached = False``). A collision does not stop
-    the episode; it is recorded.
+    The package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with one environment and an unbatched
+    controller. Each step: stop if ``||p_t - p_d|| <= goal_tolerance``; else ``u_t = controller(x_t)`` and
+    ``x_{t+1} = plant(x_t, u_t)`` (default: the scenario's plant, the Euler(-Maruyama) step of eq.
+    ``dynamics`` in float64 with the scenario's ``disturbance`` and actuator limits,
+    :meth:`~torch_mppi_cbf.plant.Plant.step`, its generator seeded with
+    :func:`~torch_mppi_cbf.plant.plant_seed` of ``seed``, independent of the controller's). The loop also
+    stops at ``max_steps`` or at a non-finite action or state (recorded as :attr:`EpisodeResult.failure`,
+    ``reached = False``). A collision does not stop the episode; it is recorded.
 
     Time: state ``x_t`` is at time ``t dt`` (the start at 0). The controller is called as ``controller(x_t)``
     and keeps its own clock (the package's controllers start it at 0 on ``reset`` and advance it by
@@ -175,92 +200,9 @@ def run_episode(
     record_at = {int(t) for t in record_samples_at}
     if any(t < 0 for t in record_at):
         raise ValueError(f"record_samples_at: expected step indices >= 0, got {sorted(record_at)}")
-    if plant is None:
-        plant = scenario.plant(None if seed is None else plant_seed(seed))
-    reset = getattr(controller, "reset", None)
-    if seed is not None:
-        torch.manual_seed(seed)  # for controllers that draw from the global generator
-    if reset is not None:
-        # The contract's reset(seed) reseeds the controller's own generator.
-        if seed is not None and "seed" in inspect.signature(reset).parameters:
-            reset(seed=seed)
-        else:
-            reset()
-
-    goal = scenario.goal_tensor()
-    x = scenario.start_tensor()
-    states, actions = [x], []
-    safe, ess, solver_ms, step_ms = [], [], [], []
-    samples: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-    failure: str | None = None
-
-    def at_goal(state: torch.Tensor) -> bool:
-        return bool(torch.linalg.vector_norm(state[:2] - goal) <= scenario.goal_tolerance)
-
-    reached = at_goal(x)
-    while not reached and len(actions) < max_steps:
-        t = len(actions)
-        tic = time.perf_counter()
-        with torch.no_grad():  # evaluation: no graph through alpha and c across the episode
-            u = controller(x)
-        if isinstance(u, torch.Tensor) and u.is_cuda:
-            torch.cuda.synchronize(u.device)  # time the work, not the kernel launch
-        ms = 1e3 * (time.perf_counter() - tic)
-        u = torch.as_tensor(u).detach().to("cpu", torch.float64).reshape(-1)
-        if not torch.isfinite(u).all():
-            failure = f"non-finite action {u.tolist()} at step {t}"
-            break
-        x_next = plant(x, u).detach().to("cpu", torch.float64)
-        if not torch.isfinite(x_next).all():
-            failure = f"non-finite state {x_next.tolist()} at step {t + 1}"
-            break
-        diag = getattr(controller, "last", None)
-        safe.append(_scalar(diag, "safe_fraction"))
-        ess.append(_scalar(diag, "ess"))
-        solver_ms.append(_scalar(diag, "solver_ms"))
-        step_ms.append(ms)
-        if t in record_at and diag is not None:
-            samples[t] = (diag.states.detach().to("cpu").clone(), diag.costs.detach().to("cpu").clone())
-        if writer is not None:
-            cost = float(running_cost(scenario, x, u))
-            h = float(scenario.min_barrier(x[:2], t * scenario.dt))
-            for tag, value in (
-                ("cost", cost),
-                ("min_barrier", h),
-                ("safe_sample_fraction", safe[-1]),
-                ("ess", ess[-1]),
-                ("ms_per_step", ms),
-                ("solver_ms", solver_ms[-1]),
-            ):
-                if math.isfinite(value):
-                    writer.add_scalar(tag, value, t)
-        actions.append(u)
-        states.append(x_next)
-        x = x_next
-        reached = at_goal(x)
-        if on_step is not None:
-            on_step(len(actions))
-
-    state_t = torch.stack(states)
-    action_t = torch.stack(actions) if actions else torch.zeros(0, scenario.dynamics().control_dim, dtype=torch.float64)
-    times = torch.arange(len(states), dtype=torch.float64) * scenario.dt
-    min_h = scenario.min_barrier(state_t[:, :2], times)
-    clearance = scenario.clearance(state_t[:, :2], times)
-    step_ms_t = torch.tensor(step_ms, dtype=torch.float64)
-    return EpisodeResult(
-        states=state_t,
-        actions=action_t,
-        step_costs=running_cost(scenario, state_t[:-1], action_t),
-        min_barrier=min_h,
-        safe_fraction=torch.tensor(safe, dtype=torch.float64),
-        ess=torch.tensor(ess, dtype=torch.float64),
-        solver_ms=torch.tensor(solver_ms, dtype=torch.float64),
-        step_ms=step_ms_t,
-        ms_per_step=float(step_ms_t.mean()) if step_ms else math.nan,
-        reached=reached and failure is None,
-        collided=bool((clearance < 0).any()),
-        steps=len(actions),
-        failure=failure,
-        samples=samples,
-        clearance=clearance,
-    )
+    loop = Loop(controller, SceneBatch([scenario]), seeds=[seed], limits=[max_steps], plant=plant, batched=False,
+                timed=True)
+    log = EpisodeLog(loop, record_at)
+    observers = [log] + ([_Writer(writer, scenario)] if writer is not None else [])
+    loop.advance(observers=observers + ([_Progress(on_step)] if on_step is not None else []))
+    return log.result(loop, 0)
