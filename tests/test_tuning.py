@@ -207,8 +207,8 @@ def test_scene_batch_and_closed_loop_validation():
     ctrl = _controller(scenes)
     with pytest.raises(ValueError, match="controller: built for num_envs=2, the scenes have E = 1"):
         ClosedLoop(ctrl, SceneBatch.from_scenarios(SCENES[:1]), seed=0)
-    with pytest.raises(ValueError, match="plant_seeds: expected 2 ints"):
-        ClosedLoop(ctrl, scenes, seed=0, plant_seeds=[1])
+    with pytest.raises(ValueError, match="seeds: expected 2 ints"):
+        ClosedLoop(ctrl, scenes, seed=0, seeds=[1])
     with pytest.raises(ValueError, match="bptt: must be one of"):
         ClosedLoop(ctrl, scenes, seed=0).run(2, bptt="none")
     with pytest.raises(ValueError, match="steps: expected a positive int"):
@@ -305,3 +305,39 @@ def test_fit_restarts_episodes_clips_and_projects():
     assert all(r["grad_norm"] > 1e-3 for r in records)  # the clipping was active
     with pytest.raises(ValueError, match="min_active: expected a share in"):
         fit(ctrl, scenes, opt, iterations=1, min_active=0.0)
+
+
+def test_one_seeding_rule_plant_of_environment_e_runs_episode_seed_seed_plus_e():
+    """The loops' one rule: environment ``e`` of a batch run from ``seed`` runs episode seed ``seed + e`` and its
+    plant is seeded with ``plant_seed(seed + e)``, as the engine seeds a batch of consecutive episodes
+    (``run_batch``: ``plant_seed(episode.seed)``). The tuning loop used to seed ``plant_seed(seed) + e``: the
+    same for ``E = 1`` (and environment 0), other disturbance draws for the environments ``e >= 1`` of a
+    stochastic batch."""
+    from torch_mppi_cbf.plant import Plant, plant_seed
+
+    noisy = dataclasses.replace(SCENES[1], disturbance=0.7)
+    scenes = SceneBatch.from_scenarios([noisy, noisy, noisy])
+    ctrl = _controller(scenes)
+    loop = ClosedLoop(ctrl, scenes, seed=5)
+    x = torch.zeros(3, dtype=torch.float64)
+    drawn = loop.plant.noise((3,), x)
+    for e in range(3):
+        alone = Plant(noisy.dynamics(), 0.7, seed=plant_seed(5 + e)).noise((), x)
+        assert torch.equal(drawn[e], alone), e
+    old = Plant(noisy.dynamics(), 0.7, seed=plant_seed(5) + 1).noise((), x)
+    assert not torch.equal(drawn[1], old)
+    # explicit episode seeds
+    assert torch.equal(ClosedLoop(ctrl, scenes, seed=5, seeds=[9, 8, 7]).plant.noise((3,), x)[2],
+                       Plant(noisy.dynamics(), 0.7, seed=plant_seed(7)).noise((), x))
+
+
+def test_evaluate_deadlock_is_the_engines_rule_at_least_a_window_of_steps():
+    """One deadlock test (:meth:`Rules.deadlocked`): an unreached episode is deadlocked only if it ran at least
+    ``W`` steps. The tuning evaluation used to compare against the start for shorter episodes (a robot held
+    still for 15 steps with ``W = 20`` counted as deadlocked there, as a timeout in the engine's records)."""
+    held = [Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(2.0, 3.0, 0.5)], max_steps=n, u_min=(0.0, -1.0),
+                     u_max=(0.0, 1.0)) for n in (15, 25)]  # the actuators deliver no speed: the robot stays put
+    scenes = SceneBatch.from_scenarios(held)
+    ev = evaluate(_controller(scenes, u_min=None, u_max=None), scenes, seed=0, deadlock_window=20)
+    assert ev.steps.tolist() == [15, 25] and bool((ev.states[..., :2] == 0).all())
+    assert ev.deadlocked.tolist() == [False, True] and ev.timed_out.tolist() == [True, False]

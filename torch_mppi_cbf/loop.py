@@ -56,6 +56,7 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import torch
 
+from .barriers import align
 from .scenarios import ObstacleTable, Scenario, barrier_of
 
 __all__ = ["EpisodeLog", "EpisodeResult", "Loop", "Observer", "Rules", "SceneBatch", "Step", "episode_result",
@@ -569,7 +570,7 @@ class Loop:
         self.t = 0
         self.steps = torch.zeros(E, dtype=torch.long, device=self.device)
         self.failures: list[str | None] = [None] * E
-        dist = self.distance(self.x)
+        dist = self.distance(self.x.detach())
         self.done = (dist <= self.tol) | (self.limits <= 0)
         if rules.stop_on_collision:
             self.done |= scenes.min_barrier(self.x[:, :2], 0.0) < 0
@@ -581,8 +582,8 @@ class Loop:
         return self.scenes.num_envs
 
     def distance(self, x: torch.Tensor) -> torch.Tensor:
-        """``(E,)`` distance of states ``x (E, n)`` to each environment's goal."""
-        return torch.linalg.vector_norm(x.detach()[..., :2] - self.goal, dim=-1)
+        """``(E, ...)`` distance of states ``x (E, ..., n)`` to each environment's goal (differentiable)."""
+        return torch.linalg.vector_norm(x[..., :2] - align(self.goal, x, 1, 1), dim=-1)
 
     def step(self) -> Step:
         """One control step of every environment (module docstring); returns it, after the observers saw it."""
@@ -634,7 +635,7 @@ class Loop:
 
     def _finish(self, active: torch.Tensor, moved: torch.Tensor) -> None:
         """The episodes that end with this step: at the goal, the step limit, a failure, the rules' stops."""
-        dist = self.distance(self.x)
+        dist = self.distance(self.x.detach())
         ended = (active & ~moved) | (moved & (dist <= self.tol)) | (self.steps >= self.limits)
         if self.rules.stop_on_collision:
             ended |= moved & (self.scenes.min_barrier(self.x.detach()[:, :2], self.t * self.scenes.dt) < 0)

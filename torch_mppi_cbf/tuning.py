@@ -13,10 +13,11 @@ The pieces a user puts in their own training loop::
 
 :func:`fit` is that loop over whole episodes, window by window (``scripts/tune.py`` uses it).
 
-**The closed loop** (:class:`ClosedLoop`, :func:`rollout`). ``E`` environments (:class:`SceneBatch`: one
-scene each, their obstacles padded to a common count, their own starts, goals and disturbances) are
-controlled by one controller built for the batch (per-environment barrier ``(E, N, 2)`` and goals
-``(E, 2)``). Each control step ``t``
+**The closed loop** (:class:`ClosedLoop`, :func:`rollout`): the package's closed loop
+(:class:`~torch_mppi_cbf.loop.Loop`) with gradients on and the loss terms as its observer. ``E``
+environments (:class:`~torch_mppi_cbf.loop.SceneBatch`: one scene each, every obstacle kind, their own
+starts, goals and disturbances) are controlled by one controller built for the batch (per-environment
+barrier and goals ``(E, 2)``). Each control step ``t``
 
 .. math::
 
@@ -27,8 +28,11 @@ controlled by one controller built for the batch (per-environment barrier ``(E, 
 
 where ``pi_theta`` is the controller (``theta``: ``log_alpha``, ``log_c``, or a learned gain's weights),
 ``sat`` the clamp to the scenes' actuator limits (none by default) and ``w`` the executed plant's
-disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per environment seeded per episode; zero
-for a deterministic scene). The gradient of a loss with respect to
+disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per environment; zero for a
+deterministic scene). Seeds follow the loop's one rule: a batch run with ``seed`` runs the episode seeds
+``seed, seed + 1, ...`` (environment ``e``'s plant seeded with ``plant_seed(seed + e)``, as a batch of
+consecutive episodes of the experiment engine) and the controller's generator is seeded with ``seed``.
+The gradient of a loss with respect to
 ``theta`` flows through the reparameterised samples ``delta u = mu + P eps``, the safe-distribution layer
 (``mu``, ``P`` as functions of ``alpha``, ``c``), the importance weights ``w_k(S)``, the executed actions and
 the dynamics ``x_{t+1}(x_t, u_t)`` (the plant's noise carries no gradient).
@@ -60,9 +64,10 @@ step ``t``), ``S`` the number of steps, ``p`` the position, ``g_e`` the goal,
 **Evaluation** (:func:`evaluate`): full episodes of a batch of scenes without gradient, to the goal or
 each scene's step limit, with the outcome flags of the benchmarks: reached, collided (some executed state
 with ``min_j h_j < 0``, computed by :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`, independent
-of the controller), deadlocked (not reached, and the distance to the goal decreased by less than
-``deadlock_progress`` metres over the last ``deadlock_window`` steps: stalled), timed out (the rest of
-the unreached).
+of the controller, each state at its time), deadlocked (the one deadlock test,
+:meth:`~torch_mppi_cbf.loop.Rules.deadlocked`: not reached, at least ``deadlock_window`` steps, and the
+distance to the goal decreased by less than ``deadlock_progress`` metres over the last
+``deadlock_window`` steps), timed out (the rest of the unreached).
 
 **A learned class-K gain** (:class:`ClassKNet`): ``alpha(h) = k(h, x) h`` with a small network ``k > 0``.
 
@@ -83,8 +88,7 @@ from torch import nn
 
 from .barriers import align
 from .controllers.base import SamplingController
-from .loop import SceneBatch
-from .plant import Plant, plant_seed
+from .loop import Loop, Rules, SceneBatch, Step
 from .scenarios import Scenario
 
 __all__ = [
@@ -104,9 +108,10 @@ __all__ = [
 BPTT = ("truncated", "full")
 SAFETY_SCALE = 0.05
 """Default scale ``s`` of the safety term ``softplus(-h / s)`` (``h`` in m^2: ``h = d^2 - r^2``)."""
-DEADLOCK_WINDOW = 40
-DEADLOCK_PROGRESS = 0.25
-"""Default deadlock test: less than 0.25 m closer to the goal over the last 40 steps (2 s at dt = 0.05)."""
+DEADLOCK_WINDOW = Rules().stall_window
+DEADLOCK_PROGRESS = Rules().stall_progress
+"""The defaults of the one deadlock test (:class:`~torch_mppi_cbf.loop.Rules`): less than 0.25 m closer to
+the goal over the last 40 steps (2 s at dt = 0.05)."""
 
 
 # ------------------------------------------------------------------------------------------ rollout
@@ -147,10 +152,24 @@ class Rollout:
         return (cost * self.cost + safety * self.safety + progress * self.progress).mean()
 
 
-class ClosedLoop:
+class _Window:
+    """Observer: the states (with their graph), actions and activity of the control steps of one window."""
+
+    def __init__(self, x: torch.Tensor) -> None:
+        self.xs, self.us, self.active = [x], [], []
+
+    def on_step(self, loop: Loop, step: Step) -> None:
+        self.xs.append(step.x_next)
+        self.us.append(step.u)
+        self.active.append(step.active)
+
+
+class ClosedLoop(Loop):
     """A batch of episodes, advanced window by window (truncated backpropagation through an episode).
 
-    Constructing it resets the controller with ``seed`` and seeds one plant generator per environment.
+    The package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with gradients on, its states in the
+    controller's dtype and on its device. Constructing it applies the seeding rule (the controller's and the
+    global generator reset with ``seed``, one plant generator per environment from its episode seed).
     :meth:`run` advances every environment ``steps`` control steps and returns the window's
     :class:`Rollout`; call it under ``torch.no_grad()`` to advance without a graph (for instance to reach
     the later parts of an episode before a differentiable window).
@@ -158,16 +177,17 @@ class ClosedLoop:
     Args:
         controller: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` for the batch (e.g.
             :meth:`SceneBatch.controller`), whose barrier and cost hold the scenes.
-        scenes: the :class:`SceneBatch`.
+        scenes: the :class:`~torch_mppi_cbf.loop.SceneBatch`.
         seed: the controller's generator seed for this batch of episodes (it draws every environment's
             samples, so an environment's noise depends on the whole batch's seed).
-        plant_seeds: ``E`` seeds of the plants' generators; default ``plant_seed(seed) + e`` (for
-            ``E = 1`` the plant :func:`~torch_mppi_cbf.runner.run_episode` builds for ``seed``).
+        seeds: the ``E`` environments' episode seeds (their plants are seeded with
+            :func:`~torch_mppi_cbf.plant.plant_seed` of them); default ``seed + e`` (for ``E = 1`` the plant
+            :func:`~torch_mppi_cbf.runner.run_episode` builds for ``seed``).
         safety_scale: ``s`` of the safety term.
 
     Raises:
         ValueError: a controller that is not a ``SamplingController`` or whose batch, state or dynamics
-            do not match the scenes; wrong ``plant_seeds``; a non-positive ``safety_scale``.
+            do not match the scenes; wrong ``seeds``; a non-positive ``safety_scale``.
     """
 
     def __init__(
@@ -176,7 +196,7 @@ class ClosedLoop:
         scenes: SceneBatch,
         *,
         seed: int,
-        plant_seeds: Sequence[int] | None = None,
+        seeds: Sequence[int] | None = None,
         safety_scale: float = SAFETY_SCALE,
     ) -> None:
         if not isinstance(controller, SamplingController):
@@ -197,36 +217,21 @@ class ClosedLoop:
             )
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ValueError(f"seed: expected an int, got {seed!r}")
-        if plant_seeds is None:
-            plant_seeds = [(plant_seed(seed) + e) % (2**63 - 1) for e in range(E)]
-        plant_seeds = list(plant_seeds)
-        if len(plant_seeds) != E or any(isinstance(s, bool) or not isinstance(s, int) for s in plant_seeds):
-            raise ValueError(f"plant_seeds: expected {E} ints, got {plant_seeds!r}")
+        seeds = [seed + e for e in range(E)] if seeds is None else list(seeds)
+        if len(seeds) != E or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+            raise ValueError(f"seeds: expected {E} ints, got {seeds!r}")
         if not (isinstance(safety_scale, (int, float)) and math.isfinite(safety_scale) and safety_scale > 0):
             raise ValueError(f"safety_scale: expected a finite float > 0, got {safety_scale!r}")
-        self.controller, self.scenes, self.safety_scale = controller, scenes, float(safety_scale)
         ref = controller.noise_sigma
-        self.dtype, self.device = ref.dtype, ref.device
-        self.dynamics = scenes.dynamics().to(ref.device, ref.dtype)
-        self.plant = Plant(self.dynamics, scenes.disturbance.tolist(), seed=plant_seeds, dtype=ref.dtype, envs=E,
-                           u_min=scenes.u_min, u_max=scenes.u_max)
-        as_ref = lambda t: t.to(ref.device, ref.dtype)  # noqa: E731
-        self.goal, self.tol = as_ref(scenes.goal), as_ref(scenes.goal_tolerance)
-        self.limit = scenes.max_steps.to(ref.device)
+        super().__init__(controller, scenes, seeds=seeds, controller_seed=seed, dtype=ref.dtype, device=ref.device,
+                         grad=True)
+        self.safety_scale = float(safety_scale)
+        self.dynamics = self.plant.dynamics
         self.barrier = scenes.barrier().to(ref.device, ref.dtype)
-        controller.reset(seed=seed)
-        self.x = as_ref(scenes.start)
-        self.t = 0
 
-    def distance(self, x: torch.Tensor) -> torch.Tensor:
-        """``(E, ...)`` distance of positions ``x (E, ..., n)`` to each environment's goal."""
-        return torch.linalg.vector_norm(x[..., :2] - align(self.goal, x, 1, 1), dim=-1)
-
-    def finished(self, x: torch.Tensor | None = None, t: int | None = None) -> torch.Tensor:
-        """``(E,)`` bool: at the goal, or out of steps at step ``t`` (default: the current state and step)."""
-        x = self.x if x is None else x
-        t = self.t if t is None else t
-        return (self.distance(x.detach()) <= self.tol) | (self.limit <= t)
+    def finished(self) -> torch.Tensor:
+        """``(E,)`` bool: the environment's episode ended (at the goal, out of steps, or failed)."""
+        return self.done.clone()
 
     def run(self, steps: int, *, bptt: str = "truncated") -> Rollout:
         """Advance ``steps`` control steps (module docstring); returns the window's :class:`Rollout`.
@@ -240,25 +245,17 @@ class ClosedLoop:
             raise ValueError(f"bptt: must be one of {set(BPTT)}, got {bptt!r}")
         ctrl = self.controller
         ctrl.detach_()  # the previous window's graph ends here
-        x = self.x.detach()
-        xs, us, act = [x], [], []
+        self.x = self.x.detach()
+        window = _Window(self.x)
         keep = ctrl.detach_nominal
         ctrl.detach_nominal = bptt == "truncated"
         try:
-            for _ in range(steps):
-                active = ~self.finished(x)
-                u = ctrl(x)
-                x = torch.where(active[:, None], self.plant.step(x, u), x)
-                self.t += 1
-                xs.append(x)
-                us.append(u)
-                act.append(active)
+            self.advance(steps, observers=[window])
         finally:
             ctrl.detach_nominal = keep
         if bptt == "full":
             ctrl.detach_()
-        self.x = x
-        states, actions, active = torch.stack(xs, 1), torch.stack(us, 1), torch.stack(act, 1)
+        states, actions, active = torch.stack(window.xs, 1), torch.stack(window.us, 1), torch.stack(window.active, 1)
         return self._losses(states, actions, active)
 
     def _losses(self, states: torch.Tensor, actions: torch.Tensor, active: torch.Tensor) -> Rollout:
@@ -285,7 +282,7 @@ def rollout(
     *,
     seed: int,
     bptt: str = "truncated",
-    plant_seeds: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
     safety_scale: float = SAFETY_SCALE,
 ) -> Rollout:
     """``steps`` differentiable control steps of every scene from its start (:class:`ClosedLoop`).
@@ -300,7 +297,7 @@ def rollout(
         >>> r.loss().backward(); bool(ctrl.log_alpha.grad != 0)
         True
     """
-    loop = ClosedLoop(controller, scenes, seed=seed, plant_seeds=plant_seeds, safety_scale=safety_scale)
+    loop = ClosedLoop(controller, scenes, seed=seed, seeds=seeds, safety_scale=safety_scale)
     return loop.run(steps, bptt=bptt)
 
 
@@ -475,7 +472,7 @@ def evaluate(
     scenes: SceneBatch,
     *,
     seed: int,
-    plant_seeds: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
     deadlock_window: int = DEADLOCK_WINDOW,
     deadlock_progress: float = DEADLOCK_PROGRESS,
     chunk: int = 10,
@@ -483,10 +480,10 @@ def evaluate(
     """Full episodes of every scene (to the goal or its ``max_steps``), without gradient.
 
     Args:
-        controller, scenes, seed, plant_seeds: as :class:`ClosedLoop`.
-        deadlock_window: ``W`` steps of the deadlock test.
-        deadlock_progress: ``X`` metres: an unreached episode is deadlocked if its distance to the goal
-            decreased by less than ``X`` over its last ``W`` steps.
+        controller, scenes, seed, seeds: as :class:`ClosedLoop`.
+        deadlock_window: ``W`` steps of the deadlock test (:class:`~torch_mppi_cbf.loop.Rules`' ``stall_window``).
+        deadlock_progress: ``X`` metres (``stall_progress``): an unreached episode of at least ``W`` steps is
+            deadlocked if its distance to the goal decreased by less than ``X`` over its last ``W`` steps.
         chunk: steps advanced between checks whether every environment finished.
 
     Returns:
@@ -500,20 +497,21 @@ def evaluate(
         raise ValueError(f"deadlock_window: expected a positive int, got {deadlock_window!r}")
     if not (isinstance(deadlock_progress, (int, float)) and math.isfinite(deadlock_progress) and deadlock_progress >= 0):
         raise ValueError(f"deadlock_progress: expected a finite float >= 0, got {deadlock_progress!r}")
-    loop = ClosedLoop(controller, scenes, seed=seed, plant_seeds=plant_seeds)
-    states, steps = [loop.x[:, None]], torch.zeros(scenes.num_envs, dtype=torch.int64)
+    rules = Rules(stall_window=deadlock_window, stall_progress=float(deadlock_progress))
+    loop = ClosedLoop(controller, scenes, seed=seed, seeds=seeds)
+    states = [loop.x[:, None]]
     while not bool(loop.finished().all()):
-        r = loop.run(chunk)
-        states.append(r.states[:, 1:])
-        steps += r.steps.cpu()
+        states.append(loop.run(chunk).states[:, 1:])
     xs = torch.cat(states, 1).to("cpu", torch.float64)
+    steps = loop.steps.cpu()
     E = scenes.num_envs
-    min_h = torch.stack([scenes.scenarios[e].min_barrier(xs[e, : int(steps[e]) + 1, :2]).amin() for e in range(E)])
+    times = torch.arange(xs.shape[1], dtype=torch.float64) * scenes.dt
+    min_h = torch.stack([scenes.scenarios[e].min_barrier(xs[e, : int(steps[e]) + 1, :2], times[: int(steps[e]) + 1]).amin()
+                         for e in range(E)])  # fmt: skip
     d = torch.linalg.vector_norm(xs[..., :2] - scenes.goal[:, None], dim=-1)  # (E, S+1)
-    idx = torch.arange(E)
-    last, before = d[idx, steps], d[idx, torch.clamp(steps - deadlock_window, min=0)]
-    reached = last <= scenes.goal_tolerance
-    deadlocked = ~reached & (before - last < deadlock_progress)
+    reached = d[torch.arange(E), steps] <= scenes.goal_tolerance
+    failed = torch.tensor([f is not None for f in loop.failures])
+    deadlocked = rules.deadlocked(d, steps, reached) & ~failed
     return Evaluation(reached, min_h < 0, deadlocked, ~reached & ~deadlocked, steps, min_h, xs)
 
 
