@@ -3,8 +3,9 @@ clearance over seeds; the table of ``docs/obstacles.md``.
 
 Every scene of :data:`torch_mppi_cbf.scenarios.BUILTIN_SCENARIOS` (``crossing``, ``corridor``, ``boxes``
 and the paper's ``single`` and ``narrow``) with each controller of the CLI at ``K`` samples and horizon
-``T``, deterministic plant, one episode per seed (:func:`torch_mppi_cbf.runner.run_episode`; the seed
-drives the controller's sampling). The row ``blind`` is MPPI without its collision penalty, a robot that
+``T``, deterministic plant, one episode per seed: a grid on the experiment engine
+(:func:`~torch_mppi_cbf.experiments.engine.run_sweep`, single-robot episodes; the seed drives the
+controller's sampling), the positions kept exactly. The row ``blind`` is MPPI without its collision penalty, a robot that
 ignores every obstacle: it shows where a scene's obstacles are in the way. The table goes to
 ``docs/obstacles.md`` between ``<!-- bench_obstacles:start -->`` and ``<!-- bench_obstacles:end -->``
 (the file is created if missing), with a figure of the MPPI-CBF runs (``--figure``).
@@ -18,46 +19,72 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import os
 import platform
 import statistics
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from torch_mppi_cbf.experiments import ControllerConfig, EpisodeRecord, Grid, Keep, Scene, cases, run_sweep
+from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.experiments.tables import write_section
 from torch_mppi_cbf.runner import CONTROLLERS as RUNNER_CONTROLLERS
-from torch_mppi_cbf.runner import build_controller, run_episode
 from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Scenario
 
 START, END = "<!-- bench_obstacles:start -->", "<!-- bench_obstacles:end -->"
 # every controller of the runner with its defaults, and MPPI without its collision penalty
 CONTROLLERS = {**{name: (name, {}) for name in RUNNER_CONTROLLERS}, "blind": ("mppi", {"collision_penalty": 0.0})}
+KEEP = Keep(positions=True, digits=17)
+"""The executed positions, exactly (the notes below the table read the end states)."""
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a rate ``k / n``."""
-    p, d = k / n, 1 + z * z / n
-    c, h = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
+@dataclass(frozen=True)
+class Run:
+    """What the table and the notes read of one episode record."""
+
+    seed: int
+    states: torch.Tensor
+    steps: int
+    reached: bool
+    collided: bool
+    min_clearance: float
+    ms_per_step: float
+
+    @property
+    def success(self) -> bool:
+        return self.reached and not self.collided
+
+    @classmethod
+    def of(cls, rec: EpisodeRecord) -> Run:
+        if rec.error is not None:
+            raise RuntimeError(f"{rec.key} seed {rec.seed}: {rec.error}")
+        return cls(rec.seed, torch.tensor(rec.data["positions"], dtype=torch.float64), rec.steps, rec.reached,
+                   rec.collided, rec.min_clearance, rec.ms_per_step)
+
+
+def config(label: str, K: int, T: int) -> ControllerConfig:
+    """The configuration of a row: a controller of the runner, or ``blind``."""
+    name, options = CONTROLLERS[label]
+    return ControllerConfig(name, K, T, options=options, label=label)
 
 
 def run(scenes, controllers, seeds, K, T, max_steps):
-    """``{(scene, controller): [EpisodeResult per seed]}``."""
+    """``{(scene, controller): [Run per seed]}``: the grid scenes x controllers x seeds on the engine."""
+    configs = {label: config(label, K, T) for label in controllers}
+    grid = Grid(list(configs.values()), cases([Scene(name) for name in scenes], seeds), max_steps=max_steps, keep=KEEP)
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_sweep(grid.episodes(), os.path.join(tmp, "episodes.jsonl"), progress=False)
     out = {}
     for scene in scenes:
-        sc = Scenario.builtin(scene)
         for label in controllers:
-            name, options = CONTROLLERS[label]
-            results = []
-            for seed in seeds:
-                ctrl = build_controller(name, sc, samples=K, horizon=T, seed=seed, **options)
-                results.append(run_episode(ctrl, sc, seed=seed, max_steps=max_steps))
-            out[scene, label] = results
-            r = results
+            r = [Run.of(res.records[ep.ident]) for ep in grid.episodes()
+                 if ep.scene == Scene(scene) and ep.config == configs[label]]
+            out[scene, label] = r
             print(f"{scene:9s} {label:9s} success {sum(x.success for x in r)}/{len(r)} collided "
                   f"{sum(x.collided for x in r)}/{len(r)} min clearance {min(x.min_clearance for x in r):.3f}", flush=True)
     return out
@@ -70,7 +97,7 @@ def table(results) -> str:
     for (scene, label), r in results.items():
         n = len(r)
         hit = sum(x.collided for x in r)
-        lo, hi = wilson(hit, n)
+        lo, hi = wilson_interval(hit, n)
         stalled = sum(not x.reached and not x.collided for x in r)
         ok = [x.steps for x in r if x.success]
         clear = [x.min_clearance for x in r]
@@ -100,12 +127,13 @@ def stalls(results) -> str:
     lines = []
     for (scene, label), runs in results.items():
         sc = Scenario.builtin(scene)
-        for seed, r in enumerate(runs):
+        for r in runs:
             if label == "mppi-cbf" and not r.reached and not r.collided:
                 end = r.states[-1]
                 h = sc.barrier_values(end[:2], r.steps * sc.dt)
+                clearance = sc.clearance(r.states, torch.arange(r.steps + 1, dtype=torch.float64) * sc.dt)
                 still = float((end[:2] - r.states[max(0, r.steps - 100), :2]).norm())
-                lines.append(f"{scene} seed {seed}: ends at ({end[0]:.2f}, {end[1]:.2f}), clearance {float(r.clearance[-1]):.1e} m "
+                lines.append(f"{scene} seed {r.seed}: ends at ({end[0]:.2f}, {end[1]:.2f}), clearance {float(clearance[-1]):.1e} m "
                              f"to obstacles[{int(h.argmin())}], moved {still:.4f} m in its last 100 steps")
     return ("MPPI-CBF stalls: " + "; ".join(lines) + ".\n\n") if lines else ""
 
@@ -121,7 +149,7 @@ def figure(results, path: Path) -> None:
     for ax, scene in zip(axes[0], scenes):
         r = results[scene, "mppi-cbf"]
         sc = Scenario.builtin(scene)
-        plot_trajectories(sc, r, None, f"MPPI-CBF, {scene}", labels=[f"seed {i}" for i in range(len(r))],
+        plot_trajectories(sc, [x.states for x in r], None, f"MPPI-CBF, {scene}", labels=[f"seed {x.seed}" for x in r],
                           obstacle_times=snapshots, ax=ax)
         ax.get_legend().remove()
         if sc.time_varying:

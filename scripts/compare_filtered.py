@@ -3,8 +3,10 @@
 Scenes: the built-in ``single`` and ``narrow`` scenarios (``--seeds`` controller/plant seeds each) and the
 cluttered fields ``cluttered_field(0 .. --fields - 1)`` (episode seed 0 each), at every ``K`` of
 ``--samples``, with the deterministic plant and with the Gaussian disturbance of ``--disturbance``
-(``Scenario.disturbance``; the controllers are told about it only with ``--aware``). One torch thread. Prints one row per
-(scene family, K, disturbance, controller); ``--out`` also writes one JSON line per episode.
+(``Scenario.disturbance``; the controllers are told about it only with ``--aware``): per ``K`` and
+disturbance a grid of single-robot episodes on the experiment engine
+(:func:`~torch_mppi_cbf.experiments.engine.run_sweep`). One torch thread. Prints one row per (scene family,
+K, disturbance, controller); ``--out`` also writes one JSON line per episode.
 
 ``--projection`` instead times the per-sample filter's projection, :func:`~torch_mppi_cbf.controllers.min_norm_correction`
 (all rows, and screened to ``AUTO_SCREEN = 2`` rows), against :func:`~torch_mppi_cbf.projection.project_halfspaces` on ``B`` instances
@@ -13,8 +15,9 @@ speed only) and random general rows, and reports their largest disagreement.
 
 ``--timing`` instead times one control call of each controller (FilteredMPPI with its default ``screen="auto"``
 and with ``screen=k`` for each ``k`` of ``--screens``) along a closed-loop run on ``narrow`` and
-``cluttered_field(0)``, the controllers interleaved call by call so that a shared machine's load hits them
-alike: median wall-clock and CPU (thread) time per call, and the CPU-time ratio to MPPI.
+``cluttered_field(0)`` (the package's loop, :class:`~torch_mppi_cbf.loop.Loop`, timed), the controllers
+interleaved call by call so that a shared machine's load hits them alike: median wall-clock and CPU
+(thread) time per call, and the CPU-time ratio to MPPI.
 
 Example:
     python scripts/compare_filtered.py                 # the full grid (K = 30, 100; disturbance 0 and 1)
@@ -26,40 +29,46 @@ Example:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
+import os
 import platform
 import statistics
 import sys
+import tempfile
 import time
 
 import torch
 
-from torch_mppi_cbf.projection import min_norm_correction
 from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN
+from torch_mppi_cbf.experiments import ControllerConfig, Episode, Scene, run_sweep
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.projection import project_halfspaces
-from torch_mppi_cbf.runner import build_controller, run_episode
+from torch_mppi_cbf.loop import Loop, SceneBatch
+from torch_mppi_cbf.projection import min_norm_correction, project_halfspaces
+from torch_mppi_cbf.runner import build_controller
 from torch_mppi_cbf.scenarios import Scenario
 
 
 def scenes(fields: int, seeds: int):
-    """``(family, scene, scenario, episode seed)`` of the grid."""
+    """``(family, scene, engine scene, episode seed)`` of the grid."""
     for name in ("single", "narrow"):
         for seed in range(seeds):
-            yield name, name, Scenario.builtin(name), seed
+            yield name, name, Scene(name), seed
     for f in range(fields):
-        yield "clutter", f"cluttered_field({f})", cluttered_field(f), 0
+        yield "clutter", f"cluttered_field({f})", Scene("field", seed=f), 0
+
+
+def closed_loop(ctrl, scenario: Scenario, **options) -> Loop:
+    """One environment of ``scenario`` in closed loop with ``ctrl`` (``x (n,)``), its states in float32 as the
+    controller's, the deterministic plant."""
+    return Loop(ctrl, SceneBatch([scenario]), batched=False, dtype=torch.float32, **options)
 
 
 def rollout_rows(B: int, J: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``B`` instances of the filter's rows at FilteredMPPI's sampled states on a field of ``J`` obstacles."""
     scenario = cluttered_field(0, num_obstacles=J)
     ctrl = build_controller("filtered", scenario, samples=-(-B // 20), horizon=20, u_init=[2.0, 0.0])
-    x = scenario.start_tensor().float()
+    closed_loop(ctrl, scenario).advance(20)  # drive into the field: rows near obstacles
     with torch.no_grad():
-        for _ in range(20):  # drive into the field: rows near obstacles
-            x = ctrl.dynamics.step(x, ctrl(x))
         last = ctrl.last  # the filter's input: the sampled states with raw controls U + L eps (noise_sigma = I)
         v = last.nominal + torch.randn(last.perturbations.shape, generator=torch.Generator().manual_seed(0))
         A, b = ctrl.filter_rows(last.states[:, :-1], v)
@@ -110,19 +119,16 @@ def timing_table(names: list[str], Ks: list[int], T: int, repeats: int, screens:
     print("|---|---|---|---|---|---|")
     for scene, scenario in SPEED_SCENES:
         for K in Ks:
-            ctrls = [build_controller(n, scenario, samples=K, horizon=T, **kw) for n, kw in variants]
-            xs = [scenario.start_tensor().float() for _ in ctrls]
-            wall: list[list[float]] = [[] for _ in ctrls]
-            cpu: list[list[float]] = [[] for _ in ctrls]
-            with torch.no_grad():
-                for i in range(repeats + 2):  # two warm-up calls
-                    for c, ctrl in enumerate(ctrls):
-                        t0, c0 = time.perf_counter(), time.thread_time()
-                        u = ctrl(xs[c])
-                        if i >= 2:
-                            wall[c].append(time.perf_counter() - t0)
-                            cpu[c].append(time.thread_time() - c0)
-                        xs[c] = ctrl.dynamics.step(xs[c], u)
+            loops = [closed_loop(build_controller(n, scenario, samples=K, horizon=T, **kw), scenario, timed=True)
+                     for n, kw in variants]
+            wall: list[list[float]] = [[] for _ in loops]
+            cpu: list[list[float]] = [[] for _ in loops]
+            for i in range(repeats + 2):  # two warm-up calls
+                for c, loop in enumerate(loops):
+                    step = loop.step()
+                    if i >= 2:
+                        wall[c].append(step.ms / 1e3)
+                        cpu[c].append(step.cpu_ms / 1e3)
             base = statistics.median(cpu[0])
             for (n, kw), w, c in zip(variants, wall, cpu):
                 label = n + "".join(f" {k}={v}" for k, v in kw.items())
@@ -176,26 +182,30 @@ def main(argv=None) -> None:
     tic = time.time()
     for K in Ks:
         for sigma in sigmas:
+            told = {name: {"disturbance_sigma": sigma} if a.aware and sigma > 0 and name != "mppi" else {}
+                    for name in names}
+            configs = {name: ControllerConfig(name, K, T, options=told[name]) for name in names}
+            grid = [(family, scene, seed, name, Episode(sc, configs[name], seed, sigma, max_steps))
+                    for family, scene, sc, seed in scenes(fields, seeds) for name in names]
+            with tempfile.TemporaryDirectory() as tmp:
+                res = run_sweep([ep for *_, ep in grid], os.path.join(tmp, "episodes.jsonl"), progress=False)
             records: dict[tuple[str, str], list[dict]] = {}
-            for family, scene, scenario, seed in scenes(fields, seeds):
-                scenario = dataclasses.replace(scenario, disturbance=sigma)
-                for name in names:
-                    told = dict(disturbance_sigma=sigma) if a.aware and sigma > 0 and name != "mppi" else {}
-                    ctrl = build_controller(name, scenario, samples=K, horizon=T, **told)
-                    res = run_episode(ctrl, scenario, seed=seed, max_steps=max_steps)
-                    rec = dict(family=family, scene=scene, seed=seed, K=K, T=T, disturbance=sigma, controller=name,
-                               told=bool(told), reached=res.reached,
-                               collided=res.collided, steps=res.steps, ms_per_step=res.ms_per_step,
-                               min_barrier=res.min_barrier_overall, failure=res.failure)
-                    records.setdefault((family, name), []).append(rec)
-                    if out:
-                        out.write(json.dumps(rec) + "\n")
-                        out.flush()
+            for family, scene, seed, name, ep in grid:
+                r = res.records[ep.ident]
+                if r.error is not None:
+                    raise RuntimeError(f"{r.key} seed {r.seed}: {r.error}")
+                rec = dict(family=family, scene=scene, seed=seed, K=K, T=T, disturbance=sigma, controller=name,
+                           told=bool(told[name]), reached=r.reached, collided=r.collided, steps=r.steps,
+                           ms_per_step=r.ms_per_step, min_barrier=r.min_barrier, failure=r.failure)
+                records.setdefault((family, name), []).append(rec)
+                if out:
+                    out.write(json.dumps(rec) + "\n")
+                    out.flush()
             for (family, name), rs in records.items():
                 ok = [r for r in rs if r["reached"] and not r["collided"]]
                 timeout = sum(not r["reached"] and not r["collided"] for r in rs)
                 steps = statistics.median(r["steps"] for r in ok) if ok else float("nan")
-                ms = statistics.median(r["ms_per_step"] for r in rs)
+                ms = statistics.median(r["ms_per_step"] for r in rs if r["ms_per_step"] is not None)
                 print(f"| {family} | {K} | {sigma:g} | {name} | {len(rs)} | {len(ok)} | "
                       f"{sum(r['collided'] for r in rs)} | {timeout} | {steps:g} | {ms:.1f} |", flush=True)
     print(f"# {time.time() - tic:.0f} s")

@@ -357,6 +357,31 @@ def test_sweep_resume_reuses_matching_records(tmp_path):
     assert res.of(eps) == first.of(eps) and res.ran == 0
 
 
+def test_engine_scenes_are_every_builtin_scene_and_positions_can_be_kept_exactly(tmp_path):
+    from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS
+
+    for name in BUILTIN_SCENARIOS:
+        assert Scene(name).scenario() == Scenario.builtin(name) and Scene(name).key == name
+    eps = Grid([ControllerConfig("mppi", 8, 4)], cases([Scene("crossing")], range(2)), max_steps=6,
+               keep=Keep(positions=True, digits=17)).episodes()
+    path = tmp_path / "e.jsonl"
+    recs = run_sweep(eps, path, progress=False).of(eps)
+    for ep, rec in zip(eps, recs):
+        sc = ep.scenario()
+        ctrl = ep.config.build(sc, ep.seed, sc.disturbance)
+        from torch_mppi_cbf import run_episode
+
+        ref = run_episode(ctrl, sc, max_steps=6, seed=ep.seed)
+        assert torch.equal(torch.tensor(rec.data["positions"], dtype=torch.float64), ref.states[:, :2])  # exact
+        assert rec.data["digits"] == 17 and rec.min_clearance == ref.min_clearance
+    assert "digits" not in run_single(eps[0].replace(keep=Keep(positions=True))).data  # the default goes unsaid
+    # a record of fewer digits does not answer an episode that asks for more
+    run_sweep([e.replace(keep=Keep(positions=True)) for e in eps], path, progress=False)
+    assert len(Sweep(eps, path, resume=True).reused) == 0
+    with pytest.raises(ValueError, match="digits: expected an integer in 1 .. 17"):
+        Keep(digits=18)
+
+
 def test_calibration_interpolates_log_log(monkeypatch):
     monkeypatch.setattr(compute, "latency_ms", lambda cfg, *a, **k: 0.01 * cfg.samples)  # ms = K / 100
     got = compute.calibrate_samples(ControllerConfig("mppi", 100), 50.0, [], "unused", ladder=(100, 1000, 10_000, 30_000))

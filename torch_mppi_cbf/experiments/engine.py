@@ -98,6 +98,8 @@ def record_matches(rec: EpisodeRecord, episode: Episode, params: dict[str, Any],
     if rec.rules != asdict(rules) or rec.executor.get("loop", "single") != loop:
         return False
     keep, data = episode.keep, rec.data
+    if (keep.trajectory or keep.positions) and data.get("digits", 6) < keep.digits:
+        return False
     if keep.trajectory and "states" not in data:
         return False
     if keep.positions and "positions" not in data:

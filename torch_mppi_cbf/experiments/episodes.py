@@ -50,7 +50,7 @@ import torch
 from ..loop import EpisodeLog, Loop, Rules, SceneBatch, Step, stall_step
 from ..runner import EpisodeResult, run_episode
 from ..scenarios import Scenario
-from .grid import Episode
+from .grid import Episode, Keep
 from .records import EpisodeRecord, rounded
 
 __all__ = ["Rules", "SceneBatch", "SolverTimer", "controller_params", "run_single", "run_batch", "stall_step",
@@ -191,8 +191,11 @@ def _base(episode: Episode, max_steps: int, params: dict[str, Any], rules: Rules
 
 def _requests(episode: Episode) -> dict[str, Any]:
     keep = episode.keep
-    return {"sample_steps": list(keep.sample_steps), "last_samples": keep.last_samples,
-            "trajectory": keep.trajectory, "positions_kept": keep.positions, "diagnostics_kept": keep.diagnostics}
+    out = {"sample_steps": list(keep.sample_steps), "last_samples": keep.last_samples,
+           "trajectory": keep.trajectory, "positions_kept": keep.positions, "diagnostics_kept": keep.diagnostics}
+    if keep.digits != Keep().digits:  # the default precision goes unsaid
+        out["digits"] = keep.digits
+    return out
 
 
 def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
@@ -206,10 +209,10 @@ def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, par
         data["diagnostics"] = diagnostics
     keep = episode.keep
     if keep.trajectory:
-        data["states"] = rounded(result.states)
-        data["step_costs"] = rounded(result.step_costs)
+        data["states"] = rounded(result.states, keep.digits)
+        data["step_costs"] = rounded(result.step_costs, keep.digits)
     if keep.positions:
-        data["positions"] = rounded(result.states[:, :2])
+        data["positions"] = rounded(result.states[:, :2], keep.digits)
     if keep.sample_steps:
         wanted = {t for t in keep.sample_steps if t in result.samples}
         if keep.last_samples and len(wanted) < len(keep.sample_steps) and result.samples:

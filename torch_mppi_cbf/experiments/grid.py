@@ -1,7 +1,7 @@
 r"""What a sweep runs, as plain picklable data: scenes, controller configurations, episodes, grids.
 
-* :class:`Scene`: a scenario by factory name and parameters (``Scene("narrow", gap=0.1)``,
-  ``Scene("field", seed=17)`` for :func:`~torch_mppi_cbf.experiments.fields.cluttered_field`,
+* :class:`Scene`: a scenario by factory name and parameters (``Scene("narrow", gap=0.1)``, every built-in
+  scene by its name, ``Scene("field", seed=17)`` for :func:`~torch_mppi_cbf.experiments.fields.cluttered_field`,
   ``Scene("file", path=...)``), so a worker process or a Ray node rebuilds it from a few bytes.
 * :class:`ControllerConfig`: a controller of :data:`torch_mppi_cbf.runner.CONTROLLERS` with ``K``, ``T``,
   the chance-constraint form and further options (``alpha``, ``lambda_``, ``condition``, ...); the option
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
 
 from ..runner import CONTROLLERS, build_controller
-from ..scenarios import Scenario, narrow, single
+from ..scenarios import Scenario, boxes, corridor, crossing, narrow, single
 from .fields import cluttered_field
 
 __all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Episode", "Grid", "cases", "field_cases"]
@@ -36,10 +36,15 @@ knows the true disturbance; ``"plant*0.5"``: half of it)."""
 SCENES: dict[str, Callable[..., Scenario]] = {
     "single": single,
     "narrow": narrow,
+    "crossing": crossing,
+    "corridor": corridor,
+    "boxes": boxes,
     "field": cluttered_field,
     "file": lambda path: Scenario.from_json(path),
 }
-"""Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``."""
+"""Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``: every built-in
+scene of :data:`~torch_mppi_cbf.scenarios.BUILTIN_SCENARIOS`, the generator's fields (boxes, ellipses and
+moving circles with its kind options) and scenario files."""
 
 SCENARIO_PARAMS = ("arrive_radius",)
 """Scene parameters applied to the factory's scenario as fields (e.g. ``Scene("single", arrive_radius=1.0)``)."""
@@ -227,14 +232,19 @@ class Keep:
     """What an episode keeps beyond its scalar record (payloads of ``EpisodeRecord.data``).
 
     Attributes:
-        trajectory: the executed states and running costs (6 significant digits).
-        positions: the executed positions only, 6 significant digits (cheap enough for every episode).
+        trajectory: the executed states and running costs (``digits`` significant digits).
+        positions: the executed positions only, ``digits`` significant digits (cheap enough for every episode).
         sample_steps: control steps whose sample rollouts to keep (single-robot episodes only).
         last_samples: also keep the last control call's rollouts if a ``sample_steps`` entry is not reached.
         tensorboard: TensorBoard root; a single-robot episode writes its per-step scalars to
             ``<root>/<key>/<seed>`` (``None``: none).
         diagnostics: per-step CBF diagnostics and the cause of a collision (batched episodes only; see
             :func:`~torch_mppi_cbf.experiments.episodes.run_batch`).
+        digits: significant digits of the kept states, costs and positions (default 6; 17 keeps the float64
+            values exactly).
+
+    Raises:
+        ValueError: ``digits`` not an integer in ``1 .. 17``.
     """
 
     trajectory: bool = False
@@ -243,13 +253,19 @@ class Keep:
     last_samples: bool = False
     tensorboard: str | None = None
     diagnostics: bool = False
+    digits: int = 6
+
+    def __post_init__(self) -> None:
+        d = self.digits
+        if isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= 17:
+            raise ValueError(f"digits: expected an integer in 1 .. 17, got {d!r}")
 
     def merge(self, other: Keep) -> Keep:
-        """Everything either keeps."""
+        """Everything either keeps (the more digits)."""
         return Keep(self.trajectory or other.trajectory, self.positions or other.positions,
                     tuple(sorted(set(self.sample_steps) | set(other.sample_steps))),
                     self.last_samples or other.last_samples, self.tensorboard or other.tensorboard,
-                    self.diagnostics or other.diagnostics)
+                    self.diagnostics or other.diagnostics, max(self.digits, other.digits))
 
 
 def _disturbance(value) -> float | tuple[float, ...]:

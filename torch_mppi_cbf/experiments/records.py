@@ -96,18 +96,20 @@ class EpisodeRecord:
         reached, collided, deadlocked, timed_out: the flags (``collided`` and ``reached`` may both hold;
             the outcome is then ``collision``).
         steps: executed control steps.
-        min_barrier: ``min_t min_j h_j(x_t)`` over the executed states (``h = ||p - o||^2 - r^2``).
-        min_clearance: ``min_t min_j (||p_t - o_j|| - r_j)``, the least distance to an obstacle surface (m;
-            negative inside).
+        min_barrier: ``min_t min_j h_j(x_t, t)`` over the executed states (``h = ||p - o||^2 - r^2`` for
+            circles; :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`).
+        min_clearance: ``min_t`` of the signed distance to the nearest obstacle at the state's time, the least
+            distance to an obstacle surface (m; negative inside; :meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`).
         safe_fraction: mean over steps of the fraction of sample rollouts that stayed safe.
         ess: mean effective sample size; ``solver_ms``: mean time per control call inside the
             safe-distribution layer (of the whole batch when batched); ``ms_per_step``: mean wall-clock time
             of a control call (of the whole batch when batched: not one robot's latency then).
         total_cost: sum of the running cost eq. ``sim_cost_function``.
         failure: why a failure stopped the episode; ``error``: the exception of an error.
-        data: optional payloads: ``states`` and ``step_costs`` (6 significant digits), ``positions``
-            (``(S+1, 2)``, 6 significant digits), ``samples`` (``{step: {"states", "costs"}}``), and the
-            ``sample_steps`` / ``last_samples`` / ``trajectory`` / ``positions_kept`` requests behind them.
+        data: optional payloads: ``states`` and ``step_costs``, ``positions`` (``(S+1, 2)``), to 6
+            significant digits (or ``digits``, when the episode asked for another precision), ``samples``
+            (``{step: {"states", "costs"}}``), and the ``sample_steps`` / ``last_samples`` / ``trajectory`` /
+            ``positions_kept`` / ``digits`` requests behind them.
     """
 
     key: str
