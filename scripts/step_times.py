@@ -2,8 +2,9 @@
 """Time of each control step along a closed loop, and where the native solver's programs end (issue #11).
 
 One batched controller of ``--envs`` robots on a scene of ``scripts/bench_models.py`` (same model, limits,
-noise, K, T), stepped ``--steps`` times on the deterministic plant (saturating at the limits); per control
-step it prints the wall time of the call and, for MPPI-CBF, the share of the step's programs each stage
+noise, K, T), stepped ``--steps`` times on the deterministic plant (saturating at the limits) by the
+package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`, timed); per control step an observer prints the
+wall time of the call and, for MPPI-CBF, the share of the step's programs each stage
 of the native solver certifies (``NativeSafeDistribution.stage_of`` on the programs captured by a forward
 pre-hook, run after the timed call and not timed). This is what shows where the time of a step goes as the
 robots approach an obstacle.
@@ -15,9 +16,9 @@ robots approach an obstacle.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
-import time
 
 import torch
 
@@ -26,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_models import CONFIGS, LIMIT, MODELS, NOISE_STD  # noqa: E402
 
 from torch_mppi_cbf.experiments import Scene  # noqa: E402
-from torch_mppi_cbf.plant import Plant  # noqa: E402
+from torch_mppi_cbf.loop import Loop, SceneBatch  # noqa: E402
 from torch_mppi_cbf.runner import build_controller  # noqa: E402
 
 
@@ -56,29 +57,30 @@ def run(a: argparse.Namespace) -> None:
     noise = ((NOISE_STD**2, 0.0), (0.0, NOISE_STD**2))
     ctrl = build_controller(ctrl_name, sc, samples=a.samples, horizon=a.horizon, seed=0, num_envs=a.envs,
                             noise_sigma=noise, **opts)  # fmt: skip
-    plant = Plant(ctrl.dynamics, u_min=sc.u_min, u_max=sc.u_max)
     solver = getattr(getattr(ctrl, "layer", None), "solver", None)
     captured: list = []
     if solver is not None and hasattr(solver, "stage_of"):
         solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(t.clone() for t in args)))
-    x = sc.start_tensor().expand(a.envs, -1).clone()
-    x[:, 1] += torch.linspace(-0.05, 0.05, a.envs)  # robots a few cm apart, so that their rollouts differ
+    # robots a few cm apart, so that their rollouts differ
+    starts = [dataclasses.replace(sc, start=(sc.start[0], sc.start[1] + float(dy), *sc.start[2:]))
+              for dy in torch.linspace(-0.05, 0.05, a.envs).tolist()]
+    loop = Loop(ctrl, SceneBatch(starts), timed=True)
     print(f"{label}, {a.model}, {a.scene}, E = {a.envs}, K = {a.samples}, T = {a.horizon}")
     print("step | ms | " + (" | ".join(solver.STAGES) if captured is not None and solver is not None else ""))
-    total = 0.0
-    for k in range(a.steps):
-        captured.clear()
-        t0 = time.perf_counter()
-        u = ctrl(x)
-        dt = time.perf_counter() - t0
-        total += dt
-        x = plant.step(x, u)
-        shares = ""
-        if captured:
-            stage = torch.cat([solver.stage_of(*args) for args in captured])
-            shares = " | ".join(f"{100 * float((stage == i).double().mean()):.1f}%" for i in range(len(solver.STAGES)))
-        print(f"{k} | {1e3 * dt:.0f} | {shares}", flush=True)
-    print(f"mean {1e3 * total / a.steps:.0f} ms per control step over {a.steps} steps")
+    times: list[float] = []
+
+    class Shares:
+        def on_step(self, loop, step) -> None:
+            shares = ""
+            if captured:
+                stage = torch.cat([solver.stage_of(*args) for args in captured])
+                shares = " | ".join(f"{100 * float((stage == i).double().mean()):.1f}%" for i in range(len(solver.STAGES)))
+                captured.clear()
+            times.append(step.ms)
+            print(f"{step.k} | {step.ms:.0f} | {shares}", flush=True)
+
+    loop.advance(a.steps, observers=[Shares()])
+    print(f"mean {sum(times) / a.steps:.0f} ms per control step over {a.steps} steps")
 
 
 if __name__ == "__main__":

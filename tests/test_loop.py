@@ -147,3 +147,17 @@ def test_single_and_batched_runs_record_diagnostics_at_the_controllers_precision
     loop.advance(observers=[log])
     for e in range(2):
         assert torch.equal(log.result(loop, e).ess, single.ess) and torch.equal(log.result(loop, e).states, single.states)
+
+
+def test_loop_validation():
+    scenes = SceneBatch([_line(), _line()])
+    with pytest.raises(ValueError, match="seeds: expected 2 episode seeds"):
+        Loop(Straight(), scenes, seeds=[0])
+    with pytest.raises(ValueError, match=r"batched: an unbatched controller \(x \(n,\)\) runs one scene"):
+        Loop(Straight(), scenes, batched=False)
+    with pytest.raises(ValueError, match="limits: expected 2 step limits"):
+        Loop(Straight(), scenes, limits=[3])
+    with pytest.raises(ValueError, match="plant: expected an object with step"):
+        Loop(Straight(), scenes, plant=lambda x, u: x)
+    with pytest.raises(ValueError, match="scenes: expected a SceneBatch"):
+        Loop(Straight(), _line())

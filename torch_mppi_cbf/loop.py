@@ -533,13 +533,16 @@ class Loop:
         which environments (the engine's compaction replaces them).
 
     Raises:
-        ValueError: wrong ``seeds`` or ``limits``, or ``batched=False`` with ``E != 1``.
+        ValueError: ``scenes`` not a :class:`SceneBatch`, wrong ``seeds`` or ``limits``, ``batched=False`` with
+            ``E != 1``, or a ``plant`` without ``step``.
     """
 
     def __init__(self, controller, scenes: SceneBatch, *, seeds: Sequence[int | None] | None = None,
                  controller_seed: int | None | object = FIRST, limits=None, rules: Rules = Rules(), plant=None,
                  dtype: torch.dtype = torch.float64, device: torch.device | str | None = None, batched: bool = True,
                  grad: bool = False, timed: bool = False, observers: Iterable[Observer] = ()) -> None:
+        if not isinstance(scenes, SceneBatch):
+            raise ValueError(f"scenes: expected a SceneBatch, got {type(scenes).__name__}")
         E = scenes.num_envs
         seeds = [None] * E if seeds is None else list(seeds)
         if len(seeds) != E:
