@@ -322,8 +322,7 @@ def test_scene_batch_pads_obstacles():
     x = torch.tensor([[3.0, 1.0, 0.0], [3.0, 1.0, 0.0]], dtype=torch.float64)
     ref = torch.tensor([float(a.min_barrier(x[0, :2])), float(b.min_barrier(x[1, :2]))], dtype=torch.float64)
     assert torch.allclose(world.min_barrier(x[:, :2]), ref)
-    # one goal per scene: the batch's cost has per-environment goals (a shared goal was a limit of the
-    # engine's own batch of scenes, which the tuning loop's did not have)
+    # one goal per scene: the batch's cost has per-environment goals (the engine and tuning share this batch)
     other = episodes_mod.SceneBatch([a, _line(goal=(5.0, 0.0))])
     assert other.cost().goal.tolist() == [[4.0, 0.0], [5.0, 0.0]]
     with pytest.raises(ValueError, match=r"scenarios: expected one dt for the batch"):

@@ -126,9 +126,9 @@ def test_loop_stops_at_a_moving_obstacle_at_its_time_and_at_a_stall():
 
 
 def test_single_and_batched_runs_record_diagnostics_at_the_controllers_precision():
-    """One loop, one conversion: a diagnostic is kept in float64 as the controller reports it. (The
-    single-robot loop rounded a scalar diagnostic to float32 and the batched one did not, so a float64
-    controller's ``ess`` and ``safe_fraction`` differed between them in the float32 rounding.)"""
+    """One loop, one conversion: a diagnostic is kept in float64 as the controller reports it, in single and
+    batched runs alike (rounding a scalar diagnostic to float32 in one of them would make a float64
+    controller's ``ess`` and ``safe_fraction`` differ between them in the float32 rounding)."""
     from torch_mppi_cbf import run_episode
     from types import SimpleNamespace
 

@@ -310,9 +310,9 @@ def test_fit_restarts_episodes_clips_and_projects():
 def test_one_seeding_rule_plant_of_environment_e_runs_episode_seed_seed_plus_e():
     """The loops' one rule: environment ``e`` of a batch run from ``seed`` runs episode seed ``seed + e`` and its
     plant is seeded with ``plant_seed(seed + e)``, as the engine seeds a batch of consecutive episodes
-    (``run_batch``: ``plant_seed(episode.seed)``). The tuning loop used to seed ``plant_seed(seed) + e``: the
-    same for ``E = 1`` (and environment 0), other disturbance draws for the environments ``e >= 1`` of a
-    stochastic batch."""
+    (``run_batch``: ``plant_seed(episode.seed)``). A rule of the tuning loop's own, ``plant_seed(seed) + e``,
+    agrees with it for ``E = 1`` (and environment 0) and gives other disturbance draws for the environments
+    ``e >= 1`` of a stochastic batch: tuning results of such batches depend on which rule holds."""
     from torch_mppi_cbf.plant import Plant, plant_seed
 
     noisy = dataclasses.replace(SCENES[1], disturbance=0.7)
@@ -324,8 +324,8 @@ def test_one_seeding_rule_plant_of_environment_e_runs_episode_seed_seed_plus_e()
     for e in range(3):
         alone = Plant(noisy.dynamics(), 0.7, seed=plant_seed(5 + e)).noise((), x)
         assert torch.equal(drawn[e], alone), e
-    old = Plant(noisy.dynamics(), 0.7, seed=plant_seed(5) + 1).noise((), x)
-    assert not torch.equal(drawn[1], old)
+    offset = Plant(noisy.dynamics(), 0.7, seed=plant_seed(5) + 1).noise((), x)
+    assert not torch.equal(drawn[1], offset)
     # explicit episode seeds
     assert torch.equal(ClosedLoop(ctrl, scenes, seed=5, seeds=[9, 8, 7]).plant.noise((3,), x)[2],
                        Plant(noisy.dynamics(), 0.7, seed=plant_seed(7)).noise((), x))
@@ -333,8 +333,8 @@ def test_one_seeding_rule_plant_of_environment_e_runs_episode_seed_seed_plus_e()
 
 def test_evaluate_deadlock_is_the_engines_rule_at_least_a_window_of_steps():
     """One deadlock test (:meth:`Rules.deadlocked`): an unreached episode is deadlocked only if it ran at least
-    ``W`` steps. The tuning evaluation used to compare against the start for shorter episodes (a robot held
-    still for 15 steps with ``W = 20`` counted as deadlocked there, as a timeout in the engine's records)."""
+    ``W`` steps. A test that compares shorter episodes against their start would call a robot held still for
+    15 steps with ``W = 20`` deadlocked; the engine's records (and this evaluation) call it a timeout."""
     held = [Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(2.0, 3.0, 0.5)], max_steps=n, u_min=(0.0, -1.0),
                      u_max=(0.0, 1.0)) for n in (15, 25)]  # the actuators deliver no speed: the robot stays put
     scenes = SceneBatch.from_scenarios(held)

@@ -86,10 +86,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .barriers import align
 from .controllers.base import SamplingController
 from .loop import Loop, Rules, SceneBatch, Step
-from .scenarios import Scenario
 
 __all__ = [
     "BPTT",
