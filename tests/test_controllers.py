@@ -452,7 +452,7 @@ class _NearlyVoid(Barrier):
 def test_void_row_warning_names_exactly_the_rows_under_the_threshold():
     """The void-row warning (relative degree > 1 at every predicted state) compares each row's own ``max |L_g h|``
     with ``VOID_ROW_TOL (1 + |h|)``: here only row 0."""
-    from torch_mppi_cbf.controllers.base import VOID_ROW_TOL
+    from torch_mppi_cbf.controllers.rows import VOID_ROW_TOL
 
     assert VOID_ROW_TOL == 1e-9  # the thresholds of _NearlyVoid's rows
     ctrl = FilteredMPPI(SingleIntegrator2D(), GoalCost([4.0, 4.0]), _NearlyVoid(), num_samples=8, horizon=3, seed=0).double()
@@ -464,7 +464,7 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     """A state given as a list or an integer tensor is converted (the float state's action on the same seed), a bool
     or a non-numeric one is refused; the first call's memory check is that of its own batch (E = 1 fits where the
     available memory lies between the estimates of E = 1 and E = 2)."""
-    from torch_mppi_cbf.controllers import base
+    from torch_mppi_cbf.controllers import options
 
     ref = _make(MPPI, K=8, T=3, seed=0)(torch.tensor([1.0, 0.0, 0.0]))
     for x in ([1.0, 0.0, 0.0], [1, 0, 0], torch.tensor([1, 0, 0]), torch.tensor([1, 0, 0], dtype=torch.int32)):
@@ -481,25 +481,25 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
         assert path == "/proc/meminfo"
         return io.StringIO("MemTotal:       16000000 kB\nMemFree:         1000000 kB\nMemAvailable:    8123456 kB\n")
 
-    monkeypatch.setattr(base, "open", given_meminfo, raising=False)
-    assert base.available_memory() == 8123456 * 1024
+    monkeypatch.setattr(options, "open", given_meminfo, raising=False)
+    assert options.available_memory() == 8123456 * 1024
 
     # ... without /proc/meminfo (not Linux): the free physical pages
     def no_meminfo(*args, **kwargs):
         raise OSError("no /proc/meminfo")
 
-    monkeypatch.setattr(base, "open", no_meminfo, raising=False)
+    monkeypatch.setattr(options, "open", no_meminfo, raising=False)
     sysconf = {"SC_AVPHYS_PAGES": 1234567, "SC_PAGE_SIZE": 4096}
     monkeypatch.setattr(os, "sysconf", lambda name: sysconf[name])
-    assert base.available_memory("cpu") == 1234567 * 4096
+    assert options.available_memory("cpu") == 1234567 * 4096
     monkeypatch.undo()
     # and on this machine a number of bytes no larger than its physical memory
-    free = base.available_memory()
+    free = options.available_memory()
     assert isinstance(free, int) and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     ctrl = _make(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two
-    monkeypatch.setattr(base, "available_memory", lambda device="cpu": (one + two) // 2)
+    monkeypatch.setattr(options, "available_memory", lambda device="cpu": (one + two) // 2)
     torch.testing.assert_close(ctrl(torch.tensor([1.0, 0.0, 0.0])), ref, rtol=0, atol=0)
     with pytest.raises(ValueError, match="with E=2 environment"):
         _make(MPPI, K=8, T=3)(torch.zeros(2, 3))

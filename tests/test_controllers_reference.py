@@ -889,7 +889,7 @@ def test_memory_check_counts_one_environment_when_none_is_given(monkeypatch):
     """Construction refuses a configuration whose estimate exceeds the free memory (here: set between the
     one- and the two-environment estimates): accepted without ``num_envs`` (one environment), refused with
     ``num_envs=2`` naming the sizes; no diagnostics before the first call."""
-    import torch_mppi_cbf.controllers.base as base
+    import torch_mppi_cbf.controllers.options as options
 
     def make(**kw):
         return MPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*OBS3), num_samples=64, horizon=8, **kw)
@@ -898,7 +898,7 @@ def test_memory_check_counts_one_environment_when_none_is_given(monkeypatch):
     assert probe.last is None
     one, two = probe.memory_estimate(1), probe.memory_estimate(2)
     assert one < two
-    monkeypatch.setattr(base, "available_memory", lambda device="cpu": (one + two) // 2)
+    monkeypatch.setattr(options, "available_memory", lambda device="cpu": (one + two) // 2)
     make()
     with pytest.raises(ValueError, match=r"^num_samples, horizon: "):
         make(num_envs=2)

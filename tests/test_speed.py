@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import torch_mppi_cbf.controllers.base as base
+import torch_mppi_cbf.controllers.options as options
 from torch_mppi_cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import GoalCost
@@ -121,7 +122,7 @@ def test_configuration_that_cannot_fit_is_refused_with_the_memory_it_needs(cls):
     assert ctrl.memory_estimate(4) >= 4 * 1000 * (2 * 10 * 2 + 11 * 3) * 4
     # a batch given at the first call is checked too (num_envs unknown at construction)
     big = cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=10**6, horizon=100)
-    free = base.available_memory("cpu")
+    free = options.available_memory("cpu")
     envs = int(free // big.memory_estimate(1)) + 1
     with pytest.raises(ValueError, match=f"with E={envs} environment"):
         big(torch.zeros(envs, 3))

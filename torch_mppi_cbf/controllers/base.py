@@ -1,4 +1,4 @@
-r"""Machinery shared by the sampling controllers: options, buffers, noise, constraint rows, the MPPI update law.
+r"""The sampling controllers' base class: construction, buffers, noise, the horizon loop, the MPPI update law.
 
 Every controller of this package runs, per call ``u = ctrl(x, t)`` and for ``E`` independent environments
 at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeezed):
@@ -27,37 +27,37 @@ If anything non-finite appears in the update, the environment keeps its previous
 Without ``t`` the controller uses its own clock: 0 at construction and after :meth:`~SamplingController.reset`,
 advanced by ``dynamics.dt`` after every call. Only time-varying barriers (moving obstacles) read it.
 
-**Constraint rows** (:meth:`SamplingController.rows`): the CBF condition (:mod:`torch_mppi_cbf.conditions`)
-of every barrier row, then one row per finite action limit, all as ``A d >= b`` on the perturbation ``d``
-of the applied control.
+**Modules.** The loop lives here (:class:`SamplingController`: construction, state handling, ``forward``, the
+horizon loop); the options' defaults, validators and memory budget in :mod:`.options`, the class-K gains and
+constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import warnings
-from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..barriers import Barrier
-from ..conditions import (
-    CONDITIONS,
-    RELATIVE_DEGREE,
-    LinearClassK,
-    Rows,
-    cbf_rows,
-    chance_margin,
-    check_gain,
-    lie_derivatives,
-    limit_rows,
-)
+from ..conditions import CONDITIONS, check_gain
 from ..costs import CollisionPenalty, FunctionCost
 from ..dynamics import ControlAffineDynamics
 from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS, chance_constant
+from .diagnostics import Diagnostics
+from .options import (
+    DEFAULT_ALPHA,
+    DEFAULT_GAMMA,
+    DEFAULT_LAMBDA,
+    MemoryBudget,
+    _choice,
+    _disturbance_factor,
+    _is_real,
+    _limits,
+    _positive_int,
+)
+from .rows import ConstraintRows
 
 __all__ = [
     "CONDITIONS",
@@ -68,92 +68,12 @@ __all__ = [
     "SamplingController",
 ]
 
-# Chosen by measurement with scripts/tune_alpha.py (table in the project report / BENCHMARKS.md).
-DEFAULT_ALPHA = 5.0
-DEFAULT_LAMBDA = 1.0
-DEFAULT_GAMMA = 0.3
 COST_CHUNK_BYTES = 2**20
 """Eager rollouts evaluate the running cost on chunks of horizon steps whose largest temporaries take
 about this many bytes, ``E K (2 J + n + m)`` entries per step (the barrier's offsets ``p - o_j`` have two per
 row): the whole rollout at once for small batches, where fewer operations win, single steps for large
 ones, where temporaries beyond the cache cost more than the operations saved (chosen by timing MPPI on the
 unicycle, K from 10^2 to 10^4, J = 3 and 20, float32 and float64: a budget in bytes serves both dtypes)."""
-VOID_ROW_TOL = 1e-9
-"""A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
-
-
-@dataclass(frozen=True, eq=False)
-class Diagnostics:
-    """What the last control step did. Holds references to tensors the step computed anyway; the
-    derived quantities (``ess``, ``safe_fraction``, ``max_slack``) are computed only when read.
-
-    Shapes are given for a batch of ``E`` environments; for a single state ``(n,)`` the leading ``E``
-    is dropped.
-
-    Attributes:
-        states: ``(E, K, T+1, n)`` sample trajectories including the start state.
-        perturbations: ``(E, K, T, m)`` sampled ``delta u`` (applied control = nominal + perturbation).
-        costs: ``(E, K)`` rollout costs ``S``.
-        weights: ``(E, K)`` normalised weights of eq. ``discrete_update_law``.
-        status: ``(E, K, T)`` int64 :class:`~torch_mppi_cbf.Status` of each safe-distribution solve
-            (zeros for controllers that solve none).
-        slack: ``(E, K, T, J)`` slack of each solve (zeros for controllers that solve none); ``J`` counts
-            the barrier rows and then the action-limit rows.
-        nominal: ``(E, T, m)`` the updated sequence before the shift; ``nominal[..., 0, :]`` is the
-            unfiltered action.
-        action: ``(E, m)`` the returned action.
-        fallback: ``(E,)`` bool, the update was non-finite and the previous nominal was used.
-        filter_slack: ``(E, J)`` violation of the action filter's constraints (``None`` without a filter).
-        filter_status: ``(E,)`` int64 status of the action filter (``None`` without a filter).
-        time: ``(E,)`` time of the call (horizon step ``k`` is at ``time + k dt``).
-        dt: the dynamics' time step.
-    """
-
-    states: torch.Tensor
-    perturbations: torch.Tensor
-    costs: torch.Tensor
-    weights: torch.Tensor
-    status: torch.Tensor
-    slack: torch.Tensor
-    nominal: torch.Tensor
-    action: torch.Tensor
-    fallback: torch.Tensor
-    filter_slack: torch.Tensor | None = None
-    filter_status: torch.Tensor | None = None
-    barrier: Barrier | None = field(default=None, repr=False)
-    time: torch.Tensor | None = None
-    dt: float = 0.0
-
-    @property
-    def ess(self) -> torch.Tensor:
-        """``(E,)`` effective sample size ``1 / sum_k w_k^2``."""
-        return 1.0 / (self.weights.detach() ** 2).sum(-1)
-
-    @property
-    def safe_fraction(self) -> torch.Tensor:
-        """``(E,)`` fraction of samples whose predicted states (steps ``1..T``) all have ``min_j h_j >= 0``
-        (each at its predicted time)."""
-        states = self.states[..., 1:, :].detach()  # (E, K, T, n)
-        t = None
-        if self.barrier.time_varying and self.time is not None:
-            T = states.shape[-2]
-            steps = torch.arange(1, T + 1, dtype=states.dtype, device=states.device) * self.dt
-            t = self.time.to(states.dtype)[..., None, None] + steps  # (E, 1, T)
-        h = self.barrier(states, t)  # (E, K, T, J)
-        return (h.amin(-1).amin(-1) >= 0).to(h.dtype).mean(-1)
-
-    @property
-    def max_slack(self) -> torch.Tensor:
-        """``()`` largest slack of any solve in the step (the action filter's included)."""
-        s = self.slack.detach().amax() if self.slack.numel() else self.slack.new_zeros(())
-        if self.filter_slack is not None and self.filter_slack.numel():
-            s = torch.maximum(s, self.filter_slack.detach().amax())
-        return s
-
-    @property
-    def min_slack_violation(self) -> torch.Tensor:
-        """Alias of :attr:`max_slack` (the contract's name for logging)."""
-        return self.max_slack
 
 
 def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
@@ -162,90 +82,8 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     return F.linear(eps, L)
 
 
-def available_memory(device: torch.device | str = "cpu") -> int | None:
-    """Bytes available for new tensors on ``device``: ``MemAvailable`` of ``/proc/meminfo`` (else
-    ``os.sysconf`` free pages) for the CPU, free plus cached-unused memory for CUDA; ``None`` if unknown."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        return int(free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device))
-    if device.type != "cpu":
-        return None
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
 
-
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _positive_int(name: str, value) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name}: expected a positive int, got {value!r}")
-    return value
-
-
-def _choice(name: str, value, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ValueError(f"{name}: must be one of {set(choices)}, got {value!r}")
-    return value
-
-
-def _limits(u_min, u_max, m: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(m,)`` lower and upper limits (``-inf`` / ``inf`` where absent), validated."""
-    out = []
-    for name, value, fill in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
-        if value is None:
-            out.append(torch.full((m,), fill, dtype=dtype))
-            continue
-        try:
-            t = torch.as_tensor(value, dtype=dtype)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"{name}: expected {m} numbers (+-inf allowed), got {value!r}") from err
-        if t.dim() == 0:
-            t = t.expand(m)
-        if t.shape != (m,):
-            raise ValueError(f"{name}: expected shape ({m},) (one limit per control channel), got {tuple(t.shape)}")
-        if bool(torch.isnan(t).any()) or bool((t == -fill).any()):
-            raise ValueError(f"{name}: expected numbers or {fill} (no limit), got {t.tolist()}")
-        out.append(t.clone())
-    lo, hi = out
-    if bool((lo > hi).any()):
-        raise ValueError(f"u_min, u_max: expected u_min <= u_max per channel, got {lo.tolist()} and {hi.tolist()}")
-    return lo, hi
-
-
-def _disturbance_factor(value, m: int, dtype: torch.dtype) -> torch.Tensor | None:
-    """``(m, m)`` factor ``L`` of the disturbance ``w = L eps`` from ``(m,)`` standard deviations or ``(m, m)``."""
-    if value is None:
-        return None
-    try:
-        t = torch.as_tensor(value, dtype=dtype)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise ValueError(f"disturbance_sigma: expected ({m},) standard deviations or an ({m}, {m}) factor, got {value!r}") from err
-    if t.dim() == 0:
-        t = t.expand(m)
-    if t.shape == (m,):
-        if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
-            raise ValueError(f"disturbance_sigma: expected finite standard deviations >= 0, got {t.tolist()}")
-        return torch.diag(t)
-    if t.shape != (m, m):
-        raise ValueError(f"disturbance_sigma: expected shape ({m},) or ({m}, {m}), got {tuple(t.shape)}")
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError("disturbance_sigma: expected finite values, got NaN or inf")
-    return t.clone()
-
-
-class SamplingController(nn.Module):
+class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
     """Base class of :class:`MPPI`, :class:`ShieldedMPPI`, :class:`MPPICBF` and :class:`FilteredMPPI`
     (module docstring).
 
@@ -306,17 +144,11 @@ class SamplingController(nn.Module):
     """
 
     _default_collision_penalty: float = 1e4
-    _uses_cbf: bool = True
-    """The controller imposes the CBF condition (MPPI only penalises collisions)."""
     _reports: bool = True
     """The horizon step reports a status and slack per sample (MPPI solves nothing: zeros)."""
     _finite_perturbations: bool = False
     """The perturbations are finite by construction (MPPI: the noise scale times normal draws, clamped to
     the limits), so the update skips the pass that zeroes non-finite ones (a pass over ``(E, K, T, m)``)."""
-    _step_workspace: int = 32
-    """Temporaries of one horizon step alive at once, in units of a sample's per-step data
-    ``J (m + 1) + m^2 + n + m`` (:meth:`memory_estimate`; calibrated against the peaks that
-    ``scripts/bench_controllers.py`` measures)."""
     _OPTIONS = (
         "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form",
         "backend", "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty",
@@ -458,117 +290,11 @@ class SamplingController(nn.Module):
     def _options(cls) -> tuple[str, ...]:
         return cls._OPTIONS + getattr(cls, "_EXTRA_OPTIONS", ())
 
-    def memory_estimate(self, num_envs: int = 1, dtype: torch.dtype | None = None) -> int:
-        """Bytes one control step needs (without autograd): what the rollout keeps for the update law and
-        :attr:`last` (draws ``eps`` and perturbations ``(E, K, T, m)``, states ``(E, K, T+1, n)``, status and
-        slack ``(E, K, T, J)`` where solved) plus one horizon step's temporaries (``_step_workspace`` times a
-        sample's per-step data). With gradients (``alpha``, ``c`` learned) every step's temporaries are
-        kept for the backward pass: about ``T`` times the second part.
-
-        Args:
-            num_envs: ``E``.
-            dtype: default the module's.
-        """
-        E, K, T = num_envs, self.num_samples, self.horizon
-        n, m, J = self.state_dim, self.control_dim, self.num_constraints
-        size = (dtype or self.noise_sigma.dtype).itemsize
-        kept = E * K * (2 * T * m + (T + 1) * n) * size
-        if self._reports:
-            kept += E * K * T * (8 + J * size)
-        return kept + E * K * self._step_workspace * (J * (m + 1) + m * m + n + m) * size
-
-    def _check_memory(self, num_envs: int, device: torch.device, dtype: torch.dtype) -> None:
-        need, free = self.memory_estimate(num_envs, dtype), available_memory(device)
-        if free is not None and need > free:
-            gib = 2.0**30
-            raise ValueError(
-                f"num_samples, horizon: K={self.num_samples}, T={self.horizon} with E={num_envs} environment(s) "
-                f"(n={self.state_dim}, m={self.control_dim}, J={self.num_constraints}, {dtype}) need about "
-                f"{need / gib:.3g} GiB per control step, more than the {free / gib:.3g} GiB available on {device}; "
-                "reduce num_samples, horizon or num_envs"
-            )
-
-    @staticmethod
-    def _gain_param(name: str, value, dtype):
-        if isinstance(value, nn.Module):
-            return None, value
-        value = check_gain(name, value)
-        return nn.Parameter(torch.tensor(math.log(value), dtype=dtype)), None
-
-    def _check_relative_degree(self) -> None:
-        """Structural check (an error here; the rollout warns where only the states show it)."""
-        if not self._uses_cbf:
-            return
-        need = RELATIVE_DEGREE[self.condition]
-        got = getattr(self.dynamics, "position_relative_degree", None)
-        if got is None or not getattr(self.barrier, "position_only", False):
-            return
-        if need == 1 and got >= 2:
-            raise ValueError(
-                f"barrier: rows 0..{self.barrier.num_constraints - 1} have L_g h = 0 for {type(self.dynamics).__name__} "
-                f"(the control enters the position only through its derivatives: relative degree {got}); the "
-                f"condition {self.condition!r} would be void. Use condition='hocbf' (the higher-order CBF)."
-            )
-        if need == 2 and got == 1:
-            raise ValueError(
-                f"condition: 'hocbf' needs relative degree two, but {type(self.dynamics).__name__} has L_g h != 0 "
-                "for this barrier (relative degree one); use condition='continuous' or 'discrete'"
-            )
-
     # ----------------------------------------------------------------- parameters and derived tensors
-    @property
-    def alpha(self) -> torch.Tensor | None:
-        """``()`` class-K gain ``exp(log_alpha) > 0`` (``None`` for a learned gain); assign a float to set it."""
-        return None if self.log_alpha is None else self.log_alpha.exp()
-
-    @alpha.setter
-    def alpha(self, value: float) -> None:
-        value = check_gain("alpha", value)
-        if self.log_alpha is None:
-            raise ValueError("alpha: this controller's gain is a module (alpha_net); set its parameters instead")
-        with torch.no_grad():
-            self.log_alpha.fill_(math.log(value))
-
-    @property
-    def alpha2(self) -> torch.Tensor | None:
-        """``()`` second gain of ``condition="hocbf"`` (``None`` otherwise or when learned)."""
-        return None if self.log_alpha2 is None else self.log_alpha2.exp()
-
-    @alpha2.setter
-    def alpha2(self, value: float) -> None:
-        value = check_gain("alpha2", value)
-        if self.log_alpha2 is None:
-            raise ValueError("alpha2: only a scalar gain of condition='hocbf' can be set")
-        with torch.no_grad():
-            self.log_alpha2.fill_(math.log(value))
-
-    @property
-    def c(self) -> torch.Tensor:
-        """``()`` trust-region constant ``exp(log_c) > 0``; assign a float to set it."""
-        return self.log_c.exp()
-
-    @c.setter
-    def c(self, value: float) -> None:
-        value = check_gain("c", value)
-        with torch.no_grad():
-            self.log_c.fill_(math.log(value))
-
     @property
     def noise_scale(self) -> torch.Tensor:
         """``(m, m)`` lower Cholesky factor ``L`` of ``noise_sigma`` (recomputed on every read, never stale)."""
         return torch.linalg.cholesky(self.noise_sigma)
-
-    def class_k(self):
-        """The class-K terms ``(alpha, alpha2)`` as callables ``(h, x) -> (..., J)`` (gains read once)."""
-        return self._class_k(self.log_alpha, self.alpha_net), self._class_k(self.log_alpha2, self.alpha2_net)
-
-    @staticmethod
-    def _class_k(log_gain, net):
-        if net is not None:
-            return lambda h, x: net(h, x) * h
-        if log_gain is None:
-            return None
-        return LinearClassK(log_gain.exp())
 
     def extra_repr(self) -> str:
         return (
@@ -863,57 +589,3 @@ class SamplingController(nn.Module):
         steps = torch.arange(first, first + T, dtype=states.dtype, device=states.device) * self.dynamics.dt
         return t[:, None, None] + steps
 
-    def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None) -> Rows:
-        r"""Constraint rows ``A d >= b`` on a perturbation ``d`` of the control ``u`` (module docstring).
-
-        The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.conditions.cbf_rows`), then one row per
-        finite action limit (:func:`~torch_mppi_cbf.conditions.limit_rows`).
-
-        Args:
-            x: ``(..., n)`` states.
-            u: ``(..., m)`` controls around which the perturbation is taken (broadcastable to ``x``).
-            t: time of ``x`` (``None``, float, or tensor broadcastable to ``x.shape[:-1]``).
-            class_k: ``(alpha, alpha2)`` from :meth:`class_k` (callers in the horizon loop pass it once
-                computed); default computed here.
-
-        Returns:
-            :class:`~torch_mppi_cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
-            (``J = J_b`` barrier rows plus the limit rows).
-        """
-        alpha, alpha2 = self.class_k() if class_k is None else class_k
-        A, b, h = cbf_rows(self.condition, self.barrier, self.dynamics, x, u, t, alpha=alpha, alpha2=alpha2, gamma=self.gamma)
-        if self.has_limits:
-            shape = torch.broadcast_shapes(A.shape[:-2], u.shape[:-1])
-            Al, bl = limit_rows(u.expand(*shape, u.shape[-1]), self.u_min, self.u_max, self._lo_idx, self._hi_idx)
-            A = torch.cat((A.expand(*shape, *A.shape[-2:]), Al), -2)
-            b = torch.cat((b.expand(*shape, b.shape[-1]), bl), -1)
-        return Rows(A, b, h)
-
-    def disturbance_margin(self, A: torch.Tensor) -> torch.Tensor:
-        """``c ||L_w^T a_j||`` (or its square, ``form="paper"``) of the disturbance on the applied control,
-        ``(..., J)``: zero without ``disturbance_sigma``."""
-        if self.disturbance_scale is None:
-            return A.new_zeros(()).expand(A.shape[:-1])
-        return chance_margin(A, self.disturbance_scale, self.c, self.form)
-
-    def _warn_void_rows(self, states: torch.Tensor, t: torch.Tensor) -> None:
-        """Warn once if a barrier row is void (``L_g h = 0``) at every predicted state of a call while the
-        condition needs relative degree one (the structural case is an error at construction)."""
-        if not self._uses_cbf or RELATIVE_DEGREE[self.condition] != 1:
-            return
-        with torch.no_grad():
-            xs = states.detach()
-            u = self.nominal.reshape(-1, self.horizon, self.control_dim)
-            u = torch.cat((u, u[:, -1:]), 1).reshape(*xs.shape[:1], 1, self.horizon + 1, self.control_dim)
-            h, _, lgh = lie_derivatives(self.barrier, self.dynamics, xs, u, self._horizon_times(t, xs, 0))
-            void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1]).all(0)
-        if bool(void.any()):
-            self._void_checks = 0
-            rows = void.nonzero().flatten().tolist()
-            warnings.warn(
-                f"{type(self).__name__}: barrier row(s) {rows} have L_g h = 0 at every predicted state of this "
-                f"call: the {self.condition!r} CBF condition is void there (relative degree > 1). Use "
-                "condition='hocbf' (the higher-order CBF) for barriers of relative degree two.",
-                RuntimeWarning,
-                stacklevel=3,
-            )

@@ -1,0 +1,86 @@
+"""What a control step did: :class:`Diagnostics`, the record each controller keeps as ``ctrl.last``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..barriers import Barrier
+
+__all__ = ["Diagnostics"]
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnostics:
+    """What the last control step did. Holds references to tensors the step computed anyway; the
+    derived quantities (``ess``, ``safe_fraction``, ``max_slack``) are computed only when read.
+
+    Shapes are given for a batch of ``E`` environments; for a single state ``(n,)`` the leading ``E``
+    is dropped.
+
+    Attributes:
+        states: ``(E, K, T+1, n)`` sample trajectories including the start state.
+        perturbations: ``(E, K, T, m)`` sampled ``delta u`` (applied control = nominal + perturbation).
+        costs: ``(E, K)`` rollout costs ``S``.
+        weights: ``(E, K)`` normalised weights of eq. ``discrete_update_law``.
+        status: ``(E, K, T)`` int64 :class:`~torch_mppi_cbf.Status` of each safe-distribution solve
+            (zeros for controllers that solve none).
+        slack: ``(E, K, T, J)`` slack of each solve (zeros for controllers that solve none); ``J`` counts
+            the barrier rows and then the action-limit rows.
+        nominal: ``(E, T, m)`` the updated sequence before the shift; ``nominal[..., 0, :]`` is the
+            unfiltered action.
+        action: ``(E, m)`` the returned action.
+        fallback: ``(E,)`` bool, the update was non-finite and the previous nominal was used.
+        filter_slack: ``(E, J)`` violation of the action filter's constraints (``None`` without a filter).
+        filter_status: ``(E,)`` int64 status of the action filter (``None`` without a filter).
+        time: ``(E,)`` time of the call (horizon step ``k`` is at ``time + k dt``).
+        dt: the dynamics' time step.
+    """
+
+    states: torch.Tensor
+    perturbations: torch.Tensor
+    costs: torch.Tensor
+    weights: torch.Tensor
+    status: torch.Tensor
+    slack: torch.Tensor
+    nominal: torch.Tensor
+    action: torch.Tensor
+    fallback: torch.Tensor
+    filter_slack: torch.Tensor | None = None
+    filter_status: torch.Tensor | None = None
+    barrier: Barrier | None = field(default=None, repr=False)
+    time: torch.Tensor | None = None
+    dt: float = 0.0
+
+    @property
+    def ess(self) -> torch.Tensor:
+        """``(E,)`` effective sample size ``1 / sum_k w_k^2``."""
+        return 1.0 / (self.weights.detach() ** 2).sum(-1)
+
+    @property
+    def safe_fraction(self) -> torch.Tensor:
+        """``(E,)`` fraction of samples whose predicted states (steps ``1..T``) all have ``min_j h_j >= 0``
+        (each at its predicted time)."""
+        states = self.states[..., 1:, :].detach()  # (E, K, T, n)
+        t = None
+        if self.barrier.time_varying and self.time is not None:
+            T = states.shape[-2]
+            steps = torch.arange(1, T + 1, dtype=states.dtype, device=states.device) * self.dt
+            t = self.time.to(states.dtype)[..., None, None] + steps  # (E, 1, T)
+        h = self.barrier(states, t)  # (E, K, T, J)
+        return (h.amin(-1).amin(-1) >= 0).to(h.dtype).mean(-1)
+
+    @property
+    def max_slack(self) -> torch.Tensor:
+        """``()`` largest slack of any solve in the step (the action filter's included)."""
+        s = self.slack.detach().amax() if self.slack.numel() else self.slack.new_zeros(())
+        if self.filter_slack is not None and self.filter_slack.numel():
+            s = torch.maximum(s, self.filter_slack.detach().amax())
+        return s
+
+    @property
+    def min_slack_violation(self) -> torch.Tensor:
+        """Alias of :attr:`max_slack` (the contract's name for logging)."""
+        return self.max_slack
+

@@ -1,0 +1,162 @@
+r"""Class-K gains and constraint rows of the sampling controllers.
+
+:class:`ConstraintRows` is the part of :class:`~torch_mppi_cbf.controllers.base.SamplingController` that holds
+the class-K gains (``alpha``, ``alpha2``: learnable log-parametrised scalars or modules; the trust-region
+constant ``c``) and builds the rows (:meth:`ConstraintRows.rows`): the CBF condition
+(:mod:`torch_mppi_cbf.conditions`) of every barrier row, then one row per finite action limit, all as
+``A d >= b`` on the perturbation ``d`` of the applied control; the disturbance margin of those rows; and the
+checks for void barrier rows (relative degree above what the condition needs).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from torch import nn
+
+from ..conditions import RELATIVE_DEGREE, LinearClassK, Rows, cbf_rows, chance_margin, check_gain, lie_derivatives, limit_rows
+
+__all__ = ["VOID_ROW_TOL", "ConstraintRows"]
+
+VOID_ROW_TOL = 1e-9
+"""A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
+
+
+class ConstraintRows:
+    """Gains, constraint rows and void-row checks (a mixin of :class:`~torch_mppi_cbf.controllers.base.SamplingController`)."""
+
+    _uses_cbf: bool = True
+    """The controller imposes the CBF condition (MPPI only penalises collisions)."""
+
+    @staticmethod
+    def _gain_param(name: str, value, dtype):
+        if isinstance(value, nn.Module):
+            return None, value
+        value = check_gain(name, value)
+        return nn.Parameter(torch.tensor(math.log(value), dtype=dtype)), None
+
+    def _check_relative_degree(self) -> None:
+        """Structural check (an error here; the rollout warns where only the states show it)."""
+        if not self._uses_cbf:
+            return
+        need = RELATIVE_DEGREE[self.condition]
+        got = getattr(self.dynamics, "position_relative_degree", None)
+        if got is None or not getattr(self.barrier, "position_only", False):
+            return
+        if need == 1 and got >= 2:
+            raise ValueError(
+                f"barrier: rows 0..{self.barrier.num_constraints - 1} have L_g h = 0 for {type(self.dynamics).__name__} "
+                f"(the control enters the position only through its derivatives: relative degree {got}); the "
+                f"condition {self.condition!r} would be void. Use condition='hocbf' (the higher-order CBF)."
+            )
+        if need == 2 and got == 1:
+            raise ValueError(
+                f"condition: 'hocbf' needs relative degree two, but {type(self.dynamics).__name__} has L_g h != 0 "
+                "for this barrier (relative degree one); use condition='continuous' or 'discrete'"
+            )
+
+    @property
+    def alpha(self) -> torch.Tensor | None:
+        """``()`` class-K gain ``exp(log_alpha) > 0`` (``None`` for a learned gain); assign a float to set it."""
+        return None if self.log_alpha is None else self.log_alpha.exp()
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        value = check_gain("alpha", value)
+        if self.log_alpha is None:
+            raise ValueError("alpha: this controller's gain is a module (alpha_net); set its parameters instead")
+        with torch.no_grad():
+            self.log_alpha.fill_(math.log(value))
+
+    @property
+    def alpha2(self) -> torch.Tensor | None:
+        """``()`` second gain of ``condition="hocbf"`` (``None`` otherwise or when learned)."""
+        return None if self.log_alpha2 is None else self.log_alpha2.exp()
+
+    @alpha2.setter
+    def alpha2(self, value: float) -> None:
+        value = check_gain("alpha2", value)
+        if self.log_alpha2 is None:
+            raise ValueError("alpha2: only a scalar gain of condition='hocbf' can be set")
+        with torch.no_grad():
+            self.log_alpha2.fill_(math.log(value))
+
+    @property
+    def c(self) -> torch.Tensor:
+        """``()`` trust-region constant ``exp(log_c) > 0``; assign a float to set it."""
+        return self.log_c.exp()
+
+    @c.setter
+    def c(self, value: float) -> None:
+        value = check_gain("c", value)
+        with torch.no_grad():
+            self.log_c.fill_(math.log(value))
+
+    def class_k(self):
+        """The class-K terms ``(alpha, alpha2)`` as callables ``(h, x) -> (..., J)`` (gains read once)."""
+        return self._class_k(self.log_alpha, self.alpha_net), self._class_k(self.log_alpha2, self.alpha2_net)
+
+    @staticmethod
+    def _class_k(log_gain, net):
+        if net is not None:
+            return lambda h, x: net(h, x) * h
+        if log_gain is None:
+            return None
+        return LinearClassK(log_gain.exp())
+
+    def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None) -> Rows:
+        r"""Constraint rows ``A d >= b`` on a perturbation ``d`` of the control ``u`` (module docstring).
+
+        The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.conditions.cbf_rows`), then one row per
+        finite action limit (:func:`~torch_mppi_cbf.conditions.limit_rows`).
+
+        Args:
+            x: ``(..., n)`` states.
+            u: ``(..., m)`` controls around which the perturbation is taken (broadcastable to ``x``).
+            t: time of ``x`` (``None``, float, or tensor broadcastable to ``x.shape[:-1]``).
+            class_k: ``(alpha, alpha2)`` from :meth:`class_k` (callers in the horizon loop pass it once
+                computed); default computed here.
+
+        Returns:
+            :class:`~torch_mppi_cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
+            (``J = J_b`` barrier rows plus the limit rows).
+        """
+        alpha, alpha2 = self.class_k() if class_k is None else class_k
+        A, b, h = cbf_rows(self.condition, self.barrier, self.dynamics, x, u, t, alpha=alpha, alpha2=alpha2, gamma=self.gamma)
+        if self.has_limits:
+            shape = torch.broadcast_shapes(A.shape[:-2], u.shape[:-1])
+            Al, bl = limit_rows(u.expand(*shape, u.shape[-1]), self.u_min, self.u_max, self._lo_idx, self._hi_idx)
+            A = torch.cat((A.expand(*shape, *A.shape[-2:]), Al), -2)
+            b = torch.cat((b.expand(*shape, b.shape[-1]), bl), -1)
+        return Rows(A, b, h)
+
+    def disturbance_margin(self, A: torch.Tensor) -> torch.Tensor:
+        """``c ||L_w^T a_j||`` (or its square, ``form="paper"``) of the disturbance on the applied control,
+        ``(..., J)``: zero without ``disturbance_sigma``."""
+        if self.disturbance_scale is None:
+            return A.new_zeros(()).expand(A.shape[:-1])
+        return chance_margin(A, self.disturbance_scale, self.c, self.form)
+
+    def _warn_void_rows(self, states: torch.Tensor, t: torch.Tensor) -> None:
+        """Warn once if a barrier row is void (``L_g h = 0``) at every predicted state of a call while the
+        condition needs relative degree one (the structural case is an error at construction)."""
+        if not self._uses_cbf or RELATIVE_DEGREE[self.condition] != 1:
+            return
+        with torch.no_grad():
+            xs = states.detach()
+            u = self.nominal.reshape(-1, self.horizon, self.control_dim)
+            u = torch.cat((u, u[:, -1:]), 1).reshape(*xs.shape[:1], 1, self.horizon + 1, self.control_dim)
+            h, _, lgh = lie_derivatives(self.barrier, self.dynamics, xs, u, self._horizon_times(t, xs, 0))
+            void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1]).all(0)
+        if bool(void.any()):
+            self._void_checks = 0
+            rows = void.nonzero().flatten().tolist()
+            warnings.warn(
+                f"{type(self).__name__}: barrier row(s) {rows} have L_g h = 0 at every predicted state of this "
+                f"call: the {self.condition!r} CBF condition is void there (relative degree > 1). Use "
+                "condition='hocbf' (the higher-order CBF) for barriers of relative degree two.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
