@@ -18,7 +18,7 @@ MUT = [
     ("running cost at x_t", "torch_mppi_cbf/controllers/base.py", "nxt = states[:, :, 1:]", "nxt = states[:, :, :-1]"),
     ("no MPPI penalty", "torch_mppi_cbf/controllers/base.py", "_default_collision_penalty: float = 1e4", "_default_collision_penalty: float = 0.0"),
     ("scale.mT @ eps", "torch_mppi_cbf/controllers/mppi_cbf.py", "(scale @ eps[:, k])", "(scale.mT @ eps[:, k])"),
-    ("half default c", "torch_mppi_cbf/controllers/base.py", "math.log(c if c is not None else c_default)", "math.log(c if c is not None else c_default / 2)"),
+    ("half default c", "torch_mppi_cbf/controllers/base.py", "c if c is not None else c_default,", "c if c is not None else c_default / 2,"),
     ("shield L not L^T", "torch_mppi_cbf/controllers/shielded.py", "A[..., :Jb, :] @ scale, dim=-1", "A[..., :Jb, :] @ scale.mT, dim=-1"),
     ("shield paper unsquared", "torch_mppi_cbf/controllers/shielded.py", "(spread if ctrl.form == \"gaussian\" else spread**2)", "spread"),
     ("env 0 nominal", "torch_mppi_cbf/controllers/base.py", "U = self.nominal.reshape(E, T, m)", "U = self.nominal.reshape(E, T, m)[:1].expand(E, T, m)"),

@@ -35,27 +35,32 @@ constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..barriers import Barrier
-from ..conditions import CONDITIONS, check_gain
-from ..costs import CollisionPenalty, FunctionCost
+from ..conditions import CONDITIONS
+from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
-from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS, chance_constant
+from ..safe_distribution import DEFAULT_BACKEND, chance_constant
 from .diagnostics import Diagnostics
 from .options import (
     DEFAULT_ALPHA,
     DEFAULT_GAMMA,
     DEFAULT_LAMBDA,
     MemoryBudget,
-    _choice,
-    _disturbance_factor,
-    _is_real,
-    _limits,
-    _positive_int,
+    TensorLike,
+    action_limits,
+    check,
+    check_model,
+    disturbance_factor,
+    document_options,
+    initial_control,
+    noise_covariance,
+    reject_unknown,
 )
 from .rows import ConstraintRows
 
@@ -82,60 +87,14 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     return F.linear(eps, L)
 
 
-
+@document_options
 class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
     """Base class of :class:`MPPI`, :class:`ShieldedMPPI`, :class:`MPPICBF` and :class:`FilteredMPPI`
     (module docstring).
 
-    Args:
-        dynamics: the model, state ``(n,)``, control ``(m,)``: a :class:`~torch_mppi_cbf.dynamics.ControlAffineDynamics`
-            (the package's models, or :class:`~torch_mppi_cbf.dynamics.FunctionDynamics` around a plain
-            ``step(x, u)`` function).
-        cost: running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a
-            plain function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in
-            :class:`~torch_mppi_cbf.costs.FunctionCost`). Evaluated inside the horizon loop on chunks
-            of steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when compiled), so it must broadcast over
-            leading dimensions and treat each state independently.
-        barrier: the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.barriers.Barrier`, ``J`` rows).
-        num_samples: ``K``.
-        horizon: ``T``.
-        lambda_: temperature ``lambda > 0`` of eq. ``discrete_update_law``.
-        noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations, default identity (paper).
-        delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.
-        alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised,
-            :attr:`log_alpha`), or an ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per
-            row (``alpha(h) = k(h, x) h``, learnable with the module's parameters, :attr:`alpha_net`).
-            For ``condition="hocbf"`` the gain of ``psi_1 = dh/dt + L_f h + alpha h``.
-        alpha2: the second gain of ``condition="hocbf"`` (``L_f psi_1 + L_g psi_1 u >= -alpha2 psi_1``),
-            a float or a module like ``alpha``; default ``alpha``'s float value (or ``DEFAULT_ALPHA``).
-        c: trust-region constant (learnable, log-parametrised), default ``Phi^{-1}(1 - delta)``.
-        gamma: decay ``gamma in (0, 1]`` of ``condition="discrete"``.
-        form: ``"gaussian"`` or ``"paper"`` chance constraint (see :mod:`torch_mppi_cbf.safe_distribution`).
-        backend: ``"native"`` or ``"cvxpylayers"`` safe-distribution solver.
-        condition: ``"continuous"`` (the paper's ``dh/dt + L_f h + L_g h v >= -alpha h``), ``"discrete"``
-            (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next state) or ``"hocbf"``
-            (relative degree two, :func:`~torch_mppi_cbf.conditions.hocbf_rows`).
-        u_min, u_max: ``(m,)`` action limits (``-inf`` / ``inf`` allowed; default none). MPPI clamps the
-            sampled and returned controls; MPPI-CBF and the shield add them as rows of their program and
-            the returned action always respects them.
-        disturbance_sigma: ``(m,)`` standard deviations or an ``(m, m)`` factor ``L`` of a disturbance
-            ``w = L eps`` on the applied control (the executed plant's); used by the shield and MPPI-CBF
-            (see there). Default none.
-        collision_penalty: weight of the indicator ``1[min_j h_j(x) < 0]`` added to the running cost;
-            default per controller (``1e4`` for MPPI and the shield, ``0`` for MPPI-CBF).
-        slack_penalty: rho of the safe-distribution program.
-        u_init: ``(m,)`` value appended to the shifted nominal, default zeros.
-        detach_nominal: detach the nominal sequence between calls (default), so each call's graph
-            (action w.r.t. ``alpha``, ``c``) is independent of the previous ones. With False the graph
-            spans calls (backpropagation through the closed loop): backpropagate once over the window,
-            or call :meth:`detach_` after each backward.
-        seed: seed of the controller's own generator (reproducible runs).
-        generator: a ``torch.Generator`` to draw from instead (exclusive with ``seed``).
-        num_envs: fix the batch ``E``; by default it is taken from the first call after construction
-            or :meth:`reset` (``(n,)`` -> single, ``(E, n)`` -> ``E``).
-        compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the
-            first call per shape, dtype and device, then cached; see ``docs/controllers.md`` for the
-            compile time and when it pays). Default False (eager).
+    ``Args`` (what ``help()`` shows) is written from the declarations of
+    :data:`~torch_mppi_cbf.controllers.options.OPTIONS` by
+    :func:`~torch_mppi_cbf.controllers.options.document_options`; the signature lists the same options and defaults.
 
     Raises:
         ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
@@ -149,36 +108,31 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
     _finite_perturbations: bool = False
     """The perturbations are finite by construction (MPPI: the noise scale times normal draws, clamped to
     the limits), so the update skips the pass that zeroes non-finite ones (a pass over ``(E, K, T, m)``)."""
-    _OPTIONS = (
-        "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form",
-        "backend", "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty",
-        "u_init", "detach_nominal", "seed", "generator", "num_envs", "compile",
-    )  # fmt: skip
 
     def __init__(
         self,
         dynamics: ControlAffineDynamics,
-        cost: nn.Module,
+        cost: nn.Module | Callable,
         barrier: Barrier,
         *,
         num_samples: int = 100,
         horizon: int = 20,
         lambda_: float = DEFAULT_LAMBDA,
-        noise_sigma=None,
+        noise_sigma: TensorLike | None = None,
         delta: float = 0.002,
-        alpha=DEFAULT_ALPHA,
-        alpha2=None,
+        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha2: float | nn.Module | None = None,
         c: float | None = None,
         gamma: float = DEFAULT_GAMMA,
         form: str = "gaussian",
         backend: str = DEFAULT_BACKEND,
         condition: str = "continuous",
-        u_min=None,
-        u_max=None,
-        disturbance_sigma=None,
+        u_min: TensorLike | None = None,
+        u_max: TensorLike | None = None,
+        disturbance_sigma: TensorLike | None = None,
         collision_penalty: float | None = None,
         slack_penalty: float = 1e4,
-        u_init=None,
+        u_init: TensorLike | None = None,
         detach_nominal: bool = True,
         seed: int | None = None,
         generator: torch.Generator | None = None,
@@ -187,87 +141,39 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         **unknown,
     ) -> None:
         super().__init__()
-        if unknown:
-            raise ValueError(
-                f"{type(self).__name__}: unknown option(s) {sorted(unknown)}; valid options are "
-                + ", ".join(self._options())
-            )
-        if not isinstance(dynamics, ControlAffineDynamics):
-            raise ValueError(f"dynamics: expected a ControlAffineDynamics, got {type(dynamics).__name__}")
-        if not isinstance(cost, nn.Module):
-            if not callable(cost):
-                raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics) or a callable fn(x, u), got {type(cost).__name__}")
-            cost = FunctionCost(cost)
-        if not isinstance(barrier, Barrier):
-            raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
-        self.dynamics, self.cost, self.barrier = dynamics, cost, barrier
+        reject_unknown(type(self), unknown)
+        self.dynamics, self.cost, self.barrier = check_model(dynamics, cost, barrier)
         n, m = dynamics.state_dim, dynamics.control_dim
         self.state_dim, self.control_dim = n, m
-        self.num_samples = _positive_int("num_samples", num_samples)
-        self.horizon = _positive_int("horizon", horizon)
-        if not (_is_real(lambda_) and lambda_ > 0):
-            raise ValueError(f"lambda_: expected a finite float > 0, got {lambda_!r}")
-        self.lambda_ = float(lambda_)
-        c_default = chance_constant(delta)  # validates delta
+        self.num_samples = check("num_samples", num_samples)
+        self.horizon = check("horizon", horizon)
+        self.lambda_ = float(check("lambda_", lambda_))
+        c_default = chance_constant(check("delta", delta))
         self.delta = float(delta)
-        if c is not None:
-            check_gain("c", c)
-        if not (_is_real(gamma) and 0 < gamma <= 1):
-            raise ValueError(f"gamma: expected a float in (0, 1], got {gamma!r}")
-        self.gamma = float(gamma)
-        self.form = _choice("form", form, FORMS)
-        self.backend = _choice("backend", backend, BACKENDS)
-        self.condition = _choice("condition", condition, CONDITIONS)
+        check("c", c)
+        self.gamma = float(check("gamma", gamma))
+        self.form = check("form", form)
+        self.backend = check("backend", backend)
+        self.condition = check("condition", condition)
         if collision_penalty is None:
             collision_penalty = self._default_collision_penalty
-        if not (_is_real(collision_penalty) and collision_penalty >= 0):
-            raise ValueError(f"collision_penalty: expected a finite float >= 0, got {collision_penalty!r}")
+        check("collision_penalty", collision_penalty)
         self.penalty = CollisionPenalty(barrier, collision_penalty) if collision_penalty > 0 else None
-        if not (_is_real(slack_penalty) and slack_penalty > 0):
-            raise ValueError(f"slack_penalty: expected a finite float > 0, got {slack_penalty!r}")
-        self.slack_penalty = float(slack_penalty)
-        if not isinstance(detach_nominal, bool):
-            raise ValueError(f"detach_nominal: expected a bool, got {detach_nominal!r}")
-        self.detach_nominal = detach_nominal
+        self.slack_penalty = float(check("slack_penalty", slack_penalty))
+        self.detach_nominal = check("detach_nominal", detach_nominal)
         if seed is not None and generator is not None:
             raise ValueError("seed, generator: give at most one of them")
-        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
-            raise ValueError(f"seed: expected an int or None, got {seed!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise ValueError(f"generator: expected a torch.Generator or None, got {type(generator).__name__}")
-        self._seed, self._generator = seed, generator
-        if num_envs is not None:
-            _positive_int("num_envs", num_envs)
-        self.num_envs = num_envs
-        if not isinstance(compile, bool):
-            raise ValueError(f"compile: expected a bool, got {compile!r}")
-        self.compile_rollout = compile
+        self._seed, self._generator = check("seed", seed), check("generator", generator)
+        self.num_envs = check("num_envs", num_envs)
+        self.compile_rollout = check("compile", compile)
 
         dtype = torch.get_default_dtype()
-        # Class-K gains: a learnable log-parametrised scalar, or a module k(h, x) > 0 per row.
-        self.log_alpha, self.alpha_net = self._gain_param("alpha", alpha, dtype)
-        self.log_alpha2, self.alpha2_net = None, None
-        if self.condition == "hocbf":
-            if alpha2 is None:
-                alpha2 = alpha if not isinstance(alpha, nn.Module) else DEFAULT_ALPHA
-            self.log_alpha2, self.alpha2_net = self._gain_param("alpha2", alpha2, dtype)
-        elif alpha2 is not None:
-            raise ValueError(f"alpha2: only used with condition='hocbf', got condition={self.condition!r}")
+        self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
         self._check_relative_degree()
 
-        sigma = torch.eye(m, dtype=dtype) if noise_sigma is None else torch.as_tensor(noise_sigma, dtype=dtype)
-        if sigma.shape != (m, m):
-            raise ValueError(f"noise_sigma: expected an ({m}, {m}) covariance, got shape {tuple(sigma.shape)}")
-        if not (bool(torch.isfinite(sigma).all()) and torch.allclose(sigma, sigma.mT)):
-            raise ValueError("noise_sigma: expected a finite symmetric matrix")
-        if torch.linalg.cholesky_ex(sigma).info.item() != 0:
-            raise ValueError("noise_sigma: expected a positive definite matrix")
-        u0 = torch.zeros(m, dtype=dtype) if u_init is None else torch.as_tensor(u_init, dtype=dtype)
-        if u0.shape != (m,) or not bool(torch.isfinite(u0).all()):
-            raise ValueError(f"u_init: expected a finite tensor of shape ({m},), got shape {tuple(u0.shape)}")
-        lo, hi = _limits(u_min, u_max, m, dtype)
-        if bool(((u0 < lo) | (u0 > hi)).any()):
-            raise ValueError(f"u_init: expected within [u_min, u_max] = [{lo.tolist()}, {hi.tolist()}], got {u0.tolist()}")
+        sigma = noise_covariance(noise_sigma, m, dtype)
+        u0 = initial_control(u_init, m, dtype)
+        lo, hi = action_limits(u_min, u_max, m, dtype, u0)
         self.has_limits = bool(torch.isfinite(lo).any() or torch.isfinite(hi).any())
         self.register_buffer("u_min", lo)
         self.register_buffer("u_max", hi)
@@ -275,20 +181,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.register_buffer("_hi_idx", torch.isfinite(hi).nonzero().flatten(), persistent=False)
         self.num_barrier_rows = barrier.num_constraints
         self.num_constraints = barrier.num_constraints + int(self._lo_idx.numel() + self._hi_idx.numel())
-        self.register_buffer("disturbance_scale", _disturbance_factor(disturbance_sigma, m, dtype))
+        self.register_buffer("disturbance_scale", disturbance_factor(disturbance_sigma, m, dtype))
         self.register_buffer("noise_sigma", sigma)
         self.register_buffer("u_init", u0)
         self._batch: tuple[int, ...] | None = (num_envs,) if num_envs is not None else None
         self.register_buffer("nominal", u0.expand(*(self._batch or ()), self.horizon, m).clone())
         self.register_buffer("clock", torch.zeros(self._batch or (), dtype=dtype), persistent=False)
-        self.log_c = nn.Parameter(torch.tensor(math.log(c if c is not None else c_default), dtype=dtype))
         self._void_checks = 3  # calls left on which void barrier rows are looked for (then never: no sync)
         self.last: Diagnostics | None = None
         self._check_memory(num_envs or 1, torch.device("cpu"), dtype)
-
-    @classmethod
-    def _options(cls) -> tuple[str, ...]:
-        return cls._OPTIONS + getattr(cls, "_EXTRA_OPTIONS", ())
 
     # ----------------------------------------------------------------- parameters and derived tensors
     @property

@@ -8,12 +8,18 @@ and control dimension ``m``, batched and free of host synchronisation (no data-d
 
 from __future__ import annotations
 
-import torch
+from collections.abc import Callable
 
+import torch
+from torch import nn
+
+from ..barriers import Barrier
 from ..conditions import chance_margin
+from ..dynamics import ControlAffineDynamics
 from ..projection import min_norm_correction
-from ..safe_distribution import Status, feasibility_tolerance
+from ..safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .base import SamplingController, perturb
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 
 __all__ = ["FilteredMPPI"]
 
@@ -25,6 +31,7 @@ AUTO_SCREEN_ENTRIES = 2**16
 (``E K J^2``); otherwise the full solve costs fewer ops (measured with ``scripts/compare_filtered.py --timing``)."""
 
 
+@document_options
 class FilteredMPPI(SamplingController):
     r"""MPPI whose every sampled control is filtered by the CBF condition inside the rollout.
 
@@ -87,15 +94,6 @@ class FilteredMPPI(SamplingController):
     (where a row is active) through the filter. Related: MPPI-DBaS (arXiv 2502.14387) embeds the barrier in
     the sampled dynamics as a barrier state instead of projecting the controls.
 
-    Args:
-        *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
-        chance_margin: tighten the barrier rows by the chance margin (above); default False.
-        screen: rows screened per sample (:func:`~torch_mppi_cbf.projection.min_norm_correction`): a positive int, ``None`` (all rows,
-            ``O(J^2)``) or ``"auto"`` (default): ``AUTO_SCREEN = 2`` rows where ``J >= 8`` and
-            ``E K J^2 >= 2^16`` (many samples among many obstacles), else all rows. Screening pays only for
-            large batches: for small ones its extra ops (the certificate, the fixed-size re-solve) cost more
-            than the ``J^2`` work they save.
-
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
         >>> ctrl = FilteredMPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),
@@ -106,16 +104,49 @@ class FilteredMPPI(SamplingController):
         True
     """
 
-    _EXTRA_OPTIONS = ("chance_margin", "screen")
-
-    def __init__(self, *args, chance_margin: bool = False, screen: int | str | None = "auto", **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        if not isinstance(chance_margin, bool):
-            raise ValueError(f"chance_margin: expected a bool, got {chance_margin!r}")
-        if screen not in (None, "auto") and (not isinstance(screen, int) or isinstance(screen, bool) or screen < 1):
-            raise ValueError(f"screen: expected a positive int, None or 'auto', got {screen!r}")
-        self.chance_margin = chance_margin
-        self.screen = screen
+    def __init__(
+        self,
+        dynamics: ControlAffineDynamics,
+        cost: nn.Module | Callable,
+        barrier: Barrier,
+        *,
+        num_samples: int = 100,
+        horizon: int = 20,
+        lambda_: float = DEFAULT_LAMBDA,
+        noise_sigma: TensorLike | None = None,
+        delta: float = 0.002,
+        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha2: float | nn.Module | None = None,
+        c: float | None = None,
+        gamma: float = DEFAULT_GAMMA,
+        form: str = "gaussian",
+        backend: str = DEFAULT_BACKEND,
+        condition: str = "continuous",
+        u_min: TensorLike | None = None,
+        u_max: TensorLike | None = None,
+        disturbance_sigma: TensorLike | None = None,
+        collision_penalty: float | None = None,
+        slack_penalty: float = 1e4,
+        u_init: TensorLike | None = None,
+        detach_nominal: bool = True,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        num_envs: int | None = None,
+        compile: bool = False,  # noqa: A002 (the option's name)
+        chance_margin: bool = False,
+        screen: int | str | None = "auto",
+        **unknown,
+    ) -> None:
+        super().__init__(
+            dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_,
+            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
+            collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
+            detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            **unknown,
+        )  # fmt: skip
+        self.chance_margin = check("chance_margin", chance_margin)
+        self.screen = check("screen", screen)
 
     def screen_rows(self, batch: int) -> int | None:
         """The ``screen`` of :func:`~torch_mppi_cbf.projection.min_norm_correction` for ``batch = E K`` problems per horizon step."""

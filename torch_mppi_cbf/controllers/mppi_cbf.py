@@ -2,16 +2,23 @@ r"""MPPI-CBF, paper Sec. IV-C and Algorithm 1: every sample is drawn from a safe
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+from torch import nn
 
 from ..backends.native import NativeSafeDistribution
-from ..safe_distribution import SafeDistributionLayer
+from ..barriers import Barrier
+from ..dynamics import ControlAffineDynamics
+from ..safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
 from .base import SamplingController
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 from .shielded import chance_rows, filter_action
 
 __all__ = ["MPPICBF"]
 
 
+@document_options
 class MPPICBF(SamplingController):
     r"""MPPI sampling from CBF-constrained Gaussians (paper Sec. IV-C, Algorithm 1).
 
@@ -72,13 +79,6 @@ class MPPICBF(SamplingController):
     which is what makes the compile affordable on a CPU (the interior point's fixed iteration budget is
     most of the graph).
 
-    Args:
-        *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.base.SamplingController`.
-        filter_penalty: rho of the softened action QP (with ``disturbance_sigma``), default ``1e6``.
-        compile_capacity: with ``compile=True``, the instances per horizon step the interior point takes
-            (default 0: closed forms only, see above; a capacity > 0 puts the interior point's fixed
-            iteration budget in the graph, whose compile did not finish in 30 minutes on a 2-core CPU).
-
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
         >>> ctrl = MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),
@@ -88,17 +88,50 @@ class MPPICBF(SamplingController):
     """
 
     _default_collision_penalty = 0.0
-    _EXTRA_OPTIONS = ("filter_penalty", "compile_capacity")
 
-    def __init__(self, *args, filter_penalty: float = 1e6, compile_capacity: int = 0, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        if not isinstance(compile_capacity, int) or isinstance(compile_capacity, bool) or compile_capacity < 0:
-            raise ValueError(f"compile_capacity: expected an int >= 0, got {compile_capacity!r}")
-        self.compile_capacity = compile_capacity
-        if not (isinstance(filter_penalty, (int, float)) and not isinstance(filter_penalty, bool)
-                and 0 < filter_penalty < float("inf")):
-            raise ValueError(f"filter_penalty: expected a finite float > 0, got {filter_penalty!r}")
-        self.filter_penalty = float(filter_penalty)
+    def __init__(
+        self,
+        dynamics: ControlAffineDynamics,
+        cost: nn.Module | Callable,
+        barrier: Barrier,
+        *,
+        num_samples: int = 100,
+        horizon: int = 20,
+        lambda_: float = DEFAULT_LAMBDA,
+        noise_sigma: TensorLike | None = None,
+        delta: float = 0.002,
+        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha2: float | nn.Module | None = None,
+        c: float | None = None,
+        gamma: float = DEFAULT_GAMMA,
+        form: str = "gaussian",
+        backend: str = DEFAULT_BACKEND,
+        condition: str = "continuous",
+        u_min: TensorLike | None = None,
+        u_max: TensorLike | None = None,
+        disturbance_sigma: TensorLike | None = None,
+        collision_penalty: float | None = None,
+        slack_penalty: float = 1e4,
+        u_init: TensorLike | None = None,
+        detach_nominal: bool = True,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        num_envs: int | None = None,
+        compile: bool = False,  # noqa: A002 (the option's name)
+        filter_penalty: float = 1e6,
+        compile_capacity: int = 0,
+        **unknown,
+    ) -> None:
+        super().__init__(
+            dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_,
+            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
+            collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
+            detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            **unknown,
+        )  # fmt: skip
+        self.compile_capacity = check("compile_capacity", compile_capacity)
+        self.filter_penalty = float(check("filter_penalty", filter_penalty))
         if self.compile_rollout and self.backend != "native":
             raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
         self.layer = SafeDistributionLayer(

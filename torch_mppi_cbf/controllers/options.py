@@ -1,4 +1,22 @@
-"""The controllers' options: defaults, validators, the action limits and the disturbance factor, the memory budget.
+r"""The controllers' options, declared once (:data:`OPTIONS`), their validation and docs; the memory budget.
+
+Each :class:`Option` records an option's name, default, accepted types and values (choices, bounds), a
+description, and the controller classes that accept and use it. Derived from the table:
+
+* the ``__init__`` signatures of the controllers list the options :func:`options_for` gives their class,
+  with the same defaults (written out in source, so ``help()``, ``inspect.signature`` and an IDE show them;
+  a test holds each signature to the table);
+* :func:`check` validates a value against its declaration, with a ``ValueError`` naming the option;
+* :func:`reject_unknown` refuses a keyword the table does not give the class, listing the valid ones;
+* :func:`document_options` writes the ``Args`` section of a controller's docstring.
+
+The table carries what a JSON Schema of the options needs: the types (:data:`TYPES`), default, choices,
+bounds (``gt``, ``ge``, ``lt``, ``le``), whether ``None`` is accepted, and the description. The
+tensor-valued options (``noise_sigma``, ``u_min``, ``u_max``, ``u_init``, ``disturbance_sigma``) are converted
+where the control dimension ``m`` is known (:func:`noise_covariance`, :func:`initial_control`,
+:func:`action_limits`, :func:`disturbance_factor`); relations between options (``seed`` or ``generator``,
+``alpha2`` only with ``condition="hocbf"``, ``u_init`` within the limits, ``compile`` needs the native
+backend) are checked by the constructors.
 
 :class:`MemoryBudget` is the part of :class:`~torch_mppi_cbf.controllers.base.SamplingController` that sizes a
 control step (:meth:`MemoryBudget.memory_estimate`) against the memory the device has (:func:`available_memory`)
@@ -9,15 +27,400 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import textwrap
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Union
 
 import torch
+from torch import nn
 
-__all__ = ["DEFAULT_ALPHA", "DEFAULT_GAMMA", "DEFAULT_LAMBDA", "MemoryBudget", "available_memory"]
+from ..barriers import Barrier
+from ..conditions import CONDITIONS, GAIN_MAX
+from ..costs import FunctionCost
+from ..dynamics import ControlAffineDynamics
+from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS
+
+__all__ = [
+    "ARGUMENTS",
+    "DEFAULT_ALPHA",
+    "DEFAULT_GAMMA",
+    "DEFAULT_LAMBDA",
+    "OPTIONS",
+    "TYPES",
+    "MemoryBudget",
+    "Option",
+    "available_memory",
+    "check",
+    "document_options",
+    "options_for",
+    "reject_unknown",
+]
 
 # Chosen by measurement with scripts/tune_alpha.py (table in the project report / BENCHMARKS.md).
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
+
+TensorLike = Union[torch.Tensor, float, Sequence[float], Sequence[Sequence[float]]]
+"""A tensor option's value: a tensor, or numbers (nested lists) that ``torch.as_tensor`` takes."""
+
+TYPES = MappingProxyType({
+    "int": "an int (not a bool)",
+    "float": "a finite real number (an int or a float, not a bool)",
+    "bool": "True or False",
+    "str": "one of the option's choices",
+    "vector": "(m,) numbers, one per control channel (a list or a tensor)",
+    "matrix": "an (m, m) matrix (nested lists or a tensor)",
+    "module": "a torch.nn.Module",
+    "generator": "a torch.Generator",
+})  # fmt: skip
+"""The kinds of value an option accepts (:attr:`Option.types`)."""
+
+_PHRASES = {"bool": "a bool", "vector": "(m,) numbers", "matrix": "an (m, m) matrix", "module": "an nn.Module",
+            "generator": "a torch.Generator"}  # fmt: skip
+ALL = ("SamplingController",)
+"""Accepted or used by every controller (the base class and its subclasses)."""
+CBF = ("ShieldedMPPI", "MPPICBF", "FilteredMPPI")
+"""The controllers that impose the CBF condition (MPPI only penalises collisions)."""
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _alternatives(parts: list[str]) -> str:
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
+
+
+@dataclass(frozen=True)
+class Option:
+    """One controller option.
+
+    Attributes:
+        name: the keyword.
+        default: the value the signatures give it (``None``: the meaning ``doc`` states).
+        types: the kinds of value accepted, keys of :data:`TYPES`.
+        doc: what it does (one paragraph, without the default: the docs add it).
+        choices: the valid strings (with ``"str"`` in ``types``).
+        gt, ge, lt, le: bounds of an ``"int"`` or ``"float"`` value (``>``, ``>=``, ``<``, ``<=``).
+        nullable: ``None`` is accepted.
+        classes: names of the controller classes that accept it (with their subclasses).
+        used_by: names of the classes whose behaviour it changes (with their subclasses); the others accept
+            it so that every controller is built from the same options.
+        expected: the error message's description of a valid value, where it is not :attr:`expects`.
+    """
+
+    name: str
+    default: Any
+    types: tuple[str, ...]
+    doc: str
+    choices: tuple[str, ...] = ()
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    nullable: bool = False
+    classes: tuple[str, ...] = ALL
+    used_by: tuple[str, ...] = ALL
+    expected: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.types or set(self.types) - set(TYPES):
+            raise ValueError(f"types: expected kinds from {sorted(TYPES)}, got {self.types!r}")
+        if ("str" in self.types) != bool(self.choices):
+            raise ValueError(f"choices: expected choices exactly for a 'str' option, got {self.choices!r}")
+        if self.default is None and not self.nullable:
+            raise ValueError(f"default: {self.name!r} has the default None but does not accept None")
+
+    @property
+    def expects(self) -> str:
+        """A valid value in words: ``"a positive int or None"``, ``"a float in (0, 1]"``, ``"'gaussian' or 'paper'"``."""
+        parts = []
+        for kind in self.types:
+            if kind == "int":
+                low = self.ge if self.ge is not None else None if self.gt is None else self.gt + 1
+                parts.append("an int" if low is None else "a positive int" if low == 1 else f"an int >= {low:g}")
+            elif kind == "float":
+                parts.append(self._float_phrase())
+            elif kind != "str":
+                parts.append(_PHRASES[kind])
+        if self.nullable:
+            parts.append("None")
+        parts += [repr(c) for c in self.choices]
+        return _alternatives(parts)
+
+    def _float_phrase(self) -> str:
+        low = (">", self.gt) if self.gt is not None else (">=", self.ge) if self.ge is not None else None
+        high = ("<", self.lt) if self.lt is not None else ("<=", self.le) if self.le is not None else None
+        if low and high:
+            return f"a float in {'(' if low[0] == '>' else '['}{low[1]:g}, {high[1]:g}{')' if high[0] == '<' else ']'}"
+        bound = low or high
+        return "a finite float" if bound is None else f"a finite float {bound[0]} {bound[1]:g}"
+
+    def _in_range(self, value) -> bool:
+        return ((self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
+                and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le))  # fmt: skip
+
+    def check(self, value):
+        """``value``, unchanged, if the declaration accepts it; else a ``ValueError`` naming the option.
+
+        For the options whose values are Python scalars, strings, modules or generators; the tensor
+        options (``"vector"``, ``"matrix"``) are converted by :func:`noise_covariance`, :func:`initial_control`,
+        :func:`action_limits` and :func:`disturbance_factor`, which know ``m``.
+        """
+        if {"vector", "matrix"} & set(self.types):
+            raise TypeError(f"{self.name}: a tensor option, converted by its own function")
+        kinds = self.types
+        if (
+            (value is None and self.nullable)
+            or ("module" in kinds and isinstance(value, nn.Module))
+            or ("generator" in kinds and isinstance(value, torch.Generator))
+            or ("bool" in kinds and isinstance(value, bool))
+            or ("int" in kinds and isinstance(value, int) and not isinstance(value, bool) and self._in_range(value))
+            or ("float" in kinds and _is_real(value) and self._in_range(value))
+            or ("str" in kinds and isinstance(value, str) and value in self.choices)
+        ):
+            return value
+        if kinds == ("str",):
+            raise ValueError(f"{self.name}: must be one of {set(self.choices)}, got {value!r}")
+        got = type(value).__name__ if set(kinds) <= {"module", "generator"} else repr(value)
+        raise ValueError(f"{self.name}: expected {self.expected or self.expects}, got {got}")
+
+    def accepted_by(self, cls: type) -> bool:
+        """``cls`` (a controller class) takes this option."""
+        return any(k.__name__ in self.classes for k in cls.__mro__)
+
+    def used_by_class(self, cls: type) -> bool:
+        """``cls`` (a controller class) uses this option (the others accept and ignore it)."""
+        return any(k.__name__ in self.used_by for k in cls.__mro__)
+
+
+_GAIN = f"a finite float > 0 and < {GAIN_MAX:g}"
+
+_DECLARED = (
+    Option("num_samples", 100, ("int",), "``K``, the sampled control sequences per environment and call.", ge=1),
+    Option("horizon", 20, ("int",), "``T``, the horizon steps of every sample.", ge=1),
+    Option("lambda_", DEFAULT_LAMBDA, ("float",), "temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``.",
+           gt=0),
+    Option("noise_sigma", None, ("matrix",), "``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive "
+           "definite); ``None``: the identity (paper).", nullable=True),
+    Option("delta", 0.002, ("float",), "violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.", gt=0, lt=0.5,
+           used_by=CBF),
+    Option("alpha", DEFAULT_ALPHA, ("float", "module"), "class-K gain, ``alpha(h) = alpha h``: a float (learnable, "
+           "log-parametrised, :attr:`log_alpha`), or an ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per "
+           "row (``alpha(h) = k(h, x) h``, learnable with the module's parameters, :attr:`alpha_net`). For "
+           "``condition=\"hocbf\"`` the gain of ``psi_1 = dh/dt + L_f h + alpha h``.", gt=0, lt=GAIN_MAX, used_by=CBF,
+           expected=_GAIN),
+    Option("alpha2", None, ("float", "module"), "the second gain of ``condition=\"hocbf\"`` (``L_f psi_1 + L_g psi_1 u >= "
+           "-alpha2 psi_1``), a float or a module like ``alpha``; ``None``: ``alpha``'s float value (``DEFAULT_ALPHA`` "
+           "for a module ``alpha``). Only with ``condition=\"hocbf\"``.", gt=0, lt=GAIN_MAX, nullable=True, used_by=CBF,
+           expected=_GAIN),
+    Option("c", None, ("float",), "trust-region constant (learnable, log-parametrised, :attr:`log_c`); ``None``: "
+           "``Phi^{-1}(1 - delta)``.", gt=0, lt=GAIN_MAX, nullable=True, used_by=CBF, expected=_GAIN),
+    Option("gamma", DEFAULT_GAMMA, ("float",), "decay ``gamma in (0, 1]`` of ``condition=\"discrete\"``.", gt=0, le=1,
+           used_by=CBF),
+    Option("form", "gaussian", ("str",), "the chance constraint, ``c ||P^T a||`` (``\"gaussian\"``) or ``c ||P^T a||^2`` "
+           "(``\"paper\"``), see :mod:`torch_mppi_cbf.safe_distribution`.", choices=FORMS, used_by=CBF),
+    Option("backend", DEFAULT_BACKEND, ("str",), "the safe-distribution solver: ``\"native\"`` (batched torch) or "
+           "``\"cvxpylayers\"`` (SCS).", choices=BACKENDS, used_by=("MPPICBF",)),
+    Option("condition", "continuous", ("str",), "the CBF condition: ``\"continuous\"`` (the paper's ``dh/dt + L_f h + L_g h "
+           "v >= -alpha h``), ``\"discrete\"`` (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next "
+           "state) or ``\"hocbf\"`` (relative degree two, :func:`~torch_mppi_cbf.conditions.hocbf_rows`).",
+           choices=CONDITIONS, used_by=CBF),
+    Option("u_min", None, ("vector",), "``(m,)`` lower action limits (a number: every channel; ``-inf``: none on a "
+           "channel); ``None``: no limits. MPPI clamps the sampled and returned controls; MPPI-CBF and the shield add "
+           "the limits as rows of their program and the returned action always respects them.", nullable=True),
+    Option("u_max", None, ("vector",), "``(m,)`` upper action limits (a number: every channel; ``inf``: none on a "
+           "channel); ``None``: no limits. Used as ``u_min``.", nullable=True),
+    Option("disturbance_sigma", None, ("vector", "matrix"), "``(m,)`` standard deviations (``>= 0``) or an ``(m, m)`` "
+           "factor ``L`` of a disturbance ``w = L eps`` on the applied control (the executed plant's): the shield's QP, "
+           "MPPI-CBF's program and action filter and FilteredMPPI's rows carry its chance margin; ``None``: none.",
+           nullable=True, used_by=CBF),
+    Option("collision_penalty", None, ("float",), "weight of the indicator ``1[min_j h_j(x) < 0]`` added to the running "
+           "cost; ``None``: the controller's default (``1e4`` for MPPI, the shield and FilteredMPPI, ``0`` for MPPI-CBF).",
+           ge=0, nullable=True, expected="a finite float >= 0"),
+    Option("slack_penalty", 1e4, ("float",), "rho, the weight of the slack in the safe-distribution program.", gt=0,
+           used_by=("MPPICBF",)),
+    Option("u_init", None, ("vector",), "``(m,)`` control appended to the shifted nominal sequence, within the action "
+           "limits; ``None``: zeros.", nullable=True),
+    Option("detach_nominal", True, ("bool",), "detach the nominal sequence between calls, so each call's graph (action "
+           "w.r.t. ``alpha``, ``c``) is independent of the previous ones. With False the graph spans calls "
+           "(backpropagation through the closed loop): backpropagate once over the window, or call :meth:`detach_` "
+           "after each backward."),
+    Option("seed", None, ("int",), "seed of the controller's own generator (reproducible runs); ``None``: a random one.",
+           nullable=True),
+    Option("generator", None, ("generator",), "a ``torch.Generator`` to draw from instead of a seeded one (exclusive with "
+           "``seed``).", nullable=True),
+    Option("num_envs", None, ("int",), "fix the batch ``E``; ``None``: taken from the first call after construction or "
+           ":meth:`reset` (``(n,)`` -> single, ``(E, n)`` -> ``E``).", ge=1, nullable=True, expected="a positive int"),
+    Option("compile", False, ("bool",), "run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled "
+           "on the first call per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile "
+           "costs and when it pays); False: eager."),
+    Option("filter_penalty", 1e6, ("float",), "rho of the softened action QP (the shield's; MPPI-CBF's with "
+           "``disturbance_sigma``), used where its halfspaces do not intersect.", gt=0,
+           classes=("ShieldedMPPI", "MPPICBF"), used_by=("ShieldedMPPI", "MPPICBF")),
+    Option("compile_capacity", 0, ("int",), "with ``compile=True``, the instances per horizon step the interior point "
+           "takes (0: closed forms only; a capacity > 0 puts the interior point's fixed iteration budget in the graph, "
+           "whose compile did not finish in 30 minutes on a 2-core CPU).", ge=0, classes=("MPPICBF",),
+           used_by=("MPPICBF",)),
+    Option("chance_margin", False, ("bool",), "tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square "
+           "for ``form=\"paper\"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always "
+           "applied, with the disturbance's factor.",
+           classes=("FilteredMPPI",), used_by=("FilteredMPPI",)),
+    Option("screen", "auto", ("int", "str"), "rows screened per sample (:func:`~torch_mppi_cbf.projection.min_norm_correction`): "
+           "a positive int, ``None`` (all rows, ``O(J^2)``) or ``\"auto\"``: ``AUTO_SCREEN = 2`` rows where ``J >= 8`` and "
+           "``E K J^2 >= 2^16`` (many samples among many obstacles), else all rows. Screening pays only for large "
+           "batches: for small ones its extra ops (the certificate, the fixed-size re-solve) cost more than the "
+           "``J^2`` work they save.", choices=("auto",), ge=1, nullable=True, classes=("FilteredMPPI",),
+           used_by=("FilteredMPPI",)),
+)  # fmt: skip
+
+OPTIONS: Mapping[str, Option] = MappingProxyType({o.name: o for o in _DECLARED})
+"""Every controller option by name, in the order of the signatures."""
+
+ARGUMENTS = MappingProxyType({
+    "dynamics": "the model, state ``(n,)``, control ``(m,)``: a :class:`~torch_mppi_cbf.dynamics.ControlAffineDynamics` "
+                "(the package's models, or :class:`~torch_mppi_cbf.dynamics.FunctionDynamics` around a plain "
+                "``step(x, u)`` function).",
+    "cost": "running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a plain "
+            "function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in :class:`~torch_mppi_cbf.costs.FunctionCost`). "
+            "Evaluated inside the horizon loop on chunks of steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when "
+            "compiled), so it must broadcast over leading dimensions and treat each state independently.",
+    "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.barriers.Barrier`, ``J`` rows).",
+})  # fmt: skip
+"""The positional arguments every controller takes before its options, and what they are."""
+
+
+def options_for(cls: type) -> tuple[Option, ...]:
+    """The options controller class ``cls`` accepts, in the order of its signature."""
+    return tuple(o for o in OPTIONS.values() if o.accepted_by(cls))
+
+
+def check(name: str, value):
+    """``value`` validated against the declaration of option ``name`` (:meth:`Option.check`)."""
+    return OPTIONS[name].check(value)
+
+
+def reject_unknown(cls: type, unknown: Mapping[str, Any]) -> None:
+    """A ``ValueError`` naming the keywords in ``unknown`` and listing the options of ``cls``, if there are any."""
+    if unknown:
+        valid = sorted(o.name for o in options_for(cls))
+        raise ValueError(f"{cls.__name__}: unknown option(s) {sorted(unknown)}; valid options are " + ", ".join(valid))
+
+
+def _entry(name: str, text: str) -> str:
+    return textwrap.fill(f"{name}: {text}", width=116, initial_indent=" " * 8, subsequent_indent=" " * 12,
+                         break_long_words=False, break_on_hyphens=False)  # fmt: skip
+
+
+def _usage(o: Option, cls: type) -> str:
+    """What the docs of ``cls`` add about who uses ``o``: nothing where ``cls`` does; which classes do, for the
+    base class; that ``cls`` ignores it, for another controller."""
+    if o.used_by_class(cls):
+        return ""
+    if cls.__name__ in ALL:
+        return f" Used by {', '.join(o.used_by)}."
+    return f" Accepted and unused by {cls.__name__}."
+
+
+def document_options(cls: type) -> type:
+    """Class decorator: insert into ``cls.__doc__`` (before its ``Raises``/``Example`` section) the ``Args``
+    section of its arguments (:data:`ARGUMENTS`) and options (:func:`options_for`: description, valid values,
+    default, and whether the class ignores it)."""
+    lines = ["    Args:"] + [_entry(name, text) for name, text in ARGUMENTS.items()]
+    for o in options_for(cls):
+        note = _usage(o, cls)
+        lines.append(_entry(o.name, f"{o.doc} Values: {o.expects}; default ``{o.default!r}``.{note}"))
+    section = "\n".join(lines) + "\n"
+    doc = cls.__doc__ or ""
+    at = re.search(r"^    (Raises|Example|Examples):$", doc, flags=re.M)
+    cls.__doc__ = doc[: at.start()] + section + "\n" + doc[at.start() :] if at else doc.rstrip() + "\n\n" + section
+    return cls
+
+
+def check_model(dynamics, cost, barrier) -> tuple[ControlAffineDynamics, nn.Module, Barrier]:
+    """The three positional arguments, validated; a plain function ``cost(x, u)`` is wrapped in
+    :class:`~torch_mppi_cbf.costs.FunctionCost`."""
+    if not isinstance(dynamics, ControlAffineDynamics):
+        raise ValueError(f"dynamics: expected a ControlAffineDynamics, got {type(dynamics).__name__}")
+    if not isinstance(cost, nn.Module):
+        if not callable(cost):
+            raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics) or a callable fn(x, u), got {type(cost).__name__}")
+        cost = FunctionCost(cost)
+    if not isinstance(barrier, Barrier):
+        raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
+    return dynamics, cost, barrier
+
+
+def noise_covariance(value, m: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(m, m)`` covariance ``noise_sigma`` (the identity for ``None``), validated: finite, symmetric, positive definite."""
+    sigma = torch.eye(m, dtype=dtype) if value is None else torch.as_tensor(value, dtype=dtype)
+    if sigma.shape != (m, m):
+        raise ValueError(f"noise_sigma: expected an ({m}, {m}) covariance, got shape {tuple(sigma.shape)}")
+    if not (bool(torch.isfinite(sigma).all()) and torch.allclose(sigma, sigma.mT)):
+        raise ValueError("noise_sigma: expected a finite symmetric matrix")
+    if torch.linalg.cholesky_ex(sigma).info.item() != 0:
+        raise ValueError("noise_sigma: expected a positive definite matrix")
+    return sigma
+
+
+def initial_control(value, m: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(m,)`` control ``u_init`` (zeros for ``None``), validated finite."""
+    u0 = torch.zeros(m, dtype=dtype) if value is None else torch.as_tensor(value, dtype=dtype)
+    if u0.shape != (m,) or not bool(torch.isfinite(u0).all()):
+        raise ValueError(f"u_init: expected a finite tensor of shape ({m},), got shape {tuple(u0.shape)}")
+    return u0
+
+
+def action_limits(u_min, u_max, m: int, dtype: torch.dtype, u_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(m,)`` lower and upper limits (``-inf`` / ``inf`` where absent), validated, with ``u_init`` ``(m,)`` within them."""
+    out = []
+    for name, value, fill in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
+        if value is None:
+            out.append(torch.full((m,), fill, dtype=dtype))
+            continue
+        try:
+            t = torch.as_tensor(value, dtype=dtype)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name}: expected {m} numbers (+-inf allowed), got {value!r}") from err
+        if t.dim() == 0:
+            t = t.expand(m)
+        if t.shape != (m,):
+            raise ValueError(f"{name}: expected shape ({m},) (one limit per control channel), got {tuple(t.shape)}")
+        if bool(torch.isnan(t).any()) or bool((t == -fill).any()):
+            raise ValueError(f"{name}: expected numbers or {fill} (no limit), got {t.tolist()}")
+        out.append(t.clone())
+    lo, hi = out
+    if bool((lo > hi).any()):
+        raise ValueError(f"u_min, u_max: expected u_min <= u_max per channel, got {lo.tolist()} and {hi.tolist()}")
+    if bool(((u_init < lo) | (u_init > hi)).any()):
+        raise ValueError(f"u_init: expected within [u_min, u_max] = [{lo.tolist()}, {hi.tolist()}], got {u_init.tolist()}")
+    return lo, hi
+
+
+def disturbance_factor(value, m: int, dtype: torch.dtype) -> torch.Tensor | None:
+    """``(m, m)`` factor ``L`` of the disturbance ``w = L eps`` from ``(m,)`` standard deviations or ``(m, m)``."""
+    if value is None:
+        return None
+    try:
+        t = torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"disturbance_sigma: expected ({m},) standard deviations or an ({m}, {m}) factor, got {value!r}") from err
+    if t.dim() == 0:
+        t = t.expand(m)
+    if t.shape == (m,):
+        if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+            raise ValueError(f"disturbance_sigma: expected finite standard deviations >= 0, got {t.tolist()}")
+        return torch.diag(t)
+    if t.shape != (m, m):
+        raise ValueError(f"disturbance_sigma: expected shape ({m},) or ({m}, {m}), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError("disturbance_sigma: expected finite values, got NaN or inf")
+    return t.clone()
+
 
 
 def available_memory(device: torch.device | str = "cpu") -> int | None:
@@ -40,68 +443,6 @@ def available_memory(device: torch.device | str = "cpu") -> int | None:
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _positive_int(name: str, value) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name}: expected a positive int, got {value!r}")
-    return value
-
-
-def _choice(name: str, value, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ValueError(f"{name}: must be one of {set(choices)}, got {value!r}")
-    return value
-
-
-def _limits(u_min, u_max, m: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(m,)`` lower and upper limits (``-inf`` / ``inf`` where absent), validated."""
-    out = []
-    for name, value, fill in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
-        if value is None:
-            out.append(torch.full((m,), fill, dtype=dtype))
-            continue
-        try:
-            t = torch.as_tensor(value, dtype=dtype)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"{name}: expected {m} numbers (+-inf allowed), got {value!r}") from err
-        if t.dim() == 0:
-            t = t.expand(m)
-        if t.shape != (m,):
-            raise ValueError(f"{name}: expected shape ({m},) (one limit per control channel), got {tuple(t.shape)}")
-        if bool(torch.isnan(t).any()) or bool((t == -fill).any()):
-            raise ValueError(f"{name}: expected numbers or {fill} (no limit), got {t.tolist()}")
-        out.append(t.clone())
-    lo, hi = out
-    if bool((lo > hi).any()):
-        raise ValueError(f"u_min, u_max: expected u_min <= u_max per channel, got {lo.tolist()} and {hi.tolist()}")
-    return lo, hi
-
-
-def _disturbance_factor(value, m: int, dtype: torch.dtype) -> torch.Tensor | None:
-    """``(m, m)`` factor ``L`` of the disturbance ``w = L eps`` from ``(m,)`` standard deviations or ``(m, m)``."""
-    if value is None:
-        return None
-    try:
-        t = torch.as_tensor(value, dtype=dtype)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise ValueError(f"disturbance_sigma: expected ({m},) standard deviations or an ({m}, {m}) factor, got {value!r}") from err
-    if t.dim() == 0:
-        t = t.expand(m)
-    if t.shape == (m,):
-        if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
-            raise ValueError(f"disturbance_sigma: expected finite standard deviations >= 0, got {t.tolist()}")
-        return torch.diag(t)
-    if t.shape != (m, m):
-        raise ValueError(f"disturbance_sigma: expected shape ({m},) or ({m}, {m}), got {tuple(t.shape)}")
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError("disturbance_sigma: expected finite values, got NaN or inf")
-    return t.clone()
-
 
 
 class MemoryBudget:

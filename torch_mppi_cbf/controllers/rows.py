@@ -16,7 +16,17 @@ import warnings
 import torch
 from torch import nn
 
-from ..conditions import RELATIVE_DEGREE, LinearClassK, Rows, cbf_rows, chance_margin, check_gain, lie_derivatives, limit_rows
+from ..conditions import (
+    RELATIVE_DEGREE,
+    LinearClassK,
+    Rows,
+    cbf_rows,
+    chance_margin,
+    check_gain,
+    lie_derivatives,
+    limit_rows,
+)
+from .options import DEFAULT_ALPHA, check
 
 __all__ = ["VOID_ROW_TOL", "ConstraintRows"]
 
@@ -30,11 +40,25 @@ class ConstraintRows:
     _uses_cbf: bool = True
     """The controller imposes the CBF condition (MPPI only penalises collisions)."""
 
+    def _init_gains(self, alpha, alpha2, c: float, dtype: torch.dtype) -> None:
+        """The class-K gains (a learnable log-parametrised scalar, or a module ``k(h, x) > 0`` per row) and
+        the trust-region constant ``c`` (log-parametrised), as parameters ``log_alpha``, ``log_alpha2``,
+        ``log_c`` or submodules ``alpha_net``, ``alpha2_net``; ``alpha2`` only with ``condition="hocbf"``."""
+        self.log_alpha, self.alpha_net = self._gain_param("alpha", alpha, dtype)
+        self.log_alpha2, self.alpha2_net = None, None
+        if self.condition == "hocbf":
+            if alpha2 is None:
+                alpha2 = alpha if not isinstance(alpha, nn.Module) else DEFAULT_ALPHA
+            self.log_alpha2, self.alpha2_net = self._gain_param("alpha2", alpha2, dtype)
+        elif alpha2 is not None:
+            raise ValueError(f"alpha2: only used with condition='hocbf', got condition={self.condition!r}")
+        self.log_c = nn.Parameter(torch.tensor(math.log(c), dtype=dtype))
+
     @staticmethod
     def _gain_param(name: str, value, dtype):
         if isinstance(value, nn.Module):
             return None, value
-        value = check_gain(name, value)
+        value = float(check(name, value))
         return nn.Parameter(torch.tensor(math.log(value), dtype=dtype)), None
 
     def _check_relative_degree(self) -> None:

@@ -2,11 +2,17 @@ r"""Shielded MPPI, paper Sec. IV-B: MPPI whose action is filtered by the chance-
 
 from __future__ import annotations
 
-import torch
+from collections.abc import Callable
 
+import torch
+from torch import nn
+
+from ..barriers import Barrier
+from ..dynamics import ControlAffineDynamics
 from ..projection import project_halfspaces
-from ..safe_distribution import Status, feasibility_tolerance
+from ..safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .mppi import MPPI
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 
 __all__ = ["ShieldedMPPI", "project_halfspaces", "chance_rows", "filter_action"]
 
@@ -40,6 +46,7 @@ def filter_action(ctrl, A: torch.Tensor, r: torch.Tensor, u: torch.Tensor, penal
     return out, slack, status
 
 
+@document_options
 class ShieldedMPPI(MPPI):
     r"""MPPI with a chance-constrained CBF safety filter (paper Sec. IV-B, eq. ``simple_QP``).
 
@@ -67,20 +74,53 @@ class ShieldedMPPI(MPPI):
     least-violating action is returned and its violation is reported in ``ctrl.last.filter_slack`` with
     ``filter_status == Status.INFEASIBLE``; the returned action always respects the limits.
 
-    Args:
-        *args, **kwargs: as :class:`~torch_mppi_cbf.controllers.MPPI` (it samples and updates exactly like MPPI).
-        filter_penalty: rho of the softened QP used where the halfspaces do not intersect (default ``1e6``).
+    It samples and updates exactly like :class:`~torch_mppi_cbf.controllers.MPPI`; its one option of its own
+    is ``filter_penalty``.
     """
 
     _uses_cbf = True
-    _EXTRA_OPTIONS = ("filter_penalty",)
 
-    def __init__(self, *args, filter_penalty: float = 1e6, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        if not (isinstance(filter_penalty, (int, float)) and not isinstance(filter_penalty, bool)
-                and 0 < filter_penalty < float("inf")):
-            raise ValueError(f"filter_penalty: expected a finite float > 0, got {filter_penalty!r}")
-        self.filter_penalty = float(filter_penalty)
+    def __init__(
+        self,
+        dynamics: ControlAffineDynamics,
+        cost: nn.Module | Callable,
+        barrier: Barrier,
+        *,
+        num_samples: int = 100,
+        horizon: int = 20,
+        lambda_: float = DEFAULT_LAMBDA,
+        noise_sigma: TensorLike | None = None,
+        delta: float = 0.002,
+        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha2: float | nn.Module | None = None,
+        c: float | None = None,
+        gamma: float = DEFAULT_GAMMA,
+        form: str = "gaussian",
+        backend: str = DEFAULT_BACKEND,
+        condition: str = "continuous",
+        u_min: TensorLike | None = None,
+        u_max: TensorLike | None = None,
+        disturbance_sigma: TensorLike | None = None,
+        collision_penalty: float | None = None,
+        slack_penalty: float = 1e4,
+        u_init: TensorLike | None = None,
+        detach_nominal: bool = True,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        num_envs: int | None = None,
+        compile: bool = False,  # noqa: A002 (the option's name)
+        filter_penalty: float = 1e6,
+        **unknown,
+    ) -> None:
+        super().__init__(
+            dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_,
+            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
+            collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
+            detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            **unknown,
+        )  # fmt: skip
+        self.filter_penalty = float(check("filter_penalty", filter_penalty))
 
     def filter_rows(self, x: torch.Tensor, u: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
         """The QP's halfspaces on the correction ``d = u_filtered - u``: ``A d >= r``, ``(E, J, m)``, ``(E, J)``."""
