@@ -261,9 +261,9 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
     """The stages' cached constants (candidate tables, cone masks) first built in an inference-mode solve
     are ordinary tensors: a later solve with gradients through every stage uses them (an inference
     tensor cannot be saved for backward)."""
-    from torch_mppi_cbf.backends import native_axis, native_closed_form, native_ipm, native_rank_one
+    from torch_mppi_cbf.backends import native_closed_form, native_common, native_rank_one
 
-    for fn in (native_axis._pairs, native_closed_form._own_row, native_rank_one._tables, native_rank_one._arange):
+    for fn in (native_common.pairs, native_closed_form._own_row, native_rank_one._tables, native_rank_one._arange):
         fn.cache_clear()
     batch = limit_instances(60, 1, seed=53)  # one CBF row and four limit rows: J = 5
     for form in ("gaussian", "paper"):

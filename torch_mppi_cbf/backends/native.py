@@ -77,9 +77,10 @@ from torch import nn
 from .native_axis import axis_candidates
 from .native_closed_form import closed_form_candidates
 from .native_collapse import collapse_candidates
+from .native_common import detach_where, feasible_completion, objective, pick, pressing_order, tolerances
 from .native_ipm import Cones, ConeLayout, build_problem, default_settings, implicit_step, ipm_solve, polish, strictly_feasible_start
 from .native_rank_one import rank_one_candidates
-from .native_scale import pressing_order, scale_candidates
+from .native_scale import scale_candidates
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
@@ -91,33 +92,6 @@ def _positive_int(name: str, value) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"{name}: expected a positive int, got {value!r}")
     return value
-
-
-def feasible_completion(A, b, mean, scale, c, *, form: str) -> torch.Tensor:
-    r"""``(B, J)`` the least slack with which ``(mean, scale)`` is feasible,
-    ``s_j = max(0, b_j + c phi(P^T a_j) - a_j^T mu)`` (its cost is then an upper bound on the optimum).
-
-    Differentiable in all inputs (the square root is floored: zero derivative at ``P^T a_j = 0``).
-    """
-    tiny = torch.finfo(A.dtype).tiny
-    AP = A @ scale  # (B, J, m): row j is (P^T a_j)^T
-    wsq = AP.square().sum(-1)
-    spread = c[:, None] * (wsq if form == "paper" else wsq.clamp_min(tiny).sqrt())
-    return (b + spread - (A @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-
-
-def _pick(mask: torch.Tensor, new, old):
-    """Per instance ``new`` where ``mask (B,)`` else ``old`` (tuples of ``(B, ...)`` tensors)."""
-    return tuple(torch.where(mask.view(-1, *([1] * (n.dim() - 1))), n, o) for n, o in zip(new, old))
-
-
-def _detach_where(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """``t`` with the instances where ``mask (B,)`` detached (no derivative flows to them)."""
-    return torch.where(mask.view(-1, *([1] * (t.dim() - 1))), t.detach(), t)
-
-
-def _cost(mean, scale, slack, mu0, P0, rho: float) -> torch.Tensor:
-    return (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
 
 
 @torch.no_grad()
@@ -292,12 +266,8 @@ class NativeSafeDistribution(nn.Module):
             stage[rest[self._collapse(*(t[rest] for t in (A, b, mu0, P0, c))).found]] = 5
         return stage
 
-    def _tols(self, dtype):
-        f64 = dtype == torch.float64
-        return (1e-9, 1e-12) if f64 else (1e-5, 1e-6)
-
     def _rank_one(self, A, b, mu0, P0, c, with_cost=False, prefer=None, rows=None):
-        feas_tol, par_tol = self._tols(A.dtype)
+        feas_tol, par_tol = tolerances(A.dtype)
         # a further pass (prefer given) takes more rows (``rows``; default twice), those an earlier point violated first
         if rows is None:
             rows = self.max_rows if prefer is None else min(self.J, 2 * self.max_rows)
@@ -343,7 +313,7 @@ class NativeSafeDistribution(nn.Module):
     def _parallel_violations(self, A, violated) -> torch.Tensor:
         """``(B,)`` bool: every row with ``violated > 0`` is parallel to the row of largest norm (the
         direction of the rank-one stage), so that a rank-one pass with more rows can serve the instance."""
-        par_tol = self._tols(A.dtype)[1]
+        par_tol = tolerances(A.dtype)[1]
         an2 = A.square().sum(-1)
         u = A.gather(1, an2.argmax(-1)[:, None, None].expand(-1, 1, A.shape[-1]))  # (B, 1, m)
         u = u / u.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(A.dtype).tiny)
@@ -351,7 +321,7 @@ class NativeSafeDistribution(nn.Module):
         return ~((violated > 0) & off).any(-1)
 
     def _single(self, A, b, mu0, P0, c):
-        return closed_form_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=self._tols(A.dtype)[0])
+        return closed_form_candidates(A, b, mu0, P0, c, form=self.form, rho=self.slack_penalty, feas_tol=tolerances(A.dtype)[0])
 
     def _use_axis(self, A) -> bool:
         """The axis-aligned stage applies: gaussian form, ``m = 2``, and no exact derivative in ``A`` wanted."""
@@ -359,7 +329,7 @@ class NativeSafeDistribution(nn.Module):
         return self.form == "gaussian" and self.m == 2 and not (grad_A and self.a_grad == "exact")
 
     def _axis(self, A, b, mu0, P0, c, adaptive: bool = True):
-        feas_tol, par_tol = self._tols(A.dtype)
+        feas_tol, par_tol = tolerances(A.dtype)
         return axis_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol,
                                max_rows=self.max_rows, adaptive=adaptive)
 
@@ -370,11 +340,11 @@ class NativeSafeDistribution(nn.Module):
         return self.form == "gaussian" and self.m == 2 and not track
 
     def _collapse(self, A, b, mu0, P0, c, adaptive: bool = True):
-        feas_tol, par_tol = self._tols(A.dtype)
+        feas_tol, par_tol = tolerances(A.dtype)
         return collapse_candidates(A, b, mu0, P0, c, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, adaptive=adaptive)
 
     def _scale(self, A, b, mu0, P0, c, check_every: int = 4):
-        feas_tol, par_tol = self._tols(A.dtype)
+        feas_tol, par_tol = tolerances(A.dtype)
         kw = dict(form=self.form, rho=self.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, iters=self.SCALE_ITERS)
         if not check_every:
             return scale_candidates(A, b, mu0, P0, c, check_every=0, **kw)
@@ -466,12 +436,12 @@ class NativeSafeDistribution(nn.Module):
         if self.screen:
             with torch.no_grad():
                 ps = feasible_completion(sub[0], sub[1], pm, pP, sub[4], form=self.form)
-                rows = self._ipm_rows(*sub, _cost(pm, pP, ps, sub[2], sub[3], self.slack_penalty))
+                rows = self._ipm_rows(*sub, objective(pm, pP, ps, sub[2], sub[3], self.slack_penalty))
         mi, Pi, si, conv, gok = self._ipm_full(*sub, check_every=4, rows=rows)
         # rank-one optima sent here for their derivative w.r.t. A (a_grad="exact"): where the implicit
         # derivative does not exist (a degenerate point), keep the rank-one point and its derivative
         rk = ((r.found & ~found).index_select(0, need) & ~gok)
-        mi, Pi, si = _pick(rk, tuple(t.index_select(0, need) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
+        mi, Pi, si = pick(rk, tuple(t.index_select(0, need) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
         mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), (mi, Pi, si)))
         return mean, scale, slack, converged.index_put((need,), conv | rk)
 
@@ -485,40 +455,40 @@ class NativeSafeDistribution(nn.Module):
         mean, scale, slack, cost = r.mean, r.scale, r.slack, r.cost
         if second and not bounded:
             r2, found2 = self._rank_one(A, b, mu0, P0, c, with_cost=True, prefer=r.slack > 0)
-            mean, scale, slack, cost = _pick(found2 & ~found, (r2.mean, r2.scale, r2.slack, r2.cost), (mean, scale, slack, cost))
+            mean, scale, slack, cost = pick(found2 & ~found, (r2.mean, r2.scale, r2.slack, r2.cost), (mean, scale, slack, cost))
             found = found | found2
         sm, sP, ss, opt = self._single(A, b, mu0, P0, c)
         # where nothing is certified: the better closed-form point, made feasible by slack
         ss = torch.where(opt[:, None], ss, feasible_completion(A, b, sm, sP, c, form=self.form))
         with torch.no_grad():
-            cost_single = _cost(sm, sP, ss, mu0, P0, rho)
+            cost_single = objective(sm, sP, ss, mu0, P0, rho)
             use_single = ~found & (opt | (cost_single < cost))
             cost = torch.where(use_single, cost_single, cost)
-        mean, scale, slack = _pick(use_single, (sm, sP, ss), (mean, scale, slack))
+        mean, scale, slack = pick(use_single, (sm, sP, ss), (mean, scale, slack))
         closed = found | opt
         if self._use_axis(A):
             ax = self._axis(A, b, mu0, P0, c, adaptive=False)  # fixed shapes: no host synchronisation
             with torch.no_grad():
                 use_axis = ~closed & (ax.found | (ax.cost < cost))
                 cost = torch.where(use_axis, ax.cost, cost)
-            mean, scale, slack = _pick(use_axis, ax[:3], (mean, scale, slack))
+            mean, scale, slack = pick(use_axis, ax[:3], (mean, scale, slack))
             closed = closed | ax.found
         need = ~closed
         if not bounded:
             # the scale-only stage (fixed iterations) and the interior point on every instance; the data
             # of the instances they do not serve are detached, so that a degenerate one (say, a zero row
             # with b = 0) cannot send a non-finite derivative through the unselected branch
-            data = [_detach_where(~need, t) for t in (A, b, mu0, P0, c)]
+            data = [detach_where(~need, t) for t in (A, b, mu0, P0, c)]
             sc = self._scale(*data, check_every=0)
             mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
             rk = routed & ~gok  # no implicit derivative there: keep the rank-one point (see _compact)
-            mi, Pi, si = _pick(rk, (r.mean, r.scale, r.slack), (mi, Pi, si))
+            mi, Pi, si = pick(rk, (r.mean, r.scale, r.slack), (mi, Pi, si))
             if self._use_collapse(A, b, mu0, P0, c):
                 co = self._collapse(*data, adaptive=False)
-                mi, Pi, si = _pick(co.found, co[:3], (mi, Pi, si))
+                mi, Pi, si = pick(co.found, co[:3], (mi, Pi, si))
                 conv = conv | co.found
-            mi, Pi, si = _pick(sc.found, sc[:3], (mi, Pi, si))
-            mean, scale, slack = _pick(need, (mi, Pi, si), (mean, scale, slack))
+            mi, Pi, si = pick(sc.found, sc[:3], (mi, Pi, si))
+            mean, scale, slack = pick(need, (mi, Pi, si), (mean, scale, slack))
             return mean, scale, slack, closed | (need & (sc.found | conv | rk))
         F = min(self.capacity, B)
         if F == 0:  # closed forms only: the instances they leave keep the feasible closed-form point
@@ -526,24 +496,24 @@ class NativeSafeDistribution(nn.Module):
         # the first F instances that need more, in order, without a host synchronisation
         idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
         valid = need.index_select(0, idx)  # (F,) the slot holds an instance that needs it
-        data = [_detach_where(~valid, t.index_select(0, idx)) for t in (A, b, mu0, P0, c)]
+        data = [detach_where(~valid, t.index_select(0, idx)) for t in (A, b, mu0, P0, c)]
         cur = [t.index_select(0, idx) for t in (mean, scale, slack)]
         done = torch.zeros_like(valid)
         if second:  # the second rank-one pass, on the buffer
             r2, found2 = self._rank_one(*data, prefer=r.slack.index_select(0, idx) > 0)
-            cur = _pick(found2, r2[:3], cur)
+            cur = pick(found2, r2[:3], cur)
             done = found2
         sc = self._scale(*data, check_every=0)  # the scale-only stage on the buffer, fixed iterations
-        cur = _pick(sc.found & ~done, sc[:3], cur)
+        cur = pick(sc.found & ~done, sc[:3], cur)
         done = done | sc.found
         if self._use_collapse(A, b, mu0, P0, c):  # the collapsed-row stage on the buffer (no derivative wanted)
             co = self._collapse(*data, adaptive=False)
-            cur = _pick(co.found & ~done, co[:3], cur)
+            cur = pick(co.found & ~done, co[:3], cur)
             done = done | co.found
         mi, Pi, si, conv, gok = self._ipm_full(*data, check_every=0)
         rk = routed.index_select(0, idx) & ~gok  # no implicit derivative there: keep the rank-one point
-        mi, Pi, si = _pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
-        cur = _pick(valid & ~done, (mi, Pi, si), cur)
+        mi, Pi, si = pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), (mi, Pi, si))
+        cur = pick(valid & ~done, (mi, Pi, si), cur)
         mean, scale, slack = (t.index_copy(0, idx, v) for t, v in zip((mean, scale, slack), cur))
         served = torch.zeros_like(need).index_copy(0, idx, valid & (done | conv | rk))
         return mean, scale, slack, closed | served

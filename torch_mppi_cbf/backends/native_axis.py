@@ -53,12 +53,11 @@ action limits), which keeps the candidate tensors small.
 
 from __future__ import annotations
 
-import itertools
 from typing import NamedTuple
 
 import torch
 
-from .constants import constant_cache
+from .native_common import pairs
 
 __all__ = ["AxisCandidate", "axis_candidates"]
 
@@ -76,12 +75,6 @@ class AxisCandidate(NamedTuple):
     """``(B,)`` bool: the point is certified optimal."""
     cost: torch.Tensor
     """``(B,)`` objective value of the returned point (detached)."""
-
-
-@constant_cache(32)
-def _pairs(L: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    p, q = zip(*itertools.combinations(range(L), 2))
-    return torch.tensor(p, device=device), torch.tensor(q, device=device)
 
 
 def _safe_div(num: torch.Tensor, den: torch.Tensor, ok: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
@@ -165,7 +158,7 @@ def axis_candidates(
         return (Y - y0[:, :, None, None]).abs() + rho * pen, Y
 
     # kinks of V_k: 0, r0 and the crossings of line pairs, inside [0, r0]
-    p, q = _pairs(L, device)
+    p, q = pairs(L, device)
     den = gamma[..., p] - gamma[..., q]
     with torch.no_grad():
         cross_ok = den.abs() > 0

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import torch
 
-from .constants import constant_cache
+from .native_common import constant_cache
 
 
 def closed_form_candidates(

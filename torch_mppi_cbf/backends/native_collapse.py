@@ -49,8 +49,8 @@ from __future__ import annotations
 
 import torch
 
-from .native_axis import _pairs
-from .native_scale import ScaleCandidate, pressing_order
+from .native_common import pairs, pressing_order
+from .native_scale import ScaleCandidate
 
 __all__ = ["collapse_candidates", "kkt_certificate"]
 
@@ -260,7 +260,7 @@ def collapse_candidates(
 
 def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     """``mean, scale`` of the reduced program's optimum with row ``rank`` collapsed (the rows come sorted
-    by :func:`~.native_scale.pressing_order`), and ``(B,)`` whether a candidate exists (float64 in and out)."""
+    by :func:`~.native_common.pressing_order`), and ``(B,)`` whether a candidate exists (float64 in and out)."""
     f64 = torch.float64
     B, J, m = A.shape
     dev = A.device
@@ -284,7 +284,7 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     beta0 = torch.cat([-e, e.new_zeros(B, 2)], -1)[:, None, :].expand(B, R, L)
     beta1 = torch.cat([c[:, None, None] * na, na.new_zeros(B, R, 2)], -1)
     line_ok = torch.cat([live, live.new_ones(B, 2)], -1)
-    ip, iq = _pairs(L, dev)
+    ip, iq = pairs(L, dev)
     Np, Nq = normals[:, ip], normals[:, iq]  # (B, Q, 2)
     det = Np[..., 0] * Nq[..., 1] - Np[..., 1] * Nq[..., 0]  # (B, Q)
     pair_ok = (det.abs() > par_tol * Np.norm(dim=-1) * Nq.norm(dim=-1)) & line_ok[:, ip] & line_ok[:, iq]

@@ -172,7 +172,7 @@ class Cones:
         """``(S (M, nc) membership, head (M,) mask, tail (M,) mask, jsign (M,), hidx (nc,))``."""
         key = (dtype, device)
         if key not in self._cache:
-            with torch.inference_mode(False):  # cached beyond the call: never inference tensors (see .constants)
+            with torch.inference_mode(False):  # cached beyond the call: never inference tensors (see .native_common)
                 self._cache[key] = self._build(dtype, device)
         return self._cache[key]
 

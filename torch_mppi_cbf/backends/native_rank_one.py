@@ -60,7 +60,7 @@ from typing import NamedTuple
 
 import torch
 
-from .constants import constant_cache
+from .native_common import constant_cache
 
 __all__ = ["RankOne", "rank_one_candidates"]
 

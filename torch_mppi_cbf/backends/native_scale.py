@@ -69,7 +69,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["ScaleCandidate", "scale_candidates", "pressing_order"]
+__all__ = ["ScaleCandidate", "scale_candidates"]
 
 _STEPS = (1.0, 0.5, 0.25, 0.125, 1.0 / 32, 1.0 / 256, 0.0)  # step lengths tried along the projected arc
 
@@ -87,17 +87,6 @@ class ScaleCandidate(NamedTuple):
     """``(B,)`` bool: the point is certified optimal."""
     cost: torch.Tensor
     """``(B,)`` objective value of the returned point (detached)."""
-
-
-@torch.no_grad()
-def pressing_order(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """``(B, J)`` the rows by normalised margin at ``(mu0, P0)``, least first: ``(a_j^T mu0 - b_j - c
-    ||P0^T a_j||) / ||a_j||`` (zero rows last). The working sets of this stage and of the collapsed-row stage
-    take the first rows."""
-    an = A.norm(dim=-1)
-    margin = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b - c[:, None] * (A @ P0).norm(dim=-1)
-    press = torch.where(an > 0, margin / an.clamp_min(torch.finfo(A.dtype).tiny), torch.inf)
-    return torch.argsort(press, dim=-1, stable=True)
 
 
 def _inverse(K: torch.Tensor) -> torch.Tensor:
