@@ -16,7 +16,8 @@ from instance_suite import Batch, cvxpylayers_solution, limit_instances, random_
 from reference import reference_solve
 
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_scale import scale_candidates
+from torch_mppi_cbf.backends.native_common import Prior
+from torch_mppi_cbf.backends.native_scale import ScaleOnly, scale_candidates
 
 RHO = 1e4
 SCALE = NativeSafeDistribution.STAGES.index("scale only")
@@ -162,7 +163,7 @@ def test_scale_stage_float32_and_fixed_modes():
 
 
 def test_scale_stage_working_set_equals_all_rows():
-    """Compact mode runs the scale stage on the SCALE_ROWS most pressing rows: with extra rows (random
+    """Compact mode runs the scale stage on its ``rows`` most pressing rows: with extra rows (random
     directions, margins of 0.4 to 1.5 times their spread at P0) the solution equals the stage on all rows to
     1e-9 on every instance, and instances where a dropped row binds at the working set's point are solved
     again on all rows (the case occurs in this batch)."""
@@ -176,14 +177,19 @@ def test_scale_stage_working_set_equals_all_rows():
     batch = Batch(torch.cat([base.A, Ax], 1), torch.cat([base.b, bx], 1), base.mu0, base.P0, base.c, family="limits")
     J = batch.A.shape[1]
     solver = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
-    assert J > solver.SCALE_ROWS
     full_calls = []
-    runs = solver._scale_runs
-    solver._scale_runs = lambda data, kw, ce: (full_calls.append(data[0].shape[0]) if data[0].shape[1] == J else None) or runs(data, kw, ce)
+
+    class Counted(ScaleOnly):
+        def _runs(self, data, kw):
+            if data[0].shape[1] == J:
+                full_calls.append(data[0].shape[0])
+            return super()._runs(data, kw)
+
+    stage, everything = Counted(), Counted(rows=J)  # the working set, all rows
+    assert J > stage.rows
     with torch.no_grad():
-        ws = solver._scale(*batch.args)
-        solver.SCALE_ROWS = J  # all rows
-        ref = solver._scale(*batch.args)
+        ws = stage.solve(solver, batch.args, Prior(), fixed=False)
+        ref = everything.solve(solver, batch.args, Prior(), fixed=False)
     assert sum(full_calls[:-1] or [0]) >= 1, full_calls  # the rerun on all rows happened (the last call is ref's)
     assert int(ref.found.sum()) >= 20 and bool((ws.found == ref.found).all())
     f = ref.found

@@ -53,28 +53,11 @@ action limits), which keeps the candidate tensors small.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 
-from .native_common import pairs
+from .native_common import Candidate, Prior, Stage, pairs, tolerances
 
-__all__ = ["AxisCandidate", "axis_candidates"]
-
-
-class AxisCandidate(NamedTuple):
-    """Output of :func:`axis_candidates`; every instance gets a finite, feasible point."""
-
-    mean: torch.Tensor
-    """``(B, 2)``."""
-    scale: torch.Tensor
-    """``(B, 2, 2)``."""
-    slack: torch.Tensor
-    """``(B, J)``: where not ``found``, the least slack that makes ``(mean, scale)`` feasible."""
-    found: torch.Tensor
-    """``(B,)`` bool: the point is certified optimal."""
-    cost: torch.Tensor
-    """``(B,)`` objective value of the returned point (detached)."""
+__all__ = ["AxisAligned", "axis_candidates"]
 
 
 def _safe_div(num: torch.Tensor, den: torch.Tensor, ok: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
@@ -94,7 +77,7 @@ def axis_candidates(
     par_tol: float,
     max_rows: int = 4,
     adaptive: bool = False,
-) -> AxisCandidate:
+) -> Candidate:
     """Optimum of the gaussian program over its axis-aligned rows (module docstring), ``m = 2``.
 
     Args:
@@ -111,7 +94,8 @@ def axis_candidates(
             host synchronisation, and much less work for action limits (two rows per axis).
 
     Returns:
-        :class:`AxisCandidate` in the dtype of ``A``.
+        :class:`~.native_common.Candidate` in the dtype of ``A``: every instance gets a finite, feasible point
+        (where not ``found``, its slack is the least that makes it feasible), and its ``cost``.
     """
     B, J, m = A.shape
     if m != 2:
@@ -231,4 +215,23 @@ def axis_candidates(
     slack = (-margin).clamp_min(0.0) * keep_s
     with torch.no_grad():
         cost = (y - y0).abs().sum(-1) + (r0 - r).norm(dim=-1) + rho * slack.sum(-1)
-    return AxisCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+    return Candidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+
+
+class AxisAligned(Stage):
+    """The program over the rows on the coordinate axes (module docstring), gaussian form, ``m = 2``;
+    certified where its point satisfies the other rows. Not where a derivative with respect to ``A`` is
+    wanted exactly (``a_grad="exact"``): it misses changes of ``A`` off the axes. Compact mode takes as many
+    rows per axis as the batch has (``adaptive``)."""
+
+    name = "axis-aligned"
+    whole_batch = True
+    bounds = True
+
+    def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
+        return solver.form == "gaussian" and solver.m == 2 and not (grad_A and solver.a_grad == "exact")
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        feas_tol, par_tol = tolerances(data[0].dtype)
+        return axis_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=solver.max_rows,
+                               adaptive=not fixed)  # fmt: skip

@@ -36,10 +36,11 @@ products with a one-hot of the choice rather than gathers.
 
 from __future__ import annotations
 
-
 import torch
 
-from .native_common import constant_cache
+from .native_common import Candidate, Prior, Stage, constant_cache, feasible_completion, objective, tolerances
+
+__all__ = ["SingleRow", "closed_form_candidates"]
 
 
 def closed_form_candidates(
@@ -66,8 +67,9 @@ def closed_form_candidates(
         feas_tol: relative tolerance of the test "the candidate satisfies the other rows".
 
     Returns:
-        ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` of the selected candidate (differentiable,
-        finite for every instance) and ``optimal (B,)`` bool: a candidate satisfies all rows.
+        :class:`~.native_common.Candidate`: ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` of the
+        selected candidate (differentiable, finite for every instance; the slack is the selected row's alone)
+        and ``found (B,)`` bool: a candidate satisfies all rows, hence is optimal.
     """
     B, J, m = A.shape
     dtype, device = A.dtype, A.device
@@ -149,7 +151,7 @@ def closed_form_candidates(
     # form is smooth there, the gaussian one takes the zero subgradient of ||P^T a||).
     zero_slack = (bt - (a * mean).sum(1)).clamp_min(0.0)
     slack = torch.where(live, sel * s_row, zero_slack)
-    return mean.mT.contiguous(), scale.permute(2, 0, 1).contiguous(), slack.mT.contiguous(), optimal
+    return Candidate(mean.mT.contiguous(), scale.permute(2, 0, 1).contiguous(), slack.mT.contiguous(), optimal)
 
 
 @constant_cache(64)
@@ -157,3 +159,22 @@ def _own_row(J: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``(J, J, 1)``: ``+inf`` on the diagonal (candidate j satisfies its own row by construction), 0 off it."""
     eye = torch.eye(J, dtype=torch.bool, device=device).unsqueeze(-1)
     return torch.zeros((), dtype=dtype, device=device).masked_fill(eye, torch.inf)
+
+
+class SingleRow(Stage):
+    """Per row, the optimum with that row alone (module docstring); certified where it satisfies every other
+    row. Where it does not, the fixed-shape modes make the point feasible with slack and cost it."""
+
+    name = "single row"
+    whole_batch = True
+    bounds = True
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        A, b, mu0, P0, c = data
+        cand = closed_form_candidates(A, b, mu0, P0, c, form=solver.form, rho=solver.slack_penalty, feas_tol=tolerances(A.dtype)[0])
+        if not fixed:
+            return cand
+        slack = torch.where(cand.found[:, None], cand.slack, feasible_completion(A, b, cand.mean, cand.scale, c, form=solver.form))
+        with torch.no_grad():
+            cost = objective(cand.mean, cand.scale, slack, mu0, P0, solver.slack_penalty)
+        return cand._replace(slack=slack, cost=cost)

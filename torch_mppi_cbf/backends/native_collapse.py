@@ -49,10 +49,9 @@ from __future__ import annotations
 
 import torch
 
-from .native_common import pairs, pressing_order
-from .native_scale import ScaleCandidate
+from .native_common import Candidate, Prior, Stage, pairs, pressing_order, tolerances
 
-__all__ = ["collapse_candidates", "kkt_certificate"]
+__all__ = ["CollapsedRow", "collapse_candidates", "kkt_certificate"]
 
 
 MAX_ACTIVE = 8  # active rows the certificate takes (m = 2: more are degenerate; such points are refused)
@@ -158,7 +157,7 @@ def _chunk(K: int) -> int:
 def collapse_candidates(
     A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 5,
     adaptive: bool = True,
-) -> ScaleCandidate:
+) -> Candidate:
     """The optimum of every instance with the scale collapsed along one of its ``rows`` rows of least
     normalised margin at ``(mu0, P0)`` (module docstring), and whether it is certified. ``m = 2``, gaussian
     form, no derivatives.
@@ -186,7 +185,7 @@ def collapse_candidates(
             (fixed shapes).
 
     Returns:
-        :class:`~torch_mppi_cbf.backends.native_scale.ScaleCandidate` in the dtype of ``A``: where not
+        :class:`~.native_common.Candidate` in the dtype of ``A``: where not
         ``found``, the best point found if any, else ``(mu0, P0)``, with the slack that makes it feasible.
     """
     if A.shape[-1] != 2:
@@ -197,7 +196,7 @@ def collapse_candidates(
     B, J, _ = A.shape
     if B == 0:
         empty = torch.zeros(0, dtype=torch.bool, device=A.device)
-        return ScaleCandidate(mu0.to(dtype), P0.to(dtype), b.new_zeros(0, J).to(dtype), empty, b.new_zeros(0).to(dtype))
+        return Candidate(mu0.to(dtype), P0.to(dtype), b.new_zeros(0, J).to(dtype), empty, b.new_zeros(0).to(dtype))
     order = pressing_order(A, b, mu0, P0, c)  # (B, J) most pressing rows first
     data = (A, b, mu0, P0, c)
 
@@ -255,7 +254,7 @@ def collapse_candidates(
             if not bool((need & ~found).any()):
                 break
     cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
-    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+    return Candidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
 
 
 def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
@@ -340,3 +339,19 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     scale = n.unsqueeze(-1) * (torch.where(tz > tiny, t / tz.clamp_min(tiny), 0.0)[:, None] * w).unsqueeze(-2)
     mean = torch.where(any_ok[:, None], mu0 + d, mu0)
     return mean, torch.where(any_ok[:, None, None], scale, P0), any_ok
+
+
+class CollapsedRow(Stage):
+    """The optimum with the scale collapsed along one of the rows of least normalised margin (module
+    docstring), gaussian form, ``m = 2``; certified by :func:`kkt_certificate`. It has no derivative: with
+    one wanted its programs go to the interior point, whose implicit derivative is exact. Compact mode
+    gathers the instances left for the next row and the next working set (``adaptive``)."""
+
+    name = "collapsed row"
+
+    def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
+        return solver.form == "gaussian" and solver.m == 2 and not track
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        feas_tol, par_tol = tolerances(data[0].dtype)
+        return collapse_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, adaptive=not fixed)

@@ -1,5 +1,7 @@
-r"""What the native solver's stages share: tolerances, cached constant tensors, the rows' order of pressure,
-the least slack that makes a point feasible, the objective, and per-instance selection.
+r"""What the native solver's stages share: the stage protocol (:class:`Stage`, its one result type
+:class:`Candidate`, and :class:`Prior`, what the stages before one leave it), tolerances, cached constant
+tensors, the rows' order of pressure, the least slack that makes a point feasible, the objective, and
+per-instance selection.
 
 Cached constants: the native solver runs in inference mode when no derivative is wanted
 (:mod:`.native`), but a cache outlives the call: a constant first built there would be an inference
@@ -11,11 +13,12 @@ from __future__ import annotations
 
 import functools
 import itertools
+from typing import NamedTuple
 
 import torch
 
-__all__ = ["constant_cache", "detach_where", "feasible_completion", "objective", "pairs", "pick", "pressing_order",
-           "tolerances"]  # fmt: skip
+__all__ = ["Candidate", "Prior", "Stage", "constant_cache", "detach_where", "feasible_completion", "objective", "pairs",
+           "pick", "pressing_order", "tolerances"]  # fmt: skip
 
 
 def constant_cache(maxsize: int):
@@ -83,3 +86,109 @@ def pick(mask: torch.Tensor, new, old):
 def detach_where(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``t`` with the instances where ``mask (B,)`` detached (no derivative flows to them)."""
     return torch.where(mask.view(-1, *([1] * (t.dim() - 1))), t.detach(), t)
+
+
+# ------------------------------------------------------------------------------------------ stage protocol
+
+
+class Candidate(NamedTuple):
+    """What a stage returns for the instances it ran on: a point each and whether it is certified.
+
+    The one result type of every stage. Every instance gets a finite point; where it is not ``found`` the
+    point is a fallback, which only the fixed-shape modes keep (compact mode passes those instances on):
+    there it is feasible (its slack covers the rows it violates) and ``cost`` is its objective.
+    """
+
+    mean: torch.Tensor
+    """``(B, m)``."""
+    scale: torch.Tensor
+    """``(B, m, m)``."""
+    slack: torch.Tensor
+    """``(B, J)``."""
+    found: torch.Tensor
+    """``(B,)`` bool: the point is certified optimal (the interior point: converged)."""
+    cost: torch.Tensor | None = None
+    """``(B,)`` objective value of the point (detached); None where the mode does not read it."""
+    grad_ok: torch.Tensor | None = None
+    """``(B,)`` bool: the point's derivative is the one wanted (None: everywhere). A point ``found`` without
+    it is optimal, but its derivative misses directions the caller asked for: a later stage serves it."""
+
+    def index_copy(self, idx: torch.Tensor, other: "Candidate") -> "Candidate":
+        """These instances with ``other``'s at the positions ``idx (B',)`` (``Tensor.index_copy`` per field)."""
+        return Candidate(*(None if t is None else t.index_copy(0, idx, v) for t, v in zip(self, other)))
+
+    @property
+    def served(self) -> torch.Tensor:
+        """``(B,)`` bool: certified, with the derivative wanted: the instances the stage serves."""
+        return self.found if self.grad_ok is None else self.found & self.grad_ok
+
+
+class Prior:
+    """What the stages that ran before one leave for the instances it runs on, read on demand.
+
+    Args:
+        start: the first stage's candidate, on every instance of the batch.
+        idx: ``(B',)`` the instances the stage runs on (None: all of them, in order).
+        bound: ``(mean, scale)`` of the instances, a feasible point (with its least slack) whose cost bounds
+            the optimum, or None.
+    """
+
+    __slots__ = ("_start", "_idx", "bound")
+
+    def __init__(self, start: Candidate | None = None, idx: torch.Tensor | None = None, bound=None) -> None:
+        self._start, self._idx, self.bound = start, idx, bound
+
+    def start_point(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``mean, scale, slack`` of the first stage's candidate on these instances."""
+        if self._start is None:
+            raise ValueError("prior: this stage reads the first stage's candidate, and none was given")
+        point = self._start[:3]
+        return point if self._idx is None else tuple(t.index_select(0, self._idx) for t in point)
+
+    def violated(self) -> torch.Tensor:
+        """``(B', J)`` bool: the rows the first stage's point violates (positive slack)."""
+        if self._start is None:
+            raise ValueError("prior: this stage reads the first stage's candidate, and none was given")
+        s = self._start.slack
+        return (s if self._idx is None else s.index_select(0, self._idx)) > 0
+
+
+class Stage:
+    """One stage of the native solver (:mod:`.native`): the programs it applies to, how it solves them in
+    either mode, and what its certificate covers (each stage module's docstring states the math).
+
+    Attributes:
+        name: the stage's name, as :meth:`~.native.NativeSafeDistribution.stage_of` reports it.
+        whole_batch: in the fixed-shape modes, the stage runs on every instance before the interior
+            point's buffer is formed, and its uncertified points compete by cost as the fallback of the
+            instances no stage certifies (cheap closed forms); otherwise it runs on the buffer (``"dense"``:
+            every instance, the data of those already served detached).
+        bounds: in compact mode, its point is the interior point's screening bound where it does not
+            certify (the last such stage's).
+    """
+
+    name: str = ""
+    whole_batch: bool = False
+    bounds: bool = False
+
+    def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
+        """Whether the stage runs for this solver and solve (a static test: no tensor is read).
+
+        Args:
+            solver: the :class:`~.native.NativeSafeDistribution` (its ``m``, ``J``, ``form`` and options).
+            grad_A: a derivative with respect to ``A`` is wanted.
+            track: a derivative with respect to any input is wanted.
+        """
+        return True
+
+    def solve(self, solver, data: tuple[torch.Tensor, ...], prior: Prior, *, fixed: bool) -> Candidate | None:
+        """The stage's candidate for every instance of ``data = (A, b, mu0, P0, c)``.
+
+        ``fixed``: fixed shapes and no host synchronisation (``"dense"``, ``"bounded"``), and ``cost``
+        filled in for the whole-batch stages; otherwise compact mode, which may gather instances by index
+        and synchronise, and where a stage may return None: it certifies none of them (known on the host).
+        """
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"

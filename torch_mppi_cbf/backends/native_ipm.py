@@ -40,6 +40,10 @@ from dataclasses import dataclass
 
 import torch
 
+from .native_common import Candidate, Prior, Stage, feasible_completion, objective
+
+__all__ = ["InteriorPoint", "interior_point", "screen_rows"]
+
 
 @dataclass(frozen=True)
 class ConeLayout:
@@ -568,3 +572,157 @@ def implicit_step(
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
     x = x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
     return (x, ok) if return_ok else x
+
+
+# --------------------------------------------------------------------------------------------------
+# The stage: screening, the solve on the conic form, the solution in the program's variables
+# --------------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def screen_rows(A, b, mu0, P0, c, bound: torch.Tensor, *, form: str) -> torch.Tensor:
+    r"""``(B, J)`` bool: rows that cannot bind at the optimum, given an upper bound on its cost.
+
+    Any point of cost at most ``C`` (the optimum, and the optimum of the program without any set of
+    rows, a relaxation) has ``delta_mu + delta_P <= C`` (``delta_mu = ||mu - mu0||_1``,
+    ``delta_P = ||P - P0||_F``; the slack costs are nonnegative). Row ``j``'s margin
+    ``g_j = a_j^T mu - b_j - c phi(P^T a_j)`` then satisfies, by Hoelder and ``||(P - P0)^T a|| <=
+    ||a||_2 delta_P``,
+
+    * gaussian: ``g_j >= g_j0 - ||a||_inf delta_mu - c ||a||_2 delta_P >= g_j0 - max(||a||_inf, c ||a||_2) C``;
+    * paper: ``r^2 - r0^2 <= ||a||_2 delta_P (2 r0 + ||a||_2 delta_P)`` (``r0 = ||P0^T a_j||``), so
+      ``g_j >= g_j0 - max(||a||_inf C, c ||a||_2 C (2 r0 + ||a||_2 C))`` (the loss is convex in the split
+      of ``C`` between ``delta_mu`` and ``delta_P``, so its maximum is at an end).
+
+    A row whose margin at ``(mu0, P0)`` exceeds that loss strictly holds at the optimum of the program
+    without it, which is therefore the optimum of the program with it: dropping the row changes nothing.
+    Zero rows are not screened (they decouple; see :mod:`.native_closed_form`).
+
+    Args:
+        A, b, mu0, P0, c: the batch.
+        bound: ``(B,)`` the cost ``C`` of any feasible point.
+        form: ``"gaussian"`` or ``"paper"``.
+    """
+    r0sq = (A @ P0).square().sum(-1)  # (B, J)
+    g0 = (A @ mu0.unsqueeze(-1)).squeeze(-1) - b - c[:, None] * (r0sq if form == "paper" else r0sq.sqrt())
+    an = A.norm(dim=-1)
+    ainf = A.abs().amax(-1)
+    C = bound[:, None]
+    if form == "gaussian":
+        loss = torch.maximum(ainf, c[:, None] * an) * C
+    else:
+        loss = torch.maximum(ainf * C, c[:, None] * an * C * (2.0 * r0sq.sqrt() + an * C))
+    return (g0 > loss) & (an > 0)
+
+
+@torch.no_grad()
+def screened_rows(A, b, mu0, P0, c, bound: torch.Tensor, *, form: str) -> torch.Tensor | None:
+    """``(B, J')`` indices of the rows the interior point keeps: the rows not screened out
+    (:func:`screen_rows`), most pressing first, padded with screened rows (harmless: they hold strictly);
+    None where no row can be dropped (one host synchronisation: ``J'`` is the batch's largest count)."""
+    scr = screen_rows(A, b, mu0, P0, c, bound, form=form)
+    live = A.abs().amax(-1) > 0
+    keep = live & ~scr
+    Jk = max(1, int(keep.sum(-1).max()))
+    if Jk >= A.shape[1]:
+        return None
+    # order: kept rows first (by index), then the others
+    order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)
+    return order[:, :Jk]
+
+
+_CONES: dict[tuple[int, int, str], Cones] = {}
+
+
+def _cones(m: int, J: int, form: str) -> Cones:
+    """The cone algebra of ``(m, J, form)``, built once (it caches its constant tensors per dtype and device)."""
+    key = (m, J, form)
+    if key not in _CONES:
+        _CONES[key] = Cones(ConeLayout(m, J, form))
+    return _CONES[key]
+
+
+def interior_point(
+    A, b, mu0, P0, c, *, form: str, rho: float, check_every: int, max_iter: int | None = None, rows: torch.Tensor | None = None
+) -> Candidate:
+    """Interior point (+ polish) on a batch of the program, in the program's variables.
+
+    Args:
+        A, b, mu0, P0, c: the batch.
+        form: ``"gaussian"`` or ``"paper"``.
+        rho: slack penalty.
+        check_every: ``k > 0``: the early-exit test every ``k`` iterations (a host synchronisation each);
+            ``0``: the fixed iteration budget.
+        max_iter: the iteration budget (None: :func:`default_settings`).
+        rows: ``(B, J')`` solve with these rows only (the others were screened out: zero slack).
+
+    Returns:
+        :class:`~.native_common.Candidate`: ``mean, scale, slack`` (differentiable), ``found`` the
+        interior point converged, ``grad_ok`` the implicit derivative exists (True where none is wanted).
+        Zero rows decouple: they enter as the void row ``0 >= -1`` and get ``s_j = max(0, b_j - a_j^T mean)``
+        after.
+    """
+    dtype = A.dtype
+    Afull, bfull = A, b
+    if rows is not None:
+        A = A.gather(1, rows[..., None].expand(-1, -1, A.shape[-1]))
+        b = b.gather(1, rows)
+    Jk = A.shape[1]
+    cones = _cones(A.shape[-1], Jk, form)
+    lay = cones.lay
+    # The fallback runs in float64 whatever the input dtype: the NT-scaled normal equations lose
+    # about half the digits near the solution, which float32 cannot spare (the closed form, the hot
+    # path, stays in the input dtype). Results and gradients are cast back.
+    A, b, mu0, P0, c = (t.to(torch.float64) for t in (A, b, mu0, P0, c))
+    with torch.no_grad():
+        zero = A.abs().amax(-1) == 0  # (B, Jk)
+    bv = torch.where(zero, -1.0, b)
+    settings = default_settings(torch.float64, check_every)
+    if max_iter is not None:
+        settings = IPMSettings(max_iter, settings.feastol, settings.gaptol, settings.converged_tol, check_every)
+    G, h, q = build_problem(lay, A, bv, mu0, P0, c, rho)
+    with torch.no_grad():
+        start = strictly_feasible_start(lay, A.detach(), bv.detach(), mu0.detach(), P0.detach(), c.detach(), rho)
+        x, s, z, conv = ipm_solve(G.detach(), h.detach(), q, start, cones, settings)
+        x, s, z, merit = polish(G.detach(), h.detach(), q, x, s, z, cones)
+        conv = conv | (merit <= settings.converged_tol)
+    grad_ok = torch.ones_like(conv)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (A, bv, mu0, P0, c)):
+        x, grad_ok = implicit_step(G, h, q, x, s, z, cones, return_ok=True)
+    m = lay.m
+    B = A.shape[0]
+    mean = mu0 + x[:, :m]
+    scale = P0 + x[:, lay.o_D : lay.o_D + m * m].reshape(B, m, m)
+    slack = x[:, lay.o_s :]
+    # zero rows: the decoupled slack, written in a_j (derivative -mean with respect to a_j)
+    slack = torch.where(zero, (b - (A @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0), slack)
+    mean, scale, slack = mean.to(dtype), scale.to(dtype), slack.to(dtype)
+    if rows is not None:
+        slack = torch.zeros_like(bfull).scatter(1, rows, slack)
+        # rows screened out hold strictly; zero rows among them still need their decoupled slack
+        zfull = Afull.abs().amax(-1) == 0
+        dropped = torch.ones_like(zfull).scatter(1, rows, False)
+        zs = (bfull - (Afull @ mean.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+        slack = torch.where(zfull & dropped, zs, slack)
+    return Candidate(mean, scale, slack, conv, None, grad_ok)
+
+
+class InteriorPoint(Stage):
+    """The last stage: every instance the others leave, by the interior point (+ polish) on the conic form
+    (module docstring); ``found``: converged. Compact mode screens out the rows that cannot bind first
+    (:func:`screen_rows`, with the cost of the last bounding stage's point made feasible; ``screen=True``)
+    and tests for an early exit every 4 iterations; the fixed-shape modes run the fixed iteration budget on
+    every row."""
+
+    name = "interior point"
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        A, b, mu0, P0, c = data
+        rows = None
+        if not fixed and solver.screen and prior.bound is not None:
+            pm, pP = prior.bound
+            with torch.no_grad():
+                ps = feasible_completion(A, b, pm, pP, c, form=solver.form)
+                rows = screened_rows(A, b, mu0, P0, c, objective(pm, pP, ps, mu0, P0, solver.slack_penalty), form=solver.form)
+        return interior_point(A, b, mu0, P0, c, form=solver.form, rho=solver.slack_penalty, check_every=0 if fixed else 4,
+                              max_iter=solver.max_iter, rows=rows)  # fmt: skip

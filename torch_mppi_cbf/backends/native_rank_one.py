@@ -47,7 +47,7 @@ and bound define it, which rows carry slack), so autograd gives the derivative o
 equations. With respect to ``b, mu0, P0, c`` and to changes of ``A`` that keep the rows parallel it is
 exact. When ``A`` requires grad, ``u`` is taken from a row that enters the structure, so the derivative
 is exact in every direction of ``A`` when at most one row enters (the solution is then that row's
-single-row closed form). When two or more rows enter (``multi``), a change of ``A`` that breaks the
+single-row closed form). When two or more rows enter (``grad_ok`` False), a change of ``A`` that breaks the
 parallelism moves the solution off the rank-one family, which this derivative misses: callers that
 need the derivative with respect to ``A`` solve those instances otherwise (see :mod:`.native`).
 """
@@ -60,26 +60,9 @@ from typing import NamedTuple
 
 import torch
 
-from .native_common import constant_cache
+from .native_common import Candidate, Prior, Stage, constant_cache, tolerances
 
-__all__ = ["RankOne", "rank_one_candidates"]
-
-
-class RankOne(NamedTuple):
-    """Output of :func:`rank_one_candidates`; every instance gets a finite, feasible point."""
-
-    mean: torch.Tensor
-    """``(B, m)``."""
-    scale: torch.Tensor
-    """``(B, m, m)``."""
-    slack: torch.Tensor
-    """``(B, J)``: where not ``found``, the least slack that makes ``(mean, scale)`` feasible."""
-    found: torch.Tensor
-    """``(B,)`` bool: the point is certified optimal."""
-    multi: torch.Tensor
-    """``(B,)`` bool: two or more rows enter the solution's structure (see the module docstring)."""
-    cost: torch.Tensor
-    """``(B,)`` objective value of the returned point (detached)."""
+__all__ = ["MoreParallelRows", "ParallelRows", "parallel_violations", "rank_one_candidates"]
 
 
 class _Tables(NamedTuple):
@@ -238,7 +221,11 @@ def rank_one_candidates(
         with_cost: also return the objective value of the returned point.
 
     Returns:
-        :class:`RankOne` (``multi`` is None unless ``A`` requires grad, ``cost`` None unless asked for).
+        :class:`~.native_common.Candidate`: every instance gets a finite, feasible point (where not
+        ``found``, its slack is the least that makes it feasible); ``cost`` (detached) only if asked for;
+        ``grad_ok`` is None unless ``A`` requires grad, and then False where two or more rows enter the
+        solution's structure (its derivative misses changes of ``A`` that break the parallelism: module
+        docstring).
     """
     B, J, m = A.shape
     dtype, device = A.dtype, A.device
@@ -347,7 +334,90 @@ def rank_one_candidates(
     if with_cost:
         with torch.no_grad():
             cost = dy.abs() + f.abs() * r0sq.sqrt() + rho * slack.sum(0)
-    return RankOne(mean, scale, slack.T.contiguous(), found, multi, cost)
+    return Candidate(mean, scale, slack.T.contiguous(), found, cost, None if multi is None else ~multi)
+
+
+def solve_rank_one(solver, data, *, rows: int, prefer: torch.Tensor | None = None, with_cost: bool = False) -> Candidate:
+    """:func:`rank_one_candidates` with the solver's options on ``rows`` rows (``prefer``: a further pass).
+
+    A further pass's candidates take ``O(rows^3)`` memory per instance: with many rows it runs in chunks of
+    at most ~2^24 candidate entries (the instances it serves are few: those the first pass left). With
+    ``a_grad="parallel"`` the rank-one derivative is accepted (``grad_ok`` None).
+    """
+    A = data[0]
+    feas_tol, par_tol = tolerances(A.dtype)
+    kw = dict(form=solver.form, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=rows, with_cost=with_cost)
+    chunk = max(1, 2**24 // ((rows + 1) ** 2 * rows))
+    if A.shape[0] <= chunk or prefer is None:
+        r = rank_one_candidates(*data, prefer=prefer, **kw)
+    else:
+        parts = [rank_one_candidates(*(t[i : i + chunk] for t in data), prefer=prefer[i : i + chunk], **kw)
+                 for i in range(0, A.shape[0], chunk)]  # fmt: skip
+        r = Candidate(*(None if parts[0][k] is None else torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
+    return r if solver.a_grad == "exact" else r._replace(grad_ok=None)
+
+
+@torch.no_grad()
+def parallel_violations(A: torch.Tensor, violated: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: every row ``violated (B, J)`` is parallel to the row of largest norm (the direction of
+    the rank-one closed form), so that a pass with more rows can serve the instance."""
+    par_tol = tolerances(A.dtype)[1]
+    an2 = A.square().sum(-1)
+    u = A.gather(1, an2.argmax(-1)[:, None, None].expand(-1, 1, A.shape[-1]))  # (B, 1, m)
+    u = u / u.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(A.dtype).tiny)
+    off = (A - (A * u).sum(-1, keepdim=True) * u).square().sum(-1) > par_tol**2 * an2
+    return ~(violated & off).any(-1)
+
+
+class ParallelRows(Stage):
+    """The first stage: the rank-one closed form on the ``max_rows`` parallel rows of least margin (module
+    docstring), on every instance of every solve. Certified: a relaxation's optimum that satisfies the
+    dropped rows."""
+
+    name = "rank-one"
+    whole_batch = True
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        return solve_rank_one(solver, data, rows=solver.max_rows, with_cost=fixed)
+
+
+class MoreParallelRows(Stage):
+    """Further passes of the rank-one closed form where ``J > max_rows``: twice the rows each time up to
+    ``J``, the rows the first stage's point violated first (``prefer``), and, in compact mode, only where
+    every such row is parallel to the closed form's direction (a violated row off it is one no pass can take,
+    however many rows it keeps; the later stages serve those). The fixed-shape modes run one pass, with
+    ``min(J, 2 max_rows)`` rows, on the interior point's buffer. Certified as the first pass."""
+
+    name = "rank-one, more rows"
+
+    def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
+        return solver.J > solver.max_rows
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate | None:
+        violated = prior.violated()
+        if fixed:
+            return solve_rank_one(solver, data, rows=min(solver.J, 2 * solver.max_rows), prefer=violated)
+        K, out = solver.max_rows, None
+        while K < solver.J:
+            K = min(solver.J, 2 * K)
+            hope = parallel_violations(data[0], violated)
+            if out is not None:
+                hope = hope & ~served
+            if not bool(hope.any()):
+                break
+            hi = hope.nonzero().squeeze(-1)
+            r = solve_rank_one(solver, tuple(t.index_select(0, hi) for t in data), rows=K, prefer=violated.index_select(0, hi))
+            if out is None:  # the instances no pass takes keep the first stage's point
+                out, found = prior.start_point(), torch.zeros_like(hope)
+                grad_ok = None if r.grad_ok is None else torch.ones_like(hope)
+            out = tuple(t.index_copy(0, hi, v) for t, v in zip(out, r[:3]))
+            found = found.index_copy(0, hi, r.found)
+            grad_ok = None if grad_ok is None else grad_ok.index_copy(0, hi, r.grad_ok)
+            served = found if grad_ok is None else found & grad_ok
+            if bool(served.all()):
+                break
+            violated = violated.index_copy(0, hi, r.slack > 0)
+        return None if out is None else Candidate(*out, found, None, grad_ok)
 
 
 @constant_cache(16)

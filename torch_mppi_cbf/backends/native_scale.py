@@ -65,28 +65,13 @@ squares); results are cast back.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 
-__all__ = ["ScaleCandidate", "scale_candidates"]
+from .native_common import Candidate, Prior, Stage, feasible_completion, pressing_order, tolerances
+
+__all__ = ["ScaleOnly", "scale_candidates"]
 
 _STEPS = (1.0, 0.5, 0.25, 0.125, 1.0 / 32, 1.0 / 256, 0.0)  # step lengths tried along the projected arc
-
-
-class ScaleCandidate(NamedTuple):
-    """Output of :func:`scale_candidates`; every instance gets a finite, feasible point."""
-
-    mean: torch.Tensor
-    """``(B, m)``: ``mu0``."""
-    scale: torch.Tensor
-    """``(B, m, m)``."""
-    slack: torch.Tensor
-    """``(B, J)``: where not ``found``, the least slack that makes ``(mean, scale)`` feasible."""
-    found: torch.Tensor
-    """``(B,)`` bool: the point is certified optimal."""
-    cost: torch.Tensor
-    """``(B,)`` objective value of the returned point (detached)."""
 
 
 def _inverse(K: torch.Tensor) -> torch.Tensor:
@@ -121,7 +106,7 @@ def scale_candidates(
     par_tol: float,
     iters: int = 30,
     check_every: int = 0,
-) -> ScaleCandidate:
+) -> Candidate:
     """The scale-only optimum of every instance (module docstring) and whether it is certified.
 
     Args:
@@ -139,7 +124,9 @@ def scale_candidates(
             synchronisation each); ``0``: always ``iters`` steps, no synchronisation.
 
     Returns:
-        :class:`ScaleCandidate` in the dtype of ``A``.
+        :class:`~.native_common.Candidate` in the dtype of ``A``: the mean is ``mu0``; every instance gets a
+        finite, feasible point (where not ``found``, its slack is the least that makes it feasible), and its
+        ``cost``.
     """
     dtype = A.dtype
     f64 = torch.float64
@@ -255,7 +242,83 @@ def scale_candidates(
     slack = torch.where(~live, (b - Amean).clamp_min(0.0), torch.where(found.unsqueeze(-1), 0.0, (b + spread - Amean).clamp_min(0.0)))
     with torch.no_grad():
         cost = (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
-    return ScaleCandidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+    return Candidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
+
+
+class ScaleOnly(Stage):
+    """The scale-only optimum (module docstring), any ``m``, both forms; certified by the KKT conditions of
+    the full program. Compact mode runs it only on the instances it can certify (every row holds at the
+    mean), on a working set of the :attr:`rows` most pressing rows, a short first run then the rest with the
+    full budget; the fixed-shape modes run :attr:`iters` steps on every instance of the buffer.
+
+    Args:
+        rows: rows of the working set (compact mode; its Newton systems grow with the rows).
+        iters: Newton steps, at most.
+        check_every: compact mode: steps of the first run, then between the early-exit tests.
+    """
+
+    name = "scale only"
+
+    def __init__(self, rows: int = 6, iters: int = 12, check_every: int = 4) -> None:
+        self.rows, self.iters, self.check_every = rows, iters, check_every
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        A, b, mu0, P0, c = data
+        feas_tol, par_tol = tolerances(A.dtype)
+        kw = dict(form=solver.form, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, iters=self.iters)
+        if fixed:
+            return scale_candidates(A, b, mu0, P0, c, check_every=0, **kw)
+        # only the instances it can certify (every row holds at the mean; where one does not, the mean must
+        # move or slack is needed), gathered by index; the others get the feasible no-change point
+        with torch.no_grad():
+            Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)
+            e0 = Amu0 - b
+            live = A.abs().amax(-1) > 0
+            ok = ~(live & (e0 < -feas_tol * (1.0 + b.abs() + Amu0.abs()))).any(-1)
+        idx = ok.nonzero().squeeze(-1)
+        sc = self._working_set(solver, tuple(t.index_select(0, idx) for t in data), kw)
+        if bool(ok.all()):
+            return sc
+        slack = feasible_completion(A, b, mu0, P0, c, form=solver.form)
+        with torch.no_grad():
+            cost = (solver.slack_penalty * slack.sum(-1)).index_copy(0, idx, sc.cost)
+        return Candidate(mu0.index_copy(0, idx, sc.mean), P0.index_copy(0, idx, sc.scale), slack.index_copy(0, idx, sc.slack),
+                         torch.zeros_like(ok).index_copy(0, idx, sc.found), cost)  # fmt: skip
+
+    def _runs(self, data, kw) -> Candidate:
+        """A short first run (most instances are certified within a few steps), the rest again with the full budget."""
+        sc = scale_candidates(*data, check_every=0, **{**kw, "iters": self.check_every})
+        if not bool(sc.found.all()):
+            rest = (~sc.found).nonzero().squeeze(-1)
+            sc2 = scale_candidates(*(t.index_select(0, rest) for t in data), check_every=self.check_every, **kw)
+            sc = sc.index_copy(rest, sc2)
+        return sc
+
+    def _working_set(self, solver, data, kw) -> Candidate:
+        """The stage on the :attr:`rows` rows of least normalised margin at ``(mu0, P0)``: a point certified
+        there is optimal for all ``J`` rows when the dropped rows hold at it (their multipliers are 0); where
+        one does not, again on all rows."""
+        A, b, mu0, P0, c = data
+        if A.shape[1] <= self.rows:
+            return self._runs(data, kw)
+        sel = pressing_order(A, b, mu0, P0, c)[:, : self.rows]
+        sub = (A.gather(1, sel.unsqueeze(-1).expand(-1, -1, A.shape[-1])), b.gather(1, sel), mu0, P0, c)
+        sc = self._runs(sub, kw)
+        slack = feasible_completion(A, b, sc.mean, sc.scale, c, form=solver.form)  # every row, at the point
+        with torch.no_grad():
+            Amu0 = (A @ mu0.unsqueeze(-1)).squeeze(-1)
+            held = (slack <= kw["feas_tol"] * (1.0 + b.abs() + Amu0.abs())).all(-1)
+            again = sc.found & ~held
+        found = sc.found & held
+        slack = torch.where(found.unsqueeze(-1), 0.0, slack)
+        with torch.no_grad():
+            cost = (sc.scale - P0).flatten(1).norm(dim=-1) + solver.slack_penalty * slack.sum(-1)
+        out = Candidate(sc.mean, sc.scale, slack, found, cost.to(sc.cost.dtype))
+        if bool(again.any()):  # a dropped row binds: all rows for those
+            ai = again.nonzero().squeeze(-1)
+            full = self._runs(tuple(t.index_select(0, ai) for t in data), kw)
+            out = out.index_copy(ai, full)
+        return out
 
 
 @torch.no_grad()
