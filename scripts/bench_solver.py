@@ -171,7 +171,7 @@ def _row_line(r) -> str:
     return f"| {dt} | {J} | {B} | {tn:.3f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {st} |"
 
 
-STAGE_HEAD = "| " + " | ".join(NativeSafeDistribution.STAGES) + " |"
+STAGE_HEAD = "| " + " | ".join(stage.name for stage in NativeSafeDistribution.STAGES) + " |"
 STAGE_RULE = "|---" * len(NativeSafeDistribution.STAGES) + "|"
 
 
@@ -186,8 +186,7 @@ def _cbf_limit_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
 class _WithoutCollapse(NativeSafeDistribution):
     """The native solver with its collapsed-row stage switched off (for the moving-mean comparison)."""
 
-    def _use_collapse(self, *args) -> bool:
-        return False
+    STAGES = tuple(stage for stage in NativeSafeDistribution.STAGES if stage.name != "collapsed row")
 
 
 def _moving_mean_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
@@ -269,7 +268,7 @@ def _composition(batch, form) -> str:
     """Kinds of the mix from the interior point's solution (an algorithm independent of the closed forms)."""
     _, J, m = batch.A.shape
     with torch.no_grad():
-        mean, scale, slack, _ = NativeSafeDistribution(m, J, form=form)._ipm(*batch.args, check_every=4)
+        mean, scale, slack, _ = NativeSafeDistribution(m, J, form=form).run_stage("interior point", *batch.args)[:4]
     kinds, _ = classify(batch, mean, scale, slack, form)
     two = float((active_rows(batch, mean, scale, slack, form) >= 2).double().mean())
     n = collections.Counter(kinds)

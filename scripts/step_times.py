@@ -66,7 +66,7 @@ def run(a: argparse.Namespace) -> None:
               for dy in torch.linspace(-0.05, 0.05, a.envs).tolist()]
     loop = Loop(ctrl, SceneBatch(starts), timed=True)
     print(f"{label}, {a.model}, {a.scene}, E = {a.envs}, K = {a.samples}, T = {a.horizon}")
-    print("step | ms | " + (" | ".join(solver.STAGES) if captured is not None and solver is not None else ""))
+    print("step | ms | " + (" | ".join(stage.name for stage in solver.STAGES) if captured is not None and solver is not None else ""))
     times: list[float] = []
 
     class Shares:

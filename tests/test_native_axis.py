@@ -18,8 +18,8 @@ from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_axis import axis_candidates
 
 RHO = 1e4
-AXIS = NativeSafeDistribution.STAGES.index("axis-aligned")
-IPM = NativeSafeDistribution.STAGES.index("interior point")
+AXIS = NativeSafeDistribution.stage_index("axis-aligned")
+IPM = NativeSafeDistribution.stage_index("interior point")
 
 
 def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
@@ -113,7 +113,7 @@ def test_axis_stage_derivatives_against_finite_differences_and_the_interior_poin
     inputs = tuple(t.clone().requires_grad_(True) for t in (b, mu0, P0, c))
     assert torch.autograd.gradcheck(lambda *a: loss(solver, *a), inputs, eps=1e-7, atol=1e-5, rtol=1e-4)
     g_axis = torch.autograd.grad(loss(solver, *inputs), inputs)
-    ipm = lambda A_, *a: solver._ipm_full(A_, *a, check_every=4)
+    ipm = lambda A_, *a: solver.run_stage("interior point", A_, *a)
     g_ipm = torch.autograd.grad(loss(ipm, *inputs), inputs)
     # where slack is needed, the axis rows of the scale collapse to zero: the apex of their cones, where the
     # interior point's implicit derivative is not the derivative (the finite differences above are the
@@ -142,7 +142,7 @@ def test_axis_stage_in_the_fixed_modes_float32_and_with_a_differentiable_A():
         assert z.dtype == torch.float32
         torch.testing.assert_close(z.double(), y, rtol=1e-3, atol=1e-3)
     A = sub.A.clone().requires_grad_(True)
-    assert not solver._use_axis(A)
+    assert not solver.STAGES[AXIS].applies(solver, grad_A=A.requires_grad, track=True)
     got = solver(A, *sub.args[1:])
     for x, y in zip(got[:3], ref[:3]):
         torch.testing.assert_close(x.detach(), y, rtol=1e-6, atol=1e-6)

@@ -271,12 +271,12 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         solver(*batch.args)  # the first solve: builds the caches, in inference mode
         for fn in (native_rank_one._tables, native_rank_one._arange):
             assert fn.cache_info().currsize > 0
-        # A without gradient: the axis-aligned stage serves only such solves (see NativeSafeDistribution._use_axis)
+        # A without gradient: the axis-aligned stage serves only such solves (see AxisAligned.applies)
         args = [batch.A] + [t.clone().requires_grad_() for t in batch.args[1:]]
         mean, scale, slack, _ = solver(*args)
         (mean.sum() + scale.sum() + slack.sum()).backward()
         assert all(torch.isfinite(t.grad).all() for t in args[1:])
-        reached = {solver.STAGES[i] for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
+        reached = {solver.STAGES[i].name for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
         # every stage's constants: with gradients, the collapsed-row stage's programs go to the interior point
         need = {"rank-one", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
         assert need <= reached and reached & {"collapsed row", "interior point"}, reached
@@ -289,6 +289,30 @@ def test_dense_and_compact_fallback_agree(form):
     d = NativeSafeDistribution(3, 4, form=form, fallback="dense")(*batch.args)
     for x, y in zip(a, d):
         torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
+
+
+def test_bounded_buffer_with_spare_slots_keeps_the_closed_form_points_and_derivatives():
+    """``fallback="bounded"`` with a buffer larger than the instances the closed forms leave: the spare slots
+    hold instances the closed forms served (their data detached there); the buffer's stages may certify
+    them too (the scale-only stage does, on this batch), and they keep the closed-form point and its
+    derivative: values and derivatives equal compact mode's. (The buffer's stages take only the instances
+    still open.)"""
+    batch = limit_instances(40, 1, seed=21)  # one CBF row and four limit rows: J = 5
+    stage = NativeSafeDistribution(2, 5, form="gaussian").stage_of(*batch.args)
+    closed = stage <= NativeSafeDistribution.stage_index("axis-aligned")
+    assert int(closed.sum()) >= 20 and int((~closed).sum()) >= 5
+    with torch.no_grad():  # the scale-only stage certifies closed-form instances: the case is exercised
+        sc = NativeSafeDistribution(2, 5, form="gaussian").run_stage("scale only", *batch.args, fixed=True)
+    assert int((sc.found & closed).sum()) >= 10
+    inputs = [t.clone().requires_grad_(True) for t in batch.args[1:]]
+    got = []
+    for fallback in ("compact", "bounded"):
+        solver = NativeSafeDistribution(2, 5, form="gaussian", fallback=fallback, capacity=64)
+        mean, scale, slack, ok = solver(batch.A, *inputs)
+        assert bool(ok.all())
+        got.append((mean, scale, slack) + torch.autograd.grad(mean.sum() + scale.sum() + slack.sum(), inputs))
+    for x, y in zip(*got):
+        torch.testing.assert_close(x[closed], y[closed], rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
@@ -336,7 +360,7 @@ def test_zero_rows_no_nan(form, b_zero_row):
     # the interior point itself on these instances (an all-zero instance with b_j = 0 was degenerate for
     # it: zero rows now enter as void rows) gives the same values and finite gradients
     solver = NativeSafeDistribution(2, 2, form=form)
-    im, iP, is_, conv = solver._ipm(A, b, mu0, P0, c, check_every=0)
+    im, iP, is_, conv = solver.run_stage("interior point", A, b, mu0, P0, c, fixed=True)[:4]
     assert bool(conv.all())
     torch.testing.assert_close(is_, slack, rtol=1e-8, atol=1e-8)
     torch.testing.assert_close(im, mean, rtol=1e-8, atol=1e-8)
@@ -393,7 +417,7 @@ def _ipm(batch: Batch, form: str):
     """The interior point (+ polish) on every instance and every row: an algorithm independent of the
     closed forms."""
     _, J, m = batch.A.shape
-    return NativeSafeDistribution(m, J, form=form, slack_penalty=RHO)._ipm(*batch.args, check_every=4)
+    return NativeSafeDistribution(m, J, form=form, slack_penalty=RHO).run_stage("interior point", *batch.args)[:4]
 
 
 def _active(ref) -> int:
@@ -532,7 +556,7 @@ def test_rank_one_gradients(form):
     grads = []
     for use_ipm in (False, True):
         inp = [t.clone().requires_grad_(True) for t in sub]
-        out = solver._ipm(*inp, check_every=4)[:3] if use_ipm else solver(*inp)[:3]
+        out = solver.run_stage("interior point", *inp)[:3] if use_ipm else solver(*inp)[:3]
         grads.append(torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, W)), inp))
     for gp, gi in zip(*grads):
         torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)

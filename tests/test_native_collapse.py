@@ -19,7 +19,7 @@ from torch_mppi_cbf.backends.native import NativeSafeDistribution
 from torch_mppi_cbf.backends.native_collapse import collapse_candidates, kkt_certificate
 
 RHO = 1e4
-COLLAPSE = NativeSafeDistribution.STAGES.index("collapsed row")
+COLLAPSE = NativeSafeDistribution.stage_index("collapsed row")
 F64 = torch.float64
 
 
@@ -51,7 +51,7 @@ def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     sub = _sub(batch, (stage == COLLAPSE).nonzero().squeeze(-1))
     with torch.no_grad():
         mean, scale, slack, ok = solver(*sub.args)
-        im, iP, is_, conv = solver._ipm(*sub.args, check_every=4)
+        im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
     assert bool(ok.all()) and bool(conv.all())
     moved, vertex, pair, slacked = _structure(sub, mean, scale, slack)
     assert bool(moved.all()) and bool(vertex.all()) and int(pair.sum()) >= 0.8 * len(sub), (moved.sum(), vertex.sum(), pair.sum())
@@ -76,7 +76,7 @@ def test_kkt_certificate_accepts_optima_and_refuses_other_feasible_points():
     batch = limit_instances(120, 2, seed=13, mean_moves=0.6)
     solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
     with torch.no_grad():
-        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+        im, iP, is_, conv = solver.run_stage("interior point", *batch.args)[:4]
     assert bool(conv.all())
     args = dict(rho=RHO, feas_tol=1e-9)
     at_opt = kkt_certificate(*batch.args, im, iP, is_, **args)
@@ -108,7 +108,7 @@ def test_collapse_candidates_never_beat_the_optimum_and_stay_feasible():
     solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
     with torch.no_grad():
         co = collapse_candidates(*batch.args, rho=RHO, feas_tol=1e-9, par_tol=1e-12)
-        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+        im, iP, is_, conv = solver.run_stage("interior point", *batch.args)[:4]
     assert bool(conv.all())
     resid = (batch.A @ co.mean[..., None]).squeeze(-1) - batch.b + co.slack - spread(batch.A, co.scale, batch.c, "gaussian")
     assert float(resid.min()) >= -1e-9 and float(co.slack.min()) >= 0.0
@@ -179,7 +179,7 @@ def test_certificate_refuses_wrong_slack_and_stage_handles_zero_rows_and_empty_b
     batch = limit_instances(80, 1, seed=16, mean_moves=1.0)
     solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO)
     with torch.no_grad():
-        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+        im, iP, is_, conv = solver.run_stage("interior point", *batch.args)[:4]
     args = dict(rho=RHO, feas_tol=1e-9)
     ok = kkt_certificate(*batch.args, im, iP, is_, **args)
     assert int(ok.sum()) >= 60 and bool(conv.all())

@@ -20,8 +20,8 @@ from torch_mppi_cbf.backends.native_common import Prior
 from torch_mppi_cbf.backends.native_scale import ScaleOnly, scale_candidates
 
 RHO = 1e4
-SCALE = NativeSafeDistribution.STAGES.index("scale only")
-IPM = NativeSafeDistribution.STAGES.index("interior point")
+SCALE = NativeSafeDistribution.stage_index("scale only")
+IPM = NativeSafeDistribution.stage_index("interior point")
 F64 = torch.float64
 
 
@@ -85,7 +85,7 @@ def test_scale_stage_any_m_and_refusals():
     solver = NativeSafeDistribution(3, 5, form="gaussian", slack_penalty=RHO)
     with torch.no_grad():
         sc = scale_candidates(*batch.args, form="gaussian", rho=RHO, feas_tol=1e-9, par_tol=1e-12)
-        im, iP, is_, conv = solver._ipm(*batch.args, check_every=4)
+        im, iP, is_, conv = solver.run_stage("interior point", *batch.args)[:4]
     assert bool(conv.all())
     found = sc.found
     assert 10 <= int(found.sum()) <= len(batch) - 10, int(found.sum())

@@ -150,7 +150,7 @@ def test_bounded_matches_compact(form):
     compact = NativeSafeDistribution(3, 4, form=form)
     # the instances the closed forms leave: the bounded buffer serves them with the scale-only stage and the
     # interior point
-    need = compact.stage_of(*batch.args) >= compact.STAGES.index("scale only")
+    need = compact.stage_of(*batch.args) >= compact.stage_index("scale only")
     assert int(need.sum()) >= 20
     out_c = compact(*batch.args)
     out_b = NativeSafeDistribution(3, 4, form=form, fallback="bounded", capacity=64)(*batch.args)
@@ -187,7 +187,7 @@ def test_screening_never_changes_the_solution(form):
     batch = random_instances(200, 8, 3, seed=81, violated=(2, 3), form=form)
     on = NativeSafeDistribution(3, 8, form=form, screen=True)
     off = NativeSafeDistribution(3, 8, form=form, screen=False)
-    need = on.stage_of(*batch.args) == on.STAGES.index("interior point")
+    need = on.stage_of(*batch.args) == on.stage_index("interior point")
     assert int(need.sum()) >= 20
     sub = _sub(batch, need.nonzero().squeeze(-1))
     for x, y in zip(on(*sub.args), off(*sub.args)):
@@ -309,7 +309,7 @@ def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
     for check in (4, 0):  # early exit, then the full budget
         iterations.append(0)
         with torch.no_grad():
-            out.append(solver._ipm_full(*args, check_every=check))
+            out.append(solver.run_stage("interior point", *args, fixed=check == 0))
     assert iterations[1] == 40 and iterations[0] < 40, iterations
     for x, y in zip(out[0][:3], out[1][:3]):
         torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)

@@ -9,7 +9,9 @@ Solves, for every problem of a batch (paper eq. ``convex_opt``; ``SDP for MPPI_C
     \ \text{or}\ c\,\|P^\top a_j\|^2 \ (\text{paper}),\qquad s \ge 0,
 
 exactly, in stages; each certifies its result (a relaxation's optimum that is feasible is optimal, or a
-converged interior point), and an instance goes on to the next stage only if it is not certified:
+converged interior point), and an instance goes on to the next stage only if it is not certified. The
+stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (each a
+:class:`~.native_common.Stage` with one result type, :class:`~.native_common.Candidate`):
 
 1. **Parallel rows** (:mod:`.native_rank_one`): the rows parallel to the row of largest norm (all the
    unicycle's rows are) reduce the program exactly to a two-variable convex program in
@@ -39,7 +41,8 @@ converged interior point), and an instance goes on to the next stage only if it 
 6. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
-   first (:func:`screen_rows`), so it runs on fewer rows.
+   first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
+   point, a new closed form or a screening plugs in as a stage.
 
 Derivatives: closed-form instances are differentiated by autograd through the closed-form expressions
 of the selected structure; interior-point instances by implicit differentiation at the solution (one
@@ -51,22 +54,29 @@ differentiable; the closed forms then return the one-sided derivative of the bra
 interior point a smoothed generalised derivative (the central-path derivative at the final barrier
 parameter).
 
-Host synchronisation (``fallback``):
+Two drivers run the table (``fallback``), over the stages that apply to the solve (a static test of
+``m``, ``J``, the form and the derivatives wanted, :meth:`~.native_common.Stage.applies`); the first stage
+runs on every instance, the last (the interior point) serves every instance that reaches it:
 
-* ``"compact"`` (default): one host synchronisation (``found.all()``) when the first stage certifies the
-  whole batch, the common case; otherwise the remaining instances are gathered by index and passed on,
-  with a synchronisation per stage and the interior point's early-exit tests.
-* ``"dense"``: every stage on the whole batch, the interior point with a fixed iteration budget,
-  selection with ``torch.where``: no host synchronisation, at the cost of the interior point on every
-  instance.
-* ``"bounded"``: no host synchronisation either, and the interior point only on a fixed-size buffer:
-  the first ``capacity`` instances left by the closed forms (a stable ``argsort`` of the need mask,
-  no boolean indexing) are gathered, solved with a fixed iteration budget and scattered back.
-  Instances beyond the capacity are reported not converged (status INACCURATE) and get the
-  better of the closed-form candidates, made feasible with slack (finite, feasible, not optimal).
-  Fixed shapes and no data-dependent Python branches: ``torch.compile(fullgraph=True)`` takes it
-  whole. ``capacity=0`` leaves the interior point out altogether (closed forms only: the smallest graph,
-  exact wherever they certify every instance, e.g. the unicycle's parallel rows).
+* ``"compact"`` (default): each stage on the instances the stages before it left, gathered by index; it
+  writes its points and passes the instances it does not serve on. One host synchronisation
+  (``found.all()``) when the first stage certifies the whole batch, the common case; otherwise a
+  synchronisation per stage and the interior point's early-exit tests. :meth:`~NativeSafeDistribution.stage_of`
+  is this driver's record of the stage that served each instance.
+* ``"dense"`` and ``"bounded"``, the fixed-shape driver: no host synchronisation, fixed shapes, selection
+  with ``torch.where``. The whole-batch stages (:attr:`~.native_common.Stage.whole_batch`: the first
+  parallel-row pass, the single-row and the axis-aligned closed forms) run on every instance; where none
+  certifies one, the best of their points by cost, made feasible with slack, is kept. The other stages
+  run on a buffer, each taking the instances still open where it serves them, the interior point all of
+  them, with fixed iteration budgets. ``"dense"``: every stage in table order, the buffer the whole batch
+  (the data of the instances already served detached, so that a degenerate one cannot send a non-finite
+  derivative through an unselected branch): the interior point runs on every instance. ``"bounded"``:
+  the whole-batch stages first, then the buffer of the first ``capacity`` instances they leave (a stable
+  ``argsort`` of the need mask, no boolean indexing), gathered, solved and scattered back. Instances
+  beyond the capacity are reported not converged (status INACCURATE) and keep the best closed-form point
+  (finite, feasible, not optimal). ``torch.compile(fullgraph=True)`` takes it whole. ``capacity=0``
+  leaves the buffer out altogether (closed forms only: the smallest graph, exact wherever they certify
+  every instance, e.g. the unicycle's parallel rows).
 """
 
 from __future__ import annotations
@@ -77,9 +87,9 @@ from torch import nn
 from .native_axis import AxisAligned
 from .native_closed_form import SingleRow
 from .native_collapse import CollapsedRow
-from .native_common import Prior, detach_where, feasible_completion, pick
+from .native_common import Candidate, Prior, Stage, detach_where, feasible_completion, pick
 from .native_ipm import InteriorPoint, screen_rows
-from .native_rank_one import MoreParallelRows, ParallelRows, solve_rank_one
+from .native_rank_one import MoreParallelRows, ParallelRows
 from .native_scale import ScaleOnly
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
@@ -116,6 +126,9 @@ class NativeSafeDistribution(nn.Module):
             rank-one derivative is kept), ``"parallel"`` by the rank-one derivative, exact for changes of
             ``A`` that keep the rows parallel (the unicycle's rows ``[L_g h_j, 0]`` stay so whatever the
             state: its controllers lose nothing with it, and skip the interior point).
+
+    Attributes:
+        STAGES: the stages in order (:class:`~.native_common.Stage`), the one table both drivers run.
 
     Example:
         >>> solver = NativeSafeDistribution(2, 1, form="gaussian", slack_penalty=1e4)
@@ -169,6 +182,17 @@ class NativeSafeDistribution(nn.Module):
         extra = f", capacity={self.capacity}" if self.fallback == "bounded" else ""
         return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
+    STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), SingleRow(), AxisAligned(), ScaleOnly(), CollapsedRow(),
+                                 InteriorPoint())  # fmt: skip
+
+    @classmethod
+    def stage_index(cls, name: str) -> int:
+        """The position in :attr:`STAGES` of the stage called ``name`` (what :meth:`stage_of` reports)."""
+        names = [stage.name for stage in cls.STAGES]
+        if name not in names:
+            raise ValueError(f"name: must be one of {names}, got {name!r}")
+        return names.index(name)
+
     def forward(
         self, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -185,185 +209,138 @@ class NativeSafeDistribution(nn.Module):
             ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)`` (differentiable with respect to all
             five inputs, dtype and device of ``A``) and ``converged (B,)`` bool.
         """
+        data = (A, b, mu0, P0, c)
         if self.fallback != "compact":
-            return self._fixed(A, b, mu0, P0, c, bounded=self.fallback == "bounded")
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c)):
-            return self._compact(A, b, mu0, P0, c)
+            return self._fixed(data, bounded=self.fallback == "bounded")
+        if torch.is_grad_enabled() and any(t.requires_grad for t in data):
+            return self._compact(data)
         # no derivative wanted: solve in inference mode (no autograd bookkeeping per operation, ~10% of
         # the closed forms' time, which is set by the number of operations), returning ordinary tensors
         with torch.inference_mode():
-            out = self._compact(A, b, mu0, P0, c)
+            out = self._compact(data)
         return tuple(t.clone() for t in out)
-
-    # ------------------------------------------------------------------------------------ stages
-    STAGES = ("rank-one", "rank-one, more rows", "single row", "axis-aligned", "scale only", "collapsed row", "interior point")
-    _RANK_ONE, _MORE, _SINGLE, _AXIS, _SCALE, _COLLAPSE, _IPM = (ParallelRows(), MoreParallelRows(), SingleRow(), AxisAligned(),
-                                                                ScaleOnly(), CollapsedRow(), InteriorPoint())  # fmt: skip
-
-    def _grad_mode(self, A, b, mu0, P0, c) -> dict:
-        grad = torch.is_grad_enabled()
-        return dict(grad_A=grad and A.requires_grad, track=grad and any(t.requires_grad for t in (A, b, mu0, P0, c)))
 
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
-        """``(B,)`` int64: the stage that certifies each instance in ``fallback="compact"`` (an index into
-        :attr:`STAGES`; the further rank-one passes run only when ``J > max_rows``), as a solve without
-        gradient routes it (with gradients wanted, the collapsed-row stage's programs go to the interior
-        point). For reports and tests."""
-        data = (A, b, mu0, P0, c)
-        mode = self._grad_mode(*data)
-        stage = torch.full((A.shape[0],), len(self.STAGES) - 1, dtype=torch.long, device=A.device)
-        r = self._RANK_ONE.solve(self, data, Prior(), fixed=False)
-        found = r.served
-        stage[found] = 0
-        rest = (~found).nonzero().squeeze(-1)
-        if rest.numel() and self._MORE.applies(self, **mode):
-            more = self._MORE.solve(self, tuple(t[rest] for t in data), Prior(r, rest), fixed=False)
-            if more is not None:
-                stage[rest[more.served]] = 1
-                rest = rest[~more.served]
-        if rest.numel():
-            opt = self._SINGLE.solve(self, tuple(t[rest] for t in data), Prior(), fixed=False).found
-            stage[rest[opt]] = 2
-            rest = rest[~opt]
-        if rest.numel() and self._AXIS.applies(self, **mode):
-            ax = self._AXIS.solve(self, tuple(t[rest] for t in data), Prior(), fixed=False).found
-            stage[rest[ax]] = 3
-            rest = rest[~ax]
-        if rest.numel():
-            sc = self._SCALE.solve(self, tuple(t[rest] for t in data), Prior(), fixed=False).found
-            stage[rest[sc]] = 4
-            rest = rest[~sc]
-        if rest.numel() and self._COLLAPSE.applies(self, **mode):
-            stage[rest[self._COLLAPSE.solve(self, tuple(t[rest] for t in data), Prior(), fixed=False).found]] = 5
-        return stage
+        """``(B,)`` int64: the stage that serves each instance in ``fallback="compact"`` (an index into
+        :attr:`STAGES`), as a solve without gradient routes it (with gradients wanted, the collapsed-row
+        stage's programs go to the interior point): the compact driver's record, without the interior
+        point's solve (it serves every instance that reaches it). For reports and tests."""
+        return self._compact((A, b, mu0, P0, c), record=True)
 
-    def _use_axis(self, A) -> bool:
-        """The axis-aligned stage applies (see :class:`~.native_axis.AxisAligned`)."""
-        return self._AXIS.applies(self, grad_A=torch.is_grad_enabled() and A.requires_grad, track=False)
+    def run_stage(self, name: str, A, b, mu0, P0, c, *, fixed: bool = False) -> Candidate:
+        """The stage called ``name`` alone on a batch, every instance and every row (no stage before it:
+        the interior point without screening), in compact mode or, with ``fixed``, the fixed-shape one. For
+        tests and reports."""
+        return self.STAGES[self.stage_index(name)].solve(self, (A, b, mu0, P0, c), Prior(), fixed=fixed)
 
-    def _use_collapse(self, A, b, mu0, P0, c) -> bool:
-        """The collapsed-row stage applies (see :class:`~.native_collapse.CollapsedRow`)."""
-        return self._COLLAPSE.applies(self, **self._grad_mode(A, b, mu0, P0, c))
+    # ------------------------------------------------------------------------------------ drivers
+    def _stages(self, data) -> list[tuple[int, Stage]]:
+        """``(index, stage)`` of the stages that apply to this solve, in table order."""
+        grad = torch.is_grad_enabled()
+        grad_A, track = grad and data[0].requires_grad, grad and any(t.requires_grad for t in data)
+        return [(i, stage) for i, stage in enumerate(self.STAGES) if stage.applies(self, grad_A=grad_A, track=track)]
 
-    def _compact(self, A, b, mu0, P0, c):
-        data = (A, b, mu0, P0, c)
-        r = self._RANK_ONE.solve(self, data, Prior(), fixed=False)
-        found = r.served
-        if bool(found.all()):  # the one host synchronisation of "compact" when the first stage suffices
-            return r.mean, r.scale, r.slack, found
-        converged = torch.ones_like(found)
-        mean, scale, slack = r.mean, r.scale, r.slack
-        rest = (~found).nonzero().squeeze(-1)
-        sub = tuple(t.index_select(0, rest) for t in data)
-        if self.J > self.max_rows:  # further rank-one passes
-            more = self._MORE.solve(self, sub, Prior(r, rest), fixed=False)
-            if more is not None:
-                mean, scale, slack = (t.index_put((rest,), v) for t, v in zip((mean, scale, slack), more[:3]))
-                if bool(more.served.all()):
-                    return mean, scale, slack, converged
-                keep = ~more.served
-                rest, sub = rest[keep], tuple(t[keep] for t in sub)
-        # the closed-form stages, then the scale-only stage: each writes its points (certified or feasible)
-        # and passes the instances it does not certify on; the interior point's screening bound is the
-        # last closed-form point (the scale-only stage's uncertified point is the no-change point)
-        need, pm, pP = rest, None, None
-        stages = [(self._SINGLE, True)] + ([(self._AXIS, True)] if self._use_axis(A) else []) + [(self._SCALE, False)]
-        stages += [(self._COLLAPSE, False)] if self._use_collapse(A, b, mu0, P0, c) else []
-        for stage, bound in stages:
-            out = stage.solve(self, sub, Prior(), fixed=False)
-            mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), out[:3]))
-            if bool(out.found.all()):
-                return mean, scale, slack, converged
-            keep = ~out.found
+    def _compact(self, data, *, record: bool = False):
+        """``fallback="compact"``: the solution, or with ``record`` the ``(B,)`` index of the serving stage."""
+        # the first stage applies to every solve, the last serves every instance that reaches it
+        start = self.STAGES[0].solve(self, data, Prior(), fixed=False)
+        served = start.served
+        stage = torch.where(served, 0, len(self.STAGES) - 1) if record else None
+        if bool(served.all()):  # the one host synchronisation of "compact" when the first stage suffices
+            return stage if record else (start.mean, start.scale, start.slack, served)
+        _, *middle, (_, terminal) = self._stages(data)
+        point, converged = start[:3], torch.ones_like(served)
+        need = (~served).nonzero().squeeze(-1)
+        sub = tuple(t.index_select(0, need) for t in data)
+        bound = None  # the interior point's screening bound: the point of the last bounding stage
+        for i, s in middle:
+            cand = s.solve(self, sub, Prior(start, need, bound), fixed=False)
+            if cand is None:  # it served none of them
+                continue
+            point = tuple(t.index_put((need,), v) for t, v in zip(point, cand[:3]))
+            ok = cand.served
+            if record:
+                stage[need[ok]] = i
+            if bool(ok.all()):
+                return stage if record else (*point, converged)
+            keep = ~ok
             need, sub = need[keep], tuple(t[keep] for t in sub)
-            pm, pP = (out[0][keep], out[1][keep]) if bound else (pm[keep], pP[keep])
-        ip = self._IPM.solve(self, sub, Prior(bound=(pm, pP)), fixed=False)
-        # rank-one optima sent here for their derivative w.r.t. A (a_grad="exact"): where the implicit
-        # derivative does not exist (a degenerate point), keep the rank-one point and its derivative
-        rk = ((r.found & ~found).index_select(0, need) & ~ip.grad_ok)
-        mi, Pi, si = pick(rk, tuple(t.index_select(0, need) for t in (r.mean, r.scale, r.slack)), ip[:3])
-        mean, scale, slack = (t.index_put((need,), v) for t, v in zip((mean, scale, slack), (mi, Pi, si)))
-        return mean, scale, slack, converged.index_put((need,), ip.found | rk)
+            if s.bounds:
+                bound = (cand.mean[keep], cand.scale[keep])
+            elif bound is not None:
+                bound = (bound[0][keep], bound[1][keep])
+        if record:
+            return stage
+        cand = terminal.solve(self, sub, Prior(start, need, bound), fixed=False)
+        point = tuple(t.index_put((need,), v) for t, v in zip(point, self._keep_start(cand, start, need)))
+        return (*point, converged.index_put((need,), cand.found | self._kept(cand, start, need)))
 
-    def _fixed(self, A, b, mu0, P0, c, *, bounded: bool):
+    @staticmethod
+    def _kept(cand: Candidate, start: Candidate, idx) -> torch.Tensor:
+        """``(B',)`` bool: the first stage's point stays (instances ``idx``, None: all): it is optimal, sent on
+        for a derivative (``a_grad="exact"``), and the last stage has none there (a degenerate point)."""
+        if cand.grad_ok is None:
+            return torch.zeros_like(cand.found)
+        found = start.found if idx is None else start.found.index_select(0, idx)
+        return found & ~cand.grad_ok
+
+    def _keep_start(self, cand: Candidate, start: Candidate, idx):
+        """The last stage's point, the first stage's where :meth:`_kept`."""
+        kept = self._kept(cand, start, idx)
+        point = start[:3] if idx is None else tuple(t.index_select(0, idx) for t in start[:3])
+        return pick(kept, point, cand[:3])
+
+    def _fixed(self, data, *, bounded: bool):
         """``"dense"`` and ``"bounded"``: fixed shapes, no host synchronisation."""
-        data = (A, b, mu0, P0, c)
-        B = A.shape[0]
-        second = self.J > self.max_rows
-        r = self._RANK_ONE.solve(self, data, Prior(), fixed=True)
-        found = r.served
-        routed = r.found & ~found  # rank-one optima that want the implicit derivative (a_grad="exact")
-        mean, scale, slack, cost = r.mean, r.scale, r.slack, r.cost
-        if second and not bounded:
-            r2 = solve_rank_one(self, data, rows=min(self.J, 2 * self.max_rows), prefer=r.slack > 0, with_cost=True)
-            found2 = r2.served
-            mean, scale, slack, cost = pick(found2 & ~found, (r2.mean, r2.scale, r2.slack, r2.cost), (mean, scale, slack, cost))
-            found = found | found2
-        # where nothing is certified: the better closed-form point, made feasible by slack
-        sg = self._SINGLE.solve(self, data, Prior(), fixed=True)
-        with torch.no_grad():
-            use_single = ~found & (sg.found | (sg.cost < cost))
-            cost = torch.where(use_single, sg.cost, cost)
-        mean, scale, slack = pick(use_single, sg[:3], (mean, scale, slack))
-        closed = found | sg.found
-        if self._use_axis(A):
-            ax = self._AXIS.solve(self, data, Prior(), fixed=True)  # fixed shapes: no host synchronisation
-            with torch.no_grad():
-                use_axis = ~closed & (ax.found | (ax.cost < cost))
-                cost = torch.where(use_axis, ax.cost, cost)
-            mean, scale, slack = pick(use_axis, ax[:3], (mean, scale, slack))
-            closed = closed | ax.found
-        need = ~closed
-        if not bounded:
-            # the scale-only stage (fixed iterations) and the interior point on every instance; the data
-            # of the instances they do not serve are detached, so that a degenerate one (say, a zero row
-            # with b = 0) cannot send a non-finite derivative through the unselected branch
-            sub = tuple(detach_where(~need, t) for t in data)
-            sc = self._SCALE.solve(self, sub, Prior(), fixed=True)
-            ip = self._IPM.solve(self, sub, Prior(), fixed=True)
-            rk = routed & ~ip.grad_ok  # no implicit derivative there: keep the rank-one point (see _compact)
-            mi, Pi, si = pick(rk, (r.mean, r.scale, r.slack), ip[:3])
-            conv = ip.found
-            if self._use_collapse(A, b, mu0, P0, c):
-                co = self._COLLAPSE.solve(self, sub, Prior(), fixed=True)
-                mi, Pi, si = pick(co.found, co[:3], (mi, Pi, si))
-                conv = conv | co.found
-            mi, Pi, si = pick(sc.found, sc[:3], (mi, Pi, si))
-            mean, scale, slack = pick(need, (mi, Pi, si), (mean, scale, slack))
-            return mean, scale, slack, closed | (need & (sc.found | conv | rk))
-        F = min(self.capacity, B)
-        if F == 0:  # closed forms only: the instances they leave keep the feasible closed-form point
-            return mean, scale, slack, closed
+        (_, first), *rest = self._stages(data)
+        start = first.solve(self, data, Prior(), fixed=True)
+        point, cost, served = start[:3], start.cost, start.served
+        terminal = self.STAGES[-1]
+        if not bounded:  # every stage in table order, on every instance
+            for _, s in rest:
+                if s.whole_batch:
+                    point, cost, served = self._fallback(s.solve(self, data, Prior(start), fixed=True), point, cost, served)
+                    continue
+                sub = tuple(detach_where(served, t) for t in data)
+                point, took = self._take(s, s is terminal, sub, Prior(start), start, None, point, ~served)
+                served = served | took
+            return (*point, served)
+        for _, s in rest:
+            if s.whole_batch:
+                point, cost, served = self._fallback(s.solve(self, data, Prior(start), fixed=True), point, cost, served)
+        buffered = [s for _, s in rest if not s.whole_batch]
+        F = min(self.capacity, data[0].shape[0])
+        if F == 0 or not buffered:  # closed forms only: the instances they leave keep the feasible closed-form point
+            return (*point, served)
         # the first F instances that need more, in order, without a host synchronisation
+        need = ~served
         idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
         valid = need.index_select(0, idx)  # (F,) the slot holds an instance that needs it
         sub = tuple(detach_where(~valid, t.index_select(0, idx)) for t in data)
-        cur = [t.index_select(0, idx) for t in (mean, scale, slack)]
-        done = torch.zeros_like(valid)
-        if second:  # the second rank-one pass, on the buffer
-            r2 = self._MORE.solve(self, sub, Prior(r, idx), fixed=True)
-            cur = pick(r2.served, r2[:3], cur)
-            done = r2.served
-        sc = self._SCALE.solve(self, sub, Prior(), fixed=True)  # the scale-only stage on the buffer, fixed iterations
-        cur = pick(sc.found & ~done, sc[:3], cur)
-        done = done | sc.found
-        if self._use_collapse(A, b, mu0, P0, c):  # the collapsed-row stage on the buffer (no derivative wanted)
-            co = self._COLLAPSE.solve(self, sub, Prior(), fixed=True)
-            cur = pick(co.found & ~done, co[:3], cur)
-            done = done | co.found
-        ip = self._IPM.solve(self, sub, Prior(), fixed=True)
-        rk = routed.index_select(0, idx) & ~ip.grad_ok  # no implicit derivative there: keep the rank-one point
-        mi, Pi, si = pick(rk, tuple(t.index_select(0, idx) for t in (r.mean, r.scale, r.slack)), ip[:3])
-        cur = pick(valid & ~done, (mi, Pi, si), cur)
-        mean, scale, slack = (t.index_copy(0, idx, v) for t, v in zip((mean, scale, slack), cur))
-        served = torch.zeros_like(need).index_copy(0, idx, valid & (done | ip.found | rk))
-        return mean, scale, slack, closed | served
+        cur, open_ = tuple(t.index_select(0, idx) for t in point), valid
+        for s in buffered:
+            cur, took = self._take(s, s is terminal, sub, Prior(start, idx), start, idx, cur, open_)
+            open_ = open_ & ~took
+        point = tuple(t.index_copy(0, idx, v) for t, v in zip(point, cur))
+        return (*point, served | torch.zeros_like(served).index_copy(0, idx, valid & ~open_))
 
-    def _ipm(self, A, b, mu0, P0, c, *, check_every: int):
-        """Interior point (+ polish) on a batch, every row: ``mean, scale, slack`` (differentiable) and ``converged``."""
-        return self._ipm_full(A, b, mu0, P0, c, check_every=check_every)[:4]
+    @staticmethod
+    def _fallback(cand: Candidate, point, cost, served):
+        """A whole-batch stage's candidate merged: taken where it serves the instance or, where nothing has
+        yet, where its point costs less than the one held."""
+        with torch.no_grad():
+            take = ~served & (cand.found | (cand.cost < cost))
+            cost = torch.where(take, cand.cost, cost)
+        return pick(take, cand[:3], point), cost, served | cand.served
 
-    def _ipm_full(self, A, b, mu0, P0, c, *, check_every: int):
-        """The interior-point stage on a batch, every row (:class:`~.native_common.Candidate`)."""
-        return self._IPM.solve(self, (A, b, mu0, P0, c), Prior(), fixed=check_every == 0)
+    def _take(self, s: Stage, terminal: bool, data, prior: Prior, start: Candidate, idx, point, open_):
+        """A buffer stage's candidate merged into ``point`` on the instances ``open_``: where it serves them
+        (the last stage: all of them, its point or the first stage's, :meth:`_keep_start`). Returns the
+        point and the ``(B',)`` instances served."""
+        cand = s.solve(self, data, prior, fixed=True)
+        if not terminal:
+            took = open_ & cand.served
+            return pick(took, cand[:3], point), took
+        point = pick(open_, self._keep_start(cand, start, idx), point)
+        return point, open_ & (cand.found | self._kept(cand, start, idx))

@@ -177,4 +177,4 @@ class SingleRow(Stage):
         slack = torch.where(cand.found[:, None], cand.slack, feasible_completion(A, b, cand.mean, cand.scale, c, form=solver.form))
         with torch.no_grad():
             cost = objective(cand.mean, cand.scale, slack, mu0, P0, solver.slack_penalty)
-        return cand._replace(slack=slack, cost=cost)
+        return Candidate(cand.mean, cand.scale, slack, cand.found, cost)

@@ -354,7 +354,7 @@ def solve_rank_one(solver, data, *, rows: int, prefer: torch.Tensor | None = Non
         parts = [rank_one_candidates(*(t[i : i + chunk] for t in data), prefer=prefer[i : i + chunk], **kw)
                  for i in range(0, A.shape[0], chunk)]  # fmt: skip
         r = Candidate(*(None if parts[0][k] is None else torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
-    return r if solver.a_grad == "exact" else r._replace(grad_ok=None)
+    return r if solver.a_grad == "exact" else Candidate(*r[:5])
 
 
 @torch.no_grad()
