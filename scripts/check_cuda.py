@@ -162,9 +162,9 @@ def main() -> int:
                 solver(*args)
                 torch.cuda.synchronize()
                 runs.append(time.perf_counter() - t0)
-            from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates
+            from torch_mppi_cbf.backends.native_single_row import single_row_candidates
 
-            opt = closed_form_candidates(*args, form="gaussian", rho=1e4, feas_tol=1e-9 if dtype == torch.float64 else 1e-5)[3]
+            opt = single_row_candidates(*args, form="gaussian", rho=1e4, feas_tol=1e-9 if dtype == torch.float64 else 1e-5)[3]
         print(f"{str(dtype)[6:]:8s} {100_000:7d} {3:2d} {1e3 * statistics.median(runs):10.3f} {100 * (1 - float(opt.double().mean())):10.2f}")
     all_ok &= check_controllers()
     time_controllers()

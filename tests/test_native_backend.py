@@ -32,8 +32,8 @@ from reference import reference_solve
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_closed_form import closed_form_candidates
-from torch_mppi_cbf.backends.native_rank_one import rank_one_candidates
+from torch_mppi_cbf.backends.native_single_row import single_row_candidates
+from torch_mppi_cbf.backends.native_parallel_rows import parallel_rows_candidates
 
 RHO = 1e4
 F64 = torch.float64
@@ -261,15 +261,15 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
     """The stages' cached constants (candidate tables, cone masks) first built in an inference-mode solve
     are ordinary tensors: a later solve with gradients through every stage uses them (an inference
     tensor cannot be saved for backward)."""
-    from torch_mppi_cbf.backends import native_closed_form, native_common, native_rank_one
+    from torch_mppi_cbf.backends import native_single_row, native_common, native_parallel_rows
 
-    for fn in (native_common.pairs, native_closed_form._own_row, native_rank_one._tables, native_rank_one._arange):
+    for fn in (native_common.pairs, native_single_row._own_row, native_parallel_rows._tables, native_parallel_rows._arange):
         fn.cache_clear()
     batch = limit_instances(60, 1, seed=53)  # one CBF row and four limit rows: J = 5
     for form in ("gaussian", "paper"):
         solver = NativeSafeDistribution(2, 5, form=form, slack_penalty=RHO)
         solver(*batch.args)  # the first solve: builds the caches, in inference mode
-        for fn in (native_rank_one._tables, native_rank_one._arange):
+        for fn in (native_parallel_rows._tables, native_parallel_rows._arange):
             assert fn.cache_info().currsize > 0
         # A without gradient: the axis-aligned stage serves only such solves (see AxisAligned.applies)
         args = [batch.A] + [t.clone().requires_grad_() for t in batch.args[1:]]
@@ -278,7 +278,7 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         assert all(torch.isfinite(t.grad).all() for t in args[1:])
         reached = {solver.STAGES[i].name for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
         # every stage's constants: with gradients, the collapsed-row stage's programs go to the interior point
-        need = {"rank-one", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
+        need = {"parallel rows", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
         assert need <= reached and reached & {"collapsed row", "interior point"}, reached
 
 
@@ -407,9 +407,9 @@ def test_is_the_default_backend():
 
 
 def _stages(batch: Batch, form: str, max_rows: int = 4):
-    """``(single-row optimal (B,), rank-one outputs)`` in float64."""
-    opt = closed_form_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9)[3]
-    r1 = rank_one_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12, max_rows=max_rows)
+    """``(single-row optimal (B,), parallel-row outputs)`` in float64."""
+    opt = single_row_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9)[3]
+    r1 = parallel_rows_candidates(*batch.args, form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12, max_rows=max_rows)
     return opt, r1
 
 
@@ -425,9 +425,9 @@ def _active(ref) -> int:
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
-def test_rank_one_many_rows_with_slack_against_references(form):
+def test_parallel_rows_many_rows_with_slack_against_references(form):
     """Five parallel rows of either sign (plus one non-parallel row), infeasible instances included: the
-    rank-one closed form certifies instances the single-row form cannot, with two or more active rows
+    parallel-row closed form certifies instances the single-row form cannot, with two or more active rows
     and with slack, and equals the cvxpylayers backend (1e-6) and the per-instance cvxpy solve (1e-6).
 
     (Not the interior point: with the scale collapsed onto ``u`` and two rows active, every row cone is at
@@ -477,8 +477,8 @@ def test_gaussian_parallel_rows_bind_together_only_with_slack():
     assert all(kinds[i] == "infeasible" for i in two.nonzero().squeeze(-1).tolist())
 
 
-def test_unicycle_batches_end_in_the_rank_one_stage():
-    """Unicycle rows (all parallel), the benchmark's batches with robots inside obstacles: the rank-one
+def test_unicycle_batches_end_in_the_parallel_row_stage():
+    """Unicycle rows (all parallel), the benchmark's batches with robots inside obstacles: the parallel-row
     stage certifies every instance (J = 3), among them two-row and infeasible ones, equal to the
     per-instance cvxpy solve."""
     for form in ("gaussian", "paper"):
@@ -494,7 +494,7 @@ def test_unicycle_batches_end_in_the_rank_one_stage():
             torch.testing.assert_close(r1.slack[i], torch.as_tensor(ref["slack"]), rtol=1e-6, atol=1e-6)
 
 
-def test_rank_one_certifies_only_optima_on_generic_rows():
+def test_parallel_rows_certify_only_optima_on_generic_rows():
     """Generic (non-parallel) rows: the stage reduces to the row of largest norm alone, and whatever it
     certifies is the optimum (the interior point's, 1e-8); it certifies no instance with two active rows."""
     for form in ("gaussian", "paper"):
@@ -510,8 +510,8 @@ def test_rank_one_certifies_only_optima_on_generic_rows():
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
-def test_rank_one_gradients(form):
-    """Rank-one instances with two or more rows in the structure (A fixed, so the stage is used): finite
+def test_parallel_rows_gradients(form):
+    """Parallel-row instances with two or more rows in the structure (A fixed, so the stage is used): finite
     differences w.r.t. b, mu0, P0, c; where the interior point's implicit derivative exists (no row cone at
     its vertex), the same VJPs as it to 1e-5 (with A requiring grad these instances go to it). One-row
     structures use the stage with A requiring grad too: its derivative w.r.t. A equals the interior point's."""
@@ -547,7 +547,7 @@ def test_rank_one_gradients(form):
         grads.append(torch.autograd.grad(loss, inp[1:]))
     for gp, gi in zip(*grads):
         torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)
-    # one-row structures with A requiring grad: rank-one vs the interior point, every input
+    # one-row structures with A requiring grad: parallel rows vs the interior point, every input
     one = [i for i in (clear & conv & ~vertex & r1.found).nonzero().squeeze(-1).tolist() if kinds[i] == "single"][:6]
     assert len(one) == 6
     idx = torch.tensor(one)

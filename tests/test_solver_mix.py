@@ -110,7 +110,7 @@ def test_mix_against_per_instance_cvxpy(mix):
 
 
 def test_mix_ends_in_the_closed_forms(mix):
-    """Where the mixes' instances end: none needs the interior point, in either form. The rank-one stage
+    """Where the mixes' instances end: none needs the interior point, in either form. The parallel-row stage
     certifies them, with further passes (twice the rows each, those the last point violated first) for the
     J = 20 ones its first pass leaves: in the paper form most of them (before those passes went up to J,
     2.4% of this J = 20 mix went to the interior point), so the benchmark's native time is that of the closed
@@ -125,7 +125,7 @@ def test_mix_ends_in_the_closed_forms(mix):
 
 
 def test_mix_float32(mix):
-    """float32 in, float32 out, within 1e-3 relative of float64 (the selection of the rank-one stage runs in
+    """float32 in, float32 out, within 1e-3 relative of float64 (the selection of the parallel-row stage runs in
     float64 whatever the input dtype)."""
     J, form, batch, nat, *_ = mix
     with torch.no_grad():
@@ -208,7 +208,7 @@ def test_screening_never_changes_the_solution(form):
 def test_mix_gradients_match_cvxpylayers(form):
     """Vector-Jacobian products w.r.t. A, b, mu0, P0, c on J = 3 mix instances of each kind agree with
     diffcp's to 1e-4 relative, with A requiring grad (the controllers' case: two-row structures then go
-    to the interior point and its implicit derivative) and without (the rank-one derivative, w.r.t. b,
+    to the interior point and its implicit derivative) and without (the parallel-row derivative, w.r.t. b,
     mu0, P0, c)."""
     batch = controller_mix(3, form)
     with torch.no_grad():
@@ -292,7 +292,7 @@ def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
     (``tests/data/ipm_stall.pt``: four gaussian programs of the double integrator with limit rows on ``narrow``,
     ``m = 2``, ``J = 7``) are ones that never reach the strict tolerances: without the stall exit they run to
     the iteration limit, with it they stop earlier (counted)."""
-    import torch_mppi_cbf.backends.native_ipm as ipm
+    import torch_mppi_cbf.backends.native_interior_point as ipm
 
     data = torch.load(DATA / "ipm_stall.pt")
     args = tuple(data[k] for k in ("A", "b", "mu0", "P0", "c"))

@@ -13,34 +13,34 @@ converged interior point), and an instance goes on to the next stage only if it 
 stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (each a
 :class:`~.native_common.Stage` with one result type, :class:`~.native_common.Candidate`):
 
-1. **Parallel rows** (:mod:`.native_rank_one`): the rows parallel to the row of largest norm (all the
+1. **Parallel rows** (:mod:`.native_parallel_rows`): the rows parallel to the row of largest norm (all the
    unicycle's rows are) reduce the program exactly to a two-variable convex program in
    ``(u^T mu, ||P^T u||)``, solved in closed form for any number of rows, slack included (infeasible
    instances: robots inside an obstacle, contradicting rows). The controllers' unicycle batches end
    here. The first pass takes the ``max_rows`` rows of least margin; where its point violates a dropped
    row, further passes take twice the rows (those violated first) up to ``J``.
-2. **Single row** (:mod:`.native_closed_form`): per row, the optimum of the program with that row alone
+2. **Single row** (:mod:`.native_single_row`): per row, the optimum of the program with that row alone
    (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
    satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
-3. **Axis-aligned rows** (:mod:`.native_axis`, gaussian form, ``m = 2``): the program over the rows that
+3. **Axis-aligned rows** (:mod:`.native_axis_aligned`, gaussian form, ``m = 2``): the program over the rows that
    lie on a coordinate axis (action limits, the unicycle's rows), any number of them active, in closed
    form; certified where it satisfies the other rows. Covers two saturated channels at once.
-4. **Scale only** (:mod:`.native_scale`, any ``m``, both forms): the optimum where the mean stays and no
+4. **Scale only** (:mod:`.native_scale_only`, any ``m``, both forms): the optimum where the mean stays and no
    slack is used, only the scale shrinks, found by projected Newton steps on the ``J`` multipliers of the
    squared rows (``P = (I + A^T diag(kappa) A)^{-1} P0``), rows with no margin at the mean collapsing the
    scale exactly; certified by the KKT conditions of the full program (the mean's and the slack's
    multipliers within their bounds). Covers the programs of robots with limit rows near obstacles: a CBF
    row off the axes binding with a limit or with another obstacle's row.
-5. **Collapsed row** (:mod:`.native_collapse`, gaussian form, ``m = 2``, solves without gradient only):
+5. **Collapsed row** (:mod:`.native_collapsed_row`, gaussian form, ``m = 2``, solves without gradient only):
    the optimum with the scale collapsed along one row (``P^T a = 0``, the mean moved to that row's
    boundary, the row's slack allowed), the other rows binding as they may: a program in the mean and one
    norm, solved exactly by enumerating the vertices of the rows' lines (affine in the norm) and the
    minimisers along them; certified by the KKT conditions of the full program
-   (:func:`.native_collapse.kkt_certificate`). Covers a relative-degree-two robot's CBF row violated at
+   (:func:`.native_collapsed_row.kkt_certificate`). Covers a relative-degree-two robot's CBF row violated at
    the nominal while a limit or another obstacle's row binds. With gradients these programs go on to:
-6. **Interior point** (:mod:`.native_ipm`): the rest (two or more active non-parallel rows), by a batched
+6. **Interior point** (:mod:`.native_interior_point`): the rest (two or more active non-parallel rows), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
-   (:func:`.native_ipm.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
+   (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
    point, a new closed form or a screening plugs in as a stage.
 
@@ -48,8 +48,8 @@ Derivatives: closed-form instances are differentiated by autograd through the cl
 of the selected structure; interior-point instances by implicit differentiation at the solution (one
 Newton step of the KKT system whose value is zero and whose derivative is the implicit-function
 derivative). When ``A`` requires grad, parallel-row instances with two or more rows in their structure
-go to the next stages (the rank-one derivative misses changes of ``A`` that break the parallelism; see
-:mod:`.native_rank_one`). Where the active set changes, the solution is continuous but not
+go to the next stages (the parallel-row derivative misses changes of ``A`` that break the parallelism; see
+:mod:`.native_parallel_rows`). Where the active set changes, the solution is continuous but not
 differentiable; the closed forms then return the one-sided derivative of the branch they selected, the
 interior point a smoothed generalised derivative (the central-path derivative at the final barrier
 parameter).
@@ -84,13 +84,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .native_axis import AxisAligned
-from .native_closed_form import SingleRow
-from .native_collapse import CollapsedRow
+from .native_axis_aligned import AxisAligned
+from .native_collapsed_row import CollapsedRow
 from .native_common import Candidate, Prior, Stage, detach_where, feasible_completion, pick
-from .native_ipm import InteriorPoint, screen_rows
-from .native_rank_one import MoreParallelRows, ParallelRows
-from .native_scale import ScaleOnly
+from .native_interior_point import InteriorPoint, screen_rows
+from .native_parallel_rows import MoreParallelRows, ParallelRows
+from .native_scale_only import ScaleOnly
+from .native_single_row import SingleRow
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
@@ -117,13 +117,13 @@ class NativeSafeDistribution(nn.Module):
         max_iter: interior-point iteration budget (default 40; the fallback always runs in float64).
         capacity: ``fallback="bounded"``: instances the interior point takes per call (default 32; 0: no
             interior point, closed forms only).
-        max_rows: rows entering the parallel-row closed form (default 4; see :mod:`.native_rank_one`).
+        max_rows: rows entering the parallel-row closed form (default 4; see :mod:`.native_parallel_rows`).
         screen: drop the rows that cannot bind (:func:`screen_rows`) before the interior point
             (``fallback="compact"`` only; the other modes keep fixed shapes). Never changes the solution.
         a_grad: when ``A`` requires grad, how parallel-row instances with two or more rows in their
             structure are differentiated: ``"exact"`` (default) by the interior point's implicit
             derivative (exact for every change of ``A``; where it does not exist, a degenerate point, the
-            rank-one derivative is kept), ``"parallel"`` by the rank-one derivative, exact for changes of
+            parallel-row derivative is kept), ``"parallel"`` by the parallel-row derivative, exact for changes of
             ``A`` that keep the rows parallel (the unicycle's rows ``[L_g h_j, 0]`` stay so whatever the
             state: its controllers lose nothing with it, and skip the interior point).
 

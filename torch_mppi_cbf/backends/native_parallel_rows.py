@@ -62,7 +62,7 @@ import torch
 
 from .native_common import Candidate, Prior, Stage, constant_cache, tolerances
 
-__all__ = ["MoreParallelRows", "ParallelRows", "parallel_violations", "rank_one_candidates"]
+__all__ = ["MoreParallelRows", "ParallelRows", "parallel_violations", "parallel_rows_candidates"]
 
 
 class _Tables(NamedTuple):
@@ -188,7 +188,7 @@ def _select(k, b, inc, c, y0, r0sq, w, tol, *, paper: bool, rho: float, structur
     return xi, y, V, (kind, lp, l1, l2, sigma) if structure else None
 
 
-def rank_one_candidates(
+def parallel_rows_candidates(
     A: torch.Tensor,
     b: torch.Tensor,
     mu0: torch.Tensor,
@@ -202,7 +202,7 @@ def rank_one_candidates(
     max_rows: int = 4,
     prefer: torch.Tensor | None = None,
     with_cost: bool = False,
-) -> RankOne:
+) -> Candidate:
     """Optimum of the program over the rows parallel to its row of largest norm (module docstring).
 
     Args:
@@ -237,7 +237,7 @@ def rank_one_candidates(
     # nothing is recorded when no input requires grad: the no-grad blocks are then skipped (each costs
     # about as much as an operation, and the time of this function is set by the number of operations)
     nograd = torch.no_grad if track else contextlib.nullcontext
-    # batch-innermost layout, as in native_closed_form
+    # batch-innermost layout, as in native_single_row
     a, bt, mu, P = _batch_last(A, b, mu0, P0)  # (J, m, B), (J, B), (m, B), (m, m, B)
     an2 = a.square().sum(1)  # (J, B)
     live = an2 > 0
@@ -337,21 +337,21 @@ def rank_one_candidates(
     return Candidate(mean, scale, slack.T.contiguous(), found, cost, None if multi is None else ~multi)
 
 
-def solve_rank_one(solver, data, *, rows: int, prefer: torch.Tensor | None = None, with_cost: bool = False) -> Candidate:
-    """:func:`rank_one_candidates` with the solver's options on ``rows`` rows (``prefer``: a further pass).
+def solve_parallel_rows(solver, data, *, rows: int, prefer: torch.Tensor | None = None, with_cost: bool = False) -> Candidate:
+    """:func:`parallel_rows_candidates` with the solver's options on ``rows`` rows (``prefer``: a further pass).
 
     A further pass's candidates take ``O(rows^3)`` memory per instance: with many rows it runs in chunks of
     at most ~2^24 candidate entries (the instances it serves are few: those the first pass left). With
-    ``a_grad="parallel"`` the rank-one derivative is accepted (``grad_ok`` None).
+    ``a_grad="parallel"`` the parallel-row derivative is accepted (``grad_ok`` None).
     """
     A = data[0]
     feas_tol, par_tol = tolerances(A.dtype)
     kw = dict(form=solver.form, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=rows, with_cost=with_cost)
     chunk = max(1, 2**24 // ((rows + 1) ** 2 * rows))
     if A.shape[0] <= chunk or prefer is None:
-        r = rank_one_candidates(*data, prefer=prefer, **kw)
+        r = parallel_rows_candidates(*data, prefer=prefer, **kw)
     else:
-        parts = [rank_one_candidates(*(t[i : i + chunk] for t in data), prefer=prefer[i : i + chunk], **kw)
+        parts = [parallel_rows_candidates(*(t[i : i + chunk] for t in data), prefer=prefer[i : i + chunk], **kw)
                  for i in range(0, A.shape[0], chunk)]  # fmt: skip
         r = Candidate(*(None if parts[0][k] is None else torch.cat([p[k] for p in parts]) for k in range(len(parts[0]))))
     return r if solver.a_grad == "exact" else Candidate(*r[:5])
@@ -360,7 +360,7 @@ def solve_rank_one(solver, data, *, rows: int, prefer: torch.Tensor | None = Non
 @torch.no_grad()
 def parallel_violations(A: torch.Tensor, violated: torch.Tensor) -> torch.Tensor:
     """``(B,)`` bool: every row ``violated (B, J)`` is parallel to the row of largest norm (the direction of
-    the rank-one closed form), so that a pass with more rows can serve the instance."""
+    the parallel-row closed form), so that a pass with more rows can serve the instance."""
     par_tol = tolerances(A.dtype)[1]
     an2 = A.square().sum(-1)
     u = A.gather(1, an2.argmax(-1)[:, None, None].expand(-1, 1, A.shape[-1]))  # (B, 1, m)
@@ -370,25 +370,25 @@ def parallel_violations(A: torch.Tensor, violated: torch.Tensor) -> torch.Tensor
 
 
 class ParallelRows(Stage):
-    """The first stage: the rank-one closed form on the ``max_rows`` parallel rows of least margin (module
+    """The first stage: the parallel-row closed form on the ``max_rows`` parallel rows of least margin (module
     docstring), on every instance of every solve. Certified: a relaxation's optimum that satisfies the
     dropped rows."""
 
-    name = "rank-one"
+    name = "parallel rows"
     whole_batch = True
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
-        return solve_rank_one(solver, data, rows=solver.max_rows, with_cost=fixed)
+        return solve_parallel_rows(solver, data, rows=solver.max_rows, with_cost=fixed)
 
 
 class MoreParallelRows(Stage):
-    """Further passes of the rank-one closed form where ``J > max_rows``: twice the rows each time up to
+    """Further passes of the parallel-row closed form where ``J > max_rows``: twice the rows each time up to
     ``J``, the rows the first stage's point violated first (``prefer``), and, in compact mode, only where
     every such row is parallel to the closed form's direction (a violated row off it is one no pass can take,
     however many rows it keeps; the later stages serve those). The fixed-shape modes run one pass, with
     ``min(J, 2 max_rows)`` rows, on the interior point's buffer. Certified as the first pass."""
 
-    name = "rank-one, more rows"
+    name = "parallel rows, more rows"
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.J > solver.max_rows
@@ -396,7 +396,7 @@ class MoreParallelRows(Stage):
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate | None:
         violated = prior.violated()
         if fixed:
-            return solve_rank_one(solver, data, rows=min(solver.J, 2 * solver.max_rows), prefer=violated)
+            return solve_parallel_rows(solver, data, rows=min(solver.J, 2 * solver.max_rows), prefer=violated)
         K, out = solver.max_rows, None
         while K < solver.J:
             K = min(solver.J, 2 * K)
@@ -406,7 +406,7 @@ class MoreParallelRows(Stage):
             if not bool(hope.any()):
                 break
             hi = hope.nonzero().squeeze(-1)
-            r = solve_rank_one(solver, tuple(t.index_select(0, hi) for t in data), rows=K, prefer=violated.index_select(0, hi))
+            r = solve_parallel_rows(solver, tuple(t.index_select(0, hi) for t in data), rows=K, prefer=violated.index_select(0, hi))
             if out is None:  # the instances no pass takes keep the first stage's point
                 out, found = prior.start_point(), torch.zeros_like(hope)
                 grad_ok = None if r.grad_ok is None else torch.ones_like(hope)

@@ -2,8 +2,8 @@ r"""Closed form of the gaussian safe-distribution program with axis-aligned rows
 
 Action limits are rows along the coordinate axes (``+-e_k``), and so are the unicycle's CBF rows
 (``[L_g h_j, 0]``). Two limits on different channels bind together whenever both channels saturate:
-two active rows that are not parallel, which neither :mod:`.native_rank_one` nor
-:mod:`.native_closed_form` covers. This stage solves the program restricted to the rows that lie on an
+two active rows that are not parallel, which neither :mod:`.native_parallel_rows` nor
+:mod:`.native_single_row` covers. This stage solves the program restricted to the rows that lie on an
 axis exactly, any number of them active, slack included, and certifies the result against the other rows.
 
 **Reduction.** A row on axis ``k`` is ``a_j = alpha_j e_k``. It sees the mean only through ``y_k = mu_k``
@@ -19,7 +19,7 @@ no move does better). So the program is exactly
     V_k(r) = \min_y\ |y - y_{0k}| + \rho \textstyle\sum_{j \in k} (b_j + c |\alpha_j| r - \alpha_j y)_+ ,
 
 where ``V_k`` is the value of axis ``k``'s parallel-row program with the scale's cost left out. As in
-:mod:`.native_rank_one`, ``V_k`` is convex and piecewise linear in ``r``, with kinks among ``0``, ``r_{0k}``
+:mod:`.native_parallel_rows`, ``V_k`` is convex and piecewise linear in ``r``, with kinks among ``0``, ``r_{0k}``
 and the crossings of the lines ``y = y_{0k}``, ``y = (b_j + c |alpha_j| r) / alpha_j``; between kinks the
 minimising ``y`` is a line.
 
@@ -31,7 +31,7 @@ axis at a kink (``delta_l``) and the other inside a piece, ``delta_k = s_k delta
 clamped to the piece (clamped, it is a kink: a candidate anyway). ``V_k`` is evaluated exactly on them
 (at the kinks by every line, inside a piece by linear interpolation, exact there), and the least total
 cost is a global minimiser of the reduced program. The selection runs in float64 whatever the input dtype
-(as the rank-one stage's, for the same reason: costs of size ``rho * slack``).
+(as the parallel-row stage's, for the same reason: costs of size ``rho * slack``).
 
 **Rows used, certificate.** Rows count as on axis ``k = argmax_l |a_jl|`` when
 ``||a_j - a_jk e_k|| <= par_tol ||a_j||``; per axis the ``max_rows`` of least margin per unit norm at
@@ -46,7 +46,7 @@ move; the unicycle's zero entry is structural). A change of ``A`` off the axes m
 family, which the derivative misses: :mod:`.native` does not use the stage when ``A`` requires grad and
 ``a_grad="exact"``.
 
-Cost: about twice the operations of the rank-one stage's first pass (735 against 394 profiler events, B = 1000),
+Cost: about twice the operations of the parallel-row stage's first pass (735 against 394 profiler events, B = 1000),
 for the whole batch whatever ``J``; with ``adaptive`` only as many rows per axis as the batch has (two for
 action limits), which keeps the candidate tensors small.
 """

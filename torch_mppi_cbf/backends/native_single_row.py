@@ -1,7 +1,7 @@
 r"""Closed-form solutions of the safe-distribution program with at most one active row (any rows).
 
 (Parallel rows, any number of them active and with slack, have their own closed form:
-:mod:`.native_rank_one`.)
+:mod:`.native_parallel_rows`.)
 
 For one row ``a`` (dropping ``j``) with ``v = P0^T a``, ``r0 = ||v||`` and deficit
 ``delta = c r0 - (a^T mu0 - b)`` (gaussian) or ``c r0^2 - (a^T mu0 - b)`` (paper), the program of eq.
@@ -40,10 +40,10 @@ import torch
 
 from .native_common import Candidate, Prior, Stage, constant_cache, feasible_completion, objective, tolerances
 
-__all__ = ["SingleRow", "closed_form_candidates"]
+__all__ = ["SingleRow", "single_row_candidates"]
 
 
-def closed_form_candidates(
+def single_row_candidates(
     A: torch.Tensor,
     b: torch.Tensor,
     mu0: torch.Tensor,
@@ -171,7 +171,7 @@ class SingleRow(Stage):
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         A, b, mu0, P0, c = data
-        cand = closed_form_candidates(A, b, mu0, P0, c, form=solver.form, rho=solver.slack_penalty, feas_tol=tolerances(A.dtype)[0])
+        cand = single_row_candidates(A, b, mu0, P0, c, form=solver.form, rho=solver.slack_penalty, feas_tol=tolerances(A.dtype)[0])
         if not fixed:
             return cand
         slack = torch.where(cand.found[:, None], cand.slack, feasible_completion(A, b, cand.mean, cand.scale, c, form=solver.form))

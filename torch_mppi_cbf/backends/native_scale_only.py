@@ -2,7 +2,7 @@ r"""The safe-distribution program when only the scale moves: a dual Newton metho
 
 Near an obstacle, a robot with action limits meets programs where two or three rows that are not
 parallel (a CBF row off the axes and a limit, or two obstacles' rows) bind together: none of the closed
-forms of :mod:`.native_rank_one`, :mod:`.native_closed_form` and :mod:`.native_axis` covers them. In many of
+forms of :mod:`.native_parallel_rows`, :mod:`.native_single_row` and :mod:`.native_axis_aligned` covers them. In many of
 them (the share is what ``scripts/step_times.py`` reports for MPPI-CBF rollouts of the double integrator and
 the dynamic unicycle with limit rows) the optimum keeps the mean at ``mu0`` and uses no slack: only the scale
 shrinks. This stage solves that case exactly, and certifies it; where the mean must move it refuses.

@@ -596,7 +596,7 @@ def screen_rows(A, b, mu0, P0, c, bound: torch.Tensor, *, form: str) -> torch.Te
 
     A row whose margin at ``(mu0, P0)`` exceeds that loss strictly holds at the optimum of the program
     without it, which is therefore the optimum of the program with it: dropping the row changes nothing.
-    Zero rows are not screened (they decouple; see :mod:`.native_closed_form`).
+    Zero rows are not screened (they decouple; see :mod:`.native_single_row`).
 
     Args:
         A, b, mu0, P0, c: the batch.
