@@ -291,6 +291,26 @@ def test_dense_and_compact_fallback_agree(form):
         torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_float32_with_gradients_gives_float32_in_every_mode(form):
+    """float32 data with every input requiring grad: float32 solutions and derivatives in every mode, within
+    1e-5 relative of the float64 solve (the parallel-row stage selects its structure in float64 and rebuilds
+    its point in the input dtype, the structure's sign included: compact mode writes the later stages'
+    points into the first stage's, so every stage's point has the input dtype)."""
+    batch = random_instances(60, 4, 3, seed=52, violated=(0, 4), zero_rows=0.2, form=form)
+    with torch.no_grad():
+        ref = NativeSafeDistribution(3, 4, form=form, slack_penalty=RHO)(*batch.args)
+    for fallback in ("compact", "dense", "bounded"):
+        solver = NativeSafeDistribution(3, 4, form=form, slack_penalty=RHO, fallback=fallback, capacity=64)
+        inputs = [t.float().requires_grad_(True) for t in batch.args]
+        mean, scale, slack, ok = solver(*inputs)
+        assert bool(ok.all()) and all(t.dtype == torch.float32 for t in (mean, scale, slack))
+        grads = torch.autograd.grad(mean.sum() + scale.sum() + slack.sum(), inputs)
+        assert all(g.dtype == torch.float32 and bool(torch.isfinite(g).all()) for g in grads)
+        for x, y in zip((mean, scale, slack), ref[:3]):
+            torch.testing.assert_close(x.detach().double(), y, rtol=1e-5, atol=1e-5)
+
+
 def test_bounded_buffer_with_spare_slots_keeps_the_closed_form_points_and_derivatives():
     """``fallback="bounded"`` with a buffer larger than the instances the closed forms leave: the spare slots
     hold instances the closed forms served (their data detached there); the buffer's stages may certify

@@ -276,6 +276,7 @@ def parallel_rows_candidates(
         xi, y = xi_s.to(dtype), y_s.to(dtype)
     else:
         kind, lp, l1, l2, sigma = struct
+        sigma = sigma.to(dtype)  # selected in float64; the point is rebuilt in the input dtype
         with torch.no_grad():
             # lines -> rows (-1: the line y = y0); the rows that enter the structure
             lines = torch.stack([lp, torch.where(kind == 2, l1, 0), torch.where(kind == 2, l2, 0)], 0)  # (3, B)
