@@ -12,11 +12,11 @@ radius 0.2-0.45 m, 80 % of them centred within 1.5 m of the straight segment fro
 heading 0, to the goal (8, 0), at least 0.3 m apart and 0.6 m from start and goal; ``v_des = 2``,
 ``dt = 0.05``, at most 240 steps. Field ``i`` runs with episode seed ``i``.
 
-**Controllers**: every name of :data:`torch_mppi_cbf.runner.CONTROLLERS` with its defaults (gaussian form,
+**Controllers**: every name of :data:`torch_mppi_cbf.sim.runner.CONTROLLERS` with its defaults (gaussian form,
 T = 20), plus the variants of :data:`VARIANTS`: MPPI at T = 40, MPPI-CBF in the paper's form, and MPPI-CBF
 that knows the plant's disturbance (``disturbance_sigma`` = the true one). A controller added to the
 runner joins the benchmark without a change here; a variant of it is one line of :data:`VARIANTS`.
-K in {30, 100, 300}; plant disturbance (std per control channel, :mod:`torch_mppi_cbf.plant`) in
+K in {30, 100, 300}; plant disturbance (std per control channel, :mod:`torch_mppi_cbf.sim.plant`) in
 {0, 0.5, 1, 2}. **Equal compute**: MPPI with the K whose measured time per step (E = 1) matches MPPI-CBF
 (gaussian)'s at K = 100 (:func:`~torch_mppi_cbf.experiments.compute.calibrate_samples`).
 
@@ -69,7 +69,7 @@ from torch_mppi_cbf.experiments.records import EpisodeRecord, json_safe
 from torch_mppi_cbf.experiments.stats import group, median
 from torch_mppi_cbf.experiments.tables import (braces, markdown_table, num, rate_cell, read_section_bounds,
                                                replace_section, steps_cell)
-from torch_mppi_cbf.runner import CONTROLLERS
+from torch_mppi_cbf.sim.runner import CONTROLLERS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RULES = Rules(stop_on_collision=True, stop_on_stall=True, stall_window=40, stall_progress=0.25)
@@ -403,7 +403,7 @@ def figures(mode: Mode, out: str, records: Sequence[EpisodeRecord], equal: dict 
     """``fields_dist<d>.png`` per disturbance and ``deadlock.png``."""
     import matplotlib.pyplot as plt
 
-    from torch_mppi_cbf.plotting import plot_trajectories
+    from torch_mppi_cbf.app.plotting import plot_trajectories
 
     paths = {}
     k = mode.equal_samples if mode.equal_samples in mode.samples else mode.samples[0]

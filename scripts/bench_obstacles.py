@@ -1,7 +1,7 @@
 """MPPI, the shield and MPPI-CBF on the built-in obstacle scenes (issue #12): success, collisions, steps,
 clearance over seeds; the table of ``docs/obstacles.md``.
 
-Every scene of :data:`torch_mppi_cbf.scenarios.BUILTIN_SCENARIOS` (``crossing``, ``corridor``, ``boxes``
+Every scene of :data:`torch_mppi_cbf.sim.scenarios.BUILTIN_SCENARIOS` (``crossing``, ``corridor``, ``boxes``
 and the paper's ``single`` and ``narrow``) with each controller of the CLI at ``K`` samples and horizon
 ``T``, deterministic plant, one episode per seed: a grid on the experiment engine
 (:func:`~torch_mppi_cbf.experiments.engine.run_sweep`, single-robot episodes; the seed drives the
@@ -33,8 +33,8 @@ import torch
 from torch_mppi_cbf.experiments import ControllerConfig, EpisodeRecord, Grid, Keep, Scene, cases, run_sweep
 from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.experiments.tables import write_section
-from torch_mppi_cbf.runner import CONTROLLERS as RUNNER_CONTROLLERS
-from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Scenario
+from torch_mppi_cbf.sim.runner import CONTROLLERS as RUNNER_CONTROLLERS
+from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS, Scenario
 
 START, END = "<!-- bench_obstacles:start -->", "<!-- bench_obstacles:end -->"
 # every controller of the runner with its defaults, and MPPI without its collision penalty
@@ -141,7 +141,7 @@ def stalls(results) -> str:
 def figure(results, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from torch_mppi_cbf.plotting import plot_trajectories
+    from torch_mppi_cbf.app.plotting import plot_trajectories
 
     scenes = [s for s in ("crossing", "corridor", "boxes") if (s, "mppi-cbf") in results]
     fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.6), squeeze=False)

@@ -58,8 +58,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, unicycle_instances  # noqa: E402
 
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
-from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
+from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
+from torch_mppi_cbf.solver.native import NativeSafeDistribution  # noqa: E402
 
 RHO = 1e4
 
@@ -105,7 +105,7 @@ def _cvx_time(cvx, args, nb: int) -> float:
 
 def _cvx_default_time(form: str, rho: float) -> float:
     """Seconds for one B=1000, J=3 float64 batch through the cvxpylayers backend at diffcp's default SCS settings."""
-    import torch_mppi_cbf.backends.cvxpylayers_backend as cvx_mod
+    import torch_mppi_cbf.solver.cvxpylayers_backend as cvx_mod
 
     batch = unicycle_instances(1000, 3, seed=103, dtype=torch.float64)
     layer = CvxpyLayersSafeDistribution(2, 3, form=form, norm="fro", slack_penalty=rho)
@@ -122,7 +122,7 @@ def _cvx_default_time(form: str, rho: float) -> float:
 
 
 def _cvx_solver_args() -> str:
-    from torch_mppi_cbf.backends.cvxpylayers_backend import SOLVER_ARGS
+    from torch_mppi_cbf.solver.cvxpylayers_backend import SOLVER_ARGS
 
     return ", ".join(f"{k}={v}" for k, v in SOLVER_ARGS.items())
 

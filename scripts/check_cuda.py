@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from instance_suite import random_instances, unicycle_instances  # noqa: E402
 
-from torch_mppi_cbf.backends.native import NativeSafeDistribution  # noqa: E402
+from torch_mppi_cbf.solver.native import NativeSafeDistribution  # noqa: E402
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI  # noqa: E402
 from torch_mppi_cbf.experiments.fields import cluttered_field  # noqa: E402
 
@@ -162,7 +162,7 @@ def main() -> int:
                 solver(*args)
                 torch.cuda.synchronize()
                 runs.append(time.perf_counter() - t0)
-            from torch_mppi_cbf.backends.native_single_row import single_row_candidates
+            from torch_mppi_cbf.solver.native_single_row import single_row_candidates
 
             opt = single_row_candidates(*args, form="gaussian", rho=1e4, feas_tol=1e-9 if dtype == torch.float64 else 1e-5)[3]
         print(f"{str(dtype)[6:]:8s} {100_000:7d} {3:2d} {1e3 * statistics.median(runs):10.3f} {100 * (1 - float(opt.double().mean())):10.2f}")

@@ -9,13 +9,13 @@ disturbance a grid of single-robot episodes on the experiment engine
 K, disturbance, controller); ``--out`` also writes one JSON line per episode.
 
 ``--projection`` instead times the per-sample filter's projection, :func:`~torch_mppi_cbf.controllers.min_norm_correction`
-(all rows, and screened to ``AUTO_SCREEN = 2`` rows), against :func:`~torch_mppi_cbf.projection.project_halfspaces` on ``B`` instances
+(all rows, and screened to ``AUTO_SCREEN = 2`` rows), against :func:`~torch_mppi_cbf.cbf.projection.project_halfspaces` on ``B`` instances
 of ``J`` rows: the rows FilteredMPPI builds on ``cluttered_field(0)`` (unicycle: every barrier row acts on the
 speed only) and random general rows, and reports their largest disagreement.
 
 ``--timing`` instead times one control call of each controller (FilteredMPPI with its default ``screen="auto"``
 and with ``screen=k`` for each ``k`` of ``--screens``) along a closed-loop run on ``narrow`` and
-``cluttered_field(0)`` (the package's loop, :class:`~torch_mppi_cbf.loop.Loop`, timed), the controllers
+``cluttered_field(0)`` (the package's loop, :class:`~torch_mppi_cbf.sim.loop.Loop`, timed), the controllers
 interleaved call by call so that a shared machine's load hits them alike: median wall-clock and CPU
 (thread) time per call, and the CPU-time ratio to MPPI.
 
@@ -42,10 +42,10 @@ import torch
 from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN
 from torch_mppi_cbf.experiments import ControllerConfig, Episode, Scene, run_sweep
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.loop import Loop, SceneBatch
-from torch_mppi_cbf.projection import min_norm_correction, project_halfspaces
-from torch_mppi_cbf.runner import build_controller
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.sim.loop import Loop, SceneBatch
+from torch_mppi_cbf.cbf.projection import min_norm_correction, project_halfspaces
+from torch_mppi_cbf.sim.runner import build_controller
+from torch_mppi_cbf.sim.scenarios import Scenario
 
 
 def scenes(fields: int, seeds: int):

@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from torch_mppi_cbf.safe_distribution import chance_constant, solve_safe_distribution
+from torch_mppi_cbf.solver.safe_distribution import chance_constant, solve_safe_distribution
 
 DELTA = 0.002
 

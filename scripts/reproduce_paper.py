@@ -7,15 +7,15 @@ r"""Reproduce the experiments of the paper's Sec. V (every figure, plus the tabl
     python scripts/reproduce_paper.py --disturbance 0  # the deterministic plant only
     python scripts/reproduce_paper.py --update-readme  # also write docs/results.md and the README headline
 
-Scenarios (:mod:`torch_mppi_cbf.scenarios`): ``single`` (Sec. V-B) and ``narrow`` (Sec. V-C, our coordinates,
-surface gap 0.2 unless swept). Controllers (:func:`torch_mppi_cbf.runner.build_controller`, their default
+Scenarios (:mod:`torch_mppi_cbf.sim.scenarios`): ``single`` (Sec. V-B) and ``narrow`` (Sec. V-C, our coordinates,
+surface gap 0.2 unless swept). Controllers (:func:`torch_mppi_cbf.sim.runner.build_controller`, their default
 gains): MPPI (Sec. IV-A, eq. ``discrete_update_law``, cost eq. ``sim_cost_function`` + 1e4 indicator),
 the shield (Sec. IV-B, eq. ``simple_QP``) and MPPI-CBF (Sec. IV-C, Algorithm 1, safe-distribution program
 eq. ``SDP for MPPI_CBF``) in the chance-constraint forms ``gaussian`` and ``paper``.
 
 **The plant.** Every table runs twice: with the deterministic plant the controllers model, and with the
 stochastic plant of the paper's eq. ``dynamics``, ``dx = f dt + G (dW + u dt)``, discretised as a Gaussian
-disturbance ``w ~ N(0, sigma^2 I)`` on each applied control channel (:mod:`torch_mppi_cbf.plant`).
+disturbance ``w ~ N(0, sigma^2 I)`` on each applied control channel (:mod:`torch_mppi_cbf.sim.plant`).
 ``--disturbance SIGMA`` (default 1.0) sets the level. Why 1.0: the paper's MPPI samples its perturbations
 from ``N(0, Sigma_0)`` with ``Sigma_0 = I``, and in the path-integral model those perturbations *are* the
 control noise the system is subject to (the shield's chance constraint, Sec. IV-B, assumes exactly this
@@ -55,9 +55,9 @@ each row over the seeds 0..S-1:
 Also ``OUT/summary.json`` (all table data, machine-readable), ``OUT/episodes.jsonl`` (one
 :class:`~torch_mppi_cbf.experiments.records.EpisodeRecord` per episode with the run's provenance, the
 basis of ``--resume``), and a TensorBoard run per configuration and seed under ``OUT/tb/<config>/<seed>``
-with the per-step scalars of :func:`torch_mppi_cbf.runner.run_episode` (cost, min_barrier,
+with the per-step scalars of :func:`torch_mppi_cbf.sim.runner.run_episode` (cost, min_barrier,
 safe_sample_fraction, ess, ms_per_step, solver_ms = time inside the safe-distribution layer, where the
-controller has one) and the episode summary of :func:`torch_mppi_cbf.tb.log_episode`.
+controller has one) and the episode summary of :func:`torch_mppi_cbf.app.tb.log_episode`.
 
 An episode is identified by (configuration, disturbance, seed, step limit); one shared by several tables
 or figures is run once. The sweep is the experiment engine's (:mod:`torch_mppi_cbf.experiments`): episodes
@@ -93,7 +93,7 @@ from torch_mppi_cbf.experiments.executors import EXECUTORS
 from torch_mppi_cbf.experiments.records import EpisodeRecord, json_safe
 from torch_mppi_cbf.experiments.tables import (braces, markdown_table, num, rate_cell, read_section_bounds,
                                                replace_section, steps_cell)
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.sim.scenarios import Scenario
 
 __all__ = ["Plan", "PLANS", "setup", "episode_jobs", "render_tables", "headline_table", "update_readme", "main"]
 
@@ -105,7 +105,7 @@ HEADLINE_END = "<!-- paper-headline:end -->"
 SAMPLE_TIMES = (0.35, 3.5)
 """Times (s) of the sample-rollout figures: Fig. ``single_plot`` (0.35 s) and Sec. V-C's text (3.5 s)."""
 NARROW_GAP = 0.2
-"""Gap of the narrow passage outside the gap sweep (:func:`torch_mppi_cbf.scenarios.narrow`'s default)."""
+"""Gap of the narrow passage outside the gap sweep (:func:`torch_mppi_cbf.sim.scenarios.narrow`'s default)."""
 DISTURBANCE = 1.0
 """Default ``--disturbance``: the paper's ``Sigma_0 = I`` (module docstring)."""
 
@@ -362,7 +362,7 @@ def make_figures(plan: Plan, out: str, figure_records: dict[str, EpisodeRecord])
     """Write the figures of the module docstring from the seed-0 records; returns ``{figure: path}``."""
     import matplotlib.pyplot as plt
 
-    from torch_mppi_cbf.plotting import draw_scenario, plot_costs, plot_samples, plot_trajectories
+    from torch_mppi_cbf.app.plotting import draw_scenario, plot_costs, plot_samples, plot_trajectories
 
     paths: dict[str, str] = {}
     single = Scenario.builtin("single")

@@ -3,7 +3,7 @@
 
 One batched controller of ``--envs`` robots on a scene of ``scripts/bench_models.py`` (same model, limits,
 noise, K, T), stepped ``--steps`` times on the deterministic plant (saturating at the limits) by the
-package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`, timed); per control step an observer prints the
+package's closed loop (:class:`~torch_mppi_cbf.sim.loop.Loop`, timed); per control step an observer prints the
 wall time of the call and, for MPPI-CBF, the share of the step's programs each stage
 of the native solver certifies (``NativeSafeDistribution.stage_of`` on the programs captured by a forward
 pre-hook, run after the timed call and not timed). This is what shows where the time of a step goes as the
@@ -27,8 +27,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_models import CONFIGS, LIMIT, MODELS, NOISE_STD  # noqa: E402
 
 from torch_mppi_cbf.experiments import Scene  # noqa: E402
-from torch_mppi_cbf.loop import Loop, SceneBatch  # noqa: E402
-from torch_mppi_cbf.runner import build_controller  # noqa: E402
+from torch_mppi_cbf.sim.loop import Loop, SceneBatch  # noqa: E402
+from torch_mppi_cbf.sim.runner import build_controller  # noqa: E402
 
 
 def main(argv=None) -> None:

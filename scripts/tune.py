@@ -54,8 +54,8 @@ import torch
 from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.experiments.tables import write_section
-from torch_mppi_cbf.safe_distribution import chance_constant
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.solver.safe_distribution import chance_constant
+from torch_mppi_cbf.sim.scenarios import Scenario
 from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit
 
 HELDOUT_FIELD_SEED, HELDOUT_CTRL_SEED = 1000, 10_000

@@ -509,7 +509,7 @@ def rollout_pool(
 def _classify_native(batch: Batch, form: str, chunk: int = 4096) -> tuple[list[str], torch.Tensor]:
     """Kinds (:func:`classify`) of a pool from the native solver's solution (for the stratification only:
     the tests check the composition against independent references)."""
-    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+    from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
     _, J, m = batch.A.shape
     solver = NativeSafeDistribution(m, J, form=form)
@@ -614,7 +614,7 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
     """
     import warnings
 
-    from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+    from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 
     batches = suite(form)
     path = suite_ref_path(form)
@@ -658,7 +658,7 @@ def cvxpylayers_solution(batch: Batch, form: str, *, rho: float = 1e4) -> tuple[
     import warnings
 
     from reference import reference_solve
-    from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+    from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 
     _, J, m = batch.A.shape
     with warnings.catch_warnings(), torch.no_grad():
@@ -681,7 +681,7 @@ def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P
     one, so a problem alone is solved as in the batch). ``A, b, mu0, P0`` are ``(B, J, m)``, ``(B, J)``,
     ``(B, m)``, ``(B, m, m)``, ``c`` is ``(B,)``.
     """
-    from torch_mppi_cbf.backends import cvxpylayers_backend as cb
+    from torch_mppi_cbf.solver import cvxpylayers_backend as cb
 
     A, b, mu0, P0, c = (t.detach().to(torch.float64) for t in (A, b, mu0, P0, c))
     cA = A * (c if solver.form == "gaussian" else c.sqrt())[:, None, None]  # as the backend scales the rows

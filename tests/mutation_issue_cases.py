@@ -22,13 +22,13 @@ MUT = [
     ("shield L not L^T", "torch_mppi_cbf/controllers/shielded.py", "A[..., :Jb, :] @ scale, dim=-1", "A[..., :Jb, :] @ scale.mT, dim=-1"),
     ("shield paper unsquared", "torch_mppi_cbf/controllers/shielded.py", "(spread if ctrl.form == \"gaussian\" else spread**2)", "spread"),
     ("env 0 nominal", "torch_mppi_cbf/controllers/base.py", "U = self.nominal.reshape(E, T, m)", "U = self.nominal.reshape(E, T, m)[:1].expand(E, T, m)"),
-    ("cli drops form", "torch_mppi_cbf/cli.py", "form=args.form, backend", "form=\"gaussian\", backend"),
-    ("cli drops backend", "torch_mppi_cbf/cli.py", "backend=args.backend, alpha", "backend=\"native\", alpha"),
-    ("cli drops dtype", "torch_mppi_cbf/cli.py", "seed=seed, dtype=dtype", "seed=seed, dtype=None"),
+    ("cli drops form", "torch_mppi_cbf/app/cli.py", "form=args.form, backend", "form=\"gaussian\", backend"),
+    ("cli drops backend", "torch_mppi_cbf/app/cli.py", "backend=args.backend, alpha", "backend=\"native\", alpha"),
+    ("cli drops dtype", "torch_mppi_cbf/app/cli.py", "seed=seed, dtype=dtype", "seed=seed, dtype=None"),
     ("MPPICBF gaussian form", "torch_mppi_cbf/controllers/mppi_cbf.py", "form=self.form,", "form=\"gaussian\","),
     ("MPPICBF native backend", "torch_mppi_cbf/controllers/mppi_cbf.py", "backend=self.backend,", "backend=\"native\","),
     ("ignore converged", "torch_mppi_cbf/controllers/mppi_cbf.py", "convs.append(converged)", "convs.append(torch.ones_like(converged))"),
-    ("tol 1e-2", "torch_mppi_cbf/safe_distribution.py", "return 1e-6 if dtype", "return 1e-2 if dtype"),
+    ("tol 1e-2", "torch_mppi_cbf/solver/safe_distribution.py", "return 1e-6 if dtype", "return 1e-2 if dtype"),
     ("slack penalty not passed", "torch_mppi_cbf/controllers/mppi_cbf.py", "slack_penalty=self.slack_penalty,", ""),
 ]
 

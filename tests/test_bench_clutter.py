@@ -13,10 +13,10 @@ import torch
 
 from torch_mppi_cbf.experiments.tables import parse_markdown_tables
 
-from torch_mppi_cbf import cli
+from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.experiments import cluttered_field, load_records, wilson_interval
-from torch_mppi_cbf.runner import CONTROLLERS
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.sim.runner import CONTROLLERS
+from torch_mppi_cbf.sim.scenarios import Scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

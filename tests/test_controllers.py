@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch import nn
 
-from torch_mppi_cbf.barriers import Barrier, CircleObstacles
+from torch_mppi_cbf.cbf.barriers import Barrier, CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI, project_halfspaces
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
-from torch_mppi_cbf.safe_distribution import Status
+from torch_mppi_cbf.solver.safe_distribution import Status
 
 D = torch.float64
 ALL = (MPPI, ShieldedMPPI, MPPICBF)

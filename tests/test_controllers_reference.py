@@ -22,12 +22,12 @@ import pytest
 import torch
 
 from reference import reference_solve
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, ShieldedMPPI
 from torch_mppi_cbf.controllers.shielded import filter_action
 from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
 from torch_mppi_cbf.dynamics import DoubleIntegrator2D, SingleIntegrator2D, Unicycle
-from torch_mppi_cbf.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
+from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer, Status, feasibility_tolerance
 
 D = torch.float64
 ALL = (MPPI, ShieldedMPPI, MPPICBF)
@@ -694,7 +694,7 @@ def test_disturbance_margin_closed_form_and_zero_without_a_disturbance(form):
 def test_compile_capacity_is_validated_and_sets_the_compiled_solver():
     """``compile_capacity`` (default 0) is kept and becomes the capacity of the compiled step's bounded native
     solver; ``compile=True`` needs the native backend. (Construction only: nothing is compiled before a call.)"""
-    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+    from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
     make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
     for kw, capacity in (({}, 0), ({"compile_capacity": 5, "form": "paper", "slack_penalty": 50.0}, 5)):

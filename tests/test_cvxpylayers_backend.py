@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mppi_cbf.backends import cvxpylayers_backend
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
-from torch_mppi_cbf.safe_distribution import Status, chance_constant, solve_safe_distribution
+from torch_mppi_cbf.solver import cvxpylayers_backend
+from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.solver.safe_distribution import Status, chance_constant, solve_safe_distribution
 
 sys.path.insert(0, str(Path(__file__).parent))
 from instance_suite import scs_converges  # noqa: E402

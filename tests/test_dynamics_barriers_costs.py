@@ -9,7 +9,7 @@ import itertools
 import pytest
 import torch
 
-from torch_mppi_cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles, as_time
+from torch_mppi_cbf.cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles, as_time
 from torch_mppi_cbf.costs import CollisionPenalty, GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 from scipy import stats as scipy_stats
 
-from torch_mppi_cbf import cli
+from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.experiments import (PLANT, ControllerConfig, Episode, EpisodeRecord, Grid, Keep, Rules, Scene,
                                         Setup, cases, field_cases, load_records, run_batch, run_single, run_sweep,
                                         summarize, wilson_interval)
@@ -22,7 +22,7 @@ from torch_mppi_cbf.experiments.episodes import stall_step
 from torch_mppi_cbf.experiments.records import RecordLog
 from torch_mppi_cbf.experiments.stats import quartiles, rate
 from torch_mppi_cbf.experiments.tables import markdown_table, replace_section
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.sim.scenarios import Scenario
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -357,7 +357,7 @@ def test_sweep_resume_reuses_matching_records(tmp_path):
 
 
 def test_engine_scenes_are_every_builtin_scene_and_positions_can_be_kept_exactly(tmp_path):
-    from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS
+    from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS
 
     for name in BUILTIN_SCENARIOS:
         assert Scene(name).scenario() == Scenario.builtin(name) and Scene(name).key == name

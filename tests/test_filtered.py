@@ -10,16 +10,16 @@ import pytest
 import torch
 
 from torch_mppi_cbf import FilteredMPPI as TopLevelFilteredMPPI
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, FilteredMPPI
-from torch_mppi_cbf.projection import min_norm_correction
-from torch_mppi_cbf.projection import FALLBACK_SHARE
+from torch_mppi_cbf.cbf.projection import min_norm_correction
+from torch_mppi_cbf.cbf.projection import FALLBACK_SHARE
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
-from torch_mppi_cbf.projection import project_halfspaces
-from torch_mppi_cbf.runner import CONTROLLERS, build_controller, run_episode
-from torch_mppi_cbf.safe_distribution import Status
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.cbf.projection import project_halfspaces
+from torch_mppi_cbf.sim.runner import CONTROLLERS, build_controller, run_episode
+from torch_mppi_cbf.solver.safe_distribution import Status
+from torch_mppi_cbf.sim.scenarios import Scenario
 
 D = torch.float64
 NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)])  # h = 0.27, heading straight at the obstacle
@@ -318,7 +318,7 @@ def test_registered_in_the_runner_cli_and_top_level(tmp_path):
     # the CLI (--controller filtered), its metrics and TensorBoard scalars
     import json
 
-    from torch_mppi_cbf import cli
+    from torch_mppi_cbf.app import cli
 
     rc = cli.main(["run", "--scenario", "narrow", "--controller", "filtered", "--samples", "8", "--horizon", "4",
                    "--seeds", "0:1", "--max-steps", "4", "--quiet", "--out", str(tmp_path)])

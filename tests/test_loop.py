@@ -8,10 +8,10 @@ import math
 import pytest
 import torch
 
-from torch_mppi_cbf.barriers import PAD_VALUE
+from torch_mppi_cbf.cbf.barriers import PAD_VALUE
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.loop import EpisodeLog, Loop, Rules, SceneBatch
-from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, GROUPS, Scenario
+from torch_mppi_cbf.sim.loop import EpisodeLog, Loop, Rules, SceneBatch
+from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS, GROUPS, Scenario
 
 DT = torch.float64
 

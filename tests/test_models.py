@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torch_mppi_cbf import MPPI, MPPICBF, CircleObstacles, GoalCost, Scenario, ShieldedMPPI
-from torch_mppi_cbf.conditions import LinearClassK, hocbf_autograd, hocbf_rows, lie_derivatives
+from torch_mppi_cbf.cbf.conditions import LinearClassK, hocbf_autograd, hocbf_rows, lie_derivatives
 from torch_mppi_cbf.dynamics import (
     DoubleIntegrator2D,
     DynamicUnicycle,

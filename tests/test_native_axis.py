@@ -1,4 +1,4 @@
-"""The native solver's axis-aligned stage (``backends/native_axis_aligned.py``): action limits on both channels.
+"""The native solver's axis-aligned stage (``solver/native_axis_aligned.py``): action limits on both channels.
 
 References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
 point of the same solver, central finite differences. Each case is checked to be what it claims: the
@@ -14,8 +14,8 @@ import torch
 from instance_suite import Batch, axis_instances, classify, cvxpylayers_solution, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_axis_aligned import axis_candidates
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_axis_aligned import axis_candidates
 
 RHO = 1e4
 AXIS = NativeSafeDistribution.stage_index("axis-aligned")

@@ -30,10 +30,10 @@ from instance_suite import (
 from reference import reference_solve
 
 from torch_mppi_cbf import SafeDistributionLayer
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
-from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_single_row import single_row_candidates
-from torch_mppi_cbf.backends.native_parallel_rows import parallel_rows_candidates
+from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_single_row import single_row_candidates
+from torch_mppi_cbf.solver.native_parallel_rows import parallel_rows_candidates
 
 RHO = 1e4
 F64 = torch.float64
@@ -261,7 +261,7 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
     """The stages' cached constants (candidate tables, cone masks) first built in an inference-mode solve
     are ordinary tensors: a later solve with gradients through every stage uses them (an inference
     tensor cannot be saved for backward)."""
-    from torch_mppi_cbf.backends import native_single_row, native_common, native_parallel_rows
+    from torch_mppi_cbf.solver import native_single_row, native_common, native_parallel_rows
 
     for fn in (native_common.pairs, native_single_row._own_row, native_parallel_rows._tables, native_parallel_rows._arange):
         fn.cache_clear()

@@ -1,4 +1,4 @@
-"""The native solver's collapsed-row stage (``backends/native_collapsed_row.py``) and its KKT certificate.
+"""The native solver's collapsed-row stage (``solver/native_collapsed_row.py``) and its KKT certificate.
 
 References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
 point of the same solver. Each case is checked to be what it claims: the instances end in the collapsed-row
@@ -15,8 +15,8 @@ import torch
 from instance_suite import Batch, cvxpylayers_solution, limit_instances, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_collapsed_row import collapse_candidates, kkt_certificate
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_collapsed_row import collapse_candidates, kkt_certificate
 
 RHO = 1e4
 COLLAPSE = NativeSafeDistribution.stage_index("collapsed row")

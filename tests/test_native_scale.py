@@ -1,4 +1,4 @@
-"""The native solver's scale-only stage (``backends/native_scale_only.py``): rows off the axes binding together.
+"""The native solver's scale-only stage (``solver/native_scale_only.py``): rows off the axes binding together.
 
 References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
 point of the same solver, central finite differences (``gradcheck``). Each case is checked to be what it
@@ -15,9 +15,9 @@ import torch
 from instance_suite import Batch, cvxpylayers_solution, limit_instances, random_instances, spread
 from reference import reference_solve
 
-from torch_mppi_cbf.backends.native import NativeSafeDistribution
-from torch_mppi_cbf.backends.native_common import Prior
-from torch_mppi_cbf.backends.native_scale_only import ScaleOnly, scale_candidates
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_common import Prior
+from torch_mppi_cbf.solver.native_scale_only import ScaleOnly, scale_candidates
 
 RHO = 1e4
 SCALE = NativeSafeDistribution.stage_index("scale only")

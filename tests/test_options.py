@@ -13,7 +13,7 @@ import re
 import pytest
 import torch
 
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, SamplingController, ShieldedMPPI
 from torch_mppi_cbf.controllers.options import ARGUMENTS, OPTIONS, TYPES, Option, check, options_for
 from torch_mppi_cbf.costs import GoalCost

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from torch_mppi_cbf import CircleObstacles, GoalCost, MPPICBF, Scenario, ShieldedMPPI, Unicycle, MPPI, run_episode
-from torch_mppi_cbf.barriers import Barrier, BarrierUnion
-from torch_mppi_cbf.conditions import continuous_rows, discrete_rows, limit_rows
+from torch_mppi_cbf.cbf.barriers import Barrier, BarrierUnion
+from torch_mppi_cbf.cbf.conditions import continuous_rows, discrete_rows, limit_rows
 from torch_mppi_cbf.dynamics import SingleIntegrator2D
-from torch_mppi_cbf.plant import Plant, plant_seed
+from torch_mppi_cbf.sim.plant import Plant, plant_seed
 
 D = torch.float64
 
@@ -211,7 +211,7 @@ def test_controller_clock_and_time_argument():
 def test_hocbf_autograd_of_a_moving_autograd_barrier_matches_the_analytic_circles():
     """The default partial_t keeps the graph to t, so the high-order rows of a barrier known only by
     its forward contain d^2 h / dt^2 (here 2 ||v_o||^2): the autograd path equals the analytic circles."""
-    from torch_mppi_cbf.conditions import LinearClassK, hocbf_autograd
+    from torch_mppi_cbf.cbf.conditions import LinearClassK, hocbf_autograd
     from torch_mppi_cbf.dynamics import DoubleIntegrator2D
 
     args = ([[1.0, 0.5], [-0.5, 2.0]], [0.3, 0.6], [[0.4, -0.2], [0.0, 1.0]])

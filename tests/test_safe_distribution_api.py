@@ -1,4 +1,4 @@
-"""The public interface of :mod:`torch_mppi_cbf.safe_distribution`: validation, broadcasting, dtypes, caching.
+"""The public interface of :mod:`torch_mppi_cbf.solver.safe_distribution`: validation, broadcasting, dtypes, caching.
 
 Uses ``backend="cvxpylayers"`` throughout (the default native backend is tested in its own file).
 """
@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from torch_mppi_cbf import safe_distribution as sd
-from torch_mppi_cbf.safe_distribution import (
+from torch_mppi_cbf.solver import safe_distribution as sd
+from torch_mppi_cbf.solver.safe_distribution import (
     SafeDistributionLayer,
     Status,
     chance_constant,

@@ -13,13 +13,13 @@ import pytest
 import torch
 from torch import nn
 
-from torch_mppi_cbf import cli
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.app import cli
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
-from torch_mppi_cbf.plotting import plot_costs, plot_samples, plot_trajectories
-from torch_mppi_cbf.runner import EpisodeResult, build_controller, run_episode
-from torch_mppi_cbf.scenarios import Scenario, narrow, single
+from torch_mppi_cbf.app.plotting import plot_costs, plot_samples, plot_trajectories
+from torch_mppi_cbf.sim.runner import EpisodeResult, build_controller, run_episode
+from torch_mppi_cbf.sim.scenarios import Scenario, narrow, single
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -349,7 +349,7 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
         return ProportionalController(scenario, K=samples, T=horizon, noise=0.2)
 
     monkeypatch.setattr(cli, "build_controller", fake_build)
-    from torch_mppi_cbf import plotting
+    from torch_mppi_cbf.app import plotting
 
     plots, results, real_plot, real_run = [], [], plotting.plot_samples, cli.run_episode
     monkeypatch.setattr(plotting, "plot_samples", lambda *a, **kw: (plots.append(kw), real_plot(*a, **kw)))
@@ -588,7 +588,7 @@ def test_cli_at_the_option_boundaries_matches_run_episode(tmp_path, monkeypatch,
     written; the TensorBoard run holds the config."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from torch_mppi_cbf import plotting
+    from torch_mppi_cbf.app import plotting
 
     path, out = tmp_path / "edge.json", tmp_path / "o"
     scenario = _open_scenario(obstacles=[(0.5, 0.0, 0.5)], disturbance=0.2)  # the start (0, 0) on the circle
@@ -634,7 +634,7 @@ def test_cli_main_returns_argparse_exit_codes(capsys):
 def test_cli_plots_get_the_seed_labels_and_dt_and_a_stopped_episode_warns_on_stderr(tmp_path, monkeypatch, capsys):
     """The trajectory and cost plots are given one label per seed and the scenario's dt (the cost plot's time
     axis in seconds); an episode stopped by a non-finite action is reported on stderr, not stdout."""
-    from torch_mppi_cbf import plotting
+    from torch_mppi_cbf.app import plotting
 
     calls = {}
     for name in ("plot_trajectories", "plot_costs"):

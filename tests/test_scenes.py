@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mppi_cbf import cli
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.app import cli
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.experiments.fields import FieldSpec, cluttered_field
-from torch_mppi_cbf.plotting import _box_corners, plot_animation, plot_samples, plot_trajectories
-from torch_mppi_cbf.runner import CONTROLLERS, build_controller, run_episode
-from torch_mppi_cbf.scenarios import BUILTIN_SCENARIOS, Box, Circle, Ellipse, Scenario, Wall, crossing
+from torch_mppi_cbf.app.plotting import _box_corners, plot_animation, plot_samples, plot_trajectories
+from torch_mppi_cbf.sim.runner import CONTROLLERS, build_controller, run_episode
+from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS, Box, Circle, Ellipse, Scenario, Wall, crossing
 
 DT = torch.float64
 GIF_MAGIC = b"GIF89a"

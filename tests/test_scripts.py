@@ -76,7 +76,7 @@ def test_step_times_prints_each_step_and_the_stage_shares(capsys):
     out = capsys.readouterr().out
     lines = re.findall(r"^(\d+) \| (\d+) \| (.*)$", out, flags=re.M)
     assert [int(k) for k, _, _ in lines] == [0, 1, 2]
-    from torch_mppi_cbf.backends.native import NativeSafeDistribution
+    from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
     for _, _, shares in lines:
         values = [float(v.strip().rstrip("%")) for v in shares.split("|")]

@@ -1,4 +1,4 @@
-"""Walls, boxes and ellipses (torch_mppi_cbf.shapes): analytic derivatives against autograd and finite
+"""Walls, boxes and ellipses (torch_mppi_cbf.cbf.shapes): analytic derivatives against autograd and finite
 differences, the geometry against brute-force references, per-environment padding, unions."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from torch_mppi_cbf import BoxObstacles, EllipseObstacles, Walls
-from torch_mppi_cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles
+from torch_mppi_cbf.cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, Unicycle
-from torch_mppi_cbf.shapes import box_signed_distance, ellipse_signed_distance, union
+from torch_mppi_cbf.cbf.shapes import box_signed_distance, ellipse_signed_distance, union
 
 DT = torch.float64
 
@@ -341,7 +341,7 @@ def test_hocbf_rows_through_the_analytic_derivatives(kind, moving):
     """The relative-degree-two condition differentiates the analytic Lie derivatives once more (autograd
     in conditions.hocbf_rows). Against finite differences of ``psi_1 = dh/dt + L_f h + alpha_1 h`` along
     the drift and the input directions; static shapes also against autograd through ``h`` alone."""
-    from torch_mppi_cbf.conditions import hocbf_rows
+    from torch_mppi_cbf.cbf.conditions import hocbf_rows
 
     bar, dyn = SHAPES[kind](moving).double(), DoubleIntegrator().double()
     g = torch.Generator().manual_seed(5)

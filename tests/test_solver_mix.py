@@ -23,8 +23,8 @@ import torch
 
 from instance_suite import DATA, Batch, active_rows, classify, controller_mix, cvxpylayers_solution, mix_path, random_instances, spread
 from reference import reference_solve
-from torch_mppi_cbf.backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
-from torch_mppi_cbf.backends.native import NativeSafeDistribution, screen_rows
+from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
+from torch_mppi_cbf.solver.native import NativeSafeDistribution, screen_rows
 
 RHO = 1e4
 F64 = torch.float64
@@ -292,7 +292,7 @@ def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
     (``tests/data/ipm_stall.pt``: four gaussian programs of the double integrator with limit rows on ``narrow``,
     ``m = 2``, ``J = 7``) are ones that never reach the strict tolerances: without the stall exit they run to
     the iteration limit, with it they stop earlier (counted)."""
-    import torch_mppi_cbf.backends.native_interior_point as ipm
+    import torch_mppi_cbf.solver.native_interior_point as ipm
 
     data = torch.load(DATA / "ipm_stall.pt")
     args = tuple(data[k] for k in ("A", "b", "mu0", "P0", "c"))

@@ -18,11 +18,11 @@ import torch
 
 import torch_mppi_cbf.controllers.base as base
 import torch_mppi_cbf.controllers.options as options
-from torch_mppi_cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
-from torch_mppi_cbf.safe_distribution import Status
+from torch_mppi_cbf.solver.safe_distribution import Status
 
 D = torch.float64
 ALL = (MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)

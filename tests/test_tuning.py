@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle, run_episode
-from torch_mppi_cbf.scenarios import Scenario
+from torch_mppi_cbf.sim.scenarios import Scenario
 from torch_mppi_cbf.tuning import ClassKNet, ClosedLoop, SceneBatch, evaluate, fit, mean_gain, rollout
 
 # Two scenes with different obstacle counts (padding), starts and goals; the second one with a disturbance
@@ -313,7 +313,7 @@ def test_one_seeding_rule_plant_of_environment_e_runs_episode_seed_seed_plus_e()
     (``run_batch``: ``plant_seed(episode.seed)``). A rule of the tuning loop's own, ``plant_seed(seed) + e``,
     agrees with it for ``E = 1`` (and environment 0) and gives other disturbance draws for the environments
     ``e >= 1`` of a stochastic batch: tuning results of such batches depend on which rule holds."""
-    from torch_mppi_cbf.plant import Plant, plant_seed
+    from torch_mppi_cbf.sim.plant import Plant, plant_seed
 
     noisy = dataclasses.replace(SCENES[1], disturbance=0.7)
     scenes = SceneBatch.from_scenarios([noisy, noisy, noisy])

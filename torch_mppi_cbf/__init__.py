@@ -6,8 +6,8 @@ the executed :class:`Plant`), the three controllers of the paper (:class:`MPPI`,
 :class:`MPPICBF`), MPPI over CBF-filtered rollouts (:class:`FilteredMPPI`), and the scenario runner used by the command line ``torch-mppi-cbf``.
 """
 
-from .barriers import Barrier as Barrier, BarrierUnion as BarrierUnion, CircleObstacles as CircleObstacles
-from .conditions import CONDITIONS as CONDITIONS, Rows as Rows, cbf_rows as cbf_rows
+from .cbf.barriers import Barrier as Barrier, BarrierUnion as BarrierUnion, CircleObstacles as CircleObstacles
+from .cbf.conditions import CONDITIONS as CONDITIONS, Rows as Rows, cbf_rows as cbf_rows
 from .controllers import (
     MPPI as MPPI,
     MPPICBF as MPPICBF,
@@ -25,18 +25,18 @@ from .dynamics import (
     SingleIntegrator2D as SingleIntegrator2D,
     Unicycle as Unicycle,
 )
-from .plant import Plant as Plant
-from .projection import min_norm_correction as min_norm_correction, project_halfspaces as project_halfspaces
-from .runner import EpisodeResult as EpisodeResult, build_controller as build_controller, run_episode as run_episode
-from .safe_distribution import (
+from .sim.plant import Plant as Plant
+from .cbf.projection import min_norm_correction as min_norm_correction, project_halfspaces as project_halfspaces
+from .sim.runner import EpisodeResult as EpisodeResult, build_controller as build_controller, run_episode as run_episode
+from .solver.safe_distribution import (
     SafeDistribution as SafeDistribution,
     SafeDistributionLayer as SafeDistributionLayer,
     Status as Status,
     chance_constant as chance_constant,
     solve_safe_distribution as solve_safe_distribution,
 )
-from .scenarios import Scenario as Scenario
-from .shapes import (
+from .sim.scenarios import Scenario as Scenario
+from .cbf.shapes import (
     BoxObstacles as BoxObstacles,
     EllipseObstacles as EllipseObstacles,
     PlanarShapes as PlanarShapes,

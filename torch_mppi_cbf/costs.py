@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from .barriers import Barrier, align
+from .cbf.barriers import Barrier, align
 from .dynamics import ControlAffineDynamics
 
 __all__ = ["GoalCost", "CollisionPenalty", "FunctionCost"]
@@ -42,7 +42,7 @@ class GoalCost(nn.Module):
 
     Per-environment goals: ``goal`` of shape ``(E, 2)`` gives environment ``e`` the target ``goal[e]``; the
     states then carry the environment dimension first, ``x (E, ..., n)`` (as for a per-environment
-    barrier, :func:`~torch_mppi_cbf.barriers.align`), e.g. the controllers' samples ``(E, K, T, n)``.
+    barrier, :func:`~torch_mppi_cbf.cbf.barriers.align`), e.g. the controllers' samples ``(E, K, T, n)``.
 
     Args:
         goal: ``(2,)`` target position ``p_d``, or ``(E, 2)``: one per environment.

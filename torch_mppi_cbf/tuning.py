@@ -14,8 +14,8 @@ The pieces a user puts in their own training loop::
 :func:`fit` is that loop over whole episodes, window by window (``scripts/tune.py`` uses it).
 
 **The closed loop** (:class:`ClosedLoop`, :func:`rollout`): the package's closed loop
-(:class:`~torch_mppi_cbf.loop.Loop`) with gradients on and the loss terms as its observer. ``E``
-environments (:class:`~torch_mppi_cbf.loop.SceneBatch`: one scene each, every obstacle kind, their own
+(:class:`~torch_mppi_cbf.sim.loop.Loop`) with gradients on and the loss terms as its observer. ``E``
+environments (:class:`~torch_mppi_cbf.sim.loop.SceneBatch`: one scene each, every obstacle kind, their own
 starts, goals and disturbances) are controlled by one controller built for the batch (per-environment
 barrier and goals ``(E, 2)``). Each control step ``t``
 
@@ -28,7 +28,7 @@ barrier and goals ``(E, 2)``). Each control step ``t``
 
 where ``pi_theta`` is the controller (``theta``: ``log_alpha``, ``log_c``, or a learned gain's weights),
 ``sat`` the clamp to the scenes' actuator limits (none by default) and ``w`` the executed plant's
-disturbance (:class:`~torch_mppi_cbf.plant.Plant`, one generator per environment; zero for a
+disturbance (:class:`~torch_mppi_cbf.sim.plant.Plant`, one generator per environment; zero for a
 deterministic scene). Seeds follow the loop's one rule: a batch run with ``seed`` runs the episode seeds
 ``seed, seed + 1, ...`` (environment ``e``'s plant seeded with ``plant_seed(seed + e)``, as a batch of
 consecutive episodes of the experiment engine) and the controller's generator is seeded with ``seed``.
@@ -63,9 +63,9 @@ step ``t``), ``S`` the number of steps, ``p`` the position, ``g_e`` the goal,
 
 **Evaluation** (:func:`evaluate`): full episodes of a batch of scenes without gradient, to the goal or
 each scene's step limit, with the outcome flags of the benchmarks: reached, collided (some executed state
-with ``min_j h_j < 0``, computed by :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`, independent
+with ``min_j h_j < 0``, computed by :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.min_barrier`, independent
 of the controller, each state at its time), deadlocked (the one deadlock test,
-:meth:`~torch_mppi_cbf.loop.Rules.deadlocked`: not reached, at least ``deadlock_window`` steps, and the
+:meth:`~torch_mppi_cbf.sim.loop.Rules.deadlocked`: not reached, at least ``deadlock_window`` steps, and the
 distance to the goal decreased by less than ``deadlock_progress`` metres over the last
 ``deadlock_window`` steps), timed out (the rest of the unreached).
 
@@ -87,7 +87,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .controllers.base import SamplingController
-from .loop import Loop, Rules, SceneBatch, Step
+from .sim.loop import Loop, Rules, SceneBatch, Step
 
 __all__ = [
     "BPTT",
@@ -108,7 +108,7 @@ SAFETY_SCALE = 0.05
 """Default scale ``s`` of the safety term ``softplus(-h / s)`` (``h`` in m^2: ``h = d^2 - r^2``)."""
 DEADLOCK_WINDOW = Rules().stall_window
 DEADLOCK_PROGRESS = Rules().stall_progress
-"""The defaults of the one deadlock test (:class:`~torch_mppi_cbf.loop.Rules`): less than 0.25 m closer to
+"""The defaults of the one deadlock test (:class:`~torch_mppi_cbf.sim.loop.Rules`): less than 0.25 m closer to
 the goal over the last 40 steps (2 s at dt = 0.05)."""
 
 
@@ -120,7 +120,7 @@ class Rollout:
     Attributes:
         states: ``(E, S+1, n)`` executed states (the window's start included).
         actions: ``(E, S, m)`` the controller's actions (the plant adds its disturbance to them).
-        h: ``(E, S+1, J)`` barrier rows at the executed states (padding rows :data:`~torch_mppi_cbf.barriers.PAD_VALUE`).
+        h: ``(E, S+1, J)`` barrier rows at the executed states (padding rows :data:`~torch_mppi_cbf.cbf.barriers.PAD_VALUE`).
         active: ``(E, S)`` bool, environment not finished (goal or step limit) before step ``t``.
         reached: ``(E,)`` bool, at the goal at the end.
         cost, safety, progress: ``(E,)`` the loss terms.
@@ -165,7 +165,7 @@ class _Window:
 class ClosedLoop(Loop):
     """A batch of episodes, advanced window by window (truncated backpropagation through an episode).
 
-    The package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with gradients on, its states in the
+    The package's closed loop (:class:`~torch_mppi_cbf.sim.loop.Loop`) with gradients on, its states in the
     controller's dtype and on its device. Constructing it applies the seeding rule (the controller's and the
     global generator reset with ``seed``, one plant generator per environment from its episode seed).
     :meth:`run` advances every environment ``steps`` control steps and returns the window's
@@ -175,12 +175,12 @@ class ClosedLoop(Loop):
     Args:
         controller: a :class:`~torch_mppi_cbf.controllers.base.SamplingController` for the batch (e.g.
             :meth:`SceneBatch.controller`), whose barrier and cost hold the scenes.
-        scenes: the :class:`~torch_mppi_cbf.loop.SceneBatch`.
+        scenes: the :class:`~torch_mppi_cbf.sim.loop.SceneBatch`.
         seed: the controller's generator seed for this batch of episodes (it draws every environment's
             samples, so an environment's noise depends on the whole batch's seed).
         seeds: the ``E`` environments' episode seeds (their plants are seeded with
-            :func:`~torch_mppi_cbf.plant.plant_seed` of them); default ``seed + e`` (for ``E = 1`` the plant
-            :func:`~torch_mppi_cbf.runner.run_episode` builds for ``seed``).
+            :func:`~torch_mppi_cbf.sim.plant.plant_seed` of them); default ``seed + e`` (for ``E = 1`` the plant
+            :func:`~torch_mppi_cbf.sim.runner.run_episode` builds for ``seed``).
         safety_scale: ``s`` of the safety term.
 
     Raises:
@@ -286,7 +286,7 @@ def rollout(
     """``steps`` differentiable control steps of every scene from its start (:class:`ClosedLoop`).
 
     Example:
-        >>> from torch_mppi_cbf.scenarios import Scenario
+        >>> from torch_mppi_cbf.sim.scenarios import Scenario
         >>> scenes = SceneBatch.from_scenarios([Scenario.builtin("single"), Scenario.builtin("narrow")])
         >>> ctrl = scenes.controller(num_samples=8, horizon=5, alpha=0.5)
         >>> r = rollout(ctrl, scenes, steps=3, seed=0)
@@ -479,7 +479,7 @@ def evaluate(
 
     Args:
         controller, scenes, seed, seeds: as :class:`ClosedLoop`.
-        deadlock_window: ``W`` steps of the deadlock test (:class:`~torch_mppi_cbf.loop.Rules`' ``stall_window``).
+        deadlock_window: ``W`` steps of the deadlock test (:class:`~torch_mppi_cbf.sim.loop.Rules`' ``stall_window``).
         deadlock_progress: ``X`` metres (``stall_progress``): an unreached episode of at least ``W`` steps is
             deadlocked if its distance to the goal decreased by less than ``X`` over its last ``W`` steps.
         chunk: steps advanced between checks whether every environment finished.

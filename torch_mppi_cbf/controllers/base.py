@@ -41,11 +41,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..barriers import Barrier
-from ..conditions import CONDITIONS
+from ..cbf.barriers import Barrier
+from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
-from ..safe_distribution import DEFAULT_BACKEND, chance_constant
+from ..solver.safe_distribution import DEFAULT_BACKEND, chance_constant
 from .diagnostics import Diagnostics
 from .options import (
     DEFAULT_ALPHA,

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..barriers import Barrier
+from ..cbf.barriers import Barrier
 
 __all__ = ["Diagnostics"]
 

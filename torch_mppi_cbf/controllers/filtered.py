@@ -1,7 +1,7 @@
 r"""MPPI over per-sample CBF-filtered rollouts (Guaranteed-Safe MPPI style): every sampled control is projected
 onto the CBF condition inside the rollout, so MPPI optimises over the filtered ("safe") system.
 
-The projection, :func:`~torch_mppi_cbf.projection.min_norm_correction`, is exact for any number of rows ``J``
+The projection, :func:`~torch_mppi_cbf.cbf.projection.min_norm_correction`, is exact for any number of rows ``J``
 and control dimension ``m``, batched and free of host synchronisation (no data-dependent branch), in
 ``O(J^m)`` work per instance (``J^2`` for the package's two-input models).
 """
@@ -13,11 +13,11 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ..barriers import Barrier
-from ..conditions import chance_margin
+from ..cbf.barriers import Barrier
+from ..cbf.conditions import chance_margin
 from ..dynamics import ControlAffineDynamics
-from ..projection import min_norm_correction
-from ..safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
+from ..cbf.projection import min_norm_correction
+from ..solver.safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .base import SamplingController, perturb
 from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 
@@ -46,7 +46,7 @@ class FilteredMPPI(SamplingController):
         d^\star = \arg\min_d \|d\|^2 \ \text{s.t.}\ A_j(x_k)\, d \ge b_j(x_k, v) + \text{margin}_j ,
 
     with the rows of :meth:`~torch_mppi_cbf.controllers.base.SamplingController.rows` (the barrier rows of
-    ``condition``, :mod:`torch_mppi_cbf.conditions`: continuous, discrete, hocbf, time-varying; then the finite
+    ``condition``, :mod:`torch_mppi_cbf.cbf.conditions`: continuous, discrete, hocbf, time-varying; then the finite
     action limits as rows), and ``x_{k+1} = step(x_k, v^f)``. For one row of the paper's continuous condition
     this is the closed form
 
@@ -55,7 +55,7 @@ class FilteredMPPI(SamplingController):
         v^\mathrm{f} = v + \frac{\max\bigl(0, -(\partial_t h + L_f h + L_g h\, v + \alpha h)\bigr)}
         {\|L_g h\|^2}\, L_g h^\top ;
 
-    for several rows the exact projection onto their intersection, :func:`~torch_mppi_cbf.projection.min_norm_correction` (``O(J^2)``
+    for several rows the exact projection onto their intersection, :func:`~torch_mppi_cbf.cbf.projection.min_norm_correction` (``O(J^2)``
     per sample for two inputs; with ``screen = k`` first on the ``k`` rows closest to binding, with an
     optimality certificate and an exact re-solve of uncertified samples). The exact projection is used rather
     than a composite barrier (the smooth minimum ``-(1/k) log sum exp(-k h_j)`` as one row) because it keeps
@@ -69,7 +69,7 @@ class FilteredMPPI(SamplingController):
     ``delta u^f = v^f - U_k`` (``ctrl.last.perturbations``), and the cost (with MPPI's indicator penalty,
     which only the samples the filter could not keep safe pay) is evaluated on the filtered rollout. Each
     sample's filter result lands in ``ctrl.last.status (K, T)``: SOLVED; INFEASIBLE where the rows do not
-    intersect (the least-violating candidate of :func:`~torch_mppi_cbf.projection.min_norm_correction` is applied) or the clamp to the
+    intersect (the least-violating candidate of :func:`~torch_mppi_cbf.cbf.projection.min_norm_correction` is applied) or the clamp to the
     limits broke a row; INACCURATE where screening could not certify the point (rare, see there). The
     residual violation ``max(0, b - A (v^f - v))`` of every row after the clamp is ``ctrl.last.slack (K, T, J)``.
 
@@ -95,7 +95,7 @@ class FilteredMPPI(SamplingController):
     the sampled dynamics as a barrier state instead of projecting the controls.
 
     Example:
-        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
+        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
         >>> ctrl = FilteredMPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),
         ...                     num_samples=64, seed=0)
         >>> ctrl(torch.zeros(3)).shape
@@ -149,7 +149,7 @@ class FilteredMPPI(SamplingController):
         self.screen = check("screen", screen)
 
     def screen_rows(self, batch: int) -> int | None:
-        """The ``screen`` of :func:`~torch_mppi_cbf.projection.min_norm_correction` for ``batch = E K`` problems per horizon step."""
+        """The ``screen`` of :func:`~torch_mppi_cbf.cbf.projection.min_norm_correction` for ``batch = E K`` problems per horizon step."""
         if self.screen != "auto":
             return self.screen
         J = self.num_constraints

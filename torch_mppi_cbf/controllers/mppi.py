@@ -7,9 +7,9 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ..barriers import Barrier
+from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
-from ..safe_distribution import DEFAULT_BACKEND
+from ..solver.safe_distribution import DEFAULT_BACKEND
 from .base import SamplingController, perturb
 from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, document_options
 
@@ -36,7 +36,7 @@ class MPPI(SamplingController):
     ``Args`` says.
 
     Example:
-        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
+        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
         >>> ctrl = MPPI(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),
         ...             num_samples=64, seed=0)
         >>> ctrl(torch.zeros(3)).shape

@@ -7,10 +7,10 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ..backends.native import NativeSafeDistribution
-from ..barriers import Barrier
+from ..solver.native import NativeSafeDistribution
+from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
-from ..safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
+from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
 from .base import SamplingController
 from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 from .shielded import chance_rows, filter_action
@@ -24,7 +24,7 @@ class MPPICBF(SamplingController):
 
     At each horizon step ``k`` (time ``t_k = t + k dt``) and for all ``E K`` samples at once, the constraint
     rows on the *applied* control ``v = U_k + delta u`` (:meth:`~torch_mppi_cbf.controllers.base.SamplingController.rows`:
-    the CBF condition of :mod:`torch_mppi_cbf.conditions`, e.g. the paper's
+    the CBF condition of :mod:`torch_mppi_cbf.cbf.conditions`, e.g. the paper's
 
     .. math::
 
@@ -80,7 +80,7 @@ class MPPICBF(SamplingController):
     most of the graph).
 
     Example:
-        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
+        >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
         >>> ctrl = MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),
         ...                num_samples=64, seed=0)
         >>> ctrl(torch.zeros(3)).shape

@@ -37,11 +37,11 @@ from typing import Any, Union
 import torch
 from torch import nn
 
-from ..barriers import Barrier
-from ..conditions import CONDITIONS, GAIN_MAX
+from ..cbf.barriers import Barrier
+from ..cbf.conditions import CONDITIONS, GAIN_MAX
 from ..costs import FunctionCost
 from ..dynamics import ControlAffineDynamics
-from ..safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS
+from ..solver.safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS
 
 __all__ = [
     "ARGUMENTS",
@@ -223,12 +223,12 @@ _DECLARED = (
     Option("gamma", DEFAULT_GAMMA, ("float",), "decay ``gamma in (0, 1]`` of ``condition=\"discrete\"``.", gt=0, le=1,
            used_by=CBF),
     Option("form", "gaussian", ("str",), "the chance constraint, ``c ||P^T a||`` (``\"gaussian\"``) or ``c ||P^T a||^2`` "
-           "(``\"paper\"``), see :mod:`torch_mppi_cbf.safe_distribution`.", choices=FORMS, used_by=CBF),
+           "(``\"paper\"``), see :mod:`torch_mppi_cbf.solver.safe_distribution`.", choices=FORMS, used_by=CBF),
     Option("backend", DEFAULT_BACKEND, ("str",), "the safe-distribution solver: ``\"native\"`` (batched torch) or "
            "``\"cvxpylayers\"`` (SCS).", choices=BACKENDS, used_by=("MPPICBF",)),
     Option("condition", "continuous", ("str",), "the CBF condition: ``\"continuous\"`` (the paper's ``dh/dt + L_f h + L_g h "
            "v >= -alpha h``), ``\"discrete\"`` (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next "
-           "state) or ``\"hocbf\"`` (relative degree two, :func:`~torch_mppi_cbf.conditions.hocbf_rows`).",
+           "state) or ``\"hocbf\"`` (relative degree two, :func:`~torch_mppi_cbf.cbf.conditions.hocbf_rows`).",
            choices=CONDITIONS, used_by=CBF),
     Option("u_min", None, ("vector",), "``(m,)`` lower action limits (a number: every channel; ``-inf``: none on a "
            "channel); ``None``: no limits. MPPI clamps the sampled and returned controls; MPPI-CBF and the shield add "
@@ -270,7 +270,7 @@ _DECLARED = (
            "for ``form=\"paper\"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always "
            "applied, with the disturbance's factor.",
            classes=("FilteredMPPI",), used_by=("FilteredMPPI",)),
-    Option("screen", "auto", ("int", "str"), "rows screened per sample (:func:`~torch_mppi_cbf.projection.min_norm_correction`): "
+    Option("screen", "auto", ("int", "str"), "rows screened per sample (:func:`~torch_mppi_cbf.cbf.projection.min_norm_correction`): "
            "a positive int, ``None`` (all rows, ``O(J^2)``) or ``\"auto\"``: ``AUTO_SCREEN = 2`` rows where ``J >= 8`` and "
            "``E K J^2 >= 2^16`` (many samples among many obstacles), else all rows. Screening pays only for large "
            "batches: for small ones its extra ops (the certificate, the fixed-size re-solve) cost more than the "
@@ -289,7 +289,7 @@ ARGUMENTS = MappingProxyType({
             "function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in :class:`~torch_mppi_cbf.costs.FunctionCost`). "
             "Evaluated inside the horizon loop on chunks of steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when "
             "compiled), so it must broadcast over leading dimensions and treat each state independently.",
-    "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.barriers.Barrier`, ``J`` rows).",
+    "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.cbf.barriers.Barrier`, ``J`` rows).",
 })  # fmt: skip
 """The positional arguments every controller takes before its options, and what they are."""
 

@@ -3,7 +3,7 @@ r"""Class-K gains and constraint rows of the sampling controllers.
 :class:`ConstraintRows` is the part of :class:`~torch_mppi_cbf.controllers.base.SamplingController` that holds
 the class-K gains (``alpha``, ``alpha2``: learnable log-parametrised scalars or modules; the trust-region
 constant ``c``) and builds the rows (:meth:`ConstraintRows.rows`): the CBF condition
-(:mod:`torch_mppi_cbf.conditions`) of every barrier row, then one row per finite action limit, all as
+(:mod:`torch_mppi_cbf.cbf.conditions`) of every barrier row, then one row per finite action limit, all as
 ``A d >= b`` on the perturbation ``d`` of the applied control; the disturbance margin of those rows; and the
 checks for void barrier rows (relative degree above what the condition needs).
 """
@@ -16,7 +16,7 @@ import warnings
 import torch
 from torch import nn
 
-from ..conditions import (
+from ..cbf.conditions import (
     RELATIVE_DEGREE,
     LinearClassK,
     Rows,
@@ -133,8 +133,8 @@ class ConstraintRows:
     def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None) -> Rows:
         r"""Constraint rows ``A d >= b`` on a perturbation ``d`` of the control ``u`` (module docstring).
 
-        The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.conditions.cbf_rows`), then one row per
-        finite action limit (:func:`~torch_mppi_cbf.conditions.limit_rows`).
+        The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.cbf.conditions.cbf_rows`), then one row per
+        finite action limit (:func:`~torch_mppi_cbf.cbf.conditions.limit_rows`).
 
         Args:
             x: ``(..., n)`` states.
@@ -144,7 +144,7 @@ class ConstraintRows:
                 computed); default computed here.
 
         Returns:
-            :class:`~torch_mppi_cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
+            :class:`~torch_mppi_cbf.cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
             (``J = J_b`` barrier rows plus the limit rows).
         """
         alpha, alpha2 = self.class_k() if class_k is None else class_k

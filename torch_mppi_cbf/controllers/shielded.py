@@ -7,10 +7,10 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ..barriers import Barrier
+from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
-from ..projection import project_halfspaces
-from ..safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
+from ..cbf.projection import project_halfspaces
+from ..solver.safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .mppi import MPPI
 from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
 
@@ -32,7 +32,7 @@ def chance_rows(ctrl, x: torch.Tensor, u: torch.Tensor, t, scale: torch.Tensor) 
 
 
 def filter_action(ctrl, A: torch.Tensor, r: torch.Tensor, u: torch.Tensor, penalty: float):
-    """``u + d`` with ``d`` the exact projection onto ``A d >= r`` (:func:`~torch_mppi_cbf.projection.project_halfspaces`),
+    """``u + d`` with ``d`` the exact projection onto ``A d >= r`` (:func:`~torch_mppi_cbf.cbf.projection.project_halfspaces`),
     clamped to the controller's limits; returns ``(action (E, m), slack (E, J), status (E,))``, the status
     INFEASIBLE where the halfspaces do not intersect (the least-violating action is returned)."""
     d, _ = project_halfspaces(A, r, penalty)
@@ -68,9 +68,9 @@ class ShieldedMPPI(MPPI):
         A_j u \ge b_j + c\,\|L^\top A_j^\top\|_2 \ (\text{form="gaussian"}),\qquad
         A_j u \ge b_j + c\,\|L^\top A_j^\top\|_2^2 \ (\text{form="paper"}),
 
-    with ``b`` from the condition (:mod:`torch_mppi_cbf.conditions`: continuous, discrete or hocbf). The QP
+    with ``b`` from the condition (:mod:`torch_mppi_cbf.cbf.conditions`: continuous, discrete or hocbf). The QP
     over the halfspaces and the action limits is solved exactly by
-    :func:`~torch_mppi_cbf.projection.project_halfspaces` (any ``J``). If they do not intersect, the
+    :func:`~torch_mppi_cbf.cbf.projection.project_halfspaces` (any ``J``). If they do not intersect, the
     least-violating action is returned and its violation is reported in ``ctrl.last.filter_slack`` with
     ``filter_status == Status.INFEASIBLE``; the returned action always respects the limits.
 

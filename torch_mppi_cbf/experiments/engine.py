@@ -7,7 +7,7 @@ default, Ray for a cluster) with a progress bar, and appends every record as it 
 (:class:`~torch_mppi_cbf.experiments.records.RecordLog`). A task is
 
 * ``loop="single"``: one episode with its own controller (:func:`~torch_mppi_cbf.experiments.episodes.run_single`,
-  through :func:`torch_mppi_cbf.runner.run_episode`: per-step TensorBoard scalars and sample rollouts
+  through :func:`torch_mppi_cbf.sim.runner.run_episode`: per-step TensorBoard scalars and sample rollouts
   available), or
 * ``loop="batch"``: up to ``batch_size`` episodes of one configuration and disturbance as the
   environments of one batched controller (:func:`~torch_mppi_cbf.experiments.episodes.run_batch`), at
@@ -29,7 +29,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from ..runner import run_episode
+from ..sim.runner import run_episode
 from .episodes import Rules, controller_params, run_batch, run_single
 from .executors import LocalExecutor
 from .grid import Episode

@@ -1,25 +1,25 @@
 r"""Running episodes into records: one robot (:func:`run_single`) or ``E`` environments of one batched
-controller (:func:`run_batch`), under the same :class:`~torch_mppi_cbf.loop.Rules` and with the same record.
+controller (:func:`run_batch`), under the same :class:`~torch_mppi_cbf.sim.loop.Rules` and with the same record.
 
-Both are the package's one closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with the engine's observers.
+Both are the package's one closed loop (:class:`~torch_mppi_cbf.sim.loop.Loop`) with the engine's observers.
 
-**Rules** (:class:`~torch_mppi_cbf.loop.Rules`). An episode ends when the robot reaches the goal
+**Rules** (:class:`~torch_mppi_cbf.sim.loop.Rules`). An episode ends when the robot reaches the goal
 (``||p - p_d|| <= goal_tolerance``), at the step limit, at a non-finite action or state, and, if the rules
 say so, at the first collision (``min_j h_j(x_t, t) < 0``) or the first stall (less than
 ``stall_progress`` metres closer to the goal over ``stall_window`` steps). An episode that ends unreached
 with the stall condition holding at its last step is a **deadlock**. Stopping at the first event is the
 same as truncating a longer episode there (the states up to it do not depend on what follows), which is
-how a single-robot episode, run by :func:`torch_mppi_cbf.runner.run_episode`, gets the same rules.
+how a single-robot episode, run by :func:`torch_mppi_cbf.sim.runner.run_episode`, gets the same rules.
 
 **Batches.** :func:`run_batch` builds one controller over ``E`` environments (the scenes'
-:class:`~torch_mppi_cbf.loop.SceneBatch`: one barrier of every obstacle kind with an environment
+:class:`~torch_mppi_cbf.sim.loop.SceneBatch`: one barrier of every obstacle kind with an environment
 dimension, one goal per scene) and steps them together; an environment whose episode ended is frozen (its
 state no longer changes, its later actions are discarded). Each environment's plant draws its disturbance
-from its own generator, seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of its episode's seed, so
+from its own generator, seeded with :func:`~torch_mppi_cbf.sim.plant.plant_seed` of its episode's seed, so
 its disturbance does not depend on the batch. The controller's sampling noise does: one generator
 (seeded with the batch's first episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an
 environment's samples differ from a ``E = 1`` run. With ``E = 1`` the batch reproduces
-:func:`~torch_mppi_cbf.runner.run_episode` exactly. The time per step of a batch is the batch's, not one
+:func:`~torch_mppi_cbf.sim.runner.run_episode` exactly. The time per step of a batch is the batch's, not one
 robot's latency.
 
 **Diagnostics** (``Keep(diagnostics=True)``, batched episodes): at every step, the CBF condition rows of
@@ -47,9 +47,9 @@ from typing import Any, Sequence
 
 import torch
 
-from ..loop import EpisodeLog, Loop, Rules, SceneBatch, Step, stall_step
-from ..runner import EpisodeResult, run_episode
-from ..scenarios import Scenario
+from ..sim.loop import EpisodeLog, Loop, Rules, SceneBatch, Step, stall_step
+from ..sim.runner import EpisodeResult, run_episode
+from ..sim.scenarios import Scenario
 from .grid import Episode, Keep
 from .records import EpisodeRecord, rounded
 
@@ -123,7 +123,7 @@ class SolverTimer:
     """
 
     def __init__(self, ctrl: torch.nn.Module) -> None:
-        from ..safe_distribution import SafeDistributionLayer
+        from ..solver.safe_distribution import SafeDistributionLayer
 
         self.ctrl = ctrl
         self.last: Any = None
@@ -200,7 +200,7 @@ def _requests(episode: Episode) -> dict[str, Any]:
 
 def make_record(episode: Episode, scenario: Scenario, result: EpisodeResult, params: dict[str, Any], rules: Rules,
                 executor: dict[str, Any], diagnostics: dict[str, Any] | None = None) -> EpisodeRecord:
-    """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.runner.run_episode` or
+    """The record of a finished episode (``result`` from :func:`~torch_mppi_cbf.sim.runner.run_episode` or
     :func:`run_batch`), after the :class:`Rules` (truncation, deadlock); ``diagnostics`` go to its data."""
     result, deadlocked = apply_rules(result, scenario, rules)
     outcome = _outcome(result, deadlocked)
@@ -244,9 +244,9 @@ def error_record(episode: Episode, exc: BaseException, rules: Rules, executor: d
 
 
 def run_single(episode: Episode, rules: Rules = Rules()) -> EpisodeRecord:
-    """Run one episode with its own controller through :func:`~torch_mppi_cbf.runner.run_episode`.
+    """Run one episode with its own controller through :func:`~torch_mppi_cbf.sim.runner.run_episode`.
 
-    The controller is built with the episode's seed; :func:`~torch_mppi_cbf.runner.run_episode` reseeds
+    The controller is built with the episode's seed; :func:`~torch_mppi_cbf.sim.runner.run_episode` reseeds
     it and the global generator with it and seeds the plant with ``plant_seed(seed)``. With
     ``keep.tensorboard`` the run ``<root>/<key>/<seed>`` is emptied first and then gets the per-step
     scalars and the episode summary. An exception becomes the record's ``error``.
@@ -261,7 +261,7 @@ def run_single(episode: Episode, rules: Rules = Rules()) -> EpisodeRecord:
         writer = None
         keep = episode.keep
         if keep.tensorboard is not None:
-            from ..tb import episode_writer
+            from ..app.tb import episode_writer
 
             root = os.path.join(keep.tensorboard, episode.setup_key)
             shutil.rmtree(os.path.join(root, str(episode.seed)), ignore_errors=True)
@@ -275,7 +275,7 @@ def run_single(episode: Episode, rules: Rules = Rules()) -> EpisodeRecord:
                 result = run_episode(timed, scenario, max_steps=max_steps, writer=writer, record_samples_at=record_at,
                                      seed=episode.seed)
             if writer is not None:
-                from ..tb import log_episode
+                from ..app.tb import log_episode
 
                 log_episode(writer, apply_rules(result, scenario, rules)[0])
         finally:

@@ -1,6 +1,6 @@
 r"""Randomized cluttered fields: a seeded scenario factory (the clutter benchmark's and the tuner's scenes).
 
-A field is a :class:`~torch_mppi_cbf.scenarios.Scenario` with a fixed start and goal and ``N`` circular
+A field is a :class:`~torch_mppi_cbf.sim.scenarios.Scenario` with a fixed start and goal and ``N`` circular
 obstacles placed mostly along the corridor between them, as the public BR-MPPI benchmark does: a share
 ``corridor_fraction`` of the obstacles has its centre within ``band`` of the straight start-goal
 segment, the rest anywhere in the field's bounding box. Radii are uniform in ``radius_range``; any two
@@ -36,7 +36,7 @@ import os
 import random
 from dataclasses import asdict, dataclass
 
-from ..scenarios import Box, Circle, Ellipse, Scenario
+from ..sim.scenarios import Box, Circle, Ellipse, Scenario
 
 __all__ = ["FieldSpec", "cluttered_field", "export_fields"]
 
@@ -55,7 +55,7 @@ class FieldSpec:
         radius_range: ``(r_min, r_max)`` of the uniform radii (m).
         min_gap: least surface gap between two obstacles (m).
         start_clearance, goal_clearance: least distance from the start / goal to an obstacle surface (m).
-        v_des, dt, goal_tolerance: as in :class:`~torch_mppi_cbf.scenarios.Scenario`.
+        v_des, dt, goal_tolerance: as in :class:`~torch_mppi_cbf.sim.scenarios.Scenario`.
         max_steps: episode step limit (default: 3 times the straight-line time at ``v_des``).
         max_tries: placement attempts per obstacle before giving up.
         box_fraction, ellipse_fraction, moving_fraction: shares of the obstacles that are boxes, ellipses
@@ -128,7 +128,7 @@ def _segment_distance(p: tuple[float, float], a: tuple[float, float], b: tuple[f
 
 
 def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Scenario:
-    """A random cluttered field (module docstring) as a :class:`~torch_mppi_cbf.scenarios.Scenario`.
+    """A random cluttered field (module docstring) as a :class:`~torch_mppi_cbf.sim.scenarios.Scenario`.
 
     Args:
         seed: the field's seed (``random.Random(seed)``); different seeds give independent fields.
@@ -137,8 +137,8 @@ def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Sc
 
     Returns:
         The scenario; its ``obstacles`` are ``num_obstacles`` entries in placement order: rows ``(x, y, r)``
-        and, with the kind options, :class:`~torch_mppi_cbf.scenarios.Box`,
-        :class:`~torch_mppi_cbf.scenarios.Ellipse` and moving :class:`~torch_mppi_cbf.scenarios.Circle` records.
+        and, with the kind options, :class:`~torch_mppi_cbf.sim.scenarios.Box`,
+        :class:`~torch_mppi_cbf.sim.scenarios.Ellipse` and moving :class:`~torch_mppi_cbf.sim.scenarios.Circle` records.
 
     Raises:
         ValueError: invalid parameters, or an obstacle that could not be placed in ``max_tries`` attempts

@@ -3,7 +3,7 @@ r"""What a sweep runs, as plain picklable data: scenes, controller configuration
 * :class:`Scene`: a scenario by factory name and parameters (``Scene("narrow", gap=0.1)``, every built-in
   scene by its name, ``Scene("field", seed=17)`` for :func:`~torch_mppi_cbf.experiments.fields.cluttered_field`,
   ``Scene("file", path=...)``), so a worker process or a Ray node rebuilds it from a few bytes.
-* :class:`ControllerConfig`: a controller of :data:`torch_mppi_cbf.runner.CONTROLLERS` with ``K``, ``T``,
+* :class:`ControllerConfig`: a controller of :data:`torch_mppi_cbf.sim.runner.CONTROLLERS` with ``K``, ``T``,
   the chance-constraint form and further options (``alpha``, ``lambda_``, ``condition``, ...); the option
   value :data:`PLANT` (``disturbance_sigma="plant"``) stands for the episode's true disturbance.
 * :class:`Setup`: a scene, a configuration and a disturbance (a table row, over seeds);
@@ -23,8 +23,8 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
 
-from ..runner import CONTROLLERS, build_controller
-from ..scenarios import Scenario, boxes, corridor, crossing, narrow, single
+from ..sim.runner import CONTROLLERS, build_controller
+from ..sim.scenarios import Scenario, boxes, corridor, crossing, narrow, single
 from .fields import cluttered_field
 
 __all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Episode", "Grid", "cases", "field_cases"]
@@ -43,14 +43,14 @@ SCENES: dict[str, Callable[..., Scenario]] = {
     "file": lambda path: Scenario.from_json(path),
 }
 """Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``: every built-in
-scene of :data:`~torch_mppi_cbf.scenarios.BUILTIN_SCENARIOS`, the generator's fields (boxes, ellipses and
+scene of :data:`~torch_mppi_cbf.sim.scenarios.BUILTIN_SCENARIOS`, the generator's fields (boxes, ellipses and
 moving circles with its kind options) and scenario files."""
 
 SCENARIO_PARAMS = ("arrive_radius",)
 """Scene parameters applied to the factory's scenario as fields (e.g. ``Scene("single", arrive_radius=1.0)``)."""
 MODEL_PARAMS = ("dynamics", "u_min", "u_max")
 """Scene parameters every factory accepts: the robot model and its action limits
-(:meth:`~torch_mppi_cbf.scenarios.Scenario.with_dynamics`), e.g. ``Scene("narrow", dynamics="double-integrator",
+(:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.with_dynamics`), e.g. ``Scene("narrow", dynamics="double-integrator",
 u_min=(-2, -2), u_max=(2, 2))``."""
 
 OPTION_KEYS = {"disturbance_sigma": "dsig-", "collision_penalty": "penalty"}
@@ -125,7 +125,7 @@ class Scene:
         return self.name + "".join(f"-{k}{_text(v)}" for k, v in self.params)
 
     def scenario(self) -> Scenario:
-        """The :class:`~torch_mppi_cbf.scenarios.Scenario` (built afresh: scenes are cheap), for the model
+        """The :class:`~torch_mppi_cbf.sim.scenarios.Scenario` (built afresh: scenes are cheap), for the model
         and limits of :data:`MODEL_PARAMS` when given."""
         params = dict(self.params)
         model = {k: params.pop(k) for k in MODEL_PARAMS if k in params}
@@ -144,10 +144,10 @@ class Scene:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """A controller configuration: :func:`~torch_mppi_cbf.runner.build_controller`'s arguments but the seed.
+    """A controller configuration: :func:`~torch_mppi_cbf.sim.runner.build_controller`'s arguments but the seed.
 
     Args:
-        controller: a name of :data:`torch_mppi_cbf.runner.CONTROLLERS`.
+        controller: a name of :data:`torch_mppi_cbf.sim.runner.CONTROLLERS`.
         samples: ``K``.
         horizon: ``T``.
         form: chance-constraint form (``"gaussian"`` or ``"paper"``; unused by MPPI).
@@ -215,7 +215,7 @@ class ControllerConfig:
         return out
 
     def build(self, scenario, seed: int | None, disturbance: Sequence[float] = (0.0, 0.0), **extra: Any):
-        """The controller for ``scenario`` (a :class:`~torch_mppi_cbf.scenarios.Scenario`, or any object
+        """The controller for ``scenario`` (a :class:`~torch_mppi_cbf.sim.scenarios.Scenario`, or any object
         with ``dynamics()``, ``cost()`` and ``barrier()``, such as a batch of scenes), its generator seeded
         by ``seed``; ``extra`` options (e.g. ``num_envs``) are added to the configuration's."""
         return build_controller(self.controller, scenario, samples=self.samples, horizon=self.horizon,

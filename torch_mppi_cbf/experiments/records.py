@@ -70,7 +70,7 @@ class EpisodeRecord:
 
     An episode is a scene, a controller configuration, a disturbance and a seed. The seed seeds the
     controller's generator (for a batch of environments: the batch's first episode's seed seeds the
-    batch's one generator, see ``executor``) and, through :func:`~torch_mppi_cbf.plant.plant_seed`, the
+    batch's one generator, see ``executor``) and, through :func:`~torch_mppi_cbf.sim.plant.plant_seed`, the
     plant's disturbance, so the plant's noise of an episode does not depend on the batch it ran in.
 
     Attributes:
@@ -97,9 +97,9 @@ class EpisodeRecord:
             the outcome is then ``collision``).
         steps: executed control steps.
         min_barrier: ``min_t min_j h_j(x_t, t)`` over the executed states (``h = ||p - o||^2 - r^2`` for
-            circles; :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`).
+            circles; :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.min_barrier`).
         min_clearance: ``min_t`` of the signed distance to the nearest obstacle at the state's time, the least
-            distance to an obstacle surface (m; negative inside; :meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`).
+            distance to an obstacle surface (m; negative inside; :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance`).
         safe_fraction: mean over steps of the fraction of sample rollouts that stayed safe.
         ess: mean effective sample size; ``solver_ms``: mean time per control call inside the
             safe-distribution layer (of the whole batch when batched); ``ms_per_step``: mean wall-clock time

@@ -1,6 +1,6 @@
 r"""Batched primal-dual interior-point method for the safe-distribution program (the native fallback).
 
-The program of :mod:`torch_mppi_cbf.safe_distribution` (eq. ``convex_opt`` with ``norm="fro"``) is
+The program of :mod:`torch_mppi_cbf.solver.safe_distribution` (eq. ``convex_opt`` with ``norm="fro"``) is
 written as a linear cone program in ``x = (d (m), t (m), vec D (m^2), t_F, s (J))`` with ``d = mu - mu0``,
 ``D = P - P0`` (row-major ``vec``), ``t`` the epigraph of ``|d|`` and ``t_F`` that of ``||D||_F``:
 

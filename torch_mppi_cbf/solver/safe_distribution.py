@@ -120,10 +120,10 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 def _make_backend(backend: str, m: int, J: int, form: str, norm: str, slack_penalty: float) -> nn.Module:
     if backend == "native":
-        from .backends.native import NativeSafeDistribution
+        from .native import NativeSafeDistribution
 
         return NativeSafeDistribution(m, J, form=form, norm=norm, slack_penalty=slack_penalty)
-    from .backends.cvxpylayers_backend import CvxpyLayersSafeDistribution
+    from .cvxpylayers_backend import CvxpyLayersSafeDistribution
 
     return CvxpyLayersSafeDistribution(m, J, form=form, norm=norm, slack_penalty=slack_penalty)
 
@@ -224,7 +224,7 @@ class SafeDistributionLayer(nn.Module):
 
         The controllers, the tuning rollout and compiled rollouts call this once per horizon step: no
         checks, no host synchronisation added by the layer (the backend's own behaviour aside, see
-        :class:`~torch_mppi_cbf.backends.native.NativeSafeDistribution`'s ``fallback``), and no status,
+        :class:`~torch_mppi_cbf.solver.native.NativeSafeDistribution`'s ``fallback``), and no status,
         which the caller computes once for the whole horizon with :meth:`status`.
 
         Args:

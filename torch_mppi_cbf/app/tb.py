@@ -1,7 +1,7 @@
 """TensorBoard logging of episodes: one run directory per configuration and seed.
 
 :func:`episode_writer` opens ``<root>/<seed>`` (the CLI uses ``root = OUT/tb``). Pass the writer to
-:func:`~torch_mppi_cbf.runner.run_episode`, which writes the per-step scalars ``cost`` (eq.
+:func:`~torch_mppi_cbf.sim.runner.run_episode`, which writes the per-step scalars ``cost`` (eq.
 ``sim_cost_function``), ``min_barrier`` (``min_j h_j(x_t, t dt)``, moving obstacles at the state's time),
 ``safe_sample_fraction``, ``ess``, ``ms_per_step`` (wall clock) and ``solver_ms`` (solver time, when the
 controller reports it) against the control step; then :func:`log_episode` adds the episode summary under
@@ -19,7 +19,7 @@ from typing import Any
 
 from torch.utils.tensorboard import SummaryWriter
 
-from .runner import EpisodeResult
+from ..sim.runner import EpisodeResult
 
 __all__ = ["episode_writer", "log_episode"]
 

@@ -7,7 +7,7 @@ A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON fo
 
 and factories for the model pieces the controllers need: :meth:`Scenario.dynamics` (the unicycle of
 Sec. V-A, eq. ``dynamics``), :meth:`Scenario.barrier` (``h_j = ||p - o_j||^2 - r_j^2`` for circles, Sec.
-V-B, and the shapes of :mod:`torch_mppi_cbf.shapes`) and :meth:`Scenario.cost` (the running cost eq.
+V-B, and the shapes of :mod:`torch_mppi_cbf.cbf.shapes`) and :meth:`Scenario.cost` (the running cost eq.
 ``sim_cost_function``).
 
 **Obstacles.** Each entry of ``"obstacles"`` is either the original ``[x, y, r]`` (a static circle) or an
@@ -51,9 +51,9 @@ from typing import Any, Callable, ClassVar, Sequence
 
 import torch
 
-from .dynamics import MODELS, make_dynamics
+from ..dynamics import MODELS, make_dynamics
 from .plant import check_disturbance
-from .shapes import box_signed_distance, ellipse_signed_distance
+from ..cbf.shapes import box_signed_distance, ellipse_signed_distance
 
 __all__ = [
     "Scenario",
@@ -256,7 +256,7 @@ class Wall(Obstacle):
 @dataclass(frozen=True)
 class Box(Obstacle):
     """A ``size = (w, h)`` rectangle centred at ``center + velocity t``, its width axis at ``angle`` (radians,
-    counter-clockwise). ``h`` is the exact signed distance (:class:`~torch_mppi_cbf.shapes.BoxObstacles`)."""
+    counter-clockwise). ``h`` is the exact signed distance (:class:`~torch_mppi_cbf.cbf.shapes.BoxObstacles`)."""
 
     type: ClassVar[str] = "box"
     _CHECKS: ClassVar[dict] = {"center": _point, "size": _extents, "angle": _number, "velocity": _velocity}
@@ -278,8 +278,8 @@ class Box(Obstacle):
 @dataclass(frozen=True)
 class Ellipse(Obstacle):
     """An ellipse of semi-axes ``axes = (a, b)`` centred at ``center + velocity t``, its ``a`` axis at
-    ``angle``. ``h = a b (l_x^2 / a^2 + l_y^2 / b^2 - 1)`` (:class:`~torch_mppi_cbf.shapes.EllipseObstacles`);
-    the signed distance is the exact one (:func:`~torch_mppi_cbf.shapes.ellipse_signed_distance`)."""
+    ``angle``. ``h = a b (l_x^2 / a^2 + l_y^2 / b^2 - 1)`` (:class:`~torch_mppi_cbf.cbf.shapes.EllipseObstacles`);
+    the signed distance is the exact one (:func:`~torch_mppi_cbf.cbf.shapes.ellipse_signed_distance`)."""
 
     type: ClassVar[str] = "ellipse"
     _CHECKS: ClassVar[dict] = {"center": _point, "axes": _extents, "angle": _number, "velocity": _velocity}
@@ -367,13 +367,13 @@ def barrier_of(scenes: Sequence[Sequence[Obstacle]], *, batched: bool):
     (``batched=True``: parameters ``(E, N, ...)``, each scene's rows padded with ``mask`` False to the
     largest count of its group), in the default dtype.
 
-    Rows of every kind stacked (:func:`~torch_mppi_cbf.shapes.union`) in the order of :data:`GROUPS`:
+    Rows of every kind stacked (:func:`~torch_mppi_cbf.cbf.shapes.union`) in the order of :data:`GROUPS`:
     ``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2`` (Sec. V-B), walls, boxes and ellipses of
-    :mod:`torch_mppi_cbf.shapes`, moving ones with their velocities. Row ``j`` of a group is the same
+    :mod:`torch_mppi_cbf.cbf.shapes`, moving ones with their velocities. Row ``j`` of a group is the same
     obstacle in every environment's batch row and in that scene's own barrier.
     """
-    from .barriers import CircleObstacles
-    from .shapes import BoxObstacles, EllipseObstacles, Walls, union
+    from ..cbf.barriers import CircleObstacles
+    from ..cbf.shapes import BoxObstacles, EllipseObstacles, Walls, union
 
     dtype = torch.get_default_dtype()
     parts = []
@@ -480,7 +480,7 @@ class Scenario:
         goal_tolerance: the episode is reached when ``||p - p_d|| <= goal_tolerance``, ``> 0``.
         max_steps: episode length limit (control steps), a positive integer.
         disturbance: standard deviation of the Gaussian disturbance added to each applied control
-            channel at every step (the paper's ``G dW`` term, :mod:`torch_mppi_cbf.plant`): a number or one
+            channel at every step (the paper's ``G dW`` term, :mod:`torch_mppi_cbf.sim.plant`): a number or one
             per channel, finite and ``>= 0``; stored as one float per channel. Default 0, the
             deterministic plant.
         model: the robot model, JSON key ``"dynamics"``: a name of :data:`~torch_mppi_cbf.dynamics.MODELS`
@@ -760,14 +760,14 @@ class Scenario:
     def barrier(self):
         """The scene's barrier in the default dtype: ``CircleObstacles`` with ``h_j = ||p - o_j||^2 - r_j^2``
         (Sec. V-B) for a scene of static circles; in general the rows of every kind stacked
-        (:func:`~torch_mppi_cbf.shapes.union`), in the order static circles, moving circles, walls, static
+        (:func:`~torch_mppi_cbf.cbf.shapes.union`), in the order static circles, moving circles, walls, static
         boxes, moving boxes, static ellipses, moving ellipses (each group in the order of :attr:`obstacles`;
         :func:`barrier_of`).
         """
         return barrier_of([self.obstacle_records()], batched=False)
 
     def plant(self, seed: int | None = None):
-        """The executed system: :class:`~torch_mppi_cbf.plant.Plant` of the unicycle (float64) with this
+        """The executed system: :class:`~torch_mppi_cbf.sim.plant.Plant` of the unicycle (float64) with this
         scenario's ``disturbance``, its generator seeded by ``seed``."""
         from .plant import Plant
 
@@ -776,7 +776,7 @@ class Scenario:
     def cost(self):
         """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2`` (with the arrival
         radius, if any)."""
-        from .costs import GoalCost
+        from ..costs import GoalCost
 
         return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
 

@@ -25,7 +25,7 @@ The interface every barrier implements (one signature for static, moving and per
 
 :class:`CircleObstacles` (static or moving at constant velocity, optionally padded per environment) and
 :class:`BarrierUnion` (rows of several barriers stacked) are defined here; walls, boxes and ellipses in
-:mod:`torch_mppi_cbf.shapes`.
+:mod:`torch_mppi_cbf.cbf.shapes`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from .dynamics import ControlAffineDynamics
+from ..dynamics import ControlAffineDynamics
 
 __all__ = ["Barrier", "BarrierUnion", "CircleObstacles", "align", "as_time", "PAD_VALUE"]
 
@@ -299,7 +299,7 @@ class CircleObstacles(Barrier):
         return self._pad(x, h, lfh, lgh)
 
     def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):
-        r"""Analytic terms of the high-order CBF (:func:`~torch_mppi_cbf.conditions.hocbf_rows`) with
+        r"""Analytic terms of the high-order CBF (:func:`~torch_mppi_cbf.cbf.conditions.hocbf_rows`) with
         ``alpha_1(h) = gain h``, for a control-affine model whose control does not enter the position
         (``G_p = 0``). With ``d = p - o(t)``, ``w = f_p(x) - v_o``:
 

@@ -1,19 +1,19 @@
 r"""The closed loop: one controller against ``E`` simulated scenes, step by step, with observers.
 
 Every closed loop of the package is :class:`Loop`: single-robot episodes
-(:func:`~torch_mppi_cbf.runner.run_episode`, ``E = 1``, the controller called with ``(n,)`` states), the
+(:func:`~torch_mppi_cbf.sim.runner.run_episode`, ``E = 1``, the controller called with ``(n,)`` states), the
 experiment engine's batches (:func:`~torch_mppi_cbf.experiments.episodes.run_batch`), tuning's
 differentiable loop (:class:`~torch_mppi_cbf.tuning.ClosedLoop`) and the scripts. What they keep differs,
 and is an *observer*: an object whose ``on_step(loop, step)`` sees every :class:`Step` (the episode
 histories of :class:`EpisodeLog`, TensorBoard scalars, sample rollouts, CBF diagnostics, timing, the
 tuning loss).
 
-**The world.** :class:`SceneBatch` holds ``E`` :class:`~torch_mppi_cbf.scenarios.Scenario` s: their
+**The world.** :class:`SceneBatch` holds ``E`` :class:`~torch_mppi_cbf.sim.scenarios.Scenario` s: their
 starts, goals, tolerances, step limits and disturbances as tensors, one batched barrier whose rows come
 from the scenes' obstacles (every kind, moving ones included), the goal cost with one goal per scene, the
 plant of ``E`` environments (:meth:`SceneBatch.plant`) and the bookkeeping of each scene in closed form
 (:meth:`SceneBatch.min_barrier`, :meth:`SceneBatch.clearance`: the scenes' own
-:meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier` and :meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`
+:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.min_barrier` and :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance`
 on the batch at once).
 
 **One control step** ``k`` (state ``x_k`` at time ``k dt``) of environment ``e``:
@@ -24,7 +24,7 @@ on the batch at once).
     x_{e,k+1} = \begin{cases} \mathrm{step}(x_{e,k}, \mathrm{sat}(u_{e,k}) + w_{e,k}) & e \text{ active} \\
                               x_{e,k} & e \text{ finished} \end{cases}
 
-(:meth:`~torch_mppi_cbf.plant.Plant.step`: ``sat`` the actuator limits, ``w`` the environment's
+(:meth:`~torch_mppi_cbf.sim.plant.Plant.step`: ``sat`` the actuator limits, ``w`` the environment's
 disturbance from its own generator). The controller acts on every environment it holds (all of them,
 unless the engine compacted the batch); a finished environment is frozen and its later actions are
 discarded. An environment finishes at its goal (``||p - p_d|| <= goal_tolerance``), at its step limit, at
@@ -33,7 +33,7 @@ batch survives it), and, as the :class:`Rules` say, at its first collision (``mi
 its first stall.
 
 **Seeding** (one rule for every loop). Environment ``e`` runs episode seed ``seeds[e]``: its plant's
-generator is seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of it, so its disturbance does not
+generator is seeded with :func:`~torch_mppi_cbf.sim.plant.plant_seed` of it, so its disturbance does not
 depend on the batch it runs in. The controller's generator (``controller.reset(seed=...)``) and the global
 ``torch`` generator (for controllers that draw from it) are seeded with the first environment's seed, so
 with ``E > 1`` an environment's sampling noise depends on the batch. ``None``: nothing is reseeded (the
@@ -56,7 +56,7 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import torch
 
-from .barriers import align
+from ..cbf.barriers import align
 from .scenarios import ObstacleTable, Scenario, barrier_of
 
 __all__ = ["EpisodeLog", "EpisodeResult", "Loop", "Observer", "Rules", "SceneBatch", "Step", "episode_result",
@@ -153,8 +153,8 @@ class SceneBatch:
     """``E`` scenes as one controller's world: shared model, time step and limits; per-scene starts, goals,
     tolerances, step limits, disturbances and obstacles.
 
-    Quacks like a :class:`~torch_mppi_cbf.scenarios.Scenario` for
-    :func:`~torch_mppi_cbf.runner.build_controller` (``dynamics()``, ``cost()``, ``barrier()``, ``u_min``,
+    Quacks like a :class:`~torch_mppi_cbf.sim.scenarios.Scenario` for
+    :func:`~torch_mppi_cbf.sim.runner.build_controller` (``dynamics()``, ``cost()``, ``barrier()``, ``u_min``,
     ``u_max``), with an environment dimension ``E`` first in the barrier's and the cost's parameters.
 
     Args:
@@ -170,11 +170,11 @@ class SceneBatch:
         max_steps: ``(E,)`` int64 step limits.
         disturbance: ``(E, m)`` standard deviations of the plants' disturbance (float64).
         dt, v_des, arrive_radius, model: shared by every scene.
-        u_min, u_max: the scenes' shared actuator limits (as in :class:`~torch_mppi_cbf.scenarios.Scenario`:
+        u_min, u_max: the scenes' shared actuator limits (as in :class:`~torch_mppi_cbf.sim.scenarios.Scenario`:
             ``m`` numbers with ``-inf`` / ``inf`` for none, or ``None``).
 
     Raises:
-        ValueError: no scene, a non-:class:`~torch_mppi_cbf.scenarios.Scenario`, or scenes that differ in a
+        ValueError: no scene, a non-:class:`~torch_mppi_cbf.sim.scenarios.Scenario`, or scenes that differ in a
             shared field.
 
     Example:
@@ -252,15 +252,15 @@ class SceneBatch:
 
     def cost(self):
         """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)`` (default dtype)."""
-        from .costs import GoalCost
+        from ..costs import GoalCost
 
         return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
 
     def barrier(self):
         """Every scene's obstacles as one barrier with an environment dimension (default dtype): the rows of
-        each kind stacked as in :meth:`~torch_mppi_cbf.scenarios.Scenario.barrier`, parameters ``(E, N, ...)``,
+        each kind stacked as in :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.barrier`, parameters ``(E, N, ...)``,
         a scene's rows padded with ``mask`` False to the largest count of each kind
-        (:func:`~torch_mppi_cbf.scenarios.barrier_of`)."""
+        (:func:`~torch_mppi_cbf.sim.scenarios.barrier_of`)."""
         return barrier_of([s.obstacle_records() for s in self.scenarios], batched=True)
 
     def controller(self, cls=None, **options):
@@ -273,7 +273,7 @@ class SceneBatch:
             **options: its options (``num_samples``, ``alpha``, ...).
         """
         if cls is None:
-            from .controllers.mppi_cbf import MPPICBF as cls
+            from ..controllers.mppi_cbf import MPPICBF as cls
         if self.limited:
             lo, hi = self.limits()
             options = {"u_min": lo, "u_max": hi, **options}
@@ -289,8 +289,8 @@ class SceneBatch:
         r"""``min_j h_j(p, t)`` of each scene's own obstacles: positions ``(E, ..., 2)`` -> ``(E, ...)``, ``t`` (s)
         broadcastable to ``positions.shape[:-1]`` (``None``: 0).
 
-        Scene ``e``'s entries are :meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier` of ``scenarios[e]``
-        (the same closed forms, :class:`~torch_mppi_cbf.scenarios.ObstacleTable`).
+        Scene ``e``'s entries are :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.min_barrier` of ``scenarios[e]``
+        (the same closed forms, :class:`~torch_mppi_cbf.sim.scenarios.ObstacleTable`).
 
         Raises:
             ValueError: positions without the environment dimension ``E`` first or without 2 coordinates last.
@@ -299,13 +299,13 @@ class SceneBatch:
 
     def clearance(self, positions: torch.Tensor, t=None) -> torch.Tensor:
         r"""Signed distance (m) to each scene's nearest obstacle, negative inside (as :meth:`min_barrier`; scene
-        ``e``'s entries are :meth:`~torch_mppi_cbf.scenarios.Scenario.clearance` of ``scenarios[e]``)."""
+        ``e``'s entries are :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance` of ``scenarios[e]``)."""
         return self._table(positions).signed_distance(positions, t)
 
     def plant(self, seeds: Sequence[int | None] | None = None, dtype: torch.dtype = torch.float64,
               device: torch.device | str | None = None):
-        """The executed system of the ``E`` scenes: :class:`~torch_mppi_cbf.plant.Plant` with one generator per
-        environment, environment ``e``'s seeded with :func:`~torch_mppi_cbf.plant.plant_seed` of its episode
+        """The executed system of the ``E`` scenes: :class:`~torch_mppi_cbf.sim.plant.Plant` with one generator per
+        environment, environment ``e``'s seeded with :func:`~torch_mppi_cbf.sim.plant.plant_seed` of its episode
         seed ``seeds[e]`` (``None``: drawn from the OS), its disturbance the scene's, the scenes' limits.
 
         Args:
@@ -354,7 +354,7 @@ class EpisodeResult:
         actions: ``(S, m)`` applied actions.
         step_costs: ``(S,)`` running cost ``q(x_t, u_t)`` of eq. ``sim_cost_function`` (:func:`running_cost`).
         min_barrier: ``(S+1,)`` ``min_j h_j(x_t, t dt)`` of every executed state, each at its time
-            (:meth:`~torch_mppi_cbf.scenarios.Scenario.min_barrier`: state ``t`` is at time ``t dt``).
+            (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.min_barrier`: state ``t`` is at time ``t dt``).
         safe_fraction: ``(S,)`` fraction of the controller's samples whose rollout stayed safe
             (``ctrl.last.safe_fraction``; NaN if the controller reports none).
         ess: ``(S,)`` effective sample size of the MPPI weights (``ctrl.last.ess``; NaN if none).
@@ -371,7 +371,7 @@ class EpisodeResult:
         samples: ``{t: (states (K, T+1, n), costs (K,))}`` sample rollouts of the control calls at the
             requested steps ``t`` (those reached).
         clearance: ``(S+1,)`` signed distance (m) of every executed state to the nearest obstacle at its
-            time (:meth:`~torch_mppi_cbf.scenarios.Scenario.clearance`), negative inside.
+            time (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance`), negative inside.
     """
 
     states: torch.Tensor

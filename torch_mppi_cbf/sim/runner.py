@@ -1,4 +1,4 @@
-r"""Closed-loop episodes: build a controller for a :class:`~torch_mppi_cbf.scenarios.Scenario` and run it.
+r"""Closed-loop episodes: build a controller for a :class:`~torch_mppi_cbf.sim.scenarios.Scenario` and run it.
 
 :func:`build_controller` maps a name (``"mppi"``, ``"shield"``, ``"mppi-cbf"``, ``"filtered"``) to the controller
 of the paper's Sec. IV-A, IV-B or IV-C, or to MPPI over CBF-filtered rollouts, with the scenario's dynamics,
@@ -88,13 +88,13 @@ def build_controller(
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
     # Imported here so scenarios/plots work (and fail clearly) independently of the controller layer.
     if name == "mppi":
-        from .controllers.mppi import MPPI as cls
+        from ..controllers.mppi import MPPI as cls
     elif name == "shield":
-        from .controllers.shielded import ShieldedMPPI as cls
+        from ..controllers.shielded import ShieldedMPPI as cls
     elif name == "mppi-cbf":
-        from .controllers.mppi_cbf import MPPICBF as cls
+        from ..controllers.mppi_cbf import MPPICBF as cls
     else:
-        from .controllers.filtered import FilteredMPPI as cls
+        from ..controllers.filtered import FilteredMPPI as cls
     kwargs: dict[str, Any] = dict(num_samples=samples, horizon=horizon, form=form, backend=backend, seed=seed)
     for key in ("u_min", "u_max"):  # the scenario's actuator limits
         if getattr(scenario, key, None) is not None:
@@ -156,12 +156,12 @@ def run_episode(
 ) -> EpisodeResult:
     r"""Run ``controller`` in closed loop on ``scenario`` from its start state.
 
-    The package's closed loop (:class:`~torch_mppi_cbf.loop.Loop`) with one environment and an unbatched
+    The package's closed loop (:class:`~torch_mppi_cbf.sim.loop.Loop`) with one environment and an unbatched
     controller. Each step: stop if ``||p_t - p_d|| <= goal_tolerance``; else ``u_t = controller(x_t)`` and
     ``x_{t+1} = plant(x_t, u_t)`` (default: the scenario's plant, the Euler(-Maruyama) step of eq.
     ``dynamics`` in float64 with the scenario's ``disturbance`` and actuator limits,
-    :meth:`~torch_mppi_cbf.plant.Plant.step`, its generator seeded with
-    :func:`~torch_mppi_cbf.plant.plant_seed` of ``seed``, independent of the controller's). The loop also
+    :meth:`~torch_mppi_cbf.sim.plant.Plant.step`, its generator seeded with
+    :func:`~torch_mppi_cbf.sim.plant.plant_seed` of ``seed``, independent of the controller's). The loop also
     stops at ``max_steps`` or at a non-finite action or state (recorded as :attr:`EpisodeResult.failure`,
     ``reached = False``). A collision does not stop the episode; it is recorded.
 
@@ -184,7 +184,7 @@ def run_episode(
             (the contract's reseed of the controller's own generator) instead of ``controller.reset()``;
             it also seeds the default plant's disturbance (``None``: drawn from the OS).
         plant: ``(x (n,), u (m,)) -> x'`` overriding the simulated system (e.g. model mismatch, or a
-            :class:`~torch_mppi_cbf.plant.Plant` of its own).
+            :class:`~torch_mppi_cbf.sim.plant.Plant` of its own).
         on_step: called with the number of executed steps after each step (progress bars).
 
     Returns:

@@ -35,10 +35,10 @@ from matplotlib.colors import LogNorm, Normalize  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Ellipse, Patch, Polygon  # noqa: E402
 
-from .runner import EpisodeResult  # noqa: E402
-from .scenarios import HEADED, Box, Obstacle, Scenario, Wall  # noqa: E402
-from .scenarios import Circle as CircleObstacle  # noqa: E402
-from .scenarios import Ellipse as EllipseObstacle  # noqa: E402
+from ..sim.runner import EpisodeResult  # noqa: E402
+from ..sim.scenarios import HEADED, Box, Obstacle, Scenario, Wall  # noqa: E402
+from ..sim.scenarios import Circle as CircleObstacle  # noqa: E402
+from ..sim.scenarios import Ellipse as EllipseObstacle  # noqa: E402
 
 __all__ = ["draw_scenario", "obstacle_patch", "plot_trajectories", "plot_costs", "plot_samples", "plot_animation"]
 
@@ -223,7 +223,7 @@ def plot_costs(
     """Running cost eq. ``sim_cost_function`` against time, one line per run (Fig. ``cost_single``).
 
     Args:
-        results: episodes (their :attr:`~torch_mppi_cbf.runner.EpisodeResult.step_costs`) or ``(S,)``
+        results: episodes (their :attr:`~torch_mppi_cbf.sim.runner.EpisodeResult.step_costs`) or ``(S,)``
             cost tensors.
         path: where to save, or ``None``.
         title: axes title.
@@ -323,7 +323,7 @@ def plot_animation(
 ) -> str:
     """One episode as an animated GIF (matplotlib's ``PillowWriter``): frame ``k`` shows the executed path
     up to state ``k``, the robot there (with its heading, ``x[2]``, for the scenario's models that have one,
-    :data:`~torch_mppi_cbf.scenarios.HEADED`) and every moving obstacle
+    :data:`~torch_mppi_cbf.sim.scenarios.HEADED`) and every moving obstacle
     at time ``k dt``; the whole path is drawn faintly, and the static obstacles as in :func:`draw_scenario`.
     The view is the scene at ``t = 0`` and the path, grown by twice the size of the largest moving obstacle.
 

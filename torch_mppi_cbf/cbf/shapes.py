@@ -1,6 +1,6 @@
 r"""Obstacle shapes beyond circles: half-plane walls, boxes and ellipses, as analytic barriers.
 
-Every class implements the interface of :class:`~torch_mppi_cbf.barriers.Barrier` (``h(x, t)``,
+Every class implements the interface of :class:`~torch_mppi_cbf.cbf.barriers.Barrier` (``h(x, t)``,
 :meth:`~PlanarShapes.jacobian`, :meth:`~PlanarShapes.partial_t`, :meth:`~PlanarShapes.lie_derivatives`,
 environment dimensions :attr:`~PlanarShapes.batch_shape`, padding rows with ``mask``), with analytic
 derivatives. ``h_j`` depends on the state only through the position ``p = x[..., :2]``, relative to the
@@ -22,9 +22,9 @@ coordinates ``l = R(theta_j)^T d``:
 * :class:`EllipseObstacles`, ellipses of semi-axes ``(a, b)`` rotated by ``theta``:
   ``h_j = a b (l_x^2 / a^2 + l_y^2 / b^2 - 1)``: smooth, zero set exactly the ellipse, and for ``a = b = r``
   exactly the circle barrier ``||p - o||^2 - r^2`` of
-  :class:`~torch_mppi_cbf.barriers.CircleObstacles` (same units, m^2).
+  :class:`~torch_mppi_cbf.cbf.barriers.CircleObstacles` (same units, m^2).
 
-**Scale and alpha.** The conditions of :mod:`torch_mppi_cbf.conditions` with a linear class-K term
+**Scale and alpha.** The conditions of :mod:`torch_mppi_cbf.cbf.conditions` with a linear class-K term
 ``alpha h`` are homogeneous in ``h`` (both sides scale with it, as do the chance margins ``c ||L^T a_j||``
 of the Gaussian form), so a positive factor on ``h`` does not change the controllers; what matters is
 ``h / ||grad h||``, which near the boundary is the distance to it for every shape here (to first order),
@@ -36,8 +36,8 @@ circles and ellipses.
 
 Parameters may carry leading environment dimensions (anchors ``(*batch, N, 2)``): a batch of scenes
 with states ``(*batch, ..., n)``, padded with ``mask`` False rows (value
-:data:`~torch_mppi_cbf.barriers.PAD_VALUE`, zero derivatives), as for the circles. Several kinds in one
-scene are one barrier: :class:`~torch_mppi_cbf.barriers.BarrierUnion` (see :func:`union`).
+:data:`~torch_mppi_cbf.cbf.barriers.PAD_VALUE`, zero derivatives), as for the circles. Several kinds in one
+scene are one barrier: :class:`~torch_mppi_cbf.cbf.barriers.BarrierUnion` (see :func:`union`).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from __future__ import annotations
 import torch
 
 from .barriers import PAD_VALUE, Barrier, BarrierUnion, align, as_time
-from .dynamics import ControlAffineDynamics
+from ..dynamics import ControlAffineDynamics
 
 __all__ = [
     "PlanarShapes",
@@ -415,11 +415,11 @@ class EllipseObstacles(_Rotated):
 
 
 def union(barriers) -> Barrier:
-    """One barrier from several (rows stacked, :class:`~torch_mppi_cbf.barriers.BarrierUnion`); a single part
+    """One barrier from several (rows stacked, :class:`~torch_mppi_cbf.cbf.barriers.BarrierUnion`); a single part
     is returned as it is.
 
     Raises:
-        ValueError: as :class:`~torch_mppi_cbf.barriers.BarrierUnion`.
+        ValueError: as :class:`~torch_mppi_cbf.cbf.barriers.BarrierUnion`.
 
     Example:
         >>> u = union([Walls([[0.0, 1.0], [0.0, -1.0]], [[0.0, -1.0], [0.0, 1.0]]), BoxObstacles([[4.0, 0.0]], [[1.0, 1.0]])])

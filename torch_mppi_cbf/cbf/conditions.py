@@ -24,7 +24,7 @@ from typing import Callable, NamedTuple
 
 import torch
 from .barriers import Barrier
-from .dynamics import ControlAffineDynamics
+from ..dynamics import ControlAffineDynamics
 
 __all__ = [
     "CONDITIONS",
@@ -157,7 +157,7 @@ def hocbf_rows(
     so ``A = L_g psi_1 = grad psi_1^T G`` and ``b = -alpha_2(psi_1) - dpsi_1/dt - L_f psi_1 - A u``. If
     ``h(x_0) >= 0`` and ``psi_1(x_0) >= 0``, both sets ``{h >= 0}`` and ``{psi_1 >= 0}`` are forward invariant.
     ``grad psi_1`` involves second derivatives of ``h`` and the Jacobian of the drift: the barrier's
-    :meth:`~torch_mppi_cbf.barriers.CircleObstacles.hocbf_terms` when it has one (analytic: circles, with
+    :meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms` when it has one (analytic: circles, with
     a control-affine model and a linear ``alpha_1``), else autograd through the barrier's Jacobian and the
     model's :meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.affine_parts` around ``u``.
 
@@ -176,7 +176,7 @@ def hocbf_rows(
 def hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, alpha1: ClassKFn):
     """``h, psi_1, dpsi_1/dt + L_f psi_1, L_g psi_1`` (``(..., J)``, ``(..., J, m)``) by autograd, with ``x``
     and ``t`` independent inputs and the model's parts linearised around ``u`` (the reference the analytic
-    :meth:`~torch_mppi_cbf.barriers.CircleObstacles.hocbf_terms` is tested against)."""
+    :meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms` is tested against)."""
     create_graph = torch.is_grad_enabled()
     J = barrier.num_constraints
     shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])

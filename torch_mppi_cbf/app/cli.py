@@ -20,7 +20,7 @@ writes
 * ``OUT/trajectories.png`` (executed trajectories, one per seed) and ``OUT/costs.png`` (running cost),
 * with ``--gif``, ``OUT/episode_<seed>.gif`` (the episode animated, every second state, moving obstacles
   included),
-* a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.tb`).
+* a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.app.tb`).
 
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
 invalid value (``error: ...`` on stderr, no traceback).
@@ -39,11 +39,11 @@ from typing import Any, Sequence
 
 import torch
 
-from .conditions import CONDITIONS
-from .dynamics import MODELS
-from .experiments import stats
-from .runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
-from .scenarios import BUILTIN_SCENARIOS, Scenario
+from ..cbf.conditions import CONDITIONS
+from ..dynamics import MODELS
+from ..experiments import stats
+from ..sim.runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
+from ..sim.scenarios import BUILTIN_SCENARIOS, Scenario
 
 __all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser"]
 

@@ -1,6 +1,6 @@
 r"""The safe-distribution program as a cvxpy problem behind a :class:`cvxpylayers.torch.CvxpyLayer`.
 
-The problem of :mod:`torch_mppi_cbf.safe_distribution` (paper Sec. IV-C, eq. ``convex_opt``) is written
+The problem of :mod:`torch_mppi_cbf.solver.safe_distribution` (paper Sec. IV-C, eq. ``convex_opt``) is written
 once per ``(m, J, form, norm, slack_penalty)`` with cvxpy parameters and canonicalised once; every call
 solves the whole batch with SCS through diffcp and differentiates through the cone program
 (implicit differentiation of its residual map).

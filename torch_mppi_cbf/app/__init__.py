@@ -1,0 +1,1 @@
+"""The application layer: the command line, plotting and TensorBoard writing."""

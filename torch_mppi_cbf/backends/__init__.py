@@ -1,1 +1,0 @@
-"""Solver backends of the safe-distribution program, one per file, chosen by name."""

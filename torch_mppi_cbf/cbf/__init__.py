@@ -1,0 +1,1 @@
+"""Control barrier functions: barriers and obstacle shapes, the CBF condition rows, the projection onto them."""

@@ -1,0 +1,1 @@
+"""Simulation: scenarios, the executed plant, the closed loop and single-episode runs."""

@@ -1,0 +1,1 @@
+"""The safe-distribution program (paper Sec. IV-C) and its solvers: the native staged solver and cvxpylayers."""
