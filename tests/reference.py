@@ -37,6 +37,7 @@ def reference_solve(
     slack_penalty: float = 1e4,
     *,
     solver: str = "SCS",
+    spread_weight: float = 1.0,
 ) -> dict[str, np.ndarray | float]:
     """Solve one instance.
 
@@ -49,6 +50,7 @@ def reference_solve(
         form: ``"gaussian"`` or ``"paper"``.
         norm: ``"fro"`` or ``"spectral"``.
         slack_penalty: rho.
+        spread_weight: ``w``, the weight of the scale term ``w ||P - P0||`` (1: the paper's objective).
         solver: ``"SCS"`` (default, eps 1e-12 or the next that converges) or ``"CLARABEL"`` (tolerances
             1e-9; coarser, see above).
 
@@ -69,7 +71,7 @@ def reference_solve(
         rhs = c * cp.sum_squares(spread) if form == "paper" else c * cp.norm(spread, 2)
         chance.append(rhs <= A[j] @ mu - b[j] + s[j])
     dist = cp.norm(P - P0, "fro") if norm == "fro" else cp.sigma_max(P - P0)
-    problem = cp.Problem(cp.Minimize(cp.norm1(mu - mu0) + dist + slack_penalty * cp.sum(s)), [*chance, s >= 0])
+    problem = cp.Problem(cp.Minimize(cp.norm1(mu - mu0) + spread_weight * dist + slack_penalty * cp.sum(s)), [*chance, s >= 0])
     eps_used = None
     if solver == "SCS":
         for eps in SCS_EPS:

@@ -6,7 +6,7 @@ least change to the distribution such that every constraint holds with probabili
 
 .. math::
 
-    \min_{\mu, P, s}\ \|\mu - \mu_0\|_1 + \|P - P_0\|_F + \rho \textstyle\sum_j s_j
+    \min_{\mu, P, s}\ \|\mu - \mu_0\|_1 + w\,\|P - P_0\|_F + \rho \textstyle\sum_j s_j
     \quad\text{s.t.}\quad
     \begin{cases}
       A_j\mu - b_j + s_j \ge c\,\|P^\top A_j^\top\|_2   & \text{form = "gaussian"}\\
@@ -25,6 +25,17 @@ least change to the distribution such that every constraint holds with probabili
   ``min t s.t. [[t I, X], [X^T, t I]] >= 0`` (cvxpylayers backend only).
 * The slack ``s`` (weighted by ``slack_penalty``, rho) makes every instance solvable: a robot inside an
   obstacle or two contradicting constraints yield the least-violating distribution, reported per row.
+* ``spread_weight`` ``w >= 1`` weighs the change of the scale against the move of the mean; ``w = 1`` is
+  the paper's objective. Solved exactly as the unweighted program in ``P~ = w P``: its objective is
+  ``||mu - mu0||_1 + ||P~ - w P0||_F`` and its constraint ``c / w`` (``c / w^2``, paper form) times the
+  norm of ``P~^T A_j^T``, so both backends solve it unchanged and the derivatives flow through the
+  rescaling. **What it guarantees** (gaussian form): if some direction ``d`` has ``A_j d >= ||A_j||_2`` for
+  every row ``j`` and ``w > c ||d||_1``, the optimum keeps the scale, ``P = P0``, and moves only the mean
+  (for any feasible ``(mu, P)`` with ``D = ||P - P0||_F``, ``(mu + c D d, P0)`` is feasible and costs
+  ``c D ||d||_1 < w D`` more in the mean and ``w D`` less in the scale). One row: ``d = a / ||a||_inf``
+  gives ``w > c ||a||_2 / ||a||_inf``, at most ``c sqrt(m)``, so ``w > c sqrt(m)`` keeps every one-row
+  program's spread whatever the row. Where no such ``d`` is cheap enough (rows pressing from opposite
+  sides), the scale may still shrink, at ``w`` times the paper's price.
 
 Backends (chosen by name): ``"native"`` (pure torch, batched, exact; default) and ``"cvxpylayers"``
 (the cvxpy problem through a :class:`cvxpylayers.torch.CvxpyLayer`). Both are differentiable with respect
@@ -192,6 +203,7 @@ class SafeDistributionLayer(nn.Module):
         *,
         delta: float = 0.002,
         validate: bool = True,
+        spread_weight: torch.Tensor | float | None = None,
     ) -> SafeDistribution:
         """Solve the batch.
 
@@ -205,6 +217,8 @@ class SafeDistributionLayer(nn.Module):
             delta: violation probability used when ``c`` is None, in ``(0, 0.5)``.
             validate: check shapes and finiteness (one host synchronisation); internal callers whose
                 inputs are finite by construction pass False.
+            spread_weight: ``w >= 1`` of the scale term, a float or a tensor ``()`` or ``(B,)``
+                (differentiable); ``None``: 1, the paper's objective (module docstring).
 
         Returns:
             :class:`SafeDistribution` in the dtype and on the device of ``A``.
@@ -213,12 +227,26 @@ class SafeDistributionLayer(nn.Module):
             ValueError: wrong shapes, non-finite values, ``delta`` outside (0, 0.5), ``c <= 0``.
         """
         A, b, mu0, P0, c = self._prepare(A, b, mu0, P0, c, delta, validate)
-        mean, scale, slack, converged = self.solve_prepared(A, b, mu0, P0, c)
+        w = None
+        if spread_weight is not None:
+            w = _as_tensor("spread_weight", spread_weight, A.dtype, A.device)
+            if w.shape not in ((), (A.shape[0],)):
+                raise ValueError(f"spread_weight: expected a scalar or shape ({A.shape[0]},), got {_shape(w)}")
+            if not bool((torch.isfinite(w) & (w >= 1.0)).all()):
+                raise ValueError(f"spread_weight: expected finite values >= 1, got {w.detach().flatten()[:4].tolist()}")
+            w = w.expand(A.shape[0])
+        mean, scale, slack, converged = self.solve_prepared(A, b, mu0, P0, c, w)
         feasible, status = self.status(slack, b, converged)
         return SafeDistribution(mean, scale, slack, feasible, status)
 
     def solve_prepared(
-        self, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor
+        self,
+        A: torch.Tensor,
+        b: torch.Tensor,
+        mu0: torch.Tensor,
+        P0: torch.Tensor,
+        c: torch.Tensor,
+        spread_weight: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The fast path, for callers that have already validated and broadcast their inputs.
 
@@ -233,13 +261,20 @@ class SafeDistributionLayer(nn.Module):
             mu0: ``(B, m)``.
             P0: ``(B, m, m)``.
             c: ``(B,)``, positive.
-            (one dtype and device for all five)
+            spread_weight: ``(B,)`` weights ``w >= 1`` of the scale term, or ``None`` (``w = 1``).
+            (one dtype and device for all)
 
         Returns:
             ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J) >= 0`` and ``converged (B,)`` bool.
         """
-        mean, scale, slack, converged = self.solver(A, b, mu0, P0, c)
-        return mean, scale, slack.clamp_min(0.0), converged
+        if spread_weight is None:
+            mean, scale, slack, converged = self.solver(A, b, mu0, P0, c)
+            return mean, scale, slack.clamp_min(0.0), converged
+        # the weighted program is the unweighted one in P~ = w P (module docstring)
+        w = spread_weight
+        c_w = c / w if self.form == "gaussian" else c / (w * w)
+        mean, scale, slack, converged = self.solver(A, b, mu0, w[:, None, None] * P0, c_w)
+        return mean, scale / w[:, None, None], slack.clamp_min(0.0), converged
 
     @staticmethod
     def status(
@@ -326,6 +361,7 @@ def solve_safe_distribution(
     norm: str = "fro",
     slack_penalty: float = 1e4,
     backend: str = DEFAULT_BACKEND,
+    spread_weight: torch.Tensor | float | None = None,
 ) -> SafeDistribution:
     """Solve a batch of safe-distribution programs (see the module docstring for the math).
 
@@ -343,6 +379,8 @@ def solve_safe_distribution(
         norm: ``"fro"`` or ``"spectral"``.
         slack_penalty: rho > 0, default 1e4.
         backend: ``"native"`` (default) or ``"cvxpylayers"``.
+        spread_weight: ``w >= 1`` of the scale term (float or tensor ``()``/``(B,)``); ``None``: 1, the
+            paper's objective.
 
     Returns:
         :class:`SafeDistribution` with ``mean (B, m)``, ``scale (B, m, m)``, ``slack (B, J)``,
@@ -371,4 +409,4 @@ def solve_safe_distribution(
     if layer is None:
         layer = SafeDistributionLayer(m, J, form=form, norm=norm, slack_penalty=slack_penalty, backend=backend)
         _LAYER_CACHE[key] = layer
-    return layer(A, b, mu0, P0, c, delta=delta)
+    return layer(A, b, mu0, P0, c, delta=delta, spread_weight=spread_weight)
