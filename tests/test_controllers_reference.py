@@ -34,6 +34,13 @@ ALL = (MPPI, ShieldedMPPI, MPPICBF)
 # A correlated sampling covariance: its Cholesky factor L is lower triangular, so L != L^T.
 SIGMA = [[0.5, 0.3], [0.3, 0.4]]
 SMALL_SIGMA = [[0.05, 0.03], [0.03, 0.04]]
+PAPER = dict(objective="paper", limits="rows")
+"""The paper's program (its objective, the limits as chance rows): the tests that rebuild its programs."""
+
+
+def _weight(ctrl):
+    """The weight of the scale term the controller's programs use (``None``: the paper's objective)."""
+    return None if ctrl.objective == "paper" else ctrl.spread_weight_of(ctrl.c.detach())
 # Close to the obstacle (h = 0.27) and heading straight at it (unicycle).
 NEAR = (1.6, 1.6, math.atan2(0.4, 0.6))
 # Three circles for the single integrator: near (0, 0) the first two bind when driving along (1.5, 1.5).
@@ -69,8 +76,9 @@ def _si_ctrl(cls, obs=OBS3, **kw):
 
 
 # ------------------------------------------------------------------------------------ rollout and update
-@pytest.mark.parametrize("cls, penalty", [(MPPI, None), (ShieldedMPPI, None), (MPPICBF, None), (MPPICBF, 50.0)])
-def test_rollout_costs_and_update_against_references(cls, penalty):
+@pytest.mark.parametrize("cls, penalty, objective", [(MPPI, None, None), (ShieldedMPPI, None, None), (MPPICBF, None, "explore"),
+                                                     (MPPICBF, None, "paper"), (MPPICBF, 50.0, "explore")])  # fmt: skip
+def test_rollout_costs_and_update_against_references(cls, penalty, objective):
     """States are the Euler rollout of nominal + perturbation, costs are GoalCost + CollisionPenalty at
     ``x_{t+1}`` (weight 1e4 for MPPI and the shield, 0 by default for MPPI-CBF), perturbations are
     ``L eps`` (MPPI) or ``mu + P eps`` of the per-step safe distribution (MPPI-CBF), and the nominal is
@@ -81,6 +89,8 @@ def test_rollout_costs_and_update_against_references(cls, penalty):
     barrier = CircleObstacles([[2.2, 2.0]], [0.5])
     goal = GoalCost([4.0, 4.0])
     extra = {} if penalty is None else {"collision_penalty": penalty}
+    if objective is not None:
+        extra["objective"] = objective
     ctrl = cls(dyn, goal, barrier, num_samples=K, horizon=T, lambda_=lam, noise_sigma=SIGMA, u_init=[2.0, 0.0],
                seed=0, **extra).double()  # fmt: skip
     weight = {MPPI: 1e4, ShieldedMPPI: 1e4, MPPICBF: 0.0}[cls] if penalty is None else penalty
@@ -102,11 +112,16 @@ def test_rollout_costs_and_update_against_references(cls, penalty):
         if cls is MPPICBF:
             # per-step programs rebuilt from the recorded states, solved by the public, checked layer
             A, b, _ = ctrl.rows(st[:, :-1], U.expand(K, T, 2))
-            sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+            sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach(),
+                             spread_weight=_weight(ctrl))
             ref = sol.mean + (sol.scale @ eps.reshape(-1, 2, 1)).squeeze(-1)
             torch.testing.assert_close(du.reshape(-1, 2), ref.detach(), rtol=0, atol=1e-9)
             shrunk = torch.linalg.matrix_norm(sol.scale - L) > 1e-3
-            assert bool(shrunk.any())  # the programs really moved the distribution
+            moved = torch.linalg.vector_norm(sol.mean, dim=-1) > 1e-3
+            if objective == "paper":
+                assert bool(shrunk.any())  # the programs really moved the distribution
+            else:  # one row and w > c sqrt(2): the spread is kept, the mean moves
+                assert not bool(shrunk.any()) and bool(moved.any())
         else:
             torch.testing.assert_close(du, eps @ L.T, rtol=0, atol=1e-12)
         unsafe = (barrier(st[:, 1:]).amin(-1) < 0).to(D)
@@ -274,7 +289,7 @@ def test_mppi_cbf_paper_form_and_cvxpylayers_backend_on_the_same_draws():
     X = torch.tensor([0.1, 0.1], dtype=D)
     out = {}
     for key, kw in {"native": {}, "paper": {"form": "paper"}, "cvxpylayers": {"backend": "cvxpylayers"}}.items():
-        ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, **kw)
+        ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, **kw, **PAPER)
         assert (ctrl.layer.form, ctrl.layer.backend) == (kw.get("form", "gaussian"), kw.get("backend", "native"))
         _feed(ctrl, list(draws))
         out[key] = (ctrl(X).detach(), ctrl.last, ctrl)
@@ -304,7 +319,7 @@ def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
     """rho = 0.5 next to the obstacles: cheaper to pay slack than to move, so the solves use slack; each
     step's solution equals the per-instance reference at rho = 0.5 (and not the one at 1e4)."""
     rho = 0.5
-    ctrl = _si_ctrl(MPPICBF, num_samples=2, horizon=2, slack_penalty=rho)
+    ctrl = _si_ctrl(MPPICBF, num_samples=2, horizon=2, slack_penalty=rho, **PAPER)
     x = torch.tensor([0.4, 0.3], dtype=D)
     ctrl(x)
     last = ctrl.last
@@ -325,8 +340,9 @@ def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
 def test_native_non_convergence_is_reported_as_inaccurate():
     """Two binding circles (general rows): with gradients the programs need the interior point; with a budget
     of one iteration the ones it does not finish are INACCURATE, exactly those the solver reports not
-    converged. Without gradient the collapsed-row stage serves them (none INACCURATE)."""
-    ctrl = _si_ctrl(MPPICBF)
+    converged. Without gradient the collapsed-row stage serves them (none INACCURATE). (The paper's
+    objective: its programs are solved with the controller's ``P0`` and ``c`` as given.)"""
+    ctrl = _si_ctrl(MPPICBF, **PAPER)
     X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
     ctrl(X)
     assert bool((ctrl.last.status == Status.SOLVED.value).all())
@@ -468,14 +484,16 @@ def test_shield_margin_uses_the_disturbance_when_given():
 
 
 def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
-    """Action limits and a known disturbance: each step's program has the barrier rows tightened by
-    ``c ||L_w^T a_j||`` and the limit rows ``+-e_i`` (written out here, not from ``ctrl.rows``), the applied
+    """Action limits as rows (``limits="rows"``, the paper's objective) and a known disturbance: each step's
+    program has the barrier rows tightened to the stricter of the decay condition and the next state's chance
+    constraint (``relu(c ||L_w^T a_j|| + alpha h - h / dt)``) and the limit rows ``+-e_i`` (written out here, not from ``ctrl.rows``), the applied
     control is the clamped ``U + mu + P eps`` and the states its Euler rollout; the returned action is the
     projection of ``U_0`` onto the tightened halfspaces and the limits (cvxpy)."""
     K, T, lo, hi = 4, 2, [-0.5, -0.5], [1.6, 1.5]
     Lw = np.diag([0.2, 0.1])
     # a cheap slack (rho = 0.05): the programs give up the limit rows' margin, so samples get clamped
-    ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, u_min=lo, u_max=hi, disturbance_sigma=[0.2, 0.1], slack_penalty=0.05)
+    ctrl = _si_ctrl(MPPICBF, num_samples=K, horizon=T, u_min=lo, u_max=hi, disturbance_sigma=[0.2, 0.1], slack_penalty=0.05,
+                    **PAPER)
     gen = torch.Generator().manual_seed(2)
     draws = _feed(ctrl, [torch.randn(1, K, T, 2, generator=gen, dtype=D)])
     eps = draws[0][0].clone()
@@ -485,7 +503,7 @@ def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
     st, du = last.states.detach(), last.perturbations.detach()
     U = ctrl.u_init.expand(T, 2)
     centers, radii = (torch.tensor(t, dtype=D) for t in OBS3)
-    alpha, c = float(ctrl.alpha.detach()), float(ctrl.c.detach())
+    alpha, c, dt = float(ctrl.alpha.detach()), float(ctrl.c.detach()), ctrl.dynamics.dt
     P0 = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))
     clamped = 0
     for k in range(K):
@@ -493,7 +511,8 @@ def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
             p = st[k, t]
             a = 2 * (p - centers)  # (3, 2) barrier rows on the perturbation of U_t
             h = ((p - centers) ** 2).sum(-1) - radii**2
-            b = -alpha * h - a @ U[t] + c * torch.linalg.vector_norm(a @ torch.tensor(Lw), dim=-1)
+            m_w = c * torch.linalg.vector_norm(a @ torch.tensor(Lw), dim=-1)
+            b = -alpha * h - a @ U[t] + (m_w + alpha * h - h / dt).clamp_min(0.0)  # the next-state chance row where stricter
             eye = torch.eye(2, dtype=D)
             A = torch.cat((a, eye, -eye))
             b = torch.cat((b, torch.tensor(lo, dtype=D) - U[t], U[t] - torch.tensor(hi, dtype=D)))
@@ -508,7 +527,7 @@ def test_mppi_cbf_with_limits_and_a_disturbance_against_references():
     # the action: the projection of the updated U_0 onto the chance-constrained halfspaces and the limits
     a = 2 * (x - centers).numpy()
     h = (((x - centers) ** 2).sum(-1) - radii**2).numpy()
-    rhs = -alpha * h + c * np.linalg.norm(a @ Lw, axis=-1)
+    rhs = -alpha * h + np.maximum(c * np.linalg.norm(a @ Lw, axis=-1) + alpha * h - h / dt, 0.0)
     u0 = last.nominal[0].detach().numpy()
     assert (a @ u0 - rhs).min() < -0.1  # U_0 (the samples paid slack) violates them: the filter is active
     z = cp.Variable(2)
@@ -581,7 +600,8 @@ def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
 
     def samples(tt):
         A, b, _ = (v.detach() for v in ctrl.rows(st[:, :-1], U, tt))
-        sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach())
+        sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach(),
+                         spread_weight=_weight(ctrl))
         return (sol.mean + (sol.scale @ eps[0].reshape(-1, 2, 1)).squeeze(-1)).detach()
 
     ref = samples(times.expand(K, T))
@@ -628,7 +648,7 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up(to):
     torch.testing.assert_close(last.perturbations[blown, 1:].detach(), eps[0, blown, 1:] @ P0.T, rtol=0, atol=1e-9)
     ok = ~blown
     A, b, _ = (v.detach() for v in ctrl.rows(last.states[ok, 1], ctrl.u_init.expand(int(ok.sum()), 2)))
-    sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach())
+    sol = ctrl.layer(A, b, torch.zeros(2, dtype=D), ctrl.noise_scale, ctrl.c.detach(), spread_weight=_weight(ctrl))
     ref = sol.mean + (sol.scale @ eps[0, ok, 1].unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(last.perturbations[ok, 1].detach(), ref.detach(), rtol=0, atol=1e-9)
     assert float((ref.detach() - eps[0, ok, 1] @ P0.T).abs().max()) > 1e-3  # their programs are not void
@@ -698,7 +718,7 @@ def test_compile_capacity_is_validated_and_sets_the_compiled_solver():
 
     make = lambda **kw: MPPICBF(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), **kw)  # noqa: E731
     for kw, capacity in (({}, 0), ({"compile_capacity": 5, "form": "paper", "slack_penalty": 50.0}, 5)):
-        ctrl = make(compile=True, u_min=[-1.0, -2.0], **kw)  # J = 1 barrier row + 2 limit rows
+        ctrl = make(compile=True, u_min=[-1.0, -2.0], limits="rows", **kw)  # J = 1 barrier row + 2 limit rows
         solver = ctrl.layer.solver
         assert ctrl.compile_capacity == capacity and isinstance(solver, NativeSafeDistribution)
         assert solver.fallback == "bounded" and solver.capacity == capacity
@@ -714,7 +734,7 @@ def test_compile_capacity_is_validated_and_sets_the_compiled_solver():
 
 def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
     """With a known disturbance MPPI-CBF filters its action: the projection of ``U_0`` onto
-    ``L_g h u >= -alpha h - dh/dt + c ||L_w^T a||`` with the moving circle where it is at the call's time
+    ``L_g h u >= -alpha h - dh/dt + relu(c ||L_w^T a|| + alpha h - h / dt)`` with the moving circle where it is at the call's time
     ``t`` (``h = ||p - c(t)||^2 - r^2``, ``dh/dt = -2 (p - c(t)) . v``; cvxpy), not where it was at 0."""
     c0, w, r, t = np.array([0.9, 0.2]), np.array([-0.4, 0.3]), 0.4, 0.8
     Lw = np.diag([0.2, 0.1])
@@ -729,7 +749,8 @@ def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
     for time in (t, 0.0):
         d = x.numpy() - (c0 + w * time)
         a = 2 * d
-        rhs = -alpha * (d @ d - r**2) + 2 * d @ w + c * np.linalg.norm(a @ Lw)
+        h = d @ d - r**2
+        rhs = -alpha * h + 2 * d @ w + max(c * np.linalg.norm(a @ Lw) + alpha * h - h / ctrl.dynamics.dt, 0.0)
         z = cp.Variable(2)
         cp.Problem(cp.Minimize(cp.sum_squares(z - u0)), [a @ z >= rhs]).solve(solver=cp.CLARABEL, tol_gap_abs=1e-10,
                                                                            tol_gap_rel=1e-10, tol_feas=1e-10)  # fmt: skip

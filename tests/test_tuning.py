@@ -54,13 +54,14 @@ def _grad(steps: int, bptt: str, **kw):
 
 
 def test_full_bptt_gradient_matches_central_differences_and_truncation_drops_paths():
-    (g_alpha, g_c), r = _grad(3, "full")
+    # the paper's objective: on these scenes its truncated gradient differs measurably from the full one
+    (g_alpha, g_c), r = _grad(3, "full", objective="paper")
     assert r.actions.dtype == torch.float64 and not r.reached.any() and r.active.all()
     assert abs(float(g_alpha)) > 1e-3 and abs(float(g_c)) > 1e-3  # both gains matter here
 
     def f(la: float, lc: float) -> float:
         with torch.no_grad():  # same seeds: the controller's and every plant's noise are identical
-            return float(_objective(la, lc, 3, "full")[1].loss(**WEIGHTS))
+            return float(_objective(la, lc, 3, "full", objective="paper")[1].loss(**WEIGHTS))
 
     eps = 1e-5
     fd_alpha = (f(eps, 1.0) - f(-eps, 1.0)) / (2 * eps)
@@ -69,7 +70,7 @@ def test_full_bptt_gradient_matches_central_differences_and_truncation_drops_pat
     assert float(g_c) == pytest.approx(fd_c, rel=1e-5, abs=1e-8)
 
     # the truncated gradient lacks the paths through the handed-over nominals: measurably different
-    (t_alpha, t_c), _ = _grad(3, "truncated")
+    (t_alpha, t_c), _ = _grad(3, "truncated", objective="paper")
     assert abs(float(t_alpha) - fd_alpha) > 1e-3 * abs(fd_alpha) + 1e-6
     assert abs(float(t_c) - fd_c) > 1e-3 * abs(fd_c) + 1e-6
     # with one control step there is no handed-over nominal: both are the same gradient
@@ -224,7 +225,8 @@ def test_actuator_limits_reach_the_controller_and_saturate_the_executed_plant():
     # a controller without limits commands more than the actuators deliver: the executed (deterministic)
     # robot moves at the saturated speed, dt * 0.8 per step
     free = SceneBatch.from_scenarios([Scenario(start=(0, 0, 0), goal=(4, 0), obstacles=[(2.0, 3.0, 0.5)], u_max=(0.8, 1.0))])
-    wide = _controller(free, u_min=None, u_max=None, u_init=[2.0, 0.0])
+    # (the paper's objective: explore's programs keep the spread and slow the mean down near the obstacle's rows)
+    wide = _controller(free, u_min=None, u_max=None, u_init=[2.0, 0.0], objective="paper")
     assert not torch.isfinite(wide.u_max).any()
     r = rollout(wide, free, 3, seed=0)
     assert (r.actions[0, :, 0] > 0.8).all()

@@ -2,6 +2,7 @@ r"""MPPI-CBF, paper Sec. IV-C and Algorithm 1: every sample is drawn from a safe
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -12,8 +13,8 @@ from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
 from .base import SamplingController
-from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
-from .shielded import chance_rows, filter_action
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, EXPLORE_MARGIN, TensorLike, check, document_options
+from .shielded import filter_action
 
 __all__ = ["MPPICBF"]
 
@@ -120,6 +121,9 @@ class MPPICBF(SamplingController):
         compile: bool = False,  # noqa: A002 (the option's name)
         filter_penalty: float = 1e6,
         compile_capacity: int = 0,
+        objective: str = "explore",
+        spread_weight: float | None = None,
+        limits: str = "saturate",
         **unknown,
     ) -> None:
         super().__init__(
@@ -132,11 +136,18 @@ class MPPICBF(SamplingController):
         )  # fmt: skip
         self.compile_capacity = check("compile_capacity", compile_capacity)
         self.filter_penalty = float(check("filter_penalty", filter_penalty))
+        self.objective = check("objective", objective)
+        self.spread_weight = check("spread_weight", spread_weight)
+        if self.spread_weight is not None and self.objective != "explore":
+            raise ValueError(f"spread_weight: only with objective='explore', got objective={self.objective!r}")
+        self.limits = check("limits", limits)
+        # the rows of the program: the barrier rows, and the limit rows with limits="rows"
+        self.num_program_rows = self.num_constraints if self.limits == "rows" else self.num_barrier_rows
         if self.compile_rollout and self.backend != "native":
             raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
         self.layer = SafeDistributionLayer(
             self.control_dim,
-            self.num_constraints,
+            self.num_program_rows,
             form=self.form,
             slack_penalty=self.slack_penalty,
             backend=self.backend,
@@ -145,35 +156,50 @@ class MPPICBF(SamplingController):
             # The compiled step must not synchronise: the native solver's fixed-shape mode, which runs the
             # interior point on a fixed buffer of the instances the closed forms leave (none for the unicycle).
             self.layer.solver = NativeSafeDistribution(
-                self.control_dim, self.num_constraints, form=self.form, slack_penalty=self.slack_penalty,
+                self.control_dim, self.num_program_rows, form=self.form, slack_penalty=self.slack_penalty,
                 fallback="bounded", capacity=compile_capacity,
             )
 
     def _loop_invariants(self, batch):
         # Computed and broadcast to the solver's batch once per call: the step is overhead-bound in eager
         # mode (B small tensors per op), so every op saved there counts T times.
-        P0 = self.noise_scale
-        return P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), self.c.expand(batch)
+        P0, c = self.noise_scale, self.c
+        return (P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), c.expand(batch),
+                None if self.objective == "paper" else self.spread_weight_of(c).expand(batch))  # fmt: skip
+
+    def spread_weight_of(self, c: torch.Tensor) -> torch.Tensor:
+        """``()`` the weight ``w`` of the scale term for the constant ``c`` (``objective="explore"``):
+        :attr:`spread_weight`, or ``EXPLORE_MARGIN c sqrt(m)`` (differentiable in ``c``)."""
+        if self.spread_weight is not None:
+            return c.new_tensor(self.spread_weight)
+        return (EXPLORE_MARGIN * math.sqrt(self.control_dim)) * c
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
-        mu0, P0, c = inv
+        mu0, P0, c, w = inv
         E, K, m = eps_k.shape
-        J, Jb, B = self.num_constraints, self.num_barrier_rows, E * K
-        A, b, _ = self.rows(xt, ut, tk, class_k=self.class_k())
+        J, Jp, Jb, B = self.num_constraints, self.num_program_rows, self.num_barrier_rows, E * K
+        class_k = self.class_k()
+        A, b, h = self.rows(xt, ut, tk, class_k=class_k, limits=self.limits == "rows")
         if self.disturbance_scale is not None:  # the executed control carries the disturbance: tighten the barrier rows
-            b = torch.cat((b[..., :Jb] + self.disturbance_margin(A[..., :Jb, :]), b[..., Jb:]), -1)
+            margin = self.disturbance_margin(A[..., :Jb, :], h, xt, class_k[0])
+            b = torch.cat((b[..., :Jb] + margin, b[..., Jb:]), -1)
         # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
         bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
-        A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, J, m)
-        b = torch.where(bad, 0.0, b).reshape(B, J)
-        mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c)
+        A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, Jp, m)
+        b = torch.where(bad, 0.0, b).reshape(B, Jp)
+        mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
         du = (mean + (scale @ eps_k.reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
-        v = self.clamp(ut + du)  # the actuator saturates (the limit rows make it rare)
+        v = self.clamp(ut + du)  # the actuator saturates (limits="saturate": the limits' semantics)
         _, status = self.layer.status(slack, b, converged)
+        if Jp < J:  # limits="saturate": the limit rows are not in the program, their slack is zero
+            slack = torch.cat((slack, slack.new_zeros(()).expand(B, J - Jp)), -1)
         return v, (v - ut if self.has_limits else du), status.reshape(E, K), slack.reshape(E, K, J)
 
     def _filter(self, x, u, t):
         if self.disturbance_scale is None:
             return self.clamp(u), None, None
-        A, r = chance_rows(self, x, u, t, self.disturbance_scale)
+        class_k = self.class_k()
+        A, b, h = self.rows(x, u, t, class_k=class_k)
+        Jb = self.num_barrier_rows
+        r = torch.cat((b[..., :Jb] + self.disturbance_margin(A[..., :Jb, :], h, x, class_k[0]), b[..., Jb:]), -1)
         return filter_action(self, A, r, u, self.filter_penalty)

@@ -63,6 +63,9 @@ __all__ = [
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
+EXPLORE_MARGIN = 1.05
+"""``spread_weight = EXPLORE_MARGIN c sqrt(m)`` by default: strictly above the weight that keeps every one-row
+program's spread (:mod:`torch_mppi_cbf.solver.safe_distribution`)."""
 
 TensorLike = Union[torch.Tensor, float, Sequence[float], Sequence[Sequence[float]]]
 """A tensor option's value: a tensor, or numbers (nested lists) that ``torch.as_tensor`` takes."""
@@ -231,8 +234,9 @@ _DECLARED = (
            "state) or ``\"hocbf\"`` (relative degree two, :func:`~torch_mppi_cbf.cbf.conditions.hocbf_rows`).",
            choices=CONDITIONS, used_by=CBF),
     Option("u_min", None, ("vector",), "``(m,)`` lower action limits (a number: every channel; ``-inf``: none on a "
-           "channel); ``None``: no limits. MPPI clamps the sampled and returned controls; MPPI-CBF and the shield add "
-           "the limits as rows of their program and the returned action always respects them.", nullable=True),
+           "channel); ``None``: no limits. MPPI clamps the sampled and returned controls; the shield adds the limits "
+           "to its QP; MPPI-CBF clamps its samples (``limits=\"saturate\"``) or adds them as rows of its program "
+           "(``limits=\"rows\"``); the returned action always respects them.", nullable=True),
     Option("u_max", None, ("vector",), "``(m,)`` upper action limits (a number: every channel; ``inf``: none on a "
            "channel); ``None``: no limits. Used as ``u_min``.", nullable=True),
     Option("disturbance_sigma", None, ("vector", "matrix"), "``(m,)`` standard deviations (``>= 0``) or an ``(m, m)`` "
@@ -266,6 +270,21 @@ _DECLARED = (
            "takes (0: closed forms only; a capacity > 0 puts the interior point's fixed iteration budget in the graph, "
            "whose compile did not finish in 30 minutes on a 2-core CPU).", ge=0, classes=("MPPICBF",),
            used_by=("MPPICBF",)),
+    Option("objective", "explore", ("str",), "the safe-distribution program's objective: ``\"explore\"`` weighs the change "
+           "of the sampling scale by ``spread_weight``, so a binding row moves the mean and keeps the spread (the "
+           "samples keep exploring); ``\"paper\"``: the paper's ``||mu - mu0||_1 + ||P - P0||_F`` (eq. ``convex_opt``), "
+           "which can collapse a channel's spread where a row binds at the nominal. ``docs/solver.md`` states both and "
+           "what the weight guarantees.", choices=("explore", "paper"), classes=("MPPICBF",), used_by=("MPPICBF",)),
+    Option("spread_weight", None, ("float",), "``w >= 1`` of ``w ||P - P0||_F`` with ``objective=\"explore\"``; ``None``: "
+           "``EXPLORE_MARGIN c sqrt(m)`` (``EXPLORE_MARGIN = 1.05``), above the ``c sqrt(m)`` that keeps the spread of every "
+           "one-row program exactly (:mod:`torch_mppi_cbf.solver.safe_distribution`). Only with ``objective=\"explore\"``.",
+           ge=1, nullable=True, classes=("MPPICBF",), used_by=("MPPICBF",), expected="a finite float >= 1"),
+    Option("limits", "saturate", ("str",), "how MPPI-CBF treats ``u_min``/``u_max``: ``\"saturate\"``: the samples and the "
+           "returned action are clamped to the box (the actuator's saturation) and the program holds the barrier rows "
+           "only, so a limit at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead "
+           "of collapsing their spread; ``\"rows\"``: the limits are chance rows of the program (each sample within "
+           "them with probability ``1 - delta``), which keeps samples away from the limits.", choices=("saturate", "rows"),
+           classes=("MPPICBF",), used_by=("MPPICBF",)),
     Option("chance_margin", False, ("bool",), "tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square "
            "for ``form=\"paper\"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always "
            "applied, with the disturbance's factor.",

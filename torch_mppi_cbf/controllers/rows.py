@@ -130,7 +130,7 @@ class ConstraintRows:
             return None
         return LinearClassK(log_gain.exp())
 
-    def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None) -> Rows:
+    def rows(self, x: torch.Tensor, u: torch.Tensor, t=None, *, class_k=None, limits: bool = True) -> Rows:
         r"""Constraint rows ``A d >= b`` on a perturbation ``d`` of the control ``u`` (module docstring).
 
         The barrier rows of :attr:`condition` (:func:`~torch_mppi_cbf.cbf.conditions.cbf_rows`), then one row per
@@ -142,6 +142,7 @@ class ConstraintRows:
             t: time of ``x`` (``None``, float, or tensor broadcastable to ``x.shape[:-1]``).
             class_k: ``(alpha, alpha2)`` from :meth:`class_k` (callers in the horizon loop pass it once
                 computed); default computed here.
+            limits: append the limit rows (False: the barrier rows only).
 
         Returns:
             :class:`~torch_mppi_cbf.cbf.conditions.Rows`: ``A (..., J, m)``, ``b (..., J)`` and ``h (..., J_b)``
@@ -149,19 +150,36 @@ class ConstraintRows:
         """
         alpha, alpha2 = self.class_k() if class_k is None else class_k
         A, b, h = cbf_rows(self.condition, self.barrier, self.dynamics, x, u, t, alpha=alpha, alpha2=alpha2, gamma=self.gamma)
-        if self.has_limits:
+        if limits and self.has_limits:
             shape = torch.broadcast_shapes(A.shape[:-2], u.shape[:-1])
             Al, bl = limit_rows(u.expand(*shape, u.shape[-1]), self.u_min, self.u_max, self._lo_idx, self._hi_idx)
             A = torch.cat((A.expand(*shape, *A.shape[-2:]), Al), -2)
             b = torch.cat((b.expand(*shape, b.shape[-1]), bl), -1)
         return Rows(A, b, h)
 
-    def disturbance_margin(self, A: torch.Tensor) -> torch.Tensor:
-        """``c ||L_w^T a_j||`` (or its square, ``form="paper"``) of the disturbance on the applied control,
-        ``(..., J)``: zero without ``disturbance_sigma``."""
+    def disturbance_margin(self, A: torch.Tensor, h: torch.Tensor | None = None, x: torch.Tensor | None = None,
+                           alpha=None) -> torch.Tensor:
+        r"""The tightening of the barrier rows ``A (..., J_b, m)`` for the disturbance ``w = L_w eps`` on the
+        applied control, ``(..., J_b)``: zero without ``disturbance_sigma``.
+
+        Without ``h`` (or for the ``"discrete"`` and ``"hocbf"`` conditions): ``m_j = c ||L_w^T a_j||`` (its
+        square for ``form="paper"``), the chance margin on the condition row itself.
+
+        With ``h (..., J_b)``, the states ``x`` and the class-K term ``alpha`` (``condition="continuous"``):
+        the row ``a_j^T v >= b_j`` (the decay condition) is replaced by the stricter of it and the chance
+        constraint on the next state's barrier, ``Pr(h_j(x_{k+1}) >= 0) >= 1 - delta`` with the Euler step
+        ``h_j(x_{k+1}) ~ h_j + dt (dh_j/dt + L_f h_j + a_j^T (v + w))``, i.e.
+        ``a_j^T v >= b_j + alpha(h_j) - h_j / dt + m_j``; the margin is ``relu(m_j + alpha(h_j) - h_j / dt)``.
+        Far from the set's boundary (``h_j > dt (m_j + alpha(h_j))``) the row is the undisturbed condition;
+        at the boundary it is the full chance margin. The disturbance's probability sits on the next state's
+        safety, whose one-step spread ``dt ||L_w^T a_j||`` is ``dt`` times smaller than the condition's.
+        """
         if self.disturbance_scale is None:
             return A.new_zeros(()).expand(A.shape[:-1])
-        return chance_margin(A, self.disturbance_scale, self.c, self.form)
+        margin = chance_margin(A, self.disturbance_scale, self.c, self.form)
+        if h is None or self.condition != "continuous" or alpha is None:
+            return margin
+        return (margin + alpha(h, x) - h / self.dynamics.dt).clamp_min(0.0)
 
     def _warn_void_rows(self, states: torch.Tensor, t: torch.Tensor) -> None:
         """Warn once if a barrier row is void (``L_g h = 0``) at every predicted state of a call while the

@@ -1,0 +1,182 @@
+"""The exploring safe distribution: the weighted scale term, saturated limits, the next-state disturbance rows.
+
+References: the per-instance cvxpy solve of the weighted program written directly (``tests/reference.py``,
+``spread_weight``), the closed-form guarantee of ``w > c ||a||_2 / ||a||_inf`` (the scale is kept), finite
+differences, and the rows rebuilt from the controller's own rows at another gain.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from reference import reference_solve
+from torch_mppi_cbf import MPPICBF, SafeDistributionLayer, solve_safe_distribution
+from torch_mppi_cbf.cbf.barriers import CircleObstacles
+from torch_mppi_cbf.costs import GoalCost
+from torch_mppi_cbf.dynamics import Unicycle
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.safe_distribution import chance_constant
+
+F64 = torch.float64
+RHO = 1e4
+C = chance_constant(0.002)
+
+
+def _instances(B: int, J: int, m: int, seed: int):
+    """Random rows, violated at the nominal by a margin in (0.2, 2): the programs must move."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, J, m, generator=g, dtype=F64)
+    mu0 = 0.3 * torch.randn(B, m, generator=g, dtype=F64)
+    L = torch.randn(B, m, m, generator=g, dtype=F64)
+    P0 = torch.linalg.cholesky(L @ L.mT + 0.5 * torch.eye(m, dtype=F64))
+    r0 = torch.linalg.vector_norm(A @ P0, dim=-1)
+    gap = 0.2 + 1.8 * torch.rand(B, J, generator=g, dtype=F64)
+    b = (A @ mu0[..., None]).squeeze(-1) - C * r0 + gap
+    return A, b, mu0, P0
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+@pytest.mark.parametrize("w", [2.0, 6.0])
+def test_weighted_program_matches_the_weighted_reference(form, w):
+    """Native solver with ``spread_weight`` against cvxpy of ``||mu - mu0||_1 + w ||P - P0||_F + rho sum s``."""
+    A, b, mu0, P0 = _instances(6, 1, 2, seed=3)
+    sol = solve_safe_distribution(A, b, mu0, P0, c=C, form=form, spread_weight=w, slack_penalty=RHO)
+    for i in range(A.shape[0]):
+        ref = reference_solve(A[i].numpy(), b[i].numpy(), mu0[i].numpy(), P0[i].numpy(), C, form, spread_weight=w)
+        torch.testing.assert_close(sol.mean[i], torch.as_tensor(ref["mean"]), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(sol.scale[i], torch.as_tensor(ref["scale"]), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(sol.slack[i], torch.as_tensor(ref["slack"]), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_both_backends_solve_the_same_weighted_program(form):
+    """Two rows (the interior point's and SCS's territory): native and cvxpylayers agree on the weighted program,
+    and its objective value equals the reference's."""
+    A, b, mu0, P0 = _instances(3, 2, 2, seed=11)
+    w = 3.0
+    nat = solve_safe_distribution(A, b, mu0, P0, c=C, form=form, spread_weight=w)
+    cvx = solve_safe_distribution(A, b, mu0, P0, c=C, form=form, spread_weight=w, backend="cvxpylayers")
+    for i in range(A.shape[0]):
+        ref = reference_solve(A[i].numpy(), b[i].numpy(), mu0[i].numpy(), P0[i].numpy(), C, form, spread_weight=w)
+        for sol, tol in ((nat, 1e-5), (cvx, 1e-3)):
+            value = float((sol.mean[i] - mu0[i]).abs().sum() + w * torch.linalg.matrix_norm(sol.scale[i] - P0[i])
+                          + RHO * sol.slack[i].sum())
+            assert abs(value - ref["value"]) <= tol * (1 + abs(ref["value"]))
+            torch.testing.assert_close(sol.mean[i], torch.as_tensor(ref["mean"]), rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_a_weight_above_c_sqrt_m_keeps_the_spread_of_every_one_row_program(m):
+    """``w > c ||a||_2 / ||a||_inf`` (``<= c sqrt(m)``): the optimum keeps ``P = P0`` and the chance constraint
+    holds at the nominal spread; at ``w = 1`` (the paper's objective) the same programs shrink the scale."""
+    A, b, mu0, P0 = _instances(64, 1, m, seed=5 + m)
+    w = 1.05 * C * math.sqrt(m)
+    sol = solve_safe_distribution(A, b, mu0, P0, c=C, spread_weight=w)
+    assert bool(sol.feasible.all())
+    torch.testing.assert_close(sol.scale, P0, rtol=0, atol=1e-9)
+    a = A[:, 0]
+    lhs = (a * sol.mean).sum(-1) - b[:, 0]
+    assert bool((lhs >= C * torch.linalg.vector_norm((P0.mT @ a[..., None]).squeeze(-1), dim=-1) - 1e-9).all())
+    paper = solve_safe_distribution(A, b, mu0, P0, c=C)
+    assert float((paper.scale - P0).abs().amax()) > 1e-2  # the weight is what keeps the spread
+
+
+def test_many_rows_with_a_common_direction_keep_the_spread():
+    """Rows inside a cone around ``d``: ``a_j^T d >= ||a_j||`` for ``d = e_1 / cos(angle)``, so
+    ``w > c ||d||_1`` keeps the scale (docs/solver.md's guarantee for several rows)."""
+    g = torch.Generator().manual_seed(2)
+    B, J = 32, 3
+    angle = 0.5
+    th = (torch.rand(B, J, generator=g, dtype=F64) - 0.5) * 2 * angle
+    A = torch.stack((th.cos(), th.sin()), -1) * (0.5 + torch.rand(B, J, 1, generator=g, dtype=F64))
+    P0 = torch.eye(2, dtype=F64).expand(B, 2, 2)
+    b = C * torch.linalg.vector_norm(A, dim=-1) + torch.rand(B, J, generator=g, dtype=F64)
+    d1 = 1.0 / math.cos(angle)
+    sol = solve_safe_distribution(A, b, None, P0, c=C, spread_weight=1.01 * C * d1)
+    assert bool(sol.feasible.all())
+    torch.testing.assert_close(sol.scale, P0, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_weighted_program_gradients_against_finite_differences(form):
+    """Derivatives w.r.t. ``b``, ``c`` and the weight itself (a one-row closed-form instance)."""
+    A = torch.tensor([[[1.3, -0.4]]], dtype=F64)
+    mu0 = torch.tensor([[0.1, -0.2]], dtype=F64)
+    P0 = torch.tensor([[[0.5, 0.0], [0.1, 0.4]]], dtype=F64)
+    layer = SafeDistributionLayer(2, 1, form=form, slack_penalty=RHO)
+
+    def f(b, c, w):
+        mean, scale, slack, _ = layer.solve_prepared(A, b, mu0, P0, c, w)
+        return mean, scale, slack
+
+    inputs = (torch.tensor([[0.9]], dtype=F64), torch.tensor([2.0], dtype=F64), torch.tensor([1.7], dtype=F64))
+    inputs = tuple(t.requires_grad_(True) for t in inputs)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-3)
+
+
+@pytest.mark.parametrize("bad", [0.5, float("nan"), float("inf"), torch.tensor([2.0, 3.0])])
+def test_bad_spread_weight_is_refused_by_name(bad):
+    A, b, mu0, P0 = _instances(1, 1, 2, seed=0)
+    with pytest.raises(ValueError, match="spread_weight"):
+        solve_safe_distribution(A, b, mu0, P0, spread_weight=bad)
+
+
+def _ctrl(**kw):
+    opts = dict(num_samples=48, horizon=12, seed=0, noise_sigma=[[1.0, 0.0], [0.0, 4.0]])
+    opts.update(kw)
+    return MPPICBF(Unicycle(), GoalCost([4.0, 0.0]), CircleObstacles([[2.0, 0.9]], [0.5]), **opts).double()
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(objective="fast"), "objective"), (dict(limits="clip"), "limits"), (dict(spread_weight=0.5), "spread_weight"),
+    (dict(objective="paper", spread_weight=3.0), "spread_weight"),
+])  # fmt: skip
+def test_controller_options_are_validated(kw, name):
+    with pytest.raises(ValueError, match=name):
+        _ctrl(**kw)
+
+
+def test_from_rest_with_a_limit_at_the_nominal_the_robot_moves():
+    """``u_min = [0, -2]``, ``u_init = 0``: the default MPPI-CBF (explore, saturate) drives towards the goal and
+    every action and sample respects the limits exactly; the paper's program with limit rows stays put."""
+    lim = dict(u_min=[0.0, -2.0], u_max=[1.5, 2.0])
+    x0 = torch.tensor([0.0, 0.0, 0.0], dtype=F64)
+    progress = {}
+    for name, kw in (("explore", {}), ("paper", dict(objective="paper", limits="rows"))):
+        ctrl, x = _ctrl(**lim, **kw), x0.clone()
+        for _ in range(25):
+            u = ctrl(x)
+            assert bool(torch.isfinite(u).all())
+            assert 0.0 <= float(u[0]) <= 1.5 and -2.0 <= float(u[1]) <= 2.0
+            if name == "explore":  # the limit rows are not in the program: their slack is reported as zero
+                assert ctrl.last.slack.shape[-1] == ctrl.num_constraints
+                assert float(ctrl.last.slack[..., ctrl.num_barrier_rows:].abs().amax()) == 0.0
+            x = ctrl.dynamics.step(x, u)
+        progress[name] = float(x[0])
+    assert progress["explore"] > 1.0
+    assert progress["paper"] < 0.2
+
+
+def test_next_state_disturbance_rows_are_the_stricter_of_the_two_conditions():
+    """With ``disturbance_sigma`` (continuous condition), a barrier row's bound is
+    ``max(b(alpha), b(1/dt) + c ||L_w^T a||)``: the decay condition and the next-state chance constraint,
+    the latter read from the same controller's rows at the gain ``1/dt``."""
+    dist = [0.4, 0.1]
+    ctrl = _ctrl(disturbance_sigma=dist, alpha=2.0)
+    fast = _ctrl(disturbance_sigma=dist, alpha=1.0 / ctrl.dynamics.dt)
+    g = torch.Generator().manual_seed(4)
+    x = torch.cat((4 * torch.rand(200, 2, generator=g, dtype=F64) - 1, 6 * torch.rand(200, 1, generator=g, dtype=F64)), -1)
+    u = torch.randn(200, 2, generator=g, dtype=F64)
+    A, b, h = ctrl.rows(x, u)
+    _, b_fast, _ = fast.rows(x, u)
+    m_w = ctrl.c.detach() * torch.linalg.vector_norm(A @ ctrl.disturbance_scale, dim=-1)  # L_w = diag(dist) as stored
+    got = b + ctrl.disturbance_margin(A, h, x, ctrl.class_k()[0])
+    # the stored gain is exp(log_alpha), 1/dt up to rounding: the next-state row is b(1/dt) = b(gain) + (gain - 1/dt) h
+    b_next = b_fast + (fast.alpha.detach() - 1.0 / ctrl.dynamics.dt) * h + m_w
+    torch.testing.assert_close(got.detach(), torch.maximum(b, b_next).detach(), rtol=0, atol=1e-12)
+    far = (h > ctrl.dynamics.dt * (m_w + 2.0 * h)).squeeze(-1)
+    assert bool(far.any()) and bool((~far).any())  # both regimes are exercised
