@@ -1,12 +1,14 @@
-"""The README's Python examples are executed, so they cannot drift from the code."""
+"""The Python examples of the README and docs/getting-started.md are executed, so they cannot drift from the code."""
 
 import pathlib
 import re
 
 import pytest
 
-README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", ROOT / "docs" / "getting-started.md"]
+BLOCKS = [(page.relative_to(ROOT), block) for page in PAGES
+          for block in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)]
 
 
 def test_readme_has_examples():
@@ -15,4 +17,5 @@ def test_readme_has_examples():
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_example_runs(index):
-    exec(compile(BLOCKS[index], f"README.md[python block {index}]", "exec"), {})
+    page, block = BLOCKS[index]
+    exec(compile(block, f"{page}[python block {index}]", "exec"), {})
