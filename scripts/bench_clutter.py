@@ -308,7 +308,7 @@ def headline(mode: Mode, stats: dict, equal: dict | None) -> str:
 
 
 def goals(mode: Mode, stats: dict) -> str:
-    """The issue's goals against the measurements (a table; "-" where the cell did not run)."""
+    """The benchmark's targets against the measurements (a table; "-" where the cell did not run)."""
     def get(cfg, d):
         return stats.get((cfg.key, d))
 
@@ -597,7 +597,7 @@ def run(args: argparse.Namespace) -> int:
     prov = main.provenance
     total = sum(durations.values())
     meta = (f"Measured with `{command}` ({mode.describe()}; {len(records)} episodes), "
-            f"{prov['start_time']} to {prov.get('end_time', '?')}, {total / 60:.1f} min in all (grid "
+            f"{total / 60:.1f} min in all (grid "
             f"{durations['grid'] / 60:.1f} min on {executor.describe()}, latency {durations['latency'] / 60:.1f} min"
             + (f", equal compute {durations['equal_compute'] / 60:.1f} min" if "equal_compute" in durations else "")
             + f"). Machine: {prov['machine']['platform']}, {prov['machine']['cpus']} CPUs, shared with other jobs; "
@@ -610,7 +610,7 @@ def run(args: argparse.Namespace) -> int:
                  f"{c['target_ms']:.1f} ms/step at K = {mode.equal_samples} (ladder K, ms: "
                  + ", ".join(f"{k}: {ms:.1f}" for k, ms in c["ladder"]) + ")"
                  + ("." if c["bracket"] else ": the target lies beyond the ladder, which was clipped at its end."))
-    body = (meta + "\n\n" + tables(mode, stats, latency, equal) + "\n\n**Goals of issue #8.**\n\n"
+    body = (meta + "\n\n" + tables(mode, stats, latency, equal) + "\n\n**Targets of the benchmark.**\n\n"
             + goals(mode, stats) + "\n\n**Collisions by cause** (at the step that entered the obstacle: "
             "`disturbance` = the disturbance-free step would have stayed outside; `condition violated` = the "
             "executed action broke the CBF condition; `Euler step` = the condition held, the discrete step "

@@ -1,5 +1,5 @@
 """Milliseconds per command of this library's MPPI, MPPI-CBF, shield and filtered MPPI, side by side with
-pytorch_mppi 0.9.1 on the identical problem (issue 10), eager and compiled, with the peak memory of a step.
+pytorch_mppi 0.9.1 on the identical problem, eager and compiled, with the peak memory of a step.
 
 The problem: the unicycle (``dt = 0.05``), the paper's goal cost (:class:`~torch_mppi_cbf.costs.GoalCost`),
 ``J`` circles of ``cluttered_field(0, num_obstacles=J)`` (start ``(0, 0, 0)``, goal ``(8, 0)``), identity
@@ -28,7 +28,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import datetime
 import importlib.metadata
 import importlib.util
 import os
@@ -184,7 +183,7 @@ def report(a, argv, rows, compiled, Ts, Js, dts, load0, t_start) -> None:
         f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (shared machine: absolute times are noisy)",
         f"- versions: python {platform.python_version()}, torch {torch.__version__}, pytorch_mppi {theirs}",
-        f"- date: {datetime.date.today().isoformat()}, run time {minutes:.1f} min",
+        f"- run time {minutes:.1f} min",
         "- n/a / nan: not run in this configuration (--skip-large)" if a.skip_large else "- every controller ran at every K",
         f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
@@ -228,7 +227,7 @@ def report_compiled(a, argv, compiled, load0, t_start) -> None:
         "",
         f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}; "
         f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (shared machine)",
-        f"- versions: python {platform.python_version()}, torch {torch.__version__}; date {datetime.date.today().isoformat()}, "
+        f"- versions: python {platform.python_version()}, torch {torch.__version__}; "
         f"run time {minutes:.1f} min",
         f"- command: `python scripts/bench_controllers.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-r"""Robots of relative degree two under the high-order CBF: the table of docs/models.md (issue #11, item 6).
+r"""Robots of relative degree two under the high-order CBF: the table of docs/models.md.
 
     python scripts/bench_models.py                  # the full table (see docs/models.md for its duration)
     python scripts/bench_models.py --quick          # K = 8, T = 5, 2 seeds, 4 steps: seconds (the test runs it)
@@ -267,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         res = run_sweep(episodes, os.path.join(out, "episodes.jsonl"), rules=RULES, loop="batch",
                         batch_size=mode.seeds, resume=args.resume, progress=not args.quiet, command=command)
         records, prov, errors, missing = res.of(episodes), res.provenance, res.errors, []
-        timing = (f"{prov['start_time']} to {prov.get('end_time', '?')}, {res.duration_s / 60:.1f} min on "
+        timing = (f"{res.duration_s / 60:.1f} min on "
                   f"{prov['machine']['platform']}")
     text, stats = table(records)
     meta = (f"Measured with `{command}` ({mode.describe()}; {len(records)} episodes), {timing}, "

@@ -1,4 +1,4 @@
-"""MPPI, the shield and MPPI-CBF on the built-in obstacle scenes (issue #12): success, collisions, steps,
+"""MPPI, the shield and MPPI-CBF on the built-in obstacle scenes: success, collisions, steps,
 clearance over seeds; the table of ``docs/obstacles.md``.
 
 Every scene of :data:`torch_mppi_cbf.sim.scenarios.BUILTIN_SCENARIOS` (``crossing``, ``corridor``, ``boxes``
@@ -18,7 +18,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import platform
 import statistics
@@ -193,7 +192,7 @@ def main(argv=None) -> str:
     body = (
         f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, step limit "
         f"{steps if steps is not None else 'of each scene (200)'}; `{cmd.strip()}` "
-        f"({datetime.date.today()}, {minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
+        f"({minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
         f"thread(s), load average {os.getloadavg()[0]:.1f} at the end on the shared machine, torch {torch.__version__}, "
         f"Python {platform.python_version()}).\n\n"
         f"{table(results)}\n\n"

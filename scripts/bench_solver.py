@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import datetime
 import os
 import pathlib
 import platform
@@ -145,8 +144,7 @@ def _provenance(argv, threads_note: str = "") -> list[str]:
         f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
         f"(torch threads {torch.get_num_threads()}{threads_note}), load average (1/5/15 min) at the end {load} (shared machine). "
         f"Versions: python {platform.python_version()}, torch {torch.__version__}, "
-        f"cvxpy {cvxpy.__version__}, cvxpylayers {cvxpylayers.__version__}, diffcp {diffcp.__version__}. "
-        f"Date: {datetime.date.today().isoformat()}.",
+        f"cvxpy {cvxpy.__version__}, cvxpylayers {cvxpylayers.__version__}, diffcp {diffcp.__version__}.",
         "",
         "Command: `" + " ".join(["python scripts/bench_solver.py", *(argv if argv is not None else sys.argv[1:])]) + "`",
     ]

@@ -1,4 +1,4 @@
-"""Resident memory stays flat over 10^4 control calls of MPPI-CBF in a closed loop (issue 10).
+"""Resident memory stays flat over 10^4 control calls of MPPI-CBF in a closed loop.
 
 Runs ``MPPICBF`` (unicycle, ``cluttered_field(0, num_obstacles=J)``, small ``K``) for ``--calls`` control
 steps with gradients enabled (the default mode, where the action carries a graph w.r.t. ``alpha`` and
@@ -17,7 +17,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import datetime
 import platform
 import sys
 import time
@@ -86,7 +85,7 @@ def main(argv=None) -> int:
         "",
         f"- RSS (MiB) every {a.every} calls: " + ", ".join(f"{r:.0f}" for _, r in rss),
         f"- machine: {platform.machine()} ({platform.system()}), torch {torch.__version__}, python {platform.python_version()}, "
-        f"1 thread; {seconds:.0f} s; {datetime.date.today().isoformat()}",
+        f"1 thread; {seconds:.0f} s",
         f"- command: `python scripts/check_memory.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
     ])  # fmt: skip
     output = a.output or (None if a.quick else "BENCHMARKS.md")

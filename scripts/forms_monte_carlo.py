@@ -1,4 +1,4 @@
-"""Violation rates of the two constraint forms of the safe-distribution program (README table).
+"""Violation rates of the two constraint forms of the safe-distribution program (the table of docs/solver.md).
 
 For a few one-row instances (unicycle-like rows ``a = (a1, 0)`` and a generic ``m = 2`` row, with the
 safe spread ``||P^T a||`` below and above 1) this solves the program in both forms at ``delta = 0.002``,

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Time of each control step along a closed loop, and where the native solver's programs end (issue #11).
+"""Time of each control step along a closed loop, and where the native solver's programs end.
 
 One batched controller of ``--envs`` robots on a scene of ``scripts/bench_models.py`` (same model, limits,
 noise, K, T), stepped ``--steps`` times on the deterministic plant (saturating at the limits) by the

@@ -1,4 +1,4 @@
-"""Learn MPPI-CBF's class-K gain alpha and trust-region constant c by gradient through the closed loop (issue 9).
+"""Learn MPPI-CBF's class-K gain alpha and trust-region constant c by gradient through the closed loop.
 
 Training scenes: random cluttered fields of the package's generator (``cluttered_field(seed)``, seeds
 ``0 .. F-1``, 20 obstacles) plus the built-in ``single`` and ``narrow``. Held-out scenes: fields with seeds
@@ -246,7 +246,6 @@ def bench_step(a) -> None:
         f"- machine: {platform.machine()} ({platform.system()}), {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, "
         f"load average {load:.1f} at the end (shared machine)",
         f"- versions: python {platform.python_version()}, torch {torch.__version__}",
-        f"- date: {datetime.date.today().isoformat()}",
         f"- command: `python scripts/tune.py {' '.join(sys.argv[1:] if a.argv is None else a.argv)}`",
         "",
         "| dtype | forward (s) | backward (s) | step (s) | per control step (ms) |",

@@ -12,7 +12,7 @@ seed; each environment's plant is seeded with its own seed. An episode stops at 
 or a deadlock (less than 0.25 m of progress towards the goal over 40 steps); a collision is recorded, not
 stopped. Rates come with Wilson 95 % intervals.
 
-The sweeps behind the defaults (README, "Defaults chosen by measurement")::
+The sweeps behind the defaults (docs/controllers.md, "Defaults chosen by measurement")::
 
     python scripts/tune_alpha.py --controllers mppi-cbf --alphas 0.5,1,2,5,10 --lambdas 1,10,100 --samples 50,100 --seeds 10
     python scripts/tune_alpha.py --controllers mppi-cbf --scenarios narrow --alphas 5,10 --lambdas 1,10 --samples 100 --seeds 10

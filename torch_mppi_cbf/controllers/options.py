@@ -59,7 +59,7 @@ __all__ = [
     "reject_unknown",
 ]
 
-# Chosen by measurement with scripts/tune_alpha.py (table in the project report / BENCHMARKS.md).
+# Chosen by measurement with scripts/tune_alpha.py (table in docs/controllers.md, "Defaults chosen by measurement").
 DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
@@ -264,7 +264,7 @@ _DECLARED = (
            classes=("ShieldedMPPI", "MPPICBF"), used_by=("ShieldedMPPI", "MPPICBF")),
     Option("compile_capacity", 0, ("int",), "with ``compile=True``, the instances per horizon step the interior point "
            "takes (0: closed forms only; a capacity > 0 puts the interior point's fixed iteration budget in the graph, "
-           "whose compile did not finish in 30 minutes on a 2-core CPU).", ge=0, classes=("MPPICBF",),
+           "whose compile takes more than 30 minutes on a 2-core CPU).", ge=0, classes=("MPPICBF",),
            used_by=("MPPICBF",)),
     Option("chance_margin", False, ("bool",), "tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square "
            "for ``form=\"paper\"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always "
@@ -291,7 +291,7 @@ ARGUMENTS = MappingProxyType({
             "compiled), so it must broadcast over leading dimensions and treat each state independently.",
     "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.cbf.barriers.Barrier`, ``J`` rows).",
 })  # fmt: skip
-"""The positional arguments every controller takes before its options, and what they are."""
+"""The positional arguments every controller takes ahead of its options, and what they are."""
 
 
 def options_for(cls: type) -> tuple[Option, ...]:
@@ -327,7 +327,7 @@ def _usage(o: Option, cls: type) -> str:
 
 
 def document_options(cls: type) -> type:
-    """Class decorator: insert into ``cls.__doc__`` (before its ``Raises``/``Example`` section) the ``Args``
+    """Class decorator: insert into ``cls.__doc__`` (ahead of its ``Raises``/``Example`` section) the ``Args``
     section of its arguments (:data:`ARGUMENTS`) and options (:func:`options_for`: description, valid values,
     default, and whether the class ignores it)."""
     lines = ["    Args:"] + [_entry(name, text) for name, text in ARGUMENTS.items()]

@@ -14,7 +14,7 @@ how a single-robot episode, run by :func:`torch_mppi_cbf.sim.runner.run_episode`
 **Batches.** :func:`run_batch` builds one controller over ``E`` environments (the scenes'
 :class:`~torch_mppi_cbf.sim.loop.SceneBatch`: one barrier of every obstacle kind with an environment
 dimension, one goal per scene) and steps them together; an environment whose episode ended is frozen (its
-state no longer changes, its later actions are discarded). Each environment's plant draws its disturbance
+state stays fixed, its later actions are discarded). Each environment's plant draws its disturbance
 from its own generator, seeded with :func:`~torch_mppi_cbf.sim.plant.plant_seed` of its episode's seed, so
 its disturbance does not depend on the batch. The controller's sampling noise does: one generator
 (seeded with the batch's first episode's seed) draws the ``(E, K, T, m)`` noise of the batch, so an

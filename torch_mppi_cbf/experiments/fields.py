@@ -12,7 +12,7 @@ field on every machine and Python version.
 A gap of ``min_gap`` between surfaces does not promise a passage: obstacles can still wall the corridor
 off, which the benchmark then shows as timeouts or deadlocks of every controller.
 
-**Obstacle kinds** (all off by default, so the default fields are circles exactly as before). Each
+**Obstacle kinds** (all off by default, so the default fields are circles only). Each
 placed obstacle is a circle of radius ``r`` as above; the shares ``box_fraction``, ``ellipse_fraction``
 and ``moving_fraction`` of the ``N`` obstacles (rounded to whole obstacles, chosen at random) become
 instead

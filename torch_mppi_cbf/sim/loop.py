@@ -114,9 +114,9 @@ class Rules:
                 f"over the last {self.stall_window} steps; episodes stop at "
                 + ", ".join(["the goal", "the step limit"] + [f"the first {s}" for s in stops]))
 
-    def stalled(self, then: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
-        """``d_{s-W} - d_s < Delta`` from the distances ``then = d_{s-W}`` and ``now = d_s`` (any shape)."""
-        return (then - now) < self.stall_progress
+    def stalled(self, then: torch.Tensor, latest: torch.Tensor) -> torch.Tensor:
+        """``d_{s-W} - d_s < Delta`` from the distances ``then = d_{s-W}`` and ``latest = d_s`` (any shape)."""
+        return (then - latest) < self.stall_progress
 
     def deadlocked(self, distances: torch.Tensor, steps, reached) -> torch.Tensor:
         """Deadlocked episodes: not ``reached`` and stalled at their last step ``S = steps``, ``S >= W``.

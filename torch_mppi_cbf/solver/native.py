@@ -58,7 +58,7 @@ Two drivers run the table (``fallback``), over the stages that apply to the solv
 ``m``, ``J``, the form and the derivatives wanted, :meth:`~.native_common.Stage.applies`); the first stage
 runs on every instance, the last (the interior point) serves every instance that reaches it:
 
-* ``"compact"`` (default): each stage on the instances the stages before it left, gathered by index; it
+* ``"compact"`` (default): each stage on the instances the earlier stages left, gathered by index; it
   writes its points and passes the instances it does not serve on. One host synchronisation
   (``found.all()``) when the first stage certifies the whole batch, the common case; otherwise a
   synchronisation per stage and the interior point's early-exit tests. :meth:`~NativeSafeDistribution.stage_of`
@@ -229,7 +229,7 @@ class NativeSafeDistribution(nn.Module):
         return self._compact((A, b, mu0, P0, c), record=True)
 
     def run_stage(self, name: str, A, b, mu0, P0, c, *, fixed: bool = False) -> Candidate:
-        """The stage called ``name`` alone on a batch, every instance and every row (no stage before it:
+        """The stage called ``name`` alone on a batch, every instance and every row (no earlier stage:
         the interior point without screening), in compact mode or, with ``fixed``, the fixed-shape one. For
         tests and reports."""
         return self.STAGES[self.stage_index(name)].solve(self, (A, b, mu0, P0, c), Prior(), fixed=fixed)
