@@ -180,3 +180,43 @@ def test_next_state_disturbance_rows_are_the_stricter_of_the_two_conditions():
     torch.testing.assert_close(got.detach(), torch.maximum(b, b_next).detach(), rtol=0, atol=1e-12)
     far = (h > ctrl.dynamics.dt * (m_w + 2.0 * h)).squeeze(-1)
     assert bool(far.any()) and bool((~far).any())  # both regimes are exercised
+
+
+def test_diagnostics_tell_which_channel_lost_its_spread():
+    """At a row that binds at the nominal (heading at an obstacle close ahead), the paper's program collapses
+    the speed channel's spread (``ctrl.last.collapsed``), the exploring one keeps it; the ratio is the
+    first step's sample spread over the nominal's, per channel, checked against the recorded perturbations."""
+    x = torch.tensor([1.48, 0.9, 0.0], dtype=F64)  # 2 cm from the circle's surface, heading at it
+    ratios = {}
+    for objective in ("paper", "explore"):
+        ctrl = _ctrl(objective=objective, num_samples=200)
+        ctrl(x)
+        last = ctrl.last
+        expected = last.perturbations[:, 0].std(0) / torch.sqrt(torch.diag(ctrl.noise_sigma))
+        torch.testing.assert_close(last.spread_ratio, expected, rtol=1e-9, atol=1e-12)
+        ratios[objective] = last.spread_ratio
+        assert last.collapsed.shape == (2,) and last.binding.shape == ()
+    assert bool(ratios["paper"][0] < 0.1) and bool(ratios["explore"][0] > 0.8)
+
+
+def test_protocol_fields_and_the_benchmark_scripts_quick_modes():
+    """The protocol's fields overlap, carry the limits and start clear of every inflated circle; both
+    benchmark scripts run their ``--quick`` modes and count every episode."""
+    import runpy
+    from pathlib import Path
+
+    from torch_mppi_cbf.experiments.fields import PROTOCOL, PROTOCOL_LIMITS, protocol_field
+
+    sc = protocol_field(3)
+    assert (sc.u_min, sc.u_max) == PROTOCOL_LIMITS and len(sc.obstacles) == PROTOCOL.num_obstacles
+    circles = torch.tensor([o[:3] for o in sc.obstacles], dtype=F64)
+    d = torch.cdist(circles[:, :2], circles[:, :2]) - circles[:, 2, None] - circles[None, :, 2]
+    assert bool((d + torch.eye(len(circles), dtype=F64) * 1e9 < 0).any())  # some circles overlap
+    start = torch.tensor(sc.start[:2], dtype=F64)
+    assert bool((torch.linalg.vector_norm(circles[:, :2] - start, dim=-1) - circles[:, 2] >= PROTOCOL.start_clearance).all())
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    stats = runpy.run_path(str(scripts / "bench_protocol.py"))["main"](["--quick", "--no-write"])
+    assert sorted(stats) == sorted(["mppi", "mppi-cbf (explore)", "mppi-cbf (paper)"])
+    assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
+    counts = runpy.run_path(str(scripts / "bench_from_rest.py"))["main"](["--quick"])
+    assert len(counts) == 9 and all(n == 1 for n, _, _ in counts.values())

@@ -341,7 +341,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             states=pick(states), perturbations=pick(du), costs=pick(S), weights=pick(w),
             status=pick(status), slack=pick(slack), nominal=pick(U_new), action=pick(action),
             fallback=pick(~ok), filter_slack=opt(filter_slack), filter_status=opt(filter_status),
-            barrier=self.barrier, time=pick(time), dt=self.dynamics.dt,
+            barrier=self.barrier, time=pick(time), dt=self.dynamics.dt, noise_scale=self.noise_scale,
         )  # fmt: skip
         return pick(action)
 

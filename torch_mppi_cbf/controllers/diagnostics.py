@@ -8,7 +8,10 @@ import torch
 
 from ..cbf.barriers import Barrier
 
-__all__ = ["Diagnostics"]
+__all__ = ["Diagnostics", "COLLAPSED_RATIO"]
+
+COLLAPSED_RATIO = 0.1
+"""A channel whose sampled spread is below this share of the nominal's counts as collapsed (:attr:`Diagnostics.collapsed`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +39,15 @@ class Diagnostics:
         filter_status: ``(E,)`` int64 status of the action filter (``None`` without a filter).
         time: ``(E,)`` time of the call (horizon step ``k`` is at ``time + k dt``).
         dt: the dynamics' time step.
+        noise_scale: ``(m, m)`` the nominal sampling scale ``P0`` (what :attr:`spread_ratio` compares with).
+
+    **When the safety holds the robot.** :attr:`spread_ratio` is each control channel's spread of the
+    first horizon step's samples relative to the nominal's, and :attr:`collapsed` flags the channels whose
+    spread fell below :data:`COLLAPSED_RATIO` of it: a controller that samples no spread on a channel cannot
+    find a way around along it (the paper's objective collapses the speed channel where a row binds at the
+    nominal; ``objective="explore"`` keeps it). :attr:`binding` is the share of the first step's programs
+    that needed slack (rows that could not hold, e.g. the robot already inside the safety margin).
+    ``docs/controllers.md`` says what to change.
     """
 
     states: torch.Tensor
@@ -52,6 +64,26 @@ class Diagnostics:
     barrier: Barrier | None = field(default=None, repr=False)
     time: torch.Tensor | None = None
     dt: float = 0.0
+    noise_scale: torch.Tensor | None = field(default=None, repr=False)
+
+    @property
+    def spread_ratio(self) -> torch.Tensor:
+        """``(E, m)`` standard deviation over the samples of the first horizon step's perturbations, per
+        control channel, divided by the nominal's ``sqrt(diag(P0 P0^T))`` (1: the full spread; 0: collapsed;
+        below 1 also where the limits clamp the samples)."""
+        du = self.perturbations[..., 0, :].detach()  # (E, K, m)
+        nominal = torch.linalg.vector_norm(self.noise_scale.detach(), dim=-1)  # sqrt(diag(P0 P0^T))
+        return du.std(-2) / nominal
+
+    @property
+    def collapsed(self) -> torch.Tensor:
+        """``(E, m)`` bool: the channel's :attr:`spread_ratio` is below :data:`COLLAPSED_RATIO`."""
+        return self.spread_ratio < COLLAPSED_RATIO
+
+    @property
+    def binding(self) -> torch.Tensor:
+        """``(E,)`` share of the first horizon step's programs whose rows needed slack."""
+        return (self.slack[..., 0, :].detach() > 0).any(-1).to(self.slack.dtype).mean(-1)
 
     @property
     def ess(self) -> torch.Tensor:

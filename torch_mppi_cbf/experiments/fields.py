@@ -31,6 +31,7 @@ so the placement (centres, bounding radii) of a seed is the same with or without
 from __future__ import annotations
 
 import json
+import dataclasses
 import math
 import os
 import random
@@ -38,7 +39,7 @@ from dataclasses import asdict, dataclass
 
 from ..sim.scenarios import Box, Circle, Ellipse, Scenario
 
-__all__ = ["FieldSpec", "cluttered_field", "export_fields"]
+__all__ = ["FieldSpec", "cluttered_field", "export_fields", "PROTOCOL", "PROTOCOL_BODY", "PROTOCOL_LIMITS", "protocol_field"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,8 @@ class FieldSpec:
         margin: the bounding box is the start-goal box grown by ``margin`` on every side (m).
         radius_range: ``(r_min, r_max)`` of the uniform radii (m).
         min_gap: least surface gap between two obstacles (m).
+        allow_overlap: place obstacles without regard to each other (``min_gap`` unused): overlapping
+            circles form larger, non-convex obstacles.
         start_clearance, goal_clearance: least distance from the start / goal to an obstacle surface (m).
         v_des, dt, goal_tolerance: as in :class:`~torch_mppi_cbf.sim.scenarios.Scenario`.
         max_steps: episode step limit (default: 3 times the straight-line time at ``v_des``).
@@ -72,6 +75,7 @@ class FieldSpec:
     margin: float = 1.5
     radius_range: tuple[float, float] = (0.2, 0.45)
     min_gap: float = 0.3
+    allow_overlap: bool = False
     start_clearance: float = 0.6
     goal_clearance: float = 0.6
     v_des: float = 2.0
@@ -177,7 +181,7 @@ def cluttered_field(seed: int, spec: FieldSpec | None = None, **overrides) -> Sc
                 continue
             if math.hypot(x - gx, y - gy) < r + spec.goal_clearance:
                 continue
-            if any(math.hypot(x - ox, y - oy) < r + orad + spec.min_gap for ox, oy, orad in placed):
+            if not spec.allow_overlap and any(math.hypot(x - ox, y - oy) < r + orad + spec.min_gap for ox, oy, orad in placed):
                 continue
             placed.append((round(x, 6), round(y, 6), round(r, 6)))
             break
@@ -241,3 +245,27 @@ def export_fields(directory: str | os.PathLike[str], seeds, spec: FieldSpec | No
 def describe(spec: FieldSpec | None = None) -> str:
     """One line stating the generator's parameters (for tables and records)."""
     return json.dumps(asdict(spec or FieldSpec()))
+
+
+PROTOCOL_BODY = math.hypot(0.5, 0.2)
+"""Radius of the disc that holds the protocol's 1.0 x 0.4 m robot body (the obstacles are inflated by it)."""
+
+PROTOCOL = FieldSpec(num_obstacles=20, start=(-7.0, -3.6, math.atan2(7.2, 14.0)), goal=(7.0, 3.6), corridor_fraction=0.72,
+                     band=1.5, margin=1.5, radius_range=(0.38 + PROTOCOL_BODY, 0.72 + PROTOCOL_BODY), allow_overlap=True,
+                     start_clearance=0.3, goal_clearance=0.3, v_des=1.45, dt=0.1, goal_tolerance=0.45, max_steps=900)  # fmt: skip
+"""The public cluttered-field protocol: 20 circles of radius 0.38-0.72 m (inflated by :data:`PROTOCOL_BODY`),
+72 % of them within 1.5 m of the start-goal segment, overlaps allowed, start ``(-7, -3.6)`` heading at the
+goal ``(7, 3.6)`` (tolerance 0.45 m), ``dt = 0.1``, 900 steps; with :data:`PROTOCOL_LIMITS`."""
+
+PROTOCOL_LIMITS = ((-0.45, -2.2), (1.45, 2.2))
+"""The protocol's unicycle limits ``(u_min, u_max)``: ``v in [-0.45, 1.45]`` m/s, ``|omega| <= 2.2`` rad/s."""
+
+
+def protocol_field(seed: int) -> Scenario:
+    """Field ``seed`` of the public cluttered-field protocol (:data:`PROTOCOL`), with its limits.
+
+    The protocol's controllers sample with a standard deviation of 1.2 times each control's range
+    (``noise_sigma = diag(2.28, 5.28)^2``), ``K = 240``, ``T = 36``, ``lambda = 0.5``
+    (``scripts/bench_protocol.py``)."""
+    lo, hi = PROTOCOL_LIMITS
+    return dataclasses.replace(cluttered_field(seed, PROTOCOL), u_min=lo, u_max=hi)

@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..sim.runner import CONTROLLERS, build_controller
 from ..sim.scenarios import Scenario, boxes, corridor, crossing, narrow, single
-from .fields import cluttered_field
+from .fields import cluttered_field, protocol_field
 
 __all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Episode", "Grid", "cases", "field_cases"]
 
@@ -40,6 +40,7 @@ SCENES: dict[str, Callable[..., Scenario]] = {
     "corridor": corridor,
     "boxes": boxes,
     "field": cluttered_field,
+    "protocol": protocol_field,
     "file": lambda path: Scenario.from_json(path),
 }
 """Scene factories by name (``Scene.name``); their keyword arguments are ``Scene.params``: every built-in
