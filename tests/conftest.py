@@ -6,15 +6,14 @@ import contextlib
 
 import pytest
 import torch
+from helpers import one_torch_thread
 
 
 @pytest.fixture
 def one_thread():
     """One torch thread: a control step is many tiny ops, which two threads on a loaded machine slow ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture

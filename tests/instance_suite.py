@@ -57,6 +57,10 @@ class Batch:
     def to(self, dtype: torch.dtype) -> "Batch":
         return Batch(*(t.to(dtype) for t in self.args), family=self.family)
 
+    def select(self, idx: torch.Tensor) -> "Batch":
+        """The instances ``idx`` (an index or mask tensor) of this batch."""
+        return Batch(*(t[idx] for t in self.args), family=self.family)
+
     def __len__(self) -> int:
         return self.A.shape[0]
 

@@ -3,13 +3,13 @@ figures, TensorBoard, the equal-compute row), and --export into files the comman
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pathlib
-import sys
 
 import pytest
 import torch
+
+from helpers import import_script
 
 from torch_mppi_cbf.experiments.tables import parse_markdown_tables
 
@@ -22,15 +22,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("bench_clutter", ROOT / "scripts" / "bench_clutter.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_clutter"] = module  # dataclasses resolve their module by name
-    spec.loader.exec_module(module)
-    return module
-
-
-bc = _load()
+bc = import_script("bench_clutter.py")
 
 
 def test_modes_and_the_controller_list():

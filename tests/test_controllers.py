@@ -10,6 +10,8 @@ import pytest
 import torch
 from torch import nn
 
+from helpers import make_controller
+
 from torch_mppi_cbf.cbf.barriers import Barrier, CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI, project_halfspaces
 from torch_mppi_cbf.costs import GoalCost
@@ -22,15 +24,9 @@ ALL = (MPPI, ShieldedMPPI, MPPICBF)
 NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)])
 
 
-def _make(cls, K=32, T=8, barrier=None, dyn=None, **kw):
-    dyn = dyn or Unicycle()
-    barrier = barrier or CircleObstacles([[2.2, 2.0]], [0.5])
-    return cls(dyn, GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw)
-
-
 @pytest.mark.parametrize("cls", ALL)
 def test_update_law_weights_and_shift(cls):
-    ctrl = _make(cls, seed=0, lambda_=30.0)
+    ctrl = make_controller(cls, seed=0, lambda_=30.0)
     ctrl(torch.zeros(3))
     u_prev = ctrl.nominal.clone()
     ctrl(torch.tensor([0.1, 0.0, 0.2]))
@@ -53,12 +49,12 @@ def test_update_law_weights_and_shift(cls):
 @pytest.mark.parametrize("cls", ALL)
 def test_seeds_reproduce_and_differ(cls):
     x = torch.tensor([0.5, 0.2, 0.4])
-    a = [_make(cls, seed=s)(x) for s in (3, 3, 4)]
+    a = [make_controller(cls, seed=s)(x) for s in (3, 3, 4)]
     assert torch.equal(a[0], a[1])
     assert not torch.allclose(a[0], a[2])
     g = torch.Generator().manual_seed(3)
-    assert torch.equal(_make(cls, generator=g)(x), a[0])  # a generator seeded alike gives the same run
-    ctrl = _make(cls, seed=3)
+    assert torch.equal(make_controller(cls, generator=g)(x), a[0])  # a generator seeded alike gives the same run
+    ctrl = make_controller(cls, seed=3)
     first = ctrl(x)
     ctrl.reset(seed=3)
     assert torch.equal(ctrl.nominal, torch.zeros(8, 2)) and torch.equal(ctrl(x), first)
@@ -67,7 +63,7 @@ def test_seeds_reproduce_and_differ(cls):
 @pytest.mark.parametrize("cls", ALL)
 def test_batch_of_independent_environments(cls):
     xs = torch.tensor([[0.0, 0.0, 0.0], [1.6, 1.6, 0.6], [3.0, 1.0, 1.0]])
-    ctrl = _make(cls, seed=5)
+    ctrl = make_controller(cls, seed=5)
     u = ctrl(xs)
     assert u.shape == (3, 2) and ctrl.nominal.shape == (3, 8, 2)
     last = ctrl.last
@@ -78,11 +74,11 @@ def test_batch_of_independent_environments(cls):
     # ... and depends only on its own state: moving environment 1 leaves environments 0 and 2 unchanged.
     xs2 = xs.clone()
     xs2[1] = torch.tensor([2.5, 1.0, -0.5])
-    u2 = _make(cls, seed=5)(xs2)
+    u2 = make_controller(cls, seed=5)(xs2)
     torch.testing.assert_close(u2[[0, 2]], u[[0, 2]], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(u2[1], u[1])
     # E = 1 draws exactly the noise of the single-state controller.
-    torch.testing.assert_close(_make(cls, seed=5)(xs[:1])[0], _make(cls, seed=5)(xs[0]))
+    torch.testing.assert_close(make_controller(cls, seed=5)(xs[:1])[0], make_controller(cls, seed=5)(xs[0]))
     with pytest.raises(ValueError, match=r"x: expected shape \(3, 3\) \(the batch of this controller"):
         ctrl(xs[:2])
 
@@ -90,7 +86,7 @@ def test_batch_of_independent_environments(cls):
 def test_mppi_cbf_samples_are_safe_where_mppi_samples_are_not():
     # Nominal forward at v = 2 toward the obstacle: most MPPI rollouts hit it within T = 10 steps.
     kw = dict(K=200, T=10, u_init=[2.0, 0.0], seed=0)
-    mppi, cbf = _make(MPPI, **kw), _make(MPPICBF, **kw)
+    mppi, cbf = make_controller(MPPI, **kw), make_controller(MPPICBF, **kw)
     mppi(NEAR), cbf(NEAR)
     assert float(mppi.last.safe_fraction) < 0.5
     assert float(cbf.last.safe_fraction) > 0.95
@@ -108,7 +104,7 @@ def test_mppi_cbf_samples_are_safe_where_mppi_samples_are_not():
 
 
 def test_shield_output_satisfies_qp_and_matches_cvxpy():
-    ctrl = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+    ctrl = make_controller(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
     x = NEAR.double()
     u = ctrl(x)
     u_mppi = ctrl.last.nominal[0]
@@ -181,7 +177,7 @@ def test_project_halfspaces_many_rows_matches_cvxpy():
 
 @pytest.mark.parametrize("cls", (ShieldedMPPI, MPPICBF))
 def test_start_inside_obstacle_reports_slack_and_stays_finite(cls):
-    ctrl = _make(cls, seed=0)
+    ctrl = make_controller(cls, seed=0)
     x = torch.tensor([2.2, 2.0, 0.3])  # the obstacle's centre: L_g h = 0 while -alpha h > 0
     for _ in range(3):
         u = ctrl(x)
@@ -200,7 +196,7 @@ def test_start_inside_obstacle_reports_slack_and_stays_finite(cls):
 @pytest.mark.parametrize("cls", ALL)
 def test_lambda_extremes_are_finite(cls):
     x = torch.tensor([0.5, 0.2, 0.4])
-    cold, hot = _make(cls, seed=0, lambda_=1e-6), _make(cls, seed=0, lambda_=1e6)
+    cold, hot = make_controller(cls, seed=0, lambda_=1e-6), make_controller(cls, seed=0, lambda_=1e6)
     assert bool(torch.isfinite(cold(x)).all()) and bool(torch.isfinite(hot(x)).all())
     assert int(cold.last.weights.argmax()) == int(cold.last.costs.argmin()) and float(cold.last.weights.detach().max()) > 0.99
     assert float((hot.last.weights.detach() - 1 / 32).abs().max()) < 1e-3
@@ -222,7 +218,7 @@ def test_non_finite_update_falls_back_to_the_nominal():
 def test_action_is_differentiable_in_alpha_and_c(cls):
     # MPPI-CBF at rest near the obstacle: the rows are active but only shrink the scale part way, so
     # both alpha and c move the samples (with v = 2 toward it the v-scale collapses and c drops out).
-    ctrl = _make(cls, seed=0, u_init=[2.0 if cls is ShieldedMPPI else 0.0, 0.0], T=6).double()
+    ctrl = make_controller(cls, seed=0, u_init=[2.0 if cls is ShieldedMPPI else 0.0, 0.0], T=6).double()
     x = NEAR.double()
     ctrl(x).sum().backward()
     for p in (ctrl.log_alpha, ctrl.log_c):
@@ -236,20 +232,20 @@ def test_action_is_differentiable_in_alpha_and_c(cls):
 
 
 def test_gradient_matches_finite_differences_for_the_shield():
-    ctrl = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+    ctrl = make_controller(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
     x = NEAR.double()
     ctrl(x)[0].backward()
     g = float(ctrl.log_alpha.grad)
     vals = []
     for s in (1e-5, -1e-5):
-        c2 = _make(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
+        c2 = make_controller(ShieldedMPPI, seed=0, u_init=[2.0, 0.0]).double()
         c2.alpha = float(ctrl.alpha.detach()) * math.exp(s)
         vals.append(float(c2(x)[0].detach()))
     assert abs(g - (vals[0] - vals[1]) / 2e-5) < 1e-4 * (1 + abs(g))
 
 
 def test_noise_sigma_is_the_single_source_of_the_sampling_covariance():
-    ctrl = _make(MPPI, K=4000, T=2, seed=0)
+    ctrl = make_controller(MPPI, K=4000, T=2, seed=0)
     ctrl.noise_sigma = torch.tensor([[0.25, 0.1], [0.1, 0.5]])  # no stale Cholesky cache
     ctrl(torch.zeros(3))
     du = ctrl.last.perturbations.reshape(-1, 2).double()
@@ -259,7 +255,7 @@ def test_noise_sigma_is_the_single_source_of_the_sampling_covariance():
 def test_discrete_and_continuous_rows_against_hand_formulas():
     dyn = SingleIntegrator2D()
     obs = CircleObstacles([[1.0, 0.5]], [0.3])
-    ctrl = _make(MPPICBF, dyn=dyn, barrier=obs, condition="discrete", gamma=0.2, seed=0).double()
+    ctrl = make_controller(MPPICBF, dyn=dyn, barrier=obs, condition="discrete", gamma=0.2, seed=0).double()
     x, u = torch.tensor([0.2, -0.4], dtype=D), torch.tensor([0.7, 1.1], dtype=D)
     o = torch.tensor([1.0, 0.5], dtype=D)
     h = lambda p: ((p - o) ** 2).sum() - 0.09  # noqa: E731
@@ -267,7 +263,7 @@ def test_discrete_and_continuous_rows_against_hand_formulas():
     A, b, _ = ctrl.rows(x, u)
     torch.testing.assert_close(A[0], 2 * (xp - o) * 0.05)
     torch.testing.assert_close(b[0], 0.8 * h(x) - h(xp))
-    cont = _make(MPPICBF, dyn=dyn, barrier=obs, alpha=1.5, seed=0).double()
+    cont = make_controller(MPPICBF, dyn=dyn, barrier=obs, alpha=1.5, seed=0).double()
     A, b, _ = cont.rows(x, u)
     torch.testing.assert_close(A[0], 2 * (x - o))
     torch.testing.assert_close(b[0], -1.5 * h(x) - A[0] @ u)
@@ -277,9 +273,9 @@ def test_discrete_and_continuous_rows_against_hand_formulas():
 
 
 def test_state_dict_round_trip():
-    src = _make(MPPICBF, seed=0, alpha=3.0)
+    src = make_controller(MPPICBF, seed=0, alpha=3.0)
     src(torch.zeros(2, 3))
-    dst = _make(MPPICBF, seed=0)
+    dst = make_controller(MPPICBF, seed=0)
     dst.load_state_dict(src.state_dict())
     assert torch.equal(dst.nominal, src.nominal) and dst.nominal.shape == (2, 8, 2)
     torch.testing.assert_close(dst.alpha, torch.tensor(3.0))
@@ -289,31 +285,31 @@ def test_state_dict_round_trip():
 
 
 def test_bad_input_errors():
-    ctrl = _make(MPPICBF, seed=0)
+    ctrl = make_controller(MPPICBF, seed=0)
     with pytest.raises(ValueError, match="x: expected finite state values, got NaN"):
         ctrl(torch.tensor([0.0, float("nan"), 0.0]))
     with pytest.raises(ValueError, match=r"x: expected shape \(3,\) or \(E, 3\), got \(2,\)"):
         ctrl(torch.zeros(2))
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['num_sample'\]"):
-        _make(MPPI, num_sample=3)
+        make_controller(MPPI, num_sample=3)
     with pytest.raises(ValueError, match="form: must be one of"):
-        _make(MPPICBF, form="exact")
+        make_controller(MPPICBF, form="exact")
     with pytest.raises(ValueError, match="backend: must be one of"):
-        _make(MPPI, backend="gpu")
+        make_controller(MPPI, backend="gpu")
     with pytest.raises(ValueError, match="condition: must be one of"):
-        _make(MPPI, condition="sampled")
+        make_controller(MPPI, condition="sampled")
     with pytest.raises(ValueError, match="lambda_: expected a finite float > 0"):
-        _make(MPPI, lambda_=0.0)
+        make_controller(MPPI, lambda_=0.0)
     with pytest.raises(ValueError, match=r"gamma: expected a float in \(0, 1\]"):
-        _make(MPPI, gamma=1.5)
+        make_controller(MPPI, gamma=1.5)
     with pytest.raises(ValueError, match="noise_sigma: expected a positive definite"):
-        _make(MPPI, noise_sigma=[[1.0, 2.0], [2.0, 1.0]])
+        make_controller(MPPI, noise_sigma=[[1.0, 2.0], [2.0, 1.0]])
     with pytest.raises(ValueError, match="num_samples: expected a positive int"):
-        _make(MPPI, K=0)
+        make_controller(MPPI, K=0)
     with pytest.raises(ValueError, match=r"delta: expected a float in \(0, 0.5\)"):
-        _make(MPPI, delta=0.7)
+        make_controller(MPPI, delta=0.7)
     with pytest.raises(ValueError, match="seed, generator: give at most one"):
-        _make(MPPI, seed=1, generator=torch.Generator())
+        make_controller(MPPI, seed=1, generator=torch.Generator())
     with pytest.raises(ValueError, match="alpha: expected a finite float > 0"):
         ctrl.alpha = -1.0
 
@@ -325,7 +321,7 @@ def test_mppi_cbf_rollout_statuses_match_per_step_layer_solves(condition):
     # layer call. A cheap slack (rho = 0.01) next to the passage makes some solves use it.
     s = 1.2 / math.sqrt(2.0)
     narrow = CircleObstacles([[2.0 - s, 2.0 + s], [2.0, 2.0], [2.0 + s, 2.0 - s]], [0.5, 0.5, 0.5])
-    ctrl = _make(MPPICBF, K=64, T=6, barrier=narrow, condition=condition, seed=0, u_init=[2.0, 0.0], slack_penalty=1e-2).double()
+    ctrl = make_controller(MPPICBF, K=64, T=6, barrier=narrow, condition=condition, seed=0, u_init=[2.0, 0.0], slack_penalty=1e-2).double()
     x = torch.tensor([1.9, 1.9, 0.8], dtype=D)
     ctrl(x)  # sets the batch; the second call starts from a non-trivial nominal
     U = ctrl.nominal.clone()
@@ -354,7 +350,7 @@ def test_reset_restores_a_fresh_controller_and_keeps_a_fixed_batch():
     same actions); with ``num_envs`` the batch stays fixed across the reset (nominal ``(E, T, m)``, another batch
     rejected); the seed is validated."""
     xs = torch.tensor([[0.5, 0.2, 0.4], [1.0, 0.0, 0.0]])
-    ctrl, fresh = _make(MPPI, K=8, T=3, num_envs=2, seed=1), _make(MPPI, K=8, T=3, num_envs=2, seed=4)
+    ctrl, fresh = make_controller(MPPI, K=8, T=3, num_envs=2, seed=1), make_controller(MPPI, K=8, T=3, num_envs=2, seed=4)
     ctrl(xs, t=2.0)
     ctrl.reset(seed=4)
     assert ctrl.last is None and ctrl.nominal.shape == (2, 3, 2) and torch.equal(ctrl.clock, torch.zeros(2))
@@ -383,7 +379,7 @@ def test_gain_modules_enter_the_rows_as_k_h_x_times_h():
 
     x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=D)
     u = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=D)
-    net, one = _make(MPPICBF, alpha=_StateGain()).double(), _make(MPPICBF, alpha=1.0).double()
+    net, one = make_controller(MPPICBF, alpha=_StateGain()).double(), make_controller(MPPICBF, alpha=1.0).double()
     A, b, h = (v.detach() for v in net.rows(x, u))
     A1, b1, _ = (v.detach() for v in one.rows(x, u))
     torch.testing.assert_close(A, A1)
@@ -394,18 +390,18 @@ def test_gain_modules_enter_the_rows_as_k_h_x_times_h():
             return torch.full_like(h, 3.0)
 
     xd = torch.tensor([[1.2, 1.1, 1.0, 1.0], [0.5, 0.5, -0.3, 0.8]], dtype=D)
-    rows = [_make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=a2).double().rows(xd, u)
+    rows = [make_controller(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=a2).double().rows(xd, u)
             for a2 in (Three(), 3.0)]  # fmt: skip
     for net_part, float_part in zip(rows[0], rows[1]):  # the float alpha2 is held as log(3) in float32: rtol 1e-6
         torch.testing.assert_close(net_part.detach(), float_part.detach(), rtol=1e-6, atol=1e-12)
-    two = _make(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=2.0).double().rows(xd, u)
+    two = make_controller(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=2.0).double().rows(xd, u)
     assert float((two.b - rows[1].b).abs().max()) > 1e-3  # alpha2 matters in these rows
 
 
 def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
     """``rows(x (n,), u (K, m))`` with action limits: the rows of ``x`` repeated ``K`` times (barrier rows, then
     the limit rows ``+-e_i``)."""
-    ctrl = _make(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0]).double()
+    ctrl = make_controller(MPPICBF, u_min=[-1.0, -2.0], u_max=[3.0, 2.0]).double()
     x = torch.tensor([1.6, 1.6, 0.5], dtype=D)
     u = torch.tensor([[1.0, 0.2], [0.5, -0.3], [2.0, 1.0]], dtype=D)
     A, b, _ = ctrl.rows(x, u)
@@ -428,7 +424,7 @@ def test_compile_true_runs_the_step_through_torch_compile(monkeypatch, cls):
     limits = {"u_min": [-1.0, -1.0], "u_max": [2.2, 1.0]} if cls is MPPI else {}
     for barrier, limits in ((moving, {}), (lambda: CircleObstacles([[2.2, 2.0]], [0.5]), limits)):
         calls.clear()
-        runs = [_make(cls, K=8, T=3, barrier=barrier(), seed=2, u_init=[2.0, 0.0], compile=c, **limits).double()
+        runs = [make_controller(cls, K=8, T=3, barrier=barrier(), seed=2, u_init=[2.0, 0.0], compile=c, **limits).double()
                 for c in (False, True)]  # fmt: skip
         for t in (0.4, 0.45):
             out = [ctrl(NEAR.double(), t=t) for ctrl in runs]
@@ -466,12 +462,12 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     available memory lies between the estimates of E = 1 and E = 2)."""
     from torch_mppi_cbf.controllers import options
 
-    ref = _make(MPPI, K=8, T=3, seed=0)(torch.tensor([1.0, 0.0, 0.0]))
+    ref = make_controller(MPPI, K=8, T=3, seed=0)(torch.tensor([1.0, 0.0, 0.0]))
     for x in ([1.0, 0.0, 0.0], [1, 0, 0], torch.tensor([1, 0, 0]), torch.tensor([1, 0, 0], dtype=torch.int32)):
-        torch.testing.assert_close(_make(MPPI, K=8, T=3, seed=0)(x), ref, rtol=0, atol=0)
+        torch.testing.assert_close(make_controller(MPPI, K=8, T=3, seed=0)(x), ref, rtol=0, atol=0)
     for bad, match in ((torch.tensor([True, False, False]), "x: expected a real tensor"), ("abc", "x: expected a tensor")):
         with pytest.raises(ValueError, match=match):
-            _make(MPPI, K=8, T=3)(bad)
+            make_controller(MPPI, K=8, T=3)(bad)
     # The CPU's by default: MemAvailable of /proc/meminfo (Linux), read from a given file (the machine's own
     # value moves with whatever else runs on it) ...
     import io
@@ -496,13 +492,13 @@ def test_states_as_lists_and_integers_are_converted_and_the_memory_check_uses_th
     # and on this machine a number of bytes no larger than its physical memory
     free = options.available_memory()
     assert isinstance(free, int) and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    ctrl = _make(MPPI, K=8, T=3, seed=0)
+    ctrl = make_controller(MPPI, K=8, T=3, seed=0)
     one, two = ctrl.memory_estimate(1), ctrl.memory_estimate(2)
     assert one < two
     monkeypatch.setattr(options, "available_memory", lambda device="cpu": (one + two) // 2)
     torch.testing.assert_close(ctrl(torch.tensor([1.0, 0.0, 0.0])), ref, rtol=0, atol=0)
     with pytest.raises(ValueError, match="with E=2 environment"):
-        _make(MPPI, K=8, T=3)(torch.zeros(2, 3))
+        make_controller(MPPI, K=8, T=3)(torch.zeros(2, 3))
 
 
 def test_mppi_perturbations_are_time_major_with_the_noise_covariance():
@@ -510,7 +506,7 @@ def test_mppi_perturbations_are_time_major_with_the_noise_covariance():
     recorded ``(K, T, m)`` tensor is a view of a contiguous ``(T, K, m)`` buffer); with a correlated
     ``noise_sigma`` their covariance over K = 20000 samples is ``noise_sigma`` within sampling error."""
     sigma = torch.tensor([[0.5, 0.2], [0.2, 0.3]], dtype=torch.float64)
-    ctrl = _make(MPPI, K=20000, T=2, seed=4, noise_sigma=sigma).double()
+    ctrl = make_controller(MPPI, K=20000, T=2, seed=4, noise_sigma=sigma).double()
     ctrl(torch.tensor([0.5, 0.2, 0.4], dtype=torch.float64))
     du = ctrl.last.perturbations  # (K, T, m)
     assert du.shape == (20000, 2, 2) and du.transpose(0, 1).is_contiguous()
@@ -526,7 +522,7 @@ def test_update_law_where_the_perturbations_are_contiguous(cls):
     ``softmax(-(S - min S) / lambda)`` of the recorded costs."""
     xs = torch.stack((NEAR, torch.tensor([0.5, 0.2, 0.4]))).double()
     for K, T in ((8, 1), (1, 3)):
-        ctrl = _make(cls, K=K, T=T, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
+        ctrl = make_controller(cls, K=K, T=T, seed=3, u_init=[2.0, 0.0], lambda_=0.5).double()
         ctrl(xs)
         last = ctrl.last
         assert last.perturbations.shape == (2, K, T, 2) and last.nominal.shape == (2, T, 2)
@@ -544,7 +540,7 @@ def test_cost_accumulated_in_chunks_that_do_not_divide_the_horizon(monkeypatch, 
     from torch_mppi_cbf.controllers import base
     from torch_mppi_cbf.costs import CollisionPenalty
 
-    ctrl = _make(cls, K=8, T=3, seed=1, u_init=[2.0, 0.0], collision_penalty=50.0).double()
+    ctrl = make_controller(cls, K=8, T=3, seed=1, u_init=[2.0, 0.0], collision_penalty=50.0).double()
     E, K, J, n, m = 1, 8, 1, 3, 2
     monkeypatch.setattr(base, "COST_CHUNK_BYTES", 2 * E * K * (2 * J + n + m) * 8)  # chunks of 2 steps (float64)
     ctrl(NEAR.double())
@@ -563,7 +559,7 @@ def test_detach_nominal_false_keeps_the_graph_across_calls():
     detached); ``detach_()`` cuts it."""
     x = NEAR.double()
     for detach in (True, False):
-        ctrl = _make(MPPICBF, K=8, T=3, seed=0, u_init=[2.0, 0.0], detach_nominal=detach).double()
+        ctrl = make_controller(MPPICBF, K=8, T=3, seed=0, u_init=[2.0, 0.0], detach_nominal=detach).double()
         ctrl(x)
         assert ctrl.nominal.requires_grad is (not detach)
     assert not ctrl.detach_().nominal.requires_grad
@@ -573,7 +569,7 @@ def test_safe_fraction_of_a_moving_obstacle_at_the_predicted_times():
     """``last.safe_fraction`` of a moving obstacle: the fraction of samples whose predicted states ``x_k``
     (k = 1..T) all have ``h(x_k, t + k dt) >= 0``, with the call's time ``t`` and the model's ``dt`` recorded."""
     obs = CircleObstacles([[2.6, 2.0]], [0.5], velocities=[[-8.0, 0.0]])
-    ctrl = _make(MPPI, K=16, T=4, barrier=obs, seed=0, u_init=[2.0, 0.0]).double()
+    ctrl = make_controller(MPPI, K=16, T=4, barrier=obs, seed=0, u_init=[2.0, 0.0]).double()
     ctrl(NEAR.double(), t=0.05)
     last = ctrl.last
     assert float(last.time) == 0.05 and last.dt == ctrl.dynamics.dt

@@ -12,6 +12,8 @@ import pytest
 import torch
 from scipy import stats as scipy_stats
 
+from helpers import one_torch_thread
+
 from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.experiments import (PLANT, ControllerConfig, Episode, EpisodeRecord, Grid, Keep, Rules, Scene,
                                         Setup, cases, field_cases, load_records, run_batch, run_single, run_sweep,
@@ -27,11 +29,9 @@ from torch_mppi_cbf.sim.scenarios import Scenario
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    """As the engine's workers: a control step is many small ops, which extra threads slow down."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    """One torch thread for the whole module, as the engine's workers run."""
+    with one_torch_thread():
+        yield
 
 
 # ------------------------------------------------------------------------------------------- statistics

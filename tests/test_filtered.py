@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import AutogradDoubleIntegrator, make_controller, run_script
+
 from torch_mppi_cbf import FilteredMPPI as TopLevelFilteredMPPI
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, FilteredMPPI
 from torch_mppi_cbf.cbf.projection import min_norm_correction
 from torch_mppi_cbf.cbf.projection import FALLBACK_SHARE
 from torch_mppi_cbf.costs import GoalCost
-from torch_mppi_cbf.dynamics import ControlAffineDynamics, SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.dynamics import SingleIntegrator2D
 from torch_mppi_cbf.cbf.projection import project_halfspaces
 from torch_mppi_cbf.sim.runner import CONTROLLERS, build_controller, run_episode
 from torch_mppi_cbf.solver.safe_distribution import Status
@@ -23,11 +25,6 @@ from torch_mppi_cbf.sim.scenarios import Scenario
 
 D = torch.float64
 NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)])  # h = 0.27, heading straight at the obstacle
-
-
-def _make(cls=FilteredMPPI, K=32, T=8, barrier=None, dyn=None, **kw):
-    barrier = barrier or CircleObstacles([[2.2, 2.0]], [0.5])  # fresh: .double() converts modules in place
-    return cls(dyn or Unicycle(), GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw)
 
 
 def _qp(A: np.ndarray, r: np.ndarray):
@@ -143,7 +140,7 @@ def test_one_row_closed_form_of_the_paper():
     # Single integrator: L_g h = 2 (p - o)^T, general rows. At the first horizon step all samples share x0, so
     # each filtered control is v + max(0, -(L_g h v + alpha h)) L_g h^T / ||L_g h||^2 with v = U_0 + L eps_0.
     dyn, obs = SingleIntegrator2D(), CircleObstacles([[1.0, 0.5]], [0.3])
-    ctrl = _make(dyn=dyn, barrier=obs, K=64, T=3, alpha=2.0, seed=7, u_init=[1.5, 0.4]).double()
+    ctrl = make_controller(FilteredMPPI, dyn=dyn, barrier=obs, K=64, T=3, alpha=2.0, seed=7, u_init=[1.5, 0.4]).double()
     x = torch.tensor([0.45, 0.3], dtype=D)
     ctrl(x)
     eps = torch.randn((1, 64, 3, 2), generator=torch.Generator().manual_seed(7), dtype=D)[0]
@@ -158,7 +155,7 @@ def test_one_row_closed_form_of_the_paper():
 
 def test_filtered_samples_are_safe_where_mppi_samples_are_not():
     kw = dict(K=200, T=10, u_init=[2.0, 0.0], seed=0)
-    mppi, filt = _make(MPPI, **kw), _make(**kw)
+    mppi, filt = make_controller(MPPI, **kw), make_controller(FilteredMPPI, **kw)
     mppi(NEAR), filt(NEAR)
     assert float(mppi.last.safe_fraction) < 0.5
     last = filt.last
@@ -175,7 +172,7 @@ def test_filtered_samples_are_safe_where_mppi_samples_are_not():
 
 
 def test_update_law_uses_the_filtered_perturbations():
-    ctrl = _make(seed=1, u_init=[2.0, 0.0], lambda_=10.0).double()
+    ctrl = make_controller(FilteredMPPI, seed=1, u_init=[2.0, 0.0], lambda_=10.0).double()
     x = NEAR.double()
     ctrl(x)
     U = ctrl.nominal.clone()
@@ -202,60 +199,43 @@ def test_update_law_uses_the_filtered_perturbations():
 
 def test_seeds_reproduce_and_environments_are_independent():
     x = torch.tensor([0.5, 0.2, 0.4])
-    a = [_make(seed=s)(x) for s in (3, 3, 4)]
+    a = [make_controller(FilteredMPPI, seed=s)(x) for s in (3, 3, 4)]
     assert torch.equal(a[0], a[1]) and not torch.allclose(a[0], a[2])
     g = torch.Generator().manual_seed(3)
-    assert torch.equal(_make(generator=g)(x), a[0])
+    assert torch.equal(make_controller(FilteredMPPI, generator=g)(x), a[0])
     xs = torch.stack((torch.zeros(3), NEAR, torch.tensor([3.0, 1.0, 1.0])))
-    u = _make(seed=5)(xs)
+    u = make_controller(FilteredMPPI, seed=5)(xs)
     xs2 = xs.clone()
     xs2[1] = torch.tensor([2.5, 1.0, -0.5])
-    ctrl = _make(seed=5)
+    ctrl = make_controller(FilteredMPPI, seed=5)
     u2 = ctrl(xs2)
     torch.testing.assert_close(u2[[0, 2]], u[[0, 2]], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(u2[1], u[1])
     assert ctrl.last.status.shape == (3, 32, 8) and ctrl.last.slack.shape == (3, 32, 8, 1)
     assert ctrl.last.safe_fraction.shape == (3,)
-    torch.testing.assert_close(_make(seed=5)(xs[1:2])[0], _make(seed=5)(xs[1]))
+    torch.testing.assert_close(make_controller(FilteredMPPI, seed=5)(xs[1:2])[0], make_controller(FilteredMPPI, seed=5)(xs[1]))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_float32_and_float64(dtype):
-    ctrl = _make(seed=2, u_init=[2.0, 0.0]).to(dtype)
+    ctrl = make_controller(FilteredMPPI, seed=2, u_init=[2.0, 0.0]).to(dtype)
     u = ctrl(NEAR)
     assert u.dtype == dtype and ctrl.last.states.dtype == dtype and bool(torch.isfinite(u).all())
     assert bool((ctrl.last.status == Status.SOLVED.value).all()) and float(ctrl.last.safe_fraction) == 1.0
 
 
 def test_gradient_in_alpha_is_finite_and_matches_finite_differences():
-    ctrl = _make(seed=0, u_init=[2.0, 0.0], T=6).double()
+    ctrl = make_controller(FilteredMPPI, seed=0, u_init=[2.0, 0.0], T=6).double()
     x = NEAR.double()
     ctrl(x)[0].backward()
     g = float(ctrl.log_alpha.grad)
     assert math.isfinite(g) and abs(g) > 1e-6  # the filter is active: alpha moves the action
     vals = []
     for s in (1e-6, -1e-6):
-        c2 = _make(seed=0, u_init=[2.0, 0.0], T=6).double()
+        c2 = make_controller(FilteredMPPI, seed=0, u_init=[2.0, 0.0], T=6).double()
         c2.alpha = float(ctrl.alpha.detach()) * math.exp(s)
         vals.append(float(c2(x)[0].detach()))
     assert abs(g - (vals[0] - vals[1]) / 2e-6) < 1e-4 * (1 + abs(g))
-
-
-class _DoubleIntegrator(ControlAffineDynamics):
-    """``x = (p, v)``, ``u`` = acceleration: position barriers have relative degree two."""
-
-    def __init__(self):
-        super().__init__(4, 2, 0.05)
-
-    def f(self, x):
-        return torch.cat((x[..., 2:], torch.zeros_like(x[..., 2:])), -1)
-
-    def G(self, x):  # noqa: N802
-        z, e = torch.zeros(2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype)
-        return torch.cat((z, e), 0).expand(*x.shape[:-1], 4, 2)
-
-    def speed(self, x, u):
-        return torch.linalg.vector_norm(x[..., 2:], dim=-1)
 
 
 @pytest.mark.parametrize(
@@ -269,7 +249,7 @@ def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
         kw.update(dyn=SingleIntegrator2D(), condition="discrete", u_init=[2.0, 2.0])
         x = torch.tensor([1.2, 1.1])
     elif case == "hocbf":
-        kw.update(dyn=_DoubleIntegrator(), condition="hocbf", alpha=2.0, alpha2=2.0, u_init=[1.0, 1.0])
+        kw.update(dyn=AutogradDoubleIntegrator(), condition="hocbf", alpha=2.0, alpha2=2.0, u_init=[1.0, 1.0])
         x = torch.tensor([1.2, 1.1, 1.0, 1.0])
     elif case == "moving":
         kw.update(barrier=CircleObstacles([[3.2, 2.0]], [0.5], velocities=[[-1.0, 0.0]]), u_init=[2.0, 0.0])
@@ -278,7 +258,7 @@ def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
         kw.update(u_min=[-0.5, -1.0], u_max=[2.5, 1.0], u_init=[2.0, 0.0])
     else:
         kw.update(chance_margin=True, u_init=[2.0, 0.0])
-    ctrl = _make(**kw)
+    ctrl = make_controller(FilteredMPPI, **kw)
     u = ctrl(x, t)
     last = ctrl.last
     assert bool(torch.isfinite(u).all()) and int((last.status == Status.SOLVED.value).sum()) >= 0.95 * last.status.numel()
@@ -299,7 +279,7 @@ def test_every_condition_and_option_keeps_the_samples_on_the_rows(case):
 
 
 def test_void_rows_do_not_produce_nan_and_are_reported():
-    ctrl = _make(seed=0)
+    ctrl = make_controller(FilteredMPPI, seed=0)
     x = torch.tensor([2.2, 2.0, 0.3])  # the obstacle's centre: L_g h = 0 while -alpha h > 0
     u = ctrl(x)
     assert bool(torch.isfinite(u).all()) and bool(torch.isfinite(ctrl.last.perturbations).all())
@@ -327,18 +307,18 @@ def test_registered_in_the_runner_cli_and_top_level(tmp_path):
     assert rec["steps"] == 4 and rec["safe_sample_fraction"] == 1.0
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb").rglob("*"))
     with pytest.raises(ValueError, match="screen: expected a positive int, None or 'auto'"):
-        _make(screen=0)
-    auto = _make(barrier=CircleObstacles(torch.rand(20, 2) * 5, torch.full((20,), 0.2)))
-    assert auto.screen_rows(100) is None and auto.screen_rows(1000) == 2 and _make().screen_rows(10**6) is None
+        make_controller(FilteredMPPI, screen=0)
+    auto = make_controller(FilteredMPPI, barrier=CircleObstacles(torch.rand(20, 2) * 5, torch.full((20,), 0.2)))
+    assert auto.screen_rows(100) is None and auto.screen_rows(1000) == 2 and make_controller(FilteredMPPI).screen_rows(10**6) is None
     with pytest.raises(ValueError, match="chance_margin: expected a bool"):
-        _make(chance_margin=1)
+        make_controller(FilteredMPPI, chance_margin=1)
 
 
 @pytest.mark.parametrize("options", [{}, {"screen": 2, "u_min": [-1.0, -2.0], "u_max": [3.0, 2.0], "chance_margin": True}])
 def test_horizon_loop_does_not_synchronise(forbid_sync, options):
     """No ``.item()``, ``bool(tensor)``, ``nonzero()`` or ``.tolist()`` in the rollout (what torch.compile(fullgraph=True)
     and CUDA graphs need): they raise while it runs."""
-    ctrl = _make(barrier=CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4]), **options)
+    ctrl = make_controller(FilteredMPPI, barrier=CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4]), **options)
     args = (NEAR[None], torch.full((1, 8, 2), 0.5), torch.randn(1, 32, 8, 2), torch.zeros(1))
 
     with forbid_sync():
@@ -347,10 +327,7 @@ def test_horizon_loop_does_not_synchronise(forbid_sync, options):
 
 
 def test_compare_script_quick_runs(capsys, tmp_path):
-    import runpy
-    from pathlib import Path
-
-    mod = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "compare_filtered.py"), run_name="compare")
+    mod = run_script("compare_filtered.py", run_name="compare")
     mod["main"](["--quick", "--out", str(tmp_path / "episodes.jsonl")])
     out = capsys.readouterr().out
     assert "| clutter | 8 | 1 | filtered | 1 |" in out and "| single | 8 | 0 | mppi-cbf | 1 |" in out
@@ -388,12 +365,12 @@ def test_screen_validation_and_the_auto_thresholds_at_equality():
     ``AUTO_SCREEN_ROWS`` rows and ``E K J^2 = AUTO_SCREEN_ENTRIES`` on (the docstring's "at least")."""
     from torch_mppi_cbf.controllers.filtered import AUTO_SCREEN, AUTO_SCREEN_ENTRIES, AUTO_SCREEN_ROWS
 
-    assert _make(screen=1).screen_rows(10) == 1
+    assert make_controller(FilteredMPPI, screen=1).screen_rows(10) == 1
     for bad in (True, 2.5, 0):
         with pytest.raises(ValueError, match="screen: expected a positive int, None or 'auto'"):
-            _make(screen=bad)
+            make_controller(FilteredMPPI, screen=bad)
     J = AUTO_SCREEN_ROWS
-    auto = _make(barrier=CircleObstacles(torch.arange(2.0 * J).reshape(J, 2) + 10.0, torch.full((J,), 0.2)))
+    auto = make_controller(FilteredMPPI, barrier=CircleObstacles(torch.arange(2.0 * J).reshape(J, 2) + 10.0, torch.full((J,), 0.2)))
     assert auto.num_constraints == J
     edge = AUTO_SCREEN_ENTRIES // (J * J)
     assert edge * J * J == AUTO_SCREEN_ENTRIES  # the batch that meets the threshold exactly
@@ -403,8 +380,8 @@ def test_screen_validation_and_the_auto_thresholds_at_equality():
 def test_filter_rows_are_those_of_the_moving_obstacle_at_the_given_time():
     """A moving obstacle's rows at time ``t`` (continuous condition ``L_g h d >= -alpha h - L_g h v - dh/dt``)
     are those of a static obstacle at its position ``c + w t``, less ``dh/dt`` (central differences in t)."""
-    moving = _make(barrier=CircleObstacles([[3.2, 2.0]], [0.5], velocities=[[-1.0, 0.0]]), condition="continuous").double()
-    static = _make(barrier=CircleObstacles([[3.2 - 1.5, 2.0]], [0.5]), condition="continuous").double()
+    moving = make_controller(FilteredMPPI, barrier=CircleObstacles([[3.2, 2.0]], [0.5], velocities=[[-1.0, 0.0]]), condition="continuous").double()
+    static = make_controller(FilteredMPPI, barrier=CircleObstacles([[3.2 - 1.5, 2.0]], [0.5]), condition="continuous").double()
     x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=torch.float64)
     v = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=torch.float64)
     t, e = torch.tensor(1.5, dtype=torch.float64), 1e-6
@@ -420,7 +397,7 @@ def test_filter_rows_chance_margin_of_the_paper_form():
     """With ``chance_margin`` the barrier rows carry ``c ||L^T a_j||^2`` for ``form="paper"`` (closed form on the
     noise covariance ``Sigma = 0.3 I``, so ``L = sqrt(0.3) I``: ``0.3 c ||a_j||^2``), not the gaussian
     ``c ||L^T a_j||``."""
-    ctrl = _make(form="paper", chance_margin=True, noise_sigma=[[0.3, 0.0], [0.0, 0.3]], condition="continuous").double()
+    ctrl = make_controller(FilteredMPPI, form="paper", chance_margin=True, noise_sigma=[[0.3, 0.0], [0.0, 0.3]], condition="continuous").double()
     x = torch.tensor([[0.5, 1.6, 0.3], [1.0, 2.5, -0.2]], dtype=torch.float64)
     v = torch.tensor([[1.0, 0.2], [0.5, -0.3]], dtype=torch.float64)
     A, b = ctrl.filter_rows(x, v)

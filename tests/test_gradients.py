@@ -10,16 +10,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torch_mppi_cbf import MPPICBF, CircleObstacles, GoalCost, ShieldedMPPI, Unicycle
+from helpers import make_controller
+
+from torch_mppi_cbf import MPPICBF, CircleObstacles, ShieldedMPPI
 
 STATES = [(0.0, 0.0, 0.0), (0.1, 0.02, 0.1), (0.2, 0.05, 0.15)]
 
 
-def _make(cls, **kw):
-    opts = dict(num_samples=32, horizon=8, seed=0, detach_nominal=False)
-    opts.update(kw)
-    # heading straight at an obstacle 0.5 m ahead: the CBF rows are active
-    return cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[1.0, 0.0]], [0.5]), **opts).double()
+def _ahead(cls, **kw):
+    """``cls`` in float64, heading straight at an obstacle 0.5 m ahead (the CBF rows are active); ``seed=0``
+    and ``detach_nominal=False`` unless ``kw`` says otherwise."""
+    return make_controller(cls, barrier=CircleObstacles([[1.0, 0.0]], [0.5]), double=True,
+                           **{"seed": 0, "detach_nominal": False, **kw})
 
 
 def _closed_loop(ctrl) -> torch.Tensor:
@@ -28,12 +30,12 @@ def _closed_loop(ctrl) -> torch.Tensor:
 
 @pytest.mark.parametrize("cls", [MPPICBF, ShieldedMPPI])
 def test_closed_loop_gradient_matches_finite_differences(cls):
-    ctrl = _make(cls)
+    ctrl = _ahead(cls)
     g_alpha, g_c = torch.autograd.grad(_closed_loop(ctrl), (ctrl.log_alpha, ctrl.log_c))
     assert abs(float(g_alpha)) > 1e-2 and abs(float(g_c)) > 1e-2  # the constraints really are active
 
     def f(la: float, lc: float) -> float:
-        other = _make(cls)
+        other = _ahead(cls)
         with torch.no_grad():
             other.log_alpha.fill_(la)
             other.log_c.fill_(lc)
@@ -48,7 +50,7 @@ def test_closed_loop_gradient_matches_finite_differences(cls):
 
 
 def test_detach_nominal_true_allows_a_backward_per_step():
-    ctrl = _make(MPPICBF, detach_nominal=True)
+    ctrl = _ahead(MPPICBF, detach_nominal=True)
     for x in STATES:
         u = ctrl(torch.tensor(x, dtype=torch.float64))
         assert ctrl.nominal.grad_fn is None  # nothing carried to the next call
@@ -58,13 +60,13 @@ def test_detach_nominal_true_allows_a_backward_per_step():
 
 
 def test_detach_nominal_false_carries_the_graph_across_calls():
-    ctrl = _make(MPPICBF, detach_nominal=False)
+    ctrl = _ahead(MPPICBF, detach_nominal=False)
     ctrl(torch.tensor(STATES[0], dtype=torch.float64))
     assert ctrl.nominal.requires_grad and ctrl.nominal.grad_fn is not None
 
 
 def test_detach_method_allows_truncated_backprop_with_attached_nominal():
-    ctrl = _make(MPPICBF, detach_nominal=False)
+    ctrl = _ahead(MPPICBF, detach_nominal=False)
     for x in STATES:
         u = ctrl(torch.tensor(x, dtype=torch.float64))
         ctrl.zero_grad()
@@ -77,7 +79,7 @@ def test_detach_method_allows_truncated_backprop_with_attached_nominal():
 @pytest.mark.parametrize("name, value", [("alpha", 1e39), ("alpha", 0.0), ("c", 1e31), ("c", -1.0)])
 def test_gains_out_of_range_are_rejected(name, value):
     with pytest.raises(ValueError, match=rf"{name}: expected a finite float > 0 and < 1e\+30"):
-        _make(MPPICBF, **{name: value})
-    ctrl = _make(MPPICBF)
+        _ahead(MPPICBF, **{name: value})
+    ctrl = _ahead(MPPICBF)
     with pytest.raises(ValueError, match=rf"{name}: expected a finite float > 0 and < 1e\+30"):
         setattr(ctrl, name, value)

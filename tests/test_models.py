@@ -10,6 +10,8 @@ import warnings
 import pytest
 import torch
 
+from helpers import import_script
+
 from torch_mppi_cbf import MPPI, MPPICBF, CircleObstacles, GoalCost, Scenario, ShieldedMPPI
 from torch_mppi_cbf.cbf.conditions import LinearClassK, hocbf_autograd, hocbf_rows, lie_derivatives
 from torch_mppi_cbf.dynamics import (
@@ -224,26 +226,13 @@ def test_scenario_dynamics_and_limits_fields(tmp_path):
     torch.testing.assert_close(x, torch.tensor([0.0, 0.0, 0.1, -0.1], dtype=D))
 
 
-def _load_bench():
-    import importlib.util
-    import pathlib
-    import sys
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "bench_models.py"
-    spec = importlib.util.spec_from_file_location("bench_models", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_models"] = module  # dataclasses resolve their module by name
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_bench_models_quick_table_matches_its_records(tmp_path, capsys):
     """scripts/bench_models.py --quick end to end: the modes its docstring states, every (model, scene,
     controller) row against the raw records, the scenes' models and limits, --collect reproducing the table."""
     from torch_mppi_cbf.experiments import load_records, wilson_interval
     from torch_mppi_cbf.experiments.tables import parse_markdown_tables
 
-    bm = _load_bench()
+    bm = import_script("bench_models.py")
     for mode in bm.MODES.values():
         assert f"* {mode.describe()}\n" in bm.__doc__
     threads = torch.get_num_threads()
@@ -469,7 +458,7 @@ def test_arrival_radius_cost_scenario_scene_batch_and_bench_option(tmp_path, cap
     assert episodes.SceneBatch([s1, s1]).cost().arrive_radius == 1.0  # the episode engine's batch of scenes
     with pytest.raises(ValueError, match="arrive_radius"):
         episodes.SceneBatch([s, s1])
-    bm = _load_bench()
+    bm = import_script("bench_models.py")
     threads = torch.get_num_threads()
     try:
         assert bm.main(["--quick", "--arrive", "1", "--models", "double-integrator", "--scenes", "single",

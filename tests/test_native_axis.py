@@ -22,10 +22,6 @@ AXIS = NativeSafeDistribution.stage_index("axis-aligned")
 IPM = NativeSafeDistribution.stage_index("interior point")
 
 
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
-
-
 def _axis_batch(**kw) -> tuple[Batch, NativeSafeDistribution, torch.Tensor]:
     """An axis-instance batch (two axis rows violated, one off-axis row) and the instances the axis stage ends."""
     batch = axis_instances(kw.pop("B", 160), 4, extra=1, seed=kw.pop("seed", 5), **kw)
@@ -47,7 +43,7 @@ def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
     counts = collections.Counter(stage.tolist())
     assert counts[AXIS] >= 0.5 * len(batch), counts
     idx = (stage == AXIS).nonzero().squeeze(-1)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         nat = solver(*sub.args)
     assert bool(nat[3].all())
@@ -82,7 +78,7 @@ def test_axis_stage_when_slack_is_cheap_or_c_below_one(rho, c_range):
     stage = solver.stage_of(*batch.args)
     idx = (stage == AXIS).nonzero().squeeze(-1)
     assert idx.numel() >= 30, collections.Counter(stage.tolist())
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         nat = solver(*sub.args)
     _, clear = classify(sub, *nat[:3], "gaussian")
@@ -101,8 +97,8 @@ def test_axis_stage_derivatives_against_finite_differences_and_the_interior_poin
     (gradcheck, float64) and against the interior point's implicit derivative on the same instances."""
     batch, solver, stage = _axis_batch(B=60, seed=3)
     idx = (stage == AXIS).nonzero().squeeze(-1)[:6]
-    A, b, mu0, P0, c = _sub(batch, idx).args
-    kinds, clear = classify(_sub(batch, idx), *solver(A, b, mu0, P0, c)[:3], "gaussian")
+    A, b, mu0, P0, c = batch.select(idx).args
+    kinds, clear = classify(batch.select(idx), *solver(A, b, mu0, P0, c)[:3], "gaussian")
     assert bool(clear.all()) and set(kinds) & {"multi", "infeasible"}
     weights = [torch.randn(s, generator=torch.Generator().manual_seed(1), dtype=torch.float64) for s in ((6, 2), (6, 2, 2), (6, 5))]
 
@@ -131,7 +127,7 @@ def test_axis_stage_in_the_fixed_modes_float32_and_with_a_differentiable_A():
     derivative covers changes of ``A`` off the axes) and the solution is unchanged."""
     batch, solver, stage = _axis_batch(B=60, seed=4)
     idx = (stage == AXIS).nonzero().squeeze(-1)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         ref = solver(*sub.args)
         out = NativeSafeDistribution(2, 5, form="gaussian", fallback="bounded", capacity=0)(*sub.args)

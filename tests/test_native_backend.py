@@ -29,6 +29,8 @@ from instance_suite import (
 )
 from reference import reference_solve
 
+from helpers import close_per_instance
+
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -43,12 +45,6 @@ MIN_KINDS = {"inactive": 300, "single": 700, "multi": 300, "infeasible": 100}
 
 def _cvx(form: str, m: int, J: int) -> CvxpyLayersSafeDistribution:
     return CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=RHO)
-
-
-def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
-    """``(B,)`` every entry within ``tol (1 + |y|)``."""
-    B = x.shape[0]
-    return ((x - y).abs() <= tol * (1.0 + y.abs())).reshape(B, -1).all(-1)
 
 
 @pytest.fixture(scope="module", params=["gaussian", "paper"])
@@ -75,7 +71,7 @@ def test_suite_agreement(solved_suite):
         dropped += int((~keep).sum())
         counts.update(k for k, ok in zip(kinds, keep.tolist()) if ok)
         assert bool(nc.all()), f"native not converged on {int((~nc).sum())} instances ({batch.family})"
-        ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
+        ok = close_per_instance(nm, rm, 1e-5) & close_per_instance(nP, rP, 1e-5) & close_per_instance(ns, rs, 1e-5)
         bad = (keep & ~ok).nonzero().squeeze(-1).tolist()
         assert not bad, f"{form} {batch.family} {tuple(batch.A.shape)}: disagree on {bad[:10]}"
         compared += int(keep.sum())
@@ -233,7 +229,7 @@ def test_float32_matches_float64(form):
         m64, P64, s64, c64 = solver(*batch.args)
         m32, P32, s32, c32 = solver(*batch.to(torch.float32).args)
         assert m32.dtype == torch.float32 and bool(c32.all())
-        ok = _close(m32.double(), m64, 1e-3) & _close(P32.double(), P64, 1e-3) & _close(s32.double(), s64, 1e-3)
+        ok = close_per_instance(m32.double(), m64, 1e-3) & close_per_instance(P32.double(), P64, 1e-3) & close_per_instance(s32.double(), s64, 1e-3)
         assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()
 
 
@@ -458,7 +454,7 @@ def test_parallel_rows_many_rows_with_slack_against_references(form):
     assert int(new.sum()) >= 60, int(new.sum())
     rm, rP, rs, _ = cvxpylayers_solution(batch, form, rho=RHO)
     sel = r1.found
-    ok = _close(r1.mean, rm, 1e-6) & _close(r1.scale, rP, 1e-6) & _close(r1.slack, rs, 1e-6)
+    ok = close_per_instance(r1.mean, rm, 1e-6) & close_per_instance(r1.scale, rP, 1e-6) & close_per_instance(r1.slack, rs, 1e-6)
     assert bool(ok[sel].all()), (sel & ~ok).nonzero().squeeze(-1).tolist()
     kinds, _ = classify(batch, rm, rP, rs, form)
     two = active_rows(batch, rm, rP, rs, form) >= 2
@@ -523,7 +519,7 @@ def test_parallel_rows_certify_only_optima_on_generic_rows():
         im, iP, is_, conv = _ipm(batch, form)
         sel = r1.found & conv
         assert int(sel.sum()) >= 10
-        ok = _close(r1.mean, im, 1e-8) & _close(r1.scale, iP, 1e-8) & _close(r1.slack, is_, 1e-8)
+        ok = close_per_instance(r1.mean, im, 1e-8) & close_per_instance(r1.scale, iP, 1e-8) & close_per_instance(r1.slack, is_, 1e-8)
         assert bool(ok[sel].all())
         kinds, _ = classify(batch, im, iP, is_, form)
         assert not any(k == "multi" for k, f in zip(kinds, r1.found.tolist()) if f)

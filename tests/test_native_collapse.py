@@ -23,10 +23,6 @@ COLLAPSE = NativeSafeDistribution.stage_index("collapsed row")
 F64 = torch.float64
 
 
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
-
-
 def _structure(batch: Batch, mean, scale, slack):
     """Per instance: the mean moved, an active row with ``P^T a = 0``, two active rows not on one line, slack used."""
     resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, "gaussian")
@@ -48,7 +44,7 @@ def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
     stage = solver.stage_of(*batch.args)
     assert int((stage == COLLAPSE).sum()) >= 0.5 * len(batch), collections.Counter(stage.tolist())
-    sub = _sub(batch, (stage == COLLAPSE).nonzero().squeeze(-1))
+    sub = batch.select((stage == COLLAPSE).nonzero().squeeze(-1))
     with torch.no_grad():
         mean, scale, slack, ok = solver(*sub.args)
         im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]

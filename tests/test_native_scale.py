@@ -25,10 +25,6 @@ IPM = NativeSafeDistribution.stage_index("interior point")
 F64 = torch.float64
 
 
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
-
-
 def _active(batch: Batch, mean, scale, slack, form: str) -> torch.Tensor:
     resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, form)
     return resid <= 1e-7 * (1.0 + batch.b.abs())
@@ -52,7 +48,7 @@ def test_scale_stage_ends_limit_programs_and_matches_cvxpy(form):
     solver = NativeSafeDistribution(2, 6, form=form, slack_penalty=RHO)
     stage = solver.stage_of(*batch.args)
     assert int((stage == SCALE).sum()) >= 0.4 * len(batch), collections.Counter(stage.tolist())
-    sub = _sub(batch, (stage == SCALE).nonzero().squeeze(-1))
+    sub = batch.select((stage == SCALE).nonzero().squeeze(-1))
     with torch.no_grad():
         mean, scale, slack, ok = solver(*sub.args)
     assert bool(ok.all())

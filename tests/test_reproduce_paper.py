@@ -7,7 +7,6 @@ episode in this process to check reproducibility across processes, and resume it
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import pathlib
@@ -18,6 +17,8 @@ import sys
 import numpy as np
 import pytest
 import torch
+
+from helpers import import_script
 
 from torch_mppi_cbf.experiments.tables import parse_markdown_tables
 
@@ -30,15 +31,7 @@ FIGURES = ("single_traj", "cost_single", "single_plot", "multi_traj", "cost_mult
            "multi_samples_3.5s")
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["reproduce_paper"] = module  # dataclasses resolve their module by name
-    spec.loader.exec_module(module)
-    return module
-
-
-rp = _load()
+rp = import_script("reproduce_paper.py")
 
 
 def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

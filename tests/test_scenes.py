@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import runpy
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+from helpers import run_script
 
 from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
@@ -316,9 +317,8 @@ def test_field_kinds_keep_the_layout_and_are_seeded():
 
 # ----------------------------------------------------------------------------- benchmark script
 def test_bench_obstacles_quick(tmp_path, capsys):
-    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_obstacles.py"
     out = tmp_path / "obstacles.md"
-    runpy.run_path(str(script), run_name="script_under_test")["main"](["--quick", "--output", str(out)])
+    run_script("bench_obstacles.py")["main"](["--quick", "--output", str(out)])
     text = out.read_text()
     rows = [r.split("|")[1:-1] for r in text.splitlines() if r.startswith("| ") and "---" not in r]
     header, body = [c.strip() for c in rows[0]], rows[1:]

@@ -4,21 +4,14 @@ from __future__ import annotations
 
 import math
 import re
-import runpy
 import sys
-from pathlib import Path
 
 import pytest
-
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-
-
-def _load(name: str) -> dict:
-    return runpy.run_path(str(SCRIPTS / name), run_name="script_under_test")
+from helpers import run_script
 
 
 def test_bench_solver_smoke(capsys):
-    _load("bench_solver.py")["main"](["--sizes", "16", "--Js", "1,3", "--max-cvx-batch", "16", "--no-write", "--threads", "1"])
+    run_script("bench_solver.py")["main"](["--sizes", "16", "--Js", "1,3", "--max-cvx-batch", "16", "--no-write", "--threads", "1"])
     out = capsys.readouterr().out
     rows = re.findall(r"^\| (float32|float64) \| (\d) \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \|", out, flags=re.M)
     assert {(r[0], r[1]) for r in rows} == {(d, j) for d in ("float32", "float64") for j in ("1", "3")}
@@ -35,7 +28,7 @@ def test_bench_solver_smoke(capsys):
 
 def test_forms_monte_carlo_quick(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["forms_monte_carlo.py", "--quick"])
-    table = _load("forms_monte_carlo.py")["main"]()
+    table = run_script("forms_monte_carlo.py")["main"]()
     rows = [line.split("|")[1:-1] for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert len(rows) == 10
     for label, form, spread, measured, se, predicted in ([c.strip() for c in r] for r in rows):
@@ -51,14 +44,14 @@ def test_forms_monte_carlo_quick(monkeypatch, capsys):
 def test_check_cuda_runs_without_cuda(capsys):
     import torch
 
-    code = _load("check_cuda.py")["main"]()
+    code = run_script("check_cuda.py")["main"]()
     assert code == 0
     if not torch.cuda.is_available():
         assert "CUDA is not available" in capsys.readouterr().out
 
 
 def test_tune_alpha_tiny(capsys):
-    _load("tune_alpha.py")["main"](
+    run_script("tune_alpha.py")["main"](
         ["--controllers", "mppi-cbf", "--scenarios", "single", "--alphas", "5", "--lambdas", "1",
          "--samples", "8", "--seeds", "2", "--max-steps", "5", "--horizon", "5"]
     )
@@ -71,7 +64,7 @@ def test_step_times_prints_each_step_and_the_stage_shares(capsys):
     per stage of the native solver (summing to 100%), and the mean of the step times."""
     import torch
 
-    _load("step_times.py")["main"](["--envs", "2", "--steps", "3", "--samples", "8", "--horizon", "3"])
+    run_script("step_times.py")["main"](["--envs", "2", "--steps", "3", "--samples", "8", "--horizon", "3"])
     assert torch.is_grad_enabled()  # the script's no_grad is a context, not a global change
     out = capsys.readouterr().out
     lines = re.findall(r"^(\d+) \| (\d+) \| (.*)$", out, flags=re.M)

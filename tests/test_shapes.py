@@ -8,6 +8,8 @@ import math
 import pytest
 import torch
 
+from helpers import AutogradDoubleIntegrator
+
 from torch_mppi_cbf import BoxObstacles, EllipseObstacles, Walls
 from torch_mppi_cbf.cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, Unicycle
@@ -311,19 +313,6 @@ def test_dynamics_without_position_rows_is_not_special():
     torch.testing.assert_close(lgh, bar.jacobian(x)[1])
 
 
-class DoubleIntegrator(ControlAffineDynamics):
-    """``x = (p, v)``, ``dp = v``, ``dv = u``: the position has relative degree two."""
-
-    def __init__(self):
-        super().__init__(4, 2, 0.05)
-
-    def f(self, x):
-        return torch.cat((x[..., 2:], torch.zeros_like(x[..., 2:])), -1)
-
-    def G(self, x):
-        return torch.cat((torch.zeros(2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype))).expand(*x.shape[:-1], 4, 2)
-
-
 class AutogradOnly(Barrier):
     """The same ``h`` with every derivative from the base class's autograd (an independent reference)."""
 
@@ -343,7 +332,7 @@ def test_hocbf_rows_through_the_analytic_derivatives(kind, moving):
     the drift and the input directions; static shapes also against autograd through ``h`` alone."""
     from torch_mppi_cbf.cbf.conditions import hocbf_rows
 
-    bar, dyn = SHAPES[kind](moving).double(), DoubleIntegrator().double()
+    bar, dyn = SHAPES[kind](moving).double(), AutogradDoubleIntegrator().double()
     g = torch.Generator().manual_seed(5)
     x = torch.cat((_states(200)[0][:, :2], torch.randn(200, 2, generator=g, dtype=DT)), -1)
     t = torch.rand(200, generator=g, dtype=DT)

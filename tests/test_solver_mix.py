@@ -23,6 +23,8 @@ import torch
 
 from instance_suite import DATA, Batch, active_rows, classify, controller_mix, cvxpylayers_solution, mix_path, random_instances, spread
 from reference import reference_solve
+from helpers import close_per_instance, run_script
+
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.solver.native import NativeSafeDistribution, screen_rows
 
@@ -31,15 +33,6 @@ F64 = torch.float64
 # instances of each mix compared with the cvxpylayers backend
 SUBSET = {3: 200, 20: 60}
 MIXES = [(3, "gaussian"), (3, "paper"), (20, "gaussian"), (20, "paper")]
-
-
-def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
-    """``(B,)`` every entry within ``tol (1 + |y|)``."""
-    return ((x - y).abs() <= tol * (1.0 + y.abs())).reshape(x.shape[0], -1).all(-1)
-
-
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
 
 
 @pytest.fixture(scope="module", params=MIXES, ids=[f"J{J}-{f}" for J, f in MIXES])
@@ -53,7 +46,7 @@ def mix(request):
     with torch.no_grad():
         nat = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.args)
     idx = torch.randperm(len(batch), generator=torch.Generator().manual_seed(J))[: SUBSET[J]]
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     ref = cvxpylayers_solution(sub, form, rho=RHO)[:3]
     return J, form, batch, nat, idx, sub, ref
 
@@ -84,7 +77,7 @@ def test_mix_matches_cvxpylayers(mix):
     assert bool(nat[3].all())
     rm, rP, rs = ref
     nm, nP, ns = (t[idx] for t in nat[:3])
-    ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
+    ok = close_per_instance(nm, rm, 1e-5) & close_per_instance(nP, rP, 1e-5) & close_per_instance(ns, rs, 1e-5)
     bad = (~ok).nonzero().squeeze(-1).tolist()
     assert not bad, f"J={J} {form}: disagree on subset instances {bad[:10]}"
     compared = collections.Counter(classify(sub, rm, rP, rs, form)[0])
@@ -131,7 +124,7 @@ def test_mix_float32(mix):
     with torch.no_grad():
         m32, P32, s32, c32 = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.to(torch.float32).args)
     assert m32.dtype == torch.float32 and bool(c32.all())
-    ok = _close(m32.double(), nat[0], 1e-3) & _close(P32.double(), nat[1], 1e-3) & _close(s32.double(), nat[2], 1e-3)
+    ok = close_per_instance(m32.double(), nat[0], 1e-3) & close_per_instance(P32.double(), nat[1], 1e-3) & close_per_instance(s32.double(), nat[2], 1e-3)
     assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()[:10]
 
 
@@ -189,7 +182,7 @@ def test_screening_never_changes_the_solution(form):
     off = NativeSafeDistribution(3, 8, form=form, screen=False)
     need = on.stage_of(*batch.args) == on.stage_index("interior point")
     assert int(need.sum()) >= 20
-    sub = _sub(batch, need.nonzero().squeeze(-1))
+    sub = batch.select(need.nonzero().squeeze(-1))
     for x, y in zip(on(*sub.args), off(*sub.args)):
         torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
     # the bound used by the solver (the single-row point made feasible) screens rows out here
@@ -228,7 +221,7 @@ def test_mix_gradients_match_cvxpylayers(form):
                 conv = cvx(*(t[cand] for t in batch.args))[3]
             pick += [i for i, ok in zip(cand, conv.tolist()) if ok][:4]
     idx = torch.tensor(pick)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     B = len(idx)
     g = torch.Generator().manual_seed(3)
     W = [torch.randn(B, *s, generator=g, dtype=F64) for s in ((2,), (2, 2), (3,))]
@@ -273,10 +266,8 @@ def test_bounded_mode_compiles_without_graph_breaks(form):
 def test_bench_solver_mix_smoke(capsys):
     """``scripts/bench_solver.py --suite mix`` in its smallest mode prints a row per (dtype, J) with stage shares."""
     import re
-    import runpy
-    from pathlib import Path
 
-    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "scripts" / "bench_solver.py"), run_name="script_under_test")["main"]
+    main = run_script("bench_solver.py")["main"]
     main(["--suite", "mix", "--sizes", "16", "--Js", "3", "--max-cvx-batch", "16", "--no-write", "--threads", "1", "--quick"])
     out = capsys.readouterr().out
     rows = re.findall(r"^\| (float32|float64) \| 3 \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \|", out, flags=re.M)

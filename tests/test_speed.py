@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import math
 import os
-import runpy
-from pathlib import Path
 
 import pytest
 import torch
+
+from helpers import make_controller, run_script
 
 import torch_mppi_cbf.controllers.base as base
 import torch_mppi_cbf.controllers.options as options
@@ -26,13 +26,13 @@ from torch_mppi_cbf.solver.safe_distribution import Status
 
 D = torch.float64
 ALL = (MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)
-SCRIPTS = Path(__file__).parents[1] / "scripts"
 NEAR = torch.tensor([1.6, 1.6, math.atan2(0.4, 0.6)], dtype=D)
 
 
-def _make(cls, K=24, T=6, barrier=None, **kw):
+def _cluttered(cls, K=24, T=6, barrier=None, **kw):
+    """``cls`` in float64 for the unicycle; ``barrier`` defaults to three circles around the way to the goal."""
     barrier = barrier or CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4])
-    return cls(Unicycle(), GoalCost([4.0, 4.0]), barrier, num_samples=K, horizon=T, **kw).double()
+    return make_controller(cls, K, T, barrier, Unicycle(), double=True, **kw)
 
 
 @pytest.fixture
@@ -51,7 +51,7 @@ def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk
     # (MPPI-CBF without limits: their rows are not parallel to the barrier's and send every solve to the
     # interior point, seconds on a loaded CPU; the limits' clamp is exercised by the others)
     limits = {} if cls is MPPICBF else {"u_min": [-1.0, -2.0], "u_max": [2.5, 2.0]}
-    ctrl = _make(cls, barrier=moving, seed=3, u_init=[2.0, 0.0], collision_penalty=50.0, **limits)
+    ctrl = _cluttered(cls, barrier=moving, seed=3, u_init=[2.0, 0.0], collision_penalty=50.0, **limits)
     x = torch.stack((NEAR, torch.tensor([0.2, 0.1, 0.3], dtype=D)))
     ctrl(x, t=0.3)
     U = ctrl.nominal.clone()
@@ -71,7 +71,7 @@ def test_compiled_code_path_gives_the_eager_action(no_compile, cls):
     """``compile=True`` (its Python run as is) gives the eager action on the same seed, call after call
     (MPPI-CBF with its default ``compile_capacity=0``: the closed forms certify every unicycle instance, so
     its statuses are those of the eager solver too)."""
-    eager, comp = _make(cls, seed=5, u_init=[2.0, 0.0]), _make(cls, seed=5, u_init=[2.0, 0.0], compile=True)
+    eager, comp = _cluttered(cls, seed=5, u_init=[2.0, 0.0]), _cluttered(cls, seed=5, u_init=[2.0, 0.0], compile=True)
     x = NEAR.clone()
     for _ in range(3):
         u_e, u_c = eager(x), comp(x)
@@ -87,7 +87,7 @@ def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compil
     ``fullgraph=True`` needs); from the same draws it gives the eager rollout. Checked with an interior-point
     buffer (``compile_capacity=4``), which runs its fixed budget whatever the instances: seconds per step
     outside a compiled graph, so the batch is tiny and the budget short."""
-    ctrl, eager = _make(MPPICBF, K=2, T=2, compile=True, compile_capacity=4), _make(MPPICBF, K=2, T=2)
+    ctrl, eager = _cluttered(MPPICBF, K=2, T=2, compile=True, compile_capacity=4), _cluttered(MPPICBF, K=2, T=2)
     assert ctrl.layer.solver.fallback == "bounded" and eager.layer.solver.fallback == "compact"
     # the closed forms certify every unicycle instance, so the buffer's interior point result is never used:
     # a short budget keeps the test fast without changing what it checks
@@ -106,11 +106,11 @@ def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compil
 
 def test_compile_option_is_validated():
     with pytest.raises(ValueError, match="compile: expected a bool, got 'yes'"):
-        _make(MPPI, compile="yes")
+        _cluttered(MPPI, compile="yes")
     with pytest.raises(ValueError, match="compile: expected a bool, got 1"):
-        _make(FilteredMPPI, compile=1)
+        _cluttered(FilteredMPPI, compile=1)
     with pytest.raises(ValueError, match="compile: needs backend='native'"):
-        _make(MPPICBF, compile=True, backend="cvxpylayers")
+        _cluttered(MPPICBF, compile=True, backend="cvxpylayers")
 
 
 @pytest.mark.parametrize("cls", [MPPI, MPPICBF])
@@ -130,7 +130,7 @@ def test_configuration_that_cannot_fit_is_refused_with_the_memory_it_needs(cls):
 
 def test_bench_controllers_quick_runs_side_by_side(capsys, tmp_path):
     """The benchmark's quick mode (with pytorch_mppi's column where the ``[bench]`` extra is installed)."""
-    mod = runpy.run_path(str(SCRIPTS / "bench_controllers.py"), run_name="bench")
+    mod = run_script("bench_controllers.py", run_name="bench")
     mod["main"](["--quick", "--threads", "1", "--png", str(tmp_path / "k.png")])
     out = capsys.readouterr().out
     assert "pytorch_mppi" in out and "MPPI-CBF / MPPI" in out and "peak MiB" in out
@@ -138,7 +138,7 @@ def test_bench_controllers_quick_runs_side_by_side(capsys, tmp_path):
 
 
 def test_check_memory_quick_runs(capsys, tmp_path):
-    mod = runpy.run_path(str(SCRIPTS / "check_memory.py"), run_name="check")
+    mod = run_script("check_memory.py", run_name="check")
     assert mod["main"](["--quick", "--output", str(tmp_path / "B.md")]) == 0
     out = capsys.readouterr().out
     assert "RSS" in out and "flat" in out
@@ -149,7 +149,7 @@ def test_check_memory_quick_runs(capsys, tmp_path):
 @pytest.mark.parametrize("cls", ALL)
 def test_compiled_rollout_matches_eager(cls):
     """Really compiled (``fullgraph=True``: a graph break would raise): the same action on the same seed."""
-    eager, comp = _make(cls, seed=7, u_init=[2.0, 0.0]), _make(cls, seed=7, u_init=[2.0, 0.0], compile=True)
+    eager, comp = _cluttered(cls, seed=7, u_init=[2.0, 0.0]), _cluttered(cls, seed=7, u_init=[2.0, 0.0], compile=True)
     x = NEAR.clone()
     with torch.no_grad():
         for _ in range(2):

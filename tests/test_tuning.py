@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import runpy
-from pathlib import Path
 
 import pytest
 import torch
+
+from helpers import run_script
 
 from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle, run_episode
 from torch_mppi_cbf.sim.scenarios import Scenario
@@ -21,7 +21,6 @@ SCENES = (
     Scenario(start=(0.0, 0.0, 0.0), goal=(4.0, 0.0), obstacles=[(0.9, 0.05, 0.5)]),
     Scenario(start=(0.0, 0.0, 0.7), goal=(3.0, 3.0), obstacles=[(0.8, 0.7, 0.4), (0.2, 1.5, 0.3)], disturbance=0.5),
 )
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 WEIGHTS = dict(cost=1e-2, safety=1.0, progress=1.0)
 
 
@@ -256,7 +255,7 @@ def test_evaluate_reproduces_run_episode_and_tells_deadlock_from_timeout():
 
 
 def test_tune_script_quick(tmp_path):
-    summary = runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")["main"](["--quick", "--out", str(tmp_path)])
+    summary = run_script("tune.py")["main"](["--quick", "--out", str(tmp_path)])
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["command"].startswith("python scripts/tune.py --quick")
     for block in ("before", "after"):
@@ -267,7 +266,7 @@ def test_tune_script_quick(tmp_path):
     assert (tmp_path / "loss.png").stat().st_size > 0 and any((tmp_path / "tb").iterdir())
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 * on_disk["before"]["episodes"]
-    script = runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")
+    script = run_script("tune.py")
     rows = script["table"]([str(tmp_path / "summary.json")]).splitlines()[2:]
     assert [r.split("|")[2].strip() for r in rows] == ["before", "after"]
     assert rows[1].split("|")[3].strip() == f"{on_disk['after']['alpha']:.3g}"
@@ -281,7 +280,7 @@ def test_tune_script_quick(tmp_path):
 
 def test_tune_bench_step_quick(tmp_path, capsys):
     bench = tmp_path / "BENCHMARKS.md"
-    runpy.run_path(str(SCRIPTS / "tune.py"), run_name="script_under_test")["main"](
+    run_script("tune.py")["main"](
         ["--bench-step", "--quick", "--bench-output", str(bench)]
     )
     out = capsys.readouterr().out
