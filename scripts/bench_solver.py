@@ -3,16 +3,16 @@
 Suites (``--suite``):
 
 * ``mix``: the problems the MPPI-CBF controller solves in cluttered fields
-  (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``: J = 3 and J = 20, B = 1000,
+  (``tools/instance_suite.py: controller_mix``, cached in ``tools/data/``: J = 3 and J = 20, B = 1000,
   stratified so that at least 30% have two or more active rows and at least 5% are infeasible; the
   shares measured are printed).
-* ``unicycle`` (default): unicycle rows near circular obstacles (``tests/instance_suite.py: unicycle_instances``,
+* ``unicycle`` (default): unicycle rows near circular obstacles (``tools/instance_suite.py: unicycle_instances``,
   the robot 0.05-1.5 m outside the nearest obstacle), J in ``--Js``, B in ``--sizes``.
-* ``limits``: action limits on both channels of ``m = 2`` (``tests/instance_suite.py: axis_instances``: rows
+* ``limits``: action limits on both channels of ``m = 2`` (``tools/instance_suite.py: axis_instances``: rows
   on the coordinate axes, two of them violated on different axes, 20% of the instances with a contradicting
   pair, and one row off the axes that holds at the nominal), J in ``--Js`` (default 4 and 8, the last row off
   the axes).
-* ``cbf-limits``: a robot with action limits near obstacles (``tests/instance_suite.py: limit_instances``: CBF
+* ``cbf-limits``: a robot with action limits near obstacles (``tools/instance_suite.py: limit_instances``: CBF
   rows off the axes, some violated, and the four limit rows, a quarter of the nominals on a limit), J in
   ``--Js`` (default 5 and 6: one and two CBF rows).
 * ``moving-mean``: the same with row 0 violated at the mean itself (``limit_instances(..., mean_moves=1)``: a
@@ -54,7 +54,7 @@ import warnings
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tools"))
 
 from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, unicycle_instances  # noqa: E402
 
@@ -195,14 +195,14 @@ def _moving_mean_instances(B: int, J: int, *, seed: int, dtype: torch.dtype):
 
 SUITE_TEXT = {
     "unicycle": "Instances: unicycle rows near circular obstacles as the MPPI-CBF controller builds them "
-                "(`tests/instance_suite.py: unicycle_instances`, m = 2). ",
+                "(`tools/instance_suite.py: unicycle_instances`, m = 2). ",
     "limits": "Instances: action limits on both channels, rows on the coordinate axes, two violated on different axes, "
-              "20% with a contradicting pair, the last row off the axes (`tests/instance_suite.py: axis_instances`, m = 2). ",
+              "20% with a contradicting pair, the last row off the axes (`tools/instance_suite.py: axis_instances`, m = 2). ",
     "cbf-limits": "Instances: a robot with action limits |u_k| <= 2 near obstacles, J - 4 CBF rows off the axes (row 0 "
                   "violated at the nominal scale with a positive margin at the mean, row 1 with probability 0.6) and the "
-                  "four limit rows, a quarter of the nominals on a limit (`tests/instance_suite.py: limit_instances`, m = 2). ",
+                  "four limit rows, a quarter of the nominals on a limit (`tools/instance_suite.py: limit_instances`, m = 2). ",
     "moving-mean": "Instances: as cbf-limits, but row 0 violated at the mean itself (the mean has to move; slack where the "
-                   "limits leave too little room: `tests/instance_suite.py: limit_instances(..., mean_moves=1)`, m = 2). ",
+                   "limits leave too little room: `tools/instance_suite.py: limit_instances(..., mean_moves=1)`, m = 2). ",
 }
 
 
@@ -303,7 +303,7 @@ def run_mix(args, argv) -> str:
         f"of this library's cvxpylayers backend on the float64 batch, diffcp with solver arguments {_cvx_solver_args()}; "
         "both dtypes are compared with that one time).",
         "Instances: the problems the MPPI-CBF controller solves in cluttered fields, stratified "
-        "(`tests/instance_suite.py: controller_mix`, cached in `tests/data/`). Composition, from the interior "
+        "(`tools/instance_suite.py: controller_mix`, cached in `tools/data/`). Composition, from the interior "
         "point's solution: " + "; ".join(comp) + ". The stage columns are the shares of instances each stage of "
         "the native solver certifies.",
         "",

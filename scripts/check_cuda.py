@@ -31,7 +31,7 @@ import time
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tools"))
 
 from instance_suite import random_instances, unicycle_instances  # noqa: E402
 

@@ -1,5 +1,6 @@
 """Helpers shared by several test modules: the test controller, an autograd double integrator, the
-row-wise closeness of solver outputs, one torch thread, and loading the scripts under ``scripts/``."""
+per-instance closeness of solver outputs, one torch thread, loading the scripts under ``scripts/``, and the
+cvxpylayers references of instance batches (``tools/instance_suite.py``)."""
 
 from __future__ import annotations
 
@@ -9,12 +10,16 @@ import runpy
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import torch
 
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, Unicycle
+
+if TYPE_CHECKING:
+    from instance_suite import Batch
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
@@ -79,3 +84,54 @@ def import_script(name: str) -> ModuleType:
     sys.modules[stem] = module
     spec.loader.exec_module(module)
     return module
+
+
+def cvxpylayers_solution(batch: Batch, form: str, *, rho: float = 1e4) -> tuple[torch.Tensor, ...]:
+    """``mean, scale, slack`` of every instance of ``batch`` from the cvxpylayers backend, and the ``(B,)`` mask
+    of the instances solved instead by the per-instance reference (``tests/reference.py``).
+
+    SCS at eps 1e-12 sits at the rounding floor of its residuals: on some instances it stops at ``max_iters``
+    (the backend then reports them not converged, with a usable or the nominal point), and which instances
+    those are depends on how its iterations round on the machine. Those instances are solved again by the
+    reference, which tries eps 1e-12, 1e-11, 1e-10 and raises if none converges, so every returned solution
+    is one that SCS reports optimal at eps <= 1e-10, whatever the machine.
+    """
+    import warnings
+
+    from reference import reference_solve
+    from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
+
+    _, J, m = batch.A.shape
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate": those instances are re-solved below
+        layer = CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=rho)
+        mean, scale, slack, converged = (t.detach().clone() for t in layer(*batch.args))
+    for i in (~converged).nonzero().squeeze(-1).tolist():
+        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form, slack_penalty=rho)
+        for out, key in ((mean, "mean"), (scale, "scale"), (slack, "slack")):
+            out[i] = torch.as_tensor(ref[key], dtype=out.dtype)
+    return mean, scale, slack, ~converged
+
+
+def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` whether SCS, run alone on each problem with the settings of the cvxpylayers backend ``solver``
+    (``SOLVER_ARGS``), reaches its tolerance: diffcp neither raises nor warns ``"Solved/Inaccurate"``.
+
+    Which problems SCS stops short on at eps 1e-12 depends on how its iterations round on the machine; the
+    backend's ``converged`` must equal this on every machine (diffcp solves the problems of a batch one by
+    one, so a problem alone is solved as in the batch). ``A, b, mu0, P0`` are ``(B, J, m)``, ``(B, J)``,
+    ``(B, m)``, ``(B, m, m)``, ``c`` is ``(B,)``.
+    """
+    from torch_mppi_cbf.solver import cvxpylayers_backend as cb
+
+    A, b, mu0, P0, c = (t.detach().to(torch.float64) for t in (A, b, mu0, P0, c))
+    cA = A * (c if solver.form == "gaussian" else c.sqrt())[:, None, None]  # as the backend scales the rows
+    flags = []
+    with torch.no_grad():
+        for i in range(A.shape[0]):
+            try:
+                _, inaccurate = cb._solve(solver.layer, [t[i : i + 1] for t in (A, cA, b, mu0, P0)], cb.SOLVER_ARGS)
+            except Exception:  # noqa: BLE001 - diffcp's SolverError: not converged
+                inaccurate = True
+            flags.append(not inaccurate)
+    return torch.tensor(flags)

@@ -22,7 +22,7 @@ from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistributio
 from torch_mppi_cbf.solver.safe_distribution import Status, chance_constant, solve_safe_distribution
 
 sys.path.insert(0, str(Path(__file__).parent))
-from instance_suite import scs_converges  # noqa: E402
+from helpers import scs_converges  # noqa: E402
 from reference import make_instance, reference_solve, spread  # noqa: E402
 
 RHO = 1e4

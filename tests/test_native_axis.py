@@ -11,7 +11,8 @@ import collections
 
 import pytest
 import torch
-from instance_suite import Batch, axis_instances, classify, cvxpylayers_solution, spread
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, axis_instances, classify, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution

@@ -18,7 +18,6 @@ from instance_suite import (
     Batch,
     active_rows,
     classify,
-    cvxpylayers_solution,
     limit_instances,
     parallel_instances,
     random_instances,
@@ -29,7 +28,7 @@ from instance_suite import (
 )
 from reference import reference_solve
 
-from helpers import close_per_instance
+from helpers import close_per_instance, cvxpylayers_solution
 
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution

@@ -12,7 +12,8 @@ from __future__ import annotations
 import collections
 
 import torch
-from instance_suite import Batch, cvxpylayers_solution, limit_instances, spread
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, limit_instances, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution

@@ -21,7 +21,7 @@ from torch_mppi_cbf.solver.safe_distribution import (
 )
 
 sys.path.insert(0, str(Path(__file__).parent))
-from instance_suite import scs_converges  # noqa: E402
+from helpers import scs_converges  # noqa: E402
 
 BK = "cvxpylayers"
 B, J, m = 2, 2, 2

@@ -1,6 +1,6 @@
 """The native solver on the problems the MPPI-CBF controller solves in cluttered fields (issue 10).
 
-The mixes (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``) are stratified so that
+The mixes (``tools/instance_suite.py: controller_mix``, cached in ``tools/data/``) are stratified so that
 at least 30% of the instances have two or more active rows and at least 5% are infeasible. References:
 the cvxpylayers backend on a seeded subset of each mix (it takes milliseconds per instance: 200
 instances at J = 3, 60 at J = 20) and the per-instance cvxpy solve (``tests/reference.py``) on a few
@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import collections
 import os
+from pathlib import Path
 import warnings
 
 import pytest
 import torch
 
-from instance_suite import DATA, Batch, active_rows, classify, controller_mix, cvxpylayers_solution, mix_path, random_instances, spread
+from instance_suite import Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
 from reference import reference_solve
-from helpers import close_per_instance, run_script
+from helpers import close_per_instance, cvxpylayers_solution, run_script
 
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.solver.native import NativeSafeDistribution, screen_rows
@@ -41,7 +42,7 @@ def mix(request):
     reference on the instances where SCS does not converge: ``cvxpylayers_solution``)."""
     J, form = request.param
     if not mix_path(J, form).exists():
-        pytest.fail(f"missing {mix_path(J, form)}: run python tests/instance_suite.py --write-mix")
+        pytest.fail(f"missing {mix_path(J, form)}: run python tools/instance_suite.py --write-mix")
     batch = controller_mix(J, form)
     with torch.no_grad():
         nat = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.args)
@@ -285,7 +286,7 @@ def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
     the iteration limit, with it they stop earlier (counted)."""
     import torch_mppi_cbf.solver.native_interior_point as ipm
 
-    data = torch.load(DATA / "ipm_stall.pt")
+    data = torch.load(Path(__file__).resolve().parent / "data" / "ipm_stall.pt")
     args = tuple(data[k] for k in ("A", "b", "mu0", "P0", "c"))
     solver = NativeSafeDistribution(2, 7, form="gaussian", slack_penalty=RHO)
     iterations = []

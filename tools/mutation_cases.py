@@ -1,7 +1,7 @@
 """The mutations issue 13 lists, applied one at a time to a copy of the repository, each run against the
 reference tests (docs/mutation.md): not a test. Prints KILLED or SURVIVED per mutation.
 
-Usage: ``python tests/mutation_issue_cases.py [NAME ...]`` from the repository root (any Python with the
+Usage: ``python tools/mutation_cases.py [NAME ...]`` from the repository root (any Python with the
 project's dependencies; the copy goes to a temporary directory).
 """
 

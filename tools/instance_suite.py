@@ -14,7 +14,7 @@ Two families, both in float64 numpy-free torch (deterministic for a given seed):
 * :func:`controller_mix` - the problems the MPPI-CBF controller itself solves in cluttered fields
   (:func:`rollout_pool`: the ``(A, b, mu0, P0, c)`` it hands to its solver, captured by a forward
   pre-hook on ``ctrl.layer.solver``), stratified by kind to a fixed composition and cached under
-  ``tests/data/`` (regenerate with ``python tests/instance_suite.py --write-mix``).
+  ``tools/data/`` (regenerate with ``python tools/instance_suite.py --write-mix``).
 
 Ties (non-unique optima) have probability zero in both families: the entries of the random rows are
 continuous, so ``|a_jk|`` never tie and ``c ||a||_2 != ||a||_inf``; the unicycle rows are ``[a, 0]``
@@ -570,8 +570,8 @@ def controller_mix(J: int, form: str, *, B: int = 1000, seed: int = 0, cache: bo
     solver's solution (:func:`classify`: active rows, slack; instances near an active-set change are
     left out) and :func:`stratify` draws ``B`` of them with the shares ``MIX_SHARES`` (the shares
     actually obtained are in the cached file's ``"shares"``). The result is cached in
-    ``tests/data/mix_J{J}_{form}.pt`` (float64, under 1 MB) and read from there when present and
-    ``cache`` is true; ``python tests/instance_suite.py --write-mix`` regenerates all four files.
+    ``tools/data/mix_J{J}_{form}.pt`` (float64, under 1 MB) and read from there when present and
+    ``cache`` is true; ``python tools/instance_suite.py --write-mix`` regenerates all four files.
 
     Returns:
         :class:`Batch` (``m = 2``, ``family="rollout"``).
@@ -593,7 +593,7 @@ def controller_mix(J: int, form: str, *, B: int = 1000, seed: int = 0, cache: bo
             "A": batch.A, "b": batch.b, "mu0": batch.mu0, "P0": batch.P0, "c": batch.c, "B": B, "J": J, "form": form,
             "seed": seed, "pool": MIX_POOL[J], "pool_size": len(pool), "pool_kinds": dict(pool_counts),
             "shares": {k: counts[k] / B for k in MIX_SHARES},
-            "command": "python tests/instance_suite.py --write-mix",
+            "command": "python tools/instance_suite.py --write-mix",
         },
         path,
     )  # fmt: skip
@@ -608,12 +608,12 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
     """The cvxpylayers backend's solution (``mean, scale, slack, converged``) of each batch of :func:`suite`.
 
     Solving the 2,200 instances one by one through diffcp takes about 30 s per form on a small CPU, so the
-    solutions are cached in ``tests/data/suite_ref_{form}.pt`` together with the instances they solve:
+    solutions are cached in ``tools/data/suite_ref_{form}.pt`` together with the instances they solve:
     the cache is used only where its instances are those :func:`suite` builds in this run to within
     ``1e-12 (1 + |x|)`` (otherwise the reference is solved again, live). :func:`suite` builds them with
     float64 torch ops whose last bits depend on the CPU's vector kernels (measured: up to 7e-15 apart with
     ``ATEN_CPU_CAPABILITY=default``), and a change of 1e-12 in the data moves the solutions far less than
-    the 1e-5 at which the tests compare them. ``python tests/instance_suite.py --write-suite-ref`` rewrites
+    the 1e-5 at which the tests compare them. ``python tools/instance_suite.py --write-suite-ref`` rewrites
     both.
     """
     import warnings
@@ -643,66 +643,16 @@ def suite_reference(form: str, *, cache: bool = True) -> list[tuple[torch.Tensor
         DATA.mkdir(exist_ok=True)
         torch.save(
             {"inputs": [list(b.args) for b in batches], "solutions": [list(r) for r in out], "form": form,
-             "command": "python tests/instance_suite.py --write-suite-ref"},
+             "command": "python tools/instance_suite.py --write-suite-ref"},
             path,
         )  # fmt: skip
     return out
 
 
-def cvxpylayers_solution(batch: Batch, form: str, *, rho: float = 1e4) -> tuple[torch.Tensor, ...]:
-    """``mean, scale, slack`` of every instance of ``batch`` from the cvxpylayers backend, and the ``(B,)`` mask
-    of the instances solved instead by the per-instance reference (``tests/reference.py``).
-
-    SCS at eps 1e-12 sits at the rounding floor of its residuals: on some instances it stops at ``max_iters``
-    (the backend then reports them not converged, with a usable or the nominal point), and which instances
-    those are depends on how its iterations round on the machine. Those instances are solved again by the
-    reference, which tries eps 1e-12, 1e-11, 1e-10 and raises if none converges, so every returned solution
-    is one that SCS reports optimal at eps <= 1e-10, whatever the machine.
-    """
-    import warnings
-
-    from reference import reference_solve
-    from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
-
-    _, J, m = batch.A.shape
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # diffcp's "Solved/Inaccurate": those instances are re-solved below
-        layer = CvxpyLayersSafeDistribution(m, J, form=form, norm="fro", slack_penalty=rho)
-        mean, scale, slack, converged = (t.detach().clone() for t in layer(*batch.args))
-    for i in (~converged).nonzero().squeeze(-1).tolist():
-        ref = reference_solve(*(t[i].numpy() for t in batch.args[:4]), float(batch.c[i]), form, slack_penalty=rho)
-        for out, key in ((mean, "mean"), (scale, "scale"), (slack, "slack")):
-            out[i] = torch.as_tensor(ref[key], dtype=out.dtype)
-    return mean, scale, slack, ~converged
-
-
-def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` whether SCS, run alone on each problem with the settings of the cvxpylayers backend ``solver``
-    (``SOLVER_ARGS``), reaches its tolerance: diffcp neither raises nor warns ``"Solved/Inaccurate"``.
-
-    Which problems SCS stops short on at eps 1e-12 depends on how its iterations round on the machine; the
-    backend's ``converged`` must equal this on every machine (diffcp solves the problems of a batch one by
-    one, so a problem alone is solved as in the batch). ``A, b, mu0, P0`` are ``(B, J, m)``, ``(B, J)``,
-    ``(B, m)``, ``(B, m, m)``, ``c`` is ``(B,)``.
-    """
-    from torch_mppi_cbf.solver import cvxpylayers_backend as cb
-
-    A, b, mu0, P0, c = (t.detach().to(torch.float64) for t in (A, b, mu0, P0, c))
-    cA = A * (c if solver.form == "gaussian" else c.sqrt())[:, None, None]  # as the backend scales the rows
-    flags = []
-    with torch.no_grad():
-        for i in range(A.shape[0]):
-            try:
-                _, inaccurate = cb._solve(solver.layer, [t[i : i + 1] for t in (A, cA, b, mu0, P0)], cb.SOLVER_ARGS)
-            except Exception:  # noqa: BLE001 - diffcp's SolverError: not converged
-                inaccurate = True
-            flags.append(not inaccurate)
-    return torch.tensor(flags)
-
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes and suite references under tests/data/.")
-    parser.add_argument("--write-mix", action="store_true", help="rebuild tests/data/mix_J{3,20}_{gaussian,paper}.pt")
-    parser.add_argument("--write-suite-ref", action="store_true", help="rebuild tests/data/suite_ref_{gaussian,paper}.pt")
+    parser = argparse.ArgumentParser(description="Regenerate the cached controller-rollout mixes and suite references under tools/data/.")
+    parser.add_argument("--write-mix", action="store_true", help="rebuild tools/data/mix_J{3,20}_{gaussian,paper}.pt")
+    parser.add_argument("--write-suite-ref", action="store_true", help="rebuild tools/data/suite_ref_{gaussian,paper}.pt")
     parser.add_argument("--J", default="3,20")
     parser.add_argument("--forms", default="gaussian,paper")
     args = parser.parse_args()

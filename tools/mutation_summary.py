@@ -4,7 +4,7 @@ Reads mutmut's result files ``mutants/**/*.py.meta`` and prints, per mutated mod
 killed, survived, timed out and not run (no covering test, or not reached by a partial run), then the
 surviving mutants' names (``mutmut show NAME`` prints one's diff).
 
-Usage: ``python tests/mutation_summary.py [--survivors]`` from the repository root.
+Usage: ``python tools/mutation_summary.py [--survivors]`` from the repository root.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 (docs/mutation.md: how a survivor killed by a test added after mutmut ran it was checked): not a test.
 Prints KILLED or SURVIVED per mutant.
 
-Usage: ``python tests/mutation_by_hand.py TEST ... -- NAME ...`` from the repository root, with the dev extra's
+Usage: ``python tools/mutation_by_hand.py TEST ... -- NAME ...`` from the repository root, with the dev extra's
 mutmut and a ``mutants/`` that holds the mutants (``mutmut show NAME`` gives each one's diff; its ``-`` lines are
 found in the source, after the unchanged lines before them where they occur more than once, and replaced by
 its ``+`` lines with the source's indentation). The copy goes to a temporary directory.
