@@ -1,4 +1,4 @@
-"""The controllers against independent references (issue 13).
+"""The controllers against independent references.
 
 Every check recomputes what a controller did from what it recorded (``ctrl.last``) with code that does not
 go through the controller: the Euler rollout written out, the costs from ``GoalCost`` and

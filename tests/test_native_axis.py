@@ -38,7 +38,7 @@ def _cvxpylayers(batch: Batch, rho: float = RHO):
 
 def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
     """Most instances (two violated rows on different axes, some contradicting pairs) end in the axis stage,
-    before it they went to the interior point; there the solution equals the cvxpylayers backend's (1e-6)
+    not in the interior point; there the solution equals the cvxpylayers backend's (1e-6)
     and, on a few multi-row and infeasible instances, the per-instance cvxpy solve (1e-6)."""
     batch, solver, stage = _axis_batch()
     counts = collections.Counter(stage.tolist())
@@ -72,7 +72,7 @@ def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
 @pytest.mark.parametrize("rho,c_range", [(0.7, (0.5, 3.5)), (RHO, (0.2, 0.9))])
 def test_axis_stage_when_slack_is_cheap_or_c_below_one(rho, c_range):
     """The branches of the reduced program: slack cheaper than the mean (``rho |k_j| < 1`` for ``|k_j| < 1/rho``),
-    and ``c < 1``, where shrinking the scale no longer beats moving the mean and an axis's optimum lies
+    and ``c < 1``, where shrinking the scale does not beat moving the mean and an axis's optimum lies
     inside a piece (the stationary candidates). Against the cvxpylayers backend, 1e-6."""
     batch = axis_instances(120, 4, extra=1, seed=9, c_range=c_range)
     solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=rho)

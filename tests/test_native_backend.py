@@ -372,8 +372,8 @@ def test_zero_rows_no_nan(form, b_zero_row):
         torch.testing.assert_close(mean[0].detach(), torch.as_tensor(ref["mean"]), rtol=1e-6, atol=1e-6)
         grads = torch.autograd.grad((mean.sum() + scale.sum() + slack.sum()), (A, b, mu0, P0, c))
         assert all(bool(torch.isfinite(g).all()) for g in grads)
-    # the interior point itself on these instances (an all-zero instance with b_j = 0 was degenerate for
-    # it: zero rows now enter as void rows) gives the same values and finite gradients
+    # the interior point itself on these instances (zero rows enter it as void rows, so an all-zero
+    # instance with b_j = 0 is not degenerate) gives the same values and finite gradients
     solver = NativeSafeDistribution(2, 2, form=form)
     im, iP, is_, conv = solver.run_stage("interior point", A, b, mu0, P0, c, fixed=True)[:4]
     assert bool(conv.all())

@@ -37,7 +37,7 @@ def _structure(batch: Batch, mean, scale, slack):
 
 def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     """Programs of a robot with limits whose CBF row the nominal breaks (the mean has to move): most end in
-    the collapsed-row stage (without it they went to the interior point), where the mean moves, a row's
+    the collapsed-row stage (not in the interior point), where the mean moves, a row's
     scale is collapsed and a second, non-parallel row binds; some need slack. There the solution equals the
     cvxpylayers backend's (1e-6), the interior point's (1e-7) and, on a few of each kind, the per-instance
     cvxpy solve (1e-6)."""

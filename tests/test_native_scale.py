@@ -42,7 +42,7 @@ def _not_parallel(batch: Batch, act: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
 def test_scale_stage_ends_limit_programs_and_matches_cvxpy(form):
     """Programs of a robot with limits near obstacles (two CBF rows and four limit rows): most end in the
-    scale stage (before it they went to the interior point), with two or more active rows that are not
+    scale stage (not in the interior point), with two or more active rows that are not
     parallel and, for a saturated nominal, a collapsed axis; there the solution equals the cvxpylayers
     backend's (1e-6) and, on a few of each kind, the per-instance cvxpy solve (1e-6)."""
     batch = limit_instances(120, 2, seed=7, form=form)

@@ -60,7 +60,7 @@ def test_mixed_obstacles_parse_into_records_and_round_trip(tmp_path):
         assert Scenario.from_json(path) == sc
         assert Scenario.from_dict(json.loads(path.read_text())) == sc
         assert Scenario.from_dict(sc.to_dict()).to_dict() == sc.to_dict()
-    # a static circle object is the old [x, y, r] row, whichever way it is written
+    # a static circle object is the plain [x, y, r] row, whichever way it is written
     as_object = _mixed(obstacles=[{"type": "circle", "center": [2, 3], "radius": 0.5}])
     assert as_object == _mixed(obstacles=[[2, 3, 0.5]]) and as_object.to_dict()["obstacles"] == [[2.0, 3.0, 0.5]]
     # records passed directly are validated and kept

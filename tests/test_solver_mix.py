@@ -1,4 +1,4 @@
-"""The native solver on the problems the MPPI-CBF controller solves in cluttered fields (issue 10).
+"""The native solver on the problems the MPPI-CBF controller solves in cluttered fields.
 
 The mixes (``tools/instance_suite.py: controller_mix``, cached in ``tools/data/``) are stratified so that
 at least 30% of the instances have two or more active rows and at least 5% are infeasible. References:
@@ -106,9 +106,8 @@ def test_mix_against_per_instance_cvxpy(mix):
 def test_mix_ends_in_the_closed_forms(mix):
     """Where the mixes' instances end: none needs the interior point, in either form. The parallel-row stage
     certifies them, with further passes (twice the rows each, those the last point violated first) for the
-    J = 20 ones its first pass leaves: in the paper form most of them (before those passes went up to J,
-    2.4% of this J = 20 mix went to the interior point), so the benchmark's native time is that of the closed
-    forms."""
+    J = 20 ones its first pass leaves (in the paper form most of them), so the benchmark's native time is
+    that of the closed forms."""
     J, form, batch, nat, idx, sub, ref = mix
     stage = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO).stage_of(*batch.args)
     assert int((stage >= 2).sum()) == 0, collections.Counter(stage.tolist())

@@ -1,4 +1,4 @@
-"""The shared horizon loop (issue 10): cost accumulated in the loop, the ``compile`` option, the memory check.
+"""The shared horizon loop: cost accumulated in the loop, the ``compile`` option, the memory check.
 
 ``torch.compile`` itself takes minutes on a small CPU: the checks that really compile run only with
 ``TORCH_MPPI_CBF_COMPILE=1`` (as in ``tests/test_solver_mix.py``); the fast tests run the compiled code

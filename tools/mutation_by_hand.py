@@ -1,5 +1,6 @@
 """Mutmut mutants applied by hand, one at a time, to a copy of the repository and run against given tests
-(docs/mutation.md: how a survivor killed by a test added after mutmut ran it was checked): not a test.
+(docs/mutation.md: whether a test kills a mutant that mutmut reported surviving, without rerunning mutmut): not a
+test.
 Prints KILLED or SURVIVED per mutant.
 
 Usage: ``python tools/mutation_by_hand.py TEST ... -- NAME ...`` from the repository root, with the dev extra's

@@ -1,5 +1,6 @@
-"""The mutations issue 13 lists, applied one at a time to a copy of the repository, each run against the
-reference tests (docs/mutation.md): not a test. Prints KILLED or SURVIVED per mutation.
+"""Hand-written mutations (``MUT``: the controllers' costs, noise, gains, shield, nominal and solver
+options, the CLI's options, the solver tolerance), applied one at a time to a copy of the repository, each
+run against the reference tests (docs/mutation.md): not a test. Prints KILLED or SURVIVED per mutation.
 
 Usage: ``python tools/mutation_cases.py [NAME ...]`` from the repository root (any Python with the
 project's dependencies; the copy goes to a temporary directory).
