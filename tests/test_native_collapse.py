@@ -12,7 +12,8 @@ from __future__ import annotations
 import collections
 
 import torch
-from instance_suite import Batch, cvxpylayers_solution, limit_instances, spread
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, limit_instances, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -21,10 +22,6 @@ from torch_mppi_cbf.solver.native_collapsed_row import collapse_candidates, kkt_
 RHO = 1e4
 COLLAPSE = NativeSafeDistribution.stage_index("collapsed row")
 F64 = torch.float64
-
-
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
 
 
 def _structure(batch: Batch, mean, scale, slack):
@@ -40,7 +37,7 @@ def _structure(batch: Batch, mean, scale, slack):
 
 def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     """Programs of a robot with limits whose CBF row the nominal breaks (the mean has to move): most end in
-    the collapsed-row stage (without it they went to the interior point), where the mean moves, a row's
+    the collapsed-row stage (not in the interior point), where the mean moves, a row's
     scale is collapsed and a second, non-parallel row binds; some need slack. There the solution equals the
     cvxpylayers backend's (1e-6), the interior point's (1e-7) and, on a few of each kind, the per-instance
     cvxpy solve (1e-6)."""
@@ -48,7 +45,7 @@ def test_collapse_stage_ends_moving_mean_programs_and_matches_cvxpy():
     solver = NativeSafeDistribution(2, 6, form="gaussian", slack_penalty=RHO)
     stage = solver.stage_of(*batch.args)
     assert int((stage == COLLAPSE).sum()) >= 0.5 * len(batch), collections.Counter(stage.tolist())
-    sub = _sub(batch, (stage == COLLAPSE).nonzero().squeeze(-1))
+    sub = batch.select((stage == COLLAPSE).nonzero().squeeze(-1))
     with torch.no_grad():
         mean, scale, slack, ok = solver(*sub.args)
         im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]

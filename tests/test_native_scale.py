@@ -12,7 +12,8 @@ import collections
 
 import pytest
 import torch
-from instance_suite import Batch, cvxpylayers_solution, limit_instances, random_instances, spread
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, limit_instances, random_instances, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -23,10 +24,6 @@ RHO = 1e4
 SCALE = NativeSafeDistribution.stage_index("scale only")
 IPM = NativeSafeDistribution.stage_index("interior point")
 F64 = torch.float64
-
-
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
 
 
 def _active(batch: Batch, mean, scale, slack, form: str) -> torch.Tensor:
@@ -45,14 +42,14 @@ def _not_parallel(batch: Batch, act: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
 def test_scale_stage_ends_limit_programs_and_matches_cvxpy(form):
     """Programs of a robot with limits near obstacles (two CBF rows and four limit rows): most end in the
-    scale stage (before it they went to the interior point), with two or more active rows that are not
+    scale stage (not in the interior point), with two or more active rows that are not
     parallel and, for a saturated nominal, a collapsed axis; there the solution equals the cvxpylayers
     backend's (1e-6) and, on a few of each kind, the per-instance cvxpy solve (1e-6)."""
     batch = limit_instances(120, 2, seed=7, form=form)
     solver = NativeSafeDistribution(2, 6, form=form, slack_penalty=RHO)
     stage = solver.stage_of(*batch.args)
     assert int((stage == SCALE).sum()) >= 0.4 * len(batch), collections.Counter(stage.tolist())
-    sub = _sub(batch, (stage == SCALE).nonzero().squeeze(-1))
+    sub = batch.select((stage == SCALE).nonzero().squeeze(-1))
     with torch.no_grad():
         mean, scale, slack, ok = solver(*sub.args)
     assert bool(ok.all())

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import runpy
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+from helpers import run_script
 
 from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
@@ -59,7 +60,7 @@ def test_mixed_obstacles_parse_into_records_and_round_trip(tmp_path):
         assert Scenario.from_json(path) == sc
         assert Scenario.from_dict(json.loads(path.read_text())) == sc
         assert Scenario.from_dict(sc.to_dict()).to_dict() == sc.to_dict()
-    # a static circle object is the old [x, y, r] row, whichever way it is written
+    # a static circle object is the plain [x, y, r] row, whichever way it is written
     as_object = _mixed(obstacles=[{"type": "circle", "center": [2, 3], "radius": 0.5}])
     assert as_object == _mixed(obstacles=[[2, 3, 0.5]]) and as_object.to_dict()["obstacles"] == [[2.0, 3.0, 0.5]]
     # records passed directly are validated and kept
@@ -316,9 +317,8 @@ def test_field_kinds_keep_the_layout_and_are_seeded():
 
 # ----------------------------------------------------------------------------- benchmark script
 def test_bench_obstacles_quick(tmp_path, capsys):
-    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_obstacles.py"
     out = tmp_path / "obstacles.md"
-    runpy.run_path(str(script), run_name="script_under_test")["main"](["--quick", "--output", str(out)])
+    run_script("bench_obstacles.py")["main"](["--quick", "--output", str(out)])
     text = out.read_text()
     rows = [r.split("|")[1:-1] for r in text.splitlines() if r.startswith("| ") and "---" not in r]
     header, body = [c.strip() for c in rows[0]], rows[1:]
