@@ -13,8 +13,9 @@ from torch import nn
 
 from .cbf.barriers import Barrier, align
 from .dynamics import ControlAffineDynamics
+from .signatures import arity, describe
 
-__all__ = ["GoalCost", "CollisionPenalty", "FunctionCost"]
+__all__ = ["GoalCost", "CollisionPenalty", "FunctionCost", "as_cost"]
 
 
 def _positive_float(name: str, value, *, allow_zero: bool = False) -> float:
@@ -124,7 +125,8 @@ class FunctionCost(nn.Module):
     ``x (E, c, K, n)``, ``u (E, c, K, m)`` (one step ``(E, K, n)`` when compiled; the whole rollout
     ``(E, K, T, n)`` in ``_running_cost``): ``fn`` must treat each state independently and broadcast over
     leading dimensions (a function written for ``(K, n)`` states with ``...`` indexing does). Plain
-    callables given as a controller's ``cost`` are wrapped in this class.
+    callables given as a controller's ``cost``, and cost modules written ``forward(self, x, u)``, are
+    wrapped in this class (:func:`as_cost`); a function of three arguments is called ``fn(x, u, dynamics)``.
 
     Example:
         >>> cost = FunctionCost(lambda x, u: (x**2).sum(-1) + 0.1 * (u**2).sum(-1))
@@ -136,7 +138,32 @@ class FunctionCost(nn.Module):
         super().__init__()
         if not callable(fn):
             raise ValueError(f"cost: expected a callable fn(x, u) or an nn.Module cost(x, u, dynamics), got {type(fn).__name__}")
+        a = arity(fn.forward if isinstance(fn, nn.Module) else fn)
+        if a is not None and not (a.takes(2) or a.takes(3)):
+            raise ValueError(
+                f"cost: {describe(fn.forward if isinstance(fn, nn.Module) else fn, getattr(fn, '__name__', type(fn).__name__))} "
+                "does not take the library's call cost(x, u) or cost(x, u, dynamics); write `def cost(x, u)` "
+                "(or, for a module, `def forward(self, x, u, dynamics)`)"
+            )
         self.fn = fn
+        self.passes_dynamics = a is not None and not a.takes(2)
+        """``fn`` is called as ``fn(x, u, dynamics)`` (it needs three arguments), else as ``fn(x, u)``."""
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics=None) -> torch.Tensor:
-        return self.fn(x, u)
+        return self.fn(x, u, dynamics) if self.passes_dynamics else self.fn(x, u)
+
+
+def as_cost(cost) -> nn.Module:
+    """A controller's ``cost`` argument as a module called ``cost(x, u, dynamics)``: a module whose
+    ``forward`` takes ``(x, u, dynamics)`` unchanged; a module written ``forward(self, x, u)`` (or a plain
+    function ``fn(x, u)`` or ``fn(x, u, dynamics)``) wrapped in :class:`FunctionCost`.
+
+    Raises:
+        ValueError: naming ``cost``, for something not callable or a ``forward`` that does not take
+            ``(x, u)`` or ``(x, u, dynamics)``.
+    """
+    if isinstance(cost, nn.Module):
+        a = arity(cost.forward)
+        if a is None or a.takes(3):
+            return cost
+    return FunctionCost(cost)

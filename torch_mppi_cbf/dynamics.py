@@ -33,6 +33,8 @@ import math
 import torch
 from torch import nn
 
+from .signatures import arity, describe
+
 __all__ = [
     "ControlAffineDynamics",
     "Unicycle",
@@ -49,6 +51,11 @@ __all__ = [
 def _zero_drift(self, x: torch.Tensor) -> torch.Tensor:
     """Drift ``f(x) = 0``: ``(..., n) -> (..., n)``."""
     return torch.zeros_like(x)
+
+
+_MODEL_METHODS = (("f", ("x",)), ("G", ("x",)), ("step", ("x", "u")), ("speed", ("x", "u")), ("position", ("x",)),
+                  ("affine_parts", ("x", "u")), ("drift_jacobian", ("x",)), ("forward", ("x", "u")))
+"""The model methods the library calls, with the arguments it passes."""
 
 
 class ControlAffineDynamics(nn.Module):
@@ -70,8 +77,26 @@ class ControlAffineDynamics(nn.Module):
     """Relative degree of a position barrier ``h(p)`` (module docstring); ``None``: unknown."""
     control_affine: bool = True
     """``f`` and ``G`` are exact (False: :meth:`affine_parts` linearises around a control)."""
+    _signature_problem: str | None = None
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        # the methods the library calls, with their arguments: a model is time-invariant (no t)
+        super().__init_subclass__(**kwargs)
+        problems = []
+        for name, args in _MODEL_METHODS:
+            fn = cls.__dict__.get(name)
+            a = None if fn is None or not callable(fn) else arity(fn, unbound=True)
+            if a is not None and not a.takes(len(args)):
+                call = ", ".join(args)
+                problems.append(
+                    f"{describe(fn, f'{cls.__name__}.{name}')} does not take the library's call {name}({call}) "
+                    f"(a model does not depend on the time); write `def {name}(self, {call})`"
+                )
+        cls._signature_problem = "; ".join(problems) or None
 
     def __init__(self, state_dim: int, control_dim: int, dt: float) -> None:
+        if self._signature_problem is not None:
+            raise ValueError(f"dynamics: {self._signature_problem}")
         super().__init__()
         if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: expected a finite float > 0, got {dt!r}")
@@ -414,6 +439,13 @@ class FunctionDynamics(ControlAffineDynamics):
                 raise ValueError(f"{name}: expected a positive int, got {v!r}")
         if speed is not None and not callable(speed):
             raise ValueError(f"speed: expected a callable speed(x, u) or None, got {type(speed).__name__}")
+        for name, fn in (("step", step), ("speed", speed)):
+            a = None if fn is None else arity(fn)
+            if a is not None and not a.takes(2):
+                raise ValueError(
+                    f"{name}: {describe(fn, getattr(fn, '__name__', name))} does not take the library's call "
+                    f"{name}(x, u) (a model does not depend on the time); write `def {name}(x, u)`"
+                )
         if position_relative_degree not in (None, 1, 2):
             raise ValueError(f"position_relative_degree: expected 1, 2 or None, got {position_relative_degree!r}")
         super().__init__(state_dim, control_dim, dt)

@@ -36,8 +36,9 @@ import torch
 from torch import nn
 
 from ..dynamics import ControlAffineDynamics
+from ..signatures import arity, describe
 
-__all__ = ["Barrier", "BarrierUnion", "CircleObstacles", "align", "as_time", "PAD_VALUE"]
+__all__ = ["Barrier", "BarrierUnion", "CircleObstacles", "align", "as_time", "check_time_use", "PAD_VALUE"]
 
 PAD_VALUE = 1e6
 """``h`` of a padding row (an absent obstacle of a per-environment batch): far from binding, zero gradient."""
@@ -87,6 +88,32 @@ def align(param: torch.Tensor, x: torch.Tensor, batch_dims: int, event_dims: int
     return param.reshape(*shape[:batch_dims], *([1] * extra), *shape[batch_dims:])
 
 
+_TIMED_METHODS = (("forward", ("x",)), ("jacobian", ("x",)), ("partial_t", ("x",)), ("lie_derivatives", ("x", "dynamics")))
+"""The barrier methods the library calls with a time, and the arguments before it: ``forward(x, t)``, ...,
+``lie_derivatives(x, dynamics, t)``."""
+
+
+def _timed(fn, before: int, how: str):
+    """``fn`` (a method taking the ``before`` arguments, and ``t`` as ``how`` says) as a method called
+    ``(self, *before_args, t)``, with ``t`` positional or by keyword, default ``None``: ``how`` is
+    ``"positional"`` (``fn`` needs ``t``), ``"keyword"`` (``fn`` takes ``t`` by keyword only) or ``"none"``
+    (``fn`` takes no time: a time-invariant barrier; ``t`` is dropped)."""
+
+    if how == "none":
+        def method(self, *args, t=None):
+            return fn(self, *args[:before])
+    elif how == "keyword":
+        def method(self, *args, t=None):
+            return fn(self, *args[:before], t=args[before] if len(args) > before else t)
+    else:
+        def method(self, *args, t=None):
+            return fn(self, *args[:before], args[before] if len(args) > before else t)
+
+    method.__name__, method.__qualname__, method.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
+    method.__module__ = fn.__module__
+    return method
+
+
 class Barrier(nn.Module):
     """Base class: ``forward(x, t=None) -> h (..., J)`` (module docstring for the interface).
 
@@ -94,7 +121,48 @@ class Barrier(nn.Module):
     depends on ``t``). The Jacobian, the time derivative and the Lie derivatives default to autograd
     (differentiable: under grad mode the graph is kept, so gradients flow through them to earlier
     states); analytic subclasses override them.
+
+    A time-invariant barrier may write ``forward(self, x)`` (and ``jacobian(self, x)``, ...) without ``t``:
+    the class adapts such methods when it is defined (the library's call ``barrier(x, t)`` then passes
+    ``x`` only), and records them in :attr:`ignores_time`; such a barrier cannot be :attr:`time_varying`
+    (:func:`check_time_use`). A method that needs more arguments than the library passes is refused when
+    the barrier is built, with a ``ValueError`` saying what to write.
     """
+
+    ignores_time: frozenset[str] = frozenset()
+    """Methods of the class written without ``t`` (adapted: the library's time is dropped)."""
+    _signature_problem: str | None = None
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        ignored, problems = set(cls.ignores_time), []
+        for name, before in _TIMED_METHODS:
+            fn = cls.__dict__.get(name)
+            a = None if fn is None or not callable(fn) else arity(fn, unbound=True)
+            if a is None:
+                continue
+            n = len(before)
+            how = ("positional" if a.required > n else None) if a.takes(n + 1) else (
+                "keyword" if a.takes(n) and "t" in a.keywords else "none" if a.takes(n) else "refused")
+            ignored.discard(name)
+            if how == "refused":
+                args = ", ".join(("self", *before))
+                problems.append(
+                    f"{describe(fn, f'{cls.__name__}.{name}')} does not take the library's call "
+                    f"{name}({', '.join(before)}, t); write `def {name}({args}, t=None)`, or `def {name}({args})` "
+                    "for a time-invariant barrier"
+                )
+            elif how is not None:
+                setattr(cls, name, _timed(fn, n, how))
+                if how == "none":
+                    ignored.add(name)
+        cls.ignores_time = frozenset(ignored)
+        cls._signature_problem = "; ".join(problems) or None
+
+    def __init__(self) -> None:
+        if self._signature_problem is not None:
+            raise ValueError(f"barrier: {self._signature_problem}")
+        super().__init__()
 
     num_constraints: int
     time_varying: bool = False
@@ -161,6 +229,20 @@ class Barrier(nn.Module):
         moving = ", time-varying" if self.time_varying else ""
         batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
         return f"J={self.num_constraints}{moving}{batch}"
+
+
+def check_time_use(barrier: Barrier, name: str = "barrier") -> Barrier:
+    """``barrier``, unless it is :attr:`~Barrier.time_varying` while a method the library calls with the time
+    was written without ``t`` (:attr:`~Barrier.ignores_time`): then a ``ValueError`` naming ``name`` (its
+    ``dh/dt`` would be computed from a function that ignores the time)."""
+    if barrier.time_varying and barrier.ignores_time:
+        cls = type(barrier).__name__
+        names = ", ".join(sorted(barrier.ignores_time))
+        raise ValueError(
+            f"{name}: {cls} is time_varying but {cls}.{names} take(s) no time t; write `def forward(self, x, t=None)` "
+            "for a moving barrier, or leave time_varying False for a time-invariant one"
+        )
+    return barrier
 
 
 def _tensor(name: str, value, dtype: torch.dtype) -> torch.Tensor:
@@ -366,6 +448,8 @@ class BarrierUnion(Barrier):
         for i, b in enumerate(barriers):
             if not isinstance(b, Barrier):
                 raise ValueError(f"barriers[{i}]: expected a Barrier, got {type(b).__name__}")
+        for i, b in enumerate(barriers):
+            check_time_use(b, f"barriers[{i}]")
         shapes = {b.batch_shape for b in barriers}
         if len(shapes) > 1:
             raise ValueError(f"barriers: expected one batch_shape for all parts, got {sorted(shapes)}")

@@ -37,9 +37,9 @@ from typing import Any, Union
 import torch
 from torch import nn
 
-from ..cbf.barriers import Barrier
+from ..cbf.barriers import Barrier, check_time_use
 from ..cbf.conditions import CONDITIONS, GAIN_MAX
-from ..costs import FunctionCost
+from ..costs import as_cost
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS
 
@@ -286,10 +286,12 @@ ARGUMENTS = MappingProxyType({
                 "(the package's models, or :class:`~torch_mppi_cbf.dynamics.FunctionDynamics` around a plain "
                 "``step(x, u)`` function).",
     "cost": "running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a plain "
-            "function ``q(x, u)`` (pytorch_mppi's ``running_cost``; wrapped in :class:`~torch_mppi_cbf.costs.FunctionCost`). "
+            "function ``q(x, u)`` (pytorch_mppi's ``running_cost``) or a module written ``forward(self, x, u)`` (both wrapped "
+            "in :class:`~torch_mppi_cbf.costs.FunctionCost`). "
             "Evaluated inside the horizon loop on chunks of steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when "
             "compiled), so it must broadcast over leading dimensions and treat each state independently.",
-    "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.cbf.barriers.Barrier`, ``J`` rows).",
+    "barrier": "the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.cbf.barriers.Barrier`, ``J`` rows; called "
+               "``barrier(x, t)``, or ``barrier(x)`` where its ``forward`` takes no ``t``).",
 })  # fmt: skip
 """The positional arguments every controller takes before its options, and what they are."""
 
@@ -342,17 +344,18 @@ def document_options(cls: type) -> type:
 
 
 def check_model(dynamics, cost, barrier) -> tuple[ControlAffineDynamics, nn.Module, Barrier]:
-    """The three positional arguments, validated; a plain function ``cost(x, u)`` is wrapped in
-    :class:`~torch_mppi_cbf.costs.FunctionCost`."""
+    """The three positional arguments, validated; a plain function ``cost(x, u)`` or a module written
+    ``forward(self, x, u)`` is wrapped in :class:`~torch_mppi_cbf.costs.FunctionCost`
+    (:func:`~torch_mppi_cbf.costs.as_cost`); a barrier is checked by
+    :func:`~torch_mppi_cbf.cbf.barriers.check_time_use`."""
     if not isinstance(dynamics, ControlAffineDynamics):
         raise ValueError(f"dynamics: expected a ControlAffineDynamics, got {type(dynamics).__name__}")
-    if not isinstance(cost, nn.Module):
-        if not callable(cost):
-            raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics) or a callable fn(x, u), got {type(cost).__name__}")
-        cost = FunctionCost(cost)
+    if not callable(cost):
+        raise ValueError(f"cost: expected an nn.Module cost(x, u, dynamics) or a callable fn(x, u), got {type(cost).__name__}")
+    cost = as_cost(cost)
     if not isinstance(barrier, Barrier):
         raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
-    return dynamics, cost, barrier
+    return dynamics, cost, check_time_use(barrier)
 
 
 def noise_covariance(value, m: int, dtype: torch.dtype) -> torch.Tensor:
