@@ -192,7 +192,7 @@ def test_derived_descriptions_and_messages():
     }  # fmt: skip
     with pytest.raises(ValueError, match=r"^generator: expected a torch.Generator or None, got int$"):
         check("generator", 3)
-    with pytest.raises(ValueError, match=r"^form: must be one of \{.*\}, got 'x'$"):
+    with pytest.raises(ValueError, match=r"^form: must be one of \['gaussian', 'paper'\], got 'x'$"):
         check("form", "x")
     with pytest.raises(ValueError, match=r"^num_envs: expected a positive int, got 0$"):
         check("num_envs", 0)

@@ -6,13 +6,17 @@ import glob
 import json
 import math
 import re
+import os
 import statistics
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import pytest
 import torch
 from torch import nn
 
+import torch_mppi_cbf
 from torch_mppi_cbf.app import cli
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.costs import GoalCost
@@ -370,7 +374,7 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
     assert torch.equal(plots[0]["executed"], results[0].states[:2]) and plots[0]["time"] == pytest.approx(0.05)
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics) == ["config", "records", "summary"]
-    assert metrics["config"]["seeds"] == [2, 5] and metrics["config"]["max_steps"] == 300
+    assert metrics["config"]["seeds"] == [2, 3, 4] and metrics["config"]["max_steps"] == 300
     recs = metrics["records"]
     assert [r["seed"] for r in recs] == [2, 3, 4]
     for r in recs:
@@ -402,7 +406,18 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
         (["--seeds", "0:1", "--gap", "0.3"], r"error: --gap: only applies to --scenario narrow"),
         (["--seeds", "0:1", "--samples", "0"], r"error: --samples: expected a positive integer"),
         (["--seeds", "0:1", "--max-steps", "-2"], r"error: --max-steps: expected a positive integer"),
-        (["--seeds", "0:1", "--alpha", "-1"], r"error: alpha: expected a finite float > 0"),  # from the controller
+        # from the controller, naming the flag
+        (["--seeds", "0:1", "--controller", "shield", "--alpha", "-1"], r"error: --alpha: expected a finite float > 0"),
+        (["--seeds", "0:1", "--lambda", "0"], r"error: --lambda: expected a finite float > 0, got 0.0$"),
+        (["--seeds", "0:1", "--controller", "mppi-cbf", "--c", "-1"], r"error: --c: expected a finite float > 0"),
+        (["--seeds", "0:1", "--controller", "filtered", "--delta", "0.7"], r"error: --delta: expected a float in \(0, 0.5\)"),
+        (["--seeds", "0:1", "--controller", "shield", "--alpha2", "2"], r"error: --alpha2"),
+        # a flag the controller does not use, with a value other than its default
+        (["--seeds", "0:1", "--backend", "cvxpylayers"], r"error: --backend: --controller mppi does not use it \(it "
+         r"applies to --controller mppi-cbf\); drop --backend or choose one of those controllers$"),
+        (["--seeds", "0:1", "--controller", "shield", "--backend", "cvxpylayers"], r"error: --backend: --controller shield"),
+        (["--seeds", "0:1", "--delta", "0.01"], r"error: --delta: --controller mppi does not use it \(it applies to "
+         r"--controller filtered / mppi-cbf / shield\)"),
         (["--seeds", "0:1", "--threads", "-1"], r"error: --threads: expected a non-negative integer"),
     ],
 )
@@ -483,10 +498,13 @@ def test_cli_start_inside_obstacle_warns_and_runs(tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv, expect",
     [
-        (["--controller", "mppi", "--form", "paper", "--backend", "cvxpylayers", "--alpha", "2.5", "--condition",
-          "discrete", "--dtype", "float64", "--disturbance", "0.1", "--seeds", "1:3"],
-         dict(form="paper", backend="cvxpylayers", alpha=2.5, condition="discrete", dtype=torch.float64,
-              disturbance=[0.1, 0.1], dynamics="unicycle", obstacles=1)),
+        (["--controller", "shield", "--form", "paper", "--backend", "native", "--alpha", "2.5", "--condition",
+          "discrete", "--dtype", "float64", "--disturbance", "0.1", "--lambda", "0.5", "--delta", "0.01", "--seeds", "1:3"],
+         dict(form="paper", backend="native", alpha=2.5, condition="discrete", dtype=torch.float64,
+              disturbance=[0.1, 0.1], dynamics="unicycle", obstacles=1, lambda_=0.5, delta=0.01)),
+        (["--controller", "mppi-cbf", "--c", "1.5", "--seeds", "0:1"],
+         dict(form="gaussian", backend="native", alpha=None, condition="continuous", dtype=torch.float32,
+              disturbance=[0.0, 0.0], dynamics="unicycle", obstacles=1, c=1.5)),
         (["--controller", "mppi-cbf", "--form", "paper", "--scenario", "narrow", "--gap", "0.3", "--seeds", "0:1"],
          dict(form="paper", backend="native", alpha=None, condition="continuous", dtype=torch.float32,
               disturbance=[0.0, 0.0], dynamics="unicycle", obstacles=3)),
@@ -522,17 +540,21 @@ def test_cli_options_reach_the_controllers_and_metrics(tmp_path, monkeypatch, ca
             assert float(ctrl.alpha.detach()) == pytest.approx(expect["alpha"])
         if "alpha2" in expect:
             assert float(ctrl.alpha2.detach()) == pytest.approx(expect["alpha2"])
+        assert ctrl.lambda_ == expect.get("lambda_", 1.0) and ctrl.delta == expect.get("delta", 0.002)
+        if "c" in expect:
+            assert float(ctrl.c.detach()) == pytest.approx(expect["c"])
         if argv[1] == "mppi-cbf":
             assert (ctrl.layer.form, ctrl.layer.backend) == (expect["form"], expect["backend"])
         assert type(ctrl.dynamics).__name__ == {"unicycle": "Unicycle", "double-integrator": "DoubleIntegrator2D"}[expect["dynamics"]]
     metrics = json.loads((out / "metrics.json").read_text())
     config = metrics["config"]
-    assert config["seeds"] == [seeds.start, seeds.stop] and (config["samples"], config["horizon"]) == (3, 2)
+    assert config["seeds"] == list(seeds) and (config["samples"], config["horizon"]) == (3, 2)
     assert config["controller"] == argv[1] and config["max_steps"] == 1
     assert (config["form"], config["backend"], config["alpha"], config["condition"]) == (
         expect["form"], expect["backend"], expect["alpha"], expect["condition"])
     assert config["dtype"] == ("float64" if expect["dtype"] == torch.float64 else None)
     assert config["disturbance"] == expect["disturbance"] and config["alpha2"] == expect.get("alpha2")
+    assert (config["lambda"], config["delta"], config["c"]) == (expect.get("lambda_"), expect.get("delta"), expect.get("c"))
     assert config["dynamics"] == expect["dynamics"] and len(config["scenario_spec"]["obstacles"]) == expect["obstacles"]
     assert config["gap"] == (0.3 if "--gap" in argv else None)
     assert [r["seed"] for r in metrics["records"]] == list(seeds) and all(r["steps"] == 1 for r in metrics["records"])
@@ -653,3 +675,40 @@ def test_cli_plots_get_the_seed_labels_and_dt_and_a_stopped_episode_warns_on_std
     assert calls["plot_trajectories"]["labels"] == ["seed 0", "seed 1"] == calls["plot_costs"]["labels"]
     assert calls["plot_costs"]["dt"] == pytest.approx(scenario.dt) and scenario.dt != 1.0
     assert "warning: seed 1: episode stopped: non-finite action" in err and "episode stopped" not in out
+
+
+def test_cli_out_naming_a_file_version_and_flag_names(tmp_path, capsys):
+    """``--out`` naming an existing file is an error naming ``--out`` (no traceback, nothing written); ``--version``
+    prints the package's version; errors about controller arguments name the flags (:func:`cli.flag_error`)."""
+    out = tmp_path / "taken"
+    out.write_text("not a directory")
+    argv = ["run", "--scenario", "single", "--controller", "mppi", "--samples", "3", "--horizon", "2", "--seeds", "0:1",
+            "--quiet", "--out", str(out)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"error: --out: expected a directory \(created if missing\), got '.*taken', an existing file\n", err)
+    assert out.read_text() == "not a directory"
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out == f"torch-mppi-cbf {torch_mppi_cbf.__version__}\n"
+    assert str(cli.flag_error(ValueError("lambda_: expected a finite float > 0, got 0"))) == (
+        "--lambda: expected a finite float > 0, got 0")
+    assert str(cli.flag_error(ValueError("alpha2, condition: x"))) == "--alpha2, --condition: x"
+    kept = ValueError("u_min, u_max: expected u_min <= u_max")  # no flag sets u_min: the message is kept
+    assert cli.flag_error(kept) is kept
+
+
+def test_choice_lists_in_errors_are_sorted_and_the_same_in_every_process():
+    """An invalid choice lists the valid values sorted, whatever the string hash seed of the process."""
+    code = ("import sys\n"  # this checkout, not an installed copy
+            "sys.meta_path[:] = [f for f in sys.meta_path if 'editable' not in repr(f).lower()]\n"
+            "from torch_mppi_cbf.controllers.options import check\n"
+            "from torch_mppi_cbf.sim.runner import build_controller\n"
+            "for f in (lambda: check('condition', 'x'), lambda: build_controller('pid', None, samples=1, horizon=1)):\n"
+            "    try: f()\n"
+            "    except ValueError as e: print(e)\n")
+    outs = set()
+    for seed in ("1", "2", "3"):
+        env = {**os.environ, "PYTHONHASHSEED": seed, "PYTHONPATH": os.pathsep.join(sys.path)}
+        outs.add(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
+    assert outs == {"condition: must be one of ['continuous', 'discrete', 'hocbf'], got 'x'\n"
+                    "controller: must be one of ['filtered', 'mppi', 'mppi-cbf', 'shield'], got 'pid'\n"}

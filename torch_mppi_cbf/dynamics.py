@@ -498,7 +498,7 @@ def make_dynamics(name: str, dt: float, **params) -> ControlAffineDynamics:
         ValueError: an unknown name or parameter.
     """
     if name not in MODELS:
-        raise ValueError(f"dynamics: must be one of {set(MODELS)}, got {name!r}")
+        raise ValueError(f"dynamics: must be one of {sorted(MODELS)}, got {name!r}")
     cls = MODELS[name]
     import inspect
 

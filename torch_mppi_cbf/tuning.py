@@ -240,7 +240,7 @@ class ClosedLoop(Loop):
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps: expected a positive int, got {steps!r}")
         if bptt not in BPTT:
-            raise ValueError(f"bptt: must be one of {set(BPTT)}, got {bptt!r}")
+            raise ValueError(f"bptt: must be one of {sorted(BPTT)}, got {bptt!r}")
         ctrl = self.controller
         ctrl.detach_()  # the previous window's graph ends here
         self.x = self.x.detach()

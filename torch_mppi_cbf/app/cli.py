@@ -23,7 +23,9 @@ writes
 * a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.app.tb`).
 
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
-invalid value (``error: ...`` on stderr, no traceback).
+invalid value (``error: ...`` on stderr, no traceback, naming the flag: a controller's or scenario's error about
+an argument names the flag that set it, :data:`FLAGS`). A controller flag with a value other than its default
+that ``--controller`` does not use (``--backend cvxpylayers`` with ``--controller mppi``) is an error.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from typing import Any, Sequence
 
 import torch
 
+from .. import __version__
 from ..cbf.conditions import CONDITIONS
 from ..dynamics import MODELS
 from ..experiments import stats
@@ -50,6 +53,44 @@ __all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser"]
 RECORD_KEYS = ("seed", "reached", "collided", "steps", "min_barrier", "safe_sample_fraction", "ms_per_step")
 SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sample_fraction", "median_ms_per_step",
                 "episodes", "successes", "collisions", "success_ci95", "collision_ci95")
+
+
+FLAGS = {"num_samples": "--samples", "samples": "--samples", "horizon": "--horizon", "lambda_": "--lambda",
+         "delta": "--delta", "alpha": "--alpha", "alpha2": "--alpha2", "c": "--c", "form": "--form",
+         "backend": "--backend", "condition": "--condition", "gap": "--gap", "dynamics": "--dynamics"}
+"""The controller and scenario arguments the flags of ``run`` set: an error naming the argument names the flag."""
+
+OPTION_DEFAULTS = {"backend": "native", "form": "gaussian", "alpha": None, "alpha2": None, "condition": "continuous",
+                   "c": None, "delta": None, "lambda_": None}
+"""The controller options ``run`` has a flag for (the ``args`` attribute is the option's name), with the flags'
+defaults (``None``: the controller's)."""
+
+
+def flag_error(err: ValueError) -> ValueError:
+    """``err`` with its leading argument names (``"alpha: ..."``, ``"alpha2, condition: ..."``) replaced by the
+    flags that set them (:data:`FLAGS`), where every name has one; else ``err`` itself."""
+    head, sep, rest = str(err).partition(": ")
+    names = [n.strip() for n in head.split(",")]
+    if not sep or not all(n in FLAGS for n in names):
+        return err
+    return ValueError(", ".join(FLAGS[n] for n in names) + ": " + rest)
+
+
+def _check_used(args: argparse.Namespace) -> None:
+    """A ``ValueError`` naming the flag and ``--controller`` for a controller flag given a value other than its
+    default that the chosen controller does not use (its option's ``used_by``, :data:`~torch_mppi_cbf.controllers.options.OPTIONS`)."""
+    from ..controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
+    from ..controllers.options import OPTIONS
+
+    classes = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF, "filtered": FilteredMPPI}
+    for name, default in OPTION_DEFAULTS.items():
+        opt = OPTIONS[name]
+        if getattr(args, name) == default or opt.used_by_class(classes[args.controller]):
+            continue
+        users = " / ".join(sorted(k for k, cls in classes.items() if opt.used_by_class(cls)))
+        flag = FLAGS[name]
+        raise ValueError(f"{flag}: --controller {args.controller} does not use it (it applies to --controller {users}); "
+                         f"drop {flag} or choose one of those controllers")
 
 
 def parse_seeds(text: str) -> range:
@@ -132,6 +173,7 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (``run`` subcommand)."""
     parser = argparse.ArgumentParser(prog="torch-mppi-cbf", description="MPPI-CBF experiments (paper Sec. V).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one controller configuration over a range of seeds")
     run.add_argument("--scenario", required=True,
@@ -140,11 +182,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--samples", required=True, type=int, help="number of samples K")
     run.add_argument("--horizon", required=True, type=int, help="horizon T (steps)")
     run.add_argument("--seeds", required=True, help="A:B runs seeds A..B-1")
-    run.add_argument("--form", default="gaussian", choices=("gaussian", "paper"),
+    run.add_argument("--form", default=OPTION_DEFAULTS["form"], choices=("gaussian", "paper"),
                      help="chance-constraint form of the safe-distribution program")
-    run.add_argument("--backend", default="native", choices=("native", "cvxpylayers"))
+    run.add_argument("--backend", default=OPTION_DEFAULTS["backend"], choices=("native", "cvxpylayers"),
+                     help="solver of the safe-distribution program (--controller mppi-cbf only)")
     run.add_argument("--alpha", type=float, default=None, help="CBF gain (default: the controller's)")
-    run.add_argument("--condition", default="continuous", choices=CONDITIONS,
+    run.add_argument("--c", type=float, default=None, dest="c",
+                     help="trust-region constant c of the safe-distribution program (default: Phi^-1(1 - delta))")
+    run.add_argument("--delta", type=float, default=None,
+                     help="violation probability delta in (0, 0.5), giving the default c (default: the controller's)")
+    run.add_argument("--lambda", type=float, default=None, dest="lambda_", metavar="LAMBDA",
+                     help="temperature lambda > 0 of the MPPI update law (default: the controller's)")
+    run.add_argument("--condition", default=OPTION_DEFAULTS["condition"], choices=CONDITIONS,
                      help="CBF condition: the paper's continuous one, discrete, or hocbf (relative degree two)")
     run.add_argument("--alpha2", type=float, default=None, help="second gain of --condition hocbf (default: alpha)")
     run.add_argument("--dynamics", default=None, choices=sorted(MODELS),
@@ -178,7 +227,7 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     elif args.scenario in BUILTIN_SCENARIOS:
         scenario = Scenario.builtin(args.scenario)
     elif not args.scenario.endswith(".json"):
-        raise ValueError(f"--scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {args.scenario!r}")
+        raise ValueError(f"--scenario: must be one of {sorted(BUILTIN_SCENARIOS)} or a .json path, got {args.scenario!r}")
     else:
         scenario = Scenario.from_json(args.scenario)
     if args.dynamics is not None and args.dynamics != scenario.model[0]:
@@ -197,6 +246,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     from .tb import episode_writer, log_episode
 
     seeds = parse_seeds(args.seeds)
+    _check_used(args)
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out: expected a directory (created if missing), got {args.out!r}, an existing file")
     scenario = _scenario(args)
     h0 = float(scenario.min_barrier(scenario.start_tensor()[:2]))
     if h0 < 0:
@@ -224,7 +276,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "controller": args.controller,
         "samples": args.samples,
         "horizon": args.horizon,
-        "seeds": [seeds.start, seeds.stop],
+        "seeds": list(seeds),
         "form": args.form,
         "backend": args.backend,
         "alpha": args.alpha,
@@ -232,6 +284,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "gap": args.gap,
         "condition": args.condition,
         "alpha2": args.alpha2,
+        "c": args.c,
+        "delta": args.delta,
+        "lambda": args.lambda_,
         "dynamics": scenario.to_dict()["dynamics"],
         "dtype": args.dtype,
         "disturbance": list(scenario.disturbance),
@@ -239,15 +294,19 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
 
     def make(seed: int):
         extra = {"condition": args.condition}
-        if args.alpha2 is not None:
-            extra["alpha2"] = args.alpha2
+        for name in ("alpha2", "c", "delta", "lambda_"):
+            if getattr(args, name) is not None:
+                extra[name] = getattr(args, name)
         return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon,
                                 form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype,
                                 **extra)
 
     # Build the first controller before writing anything: invalid options fail without partial output.
     first = make(seeds[0])
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out: cannot create the directory {args.out!r}: {err.strerror or err}") from None
     record_at = () if args.plot_samples_at is None else (args.plot_samples_at,)
 
     records: list[dict[str, Any]] = []
@@ -313,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         metrics = _run(args)
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {flag_error(exc)}", file=sys.stderr)
         return 2
     s = metrics["summary"]
     print(f"{args.out}/metrics.json: success_rate={s['success_rate']:.3f} collision_rate={s['collision_rate']:.3f} "

@@ -234,7 +234,7 @@ def cbf_rows(
         if alpha is None or alpha2 is None:
             raise ValueError("alpha, alpha2: the hocbf condition needs both class-K gains")
         return hocbf_rows(barrier, dynamics, x, u, t, alpha, alpha2)
-    raise ValueError(f"condition: must be one of {set(CONDITIONS)}, got {condition!r}")
+    raise ValueError(f"condition: must be one of {sorted(CONDITIONS)}, got {condition!r}")
 
 
 def limit_rows(

@@ -185,7 +185,7 @@ class Option:
         ):
             return value
         if kinds == ("str",):
-            raise ValueError(f"{self.name}: must be one of {set(self.choices)}, got {value!r}")
+            raise ValueError(f"{self.name}: must be one of {sorted(self.choices)}, got {value!r}")
         got = type(value).__name__ if set(kinds) <= {"module", "generator"} else repr(value)
         raise ValueError(f"{self.name}: expected {self.expected or self.expects}, got {got}")
 

@@ -74,7 +74,7 @@ def plan_tasks(episodes: Sequence[Episode], *, rules: Rules = Rules(), loop: str
         ValueError: an unknown ``loop`` or a non-positive ``batch_size`` / ``max_batch_samples``.
     """
     if loop not in LOOPS:
-        raise ValueError(f"loop: must be one of {set(LOOPS)}, got {loop!r}")
+        raise ValueError(f"loop: must be one of {sorted(LOOPS)}, got {loop!r}")
     for name, v in (("batch_size", batch_size), ("max_batch_samples", max_batch_samples)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected a positive integer, got {v!r}")

@@ -161,4 +161,4 @@ def make_executor(name: str = "local", *, workers: int = 2, address: str | None 
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected a positive integer, got {workers!r}")
         return RayExecutor(address, num_cpus=None if address is not None else workers)
-    raise ValueError(f"executor: must be one of {set(EXECUTORS)}, got {name!r}")
+    raise ValueError(f"executor: must be one of {sorted(EXECUTORS)}, got {name!r}")

@@ -113,7 +113,7 @@ class Scene:
 
     def __init__(self, name: str, params: Iterable[tuple[str, Any]] | dict[str, Any] = (), **kwargs: Any) -> None:
         if name not in SCENES:
-            raise ValueError(f"scene: must be one of {set(SCENES)}, got {name!r}")
+            raise ValueError(f"scene: must be one of {sorted(SCENES)}, got {name!r}")
         object.__setattr__(self, "name", name)
         object.__setattr__(self, "params", _params({**dict(_params(params)), **kwargs}))
 
@@ -168,7 +168,7 @@ class ControllerConfig:
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller: must be one of {set(CONTROLLERS)}, got {self.controller!r}")
+            raise ValueError(f"controller: must be one of {sorted(CONTROLLERS)}, got {self.controller!r}")
         for name in ("samples", "horizon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:

@@ -82,7 +82,7 @@ def build_controller(
             controller) any invalid option.
     """
     if name not in CONTROLLERS:
-        raise ValueError(f"controller: must be one of {set(CONTROLLERS)}, got {name!r}")
+        raise ValueError(f"controller: must be one of {sorted(CONTROLLERS)}, got {name!r}")
     for arg, value in (("samples", samples), ("horizon", horizon)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")

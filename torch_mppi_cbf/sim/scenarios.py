@@ -631,7 +631,7 @@ class Scenario:
         """
         factories = {"single": single, "narrow": narrow, "crossing": crossing, "corridor": corridor, "boxes": boxes}
         if name not in factories:
-            raise ValueError(f"scenario: must be one of {set(BUILTIN_SCENARIOS)} or a .json path, got {name!r}")
+            raise ValueError(f"scenario: must be one of {sorted(BUILTIN_SCENARIOS)} or a .json path, got {name!r}")
         return factories[name](**kwargs)
 
     @staticmethod

@@ -112,9 +112,9 @@ class CvxpyLayersSafeDistribution(nn.Module):
     def __init__(self, m: int, J: int, *, form: str, norm: str, slack_penalty: float) -> None:
         super().__init__()
         if form not in ("gaussian", "paper"):
-            raise ValueError(f"form: must be one of {{'gaussian', 'paper'}}, got {form!r}")
+            raise ValueError(f"form: must be one of ['gaussian', 'paper'], got {form!r}")
         if norm not in ("fro", "spectral"):
-            raise ValueError(f"norm: must be one of {{'fro', 'spectral'}}, got {norm!r}")
+            raise ValueError(f"norm: must be one of ['fro', 'spectral'], got {norm!r}")
         self.m, self.J, self.form, self.norm = m, J, form, norm
         self.slack_penalty = float(slack_penalty)
 

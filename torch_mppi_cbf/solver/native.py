@@ -156,17 +156,17 @@ class NativeSafeDistribution(nn.Module):
     ) -> None:
         super().__init__()
         if form not in ("gaussian", "paper"):
-            raise ValueError(f"form: must be one of {{'gaussian', 'paper'}}, got {form!r}")
+            raise ValueError(f"form: must be one of ['gaussian', 'paper'], got {form!r}")
         if norm != "fro":
             raise ValueError(f"norm: the native backend supports norm='fro' only, got {norm!r}")
         if fallback not in FALLBACKS:
-            raise ValueError(f"fallback: must be one of {set(FALLBACKS)}, got {fallback!r}")
+            raise ValueError(f"fallback: must be one of {sorted(FALLBACKS)}, got {fallback!r}")
         if max_iter is not None and (not isinstance(max_iter, int) or max_iter < 1):
             raise ValueError(f"max_iter: expected a positive int or None, got {max_iter!r}")
         if not isinstance(screen, bool):
             raise ValueError(f"screen: expected a bool, got {screen!r}")
         if a_grad not in A_GRADS:
-            raise ValueError(f"a_grad: must be one of {set(A_GRADS)}, got {a_grad!r}")
+            raise ValueError(f"a_grad: must be one of {sorted(A_GRADS)}, got {a_grad!r}")
         self.a_grad = a_grad
         self.m, self.J, self.form, self.norm = _positive_int("m", m), _positive_int("J", J), form, norm
         self.slack_penalty = float(slack_penalty)

@@ -115,7 +115,7 @@ BackendFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        raise ValueError(f"{name}: must be one of {set(choices)}, got {value!r}")
+        raise ValueError(f"{name}: must be one of {sorted(choices)}, got {value!r}")
 
 
 def _make_backend(backend: str, m: int, J: int, form: str, norm: str, slack_penalty: float) -> nn.Module:
