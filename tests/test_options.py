@@ -15,7 +15,18 @@ import torch
 
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, SamplingController, ShieldedMPPI
-from torch_mppi_cbf.controllers.options import ARGUMENTS, OPTIONS, TYPES, Option, check, options_for
+from torch_mppi_cbf.controllers.options import (
+    ARGUMENTS,
+    OPTIONS,
+    TYPES,
+    Option,
+    args_section,
+    check,
+    controller_classes,
+    options_for,
+    source_docstring,
+    with_args_section,
+)
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
 
@@ -88,6 +99,22 @@ def test_docstring_args_list_every_argument_and_option_from_the_table(cls):
     for o in options_for(cls):  # the signature, with its annotation and default, and the Args entry
         assert re.search(rf"\b{o.name}: '[^']+' = {re.escape(repr(o.default))}[,)]", text), o.name
         assert f"|      {o.name}: {o.doc[:40]}" in text
+
+
+@pytest.mark.parametrize("cls", CLASSES)
+def test_source_docstrings_hold_the_args_section_the_table_makes(cls):
+    """The ``Args`` section is in the source (what an IDE reads, statically) and is what :data:`OPTIONS` makes;
+    nothing is added at import, so ``__doc__`` is the source text. A stale section (an option's default edited
+    in the table but not in the docstring) is rewritten; regenerate with ``python scripts/write_option_docs.py --write``."""
+    src = source_docstring(cls)
+    assert with_args_section(src, cls) == src, "stale Args section: run python scripts/write_option_docs.py --write"
+    assert cls.__doc__ == src and args_section(cls) in src
+    stale = src.replace("default\n            ``100``", "default ``50``").replace("default ``100``", "default ``50``")
+    assert stale != src and with_args_section(stale, cls) == src
+    section = args_section(cls)  # without one: inserted before Raises/Example, or at the end
+    bare = src.replace(section + "\n", "") if section + "\n" in src else src.replace(section, "")
+    assert bare != src and with_args_section(bare, cls) == src
+    assert set(controller_classes()) == set(CLASSES)
 
 
 def test_mppi_ignores_the_cbf_options_and_mppi_cbf_uses_them():

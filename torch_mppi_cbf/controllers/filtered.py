@@ -19,7 +19,7 @@ from ..dynamics import ControlAffineDynamics
 from ..cbf.projection import min_norm_correction
 from ..solver.safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .base import SamplingController, perturb
-from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check, document_options
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check
 
 __all__ = ["FilteredMPPI"]
 
@@ -31,7 +31,6 @@ AUTO_SCREEN_ENTRIES = 2**16
 (``E K J^2``); otherwise the full solve costs fewer ops (measured with ``scripts/compare_filtered.py --timing``)."""
 
 
-@document_options
 class FilteredMPPI(SamplingController):
     r"""MPPI whose every sampled control is filtered by the CBF condition inside the rollout.
 
@@ -93,6 +92,83 @@ class FilteredMPPI(SamplingController):
     compiled with ``torch.compile(fullgraph=True)``. The action is differentiable w.r.t. ``alpha`` and ``c``
     (where a row is active) through the filter. Related: MPPI-DBaS (arXiv 2502.14387) embeds the barrier in
     the sampled dynamics as a barrier state instead of projecting the controls.
+
+    Args:
+        dynamics: the model, state ``(n,)``, control ``(m,)``: a
+            :class:`~torch_mppi_cbf.dynamics.ControlAffineDynamics` (the package's models, or
+            :class:`~torch_mppi_cbf.dynamics.FunctionDynamics` around a plain ``step(x, u)`` function).
+        cost: running cost ``q(x, u, dynamics) -> (...)``, e.g. :class:`~torch_mppi_cbf.costs.GoalCost`, or a plain
+            function ``q(x, u)`` (pytorch_mppi's ``running_cost``) or a module written ``forward(self, x, u)`` (both
+            wrapped in :class:`~torch_mppi_cbf.costs.FunctionCost`). Evaluated inside the horizon loop on chunks of
+            steps, ``(E, c, K, n)`` (one step, ``(E, K, n)``, when compiled), so it must broadcast over leading
+            dimensions and treat each state independently.
+        barrier: the safe set ``{h >= 0}`` (:class:`~torch_mppi_cbf.cbf.barriers.Barrier`, ``J`` rows; called
+            ``barrier(x, t)``, or ``barrier(x)`` where its ``forward`` takes no ``t``).
+        num_samples: ``K``, the sampled control sequences per environment and call. Values: a positive int; default
+            ``100``.
+        horizon: ``T``, the horizon steps of every sample. Values: a positive int; default ``20``.
+        lambda_: temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``. Values: a finite float >
+            0; default ``1.0``.
+        noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
+            the identity (paper). Values: an (m, m) matrix or None; default ``None``.
+        delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
+            default ``0.002``.
+        alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
+            ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per row (``alpha(h) = k(h, x) h``,
+            learnable with the module's parameters, :attr:`alpha_net`). For ``condition="hocbf"`` the gain of
+            ``psi_1 = dh/dt + L_f h + alpha h``. Values: a float in (0, 1e+30) or an nn.Module; default ``5.0``.
+        alpha2: the second gain of ``condition="hocbf"`` (``L_f psi_1 + L_g psi_1 u >= -alpha2 psi_1``), a float or
+            a module like ``alpha``; ``None``: ``alpha``'s float value (``DEFAULT_ALPHA`` for a module ``alpha``).
+            Only with ``condition="hocbf"``. Values: a float in (0, 1e+30), an nn.Module or None; default ``None``.
+        c: trust-region constant (learnable, log-parametrised, :attr:`log_c`); ``None``: ``Phi^{-1}(1 - delta)``.
+            Values: a float in (0, 1e+30) or None; default ``None``.
+        gamma: decay ``gamma in (0, 1]`` of ``condition="discrete"``. Values: a float in (0, 1]; default ``0.3``.
+        form: the chance constraint, ``c ||P^T a||`` (``"gaussian"``) or ``c ||P^T a||^2`` (``"paper"``), see
+            :mod:`torch_mppi_cbf.solver.safe_distribution`. Values: 'gaussian' or 'paper'; default ``'gaussian'``.
+        backend: the safe-distribution solver: ``"native"`` (batched torch) or ``"cvxpylayers"`` (SCS). Values:
+            'native' or 'cvxpylayers'; default ``'native'``. Accepted and unused by FilteredMPPI.
+        condition: the CBF condition: ``"continuous"`` (the paper's ``dh/dt + L_f h + L_g h v >= -alpha h``),
+            ``"discrete"`` (``h(x_{t+1}) >= (1 - gamma) h(x_t)`` linearised around the nominal next state) or
+            ``"hocbf"`` (relative degree two, :func:`~torch_mppi_cbf.cbf.conditions.hocbf_rows`). Values:
+            'continuous', 'discrete' or 'hocbf'; default ``'continuous'``.
+        u_min: ``(m,)`` lower action limits (a number: every channel; ``-inf``: none on a channel); ``None``: no
+            limits. MPPI clamps the sampled and returned controls; MPPI-CBF and the shield add the limits as rows of
+            their program and the returned action always respects them. Values: (m,) numbers or None; default
+            ``None``.
+        u_max: ``(m,)`` upper action limits (a number: every channel; ``inf``: none on a channel); ``None``: no
+            limits. Used as ``u_min``. Values: (m,) numbers or None; default ``None``.
+        disturbance_sigma: ``(m,)`` standard deviations (``>= 0``) or an ``(m, m)`` factor ``L`` of a disturbance
+            ``w = L eps`` on the applied control (the executed plant's): the shield's QP, MPPI-CBF's program and
+            action filter and FilteredMPPI's rows carry its chance margin; ``None``: none. Values: (m,) numbers, an
+            (m, m) matrix or None; default ``None``.
+        collision_penalty: weight of the indicator ``1[min_j h_j(x) < 0]`` added to the running cost; ``None``: the
+            controller's default (``1e4`` for MPPI, the shield and FilteredMPPI, ``0`` for MPPI-CBF). Values: a
+            finite float >= 0 or None; default ``None``.
+        slack_penalty: rho, the weight of the slack in the safe-distribution program. Values: a finite float > 0;
+            default ``10000.0``. Accepted and unused by FilteredMPPI.
+        u_init: ``(m,)`` control appended to the shifted nominal sequence, within the action limits; ``None``:
+            zeros. Values: (m,) numbers or None; default ``None``.
+        detach_nominal: detach the nominal sequence between calls, so each call's graph (action w.r.t. ``alpha``,
+            ``c``) is independent of the previous ones. With False the graph spans calls (backpropagation through
+            the closed loop): backpropagate once over the window, or call :meth:`detach_` after each backward.
+            Values: a bool; default ``True``.
+        seed: seed of the controller's own generator (reproducible runs); ``None``: a random one. Values: an int or
+            None; default ``None``.
+        generator: a ``torch.Generator`` to draw from instead of a seeded one (exclusive with ``seed``). Values: a
+            torch.Generator or None; default ``None``.
+        num_envs: fix the batch ``E``; ``None``: taken from the first call after construction or :meth:`reset`
+            (``(n,)`` -> single, ``(E, n)`` -> ``E``). Values: a positive int or None; default ``None``.
+        compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
+            per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
+            it pays); False: eager. Values: a bool; default ``False``.
+        chance_margin: tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square for
+            ``form="paper"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always
+            applied, with the disturbance's factor. Values: a bool; default ``False``.
+        screen: rows screened per sample (:func:`~torch_mppi_cbf.cbf.projection.min_norm_correction`): a positive
+            int, ``None`` (all rows, ``O(J^2)``) or ``"auto"``: ``AUTO_SCREEN = 2`` rows where ``J >= 8`` and ``E K
+            J^2 >= 2^16`` (many samples among many obstacles), else all rows. Screening pays only for large batches:
+            for small ones its extra ops (the certificate, the fixed-size re-solve) cost more than the ``J^2`` work
+            they save. Values: a positive int, None or 'auto'; default ``'auto'``.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost

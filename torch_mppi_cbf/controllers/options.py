@@ -8,7 +8,9 @@ description, and the controller classes that accept and use it. Derived from the
   a test holds each signature to the table);
 * :func:`check` validates a value against its declaration, with a ``ValueError`` naming the option;
 * :func:`reject_unknown` refuses a keyword the table does not give the class, listing the valid ones;
-* :func:`document_options` writes the ``Args`` section of a controller's docstring.
+* :func:`args_section` is the ``Args`` section of a controller's docstring, written into the source by
+  :func:`write_docstrings` (``python scripts/write_option_docs.py``), so ``help()`` and an IDE
+  show the same text; a test holds the source to the table.
 
 The table carries what a JSON Schema of the options needs: the types (:data:`TYPES`), default, choices,
 bounds (``gt``, ``ge``, ``lt``, ``le``), whether ``None`` is accepted, and the description. The
@@ -54,9 +56,12 @@ __all__ = [
     "Option",
     "available_memory",
     "check",
-    "document_options",
+    "args_section",
     "options_for",
     "reject_unknown",
+    "source_docstring",
+    "with_args_section",
+    "write_docstrings",
 ]
 
 # Chosen by measurement with scripts/tune_alpha.py (table in the project report / BENCHMARKS.md).
@@ -328,19 +333,88 @@ def _usage(o: Option, cls: type) -> str:
     return f" Accepted and unused by {cls.__name__}."
 
 
-def document_options(cls: type) -> type:
-    """Class decorator: insert into ``cls.__doc__`` (before its ``Raises``/``Example`` section) the ``Args``
-    section of its arguments (:data:`ARGUMENTS`) and options (:func:`options_for`: description, valid values,
-    default, and whether the class ignores it)."""
+def args_section(cls: type) -> str:
+    """The ``Args`` section of the docstring of controller class ``cls``: its arguments (:data:`ARGUMENTS`) and
+    options (:func:`options_for`: description, valid values, default, and whether the class ignores it), indented
+    for a class docstring, ending in a newline."""
     lines = ["    Args:"] + [_entry(name, text) for name, text in ARGUMENTS.items()]
     for o in options_for(cls):
         note = _usage(o, cls)
         lines.append(_entry(o.name, f"{o.doc} Values: {o.expects}; default ``{o.default!r}``.{note}"))
-    section = "\n".join(lines) + "\n"
-    doc = cls.__doc__ or ""
+    return "\n".join(lines) + "\n"
+
+
+_SECTION = re.compile(r"^    (Args|Raises|Returns|Example|Examples|Attributes):$", flags=re.M)
+
+
+def with_args_section(doc: str, cls: type) -> str:
+    """``doc`` (a class docstring as written in its source) with its ``Args`` section replaced by
+    :func:`args_section` of ``cls``, or the section inserted before ``Raises``/``Example`` (at the end if
+    there is neither)."""
+    section = args_section(cls)
+    at = re.search(r"^    Args:$", doc, flags=re.M)
+    if at:
+        nxt = _SECTION.search(doc, at.end())
+        end = nxt.start() if nxt else len(doc.rstrip(" "))
+        tail = doc[end:] if nxt else "    "
+        return doc[: at.start()] + section + ("\n" if nxt else "") + tail
     at = re.search(r"^    (Raises|Example|Examples):$", doc, flags=re.M)
-    cls.__doc__ = doc[: at.start()] + section + "\n" + doc[at.start() :] if at else doc.rstrip() + "\n\n" + section
-    return cls
+    if at:
+        return doc[: at.start()] + section + "\n" + doc[at.start() :]
+    return doc.rstrip() + "\n\n" + section + "    "
+
+
+def controller_classes() -> tuple[type, ...]:
+    """The classes whose docstrings carry an ``Args`` section written from :data:`OPTIONS`."""
+    from .base import SamplingController
+    from .filtered import FilteredMPPI
+    from .mppi import MPPI
+    from .mppi_cbf import MPPICBF
+    from .shielded import ShieldedMPPI
+
+    return (SamplingController, MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)
+
+
+def _docstring_span(cls: type) -> tuple[str, int, int, str]:
+    """(source file, offset of the docstring's text, end of it, its text) of ``cls``'s class docstring."""
+    import ast
+    import inspect
+
+    path = inspect.getsourcefile(cls)
+    with open(path, encoding="utf-8") as fh:
+        src = fh.read()
+    node = next(n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.ClassDef) and n.name == cls.__name__)
+    expr = node.body[0]
+    lines = src.splitlines(keepends=True)
+    start = sum(len(line) for line in lines[: expr.lineno - 1]) + expr.col_offset
+    end = sum(len(line) for line in lines[: expr.end_lineno - 1]) + expr.end_col_offset
+    literal = src[start:end]
+    quote = literal.index('"""')
+    return path, start + quote + 3, end - 3, src
+
+
+def source_docstring(cls: type) -> str:
+    """The class docstring of ``cls`` as written in its source file (what an IDE reads)."""
+    path, a, b, src = _docstring_span(cls)
+    return src[a:b]
+
+
+def write_docstrings(classes: Sequence[type] | None = None) -> list[str]:
+    """Write the ``Args`` sections (:func:`with_args_section`) into the source docstrings of ``classes``
+    (default :func:`controller_classes`); returns the files changed. Run after editing :data:`OPTIONS`:
+    ``python scripts/write_option_docs.py`` (a test fails while they differ)."""
+    changed = []
+    for cls in classes or controller_classes():
+        path, a, b, src = _docstring_span(cls)
+        doc = src[a:b]
+        new = with_args_section(doc, cls)
+        if "\\" in args_section(cls) or '"""' in args_section(cls):
+            raise ValueError(f"{cls.__name__}: the Args section holds a backslash or triple quote; rephrase the option docs")
+        if new != doc:
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(src[:a] + new + src[b:])
+            changed.append(path)
+    return changed
 
 
 def check_model(dynamics, cost, barrier) -> tuple[ControlAffineDynamics, nn.Module, Barrier]:
@@ -485,3 +559,4 @@ class MemoryBudget:
                 f"{need / gib:.3g} GiB per control step, more than the {free / gib:.3g} GiB available on {device}; "
                 "reduce num_samples, horizon or num_envs"
             )
+
