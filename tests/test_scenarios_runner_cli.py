@@ -712,3 +712,17 @@ def test_choice_lists_in_errors_are_sorted_and_the_same_in_every_process():
         outs.add(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
     assert outs == {"condition: must be one of ['continuous', 'discrete', 'hocbf'], got 'x'\n"
                     "controller: must be one of ['filtered', 'mppi', 'mppi-cbf', 'shield'], got 'pid'\n"}
+
+
+def test_cli_errors_and_help_do_not_import_plotting_or_tensorboard():
+    """``--help``, ``--version`` and an invalid value return before matplotlib, TensorBoard and cvxpy are imported."""
+    code = ("import sys\n"
+            "sys.meta_path[:] = [f for f in sys.meta_path if 'editable' not in repr(f).lower()]\n"
+            "from torch_mppi_cbf.app import cli\n"
+            "codes = [cli.main(['--version']), cli.main(['run', '--scenario', 'single', '--controller', 'mppi', '--samples',"
+            " '4', '--horizon', '3', '--seeds', '0:1', '--lambda', '0', '--out', 'unused'])]\n"
+            "print(codes, sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'tensorboard', 'cvxpy', 'cvxpylayers'}))\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert done.stdout.splitlines()[-1] == "[0, 2] []"
+    assert "error: --lambda:" in done.stderr

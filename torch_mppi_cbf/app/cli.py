@@ -240,11 +240,6 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
-    from tqdm import tqdm
-
-    from .plotting import plot_animation, plot_costs, plot_samples, plot_trajectories
-    from .tb import episode_writer, log_episode
-
     seeds = parse_seeds(args.seeds)
     _check_used(args)
     if os.path.exists(args.out) and not os.path.isdir(args.out):
@@ -301,8 +296,14 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
                                 form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype,
                                 **extra)
 
-    # Build the first controller before writing anything: invalid options fail without partial output.
+    # Build the first controller before writing anything: invalid options fail without partial output (and
+    # before matplotlib and TensorBoard are imported, about half a second on a 2-core machine).
     first = make(seeds[0])
+    from tqdm import tqdm
+
+    from .plotting import plot_animation, plot_costs, plot_samples, plot_trajectories
+    from .tb import episode_writer, log_episode
+
     try:
         os.makedirs(args.out, exist_ok=True)
     except OSError as err:
