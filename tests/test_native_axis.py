@@ -11,7 +11,8 @@ import collections
 
 import pytest
 import torch
-from instance_suite import Batch, axis_instances, classify, cvxpylayers_solution, spread
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, axis_instances, classify, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -20,10 +21,6 @@ from torch_mppi_cbf.solver.native_axis_aligned import axis_candidates
 RHO = 1e4
 AXIS = NativeSafeDistribution.stage_index("axis-aligned")
 IPM = NativeSafeDistribution.stage_index("interior point")
-
-
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
 
 
 def _axis_batch(**kw) -> tuple[Batch, NativeSafeDistribution, torch.Tensor]:
@@ -41,13 +38,13 @@ def _cvxpylayers(batch: Batch, rho: float = RHO):
 
 def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
     """Most instances (two violated rows on different axes, some contradicting pairs) end in the axis stage,
-    before it they went to the interior point; there the solution equals the cvxpylayers backend's (1e-6)
+    not in the interior point; there the solution equals the cvxpylayers backend's (1e-6)
     and, on a few multi-row and infeasible instances, the per-instance cvxpy solve (1e-6)."""
     batch, solver, stage = _axis_batch()
     counts = collections.Counter(stage.tolist())
     assert counts[AXIS] >= 0.5 * len(batch), counts
     idx = (stage == AXIS).nonzero().squeeze(-1)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         nat = solver(*sub.args)
     assert bool(nat[3].all())
@@ -75,14 +72,14 @@ def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
 @pytest.mark.parametrize("rho,c_range", [(0.7, (0.5, 3.5)), (RHO, (0.2, 0.9))])
 def test_axis_stage_when_slack_is_cheap_or_c_below_one(rho, c_range):
     """The branches of the reduced program: slack cheaper than the mean (``rho |k_j| < 1`` for ``|k_j| < 1/rho``),
-    and ``c < 1``, where shrinking the scale no longer beats moving the mean and an axis's optimum lies
+    and ``c < 1``, where shrinking the scale does not beat moving the mean and an axis's optimum lies
     inside a piece (the stationary candidates). Against the cvxpylayers backend, 1e-6."""
     batch = axis_instances(120, 4, extra=1, seed=9, c_range=c_range)
     solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=rho)
     stage = solver.stage_of(*batch.args)
     idx = (stage == AXIS).nonzero().squeeze(-1)
     assert idx.numel() >= 30, collections.Counter(stage.tolist())
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         nat = solver(*sub.args)
     _, clear = classify(sub, *nat[:3], "gaussian")
@@ -101,8 +98,8 @@ def test_axis_stage_derivatives_against_finite_differences_and_the_interior_poin
     (gradcheck, float64) and against the interior point's implicit derivative on the same instances."""
     batch, solver, stage = _axis_batch(B=60, seed=3)
     idx = (stage == AXIS).nonzero().squeeze(-1)[:6]
-    A, b, mu0, P0, c = _sub(batch, idx).args
-    kinds, clear = classify(_sub(batch, idx), *solver(A, b, mu0, P0, c)[:3], "gaussian")
+    A, b, mu0, P0, c = batch.select(idx).args
+    kinds, clear = classify(batch.select(idx), *solver(A, b, mu0, P0, c)[:3], "gaussian")
     assert bool(clear.all()) and set(kinds) & {"multi", "infeasible"}
     weights = [torch.randn(s, generator=torch.Generator().manual_seed(1), dtype=torch.float64) for s in ((6, 2), (6, 2, 2), (6, 5))]
 
@@ -131,7 +128,7 @@ def test_axis_stage_in_the_fixed_modes_float32_and_with_a_differentiable_A():
     derivative covers changes of ``A`` off the axes) and the solution is unchanged."""
     batch, solver, stage = _axis_batch(B=60, seed=4)
     idx = (stage == AXIS).nonzero().squeeze(-1)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     with torch.no_grad():
         ref = solver(*sub.args)
         out = NativeSafeDistribution(2, 5, form="gaussian", fallback="bounded", capacity=0)(*sub.args)

@@ -1,6 +1,6 @@
-"""The native solver on the problems the MPPI-CBF controller solves in cluttered fields (issue 10).
+"""The native solver on the problems the MPPI-CBF controller solves in cluttered fields.
 
-The mixes (``tests/instance_suite.py: controller_mix``, cached in ``tests/data/``) are stratified so that
+The mixes (``tools/instance_suite.py: controller_mix``, cached in ``tools/data/``) are stratified so that
 at least 30% of the instances have two or more active rows and at least 5% are infeasible. References:
 the cvxpylayers backend on a seeded subset of each mix (it takes milliseconds per instance: 200
 instances at J = 3, 60 at J = 20) and the per-instance cvxpy solve (``tests/reference.py``) on a few
@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import collections
 import os
+from pathlib import Path
 import warnings
 
 import pytest
 import torch
 
-from instance_suite import DATA, Batch, active_rows, classify, controller_mix, cvxpylayers_solution, mix_path, random_instances, spread
+from instance_suite import Batch, active_rows, classify, controller_mix, mix_path, random_instances, spread
 from reference import reference_solve
+from helpers import close_per_instance, cvxpylayers_solution, run_script
+
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
 from torch_mppi_cbf.solver.native import NativeSafeDistribution, screen_rows
 
@@ -33,27 +36,18 @@ SUBSET = {3: 200, 20: 60}
 MIXES = [(3, "gaussian"), (3, "paper"), (20, "gaussian"), (20, "paper")]
 
 
-def _close(x: torch.Tensor, y: torch.Tensor, tol: float) -> torch.Tensor:
-    """``(B,)`` every entry within ``tol (1 + |y|)``."""
-    return ((x - y).abs() <= tol * (1.0 + y.abs())).reshape(x.shape[0], -1).all(-1)
-
-
-def _sub(batch: Batch, idx: torch.Tensor) -> Batch:
-    return Batch(*(t[idx] for t in batch.args), family=batch.family)
-
-
 @pytest.fixture(scope="module", params=MIXES, ids=[f"J{J}-{f}" for J, f in MIXES])
 def mix(request):
     """A cached mix, the native solution, and the cvxpylayers solution of a seeded subset (the per-instance
     reference on the instances where SCS does not converge: ``cvxpylayers_solution``)."""
     J, form = request.param
     if not mix_path(J, form).exists():
-        pytest.fail(f"missing {mix_path(J, form)}: run python tests/instance_suite.py --write-mix")
+        pytest.fail(f"missing {mix_path(J, form)}: run python tools/instance_suite.py --write-mix")
     batch = controller_mix(J, form)
     with torch.no_grad():
         nat = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.args)
     idx = torch.randperm(len(batch), generator=torch.Generator().manual_seed(J))[: SUBSET[J]]
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     ref = cvxpylayers_solution(sub, form, rho=RHO)[:3]
     return J, form, batch, nat, idx, sub, ref
 
@@ -84,7 +78,7 @@ def test_mix_matches_cvxpylayers(mix):
     assert bool(nat[3].all())
     rm, rP, rs = ref
     nm, nP, ns = (t[idx] for t in nat[:3])
-    ok = _close(nm, rm, 1e-5) & _close(nP, rP, 1e-5) & _close(ns, rs, 1e-5)
+    ok = close_per_instance(nm, rm, 1e-5) & close_per_instance(nP, rP, 1e-5) & close_per_instance(ns, rs, 1e-5)
     bad = (~ok).nonzero().squeeze(-1).tolist()
     assert not bad, f"J={J} {form}: disagree on subset instances {bad[:10]}"
     compared = collections.Counter(classify(sub, rm, rP, rs, form)[0])
@@ -112,9 +106,8 @@ def test_mix_against_per_instance_cvxpy(mix):
 def test_mix_ends_in_the_closed_forms(mix):
     """Where the mixes' instances end: none needs the interior point, in either form. The parallel-row stage
     certifies them, with further passes (twice the rows each, those the last point violated first) for the
-    J = 20 ones its first pass leaves: in the paper form most of them (before those passes went up to J,
-    2.4% of this J = 20 mix went to the interior point), so the benchmark's native time is that of the closed
-    forms."""
+    J = 20 ones its first pass leaves (in the paper form most of them), so the benchmark's native time is
+    that of the closed forms."""
     J, form, batch, nat, idx, sub, ref = mix
     stage = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO).stage_of(*batch.args)
     assert int((stage >= 2).sum()) == 0, collections.Counter(stage.tolist())
@@ -131,7 +124,7 @@ def test_mix_float32(mix):
     with torch.no_grad():
         m32, P32, s32, c32 = NativeSafeDistribution(2, J, form=form, slack_penalty=RHO)(*batch.to(torch.float32).args)
     assert m32.dtype == torch.float32 and bool(c32.all())
-    ok = _close(m32.double(), nat[0], 1e-3) & _close(P32.double(), nat[1], 1e-3) & _close(s32.double(), nat[2], 1e-3)
+    ok = close_per_instance(m32.double(), nat[0], 1e-3) & close_per_instance(P32.double(), nat[1], 1e-3) & close_per_instance(s32.double(), nat[2], 1e-3)
     assert bool(ok.all()), (~ok).nonzero().squeeze(-1).tolist()[:10]
 
 
@@ -189,7 +182,7 @@ def test_screening_never_changes_the_solution(form):
     off = NativeSafeDistribution(3, 8, form=form, screen=False)
     need = on.stage_of(*batch.args) == on.stage_index("interior point")
     assert int(need.sum()) >= 20
-    sub = _sub(batch, need.nonzero().squeeze(-1))
+    sub = batch.select(need.nonzero().squeeze(-1))
     for x, y in zip(on(*sub.args), off(*sub.args)):
         torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-9)
     # the bound used by the solver (the single-row point made feasible) screens rows out here
@@ -228,7 +221,7 @@ def test_mix_gradients_match_cvxpylayers(form):
                 conv = cvx(*(t[cand] for t in batch.args))[3]
             pick += [i for i, ok in zip(cand, conv.tolist()) if ok][:4]
     idx = torch.tensor(pick)
-    sub = _sub(batch, idx)
+    sub = batch.select(idx)
     B = len(idx)
     g = torch.Generator().manual_seed(3)
     W = [torch.randn(B, *s, generator=g, dtype=F64) for s in ((2,), (2, 2), (3,))]
@@ -273,10 +266,8 @@ def test_bounded_mode_compiles_without_graph_breaks(form):
 def test_bench_solver_mix_smoke(capsys):
     """``scripts/bench_solver.py --suite mix`` in its smallest mode prints a row per (dtype, J) with stage shares."""
     import re
-    import runpy
-    from pathlib import Path
 
-    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "scripts" / "bench_solver.py"), run_name="script_under_test")["main"]
+    main = run_script("bench_solver.py")["main"]
     main(["--suite", "mix", "--sizes", "16", "--Js", "3", "--max-cvx-batch", "16", "--no-write", "--threads", "1", "--quick"])
     out = capsys.readouterr().out
     rows = re.findall(r"^\| (float32|float64) \| 3 \| 16 \| ([\d.]+) \| ([\d.]+) \| (\d+)x \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \| ([\d.]+)% \|", out, flags=re.M)
@@ -294,7 +285,7 @@ def test_interior_point_stall_exit_keeps_the_solution(monkeypatch):
     the iteration limit, with it they stop earlier (counted)."""
     import torch_mppi_cbf.solver.native_interior_point as ipm
 
-    data = torch.load(DATA / "ipm_stall.pt")
+    data = torch.load(Path(__file__).resolve().parent / "data" / "ipm_stall.pt")
     args = tuple(data[k] for k in ("A", "b", "mu0", "P0", "c"))
     solver = NativeSafeDistribution(2, 7, form="gaussian", slack_penalty=RHO)
     iterations = []
