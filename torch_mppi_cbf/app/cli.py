@@ -1,4 +1,5 @@
-"""Command line: ``torch-mppi-cbf run`` runs one configuration over a range of seeds.
+"""Command line: ``torch-mppi-cbf run`` runs one configuration over a range of seeds; ``reproduce``, ``bench``,
+``compare`` and ``tune`` run the experiments (:data:`SUBCOMMANDS`, docs/cli.md).
 
 Example::
 
@@ -48,7 +49,7 @@ from ..experiments import stats
 from ..sim.runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
 from ..sim.scenarios import BUILTIN_SCENARIOS, Scenario
 
-__all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser"]
+__all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser", "read_gains", "SUBCOMMANDS", "BENCHMARKS"]
 
 RECORD_KEYS = ("seed", "reached", "collided", "steps", "min_barrier", "safe_sample_fraction", "ms_per_step")
 SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sample_fraction", "median_ms_per_step",
@@ -215,8 +216,130 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also plot the sample rollouts of control step STEP (OUT/samples_<seed>.png)")
     run.add_argument("--gif", action="store_true", help="also write each episode as an animation (every second state), OUT/episode_<seed>.gif")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--gains", default=None, metavar="FILE",
+                     help="tuned gains of --controller mppi-cbf (alpha and c, or the learned gain): the gains.json "
+                     "that `torch-mppi-cbf tune` writes")
     run.add_argument("--out", required=True, help="output directory")
+    _add_experiment_parsers(sub)
     return parser
+
+
+SUBCOMMANDS = {
+    "reproduce": ("torch_mppi_cbf.app.reproduce", "the paper's tables and figures (Sec. V); --quick: a reduced sweep"),
+    "bench": (None, "the benchmark grids: bench clutter | obstacles | models"),
+    "compare": ("torch_mppi_cbf.app.compare", "controllers side by side on scenes of your choice, over seeds"),
+    "tune": ("torch_mppi_cbf.app.tune", "learn alpha and c (or a gain network) by gradient; writes gains.json for run --gains"),
+}
+"""The experiment subcommands: ``name -> (module, help)``; each module's ``main(argv, prog=...)`` parses the rest of
+the command line (``torch-mppi-cbf NAME --help``). Imported when the subcommand runs."""
+
+BENCHMARKS = {
+    "clutter": ("torch_mppi_cbf.app.bench_clutter", "every controller on random cluttered fields (--quick, --export)"),
+    "obstacles": ("torch_mppi_cbf.app.bench_obstacles", "the controllers on the built-in obstacle scenes (--quick)"),
+    "models": ("torch_mppi_cbf.app.bench_models", "robot models under the high-order CBF (--quick)"),
+}
+"""The benchmarks of ``torch-mppi-cbf bench NAME``: ``name -> (module, help)``."""
+
+
+def _add_experiment_parsers(sub) -> None:
+    """The experiment subcommands in ``torch-mppi-cbf --help`` (:func:`main` hands their arguments to the module)."""
+    for name, (_, text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=text, add_help=False)
+        p.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+
+def _experiment(argv: list[str]) -> int:
+    """Run the experiment subcommand ``argv[0]`` with ``argv[1:]``; its exit code (0 where its main returns a
+    result instead of a code; 2 for an invalid value, ``error: ...`` on stderr)."""
+    import importlib
+
+    name, rest = argv[0], argv[1:]
+    prog = f"torch-mppi-cbf {name}"
+    module = SUBCOMMANDS[name][0]
+    if name == "bench":
+        p = argparse.ArgumentParser(prog=prog, description="The benchmark grids (torch-mppi-cbf bench NAME --help).")
+        p.add_argument("benchmark", choices=BENCHMARKS,
+                       help="; ".join(f"{k}: {v[1]}" for k, v in BENCHMARKS.items()))
+        p.add_argument("args", nargs=argparse.REMAINDER, help="the benchmark's options")
+        try:
+            ns = p.parse_args(rest[:1])
+        except SystemExit as exc:
+            return int(exc.code) if isinstance(exc.code, int) else 2
+        module, prog, rest = BENCHMARKS[ns.benchmark][0], f"{prog} {ns.benchmark}", rest[1:]
+    try:
+        result = importlib.import_module(module).main(rest, prog=prog)
+    except SystemExit as exc:  # argparse's message is printed
+        return int(exc.code) if isinstance(exc.code, int) else 2
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return result if isinstance(result, int) else 0
+
+
+GAINS_KIND = "torch_mppi_cbf.gains"
+
+
+def read_gains(path: str) -> dict[str, Any]:
+    """The controller options of a gains file (:func:`torch_mppi_cbf.app.tune.gains_file`): ``{"alpha": A, "c": C}``,
+    ``alpha`` a :class:`~torch_mppi_cbf.tuning.ClassKNet` with its saved weights for a learned gain.
+
+    Raises:
+        ValueError: naming ``--gains``, for a file that cannot be read, is not such a JSON object, or has an
+            ``alpha`` or ``c`` that is not a finite number > 0 (or a learned gain whose weights do not load).
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except OSError as err:
+        raise ValueError(f"--gains: cannot read {path!r} ({err.strerror or err})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--gains: {path!r} is not JSON ({err})") from None
+    if not isinstance(data, dict) or data.get("kind") != GAINS_KIND:
+        raise ValueError(f"--gains: expected the gains.json of `torch-mppi-cbf tune` (a JSON object with "
+                         f"\"kind\": \"{GAINS_KIND}\"), got {path!r}")
+
+    def positive(key: str) -> float:
+        v = data.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--gains: {key!r} in {path!r}: expected a finite number > 0, got {v!r}")
+        return float(v)
+
+    out: dict[str, Any] = {"c": positive("c")}
+    if data.get("gain", "scalar") == "scalar":
+        out["alpha"] = positive("alpha")
+        return out
+    mlp = data.get("mlp")
+    if data.get("gain") != "mlp" or not isinstance(mlp, dict) or not isinstance(mlp.get("state"), str):
+        raise ValueError(f"--gains: 'gain' in {path!r}: expected \"scalar\" with 'alpha', or \"mlp\" with "
+                         f"'mlp': {{'hidden', 'h_scale', 'state'}}, got {data.get('gain')!r}")
+    from ..tuning import ClassKNet
+
+    state_path = os.path.join(os.path.dirname(os.path.abspath(path)), mlp["state"])
+    try:
+        net = ClassKNet(hidden=mlp.get("hidden", 16), h_scale=mlp.get("h_scale", 0.5))
+        net.load_state_dict(torch.load(state_path, weights_only=True))
+    except (OSError, RuntimeError, ValueError) as err:
+        raise ValueError(f"--gains: the learned gain's weights {state_path!r} do not load: {err}") from None
+    out["alpha"] = net
+    return out
+
+
+def _gain_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options ``--gains`` sets (none without it).
+
+    Raises:
+        ValueError: naming ``--gains``: a controller other than mppi-cbf, ``--alpha`` or ``--c`` given as well,
+            or a bad file (:func:`read_gains`).
+    """
+    if args.gains is None:
+        return {}
+    if args.controller != "mppi-cbf":
+        raise ValueError(f"--gains: tuned gains are MPPI-CBF's (alpha and c); --controller {args.controller} does "
+                         "not take them: choose --controller mppi-cbf or drop --gains")
+    given = [flag for flag, v in (("--alpha", args.alpha), ("--c", args.c)) if v is not None]
+    if given:
+        raise ValueError(f"--gains, {', '.join(given)}: --gains sets alpha and c; give one or the other")
+    return read_gains(args.gains)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -242,6 +365,7 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     seeds = parse_seeds(args.seeds)
     _check_used(args)
+    gains = _gain_options(args)
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out: expected a directory (created if missing), got {args.out!r}, an existing file")
     scenario = _scenario(args)
@@ -285,6 +409,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "dynamics": scenario.to_dict()["dynamics"],
         "dtype": args.dtype,
         "disturbance": list(scenario.disturbance),
+        "gains": None if args.gains is None else {
+            "file": args.gains, "c": gains["c"],
+            "alpha": gains["alpha"] if isinstance(gains["alpha"], float) else "learned (ClassKNet)"},
     }
 
     def make(seed: int):
@@ -292,9 +419,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         for name in ("alpha2", "c", "delta", "lambda_"):
             if getattr(args, name) is not None:
                 extra[name] = getattr(args, name)
+        extra.update({k: v for k, v in gains.items() if k != "alpha"})
         return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon,
-                                form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype,
-                                **extra)
+                                form=args.form, backend=args.backend, alpha=gains.get("alpha", args.alpha), seed=seed,
+                                dtype=dtype, **extra)
 
     # Build the first controller before writing anything: invalid options fail without partial output (and
     # before matplotlib and TensorBoard are imported, about half a second on a 2-core machine).
@@ -364,7 +492,11 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``torch-mppi-cbf``; returns the exit code (0 ok, 2 usage or value error)."""
+    """Entry point of ``torch-mppi-cbf``; returns the exit code (0 ok, 2 usage or value error; an experiment
+    subcommand's own codes, :data:`SUBCOMMANDS`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        return _experiment(argv)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
