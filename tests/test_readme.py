@@ -1,4 +1,5 @@
-"""The Python examples of the README and docs/getting-started.md are executed, so they cannot drift from the code."""
+"""The Python examples of the README and docs pages (getting-started, obstacles, models) are executed, so they cannot drift
+from the code."""
 
 import pathlib
 import re
@@ -6,7 +7,7 @@ import re
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", ROOT / "docs" / "getting-started.md"]
+PAGES = [ROOT / "README.md", ROOT / "docs" / "getting-started.md", ROOT / "docs" / "obstacles.md", ROOT / "docs" / "models.md"]
 BLOCKS = [(page.relative_to(ROOT), block) for page in PAGES
           for block in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)]
 

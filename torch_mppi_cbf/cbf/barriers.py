@@ -23,6 +23,17 @@ The interface every barrier implements (one signature for static, moving and per
   ``x`` then start with them, ``x (E, ..., n)``, and :func:`align` broadcasts a parameter over the
   dimensions in between.
 
+**Live obstacles.** The obstacle barriers (:class:`CircleObstacles` and the shapes of
+:mod:`torch_mppi_cbf.cbf.shapes`) hold ``N`` rows, fixed at construction (the capacity, :attr:`ObstacleRows.capacity`;
+:meth:`ObstacleRows.with_capacity` builds them all absent), and take the obstacles observed at each control step
+with :meth:`ObstacleRows.update`: positions, velocities, shapes and the mask are written in place into those
+buffers (no new tensors, no host synchronisation), so every holder of the barrier (a controller's rows, its
+collision penalty, its diagnostics) sees them. The stored fields have one naming across shapes: ``centers``
+(the reference points), ``velocities``, ``mask``, ``t_obs``, and the shape's own (``radii``, ``half_extents``,
+``angles``, ``normals``). **Time:** positions are given at the observation time ``t_obs`` (0 at construction);
+a moving obstacle is at ``o_j(t) = o_j + v_j (t - t_obs)``, so a controller called ``ctrl(x, t)`` evaluates
+horizon step ``k`` at ``o_j + v_j (t + k dt - t_obs)``.
+
 :class:`CircleObstacles` (static or moving at constant velocity, optionally padded per environment) and
 :class:`BarrierUnion` (rows of several barriers stacked) are defined here; walls, boxes and ellipses in
 :mod:`torch_mppi_cbf.cbf.shapes`.
@@ -38,7 +49,10 @@ from torch import nn
 from ..dynamics import ControlAffineDynamics
 from ..signatures import arity, describe
 
-__all__ = ["Barrier", "BarrierUnion", "CircleObstacles", "align", "as_time", "check_time_use", "PAD_VALUE"]
+__all__ = [
+    "Barrier", "BarrierUnion", "CircleObstacles", "ObstacleRows", "align", "as_time", "check_time_use",
+    "obstacle_version", "PAD_VALUE",
+]
 
 PAD_VALUE = 1e6
 """``h`` of a padding row (an absent obstacle of a per-environment batch): far from binding, zero gradient."""
@@ -131,6 +145,8 @@ class Barrier(nn.Module):
 
     ignores_time: frozenset[str] = frozenset()
     """Methods of the class written without ``t`` (adapted: the library's time is dropped)."""
+    _version: int = 0
+    """Counts the in-place updates of the barrier's parameters (:meth:`ObstacleRows.update`)."""
     _signature_problem: str | None = None
 
     def __init_subclass__(cls, **kwargs) -> None:
@@ -253,7 +269,164 @@ def _tensor(name: str, value, dtype: torch.dtype) -> torch.Tensor:
     return t
 
 
-class CircleObstacles(Barrier):
+def obstacle_version(barrier: nn.Module) -> int:
+    """The number of in-place updates (:meth:`ObstacleRows.update`) of ``barrier`` and its parts so far: a
+    holder of the barrier compares it to tell whether the obstacles changed since it read them."""
+    return sum(getattr(m, "_version", 0) for m in barrier.modules())
+
+
+def _rows_tensor(name: str, value, ref: torch.Tensor, dtype=None) -> torch.Tensor:
+    """``value`` as a tensor in ``ref``'s dtype (or ``dtype``) and on its device (no copy where it already is)."""
+    try:
+        return torch.as_tensor(value, dtype=ref.dtype if dtype is None else dtype, device=ref.device)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{name}: expected a tensor of numbers, got {type(value).__name__}") from err
+
+
+class ObstacleRows:
+    r"""Fixed-capacity obstacle rows updated in place (a mixin of the obstacle barriers).
+
+    The barrier holds ``N`` rows (its :attr:`capacity`) in buffers: ``centers (*batch, N, 2)``, the shape's
+    own fields (:attr:`_fields`), ``velocities`` (moving obstacles), ``mask (*batch, N)`` (the present rows) and
+    ``t_obs`` (``batch_shape``: the time at which ``centers`` were observed). A moving obstacle is at
+    ``o_j(t) = o_j + v_j (t - t_obs)``. An absent row (``mask`` False) has ``h = PAD_VALUE`` and zero
+    derivatives: a CBF row ``0 >= b`` with ``b`` far below zero (never binding), nothing in a collision
+    penalty or a safety count.
+    """
+
+    _fields: dict = {}
+    """``argument -> (buffer, event shape, scale, check)``: the shape's own per-row fields :meth:`update` takes
+    (``check``: ``"positive"``, ``"nonzero"`` or ``None``, applied with ``check_values=True``)."""
+    _positions = "centers"
+    """The name of the positions argument of :meth:`update` (``points`` for walls)."""
+
+    @property
+    def capacity(self) -> int:
+        """``N``, the number of rows fixed at construction (present or absent)."""
+        return self.num_constraints
+
+    @classmethod
+    def _placeholders(cls, rows: tuple[int, ...]) -> tuple:
+        """Valid values of the shape's positional arguments for ``rows`` absent rows."""
+        raise NotImplementedError
+
+    @classmethod
+    def with_capacity(cls, capacity: int, *, moving: bool = False, batch_shape: tuple[int, ...] = ()):
+        """A barrier of ``capacity`` rows, all absent (``mask`` False), to be filled by :meth:`update`.
+
+        Args:
+            capacity: ``N >= 1``, the most obstacles it will hold.
+            moving: hold velocities (a time-varying barrier; ``update(..., velocities=...)``).
+            batch_shape: leading environment dimensions (e.g. ``(E,)``).
+
+        Raises:
+            ValueError: ``capacity`` not a positive int, or ``batch_shape`` not a tuple of positive ints.
+
+        Example:
+            >>> obs = CircleObstacles.with_capacity(4, moving=True)
+            >>> obs.update([[2.0, 0.0]], [0.5], velocities=[[-1.0, 0.0]], t=1.0)
+            >>> obs(torch.tensor([0.0, 0.0]), t=2.0)  # the obstacle at (1, 0); rows 1..3 absent
+            tensor([7.5000e-01, 1.0000e+06, 1.0000e+06, 1.0000e+06])
+        """
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
+            raise ValueError(f"capacity: expected a positive int, got {capacity!r}")
+        if not isinstance(moving, bool):
+            raise ValueError(f"moving: expected a bool, got {moving!r}")
+        batch = tuple(batch_shape) if isinstance(batch_shape, (tuple, list, torch.Size)) else None
+        if batch is None or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 for b in batch):
+            raise ValueError(f"batch_shape: expected a tuple of positive ints, got {batch_shape!r}")
+        rows = (*batch, capacity)
+        return cls(torch.zeros(*rows, 2), *cls._placeholders(rows), velocities=torch.zeros(*rows, 2) if moving else None,
+                   mask=torch.zeros(rows, dtype=torch.bool))
+
+    def _init_rows(self) -> None:
+        """The observation time buffer (0: positions at ``t = 0``); called by the constructors."""
+        self.register_buffer("t_obs", torch.zeros(self.centers.shape[: self._batch_dims], dtype=self.centers.dtype))
+
+    def _obs_time(self, t, x: torch.Tensor) -> torch.Tensor:
+        """``t - t_obs``, shaped for the offsets of ``x`` (``()`` or with two trailing ones)."""
+        tt = as_time(t, x) - align(self.t_obs, x, self._batch_dims, 0)
+        return tt.reshape(*tt.shape, 1, 1) if tt.dim() else tt
+
+    def update(self, *args, **kwargs) -> None:
+        raise NotImplementedError
+
+    def _write(self, positions, fields: dict, velocities, mask, t, check_values: bool) -> None:
+        """Validate everything, then write it into the buffers (:meth:`update` of the subclasses)."""
+        name, bd, N, batch = self._positions, self._batch_dims, self.capacity, self.batch_shape
+        ref = self.centers
+        p = _rows_tensor(name, positions, ref)
+        if p.dim() != bd + 2 or tuple(p.shape[:bd]) != batch or p.shape[-1] != 2:
+            want = ", ".join([*map(str, batch), "M", "2"])
+            raise ValueError(f"{name}: expected shape ({want}) with M <= {N} obstacles, got {tuple(p.shape)}")
+        M = p.shape[-2]
+        if M > N:
+            raise ValueError(
+                f"{name}: {M} obstacles exceed the capacity N = {N} of this barrier (fixed at construction; "
+                f"build it with with_capacity({M}) or more), got shape {tuple(p.shape)}"
+            )
+        rows = (*batch, M)
+        staged = [(name, self.centers, p, None)]
+        if velocities is not None:
+            if self.velocities is None:
+                raise ValueError(
+                    "velocities: this barrier was built static (velocities=None); build it with velocities "
+                    "(with_capacity(..., moving=True)) to update them"
+                )
+            v = _rows_tensor("velocities", velocities, ref)
+            if v.shape != p.shape:
+                raise ValueError(f"velocities: expected shape {tuple(p.shape)} (as {name}), got {tuple(v.shape)}")
+            staged.append(("velocities", self.velocities, v, None))
+        for arg, value in fields.items():
+            if value is None:
+                continue
+            buffer, event, scale, check = self._fields[arg]
+            v = _rows_tensor(arg, value, ref)
+            if v.shape != (*rows, *event):
+                raise ValueError(f"{arg}: expected shape {(*rows, *event)} (one per row of {name}), got {tuple(v.shape)}")
+            staged.append((arg, getattr(self, buffer), v if scale == 1.0 else scale * v, check))
+        present = None
+        if mask is not None:
+            try:
+                present = torch.as_tensor(mask, device=ref.device)
+            except (TypeError, ValueError, RuntimeError) as err:
+                raise ValueError(f"mask: expected a bool tensor of shape {rows}, got {type(mask).__name__}") from err
+            if present.dtype != torch.bool or present.shape != rows:
+                raise ValueError(f"mask: expected a bool tensor of shape {rows}, got {present.dtype} {tuple(present.shape)}")
+        tt = _rows_tensor("t", 0.0 if t is None else t, ref)
+        if tt.shape not in ((), batch):
+            raise ValueError(f"t: expected a number or a tensor of shape () or {batch}, got shape {tuple(tt.shape)}")
+        if check_values:  # one host synchronisation per check
+            keep = torch.ones(rows, dtype=torch.bool, device=ref.device) if present is None else present
+            for arg, _, v, check in staged:
+                m = keep.reshape(*rows, *([1] * (v.dim() - len(rows))))
+                if not bool((torch.isfinite(v) | ~m).all()):
+                    raise ValueError(f"{arg}: expected finite values, got NaN or inf")
+                if check == "positive" and not bool(((v > 0) | ~m).all()):
+                    raise ValueError(f"{arg}: expected all > 0 (of the present rows), got min {float(v[keep].min())}")
+                if check == "nonzero" and not bool(((v != 0).any(-1, keepdim=True) | ~m).all()):
+                    raise ValueError(f"{arg}: expected non-zero vectors, got a zero vector")
+            if not bool(torch.isfinite(tt).all()):
+                raise ValueError("t: expected a finite time, got NaN or inf")
+        with torch.no_grad():
+            for arg, buffer, v, _ in staged:
+                buffer.narrow(bd, 0, M).copy_(self._prepare(arg, v))
+            if present is None:
+                self.mask.narrow(bd, 0, M).fill_(True)
+            else:
+                self.mask.narrow(bd, 0, M).copy_(present)
+            self.mask.narrow(bd, M, N - M).fill_(False)
+            self.t_obs.copy_(tt.expand(batch))
+        # Python state only (no sync): the mask is applied at every call from now on unless all rows are present
+        self._padded = M < N or present is not None
+        self._version += 1
+
+    def _prepare(self, arg: str, value: torch.Tensor) -> torch.Tensor:
+        """A field's value as stored (the identity; walls normalise their normals)."""
+        return value
+
+
+class CircleObstacles(ObstacleRows, Barrier):
     r"""Circular obstacles, ``h_j(x, t) = ||p - o_j(t)||^2 - r_j^2`` (paper Sec. V-B, V-C), ``p = x[..., :2]``.
 
     Static (``o_j(t) = o_j``) or moving at constant velocity, ``o_j(t) = o_j + v_j t`` (then
@@ -271,6 +444,10 @@ class CircleObstacles(Barrier):
             barrier).
         mask: optional bool, same shape as ``radii``: which rows are real obstacles (default all).
 
+    The rows are a fixed capacity: :meth:`update` writes the obstacles observed at a control step into them
+    (fewer than ``N``, the rest absent), :meth:`~ObstacleRows.with_capacity` builds them empty; positions
+    are at the observation time ``t_obs`` (0 here), ``o_j(t) = o_j + v_j (t - t_obs)``.
+
     Raises:
         ValueError: wrong shapes, non-finite values or a radius ``<= 0`` (of a real row).
 
@@ -284,6 +461,7 @@ class CircleObstacles(Barrier):
     """
 
     position_only = True
+    _fields = {"radii": ("radii", (), 1.0, "positive")}
 
     def __init__(self, centers, radii, *, velocities=None, mask=None) -> None:
         super().__init__()
@@ -318,6 +496,35 @@ class CircleObstacles(Barrier):
         self._padded = not bool(mask.all())
         self.num_constraints = int(centers.shape[-2])
         self._batch_dims = centers.dim() - 2
+        self._init_rows()
+
+    @classmethod
+    def _placeholders(cls, rows):
+        return (torch.ones(rows),)
+
+    def update(self, centers, radii=None, *, velocities=None, mask=None, t=0.0, check_values: bool = False) -> None:
+        r"""Write the obstacles observed at time ``t`` into the first ``M`` rows, in place; rows ``M..N-1`` absent.
+
+        No new tensors and no host synchronisation (unless ``check_values``): a controller holding this
+        barrier sees the update in its rows, its collision penalty and its diagnostics at its next call.
+        A field left ``None`` keeps the values its rows hold (e.g. constant radii).
+
+        Args:
+            centers: ``(*batch, M, 2)`` positions at time ``t``, ``M <= N`` (:attr:`~ObstacleRows.capacity`).
+            radii: optional ``(*batch, M)`` radii.
+            velocities: optional ``(*batch, M, 2)`` velocities (only for a barrier built moving).
+            mask: optional bool ``(*batch, M)``: which of the ``M`` rows are present (default all).
+            t: the observation time (a number, or a tensor ``()`` or ``batch_shape``; default 0): a
+                controller called ``ctrl(x, t')`` places obstacle ``j`` at ``o_j + v_j (t' + k dt - t)``.
+            check_values: also check that the values are finite and the radii of the present rows positive
+                (a host synchronisation).
+
+        Raises:
+            ValueError: a shape other than the ones above (more than ``N`` rows included), velocities for a
+                static barrier, or (with ``check_values``) a non-finite value or a radius ``<= 0``, naming the
+                argument.
+        """
+        self._write(centers, {"radii": radii}, velocities, mask, t, check_values)
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -334,9 +541,7 @@ class CircleObstacles(Barrier):
             return self._offset(flat, t).view(*x.shape[:-1], self.num_constraints, 2)
         centers = align(self.centers, x, bd, 2)
         if self.velocities is not None:
-            tt = as_time(t, x)
-            tt = tt.reshape(*tt.shape, 1, 1) if tt.dim() else tt
-            centers = centers + align(self.velocities, x, bd, 2) * tt
+            centers = centers + align(self.velocities, x, bd, 2) * self._obs_time(t, x)
         return x[..., None, :2] - centers
 
     def _pad(self, x: torch.Tensor, h: torch.Tensor, *others: torch.Tensor):

@@ -4,8 +4,9 @@ Every class implements the interface of :class:`~torch_mppi_cbf.cbf.barriers.Bar
 :meth:`~PlanarShapes.jacobian`, :meth:`~PlanarShapes.partial_t`, :meth:`~PlanarShapes.lie_derivatives`,
 environment dimensions :attr:`~PlanarShapes.batch_shape`, padding rows with ``mask``), with analytic
 derivatives. ``h_j`` depends on the state only through the position ``p = x[..., :2]``, relative to the
-shape's anchor point ``a_j(t) = a_j + v_j t`` (static with ``velocities=None``, else moving at constant
-velocity: ``dh_j/dt = -dh_j/dp . v_j``). With ``d = p - a_j(t)`` and, for the rotated shapes, the local
+shape's reference point (its buffer ``centers``) ``a_j(t) = a_j + v_j (t - t_obs)`` (static with
+``velocities=None``, else moving at constant velocity: ``dh_j/dt = -dh_j/dp . v_j``; ``t_obs`` the time the
+positions were observed, 0 at construction, set by :meth:`~torch_mppi_cbf.cbf.barriers.ObstacleRows.update`). With ``d = p - a_j(t)`` and, for the rotated shapes, the local
 coordinates ``l = R(theta_j)^T d``:
 
 * :class:`Walls`, half-planes: ``h_j = n_j^T (p - q_j)`` with the unit normal ``n_j`` (normalised here);
@@ -34,7 +35,7 @@ at most like ``exp(-alpha t)``. Far away the distance barriers (walls, boxes) al
 ``alpha_net(h, x)`` (or the ``"paper"`` chance form) sees the units: m for walls and boxes, m^2 for
 circles and ellipses.
 
-Parameters may carry leading environment dimensions (anchors ``(*batch, N, 2)``): a batch of scenes
+Parameters may carry leading environment dimensions (centres ``(*batch, N, 2)``): a batch of scenes
 with states ``(*batch, ..., n)``, padded with ``mask`` False rows (value
 :data:`~torch_mppi_cbf.cbf.barriers.PAD_VALUE`, zero derivatives), as for the circles. Several kinds in one
 scene are one barrier: :class:`~torch_mppi_cbf.cbf.barriers.BarrierUnion` (see :func:`union`).
@@ -44,7 +45,7 @@ from __future__ import annotations
 
 import torch
 
-from .barriers import PAD_VALUE, Barrier, BarrierUnion, align, as_time
+from .barriers import PAD_VALUE, Barrier, BarrierUnion, ObstacleRows, align
 from ..dynamics import ControlAffineDynamics
 
 __all__ = [
@@ -145,17 +146,19 @@ def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int 
     return torch.where(inside.squeeze(-1), -dist, dist)
 
 
-class PlanarShapes(Barrier):
-    r"""Base class: ``N`` planar shapes, each anchored at ``a_j(t) = a_j + v_j t`` (module docstring).
+class PlanarShapes(ObstacleRows, Barrier):
+    r"""Base class: ``N`` planar shapes, each anchored at ``a_j(t) = a_j + v_j (t - t_obs)`` (module docstring).
 
     A subclass implements :meth:`_value` (``h (..., N)`` from the offsets ``d = p - a_j(t)``) and
     :meth:`_gradient` (``h`` and ``dh/dd (..., N, 2)``); this class provides the interface: time, the
     Jacobian (``dh/dx = [dh/dd, 0]``), ``dh/dt = -dh/dd . v``, the Lie derivatives with only the position
     rows of ``f`` and ``G`` (``dh/dt + L_f h = dh/dd . (f_p - v)``, ``L_g h = dh/dd G_p``), environment
-    dimensions and padding.
+    dimensions and padding; the rows are a fixed capacity updated in place
+    (:meth:`~torch_mppi_cbf.cbf.barriers.ObstacleRows.update`). The reference points are the buffer
+    ``centers`` for every shape (``anchors`` is a read-only alias).
 
     Args:
-        anchors: ``(N, 2)`` or ``(*batch, N, 2)`` anchor points at ``t = 0``.
+        anchors: ``(N, 2)`` or ``(*batch, N, 2)`` reference points at ``t = 0``.
         velocities: optional, same shape: constant velocities (a time-varying barrier).
         mask: optional bool ``(*batch, N)``: the real rows (default all).
         name: the argument name of ``anchors`` in error messages.
@@ -186,17 +189,23 @@ class PlanarShapes(Barrier):
             if velocities.shape != anchors.shape:
                 raise ValueError(f"velocities: expected shape {tuple(anchors.shape)}, got {tuple(velocities.shape)}")
             _finite("velocities", velocities)
-        self.register_buffer("anchors", anchors)
+        self.register_buffer("centers", anchors)
         self.register_buffer("velocities", velocities)
         self.register_buffer("mask", mask)
         self.time_varying = velocities is not None
         self._padded = not bool(mask.all())
         self.num_constraints = int(anchors.shape[-2])
         self._batch_dims = anchors.dim() - 2
+        self._init_rows()
+
+    @property
+    def anchors(self) -> torch.Tensor:
+        """Read-only alias of the buffer ``centers`` (the shapes' reference points)."""
+        return self.centers
 
     def _parameter(self, name: str, value, event: tuple[int, ...], *, positive: bool = False, pad: float = 1.0):
         """``value`` validated as ``(*batch, N, *event)``; padding rows set to ``pad`` (finite, harmless)."""
-        t = _tensor(name, value, self.anchors.dtype)
+        t = _tensor(name, value, self.centers.dtype)
         want = tuple(self.mask.shape) + event
         if t.shape != want:
             raise ValueError(f"{name}: expected shape {want}, got {tuple(t.shape)}")
@@ -208,18 +217,16 @@ class PlanarShapes(Barrier):
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
-        return tuple(self.anchors.shape[: self._batch_dims])
+        return tuple(self.centers.shape[: self._batch_dims])
 
     def _align(self, param: torch.Tensor, x: torch.Tensor, event_dims: int) -> torch.Tensor:
         return align(param, x, self._batch_dims, event_dims)
 
     def _offset(self, x: torch.Tensor, t) -> torch.Tensor:
         """``d = p - a_j(t)``: ``(..., N, 2)``."""
-        anchors = self._align(self.anchors, x, 2)
+        anchors = self._align(self.centers, x, 2)
         if self.velocities is not None:
-            tt = as_time(t, x)
-            tt = tt.reshape(*tt.shape, 1, 1) if tt.dim() else tt
-            anchors = anchors + self._align(self.velocities, x, 2) * tt
+            anchors = anchors + self._align(self.velocities, x, 2) * self._obs_time(t, x)
         return x[..., None, :2] - anchors
 
     def _masked(self, x: torch.Tensor, h: torch.Tensor, *others: torch.Tensor):
@@ -286,6 +293,9 @@ class Walls(PlanarShapes):
         tensor([0.7500])
     """
 
+    _fields = {"normals": ("normals", (2,), 1.0, "nonzero")}
+    _positions = "points"
+
     def __init__(self, points, normals, *, velocities=None, mask=None) -> None:
         super().__init__(points, velocities=velocities, mask=mask, name="points")
         normals = self._parameter("normals", normals, (2,))
@@ -293,6 +303,32 @@ class Walls(PlanarShapes):
         if not bool((norm > 0).all()):
             raise ValueError("normals: expected non-zero vectors, got a zero normal")
         self.register_buffer("normals", normals / norm)
+
+    @property
+    def points(self) -> torch.Tensor:
+        """Read-only alias of the buffer ``centers``: the points ``q_j`` on the walls."""
+        return self.centers
+
+    @classmethod
+    def _placeholders(cls, rows):
+        return (torch.tensor([0.0, 1.0]).expand(*rows, 2),)
+
+    def _prepare(self, arg, value):
+        if arg != "normals":
+            return value
+        return value / torch.linalg.vector_norm(value, dim=-1, keepdim=True).clamp_min(torch.finfo(value.dtype).tiny)
+
+    def update(self, points, normals=None, *, velocities=None, mask=None, t=0.0, check_values: bool = False) -> None:
+        """The walls observed at time ``t`` into the first ``M`` rows, in place (as
+        :meth:`CircleObstacles.update <torch_mppi_cbf.cbf.barriers.CircleObstacles.update>`): ``points (*batch, M, 2)``,
+        optional ``normals`` of the same shape (normalised here; a zero normal gives a void row, refused with
+        ``check_values``), ``velocities``, ``mask (*batch, M)``.
+
+        Raises:
+            ValueError: wrong shapes (more than ``N`` rows included), velocities for a static barrier, or (with
+                ``check_values``) non-finite values or a zero normal, naming the argument.
+        """
+        self._write(points, {"normals": normals}, velocities, mask, t, check_values)
 
     def _value(self, x, d):
         return (d * self._align(self.normals, x, 2)).sum(-1)
@@ -303,23 +339,37 @@ class Walls(PlanarShapes):
 
 
 class _Rotated(PlanarShapes):
-    """Shapes with half extents ``e`` along their own axes, rotated by ``theta``: the local frame is
-    ``l = R(theta)^T d``. The angles are the buffer; ``R`` is computed from them in the dtype of the call
-    (exactly orthonormal in float64 after ``.double()``)."""
+    """Shapes with half extents ``e`` along their own axes (the buffer ``half_extents``), rotated by ``theta``
+    (the buffer ``angles``): the local frame is ``l = R(theta)^T d``. ``R`` is computed from the angles in the
+    dtype of the call (exactly orthonormal in float64 after ``.double()``)."""
 
     def __init__(self, centers, extents, angles, *, velocities, mask, extents_name: str, scale: float) -> None:
         super().__init__(centers, velocities=velocities, mask=mask, name="centers")
-        self.register_buffer("extents", scale * self._parameter(extents_name, extents, (2,), positive=True))
+        self.register_buffer("half_extents", scale * self._parameter(extents_name, extents, (2,), positive=True))
         if angles is None:
             angles = torch.zeros(self.mask.shape)
         self.register_buffer("angles", self._parameter("angles", angles, (), pad=0.0))
+
+    @property
+    def extents(self) -> torch.Tensor:
+        """Read-only alias of the buffer ``half_extents``."""
+        return self.half_extents
+
+    @classmethod
+    def _placeholders(cls, rows):
+        return (torch.ones(*rows, 2),)
+
+    def update(self, centers, extents=None, angles=None, *, velocities=None, mask=None, t=0.0,
+               check_values: bool = False) -> None:
+        name = next(iter(self._fields))
+        self._write(centers, {name: extents, "angles": angles}, velocities, mask, t, check_values)
 
     def _frame(self, x: torch.Tensor, d: torch.Tensor):
         """``l (..., N, 2)``, ``R (..., N, 2, 2)`` and the half extents ``(..., N, 2)`` aligned with ``x``."""
         theta = self._align(self.angles, x, 1)
         c, s = theta.cos(), theta.sin()
         R = torch.stack((c, -s, s, c), -1).unflatten(-1, (2, 2))
-        return (d.unsqueeze(-2) @ R).squeeze(-2), R, self._align(self.extents, x, 2)  # l^T = d^T R
+        return (d.unsqueeze(-2) @ R).squeeze(-2), R, self._align(self.half_extents, x, 2)  # l^T = d^T R
 
 
 def _world(g: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -353,13 +403,28 @@ class BoxObstacles(_Rotated):
                 [-0.2500]])
     """
 
+    _fields = {"sizes": ("half_extents", (2,), 0.5, "positive"), "angles": ("angles", (), 1.0, None)}
+
     def __init__(self, centers, sizes, angles=None, *, velocities=None, mask=None) -> None:
         super().__init__(centers, sizes, angles, velocities=velocities, mask=mask, extents_name="sizes", scale=0.5)
 
     @property
     def sizes(self) -> torch.Tensor:
-        """``(*batch, N, 2)`` full side lengths (the buffer ``extents`` holds the half sizes)."""
-        return 2.0 * self.extents
+        """``(*batch, N, 2)`` full side lengths (the buffer ``half_extents`` holds the half sizes)."""
+        return 2.0 * self.half_extents
+
+    def update(self, centers, sizes=None, angles=None, *, velocities=None, mask=None, t=0.0,
+               check_values: bool = False) -> None:
+        """The boxes observed at time ``t`` into the first ``M`` rows, in place (as
+        :meth:`CircleObstacles.update <torch_mppi_cbf.cbf.barriers.CircleObstacles.update>`): ``centers (*batch, M, 2)``,
+        optional full ``sizes (*batch, M, 2)``, headings ``angles (*batch, M)``, ``velocities``, ``mask (*batch, M)``;
+        a field left ``None`` keeps its rows' values.
+
+        Raises:
+            ValueError: wrong shapes (more than ``N`` rows included), velocities for a static barrier, or (with
+                ``check_values``) non-finite values or a size ``<= 0``, naming the argument.
+        """
+        super().update(centers, sizes, angles, velocities=velocities, mask=mask, t=t, check_values=check_values)
 
     def _value(self, x, d):
         local, _, half = self._frame(x, d)
@@ -396,13 +461,28 @@ class EllipseObstacles(_Rotated):
                 [6.]])
     """
 
+    _fields = {"axes": ("half_extents", (2,), 1.0, "positive"), "angles": ("angles", (), 1.0, None)}
+
     def __init__(self, centers, axes, angles=None, *, velocities=None, mask=None) -> None:
         super().__init__(centers, axes, angles, velocities=velocities, mask=mask, extents_name="axes", scale=1.0)
 
     @property
     def axes(self) -> torch.Tensor:
-        """``(*batch, N, 2)`` semi-axes ``(a, b)`` (the buffer ``extents``)."""
-        return self.extents
+        """``(*batch, N, 2)`` semi-axes ``(a, b)`` (the buffer ``half_extents``)."""
+        return self.half_extents
+
+    def update(self, centers, axes=None, angles=None, *, velocities=None, mask=None, t=0.0,
+               check_values: bool = False) -> None:
+        """The ellipses observed at time ``t`` into the first ``M`` rows, in place (as
+        :meth:`CircleObstacles.update <torch_mppi_cbf.cbf.barriers.CircleObstacles.update>`): ``centers (*batch, M, 2)``,
+        optional semi-axes ``axes (*batch, M, 2)``, headings ``angles (*batch, M)``, ``velocities``, ``mask (*batch, M)``;
+        a field left ``None`` keeps its rows' values.
+
+        Raises:
+            ValueError: wrong shapes (more than ``N`` rows included), velocities for a static barrier, or (with
+                ``check_values``) non-finite values or a semi-axis ``<= 0``, naming the argument.
+        """
+        super().update(centers, axes, angles, velocities=velocities, mask=mask, t=t, check_values=check_values)
 
     def _value(self, x, d):
         local, _, ab = self._frame(x, d)

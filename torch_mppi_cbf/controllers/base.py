@@ -27,6 +27,12 @@ If anything non-finite appears in the update, the environment keeps its previous
 Without ``t`` the controller uses its own clock: 0 at construction and after :meth:`~SamplingController.reset`,
 advanced by ``dynamics.dt`` after every call. Only time-varying barriers (moving obstacles) read it.
 
+**Obstacles.** The controller reads its barrier at every call (its rows, the collision penalty, the
+diagnostics): obstacles updated in place between calls
+(:meth:`~torch_mppi_cbf.cbf.barriers.ObstacleRows.update`, e.g. ``ctrl.barrier.update(centers, t=t)``) take
+effect at the next call. Assigning ``ctrl.barrier = other`` replaces it everywhere (the penalty included) if
+``other`` has the same rows and environment batch; anything else is refused.
+
 **Modules.** The loop lives here (:class:`SamplingController`: construction, state handling, ``forward``, the
 horizon loop); the options' defaults, validators and memory budget in :mod:`.options`, the class-K gains and
 constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
@@ -41,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..cbf.barriers import Barrier
+from ..cbf.barriers import Barrier, check_time_use, obstacle_version
 from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
@@ -263,6 +269,36 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.last: Diagnostics | None = None
         self._check_memory(num_envs or 1, torch.device("cpu"), dtype)
 
+    def __setattr__(self, name: str, value) -> None:
+        if name == "barrier" and "barrier" in self.__dict__.get("_modules", {}):
+            self._replace_barrier(value)
+            return
+        super().__setattr__(name, value)
+
+    def _replace_barrier(self, barrier) -> None:
+        """``ctrl.barrier = barrier``: the controller's barrier and its collision penalty's, if ``barrier`` has
+        the rows (``J``, which size the programs) and the environment batch of the one it replaces."""
+        old = self._modules["barrier"]
+        if not isinstance(barrier, Barrier):
+            raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
+        check_time_use(barrier)
+        if barrier.num_constraints != old.num_constraints or barrier.batch_shape != old.batch_shape:
+            raise ValueError(
+                f"barrier: expected J = {old.num_constraints} rows and batch_shape {old.batch_shape} (the controller's "
+                f"programs are sized at construction), got J = {barrier.num_constraints}, batch_shape "
+                f"{barrier.batch_shape}; give the controller a barrier of enough capacity and update its obstacles "
+                "in place (barrier.update(...)), or build a new controller"
+            )
+        self._modules["barrier"] = barrier
+        try:
+            self._check_relative_degree()
+        except ValueError:
+            self._modules["barrier"] = old
+            raise
+        if self.penalty is not None:
+            self.penalty.barrier = barrier
+        self._void_checks = 3
+
     # ----------------------------------------------------------------- parameters and derived tensors
     @property
     def noise_scale(self) -> torch.Tensor:
@@ -414,6 +450,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             status=pick(status), slack=pick(slack), nominal=pick(U_new), action=pick(action),
             fallback=pick(~ok), filter_slack=opt(filter_slack), filter_status=opt(filter_status),
             barrier=self.barrier, time=pick(time), dt=self.dynamics.dt, noise_scale=self.noise_scale,
+            barrier_version=obstacle_version(self.barrier),
         )  # fmt: skip
         return pick(action)
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..cbf.barriers import Barrier
+from ..cbf.barriers import Barrier, obstacle_version
 
 __all__ = ["Diagnostics", "COLLAPSED_RATIO"]
 
@@ -40,6 +40,9 @@ class Diagnostics:
         time: ``(E,)`` time of the call (horizon step ``k`` is at ``time + k dt``).
         dt: the dynamics' time step.
         noise_scale: ``(m, m)`` the nominal sampling scale ``P0`` (what :attr:`spread_ratio` compares with).
+        barrier_version: :func:`~torch_mppi_cbf.cbf.barriers.obstacle_version` of the barrier at the step:
+            :attr:`safe_fraction` evaluates the barrier when read, so it refuses to once the obstacles were
+            updated in place since (read it before the next ``barrier.update``).
 
     **When the safety holds the robot.** :attr:`spread_ratio` is each control channel's spread of the
     first horizon step's samples relative to the nominal's, and :attr:`collapsed` flags the channels whose
@@ -65,6 +68,7 @@ class Diagnostics:
     time: torch.Tensor | None = None
     dt: float = 0.0
     noise_scale: torch.Tensor | None = field(default=None, repr=False)
+    barrier_version: int = 0
 
     @property
     def spread_ratio(self) -> torch.Tensor:
@@ -93,7 +97,16 @@ class Diagnostics:
     @property
     def safe_fraction(self) -> torch.Tensor:
         """``(E,)`` fraction of samples whose predicted states (steps ``1..T``) all have ``min_j h_j >= 0``
-        (each at its predicted time)."""
+        (each at its predicted time), with the obstacles of the step.
+
+        Raises:
+            RuntimeError: the barrier's obstacles were updated in place after the step (read this before).
+        """
+        if obstacle_version(self.barrier) != self.barrier_version:
+            raise RuntimeError(
+                "safe_fraction: the barrier's obstacles were updated after this step (barrier.update); read "
+                "ctrl.last.safe_fraction before updating them"
+            )
         states = self.states[..., 1:, :].detach()  # (E, K, T, n)
         t = None
         if self.barrier.time_varying and self.time is not None:

@@ -16,6 +16,7 @@ import warnings
 import torch
 from torch import nn
 
+from ..cbf.barriers import PAD_VALUE
 from ..cbf.conditions import (
     RELATIVE_DEGREE,
     LinearClassK,
@@ -191,7 +192,9 @@ class ConstraintRows:
             u = self.nominal.reshape(-1, self.horizon, self.control_dim)
             u = torch.cat((u, u[:, -1:]), 1).reshape(*xs.shape[:1], 1, self.horizon + 1, self.control_dim)
             h, _, lgh = lie_derivatives(self.barrier, self.dynamics, xs, u, self._horizon_times(t, xs, 0))
-            void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1]).all(0)
+            absent = (h >= PAD_VALUE).reshape(-1, h.shape[-1])  # rows of absent obstacles are void by design
+            void = (lgh.abs().amax(-1) <= VOID_ROW_TOL * (1.0 + h.abs())).reshape(-1, h.shape[-1])
+            void = (void | absent).all(0) & ~absent.all(0)
         if bool(void.any()):
             self._void_checks = 0
             rows = void.nonzero().flatten().tolist()
