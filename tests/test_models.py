@@ -85,6 +85,68 @@ def test_bicycle_linearisation_is_the_jacobian_around_the_control(speed_state):
     torch.testing.assert_close(f2, f)
 
 
+def _centre_bicycle_rate(x, u, L, lr, speed_state):
+    """The centre-of-mass kinematic bicycle written out: ``beta = atan(l_r tan(delta) / L)``,
+    ``dp = v (cos(theta + beta), sin(theta + beta))``, ``dtheta = v sin(beta) / l_r`` (``dv = a``)."""
+    th, delta = x[..., 2], u[..., 1]
+    v = x[..., 3] if speed_state else u[..., 0]
+    beta = torch.atan(lr * torch.tan(delta) / L)
+    rows = [v * torch.cos(th + beta), v * torch.sin(th + beta), v * torch.sin(beta) / lr]
+    return torch.stack(rows + ([u[..., 0]] if speed_state else []), -1)
+
+
+@pytest.mark.parametrize("speed_state", [False, True])
+@pytest.mark.parametrize("lr", [None, 0.15, 0.4])
+def test_centre_reference_bicycle_against_its_equations(speed_state, lr):
+    """``reference="center"``: the rate is the written-out model, its linearisation the finite-difference
+    Jacobian around the control, and the centre is the rear-axle model's point ``p_r + l_r (cos, sin)(theta)``
+    moved along the rear-axle model (with the rear axle's speed ``v cos(beta)``)."""
+    L = 0.4
+    dyn = KinematicBicycle(wheelbase=L, speed_state=speed_state, reference="center", rear_length=lr).double()
+    lr = L / 2 if lr is None else lr
+    assert dyn.rear_length == lr
+    n = dyn.state_dim
+    x, u = _rand(6, n), 0.5 * _rand(6, 2, seed=2)
+    x[:, 3:] = x[:, 3:].abs() + 0.5
+    torch.testing.assert_close(dyn.rate(x, u), _centre_bicycle_rate(x, u, L, lr, speed_state))
+    torch.testing.assert_close(dyn.step(x, u), x + dyn.dt * _centre_bicycle_rate(x, u, L, lr, speed_state))
+    f, G = dyn.affine_parts(x, u)
+    torch.testing.assert_close(f + (G @ u.unsqueeze(-1)).squeeze(-1), dyn.rate(x, u))
+    e = 1e-6
+    F = lambda uu: dyn.rate(x, uu)  # noqa: E731
+    fd = torch.stack([(F(u + e * torch.eye(2, dtype=D)[k]) - F(u - e * torch.eye(2, dtype=D)[k])) / (2 * e) for k in range(2)], -1)
+    torch.testing.assert_close(G, fd, rtol=1e-6, atol=1e-8)
+    # kinematic consistency with the rear-axle model: d/dt (p_r + l_r (cos, sin)(theta)) = the centre's velocity
+    rear = KinematicBicycle(wheelbase=L).double()
+    th, v, delta = x[:, 2], (x[:, 3] if speed_state else u[:, 0]), u[:, 1]
+    v_rear = v * torch.cos(torch.atan(lr * torch.tan(delta) / L))
+    r = rear.rate(x[:, :3], torch.stack((v_rear, delta), -1))  # the rear axle's (dp_r, dtheta)
+    normal = torch.stack((-torch.sin(th), torch.cos(th)), -1)
+    torch.testing.assert_close(dyn.rate(x, u)[:, :2], r[:, :2] + lr * r[:, 2:3] * normal)
+    torch.testing.assert_close(dyn.rate(x, u)[:, 2], r[:, 2])
+    assert dyn.position_relative_degree == (None if speed_state else 1)
+
+
+def test_bicycle_reference_validation_and_a_controller_on_the_centre_model():
+    with pytest.raises(ValueError, match=r"reference: must be one of \['center', 'rear'\], got 'front'"):
+        KinematicBicycle(reference="front")
+    with pytest.raises(ValueError, match="rear_length: only with reference='center'"):
+        KinematicBicycle(rear_length=0.2)
+    for bad in (0.0, -0.1, 0.6, float("nan")):
+        with pytest.raises(ValueError, match="rear_length"):
+            KinematicBicycle(wheelbase=0.5, reference="center", rear_length=bad)
+    # the rear axle is the same model as l_r -> 0 of the centre's
+    x, u = _rand(5, 3), 0.5 * _rand(5, 2, seed=3)
+    near = KinematicBicycle(wheelbase=0.4, reference="center", rear_length=1e-9).double()
+    torch.testing.assert_close(near.rate(x, u), KinematicBicycle(wheelbase=0.4).double().rate(x, u))
+    ctrl = MPPICBF(KinematicBicycle(wheelbase=0.4, reference="center"), GoalCost([4.0, 4.0]),
+                   CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=32, horizon=8, seed=0)
+    x = torch.zeros(3)
+    for _ in range(5):
+        x = ctrl.dynamics.step(x, ctrl(x))
+    assert bool(torch.isfinite(x).all()) and float(x[:2].norm()) > 0
+
+
 def test_function_dynamics_of_a_control_affine_model_is_exact():
     dyn = DynamicUnicycle().double()
     wrapped = FunctionDynamics(dyn.step, 4, 2, dyn.dt, speed=dyn.speed)
@@ -372,7 +434,7 @@ def test_function_dynamics_parts_are_detached_or_differentiable_in_the_control()
 
 def test_make_dynamics_lists_the_model_parameters_without_dt():
     """An unknown parameter names the model's own keyword parameters (``dt`` is the separate argument)."""
-    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['radius'\]; valid: \['wheelbase', 'speed_state'\]$"):
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['radius'\]; valid: \['wheelbase', 'speed_state', 'reference', 'rear_length'\]$"):
         make_dynamics("bicycle", 0.1, radius=1.0)
     with pytest.raises(ValueError, match=r"valid: \[\]$"):
         make_dynamics("unicycle", 0.1, wheelbase=1.0)

@@ -325,50 +325,96 @@ class DynamicUnicycle(ControlAffineDynamics):
 
 
 class KinematicBicycle(ControlAffineDynamics):
-    r"""Kinematic bicycle (rear-axle reference), wheelbase ``L``, steering angle ``delta``.
+    r"""Kinematic bicycle, wheelbase ``L``, steering angle ``delta``, its reference point on the axis at
+    ``l_r`` from the rear axle (``reference="rear"``: ``l_r = 0``, the rear axle; ``"center"``: the centre of
+    mass, ``l_r = rear_length``, default ``L / 2``, as highway-env and most driving simulators use).
 
     * ``speed_state=False``: ``x = (p_x, p_y, theta)``, ``u = (v, delta)``;
     * ``speed_state=True``: ``x = (p_x, p_y, theta, v)``, ``u = (a, delta)``;
 
-    .. math:: \dot p_x = v\cos\theta,\quad \dot p_y = v\sin\theta,\quad
-              \dot\theta = \frac{v}{L}\tan\delta\quad(,\ \dot v = a).
+    with ``v`` the speed of the reference point and ``beta`` its slip angle (zero at the rear axle):
+
+    .. math:: \beta = \arctan\Big(\frac{l_r}{L}\tan\delta\Big),\quad
+              \dot p_x = v\cos(\theta + \beta),\quad \dot p_y = v\sin(\theta + \beta),\quad
+              \dot\theta = \frac{v}{L}\cos\beta\,\tan\delta\quad(,\ \dot v = a).
+
+    (``dot theta = v sin(beta) / l_r`` for ``l_r > 0``; at the rear axle the model is
+    ``dot p = v (cos theta, sin theta)``, ``dot theta = v tan(delta) / L``.)
 
     Not control-affine in ``delta`` (:attr:`control_affine` False): :meth:`step` is the exact Euler step,
-    and the CBF conditions use :meth:`affine_parts`, the linearisation around the nominal control
-    (``d theta_dot / d delta = v sec^2(delta) / L``), exact to first order in the perturbation. ``f`` and
-    ``G`` are that linearisation at ``u = 0``. Position barriers have relative degree 1 (``speed_state``
-    False: ``v`` is a control) or 2 (``speed_state`` True). The speed of the cost is ``v``.
+    and the CBF conditions use :meth:`affine_parts`, the linearisation around the nominal control,
+    exact to first order in the perturbation. ``f`` and ``G`` are that linearisation at ``u = 0``. Position
+    barriers have relative degree 1 with ``speed_state`` False (``v`` is a control); with ``speed_state``
+    True, 2 at the rear axle, while at the centre the steering enters the position at first order through
+    ``beta`` (``d beta / d delta = (l_r / L) sec^2 delta / (1 + (l_r tan(delta) / L)^2)``) and the acceleration
+    at second: no relative degree is declared there (:attr:`position_relative_degree` ``None``), so the
+    controllers do not check the condition against it. The speed of the cost is ``v``.
 
     Args:
         dt: time step, default 0.05 s.
         wheelbase: ``L > 0``, default 0.5 m.
         speed_state: whether the speed is a state (default False).
+        reference: ``"rear"`` (default) or ``"center"``: the point the state's position and speed refer to.
+        rear_length: ``l_r in (0, L]``, the centre's distance from the rear axle (only with
+            ``reference="center"``); ``None``: ``L / 2``.
+
+    Raises:
+        ValueError: a non-positive wheelbase, an unknown ``reference``, or ``rear_length`` outside ``(0, L]`` or
+            given with ``reference="rear"``.
 
     Example:
         >>> KinematicBicycle().step(torch.zeros(3), torch.tensor([2.0, 0.0]))
         tensor([0.1000, 0.0000, 0.0000])
+        >>> KinematicBicycle(reference="center", wheelbase=2.0).rate(torch.zeros(3), torch.tensor([1.0, 0.7854]))
+        tensor([0.8944, 0.4472, 0.4472])
     """
 
     control_affine = False
+    REFERENCES = ("rear", "center")
 
-    def __init__(self, dt: float = 0.05, wheelbase: float = 0.5, speed_state: bool = False) -> None:
+    def __init__(self, dt: float = 0.05, wheelbase: float = 0.5, speed_state: bool = False, reference: str = "rear",
+                 rear_length: float | None = None) -> None:
         if not isinstance(speed_state, bool):
             raise ValueError(f"speed_state: expected a bool, got {speed_state!r}")
+        if reference not in self.REFERENCES:
+            raise ValueError(f"reference: must be one of {sorted(self.REFERENCES)}, got {reference!r}")
         super().__init__(4 if speed_state else 3, 2, dt)
         self.wheelbase = _positive("wheelbase", wheelbase)
         self.speed_state = speed_state
-        self.position_relative_degree = 2 if speed_state else 1
+        self.reference = reference
+        if reference == "rear":
+            if rear_length is not None:
+                raise ValueError(f"rear_length: only with reference='center', got {rear_length!r}")
+            self.rear_length = 0.0
+        else:
+            lr = self.wheelbase / 2 if rear_length is None else _positive("rear_length", rear_length)
+            if lr > self.wheelbase:
+                raise ValueError(f"rear_length: expected a float in (0, wheelbase = {self.wheelbase:g}], got {lr!r}")
+            self.rear_length = lr
+        self.position_relative_degree = (2 if reference == "rear" else None) if speed_state else 1
 
     def extra_repr(self) -> str:
-        return super().extra_repr() + f", wheelbase={self.wheelbase}, speed_state={self.speed_state}"
+        ref = f", reference='center', rear_length={self.rear_length}" if self.reference == "center" else ""
+        return super().extra_repr() + f", wheelbase={self.wheelbase}, speed_state={self.speed_state}{ref}"
 
     def _v(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return x[..., 3] if self.speed_state else u[..., 0]
 
+    def _slip(self, delta: torch.Tensor):
+        """``tan(delta)``, ``k tan(delta)`` (``k = l_r / L``) and ``cos(beta) = 1 / sqrt(1 + (k tan delta)^2)``."""
+        s = delta.tan()
+        ks = (self.rear_length / self.wheelbase) * s
+        return s, ks, (1.0 + ks.square()).rsqrt()
+
     def rate(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``dx/dt = F(x, u)``: ``(..., n)``."""
         th, v, delta = x[..., 2], self._v(x, u), u[..., 1]
-        parts = [v * th.cos(), v * th.sin(), v * delta.tan() / self.wheelbase]
+        if self.rear_length:
+            s, ks, cb = self._slip(delta)
+            heading = th + ks.atan()  # theta + beta
+            parts = [v * heading.cos(), v * heading.sin(), v * cb * s / self.wheelbase]
+        else:
+            parts = [v * th.cos(), v * th.sin(), v * delta.tan() / self.wheelbase]
         if self.speed_state:
             parts.append(u[..., 0].expand(parts[0].shape))
         shape = torch.broadcast_shapes(*(p.shape for p in parts))
@@ -381,14 +427,25 @@ class KinematicBicycle(ControlAffineDynamics):
         th, v, delta = x[..., 2], self._v(x, u), u[..., 1]
         F = self.rate(x, u)
         zero = torch.zeros_like(F[..., 0])
-        sec2 = 1.0 + delta.tan().square()
-        d_delta = (v * sec2 / self.wheelbase).expand(zero.shape)  # d theta_dot / d delta
+        s, ks, cb = self._slip(delta)
+        sec2 = 1.0 + s.square()
+        L = self.wheelbase
+        # d theta_dot / d delta = v sec^2(delta) cos^3(beta) / L (the rear axle: cos beta = 1)
+        d_delta = (v * sec2 * cb.pow(3) / L).expand(zero.shape)
+        if self.rear_length:  # the position turns with beta: d beta / d delta = k sec^2(delta) cos^2(beta)
+            heading = th + ks.atan()
+            dbeta = (self.rear_length / L) * sec2 * cb.square()
+            c, sn = heading.cos().expand(zero.shape), heading.sin().expand(zero.shape)
+            dpx, dpy = -v * sn * dbeta, v * c * dbeta
+        else:
+            c, sn = th.cos().expand(zero.shape), th.sin().expand(zero.shape)
+            dpx = dpy = zero
+        dpx, dpy = dpx.expand(zero.shape), dpy.expand(zero.shape)
         if self.speed_state:  # u = (a, delta)
-            cols = [torch.stack((zero, zero, zero, zero + 1.0), -1), torch.stack((zero, zero, d_delta, zero), -1)]
+            cols = [torch.stack((zero, zero, zero, zero + 1.0), -1), torch.stack((dpx, dpy, d_delta, zero), -1)]
         else:  # u = (v, delta)
-            d_v = (delta.tan() / self.wheelbase).expand(zero.shape)
-            cols = [torch.stack((th.cos().expand(zero.shape), th.sin().expand(zero.shape), d_v), -1),
-                    torch.stack((zero, zero, d_delta), -1)]
+            d_v = (cb * s / L).expand(zero.shape)
+            cols = [torch.stack((c, sn, d_v), -1), torch.stack((dpx, dpy, d_delta), -1)]
         G = torch.stack(cols, -1)  # (..., n, 2)
         return F - (G @ u.expand(*F.shape[:-1], 2).unsqueeze(-1)).squeeze(-1), G
 
