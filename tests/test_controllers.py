@@ -606,3 +606,50 @@ def test_void_rows_are_looked_for_on_the_first_three_calls_at_their_times(times,
             ctrl(x, t)
     void = [w for w in caught if "have L_g h = 0" in str(w.message)]
     assert len(void) == int(warns)
+
+
+class _GoalDistance(nn.Module):
+    """``phi(x) = w ||p - g||^2`` with the goal ``g`` a buffer (moved with the controller)."""
+
+    def __init__(self, goal, w):
+        super().__init__()
+        self.register_buffer("goal", torch.tensor(goal))
+        self.w = w
+
+    def forward(self, x):
+        return self.w * ((x[..., :2] - self.goal) ** 2).sum(-1)
+
+
+def test_terminal_cost_by_hand_at_a_known_final_state():
+    """Samples of a vanishing spread from rest stay at the start ``(1, 2)``: with no running cost, every
+    sample's cost is the terminal cost there, ``3 ((1 - 4)^2 + (2 - 4)^2) = 39``."""
+    ctrl = MPPI(SingleIntegrator2D(), lambda x, u: x.new_zeros(x.shape[:-1]), CircleObstacles([[-5.0, -5.0]], [0.5]),
+                num_samples=8, horizon=5, noise_sigma=1e-24 * torch.eye(2), seed=0,
+                terminal_cost=_GoalDistance([4.0, 4.0], 3.0)).double()
+    assert ctrl.terminal_cost.goal.dtype == D  # a module moves with the controller
+    ctrl(torch.tensor([1.0, 2.0], dtype=D))
+    torch.testing.assert_close(ctrl.last.costs, torch.full((8,), 39.0, dtype=D), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI])
+def test_terminal_cost_adds_phi_of_each_samples_last_state(cls):
+    """Same draws with and without ``terminal_cost``: the costs differ by ``phi`` of each sample's last
+    predicted state (a function here), per environment; the terminal pull changes the action."""
+    phi = lambda x: 50.0 * ((x[..., :2] - x.new_tensor([4.0, 0.0])) ** 2).sum(-1)  # noqa: E731
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.2, 0.3]], dtype=D)
+    plain = make_controller(cls, K=16, T=6, double=True, seed=2)
+    with_phi = make_controller(cls, K=16, T=6, double=True, seed=2, terminal_cost=phi)
+    plain(x)
+    with_phi(x)
+    xT = plain.last.states[:, :, -1]
+    torch.testing.assert_close(with_phi.last.states, plain.last.states)
+    torch.testing.assert_close(with_phi.last.costs - plain.last.costs, phi(xT))
+    assert not torch.allclose(with_phi.last.action, plain.last.action)
+
+
+def test_terminal_cost_errors_name_the_option():
+    with pytest.raises(ValueError, match="^terminal_cost: expected an nn.Module, a function or None, got int$"):
+        make_controller(MPPI, terminal_cost=3)
+    ctrl = make_controller(MPPI, K=4, T=3, terminal_cost=lambda x: x.sum())
+    with pytest.raises(ValueError, match=r"terminal_cost: expected a cost of shape \(1, 4\) for states of shape \(1, 4, 3\)"):
+        ctrl(torch.zeros(3))

@@ -35,7 +35,7 @@ CONTROLLERS = CLASSES[1:]
 COMMON = (
     "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
     "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty", "u_init",
-    "detach_nominal", "seed", "generator", "num_envs", "compile",
+    "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost",
 )  # fmt: skip
 OWN = {SamplingController: (), MPPI: (), ShieldedMPPI: ("filter_penalty",), MPPICBF: ("filter_penalty", "compile_capacity", "objective", "spread_weight", "limits"),
        FilteredMPPI: ("chance_margin", "screen")}  # fmt: skip

@@ -6,7 +6,8 @@ at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeeze
 1. draw ``eps ~ N(0, I)`` of shape ``(E, K, T, m)`` from the controller's generator;
 2. roll out ``K`` perturbed copies of the nominal sequence ``U (E, T, m)`` (:meth:`SamplingController._rollout`,
    the only Python loop is over the horizon; horizon step ``k`` is evaluated at time ``t + k dt``), giving
-   perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)``;
+   perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)`` (the running costs of the predicted states, plus
+   ``terminal_cost(x_T)`` of the last one where given);
 3. apply the update law, paper eq. ``discrete_update_law``,
 
    .. math::
@@ -173,6 +174,10 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
             per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
             it pays); False: eager. Values: a bool; default ``False``.
+        terminal_cost: cost ``phi(x_T) -> (E, K)`` of each sample's last predicted state ``x_T (E, K, n)`` (the
+            state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
+            an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
+            nn.Module, a function or None; default ``None``.
 
     Raises:
         ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
@@ -216,6 +221,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
+        terminal_cost: nn.Module | Callable | None = None,
         **unknown,
     ) -> None:
         super().__init__()
@@ -244,6 +250,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self._seed, self._generator = check("seed", seed), check("generator", generator)
         self.num_envs = check("num_envs", num_envs)
         self.compile_rollout = check("compile", compile)
+        self.terminal_cost = check("terminal_cost", terminal_cost)
 
         dtype = torch.get_default_dtype()
         self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
@@ -425,6 +432,8 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             (E, K, T, m), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
         )
         states, du, S, status, slack = self._rollout(x, U, eps, time)
+        if self.terminal_cost is not None:
+            S = S + self._terminal_cost(states[:, :, -1])
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
         if not self._finite_perturbations:
@@ -572,6 +581,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         if self.penalty is not None:
             q = q + self.penalty(nxt, t)
         return q
+
+    def _terminal_cost(self, xT: torch.Tensor) -> torch.Tensor:
+        """``phi(x_T) (E, K)`` of the last predicted states ``xT (E, K, n)`` (the ``terminal_cost`` option)."""
+        phi = self.terminal_cost(xT)
+        if not isinstance(phi, torch.Tensor) or phi.shape != xT.shape[:-1]:
+            got = tuple(phi.shape) if isinstance(phi, torch.Tensor) else type(phi).__name__
+            raise ValueError(f"terminal_cost: expected a cost of shape {tuple(xT.shape[:-1])} for states of shape "
+                             f"{tuple(xT.shape)} (one per sample), got {got}")
+        return phi
 
     def _filter(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor):
         """Post-process the action ``(E, m)`` at times ``t (E,)``; returns ``(action, filter_slack, filter_status)``."""

@@ -161,6 +161,10 @@ class FilteredMPPI(SamplingController):
         compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
             per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
             it pays); False: eager. Values: a bool; default ``False``.
+        terminal_cost: cost ``phi(x_T) -> (E, K)`` of each sample's last predicted state ``x_T (E, K, n)`` (the
+            state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
+            an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
+            nn.Module, a function or None; default ``None``.
         chance_margin: tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square for
             ``form="paper"``) with ``L = chol(noise_sigma)``; with ``disturbance_sigma`` the margin is always
             applied, with the disturbance's factor. Values: a bool; default ``False``.
@@ -209,6 +213,7 @@ class FilteredMPPI(SamplingController):
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
+        terminal_cost: nn.Module | Callable | None = None,
         chance_margin: bool = False,
         screen: int | str | None = "auto",
         **unknown,
@@ -219,6 +224,7 @@ class FilteredMPPI(SamplingController):
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            terminal_cost=terminal_cost,
             **unknown,
         )  # fmt: skip
         self.chance_margin = check("chance_margin", chance_margin)

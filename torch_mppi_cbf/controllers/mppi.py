@@ -106,6 +106,10 @@ class MPPI(SamplingController):
         compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
             per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
             it pays); False: eager. Values: a bool; default ``False``.
+        terminal_cost: cost ``phi(x_T) -> (E, K)`` of each sample's last predicted state ``x_T (E, K, n)`` (the
+            state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
+            an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
+            nn.Module, a function or None; default ``None``.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -149,6 +153,7 @@ class MPPI(SamplingController):
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
+        terminal_cost: nn.Module | Callable | None = None,
         **unknown,
     ) -> None:
         super().__init__(
@@ -157,6 +162,7 @@ class MPPI(SamplingController):
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            terminal_cost=terminal_cost,
             **unknown,
         )  # fmt: skip
 

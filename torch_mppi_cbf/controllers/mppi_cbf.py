@@ -147,6 +147,10 @@ class MPPICBF(SamplingController):
         compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
             per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
             it pays); False: eager. Values: a bool; default ``False``.
+        terminal_cost: cost ``phi(x_T) -> (E, K)`` of each sample's last predicted state ``x_T (E, K, n)`` (the
+            state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
+            an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
+            nn.Module, a function or None; default ``None``.
         filter_penalty: rho of the softened action QP (the shield's; MPPI-CBF's with ``disturbance_sigma``), used
             where its halfspaces do not intersect. Values: a finite float > 0; default ``1000000.0``.
         compile_capacity: with ``compile=True``, the instances per horizon step the interior point takes (0: closed
@@ -207,6 +211,7 @@ class MPPICBF(SamplingController):
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
+        terminal_cost: nn.Module | Callable | None = None,
         filter_penalty: float = 1e6,
         compile_capacity: int = 0,
         objective: str = "explore",
@@ -220,6 +225,7 @@ class MPPICBF(SamplingController):
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
+            terminal_cost=terminal_cost,
             **unknown,
         )  # fmt: skip
         self.compile_capacity = check("compile_capacity", compile_capacity)

@@ -83,12 +83,13 @@ TYPES = MappingProxyType({
     "vector": "(m,) numbers, one per control channel (a list or a tensor)",
     "matrix": "an (m, m) matrix (nested lists or a tensor)",
     "module": "a torch.nn.Module",
+    "callable": "a function (any callable that is not a module)",
     "generator": "a torch.Generator",
 })  # fmt: skip
 """The kinds of value an option accepts (:attr:`Option.types`)."""
 
 _PHRASES = {"bool": "a bool", "vector": "(m,) numbers", "matrix": "an (m, m) matrix", "module": "an nn.Module",
-            "generator": "a torch.Generator"}  # fmt: skip
+            "callable": "a function", "generator": "a torch.Generator"}  # fmt: skip
 ALL = ("SamplingController",)
 """Accepted or used by every controller (the base class and its subclasses)."""
 CBF = ("ShieldedMPPI", "MPPICBF", "FilteredMPPI")
@@ -185,6 +186,7 @@ class Option:
         if (
             (value is None and self.nullable)
             or ("module" in kinds and isinstance(value, nn.Module))
+            or ("callable" in kinds and callable(value) and not isinstance(value, (type, torch.Tensor)))
             or ("generator" in kinds and isinstance(value, torch.Generator))
             or ("bool" in kinds and isinstance(value, bool))
             or ("int" in kinds and isinstance(value, int) and not isinstance(value, bool) and self._in_range(value))
@@ -194,7 +196,7 @@ class Option:
             return value
         if kinds == ("str",):
             raise ValueError(f"{self.name}: must be one of {sorted(self.choices)}, got {value!r}")
-        got = type(value).__name__ if set(kinds) <= {"module", "generator"} else repr(value)
+        got = type(value).__name__ if set(kinds) <= {"module", "callable", "generator"} else repr(value)
         raise ValueError(f"{self.name}: expected {self.expected or self.expects}, got {got}")
 
     def accepted_by(self, cls: type) -> bool:
@@ -268,6 +270,10 @@ _DECLARED = (
     Option("compile", False, ("bool",), "run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled "
            "on the first call per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile "
            "costs and when it pays); False: eager."),
+    Option("terminal_cost", None, ("module", "callable"), "cost ``phi(x_T) -> (E, K)`` of each sample's last predicted "
+           "state ``x_T (E, K, n)`` (the state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's "
+           "``terminal_state_cost``): an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none.",
+           nullable=True),
     Option("filter_penalty", 1e6, ("float",), "rho of the softened action QP (the shield's; MPPI-CBF's with "
            "``disturbance_sigma``), used where its halfspaces do not intersect.", gt=0,
            classes=("ShieldedMPPI", "MPPICBF"), used_by=("ShieldedMPPI", "MPPICBF")),
