@@ -653,3 +653,39 @@ def test_terminal_cost_errors_name_the_option():
     ctrl = make_controller(MPPI, K=4, T=3, terminal_cost=lambda x: x.sum())
     with pytest.raises(ValueError, match=r"terminal_cost: expected a cost of shape \(1, 4\) for states of shape \(1, 4, 3\)"):
         ctrl(torch.zeros(3))
+
+
+@pytest.mark.parametrize("cls", [MPPI, MPPICBF])
+def test_inactive_environments_keep_their_nominal_and_leave_the_others_unchanged(cls):
+    """``active`` False: the environment may hold NaN, gets ``u_init``, keeps its nominal and clock; the
+    active ones get the actions of the same draws with any state in the inactive row."""
+    x = torch.tensor([[0.0, 0.0, 0.8], [0.5, 0.2, 0.3], [1.0, 1.0, 0.0]], dtype=D)
+    u_init = torch.tensor([0.5, 0.0])
+    masked = make_controller(cls, K=16, T=6, double=True, seed=3, u_init=u_init, num_envs=3)
+    plain = make_controller(cls, K=16, T=6, double=True, seed=3, u_init=u_init, num_envs=3)
+    masked(x, 0.0)
+    plain(x, 0.0)
+    before, clock = masked.nominal.clone(), masked.clock.clone()
+    x2 = x.clone()
+    x2[1] = float("nan")
+    active = torch.tensor([True, False, True])
+    u = masked(x2, 0.05, active=active)
+    u_ref = plain(x, 0.05)
+    torch.testing.assert_close(u[active], u_ref[active])
+    torch.testing.assert_close(masked.nominal[active], plain.nominal[active])
+    assert torch.equal(u[1], u_init.to(D)) and torch.equal(masked.nominal[1], before[1])
+    assert masked.clock[1] == clock[1] and masked.clock[0] == plain.clock[0]
+    # restart environment 1 alone
+    masked.reset_envs(torch.tensor([False, True, False]))
+    assert torch.equal(masked.nominal[1], u_init.to(D).expand(6, 2)) and masked.clock[1] == 0
+    torch.testing.assert_close(masked.nominal[0], plain.nominal[0])
+    with pytest.raises(ValueError, match=r"active: expected a bool tensor of shape \(3,\)"):
+        masked(x, active=torch.ones(3))
+    with pytest.raises(ValueError, match=r"x: expected finite state values \(of the active environments\)"):
+        masked(x2, active=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="active: only for a batch of states"):
+        make_controller(cls)(torch.zeros(3), active=torch.ones(1, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"envs: expected a bool tensor of shape \(3,\)"):
+        masked.reset_envs([True])
+    with pytest.raises(ValueError, match="envs: the controller holds no batch"):
+        make_controller(cls).reset_envs(torch.ones(1, dtype=torch.bool))

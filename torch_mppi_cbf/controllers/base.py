@@ -333,6 +333,32 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.clock = self.clock.new_zeros(self._batch or ())
         self.last = None
 
+    def reset_envs(self, envs) -> None:
+        """The nominal sequences and clocks of the environments ``envs`` back to ``u_init`` and 0, the others'
+        kept: an environment that finished starts a new episode without rebuilding the controller.
+
+        Args:
+            envs: ``(E,)`` bool, the environments to reset.
+
+        Raises:
+            ValueError: ``envs`` not a bool tensor of shape ``(E,)``, or no batch of environments yet.
+        """
+        if self._batch is None or len(self._batch) != 1:
+            raise ValueError("envs: the controller holds no batch of environments (give num_envs, or call it on (E, n) states first)")
+        m = self._env_mask("envs", envs, self._batch[0])
+        self.nominal = torch.where(m[:, None, None], self.u_init.expand_as(self.nominal), self.nominal)
+        self.clock = torch.where(m, self.clock.new_zeros(()), self.clock)
+
+    def _env_mask(self, name: str, value, E: int) -> torch.Tensor:
+        """``value`` as an ``(E,)`` bool tensor on the controller's device (no host synchronisation)."""
+        try:
+            m = torch.as_tensor(value, device=self.noise_sigma.device)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name}: expected a bool tensor of shape ({E},), got {type(value).__name__}") from err
+        if m.dtype != torch.bool or m.shape != (E,):
+            raise ValueError(f"{name}: expected a bool tensor of shape ({E},), got {m.dtype} {tuple(m.shape)}")
+        return m
+
     def detach_(self) -> "SamplingController":
         """Cut the graph carried by the nominal sequence (truncated backpropagation through time).
 
@@ -365,7 +391,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             self._generator = g = new
         return g
 
-    def _prepare_state(self, x) -> tuple[torch.Tensor, bool]:
+    def _prepare_state(self, x, active=None) -> tuple[torch.Tensor, bool, torch.Tensor | None]:
         ref = self.noise_sigma
         if not isinstance(x, torch.Tensor):
             try:
@@ -377,7 +403,16 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         n = self.state_dim
         if x.dim() not in (1, 2) or x.shape[-1] != n:
             raise ValueError(f"x: expected shape ({n},) or (E, {n}), got {tuple(x.shape)}")
-        if not bool(torch.isfinite(x.detach()).all()):
+        keep = None
+        if active is not None:
+            if x.dim() != 2:
+                raise ValueError(f"active: only for a batch of states (E, {n}), got a single state {tuple(x.shape)}")
+            keep = self._env_mask("active", active, x.shape[0])
+            x = x.to(dtype=ref.dtype, device=ref.device)
+            if not bool((torch.isfinite(x.detach()).all(-1) | ~keep).all()):
+                raise ValueError("x: expected finite state values (of the active environments), got NaN or inf")
+            x = torch.where(keep[:, None], x, 0.0)  # inactive: any values, replaced by a finite stand-in
+        elif not bool(torch.isfinite(x.detach()).all()):
             raise ValueError("x: expected finite state values, got NaN or inf")
         x = x.to(dtype=ref.dtype, device=ref.device)
         batch = tuple(x.shape[:-1])
@@ -392,7 +427,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
                 f"x: expected shape {want} (the batch of this controller; call reset() to change it), "
                 f"got {tuple(x.shape)}"
             )
-        return x.reshape(-1, n), batch == ()
+        return x.reshape(-1, n), batch == (), keep
 
     def _prepare_time(self, t, E: int) -> torch.Tensor:
         """``(E,)`` times of the call: ``t`` (float, ``()`` or ``(E,)``) or the clock."""
@@ -410,13 +445,17 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         return tt.expand(E)
 
     # --------------------------------------------------------------------------------------- forward
-    def forward(self, x, t=None) -> torch.Tensor:
+    def forward(self, x, t=None, *, active=None) -> torch.Tensor:
         """One control step.
 
         Args:
             x: state ``(n,)`` or ``(E, n)`` (converted to the module's dtype and device).
             t: current time in seconds (float or tensor ``()`` / ``(E,)``); default the controller's
                 clock (module docstring).
+            active: optional ``(E,)`` bool, the environments still running: an inactive one (finished) may
+                hold any state (NaN included), returns ``u_init`` and keeps its nominal sequence and clock;
+                its samples are still computed (fixed shapes), from a zero stand-in state, and its
+                diagnostics mean nothing. :meth:`reset_envs` restarts environments.
 
         Returns:
             action ``(m,)`` or ``(E, m)``; differentiable w.r.t. ``alpha`` and ``c`` where they enter.
@@ -424,7 +463,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         Raises:
             ValueError: wrong shape, non-finite state or time, or a batch other than the controller's.
         """
-        x, single = self._prepare_state(x)
+        x, single, keep = self._prepare_state(x, active)
         E, K, T, m = x.shape[0], self.num_samples, self.horizon, self.control_dim
         time = self._prepare_time(t, E)
         U = self.nominal.reshape(E, T, m)
@@ -447,8 +486,13 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         U_new = torch.where(ok[:, None, None], U_new, U)
         action, filter_slack, filter_status = self._filter(x, U_new[:, 0], time)
         shifted = torch.cat((U_new[:, 1:], self.u_init.expand(E, 1, m)), 1)
+        clock = time.detach() + self.dynamics.dt
+        if keep is not None:  # inactive environments: u_init, their nominal and clock kept
+            action = torch.where(keep[:, None], action, self.u_init)
+            shifted = torch.where(keep[:, None, None], shifted, U)
+            clock = torch.where(keep, clock, self.clock.reshape(-1))
         self.nominal = (shifted.detach() if self.detach_nominal else shifted).reshape(self.nominal.shape)
-        self.clock = (time.detach() + self.dynamics.dt).reshape(self.clock.shape)
+        self.clock = clock.reshape(self.clock.shape)
         if self._void_checks > 0:
             self._void_checks -= 1
             self._warn_void_rows(states, time)
