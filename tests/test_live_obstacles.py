@@ -4,6 +4,7 @@ the same obstacles; the mask at every call; the observation time; ``ctrl.barrier
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
@@ -281,3 +282,19 @@ def test_walls_update_normalises_the_normals():
     walls = Walls.with_capacity(2)
     walls.update([[0.0, 1.0], [0.0, -1.0]], [[0.0, -2.0], [0.0, 3.0]])
     torch.testing.assert_close(walls(torch.tensor([3.0, 0.25, 0.0])), torch.tensor([0.75, 1.25]))
+
+
+@pytest.mark.skipif(os.environ.get("TORCH_MPPI_CBF_COMPILE") != "1", reason="compiling takes minutes: TORCH_MPPI_CBF_COMPILE=1")
+def test_compiled_mppi_sees_the_updates():
+    """``compile=True``: the compiled horizon step reads the updated buffers (positions, velocities, mask,
+    observation time): the eager controller's actions and costs at every call."""
+    gen_a, gen_b = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    a = make_controller(MPPI, K=32, T=6, barrier=_live("circles"), double=True, num_envs=2, generator=gen_a, compile=True)
+    b = make_controller(MPPI, K=32, T=6, barrier=_live("circles"), double=True, num_envs=2, generator=gen_b)
+    x = torch.tensor([[0.0, 0.0, 0.8], [0.3, -0.2, 0.6]], dtype=DT)
+    for i, mask in enumerate((None, torch.tensor([True, False, True]), None)):
+        obs = _obstacles("circles", 3, 20 + i)
+        for c in (a, b):
+            c.barrier.update(**obs, mask=mask, t=0.05 * i)
+        torch.testing.assert_close(a(x, 0.05 * i), b(x, 0.05 * i))
+        torch.testing.assert_close(a.last.costs, b.last.costs)
