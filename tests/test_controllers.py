@@ -606,3 +606,86 @@ def test_void_rows_are_looked_for_on_the_first_three_calls_at_their_times(times,
             ctrl(x, t)
     void = [w for w in caught if "have L_g h = 0" in str(w.message)]
     assert len(void) == int(warns)
+
+
+class _GoalDistance(nn.Module):
+    """``phi(x) = w ||p - g||^2`` with the goal ``g`` a buffer (moved with the controller)."""
+
+    def __init__(self, goal, w):
+        super().__init__()
+        self.register_buffer("goal", torch.tensor(goal))
+        self.w = w
+
+    def forward(self, x):
+        return self.w * ((x[..., :2] - self.goal) ** 2).sum(-1)
+
+
+def test_terminal_cost_by_hand_at_a_known_final_state():
+    """Samples of a vanishing spread from rest stay at the start ``(1, 2)``: with no running cost, every
+    sample's cost is the terminal cost there, ``3 ((1 - 4)^2 + (2 - 4)^2) = 39``."""
+    ctrl = MPPI(SingleIntegrator2D(), lambda x, u: x.new_zeros(x.shape[:-1]), CircleObstacles([[-5.0, -5.0]], [0.5]),
+                num_samples=8, horizon=5, noise_sigma=1e-24 * torch.eye(2), seed=0,
+                terminal_cost=_GoalDistance([4.0, 4.0], 3.0)).double()
+    assert ctrl.terminal_cost.goal.dtype == D  # a module moves with the controller
+    ctrl(torch.tensor([1.0, 2.0], dtype=D))
+    torch.testing.assert_close(ctrl.last.costs, torch.full((8,), 39.0, dtype=D), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI])
+def test_terminal_cost_adds_phi_of_each_samples_last_state(cls):
+    """Same draws with and without ``terminal_cost``: the costs differ by ``phi`` of each sample's last
+    predicted state (a function here), per environment; the terminal pull changes the action."""
+    phi = lambda x: 50.0 * ((x[..., :2] - x.new_tensor([4.0, 0.0])) ** 2).sum(-1)  # noqa: E731
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.2, 0.3]], dtype=D)
+    plain = make_controller(cls, K=16, T=6, double=True, seed=2)
+    with_phi = make_controller(cls, K=16, T=6, double=True, seed=2, terminal_cost=phi)
+    plain(x)
+    with_phi(x)
+    xT = plain.last.states[:, :, -1]
+    torch.testing.assert_close(with_phi.last.states, plain.last.states)
+    torch.testing.assert_close(with_phi.last.costs - plain.last.costs, phi(xT))
+    assert not torch.allclose(with_phi.last.action, plain.last.action)
+
+
+def test_terminal_cost_errors_name_the_option():
+    with pytest.raises(ValueError, match="^terminal_cost: expected an nn.Module, a function or None, got int$"):
+        make_controller(MPPI, terminal_cost=3)
+    ctrl = make_controller(MPPI, K=4, T=3, terminal_cost=lambda x: x.sum())
+    with pytest.raises(ValueError, match=r"terminal_cost: expected a cost of shape \(1, 4\) for states of shape \(1, 4, 3\)"):
+        ctrl(torch.zeros(3))
+
+
+@pytest.mark.parametrize("cls", [MPPI, MPPICBF])
+def test_inactive_environments_keep_their_nominal_and_leave_the_others_unchanged(cls):
+    """``active`` False: the environment may hold NaN, gets ``u_init``, keeps its nominal and clock; the
+    active ones get the actions of the same draws with any state in the inactive row."""
+    x = torch.tensor([[0.0, 0.0, 0.8], [0.5, 0.2, 0.3], [1.0, 1.0, 0.0]], dtype=D)
+    u_init = torch.tensor([0.5, 0.0])
+    masked = make_controller(cls, K=16, T=6, double=True, seed=3, u_init=u_init, num_envs=3)
+    plain = make_controller(cls, K=16, T=6, double=True, seed=3, u_init=u_init, num_envs=3)
+    masked(x, 0.0)
+    plain(x, 0.0)
+    before, clock = masked.nominal.clone(), masked.clock.clone()
+    x2 = x.clone()
+    x2[1] = float("nan")
+    active = torch.tensor([True, False, True])
+    u = masked(x2, 0.05, active=active)
+    u_ref = plain(x, 0.05)
+    torch.testing.assert_close(u[active], u_ref[active])
+    torch.testing.assert_close(masked.nominal[active], plain.nominal[active])
+    assert torch.equal(u[1], u_init.to(D)) and torch.equal(masked.nominal[1], before[1])
+    assert masked.clock[1] == clock[1] and masked.clock[0] == plain.clock[0]
+    # restart environment 1 alone
+    masked.reset_envs(torch.tensor([False, True, False]))
+    assert torch.equal(masked.nominal[1], u_init.to(D).expand(6, 2)) and masked.clock[1] == 0
+    torch.testing.assert_close(masked.nominal[0], plain.nominal[0])
+    with pytest.raises(ValueError, match=r"active: expected a bool tensor of shape \(3,\)"):
+        masked(x, active=torch.ones(3))
+    with pytest.raises(ValueError, match=r"x: expected finite state values \(of the active environments\)"):
+        masked(x2, active=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="active: only for a batch of states"):
+        make_controller(cls)(torch.zeros(3), active=torch.ones(1, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"envs: expected a bool tensor of shape \(3,\)"):
+        masked.reset_envs([True])
+    with pytest.raises(ValueError, match="envs: the controller holds no batch"):
+        make_controller(cls).reset_envs(torch.ones(1, dtype=torch.bool))

@@ -6,7 +6,8 @@ at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeeze
 1. draw ``eps ~ N(0, I)`` of shape ``(E, K, T, m)`` from the controller's generator;
 2. roll out ``K`` perturbed copies of the nominal sequence ``U (E, T, m)`` (:meth:`SamplingController._rollout`,
    the only Python loop is over the horizon; horizon step ``k`` is evaluated at time ``t + k dt``), giving
-   perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)``;
+   perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)`` (the running costs of the predicted states, plus
+   ``terminal_cost(x_T)`` of the last one where given);
 3. apply the update law, paper eq. ``discrete_update_law``,
 
    .. math::
@@ -27,6 +28,12 @@ If anything non-finite appears in the update, the environment keeps its previous
 Without ``t`` the controller uses its own clock: 0 at construction and after :meth:`~SamplingController.reset`,
 advanced by ``dynamics.dt`` after every call. Only time-varying barriers (moving obstacles) read it.
 
+**Obstacles.** The controller reads its barrier at every call (its rows, the collision penalty, the
+diagnostics): obstacles updated in place between calls
+(:meth:`~torch_mppi_cbf.cbf.barriers.ObstacleRows.update`, e.g. ``ctrl.barrier.update(centers, t=t)``) take
+effect at the next call. Assigning ``ctrl.barrier = other`` replaces it everywhere (the penalty included) if
+``other`` has the same rows and environment batch; anything else is refused.
+
 **Modules.** The loop lives here (:class:`SamplingController`: construction, state handling, ``forward``, the
 horizon loop); the options' defaults, validators and memory budget in :mod:`.options`, the class-K gains and
 constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
@@ -41,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..cbf.barriers import Barrier
+from ..cbf.barriers import Barrier, check_time_use, obstacle_version
 from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
@@ -167,6 +174,10 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         compile: run each horizon step as one ``torch.compile(fullgraph=True)`` graph (compiled on the first call
             per shape, dtype and device, then cached; ``docs/controllers.md`` says what the compile costs and when
             it pays); False: eager. Values: a bool; default ``False``.
+        terminal_cost: cost ``phi(x_T) -> (E, K)`` of each sample's last predicted state ``x_T (E, K, n)`` (the
+            state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
+            an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
+            nn.Module, a function or None; default ``None``.
 
     Raises:
         ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
@@ -210,6 +221,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         generator: torch.Generator | None = None,
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
+        terminal_cost: nn.Module | Callable | None = None,
         **unknown,
     ) -> None:
         super().__init__()
@@ -238,6 +250,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self._seed, self._generator = check("seed", seed), check("generator", generator)
         self.num_envs = check("num_envs", num_envs)
         self.compile_rollout = check("compile", compile)
+        self.terminal_cost = check("terminal_cost", terminal_cost)
 
         dtype = torch.get_default_dtype()
         self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
@@ -262,6 +275,36 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self._void_checks = 3  # calls left on which void barrier rows are looked for (then never: no sync)
         self.last: Diagnostics | None = None
         self._check_memory(num_envs or 1, torch.device("cpu"), dtype)
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "barrier" and "barrier" in self.__dict__.get("_modules", {}):
+            self._replace_barrier(value)
+            return
+        super().__setattr__(name, value)
+
+    def _replace_barrier(self, barrier) -> None:
+        """``ctrl.barrier = barrier``: the controller's barrier and its collision penalty's, if ``barrier`` has
+        the rows (``J``, which size the programs) and the environment batch of the one it replaces."""
+        old = self._modules["barrier"]
+        if not isinstance(barrier, Barrier):
+            raise ValueError(f"barrier: expected a Barrier, got {type(barrier).__name__}")
+        check_time_use(barrier)
+        if barrier.num_constraints != old.num_constraints or barrier.batch_shape != old.batch_shape:
+            raise ValueError(
+                f"barrier: expected J = {old.num_constraints} rows and batch_shape {old.batch_shape} (the controller's "
+                f"programs are sized at construction), got J = {barrier.num_constraints}, batch_shape "
+                f"{barrier.batch_shape}; give the controller a barrier of enough capacity and update its obstacles "
+                "in place (barrier.update(...)), or build a new controller"
+            )
+        self._modules["barrier"] = barrier
+        try:
+            self._check_relative_degree()
+        except ValueError:
+            self._modules["barrier"] = old
+            raise
+        if self.penalty is not None:
+            self.penalty.barrier = barrier
+        self._void_checks = 3
 
     # ----------------------------------------------------------------- parameters and derived tensors
     @property
@@ -289,6 +332,32 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.nominal = self.u_init.expand(*(self._batch or ()), self.horizon, self.control_dim).clone()
         self.clock = self.clock.new_zeros(self._batch or ())
         self.last = None
+
+    def reset_envs(self, envs) -> None:
+        """The nominal sequences and clocks of the environments ``envs`` back to ``u_init`` and 0, the others'
+        kept: an environment that finished starts a new episode without rebuilding the controller.
+
+        Args:
+            envs: ``(E,)`` bool, the environments to reset.
+
+        Raises:
+            ValueError: ``envs`` not a bool tensor of shape ``(E,)``, or no batch of environments yet.
+        """
+        if self._batch is None or len(self._batch) != 1:
+            raise ValueError("envs: the controller holds no batch of environments (give num_envs, or call it on (E, n) states first)")
+        m = self._env_mask("envs", envs, self._batch[0])
+        self.nominal = torch.where(m[:, None, None], self.u_init.expand_as(self.nominal), self.nominal)
+        self.clock = torch.where(m, self.clock.new_zeros(()), self.clock)
+
+    def _env_mask(self, name: str, value, E: int) -> torch.Tensor:
+        """``value`` as an ``(E,)`` bool tensor on the controller's device (no host synchronisation)."""
+        try:
+            m = torch.as_tensor(value, device=self.noise_sigma.device)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name}: expected a bool tensor of shape ({E},), got {type(value).__name__}") from err
+        if m.dtype != torch.bool or m.shape != (E,):
+            raise ValueError(f"{name}: expected a bool tensor of shape ({E},), got {m.dtype} {tuple(m.shape)}")
+        return m
 
     def detach_(self) -> "SamplingController":
         """Cut the graph carried by the nominal sequence (truncated backpropagation through time).
@@ -322,7 +391,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             self._generator = g = new
         return g
 
-    def _prepare_state(self, x) -> tuple[torch.Tensor, bool]:
+    def _prepare_state(self, x, active=None) -> tuple[torch.Tensor, bool, torch.Tensor | None]:
         ref = self.noise_sigma
         if not isinstance(x, torch.Tensor):
             try:
@@ -334,7 +403,16 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         n = self.state_dim
         if x.dim() not in (1, 2) or x.shape[-1] != n:
             raise ValueError(f"x: expected shape ({n},) or (E, {n}), got {tuple(x.shape)}")
-        if not bool(torch.isfinite(x.detach()).all()):
+        keep = None
+        if active is not None:
+            if x.dim() != 2:
+                raise ValueError(f"active: only for a batch of states (E, {n}), got a single state {tuple(x.shape)}")
+            keep = self._env_mask("active", active, x.shape[0])
+            x = x.to(dtype=ref.dtype, device=ref.device)
+            if not bool((torch.isfinite(x.detach()).all(-1) | ~keep).all()):
+                raise ValueError("x: expected finite state values (of the active environments), got NaN or inf")
+            x = torch.where(keep[:, None], x, 0.0)  # inactive: any values, replaced by a finite stand-in
+        elif not bool(torch.isfinite(x.detach()).all()):
             raise ValueError("x: expected finite state values, got NaN or inf")
         x = x.to(dtype=ref.dtype, device=ref.device)
         batch = tuple(x.shape[:-1])
@@ -349,7 +427,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
                 f"x: expected shape {want} (the batch of this controller; call reset() to change it), "
                 f"got {tuple(x.shape)}"
             )
-        return x.reshape(-1, n), batch == ()
+        return x.reshape(-1, n), batch == (), keep
 
     def _prepare_time(self, t, E: int) -> torch.Tensor:
         """``(E,)`` times of the call: ``t`` (float, ``()`` or ``(E,)``) or the clock."""
@@ -367,13 +445,17 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         return tt.expand(E)
 
     # --------------------------------------------------------------------------------------- forward
-    def forward(self, x, t=None) -> torch.Tensor:
+    def forward(self, x, t=None, *, active=None) -> torch.Tensor:
         """One control step.
 
         Args:
             x: state ``(n,)`` or ``(E, n)`` (converted to the module's dtype and device).
             t: current time in seconds (float or tensor ``()`` / ``(E,)``); default the controller's
                 clock (module docstring).
+            active: optional ``(E,)`` bool, the environments still running: an inactive one (finished) may
+                hold any state (NaN included), returns ``u_init`` and keeps its nominal sequence and clock;
+                its samples are still computed (fixed shapes), from a zero stand-in state, and its
+                diagnostics mean nothing. :meth:`reset_envs` restarts environments.
 
         Returns:
             action ``(m,)`` or ``(E, m)``; differentiable w.r.t. ``alpha`` and ``c`` where they enter.
@@ -381,7 +463,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         Raises:
             ValueError: wrong shape, non-finite state or time, or a batch other than the controller's.
         """
-        x, single = self._prepare_state(x)
+        x, single, keep = self._prepare_state(x, active)
         E, K, T, m = x.shape[0], self.num_samples, self.horizon, self.control_dim
         time = self._prepare_time(t, E)
         U = self.nominal.reshape(E, T, m)
@@ -389,6 +471,8 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             (E, K, T, m), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
         )
         states, du, S, status, slack = self._rollout(x, U, eps, time)
+        if self.terminal_cost is not None:
+            S = S + self._terminal_cost(states[:, :, -1])
         S = torch.where(torch.isfinite(S), S, torch.inf)
         w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
         if not self._finite_perturbations:
@@ -402,8 +486,13 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         U_new = torch.where(ok[:, None, None], U_new, U)
         action, filter_slack, filter_status = self._filter(x, U_new[:, 0], time)
         shifted = torch.cat((U_new[:, 1:], self.u_init.expand(E, 1, m)), 1)
+        clock = time.detach() + self.dynamics.dt
+        if keep is not None:  # inactive environments: u_init, their nominal and clock kept
+            action = torch.where(keep[:, None], action, self.u_init)
+            shifted = torch.where(keep[:, None, None], shifted, U)
+            clock = torch.where(keep, clock, self.clock.reshape(-1))
         self.nominal = (shifted.detach() if self.detach_nominal else shifted).reshape(self.nominal.shape)
-        self.clock = (time.detach() + self.dynamics.dt).reshape(self.clock.shape)
+        self.clock = clock.reshape(self.clock.shape)
         if self._void_checks > 0:
             self._void_checks -= 1
             self._warn_void_rows(states, time)
@@ -414,6 +503,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             status=pick(status), slack=pick(slack), nominal=pick(U_new), action=pick(action),
             fallback=pick(~ok), filter_slack=opt(filter_slack), filter_status=opt(filter_status),
             barrier=self.barrier, time=pick(time), dt=self.dynamics.dt, noise_scale=self.noise_scale,
+            barrier_version=obstacle_version(self.barrier),
         )  # fmt: skip
         return pick(action)
 
@@ -535,6 +625,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         if self.penalty is not None:
             q = q + self.penalty(nxt, t)
         return q
+
+    def _terminal_cost(self, xT: torch.Tensor) -> torch.Tensor:
+        """``phi(x_T) (E, K)`` of the last predicted states ``xT (E, K, n)`` (the ``terminal_cost`` option)."""
+        phi = self.terminal_cost(xT)
+        if not isinstance(phi, torch.Tensor) or phi.shape != xT.shape[:-1]:
+            got = tuple(phi.shape) if isinstance(phi, torch.Tensor) else type(phi).__name__
+            raise ValueError(f"terminal_cost: expected a cost of shape {tuple(xT.shape[:-1])} for states of shape "
+                             f"{tuple(xT.shape)} (one per sample), got {got}")
+        return phi
 
     def _filter(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor):
         """Post-process the action ``(E, m)`` at times ``t (E,)``; returns ``(action, filter_slack, filter_status)``."""
