@@ -22,6 +22,10 @@ writes
   included),
 * a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.app.tb`).
 
+A scenario file's ``"controller"`` object sets controller options; the flags given override it
+(:func:`_controller_options`; ``config`` records the condition, its source and reason, and every option with its
+source). ``run --print-schema`` prints the scenario file's JSON Schema (:mod:`torch_mppi_cbf.sim.schema`).
+
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
 invalid value (``error: ...`` on stderr, no traceback, naming the flag: a controller's or scenario's error about
 an argument names the flag that set it, :data:`FLAGS`). A controller flag with a value other than its default
@@ -62,18 +66,21 @@ FLAGS = {"num_samples": "--samples", "samples": "--samples", "horizon": "--horiz
 
 OPTION_DEFAULTS = {"backend": "native", "form": "gaussian", "alpha": None, "alpha2": None, "condition": "continuous",
                    "c": None, "delta": None, "lambda_": None}
-"""The controller options ``run`` has a flag for (the ``args`` attribute is the option's name), with the flags'
-defaults (``None``: the controller's)."""
+"""The controller options ``run`` has a flag for (the ``args`` attribute is the option's name), with the options'
+defaults (``None``: the controller's). A flag left out leaves the option to the scenario file's ``controller``
+object, then to this default (the condition's: what the model needs, :func:`~torch_mppi_cbf.cbf.conditions.condition_for`)."""
 
 
-def flag_error(err: ValueError) -> ValueError:
-    """``err`` with its leading argument names (``"alpha: ..."``, ``"alpha2, condition: ..."``) replaced by the
-    flags that set them (:data:`FLAGS`), where every name has one; else ``err`` itself."""
+def flag_error(err: ValueError, names: dict[str, str] | None = None) -> ValueError:
+    """``err`` with its leading argument names (``"alpha: ..."``, ``"alpha2, condition: ..."``) replaced by what the
+    user wrote for them: ``names`` (an option's flag or its scenario field ``controller.<name>``), else the flags
+    (:data:`FLAGS`), where every name has one; else ``err`` itself."""
+    names = {**FLAGS, **(names or {})}
     head, sep, rest = str(err).partition(": ")
-    names = [n.strip() for n in head.split(",")]
-    if not sep or not all(n in FLAGS for n in names):
+    parts = [n.strip() for n in head.split(",")]
+    if not sep or not all(n in names for n in parts):
         return err
-    return ValueError(", ".join(FLAGS[n] for n in names) + ": " + rest)
+    return ValueError(", ".join(names[n] for n in parts) + ": " + rest)
 
 
 def _check_used(args: argparse.Namespace) -> None:
@@ -85,12 +92,25 @@ def _check_used(args: argparse.Namespace) -> None:
     classes = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF, "filtered": FilteredMPPI}
     for name, default in OPTION_DEFAULTS.items():
         opt = OPTIONS[name]
-        if getattr(args, name) == default or opt.used_by_class(classes[args.controller]):
+        if getattr(args, name) in (None, default) or opt.used_by_class(classes[args.controller]):
             continue
         users = " / ".join(sorted(k for k, cls in classes.items() if opt.used_by_class(cls)))
         flag = FLAGS[name]
         raise ValueError(f"{flag}: --controller {args.controller} does not use it (it applies to --controller {users}); "
                          f"drop {flag} or choose one of those controllers")
+
+
+class _PrintSchema(argparse.Action):
+    """``run --print-schema``: print the scenario file's JSON Schema (the package's file) and exit 0."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from ..sim.schema import SCHEMA_PATH
+
+        sys.stdout.write(SCHEMA_PATH.read_text(encoding="utf-8"))
+        parser.exit(0)
 
 
 def parse_seeds(text: str) -> range:
@@ -175,17 +195,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torch-mppi-cbf", description="MPPI-CBF experiments (paper Sec. V).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run one controller configuration over a range of seeds")
+    run = sub.add_parser("run", help="run one controller configuration over a range of seeds",
+                         description="Run one controller configuration over a range of seeds. A scenario file's "
+                         "'controller' object sets controller options (docs/scenarios.md); the flags override it.")
     run.add_argument("--scenario", required=True,
                      help=f"built-in {'/'.join(BUILTIN_SCENARIOS)} or a scenario .json file")
     run.add_argument("--controller", required=True, choices=CONTROLLERS)
     run.add_argument("--samples", required=True, type=int, help="number of samples K")
     run.add_argument("--horizon", required=True, type=int, help="horizon T (steps)")
     run.add_argument("--seeds", required=True, help="A:B runs seeds A..B-1")
-    run.add_argument("--form", default=OPTION_DEFAULTS["form"], choices=("gaussian", "paper"),
-                     help="chance-constraint form of the safe-distribution program")
-    run.add_argument("--backend", default=OPTION_DEFAULTS["backend"], choices=("native", "cvxpylayers"),
-                     help="solver of the safe-distribution program (--controller mppi-cbf only)")
+    run.add_argument("--print-schema", action=_PrintSchema,
+                     help="print the JSON Schema of a scenario file (docs/scenarios.md) and exit")
+    run.add_argument("--form", default=None, choices=("gaussian", "paper"),
+                     help="chance-constraint form of the safe-distribution program (default: the scenario's "
+                     "controller.form, else gaussian)")
+    run.add_argument("--backend", default=None, choices=("native", "cvxpylayers"),
+                     help="solver of the safe-distribution program (--controller mppi-cbf only; default: the "
+                     "scenario's controller.backend, else native)")
     run.add_argument("--alpha", type=float, default=None, help="CBF gain (default: the controller's)")
     run.add_argument("--c", type=float, default=None, dest="c",
                      help="trust-region constant c of the safe-distribution program (default: Phi^-1(1 - delta))")
@@ -193,8 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="violation probability delta in (0, 0.5), giving the default c (default: the controller's)")
     run.add_argument("--lambda", type=float, default=None, dest="lambda_", metavar="LAMBDA",
                      help="temperature lambda > 0 of the MPPI update law (default: the controller's)")
-    run.add_argument("--condition", default=OPTION_DEFAULTS["condition"], choices=CONDITIONS,
-                     help="CBF condition: the paper's continuous one, discrete, or hocbf (relative degree two)")
+    run.add_argument("--condition", default=None, choices=CONDITIONS,
+                     help="CBF condition: the paper's continuous one, discrete, or hocbf (relative degree two); "
+                     "default: the scenario's controller.condition, else what the model's relative degree needs "
+                     "(hocbf for double-integrator, dynamic-unicycle and a bicycle with speed_state)")
     run.add_argument("--alpha2", type=float, default=None, help="second gain of --condition hocbf (default: alpha)")
     run.add_argument("--dynamics", default=None, choices=sorted(MODELS),
                      help="robot model (overrides the scenario's; the start keeps its position and heading)")
@@ -239,6 +267,66 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     return scenario
 
 
+def _controller_options(args: argparse.Namespace, scenario: Scenario) -> tuple[dict[str, Any], dict[str, str], dict[str, Any]]:
+    """The options ``run`` builds the controller with, what the user wrote for each, and the record of the choice.
+
+    The scenario's ``controller`` object, then the flags given (they override it); options the controller class
+    does not take are left out (``ignored``). The condition, where neither gives it, is what the model's relative
+    degree needs (:func:`~torch_mppi_cbf.cbf.conditions.condition_for`). Returns ``(options, names, record)``:
+    ``names`` maps an option to its flag (``--alpha``) or scenario field (``controller.alpha``), for messages;
+    ``record`` holds ``condition``, ``condition_source`` (the flag, the field or ``"default"``),
+    ``condition_reason``, ``options`` (option: ``{"value", "source"}``) and ``ignored`` (the scenario's options
+    the controller does not take).
+
+    Raises:
+        ValueError: naming the flag or the field, for a condition the model's relative degree does not allow
+            or ``alpha2`` without the condition ``hocbf``.
+    """
+    from ..cbf.conditions import RELATIVE_DEGREE, condition_for
+    from ..controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
+    from ..controllers.options import OPTIONS
+
+    cls = {"mppi": MPPI, "shield": ShieldedMPPI, "mppi-cbf": MPPICBF, "filtered": FilteredMPPI}[args.controller]
+    options: dict[str, Any] = {}
+    names: dict[str, str] = {}
+    sources: dict[str, str] = {}
+    ignored = []
+    for name, value in scenario.controller:
+        if not OPTIONS[name].accepted_by(cls):
+            ignored.append(name)
+            continue
+        options[name] = list(value) if isinstance(value, tuple) else value
+        names[name], sources[name] = f"scenario field 'controller.{name}'", "scenario"
+    for name in OPTION_DEFAULTS:
+        if getattr(args, name) is not None:
+            options[name], names[name], sources[name] = getattr(args, name), FLAGS[name], "flag"
+    dynamics = scenario.dynamics()
+    if "condition" in options:
+        reason = f"given by {names['condition']}"
+        source = names["condition"]
+    else:
+        options["condition"], reason = condition_for(dynamics)
+        source = sources["condition"] = "default"
+        names["condition"] = f"--condition (not given: {options['condition']!r}, the default for {scenario.model[0]})"
+    condition = options["condition"]
+    if not OPTIONS["condition"].used_by_class(cls):
+        reason += f"; --controller {args.controller} does not use it"
+    degree = getattr(dynamics, "position_relative_degree", None)
+    if OPTIONS["condition"].used_by_class(cls) and degree is not None and RELATIVE_DEGREE[condition] != degree:
+        need = "'hocbf'" if degree == 2 else "'continuous' or 'discrete'"
+        what = f"--condition {condition}" if source == "--condition" else f"{names['condition']}: {condition!r}"
+        raise ValueError(f"{what}: the {scenario.model[0]} model has relative degree {degree} for the scenario's "
+                         f"obstacles, which needs the condition {need} (set it, or leave the condition out: it "
+                         "defaults to what the model needs)")
+    if options.get("alpha2") is not None and condition != "hocbf":
+        raise ValueError(f"{names['alpha2']}: only used with the condition 'hocbf', and the condition is {condition!r} "
+                         f"({reason})")
+    record = {"condition": condition, "condition_source": source, "condition_reason": reason,
+              "options": {k: {"value": v, "source": sources[k]} for k, v in sorted(options.items())},
+              "ignored": ignored}
+    return options, names, record
+
+
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     seeds = parse_seeds(args.seeds)
     _check_used(args)
@@ -265,6 +353,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--plot-samples-at: expected a step >= 0, got {args.plot_samples_at}")
     dtype = None if args.dtype is None else getattr(torch, args.dtype)
     max_steps = args.max_steps if args.max_steps is not None else scenario.max_steps
+    options, names, chosen = _controller_options(args, scenario)
+    for name in chosen["ignored"]:
+        print(f"note: scenario field controller.{name}: --controller {args.controller} does not take it (ignored)",
+              file=sys.stderr)
     config = {
         "scenario": args.scenario,
         "scenario_spec": scenario.to_dict(),
@@ -272,33 +364,36 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "samples": args.samples,
         "horizon": args.horizon,
         "seeds": list(seeds),
-        "form": args.form,
-        "backend": args.backend,
-        "alpha": args.alpha,
+        "form": options.get("form", OPTION_DEFAULTS["form"]),
+        "backend": options.get("backend", OPTION_DEFAULTS["backend"]),
+        "alpha": options.get("alpha"),
         "max_steps": max_steps,
         "gap": args.gap,
-        "condition": args.condition,
-        "alpha2": args.alpha2,
-        "c": args.c,
-        "delta": args.delta,
-        "lambda": args.lambda_,
+        "condition": chosen["condition"],
+        "condition_source": chosen["condition_source"],
+        "condition_reason": chosen["condition_reason"],
+        "alpha2": options.get("alpha2"),
+        "c": options.get("c"),
+        "delta": options.get("delta"),
+        "lambda": options.get("lambda_"),
+        "controller_options": chosen["options"],
+        "ignored_options": chosen["ignored"],
         "dynamics": scenario.to_dict()["dynamics"],
         "dtype": args.dtype,
         "disturbance": list(scenario.disturbance),
     }
 
     def make(seed: int):
-        extra = {"condition": args.condition}
-        for name in ("alpha2", "c", "delta", "lambda_"):
-            if getattr(args, name) is not None:
-                extra[name] = getattr(args, name)
-        return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon,
-                                form=args.form, backend=args.backend, alpha=args.alpha, seed=seed, dtype=dtype,
-                                **extra)
+        kw = {"form": OPTION_DEFAULTS["form"], "backend": OPTION_DEFAULTS["backend"], "alpha": None, **options}
+        return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon, seed=seed,
+                                dtype=dtype, **kw)
 
     # Build the first controller before writing anything: invalid options fail without partial output (and
     # before matplotlib and TensorBoard are imported, about half a second on a 2-core machine).
-    first = make(seeds[0])
+    try:
+        first = make(seeds[0])
+    except ValueError as err:
+        raise flag_error(err, names) from None
     from tqdm import tqdm
 
     from .plotting import plot_animation, plot_costs, plot_samples, plot_trajectories

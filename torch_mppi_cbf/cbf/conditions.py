@@ -40,11 +40,32 @@ __all__ = [
     "LinearClassK",
     "limit_rows",
     "chance_margin",
+    "condition_for",
 ]
 
 CONDITIONS = ("continuous", "discrete", "hocbf")
 RELATIVE_DEGREE = {"continuous": 1, "discrete": 1, "hocbf": 2}
 """Relative degree of the barrier each condition needs (``L_g h != 0`` for 1; ``L_g h = 0``, ``L_g L_f h != 0`` for 2)."""
+
+
+def condition_for(dynamics) -> tuple[str, str]:
+    """The condition a position barrier of ``dynamics`` needs, and why, from its ``position_relative_degree``.
+
+    ``"hocbf"`` for relative degree two (the control enters the position only through its derivatives:
+    ``L_g h = 0``); ``"continuous"`` (the paper's) for relative degree one or an undeclared one.
+
+    Example:
+        >>> from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+        >>> condition_for(DoubleIntegrator2D())[0]
+        'hocbf'
+    """
+    degree = getattr(dynamics, "position_relative_degree", None)
+    name = type(dynamics).__name__
+    if degree == 2:
+        return "hocbf", f"{name} has relative degree 2 for position barriers (L_g h = 0): 'hocbf' is the condition for it"
+    if degree == 1:
+        return "continuous", f"{name} has relative degree 1 for position barriers: the paper's 'continuous' condition"
+    return "continuous", f"{name} declares no relative degree: the paper's 'continuous' condition"
 
 
 class Rows(NamedTuple):

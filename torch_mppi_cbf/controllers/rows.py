@@ -195,10 +195,14 @@ class ConstraintRows:
         if bool(void.any()):
             self._void_checks = 0
             rows = void.nonzero().flatten().tolist()
-            warnings.warn(
-                f"{type(self).__name__}: barrier row(s) {rows} have L_g h = 0 at every predicted state of this "
-                f"call: the {self.condition!r} CBF condition is void there (relative degree > 1). Use "
-                "condition='hocbf' (the higher-order CBF) for barriers of relative degree two.",
-                RuntimeWarning,
-                stacklevel=3,
-            )
+            head = (f"{type(self).__name__}: barrier row(s) {rows} have L_g h = 0 at every predicted state of this "
+                    f"call: the {self.condition!r} CBF condition is void there")
+            if getattr(self.dynamics, "position_relative_degree", None) == 1 and getattr(self.barrier, "position_only", False):
+                advice = (f". {type(self.dynamics).__name__} has relative degree one for position barriers, so these "
+                          "states are ones where the control does not move h to first order (e.g. a heading along a "
+                          "wall); 'hocbf' does not apply (it needs relative degree two), the rows act again "
+                          "once the states change.")
+            else:
+                advice = (" (relative degree > 1). Use condition='hocbf' (the higher-order CBF) for barriers of "
+                          "relative degree two.")
+            warnings.warn(head + advice, RuntimeWarning, stacklevel=3)

@@ -72,7 +72,10 @@ def build_controller(
         seed: seed of the controller's sampling generator (``None``: nondeterministic).
         device, dtype: move the controller there (``None``: leave the default).
         **options: further keyword arguments of the controller (e.g. ``lambda_``); unknown ones are
-            rejected by the controller.
+            rejected by the controller. Without ``condition``: what the model's relative degree needs
+            (:func:`~torch_mppi_cbf.cbf.conditions.condition_for`: ``"hocbf"`` for relative degree two, else
+            ``"continuous"``). The scenario's ``controller`` options are not read here (the CLI's ``run``
+            passes them).
 
     Returns:
         The controller module; ``u = ctrl(x)`` maps ``(n,)`` states to ``(m,)`` actions.
@@ -102,6 +105,10 @@ def build_controller(
     if alpha is not None:
         kwargs["alpha"] = alpha
     kwargs.update(options)
+    if "condition" not in kwargs:  # what the model's relative degree needs
+        from ..cbf.conditions import condition_for
+
+        kwargs["condition"] = condition_for(scenario.dynamics())[0]
     ctrl = cls(scenario.dynamics(), scenario.cost(), scenario.barrier(), **kwargs)
     if device is not None or dtype is not None:
         ctrl = ctrl.to(device=device, dtype=dtype)

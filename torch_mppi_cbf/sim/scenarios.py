@@ -3,7 +3,13 @@ r"""Simulation scenarios of the paper's Sec. V: a unicycle, obstacles (circles, 
 A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON form::
 
     {"start": [x, y, theta], "goal": [x, y], "obstacles": [[x, y, r], ...],
-     "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200, "disturbance": 0.0}
+     "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200, "disturbance": 0.0,
+     "dynamics": "unicycle", "u_min": null, "u_max": null, "arrive_radius": 0.0,
+     "controller": {"condition": "continuous", "alpha": 5.0}}
+
+(every field but ``start``, ``goal`` and ``obstacles`` optional; the complete schema, generated from these
+definitions, is ``scenario.schema.json`` next to this module, :func:`~torch_mppi_cbf.sim.schema.scenario_schema`,
+and ``docs/scenarios.md``)
 
 and factories for the model pieces the controllers need: :meth:`Scenario.dynamics` (the unicycle of
 Sec. V-A, eq. ``dynamics``), :meth:`Scenario.barrier` (``h_j = ||p - o_j||^2 - r_j^2`` for circles, Sec.
@@ -68,6 +74,7 @@ __all__ = [
     "crossing",
     "corridor",
     "boxes",
+    "CONTROLLER_FIELDS",
 ]
 
 BUILTIN_SCENARIOS = ("single", "narrow", "crossing", "corridor", "boxes")
@@ -465,12 +472,97 @@ class ObstacleTable:
         return self._least("distance_of", positions, t)
 
 
+CONTROLLER_FIELDS_NOT_HERE = {
+    "num_samples": "the flag --samples", "horizon": "the flag --horizon", "seed": "the flag --seeds",
+    "generator": "not a JSON value", "num_envs": "one scene is one environment",
+    "u_min": "the scenario field 'u_min'", "u_max": "the scenario field 'u_max'",
+}
+"""The controller options a scenario's ``controller`` object does not hold, and where they are set instead."""
+
+
+def controller_fields() -> tuple[str, ...]:
+    """The keys of a scenario's ``controller`` object: the options of
+    :data:`~torch_mppi_cbf.controllers.options.OPTIONS` with a JSON value, but those of
+    :data:`CONTROLLER_FIELDS_NOT_HERE`."""
+    from ..controllers.options import OPTIONS
+
+    return tuple(n for n in OPTIONS if n not in CONTROLLER_FIELDS_NOT_HERE)
+
+
+def _frozen(value: Any) -> Any:
+    """Nested lists (and tensors) as nested tuples: hashable, compared by value."""
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    return tuple(_frozen(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _thawed(value: Any) -> Any:
+    return [_thawed(v) for v in value] if isinstance(value, tuple) else value
+
+
+def _json_numbers(name: str, value: Any, depth: int) -> Any:
+    """A number (``depth`` 0), a list of numbers (1) or a list of lists (2), finite; or a ValueError naming ``name``."""
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)) and depth > 0:
+        return tuple(_json_numbers(f"{name}[{i}]", v, depth - 1) for i, v in enumerate(value))
+    return _number(name, value)
+
+
+def _controller_options(value: Any, m: int) -> tuple[tuple[str, Any], ...]:
+    """The ``controller`` field, validated against the options' declarations (errors name
+    ``controller.<option>``), as sorted ``(name, value)`` pairs with nested tuples for lists."""
+    from ..controllers import options as opts
+
+    if value is None:
+        return ()
+    if isinstance(value, tuple) and all(isinstance(p, tuple) and len(p) == 2 for p in value):
+        value = dict(value)
+    if not isinstance(value, dict):
+        raise ValueError(f"Scenario field 'controller': expected an object of controller options, got {value!r}")
+    valid = controller_fields()
+    out = {}
+    for key, v in value.items():
+        field = f"controller.{key}"
+        if key in CONTROLLER_FIELDS_NOT_HERE:
+            raise ValueError(f"Scenario field {field!r}: not a scenario field (set by {CONTROLLER_FIELDS_NOT_HERE[key]})")
+        if key not in valid:
+            raise ValueError(f"Scenario field {field!r}: unknown controller option; valid options are {list(valid)}")
+        option = opts.OPTIONS[key]
+        try:
+            if v is None and option.nullable:
+                pass
+            elif key == "noise_sigma":
+                v = _json_numbers(field, v, 2)
+                opts.noise_covariance(_thawed(v), m, torch.float64)
+            elif key == "u_init":
+                v = _json_numbers(field, v, 1)
+                opts.initial_control(_thawed(v), m, torch.float64)
+            elif key == "disturbance_sigma":
+                v = _json_numbers(field, v, 2)
+                opts.disturbance_factor(_thawed(v), m, torch.float64)
+            elif isinstance(v, (torch.nn.Module, torch.Generator)):
+                raise ValueError(f"{key}: expected a JSON value (a number, string, bool or list), got {type(v).__name__}")
+            else:
+                option.check(v)
+        except ValueError as exc:
+            text = str(exc)
+            text = text.split(": ", 1)[1] if text.startswith(f"{key}: ") else text
+            if text.startswith("Scenario field "):
+                raise
+            raise ValueError(f"Scenario field {field!r}: {text}") from None
+        out[key] = v
+    return tuple(sorted(out.items()))
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A unicycle navigation problem among obstacles (paper Sec. V; module docstring for the obstacle kinds).
 
     Attributes:
-        start: ``(3,)`` initial state ``(x, y, theta)``.
+        start: ``(n,)`` initial state, ``n`` the model's state dimension: ``(x, y, theta)`` for the unicycle
+            (the default) and the bicycle, ``(x, y)``, ``(x, y, vx, vy)``, ``(x, y, theta, v)`` for the single and
+            double integrators and the dynamic unicycle (or the bicycle with ``speed_state``).
         goal: ``(2,)`` target position ``p_d``.
         obstacles: ``N >= 1`` obstacles: static circles ``(x, y, r)``, ``r > 0``, and records
             :class:`Circle` (moving), :class:`Wall`, :class:`Box`, :class:`Ellipse` (given as records,
@@ -493,6 +585,12 @@ class Scenario:
         arrive_radius: ``>= 0``; where positive, the cost's speed reference falls linearly to zero within
             this distance of the goal (:class:`~torch_mppi_cbf.costs.GoalCost`, not in the paper: a robot
             whose speed is a state can then stop at the goal). Default 0, the paper's cost.
+        controller: options of the controller run on this scene (the CLI's ``run`` passes them; its flags
+            override them): an object whose keys are options of
+            :data:`~torch_mppi_cbf.controllers.options.OPTIONS` (:func:`controller_fields`: ``condition``,
+            ``alpha``, ``alpha2``, ``c``, ``delta``, ``lambda_``, ``noise_sigma``, ...), each value validated
+            against the option's declaration (errors name ``controller.<option>``). Stored as sorted
+            ``(name, value)`` pairs (lists as tuples); default empty.
 
     Sequences are stored as tuples of floats, so a scenario is hashable and compares by value.
 
@@ -521,6 +619,7 @@ class Scenario:
     u_min: tuple[float, ...] | None = None
     u_max: tuple[float, ...] | None = None
     arrive_radius: float = 0.0
+    controller: Any = ()
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
@@ -565,6 +664,7 @@ class Scenario:
             set_(self, name, value)
         if self.u_min is not None and self.u_max is not None and any(a > b for a, b in zip(self.u_min, self.u_max)):
             raise ValueError(f"Scenario field 'u_min': expected u_min <= u_max per channel, got {self.u_min} and {self.u_max}")
+        set_(self, "controller", _controller_options(self.controller, m))
         # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
         # (A start inside one is allowed: the controllers must keep running and report it.)
         h = self.barrier_values(self.goal_tensor(), 0.0)
@@ -652,6 +752,7 @@ class Scenario:
         for key in ("u_min", "u_max"):
             v = getattr(self, key)
             d[key] = None if v is None else [x if math.isfinite(x) else None for x in v]
+        d["controller"] = {k: _thawed(v) for k, v in self.controller}
         return d
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
