@@ -331,11 +331,13 @@ def test_bench_obstacles_quick(tmp_path, capsys):
 
 
 def test_new_scenes_with_a_relative_degree_two_model():
-    """The union of shapes is position-only: a double integrator needs the high-order condition."""
+    """The union of shapes is position-only: a double integrator needs the high-order condition (the builder's
+    default for it)."""
     s = Scenario.builtin("boxes").with_dynamics("double-integrator")
     assert s.barrier().position_only
     with pytest.raises(ValueError, match=r"rows 0\.\.11 have L_g h = 0 for DoubleIntegrator2D"):
-        build_controller("mppi-cbf", s, samples=8, horizon=4, seed=0)
-    ctrl = build_controller("mppi-cbf", s, samples=8, horizon=4, seed=0, condition="hocbf")
+        build_controller("mppi-cbf", s, samples=8, horizon=4, seed=0, condition="continuous")
+    ctrl = build_controller("mppi-cbf", s, samples=8, horizon=4, seed=0)
+    assert ctrl.condition == "hocbf"
     res = run_episode(ctrl, s, seed=0, max_steps=3)
     assert res.steps == 3 and res.failure is None and not res.collided

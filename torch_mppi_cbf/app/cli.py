@@ -291,11 +291,11 @@ def _controller_options(args: argparse.Namespace, scenario: Scenario) -> tuple[d
     names: dict[str, str] = {}
     sources: dict[str, str] = {}
     ignored = []
-    for name, value in scenario.controller:
+    for name, value in scenario.to_dict()["controller"].items():  # JSON values: lists, not tuples
         if not OPTIONS[name].accepted_by(cls):
             ignored.append(name)
             continue
-        options[name] = list(value) if isinstance(value, tuple) else value
+        options[name] = value
         names[name], sources[name] = f"scenario field 'controller.{name}'", "scenario"
     for name in OPTION_DEFAULTS:
         if getattr(args, name) is not None:
