@@ -220,3 +220,41 @@ def test_protocol_fields_and_the_benchmark_scripts_quick_modes():
     assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
     counts = runpy.run_path(str(scripts / "bench_from_rest.py"))["main"](["--quick"])
     assert len(counts) == 9 and all(n == 1 for n, _, _ in counts.values())
+
+
+def test_box_minimum_is_the_least_row_value_over_the_box():
+    """``box_minimum`` against brute force over the box's corners (a linear function's minimum on a box),
+    with one-sided and absent limits giving ``-inf`` only where the row weighs the open side."""
+    ctrl = _ctrl(u_min=[-0.5, -2.0], u_max=[1.5, 2.0])
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(50, 3, 2, generator=g, dtype=F64)
+    A[:5, :, 1] = 0.0  # rows on one channel only
+    u = torch.randn(50, 2, generator=g, dtype=F64) * 0.3
+    corners = torch.tensor([[lo, hi] for lo in (-0.5, 1.5) for hi in (-2.0, 2.0)], dtype=F64)  # (4, 2)
+    brute = ((corners[None, None] - u[:, None, None]) * A[:, :, None]).sum(-1).amin(-1)
+    torch.testing.assert_close(ctrl.box_minimum(A, u), brute, rtol=0, atol=1e-12)
+    half = _ctrl(u_min=[0.0, -2.0])  # no upper limits
+    a = torch.tensor([[[1.0, 0.0], [-1.0, 0.0]]], dtype=F64)
+    assert half.box_minimum(a, torch.zeros(1, 2, dtype=F64)).tolist() == [[0.0, -math.inf]]
+
+
+def test_rows_the_box_implies_leave_the_samples_at_the_nominal_spread():
+    """``limits="saturate"``: a row every clamped sample satisfies (the box's least value of ``a^T d`` is above
+    ``b``) is void, so its program keeps ``mu = 0, P = P0`` and the sample is ``clamp(U + P0 eps)``; with
+    ``limits="rows"`` the same row is in the program and moves the mean."""
+    # the obstacle ahead allows any speed up to far beyond u_max: its row is implied by the box
+    lim = dict(u_min=[-0.2, -1.0], u_max=[0.3, 1.0])
+    x = torch.tensor([0.9, 0.9, 0.0], dtype=F64)
+    ctrl = _ctrl(**lim, num_samples=64)
+    A, b, _ = ctrl.rows(x, torch.zeros(2, dtype=F64), limits=False)
+    assert bool((ctrl.box_minimum(A, torch.zeros(2, dtype=F64)) >= b).all())
+    assert float(b[0] + ctrl.c * torch.linalg.vector_norm(A[0] @ ctrl.noise_scale)) > 0  # binds with the spread
+    ctrl(x)
+    du = ctrl.last.perturbations[:, 0]
+    # every first-step sample is a clamped draw of N(0, P0 P0^T): the first step's programs left it
+    assert bool((ctrl.last.status[:, 0] == 0).all()) and float(ctrl.last.slack[:, 0].abs().max()) < 1e-12
+    assert bool(((du >= ctrl.u_min) & (du <= ctrl.u_max)).all())  # U = u_init = 0: the samples are the controls
+    assert float(ctrl.last.spread_ratio[1]) > 0.15  # omega keeps its (clamped) spread
+    rows = _ctrl(**lim, num_samples=64, limits="rows")
+    rows(x)
+    assert float(rows.last.perturbations[:, 0, 0].mean()) < float(du[:, 0].mean()) - 0.05  # the row moved the mean

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 import torch
 
 from ..cbf.barriers import Barrier
+from ..solver.safe_distribution import Status
+
+INFEASIBLE = Status.INFEASIBLE.value
 
 __all__ = ["Diagnostics", "COLLAPSED_RATIO"]
 
@@ -82,8 +85,9 @@ class Diagnostics:
 
     @property
     def binding(self) -> torch.Tensor:
-        """``(E,)`` share of the first horizon step's programs whose rows needed slack."""
-        return (self.slack[..., 0, :].detach() > 0).any(-1).to(self.slack.dtype).mean(-1)
+        """``(E,)`` share of the first horizon step's programs whose rows needed slack (status INFEASIBLE:
+        slack beyond the feasibility tolerance)."""
+        return (self.status[..., 0] == INFEASIBLE).to(self.slack.dtype).mean(-1)
 
     @property
     def ess(self) -> torch.Tensor:

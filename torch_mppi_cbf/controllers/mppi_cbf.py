@@ -231,6 +231,7 @@ class MPPICBF(SamplingController):
         self.limits = check("limits", limits)
         # the rows of the program: the barrier rows, and the limit rows with limits="rows"
         self.num_program_rows = self.num_constraints if self.limits == "rows" else self.num_barrier_rows
+        self._box_rows = self.limits == "saturate" and self.has_limits
         if self.compile_rollout and self.backend != "native":
             raise ValueError(f"compile: needs backend='native' (cvxpylayers cannot be traced), got backend={self.backend!r}")
         self.layer = SafeDistributionLayer(
@@ -255,6 +256,14 @@ class MPPICBF(SamplingController):
         return (P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), c.expand(batch),
                 None if self.objective == "paper" else self.spread_weight_of(c).expand(batch))  # fmt: skip
 
+    def box_minimum(self, A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``min_{u_min <= v <= u_max} a_j^T (v - u)`` per row of ``A (..., J, m)`` around ``u (..., m)``
+        (``-inf`` where a channel the row weighs has no limit on that side): a row ``a_j^T d >= b_j`` with
+        ``b_j`` at most this holds for every clamped sample, whatever its draw."""
+        lo, hi = (self.u_min - u).unsqueeze(-2), (self.u_max - u).unsqueeze(-2)  # (..., 1, m)
+        low = torch.where(A > 0, A * lo, torch.where(A < 0, A * hi, torch.zeros_like(A)))
+        return low.sum(-1)
+
     def spread_weight_of(self, c: torch.Tensor) -> torch.Tensor:
         """``()`` the weight ``w`` of the scale term for the constant ``c`` (``objective="explore"``):
         :attr:`spread_weight`, or ``EXPLORE_MARGIN c sqrt(m)`` (differentiable in ``c``)."""
@@ -273,6 +282,8 @@ class MPPICBF(SamplingController):
             b = torch.cat((b[..., :Jb] + margin, b[..., Jb:]), -1)
         # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
         bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+        if self._box_rows:  # limits="saturate": a row every clamped sample satisfies is void too
+            bad = bad | (self.box_minimum(A, ut) >= b)
         A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, Jp, m)
         b = torch.where(bad, 0.0, b).reshape(B, Jp)
         mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
