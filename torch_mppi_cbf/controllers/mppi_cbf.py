@@ -164,9 +164,9 @@ class MPPICBF(SamplingController):
         limits: how MPPI-CBF treats ``u_min``/``u_max``: ``"saturate"``: the samples and the returned action are
             clamped to the box (the actuator's saturation) and the program holds the barrier rows only, so a limit
             at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead of collapsing
-            their spread; ``"rows"``: the limits are chance rows of the program (each sample within them with
-            probability ``1 - delta``), which keeps samples away from the limits. Values: 'saturate' or 'rows';
-            default ``'saturate'``.
+            their spread, and a barrier row that every clamped sample satisfies is dropped; ``"rows"``: the limits
+            are chance rows of the program (each sample within them with probability ``1 - delta``), which keeps
+            samples away from the limits. Values: 'saturate' or 'rows'; default ``'saturate'``.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
