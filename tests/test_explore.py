@@ -258,3 +258,13 @@ def test_rows_the_box_implies_leave_the_samples_at_the_nominal_spread():
     rows = _ctrl(**lim, num_samples=64, limits="rows")
     rows(x)
     assert float(rows.last.perturbations[:, 0, 0].mean()) < float(du[:, 0].mean()) - 0.05  # the row moved the mean
+
+
+def test_explore_gradient_benchmark_runs():
+    """``scripts/bench_explore_grad.py`` at a tiny size: both objectives timed, with and without gradients."""
+    import runpy
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_explore_grad.py"
+    out = runpy.run_path(str(script))["main"](["--fields", "1", "--samples", "4", "--horizon", "2", "--calls", "1"])
+    assert sorted(out) == ["explore", "paper"] and all(len(t) == 2 and min(t) > 0 for t in out.values())

@@ -103,7 +103,7 @@ def align(param: torch.Tensor, x: torch.Tensor, batch_dims: int, event_dims: int
 
 
 _TIMED_METHODS = (("forward", ("x",)), ("jacobian", ("x",)), ("partial_t", ("x",)), ("lie_derivatives", ("x", "dynamics")))
-"""The barrier methods the library calls with a time, and the arguments before it: ``forward(x, t)``, ...,
+"""The barrier methods the library calls with a time, and the arguments ahead of it: ``forward(x, t)``, ...,
 ``lie_derivatives(x, dynamics, t)``."""
 
 
