@@ -33,7 +33,7 @@ from torch_mppi_cbf.dynamics import Unicycle
 CLASSES = (SamplingController, MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)
 CONTROLLERS = CLASSES[1:]
 COMMON = (
-    "num_samples", "horizon", "lambda_", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
+    "num_samples", "horizon", "lambda_", "target_ess", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
     "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty", "u_init",
     "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost",
 )  # fmt: skip
@@ -212,7 +212,7 @@ def test_derived_descriptions_and_messages():
     expects = {name: OPTIONS[name].expects for name in ("num_samples", "compile_capacity", "lambda_", "gamma", "delta",
                                                          "seed", "screen", "form", "num_envs", "generator")}  # fmt: skip
     assert expects == {
-        "num_samples": "a positive int", "compile_capacity": "an int >= 0", "lambda_": "a finite float > 0",
+        "num_samples": "a positive int", "compile_capacity": "an int >= 0", "lambda_": "a finite float > 0 or 'auto'",
         "gamma": "a float in (0, 1]", "delta": "a float in (0, 0.5)", "seed": "an int or None",
         "screen": "a positive int, None or 'auto'", "form": "'gaussian' or 'paper'", "num_envs": "a positive int or None",
         "generator": "a torch.Generator or None",

@@ -408,7 +408,7 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
         (["--seeds", "0:1", "--max-steps", "-2"], r"error: --max-steps: expected a positive integer"),
         # from the controller, naming the flag
         (["--seeds", "0:1", "--controller", "shield", "--alpha", "-1"], r"error: --alpha: expected a finite float > 0"),
-        (["--seeds", "0:1", "--lambda", "0"], r"error: --lambda: expected a finite float > 0, got 0.0$"),
+        (["--seeds", "0:1", "--lambda", "0"], r"error: --lambda: expected a finite float > 0 or 'auto', got 0.0$"),
         (["--seeds", "0:1", "--controller", "mppi-cbf", "--c", "-1"], r"error: --c: expected a finite float > 0"),
         (["--seeds", "0:1", "--controller", "filtered", "--delta", "0.7"], r"error: --delta: expected a float in \(0, 0.5\)"),
         (["--seeds", "0:1", "--controller", "shield", "--alpha2", "2"], r"error: --alpha2"),

@@ -62,11 +62,12 @@ SUMMARY_KEYS = ("success_rate", "collision_rate", "median_steps", "mean_safe_sam
 
 FLAGS = {"num_samples": "--samples", "samples": "--samples", "horizon": "--horizon", "lambda_": "--lambda",
          "delta": "--delta", "alpha": "--alpha", "alpha2": "--alpha2", "c": "--c", "form": "--form",
-         "backend": "--backend", "condition": "--condition", "gap": "--gap", "dynamics": "--dynamics"}
+         "backend": "--backend", "condition": "--condition", "gap": "--gap", "dynamics": "--dynamics",
+         "target_ess": "--target-ess"}
 """The controller and scenario arguments the flags of ``run`` set: an error naming the argument names the flag."""
 
 OPTION_DEFAULTS = {"backend": "native", "form": "gaussian", "alpha": None, "alpha2": None, "condition": "continuous",
-                   "c": None, "delta": None, "lambda_": None}
+                   "c": None, "delta": None, "lambda_": None, "target_ess": None}
 """The controller options ``run`` has a flag for (the ``args`` attribute is the option's name), with the options'
 defaults (``None``: the controller's). A flag left out leaves the option to the scenario file's ``controller``
 object, then to this default (the condition's: what the model needs, :func:`~torch_mppi_cbf.cbf.conditions.condition_for`)."""
@@ -218,8 +219,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="trust-region constant c of the safe-distribution program (default: Phi^-1(1 - delta))")
     run.add_argument("--delta", type=float, default=None,
                      help="violation probability delta in (0, 0.5), giving the default c (default: the controller's)")
-    run.add_argument("--lambda", type=float, default=None, dest="lambda_", metavar="LAMBDA",
-                     help="temperature lambda > 0 of the MPPI update law (default: the controller's)")
+    run.add_argument("--lambda", type=_temperature, default=None, dest="lambda_", metavar="LAMBDA",
+                     help="temperature lambda > 0 of the MPPI update law, or 'auto' (chosen per call for the "
+                          "effective sample size --target-ess x K; default: the controller's)")
+    run.add_argument("--target-ess", type=float, default=None, dest="target_ess", metavar="SHARE",
+                     help="with --lambda auto: the effective sample size aimed at, as a share of K in (0, 1] "
+                          "(default 0.1)")
     run.add_argument("--condition", default=None, choices=CONDITIONS,
                      help="CBF condition: the paper's continuous one, discrete, or hocbf (relative degree two); "
                      "default: the scenario's controller.condition, else what the model's relative degree needs "
@@ -305,6 +310,16 @@ def _experiment(argv: list[str]) -> int:
 
 
 GAINS_KIND = "torch_mppi_cbf.gains"
+
+
+def _temperature(text: str):
+    """``--lambda``: a number, or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'auto', got {text!r}") from None
 
 
 def read_gains(path: str) -> dict[str, Any]:

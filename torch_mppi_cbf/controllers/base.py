@@ -71,6 +71,7 @@ from .options import (
 from .rows import ConstraintRows
 
 __all__ = [
+    "auto_temperature",
     "CONDITIONS",
     "DEFAULT_ALPHA",
     "DEFAULT_GAMMA",
@@ -91,6 +92,33 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     """``L eps`` for draws ``eps (..., m)`` and a factor ``L (m, m)``: ``F.linear`` (the least overhead for
     small batches; as fast as a matmul for large ones)."""
     return F.linear(eps, L)
+
+
+AUTO_TEMPERATURE_STEPS = 48
+"""Bisection steps of :func:`auto_temperature` on ``log lambda`` (the bracket shrinks by ``2^48``)."""
+
+
+def auto_temperature(gap: torch.Tensor, target: float) -> torch.Tensor:
+    r"""The temperature ``lambda (E, 1)`` whose weights ``softmax(-gap / lambda)`` have the effective sample size
+    ``1 / sum_k w_k^2`` closest to ``target`` (a number of samples), per row of ``gap (E, K) >= 0``.
+
+    The effective sample size grows monotonically from 1 (``lambda -> 0``, only the best sample) to ``K``
+    (``lambda -> inf``, uniform over the finite costs), so a fixed number of bisection steps on ``log lambda``
+    within ``[1e-9, 1e9]`` times the mean finite gap finds it without host synchronisation. Rows with a
+    single finite cost (or none) get the bracket's top. Not differentiated: callers pass a detached ``gap``.
+    """
+    finite = torch.isfinite(gap)
+    scale = torch.where(finite, gap, 0.0).sum(-1, keepdim=True) / finite.sum(-1, keepdim=True).clamp_min(1)
+    scale = scale.clamp_min(torch.finfo(gap.dtype).tiny ** 0.5)
+    lo = torch.log(scale * 1e-9)
+    hi = torch.log(scale * 1e9)
+    for _ in range(AUTO_TEMPERATURE_STEPS):
+        mid = 0.5 * (lo + hi)
+        w = torch.softmax(-gap / mid.exp(), -1)
+        small = 1.0 / (w * w).sum(-1, keepdim=True) < target  # too concentrated: a larger lambda
+        lo = torch.where(small, mid, lo)
+        hi = torch.where(small, hi, mid)
+    return (0.5 * (lo + hi)).exp()
 
 
 class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
@@ -115,8 +143,12 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         num_samples: ``K``, the sampled control sequences per environment and call. Values: a positive int; default
             ``100``.
         horizon: ``T``, the horizon steps of every sample. Values: a positive int; default ``20``.
-        lambda_: temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``. Values: a finite float >
-            0; default ``1.0``.
+        lambda_: temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``; ``"auto"``: chosen at
+            every call, per environment, so that the weights' effective sample size is ``target_ess K``
+            (:func:`~torch_mppi_cbf.controllers.base.auto_temperature`; not differentiated). Values: a finite float
+            > 0 or 'auto'; default ``1.0``.
+        target_ess: with ``lambda_="auto"``: the effective sample size the temperature aims at, as a share of ``K``.
+            Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
@@ -200,7 +232,8 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         *,
         num_samples: int = 100,
         horizon: int = 20,
-        lambda_: float = DEFAULT_LAMBDA,
+        lambda_: float | str = DEFAULT_LAMBDA,
+        target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
         delta: float = 0.002,
         alpha: float | nn.Module = DEFAULT_ALPHA,
@@ -231,7 +264,9 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.state_dim, self.control_dim = n, m
         self.num_samples = check("num_samples", num_samples)
         self.horizon = check("horizon", horizon)
-        self.lambda_ = float(check("lambda_", lambda_))
+        lam = check("lambda_", lambda_)
+        self.lambda_ = lam if lam == "auto" else float(lam)
+        self.target_ess = float(check("target_ess", target_ess))
         c_default = chance_constant(check("delta", delta))
         self.delta = float(delta)
         check("c", c)
@@ -474,7 +509,9 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         if self.terminal_cost is not None:
             S = S + self._terminal_cost(states[:, :, -1])
         S = torch.where(torch.isfinite(S), S, torch.inf)
-        w = torch.softmax(-(S - S.amin(-1, keepdim=True)) / self.lambda_, -1)  # (E, K)
+        gap = S - S.amin(-1, keepdim=True)  # (E, K), >= 0 (inf for non-finite costs)
+        lam = auto_temperature(gap.detach(), self.target_ess * K) if self.lambda_ == "auto" else self.lambda_
+        w = torch.softmax(-gap / lam, -1)  # (E, K)
         if not self._finite_perturbations:
             du = torch.nan_to_num(du, nan=0.0, posinf=0.0, neginf=0.0)  # one pass (the same as a where on isfinite)
         # sum_k w_k du_k as one batched product on the layout the rollout made (time-major or not): no copy

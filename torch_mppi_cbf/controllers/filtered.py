@@ -107,8 +107,12 @@ class FilteredMPPI(SamplingController):
         num_samples: ``K``, the sampled control sequences per environment and call. Values: a positive int; default
             ``100``.
         horizon: ``T``, the horizon steps of every sample. Values: a positive int; default ``20``.
-        lambda_: temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``. Values: a finite float >
-            0; default ``1.0``.
+        lambda_: temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``; ``"auto"``: chosen at
+            every call, per environment, so that the weights' effective sample size is ``target_ess K``
+            (:func:`~torch_mppi_cbf.controllers.base.auto_temperature`; not differentiated). Values: a finite float
+            > 0 or 'auto'; default ``1.0``.
+        target_ess: with ``lambda_="auto"``: the effective sample size the temperature aims at, as a share of ``K``.
+            Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
@@ -192,7 +196,8 @@ class FilteredMPPI(SamplingController):
         *,
         num_samples: int = 100,
         horizon: int = 20,
-        lambda_: float = DEFAULT_LAMBDA,
+        lambda_: float | str = DEFAULT_LAMBDA,
+        target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
         delta: float = 0.002,
         alpha: float | nn.Module = DEFAULT_ALPHA,
@@ -219,7 +224,7 @@ class FilteredMPPI(SamplingController):
         **unknown,
     ) -> None:
         super().__init__(
-            dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_,
+            dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_, target_ess=target_ess,
             noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,

@@ -213,8 +213,12 @@ _GAIN = f"a finite float > 0 and < {GAIN_MAX:g}"
 _DECLARED = (
     Option("num_samples", 100, ("int",), "``K``, the sampled control sequences per environment and call.", ge=1),
     Option("horizon", 20, ("int",), "``T``, the horizon steps of every sample.", ge=1),
-    Option("lambda_", DEFAULT_LAMBDA, ("float",), "temperature ``lambda > 0`` of the update law, eq. ``discrete_update_law``.",
-           gt=0),
+    Option("lambda_", DEFAULT_LAMBDA, ("float", "str"), "temperature ``lambda > 0`` of the update law, eq. "
+           "``discrete_update_law``; ``\"auto\"``: chosen at every call, per environment, so that the weights' effective "
+           "sample size is ``target_ess K`` (:func:`~torch_mppi_cbf.controllers.base.auto_temperature`; not "
+           "differentiated).", gt=0, choices=("auto",), expected="a finite float > 0 or 'auto'"),
+    Option("target_ess", 0.1, ("float",), "with ``lambda_=\"auto\"``: the effective sample size the temperature aims at, "
+           "as a share of ``K``.", gt=0, le=1),
     Option("noise_sigma", None, ("matrix",), "``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive "
            "definite); ``None``: the identity (paper).", nullable=True),
     Option("delta", 0.002, ("float",), "violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.", gt=0, lt=0.5,
