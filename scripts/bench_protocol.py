@@ -8,7 +8,7 @@ steps; every controller with ``K = 240``, ``T = 36``, ``lambda = 0.5`` and a sam
 body larger than a point: where a safe distribution that collapses its spread stands still.
 
 Rows: MPPI (its collision penalty), MPPI-CBF with ``objective="explore"`` (the default) and with
-``objective="paper"``; each with success (reached without collision), collisions and deadlocks (no progress
+``objective="paper"`` (and, asked for by ``--controllers``, MPPI-CBF with ``lambda_="auto"``); each with success (reached without collision), collisions and deadlocks (no progress
 over the engine's stall window) and their 95 % Wilson intervals over the fields. Episodes run on the
 experiment engine (single-robot episodes, field ``i`` with seed ``i``).
 
@@ -43,6 +43,7 @@ VARIANTS = {
     "mppi": ("mppi", {}),
     "mppi-cbf (explore)": ("mppi-cbf", {}),
     "mppi-cbf (paper)": ("mppi-cbf", {"objective": "paper"}),
+    "mppi-cbf (auto lambda)": ("mppi-cbf", {"lambda_": "auto"}),
 }
 
 
@@ -92,7 +93,7 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="2 fields, K = 8, T = 4, 5 steps (a smoke test)")
     p.add_argument("--fields", type=int, default=20, help="fields 0..N-1 (default 20)")
     p.add_argument("--first-field", type=int, default=0)
-    p.add_argument("--controllers", default=",".join(VARIANTS), help=f"comma separated, of {sorted(VARIANTS)}")
+    p.add_argument("--controllers", default=",".join(list(VARIANTS)[:3]), help=f"comma separated, of {sorted(VARIANTS)}")
     p.add_argument("--samples", type=int, default=240)
     p.add_argument("--horizon", type=int, default=36)
     p.add_argument("--max-steps", type=int, default=None, help="step limit (default: the protocol's 900)")
