@@ -50,7 +50,7 @@ from ..dynamics import ControlAffineDynamics
 from ..signatures import arity, describe
 
 __all__ = [
-    "Barrier", "BarrierUnion", "CircleObstacles", "ObstacleRows", "align", "as_time", "check_time_use",
+    "Barrier", "BarrierUnion", "CircleObstacles", "ObstacleRows", "align", "row_copies", "as_time", "check_time_use",
     "obstacle_version", "PAD_VALUE",
 ]
 
@@ -72,6 +72,16 @@ def _sqnorm(d: torch.Tensor) -> torch.Tensor:
     """``||d||^2`` over a last dimension of size 2 (a reduction over so short a dimension is several times
     slower on CPU than two multiplies)."""
     return torch.addcmul(d[..., 0].square(), d[..., 1], d[..., 1])
+
+
+def row_copies(x: torch.Tensor, J: int) -> torch.Tensor:
+    """``(..., n) -> (..., J, n)``: one copy of each state per barrier row, a view of ``x`` (no copy).
+
+    The autograd Jacobians evaluate row ``j`` at copy ``j`` and take the diagonal of the ``(..., J, J)``
+    result; the rows of a barrier depend on the state only through their own copy, so one backward pass of
+    the rows' sum returns every row's gradient, ``(..., J, n)``, instead of ``J`` passes.
+    """
+    return x.unsqueeze(-2).expand(*x.shape[:-1], J, x.shape[-1])
 
 
 def align(param: torch.Tensor, x: torch.Tensor, batch_dims: int, event_dims: int) -> torch.Tensor:
@@ -197,37 +207,35 @@ class Barrier(nn.Module):
         raise NotImplementedError
 
     def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``h(x, t)`` ``(..., J)`` and ``dh/dx`` ``(..., J, n)`` by autograd (one backward pass per row)."""
+        """``h(x, t)`` ``(..., J)`` and ``dh/dx`` ``(..., J, n)`` by autograd: one backward pass for all rows,
+        row ``j`` evaluated at its own copy of the state (:func:`row_copies`)."""
         create_graph = torch.is_grad_enabled() and x.requires_grad
+        J = self.num_constraints
         with torch.enable_grad():
             xg = x if x.requires_grad else x.detach().requires_grad_(True)
-            h = self(xg, t)
-            rows = [
-                torch.autograd.grad(h[..., j].sum(), xg, create_graph=create_graph, retain_graph=True)[0]
-                for j in range(h.shape[-1])  # loop over constraints J, not samples
-            ]
-        dh = torch.stack(rows, -2)
+            xr = row_copies(xg, J)
+            tr = t if not torch.is_tensor(t) or t.dim() == 0 else t.unsqueeze(-1)
+            h = self(xr, tr).diagonal(dim1=-2, dim2=-1)  # (..., J): row j at copy j
+            (dh,) = torch.autograd.grad(h.sum(), xr, create_graph=create_graph)
         if not create_graph:
             h, dh = h.detach(), dh.detach()
         return h, dh
 
     def partial_t(self, x: torch.Tensor, t=None) -> torch.Tensor:
-        """``dh/dt (..., J)`` at fixed ``x``: zero for a static barrier, else by autograd (forward mode
-        is not needed: ``J`` rows share one scalar ``t`` per state, so one backward of ``h.sum()`` per
-        row would be wasteful; the time enters through ``t`` broadcast to ``x.shape[:-1]``)."""
+        """``dh/dt (..., J)`` at fixed ``x``: zero for a static barrier, else by autograd, one backward pass for
+        all rows: row ``j`` at its own copy of the time (``t`` broadcast to ``x.shape[:-1]``, then one copy per
+        row)."""
         if not self.time_varying:
             return x.new_zeros(()).expand(*x.shape[:-1], self.num_constraints)
+        J = self.num_constraints
         tt = as_time(t, x).expand(x.shape[:-1])
         create_graph = torch.is_grad_enabled() and (x.requires_grad or tt.requires_grad)
         with torch.enable_grad():
             # keep a caller's graph to t (the high-order CBF differentiates dh/dt again in t)
             tg = tt if tt.requires_grad else tt.detach().clone().requires_grad_(True)
-            h = self(x, tg)
-            rows = [
-                torch.autograd.grad(h[..., j].sum(), tg, create_graph=create_graph, retain_graph=True)[0]
-                for j in range(h.shape[-1])
-            ]
-        out = torch.stack(rows, -1)
+            tr = tg.unsqueeze(-1).expand(*tg.shape, J)
+            h = self(x.unsqueeze(-2), tr).diagonal(dim1=-2, dim2=-1)
+            (out,) = torch.autograd.grad(h.sum(), tr, create_graph=create_graph)
         return out if create_graph else out.detach()
 
     def lie_derivatives(

@@ -23,7 +23,7 @@ import math
 from typing import Callable, NamedTuple
 
 import torch
-from .barriers import Barrier
+from .barriers import Barrier, row_copies
 from ..dynamics import ControlAffineDynamics
 
 __all__ = [
@@ -197,29 +197,35 @@ def hocbf_rows(
 def hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.Tensor, u: torch.Tensor, t, alpha1: ClassKFn):
     """``h, psi_1, dpsi_1/dt + L_f psi_1, L_g psi_1`` (``(..., J)``, ``(..., J, m)``) by autograd, with ``x``
     and ``t`` independent inputs and the model's parts linearised around ``u`` (the reference the analytic
-    :meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms` is tested against)."""
+    :meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms` is tested against).
+
+    One backward pass for all ``J`` rows (:func:`~torch_mppi_cbf.cbf.barriers.row_copies`): row ``j`` is
+    evaluated at its own copy of the state, so the gradient of ``sum_j psi_j`` with respect to the copies is
+    the Jacobian ``dpsi/dx (..., J, n)`` (``J`` times the barrier's arithmetic, one pass instead of ``J``)."""
     create_graph = torch.is_grad_enabled()
     J = barrier.num_constraints
     shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     with torch.enable_grad():
         xg = x.expand(*shape, x.shape[-1])
         xg = xg if xg.requires_grad else xg.detach().requires_grad_(True)
-        tg = None
+        xr = row_copies(xg, J)  # (..., J, n)
+        tr = None
         if barrier.time_varying:
             tt = torch.as_tensor(0.0 if t is None else t, dtype=x.dtype, device=x.device).expand(shape)
-            tg = tt.detach().clone().requires_grad_(True)
-        f, G = dynamics.affine_parts(xg, u)
-        h, dh = barrier.jacobian(xg, tg if tg is not None else t)
-        psi = (dh @ f.unsqueeze(-1)).squeeze(-1) + alpha1(h, xg)
-        if tg is not None:
-            psi = psi + barrier.partial_t(xg, tg)
-        inputs = (xg,) if tg is None else (xg, tg)
-        grads = [torch.autograd.grad(psi[..., j].sum(), inputs, create_graph=True, retain_graph=True, allow_unused=True)
-                 for j in range(J)]
-    dpsi = torch.stack([torch.zeros_like(xg) if g[0] is None else g[0] for g in grads], -2)  # (..., J, n)
+            tr = tt.detach().clone().requires_grad_(True).unsqueeze(-1).expand(*shape, J)
+        f, G = dynamics.affine_parts(xr, u.unsqueeze(-2))  # (..., J, n), (..., J, n, m): equal copies
+        h, dh = barrier.jacobian(xr, tr if tr is not None else t)  # (..., J, J), (..., J, J, n)
+        psi = (dh @ f.unsqueeze(-1)).squeeze(-1) + alpha1(h, xr)
+        if tr is not None:
+            psi = psi + barrier.partial_t(xr, tr)
+        h, psi = h.diagonal(dim1=-2, dim2=-1), psi.diagonal(dim1=-2, dim2=-1)  # row j at copy j
+        inputs = (xr,) if tr is None else (xr, tr)
+        grads = torch.autograd.grad(psi.sum(), inputs, create_graph=True, allow_unused=True)
+    f, G = f[..., 0, :], G[..., 0, :, :]
+    dpsi = torch.zeros_like(xr) if grads[0] is None else grads[0]  # (..., J, n)
     drift = (dpsi @ f.unsqueeze(-1)).squeeze(-1)
-    if tg is not None:
-        drift = drift + torch.stack([torch.zeros_like(tg) if g[1] is None else g[1] for g in grads], -1)
+    if tr is not None and grads[1] is not None:
+        drift = drift + grads[1]
     out = (h, psi, drift, dpsi @ G)
     return out if create_graph else tuple(o.detach() for o in out)
 
