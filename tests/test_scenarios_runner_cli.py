@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import math
@@ -107,6 +108,26 @@ def test_scenario_json_round_trip(tmp_path):
         assert Scenario.from_dict(data) == s
 
 
+def test_cost_scale_multiplies_the_controllers_cost_not_the_reported_one():
+    """``cost_scale = s``: the scenario's and the batch's ``GoalCost`` are ``s`` times the paper's closed form
+    ``10 ||p_d - p||^2 + (v_d - v)^2`` (the unicycle's ``v = u_0``); ``running_cost`` stays the closed form."""
+    from torch_mppi_cbf.sim.loop import SceneBatch, running_cost
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(7, 3, generator=gen, dtype=torch.float64)
+    u = torch.randn(7, 2, generator=gen, dtype=torch.float64)
+    paper = 10.0 * ((torch.tensor([4.0, 4.0], dtype=torch.float64) - x[:, :2]) ** 2).sum(-1) + (2.0 - u[:, 0]) ** 2
+    scaled = Scenario.from_dict({**single().to_dict(), "cost_scale": 100.0})
+    dyn = Unicycle().double()
+    torch.testing.assert_close(scaled.cost().double()(x, u, dyn), 100.0 * paper)
+    torch.testing.assert_close(single().cost().double()(x, u, dyn), paper)
+    batch = SceneBatch([scaled, dataclasses.replace(narrow(), cost_scale=100.0)])
+    torch.testing.assert_close(batch.cost().double()(x.expand(2, 7, 3), u, dyn), 100.0 * paper.expand(2, 7))
+    torch.testing.assert_close(running_cost(scaled, x, u), paper)
+    with pytest.raises(ValueError, match="one cost_scale"):
+        SceneBatch([scaled, single()])
+
+
 def _write(tmp_path, data) -> str:
     path = tmp_path / "bad.json"
     path.write_text(data if isinstance(data, str) else json.dumps(data))
@@ -132,6 +153,7 @@ def _write(tmp_path, data) -> str:
         (lambda d: d.update(max_steps=0), r"'max_steps': expected a positive integer"),
         (lambda d: d.update(speed=2.0), r"'speed': unknown field"),
         (lambda d: d.update(goal=[2.2, 2.1]), r"'goal': inside obstacles\[0\]"),
+        (lambda d: d.update(cost_scale=0.0), r"'cost_scale': expected a number > 0"),
     ],
 )
 def test_scenario_file_errors_name_the_field(tmp_path, edit, match):

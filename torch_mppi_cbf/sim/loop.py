@@ -158,7 +158,7 @@ class SceneBatch:
     ``u_max``), with an environment dimension ``E`` first in the barrier's and the cost's parameters.
 
     Args:
-        scenarios: the ``E`` scenes; they must share ``dt``, ``v_des``, ``arrive_radius``, the robot
+        scenarios: the ``E`` scenes; they must share ``dt``, ``v_des``, ``arrive_radius``, ``cost_scale``, the robot
             ``model`` and the actuator limits ``u_min`` / ``u_max`` (one controller, one cost, one plant
             model for the batch).
 
@@ -169,7 +169,7 @@ class SceneBatch:
         goal_tolerance: ``(E,)`` (float64).
         max_steps: ``(E,)`` int64 step limits.
         disturbance: ``(E, m)`` standard deviations of the plants' disturbance (float64).
-        dt, v_des, arrive_radius, model: shared by every scene.
+        dt, v_des, arrive_radius, cost_scale, model: shared by every scene.
         u_min, u_max: the scenes' shared actuator limits (as in :class:`~torch_mppi_cbf.sim.scenarios.Scenario`:
             ``m`` numbers with ``-inf`` / ``inf`` for none, or ``None``).
 
@@ -186,7 +186,7 @@ class SceneBatch:
         [0.5, -0.8]
     """
 
-    SHARED = ("dt", "v_des", "arrive_radius", "model", "u_min", "u_max")
+    SHARED = ("dt", "v_des", "arrive_radius", "cost_scale", "model", "u_min", "u_max")
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         scenarios = tuple(scenarios)
@@ -208,6 +208,7 @@ class SceneBatch:
         self.max_steps = torch.tensor([s.max_steps for s in scenarios])
         self.disturbance = f64([s.disturbance for s in scenarios])
         self.dt, self.v_des, self.arrive_radius, self.model = first.dt, first.v_des, first.arrive_radius, first.model
+        self.cost_scale = first.cost_scale
         self.u_min, self.u_max = first.u_min, first.u_max
         self._tables: dict[tuple[torch.dtype, torch.device], ObstacleTable] = {}
 
@@ -251,10 +252,13 @@ class SceneBatch:
         return self.scenarios[0].dynamics()
 
     def cost(self):
-        """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)`` (default dtype)."""
+        """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)`` (default dtype), times the
+        scenes' ``cost_scale``."""
         from ..costs import GoalCost
 
-        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
+        s = self.cost_scale
+        return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, w_pos=10.0 * s, w_vel=s,
+                        arrive_radius=self.arrive_radius)
 
     def barrier(self):
         """Every scene's obstacles as one barrier with an environment dimension (default dtype): the rows of

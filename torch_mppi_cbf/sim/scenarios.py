@@ -5,7 +5,7 @@ A :class:`Scenario` is plain data (a frozen, validated dataclass) with a JSON fo
     {"start": [x, y, theta], "goal": [x, y], "obstacles": [[x, y, r], ...],
      "v_des": 2.0, "dt": 0.05, "goal_tolerance": 0.1, "max_steps": 200, "disturbance": 0.0,
      "dynamics": "unicycle", "u_min": null, "u_max": null, "arrive_radius": 0.0,
-     "controller": {"condition": "continuous", "alpha": 5.0}}
+     "cost_scale": 1.0, "controller": {"condition": "continuous", "alpha": 5.0}}
 
 (every field but ``start``, ``goal`` and ``obstacles`` optional; the complete schema, generated from these
 definitions, is ``scenario.schema.json`` next to this module, :func:`~torch_mppi_cbf.sim.schema.scenario_schema`,
@@ -585,6 +585,10 @@ class Scenario:
         arrive_radius: ``>= 0``; where positive, the cost's speed reference falls linearly to zero within
             this distance of the goal (:class:`~torch_mppi_cbf.costs.GoalCost`, not in the paper: a robot
             whose speed is a state can then stop at the goal). Default 0, the paper's cost.
+        cost_scale: ``> 0``, a factor on the controllers' running cost (``GoalCost`` with ``w_pos = 10 s``,
+            ``w_vel = s``): a cost in other units, for measuring what a temperature does with the cost's scale.
+            The episode's reported cost (:func:`~torch_mppi_cbf.sim.loop.running_cost`) stays the paper's.
+            Default 1.
         controller: options of the controller run on this scene (the CLI's ``run`` passes them; its flags
             override them): an object whose keys are options of
             :data:`~torch_mppi_cbf.controllers.options.OPTIONS` (:func:`controller_fields`: ``condition``,
@@ -619,6 +623,7 @@ class Scenario:
     u_min: tuple[float, ...] | None = None
     u_max: tuple[float, ...] | None = None
     arrive_radius: float = 0.0
+    cost_scale: float = 1.0
     controller: Any = ()
 
     def __post_init__(self) -> None:
@@ -646,6 +651,9 @@ class Scenario:
         set_(self, "arrive_radius", _number("arrive_radius", self.arrive_radius))
         if self.arrive_radius < 0:
             raise ValueError(f"Scenario field 'arrive_radius': expected a distance >= 0, got {self.arrive_radius!r}")
+        set_(self, "cost_scale", _number("cost_scale", self.cost_scale))
+        if self.cost_scale <= 0:
+            raise ValueError(f"Scenario field 'cost_scale': expected a number > 0, got {self.cost_scale!r}")
         for name in ("dt", "goal_tolerance"):
             value = _number(name, getattr(self, name))
             if value <= 0:
@@ -876,10 +884,12 @@ class Scenario:
 
     def cost(self):
         """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2`` (with the arrival
-        radius, if any)."""
+        radius, if any), times :attr:`cost_scale`."""
         from ..costs import GoalCost
 
-        return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des, arrive_radius=self.arrive_radius)
+        s = self.cost_scale
+        return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des, w_pos=10.0 * s, w_vel=s,
+                        arrive_radius=self.arrive_radius)
 
 
 STATE_NAMES = {

@@ -148,6 +148,7 @@ def scenario_schema() -> dict[str, Any]:
         "u_min": limit,
         "u_max": limit,
         "arrive_radius": {"type": "number", "minimum": 0},
+        "cost_scale": {"type": "number", "exclusiveMinimum": 0},
         "controller": {"type": "object", "additionalProperties": False,
                        "properties": {name: _option(OPTIONS[name]) for name in controller_fields()}},
     }
