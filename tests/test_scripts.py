@@ -76,3 +76,37 @@ def test_step_times_prints_each_step_and_the_stage_shares(capsys):
         assert len(values) == len(NativeSafeDistribution.STAGES) and abs(sum(values) - 100.0) <= 0.3
     mean = float(re.search(r"^mean (\d+) ms per control step over 3 steps$", out, flags=re.M).group(1))
     assert abs(mean - sum(int(ms) for _, ms, _ in lines) / 3) <= 1.0
+
+
+def test_bench_temperature_quick_rows_ess_and_scale_invariance(tmp_path, capsys):
+    """scripts/bench_temperature.py --quick end to end: a row per (scene kind, controller, temperature) with its
+    2 episodes; ``lambda_="auto"`` reaches its ESS target (0.3 K = 2.4 of K = 8); and the cost times 100 (the
+    scaled family) leaves the episodes of ``lambda_="auto"`` unchanged and makes a fixed ``lambda = 10`` the same
+    as ``lambda = 0.1`` on the unscaled cost (the weights ``softmax(-S / lambda)`` see ``S / lambda`` only)."""
+    from torch_mppi_cbf.experiments import load_records
+
+    path = tmp_path / "t.jsonl"
+    script = run_script("bench_temperature.py")
+    stats = script["main"](["--quick", "--no-write", "--families", "paper,scaled", "--temperatures", "0.1,10,auto 0.3",
+                            "--results", str(path)])
+    out = capsys.readouterr().out
+    assert "Command: `python scripts/bench_temperature.py --quick" in out
+    kinds = ("single", "narrow", "single, cost x100", "fields, cost x100")
+    assert set(stats) == {(k, c, t) for k in kinds for c in ("MPPI", "MPPI-CBF") for t in ("0.1", "10", "auto 0.3")}
+    assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
+    for ctrl in ("MPPI", "MPPI-CBF"):
+        assert stats[("single", ctrl, "auto 0.3")]["ess"] == pytest.approx(2.4, rel=1e-6)
+    rows = {}
+    for rec in load_records(path):
+        scaled = rec.scene["params"].get("cost_scale", 1.0) != 1.0
+        rows[(rec.scene["name"], scaled, rec.config["controller"], str(rec.config["options"]["lambda_"]), rec.seed)] = rec
+    compared = 0
+    for (name, scaled, ctrl, lam, seed), rec in rows.items():
+        if name != "single" or not scaled:
+            continue
+        twin = rows[(name, False, ctrl, {"10.0": "0.1", "auto": "auto"}.get(lam, ""), seed)] if lam != "0.1" else None
+        if twin is None:
+            continue
+        assert rec.total_cost == pytest.approx(twin.total_cost, rel=1e-4) and rec.ess == pytest.approx(twin.ess, rel=1e-4)
+        compared += 1
+    assert compared == 8  # 2 controllers x (lambda 10, auto) x 2 seeds
