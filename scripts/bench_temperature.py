@@ -11,7 +11,7 @@ seed ``i``):
 * ``fields``: cluttered fields (:func:`torch_mppi_cbf.experiments.fields.cluttered_field`), the unicycle;
 * ``models``: the ``single`` scene for the double integrator and the dynamic unicycle (``|u_i| <= 2``, as
   ``bench_models`` runs them) and the kinematic bicycle (``0 <= v <= 2``, ``|delta| <= 0.6``), noise std a
-  quarter of each channel's half range (0.5 for ``|u| <= 2``: bench_models' noise), the condition each model
+  quarter of each channel's largest ``|limit|`` (0.5 for ``|u| <= 2``: bench_models' noise), the condition each model
   needs (:func:`~torch_mppi_cbf.cbf.conditions.condition_for`: ``hocbf`` for relative degree two);
 * ``scaled``: ``single`` and the fields with the cost times 100 (scenario field ``cost_scale``; MPPI's collision
   penalty times 100 too, so the whole trajectory cost scales): ``lambda_="auto"`` sees the same weights,
@@ -65,7 +65,7 @@ def _diag(std) -> tuple[tuple[float, ...], ...]:
 
 
 def _noise(lo, hi, scale: float = 1.0) -> tuple[tuple[float, ...], ...]:
-    """``diag(0.25 scale max(|u_min|, |u_max|))^2``: a quarter of each channel's half range, times ``scale``."""
+    """``diag(0.25 scale max(|u_min|, |u_max|))^2``: a quarter of each channel's largest ``|limit|``, times ``scale``."""
     return _diag([0.25 * scale * max(abs(a), abs(b)) for a, b in zip(lo, hi)])
 
 
