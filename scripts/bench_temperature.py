@@ -23,7 +23,7 @@ episodes stop at the goal, the first collision, a deadlock (less than 0.25 m of 
 step limit; one torch thread.
 
 Example:
-    python scripts/bench_temperature.py                      # the full table (about 20 minutes on 2 shared cores)
+    python scripts/bench_temperature.py                      # the full table (21.5 minutes on 2 shared cores)
     python scripts/bench_temperature.py --quick --no-write   # smoke test (2 seeds, K = 8, T = 4, 5 steps)
     python scripts/bench_temperature.py --families models --temperatures "auto 0.1" --noise-scale 2 --no-write
                                                              # a noise sweep point (--horizon: a horizon sweep)
