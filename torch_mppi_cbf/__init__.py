@@ -7,6 +7,7 @@ the executed :class:`Plant`), the three controllers of the paper (:class:`MPPI`,
 """
 
 from .cbf.barriers import Barrier as Barrier, BarrierUnion as BarrierUnion, CircleObstacles as CircleObstacles
+from .cbf.footprint import BodyBarrier as BodyBarrier, Footprint as Footprint
 from .cbf.conditions import CONDITIONS as CONDITIONS, Rows as Rows, cbf_rows as cbf_rows
 from .controllers import (
     MPPI as MPPI,
