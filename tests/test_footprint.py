@@ -465,3 +465,17 @@ def test_mppi_cbf_keeps_the_true_rectangle_clear_in_closed_loop():
     xs = torch.stack(xs).double()
     assert not bool(_rect_overlaps(xs, obs.double()).any())
     assert float(xs[-1, 0]) > 2.3  # it got past the obstacle
+
+
+def test_bench_script_rectangle_clearance_is_the_rectangle_distance():
+    """``scripts/bench_footprint.py``'s collision test: the rectangle's distance to a circle in closed form (the
+    circle beside a long side, and ahead of a corner)."""
+    from helpers import import_script
+
+    from torch_mppi_cbf.sim.scenarios import Scenario
+
+    bench = import_script("bench_footprint.py")
+    sc = Scenario(start=(0.0, 0.0, 0.0), goal=(5.0, 0.0), obstacles=[(0.0, 1.0, 0.3)])
+    states = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi / 2], [-0.5 - 0.3, 1.0 - 0.2 - 0.4, 0.0]], dtype=DT)
+    want = torch.tensor([1.0 - 0.2 - 0.3, 1.0 - 0.5 - 0.3, math.hypot(0.3, 0.4) - 0.3], dtype=DT)
+    torch.testing.assert_close(bench.rectangle_clearance(sc, states), want, rtol=0, atol=1e-9)
