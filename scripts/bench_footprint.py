@@ -11,9 +11,9 @@ variant: successes (reached without a rectangle collision), rectangle collisions
 clearance, and the mean time per control call (same process, same thread count, alternating variants per seed).
 
 The program's objective is the paper's (``--objective paper``, the default here): with the body rows the turn rate
-enters every row (``dh/dtheta != 0``), and MPPI-CBF's default ``objective="explore"`` then solves most programs by
-the interior point, about 100 times slower per call than the paper's objective in this field (``--objective explore``
-to measure it).
+enters every active row (``dh/dtheta != 0``), so the programs leave the closed-form stages for the interior point,
+and with MPPI-CBF's default ``objective="explore"`` one call at the start of field 0 (K = 32, T = 10) took 32 s
+against 0.15 s with the paper's objective (docs/obstacles.md; ``--objective explore`` to run it).
 
 Usage: ``python scripts/bench_footprint.py [--seeds 0 1 2 3 4] [--samples 120] [--horizon 20] [--obstacles 14]
 [--min-gap 0.6] [--objective paper]``.
@@ -49,9 +49,10 @@ def rectangle_clearance(scenario, states: torch.Tensor, n: int = 17) -> torch.Te
 
 
 def controller(scenario, variant: str, samples: int, horizon: int, seed: int, objective: str = "paper"):
+    """MPPI-CBF with the body rows (``"footprint"``, ``"footprint-min"``: ``reduce="min"``) or inflated radii."""
     fp = Footprint.rectangle(LENGTH, WIDTH)
-    if variant == "footprint":
-        barrier = BodyBarrier(scenario.barrier(), fp)
+    if variant.startswith("footprint"):
+        barrier = BodyBarrier(scenario.barrier(), fp, reduce="min" if variant == "footprint-min" else "none")
     else:  # every radius grown by the rectangle's circumscribed disc
         inflate = math.hypot(LENGTH, WIDTH) / 2
         grown = dataclasses.replace(scenario, obstacles=tuple((x, y, r + inflate) for x, y, r in scenario.obstacles))
@@ -59,6 +60,28 @@ def controller(scenario, variant: str, samples: int, horizon: int, seed: int, ob
     kw = {k: list(getattr(scenario, k)) for k in ("u_min", "u_max") if getattr(scenario, k, None) is not None}
     return MPPICBF(scenario.dynamics(), scenario.cost(), barrier, num_samples=samples, horizon=horizon, seed=seed,
                   objective=objective, **kw)
+
+
+def first_call(args) -> int:
+    """The time of one control call at the start of each field: both objectives, three variants (one process)."""
+    import time
+
+    print(f"# torch {torch.__version__}, threads {args.threads}; {' '.join(sys.argv)}")
+    print("| field | objective | footprint (3J rows) | footprint, reduce='min' (J rows) | inflated radii (J rows) |")
+    print("|---|---|---|---|---|")
+    for seed in args.seeds:
+        sc = cluttered_field(seed, num_obstacles=args.obstacles, min_gap=args.min_gap)
+        x = torch.tensor(sc.start)
+        for objective in ("paper", "explore"):
+            ms = []
+            for v in ("footprint", "footprint-min", "inflated"):
+                ctrl = controller(sc, v, args.samples, args.horizon, seed, objective)
+                with torch.no_grad():
+                    t0 = time.perf_counter()
+                    ctrl(x)
+                ms.append(1e3 * (time.perf_counter() - t0))
+            print(f"| {seed} | {objective} | " + " | ".join(f"{m:.0f} ms" for m in ms) + " |", flush=True)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -70,8 +93,12 @@ def main(argv=None) -> int:
     p.add_argument("--min-gap", type=float, default=0.6)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--objective", default="paper", choices=("paper", "explore"))
+    p.add_argument("--first-call", action="store_true",
+                   help="time only the first control call at the start of each field, both objectives, three variants")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.first_call:
+        return first_call(args)
     variants = ("footprint", "inflated")
     stats = {v: {"success": 0, "collided": 0, "reached": 0, "clear": math.inf, "ms": []} for v in variants}
     print(f"# torch {torch.__version__}, python {platform.python_version()}, {platform.machine()}, threads {args.threads}")
