@@ -100,6 +100,10 @@ class GoalCost(nn.Module):
 class CollisionPenalty(nn.Module):
     r"""Indicator penalty of the MPPI baseline (paper Sec. V-B): ``weight * 1[min_j h_j(x) < 0]``.
 
+    ``h`` is the barrier's :meth:`~torch_mppi_cbf.cbf.barriers.Barrier.collision_values`: the barrier itself, or
+    for a stopping-distance barrier (:class:`~torch_mppi_cbf.cbf.stopping.StoppingDistance`) its obstacles, so the
+    penalty is on contact.
+
     Args:
         barrier: defines the safe set ``C = {h >= 0}``.
         weight: penalty per unsafe state (paper: 10000), ``>= 0``.
@@ -115,7 +119,7 @@ class CollisionPenalty(nn.Module):
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
         """``(..., n) -> (...)`` at time ``t`` (for a time-varying barrier); piecewise constant, so it
         carries no gradient."""
-        return self.weight * (self.barrier(x, t).amin(-1) < 0).to(x.dtype)
+        return self.weight * (self.barrier.collision_values(x, t).amin(-1) < 0).to(x.dtype)
 
 
 class FunctionCost(nn.Module):

@@ -241,6 +241,13 @@ class Barrier(nn.Module):
         lgh = dh @ dynamics.G(x)
         return h, lfh, lgh
 
+    def collision_values(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        """Values ``(..., J)`` whose sign is the collision test (negative: in collision), read by the indicator
+        penalty (:class:`~torch_mppi_cbf.costs.CollisionPenalty`): ``h`` itself here; a barrier whose safe set is
+        smaller than the collision-free one (:class:`~torch_mppi_cbf.cbf.stopping.StoppingDistance`) returns its
+        obstacles' values."""
+        return self(x, t)
+
     def extra_repr(self) -> str:
         moving = ", time-varying" if self.time_varying else ""
         batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
@@ -673,6 +680,9 @@ class BarrierUnion(Barrier):
 
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
         return torch.cat([b(x, t) for b in self.parts], -1)
+
+    def collision_values(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        return torch.cat([b.collision_values(x, t) for b in self.parts], -1)
 
     def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
         hs, ds = zip(*(b.jacobian(x, t) for b in self.parts))
