@@ -42,5 +42,6 @@ from .cbf.shapes import (
     PlanarShapes as PlanarShapes,
     Walls as Walls,
 )
+from .cbf.stopping import StoppingDistance as StoppingDistance
 
 __version__ = "0.1.0"
