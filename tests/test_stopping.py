@@ -9,6 +9,7 @@ import warnings
 
 import pytest
 import torch
+from helpers import run_script
 
 from torch_mppi_cbf import (
     MPPI,
@@ -334,3 +335,13 @@ def test_bad_obstacles_and_dynamics_are_refused():
     StoppingDistance(obs, ok, a_max=1.0)
     with pytest.raises(ValueError, match="dynamics"):
         StoppingDistance(obs, "double integrator", a_max=1.0)
+
+
+def test_bench_script_quick_runs_every_case():
+    results = run_script("bench_stopping.py")["main"](["--quick", "--no-write"])
+    assert len(results) == 20  # 2 models x 2 scenes x 2 limits x 2 barriers, the bicycle with limits="saturate" only
+    for eps in results.values():
+        assert len(eps) == 1
+        e = eps[0]
+        assert 0.0 <= e["infeasible"] <= 1.0 and 0.0 <= e["beyond"] <= 1.0 and e["ms"] > 0
+        assert math.isfinite(e["progress"])
