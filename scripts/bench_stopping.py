@@ -21,6 +21,7 @@ barrier < 0), ``reached`` within 0.5 m of the goal (clutter), ``progress`` the d
 
 Example:
     python scripts/bench_stopping.py --seeds 4
+    python scripts/bench_stopping.py --seeds 4 --limits rows --scenes follow --models "double integrator,dynamic unicycle"
     python scripts/bench_stopping.py --quick --no-write   # smoke test (1 seed, K = 8, T = 4, 4 steps)
 """
 
@@ -172,20 +173,24 @@ def main(argv=None) -> dict:
     p.add_argument("--horizon", type=int, default=15)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of: " + ", ".join(MODELS))
+    p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated subset of: " + ", ".join(SCENES))
+    p.add_argument("--limits", default="saturate", help="comma-separated subset of: " + ", ".join(LIMITS))
     p.add_argument("--quick", action="store_true")
     p.add_argument("--no-write", action="store_true", help="print only, do not update BENCHMARKS.md")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.samples, a.horizon, a.max_steps = 1, 8, 4, 4
-    models = [m.strip() for m in a.models.split(",")]
-    for m in models:
-        if m not in MODELS:
-            raise SystemExit(f"--models: unknown model {m!r}; choose from {', '.join(MODELS)}")
+    picked = {}
+    for flag, value, known in (("--models", a.models, MODELS), ("--scenes", a.scenes, SCENES), ("--limits", a.limits, LIMITS)):
+        picked[flag] = [v.strip() for v in value.split(",")]
+        for v in picked[flag]:
+            if v not in known:
+                raise SystemExit(f"{flag}: unknown value {v!r}; choose from {', '.join(known)}")
     torch.set_num_threads(1)
     results: dict = {}
-    for name in models:
-        for scene in SCENES:
-            for limits in LIMITS:
+    for name in picked["--models"]:
+        for scene in picked["--scenes"]:
+            for limits in picked["--limits"]:
                 if limits == "rows" and name.startswith("bicycle"):
                     continue  # limits="rows": several seconds per call (the interior point on every program)
                 for variant in VARIANTS:
@@ -194,13 +199,15 @@ def main(argv=None) -> dict:
                     print(f"{name} / {scene} / {limits} / {variant}: done", file=sys.stderr, flush=True)
     out = table(results, a.seeds)
     command = " ".join(["python scripts/bench_stopping.py", *(sys.argv[1:] if argv is None else argv)])
-    out += (f"\n\nMPPI-CBF defaults, K = {a.samples}, T = {a.horizon}, seeds 0..{a.seeds - 1}; cells: mean [min, max] "
+    out += (f"\n\nMPPI-CBF defaults (limits as given), K = {a.samples}, T = {a.horizon}, seeds 0..{a.seeds - 1}; cells: mean [min, max] "
             f"over seeds (ms: median of the per-episode medians). `{command}`; "
             f"{torch.get_num_threads()} thread, torch {torch.__version__}, {platform.machine()} ({os.cpu_count()} cores), "
             f"Python {platform.python_version()}.")
     print(out)
     if not a.no_write and not a.quick:
-        write_section("BENCHMARKS.md", START, END, "## Stopping-distance barriers against the high-order CBF\n\n" + out)
+        tag = "-".join(picked["--limits"])
+        write_section("BENCHMARKS.md", START.replace(":start", f":{tag}:start"), END.replace(":end", f":{tag}:end"),
+                      f"## Stopping-distance barriers against the high-order CBF (limits: {', '.join(picked['--limits'])})\n\n" + out)
     return results
 
 

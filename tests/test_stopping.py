@@ -338,7 +338,7 @@ def test_bad_obstacles_and_dynamics_are_refused():
 
 
 def test_bench_script_quick_runs_every_case():
-    results = run_script("bench_stopping.py")["main"](["--quick", "--no-write"])
+    results = run_script("bench_stopping.py")["main"](["--quick", "--no-write", "--limits", "saturate,rows"])
     assert len(results) == 20  # 2 models x 2 scenes x 2 limits x 2 barriers, the bicycle with limits="saturate" only
     for eps in results.values():
         assert len(eps) == 1
