@@ -31,6 +31,7 @@ import argparse
 import math
 import os
 import platform
+import shlex
 import statistics
 import sys
 import time
@@ -198,7 +199,7 @@ def main(argv=None) -> dict:
                         episode(name, scene, variant, s, a.samples, a.horizon, a.max_steps, limits) for s in range(a.seeds)]
                     print(f"{name} / {scene} / {limits} / {variant}: done", file=sys.stderr, flush=True)
     out = table(results, a.seeds)
-    command = " ".join(["python scripts/bench_stopping.py", *(sys.argv[1:] if argv is None else argv)])
+    command = shlex.join(["python", "scripts/bench_stopping.py", *(sys.argv[1:] if argv is None else argv)])
     out += (f"\n\nMPPI-CBF defaults (limits as given), K = {a.samples}, T = {a.horizon}, seeds 0..{a.seeds - 1}; cells: mean [min, max] "
             f"over seeds (ms: median of the per-episode medians). `{command}`; "
             f"{torch.get_num_threads()} thread, torch {torch.__version__}, {platform.machine()} ({os.cpu_count()} cores), "
