@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 # CPU build of torch; override (e.g. `make test TORCH_VERSION=2.14.1`) to use another.
 TORCH_VERSION ?= 2.13.0
-# Optional extras of the install (pyproject.toml): `make test EXTRAS=dev,distributed` adds Ray (CI does).
+# Optional extras of the install (pyproject.toml): `make test EXTRAS=dev,distributed,sim` adds Ray and highway-env (CI does).
 EXTRAS ?= dev
 # The versions the suite is green with (pip constraints, every extra; torch is pinned by TORCH_VERSION).
 # `make test LOCK=` or `make test-latest` installs the newest versions the pyproject.toml ranges allow.
@@ -14,7 +14,7 @@ STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))$(if $(LOCK),-locked,-l
 PIP_LOCK := $(if $(LOCK),-c $(LOCK) --build-constraint $(LOCK))
 DEMO_OUT ?= runs/demo
 LATEST_VENV ?= .venv-latest
-ALL_EXTRAS := dev,distributed,bench
+ALL_EXTRAS := dev,distributed,bench,sim
 
 .PHONY: install test test-latest lock demo bench reproduce reproduce-quick clutter clutter-quick mutants clean
 

@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 SUBCOMMANDS = {
     "reproduce": ("torch_mppi_cbf.app.reproduce", "the paper's tables and figures (Sec. V); --quick: a reduced sweep"),
-    "bench": (None, "the benchmark grids: bench clutter | obstacles | models"),
+    "bench": (None, "the benchmark grids: bench clutter | obstacles | models | highway"),
     "compare": ("torch_mppi_cbf.app.compare", "controllers side by side on scenes of your choice, over seeds"),
     "tune": ("torch_mppi_cbf.app.tune", "learn alpha and c (or a gain network) by gradient; writes gains.json for run --gains"),
 }
@@ -270,6 +270,7 @@ BENCHMARKS = {
     "clutter": ("torch_mppi_cbf.app.bench_clutter", "every controller on random cluttered fields (--quick, --export)"),
     "obstacles": ("torch_mppi_cbf.app.bench_obstacles", "the controllers on the built-in obstacle scenes (--quick)"),
     "models": ("torch_mppi_cbf.app.bench_models", "robot models under the high-order CBF (--quick)"),
+    "highway": ("torch_mppi_cbf.app.highway", "driving in highway-env traffic, the cars as live obstacles (extra [sim])"),
 }
 """The benchmarks of ``torch-mppi-cbf bench NAME``: ``name -> (module, help)``."""
 
