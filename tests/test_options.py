@@ -35,7 +35,7 @@ CONTROLLERS = CLASSES[1:]
 COMMON = (
     "num_samples", "horizon", "lambda_", "target_ess", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
     "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty", "u_init",
-    "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost",
+    "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost", "num_threads",
 )  # fmt: skip
 OWN = {SamplingController: (), MPPI: (), ShieldedMPPI: ("filter_penalty",), MPPICBF: ("filter_penalty", "compile_capacity", "objective", "spread_weight", "limits"),
        FilteredMPPI: ("chance_margin", "screen")}  # fmt: skip
@@ -210,12 +210,13 @@ def test_constructors_refuse_values_outside_the_declaration(option):
 
 def test_derived_descriptions_and_messages():
     expects = {name: OPTIONS[name].expects for name in ("num_samples", "compile_capacity", "lambda_", "gamma", "delta",
-                                                         "seed", "screen", "form", "num_envs", "generator")}  # fmt: skip
+                                                         "seed", "screen", "form", "num_envs", "generator",
+                                                         "num_threads")}  # fmt: skip
     assert expects == {
         "num_samples": "a positive int", "compile_capacity": "an int >= 0", "lambda_": "a finite float > 0 or 'auto'",
         "gamma": "a float in (0, 1]", "delta": "a float in (0, 0.5)", "seed": "an int or None",
         "screen": "a positive int, None or 'auto'", "form": "'gaussian' or 'paper'", "num_envs": "a positive int or None",
-        "generator": "a torch.Generator or None",
+        "generator": "a torch.Generator or None", "num_threads": "a positive int or None",
     }  # fmt: skip
     with pytest.raises(ValueError, match=r"^generator: expected a torch.Generator or None, got int$"):
         check("generator", 3)

@@ -526,7 +526,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
     def make(seed: int):
-        kw = {"form": OPTION_DEFAULTS["form"], "backend": OPTION_DEFAULTS["backend"], "alpha": None, **options, **gains}  # the tuned gains of --gains last
+        # num_threads=None: --threads sets torch's count for the whole run (a scenario's controller.num_threads wins)
+        kw = {"form": OPTION_DEFAULTS["form"], "backend": OPTION_DEFAULTS["backend"], "alpha": None, "num_threads": None,
+              **options, **gains}  # the tuned gains of --gains last
         return build_controller(args.controller, scenario, samples=args.samples, horizon=args.horizon, seed=seed,
                                 dtype=dtype, **kw)
 

@@ -41,6 +41,7 @@ constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 
@@ -72,6 +73,7 @@ from .rows import ConstraintRows
 
 __all__ = [
     "auto_temperature",
+    "intra_op_threads",
     "CONDITIONS",
     "DEFAULT_ALPHA",
     "DEFAULT_GAMMA",
@@ -92,6 +94,27 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     """``L eps`` for draws ``eps (..., m)`` and a factor ``L (m, m)``: ``F.linear`` (the least overhead for
     small batches; as fast as a matmul for large ones)."""
     return F.linear(eps, L)
+
+
+@contextlib.contextmanager
+def intra_op_threads(num_threads: int | None, device: torch.device):
+    """Run the block with ``num_threads`` intra-op threads (``torch.set_num_threads``), then restore the caller's
+    ``torch.get_num_threads()``, also when the block raises.
+
+    Nothing is switched for ``num_threads=None``, for a device other than the CPU (CUDA kernels do not use
+    torch's CPU thread pool) or when the count is already ``num_threads``. ``torch.set_num_threads`` is
+    process-wide: other Python threads running torch while the block runs see the count too. A switch costs
+    well under a microsecond (``docs/controllers.md``, "Threads").
+    """
+    old = torch.get_num_threads()
+    if num_threads is None or device.type != "cpu" or old == num_threads:
+        yield
+        return
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 AUTO_TEMPERATURE_STEPS = 48
@@ -210,6 +233,13 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
             an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
             nn.Module, a function or None; default ``None``.
+        num_threads: torch's intra-op threads during each call (the rollout, the solver, the update; the caller's
+            ``torch.get_num_threads()`` is restored afterwards, also on an exception): the default 1 keeps small
+            eager operations from opening parallel regions whose thread pool spin-waits, many times slower on a
+            loaded machine; ``torch.set_num_threads`` is process-wide, so other Python threads running torch during
+            the call see it too. ``None``: torch's setting, untouched (large batches on many idle cores). Not
+            switched for a controller on a GPU (``docs/controllers.md``, "Threads"). Values: a positive int or None;
+            default ``1``.
 
     Raises:
         ValueError: an unknown option or an invalid value, naming the argument; a barrier whose rows are
@@ -255,6 +285,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
         terminal_cost: nn.Module | Callable | None = None,
+        num_threads: int | None = 1,
         **unknown,
     ) -> None:
         super().__init__()
@@ -286,6 +317,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.num_envs = check("num_envs", num_envs)
         self.compile_rollout = check("compile", compile)
         self.terminal_cost = check("terminal_cost", terminal_cost)
+        self.num_threads = check("num_threads", num_threads)
 
         dtype = torch.get_default_dtype()
         self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
@@ -497,7 +529,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
 
         Raises:
             ValueError: wrong shape, non-finite state or time, or a batch other than the controller's.
+
+        The call runs with ``num_threads`` intra-op threads (:func:`intra_op_threads`; the caller's count is
+        restored on return).
         """
+        with intra_op_threads(self.num_threads, self.noise_sigma.device):
+            return self._forward(x, t, active)
+
+    def _forward(self, x, t, active) -> torch.Tensor:
+        """:meth:`forward`'s body, run with the controller's intra-op threads."""
         x, single, keep = self._prepare_state(x, active)
         E, K, T, m = x.shape[0], self.num_samples, self.horizon, self.control_dim
         time = self._prepare_time(t, E)

@@ -155,6 +155,13 @@ class MPPICBF(SamplingController):
             state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's ``terminal_state_cost``):
             an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none. Values: an
             nn.Module, a function or None; default ``None``.
+        num_threads: torch's intra-op threads during each call (the rollout, the solver, the update; the caller's
+            ``torch.get_num_threads()`` is restored afterwards, also on an exception): the default 1 keeps small
+            eager operations from opening parallel regions whose thread pool spin-waits, many times slower on a
+            loaded machine; ``torch.set_num_threads`` is process-wide, so other Python threads running torch during
+            the call see it too. ``None``: torch's setting, untouched (large batches on many idle cores). Not
+            switched for a controller on a GPU (``docs/controllers.md``, "Threads"). Values: a positive int or None;
+            default ``1``.
         filter_penalty: rho of the softened action QP (the shield's; MPPI-CBF's with ``disturbance_sigma``), used
             where its halfspaces do not intersect. Values: a finite float > 0; default ``1000000.0``.
         compile_capacity: with ``compile=True``, the instances per horizon step the interior point takes (0: closed
@@ -217,6 +224,7 @@ class MPPICBF(SamplingController):
         num_envs: int | None = None,
         compile: bool = False,  # noqa: A002 (the option's name)
         terminal_cost: nn.Module | Callable | None = None,
+        num_threads: int | None = 1,
         filter_penalty: float = 1e6,
         compile_capacity: int = 0,
         objective: str = "explore",
@@ -230,7 +238,7 @@ class MPPICBF(SamplingController):
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
-            terminal_cost=terminal_cost,
+            terminal_cost=terminal_cost, num_threads=num_threads,
             **unknown,
         )  # fmt: skip
         self.compile_capacity = check("compile_capacity", compile_capacity)

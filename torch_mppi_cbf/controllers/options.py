@@ -278,6 +278,12 @@ _DECLARED = (
            "state ``x_T (E, K, n)`` (the state after the ``T`` steps), added to its rollout cost ``S`` (pytorch_mppi's "
            "``terminal_state_cost``): an ``nn.Module`` (moved and saved with the controller) or a function; ``None``: none.",
            nullable=True),
+    Option("num_threads", 1, ("int",), "torch's intra-op threads during each call (the rollout, the solver, the update; "
+           "the caller's ``torch.get_num_threads()`` is restored afterwards, also on an exception): the default 1 keeps "
+           "small eager operations from opening parallel regions whose thread pool spin-waits, many times slower on a "
+           "loaded machine; ``torch.set_num_threads`` is process-wide, so other Python threads running torch during the "
+           "call see it too. ``None``: torch's setting, untouched (large batches on many idle cores). Not switched for a "
+           "controller on a GPU (``docs/controllers.md``, \"Threads\").", ge=1, nullable=True),
     Option("filter_penalty", 1e6, ("float",), "rho of the softened action QP (the shield's; MPPI-CBF's with "
            "``disturbance_sigma``), used where its halfspaces do not intersect.", gt=0,
            classes=("ShieldedMPPI", "MPPICBF"), used_by=("ShieldedMPPI", "MPPICBF")),
