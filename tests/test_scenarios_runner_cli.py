@@ -414,8 +414,9 @@ def test_cli_end_to_end_with_stand_in(tmp_path, monkeypatch, capsys):
     for tag in ("cost", "min_barrier", "safe_sample_fraction", "ess", "ms_per_step"):
         assert len(sc[tag]) == recs[1]["steps"], tag
     assert sc["episode/steps"] == [recs[1]["steps"]]
-    # the defaults of the options reach the builder, one controller per seed
-    defaults = dict(form="gaussian", backend="native", alpha=None, dtype=None, condition="continuous")
+    # the defaults of the options reach the builder, one controller per seed; num_threads=None: --threads
+    # (default 1) sets torch's count for the run and the controller leaves it
+    defaults = dict(form="gaussian", backend="native", alpha=None, dtype=None, condition="continuous", num_threads=None)
     assert options == [("mppi", 5, 3, seed, defaults) for seed in (2, 3, 4)]
     assert min(sc["min_barrier"]) == pytest.approx(recs[1]["min_barrier"], rel=1e-6)
     assert statistics.fmean(sc["safe_sample_fraction"]) == pytest.approx(recs[1]["safe_sample_fraction"])
