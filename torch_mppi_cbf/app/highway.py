@@ -61,7 +61,7 @@ class HighwaySettings:
     noise_accel: float = 2.0  # sampling std of the acceleration (m/s^2)
     noise_steer: float = 0.03  # sampling std of the steering angle (rad): at 25 m/s about 0.15 rad/s of yaw rate
     barrier: str = "stopping"  # "stopping": StoppingDistance + condition "continuous"; "position": the boxes + "hocbf"
-    alpha: float = 1.0
+    alpha: float = 5.0  # the stopping-distance barrier's gain (docs/driving.md)
     alpha2: float = 1.0  # condition "hocbf" only
     collision_penalty: float = 1e4
     extra: dict = field(default_factory=dict)
@@ -262,6 +262,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--barrier", choices=BARRIERS, default=d.barrier,
                    help="stopping: StoppingDistance, condition continuous; position: the car boxes, condition hocbf")
     p.add_argument("--alpha", type=float, default=d.alpha)
+    p.add_argument("--objective", choices=("explore", "paper"), default=None, help="MPPI-CBF's program objective")
     p.add_argument("--alpha2", type=float, default=d.alpha2, help="the second gain of --barrier position (hocbf)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="2 seeds, 5 steps, K = 16, T = 5: a smoke run")
@@ -279,9 +280,11 @@ def main(argv=None, prog: str = "torch-mppi-cbf bench highway") -> int:
         import gymnasium  # noqa: F401
         import highway_env  # noqa: F401
     except ImportError as exc:
-        raise ValueError(f"the highway benchmark needs the optional extra: pip install 'torch_mppi_cbf[sim]' ({exc})") from None
+        raise ValueError(f"the highway benchmark needs the optional extra: pip install -e '.[sim]' ({exc})") from None
     seeds = _seeds(a.seeds)
-    s = HighwaySettings(samples=a.samples, horizon=a.horizon, cars=a.cars, barrier=a.barrier, alpha=a.alpha, alpha2=a.alpha2)
+    extra = {} if a.objective is None else {"objective": a.objective}
+    s = HighwaySettings(samples=a.samples, horizon=a.horizon, cars=a.cars, barrier=a.barrier, alpha=a.alpha, alpha2=a.alpha2,
+                        extra=extra)
     steps = a.steps
     if a.quick:
         seeds, steps, s.samples, s.horizon = range(seeds.start, seeds.start + 2), 5, 16, 5
