@@ -146,9 +146,9 @@ def clearance(shape: Barrier, x: torch.Tensor, t=None):
         obstacles' velocities ``(..., N, 2)`` aligned with ``x`` (``None`` when static).
 
     Example:
-        >>> d, g, H, v = clearance(CircleObstacles([[3.0, 0.0]], [1.0]), torch.tensor([0.0, 0.0]))
+        >>> d, g, H, v = clearance(CircleObstacles([[3.0, 4.0]], [1.0]), torch.tensor([0.0, 0.0]))
         >>> d, g
-        (tensor([2.]), tensor([[-1., -0.]]))
+        (tensor([4.]), tensor([[-0.6000, -0.8000]]))
     """
     off = shape._offset(x, t)  # (..., N, 2): p - o_j(t)
     eye = torch.eye(2, dtype=off.dtype, device=off.device)
