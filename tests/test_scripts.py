@@ -7,6 +7,7 @@ import re
 import sys
 
 import pytest
+import torch
 from helpers import run_script
 
 
@@ -110,3 +111,14 @@ def test_bench_temperature_quick_rows_ess_and_scale_invariance(tmp_path, capsys)
         assert rec.total_cost == pytest.approx(twin.total_cost, rel=1e-4) and rec.ess == pytest.approx(twin.ess, rel=1e-4)
         compared += 1
     assert compared == 8  # 2 controllers x (lambda 10, auto) x 2 seeds
+
+
+def test_bench_autograd_rows_quick_checks_the_one_pass_jacobian_against_the_per_row_loop(capsys):
+    mod = run_script("bench_autograd_rows.py")
+    assert mod["main"](["--quick", "--no-write"]) == 0  # it exits with a message where the two disagree
+    assert "| hocbf rows" in capsys.readouterr().out
+    # the reference itself: against hocbf_autograd on a second scene (the script's check, made here independently)
+    model, barrier, _, xs, us = mod["scene"](3, 5, seed=1)
+    k = mod["LinearClassK"](torch.tensor(2.0))
+    for got, ref in zip(mod["hocbf_autograd"](barrier, model, xs, us, 0.3, k), mod["per_row_hocbf"](barrier, model, xs, us, 0.3, k)):
+        torch.testing.assert_close(got.detach(), ref, rtol=1e-4, atol=1e-4)
