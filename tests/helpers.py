@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from torch_mppi_cbf.cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.barriers import Barrier, CircleObstacles
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import ControlAffineDynamics, Unicycle
 
@@ -135,3 +135,24 @@ def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P
                 inaccurate = True
             flags.append(not inaccurate)
     return torch.tensor(flags)
+
+
+def finite_difference_jacobian(fn, x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Central differences of ``fn: (S, n) -> (S, J)`` w.r.t. each state coordinate: ``(S, J, n)``."""
+    cols = []
+    for i in range(x.shape[-1]):
+        e = torch.zeros_like(x)
+        e[..., i] = eps
+        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
+    return torch.stack(cols, -1)
+
+
+class AutogradOnly(Barrier):
+    """The same ``h`` as ``inner`` with every derivative from the base class's autograd (an independent reference)."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.num_constraints, self.time_varying = inner, inner.num_constraints, inner.time_varying
+
+    def forward(self, x, t=None):
+        return self.inner(x, t)

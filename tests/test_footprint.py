@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from helpers import one_torch_thread
+from helpers import AutogradOnly, finite_difference_jacobian as _fd, one_torch_thread
 
 from torch_mppi_cbf import (
     MPPI,
@@ -92,14 +92,6 @@ def _states(n=300, seed=0, span=3.0):
     x = (torch.rand(n, 3, generator=g, dtype=DT) * 2 - 1) * torch.tensor([span, span, math.pi], dtype=DT)
     return x
 
-
-def _fd(fn, x, eps=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = eps
-        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
-    return torch.stack(cols, -1)
 
 
 # ---------------------------------------------------------------- the footprint and its cover
@@ -396,21 +388,11 @@ def test_controller_rows_use_the_body_rows(condition):
     x = torch.tensor([[0.5, 0.0, 0.3]], dtype=DT)
     u = torch.tensor([[1.0, 0.2]], dtype=DT)
     rows = ctrl.rows(x, u, limits=False)
-    ref = cbf_rows(condition, _AutogradBody(body), ctrl.dynamics, x, u, None, alpha=ctrl.class_k()[0], gamma=ctrl.gamma)
+    ref = cbf_rows(condition, AutogradOnly(body), ctrl.dynamics, x, u, None, alpha=ctrl.class_k()[0], gamma=ctrl.gamma)
     for ours, want in zip(rows, ref):
         torch.testing.assert_close(ours, want, rtol=1e-9, atol=1e-9)
     assert rows.A.shape == (1, 3, 2) and float(rows.A[..., 1].abs().max()) > 0  # the turn rate enters
 
-
-class _AutogradBody(Barrier):
-    """The body barrier's values only: derivatives by the base class's autograd (a reference)."""
-
-    def __init__(self, inner):
-        super().__init__()
-        self.inner, self.num_constraints, self.time_varying = inner, inner.num_constraints, inner.time_varying
-
-    def forward(self, x, t=None):
-        return self.inner(x, t)
 
 
 def test_hocbf_with_a_body_on_the_dynamic_unicycle_and_the_double_integrator():

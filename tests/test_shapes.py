@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from helpers import AutogradDoubleIntegrator
+from helpers import AutogradDoubleIntegrator, AutogradOnly, finite_difference_jacobian as _fd
 
 from torch_mppi_cbf import BoxObstacles, EllipseObstacles, Walls
 from torch_mppi_cbf.cbf.barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles
@@ -49,15 +49,6 @@ def _states(n=400, seed=0):
     t = torch.rand(n, generator=g, dtype=DT) * 2.0
     return x, t
 
-
-def _fd(fn, x, eps=1e-6):
-    """Central differences of ``fn: (S, n) -> (S, J)`` w.r.t. each state coordinate: ``(S, J, n)``."""
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = eps
-        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
-    return torch.stack(cols, -1)
 
 
 @pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])
@@ -312,16 +303,6 @@ def test_dynamics_without_position_rows_is_not_special():
     _, _, lgh = bar.lie_derivatives(x, Planar(), None)
     torch.testing.assert_close(lgh, bar.jacobian(x)[1])
 
-
-class AutogradOnly(Barrier):
-    """The same ``h`` with every derivative from the base class's autograd (an independent reference)."""
-
-    def __init__(self, inner):
-        super().__init__()
-        self.inner, self.num_constraints, self.time_varying = inner, inner.num_constraints, inner.time_varying
-
-    def forward(self, x, t=None):
-        return self.inner(x, t)
 
 
 @pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])

@@ -9,7 +9,7 @@ import warnings
 
 import pytest
 import torch
-from helpers import run_script
+from helpers import finite_difference_jacobian as _fd, run_script
 
 from torch_mppi_cbf import (
     MPPI,
@@ -78,14 +78,6 @@ def _outside(shape, x, t, margin=0.05):
     d = clearance(shape, x, t)[0]
     return (d > margin).all(-1)
 
-
-def _fd(fn, x, eps=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = eps
-        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
-    return torch.stack(cols, -1)
 
 
 def test_value_matches_the_closed_form_for_a_circle_and_a_moving_ellipse():
