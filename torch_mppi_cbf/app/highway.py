@@ -240,16 +240,6 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def _seeds(text: str) -> range:
-    try:
-        start, stop = (int(v) for v in text.split(":"))
-    except ValueError:
-        raise ValueError(f"--seeds: expected START:STOP (e.g. 0:10), got {text!r}") from None
-    if not 0 <= start < stop:
-        raise ValueError(f"--seeds: expected 0 <= START < STOP, got {text!r}")
-    return range(start, stop)
-
-
 def build_parser(prog: str) -> argparse.ArgumentParser:
     d = HighwaySettings()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
@@ -281,7 +271,9 @@ def main(argv=None, prog: str = "torch-mppi-cbf bench highway") -> int:
         import highway_env  # noqa: F401
     except ImportError as exc:
         raise ValueError(f"the highway benchmark needs the optional extra: pip install -e '.[sim]' ({exc})") from None
-    seeds = _seeds(a.seeds)
+    from .cli import parse_seeds
+
+    seeds = parse_seeds(a.seeds)
     extra = {} if a.objective is None else {"objective": a.objective}
     s = HighwaySettings(samples=a.samples, horizon=a.horizon, cars=a.cars, barrier=a.barrier, alpha=a.alpha, alpha2=a.alpha2,
                         extra=extra)
