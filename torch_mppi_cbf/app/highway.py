@@ -186,7 +186,8 @@ def run_episode(name: str, seed: int, s: HighwaySettings, steps: int | None = No
         x0 = x if x0 is None else x0
         cars.update(**seen, t=t)
         start = time.perf_counter()
-        u = ctrl(x, t)
+        with torch.no_grad():  # driving, not tuning: no derivative w.r.t. alpha and c (as pytorch_mppi's command())
+            u = ctrl(x, t)
         times.append(time.perf_counter() - start)
         last = ctrl.last
         ess.append(float(last.ess.min()) if last is not None and last.ess is not None else float("nan"))
