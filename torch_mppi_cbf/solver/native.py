@@ -37,8 +37,14 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    norm, solved exactly by enumerating the vertices of the rows' lines (affine in the norm) and the
    minimisers along them; certified by the KKT conditions of the full program
    (:func:`.native_collapsed_row.kkt_certificate`). Covers a relative-degree-two robot's CBF row violated at
-   the nominal while a limit or another obstacle's row binds. With gradients these programs go on to:
-6. **Interior point** (:mod:`.native_interior_point`): the rest (two or more active non-parallel rows), by a batched
+   the nominal while a limit or another obstacle's row binds. With gradients these programs go on to the interior point.
+6. **Two rows** (:mod:`.native_two_rows`, gaussian form, ``m = 2``, with or without gradient): two active
+   rows that are not parallel, the mean moving and the scale shrinking without collapsing (a car between
+   two cars' stopping-distance rows), by Newton on the two multipliers of the scale's stationarity, every
+   pair of the most pressing rows and every pattern of the mean's move batched; certified by
+   :func:`.native_collapsed_row.kkt_certificate` on every row.
+7. **Interior point** (:mod:`.native_interior_point`): the rest (three or more active rows, or two where the
+   two-row Newton runs did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
@@ -91,6 +97,7 @@ from .native_interior_point import InteriorPoint, screen_rows
 from .native_parallel_rows import MoreParallelRows, ParallelRows
 from .native_scale_only import ScaleOnly
 from .native_single_row import SingleRow
+from .native_two_rows import TwoRows
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
 
@@ -183,7 +190,7 @@ class NativeSafeDistribution(nn.Module):
         return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
     STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), SingleRow(), AxisAligned(), ScaleOnly(), CollapsedRow(),
-                                 InteriorPoint())  # fmt: skip
+                                 TwoRows(), InteriorPoint())  # fmt: skip
 
     @classmethod
     def stage_index(cls, name: str) -> int:

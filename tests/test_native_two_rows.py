@@ -1,0 +1,161 @@
+"""The native solver's two-row stage (``solver/native_two_rows.py``): two active rows that are not parallel.
+
+References: the per-instance cvxpy solve (``tests/reference.py``), the cvxpylayers backend, the interior
+point of the same solver, central finite differences. Each case is checked to be what it claims: the
+instances end in the two-row stage (``stage_of``, not in the interior point), two rows that are not parallel
+bind there, the mean moves, and the scale shrinks without collapsing (or, for the scale-kept points, stays).
+"""
+
+from __future__ import annotations
+
+import collections
+
+import torch
+from helpers import cvxpylayers_solution
+from instance_suite import Batch, random_instances, spread
+from reference import reference_solve
+
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_two_rows import two_row_candidates
+
+RHO = 1e4
+TWO = NativeSafeDistribution.stage_index("two rows")
+F64 = torch.float64
+
+
+def _batches():
+    """Random general programs (``mu0 != 0``, random ``P0``, one to three rows violated at the nominal)."""
+    return [random_instances(500, J, 2, seed=40 + J, violated=(1, 3)) for J in (2, 3, 5)]
+
+
+def _two_row(batch: Batch):
+    solver = NativeSafeDistribution(2, batch.A.shape[1], form="gaussian", slack_penalty=RHO)
+    on = solver.stage_of(*batch.args) == TWO
+    return solver, batch.select(on.nonzero().squeeze(-1)), on
+
+
+def _structure(batch: Batch, mean, scale, slack):
+    """Per instance: two active rows not on one line, the mean moved, ``||P - P0||_F`` and the least
+    ``||P^T a||`` of an active row."""
+    resid = (batch.A @ mean[..., None]).squeeze(-1) - batch.b + slack - spread(batch.A, scale, batch.c, "gaussian")
+    act = resid <= 1e-7 * (1.0 + batch.b.abs())
+    u = batch.A / batch.A.norm(dim=-1, keepdim=True)
+    pair = (act.unsqueeze(-1) & act.unsqueeze(-2) & ((u @ u.mT).abs() < 1.0 - 1e-6)).flatten(1).any(-1)
+    moved = (mean - batch.mu0).abs().amax(-1) > 1e-6
+    rn = torch.where(act, (batch.A @ scale).norm(dim=-1), torch.inf).amin(-1)
+    return pair, moved, (scale - batch.P0).flatten(1).norm(dim=-1), rn
+
+
+def test_two_row_stage_serves_what_reached_the_interior_point_and_matches_cvxpy():
+    """On random general programs the stage serves most of the instances that the earlier stages leave (before
+    it, all went to the interior point): there two non-parallel rows bind, the mean moves and the scale
+    shrinks without collapsing; the solution equals the interior point's (1e-7), the cvxpylayers backend's
+    (1e-6) and, on a few, the per-instance cvxpy solve (1e-6)."""
+    served = left = 0
+    for batch in _batches():
+        solver, sub, on = _two_row(batch)
+        stage = solver.stage_of(*batch.args)
+        served += int(on.sum())
+        left += int((stage == len(solver.STAGES) - 1).sum())
+        if len(sub) == 0:
+            continue
+        with torch.no_grad():
+            mean, scale, slack, ok = solver(*sub.args)
+            im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
+        assert bool(ok.all()) and bool(conv.all())
+        pair, moved, dP, rn = _structure(sub, mean, scale, slack)
+        assert bool(pair.all()) and bool(moved.all()), (pair, moved)
+        assert float(slack.abs().max()) == 0.0
+        kept = dP <= 1e-12
+        assert bool((rn[~kept] > 1e-6).all())  # not collapsed: the collapsed-row stage's case
+        for x, y in zip((mean, scale, slack), (im, iP, is_)):
+            torch.testing.assert_close(x, y, rtol=1e-7, atol=1e-7)
+        ref = cvxpylayers_solution(sub, "gaussian", rho=RHO)
+        for x, y in zip((mean, scale, slack), ref[:3]):
+            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+        for i in range(min(2, len(sub))):
+            r = reference_solve(*(t[i].numpy() for t in sub.args[:4]), float(sub.c[i]), "gaussian")
+            assert int((r["dual"] > 1e-6).sum()) >= 2
+            for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
+                torch.testing.assert_close(x[i], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+    assert served >= 30 and served >= 2 * left, (served, left)
+
+
+def test_scale_kept_points():
+    """Two rows binding with a small ``c``: keeping ``P = P0`` and moving both coordinates of the mean is
+    optimal on some instances (``||c sum_j lambda_j a_j yhat_j^T||_F <= 1``); the stage serves them with the
+    explicit point, equal to the interior point's, and refuses them when the certificate is made to fail
+    (``c`` raised, where the interior point's optimum then shrinks the scale)."""
+    batch = random_instances(600, 2, 2, seed=5, violated=(2, 2))
+    batch = Batch(batch.A, batch.b, batch.mu0, batch.P0, 0.05 * batch.c, family="random")
+    solver = NativeSafeDistribution(2, 2, form="gaussian", slack_penalty=RHO)
+    with torch.no_grad():
+        im, iP, is_, conv = solver.run_stage("interior point", *batch.args)[:4]
+        cand = two_row_candidates(*batch.args, rho=RHO, feas_tol=1e-9)
+    pair, moved, dP, _ = _structure(batch, im, iP, is_)
+    kept = conv & pair & moved & (dP <= 1e-9) & (is_.amax(-1) <= 1e-9)
+    assert int(kept.sum()) >= 5, int(kept.sum())
+    assert bool(cand.found[kept].all())
+    torch.testing.assert_close(cand.mean[kept], im[kept], rtol=1e-7, atol=1e-7)
+    torch.testing.assert_close(cand.scale[kept], batch.P0[kept], rtol=0, atol=0)
+    # every found point is optimal: its cost is the interior point's
+    cost = lambda mean, scale, slack: (mean - batch.mu0).abs().sum(-1) + (scale - batch.P0).flatten(1).norm(dim=-1) + RHO * slack.sum(-1)
+    torch.testing.assert_close(cost(*cand[:3])[cand.found], cost(im, iP, is_)[cand.found], rtol=1e-8, atol=1e-8)
+
+
+def test_two_row_stage_gradients():
+    """With gradients wanted the stage still serves these programs (the implicit derivative): the solver's
+    derivatives with respect to all five inputs equal the interior point's implicit derivatives (1e-5) and
+    central finite differences of the solve (1e-5)."""
+    solver, sub, _ = _two_row(_batches()[0])
+    sub = sub.select(torch.arange(min(6, len(sub))))
+    assert len(sub) >= 3
+    inp = [t.clone().requires_grad_(True) for t in sub.args]
+    mean, scale, slack, ok = solver(*inp)
+    assert bool(ok.all())
+    w1, w2 = torch.randn(mean.shape, dtype=F64, generator=torch.Generator().manual_seed(0)), torch.randn(scale.shape, dtype=F64)
+    grads = torch.autograd.grad((mean * w1).sum() + (scale * w2).sum(), inp)
+    inp2 = [t.clone().requires_grad_(True) for t in sub.args]
+    im, iP = solver.run_stage("interior point", *inp2)[:2]
+    ref = torch.autograd.grad((im * w1).sum() + (iP * w2).sum(), inp2)
+    for g, r in zip(grads, ref):
+        torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-5)
+    first = [t[:1] for t in sub.args]
+    for k, x in enumerate(first):  # central differences of the loss, one instance, every entry of every input
+        fd = torch.zeros_like(x)
+        for e in range(x.numel()):
+            vals = []
+            for sgn in (1.0, -1.0):
+                args = list(first)
+                args[k] = x.clone().flatten().index_add(0, torch.tensor([e]), torch.tensor([sgn * 1e-6], dtype=F64)).view_as(x)
+                with torch.no_grad():
+                    m_, s_ = solver(*args)[:2]
+                vals.append(float((m_ * w1[:1]).sum() + (s_ * w2[:1]).sum()))
+            fd.view(-1)[e] = (vals[0] - vals[1]) / 2e-6
+        torch.testing.assert_close(grads[k][:1], fd, rtol=1e-5, atol=1e-5)
+
+
+def test_two_row_stage_float32_fixed_modes_and_degenerate_input():
+    """float32 data agrees with the float64 solve to float32 rounding; the fixed-shape modes certify the same
+    instances with the same solution; a pair of parallel rows, a zero row and an empty batch give finite
+    points that are not certified."""
+    batch = _batches()[1]
+    compact, _, on = _two_row(batch)
+    with torch.no_grad():
+        ref = compact(*batch.args)
+        f32 = compact(*(t.float() for t in batch.args))
+        for fb in ("dense", "bounded"):
+            out = NativeSafeDistribution(2, 3, form="gaussian", slack_penalty=RHO, fallback=fb, capacity=500)(*batch.args)
+            assert bool(out[3][on].all())
+            for x, y in zip(out[:3], ref[:3]):
+                torch.testing.assert_close(x[on], y[on], rtol=1e-7, atol=1e-7)
+    assert f32[0].dtype == torch.float32
+    for x, y in zip(f32[:3], ref[:3]):
+        torch.testing.assert_close(x[on].double(), y[on], rtol=1e-4, atol=1e-4)
+    A = torch.tensor([[[1.0, 0.5], [2.0, 1.0], [0.0, 0.0]]], dtype=F64)  # rows 0 and 1 parallel, row 2 zero
+    args = (A, torch.tensor([[1.0, 2.5, -1.0]], dtype=F64), torch.zeros(1, 2, dtype=F64), 0.5 * torch.eye(2, dtype=F64)[None], torch.tensor([1.5], dtype=F64))
+    for x in (args, tuple(t[:0] for t in args)):
+        cand = two_row_candidates(*x, rho=RHO, feas_tol=1e-9)
+        assert not bool(cand.found.any()) and all(bool(torch.isfinite(t).all()) for t in cand[:3])
+    counts = collections.Counter(compact.stage_of(*batch.args).tolist())
+    assert counts[TWO] == int(on.sum())

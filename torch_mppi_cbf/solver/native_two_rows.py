@@ -1,0 +1,282 @@
+r"""Two active rows that are not parallel, ``m = 2``, gaussian form: Newton on two multipliers.
+
+The closed forms before this stage cover one active row, parallel rows, rows on the axes, the mean kept
+(:mod:`.native_scale_only`) and one row's scale collapsed (:mod:`.native_collapsed_row`). What they leave,
+in a two-dimensional action space, is mostly one case: **two rows, not parallel, both binding, the mean
+moving and the scale shrinking but not collapsed**. It is what a car among other cars meets (two cars'
+stopping-distance rows, ``torch-mppi-cbf bench highway``: 99.6 % of the programs that reached the interior
+point there) and what a footprint's body rows produce. This stage solves it exactly.
+
+**Reduction.** Fix the active pair ``(a_1, a_2)`` (``A`` its ``2 x 2`` matrix, invertible) and, for each
+coordinate of the mean, whether it moves up, moves down or stays (``sigma_k`` in ``{+1, -1, 0}``; eight
+patterns, all but "both stay", which is the scale-only stage's). Stationarity in ``P`` of the Lagrangian
+``||mu - mu0||_1 + ||P - P0||_F - sum_j lambda_j (a_j^T mu - b_j - c ||P^T a_j||)`` gives
+
+.. math::
+
+    P(\kappa) = (I + \kappa_1 a_1 a_1^\top + \kappa_2 a_2 a_2^\top)^{-1} P_0, \qquad
+    \lambda_j = \frac{\kappa_j\, n_j}{c\, D},\quad n_j = \|P^\top a_j\|,\ D = \|P - P_0\|_F ,
+
+and the two active rows fix the mean, ``mu(kappa) = A^{-1}(b + c n)``. Stationarity in the mean is
+``A^T lambda in d||mu - mu0||_1``: ``(A^T lambda)_k = sigma_k`` on a moving coordinate, ``mu_k = mu0_k``
+on a staying one. That is two equations ``F(kappa) = 0`` in two unknowns, solved by Newton in
+``u_j = log(kappa_j ||a_j||^2)`` (so ``kappa > 0``), with the analytic Jacobian
+(``dP / d kappa_l = -M a_l y_l^T``, ``M = (I + K)^{-1}``, ``y_l = P^T a_l``), a fixed number of steps, each
+the best of five step lengths (full, halved, quartered, a tenth, none) by ``||F||``. Every pair of the
+:attr:`TwoRows.rows` rows of least normalised margin, every pattern, one start, all batched: no host
+synchronisation inside.
+
+**Scale kept.** Where the optimum keeps ``P = P0`` and moves both coordinates, ``mu = A^{-1}(b + c n_0)``
+and ``lambda = A^{-T} sigma`` are explicit; ``P0`` is stationary iff ``||c sum_j lambda_j a_j
+yhat_j^T||_F <= 1`` (the subdifferential of ``||P - P0||_F`` at ``P0`` is the unit ball), checked with the
+signs, ``0 <= lambda <= rho`` and every row.
+
+**Certificate.** A Newton point (``||F||`` at rounding level) is certified by the KKT conditions of the
+*full* program, every row (:func:`.native_collapsed_row.kkt_certificate`: feasibility, multipliers from the
+point, their signs, the mean's subgradient, no slack): the program is convex, so a certified point is the
+global optimum, whatever pair or pattern produced it. Instances none of whose systems certifies (three
+active rows, slack on a binding row, a collapsed scale with gradients wanted, a Newton that did not
+converge) go on to the interior point.
+
+**Derivatives.** At the certified ``u*`` with ``F(u*) = 0``, one more Newton step evaluated with the data's
+autograd graph and the Jacobian detached, ``u = u* - J^{-1} F(u*; A, b, mu0, P0, c)``, has value ``u*`` and
+the implicit-function derivative; ``mu`` and ``P`` are then rebuilt from it, differentiable in all five
+inputs, for any change of ``A``. Where the active set or the pattern changes, the one-sided derivative of
+the branch found. The scale-kept points are differentiated through their explicit formula.
+
+Runs in float64 whatever the input dtype (as the interior point); results are cast back.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from .native_collapsed_row import kkt_certificate
+from .native_common import Candidate, Prior, Stage, constant_cache, detach_where, feasible_completion, pressing_order, tolerances
+from .native_scale_only import _inverse
+
+__all__ = ["TwoRows", "two_row_candidates"]
+
+_STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)  # step lengths tried per Newton step (0: keep the point)
+
+
+@constant_cache(16)
+def _systems(L: int, dtype: torch.dtype, device: torch.device):
+    """The Newton systems of ``L`` working rows: ``(rows (C, 2) positions in the working set, sigma (C, 2))``
+    for every pair and every pattern but "both stay", and the same for the scale-kept candidates (both
+    coordinates moving: four patterns)."""
+    pair = list(itertools.combinations(range(L), 2))
+    moving = [s for s in itertools.product((-1.0, 0.0, 1.0), repeat=2) if s != (0.0, 0.0)]
+    both = [s for s in moving if 0.0 not in s]
+    out = []
+    for pats in (moving, both):
+        combos = [(p, s) for p in pair for s in pats]
+        out += [torch.tensor([p for p, _ in combos], device=device), torch.tensor([s for _, s in combos], dtype=dtype, device=device)]
+    return tuple(out)
+
+
+def _adjugate(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(adj X, det X)`` of ``(..., 2, 2)`` matrices (``X^{-1} = adj X / det X``)."""
+    a, b, c, d = X[..., 0, 0], X[..., 0, 1], X[..., 1, 0], X[..., 1, 1]
+    return torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2), a * d - b * c
+
+
+class _Pairs:
+    """The data of a batch of Newton systems: rows ``a (N, 2, 2)`` of the pair and the instance's data."""
+
+    def __init__(self, a, b, mu0, P0, c, sigma):
+        self.a, self.b, self.mu0, self.P0, self.c, self.sigma = a, b, mu0, P0, c, sigma
+        self.moving = sigma != 0
+        self.an2 = a.square().sum(-1)  # (N, 2)
+        adj, det = _adjugate(a)
+        self.ainv = adj / det[..., None, None]  # A^{-1}: inf where the pair is parallel (never certified)
+
+    def index(self, idx: torch.Tensor) -> "_Pairs":
+        """The systems ``idx``."""
+        new = _Pairs.__new__(_Pairs)
+        for k, v in vars(self).items():
+            setattr(new, k, v.index_select(0, idx))
+        return new
+
+    def expand(self, S: int) -> "_Pairs":
+        """The same systems ``S`` times over (for ``S`` step lengths at once)."""
+        new = _Pairs.__new__(_Pairs)
+        for k, v in vars(self).items():
+            setattr(new, k, v.unsqueeze(0).expand(S, *v.shape).reshape(S * v.shape[0], *v.shape[1:]))
+        return new
+
+
+def _evaluate(u: torch.Tensor, s: _Pairs, *, jac: bool = True):
+    """``F(u)``, ``mu(u)``, ``P(u)`` and (``jac``) the Jacobian ``dF / du (N, 2, 2)`` (module docstring)."""
+    kap = u.exp() / s.an2  # (N, 2)
+    M = _inverse((s.a.mT * kap.unsqueeze(-2)) @ s.a)  # (I + K)^{-1}
+    P = M @ s.P0
+    Y = s.a @ P  # row j: y_j^T = (P^T a_j)^T
+    n = Y.norm(dim=-1)
+    E = P - s.P0
+    D = E.flatten(1).norm(dim=-1)
+    cD = (s.c * D).unsqueeze(-1)
+    lam = kap * n / cD
+    mu = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n).unsqueeze(-1)).squeeze(-1)
+    g = (lam.unsqueeze(-2) @ s.a).squeeze(-2)  # A^T lambda
+    F = torch.where(s.moving, g - s.sigma, mu - s.mu0)
+    if not jac:
+        return F, mu, P
+    W = s.a @ M  # row l: (M a_l)^T
+    dn = -(Y @ Y.mT) * (W @ s.a.mT) / n.unsqueeze(-1)  # dn_k / dkappa_l = -(y_k . y_l)(a_l^T M a_k) / n_k
+    dD = -((W @ E) * Y).sum(-1) / D.unsqueeze(-1)  # dD / dkappa_l = -(a_l^T M E y_l) / D
+    dlam = (torch.diag_embed(n) + kap.unsqueeze(-1) * dn) / cD.unsqueeze(-1) - (lam / D.unsqueeze(-1)).unsqueeze(-1) * dD.unsqueeze(-2)
+    dF = torch.where(s.moving.unsqueeze(-1), s.a.mT @ dlam, s.c[:, None, None] * (s.ainv @ dn))
+    return F, mu, P, dF * kap.unsqueeze(-2)
+
+
+def _newton_step(u: torch.Tensor, F: torch.Tensor, dF: torch.Tensor) -> torch.Tensor:
+    """``-dF^{-1} F`` (finite: zero where the Jacobian is singular), shortened to at most 3 in each entry
+    (the direction kept: it is the one along which ``||F||`` decreases)."""
+    adj, det = _adjugate(dF)
+    du = torch.nan_to_num(-(adj @ F.unsqueeze(-1)).squeeze(-1) / det.unsqueeze(-1), nan=0.0, posinf=0.0, neginf=0.0)
+    return du * (3.0 / du.abs().amax(-1, keepdim=True).clamp_min(3.0))
+
+
+@torch.no_grad()
+def _newton(s: _Pairs, u: torch.Tensor, iters: int) -> torch.Tensor:
+    """``u`` after ``iters`` Newton steps, each the best step length by ``||F||``."""
+    N = s.a.shape[0]
+    steps = torch.tensor(_STEPS, dtype=s.a.dtype, device=s.a.device)
+    S = len(_STEPS)
+    sS = s.expand(S)
+    F, _, _, dF = _evaluate(u, s)
+    rows = torch.arange(N, device=u.device)
+    for _ in range(iters):
+        ut = (u + steps[:, None, None] * _newton_step(u, F, dF)).reshape(S * N, 2)
+        Ft, _, _, dFt = _evaluate(ut, sS)
+        k = torch.nan_to_num(Ft.norm(dim=-1), nan=torch.inf).view(S, N).argmin(0) * N + rows  # the longest of the best
+        u, F, dF = ut[k], Ft[k], dFt[k]
+    return u
+
+
+@torch.no_grad()
+def _certify(s: _Pairs, u: torch.Tensor, kept: torch.Tensor, inst_data, *, rho: float, feas_tol: float):
+    """``(certified (N,), mu (N, 2), P (N, 2, 2))`` of the systems: Newton points (``~kept``) by convergence
+    and the full program's KKT conditions, scale-kept points by theirs (module docstring); every row held."""
+    F, mu, P = _evaluate(u, s, jac=False)
+    n0 = (s.a @ s.P0).norm(dim=-1)
+    mu_k = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n0).unsqueeze(-1)).squeeze(-1)  # mu = A^{-1}(b + c n0)
+    lam_k = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)  # lambda = A^{-T} sigma
+    mu = torch.where(kept.unsqueeze(-1), mu_k, mu)
+    P = torch.where(kept[:, None, None], s.P0, P)
+    A, b, mu0, P0, c = inst_data
+    slack = feasible_completion(A, b, mu, P, c, form="gaussian")
+    Amean = (A @ mu.unsqueeze(-1)).squeeze(-1)
+    held = (slack <= feas_tol * (1.0 + b.abs() + Amean.abs())).all(-1) & torch.isfinite(mu).all(-1)
+    converged = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10)
+    cert_n = converged & kkt_certificate(A, b, mu0, P0, c, mu, P, torch.zeros_like(slack), rho=rho, feas_tol=feas_tol)
+    d = mu - mu0
+    signs = (torch.sign(d) == s.sigma).all(-1) & (d.abs() > feas_tol * (1.0 + mu0.abs())).all(-1)
+    yhat = (s.a @ s.P0) / n0.unsqueeze(-1)
+    G = s.c[:, None, None] * (s.a.mT @ (lam_k.unsqueeze(-1) * yhat))  # c sum_j lambda_j a_j yhat_j^T
+    cert_k = signs & (lam_k >= 0).all(-1) & (lam_k <= rho).all(-1) & (G.flatten(1).norm(dim=-1) <= 1.0 - 1e-12)
+    return torch.where(kept, cert_k, cert_n) & held, mu, P
+
+
+def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, sigma: torch.Tensor) -> _Pairs:
+    """The systems of instances ``inst (N,)`` on the row pairs ``rows (N, 2)`` with patterns ``sigma (N, 2)``."""
+    A, b, mu0, P0, c = data
+    i = inst.unsqueeze(-1)
+    return _Pairs(A[i, rows], b[i, rows], mu0[inst], P0[inst], c[inst], sigma)
+
+
+def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 3, iters: int = 12,
+                       first: int | None = None) -> Candidate:  # fmt: skip
+    """The stage's candidate for every instance (module docstring): the first certified system's point
+    (``found``), elsewhere the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
+
+    Args:
+        A, b, mu0, P0, c: the batch, ``m = 2``.
+        rho: slack penalty.
+        feas_tol: relative tolerance of the certificate.
+        rows: the working set, the rows of least normalised margin at ``(mu0, P0)`` (every pair of them).
+        iters: Newton steps.
+        first: compact mode: Newton steps of a first run, certified, then the systems of the instances it
+            leaves continue to ``iters`` (one host synchronisation). None: ``iters`` at once.
+    """
+    dt = A.dtype
+    data = tuple(t.to(torch.float64) for t in (A, b, mu0, P0, c))
+    A, b, mu0, P0, c = data
+    B, J, m = A.shape
+    L = min(J, rows)
+    dev = A.device
+    if B == 0 or L < 2:
+        slack = feasible_completion(A, b, mu0, P0, c, form="gaussian")
+        return Candidate(mu0.to(dt), P0.to(dt), slack.to(dt), torch.zeros(B, dtype=torch.bool, device=dev))
+    pos_n, sig_n, pos_k, sig_k = _systems(L, torch.float64, dev)
+    Cn = pos_n.shape[0]
+    pos, sig = torch.cat([pos_n, pos_k]), torch.cat([sig_n, sig_k])
+    C = pos.shape[0]
+    with torch.no_grad():
+        det_data = tuple(t.detach() for t in data)
+        work = pressing_order(*det_data)[:, :L]  # (B, L)
+        flat_rows = work.gather(1, pos.reshape(1, -1).expand(B, -1)).view(B * C, 2)  # the rows of each system
+        flat_sig = sig.repeat(B, 1)
+        inst = torch.arange(B, device=dev).repeat_interleave(C)  # (B C,) the instance of each system
+        kept = torch.arange(B * C, device=dev).remainder(C) >= Cn  # the scale-kept systems
+        s = _systems_of(det_data, inst, flat_rows, flat_sig)
+        inst_data = tuple(t.index_select(0, inst) for t in det_data)
+        kw = dict(rho=rho, feas_tol=feas_tol)
+        u = _newton(s, s.a.new_full((B * C, 2), -1.0), iters if first is None else first)
+        cert, mu, P = _certify(s, u, kept, inst_data, **kw)
+        if first is not None and first < iters and not bool(cert.view(B, C).any(-1).all()):
+            rest = (~cert.view(B, C).any(-1)).repeat_interleave(C).nonzero().squeeze(-1)  # their systems
+            sr = s.index(rest)
+            u_r = _newton(sr, u.index_select(0, rest), iters - first)
+            cert_r, mu_r, P_r = _certify(sr, u_r, kept[rest], tuple(t.index_select(0, rest) for t in inst_data), **kw)
+            u, cert, mu, P = u.index_copy(0, rest, u_r), cert.index_copy(0, rest, cert_r), mu.index_copy(0, rest, mu_r), P.index_copy(0, rest, P_r)
+        cert = cert.view(B, C)
+        found = cert.any(-1)
+        pick = torch.arange(B, device=dev) * C + cert.to(torch.int8).argmax(-1)  # the first certified system
+    if not torch.is_grad_enabled() or not any(t.requires_grad for t in data):
+        mean, scale = mu[pick], P[pick]
+    else:  # the implicit derivative (module docstring), on the selected systems only
+        k = kept[pick]
+        here = torch.arange(B, device=dev)
+        # each branch sees the data only where it is the one returned (no derivative through the other's
+        # arithmetic, which may be singular there)
+        sel = _systems_of(tuple(detach_where(k | ~found, t) for t in data), here, flat_rows[pick], flat_sig[pick])
+        up = torch.where((k | ~found).unsqueeze(-1), 0.0, u[pick])
+        F, _, _, dF = _evaluate(up, sel)
+        adj, det = _adjugate(dF.detach())
+        _, mean_n, scale_n = _evaluate(up - torch.nan_to_num((adj @ F.unsqueeze(-1)).squeeze(-1) / det.unsqueeze(-1)), sel, jac=False)
+        kd = _systems_of(tuple(detach_where(~k | ~found, t) for t in data), here, flat_rows[pick], flat_sig[pick])
+        mean_k = (kd.ainv @ (kd.b + kd.c.unsqueeze(-1) * (kd.a @ kd.P0).norm(dim=-1)).unsqueeze(-1)).squeeze(-1)
+        mean = torch.where(k.unsqueeze(-1), mean_k, mean_n)
+        scale = torch.where(k[:, None, None], P0, scale_n)
+    mean = torch.where(found.unsqueeze(-1), mean, mu0)
+    scale = torch.where(found[:, None, None], scale, P0)
+    slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
+    return Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
+
+
+class TwoRows(Stage):
+    """Two active rows that are not parallel (module docstring), gaussian form, ``m = 2``; certified by the
+    KKT conditions of the full program, differentiable (implicit derivative).
+
+    Args:
+        rows: the working set (rows of least normalised margin; every pair of them is tried).
+        iters: Newton steps.
+        first: compact mode: the steps of a first run; the instances it leaves continue to ``iters``.
+    """
+
+    name = "two rows"
+
+    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6) -> None:
+        self.rows, self.iters, self.first = rows, iters, first
+
+    def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
+        return solver.form == "gaussian" and solver.m == 2 and solver.J >= 2
+
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+        feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
+        return two_row_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows, iters=self.iters,
+                                  first=None if fixed else self.first)
