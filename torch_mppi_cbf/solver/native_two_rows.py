@@ -157,28 +157,40 @@ def _newton(s: _Pairs, u: torch.Tensor, iters: int) -> torch.Tensor:
     return u
 
 
-@torch.no_grad()
-def _certify(s: _Pairs, u: torch.Tensor, kept: torch.Tensor, inst_data, *, rho: float, feas_tol: float):
-    """``(certified (N,), mu (N, 2), P (N, 2, 2))`` of the systems: Newton points (``~kept``) by convergence
-    and the full program's KKT conditions, scale-kept points by theirs (module docstring); every row held."""
-    F, mu, P = _evaluate(u, s, jac=False)
-    n0 = (s.a @ s.P0).norm(dim=-1)
-    mu_k = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n0).unsqueeze(-1)).squeeze(-1)  # mu = A^{-1}(b + c n0)
-    lam_k = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)  # lambda = A^{-T} sigma
-    mu = torch.where(kept.unsqueeze(-1), mu_k, mu)
-    P = torch.where(kept[:, None, None], s.P0, P)
+def _held(inst_data, mu, P, feas_tol: float) -> torch.Tensor:
+    """``(N,)`` every row of the instance holds at ``(mu, P)`` without slack (and the point is finite)."""
     A, b, mu0, P0, c = inst_data
     slack = feasible_completion(A, b, mu, P, c, form="gaussian")
     Amean = (A @ mu.unsqueeze(-1)).squeeze(-1)
-    held = (slack <= feas_tol * (1.0 + b.abs() + Amean.abs())).all(-1) & torch.isfinite(mu).all(-1)
-    converged = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10)
-    cert_n = converged & kkt_certificate(A, b, mu0, P0, c, mu, P, torch.zeros_like(slack), rho=rho, feas_tol=feas_tol)
-    d = mu - mu0
-    signs = (torch.sign(d) == s.sigma).all(-1) & (d.abs() > feas_tol * (1.0 + mu0.abs())).all(-1)
+    return (slack <= feas_tol * (1.0 + b.abs() + Amean.abs())).all(-1) & torch.isfinite(mu).all(-1)
+
+
+@torch.no_grad()
+def _certify_newton(s: _Pairs, u: torch.Tensor, inst_data, *, rho: float, feas_tol: float, compact: bool):
+    """``(certified (N,), mu (N, 2), P (N, 2, 2))`` of Newton systems: converged, every row held, and the full
+    program's KKT conditions (on the converged systems only in compact mode: a gather, fewer rows to solve)."""
+    F, mu, P = _evaluate(u, s, jac=False)
+    ok = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10) & _held(inst_data, mu, P, feas_tol)
+    idx = ok.nonzero().squeeze(-1) if compact else None
+    sub = (lambda t: t) if idx is None else (lambda t: t.index_select(0, idx))
+    A, b, mu0, P0, c = (sub(t) for t in inst_data)
+    kkt = kkt_certificate(A, b, mu0, P0, c, sub(mu), sub(P), torch.zeros_like(b), rho=rho, feas_tol=feas_tol)
+    return (ok & kkt if idx is None else torch.zeros_like(ok).index_copy(0, idx, kkt)), mu, P
+
+
+@torch.no_grad()
+def _certify_kept(s: _Pairs, inst_data, *, rho: float, feas_tol: float):
+    """``(certified (N,), mu (N, 2), P (N, 2, 2))`` of the scale-kept points: ``mu = A^{-1}(b + c n0)``,
+    ``P = P0``, the signs of the move, ``0 <= lambda = A^{-T} sigma <= rho``, ``P0`` stationary, every row held."""
+    n0 = (s.a @ s.P0).norm(dim=-1)
+    mu = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n0).unsqueeze(-1)).squeeze(-1)
+    lam = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)
+    d = mu - s.mu0
+    signs = (torch.sign(d) == s.sigma).all(-1) & (d.abs() > feas_tol * (1.0 + s.mu0.abs())).all(-1)
     yhat = (s.a @ s.P0) / n0.unsqueeze(-1)
-    G = s.c[:, None, None] * (s.a.mT @ (lam_k.unsqueeze(-1) * yhat))  # c sum_j lambda_j a_j yhat_j^T
-    cert_k = signs & (lam_k >= 0).all(-1) & (lam_k <= rho).all(-1) & (G.flatten(1).norm(dim=-1) <= 1.0 - 1e-12)
-    return torch.where(kept, cert_k, cert_n) & held, mu, P
+    G = s.c[:, None, None] * (s.a.mT @ (lam.unsqueeze(-1) * yhat))  # c sum_j lambda_j a_j yhat_j^T
+    ok = signs & (lam >= 0).all(-1) & (lam <= rho).all(-1) & (G.flatten(1).norm(dim=-1) <= 1.0 - 1e-12)
+    return ok & _held(inst_data, mu, s.P0, feas_tol), mu, s.P0
 
 
 def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, sigma: torch.Tensor) -> _Pairs:
@@ -225,14 +237,38 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         s = _systems_of(det_data, inst, flat_rows, flat_sig)
         inst_data = tuple(t.index_select(0, inst) for t in det_data)
         kw = dict(rho=rho, feas_tol=feas_tol)
-        u = _newton(s, s.a.new_full((B * C, 2), -1.0), iters if first is None else first)
-        cert, mu, P = _certify(s, u, kept, inst_data, **kw)
-        if first is not None and first < iters and not bool(cert.view(B, C).any(-1).all()):
-            rest = (~cert.view(B, C).any(-1)).repeat_interleave(C).nonzero().squeeze(-1)  # their systems
-            sr = s.index(rest)
-            u_r = _newton(sr, u.index_select(0, rest), iters - first)
-            cert_r, mu_r, P_r = _certify(sr, u_r, kept[rest], tuple(t.index_select(0, rest) for t in inst_data), **kw)
-            u, cert, mu, P = u.index_copy(0, rest, u_r), cert.index_copy(0, rest, cert_r), mu.index_copy(0, rest, mu_r), P.index_copy(0, rest, P_r)
+        # the scale-kept points are explicit: certified as they are; Newton runs on the other systems, in
+        # compact mode only on those whose pattern admits multipliers lambda >= 0 (both coordinates moving:
+        # lambda = A^{-T} sigma; one: some row with the sign of sigma_k in that coordinate)
+        cert = torch.zeros(B * C, dtype=torch.bool, device=dev)
+        mu, P = s.mu0.clone(), s.P0.clone()
+        u = s.b.new_full((B * C, 2), -1.0)
+
+        def certify(idx, newton: bool):
+            sub, data_i = s.index(idx), tuple(t.index_select(0, idx) for t in inst_data)
+            if newton:
+                out = _certify_newton(sub, u.index_select(0, idx), data_i, compact=first is not None, **kw)
+            else:
+                out = _certify_kept(sub, data_i, **kw)
+            return tuple(t.index_copy(0, idx, v) for t, v in zip((cert, mu, P), out))
+
+        base = torch.arange(B, device=dev).unsqueeze(-1) * C  # static index sets (no host synchronisation)
+        cert, mu, P = certify((base + torch.arange(Cn, C, device=dev)).flatten(), False)
+        one = s.moving.sum(-1) == 1
+        signed = ((s.a * s.sigma.unsqueeze(-2)) > 0).any(-2)  # (N, 2): a row pushes coordinate k towards sigma_k
+        lam_sigma = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)
+        plausible = ~kept & torch.where(one, (signed & s.moving).any(-1), (lam_sigma >= 0).all(-1))
+        run = (base + torch.arange(Cn, device=dev)).flatten() if first is None else plausible.nonzero().squeeze(-1)
+        steps, done = (iters if first is None else min(first, iters)), 0
+        while True:  # a first run, then (compact mode) the same systems of the instances it leaves, continued
+            u = u.index_copy(0, run, _newton(s.index(run), u.index_select(0, run), steps))
+            cert, mu, P = certify(run, True)
+            done += steps
+            left = ~cert.view(B, C).any(-1)
+            if first is None or done >= iters or not bool(left.any()):
+                break
+            run = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1)
+            steps = iters - done
         cert = cert.view(B, C)
         found = cert.any(-1)
         pick = torch.arange(B, device=dev) * C + cert.to(torch.int8).argmax(-1)  # the first certified system
