@@ -15,6 +15,11 @@ Suites (``--suite``):
 * ``cbf-limits``: a robot with action limits near obstacles (``tools/instance_suite.py: limit_instances``: CBF
   rows off the axes, some violated, and the four limit rows, a quarter of the nominals on a limit), J in
   ``--Js`` (default 5 and 6: one and two CBF rows).
+* ``general``: random general programs (``tools/instance_suite.py: random_instances``: random rows, ``mu0 != 0``,
+  ``P0`` a random factor, zero to three rows violated at the nominal, 10% of the instances with a contradicting
+  pair: infeasible), m in {2, 3, 4}, J in {1, 2, 3, 5, 8}, float64, B = 40 and 1000 (``--quick``: m in {2, 3},
+  J in {2, 5}, B = 40), with the largest difference of mean, scale and slack to cvxpylayers on the instances
+  both report solved.
 * ``moving-mean``: the same with row 0 violated at the mean itself (``limit_instances(..., mean_moves=1)``: a
   relative-degree-two robot whose CBF row the nominal breaks, the mean has to move; where the limits leave too
   little room, slack), J in ``--Js`` (default 5 and 6).
@@ -33,7 +38,7 @@ vs eager time.
 
 Usage::
 
-    python scripts/bench_solver.py [--suite mix|unicycle] [--form gaussian|paper] [--quick] [--max-cvx-batch 1000]
+    python scripts/bench_solver.py [--suite mix|unicycle|limits|cbf-limits|moving-mean|general] [--form gaussian|paper] [--quick] [--max-cvx-batch 1000]
                                    [--threads N] [--clock wall|process] [--sizes ...] [--Js ...] [--compile] [--no-write]
 """
 
@@ -55,7 +60,7 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
-from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, unicycle_instances  # noqa: E402
+from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, random_instances, unicycle_instances  # noqa: E402
 
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.solver.native import NativeSafeDistribution  # noqa: E402
@@ -314,6 +319,58 @@ def run_mix(args, argv) -> str:
     return "\n".join(lines + [""] + _provenance(argv))
 
 
+def run_general(args, argv) -> str:
+    """The ``general`` suite (module docstring): native against cvxpylayers on random general programs."""
+    ms, Js, sizes = ((2, 3), (2, 5), (40,)) if args.quick else ((2, 3, 4), (1, 2, 3, 5, 8), (40, 1000))
+    if args.sizes is not None:
+        sizes = tuple(int(v) for v in args.sizes.split(","))
+    repeats = 3 if args.quick else 11
+    rows = []
+    for m in ms:
+        for J in Js:
+            native = NativeSafeDistribution(m, J, form=args.form, slack_penalty=RHO)
+            cvx = CvxpyLayersSafeDistribution(m, J, form=args.form, norm="fro", slack_penalty=RHO)
+            for B in sizes:
+                batch = random_instances(B, J, m, seed=1000 * m + J, violated=(0, min(J, 3)), contradict=0.1 if J >= 2 else 0.0,
+                                         form=args.form)  # fmt: skip
+                with torch.no_grad():
+                    t_nat = _time(lambda: native(*batch.args), repeats)
+                    nat = native(*batch.args)
+                    nb = min(B, args.max_cvx_batch)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        t0 = CLOCK()
+                        ref = cvx(*(t[:nb] for t in batch.args))
+                        t_cvx = (CLOCK() - t0) * B / nb
+                    both = ref[3] & nat[3][:nb]
+                    diff = max(float((x[:nb] - y)[both].abs().max()) if bool(both.any()) else 0.0 for x, y in zip(nat[:3], ref[:3]))
+                    infeasible = float((nat[2].amax(-1) > 1e-6).double().mean())
+                    shares = _stage_shares(native, batch.args)
+                rows.append((m, J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, diff, int(both.sum()), nb, infeasible, shares))
+                r = rows[-1]
+                print(f"m={m} J={J} B={B}: native {r[3]:.2f} ms, cvxpylayers {r[4]:.1f} ms, {r[4] / r[3]:.0f}x, max diff {diff:.1e}", flush=True)
+    lines = [
+        f"Safe-distribution solver on random general programs, form={args.form!r}, norm='fro', rho={RHO:g}, float64: forward "
+        f"solve of one batch, ms (native: median of {repeats} after {WARMUP} warm-up calls, `fallback='compact'`; cvxpylayers: "
+        f"one run of this library's cvxpylayers backend, diffcp with solver arguments {_cvx_solver_args()}).",
+        "Instances: `tools/instance_suite.py: random_instances` (random rows, `mu0 != 0`, `P0` a random factor, zero to three "
+        "rows violated at the nominal, 10% with a contradicting pair for J >= 2). `max diff`: the largest difference of mean, "
+        "scale and slack to cvxpylayers on the instances both report solved (`solved`: their count); `slack`: the share of "
+        "instances whose solution uses slack. The stage columns are the shares of instances each stage of the native "
+        "solver certifies.",
+        "",
+        "| m | J | B | native (ms) | cvxpylayers (ms) | ratio | max diff | solved | slack " + STAGE_HEAD,
+        "|---|---|---|---|---|---|---|---|---" + STAGE_RULE,
+    ]
+    for m, J, B, tn, tc, scaled, diff, nboth, nb, inf, shares in rows:
+        st = " | ".join(f"{100 * v:.1f}%" for v in shares)
+        lines.append(f"| {m} | {J} | {B} | {tn:.2f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {diff:.1e} | "
+                     f"{nboth}/{nb} | {100 * inf:.0f}% | {st} |")  # fmt: skip
+    if any(r[5] for r in rows):
+        lines += ["", f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B."]
+    return "\n".join(lines + [""] + _provenance(argv))
+
+
 def run_compile(args, argv) -> str:
     """``torch.compile(fullgraph=True)`` of the bounded mode on the mix: graph breaks, compile time, speed."""
     import torch._dynamo
@@ -355,7 +412,7 @@ def run_compile(args, argv) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits", "moving-mean"), default="unicycle")
+    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits", "moving-mean", "general"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
@@ -380,6 +437,8 @@ def main(argv: list[str] | None = None) -> None:
         table, suite = run_compile(args, argv), "compile"
     elif args.suite == "mix":
         table, suite = run_mix(args, argv), "mix"
+    elif args.suite == "general":
+        table, suite = run_general(args, argv), "general"
     elif args.suite in ("limits", "cbf-limits", "moving-mean"):
         table, suite = run_unicycle(args, argv, suite=args.suite), args.suite
     else:

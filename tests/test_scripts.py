@@ -27,6 +27,18 @@ def test_bench_solver_smoke(capsys):
         assert lo - 0.5 <= int(ratio) <= hi + 0.5, (ratio, native, cvx)
 
 
+def test_bench_solver_general_suite(capsys):
+    """``--suite general``: a row per (m, J) of the quick grid, and the native solution within 1e-5 of
+    cvxpylayers on every instance both report solved (most of them)."""
+    run_script("bench_solver.py")["main"](["--suite", "general", "--quick", "--sizes", "12", "--max-cvx-batch", "12", "--no-write",
+                                           "--threads", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\| (\d) \| (\d) \| 12 \| [\d.]+ \| [\d.]+ \| \d+x \| ([\d.e+-]+) \| (\d+)/12 \|", out, flags=re.M)
+    assert {(r[0], r[1]) for r in rows} == {(m, j) for m in ("2", "3") for j in ("2", "5")}, out
+    for _, _, diff, solved in rows:
+        assert float(diff) <= 1e-5 and int(solved) >= 8, (diff, solved)
+
+
 def test_forms_monte_carlo_quick(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["forms_monte_carlo.py", "--quick"])
     table = run_script("forms_monte_carlo.py")["main"]()
