@@ -57,7 +57,7 @@ from typing import Any, Iterable, Protocol, Sequence
 import torch
 
 from ..cbf.barriers import align
-from .scenarios import ObstacleTable, Scenario, barrier_of
+from .scenarios import ObstacleTable, Scenario, _with_body, barrier_of
 
 __all__ = ["EpisodeLog", "EpisodeResult", "Loop", "Observer", "Rules", "SceneBatch", "Step", "episode_result",
            "per_env", "reset_controller", "running_cost", "stall_step"]
@@ -186,7 +186,7 @@ class SceneBatch:
         [0.5, -0.8]
     """
 
-    SHARED = ("dt", "v_des", "arrive_radius", "cost_scale", "model", "u_min", "u_max")
+    SHARED = ("dt", "v_des", "arrive_radius", "cost_scale", "model", "u_min", "u_max", "footprint")
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         scenarios = tuple(scenarios)
@@ -210,6 +210,7 @@ class SceneBatch:
         self.dt, self.v_des, self.arrive_radius, self.model = first.dt, first.v_des, first.arrive_radius, first.model
         self.cost_scale = first.cost_scale
         self.u_min, self.u_max = first.u_min, first.u_max
+        self.footprint = first.footprint_model()
         self._tables: dict[tuple[torch.dtype, torch.device], ObstacleTable] = {}
 
     @classmethod
@@ -264,8 +265,8 @@ class SceneBatch:
         """Every scene's obstacles as one barrier with an environment dimension (default dtype): the rows of
         each kind stacked as in :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.barrier`, parameters ``(E, N, ...)``,
         a scene's rows padded with ``mask`` False to the largest count of each kind
-        (:func:`~torch_mppi_cbf.sim.scenarios.barrier_of`)."""
-        return barrier_of([s.obstacle_records() for s in self.scenarios], batched=True)
+        (:func:`~torch_mppi_cbf.sim.scenarios.barrier_of`); with a footprint, seen by every disc of the body."""
+        return _with_body(barrier_of([s.obstacle_records() for s in self.scenarios], batched=True), self.scenarios[0])
 
     def controller(self, cls=None, **options):
         """A controller for the batch: ``cls(dynamics, cost, barrier, num_envs=E, **options)``, with the scenes'
@@ -305,6 +306,20 @@ class SceneBatch:
         r"""Signed distance (m) to each scene's nearest obstacle, negative inside (as :meth:`min_barrier`; scene
         ``e``'s entries are :meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance` of ``scenarios[e]``)."""
         return self._table(positions).signed_distance(positions, t)
+
+    def collided(self, x: torch.Tensor, t=None) -> torch.Tensor:
+        """``(E,)`` bool: the robot at states ``x (E, n)`` overlaps an obstacle of its scene at time ``t``: the
+        position inside one (``min_barrier < 0``), or with a footprint one of its discs
+        (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.body_clearance` ``< 0``)."""
+        if self.footprint is None:
+            return self.min_barrier(x[:, :2], t) < 0
+        from ..cbf.footprint import heading_index_of
+
+        centres = self.footprint.centers(x, heading_index_of(self.dynamics()))  # (E, D, 2)
+        t = None if t is None else torch.as_tensor(t, dtype=x.dtype, device=x.device)
+        if t is not None and t.dim() == 1:
+            t = t.unsqueeze(-1)
+        return ((self.clearance(centres, t) - self.footprint.radii.to(x)).amin(-1)) < 0
 
     def plant(self, seeds: Sequence[int | None] | None = None, dtype: torch.dtype = torch.float64,
               device: torch.device | str | None = None):
@@ -368,14 +383,15 @@ class EpisodeResult:
         ms_per_step: mean of ``step_ms`` (NaN for ``S = 0``).
         reached: the final position is within ``goal_tolerance`` of the goal (and no failure).
         collided: some executed state, the start included, is inside an obstacle at its time
-            (``clearance < 0``, equivalently ``min_j h_j < 0``).
+            (``clearance < 0``, equivalently ``min_j h_j < 0``; with a footprint, the body overlaps one).
         steps: ``S``.
         failure: ``None``, or why the episode stopped early (a non-finite action or state: a bug,
             recorded rather than raised so a batch of episodes survives it).
         samples: ``{t: (states (K, T+1, n), costs (K,))}`` sample rollouts of the control calls at the
             requested steps ``t`` (those reached).
         clearance: ``(S+1,)`` signed distance (m) of every executed state to the nearest obstacle at its
-            time (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance`), negative inside.
+            time (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.clearance`), negative inside; with a footprint,
+            the body's (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.body_clearance`).
     """
 
     states: torch.Tensor
@@ -428,7 +444,7 @@ def episode_result(scenario: Scenario, states: torch.Tensor, actions: torch.Tens
     S = actions.shape[0]
     times = torch.arange(S + 1, dtype=states.dtype) * scenario.dt
     min_h = scenario.min_barrier(states[:, :2], times)
-    clearance = scenario.clearance(states[:, :2], times)
+    clearance = scenario.body_clearance(states, times)  # the position's without a footprint
     goal = scenario.goal_tensor(states.dtype)
     at_goal = bool(torch.linalg.vector_norm(states[-1, :2] - goal) <= scenario.goal_tolerance)
     return EpisodeResult(
@@ -580,7 +596,7 @@ class Loop:
         dist = self.distance(self.x.detach())
         self.done = (dist <= self.tol) | (self.limits <= 0)
         if rules.stop_on_collision:
-            self.done |= scenes.min_barrier(self.x[:, :2], 0.0) < 0
+            self.done |= scenes.collided(self.x, 0.0)
         self._distances = deque([dist], maxlen=rules.stall_window + 1) if rules.stop_on_stall else None
 
     @property
@@ -645,7 +661,7 @@ class Loop:
         dist = self.distance(self.x.detach())
         ended = (active & ~moved) | (moved & (dist <= self.tol)) | (self.steps >= self.limits)
         if self.rules.stop_on_collision:
-            ended |= moved & (self.scenes.min_barrier(self.x.detach()[:, :2], self.t * self.scenes.dt) < 0)
+            ended |= moved & self.scenes.collided(self.x.detach(), self.t * self.scenes.dt)
         if self._distances is not None:
             self._distances.append(dist)
             if self.t >= self.rules.stall_window:

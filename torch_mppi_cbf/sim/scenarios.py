@@ -407,6 +407,16 @@ def barrier_of(scenes: Sequence[Sequence[Obstacle]], *, batched: bool):
     return union(parts)
 
 
+def _with_body(obstacles, scenario: "Scenario"):
+    """``obstacles`` seen by the scenario's body (:class:`~torch_mppi_cbf.cbf.footprint.BodyBarrier`, the
+    footprint in the default dtype), or as they are without a footprint."""
+    if scenario.footprint is None:
+        return obstacles
+    from ..cbf.footprint import BodyBarrier
+
+    return BodyBarrier.for_model(obstacles, scenario.footprint_model(torch.get_default_dtype()), scenario.dynamics())
+
+
 class ObstacleTable:
     """The obstacles of ``E`` scenes as padded tensors, evaluated with the records' own closed forms.
 
@@ -589,6 +599,17 @@ class Scenario:
             ``w_vel = s``): a cost in other units, for measuring what a temperature does with the cost's scale.
             The episode's reported cost (:func:`~torch_mppi_cbf.sim.loop.running_cost`) stays the paper's.
             Default 1.
+        footprint: the robot's body, JSON ``null`` (the default: a point, the paper's) or an object:
+            ``{"type": "circle", "radius": r}``, ``{"type": "rectangle", "length": l, "width": w}`` (optional
+            ``"discs"``, the count covering it, and ``"center"``, its centre in the body frame) or ``{"type":
+            "discs", "offsets": [[x, y], ...], "radii": [r, ...]}`` (:class:`~torch_mppi_cbf.cbf.footprint.Footprint`:
+            offsets along the body's axes from the state's position, ``+x`` the heading). With a footprint the
+            controllers' barrier is :class:`~torch_mppi_cbf.cbf.footprint.BodyBarrier` (every disc against every
+            obstacle, no radius to inflate by hand) and the collision test is the discs' (:meth:`body_clearance`;
+            they cover a rectangle, so a collision of the discs may leave the true rectangle clear: the count is
+            conservative). :meth:`min_barrier` and :meth:`clearance` stay those of the reference point. Stored as
+            ``(type, ((parameter, value), ...))``; a footprint other than a centred circle needs a model with a
+            heading.
         controller: options of the controller run on this scene (the CLI's ``run`` passes them; its flags
             override them): an object whose keys are options of
             :data:`~torch_mppi_cbf.controllers.options.OPTIONS` (:func:`controller_fields`: ``condition``,
@@ -625,6 +646,7 @@ class Scenario:
     arrive_radius: float = 0.0
     cost_scale: float = 1.0
     controller: Any = ()
+    footprint: Any = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
@@ -673,6 +695,10 @@ class Scenario:
         if self.u_min is not None and self.u_max is not None and any(a > b for a, b in zip(self.u_min, self.u_max)):
             raise ValueError(f"Scenario field 'u_min': expected u_min <= u_max per channel, got {self.u_min} and {self.u_max}")
         set_(self, "controller", _controller_options(self.controller, m))
+        set_(self, "footprint", _footprint_spec(self.footprint))
+        if self.footprint is not None and not self.footprint_model().rotation_free and self.model[0] not in HEADED:
+            raise ValueError(f"Scenario field 'footprint': a {self.footprint[0]} footprint turns with the heading, and the model "
+                             f"{self.model[0]!r} has none (use a circle centred on the position)")
         # A goal inside an obstacle cannot be reached safely: an episode would only run out its steps.
         # (A start inside one is allowed: the controllers must keep running and report it.)
         h = self.barrier_values(self.goal_tensor(), 0.0)
@@ -761,6 +787,7 @@ class Scenario:
             v = getattr(self, key)
             d[key] = None if v is None else [x if math.isfinite(x) else None for x in v]
         d["controller"] = {k: _thawed(v) for k, v in self.controller}
+        d["footprint"] = None if self.footprint is None else {"type": self.footprint[0], **{k: _thawed(v) for k, v in self.footprint[1]}}
         return d
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
@@ -841,6 +868,27 @@ class Scenario:
         """
         return self._per_obstacle("signed_distance", positions, t).amin(-1)
 
+    def footprint_model(self, dtype: torch.dtype = torch.float64):
+        """The robot's body (:attr:`footprint`) as a :class:`~torch_mppi_cbf.cbf.footprint.Footprint` with
+        tensors of ``dtype`` (float64: the bookkeeping's), or None."""
+        return None if self.footprint is None else _footprint_of(self.footprint, dtype)
+
+    def body_clearance(self, states: torch.Tensor, t=None) -> torch.Tensor:
+        r"""Signed distance (m) of the robot's body to the nearest obstacle, negative where they overlap: states
+        ``(..., n) -> (...)``, ``t`` as in :meth:`clearance`.
+
+        Without a footprint, :meth:`clearance` of the position; with one, ``min_d (clearance(c_d) - r_d)``
+        over its discs (centres ``c_d`` from the position and the heading, radii ``r_d``).
+        """
+        fp = self.footprint_model()
+        if fp is None:
+            return self.clearance(states[..., :2], t)
+        from ..cbf.footprint import heading_index_of
+
+        centres = fp.centers(states, heading_index_of(self.dynamics()))  # (..., D, 2)
+        t = None if t is None else torch.as_tensor(t, dtype=states.dtype, device=states.device).unsqueeze(-1)
+        return (self.clearance(centres, t) - fp.radii.to(states)).amin(-1)
+
     def dynamics(self):
         """The robot model (:attr:`model`) with this scenario's ``dt``; by default the unicycle of Sec. V-A."""
         name, params = self.model
@@ -871,9 +919,10 @@ class Scenario:
         (Sec. V-B) for a scene of static circles; in general the rows of every kind stacked
         (:func:`~torch_mppi_cbf.cbf.shapes.union`), in the order static circles, moving circles, walls, static
         boxes, moving boxes, static ellipses, moving ellipses (each group in the order of :attr:`obstacles`;
-        :func:`barrier_of`).
+        :func:`barrier_of`). With a :attr:`footprint`, those obstacles seen by every disc of the body
+        (:class:`~torch_mppi_cbf.cbf.footprint.BodyBarrier`).
         """
-        return barrier_of([self.obstacle_records()], batched=False)
+        return _with_body(barrier_of([self.obstacle_records()], batched=False), self)
 
     def plant(self, seed: int | None = None):
         """The executed system: :class:`~torch_mppi_cbf.sim.plant.Plant` of the unicycle (float64) with this
@@ -920,6 +969,62 @@ def _model_spec(value) -> tuple[str, tuple[tuple[str, Any], ...]]:
     except (ValueError, TypeError) as exc:
         raise ValueError(f"Scenario field 'dynamics': {exc}") from None
     return name, tuple(sorted(params.items()))
+
+
+_FOOTPRINT_KEYS = {"circle": ({"radius"}, set()), "rectangle": ({"length", "width"}, {"discs", "center"}),
+                   "discs": ({"offsets", "radii"}, set())}  # required and optional parameters per type
+
+
+def _footprint_spec(value):
+    """``None``, ``{"type": ..., **params}`` or an already normalised ``(type, params)``, validated
+    (:attr:`Scenario.footprint`)."""
+    if value is None:
+        return None
+    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str):
+        kind, params = value[0], dict(value[1])
+    elif isinstance(value, dict):
+        if "type" not in value:
+            raise ValueError(f"Scenario field 'footprint': expected null or an object with a 'type' of {sorted(_FOOTPRINT_KEYS)}, got {value!r}")
+        params = dict(value)
+        kind = params.pop("type")
+    else:
+        raise ValueError(f"Scenario field 'footprint': expected null or an object {{'type': ...}}, got {value!r}")
+    if kind not in _FOOTPRINT_KEYS:
+        raise ValueError(f"Scenario field 'footprint.type': must be one of {sorted(_FOOTPRINT_KEYS)}, got {kind!r}")
+    required, optional = _FOOTPRINT_KEYS[kind]
+    unknown = sorted(set(params) - required - optional)
+    if unknown:
+        raise ValueError(f"Scenario field 'footprint.{unknown[0]}': unknown for a {kind} footprint (fields: {sorted(required | optional)})")
+    missing = sorted(required - set(params))
+    if missing:
+        raise ValueError(f"Scenario field 'footprint.{missing[0]}': missing for a {kind} footprint")
+    spec = (kind, tuple(sorted((k, _frozen(v)) for k, v in params.items())))
+    try:
+        _footprint_of(spec)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"Scenario field 'footprint': {exc}") from None
+    return spec
+
+
+def _footprint_of(spec, dtype: torch.dtype = torch.float64):
+    """The :class:`~torch_mppi_cbf.cbf.footprint.Footprint` of a normalised footprint spec, its tensors of
+    ``dtype`` (built from the numbers in that dtype, not rounded through another)."""
+    from ..cbf.footprint import Footprint
+
+    kind, params = spec[0], dict(spec[1])
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)  # Footprint builds its tensors in the default dtype
+    try:
+        if kind == "circle":
+            return Footprint.circle(params["radius"])
+        if kind == "rectangle":
+            discs = params.get("discs")
+            if discs is not None and (isinstance(discs, bool) or not isinstance(discs, int) or discs < 1):
+                raise ValueError(f"discs: expected a positive integer, got {discs!r}")
+            return Footprint.rectangle(params["length"], params["width"], n_discs=discs, center=tuple(params.get("center", (0.0, 0.0))))
+        return Footprint.discs([list(o) for o in params["offsets"]], list(params["radii"]))
+    finally:
+        torch.set_default_dtype(saved)
 
 
 def single() -> Scenario:

@@ -124,6 +124,21 @@ def _option(option) -> dict[str, Any]:
     return {**out, "description": f"{doc} Default {json.dumps(option.default)}."}
 
 
+def _footprint() -> dict[str, Any]:
+    """The ``footprint`` field: null or one of the body shapes."""
+    positive = {"type": "number", "exclusiveMinimum": 0}
+    shape = lambda kind, props, required: {"type": "object", "additionalProperties": False, "required": ["type", *required],  # noqa: E731
+                                            "properties": {"type": {"const": kind}, **props}}
+    return {"anyOf": [
+        {"type": "null"},
+        shape("circle", {"radius": positive}, ["radius"]),
+        shape("rectangle", {"length": positive, "width": positive, "discs": {"type": "integer", "minimum": 1}, "center": _PAIR},
+              ["length", "width"]),
+        shape("discs", {"offsets": {"type": "array", "items": _PAIR, "minItems": 1},
+                        "radii": {"type": "array", "items": positive, "minItems": 1}}, ["offsets", "radii"]),
+    ]}  # fmt: skip
+
+
 def scenario_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a scenario file (module docstring)."""
     from ..controllers.options import OPTIONS
@@ -151,6 +166,7 @@ def scenario_schema() -> dict[str, Any]:
         "cost_scale": {"type": "number", "exclusiveMinimum": 0},
         "controller": {"type": "object", "additionalProperties": False,
                        "properties": {name: _option(OPTIONS[name]) for name in controller_fields()}},
+        "footprint": _footprint(),
     }
     defaults = {f.name: f.default for f in fields(Scenario) if f.default is not MISSING}
     for f in fields(Scenario):
