@@ -22,9 +22,13 @@ and the two active rows fix the mean, ``mu(kappa) = A^{-1}(b + c n)``. Stationar
 on a staying one. That is two equations ``F(kappa) = 0`` in two unknowns, solved by Newton in
 ``u_j = log(kappa_j ||a_j||^2)`` (so ``kappa > 0``), with the analytic Jacobian
 (``dP / d kappa_l = -M a_l y_l^T``, ``M = (I + K)^{-1}``, ``y_l = P^T a_l``), a fixed number of steps, each
-the best of five step lengths (full, halved, quartered, a tenth, none) by ``||F||``. Every pair of the
-:attr:`TwoRows.rows` rows of least normalised margin, every pattern, one start, all batched: no host
-synchronisation inside.
+the best of five step lengths (full, halved, quartered, a tenth, none) by ``||F||``, from ``u = -1``.
+Every pair of the :attr:`TwoRows.rows` rows of least normalised margin, every pattern, all batched. The
+fixed-shape modes run every system for ``iters`` steps, with no host synchronisation. Compact mode runs
+``first`` steps on the systems whose pattern admits multipliers ``lambda >= 0`` (both coordinates moving:
+``lambda = A^{-T} sigma >= 0``; one: a row pushing it towards ``sigma_k``), then the systems of the instances
+left for the remaining steps, continued and restarted from ``u = 0`` and ``u = 2`` (a run can stall in a
+valley of ``||F||`` where both ``kappa -> 0``).
 
 **Scale kept.** Where the optimum keeps ``P = P0`` and moves both coordinates, ``mu = A^{-1}(b + c n_0)``
 and ``lambda = A^{-T} sigma`` are explicit; ``P0`` is stationary iff ``||c sum_j lambda_j a_j
@@ -60,6 +64,8 @@ from .native_scale_only import _inverse
 __all__ = ["TwoRows", "two_row_candidates"]
 
 _STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)  # step lengths tried per Newton step (0: keep the point)
+_START = -1.0  # the first run's start, u = log(kappa ||a||^2) for both rows
+_RESTARTS = (0.0, 2.0)  # compact mode's second run: starts beside the continued first run
 
 
 @constant_cache(16)
@@ -242,7 +248,7 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         # lambda = A^{-T} sigma; one: some row with the sign of sigma_k in that coordinate)
         cert = torch.zeros(B * C, dtype=torch.bool, device=dev)
         mu, P = s.mu0.clone(), s.P0.clone()
-        u = s.b.new_full((B * C, 2), -1.0)
+        u = s.b.new_full((B * C, 2), _START)
 
         def certify(idx, newton: bool):
             sub, data_i = s.index(idx), tuple(t.index_select(0, idx) for t in inst_data)
@@ -259,16 +265,23 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         lam_sigma = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)
         plausible = ~kept & torch.where(one, (signed & s.moving).any(-1), (lam_sigma >= 0).all(-1))
         run = (base + torch.arange(Cn, device=dev)).flatten() if first is None else plausible.nonzero().squeeze(-1)
-        steps, done = (iters if first is None else min(first, iters)), 0
-        while True:  # a first run, then (compact mode) the same systems of the instances it leaves, continued
-            u = u.index_copy(0, run, _newton(s.index(run), u.index_select(0, run), steps))
-            cert, mu, P = certify(run, True)
-            done += steps
-            left = ~cert.view(B, C).any(-1)
-            if first is None or done >= iters or not bool(left.any()):
-                break
-            run = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1)
-            steps = iters - done
+        steps = iters if first is None else min(first, iters)
+        u = u.index_copy(0, run, _newton(s.index(run), u.index_select(0, run), steps))
+        cert, mu, P = certify(run, True)
+        left = ~cert.view(B, C).any(-1)
+        if first is not None and steps < iters and bool(left.any()):
+            # the systems of the instances the first run leaves, continued and restarted from two other
+            # points (a run can stall in a valley of ||F|| where both kappa -> 0), the first certified copy kept
+            rest = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1)
+            n = rest.numel()
+            idx = rest.repeat(len(_RESTARTS) + 1)
+            u0 = torch.cat([u.index_select(0, rest)] + [s.b.new_full((n, 2), v) for v in _RESTARTS])
+            u_r = _newton(s.index(idx), u0, iters - steps)
+            c_r, mu_r, P_r = _certify_newton(s.index(idx), u_r, tuple(t.index_select(0, idx) for t in inst_data),
+                                             compact=True, **kw)  # fmt: skip
+            copy = c_r.view(-1, n).to(torch.int8).argmax(0) * n + torch.arange(n, device=dev)  # first certified copy
+            u, mu, P = u.index_copy(0, rest, u_r[copy]), mu.index_copy(0, rest, mu_r[copy]), P.index_copy(0, rest, P_r[copy])
+            cert = cert.index_copy(0, rest, c_r[copy])
         cert = cert.view(B, C)
         found = cert.any(-1)
         pick = torch.arange(B, device=dev) * C + cert.to(torch.int8).argmax(-1)  # the first certified system
