@@ -29,7 +29,7 @@ def _batches():
 
 
 def _two_row(batch: Batch):
-    solver = NativeSafeDistribution(2, batch.A.shape[1], form="gaussian", slack_penalty=RHO)
+    solver = NativeSafeDistribution(batch.A.shape[2], batch.A.shape[1], form="gaussian", slack_penalty=RHO)
     on = solver.stage_of(*batch.args) == TWO
     return solver, batch.select(on.nonzero().squeeze(-1)), on
 
@@ -159,3 +159,35 @@ def test_two_row_stage_float32_fixed_modes_and_degenerate_input():
         assert not bool(cand.found.any()) and all(bool(torch.isfinite(t).all()) for t in cand[:3])
     counts = collections.Counter(compact.stage_of(*batch.args).tolist())
     assert counts[TWO] == int(on.sum())
+
+
+def test_two_row_stage_three_and_four_controls():
+    """``m = 3, 4`` (the mean moving on at most two coordinates): on random programs with a small ``c`` (the
+    scale is then cheap to keep, so it shrinks without collapsing) the stage serves instances the earlier
+    stages leave, and its points equal the interior point's (1e-8) and cvxpylayers' (1e-6)."""
+    for m in (3, 4):
+        raw = random_instances(300, 3, m, seed=7 + m, violated=(1, 2))
+        batch = Batch(raw.A, raw.b, raw.mu0, raw.P0, 0.3 * raw.c, family="random")
+        solver, sub, on = _two_row(batch)
+        assert len(sub) >= 20, (m, len(sub))
+        with torch.no_grad():
+            mean, scale, slack, ok = solver(*sub.args)
+            im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
+        assert bool(ok.all()) and bool(conv.all())
+        pair, moved, dP, _ = _structure(sub, mean, scale, slack)
+        assert bool(pair.all()) and bool(moved.all())
+        for x, y in zip((mean, scale, slack), (im, iP, is_)):
+            torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-8)
+        few = sub.select(torch.arange(8))
+        ref = cvxpylayers_solution(few, "gaussian", rho=RHO)
+        for x, y in zip((mean[:8], scale[:8], slack[:8]), ref[:3]):
+            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+        if m == 3:  # the implicit derivative, against the interior point's
+            inp = [t[:4].clone().requires_grad_(True) for t in sub.args]
+            mean_g, scale_g = solver(*inp)[:2]
+            w1, w2 = torch.randn(mean_g.shape, dtype=F64), torch.randn(scale_g.shape, dtype=F64)
+            grads = torch.autograd.grad((mean_g * w1).sum() + (scale_g * w2).sum(), inp)
+            inp2 = [t[:4].clone().requires_grad_(True) for t in sub.args]
+            im2, iP2 = solver.run_stage("interior point", *inp2)[:2]
+            for g_, r_ in zip(grads, torch.autograd.grad((im2 * w1).sum() + (iP2 * w2).sum(), inp2)):
+                torch.testing.assert_close(g_, r_, rtol=1e-5, atol=1e-5)

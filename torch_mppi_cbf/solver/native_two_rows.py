@@ -1,39 +1,42 @@
-r"""Two active rows that are not parallel, ``m = 2``, gaussian form: Newton on two multipliers.
+r"""Two active rows that are not parallel, gaussian form, ``m`` in 2..4: Newton on two multipliers.
 
 The closed forms before this stage cover one active row, parallel rows, rows on the axes, the mean kept
-(:mod:`.native_scale_only`) and one row's scale collapsed (:mod:`.native_collapsed_row`). What they leave,
-in a two-dimensional action space, is mostly one case: **two rows, not parallel, both binding, the mean
-moving and the scale shrinking but not collapsed**. It is what a car among other cars meets (two cars'
+(:mod:`.native_scale_only`) and one row's scale collapsed (:mod:`.native_collapsed_row`, ``m = 2``). What they
+leave, in a two-dimensional action space, is mostly one case: **two rows, not parallel, both binding, the
+mean moving and the scale shrinking but not collapsed**. It is what a car among other cars meets (two cars'
 stopping-distance rows, ``torch-mppi-cbf bench highway``: 99.6 % of the programs that reached the interior
-point there) and what a footprint's body rows produce. This stage solves it exactly.
+point there) and what a footprint's body rows produce. This stage solves it exactly, for ``m`` up to 4.
 
-**Reduction.** Fix the active pair ``(a_1, a_2)`` (``A`` its ``2 x 2`` matrix, invertible) and, for each
-coordinate of the mean, whether it moves up, moves down or stays (``sigma_k`` in ``{+1, -1, 0}``; eight
-patterns, all but "both stay", which is the scale-only stage's). Stationarity in ``P`` of the Lagrangian
-``||mu - mu0||_1 + ||P - P0||_F - sum_j lambda_j (a_j^T mu - b_j - c ||P^T a_j||)`` gives
+**Reduction.** Fix the active pair ``(a_1, a_2)`` and the mean's pattern: the L1 term moves at most two
+coordinates ``(k, l)`` where two rows bind (``A^T lambda`` lies in the plane of ``a_1, a_2``: a third
+coordinate at ``|(A^T lambda)_i| = 1`` is not generic), each up, down or staying (``sigma`` in ``{+1, -1,
+0}``): both moving (four signs per pair of coordinates) or one (two signs, its partner staying), the others
+at ``mu0``. With ``A_2`` the ``2 x 2`` matrix of the rows on ``(k, l)`` (invertible), stationarity in ``P`` of
+the Lagrangian ``||mu - mu0||_1 + ||P - P0||_F - sum_j lambda_j (a_j^T mu - b_j - c ||P^T a_j||)`` gives
 
 .. math::
 
     P(\kappa) = (I + \kappa_1 a_1 a_1^\top + \kappa_2 a_2 a_2^\top)^{-1} P_0, \qquad
     \lambda_j = \frac{\kappa_j\, n_j}{c\, D},\quad n_j = \|P^\top a_j\|,\ D = \|P - P_0\|_F ,
 
-and the two active rows fix the mean, ``mu(kappa) = A^{-1}(b + c n)``. Stationarity in the mean is
-``A^T lambda in d||mu - mu0||_1``: ``(A^T lambda)_k = sigma_k`` on a moving coordinate, ``mu_k = mu0_k``
-on a staying one. That is two equations ``F(kappa) = 0`` in two unknowns, solved by Newton in
+and the two active rows fix the move ``d = A_2^{-1}(b + c n - A mu0)`` of the two coordinates (for ``m = 2``,
+``mu(kappa) = A^{-1}(b + c n)``). Stationarity in the mean is ``A^T lambda in d||mu - mu0||_1``:
+``(A^T lambda)_k = sigma_k`` on a moving coordinate, ``d_k = 0`` on a staying one (and ``|(A^T lambda)_i| <=
+1`` on the others, checked by the certificate). That is two equations ``F(kappa) = 0`` in two unknowns, solved by Newton in
 ``u_j = log(kappa_j ||a_j||^2)`` (so ``kappa > 0``), with the analytic Jacobian
 (``dP / d kappa_l = -M a_l y_l^T``, ``M = (I + K)^{-1}``, ``y_l = P^T a_l``), a fixed number of steps, each
 the best of five step lengths (full, halved, quartered, a tenth, none) by ``||F||``, from ``u = -1``.
 Every pair of the :attr:`TwoRows.rows` rows of least normalised margin, every pattern, all batched. The
 fixed-shape modes run every system for ``iters`` steps, with no host synchronisation. Compact mode runs
 ``first`` steps on the systems whose pattern admits multipliers ``lambda >= 0`` (both coordinates moving:
-``lambda = A^{-T} sigma >= 0``; one: a row pushing it towards ``sigma_k``), then the systems of the instances
+``lambda = A_2^{-T} sigma >= 0``; one: a row pushing it towards ``sigma_k``), then the systems of the instances
 left for the remaining steps, continued and restarted from ``u = 0`` and ``u = 2`` (a run can stall in a
 valley of ``||F||`` where both ``kappa -> 0``).
 
-**Scale kept.** Where the optimum keeps ``P = P0`` and moves both coordinates, ``mu = A^{-1}(b + c n_0)``
-and ``lambda = A^{-T} sigma`` are explicit; ``P0`` is stationary iff ``||c sum_j lambda_j a_j
+**Scale kept.** Where the optimum keeps ``P = P0`` and moves both coordinates, ``d = A_2^{-1}(b + c n_0 -
+A mu0)`` and ``lambda = A_2^{-T} sigma`` are explicit; ``P0`` is stationary iff ``||c sum_j lambda_j a_j
 yhat_j^T||_F <= 1`` (the subdifferential of ``||P - P0||_F`` at ``P0`` is the unit ball), checked with the
-signs, ``0 <= lambda <= rho`` and every row.
+signs, ``0 <= lambda <= rho``, ``|(A^T lambda)_i| <= 1`` on every coordinate and every row.
 
 **Certificate.** A Newton point (``||F||`` at rounding level) is certified by the KKT conditions of the
 *full* program, every row (:func:`.native_collapsed_row.kkt_certificate`: feasibility, multipliers from the
@@ -69,17 +72,20 @@ _RESTARTS = (0.0, 2.0)  # compact mode's second run: starts beside the continued
 
 
 @constant_cache(16)
-def _systems(L: int, dtype: torch.dtype, device: torch.device):
-    """The Newton systems of ``L`` working rows: ``(rows (C, 2) positions in the working set, sigma (C, 2))``
-    for every pair and every pattern but "both stay", and the same for the scale-kept candidates (both
-    coordinates moving: four patterns)."""
+def _systems(L: int, m: int, dtype: torch.dtype, device: torch.device):
+    """The systems of ``L`` working rows and ``m`` coordinates: ``(rows, coords, sigma)`` (each ``(C, 2)``) of
+    the Newton systems and of the scale-kept ones. ``rows``: the pair's positions in the working set;
+    ``coords``: the two coordinates through which the mean sees the rows (module docstring), ``sigma`` their
+    pattern. Newton: for every pair of coordinates both moving (four signs), and for every coordinate moving
+    alone (two signs, the next coordinate staying); scale-kept: both moving."""
     pair = list(itertools.combinations(range(L), 2))
-    moving = [s for s in itertools.product((-1.0, 0.0, 1.0), repeat=2) if s != (0.0, 0.0)]
-    both = [s for s in moving if 0.0 not in s]
+    both = [((k, l), sg) for k, l in itertools.combinations(range(m), 2) for sg in itertools.product((-1.0, 1.0), repeat=2)]
+    alone = [((k, (k + 1) % m), (sg, 0.0)) for k in range(m) for sg in (-1.0, 1.0)]
     out = []
-    for pats in (moving, both):
-        combos = [(p, s) for p in pair for s in pats]
-        out += [torch.tensor([p for p, _ in combos], device=device), torch.tensor([s for _, s in combos], dtype=dtype, device=device)]
+    for pats in (both + alone, both):
+        combos = [(p, cs) for p in pair for cs in pats]
+        out += [torch.tensor([p for p, _ in combos], device=device), torch.tensor([cs[0] for _, cs in combos], device=device),
+                torch.tensor([cs[1] for _, cs in combos], dtype=dtype, device=device)]  # fmt: skip
     return tuple(out)
 
 
@@ -90,14 +96,21 @@ def _adjugate(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class _Pairs:
-    """The data of a batch of Newton systems: rows ``a (N, 2, 2)`` of the pair and the instance's data."""
+    """The data of a batch of systems: the pair's rows ``a (N, 2, m)``, the instance's data, the coordinates
+    ``coords (N, 2)`` that move or stay by the pattern ``sigma (N, 2)`` (the others stay at ``mu0``)."""
 
-    def __init__(self, a, b, mu0, P0, c, sigma):
-        self.a, self.b, self.mu0, self.P0, self.c, self.sigma = a, b, mu0, P0, c, sigma
+    def __init__(self, a, b, mu0, P0, c, coords, sigma):
+        self.a, self.b, self.mu0, self.P0, self.c, self.coords, self.sigma = a, b, mu0, P0, c, coords, sigma
         self.moving = sigma != 0
         self.an2 = a.square().sum(-1)  # (N, 2)
-        adj, det = _adjugate(a)
-        self.ainv = adj / det[..., None, None]  # A^{-1}: inf where the pair is parallel (never certified)
+        a2 = a.gather(-1, coords.unsqueeze(-2).expand(-1, 2, -1))  # (N, 2, 2): the rows on the two coordinates
+        adj, det = _adjugate(a2)
+        self.ainv = adj / det[..., None, None]  # inf where they are parallel there (never certified)
+        self.r0 = b - (a @ mu0.unsqueeze(-1)).squeeze(-1)  # b_j - a_j^T mu0
+
+    def mean(self, d: torch.Tensor) -> torch.Tensor:
+        """``mu0`` moved by ``d (N, 2)`` on the two coordinates."""
+        return self.mu0.scatter_add(-1, self.coords, d)
 
     def index(self, idx: torch.Tensor) -> "_Pairs":
         """The systems ``idx``."""
@@ -125,17 +138,18 @@ def _evaluate(u: torch.Tensor, s: _Pairs, *, jac: bool = True):
     D = E.flatten(1).norm(dim=-1)
     cD = (s.c * D).unsqueeze(-1)
     lam = kap * n / cD
-    mu = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n).unsqueeze(-1)).squeeze(-1)
-    g = (lam.unsqueeze(-2) @ s.a).squeeze(-2)  # A^T lambda
-    F = torch.where(s.moving, g - s.sigma, mu - s.mu0)
+    d = (s.ainv @ (s.r0 + s.c.unsqueeze(-1) * n).unsqueeze(-1)).squeeze(-1)  # both rows active
+    g = (lam.unsqueeze(-2) @ s.a).squeeze(-2).gather(-1, s.coords)  # (A^T lambda) on the two coordinates
+    F = torch.where(s.moving, g - s.sigma, d)
     if not jac:
-        return F, mu, P
+        return F, s.mean(d), P
     W = s.a @ M  # row l: (M a_l)^T
     dn = -(Y @ Y.mT) * (W @ s.a.mT) / n.unsqueeze(-1)  # dn_k / dkappa_l = -(y_k . y_l)(a_l^T M a_k) / n_k
     dD = -((W @ E) * Y).sum(-1) / D.unsqueeze(-1)  # dD / dkappa_l = -(a_l^T M E y_l) / D
     dlam = (torch.diag_embed(n) + kap.unsqueeze(-1) * dn) / cD.unsqueeze(-1) - (lam / D.unsqueeze(-1)).unsqueeze(-1) * dD.unsqueeze(-2)
-    dF = torch.where(s.moving.unsqueeze(-1), s.a.mT @ dlam, s.c[:, None, None] * (s.ainv @ dn))
-    return F, mu, P, dF * kap.unsqueeze(-2)
+    dg = (s.a.mT @ dlam).gather(-2, s.coords.unsqueeze(-1).expand(-1, -1, 2))
+    dF = torch.where(s.moving.unsqueeze(-1), dg, s.c[:, None, None] * (s.ainv @ dn))
+    return F, s.mean(d), P, dF * kap.unsqueeze(-2)
 
 
 def _newton_step(u: torch.Tensor, F: torch.Tensor, dF: torch.Tensor) -> torch.Tensor:
@@ -186,24 +200,34 @@ def _certify_newton(s: _Pairs, u: torch.Tensor, inst_data, *, rho: float, feas_t
 
 @torch.no_grad()
 def _certify_kept(s: _Pairs, inst_data, *, rho: float, feas_tol: float):
-    """``(certified (N,), mu (N, 2), P (N, 2, 2))`` of the scale-kept points: ``mu = A^{-1}(b + c n0)``,
-    ``P = P0``, the signs of the move, ``0 <= lambda = A^{-T} sigma <= rho``, ``P0`` stationary, every row held."""
-    n0 = (s.a @ s.P0).norm(dim=-1)
-    mu = (s.ainv @ (s.b + s.c.unsqueeze(-1) * n0).unsqueeze(-1)).squeeze(-1)
+    """``(certified (N,), mu (N, m), P (N, m, m))`` of the scale-kept points: the mean moved on the two
+    coordinates so that both rows hold with ``P = P0``, ``lambda = A_2^{-T} sigma`` (``A_2`` the rows on those
+    coordinates): the signs of the move, ``0 <= lambda <= rho``, ``|(A^T lambda)_i| <= 1`` on the other
+    coordinates, ``P0`` stationary, every row held."""
+    mu = _kept_mean(s)
     lam = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)
-    d = mu - s.mu0
-    signs = (torch.sign(d) == s.sigma).all(-1) & (d.abs() > feas_tol * (1.0 + s.mu0.abs())).all(-1)
-    yhat = (s.a @ s.P0) / n0.unsqueeze(-1)
+    d = (mu - s.mu0).gather(-1, s.coords)
+    signs = (torch.sign(d) == s.sigma).all(-1) & (d.abs() > feas_tol * (1.0 + s.mu0.gather(-1, s.coords).abs())).all(-1)
+    g = (lam.unsqueeze(-2) @ s.a).squeeze(-2)  # A^T lambda, every coordinate
+    stays = (g.abs() <= 1.0 + 1e-9).all(-1)
+    yhat = (s.a @ s.P0) / (s.a @ s.P0).norm(dim=-1, keepdim=True)
     G = s.c[:, None, None] * (s.a.mT @ (lam.unsqueeze(-1) * yhat))  # c sum_j lambda_j a_j yhat_j^T
-    ok = signs & (lam >= 0).all(-1) & (lam <= rho).all(-1) & (G.flatten(1).norm(dim=-1) <= 1.0 - 1e-12)
+    ok = signs & stays & (lam >= 0).all(-1) & (lam <= rho).all(-1) & (G.flatten(1).norm(dim=-1) <= 1.0 - 1e-12)
     return ok & _held(inst_data, mu, s.P0, feas_tol), mu, s.P0
 
 
-def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, sigma: torch.Tensor) -> _Pairs:
-    """The systems of instances ``inst (N,)`` on the row pairs ``rows (N, 2)`` with patterns ``sigma (N, 2)``."""
+def _kept_mean(s: _Pairs) -> torch.Tensor:
+    """The scale-kept point's mean: both rows active at ``P = P0``, moved on the two coordinates."""
+    n0 = (s.a @ s.P0).norm(dim=-1)
+    return s.mean((s.ainv @ (s.r0 + s.c.unsqueeze(-1) * n0).unsqueeze(-1)).squeeze(-1))
+
+
+def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, coords: torch.Tensor, sigma: torch.Tensor) -> _Pairs:
+    """The systems of instances ``inst (N,)`` on the row pairs ``rows (N, 2)``, coordinates ``coords (N, 2)``
+    and patterns ``sigma (N, 2)``."""
     A, b, mu0, P0, c = data
     i = inst.unsqueeze(-1)
-    return _Pairs(A[i, rows], b[i, rows], mu0[inst], P0[inst], c[inst], sigma)
+    return _Pairs(A[i, rows], b[i, rows], mu0[inst], P0[inst], c[inst], coords, sigma)
 
 
 def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 3, iters: int = 12,
@@ -212,7 +236,7 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
     (``found``), elsewhere the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
 
     Args:
-        A, b, mu0, P0, c: the batch, ``m = 2``.
+        A, b, mu0, P0, c: the batch (``m >= 2``).
         rho: slack penalty.
         feas_tol: relative tolerance of the certificate.
         rows: the working set, the rows of least normalised margin at ``(mu0, P0)`` (every pair of them).
@@ -229,18 +253,18 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
     if B == 0 or L < 2:
         slack = feasible_completion(A, b, mu0, P0, c, form="gaussian")
         return Candidate(mu0.to(dt), P0.to(dt), slack.to(dt), torch.zeros(B, dtype=torch.bool, device=dev))
-    pos_n, sig_n, pos_k, sig_k = _systems(L, torch.float64, dev)
+    pos_n, crd_n, sig_n, pos_k, crd_k, sig_k = _systems(L, m, torch.float64, dev)
     Cn = pos_n.shape[0]
-    pos, sig = torch.cat([pos_n, pos_k]), torch.cat([sig_n, sig_k])
+    pos, crd, sig = torch.cat([pos_n, pos_k]), torch.cat([crd_n, crd_k]), torch.cat([sig_n, sig_k])
     C = pos.shape[0]
     with torch.no_grad():
         det_data = tuple(t.detach() for t in data)
         work = pressing_order(*det_data)[:, :L]  # (B, L)
         flat_rows = work.gather(1, pos.reshape(1, -1).expand(B, -1)).view(B * C, 2)  # the rows of each system
-        flat_sig = sig.repeat(B, 1)
+        flat_sig, flat_crd = sig.repeat(B, 1), crd.repeat(B, 1)
         inst = torch.arange(B, device=dev).repeat_interleave(C)  # (B C,) the instance of each system
         kept = torch.arange(B * C, device=dev).remainder(C) >= Cn  # the scale-kept systems
-        s = _systems_of(det_data, inst, flat_rows, flat_sig)
+        s = _systems_of(det_data, inst, flat_rows, flat_crd, flat_sig)
         inst_data = tuple(t.index_select(0, inst) for t in det_data)
         kw = dict(rho=rho, feas_tol=feas_tol)
         # the scale-kept points are explicit: certified as they are; Newton runs on the other systems, in
@@ -261,7 +285,8 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         base = torch.arange(B, device=dev).unsqueeze(-1) * C  # static index sets (no host synchronisation)
         cert, mu, P = certify((base + torch.arange(Cn, C, device=dev)).flatten(), False)
         one = s.moving.sum(-1) == 1
-        signed = ((s.a * s.sigma.unsqueeze(-2)) > 0).any(-2)  # (N, 2): a row pushes coordinate k towards sigma_k
+        a2 = s.a.gather(-1, s.coords.unsqueeze(-2).expand(-1, 2, -1))
+        signed = ((a2 * s.sigma.unsqueeze(-2)) > 0).any(-2)  # (N, 2): a row pushes the coordinate towards sigma
         lam_sigma = (s.ainv.mT @ s.sigma.unsqueeze(-1)).squeeze(-1)
         plausible = ~kept & torch.where(one, (signed & s.moving).any(-1), (lam_sigma >= 0).all(-1))
         run = (base + torch.arange(Cn, device=dev)).flatten() if first is None else plausible.nonzero().squeeze(-1)
@@ -292,13 +317,13 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         here = torch.arange(B, device=dev)
         # each branch sees the data only where it is the one returned (no derivative through the other's
         # arithmetic, which may be singular there)
-        sel = _systems_of(tuple(detach_where(k | ~found, t) for t in data), here, flat_rows[pick], flat_sig[pick])
+        sel = _systems_of(tuple(detach_where(k | ~found, t) for t in data), here, flat_rows[pick], flat_crd[pick], flat_sig[pick])
         up = torch.where((k | ~found).unsqueeze(-1), 0.0, u[pick])
         F, _, _, dF = _evaluate(up, sel)
         adj, det = _adjugate(dF.detach())
         _, mean_n, scale_n = _evaluate(up - torch.nan_to_num((adj @ F.unsqueeze(-1)).squeeze(-1) / det.unsqueeze(-1)), sel, jac=False)
-        kd = _systems_of(tuple(detach_where(~k | ~found, t) for t in data), here, flat_rows[pick], flat_sig[pick])
-        mean_k = (kd.ainv @ (kd.b + kd.c.unsqueeze(-1) * (kd.a @ kd.P0).norm(dim=-1)).unsqueeze(-1)).squeeze(-1)
+        kd = _systems_of(tuple(detach_where(~k | ~found, t) for t in data), here, flat_rows[pick], flat_crd[pick], flat_sig[pick])
+        mean_k = _kept_mean(kd)
         mean = torch.where(k.unsqueeze(-1), mean_k, mean_n)
         scale = torch.where(k[:, None, None], P0, scale_n)
     mean = torch.where(found.unsqueeze(-1), mean, mu0)
@@ -308,22 +333,23 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
 
 
 class TwoRows(Stage):
-    """Two active rows that are not parallel (module docstring), gaussian form, ``m = 2``; certified by the
+    """Two active rows that are not parallel (module docstring), gaussian form, ``2 <= m <= max_m``; certified by the
     KKT conditions of the full program, differentiable (implicit derivative).
 
     Args:
         rows: the working set (rows of least normalised margin; every pair of them is tried).
         iters: Newton steps.
         first: compact mode: the steps of a first run; the instances it leaves continue to ``iters``.
+        max_m: the largest control dimension it runs for (its patterns grow as ``m^2``).
     """
 
     name = "two rows"
 
-    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6) -> None:
-        self.rows, self.iters, self.first = rows, iters, first
+    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 4) -> None:
+        self.rows, self.iters, self.first, self.max_m = rows, iters, first, max_m
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
-        return solver.form == "gaussian" and solver.m == 2 and solver.J >= 2
+        return solver.form == "gaussian" and 2 <= solver.m <= self.max_m and solver.J >= 2
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
