@@ -16,7 +16,7 @@ from instance_suite import Batch, random_instances, spread
 from reference import reference_solve
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
-from torch_mppi_cbf.solver.native_two_rows import two_row_candidates
+from torch_mppi_cbf.solver.native_two_rows import TwoRows, two_row_candidates
 
 RHO = 1e4
 TWO = NativeSafeDistribution.stage_index("two rows")
@@ -28,8 +28,14 @@ def _batches():
     return [random_instances(500, J, 2, seed=40 + J, violated=(1, 3)) for J in (2, 3, 5)]
 
 
+class _AnyM(NativeSafeDistribution):
+    """The solver with the two-row stage for ``m`` up to 4 (the default table runs it for ``m = 2``)."""
+
+    STAGES = tuple(TwoRows(max_m=4) if s.name == "two rows" else s for s in NativeSafeDistribution.STAGES)
+
+
 def _two_row(batch: Batch):
-    solver = NativeSafeDistribution(batch.A.shape[2], batch.A.shape[1], form="gaussian", slack_penalty=RHO)
+    solver = _AnyM(batch.A.shape[2], batch.A.shape[1], form="gaussian", slack_penalty=RHO)
     on = solver.stage_of(*batch.args) == TWO
     return solver, batch.select(on.nonzero().squeeze(-1)), on
 
@@ -162,7 +168,7 @@ def test_two_row_stage_float32_fixed_modes_and_degenerate_input():
 
 
 def test_two_row_stage_three_and_four_controls():
-    """``m = 3, 4`` (the mean moving on at most two coordinates): on random programs with a small ``c`` (the
+    """``m = 3, 4`` (``TwoRows(max_m=4)``; the mean moving on at most two coordinates): on random programs with a small ``c`` (the
     scale is then cheap to keep, so it shrinks without collapsing) the stage serves instances the earlier
     stages leave, and its points equal the interior point's (1e-8) and cvxpylayers' (1e-6)."""
     for m in (3, 4):

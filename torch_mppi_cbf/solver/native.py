@@ -38,7 +38,7 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    minimisers along them; certified by the KKT conditions of the full program
    (:func:`.native_collapsed_row.kkt_certificate`). Covers a relative-degree-two robot's CBF row violated at
    the nominal while a limit or another obstacle's row binds. With gradients these programs go on to the interior point.
-6. **Two rows** (:mod:`.native_two_rows`, gaussian form, ``m`` up to 4, with or without gradient): two active
+6. **Two rows** (:mod:`.native_two_rows`, gaussian form, ``m = 2``, with or without gradient): two active
    rows that are not parallel, the mean moving and the scale shrinking without collapsing (a car between
    two cars' stopping-distance rows), by Newton on the two multipliers of the scale's stationarity, every
    pair of the most pressing rows and every pattern of the mean's move batched; certified by

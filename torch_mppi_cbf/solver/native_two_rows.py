@@ -1,11 +1,12 @@
-r"""Two active rows that are not parallel, gaussian form, ``m`` in 2..4: Newton on two multipliers.
+r"""Two active rows that are not parallel, gaussian form, ``m >= 2``: Newton on two multipliers.
 
 The closed forms before this stage cover one active row, parallel rows, rows on the axes, the mean kept
 (:mod:`.native_scale_only`) and one row's scale collapsed (:mod:`.native_collapsed_row`, ``m = 2``). What they
 leave, in a two-dimensional action space, is mostly one case: **two rows, not parallel, both binding, the
 mean moving and the scale shrinking but not collapsed**. It is what a car among other cars meets (two cars'
 stopping-distance rows, ``torch-mppi-cbf bench highway``: 99.6 % of the programs that reached the interior
-point there) and what a footprint's body rows produce. This stage solves it exactly, for ``m`` up to 4.
+point there) and what a footprint's body rows produce. This stage solves it exactly, for any ``m`` (the
+solver's table runs it for ``m = 2``: :class:`TwoRows`' ``max_m``).
 
 **Reduction.** Fix the active pair ``(a_1, a_2)`` and the mean's pattern: the L1 term moves at most two
 coordinates ``(k, l)`` where two rows bind (``A^T lambda`` lies in the plane of ``a_1, a_2``: a third
@@ -340,12 +341,16 @@ class TwoRows(Stage):
         rows: the working set (rows of least normalised margin; every pair of them is tried).
         iters: Newton steps.
         first: compact mode: the steps of a first run; the instances it leaves continue to ``iters``.
-        max_m: the largest control dimension it runs for (its patterns grow as ``m^2``).
+        max_m: the largest control dimension it runs for (its patterns grow as ``m^2``). Default 2: on random
+            general programs with ``m = 3`` the programs left by the earlier stages mostly collapse a row's scale
+            (which this stage does not cover), and running it there doubled the solve time (``python
+            scripts/bench_solver.py --suite general``: m = 3, J = 5, B = 1000, 1266 -> 2461 ms); a table with
+            ``TwoRows(max_m=4)`` serves the programs whose scale shrinks without collapsing (a small ``c``).
     """
 
     name = "two rows"
 
-    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 4) -> None:
+    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 2) -> None:
         self.rows, self.iters, self.first, self.max_m = rows, iters, first, max_m
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
