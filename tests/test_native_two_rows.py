@@ -197,3 +197,31 @@ def test_two_row_stage_three_and_four_controls():
             im2, iP2 = solver.run_stage("interior point", *inp2)[:2]
             for g_, r_ in zip(grads, torch.autograd.grad((im2 * w1).sum() + (iP2 * w2).sum(), inp2)):
                 torch.testing.assert_close(g_, r_, rtol=1e-5, atol=1e-5)
+
+
+def test_more_rows_serve_footprint_programs():
+    """A rectangular unicycle's body rows (three discs against each obstacle): the three most pressing rows
+    are often one obstacle seen by the three discs, nearly parallel, while the active pair is a disc against
+    each of two obstacles. The second working set (``more_rows``) serves such programs, which the first one
+    leaves, with the interior point's solution (1e-7)."""
+    from torch_mppi_cbf import MPPICBF, BodyBarrier, Footprint
+    from torch_mppi_cbf.experiments.fields import cluttered_field
+
+    sc = cluttered_field(0, num_obstacles=14, min_gap=0.6)
+    ctrl = MPPICBF(sc.dynamics(), sc.cost(), BodyBarrier(sc.barrier(), Footprint.rectangle(1.0, 0.4)), num_samples=16,
+                   horizon=4, seed=0, objective="explore")  # fmt: skip
+    captured = []
+    ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().double() for a in args)))
+    with torch.no_grad():
+        ctrl(torch.tensor(sc.start))
+    args = tuple(torch.cat([c_[i] for c_ in captured]) for i in range(5))
+    kw = dict(rho=ctrl.layer.solver.slack_penalty, feas_tol=1e-9, rows=3, iters=12, first=6)
+    with torch.no_grad():
+        alone = two_row_candidates(*args, **kw)
+        more = two_row_candidates(*args, **kw, more_rows=6)
+        ref = NativeSafeDistribution(2, args[0].shape[1], form="gaussian", slack_penalty=kw["rho"]).run_stage("interior point", *args)
+    gained = more.found & ~alone.found
+    assert int(gained.sum()) >= 5, (int(alone.found.sum()), int(more.found.sum()), len(args[0]))
+    assert bool((more.found | ~alone.found).all())  # what the first working set serves, it still serves
+    for x, y in zip(more[:3], ref[:3]):
+        torch.testing.assert_close(x[more.found], y[more.found], rtol=1e-7, atol=1e-7)

@@ -73,13 +73,13 @@ _RESTARTS = (0.0, 2.0)  # compact mode's second run: starts beside the continued
 
 
 @constant_cache(16)
-def _systems(L: int, m: int, dtype: torch.dtype, device: torch.device):
+def _systems(L: int, m: int, dtype: torch.dtype, device: torch.device, beyond: int = 0):
     """The systems of ``L`` working rows and ``m`` coordinates: ``(rows, coords, sigma)`` (each ``(C, 2)``) of
     the Newton systems and of the scale-kept ones. ``rows``: the pair's positions in the working set;
     ``coords``: the two coordinates through which the mean sees the rows (module docstring), ``sigma`` their
     pattern. Newton: for every pair of coordinates both moving (four signs), and for every coordinate moving
     alone (two signs, the next coordinate staying); scale-kept: both moving."""
-    pair = list(itertools.combinations(range(L), 2))
+    pair = [(p, q) for p, q in itertools.combinations(range(L), 2) if q >= beyond]  # (beyond: the pairs not yet tried)
     both = [((k, l), sg) for k, l in itertools.combinations(range(m), 2) for sg in itertools.product((-1.0, 1.0), repeat=2)]
     alone = [((k, (k + 1) % m), (sg, 0.0)) for k in range(m) for sg in (-1.0, 1.0)]
     out = []
@@ -232,7 +232,7 @@ def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, coords: torch.Tens
 
 
 def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 3, iters: int = 12,
-                       first: int | None = None) -> Candidate:  # fmt: skip
+                       first: int | None = None, more_rows: int | None = None, _beyond: int = 0) -> Candidate:  # fmt: skip
     """The stage's candidate for every instance (module docstring): the first certified system's point
     (``found``), elsewhere the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
 
@@ -244,6 +244,9 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         iters: Newton steps.
         first: compact mode: Newton steps of a first run, certified, then the systems of the instances it
             leaves continue to ``iters`` (one host synchronisation). None: ``iters`` at once.
+        more_rows: compact mode: the instances left are tried again on the pairs of the ``more_rows`` most
+            pressing rows that the first working set did not hold (rows of one obstacle seen by several
+            discs of a footprint fill the first working set with nearly parallel rows).
     """
     dt = A.dtype
     data = tuple(t.to(torch.float64) for t in (A, b, mu0, P0, c))
@@ -254,7 +257,7 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
     if B == 0 or L < 2:
         slack = feasible_completion(A, b, mu0, P0, c, form="gaussian")
         return Candidate(mu0.to(dt), P0.to(dt), slack.to(dt), torch.zeros(B, dtype=torch.bool, device=dev))
-    pos_n, crd_n, sig_n, pos_k, crd_k, sig_k = _systems(L, m, torch.float64, dev)
+    pos_n, crd_n, sig_n, pos_k, crd_k, sig_k = _systems(L, m, torch.float64, dev, _beyond)
     Cn = pos_n.shape[0]
     pos, crd, sig = torch.cat([pos_n, pos_k]), torch.cat([crd_n, crd_k]), torch.cat([sig_n, sig_k])
     C = pos.shape[0]
@@ -330,7 +333,13 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
     mean = torch.where(found.unsqueeze(-1), mean, mu0)
     scale = torch.where(found[:, None, None], scale, P0)
     slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
-    return Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
+    out = Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
+    if first is not None and more_rows is not None and min(J, more_rows) > L and not bool(found.all()):
+        left = (~found).nonzero().squeeze(-1)
+        again = two_row_candidates(*(t.index_select(0, left) for t in data), rho=rho, feas_tol=feas_tol, rows=more_rows,
+                                   iters=iters, first=first, _beyond=L)  # fmt: skip
+        out = out.index_copy(left, Candidate(*(t.to(dt) for t in again[:3]), again.found))
+    return out
 
 
 class TwoRows(Stage):
@@ -341,6 +350,7 @@ class TwoRows(Stage):
         rows: the working set (rows of least normalised margin; every pair of them is tried).
         iters: Newton steps.
         first: compact mode: the steps of a first run; the instances it leaves continue to ``iters``.
+        more_rows: compact mode: the instances still left, on the further pairs of this many rows.
         max_m: the largest control dimension it runs for (its patterns grow as ``m^2``). Default 2: on random
             general programs with ``m = 3`` the programs left by the earlier stages mostly collapse a row's scale
             (which this stage does not cover), and running it there doubled the solve time (``python
@@ -350,8 +360,8 @@ class TwoRows(Stage):
 
     name = "two rows"
 
-    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 2) -> None:
-        self.rows, self.iters, self.first, self.max_m = rows, iters, first, max_m
+    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 2, more_rows: int = 6) -> None:
+        self.rows, self.iters, self.first, self.max_m, self.more_rows = rows, iters, first, max_m, more_rows
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.form == "gaussian" and 2 <= solver.m <= self.max_m and solver.J >= 2
@@ -359,4 +369,4 @@ class TwoRows(Stage):
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
         return two_row_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows, iters=self.iters,
-                                  first=None if fixed else self.first)
+                                  first=None if fixed else self.first, more_rows=None if fixed else self.more_rows)
