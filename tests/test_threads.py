@@ -6,9 +6,12 @@ import pytest
 import torch
 
 from helpers import make_controller, run_script
+from instance_suite import random_instances
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.controllers.base import intra_op_threads
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.threads import lapack
 from torch_mppi_cbf.costs import GoalCost
 from torch_mppi_cbf.dynamics import Unicycle
 
@@ -98,3 +101,22 @@ def test_bench_threads_quick_runs(caller_threads):
     for r in results.values():
         assert len(r) == 3 * 3 and all(v > 0 for v in r.values())
     assert torch.get_num_threads() == caller_threads
+
+
+def test_solver_does_not_depend_on_the_callers_threads(caller_threads):
+    """The interior point's factorisations run with one thread (``torch_mppi_cbf.threads.lapack``): its solution
+    with the caller's three threads equals the one-thread solution (with torch 2.13.0's batched LU on three
+    threads, MKL reported DLASWP errors here and the solution moved by 3e-8), and the caller's count is kept."""
+    batch = random_instances(48, 40, 2, seed=3, violated=(2, 3))
+    solver = NativeSafeDistribution(2, 40, form="gaussian", slack_penalty=1e4)
+    with torch.no_grad():
+        many = solver.run_stage("interior point", *batch.args)
+        assert torch.get_num_threads() == caller_threads
+        torch.set_num_threads(1)
+        one = solver.run_stage("interior point", *batch.args)
+    for x, y in zip(many[:3], one[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
+    seen = []
+    torch.set_num_threads(caller_threads)
+    lapack(lambda A: seen.append(torch.get_num_threads()), torch.eye(2))
+    assert seen == [1] and torch.get_num_threads() == caller_threads

@@ -30,6 +30,8 @@ import itertools
 
 import torch
 
+from ..threads import lapack
+
 __all__ = ["project_halfspaces", "min_norm_correction", "MAX_DUAL_ROWS"]
 
 MAX_DUAL_ROWS = 10
@@ -278,7 +280,7 @@ def _soft(A: torch.Tensor, r: torch.Tensor, G: torch.Tensor, penalty: float) -> 
     both = masks[:, :, None] & masks[:, None, :]
     Ms = torch.where(both, M[:, None], eye)  # identity outside S forces lambda = 0 there
     rs = torch.where(masks, r[:, None], 0.0)
-    lam = torch.linalg.solve(Ms, rs)
+    lam = lapack(torch.linalg.solve, Ms, rs)
     valid = ((lam >= 0) | ~masks).all(-1)
     value = (lam * r[:, None]).sum(-1) - 0.5 * (lam * (M[:, None] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1)
     best = torch.where(valid, value, -torch.inf).argmax(-1)  # the empty support (lambda = 0) is always valid

@@ -41,7 +41,6 @@ constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable
 
@@ -54,6 +53,7 @@ from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import DEFAULT_BACKEND, chance_constant
+from ..threads import intra_op_threads
 from .diagnostics import Diagnostics
 from .options import (
     DEFAULT_ALPHA,
@@ -94,27 +94,6 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     """``L eps`` for draws ``eps (..., m)`` and a factor ``L (m, m)``: ``F.linear`` (the least overhead for
     small batches; as fast as a matmul for large ones)."""
     return F.linear(eps, L)
-
-
-@contextlib.contextmanager
-def intra_op_threads(num_threads: int | None, device: torch.device):
-    """Run the block with ``num_threads`` intra-op threads (``torch.set_num_threads``), then restore the caller's
-    ``torch.get_num_threads()``, also when the block raises.
-
-    Nothing is switched for ``num_threads=None``, for a device other than the CPU (CUDA kernels do not use
-    torch's CPU thread pool) or when the count is already ``num_threads``. ``torch.set_num_threads`` is
-    process-wide: other Python threads running torch while the block runs see the count too. A switch costs
-    well under a microsecond (``docs/controllers.md``, "Threads").
-    """
-    old = torch.get_num_threads()
-    if num_threads is None or device.type != "cpu" or old == num_threads:
-        yield
-        return
-    torch.set_num_threads(num_threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 AUTO_TEMPERATURE_STEPS = 48

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import torch
 
+from ..threads import lapack
 from .native_common import Candidate, Prior, Stage, pairs, pressing_order, tolerances
 
 __all__ = ["CollapsedRow", "collapse_candidates", "kkt_certificate"]
@@ -123,7 +124,7 @@ def kkt_certificate(A, b, mu0, P0, c, mean, scale, slack, *, rho: float, feas_to
     free = free & (cn > 0)
     Ms = M / torch.where(free, cn, 1.0).unsqueeze(1)
     H = Ms.mT @ Ms + torch.diag_embed(torch.where(free, 1e-14, 1.0))
-    xs = torch.linalg.solve_ex(H, (Ms.mT @ rhs.unsqueeze(-1)))[0].squeeze(-1)
+    xs = lapack(torch.linalg.solve_ex, H, (Ms.mT @ rhs.unsqueeze(-1)))[0].squeeze(-1)
     x = torch.where(free, xs / torch.where(free, cn, 1.0), 0.0)
     res = ((M @ x.unsqueeze(-1)).squeeze(-1) - rhs).abs().amax(-1)
     lam, U = x[:, :J] + lam_fixed, x[:, J:].reshape(B, J, m)

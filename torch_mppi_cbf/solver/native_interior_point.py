@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..threads import lapack
 from .native_common import Candidate, Prior, Stage, feasible_completion, objective
 
 __all__ = ["InteriorPoint", "interior_point", "screen_rows"]
@@ -486,7 +487,7 @@ def _factor(Jf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     solves (and their derivatives) stay finite; callers mask their result."""
     N = Jf.shape[-1]
     with torch.no_grad():
-        LU, piv, info = torch.linalg.lu_factor_ex(Jf.detach())
+        LU, piv, info = lapack(torch.linalg.lu_factor_ex, Jf.detach())
         d = LU.diagonal(dim1=-2, dim2=-1).abs()
         ok = (info == 0) & torch.isfinite(LU).flatten(1).all(-1)
         ok = ok & (d.amin(-1) > N * torch.finfo(Jf.dtype).eps * d.amax(-1))

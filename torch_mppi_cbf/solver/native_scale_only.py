@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import torch
 
+from ..threads import lapack
 from .native_common import Candidate, Prior, Stage, feasible_completion, pressing_order, tolerances
 
 __all__ = ["ScaleOnly", "scale_candidates"]
@@ -82,7 +83,7 @@ def _inverse(K: torch.Tensor) -> torch.Tensor:
         det = a * d - bb * bb  # >= 1
         return torch.stack([torch.stack([d, -bb], -1), torch.stack([-bb, a], -1)], -2) / det[..., None, None]
     eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
-    return torch.linalg.inv_ex(eye + K)[0]
+    return lapack(torch.linalg.inv_ex, eye + K)[0]
 
 
 def _gram(A: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
@@ -190,9 +191,9 @@ def scale_candidates(
         Hn = torch.where(pair, -H, 0.0)
         Hn = Hn + eye * (torch.where(free, 0.0, 1.0) + reg * Hn.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)).unsqueeze(-1)
         if g.dim() == 3:
-            step = torch.linalg.solve_ex(Hn.unsqueeze(1), g.unsqueeze(-1))[0].squeeze(-1)
+            step = lapack(torch.linalg.solve_ex, Hn.unsqueeze(1), g.unsqueeze(-1))[0].squeeze(-1)
         else:
-            step = torch.linalg.solve_ex(Hn, g.unsqueeze(-1))[0].squeeze(-1)
+            step = lapack(torch.linalg.solve_ex, Hn, g.unsqueeze(-1))[0].squeeze(-1)
         mask = free if g.dim() == 2 else free.unsqueeze(1)
         return torch.where(mask, step, 0.0).nan_to_num(0.0, 0.0, 0.0)
 
