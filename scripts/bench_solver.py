@@ -20,6 +20,10 @@ Suites (``--suite``):
   pair: infeasible), m in {2, 3, 4}, J in {1, 2, 3, 5, 8}, float64, B = 40 and 1000 (``--quick``: m in {2, 3},
   J in {2, 5}, B = 40), with the largest difference of mean, scale and slack to cvxpylayers on the instances
   both report solved.
+* ``models``: the programs MPPI-CBF solves for ``DoubleIntegrator2D`` and ``DynamicUnicycle`` with
+  ``condition="hocbf"`` and the limits ``|u_k| <= 2`` as rows in 20-circle cluttered fields
+  (``tools/instance_suite.py: model_pool``; ``--Js N``: N circles), B = 40 and 1000 random programs of each pool
+  (``--quick``: a small pool, B = 40).
 * ``moving-mean``: the same with row 0 violated at the mean itself (``limit_instances(..., mean_moves=1)``: a
   relative-degree-two robot whose CBF row the nominal breaks, the mean has to move; where the limits leave too
   little room, slack), J in ``--Js`` (default 5 and 6).
@@ -38,7 +42,7 @@ vs eager time.
 
 Usage::
 
-    python scripts/bench_solver.py [--suite mix|unicycle|limits|cbf-limits|moving-mean|general] [--form gaussian|paper] [--quick] [--max-cvx-batch 1000]
+    python scripts/bench_solver.py [--suite mix|unicycle|limits|cbf-limits|moving-mean|general|models] [--form gaussian|paper] [--quick] [--max-cvx-batch 1000]
                                    [--threads N] [--clock wall|process] [--sizes ...] [--Js ...] [--compile] [--no-write]
 """
 
@@ -60,7 +64,9 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
-from instance_suite import active_rows, axis_instances, classify, controller_mix, limit_instances, random_instances, unicycle_instances  # noqa: E402
+from instance_suite import (  # noqa: E402
+    active_rows, axis_instances, classify, controller_mix, limit_instances, model_pool, random_instances, unicycle_instances,
+)
 
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution  # noqa: E402
 from torch_mppi_cbf.solver.native import NativeSafeDistribution  # noqa: E402
@@ -319,6 +325,38 @@ def run_mix(args, argv) -> str:
     return "\n".join(lines + [""] + _provenance(argv))
 
 
+def _against_cvx(native, cvx, batch, repeats: int, max_cvx: int) -> tuple:
+    """``(native ms, cvxpylayers ms, scaled, max diff, solved by both, of, slack share, stage shares)`` of one batch:
+    the native solve (median of ``repeats``) and cvxpylayers (one run, on at most ``max_cvx`` instances, scaled
+    linearly), the largest difference of mean, scale and slack on the instances both report solved."""
+    B = len(batch)
+    with torch.no_grad():
+        t_nat = _time(lambda: native(*batch.args), repeats)
+        nat = native(*batch.args)
+        nb = min(B, max_cvx)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = CLOCK()
+            ref = cvx(*(t[:nb] for t in batch.args))
+            t_cvx = (CLOCK() - t0) * B / nb
+        both = ref[3] & nat[3][:nb]
+        diff = max(float((x[:nb] - y)[both].abs().max()) if bool(both.any()) else 0.0 for x, y in zip(nat[:3], ref[:3]))
+        slack = float((nat[2].amax(-1) > 1e-6).double().mean())
+        shares = _stage_shares(native, batch.args)
+    return t_nat * 1e3, t_cvx * 1e3, nb < B, diff, int(both.sum()), nb, slack, shares
+
+
+def _against_table(rows, label: str) -> list[str]:
+    """The table of :func:`_against_cvx` rows, each led by its ``label`` cells."""
+    lines = ["| " + label + " | B | native (ms) | cvxpylayers (ms) | ratio | max diff | solved | slack " + STAGE_HEAD,
+             "|---" * (label.count("|") + 1) + "|---|---|---|---|---|---|---" + STAGE_RULE]  # fmt: skip
+    for lead, B, (tn, tc, scaled, diff, nboth, nb, inf, shares) in rows:
+        st = " | ".join(f"{100 * v:.1f}%" for v in shares)
+        lines.append(f"| {lead} | {B} | {tn:.2f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {diff:.1e} | "
+                     f"{nboth}/{nb} | {100 * inf:.0f}% | {st} |")  # fmt: skip
+    return lines
+
+
 def run_general(args, argv) -> str:
     """The ``general`` suite (module docstring): native against cvxpylayers on random general programs."""
     ms, Js, sizes = ((2, 3), (2, 5), (40,)) if args.quick else ((2, 3, 4), (1, 2, 3, 5, 8), (40, 1000))
@@ -333,22 +371,9 @@ def run_general(args, argv) -> str:
             for B in sizes:
                 batch = random_instances(B, J, m, seed=1000 * m + J, violated=(0, min(J, 3)), contradict=0.1 if J >= 2 else 0.0,
                                          form=args.form)  # fmt: skip
-                with torch.no_grad():
-                    t_nat = _time(lambda: native(*batch.args), repeats)
-                    nat = native(*batch.args)
-                    nb = min(B, args.max_cvx_batch)
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        t0 = CLOCK()
-                        ref = cvx(*(t[:nb] for t in batch.args))
-                        t_cvx = (CLOCK() - t0) * B / nb
-                    both = ref[3] & nat[3][:nb]
-                    diff = max(float((x[:nb] - y)[both].abs().max()) if bool(both.any()) else 0.0 for x, y in zip(nat[:3], ref[:3]))
-                    infeasible = float((nat[2].amax(-1) > 1e-6).double().mean())
-                    shares = _stage_shares(native, batch.args)
-                rows.append((m, J, B, t_nat * 1e3, t_cvx * 1e3, nb < B, diff, int(both.sum()), nb, infeasible, shares))
-                r = rows[-1]
-                print(f"m={m} J={J} B={B}: native {r[3]:.2f} ms, cvxpylayers {r[4]:.1f} ms, {r[4] / r[3]:.0f}x, max diff {diff:.1e}", flush=True)
+                r = _against_cvx(native, cvx, batch, repeats, args.max_cvx_batch)
+                rows.append((f"{m} | {J}", B, r))
+                print(f"m={m} J={J} B={B}: native {r[0]:.2f} ms, cvxpylayers {r[1]:.1f} ms, {r[1] / r[0]:.0f}x, max diff {r[3]:.1e}", flush=True)
     lines = [
         f"Safe-distribution solver on random general programs, form={args.form!r}, norm='fro', rho={RHO:g}, float64: forward "
         f"solve of one batch, ms (native: median of {repeats} after {WARMUP} warm-up calls, `fallback='compact'`; cvxpylayers: "
@@ -359,14 +384,46 @@ def run_general(args, argv) -> str:
         "instances whose solution uses slack. The stage columns are the shares of instances each stage of the native "
         "solver certifies.",
         "",
-        "| m | J | B | native (ms) | cvxpylayers (ms) | ratio | max diff | solved | slack " + STAGE_HEAD,
-        "|---|---|---|---|---|---|---|---|---" + STAGE_RULE,
+        *_against_table(rows, "m | J"),
     ]
-    for m, J, B, tn, tc, scaled, diff, nboth, nb, inf, shares in rows:
-        st = " | ".join(f"{100 * v:.1f}%" for v in shares)
-        lines.append(f"| {m} | {J} | {B} | {tn:.2f} | {tc:.1f}{' *' if scaled else ''} | {tc / tn:.0f}x | {diff:.1e} | "
-                     f"{nboth}/{nb} | {100 * inf:.0f}% | {st} |")  # fmt: skip
-    if any(r[5] for r in rows):
+    if any(r[2][2] for r in rows):
+        lines += ["", f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B."]
+    return "\n".join(lines + [""] + _provenance(argv))
+
+
+def run_models(args, argv) -> str:
+    """The ``models`` suite (module docstring): the programs of acceleration-controlled robots with limit rows."""
+    sizes = (40,) if args.quick else (40, 1000)
+    if args.sizes is not None:
+        sizes = tuple(int(v) for v in args.sizes.split(","))
+    pool_kw = dict(fields=1, envs=4, steps=2) if args.quick else dict(fields=4, envs=8, steps=6)
+    repeats = 3 if args.quick else 11
+    circles = 20 if args.Js == "1,3,8" else int(args.Js.split(",")[0])
+    rows, layers = [], {}
+    for model in ("double-integrator", "dynamic-unicycle"):
+        pool = model_pool(model, circles, **pool_kw)
+        J = pool.A.shape[1]
+        native = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
+        if J not in layers:  # canonicalised once per J (it takes seconds)
+            layers[J] = CvxpyLayersSafeDistribution(2, J, form="gaussian", norm="fro", slack_penalty=RHO)
+        cvx = layers[J]
+        g = torch.Generator().manual_seed(0)
+        for B in sizes:
+            batch = pool.select(torch.randperm(len(pool), generator=g)[: min(B, len(pool))])
+            r = _against_cvx(native, cvx, batch, repeats, args.max_cvx_batch)
+            rows.append((f"{model} | {J}", len(batch), r))
+            print(f"{model} B={len(batch)}: native {r[0]:.2f} ms, cvxpylayers {r[1]:.1f} ms, {r[1] / r[0]:.0f}x, max diff {r[3]:.1e}", flush=True)
+    lines = [
+        f"Safe-distribution solver on the programs of acceleration-controlled robots, form='gaussian', norm='fro', rho={RHO:g}, "
+        f"float64: forward solve of one batch, ms (native: median of {repeats} after {WARMUP} warm-up calls; cvxpylayers: one "
+        f"run, diffcp with solver arguments {_cvx_solver_args()}).",
+        "Instances: `tools/instance_suite.py: model_pool` (MPPI-CBF with `condition=\"hocbf\"`, `limits=\"rows\"`, "
+        f"`|u_k| <= 2`, in {circles}-circle cluttered fields; " + ", ".join(f"{k} {v}" for k, v in pool_kw.items()) + "), B random "
+        "programs of the pool. Columns as in the general suite.",
+        "",
+        *_against_table(rows, "model | J"),
+    ]
+    if any(r[2][2] for r in rows):
         lines += ["", f"`*` cvxpylayers measured on the first {args.max_cvx_batch} instances and scaled linearly to B."]
     return "\n".join(lines + [""] + _provenance(argv))
 
@@ -412,7 +469,7 @@ def run_compile(args, argv) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits", "moving-mean", "general"), default="unicycle")
+    parser.add_argument("--suite", choices=("unicycle", "mix", "limits", "cbf-limits", "moving-mean", "general", "models"), default="unicycle")
     parser.add_argument("--quick", action="store_true", help="B in {100, 1000} only, fewer repeats")
     parser.add_argument("--max-cvx-batch", type=int, default=1000, help="largest batch solved by cvxpylayers; larger B scaled linearly")
     parser.add_argument("--form", choices=("gaussian", "paper"), default="gaussian")
@@ -439,6 +496,8 @@ def main(argv: list[str] | None = None) -> None:
         table, suite = run_mix(args, argv), "mix"
     elif args.suite == "general":
         table, suite = run_general(args, argv), "general"
+    elif args.suite == "models":
+        table, suite = run_models(args, argv), "models"
     elif args.suite in ("limits", "cbf-limits", "moving-mean"):
         table, suite = run_unicycle(args, argv, suite=args.suite), args.suite
     else:

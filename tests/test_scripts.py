@@ -39,6 +39,17 @@ def test_bench_solver_general_suite(capsys):
         assert float(diff) <= 1e-5 and int(solved) >= 8, (diff, solved)
 
 
+def test_bench_solver_models_suite(capsys):
+    """``--suite models --quick``: a row per model, the native solution within 1e-5 of cvxpylayers where both solve."""
+    run_script("bench_solver.py")["main"](["--suite", "models", "--quick", "--Js", "4", "--sizes", "10", "--max-cvx-batch", "10",
+                                           "--no-write", "--threads", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\| ([a-z-]+) \| 8 \| 10 \| [\d.]+ \| [\d.]+ \| \d+x \| ([\d.e+-]+) \| (\d+)/10 \|", out, flags=re.M)
+    assert {r[0] for r in rows} == {"double-integrator", "dynamic-unicycle"}, out
+    for _, diff, solved in rows:
+        assert float(diff) <= 1e-5 and int(solved) >= 7, (diff, solved)
+
+
 def test_forms_monte_carlo_quick(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["forms_monte_carlo.py", "--quick"])
     table = run_script("forms_monte_carlo.py")["main"]()

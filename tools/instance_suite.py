@@ -510,6 +510,58 @@ def rollout_pool(
     return Batch(A, b, mu0, P0, c, family="rollout")
 
 
+def model_pool(
+    model: str, J: int, *, seed: int = 0, fields: int = 4, envs: int = 8, steps: int = 5, samples: int = 32, horizon: int = 8,
+    limit: float = 2.0,
+) -> Batch:  # fmt: skip
+    """Every safe-distribution program MPPI-CBF solves for an acceleration-controlled robot with limit rows in
+    ``fields`` cluttered fields (:func:`cluttered_field`): ``model`` ``"double-integrator"``
+    (:class:`~torch_mppi_cbf.DoubleIntegrator2D`) or ``"dynamic-unicycle"``
+    (:class:`~torch_mppi_cbf.DynamicUnicycle`), ``condition="hocbf"``, ``limits="rows"`` with ``|u_k| <= limit``,
+    the gaussian form, float64; ``envs`` robots per field from random points of the field's box (outside the
+    circles, else the origin) at random speeds up to 1.5 m/s in random directions, ``steps`` control steps. Captured by a forward pre-hook on ``ctrl.layer.solver``
+    (``J + 2 m`` rows per program: the circles' and the four limits).
+
+    Returns:
+        :class:`Batch` (``m = 2``) with ``family=model``.
+    """
+    from torch_mppi_cbf import MPPICBF, CircleObstacles, DoubleIntegrator2D, DynamicUnicycle, GoalCost
+
+    make = {"double-integrator": DoubleIntegrator2D, "dynamic-unicycle": DynamicUnicycle}[model]
+    captured: list[tuple[torch.Tensor, ...]] = []
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        for f in range(fields):
+            fs = 1000 * seed + f
+            centres, radii, goal, L = cluttered_field(J, fs)
+            g = torch.Generator().manual_seed(30_000 + fs)
+            ctrl = MPPICBF(make(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
+                           condition="hocbf", limits="rows", u_min=[-limit, -limit], u_max=[limit, limit], seed=fs,
+                           num_envs=envs)  # fmt: skip
+            hook = ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().clone() for a in args)))
+            box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
+            p = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
+            free = ((p[:, None] - centres).norm(dim=-1) > radii + 0.1).all(-1)
+            p = torch.where(free[:, None], p, torch.tensor([0.0, 0.0], dtype=torch.float64))
+            x = torch.zeros(envs, ctrl.dynamics.state_dim, dtype=torch.float64)
+            x[:, :2] = p
+            speed = 1.5 * torch.rand(envs, generator=g, dtype=torch.float64)  # moving, towards obstacles or not
+            heading = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
+            if model == "dynamic-unicycle":
+                x[:, 2], x[:, 3] = heading, speed
+            else:
+                x[:, 2], x[:, 3] = speed * heading.cos(), speed * heading.sin()
+            with torch.no_grad():
+                for _ in range(steps):
+                    x = ctrl.dynamics.step(x, ctrl(x))
+            hook.remove()
+    finally:
+        torch.set_default_dtype(saved)
+    A, b, mu0, P0, c = (torch.cat([cap[i] for cap in captured]) for i in range(5))
+    return Batch(A, b, mu0, P0, c, family=model)
+
+
 def _classify_native(batch: Batch, form: str, chunk: int = 4096) -> tuple[list[str], torch.Tensor]:
     """Kinds (:func:`classify`) of a pool from the native solver's solution (for the stratification only:
     the tests check the composition against independent references)."""
