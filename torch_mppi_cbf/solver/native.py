@@ -43,8 +43,12 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    two cars' stopping-distance rows), by Newton on the two multipliers of the scale's stationarity, every
    pair of the most pressing rows and every pattern of the mean's move batched; certified by
    :func:`.native_collapsed_row.kkt_certificate` on every row.
-7. **Interior point** (:mod:`.native_interior_point`): the rest (three or more active rows, or two where the
-   two-row Newton runs did not converge), by a batched
+7. **Three rows** (:mod:`.native_three_rows`, gaussian form, ``m = 2``, solves without gradient only): three
+   active rows, the mean moving (an acceleration-controlled robot's CBF row with two limit rows), by Newton on
+   the active set's optimality conditions in ``(log kappa, d)``, every triple of the four most pressing rows
+   and every pattern; certified like the two-row points.
+8. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, collapsed rows
+   with gradients wanted, or a Newton run that did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
@@ -97,6 +101,7 @@ from .native_interior_point import InteriorPoint, screen_rows
 from .native_parallel_rows import MoreParallelRows, ParallelRows
 from .native_scale_only import ScaleOnly
 from .native_single_row import SingleRow
+from .native_three_rows import ThreeRows
 from .native_two_rows import TwoRows
 
 __all__ = ["NativeSafeDistribution", "FALLBACKS", "A_GRADS", "screen_rows", "feasible_completion"]
@@ -190,7 +195,7 @@ class NativeSafeDistribution(nn.Module):
         return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
     STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), SingleRow(), AxisAligned(), ScaleOnly(), CollapsedRow(),
-                                 TwoRows(), InteriorPoint())  # fmt: skip
+                                 TwoRows(), ThreeRows(), InteriorPoint())  # fmt: skip
 
     @classmethod
     def stage_index(cls, name: str) -> int:

@@ -1,0 +1,62 @@
+"""The native solver's three-row stage (``solver/native_three_rows.py``): three rows binding at once.
+
+References: the interior point of the same solver, the cvxpylayers backend. The instances are the programs
+MPPI-CBF solves for a double integrator with ``condition="hocbf"`` and its limits as rows in a cluttered field
+(``tools/instance_suite.py: model_pool``); those the three-row stage serves are checked to be what it claims:
+three rows active, the mean moving, the scale shrunk without collapsing.
+"""
+
+from __future__ import annotations
+
+import torch
+from helpers import cvxpylayers_solution
+from instance_suite import model_pool, spread
+
+from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_three_rows import three_row_candidates
+
+RHO = 1e4
+THREE = NativeSafeDistribution.stage_index("three rows")
+
+
+def test_three_row_stage_serves_limit_programs_and_matches_references():
+    pool = model_pool("double-integrator", 20, fields=1, envs=8, steps=4)
+    solver = NativeSafeDistribution(2, pool.A.shape[1], form="gaussian", slack_penalty=RHO)
+    stage = solver.stage_of(*pool.args)
+    on = stage == THREE
+    assert int(on.sum()) >= 20 and int(on.sum()) >= 2 * int((stage == len(solver.STAGES) - 1).sum()), (int(on.sum()),)
+    sub = pool.select(on.nonzero().squeeze(-1)[:60])
+    with torch.no_grad():
+        mean, scale, slack, ok = solver(*sub.args)
+        im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
+    assert bool(ok.all()) and bool(conv.all()) and float(slack.abs().max()) == 0.0
+    resid = (sub.A @ mean[..., None]).squeeze(-1) - sub.b - spread(sub.A, scale, sub.c, "gaussian")
+    active = (resid <= 1e-7 * (1.0 + sub.b.abs())) & (sub.A.norm(dim=-1) > 0)
+    assert bool((active.sum(-1) >= 3).all())
+    assert bool(((mean - sub.mu0).abs().amax(-1) > 1e-6).all())
+    assert bool(((sub.A @ scale).norm(dim=-1)[active] > 1e-6).all())  # not collapsed
+    for x, y in zip((mean, scale, slack), (im, iP, is_)):
+        torch.testing.assert_close(x, y, rtol=1e-7, atol=1e-7)
+    few = sub.select(torch.arange(6))
+    ref = cvxpylayers_solution(few, "gaussian", rho=RHO)
+    for x, y in zip((mean[:6], scale[:6], slack[:6]), ref[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+    # gradients wanted: the stage steps aside (the interior point's implicit derivative serves them)
+    inp = [t[:2].clone().requires_grad_(True) for t in sub.args]
+    assert not solver.STAGES[THREE].applies(solver, grad_A=True, track=True)
+    m_, s_ = solver(*inp)[:2]
+    torch.autograd.grad((m_.sum() + s_.sum()), inp)
+
+
+def test_three_row_candidates_degenerate_input():
+    """Fewer than three rows, an empty batch and a point no triple certifies give finite points, not found."""
+    A = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+    args = (A, torch.tensor([[0.5, 0.5]], dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64),
+            torch.eye(2, dtype=torch.float64)[None], torch.tensor([1.0], dtype=torch.float64))
+    for x in (args, tuple(t[:0] for t in args)):
+        cand = three_row_candidates(*x, rho=RHO, feas_tol=1e-9)
+        assert not bool(cand.found.any()) and all(bool(torch.isfinite(t).all()) for t in cand[:3])
+    A3 = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]], dtype=torch.float64)  # every row holds with margin
+    args3 = (A3, torch.tensor([[-5.0, -5.0, -5.0]], dtype=torch.float64), *args[2:])
+    cand = three_row_candidates(*args3, rho=RHO, feas_tol=1e-9)
+    assert not bool(cand.found.any()) and torch.equal(cand.mean, args3[2])
