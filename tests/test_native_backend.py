@@ -272,9 +272,10 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         (mean.sum() + scale.sum() + slack.sum()).backward()
         assert all(torch.isfinite(t.grad).all() for t in args[1:])
         reached = {solver.STAGES[i].name for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
-        # every stage's constants: with gradients, the collapsed-row stage's programs go to the interior point
+        # every stage's constants: with gradients, the collapsed-row and three-row stages' programs (stages without
+        # a derivative) go to the interior point
         need = {"parallel rows", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
-        assert need <= reached and reached & {"collapsed row", "interior point"}, reached
+        assert need <= reached and reached & {"collapsed row", "three rows", "interior point"}, reached
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
