@@ -477,29 +477,38 @@ def rollout_pool(
     """
     from torch_mppi_cbf import MPPICBF, CircleObstacles, GoalCost, Unicycle
 
+    def build(fs, centres, radii, goal, L):
+        g = torch.Generator().manual_seed(20_000 + fs)
+        ctrl = MPPICBF(
+            Unicycle(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
+            form=form, seed=fs, num_envs=envs,
+        )  # fmt: skip
+        inside = torch.rand(envs, generator=g) < 0.5
+        which = torch.randint(0, J, (envs,), generator=g)
+        ang = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64)
+        rad = radii[which] * (0.2 + 0.7 * torch.rand(envs, generator=g, dtype=torch.float64))
+        p_in = centres[which] + rad[:, None] * torch.stack([ang.cos(), ang.sin()], -1)
+        box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
+        p_out = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
+        p = torch.where(inside[:, None], p_in, p_out)
+        theta = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
+        return ctrl, torch.cat([p, theta[:, None]], -1)
+
+    return _captured(build, J, seed=seed, fields=fields, steps=steps, family="rollout")
+
+
+def _captured(build, J: int, *, seed: int, fields: int, steps: int, family: str) -> Batch:
+    """The programs a controller hands its solver (a forward pre-hook on ``ctrl.layer.solver``) over ``steps``
+    control steps in each of ``fields`` cluttered fields, in float64: ``build(fs, centres, radii, goal, L)``
+    returns the field's controller and start states (``fs = 1000 seed + f``)."""
     captured: list[tuple[torch.Tensor, ...]] = []
     saved = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)
     try:
         for f in range(fields):
             fs = 1000 * seed + f
-            centres, radii, goal, L = cluttered_field(J, fs)
-            g = torch.Generator().manual_seed(20_000 + fs)
-            ctrl = MPPICBF(
-                Unicycle(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
-                form=form, seed=fs, num_envs=envs,
-            )  # fmt: skip
+            ctrl, x = build(fs, *cluttered_field(J, fs))
             hook = ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().clone() for a in args)))
-            inside = torch.rand(envs, generator=g) < 0.5
-            which = torch.randint(0, J, (envs,), generator=g)
-            ang = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64)
-            rad = radii[which] * (0.2 + 0.7 * torch.rand(envs, generator=g, dtype=torch.float64))
-            p_in = centres[which] + rad[:, None] * torch.stack([ang.cos(), ang.sin()], -1)
-            box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
-            p_out = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
-            p = torch.where(inside[:, None], p_in, p_out)
-            theta = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
-            x = torch.cat([p, theta[:, None]], -1)
             with torch.no_grad():
                 for _ in range(steps):
                     x = ctrl.dynamics.step(x, ctrl(x))
@@ -507,7 +516,7 @@ def rollout_pool(
     finally:
         torch.set_default_dtype(saved)
     A, b, mu0, P0, c = (torch.cat([cap[i] for cap in captured]) for i in range(5))
-    return Batch(A, b, mu0, P0, c, family="rollout")
+    return Batch(A, b, mu0, P0, c, family=family)
 
 
 def model_pool(
@@ -528,38 +537,27 @@ def model_pool(
     from torch_mppi_cbf import MPPICBF, CircleObstacles, DoubleIntegrator2D, DynamicUnicycle, GoalCost
 
     make = {"double-integrator": DoubleIntegrator2D, "dynamic-unicycle": DynamicUnicycle}[model]
-    captured: list[tuple[torch.Tensor, ...]] = []
-    saved = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        for f in range(fields):
-            fs = 1000 * seed + f
-            centres, radii, goal, L = cluttered_field(J, fs)
-            g = torch.Generator().manual_seed(30_000 + fs)
-            ctrl = MPPICBF(make(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
-                           condition="hocbf", limits="rows", u_min=[-limit, -limit], u_max=[limit, limit], seed=fs,
-                           num_envs=envs)  # fmt: skip
-            hook = ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().clone() for a in args)))
-            box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
-            p = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
-            free = ((p[:, None] - centres).norm(dim=-1) > radii + 0.1).all(-1)
-            p = torch.where(free[:, None], p, torch.tensor([0.0, 0.0], dtype=torch.float64))
-            x = torch.zeros(envs, ctrl.dynamics.state_dim, dtype=torch.float64)
-            x[:, :2] = p
-            speed = 1.5 * torch.rand(envs, generator=g, dtype=torch.float64)  # moving, towards obstacles or not
-            heading = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
-            if model == "dynamic-unicycle":
-                x[:, 2], x[:, 3] = heading, speed
-            else:
-                x[:, 2], x[:, 3] = speed * heading.cos(), speed * heading.sin()
-            with torch.no_grad():
-                for _ in range(steps):
-                    x = ctrl.dynamics.step(x, ctrl(x))
-            hook.remove()
-    finally:
-        torch.set_default_dtype(saved)
-    A, b, mu0, P0, c = (torch.cat([cap[i] for cap in captured]) for i in range(5))
-    return Batch(A, b, mu0, P0, c, family=model)
+
+    def build(fs, centres, radii, goal, L):
+        g = torch.Generator().manual_seed(30_000 + fs)
+        ctrl = MPPICBF(make(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
+                       condition="hocbf", limits="rows", u_min=[-limit, -limit], u_max=[limit, limit], seed=fs,
+                       num_envs=envs)  # fmt: skip
+        box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
+        p = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
+        free = ((p[:, None] - centres).norm(dim=-1) > radii + 0.1).all(-1)
+        p = torch.where(free[:, None], p, torch.tensor([0.0, 0.0], dtype=torch.float64))
+        x = torch.zeros(envs, ctrl.dynamics.state_dim, dtype=torch.float64)
+        x[:, :2] = p
+        speed = 1.5 * torch.rand(envs, generator=g, dtype=torch.float64)  # moving, towards obstacles or not
+        heading = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64) - math.pi
+        if model == "dynamic-unicycle":
+            x[:, 2], x[:, 3] = heading, speed
+        else:
+            x[:, 2], x[:, 3] = speed * heading.cos(), speed * heading.sin()
+        return ctrl, x
+
+    return _captured(build, J, seed=seed, fields=fields, steps=steps, family=model)
 
 
 def _classify_native(batch: Batch, form: str, chunk: int = 4096) -> tuple[list[str], torch.Tensor]:

@@ -951,19 +951,27 @@ HEADED = ("unicycle", "dynamic-unicycle", "bicycle")
 """Models whose third state entry is the heading."""
 
 
+def _typed(value, field: str, what: str, *, names: bool):
+    """``(type, params)`` of a spec given as an object ``{"type": ..., **params}``, an already normalised
+    ``(type, params)`` pair or (``names``) a bare type name; ``None`` for anything else (the caller's error)."""
+    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str):
+        return value[0], dict(value[1])
+    if names and isinstance(value, str):
+        return value, {}
+    if isinstance(value, dict):
+        if "type" not in value:
+            raise ValueError(f"Scenario field {field!r}: expected {what} with a 'type', got {value!r}")
+        params = dict(value)
+        return params.pop("type"), params
+    return None
+
+
 def _model_spec(value) -> tuple[str, tuple[tuple[str, Any], ...]]:
     """``"name"``, ``{"type": name, **params}`` or an already normalised ``(name, params)``, validated."""
-    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str):
-        name, params = value[0], dict(value[1])
-    elif isinstance(value, str):
-        name, params = value, {}
-    elif isinstance(value, dict):
-        if "type" not in value:
-            raise ValueError(f"Scenario field 'dynamics': expected a name or an object with a 'type', got {value!r}")
-        params = dict(value)
-        name = params.pop("type")
-    else:
+    spec = _typed(value, "dynamics", "a name or an object", names=True)
+    if spec is None:
         raise ValueError(f"Scenario field 'dynamics': expected one of {sorted(MODELS)} or an object {{'type': ...}}, got {value!r}")
+    name, params = spec
     try:
         make_dynamics(name, 0.05, **params)
     except (ValueError, TypeError) as exc:
@@ -980,15 +988,10 @@ def _footprint_spec(value):
     (:attr:`Scenario.footprint`)."""
     if value is None:
         return None
-    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str):
-        kind, params = value[0], dict(value[1])
-    elif isinstance(value, dict):
-        if "type" not in value:
-            raise ValueError(f"Scenario field 'footprint': expected null or an object with a 'type' of {sorted(_FOOTPRINT_KEYS)}, got {value!r}")
-        params = dict(value)
-        kind = params.pop("type")
-    else:
+    spec = _typed(value, "footprint", f"null or an object (one of {sorted(_FOOTPRINT_KEYS)})", names=False)
+    if spec is None:
         raise ValueError(f"Scenario field 'footprint': expected null or an object {{'type': ...}}, got {value!r}")
+    kind, params = spec
     if kind not in _FOOTPRINT_KEYS:
         raise ValueError(f"Scenario field 'footprint.type': must be one of {sorted(_FOOTPRINT_KEYS)}, got {kind!r}")
     required, optional = _FOOTPRINT_KEYS[kind]
