@@ -32,7 +32,8 @@ fixed-shape modes run every system for ``iters`` steps, with no host synchronisa
 ``first`` steps on the systems whose pattern admits multipliers ``lambda >= 0`` (both coordinates moving:
 ``lambda = A_2^{-T} sigma >= 0``; one: a row pushing it towards ``sigma_k``), then the systems of the instances
 left for the remaining steps, continued and restarted from ``u = 0`` and ``u = 2`` (a run can stall in a
-valley of ``||F||`` where both ``kappa -> 0``).
+valley of ``||F||`` where both ``kappa -> 0``), then the instances still left on the further pairs of the
+``more_rows`` most pressing rows.
 
 **Scale kept.** Where the optimum keeps ``P = P0`` and moves both coordinates, ``d = A_2^{-1}(b + c n_0 -
 A mu0)`` and ``lambda = A_2^{-T} sigma`` are explicit; ``P0`` is stationary iff ``||c sum_j lambda_j a_j
