@@ -43,6 +43,8 @@ scene are one barrier: :class:`~torch_mppi_cbf.cbf.barriers.BarrierUnion` (see :
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .barriers import PAD_VALUE, Barrier, BarrierUnion, ObstacleRows, align
@@ -127,13 +129,25 @@ def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int 
         tensor([ 1., -1.,  1.], dtype=torch.float64)
     """
     local, axes = torch.broadcast_tensors(local, axes)
+    a, b = axes[..., 0], axes[..., 1]
+    x, y = local[..., 0], local[..., 1]
+    phi = ellipse_foot_angle(local, axes, grid=256, iters=iters)
+    dist = torch.hypot(x - a * phi.cos(), y - b * phi.sin())
+    inside = (x / a).square() + (y / b).square() < 1.0
+    return torch.where(inside, -dist, dist)
+
+
+def ellipse_foot_angle(local: torch.Tensor, axes: torch.Tensor, *, grid: int, iters: int) -> torch.Tensor:
+    """Angle ``phi (...)`` of the boundary point ``e(phi) = (a cos phi, b sin phi)`` nearest to ``local (..., 2)``
+    (ellipse frame, semi-axes ``axes (..., 2)``): the best of ``grid`` equally spaced angles, then ``iters``
+    Newton steps on ``d/dphi ||l - e(phi)||^2 / 2``, each clamped to the grid spacing (a gradient step of that
+    length where the second derivative is not positive). Differentiable as written; callers detach it."""
     a, b = axes[..., 0:1], axes[..., 1:2]
     x, y = local[..., 0:1], local[..., 1:2]
-    n = 256
-    step = 2.0 * torch.pi / n
-    grid = torch.arange(n, dtype=local.dtype, device=local.device) * step
-    d2 = (x - a * grid.cos()).square() + (y - b * grid.sin()).square()
-    phi = grid[d2.argmin(-1)].unsqueeze(-1)
+    step = 2.0 * math.pi / grid
+    angles = torch.arange(grid, dtype=local.dtype, device=local.device) * step
+    d2 = (x - a * angles.cos()).square() + (y - b * angles.sin()).square()
+    phi = angles[d2.argmin(-1)].unsqueeze(-1)
     for _ in range(iters):
         c, s = phi.cos(), phi.sin()
         ex, ey = x - a * c, y - b * s  # l - e(phi)
@@ -141,9 +155,7 @@ def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int 
         f2 = (a * s).square() + (b * c).square() + ex * a * c + ey * b * s
         newton = f1 / torch.where(f2 > 0, f2, 1.0)
         phi = phi - torch.where(f2 > 0, newton, f1.sign() * step).clamp(-step, step)
-    dist = torch.hypot(x - a * phi.cos(), y - b * phi.sin()).squeeze(-1)
-    inside = (x / a).square() + (y / b).square() < 1.0
-    return torch.where(inside.squeeze(-1), -dist, dist)
+    return phi.squeeze(-1)
 
 
 class PlanarShapes(ObstacleRows, Barrier):

@@ -71,7 +71,7 @@ import torch
 
 from ..dynamics import ControlAffineDynamics, DoubleIntegrator2D, DynamicUnicycle, KinematicBicycle
 from .barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles, align, obstacle_version
-from .shapes import BoxObstacles, EllipseObstacles, Walls, _box_gradient
+from .shapes import BoxObstacles, EllipseObstacles, Walls, _box_gradient, ellipse_foot_angle
 
 __all__ = ["StoppingDistance", "clearance"]
 
@@ -91,20 +91,7 @@ def _ellipse_nearest(local: torch.Tensor, ab: torch.Tensor) -> torch.Tensor:
     distance has one local minimum, the ellipse's evolute lying inside it; the test compares both to 1e-12 outside
     for aspect ratios up to 10)."""
     with torch.no_grad():
-        a, b = ab[..., 0:1], ab[..., 1:2]
-        x, y = local[..., 0:1], local[..., 1:2]
-        step = 2.0 * math.pi / _GRID
-        grid = torch.arange(_GRID, dtype=local.dtype, device=local.device) * step
-        d2 = (x - a * grid.cos()).square() + (y - b * grid.sin()).square()
-        phi = grid[d2.argmin(-1)].unsqueeze(-1)
-        for _ in range(_NEWTON):
-            c, s = phi.cos(), phi.sin()
-            ex, ey = x - a * c, y - b * s
-            f1 = ex * a * s - ey * b * c
-            f2 = (a * s).square() + (b * c).square() + ex * a * c + ey * b * s
-            newton = f1 / torch.where(f2 > 0, f2, 1.0)
-            phi = phi - torch.where(f2 > 0, newton, f1.sign() * step).clamp(-step, step)
-    return phi.squeeze(-1)
+        return ellipse_foot_angle(local, ab, grid=_GRID, iters=_NEWTON)
 
 
 def _ellipse_clearance(local, ab):
