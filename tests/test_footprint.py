@@ -432,21 +432,23 @@ def test_every_controller_runs_with_a_body_barrier_and_live_obstacles(cls):
 
 
 def test_mppi_cbf_keeps_the_true_rectangle_clear_in_closed_loop():
-    """A 1.0 x 0.4 body driving past a circle in its way: the rectangle (dense samples) never meets it."""
-    torch.manual_seed(0)
+    """A 1.0 x 0.4 body driving past a circle in its way: the rectangle (dense samples) never meets it, with
+    three seeded controllers (unseeded, the test would draw a new generator each run)."""
     obs = CircleObstacles([[2.0, 0.25]], [0.3])
     straight = torch.stack((torch.linspace(0, 4, 81), torch.zeros(81), torch.zeros(81)), -1).double()
     assert bool(_rect_overlaps(straight, obs.double()).any())  # the straight path would hit it
-    obs.float()
-    ctrl = MPPICBF(Unicycle(), GoalCost([4.0, 0.0]), BodyBarrier(obs, Footprint.rectangle(1.0, 0.4)), num_samples=32, horizon=10)
-    x, xs = torch.tensor([0.0, 0.0, 0.0]), []
-    with torch.no_grad(), one_torch_thread():
-        for k in range(60):
-            x = ctrl.dynamics.step(x, ctrl(x, k * ctrl.dynamics.dt))
-            xs.append(x)
-    xs = torch.stack(xs).double()
-    assert not bool(_rect_overlaps(xs, obs.double()).any())
-    assert float(xs[-1, 0]) > 2.3  # it got past the obstacle
+    for seed in range(3):
+        obs.float()  # (``obs.double()`` below converts the module in place)
+        ctrl = MPPICBF(Unicycle(), GoalCost([4.0, 0.0]), BodyBarrier(obs, Footprint.rectangle(1.0, 0.4)), num_samples=32,
+                       horizon=10, seed=seed)  # fmt: skip
+        x, xs = torch.tensor([0.0, 0.0, 0.0]), []
+        with torch.no_grad(), one_torch_thread():
+            for k in range(60):
+                x = ctrl.dynamics.step(x, ctrl(x, k * ctrl.dynamics.dt))
+                xs.append(x)
+        xs = torch.stack(xs).double()
+        assert not bool(_rect_overlaps(xs, obs.double()).any()), seed
+        assert float(xs[-1, 0]) > 2.3, seed  # it got past the obstacle
 
 
 def test_bench_script_rectangle_clearance_is_the_rectangle_distance():
