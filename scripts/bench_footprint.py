@@ -13,7 +13,7 @@ clearance, and the mean time per control call (same process, same thread count, 
 The program's objective is the paper's (``--objective paper``, the default here): with the body rows the turn rate
 enters every active row (``dh/dtheta != 0``), so the programs leave the parallel-row closed form (two active rows: the
 two-row stage; three: the interior point), and with MPPI-CBF's default ``objective="explore"`` one call at the start
-of field 0 (K = 32, T = 10) took 4.8 s against 58 ms with the paper's objective (docs/obstacles.md; ``--first-call``
+of field 0 (K = 32, T = 10) took 3.3 s against 47 ms with the paper's objective (docs/obstacles.md; ``--first-call``
 measures it, ``--objective explore`` runs the episodes with it).
 
 Usage: ``python scripts/bench_footprint.py [--seeds 0 1 2 3 4] [--samples 120] [--horizon 20] [--obstacles 14]
