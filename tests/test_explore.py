@@ -268,3 +268,40 @@ def test_explore_gradient_benchmark_runs():
     script = Path(__file__).resolve().parents[1] / "scripts" / "bench_explore_grad.py"
     out = runpy.run_path(str(script))["main"](["--fields", "1", "--samples", "4", "--horizon", "2", "--calls", "1"])
     assert sorted(out) == ["explore", "paper"] and all(len(t) == 2 and min(t) > 0 for t in out.values())
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_mean_in_box_keeps_every_row_and_the_largest_uniform_spread(form):
+    """``limits="saturate"``: a program mean beyond a limit is clamped into the box and the scale shrunk by
+    the largest ``k <= 1`` that keeps each row as the program held it (checked row by row, and one row binds
+    where ``k < 1``); a mean inside the box, or one whose rows fail at the clamped mean, is left as it is."""
+    ctrl = _ctrl(u_min=[-0.5, -2.0], u_max=[1.5, 2.0], form=form)
+    g = torch.Generator().manual_seed(3)
+    B, J, m = 400, 3, 2
+    u = torch.rand(B, m, generator=g, dtype=F64) * torch.tensor([2.0, 4.0], dtype=F64) - torch.tensor([0.5, 2.0], dtype=F64)
+    mean = torch.randn(B, m, generator=g, dtype=F64) * 2.0
+    scale = torch.randn(B, m, m, generator=g, dtype=F64) * 0.5
+    A = torch.randn(B, J, m, generator=g, dtype=F64)
+    c = torch.full((B,), 2.5, dtype=F64)
+    spread = torch.linalg.vector_norm(A @ scale, dim=-1)
+    need = c[:, None] * (spread if form == "gaussian" else spread**2)
+    slack = torch.where(torch.rand(B, J, generator=g, dtype=F64) < 0.2, 0.3, 0.0)
+    b = (A @ mean.unsqueeze(-1)).squeeze(-1) + slack - need - torch.rand(B, J, generator=g, dtype=F64) * 0.5  # feasible
+    out_mean, out_scale = ctrl.mean_in_box(A, b, slack, mean, scale, u, c)
+    lo, hi = ctrl.u_min - u, ctrl.u_max - u
+    outside = ((mean < lo) | (mean > hi)).any(-1)
+    inside_mean = mean.clamp(lo, hi)
+    holds_at_box = ((A @ inside_mean.unsqueeze(-1)).squeeze(-1) - b + slack >= 0).all(-1)
+    moved = outside & holds_at_box
+    assert int(moved.sum()) > 50 and int((outside & ~holds_at_box).sum()) > 5 and int((~outside).sum()) > 20
+    assert torch.equal(out_mean[~moved], mean[~moved]) and torch.equal(out_scale[~moved], scale[~moved])
+    torch.testing.assert_close(out_mean[moved], inside_mean[moved])
+    k = (out_scale[moved] / scale[moved]).flatten(1)
+    assert bool((k.amax(-1) - k.amin(-1) < 1e-12).all()) and bool(((k[:, 0] >= 0) & (k[:, 0] <= 1)).all())  # uniform
+    margin = (A @ out_mean.unsqueeze(-1)).squeeze(-1) - b + slack
+    new = torch.linalg.vector_norm(A @ out_scale, dim=-1)
+    new_need = c[:, None] * (new if form == "gaussian" else new**2)
+    assert bool((margin[moved] >= new_need[moved] - 1e-10).all())  # every row as the program held it
+    shrunk = k[:, 0] < 1
+    gap = (margin[moved] - new_need[moved]).amin(-1)
+    assert int(shrunk.sum()) > 20 and bool((gap[shrunk] < 1e-9).all())  # the largest k: a row binds

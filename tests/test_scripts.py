@@ -145,3 +145,21 @@ def test_bench_autograd_rows_quick_checks_the_one_pass_jacobian_against_the_per_
     k = mod["LinearClassK"](torch.tensor(2.0))
     for got, ref in zip(mod["hocbf_autograd"](barrier, model, xs, us, 0.3, k), mod["per_row_hocbf"](barrier, model, xs, us, 0.3, k)):
         torch.testing.assert_close(got.detach(), ref, rtol=1e-4, atol=1e-4)
+
+
+def test_bench_pendulum_quick():
+    """gymnasium's Pendulum-v1 (extra [sim]): every controller runs its episode, its actions within the torque
+    limits and finite, and the script's model is the environment's own step."""
+    gym = pytest.importorskip("gymnasium")
+    mod = run_script("bench_pendulum.py")
+    env = gym.make("Pendulum-v1")
+    env.reset(seed=5)
+    x = torch.tensor(env.unwrapped.state, dtype=torch.float64)
+    for u in (-2.0, 0.7, 2.0):
+        env.step([u])
+        x = mod["pendulum_step"](x, torch.tensor([u], dtype=torch.float64))
+        torch.testing.assert_close(x, torch.tensor(env.unwrapped.state, dtype=torch.float64), rtol=1e-6, atol=1e-6)
+    out = mod["main"](["--quick", "--no-write"])
+    assert set(out) >= set(mod["VARIANTS"][:-1])
+    for runs in out.values():
+        assert len(runs) == 1 and all(math.isfinite(r["return"]) and r["umax"] <= 2.0 for r in runs)

@@ -179,9 +179,11 @@ class MPPICBF(SamplingController):
         limits: how MPPI-CBF treats ``u_min``/``u_max``: ``"saturate"``: the samples and the returned action are
             clamped to the box (the actuator's saturation) and the program holds the barrier rows only, so a limit
             at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead of collapsing
-            their spread, and a barrier row that every clamped sample satisfies is dropped; ``"rows"``: the limits
-            are chance rows of the program (each sample within them with probability ``1 - delta``), which keeps
-            samples away from the limits. Values: 'saturate' or 'rows'; default ``'saturate'``.
+            their spread, a barrier row that every clamped sample satisfies is dropped, and a program mean beyond a
+            limit is moved into the box with its spread scaled to keep the rows (``MPPICBF.mean_in_box``);
+            ``"rows"``: the limits are chance rows of the program (each sample within them with probability ``1 -
+            delta``), which keeps samples away from the limits. Values: 'saturate' or 'rows'; default
+            ``'saturate'``.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle; from torch_mppi_cbf.cbf.barriers import CircleObstacles; from torch_mppi_cbf.costs import GoalCost
@@ -283,6 +285,37 @@ class MPPICBF(SamplingController):
         low = torch.where(A > 0, A * lo, torch.where(A < 0, A * hi, torch.zeros_like(A)))
         return low.sum(-1)
 
+    def mean_in_box(self, A, b, slack, mean, scale, u, c):
+        r"""``limits="saturate"``: the program's sampling mean kept inside the box, its spread scaled to keep its rows.
+
+        The program does not see the box: keeping its spread, it may move the mean ``u + mu`` beyond a limit,
+        where every clamped sample lands on the limit and the spread is lost (a swing-up braking at a speed
+        barrier: all samples at full reverse torque). Where that happens, the mean is clamped to the box,
+        ``mu_b = clamp(mu, u_min - u, u_max - u)``, and the scale shrunk uniformly to ``k P`` with the largest
+        ``k <= 1`` that keeps every row as the program held it, ``A_j mu_b - b_j + s_j >= c ||k P^T A_j^T||``
+        (``k^2``, paper form), the program's slack ``s_j`` included. So each row's chance constraint holds as
+        in the program (exact for the clamped samples of single-channel rows, as the program's); a sample
+        whose rows do not all hold at ``mu_b`` with no spread keeps the program's solution. A mean inside
+        the box is left as it is.
+
+        Args:
+            A, b, slack: ``(B, J, m)``, ``(B, J)``, ``(B, J)``: the program's rows and slack.
+            mean, scale: ``(B, m)``, ``(B, m, m)``: its solution (deviations from ``u``).
+            u: ``(B, m)`` the nominal controls.
+            c: ``(B,)`` the chance constant.
+
+        Returns:
+            ``(mean, scale)`` as given, or moved into the box.
+        """
+        inside = torch.minimum(torch.maximum(mean, self.u_min - u), self.u_max - u)
+        margin = (A @ inside.unsqueeze(-1)).squeeze(-1) - b + slack  # (B, J)
+        spread = torch.linalg.vector_norm(A @ scale, dim=-1)  # ||P^T A_j^T||
+        need = c.unsqueeze(-1) * (spread if self.form == "gaussian" else spread.square())
+        k = torch.where(need > 0, margin / need.clamp_min(torch.finfo(need.dtype).tiny), math.inf).amin(-1).clamp(0.0, 1.0)
+        k = k if self.form == "gaussian" else k.sqrt()
+        move = (inside != mean).any(-1) & (margin >= 0).all(-1)
+        return torch.where(move.unsqueeze(-1), inside, mean), torch.where(move[:, None, None], scale * k[:, None, None], scale)
+
     def spread_weight_of(self, c: torch.Tensor) -> torch.Tensor:
         """``()`` the weight ``w`` of the scale term for the constant ``c`` (``objective="explore"``):
         :attr:`spread_weight`, or ``EXPLORE_MARGIN c sqrt(m)`` (differentiable in ``c``)."""
@@ -306,6 +339,8 @@ class MPPICBF(SamplingController):
         A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, Jp, m)
         b = torch.where(bad, 0.0, b).reshape(B, Jp)
         mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
+        if self._box_rows:
+            mean, scale = self.mean_in_box(A, b, slack, mean, scale, ut.expand(E, K, m).reshape(B, m), c)
         du = (mean + (scale @ eps_k.reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
         v = self.clamp(ut + du)  # the actuator saturates (limits="saturate": the limits' semantics)
         _, status = self.layer.status(slack, b, converged)

@@ -303,7 +303,8 @@ _DECLARED = (
     Option("limits", "saturate", ("str",), "how MPPI-CBF treats ``u_min``/``u_max``: ``\"saturate\"``: the samples and the "
            "returned action are clamped to the box (the actuator's saturation) and the program holds the barrier rows "
            "only, so a limit at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead "
-           "of collapsing their spread, and a barrier row that every clamped sample satisfies is dropped; ``\"rows\"``: the limits are chance rows of the program (each sample within "
+           "of collapsing their spread, a barrier row that every clamped sample satisfies is dropped, and a program mean "
+           "beyond a limit is moved into the box with its spread scaled to keep the rows (``MPPICBF.mean_in_box``); ``\"rows\"``: the limits are chance rows of the program (each sample within "
            "them with probability ``1 - delta``), which keeps samples away from the limits.", choices=("saturate", "rows"),
            classes=("MPPICBF",), used_by=("MPPICBF",)),
     Option("chance_margin", False, ("bool",), "tighten the barrier rows by the chance margin ``c ||L^T a_j||`` (its square "
