@@ -3,7 +3,9 @@
 The unicycle with ``u_min = (0, -omega_max)`` (no reversing) and the default ``u_init = 0``: the speed limit
 binds at the nominal. Rows: MPPI-CBF at its defaults (``objective="explore"``, ``limits="saturate"``), the
 paper's program with the limits as chance rows (``objective="paper"``, ``limits="rows"``), and MPPI; scenes
-``single``, ``narrow`` and ``corridor``, seeds 0..N-1, deterministic plant, on the experiment engine.
+``single``, ``narrow`` and ``corridor``, seeds 0..N-1, deterministic plant, on the experiment engine; each with
+the running cost's distance to the goal of ``--goal-distance`` (``euclidean``, the paper's, and ``geodesic``,
+the shortest way round the obstacles: the scene field ``goal_distance``).
 
 Example:
     python scripts/bench_from_rest.py --seeds 10
@@ -38,28 +40,34 @@ def main(argv=None) -> dict:
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--goal-distance", default="euclidean,geodesic", help="comma separated, of euclidean, geodesic")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
+    dists = [d.strip() for d in a.goal_distance.split(",") if d.strip()]
+    if not dists or sorted(set(dists) - {"euclidean", "geodesic"}):
+        raise SystemExit(f"--goal-distance: expected a comma separated list of euclidean, geodesic; got {a.goal_distance!r}")
     if a.quick:
         a.seeds, a.samples, a.horizon, a.max_steps = 1, 8, 4, 5
     torch.set_num_threads(1)
     configs = [ControllerConfig(c, a.samples, a.horizon, options=o, label=label) for label, (c, o) in VARIANTS.items()]
-    cases = [(Scene(name, **LIMITS), s) for name in SCENES for s in range(a.seeds)]
+    cases = [(Scene(name, **LIMITS, **({} if d == "euclidean" else {"goal_distance": d})), s)
+             for d in dists for name in SCENES for s in range(a.seeds)]
     path = os.path.join(tempfile.mkdtemp(), "from_rest.jsonl")
     result = run_sweep(Grid(configs, cases, max_steps=a.max_steps).episodes(), path, progress=False,
                        rules=Rules(stop_on_stall=True), command=" ".join(sys.argv))
     counts: dict = {}
     for rec in result.records.values():
-        key = (rec.config["label"], rec.scene["name"])
+        key = (rec.config["label"], dict(rec.scene["params"]).get("goal_distance", "euclidean"), rec.scene["name"])
         n, ok, coll = counts.get(key, (0, 0, 0))
         counts[key] = (n + 1, ok + int(rec.reached and not rec.collided), coll + int(rec.collided))
-    rows = ["| controller | " + " | ".join(SCENES) + " |", "|---|" + "---|" * len(SCENES)]
-    for label in VARIANTS:
-        cells = []
-        for name in SCENES:
-            n, ok, coll = counts.get((label, name), (0, 0, 0))
-            cells.append(f"{ok}/{n}" + (f" ({coll} coll.)" if coll else ""))
-        rows.append(f"| {label} | " + " | ".join(cells) + " |")
+    rows = ["| controller | distance to the goal | " + " | ".join(SCENES) + " |", "|---|---|" + "---|" * len(SCENES)]
+    for d in dists:
+        for label in VARIANTS:
+            cells = []
+            for name in SCENES:
+                n, ok, coll = counts.get((label, d, name), (0, 0, 0))
+                cells.append(f"{ok}/{n}" + (f" ({coll} coll.)" if coll else ""))
+            rows.append(f"| {label} | {d} | " + " | ".join(cells) + " |")
     print("\n".join(rows))
     print(f"\nreached without collision / episodes; u_min = {LIMITS['u_min']}, u_max = {LIMITS['u_max']}, u_init = 0, "
           f"K = {a.samples}, T = {a.horizon}; torch {torch.__version__}, 1 thread, {platform.machine()}, "

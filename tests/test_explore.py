@@ -216,10 +216,11 @@ def test_protocol_fields_and_the_benchmark_scripts_quick_modes():
     assert bool((torch.linalg.vector_norm(circles[:, :2] - start, dim=-1) - circles[:, 2] >= PROTOCOL.start_clearance).all())
     scripts = Path(__file__).resolve().parents[1] / "scripts"
     stats = runpy.run_path(str(scripts / "bench_protocol.py"))["main"](["--quick", "--no-write"])
-    assert sorted(stats) == sorted(["mppi", "mppi-cbf (explore)", "mppi-cbf (paper)"])
+    assert sorted(stats) == sorted(f"{name}, {dist}" for name in ("mppi", "mppi-cbf (explore)", "mppi-cbf (paper)")
+                                   for dist in ("euclidean", "geodesic"))
     assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
     counts = runpy.run_path(str(scripts / "bench_from_rest.py"))["main"](["--quick"])
-    assert len(counts) == 9 and all(n == 1 for n, _, _ in counts.values())
+    assert len(counts) == 18 and all(n == 1 for n, _, _ in counts.values())
 
 
 def test_box_minimum_is_the_least_row_value_over_the_box():

@@ -55,6 +55,8 @@ def test_the_schema_has_every_field_obstacle_kind_model_and_option():
 
 def _builtin_and_generated():
     scenes = [Scenario.builtin(name) for name in BUILTIN_SCENARIOS] + [cluttered_field(0)]
+    scenes += [Scenario.from_dict({**Scenario.builtin("narrow").to_dict(), "goal_distance": g})
+               for g in ("geodesic", {"type": "geodesic", "clearance": 0.2, "resolution": 0.05})]
     scenes += [Scenario.builtin("single").with_dynamics(m, u_min=[-2.0, None], u_max=[2.0, 2.0]) for m in MODEL_SPECS[1:]]
     return scenes
 
@@ -88,6 +90,10 @@ BAD = [
     ({"controller": {"noise_sigma": [[1, "a"], [0, 1]]}}, r"'controller\.noise_sigma\[0\]\[1\]'"),
     ({"controller": {"screen": "all"}}, r"'controller\.screen'"),
     ({"controller": []}, r"'controller': expected an object"),
+    ({"goal_distance": "manhattan"}, r"'goal_distance\.type'"),
+    ({"goal_distance": {"type": "geodesic", "grid": 0.1}}, r"'goal_distance\.grid'"),
+    ({"goal_distance": {"type": "geodesic", "resolution": 0}}, r"'goal_distance\.resolution'"),
+    ({"goal_distance": {"type": "geodesic", "clearance": -1}}, r"'goal_distance\.clearance'"),
 ]
 
 

@@ -327,7 +327,10 @@ def test_bench_obstacles_quick(tmp_path, capsys):
     assert {r[1].strip() for r in body} == {*CONTROLLERS, "blind"}
     for r in body:
         assert int(r[2]) == 1
-    assert "bench_obstacles.py --quick" in text
+    assert "bench_obstacles.py --quick" in text and "distance to the goal euclidean" in text
+    geodesic = run_script("bench_obstacles.py")["main"](["--quick", "--no-write", "--scenes", "corridor",
+                                                         "--controllers", "mppi", "--goal-distance", "geodesic"])
+    assert "distance to the goal geodesic" in geodesic and "| corridor | mppi | 1 |" in geodesic
 
 
 def test_new_scenes_with_a_relative_degree_two_model():

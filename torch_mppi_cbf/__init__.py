@@ -16,6 +16,7 @@ from .controllers import (
     FilteredMPPI as FilteredMPPI,
     ShieldedMPPI as ShieldedMPPI,
 )
+from .cost_to_go import DistanceField as DistanceField
 from .costs import CollisionPenalty as CollisionPenalty, GoalCost as GoalCost
 from .dynamics import (
     ControlAffineDynamics as ControlAffineDynamics,

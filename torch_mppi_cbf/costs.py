@@ -1,6 +1,7 @@
 r"""Running costs of the paper's experiments (Sec. V-B).
 
-* :class:`GoalCost`: eq. ``sim_cost_function``, ``q = w_pos ||p_d - p||^2 + w_vel (v_d - v)^2``.
+* :class:`GoalCost`: eq. ``sim_cost_function``, ``q = w_pos ||p_d - p||^2 + w_vel (v_d - v)^2`` (optionally with the
+  geodesic distance around obstacles in place of ``||p_d - p||``, :mod:`torch_mppi_cbf.cost_to_go`).
 * :class:`CollisionPenalty`: the indicator term MPPI adds, ``10000 * 1[p in complement(C)]``.
 """
 
@@ -41,6 +42,12 @@ class GoalCost(nn.Module):
     braking distance at the actuator limit, ``v_des^2 / (2 a_max)`` (1 m for ``v_des = 2``, ``|a| <= 2``),
     lets it arrive. ``R = 0`` (default) is the paper's cost.
 
+    **Around obstacles** (``distance``, not in the paper): a :class:`~torch_mppi_cbf.cost_to_go.DistanceField`
+    solved for the same goal replaces the straight-line distance by the length of the shortest way round
+    the obstacles, ``q = w_pos d(p)^2 + w_vel (v_d - v)^2`` (the arrival radius then measures ``d`` too).
+    The straight-line cost has local minima in front of obstacles that lie across the way to the goal,
+    where a controller whose horizon does not reach past them stands still; ``d`` has none on its grid.
+
     Per-environment goals: ``goal`` of shape ``(E, 2)`` gives environment ``e`` the target ``goal[e]``; the
     states then carry the environment dimension first, ``x (E, ..., n)`` (as for a per-environment
     barrier, :func:`~torch_mppi_cbf.cbf.barriers.align`), e.g. the controllers' samples ``(E, K, T, n)``.
@@ -51,6 +58,13 @@ class GoalCost(nn.Module):
         w_pos: position weight (paper: 10).
         w_vel: speed weight (paper: 1).
         arrive_radius: ``R >= 0``, the distance within which the speed reference falls to zero (0: off).
+        distance: ``None`` (the paper's straight-line distance) or a
+            :class:`~torch_mppi_cbf.cost_to_go.DistanceField` solved for ``goal``, with one field per
+            environment (:meth:`~torch_mppi_cbf.cost_to_go.DistanceField.stack`) for per-environment goals.
+
+    Raises:
+        ValueError: naming the argument: a goal of a wrong shape or not finite, a negative weight or radius,
+            a ``distance`` that is not a ``DistanceField`` or whose environments differ from the goal's.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import Unicycle
@@ -61,7 +75,8 @@ class GoalCost(nn.Module):
         torch.Size([2, 5])
     """
 
-    def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0, arrive_radius: float = 0.0) -> None:
+    def __init__(self, goal, v_des: float = 2.0, w_pos: float = 10.0, w_vel: float = 1.0, arrive_radius: float = 0.0,
+                 distance=None) -> None:
         super().__init__()
         goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
         if goal.dim() not in (1, 2) or goal.shape[-1] != 2 or goal.shape[0] < 1:
@@ -75,6 +90,15 @@ class GoalCost(nn.Module):
         self.w_pos = _positive_float("w_pos", w_pos, allow_zero=True)
         self.w_vel = _positive_float("w_vel", w_vel, allow_zero=True)
         self.arrive_radius = _positive_float("arrive_radius", arrive_radius, allow_zero=True)
+        if distance is not None:
+            from .cost_to_go import DistanceField
+
+            if not isinstance(distance, DistanceField):
+                raise ValueError(f"distance: expected None or a DistanceField, got {type(distance).__name__}")
+            if distance.batch_shape != tuple(goal.shape[:-1]):
+                raise ValueError(f"distance: a field with batch shape {distance.batch_shape} for goals of shape "
+                                 f"{tuple(goal.shape)} (one field per environment: DistanceField.stack)")
+        self.distance = distance
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -88,8 +112,11 @@ class GoalCost(nn.Module):
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, dynamics: ControlAffineDynamics) -> torch.Tensor:
         """``q(x, u)``: ``(..., n), (..., m) -> (...)``; ``x (E, ..., n)`` for per-environment goals."""
-        e = align(self.goal, x, self.goal.dim() - 1, 1) - dynamics.position(x)
-        d2 = (e * e).sum(-1)
+        if self.distance is None:
+            e = align(self.goal, x, self.goal.dim() - 1, 1) - dynamics.position(x)
+            d2 = (e * e).sum(-1)
+        else:
+            d2 = self.distance(dynamics.position(x)).square()
         v_ref = self.v_des
         if self.arrive_radius:
             # the square root floored: no infinite derivative at the goal itself

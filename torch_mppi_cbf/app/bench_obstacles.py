@@ -75,17 +75,20 @@ def config(label: str, K: int, T: int) -> ControllerConfig:
     return ControllerConfig(name, K, T, options=options, label=label)
 
 
-def run(scenes, controllers, seeds, K, T, max_steps):
-    """``{(scene, controller): [Run per seed]}``: the grid scenes x controllers x seeds on the engine."""
+def run(scenes, controllers, seeds, K, T, max_steps, goal_distance: str = "euclidean"):
+    """``{(scene, controller): [Run per seed]}``: the grid scenes x controllers x seeds on the engine, the
+    scenes' running cost with ``goal_distance`` (the scene field)."""
     configs = {label: config(label, K, T) for label in controllers}
-    grid = Grid(list(configs.values()), cases([Scene(name) for name in scenes], seeds), max_steps=max_steps, keep=KEEP)
+    extra = {} if goal_distance == "euclidean" else {"goal_distance": goal_distance}
+    scene_of = {name: Scene(name, **extra) for name in scenes}
+    grid = Grid(list(configs.values()), cases(list(scene_of.values()), seeds), max_steps=max_steps, keep=KEEP)
     with tempfile.TemporaryDirectory() as tmp:
         res = run_sweep(grid.episodes(), os.path.join(tmp, "episodes.jsonl"), progress=False)
     out = {}
     for scene in scenes:
         for label in controllers:
             r = [Run.of(res.records[ep.ident]) for ep in grid.episodes()
-                 if ep.scene == Scene(scene) and ep.config == configs[label]]
+                 if ep.scene == scene_of[scene] and ep.config == configs[label]]
             out[scene, label] = r
             print(f"{scene:9s} {label:9s} success {sum(x.success for x in r)}/{len(r)} collided "
                   f"{sum(x.collided for x in r)}/{len(r)} min clearance {min(x.min_clearance for x in r):.3f}", flush=True)
@@ -173,6 +176,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--scenes", default=",".join(BUILTIN_SCENARIOS))
     p.add_argument("--controllers", default=",".join(CONTROLLERS))
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1")
+    p.add_argument("--goal-distance", default="euclidean", choices=("euclidean", "geodesic"),
+                   help="the running cost's distance to the goal (the scene field goal_distance; default the paper's)")
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--max-steps", type=int, default=None, help="default: each scene's (200)")
@@ -200,12 +205,12 @@ def main(argv=None, prog: str = PROG, defaults: dict | None = None) -> str:
             p.error(f"{name}: must be among {list(valid)}, got {bad}")
     K, T, n, steps = (8, 4, 1, 5) if a.quick else (a.samples, a.horizon, a.seeds, a.max_steps)
     tic = time.perf_counter()
-    results = run(scenes, controllers, range(n), K, T, steps)
+    results = run(scenes, controllers, range(n), K, T, steps, a.goal_distance)
     minutes = (time.perf_counter() - tic) / 60
     cmd = " ".join([prog, *argv])
     body = (
         f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, step limit "
-        f"{steps if steps is not None else 'of each scene (200)'}; `{cmd.strip()}` "
+        f"{steps if steps is not None else 'of each scene (200)'}, distance to the goal {a.goal_distance}; `{cmd.strip()}` "
         f"({minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
         f"thread(s), load average {os.getloadavg()[0]:.1f} at the end on the shared machine, torch {torch.__version__}, "
         f"Python {platform.python_version()}).\n\n"

@@ -47,7 +47,7 @@ SCENES: dict[str, Callable[..., Scenario]] = {
 scene of :data:`~torch_mppi_cbf.sim.scenarios.BUILTIN_SCENARIOS`, the generator's fields (boxes, ellipses and
 moving circles with its kind options) and scenario files."""
 
-SCENARIO_PARAMS = ("arrive_radius", "cost_scale")
+SCENARIO_PARAMS = ("arrive_radius", "cost_scale", "goal_distance")
 """Scene parameters applied to the factory's scenario as fields (e.g. ``Scene("single", arrive_radius=1.0)``,
 ``Scene("field", seed=3, cost_scale=100.0)``)."""
 MODEL_PARAMS = ("dynamics", "u_min", "u_max")

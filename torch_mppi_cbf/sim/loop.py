@@ -159,8 +159,8 @@ class SceneBatch:
 
     Args:
         scenarios: the ``E`` scenes; they must share ``dt``, ``v_des``, ``arrive_radius``, ``cost_scale``, the robot
-            ``model`` and the actuator limits ``u_min`` / ``u_max`` (one controller, one cost, one plant
-            model for the batch).
+            ``model``, the actuator limits ``u_min`` / ``u_max``, the ``footprint`` and the ``goal_distance`` (one
+            controller, one cost, one plant model for the batch).
 
     Attributes:
         scenarios: the scenes (a tuple).
@@ -186,7 +186,7 @@ class SceneBatch:
         [0.5, -0.8]
     """
 
-    SHARED = ("dt", "v_des", "arrive_radius", "cost_scale", "model", "u_min", "u_max", "footprint")
+    SHARED = ("dt", "v_des", "arrive_radius", "cost_scale", "model", "u_min", "u_max", "footprint", "goal_distance")
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         scenarios = tuple(scenarios)
@@ -254,12 +254,19 @@ class SceneBatch:
 
     def cost(self):
         """:class:`~torch_mppi_cbf.costs.GoalCost` with per-environment goals ``(E, 2)`` (default dtype), times the
-        scenes' ``cost_scale``."""
+        scenes' ``cost_scale``; for a geodesic ``goal_distance`` one
+        :class:`~torch_mppi_cbf.cost_to_go.DistanceField` per scene, on one grid over all the scenes' boxes."""
+        from ..cost_to_go import DistanceField
         from ..costs import GoalCost
 
-        s = self.cost_scale
+        s, field = self.cost_scale, None
+        if self.scenarios[0].goal_distance[0] != "euclidean":
+            boxes = [sc.field_bounds() for sc in self.scenarios]
+            lower = tuple(min(b[0][k] for b in boxes) for k in (0, 1))
+            upper = tuple(max(b[1][k] for b in boxes) for k in (0, 1))
+            field = DistanceField.stack([sc.distance_field(lower, upper) for sc in self.scenarios])
         return GoalCost(self.goal.to(torch.get_default_dtype()), v_des=self.v_des, w_pos=10.0 * s, w_vel=s,
-                        arrive_radius=self.arrive_radius)
+                        arrive_radius=self.arrive_radius, distance=field)
 
     def barrier(self):
         """Every scene's obstacles as one barrier with an environment dimension (default dtype): the rows of

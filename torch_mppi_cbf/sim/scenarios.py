@@ -610,6 +610,16 @@ class Scenario:
             conservative). :meth:`min_barrier` and :meth:`clearance` stay those of the reference point. Stored as
             ``(type, ((parameter, value), ...))``; a footprint other than a centred circle needs a model with a
             heading.
+        goal_distance: the distance to the goal in the controllers' running cost: ``"euclidean"`` (the
+            default, the paper's ``||p_d - p||``) or ``"geodesic"``, the length of the shortest way round the
+            static obstacles (:class:`~torch_mppi_cbf.cost_to_go.DistanceField`; no local minimum in front of
+            obstacles across the way), also as an object ``{"type": "geodesic", "resolution": 0.1, "clearance":
+            0.5, "obstacle_weight": 100.0, "padding": 2.0}`` (grid spacing in m; the clearance within which a
+            path's cost rises, so that the way round prefers wide gaps; the cost of a unit of path inside an
+            obstacle; the margin of the tabulated box around the start, the goal and the obstacles). With
+            a footprint the free space is where the reference point clears every obstacle by the body's
+            largest disc. Moving obstacles are left to the barrier. Stored as ``(type, ((parameter,
+            value), ...))``.
         controller: options of the controller run on this scene (the CLI's ``run`` passes them; its flags
             override them): an object whose keys are options of
             :data:`~torch_mppi_cbf.controllers.options.OPTIONS` (:func:`controller_fields`: ``condition``,
@@ -647,6 +657,7 @@ class Scenario:
     cost_scale: float = 1.0
     controller: Any = ()
     footprint: Any = None
+    goal_distance: Any = "euclidean"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise through the base class
@@ -696,6 +707,7 @@ class Scenario:
             raise ValueError(f"Scenario field 'u_min': expected u_min <= u_max per channel, got {self.u_min} and {self.u_max}")
         set_(self, "controller", _controller_options(self.controller, m))
         set_(self, "footprint", _footprint_spec(self.footprint))
+        set_(self, "goal_distance", _goal_distance_spec(self.goal_distance))
         if self.footprint is not None and not self.footprint_model().rotation_free and self.model[0] not in HEADED:
             raise ValueError(f"Scenario field 'footprint': a {self.footprint[0]} footprint turns with the heading, and the model "
                              f"{self.model[0]!r} has none (use a circle centred on the position)")
@@ -788,6 +800,8 @@ class Scenario:
             d[key] = None if v is None else [x if math.isfinite(x) else None for x in v]
         d["controller"] = {k: _thawed(v) for k, v in self.controller}
         d["footprint"] = None if self.footprint is None else {"type": self.footprint[0], **{k: _thawed(v) for k, v in self.footprint[1]}}
+        kind, params = self.goal_distance
+        d["goal_distance"] = kind if params == _GOAL_DISTANCE_DEFAULTS.get(kind, ()) else {"type": kind, **dict(params)}
         return d
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
@@ -933,12 +947,54 @@ class Scenario:
 
     def cost(self):
         """``GoalCost``: eq. ``sim_cost_function``, ``q = 10 ||p_d - p||^2 + (v_d - v)^2`` (with the arrival
-        radius, if any), times :attr:`cost_scale`."""
+        radius, if any), times :attr:`cost_scale`; with ``goal_distance="geodesic"`` the distance around the
+        static obstacles (:meth:`distance_field`) in place of ``||p_d - p||``."""
         from ..costs import GoalCost
 
         s = self.cost_scale
         return GoalCost(self.goal_tensor(torch.get_default_dtype()), v_des=self.v_des, w_pos=10.0 * s, w_vel=s,
-                        arrive_radius=self.arrive_radius)
+                        arrive_radius=self.arrive_radius, distance=self.distance_field())
+
+    def field_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """``(lower, upper)``: the box around the start, the goal and the static obstacles' extents (circles,
+        boxes, ellipses; a wall's point), widened by ``goal_distance``'s ``padding``, that a geodesic
+        :attr:`goal_distance` tabulates."""
+        pts = [(self.start[0], self.start[1], 0.0), (*self.goal, 0.0)]
+        for o in self.obstacle_records():
+            if o.velocity is None:
+                reach = {"circle": lambda: o.radius, "box": lambda: 0.5 * math.hypot(*o.size),
+                         "ellipse": lambda: max(o.axes), "wall": lambda: 0.0}[o.type]()
+                pts.append((*o.anchor, reach))
+        pad = dict(self.goal_distance[1]).get("padding", dict(_GOAL_DISTANCE_DEFAULTS["geodesic"])["padding"])
+        lower = tuple(min(p[k] - p[2] for p in pts) - pad for k in (0, 1))
+        upper = tuple(max(p[k] + p[2] for p in pts) + pad for k in (0, 1))
+        return lower, upper
+
+    def static_clearance(self, positions: torch.Tensor) -> torch.Tensor:
+        """Signed distance (m) to the nearest static obstacle, less the footprint's largest disc radius (if
+        any): ``(..., 2) -> (...)``; ``inf`` in a scene whose obstacles all move."""
+        static = [o for o in self.obstacle_records() if o.velocity is None]
+        if not static:
+            return positions.new_full(positions.shape[:-1], math.inf)
+        t = positions.new_zeros(())
+        d = torch.stack([o.signed_distance(positions, t) for o in static], -1).amin(-1)
+        fp = self.footprint_model(positions.dtype)
+        return d if fp is None else d - fp.radii.max()
+
+    def distance_field(self, lower=None, upper=None):
+        """The :class:`~torch_mppi_cbf.cost_to_go.DistanceField` of a geodesic :attr:`goal_distance` (``None``
+        for ``"euclidean"``): the free space of :meth:`static_clearance`, over ``[lower, upper]``
+        (default :meth:`field_bounds`)."""
+        kind, params = self.goal_distance
+        if kind == "euclidean":
+            return None
+        from ..cost_to_go import DistanceField
+
+        params = dict(params)
+        bounds = self.field_bounds()
+        return DistanceField.solve(self.static_clearance, self.goal, bounds[0] if lower is None else lower,
+                                   bounds[1] if upper is None else upper, resolution=params["resolution"],
+                                   obstacle_weight=params["obstacle_weight"], clearance=params["clearance"])
 
 
 STATE_NAMES = {
@@ -977,6 +1033,34 @@ def _model_spec(value) -> tuple[str, tuple[tuple[str, Any], ...]]:
     except (ValueError, TypeError) as exc:
         raise ValueError(f"Scenario field 'dynamics': {exc}") from None
     return name, tuple(sorted(params.items()))
+
+
+_GOAL_DISTANCE_DEFAULTS = {"euclidean": (), "geodesic": (("clearance", 0.5), ("obstacle_weight", 100.0), ("padding", 2.0),
+                                                          ("resolution", 0.1))}
+"""The kinds of :attr:`Scenario.goal_distance` and their parameters' defaults (sorted by name)."""
+
+
+def _goal_distance_spec(value):
+    """``"euclidean"``, ``"geodesic"``, ``{"type": ..., **params}`` or an already normalised ``(type, params)``,
+    validated, every parameter filled in (:attr:`Scenario.goal_distance`)."""
+    spec = _typed(value, "goal_distance", f"one of {sorted(_GOAL_DISTANCE_DEFAULTS)} or an object", names=True)
+    if spec is None:
+        raise ValueError(f"Scenario field 'goal_distance': expected one of {sorted(_GOAL_DISTANCE_DEFAULTS)} or an object "
+                         f"{{'type': 'geodesic', ...}}, got {value!r}")
+    kind, params = spec
+    if kind not in _GOAL_DISTANCE_DEFAULTS:
+        raise ValueError(f"Scenario field 'goal_distance.type': must be one of {sorted(_GOAL_DISTANCE_DEFAULTS)}, got {kind!r}")
+    defaults = dict(_GOAL_DISTANCE_DEFAULTS[kind])
+    unknown = sorted(set(params) - set(defaults))
+    if unknown:
+        raise ValueError(f"Scenario field 'goal_distance.{unknown[0]}': unknown for {kind!r} (fields: {sorted(defaults)})")
+    out = {**defaults, **{k: _number(f"goal_distance.{k}", v) for k, v in params.items()}}
+    for k, v in out.items():
+        low_ok = v >= 1 if k == "obstacle_weight" else (v >= 0 if k in ("padding", "clearance") else v > 0)
+        if not low_ok:
+            bound = {"obstacle_weight": ">= 1", "padding": ">= 0", "clearance": ">= 0"}.get(k, "> 0")
+            raise ValueError(f"Scenario field 'goal_distance.{k}': expected a number {bound}, got {v!r}")
+    return kind, tuple(sorted(out.items()))
 
 
 _FOOTPRINT_KEYS = {"circle": ({"radius"}, set()), "rectangle": ({"length", "width"}, {"discs", "center"}),

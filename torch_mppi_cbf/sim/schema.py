@@ -139,6 +139,18 @@ def _footprint() -> dict[str, Any]:
     ]}  # fmt: skip
 
 
+def _goal_distance() -> dict[str, Any]:
+    """The ``goal_distance`` field: a kind's name or a geodesic object with its grid parameters."""
+    return {"anyOf": [
+        {"enum": ["euclidean", "geodesic"]},
+        {"type": "object", "additionalProperties": False, "required": ["type"],
+         "properties": {"type": {"const": "geodesic"}, "resolution": {"type": "number", "exclusiveMinimum": 0},
+                        "clearance": {"type": "number", "minimum": 0},
+                        "obstacle_weight": {"type": "number", "minimum": 1}, "padding": {"type": "number", "minimum": 0}}},
+        {"type": "object", "additionalProperties": False, "required": ["type"], "properties": {"type": {"const": "euclidean"}}},
+    ]}  # fmt: skip
+
+
 def scenario_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a scenario file (module docstring)."""
     from ..controllers.options import OPTIONS
@@ -167,6 +179,7 @@ def scenario_schema() -> dict[str, Any]:
         "controller": {"type": "object", "additionalProperties": False,
                        "properties": {name: _option(OPTIONS[name]) for name in controller_fields()}},
         "footprint": _footprint(),
+        "goal_distance": _goal_distance(),
     }
     defaults = {f.name: f.default for f in fields(Scenario) if f.default is not MISSING}
     for f in fields(Scenario):
