@@ -531,6 +531,9 @@ def test_cli_start_inside_obstacle_warns_and_runs(tmp_path, capsys):
         (["--controller", "mppi-cbf", "--form", "paper", "--scenario", "narrow", "--gap", "0.3", "--seeds", "0:1"],
          dict(form="paper", backend="native", alpha=None, condition="continuous", dtype=torch.float32,
               disturbance=[0.0, 0.0], dynamics="unicycle", obstacles=3)),
+        (["--controller", "mppi", "--scenario", "corridor", "--goal-distance", "geodesic", "--seeds", "0:1"],
+         dict(form="gaussian", backend="native", alpha=None, condition="continuous", dtype=torch.float32,
+              disturbance=[0.0, 0.0], dynamics="unicycle", obstacles=4, goal_distance="geodesic")),
         (["--controller", "shield", "--dynamics", "double-integrator", "--condition", "hocbf", "--alpha2", "3.0",
           "--alpha", "1.5", "--seeds", "4:5"],
          dict(form="gaussian", backend="native", alpha=1.5, alpha2=3.0, condition="hocbf", dtype=torch.float32,
@@ -569,6 +572,7 @@ def test_cli_options_reach_the_controllers_and_metrics(tmp_path, monkeypatch, ca
         if argv[1] == "mppi-cbf":
             assert (ctrl.layer.form, ctrl.layer.backend) == (expect["form"], expect["backend"])
         assert type(ctrl.dynamics).__name__ == {"unicycle": "Unicycle", "double-integrator": "DoubleIntegrator2D"}[expect["dynamics"]]
+        assert (ctrl.cost.distance is not None) == (expect.get("goal_distance") == "geodesic")
     metrics = json.loads((out / "metrics.json").read_text())
     config = metrics["config"]
     assert config["seeds"] == list(seeds) and (config["samples"], config["horizon"]) == (3, 2)
@@ -577,6 +581,7 @@ def test_cli_options_reach_the_controllers_and_metrics(tmp_path, monkeypatch, ca
         expect["form"], expect["backend"], expect["alpha"], expect["condition"])
     assert config["dtype"] == ("float64" if expect["dtype"] == torch.float64 else None)
     assert config["disturbance"] == expect["disturbance"] and config["alpha2"] == expect.get("alpha2")
+    assert config["goal_distance"] == expect.get("goal_distance", "euclidean")
     assert (config["lambda"], config["delta"], config["c"]) == (expect.get("lambda_"), expect.get("delta"), expect.get("c"))
     assert config["dynamics"] == expect["dynamics"] and len(config["scenario_spec"]["obstacles"]) == expect["obstacles"]
     assert config["gap"] == (0.3 if "--gap" in argv else None)

@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--disturbance", type=float, default=None, metavar="SIGMA",
                      help="std of the Gaussian disturbance on each applied control channel (overrides the "
                      "scenario's 'disturbance'; 0 = deterministic plant)")
+    run.add_argument("--goal-distance", default=None, choices=("euclidean", "geodesic"),
+                     help="the running cost's distance to the goal (overrides the scenario's 'goal_distance': "
+                     "the paper's straight line, or the shortest way round the static obstacles)")
     run.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller dtype")
     run.add_argument(
         "--threads",
@@ -403,6 +406,8 @@ def _scenario(args: argparse.Namespace) -> Scenario:
         if not (math.isfinite(args.disturbance) and args.disturbance >= 0):
             raise ValueError(f"--disturbance: expected a finite number >= 0, got {args.disturbance}")
         scenario = dataclasses.replace(scenario, disturbance=args.disturbance)
+    if args.goal_distance is not None and args.goal_distance != scenario.goal_distance[0]:
+        scenario = dataclasses.replace(scenario, goal_distance=args.goal_distance)
     return scenario
 
 
@@ -521,6 +526,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "dynamics": scenario.to_dict()["dynamics"],
         "dtype": args.dtype,
         "disturbance": list(scenario.disturbance),
+        "goal_distance": scenario.to_dict()["goal_distance"],
         "gains": None if args.gains is None else {
             "file": args.gains, "c": gains["c"],
             "alpha": gains["alpha"] if isinstance(gains["alpha"], float) else "learned (ClassKNet)"},
