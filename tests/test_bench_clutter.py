@@ -66,6 +66,11 @@ def test_modes_and_the_controller_list():
     target = bc.ControllerConfig("mppi-cbf", eq.equal_samples, 20)
     assert [eq.equal_fields_of(d, target) for d in (0.0, 1.0)] == [5, 5] and "equal compute on 5 fields" in eq.describe()
     assert bc._mode(bc.build_parser().parse_args(["--fields", "3", "--equal-fields", "5"])).equal_fields_of(0.0, target) == 3
+    # --goal-distance: the fields' running cost; the Euclidean fields keep their keys
+    geo = bc._mode(bc.build_parser().parse_args(["--fields", "2", "--goal-distance", "geodesic"]))
+    scenes = [scene for scene, _ in geo.cases(2)]
+    assert all(s.scenario().goal_distance[0] == "geodesic" for s in scenes) and "distance to the goal geodesic" in geo.describe()
+    assert [s.key for s, _ in bc._mode(bc.build_parser().parse_args(["--fields", "2"])).cases(2)] == ["field-seed0", "field-seed1"]
 
 
 @pytest.fixture(scope="module")

@@ -36,6 +36,7 @@ def test_free_space_is_the_straight_line_within_the_grids_bound(goal):
     exact = torch.linalg.vector_norm(p - torch.tensor(goal, dtype=F64), dim=-1)
     d = field(p.to(field.values.dtype)).to(F64)
     assert bool((d >= exact - 1e-9).all())  # a grid path is never shorter than the segment
+    assert float(field(torch.tensor(goal, dtype=field.values.dtype))) < 1e-6  # the goal is a node: 0 there
     assert bool((d <= SLOPE * exact + 0.5 * RES).all())
 
 
@@ -109,6 +110,20 @@ def test_gradient_matches_central_differences():
         torch.testing.assert_close(g[:, k], fd, rtol=1e-6, atol=1e-8)
 
 
+def test_near_the_goal_the_exact_distance():
+    """Within GOAL_CELLS cells of a goal off the nodes the field blends into |p - g|: exactly 0 at the goal, the
+    Euclidean distance's own minimum (bilinear interpolation alone flattens it by up to half a cell)."""
+    goal = torch.tensor([0.537, -0.261], dtype=F64)
+    field = DistanceField.solve(_free, goal, (-1.0, -1.0), (1.0, 1.0), resolution=RES).double()
+    assert float(field(goal)) < 1e-7  # 0 up to the goal buffer's float32 rounding
+    ring = goal + 0.05 * torch.stack([torch.cos(t := torch.linspace(0, 6.28, 16, dtype=F64)), torch.sin(t)], -1)
+    torch.testing.assert_close(field(ring), torch.full((16,), 0.05 * (1 - 0.25), dtype=F64) + 0.25 * field.__class__(
+        field.values, field.origin, field.resolution)(ring))  # lerp(exact, bilinear, r / (2 cells)) at r = 0.05
+    far = DistanceField(field.values, field.origin, field.resolution)  # no goal given: bilinear everywhere
+    p = torch.tensor([[0.9, 0.9], [-0.8, 0.3]], dtype=F64)
+    torch.testing.assert_close(field(p), far(p))
+
+
 def test_outside_the_grid_the_nearest_value_plus_the_distance():
     field = DistanceField.solve(_free, (0.0, 0.0), (-1.0, -1.0), (1.0, 1.0), resolution=RES).double()
     d = field(torch.tensor([[4.0, 0.0], [1.0, 0.0], [-1.0, -5.0]], dtype=F64))
@@ -167,6 +182,8 @@ def test_validation():
         DistanceField(torch.full((3, 3), math.inf), (0.0, 0.0), 0.1)
     with pytest.raises(ValueError, match="origin"):
         DistanceField(torch.zeros(3, 3), (0.0,), 0.1)
+    with pytest.raises(ValueError, match="goal"):
+        DistanceField(torch.zeros(3, 3), (0.0, 0.0), 0.1, goal=torch.zeros(2, 2))  # one field, two goals
     a = DistanceField(torch.zeros(3, 3), (0.0, 0.0), 0.1)
     with pytest.raises(ValueError, match=r"fields\[1\]"):
         DistanceField.stack([a, DistanceField(torch.zeros(3, 4), (0.0, 0.0), 0.1)])

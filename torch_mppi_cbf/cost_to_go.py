@@ -22,7 +22,9 @@ spacing ``resolution``, 16 neighbours per node (the 8 adjacent ones and the 8 kn
 its length times Simpson's rule of ``w`` at its ends and its midpoint; the goal is joined to the corners of
 its cell by their exact distances. Evaluated (:meth:`DistanceField.forward`) by bilinear interpolation
 between nodes, differentiable in the position; outside the grid the value at the nearest grid point plus
-the distance to it.
+the distance to it; within :data:`GOAL_CELLS` cells of the goal blended linearly in the distance into the
+exact ``|p - p_d|`` (bilinear interpolation alone flattens the minimum there by up to about half a cell, and
+a robot then circles the goal instead of reaching its tolerance).
 
 Accuracy and guarantee (``c_0 = 0``): in free space a grid path along the 16 directions is at most ``1 / cos(13.28 deg) - 1
 = 2.7 %`` longer than the straight segment it replaces (the widest angle between neighbouring directions is
@@ -44,11 +46,14 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
-__all__ = ["DistanceField", "NEIGHBOURS", "MAX_NODES"]
+__all__ = ["DistanceField", "NEIGHBOURS", "MAX_NODES", "GOAL_CELLS"]
 
 NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1))
 """The grid's undirected edges as ``(row, column)`` steps: the 4 adjacent and diagonal ones and the 4
 knight moves, each used in both directions (16 neighbours per node)."""
+
+GOAL_CELLS = 2.0
+"""Radius, in cells, of the blend into the exact distance around the goal (:meth:`DistanceField.forward`)."""
 
 MAX_NODES = 4_000_000
 """The largest grid :meth:`DistanceField.solve` builds (nodes per field); a coarser ``resolution`` beyond."""
@@ -99,6 +104,8 @@ class DistanceField(nn.Module):
         values: the distances at the nodes, ``(H, W)`` or ``(E, H, W)``, ``H, W >= 2``, finite.
         origin: ``(2,)`` position of node ``(0, 0)``.
         resolution: the grid spacing (m), ``> 0``.
+        goal: ``None`` or the goal, ``(2,)`` (``(E, 2)`` for ``(E, H, W)`` values): within :data:`GOAL_CELLS`
+            cells of it the field blends into the exact distance (:meth:`solve` passes it).
 
     Example:
         >>> from torch_mppi_cbf.cbf.barriers import CircleObstacles
@@ -112,7 +119,7 @@ class DistanceField(nn.Module):
         True
     """
 
-    def __init__(self, values, origin, resolution: float) -> None:
+    def __init__(self, values, origin, resolution: float, goal=None) -> None:
         super().__init__()
         values = torch.as_tensor(values)
         if not values.is_floating_point():
@@ -124,6 +131,11 @@ class DistanceField(nn.Module):
         self.register_buffer("values", values)
         self.register_buffer("origin", _pair("origin", origin).to(values.dtype))
         self.resolution = _finite_float("resolution", resolution)
+        if goal is not None:
+            goal = torch.as_tensor(goal, dtype=values.dtype)
+            if goal.shape != (*values.shape[:-2], 2) or not bool(torch.isfinite(goal).all()):
+                raise ValueError(f"goal: expected None or finite positions of shape {(*values.shape[:-2], 2)}, got {tuple(goal.shape)}")
+        self.register_buffer("goal", goal)
         H, W = values.shape[-2:]
         self.register_buffer("_top", torch.tensor([W - 1.0, H - 1.0], dtype=values.dtype), persistent=False)
         self.register_buffer("_stride", torch.tensor([1, W]), persistent=False)
@@ -220,7 +232,7 @@ class DistanceField(nn.Module):
             cost.append(np.array([max(float(np.hypot(*corner)) * w[2 * ci, 2 * cj], 1e-12)]))
         graph = sp.csr_matrix((np.concatenate(cost), (np.concatenate(src), np.concatenate(dst))), shape=(H * W + 1,) * 2)
         d = dijkstra(graph, directed=False, indices=H * W)[: H * W].reshape(H, W)
-        return cls(torch.from_numpy(d).to(torch.get_default_dtype()), lower, res)
+        return cls(torch.from_numpy(d).to(torch.get_default_dtype()), lower, res, goal)
 
     @classmethod
     def stack(cls, fields: Sequence[DistanceField]) -> DistanceField:
@@ -237,14 +249,17 @@ class DistanceField(nn.Module):
                 raise ValueError(f"fields[{i}]: expected an unbatched DistanceField")
             if f.grid_shape != first.grid_shape or f.resolution != first.resolution or not torch.equal(f.origin, first.origin):
                 raise ValueError(f"fields[{i}]: on another grid than fields[0] (shape, origin and resolution must agree)")
-        return cls(torch.stack([f.values for f in fields]), first.origin, first.resolution)
+        goals = [f.goal for f in fields]
+        goal = None if any(g is None for g in goals) else torch.stack(goals)
+        return cls(torch.stack([f.values for f in fields]), first.origin, first.resolution, goal)
 
     def forward(self, p: torch.Tensor) -> torch.Tensor:
         r"""``d(p)``: positions ``(..., 2) -> (...)``; for one field per environment ``p (E, ..., 2)``.
 
         Bilinear between the nodes (differentiable in ``p``); outside the grid, the value at the nearest
-        grid point plus the Euclidean distance to it. 28 tensor operations whatever the batch (the profiler's
-        count; the straight-line cost is 10 in all).
+        grid point plus the Euclidean distance to it; within :data:`GOAL_CELLS` cells of the goal (if given)
+        ``lerp(|p - p_d|, d, |p - p_d| / (GOAL_CELLS resolution))``, exact at the goal. 35 tensor operations
+        whatever the batch (the profiler's count; the straight-line cost is 10 in all).
         """
         g = (p - self.origin.to(p)) / self.resolution
         top = self._top.to(p)
@@ -260,4 +275,11 @@ class DistanceField(nn.Module):
         else:
             v = table[index]
         v00, v01, v10, v11 = v.unbind(-1)
-        return torch.lerp(torch.lerp(v00, v01, fx), torch.lerp(v10, v11, fx), fy) + beyond
+        d = torch.lerp(torch.lerp(v00, v01, fx), torch.lerp(v10, v11, fx), fy) + beyond
+        if self.goal is None:
+            return d
+        goal = self.goal.to(p)
+        if self.batch_shape:
+            goal = goal.reshape(goal.shape[0], *([1] * (p.dim() - 2)), 2)
+        exact = torch.linalg.vector_norm(p - goal, dim=-1)
+        return torch.lerp(exact, d, (exact / (GOAL_CELLS * self.resolution)).clamp(max=1.0))

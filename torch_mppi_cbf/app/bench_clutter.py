@@ -142,6 +142,7 @@ class Mode:
     extra: tuple[tuple[str, tuple], ...] = ()
     variants: bool = True
     skip: tuple[str, ...] = ()
+    goal_distance: str = "euclidean"
 
     def configs(self, samples: int) -> list[ControllerConfig]:
         """:func:`configs` of this mode's controllers and extra variants, less those named in ``skip``
@@ -150,8 +151,10 @@ class Mode:
                 and c.base_name not in self.skip]
 
     def cases(self, count: int) -> list:
-        """``count`` fields from ``first_field`` (field ``i`` with seed ``i``)."""
-        return field_cases(count, self.first_field)
+        """``count`` fields from ``first_field`` (field ``i`` with seed ``i``), their running cost with
+        :attr:`goal_distance` (the scene field; the Euclidean fields keep their keys)."""
+        extra = {} if self.goal_distance == "euclidean" else {"goal_distance": self.goal_distance}
+        return field_cases(count, self.first_field, **extra)
 
     def describe(self) -> str:
         label = "full" if self.name == "full" else f"--{self.name}"
@@ -170,6 +173,8 @@ class Mode:
             known += f"; equal compute on {self.equal_fields} fields"
         for ctrl, opts in self.extra:
             known += f"; variant {ctrl}: " + ", ".join(f"{k}={v}" for k, v in opts)
+        if self.goal_distance != "euclidean":
+            known += f"; distance to the goal {self.goal_distance}"
         return (f"{label}: fields {self.fields} (core) / {self.rest_fields} (rest); K {braces(self.samples)} (core "
                 f"{braces(self.core_samples)}); disturbances {braces(self.disturbances)} (core "
                 f"{braces(self.core_disturbances)}){known}; latency fields {self.latency_fields}; equal compute at K "
@@ -242,6 +247,8 @@ def _mode(args: argparse.Namespace) -> Mode:
         changes["controllers"] = names
     if args.variant:
         changes["extra"] = tuple(parse_variant(v) for v in args.variant)
+    if args.goal_distance is not None:
+        changes["goal_distance"] = args.goal_distance
     if args.no_variants:
         changes["variants"] = False
     if args.skip:
@@ -485,6 +492,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--controllers", default=None, help="only these controllers (comma separated)")
     p.add_argument("--variant", action="append", default=[], metavar="CONTROLLER:key=value,...",
                    help="an extra variant, e.g. mppi-cbf:condition=discrete,gamma=0.3 (repeatable)")
+    p.add_argument("--goal-distance", default=None, choices=("euclidean", "geodesic"),
+                   help="the running cost's distance to the goal (the fields' goal_distance; default the paper's)")
     p.add_argument("--no-variants", action="store_true", help="leave out the default VARIANTS (MPPI T = 40, ...)")
     p.add_argument("--skip", action="append", default=[], metavar="NAME",
                    help="leave out a configuration by its table name, e.g. 'MPPI-CBF (paper)' or 'MPPI, T=40' "
