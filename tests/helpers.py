@@ -113,6 +113,22 @@ def cvxpylayers_solution(batch: Batch, form: str, *, rho: float = 1e4) -> tuple[
     return mean, scale, slack, ~converged
 
 
+def solve_against_references(solver, batch: Batch, *, tol: float, count: int, rho: float = 1e4) -> tuple[torch.Tensor, ...]:
+    """Solve ``batch`` with the native ``solver`` (no gradient) and check it against the same solver's interior
+    point on every instance (within ``tol``) and against :func:`cvxpylayers_solution` on the first ``count``
+    (within 1e-6, the cvxpylayers backend's accuracy); returns ``mean, scale, slack, found`` and the interior
+    point's ``converged``, for the caller's checks of the stage's claims."""
+    with torch.no_grad():
+        mean, scale, slack, found = solver(*batch.args)
+        im, iP, is_, converged = solver.run_stage("interior point", *batch.args)[:4]
+    for x, y in zip((mean, scale, slack), (im, iP, is_)):
+        torch.testing.assert_close(x, y, rtol=tol, atol=tol)
+    ref = cvxpylayers_solution(batch.select(torch.arange(count)), "gaussian", rho=rho)
+    for x, y in zip((mean[:count], scale[:count], slack[:count]), ref[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+    return mean, scale, slack, found, converged
+
+
 def scs_converges(solver, A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """``(B,)`` whether SCS, run alone on each problem with the settings of the cvxpylayers backend ``solver``
     (``SOLVER_ARGS``), reaches its tolerance: diffcp neither raises nor warns ``"Solved/Inaccurate"``.

@@ -9,7 +9,7 @@ three rows active, the mean moving, the scale shrunk without collapsing.
 from __future__ import annotations
 
 import torch
-from helpers import cvxpylayers_solution
+from helpers import solve_against_references
 from instance_suite import model_pool, spread
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -26,21 +26,13 @@ def test_three_row_stage_serves_limit_programs_and_matches_references():
     on = stage == THREE
     assert int(on.sum()) >= 20 and int(on.sum()) >= 2 * int((stage == len(solver.STAGES) - 1).sum()), (int(on.sum()),)
     sub = pool.select(on.nonzero().squeeze(-1)[:60])
-    with torch.no_grad():
-        mean, scale, slack, ok = solver(*sub.args)
-        im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
+    mean, scale, slack, ok, conv = solve_against_references(solver, sub, tol=1e-7, count=6, rho=RHO)
     assert bool(ok.all()) and bool(conv.all()) and float(slack.abs().max()) == 0.0
     resid = (sub.A @ mean[..., None]).squeeze(-1) - sub.b - spread(sub.A, scale, sub.c, "gaussian")
     active = (resid <= 1e-7 * (1.0 + sub.b.abs())) & (sub.A.norm(dim=-1) > 0)
     assert bool((active.sum(-1) >= 3).all())
     assert bool(((mean - sub.mu0).abs().amax(-1) > 1e-6).all())
     assert bool(((sub.A @ scale).norm(dim=-1)[active] > 1e-6).all())  # not collapsed
-    for x, y in zip((mean, scale, slack), (im, iP, is_)):
-        torch.testing.assert_close(x, y, rtol=1e-7, atol=1e-7)
-    few = sub.select(torch.arange(6))
-    ref = cvxpylayers_solution(few, "gaussian", rho=RHO)
-    for x, y in zip((mean[:6], scale[:6], slack[:6]), ref[:3]):
-        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
     # gradients wanted: the stage steps aside (the interior point's implicit derivative serves them)
     inp = [t[:2].clone().requires_grad_(True) for t in sub.args]
     assert not solver.STAGES[THREE].applies(solver, grad_A=True, track=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import collections
 
 import torch
-from helpers import cvxpylayers_solution
+from helpers import cvxpylayers_solution, solve_against_references
 from instance_suite import Batch, random_instances, spread
 from reference import reference_solve
 
@@ -176,18 +176,10 @@ def test_two_row_stage_three_and_four_controls():
         batch = Batch(raw.A, raw.b, raw.mu0, raw.P0, 0.3 * raw.c, family="random")
         solver, sub, on = _two_row(batch)
         assert len(sub) >= 20, (m, len(sub))
-        with torch.no_grad():
-            mean, scale, slack, ok = solver(*sub.args)
-            im, iP, is_, conv = solver.run_stage("interior point", *sub.args)[:4]
+        mean, scale, slack, ok, conv = solve_against_references(solver, sub, tol=1e-8, count=8, rho=RHO)
         assert bool(ok.all()) and bool(conv.all())
         pair, moved, dP, _ = _structure(sub, mean, scale, slack)
         assert bool(pair.all()) and bool(moved.all())
-        for x, y in zip((mean, scale, slack), (im, iP, is_)):
-            torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-8)
-        few = sub.select(torch.arange(8))
-        ref = cvxpylayers_solution(few, "gaussian", rho=RHO)
-        for x, y in zip((mean[:8], scale[:8], slack[:8]), ref[:3]):
-            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
         if m == 3:  # the implicit derivative, against the interior point's
             inp = [t[:4].clone().requires_grad_(True) for t in sub.args]
             mean_g, scale_g = solver(*inp)[:2]
