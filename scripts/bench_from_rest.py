@@ -23,6 +23,7 @@ import tempfile
 import torch
 
 from torch_mppi_cbf.experiments import ControllerConfig, Grid, Scene, run_sweep
+from torch_mppi_cbf.experiments.grid import goal_distance_of, goal_distance_params, parse_goal_distances
 from torch_mppi_cbf.sim.loop import Rules
 
 SCENES = ("single", "narrow", "corridor")
@@ -43,21 +44,22 @@ def main(argv=None) -> dict:
     p.add_argument("--goal-distance", default="euclidean,geodesic", help="comma separated, of euclidean, geodesic")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
-    dists = [d.strip() for d in a.goal_distance.split(",") if d.strip()]
-    if not dists or sorted(set(dists) - {"euclidean", "geodesic"}):
-        raise SystemExit(f"--goal-distance: expected a comma separated list of euclidean, geodesic; got {a.goal_distance!r}")
+    try:
+        dists = parse_goal_distances(a.goal_distance)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     if a.quick:
         a.seeds, a.samples, a.horizon, a.max_steps = 1, 8, 4, 5
     torch.set_num_threads(1)
     configs = [ControllerConfig(c, a.samples, a.horizon, options=o, label=label) for label, (c, o) in VARIANTS.items()]
-    cases = [(Scene(name, **LIMITS, **({} if d == "euclidean" else {"goal_distance": d})), s)
+    cases = [(Scene(name, **LIMITS, **goal_distance_params(d)), s)
              for d in dists for name in SCENES for s in range(a.seeds)]
     path = os.path.join(tempfile.mkdtemp(), "from_rest.jsonl")
     result = run_sweep(Grid(configs, cases, max_steps=a.max_steps).episodes(), path, progress=False,
                        rules=Rules(stop_on_stall=True), command=" ".join(sys.argv))
     counts: dict = {}
     for rec in result.records.values():
-        key = (rec.config["label"], dict(rec.scene["params"]).get("goal_distance", "euclidean"), rec.scene["name"])
+        key = (rec.config["label"], goal_distance_of(rec.scene["params"]), rec.scene["name"])
         n, ok, coll = counts.get(key, (0, 0, 0))
         counts[key] = (n + 1, ok + int(rec.reached and not rec.collided), coll + int(rec.collided))
     rows = ["| controller | distance to the goal | " + " | ".join(SCENES) + " |", "|---|---|" + "---|" * len(SCENES)]

@@ -32,10 +32,12 @@ import tempfile
 import torch
 
 from torch_mppi_cbf.experiments import ControllerConfig, Grid, Scene, run_sweep
+from torch_mppi_cbf.experiments.grid import goal_distance_of, goal_distance_params, parse_goal_distances
 from torch_mppi_cbf.experiments.fields import PROTOCOL_LIMITS
 from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.experiments.tables import write_section
 from torch_mppi_cbf.sim.loop import Rules
+from torch_mppi_cbf.sim.scenarios import GOAL_DISTANCES
 
 START, END = "<!-- bench_protocol:start -->", "<!-- bench_protocol:end -->"
 GEODESIC_START, GEODESIC_END = "<!-- bench_protocol:geodesic:start -->", "<!-- bench_protocol:geodesic:end -->"
@@ -44,8 +46,6 @@ STALL_WINDOW = 100
 """An episode that gains less than 0.25 m towards the goal over 100 steps (10 s) stops as a deadlock."""
 NOISE_FACTOR = 1.2
 """Sampling standard deviation per channel, in units of the channel's range."""
-GOAL_DISTANCES = ("euclidean", "geodesic")
-"""The running cost's distance to the goal (the scene field ``goal_distance``)."""
 VARIANTS = {
     "mppi": ("mppi", {}),
     "mppi-cbf (explore)": ("mppi-cbf", {}),
@@ -72,10 +72,7 @@ def configs(names, samples: int, horizon: int) -> list[ControllerConfig]:
 
 def row_label(record) -> str:
     """``"<configuration label>, <goal distance>"``: the configuration and the scene's cost."""
-    dist = dict(record.scene["params"]).get("goal_distance", "euclidean")
-    if not isinstance(dist, str):  # (kind, ((parameter, value), ...))
-        dist = f"{dist[0]} ({', '.join(f'{k} {v:g}' for k, v in dist[1])})"
-    return f"{record.config['label']}, {dist}"
+    return f"{record.config['label']}, {goal_distance_of(record.scene['params'])}"
 
 
 def summarize(records) -> dict[str, dict[str, float]]:
@@ -152,17 +149,17 @@ def main(argv=None) -> dict:
     unknown = sorted(set(names) - set(VARIANTS))
     if unknown:
         raise SystemExit(f"--controllers: unknown {unknown}; choose from {sorted(VARIANTS)}")
-    dists = [d.strip() for d in a.goal_distance.split(",") if d.strip()]
-    if not dists or sorted(set(dists) - set(GOAL_DISTANCES)):
-        raise SystemExit(f"--goal-distance: expected a comma separated list of {list(GOAL_DISTANCES)}, got {a.goal_distance!r}")
+    try:
+        dists = parse_goal_distances(a.goal_distance)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     if a.quick:
         a.fields, a.samples, a.horizon, a.max_steps = 2, 8, 4, 5
     torch.set_num_threads(a.threads)
     episodes = []
     for dist in dists:
-        extra = {} if dist == "euclidean" else {"goal_distance": dist}  # the Euclidean scenes keep their keys
-        if dist == "geodesic" and a.clearance is not None:
-            extra["goal_distance"] = (dist, (("clearance", a.clearance),))
+        extra = goal_distance_params(dist if dist != "geodesic" or a.clearance is None else
+                                     (dist, (("clearance", a.clearance),)))
         cases = [(Scene("protocol", seed=i, **extra), i) for i in range(a.first_field, a.first_field + a.fields)]
         for cfg in configs(names, a.samples, a.horizon):
             n = a.paper_fields if (a.paper_fields is not None and cfg.label == "mppi-cbf (paper)") else a.fields

@@ -255,3 +255,16 @@ def test_the_geodesic_cost_leaves_the_trap_the_straight_line_cost_holds():
         for seed in range(2):
             out = run_episode(build_controller(name, geodesic, samples=64, horizon=15, seed=seed), geodesic, seed=seed)
             assert out.reached and not out.collided, (name, seed)
+
+
+def test_the_scripts_goal_distance_helpers():
+    from torch_mppi_cbf.experiments.grid import Scene, goal_distance_of, goal_distance_params, parse_goal_distances
+
+    assert parse_goal_distances("euclidean, geodesic") == ["euclidean", "geodesic"]
+    for bad in ("", "geodesic,manhattan"):
+        with pytest.raises(ValueError, match="--goal-distance"):
+            parse_goal_distances(bad)
+    assert goal_distance_params("euclidean") == {} and Scene("narrow", **goal_distance_params("euclidean")).key == "narrow"
+    scene = Scene("narrow", **goal_distance_params(("geodesic", (("clearance", 0.0),))))
+    assert scene.scenario().goal_distance[1][0] == ("clearance", 0.0)
+    assert goal_distance_of(scene.params) == "geodesic (clearance 0)" and goal_distance_of(()) == "euclidean"

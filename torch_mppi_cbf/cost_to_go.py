@@ -46,6 +46,8 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from .costs import _positive_float
+
 __all__ = ["DistanceField", "NEIGHBOURS", "MAX_NODES", "GOAL_CELLS"]
 
 NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1))
@@ -57,13 +59,6 @@ GOAL_CELLS = 2.0
 
 MAX_NODES = 4_000_000
 """The largest grid :meth:`DistanceField.solve` builds (nodes per field); a coarser ``resolution`` beyond."""
-
-
-def _finite_float(name: str, value, *, positive: bool = True) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (positive and value <= 0):
-        raise ValueError(f"{name}: expected a finite float{' > 0' if positive else ''}, got {value!r}")
-    return float(value)
 
 
 def _pair(name: str, value) -> torch.Tensor:
@@ -130,7 +125,7 @@ class DistanceField(nn.Module):
             raise ValueError("values: expected finite distances, got NaN or inf")
         self.register_buffer("values", values)
         self.register_buffer("origin", _pair("origin", origin).to(values.dtype))
-        self.resolution = _finite_float("resolution", resolution)
+        self.resolution = _positive_float("resolution", resolution)
         if goal is not None:
             goal = torch.as_tensor(goal, dtype=values.dtype)
             if goal.shape != (*values.shape[:-2], 2) or not bool(torch.isfinite(goal).all()):
@@ -184,11 +179,9 @@ class DistanceField(nn.Module):
 
         fn = _free_of(free)
         goal, lower, upper = _pair("goal", goal), _pair("lower", lower), _pair("upper", upper)
-        res = _finite_float("resolution", resolution)
-        w_obs = _finite_float("obstacle_weight", obstacle_weight)
-        c0 = _finite_float("clearance", clearance, positive=False)
-        if c0 < 0:
-            raise ValueError(f"clearance: expected a distance >= 0, got {clearance!r}")
+        res = _positive_float("resolution", resolution)
+        w_obs = _positive_float("obstacle_weight", obstacle_weight)
+        c0 = _positive_float("clearance", clearance, allow_zero=True)
         if w_obs < 1:
             raise ValueError(f"obstacle_weight: expected a float >= 1, got {obstacle_weight!r}")
         if not bool((lower < upper).all()):

@@ -66,12 +66,13 @@ from torch_mppi_cbf.experiments.compute import calibrate_samples, latency_ms
 from torch_mppi_cbf.experiments.engine import script_main
 from torch_mppi_cbf.experiments.executors import EXECUTORS
 from torch_mppi_cbf.experiments.fields import FieldSpec, cluttered_field, describe, export_fields
-from torch_mppi_cbf.experiments.grid import field_cases
+from torch_mppi_cbf.experiments.grid import field_cases, goal_distance_params
 from torch_mppi_cbf.experiments.records import EpisodeRecord, json_safe
 from torch_mppi_cbf.experiments.stats import group, median
 from torch_mppi_cbf.experiments.tables import (braces, markdown_table, num, rate_cell, read_section_bounds,
                                                replace_section, steps_cell)
 from torch_mppi_cbf.sim.runner import CONTROLLERS
+from torch_mppi_cbf.sim.scenarios import GOAL_DISTANCES
 
 PROG = "torch-mppi-cbf bench clutter"
 RULES = Rules(stop_on_collision=True, stop_on_stall=True, stall_window=40, stall_progress=0.25)
@@ -153,8 +154,7 @@ class Mode:
     def cases(self, count: int) -> list:
         """``count`` fields from ``first_field`` (field ``i`` with seed ``i``), their running cost with
         :attr:`goal_distance` (the scene field; the Euclidean fields keep their keys)."""
-        extra = {} if self.goal_distance == "euclidean" else {"goal_distance": self.goal_distance}
-        return field_cases(count, self.first_field, **extra)
+        return field_cases(count, self.first_field, **goal_distance_params(self.goal_distance))
 
     def describe(self) -> str:
         label = "full" if self.name == "full" else f"--{self.name}"
@@ -492,7 +492,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--controllers", default=None, help="only these controllers (comma separated)")
     p.add_argument("--variant", action="append", default=[], metavar="CONTROLLER:key=value,...",
                    help="an extra variant, e.g. mppi-cbf:condition=discrete,gamma=0.3 (repeatable)")
-    p.add_argument("--goal-distance", default=None, choices=("euclidean", "geodesic"),
+    p.add_argument("--goal-distance", default=None, choices=GOAL_DISTANCES,
                    help="the running cost's distance to the goal (the fields' goal_distance; default the paper's)")
     p.add_argument("--no-variants", action="store_true", help="leave out the default VARIANTS (MPPI T = 40, ...)")
     p.add_argument("--skip", action="append", default=[], metavar="NAME",

@@ -32,10 +32,11 @@ from pathlib import Path
 import torch
 
 from torch_mppi_cbf.experiments import ControllerConfig, EpisodeRecord, Grid, Keep, Scene, cases, run_sweep
+from torch_mppi_cbf.experiments.grid import goal_distance_params
 from torch_mppi_cbf.experiments.stats import wilson_interval
 from torch_mppi_cbf.experiments.tables import write_section
 from torch_mppi_cbf.sim.runner import CONTROLLERS as RUNNER_CONTROLLERS
-from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS, Scenario
+from torch_mppi_cbf.sim.scenarios import BUILTIN_SCENARIOS, GOAL_DISTANCES, Scenario
 
 PROG = "torch-mppi-cbf bench obstacles"
 START, END = "<!-- bench_obstacles:start -->", "<!-- bench_obstacles:end -->"
@@ -79,8 +80,7 @@ def run(scenes, controllers, seeds, K, T, max_steps, goal_distance: str = "eucli
     """``{(scene, controller): [Run per seed]}``: the grid scenes x controllers x seeds on the engine, the
     scenes' running cost with ``goal_distance`` (the scene field)."""
     configs = {label: config(label, K, T) for label in controllers}
-    extra = {} if goal_distance == "euclidean" else {"goal_distance": goal_distance}
-    scene_of = {name: Scene(name, **extra) for name in scenes}
+    scene_of = {name: Scene(name, **goal_distance_params(goal_distance)) for name in scenes}
     grid = Grid(list(configs.values()), cases(list(scene_of.values()), seeds), max_steps=max_steps, keep=KEEP)
     with tempfile.TemporaryDirectory() as tmp:
         res = run_sweep(grid.episodes(), os.path.join(tmp, "episodes.jsonl"), progress=False)
@@ -176,7 +176,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--scenes", default=",".join(BUILTIN_SCENARIOS))
     p.add_argument("--controllers", default=",".join(CONTROLLERS))
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1")
-    p.add_argument("--goal-distance", default="euclidean", choices=("euclidean", "geodesic"),
+    p.add_argument("--goal-distance", default="euclidean", choices=GOAL_DISTANCES,
                    help="the running cost's distance to the goal (the scene field goal_distance; default the paper's)")
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--horizon", type=int, default=20)

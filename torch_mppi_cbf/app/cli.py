@@ -51,7 +51,7 @@ from ..cbf.conditions import CONDITIONS
 from ..dynamics import MODELS
 from ..experiments import stats
 from ..sim.runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
-from ..sim.scenarios import BUILTIN_SCENARIOS, Scenario
+from ..sim.scenarios import BUILTIN_SCENARIOS, GOAL_DISTANCES, Scenario
 
 __all__ = ["main", "parse_seeds", "record_of", "summarize", "build_parser", "read_gains", "SUBCOMMANDS", "BENCHMARKS"]
 
@@ -237,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--disturbance", type=float, default=None, metavar="SIGMA",
                      help="std of the Gaussian disturbance on each applied control channel (overrides the "
                      "scenario's 'disturbance'; 0 = deterministic plant)")
-    run.add_argument("--goal-distance", default=None, choices=("euclidean", "geodesic"),
+    run.add_argument("--goal-distance", default=None, choices=GOAL_DISTANCES,
                      help="the running cost's distance to the goal (overrides the scenario's 'goal_distance': "
                      "the paper's straight line, or the shortest way round the static obstacles)")
     run.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller dtype")

@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
 
 from ..sim.runner import CONTROLLERS, build_controller
-from ..sim.scenarios import Scenario, boxes, corridor, crossing, narrow, single
+from ..sim.scenarios import GOAL_DISTANCES, Scenario, boxes, corridor, crossing, narrow, single
 from .fields import cluttered_field, protocol_field
 
-__all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Episode", "Grid", "cases", "field_cases"]
+__all__ = ["PLANT", "SCENES", "Scene", "ControllerConfig", "Keep", "Setup", "Episode", "Grid", "cases", "field_cases",
+           "goal_distance_params", "goal_distance_of", "parse_goal_distances"]
 
 PLANT = "plant"
 """Option value that resolves to the episode's disturbance (``disturbance_sigma=PLANT``: the controller
@@ -54,6 +55,34 @@ MODEL_PARAMS = ("dynamics", "u_min", "u_max")
 """Scene parameters every factory accepts: the robot model and its action limits
 (:meth:`~torch_mppi_cbf.sim.scenarios.Scenario.with_dynamics`), e.g. ``Scene("narrow", dynamics="double-integrator",
 u_min=(-2, -2), u_max=(2, 2))``."""
+
+def goal_distance_params(goal_distance) -> dict[str, Any]:
+    """The scene parameters of a running cost's distance to the goal: none for the paper's ``"euclidean"`` (so
+    its scenes keep their keys and earlier records), else ``{"goal_distance": goal_distance}``."""
+    return {} if goal_distance == "euclidean" else {"goal_distance": goal_distance}
+
+
+def goal_distance_of(params) -> str:
+    """A record's or scene's ``goal_distance`` from its parameters, as a label: ``"euclidean"`` when absent,
+    ``"geodesic (clearance 0)"`` for a kind with parameters."""
+    value = dict(params).get("goal_distance", "euclidean")
+    if isinstance(value, str):
+        return value
+    kind, extra = value  # (kind, ((parameter, value), ...))
+    return f"{kind} ({', '.join(f'{k} {v:g}' for k, v in extra)})"
+
+
+def parse_goal_distances(text: str, flag: str = "--goal-distance") -> list[str]:
+    """A comma separated list of :data:`~torch_mppi_cbf.sim.scenarios.GOAL_DISTANCES` (a script's flag).
+
+    Raises:
+        ValueError: naming ``flag``, for an empty list or an unknown kind.
+    """
+    kinds = [k.strip() for k in text.split(",") if k.strip()]
+    if not kinds or sorted(set(kinds) - set(GOAL_DISTANCES)):
+        raise ValueError(f"{flag}: expected a comma separated list of {list(GOAL_DISTANCES)}, got {text!r}")
+    return kinds
+
 
 OPTION_KEYS = {"disturbance_sigma": "dsig-", "collision_penalty": "penalty"}
 """Short names of options in configuration keys (``_dsig-plant``: the true disturbance is known)."""

@@ -65,6 +65,7 @@ __all__ = [
     "Scenario",
     "BUILTIN_SCENARIOS",
     "OBSTACLE_TYPES",
+    "GOAL_DISTANCES",
     "Circle",
     "Wall",
     "Box",
@@ -172,6 +173,11 @@ class Obstacle:
         return out
 
     @property
+    def reach(self) -> float:
+        """The radius of a disc around :attr:`anchor` that holds the obstacle (0 for a wall, which is unbounded)."""
+        return 0.0
+
+    @property
     def anchor(self) -> tuple[float, float]:
         """The point ``a`` (at ``t = 0``) the closed forms measure the offset from (a centre, a wall's point)."""
         return getattr(self, self.anchor_field)
@@ -220,6 +226,10 @@ class Circle(Obstacle):
     center: tuple[float, float]
     radius: float
     velocity: tuple[float, float] | None = None
+
+    @property
+    def reach(self) -> float:
+        return self.radius
 
     def terms(self, like):
         return like.new_tensor(self.radius**2), like.new_tensor(self.radius)
@@ -272,6 +282,10 @@ class Box(Obstacle):
     angle: float = 0.0
     velocity: tuple[float, float] | None = None
 
+    @property
+    def reach(self) -> float:
+        return 0.5 * math.hypot(*self.size)
+
     def terms(self, like):
         return like.new_tensor(math.cos(self.angle)), like.new_tensor(math.sin(self.angle)), 0.5 * like.new_tensor(self.size)
 
@@ -294,6 +308,10 @@ class Ellipse(Obstacle):
     axes: tuple[float, float]
     angle: float = 0.0
     velocity: tuple[float, float] | None = None
+
+    @property
+    def reach(self) -> float:
+        return max(self.axes)
 
     def terms(self, like):
         a, b = self.axes
@@ -960,11 +978,7 @@ class Scenario:
         boxes, ellipses; a wall's point), widened by ``goal_distance``'s ``padding``, that a geodesic
         :attr:`goal_distance` tabulates."""
         pts = [(self.start[0], self.start[1], 0.0), (*self.goal, 0.0)]
-        for o in self.obstacle_records():
-            if o.velocity is None:
-                reach = {"circle": lambda: o.radius, "box": lambda: 0.5 * math.hypot(*o.size),
-                         "ellipse": lambda: max(o.axes), "wall": lambda: 0.0}[o.type]()
-                pts.append((*o.anchor, reach))
+        pts += [(*o.anchor, o.reach) for o in self.obstacle_records() if o.velocity is None]
         pad = dict(self.goal_distance[1]).get("padding", dict(_GOAL_DISTANCE_DEFAULTS["geodesic"])["padding"])
         lower = tuple(min(p[k] - p[2] for p in pts) - pad for k in (0, 1))
         upper = tuple(max(p[k] + p[2] for p in pts) + pad for k in (0, 1))
@@ -991,9 +1005,9 @@ class Scenario:
         from ..cost_to_go import DistanceField
 
         params = dict(params)
-        bounds = self.field_bounds()
-        return DistanceField.solve(self.static_clearance, self.goal, bounds[0] if lower is None else lower,
-                                   bounds[1] if upper is None else upper, resolution=params["resolution"],
+        if lower is None or upper is None:
+            lower, upper = self.field_bounds()
+        return DistanceField.solve(self.static_clearance, self.goal, lower, upper, resolution=params["resolution"],
                                    obstacle_weight=params["obstacle_weight"], clearance=params["clearance"])
 
 
@@ -1038,6 +1052,8 @@ def _model_spec(value) -> tuple[str, tuple[tuple[str, Any], ...]]:
 _GOAL_DISTANCE_DEFAULTS = {"euclidean": (), "geodesic": (("clearance", 0.5), ("obstacle_weight", 100.0), ("padding", 2.0),
                                                           ("resolution", 0.1))}
 """The kinds of :attr:`Scenario.goal_distance` and their parameters' defaults (sorted by name)."""
+GOAL_DISTANCES = tuple(_GOAL_DISTANCE_DEFAULTS)
+"""The kinds of :attr:`Scenario.goal_distance`: ``"euclidean"`` (the paper's, the default) and ``"geodesic"``."""
 
 
 def _goal_distance_spec(value):
