@@ -428,7 +428,8 @@ def figures(mode: Mode, out: str, records: Sequence[EpisodeRecord], equal: dict 
                 ax.axis("off")
                 continue
             i = seeds[n]
-            cfgs = [c for c in mode.configs(k) if (c.key, d, i) in by]
+            # an episode that failed with an error (an invalid variant) has no trajectory to draw
+            cfgs = [c for c in mode.configs(k) if (c.key, d, i) in by and "positions" in (by[(c.key, d, i)].data or {})]
             plot_trajectories(cluttered_field(i), [_positions(by[(c.key, d, i)]) for c in cfgs], ax=ax,
                               labels=[f"{c.base_name}, T={c.horizon}: {by[(c.key, d, i)].outcome}" for c in cfgs],
                               title=f"field {i}, K = {k}, disturbance {d:g}")
