@@ -12,7 +12,7 @@ clearance, and the mean time per control call (same process, same thread count, 
 
 The program's objective is the paper's (``--objective paper``, the default here): with the body rows the turn rate
 enters every active row (``dh/dtheta != 0``), so the programs leave the parallel-row closed form (two active rows: the
-two-row stage; three: the interior point), and with MPPI-CBF's default ``objective="explore"`` one call at the start
+two-row stage; three: the interior point), and with ``objective="explore"`` (MPPI-CBF's default until the floor objective) one call at the start
 of field 0 (K = 32, T = 10) took 3.3 s against 47 ms with the paper's objective (docs/obstacles.md; ``--first-call``
 measures it, ``--objective explore`` runs the episodes with it).
 
@@ -73,7 +73,7 @@ def first_call(args) -> int:
     for seed in args.seeds:
         sc = cluttered_field(seed, num_obstacles=args.obstacles, min_gap=args.min_gap)
         x = torch.tensor(sc.start)
-        for objective in ("paper", "explore"):
+        for objective in ("paper", "floor", "explore"):
             ms = []
             for v in ("footprint", "footprint-min", "inflated"):
                 ctrl = controller(sc, v, args.samples, args.horizon, seed, objective)
@@ -93,9 +93,9 @@ def main(argv=None) -> int:
     p.add_argument("--obstacles", type=int, default=14)
     p.add_argument("--min-gap", type=float, default=0.6)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--objective", default="paper", choices=("paper", "explore"))
+    p.add_argument("--objective", default="paper", choices=("paper", "floor", "explore"))
     p.add_argument("--first-call", action="store_true",
-                   help="time only the first control call at the start of each field, both objectives, three variants")
+                   help="time only the first control call at the start of each field, the three objectives, three variants")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.first_call:

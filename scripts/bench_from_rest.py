@@ -1,7 +1,7 @@
 """From rest with a speed limit at the nominal: MPPI-CBF's objectives and limit semantics on the built-in scenes.
 
 The unicycle with ``u_min = (0, -omega_max)`` (no reversing) and the default ``u_init = 0``: the speed limit
-binds at the nominal. Rows: MPPI-CBF at its defaults (``objective="explore"``, ``limits="saturate"``), the
+binds at the nominal. Rows: MPPI-CBF at its defaults (``objective="floor"``, ``limits="saturate"``), with ``objective="explore"``, the
 paper's program with the limits as chance rows (``objective="paper"``, ``limits="rows"``), and MPPI; scenes
 ``single``, ``narrow`` and ``corridor``, seeds 0..N-1, deterministic plant, on the experiment engine; each with
 the running cost's distance to the goal of ``--goal-distance`` (``euclidean``, the paper's, and ``geodesic``,
@@ -29,7 +29,8 @@ from torch_mppi_cbf.sim.loop import Rules
 SCENES = ("single", "narrow", "corridor")
 LIMITS = dict(u_min=(0.0, -4.0), u_max=(3.0, 4.0))
 VARIANTS = {
-    "MPPI-CBF (explore, saturate)": ("mppi-cbf", {}),
+    "MPPI-CBF (floor, saturate: the defaults)": ("mppi-cbf", {}),
+    "MPPI-CBF (explore, saturate)": ("mppi-cbf", {"objective": "explore"}),
     "MPPI-CBF (paper, rows)": ("mppi-cbf", {"objective": "paper", "limits": "rows"}),
     "MPPI": ("mppi", {}),
 }

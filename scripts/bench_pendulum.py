@@ -8,9 +8,9 @@ the environment's own step (``g = 10``, ``m = l = 1``, ``dt = 0.05``, semi-impli
 its collision penalty). The swing-up needs saturated torque: it pumps energy at the limits.
 
 Rows: MPPI; MPPI-CBF at its defaults (``limits="saturate"``: the samples and the action clamped to the box, a
-program mean beyond a limit moved into it; ``objective="explore"``; ``alpha = 5``), at its defaults with
-``alpha = 20``, with the paper's objective, and with the limits as chance rows of the program (``limits="rows"``)
-with either objective; pytorch_mppi 0.9.1's MPPI where installed (extra ``[bench]``; no barrier). Per
+program mean beyond a limit moved into it; ``objective="floor"``; ``alpha = 5``), at its defaults with
+``alpha = 20``, with the exploring objective (at both gains), with the paper's objective, and with the limits as
+chance rows of the program (``limits="rows"``) with the paper's or the exploring objective; pytorch_mppi 0.9.1's MPPI where installed (extra ``[bench]``; no barrier). Per
 controller over the seeds: the episode return (the sum of gymnasium's rewards), the share of steps beyond the
 speed barrier (``|theta_dot| > 6``), the largest ``|u|`` applied (within the limits) and the time per call.
 Every controller starts from the environment's ``reset(seed=s)`` state and samples with its own seed ``s``.
@@ -39,7 +39,8 @@ from torch_mppi_cbf.experiments.tables import write_section
 START, END = "<!-- bench_pendulum:start -->", "<!-- bench_pendulum:end -->"
 G, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0
 SPEED_LIMIT = 6.0
-VARIANTS = ("MPPI", "MPPI-CBF (saturate, explore: the defaults)", "MPPI-CBF (the defaults, alpha 20)", "MPPI-CBF (saturate, paper)",
+VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 20)",
+            "MPPI-CBF (saturate, explore)", "MPPI-CBF (saturate, explore, alpha 20)", "MPPI-CBF (saturate, paper)",
             "MPPI-CBF (rows, paper)", "MPPI-CBF (rows, explore)", "pytorch_mppi 0.9.1")
 
 
@@ -80,10 +81,12 @@ def controller(name: str, samples: int, horizon: int, seed: int, noise: float, l
     if name == "MPPI":
         return MPPI(dyn, cost, SpeedLimit(), **common)
     if name.startswith("MPPI-CBF"):
-        options = {"MPPI-CBF (saturate, explore: the defaults)": {}, "MPPI-CBF (the defaults, alpha 20)": {"alpha": 20.0},
+        options = {"MPPI-CBF (saturate, floor: the defaults)": {}, "MPPI-CBF (the defaults, alpha 20)": {"alpha": 20.0},
+                   "MPPI-CBF (saturate, explore)": {"objective": "explore"},
+                   "MPPI-CBF (saturate, explore, alpha 20)": {"objective": "explore", "alpha": 20.0},
                    "MPPI-CBF (saturate, paper)": {"objective": "paper"},
                    "MPPI-CBF (rows, paper)": {"limits": "rows", "objective": "paper"},
-                   "MPPI-CBF (rows, explore)": {"limits": "rows"}}[name]
+                   "MPPI-CBF (rows, explore)": {"limits": "rows", "objective": "explore"}}[name]
         return MPPICBF(dyn, cost, SpeedLimit(), condition="continuous", **options, **common)
     import pytorch_mppi
 

@@ -7,8 +7,8 @@ steps; every controller with ``K = 240``, ``T = 36``, ``lambda = 0.5`` and a sam
 1.2 times each control's range. A slow, range-limited robot with large sampling noise, a long horizon and a
 body larger than a point: where a safe distribution that collapses its spread stands still.
 
-Rows: MPPI (its collision penalty), MPPI-CBF with ``objective="explore"`` (the default) and with
-``objective="paper"`` (and, asked for by ``--controllers``, MPPI-CBF with ``lambda_="auto"``), each with the
+Rows: MPPI (its collision penalty), MPPI-CBF with ``objective="floor"`` (the default), ``objective="explore"``
+and ``objective="paper"`` (and, asked for by ``--controllers``, MPPI-CBF with ``lambda_="auto"``), each with the
 running cost's distance to the goal of ``--goal-distance``: ``euclidean`` (the paper's straight-line
 distance) and ``geodesic`` (the shortest way round the obstacles, :mod:`torch_mppi_cbf.cost_to_go`; the
 scene's ``goal_distance``); each with success (reached without collision), collisions and deadlocks (no
@@ -48,7 +48,8 @@ NOISE_FACTOR = 1.2
 """Sampling standard deviation per channel, in units of the channel's range."""
 VARIANTS = {
     "mppi": ("mppi", {}),
-    "mppi-cbf (explore)": ("mppi-cbf", {}),
+    "mppi-cbf (floor)": ("mppi-cbf", {"objective": "floor"}),
+    "mppi-cbf (explore)": ("mppi-cbf", {"objective": "explore"}),
     "mppi-cbf (paper)": ("mppi-cbf", {"objective": "paper"}),
     "mppi-cbf (auto lambda)": ("mppi-cbf", {"lambda_": "auto"}),
 }
@@ -129,7 +130,7 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="2 fields, K = 8, T = 4, 5 steps (a smoke test)")
     p.add_argument("--fields", type=int, default=20, help="fields 0..N-1 (default 20)")
     p.add_argument("--first-field", type=int, default=0)
-    p.add_argument("--controllers", default=",".join(list(VARIANTS)[:3]), help=f"comma separated, of {sorted(VARIANTS)}")
+    p.add_argument("--controllers", default=",".join(list(VARIANTS)[:4]), help=f"comma separated, of {sorted(VARIANTS)}")
     p.add_argument("--goal-distance", default=",".join(GOAL_DISTANCES),
                    help=f"comma separated, of {list(GOAL_DISTANCES)}: the running cost's distance to the goal (default both)")
     p.add_argument("--clearance", type=float, default=None,

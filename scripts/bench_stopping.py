@@ -1,7 +1,7 @@
 """Position barriers with the high-order CBF against stopping-distance barriers, on acceleration-controlled models.
 
-MPPI-CBF at its defaults (``objective="explore"``, ``limits="saturate"``: the samples clamped, the program holds
-the barrier rows only) and with ``limits="rows"`` (the limits as rows of the program), with action limits; two
+MPPI-CBF at its defaults (``objective="floor"``, ``safe_update=True``, ``limits="saturate"``: the samples clamped,
+the program holds the barrier rows only) and with ``limits="rows"`` (the limits as rows of the program), with action limits; two
 barrier setups per model: the position barrier with ``condition="hocbf"`` and
 :class:`~torch_mppi_cbf.cbf.stopping.StoppingDistance` around the same obstacles (``a_max`` the acceleration
 limit) with ``condition="continuous"``. Models: ``DoubleIntegrator2D`` (``|a_i| <= 2``), ``DynamicUnicycle``

@@ -634,11 +634,13 @@ def test_terminal_cost_by_hand_at_a_known_final_state():
 @pytest.mark.parametrize("cls", [MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI])
 def test_terminal_cost_adds_phi_of_each_samples_last_state(cls):
     """Same draws with and without ``terminal_cost``: the costs differ by ``phi`` of each sample's last
-    predicted state (a function here), per environment; the terminal pull changes the action."""
+    predicted state (a function here), per environment; the terminal pull changes the action (a temperature
+    at the costs' scale, so that the weights are spread over the samples: at ``lambda = 1`` one sample
+    carries all of them with or without ``phi``)."""
     phi = lambda x: 50.0 * ((x[..., :2] - x.new_tensor([4.0, 0.0])) ** 2).sum(-1)  # noqa: E731
     x = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.2, 0.3]], dtype=D)
-    plain = make_controller(cls, K=16, T=6, double=True, seed=2)
-    with_phi = make_controller(cls, K=16, T=6, double=True, seed=2, terminal_cost=phi)
+    plain = make_controller(cls, K=16, T=6, double=True, seed=2, lambda_=500.0)
+    with_phi = make_controller(cls, K=16, T=6, double=True, seed=2, lambda_=500.0, terminal_cost=phi)
     plain(x)
     with_phi(x)
     xT = plain.last.states[:, :, -1]

@@ -34,8 +34,9 @@ ALL = (MPPI, ShieldedMPPI, MPPICBF)
 # A correlated sampling covariance: its Cholesky factor L is lower triangular, so L != L^T.
 SIGMA = [[0.5, 0.3], [0.3, 0.4]]
 SMALL_SIGMA = [[0.05, 0.03], [0.03, 0.04]]
-PAPER = dict(objective="paper", limits="rows")
-"""The paper's program (its objective, the limits as chance rows): the tests that rebuild its programs."""
+PAPER = dict(objective="paper", limits="rows", safe_update=False)
+"""The paper's program and update (its objective, the limits as chance rows, every sample weighed): the tests
+that rebuild its programs."""
 
 
 def _weight(ctrl):
@@ -77,7 +78,8 @@ def _si_ctrl(cls, obs=OBS3, **kw):
 
 # ------------------------------------------------------------------------------------ rollout and update
 @pytest.mark.parametrize("cls, penalty, objective", [(MPPI, None, None), (ShieldedMPPI, None, None), (MPPICBF, None, "explore"),
-                                                     (MPPICBF, None, "paper"), (MPPICBF, 50.0, "explore")])  # fmt: skip
+                                                     (MPPICBF, None, "paper"), (MPPICBF, None, "floor"),
+                                                     (MPPICBF, 50.0, "explore")])  # fmt: skip
 def test_rollout_costs_and_update_against_references(cls, penalty, objective):
     """States are the Euler rollout of nominal + perturbation, costs are GoalCost + CollisionPenalty at
     ``x_{t+1}`` (weight 1e4 for MPPI and the shield, 0 by default for MPPI-CBF), perturbations are
@@ -95,7 +97,8 @@ def test_rollout_costs_and_update_against_references(cls, penalty, objective):
                seed=0, **extra).double()  # fmt: skip
     weight = {MPPI: 1e4, ShieldedMPPI: 1e4, MPPICBF: 0.0}[cls] if penalty is None else penalty
     gen = torch.Generator().manual_seed(7)
-    draws = _feed(ctrl, [torch.randn(K, T, 2, generator=gen, dtype=D)[None] for _ in range(2)])
+    width = 4 if objective == "floor" else 2  # the floor objective draws m more normals for its fixed part
+    draws = _feed(ctrl, [torch.randn(K, T, width, generator=gen, dtype=D)[None] for _ in range(2)])
     eps_all = [d[0].clone() for d in draws]
     L = torch.tensor(np.linalg.cholesky(ctrl.noise_sigma.numpy()))  # SIGMA in the float32 it was given as
     # MPPI-CBF's samples avoid the obstacle: its penalty case starts inside it (h = -0.15)
@@ -112,13 +115,21 @@ def test_rollout_costs_and_update_against_references(cls, penalty, objective):
         if cls is MPPICBF:
             # per-step programs rebuilt from the recorded states, solved by the public, checked layer
             A, b, _ = ctrl.rows(st[:, :-1], U.expand(K, T, 2))
-            sol = ctrl.layer(A.reshape(-1, 1, 2), b.reshape(-1, 1), torch.zeros(2, dtype=D), L, ctrl.c.detach(),
-                             spread_weight=_weight(ctrl))
-            ref = sol.mean + (sol.scale @ eps.reshape(-1, 2, 1)).squeeze(-1)
+            A1, b1, c = A.reshape(-1, 1, 2), b.reshape(-1, 1), ctrl.c.detach()
+            if objective == "floor":  # rows tightened by the fixed part rho L eps' (the paper's program where infeasible)
+                rho = ctrl.spread_floor
+                fm = c * rho * torch.linalg.vector_norm(A1 @ L, dim=-1)
+                sol = ctrl.layer(A1, b1 + fm, torch.zeros(2, dtype=D), math.sqrt(1 - rho**2) * L, c)
+                assert bool(sol.feasible.all())  # one row: the floor is always kept
+                ref = (sol.mean + (sol.scale @ eps[..., :2].reshape(-1, 2, 1)).squeeze(-1)
+                       + (rho * L @ eps[..., 2:].reshape(-1, 2, 1)).squeeze(-1))
+            else:
+                sol = ctrl.layer(A1, b1, torch.zeros(2, dtype=D), L, c, spread_weight=_weight(ctrl))
+                ref = sol.mean + (sol.scale @ eps.reshape(-1, 2, 1)).squeeze(-1)
             torch.testing.assert_close(du.reshape(-1, 2), ref.detach(), rtol=0, atol=1e-9)
             shrunk = torch.linalg.matrix_norm(sol.scale - L) > 1e-3
             moved = torch.linalg.vector_norm(sol.mean, dim=-1) > 1e-3
-            if objective == "paper":
+            if objective in ("paper", "floor"):
                 assert bool(shrunk.any())  # the programs really moved the distribution
             else:  # one row and w > c sqrt(2): the spread is kept, the mean moves
                 assert not bool(shrunk.any()) and bool(moved.any())
@@ -152,10 +163,10 @@ def test_batch_matches_its_single_environment_reruns_over_several_calls(cls):
     environment keeps its own nominal (which differ after the first call)."""
     E, K, T, calls = 3, 16, 5, 3
     gen = torch.Generator().manual_seed(3)
-    draws = [torch.randn(E, K, T, 2, generator=gen, dtype=D) for _ in range(calls)]
     make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
                        horizon=T, noise_sigma=SIGMA, seed=0).double()  # fmt: skip
     batch = make()
+    draws = [torch.randn(E, K, T, batch._noise_width, generator=gen, dtype=D) for _ in range(calls)]
     _feed(batch, list(draws))
     singles = [make() for _ in range(E)]
     for e, ctrl in enumerate(singles):
@@ -179,10 +190,10 @@ def test_float32_matches_float64_on_the_same_draws(cls):
     """``.double()`` converts every buffer; float32 and float64 controllers agree on the same draws."""
     K, T = 16, 6
     gen = torch.Generator().manual_seed(5)
-    draws = [torch.randn(1, K, T, 2, generator=gen, dtype=D) for _ in range(2)]
     make = lambda: cls(Unicycle(), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=K,  # noqa: E731
                        horizon=T, noise_sigma=SIGMA, lambda_=30.0, u_init=[1.0, 0.0], seed=0)  # fmt: skip
     c32, c64 = make(), make().double()
+    draws = [torch.randn(1, K, T, c32._noise_width, generator=gen, dtype=D) for _ in range(2)]
     assert c64.nominal.dtype == D and c64.noise_sigma.dtype == D and c64.barrier.centers.dtype == D
     _feed(c32, list(draws)), _feed(c64, list(draws))
     x32 = torch.tensor([NEAR])
@@ -208,7 +219,7 @@ def test_mppi_cbf_sample_violation_rate_is_delta_with_a_partly_reduced_scale():
     K, delta = 4000, 0.05
     obs = CircleObstacles([[1.0, 0.0]], [0.5])
     ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 1.0]), obs, num_samples=K, horizon=1, delta=delta,
-                   noise_sigma=SIGMA, seed=0).double()  # fmt: skip
+                   noise_sigma=SIGMA, seed=0, objective="explore").double()  # fmt: skip
     c = NormalDist().inv_cdf(1 - delta)
     assert ctrl.delta == delta and abs(float(ctrl.c.detach()) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
     x = torch.tensor([0.35, 0.1], dtype=D)
@@ -588,7 +599,7 @@ def test_mppi_cbf_rows_at_the_predicted_times_of_a_moving_obstacle():
     K, T, t0 = 6, 3, 0.7
     obs = CircleObstacles([[0.9, 0.3]], [0.4], velocities=[[-0.8, 0.2]])
     ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
-                   u_init=[1.0, 0.5], seed=0).double()  # fmt: skip
+                   u_init=[1.0, 0.5], seed=0, objective="explore").double()  # fmt: skip
     gen = torch.Generator().manual_seed(9)
     eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
     _feed(ctrl, [eps.clone()])
@@ -629,7 +640,7 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up(to):
     K, T = 16, 3
     obs = CircleObstacles(*OBS3)
     ctrl = MPPICBF(_BlowUp(to), GoalCost([3.0, 3.0]), obs, num_samples=K, horizon=T, noise_sigma=SMALL_SIGMA,
-                   u_init=[1.5, 0.5], seed=0).double()  # fmt: skip
+                   u_init=[1.5, 0.5], seed=0, objective="explore").double()  # fmt: skip
     gen = torch.Generator().manual_seed(1)
     eps = torch.randn(1, K, T, 2, generator=gen, dtype=D)
     _feed(ctrl, [eps.clone()])

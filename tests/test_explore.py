@@ -126,7 +126,7 @@ def test_bad_spread_weight_is_refused_by_name(bad):
 
 
 def _ctrl(**kw):
-    opts = dict(num_samples=48, horizon=12, seed=0, noise_sigma=[[1.0, 0.0], [0.0, 4.0]])
+    opts = dict(num_samples=48, horizon=12, seed=0, noise_sigma=[[1.0, 0.0], [0.0, 4.0]], objective="explore")
     opts.update(kw)
     return MPPICBF(Unicycle(), GoalCost([4.0, 0.0]), CircleObstacles([[2.0, 0.9]], [0.5]), **opts).double()
 
@@ -141,7 +141,7 @@ def test_controller_options_are_validated(kw, name):
 
 
 def test_from_rest_with_a_limit_at_the_nominal_the_robot_moves():
-    """``u_min = [0, -2]``, ``u_init = 0``: the default MPPI-CBF (explore, saturate) drives towards the goal and
+    """``u_min = [0, -2]``, ``u_init = 0``: MPPI-CBF (explore, saturate) drives towards the goal and
     every action and sample respects the limits exactly; the paper's program with limit rows stays put."""
     lim = dict(u_min=[0.0, -2.0], u_max=[1.5, 2.0])
     x0 = torch.tensor([0.0, 0.0, 0.0], dtype=F64)
@@ -216,11 +216,12 @@ def test_protocol_fields_and_the_benchmark_scripts_quick_modes():
     assert bool((torch.linalg.vector_norm(circles[:, :2] - start, dim=-1) - circles[:, 2] >= PROTOCOL.start_clearance).all())
     scripts = Path(__file__).resolve().parents[1] / "scripts"
     stats = runpy.run_path(str(scripts / "bench_protocol.py"))["main"](["--quick", "--no-write"])
-    assert sorted(stats) == sorted(f"{name}, {dist}" for name in ("mppi", "mppi-cbf (explore)", "mppi-cbf (paper)")
+    assert sorted(stats) == sorted(f"{name}, {dist}" for name in ("mppi", "mppi-cbf (floor)", "mppi-cbf (explore)",
+                                                                                "mppi-cbf (paper)")
                                    for dist in ("euclidean", "geodesic"))
     assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
     counts = runpy.run_path(str(scripts / "bench_from_rest.py"))["main"](["--quick"])
-    assert len(counts) == 18 and all(n == 1 for n, _, _ in counts.values())
+    assert len(counts) == 24 and all(n == 1 for n, _, _ in counts.values())
 
 
 def test_box_minimum_is_the_least_row_value_over_the_box():

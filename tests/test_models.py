@@ -466,8 +466,8 @@ def test_a_batch_of_bicycles_gives_each_environment_its_own_run():
     x = torch.tensor([[0.0, 0.0, 0.3], [1.0, 0.5, -0.2]], dtype=D)
     make = lambda: MPPICBF(KinematicBicycle(wheelbase=0.4), GoalCost([4.0, 4.0]), CircleObstacles([[2.2, 2.0]], [0.5]),  # noqa: E731
                            num_samples=8, horizon=3, u_init=[1.0, 0.0]).double()  # fmt: skip
-    eps = torch.randn(2, 8, 3, 2, generator=torch.Generator().manual_seed(0), dtype=D)
     batch = make()
+    eps = torch.randn(2, 8, 3, batch._noise_width, generator=torch.Generator().manual_seed(0), dtype=D)
     rollout = batch._rollout
     batch._rollout = lambda x_, U, e, t: rollout(x_, U, eps, t)
     u = batch(x)

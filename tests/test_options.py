@@ -37,7 +37,7 @@ COMMON = (
     "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty", "u_init",
     "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost", "num_threads",
 )  # fmt: skip
-OWN = {SamplingController: (), MPPI: (), ShieldedMPPI: ("filter_penalty",), MPPICBF: ("filter_penalty", "compile_capacity", "objective", "spread_weight", "limits"),
+OWN = {SamplingController: (), MPPI: (), ShieldedMPPI: ("filter_penalty",), MPPICBF: ("filter_penalty", "compile_capacity", "objective", "spread_weight", "spread_floor", "safe_update", "limits"),
        FilteredMPPI: ("chance_margin", "screen")}  # fmt: skip
 
 
@@ -130,7 +130,7 @@ def test_unknown_options_are_named_with_the_sorted_valid_list(cls):
     message = f"{cls.__name__}: unknown option(s) ['aaa', 'zz']; valid options are {valid}"
     with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
         cls(*_parts(), zz=1, aaa=2)
-    for name in {"filter_penalty", "compile_capacity", "objective", "spread_weight", "limits", "chance_margin", "screen"} - set(OWN[cls]):  # another's option
+    for name in {"filter_penalty", "compile_capacity", "objective", "spread_weight", "spread_floor", "safe_update", "limits", "chance_margin", "screen"} - set(OWN[cls]):  # another's option
         with pytest.raises(ValueError, match=re.escape(f"unknown option(s) [{name!r}]")):
             cls(*_parts(), **{name: OPTIONS[name].default})
 

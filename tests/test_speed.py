@@ -92,7 +92,9 @@ def test_compiled_mppi_cbf_step_does_not_synchronise_and_matches_eager(no_compil
     # the closed forms certify every unicycle instance, so the buffer's interior point result is never used:
     # a short budget keeps the test fast without changing what it checks
     ctrl.layer.solver.max_iter = 2
-    args = (NEAR[None], torch.full((1, 2, 2), 1.5, dtype=D), torch.randn(1, 2, 2, 2, dtype=D), torch.zeros(1, dtype=D))
+    # the draws of the controller's objective (the default floor objective draws 2 m normals per step)
+    args = (NEAR[None], torch.full((1, 2, 2), 1.5, dtype=D), torch.randn(1, 2, 2, ctrl._noise_width, dtype=D),
+            torch.zeros(1, dtype=D))
 
     with forbid_sync():
         out = ctrl._rollout(*args)

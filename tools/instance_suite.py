@@ -481,7 +481,7 @@ def rollout_pool(
         g = torch.Generator().manual_seed(20_000 + fs)
         ctrl = MPPICBF(
             Unicycle(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
-            form=form, seed=fs, num_envs=envs,
+            form=form, seed=fs, num_envs=envs, objective="explore",  # the pool as captured before the floor objective
         )  # fmt: skip
         inside = torch.rand(envs, generator=g) < 0.5
         which = torch.randint(0, J, (envs,), generator=g)
@@ -527,7 +527,7 @@ def model_pool(
     ``fields`` cluttered fields (:func:`cluttered_field`): ``model`` ``"double-integrator"``
     (:class:`~torch_mppi_cbf.DoubleIntegrator2D`) or ``"dynamic-unicycle"``
     (:class:`~torch_mppi_cbf.DynamicUnicycle`), ``condition="hocbf"``, ``limits="rows"`` with ``|u_k| <= limit``,
-    the gaussian form, float64; ``envs`` robots per field from random points of the field's box (outside the
+    the gaussian form, ``objective="explore"``, float64; ``envs`` robots per field from random points of the field's box (outside the
     circles, else the origin) at random speeds up to 1.5 m/s in random directions, ``steps`` control steps. Captured by a forward pre-hook on ``ctrl.layer.solver``
     (``J + 2 m`` rows per program: the circles' and the four limits).
 
@@ -542,7 +542,7 @@ def model_pool(
         g = torch.Generator().manual_seed(30_000 + fs)
         ctrl = MPPICBF(make(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
                        condition="hocbf", limits="rows", u_min=[-limit, -limit], u_max=[limit, limit], seed=fs,
-                       num_envs=envs)  # fmt: skip
+                       num_envs=envs, objective="explore")  # fmt: skip
         box = torch.rand(envs, 2, generator=g, dtype=torch.float64)
         p = torch.stack([0.5 + box[:, 0] * L[0], (box[:, 1] - 0.5) * L[1]], -1)
         free = ((p[:, None] - centres).norm(dim=-1) > radii + 0.1).all(-1)

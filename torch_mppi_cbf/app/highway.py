@@ -253,7 +253,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--barrier", choices=BARRIERS, default=d.barrier,
                    help="stopping: StoppingDistance, condition continuous; position: the car boxes, condition hocbf")
     p.add_argument("--alpha", type=float, default=d.alpha)
-    p.add_argument("--objective", choices=("explore", "paper"), default=None, help="MPPI-CBF's program objective")
+    p.add_argument("--objective", choices=("floor", "explore", "paper"), default=None, help="MPPI-CBF's program objective")
     p.add_argument("--alpha2", type=float, default=d.alpha2, help="the second gain of --barrier position (hocbf)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="2 seeds, 5 steps, K = 16, T = 5: a smoke run")

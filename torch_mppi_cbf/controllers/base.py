@@ -3,7 +3,8 @@ r"""The sampling controllers' base class: construction, buffers, noise, the hori
 Every controller of this package runs, per call ``u = ctrl(x, t)`` and for ``E`` independent environments
 at once (``x`` of shape ``(E, n)``; a single state ``(n,)`` is ``E = 1`` squeezed):
 
-1. draw ``eps ~ N(0, I)`` of shape ``(E, K, T, m)`` from the controller's generator;
+1. draw ``eps ~ N(0, I)`` of shape ``(E, K, T, m)`` from the controller's generator (``(E, K, T, 2 m)`` for
+   MPPI-CBF's ``objective="floor"``);
 2. roll out ``K`` perturbed copies of the nominal sequence ``U (E, T, m)`` (:meth:`SamplingController._rollout`,
    the only Python loop is over the horizon; horizon step ``k`` is evaluated at time ``t + k dt``), giving
    perturbations ``delta u (E, K, T, m)`` and costs ``S (E, K)`` (the running costs of the predicted states, plus
@@ -522,13 +523,14 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         time = self._prepare_time(t, E)
         U = self.nominal.reshape(E, T, m)
         eps = torch.randn(
-            (E, K, T, m), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
+            (E, K, T, self._noise_width), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
         )
         states, du, S, status, slack = self._rollout(x, U, eps, time)
         if self.terminal_cost is not None:
             S = S + self._terminal_cost(states[:, :, -1])
         S = torch.where(torch.isfinite(S), S, torch.inf)
-        gap = S - S.amin(-1, keepdim=True)  # (E, K), >= 0 (inf for non-finite costs)
+        W = self._update_costs(x, U, du, S, time)  # the costs the update law weighs (MPPI-CBF: safe first steps)
+        gap = W - W.amin(-1, keepdim=True)  # (E, K), >= 0 (inf for non-finite costs)
         lam = auto_temperature(gap.detach(), self.target_ess * K) if self.lambda_ == "auto" else self.lambda_
         w = torch.softmax(-gap / lam, -1)  # (E, K)
         if not self._finite_perturbations:
@@ -579,14 +581,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         Args:
             x: ``(E, n)`` start states.
             U: ``(E, T, m)`` nominal sequences.
-            eps: ``(E, K, T, m)`` standard-normal draws.
+            eps: ``(E, K, T, w)`` standard-normal draws (``w = m``; ``2 m`` for MPPI-CBF's floor objective).
             t: ``(E,)`` times of the start states.
 
         Returns:
             states ``(E, K, T+1, n)``, perturbations ``(E, K, T, m)``, costs ``(E, K)``,
             status ``(E, K, T)`` and slack ``(E, K, T, J)``.
         """
-        E, K, T, m = eps.shape
+        E, K, T = eps.shape[:3]
+        m = self.control_dim
         n, J, dt = x.shape[-1], self.num_constraints, self.dynamics.dt
         compiled = self._compiled_step() if self.compile_rollout else None
         inv = self._loop_invariants(E * K)
@@ -658,6 +661,15 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         if fn is None:
             fn = self.__dict__["_compiled"] = torch.compile(self._step, fullgraph=True, dynamic=False)
         return fn
+
+    @property
+    def _noise_width(self) -> int:
+        """Standard normals drawn per sample and horizon step (the last dimension of ``eps``): ``m``."""
+        return self.control_dim
+
+    def _update_costs(self, x, U, du, S, t):
+        """The costs ``(E, K)`` that the update law weighs, from the rollout costs ``S``: ``S`` itself."""
+        return S
 
     def _loop_invariants(self, batch: int) -> tuple:
         """Tensors the horizon step needs, computed once per call for ``batch = E K`` samples."""

@@ -51,7 +51,8 @@ class Diagnostics:
     first horizon step's samples relative to the nominal's, and :attr:`collapsed` flags the channels whose
     spread fell below :data:`COLLAPSED_RATIO` of it: a controller that samples no spread on a channel cannot
     find a way around along it (the paper's objective collapses the speed channel where a row binds at the
-    nominal; ``objective="explore"`` keeps it). :attr:`binding` is the share of the first step's programs
+    nominal; ``objective="floor"``, the default, keeps ``spread_floor`` of it unless the floor does not fit
+    between the rows, ``objective="explore"`` all of it). :attr:`binding` is the share of the first step's programs
     that needed slack (rows that could not hold, e.g. the robot already inside the safety margin).
     ``docs/controllers.md`` says what to change.
     """

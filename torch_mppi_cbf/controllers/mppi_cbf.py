@@ -11,9 +11,9 @@ from torch import nn
 from ..solver.native import NativeSafeDistribution
 from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
-from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
-from .base import SamplingController
-from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, EXPLORE_MARGIN, TensorLike, check
+from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer, feasibility_tolerance
+from .base import SamplingController, perturb
+from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, DEFAULT_SPREAD_FLOOR, EXPLORE_MARGIN, TensorLike, check
 from .shielded import filter_action
 
 __all__ = ["MPPICBF"]
@@ -167,15 +167,28 @@ class MPPICBF(SamplingController):
         compile_capacity: with ``compile=True``, the instances per horizon step the interior point takes (0: closed
             forms only; a capacity > 0 puts the interior point's fixed iteration budget in the graph, whose compile
             takes more than 30 minutes on a 2-core CPU). Values: an int >= 0; default ``0``.
-        objective: the safe-distribution program's objective: ``"explore"`` weighs the change of the sampling scale
-            by ``spread_weight``, so a binding row moves the mean and keeps the spread (the samples keep exploring);
-            ``"paper"``: the paper's ``||mu - mu0||_1 + ||P - P0||_F`` (eq. ``convex_opt``), which can collapse a
-            channel's spread where a row binds at the nominal. ``docs/solver.md`` states both and what the weight
-            guarantees. Values: 'explore' or 'paper'; default ``'explore'``.
+        objective: the safe-distribution program's objective: ``"floor"``: the samples are ``mu + P eps + rho P0
+            eps'`` with a fixed part ``rho P0`` (``rho = spread_floor``) that no row removes, the rows tightened by
+            its chance margin and the paper's objective on the rest, so a binding row shrinks the spread to the
+            floor and moves the mean by the floor's margin only (where the floor does not fit between the rows, the
+            sample's program is the paper's, ``MPPICBF.solve_with_floor``); ``"explore"`` weighs the change of the
+            sampling scale by ``spread_weight``, so a binding row moves the mean by the whole chance margin and
+            keeps the spread; ``"paper"``: the paper's ``||mu - mu0||_1 + ||P - P0||_F`` (eq. ``convex_opt``), which
+            can collapse a channel's spread where a row binds at the nominal. ``docs/solver.md`` states the three
+            and what each guarantees. Values: 'floor', 'explore' or 'paper'; default ``'floor'``.
         spread_weight: ``w >= 1`` of ``w ||P - P0||_F`` with ``objective="explore"``; ``None``: ``EXPLORE_MARGIN c
             sqrt(m)`` (``EXPLORE_MARGIN = 1.05``), above the ``c sqrt(m)`` that keeps the spread of every one-row
             program exactly (:mod:`torch_mppi_cbf.solver.safe_distribution`). Only with ``objective="explore"``.
             Values: a finite float >= 1 or None; default ``None``.
+        spread_floor: ``rho`` of ``objective="floor"``: the share of the nominal sampling scale ``P0`` that every
+            sample keeps whatever the rows (the covariance is at least ``rho^2 Sigma_0``); ``None``:
+            ``DEFAULT_SPREAD_FLOOR``. Only with ``objective="floor"``. Values: a float in (0, 1) or None; default
+            ``None``.
+        safe_update: the update law weighs only the samples whose first control satisfies every barrier row of the
+            condition at the current state, wherever at least one does (``MPPICBF.safe_update_costs``): the rows are
+            linear in the control and the same for every sample there, so the weighted mean, the action, satisfies
+            them too (before ``disturbance_sigma``'s filter); False: the paper's update of every sample, whose best
+            one can be one of the ``delta`` tail that breaks a row. Values: a bool; default ``True``.
         limits: how MPPI-CBF treats ``u_min``/``u_max``: ``"saturate"``: the samples and the returned action are
             clamped to the box (the actuator's saturation) and the program holds the barrier rows only, so a limit
             at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead of collapsing
@@ -229,8 +242,10 @@ class MPPICBF(SamplingController):
         num_threads: int | None = 1,
         filter_penalty: float = 1e6,
         compile_capacity: int = 0,
-        objective: str = "explore",
+        objective: str = "floor",
         spread_weight: float | None = None,
+        spread_floor: float | None = None,
+        safe_update: bool = True,
         limits: str = "saturate",
         **unknown,
     ) -> None:
@@ -249,6 +264,11 @@ class MPPICBF(SamplingController):
         self.spread_weight = check("spread_weight", spread_weight)
         if self.spread_weight is not None and self.objective != "explore":
             raise ValueError(f"spread_weight: only with objective='explore', got objective={self.objective!r}")
+        spread_floor = check("spread_floor", spread_floor)
+        if spread_floor is not None and self.objective != "floor":
+            raise ValueError(f"spread_floor: only with objective='floor', got objective={self.objective!r}")
+        self.spread_floor = (DEFAULT_SPREAD_FLOOR if spread_floor is None else float(spread_floor)) if self.objective == "floor" else None
+        self.safe_update = check("safe_update", safe_update)
         self.limits = check("limits", limits)
         # the rows of the program: the barrier rows, and the limit rows with limits="rows"
         self.num_program_rows = self.num_constraints if self.limits == "rows" else self.num_barrier_rows
@@ -270,12 +290,35 @@ class MPPICBF(SamplingController):
                 fallback="bounded", capacity=compile_capacity,
             )
 
+    @property
+    def _noise_width(self) -> int:
+        # objective="floor": m draws for the program's scale, m for the fixed floor
+        return 2 * self.control_dim if self.spread_floor is not None else self.control_dim
+
     def _loop_invariants(self, batch):
         # Computed and broadcast to the solver's batch once per call: the step is overhead-bound in eager
         # mode (B small tensors per op), so every op saved there counts T times.
         P0, c = self.noise_scale, self.c
+        floor = None
+        if self.spread_floor is not None:  # the program keeps sqrt(1 - rho^2) P0 of the nominal, rho P0 is fixed
+            rho = self.spread_floor
+            floor = (rho * P0, P0.expand(batch, *P0.shape))
+            P0 = math.sqrt(1.0 - rho * rho) * P0
         return (P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), c.expand(batch),
-                None if self.objective == "paper" else self.spread_weight_of(c).expand(batch))  # fmt: skip
+                None if self.objective != "explore" else self.spread_weight_of(c).expand(batch), floor)  # fmt: skip
+
+    def floor_margin(self, A: torch.Tensor, floor: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        r"""``objective="floor"``: the margin ``c ||F^T a_j||`` (``c ||F^T a_j||^2``, paper form) that the fixed
+        part ``F = rho P0`` of the samples takes from each row ``a_j`` of ``A (B, J, m)``, for ``c (B,)``.
+
+        The samples are ``u + mu + P eps + F eps'`` with independent standard normals, so ``a^T u`` has the
+        variance ``||P^T a||^2 + ||F^T a||^2``. The program holds ``a^T mu - (b + margin) + s >= c ||P^T a||``;
+        as ``sqrt(p^2 + f^2) <= p + f``, each row then holds with probability at least ``1 - delta`` (gaussian
+        form; exact where the program removed ``P``'s spread along ``a``), and the paper form's variance bound
+        ``c (||P^T a||^2 + ||F^T a||^2)`` holds exactly.
+        """
+        f = torch.linalg.vector_norm(A @ floor, dim=-1)  # (B, J)
+        return c.unsqueeze(-1) * (f if self.form == "gaussian" else f.square())
 
     def box_minimum(self, A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``min_{u_min <= v <= u_max} a_j^T (v - u)`` per row of ``A (..., J, m)`` around ``u (..., m)``
@@ -316,6 +359,80 @@ class MPPICBF(SamplingController):
         move = (inside != mean).any(-1) & (margin >= 0).all(-1)
         return torch.where(move.unsqueeze(-1), inside, mean), torch.where(move[:, None, None], scale * k[:, None, None], scale)
 
+    def solve_with_floor(self, A, b, mu0, P0, c, floor):
+        r"""``objective="floor"``: the program with the floor's margin, and the paper's where that needs slack.
+
+        The rows are tightened by :meth:`floor_margin` and the program solved with the nominal scale
+        ``sqrt(1 - rho^2) P0`` and the paper's objective. Where it needs slack (rows pressing from opposite
+        sides closer than the floor's margins: a gap narrower than the floor's spread, or a robot inside
+        the chance margin), the floor cannot be kept: that sample's program is solved again without it, as
+        the paper's program with ``P0``, and its samples carry no floor. So every row holds with the chance
+        constraint's probability wherever either program is feasible, and the floor is dropped only where
+        keeping it would break a row.
+
+        In eager mode only the programs that need it are solved again (an index of them: one host
+        synchronisation per horizon step where some do); compiled, all of them are, the results selected
+        per sample.
+
+        Args:
+            A, b: ``(B, J, m)``, ``(B, J)`` the rows (void rows zero).
+            mu0, P0, c: the program's nominal mean, its nominal scale ``sqrt(1 - rho^2) P0`` and ``c`` (batched).
+            floor: ``(F, P0_full)``: the floor ``rho P0`` ``(m, m)`` and the nominal scale ``P0`` batched.
+
+        Returns:
+            ``(mean, scale, slack, converged, b, keep)``: the solution, the rows' bounds it holds (``b`` plus
+            the floor's margin where kept) and ``keep (B,)`` bool, the floor kept.
+        """
+        F, P0_full = floor
+        fm = self.floor_margin(A, F, c)
+        tight = b + fm
+        mean, scale, slack, converged = self.layer.solve_prepared(A, tight, mu0, P0, c, None)
+        keep, _ = self.layer.status(slack, tight, converged)
+        keep = keep & converged
+        if self.compile_rollout:  # no host synchronisation: solve every program again, select
+            alt = self.layer.solve_prepared(A, b, mu0, P0_full, c, None)
+            pick = lambda x, y: torch.where(keep.reshape(-1, *([1] * (x.dim() - 1))), x, y)  # noqa: E731
+            mean, scale, slack, converged = (pick(x, y) for x, y in zip((mean, scale, slack, converged), alt))
+        else:
+            redo = (~keep).nonzero().squeeze(-1)
+            if redo.numel():
+                alt = self.layer.solve_prepared(A[redo], b[redo], mu0[redo], P0_full[redo], c[redo], None)
+                mean, scale, slack, converged = (x.index_put((redo,), y) for x, y in zip((mean, scale, slack, converged), alt))
+        return mean, scale, slack, converged, torch.where(keep.unsqueeze(-1), tight, b), keep
+
+    def _update_costs(self, x, U, du, S, t):
+        return self.safe_update_costs(x, U, du, S, t) if self.safe_update else S
+
+    def safe_update_costs(self, x, U, du, S, t):
+        r"""``safe_update=True``: the costs with ``inf`` for the samples whose first control breaks a barrier row.
+
+        At the current state every sample's first program has the same rows ``A d >= b`` (the condition around
+        the nominal ``u_0``, without the disturbance margin), linear in the perturbation ``d``. A sample whose
+        applied first perturbation ``d_k`` (clamped to the limits) breaks one (beyond the feasibility tolerance)
+        gets the weight zero, wherever some sample keeps them all: the action ``u_0 + sum_k w_k d_k`` is then a
+        convex combination of points of the polyhedron and satisfies every row exactly. Without it the update
+        weighs every sample, and with the temperature of most costs (an effective sample size near 1) its best
+        sample is the action, which is one of the chance constraint's ``delta`` tail where that tail is cheaper
+        (closer to the goal through the obstacle). Where no sample keeps the rows (they need slack), ``S`` is
+        left as it is.
+
+        Args:
+            x: ``(E, n)`` states; ``U``: ``(E, T, m)`` the nominal; ``du``: ``(E, K, T, m)`` the perturbations;
+            ``S``: ``(E, K)`` the rollout costs; ``t``: ``(E,)`` the times.
+
+        Returns:
+            ``(E, K)`` the costs the update law weighs.
+        """
+        tk = t[:, None] if self.barrier.time_varying else None
+        A, b, _ = self.rows(x[:, None], U[:, None, 0], tk, limits=self.limits == "rows")  # (E, 1, J, m), (E, 1, J)
+        A, b = A[:, 0], b[:, 0]
+        void = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+        A, b = torch.where(void.unsqueeze(-1), 0.0, A), torch.where(void, 0.0, b)
+        res = du[:, :, 0] @ A.mT - b[:, None]  # (E, K, J): >= 0 where a row holds
+        tol = feasibility_tolerance(res.dtype) * (1.0 + b.abs())[:, None]
+        safe = (res.detach() >= -tol).all(-1)  # (E, K)
+        return torch.where(safe | ~safe.any(-1, keepdim=True), S, torch.inf)
+
     def spread_weight_of(self, c: torch.Tensor) -> torch.Tensor:
         """``()`` the weight ``w`` of the scale term for the constant ``c`` (``objective="explore"``):
         :attr:`spread_weight`, or ``EXPLORE_MARGIN c sqrt(m)`` (differentiable in ``c``)."""
@@ -324,8 +441,9 @@ class MPPICBF(SamplingController):
         return (EXPLORE_MARGIN * math.sqrt(self.control_dim)) * c
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
-        mu0, P0, c, w = inv
-        E, K, m = eps_k.shape
+        mu0, P0, c, w, floor = inv
+        E, K = eps_k.shape[:2]
+        m = self.control_dim
         J, Jp, Jb, B = self.num_constraints, self.num_program_rows, self.num_barrier_rows, E * K
         class_k = self.class_k()
         A, b, h = self.rows(xt, ut, tk, class_k=class_k, limits=self.limits == "rows")
@@ -338,10 +456,16 @@ class MPPICBF(SamplingController):
             bad = bad | (self.box_minimum(A, ut) >= b)
         A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, Jp, m)
         b = torch.where(bad, 0.0, b).reshape(B, Jp)
-        mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
+        if floor is None:
+            mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
+            keep = None
+        else:  # objective="floor"
+            mean, scale, slack, converged, b, keep = self.solve_with_floor(A, b, mu0, P0, c, floor)
         if self._box_rows:
             mean, scale = self.mean_in_box(A, b, slack, mean, scale, ut.expand(E, K, m).reshape(B, m), c)
-        du = (mean + (scale @ eps_k.reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
+        du = (mean + (scale @ eps_k[..., :m].reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
+        if keep is not None:
+            du = du + keep.to(du.dtype).reshape(E, K, 1) * perturb(eps_k[..., m:], floor[0])
         v = self.clamp(ut + du)  # the actuator saturates (limits="saturate": the limits' semantics)
         _, status = self.layer.status(slack, b, converged)
         if Jp < J:  # limits="saturate": the limit rows are not in the program, their slack is zero

@@ -69,6 +69,8 @@ DEFAULT_ALPHA = 5.0
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
 EXPLORE_MARGIN = 1.05
+DEFAULT_SPREAD_FLOOR = 0.3
+"""``spread_floor`` of ``objective="floor"`` when not given (``docs/solver.md``, "The floor objective")."""
 """``spread_weight = EXPLORE_MARGIN c sqrt(m)`` by default: strictly above the weight that keeps every one-row
 program's spread (:mod:`torch_mppi_cbf.solver.safe_distribution`)."""
 
@@ -291,15 +293,29 @@ _DECLARED = (
            "takes (0: closed forms only; a capacity > 0 puts the interior point's fixed iteration budget in the graph, "
            "whose compile takes more than 30 minutes on a 2-core CPU).", ge=0, classes=("MPPICBF",),
            used_by=("MPPICBF",)),
-    Option("objective", "explore", ("str",), "the safe-distribution program's objective: ``\"explore\"`` weighs the change "
-           "of the sampling scale by ``spread_weight``, so a binding row moves the mean and keeps the spread (the "
-           "samples keep exploring); ``\"paper\"``: the paper's ``||mu - mu0||_1 + ||P - P0||_F`` (eq. ``convex_opt``), "
-           "which can collapse a channel's spread where a row binds at the nominal. ``docs/solver.md`` states both and "
-           "what the weight guarantees.", choices=("explore", "paper"), classes=("MPPICBF",), used_by=("MPPICBF",)),
+    Option("objective", "floor", ("str",), "the safe-distribution program's objective: ``\"floor\"``: the samples are "
+           "``mu + P eps + rho P0 eps'`` with a fixed part ``rho P0`` (``rho = spread_floor``) that no row removes, the rows "
+           "tightened by its chance margin and the paper's objective on the rest, so a binding row shrinks the spread to "
+           "the floor and moves the mean by the floor's margin only (where the floor does not fit between the rows, the "
+           "sample's program is the paper's, ``MPPICBF.solve_with_floor``); ``\"explore\"`` weighs the change of the "
+           "sampling scale by ``spread_weight``, so a binding row moves the mean by the whole chance margin and keeps the "
+           "spread; ``\"paper\"``: the paper's ``||mu - mu0||_1 + ||P - P0||_F`` (eq. ``convex_opt``), which can collapse "
+           "a channel's spread where a row binds at the nominal. ``docs/solver.md`` states the three and what each "
+           "guarantees.", choices=("floor", "explore", "paper"), classes=("MPPICBF",), used_by=("MPPICBF",)),
     Option("spread_weight", None, ("float",), "``w >= 1`` of ``w ||P - P0||_F`` with ``objective=\"explore\"``; ``None``: "
            "``EXPLORE_MARGIN c sqrt(m)`` (``EXPLORE_MARGIN = 1.05``), above the ``c sqrt(m)`` that keeps the spread of every "
            "one-row program exactly (:mod:`torch_mppi_cbf.solver.safe_distribution`). Only with ``objective=\"explore\"``.",
            ge=1, nullable=True, classes=("MPPICBF",), used_by=("MPPICBF",), expected="a finite float >= 1"),
+    Option("spread_floor", None, ("float",), "``rho`` of ``objective=\"floor\"``: the share of the nominal sampling "
+           "scale ``P0`` that every sample keeps whatever the rows (the covariance is at least ``rho^2 Sigma_0``); "
+           "``None``: ``DEFAULT_SPREAD_FLOOR``. Only with ``objective=\"floor\"``.", gt=0, lt=1, nullable=True,
+           classes=("MPPICBF",), used_by=("MPPICBF",)),
+    Option("safe_update", True, ("bool",), "the update law weighs only the samples whose first control satisfies every "
+           "barrier row of the condition at the current state, wherever at least one does (``MPPICBF.safe_update_costs``): "
+           "the rows are linear in the control and the same for every sample there, so the weighted mean, the action, "
+           "satisfies them too (before ``disturbance_sigma``'s filter); False: the paper's update of every sample, "
+           "whose best one can be one of the ``delta`` tail that breaks a row.", classes=("MPPICBF",),
+           used_by=("MPPICBF",)),
     Option("limits", "saturate", ("str",), "how MPPI-CBF treats ``u_min``/``u_max``: ``\"saturate\"``: the samples and the "
            "returned action are clamped to the box (the actuator's saturation) and the program holds the barrier rows "
            "only, so a limit at the nominal (``u_min = 0``, ``u_init = 0``) keeps the samples on its inner side instead "
