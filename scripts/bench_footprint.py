@@ -12,7 +12,7 @@ clearance, and the mean time per control call (same process, same thread count, 
 
 The program's objective is the paper's (``--objective paper``, the default here): with the body rows the turn rate
 enters every active row (``dh/dtheta != 0``), so the programs leave the parallel-row closed form (two active rows: the
-two-row stage; three: the interior point), and with ``objective="explore"`` (MPPI-CBF's default until the floor objective) one call at the start
+two-row stage; three: the interior point), and with ``objective="explore"`` one call at the start
 of field 0 (K = 32, T = 10) took 3.3 s against 47 ms with the paper's objective (docs/obstacles.md; ``--first-call``
 measures it, ``--objective explore`` runs the episodes with it).
 
