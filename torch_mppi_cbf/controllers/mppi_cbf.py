@@ -19,6 +19,15 @@ from .shielded import filter_action
 __all__ = ["MPPICBF"]
 
 
+def void_rows(A: torch.Tensor, b: torch.Tensor, also: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows ``A (..., J, m)``, ``b (..., J)`` with each row that has a non-finite entry (a sample whose state blew
+    up), or is marked in ``also (..., J)``, replaced by the void row ``0 >= 0``."""
+    void = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+    if also is not None:
+        void = void | also
+    return torch.where(void.unsqueeze(-1), 0.0, A), torch.where(void, 0.0, b)
+
+
 class MPPICBF(SamplingController):
     r"""MPPI sampling from CBF-constrained Gaussians (paper Sec. IV-C, Algorithm 1).
 
@@ -426,8 +435,7 @@ class MPPICBF(SamplingController):
         tk = t[:, None] if self.barrier.time_varying else None
         A, b, _ = self.rows(x[:, None], U[:, None, 0], tk, limits=self.limits == "rows")  # (E, 1, J, m), (E, 1, J)
         A, b = A[:, 0], b[:, 0]
-        void = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
-        A, b = torch.where(void.unsqueeze(-1), 0.0, A), torch.where(void, 0.0, b)
+        A, b = void_rows(A, b)
         res = du[:, :, 0] @ A.mT - b[:, None]  # (E, K, J): >= 0 where a row holds
         tol = feasibility_tolerance(res.dtype) * (1.0 + b.abs())[:, None]
         safe = (res.detach() >= -tol).all(-1)  # (E, K)
@@ -451,11 +459,9 @@ class MPPICBF(SamplingController):
             margin = self.disturbance_margin(A[..., :Jb, :], h, xt, class_k[0])
             b = torch.cat((b[..., :Jb] + margin, b[..., Jb:]), -1)
         # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
-        bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
-        if self._box_rows:  # limits="saturate": a row every clamped sample satisfies is void too
-            bad = bad | (self.box_minimum(A, ut) >= b)
-        A = torch.where(bad.unsqueeze(-1), 0.0, A).reshape(B, Jp, m)
-        b = torch.where(bad, 0.0, b).reshape(B, Jp)
+        # limits="saturate": a row every clamped sample satisfies is void too
+        A, b = void_rows(A, b, self.box_minimum(A, ut) >= b if self._box_rows else None)
+        A, b = A.reshape(B, Jp, m), b.reshape(B, Jp)
         if floor is None:
             mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
             keep = None
