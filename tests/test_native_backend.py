@@ -274,7 +274,8 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         reached = {solver.STAGES[i].name for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
         # every stage's constants: with gradients, the collapsed-row and three-row stages' programs (stages without
         # a derivative) go to the interior point
-        need = {"parallel rows", "single row", "scale only"} | ({"axis-aligned"} if form == "gaussian" else set())
+        # (the axis-aligned stage runs before the single-row one and serves its gaussian instances here)
+        need = {"parallel rows", "scale only"} | ({"axis-aligned"} if form == "gaussian" else {"single row"})
         assert need <= reached and reached & {"collapsed row", "three rows", "interior point"}, reached
 
 
@@ -315,7 +316,7 @@ def test_bounded_buffer_with_spare_slots_keeps_the_closed_form_points_and_deriva
     still open.)"""
     batch = limit_instances(40, 1, seed=21)  # one CBF row and four limit rows: J = 5
     stage = NativeSafeDistribution(2, 5, form="gaussian").stage_of(*batch.args)
-    closed = stage <= NativeSafeDistribution.stage_index("axis-aligned")
+    closed = stage <= max(NativeSafeDistribution.stage_index(n) for n in ("axis-aligned", "single row"))
     assert int(closed.sum()) >= 20 and int((~closed).sum()) >= 5
     with torch.no_grad():  # the scale-only stage certifies closed-form instances: the case is exercised
         sc = NativeSafeDistribution(2, 5, form="gaussian").run_stage("scale only", *batch.args, fixed=True)

@@ -18,13 +18,15 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    ``(u^T mu, ||P^T u||)``, solved in closed form for any number of rows, slack included (infeasible
    instances: robots inside an obstacle, contradicting rows). The controllers' unicycle batches end
    here. The first pass takes the ``max_rows`` rows of least margin; where its point violates a dropped
-   row, further passes take twice the rows (those violated first) up to ``J``.
-2. **Single row** (:mod:`.native_single_row`): per row, the optimum of the program with that row alone
-   (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
-   satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
-3. **Axis-aligned rows** (:mod:`.native_axis_aligned`, gaussian form, ``m = 2``): the program over the rows that
+   row, further passes take twice the rows (those violated first) up to ``J``. Without derivatives
+   (gaussian form) the instances whose rows all act on one channel (the unicycle's) are solved before it by
+   the special case of :mod:`.native_single_channel` (a clamp, all ``J`` rows, no candidates).
+2. **Axis-aligned rows** (:mod:`.native_axis_aligned`, gaussian form, ``m = 2``): the program over the rows that
    lie on a coordinate axis (action limits, the unicycle's rows), any number of them active, in closed
    form; certified where it satisfies the other rows. Covers two saturated channels at once.
+3. **Single row** (:mod:`.native_single_row`): per row, the optimum of the program with that row alone
+   (a greedy allocation of the margin to the scale, the mean and the slack); certified where it
+   satisfies every other row. Covers the general (non-parallel) instances with at most one active row.
 4. **Scale only** (:mod:`.native_scale_only`, any ``m``, both forms): the optimum where the mean stays and no
    slack is used, only the scale shrinks, found by projected Newton steps on the ``J`` multipliers of the
    squared rows (``P = (I + A^T diag(kappa) A)^{-1} P0``), rows with no margin at the mean collapsing the
@@ -194,7 +196,7 @@ class NativeSafeDistribution(nn.Module):
         extra = f", capacity={self.capacity}" if self.fallback == "bounded" else ""
         return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
-    STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), SingleRow(), AxisAligned(), ScaleOnly(), CollapsedRow(),
+    STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), AxisAligned(), SingleRow(), ScaleOnly(), CollapsedRow(),
                                  TwoRows(), ThreeRows(), InteriorPoint())  # fmt: skip
 
     @classmethod

@@ -61,6 +61,7 @@ from typing import NamedTuple
 import torch
 
 from .native_common import Candidate, Prior, Stage, constant_cache, tolerances
+from .native_single_channel import single_channel_candidates
 
 __all__ = ["MoreParallelRows", "ParallelRows", "parallel_violations", "parallel_rows_candidates"]
 
@@ -379,7 +380,18 @@ class ParallelRows(Stage):
     whole_batch = True
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
-        return solve_parallel_rows(solver, data, rows=solver.max_rows, with_cost=fixed)
+        tracked = torch.is_grad_enabled() and any(t.requires_grad for t in data)
+        if fixed or tracked or solver.form != "gaussian":
+            return solve_parallel_rows(solver, data, rows=solver.max_rows, with_cost=fixed)
+        # compact mode, no derivative: the rows on one channel first (the unicycle's), in closed form
+        # (:mod:`.native_single_channel`); the general closed form on the instances it leaves
+        one = single_channel_candidates(*data, feas_tol=tolerances(data[0].dtype)[0])
+        if one is None:
+            return solve_parallel_rows(solver, data, rows=solver.max_rows)
+        if bool(one.found.all()):
+            return one
+        rest = (~one.found).nonzero().squeeze(-1)
+        return one.index_copy(rest, solve_parallel_rows(solver, tuple(t.index_select(0, rest) for t in data), rows=solver.max_rows))
 
 
 class MoreParallelRows(Stage):
