@@ -389,25 +389,28 @@ class MPPICBF(SamplingController):
             floor: ``(F, P0_full)``: the floor ``rho P0`` ``(m, m)`` and the nominal scale ``P0`` batched.
 
         Returns:
-            ``(mean, scale, slack, converged, b, keep)``: the solution, the rows' bounds it holds (``b`` plus
-            the floor's margin where kept) and ``keep (B,)`` bool, the floor kept.
+            ``(mean, scale, slack, converged, b, keep, status)``: the solution, the rows' bounds it holds (``b``
+            plus the floor's margin where kept), ``keep (B,)`` bool, the floor kept, and the int64
+            :class:`~torch_mppi_cbf.solver.safe_distribution.Status` of each program that was kept.
         """
         F, P0_full = floor
         fm = self.floor_margin(A, F, c)
         tight = b + fm
         mean, scale, slack, converged = self.layer.solve_prepared(A, tight, mu0, P0, c, None)
-        keep, _ = self.layer.status(slack, tight, converged)
+        keep, status = self.layer.status(slack, tight, converged)
         keep = keep & converged
         if self.compile_rollout:  # no host synchronisation: solve every program again, select
             alt = self.layer.solve_prepared(A, b, mu0, P0_full, c, None)
             pick = lambda x, y: torch.where(keep.reshape(-1, *([1] * (x.dim() - 1))), x, y)  # noqa: E731
             mean, scale, slack, converged = (pick(x, y) for x, y in zip((mean, scale, slack, converged), alt))
+            status = pick(status, self.layer.status(alt[2], b, alt[3])[1])
         else:
             redo = (~keep).nonzero().squeeze(-1)
             if redo.numel():
                 alt = self.layer.solve_prepared(A[redo], b[redo], mu0[redo], P0_full[redo], c[redo], None)
                 mean, scale, slack, converged = (x.index_put((redo,), y) for x, y in zip((mean, scale, slack, converged), alt))
-        return mean, scale, slack, converged, torch.where(keep.unsqueeze(-1), tight, b), keep
+                status = status.index_put((redo,), self.layer.status(alt[2], b[redo], alt[3])[1])
+        return mean, scale, slack, converged, torch.where(keep.unsqueeze(-1), tight, b), keep, status
 
     def _update_costs(self, x, U, du, S, t):
         return self.safe_update_costs(x, U, du, S, t) if self.safe_update else S
@@ -464,16 +467,17 @@ class MPPICBF(SamplingController):
         A, b = A.reshape(B, Jp, m), b.reshape(B, Jp)
         if floor is None:
             mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
-            keep = None
+            keep = status = None
         else:  # objective="floor"
-            mean, scale, slack, converged, b, keep = self.solve_with_floor(A, b, mu0, P0, c, floor)
+            mean, scale, slack, converged, b, keep, status = self.solve_with_floor(A, b, mu0, P0, c, floor)
         if self._box_rows:
             mean, scale = self.mean_in_box(A, b, slack, mean, scale, ut.expand(E, K, m).reshape(B, m), c)
         du = (mean + (scale @ eps_k[..., :m].reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
         if keep is not None:
             du = du + keep.to(du.dtype).reshape(E, K, 1) * perturb(eps_k[..., m:], floor[0])
         v = self.clamp(ut + du)  # the actuator saturates (limits="saturate": the limits' semantics)
-        _, status = self.layer.status(slack, b, converged)
+        if status is None:
+            _, status = self.layer.status(slack, b, converged)
         if Jp < J:  # limits="saturate": the limit rows are not in the program, their slack is zero
             slack = torch.cat((slack, slack.new_zeros(()).expand(B, J - Jp)), -1)
         return v, (v - ut if self.has_limits else du), status.reshape(E, K), slack.reshape(E, K, J)
