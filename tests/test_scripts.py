@@ -163,3 +163,25 @@ def test_bench_pendulum_quick():
     assert set(out) >= set(mod["VARIANTS"][:-1])
     for runs in out.values():
         assert len(runs) == 1 and all(math.isfinite(r["return"]) and r["umax"] <= 2.0 for r in runs)
+
+
+def test_count_ops_quick_attributes_every_operation_to_a_part():
+    """The op counter: its parts add up to the total, MPPI issues none of MPPI-CBF's parts, and its count of a
+    plain sequence of operations is exact (the reference: the sequence written out here)."""
+    mod = run_script("count_ops.py")
+    out = mod["main"](["--quick"])
+    assert len(out) == 6
+    for (case, label, K), r in out.items():
+        ops = r["ops"]
+        assert abs(sum(ops[p] for p in mod["PARTS"]) - ops["total"]) < 1e-9
+        assert r["ms"] > 0
+        if label == "MPPI":
+            assert ops["solve"] == ops["rows"] == ops["status"] == 0 and ops["rest"] > 0
+        else:
+            assert ops["solve"] > 0 and ops["rows"] > 0 and ops["total"] > out[case, "MPPI", K]["ops"]["total"]
+    counter = mod["_Count"]()
+    x = torch.ones(3)
+    with counter:
+        y = (x + 1.0) * x
+        y.sum()
+    assert counter.counts["rest"] == 3
