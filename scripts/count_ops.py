@@ -12,8 +12,9 @@ that reaches a kernel, under ``torch.no_grad()``), attributed to the part of the
 * ``status``: the programs' statuses; ``floor``: the floor's margin; ``void``: the void rows' guard;
 * ``rest``: everything else of the call (sampling, the model's step, the costs, the update law), per step.
 
-Cases: the unicycle in the 20-circle cluttered field (``cluttered_field(3)``, the paper's CBF condition) and the
-double integrator there with ``condition="hocbf"`` and the limits ``|u_i| <= 2`` as rows (``limits="rows"``);
+Cases: the unicycle in the 20-circle cluttered field (``cluttered_field(3)``, the paper's CBF condition), and the
+double integrator and the dynamic unicycle there, at rest, with ``condition="hocbf"`` and the limits
+``|u_i| <= 2`` (MPPI-CBF: as rows, ``limits="rows"``; FilteredMPPI and MPPI: the actuator's saturation);
 ``K`` samples, ``T = 20``, float32, one state (the field's start). Times: one thread, the median over
 ``--rounds`` alternating rounds of the mean of ``--calls`` calls after two warm-up calls.
 
@@ -38,7 +39,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import torch_mppi_cbf.controllers.mppi_cbf as mppi_cbf
-from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, GoalCost, Unicycle
+from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, DynamicUnicycle, FilteredMPPI, GoalCost, Unicycle
 from torch_mppi_cbf.controllers.rows import ConstraintRows
 from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.tables import markdown_table, write_section
@@ -46,7 +47,8 @@ from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer
 
 START, END = "<!-- count_ops:start -->", "<!-- count_ops:end -->"
 PARTS = ("solve", "rows", "status", "floor", "void", "rest")
-CONTROLLERS = (("MPPI", MPPI, {}), ("MPPI-CBF", MPPICBF, {}), ("MPPI-CBF, paper", MPPICBF, {"objective": "paper"}))
+CONTROLLERS = (("MPPI", MPPI, {}), ("FilteredMPPI", FilteredMPPI, {}), ("MPPI-CBF", MPPICBF, {}),
+               ("MPPI-CBF, paper", MPPICBF, {"objective": "paper"}))
 
 
 class _Count(TorchDispatchMode):
@@ -105,17 +107,19 @@ def cases(K: int, T: int):
     bar, cost = field.barrier(), GoalCost(field.goal)
     uni = Unicycle()
     x_uni = torch.tensor([*field.start[:2], field.start[2]])
-    di = DoubleIntegrator2D()
-    x_di = torch.tensor([*field.start[:2], 0.0, 0.0])
+    x_acc = torch.tensor([*field.start[:2], 0.0, 0.0])  # at rest (the dynamic unicycle heading 0)
+    limits = {"condition": "hocbf", "u_min": -2.0, "u_max": 2.0, "limits": "rows"}
     for case, dyn, x, kw in (("unicycle", uni, x_uni, {}),
-                             ("double integrator, hocbf, limit rows", di, x_di,
-                              {"condition": "hocbf", "u_min": -2.0, "u_max": 2.0, "limits": "rows"})):  # fmt: skip
+                             ("double integrator, hocbf, limit rows", DoubleIntegrator2D(), x_acc, limits),
+                             ("dynamic unicycle, hocbf, limit rows", DynamicUnicycle(), x_acc, limits)):  # fmt: skip
         for label, cls, extra in CONTROLLERS:
             opts = dict(num_samples=K, horizon=T, seed=0, **extra)
-            if cls is MPPICBF:
+            if cls is MPPI:
+                opts.update({k: v for k, v in kw.items() if k in ("u_min", "u_max")})
+            elif cls is FilteredMPPI:
+                opts.update({k: v for k, v in kw.items() if k != "limits"})
+            else:
                 opts.update(kw)
-            elif "u_min" in kw:
-                opts.update(u_min=kw["u_min"], u_max=kw["u_max"])
             yield case, label, cls(dyn, cost, bar, **opts), x
 
 

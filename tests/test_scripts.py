@@ -170,13 +170,15 @@ def test_count_ops_quick_attributes_every_operation_to_a_part():
     plain sequence of operations is exact (the reference: the sequence written out here)."""
     mod = run_script("count_ops.py")
     out = mod["main"](["--quick"])
-    assert len(out) == 6
+    assert len(out) == 12
     for (case, label, K), r in out.items():
         ops = r["ops"]
         assert abs(sum(ops[p] for p in mod["PARTS"]) - ops["total"]) < 1e-9
         assert r["ms"] > 0
         if label == "MPPI":
             assert ops["solve"] == ops["rows"] == ops["status"] == 0 and ops["rest"] > 0
+        elif label == "FilteredMPPI":  # the filter is no safe-distribution program
+            assert ops["solve"] == 0 and ops["rows"] > 0
         else:
             assert ops["solve"] > 0 and ops["rows"] > 0 and ops["total"] > out[case, "MPPI", K]["ops"]["total"]
     counter = mod["_Count"]()
