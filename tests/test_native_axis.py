@@ -37,13 +37,15 @@ def _cvxpylayers(batch: Batch, rho: float = RHO):
 
 
 def test_axis_stage_ends_two_saturated_channels_and_matches_cvxpy():
-    """Most instances (two violated rows on different axes, some contradicting pairs) end in the axis stage,
-    not in the interior point; there the solution equals the cvxpylayers backend's (1e-6)
+    """Most instances (two violated rows on different axes, some contradicting pairs) end in the axis stage or,
+    without derivatives, in the first stage's separable case (:mod:`~torch_mppi_cbf.solver.native_separable`:
+    ``c >= 1``, no slack), not in the interior point; there the solution equals the cvxpylayers backend's (1e-6)
     and, on a few multi-row and infeasible instances, the per-instance cvxpy solve (1e-6)."""
     batch, solver, stage = _axis_batch()
     counts = collections.Counter(stage.tolist())
-    assert counts[AXIS] >= 0.5 * len(batch), counts
-    idx = (stage == AXIS).nonzero().squeeze(-1)
+    closed = (stage == AXIS) | (stage == 0)
+    assert int(closed.sum()) >= 0.5 * len(batch) and counts[AXIS] >= 0.2 * len(batch), counts
+    idx = closed.nonzero().squeeze(-1)
     sub = batch.select(idx)
     with torch.no_grad():
         nat = solver(*sub.args)
@@ -97,7 +99,8 @@ def test_axis_stage_derivatives_against_finite_differences_and_the_interior_poin
     """Gradients of the axis stage's solution in ``b, mu0, P0, c`` against central finite differences
     (gradcheck, float64) and against the interior point's implicit derivative on the same instances."""
     batch, solver, stage = _axis_batch(B=60, seed=3)
-    idx = (stage == AXIS).nonzero().squeeze(-1)[:6]
+    # the instances the axis stage serves with derivatives wanted (without, the separable ones end in the first stage)
+    idx = ((stage == AXIS) | (stage == 0)).nonzero().squeeze(-1)[:6]
     A, b, mu0, P0, c = batch.select(idx).args
     kinds, clear = classify(batch.select(idx), *solver(A, b, mu0, P0, c)[:3], "gaussian")
     assert bool(clear.all()) and set(kinds) & {"multi", "infeasible"}

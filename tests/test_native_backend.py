@@ -274,8 +274,9 @@ def test_constants_cached_during_a_solve_without_gradient_serve_later_gradients(
         reached = {solver.STAGES[i].name for i in solver.stage_of(*batch.args).tolist()}  # the routing without gradient
         # every stage's constants: with gradients, the collapsed-row and three-row stages' programs (stages without
         # a derivative) go to the interior point
-        # (the axis-aligned stage runs before the single-row one and serves its gaussian instances here)
-        need = {"parallel rows", "scale only"} | ({"axis-aligned"} if form == "gaussian" else {"single row"})
+        # (without derivatives the first stage's separable case and the axis-aligned stage, which runs before the
+        # single-row one, serve the gaussian instances with binding limit rows here)
+        need = {"parallel rows", "scale only"} | (set() if form == "gaussian" else {"single row"})
         assert need <= reached and reached & {"collapsed row", "three rows", "interior point"}, reached
 
 

@@ -19,8 +19,9 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    instances: robots inside an obstacle, contradicting rows). The controllers' unicycle batches end
    here. The first pass takes the ``max_rows`` rows of least margin; where its point violates a dropped
    row, further passes take twice the rows (those violated first) up to ``J``. Without derivatives
-   (gaussian form) the instances whose rows all act on one channel (the unicycle's) are solved before it by
-   the special case of :mod:`.native_single_channel` (a clamp, all ``J`` rows, no candidates).
+   (gaussian form) the instances whose binding rows lie on the control axes in a separable case (the
+   unicycle's rows, the action limits of a robot away from the obstacles, no row binding) are solved before
+   it by the closed form of :mod:`.native_separable` (clamps per channel, all ``J`` rows, no candidates).
 2. **Axis-aligned rows** (:mod:`.native_axis_aligned`, gaussian form, ``m = 2``): the program over the rows that
    lie on a coordinate axis (action limits, the unicycle's rows), any number of them active, in closed
    form; certified where it satisfies the other rows. Covers two saturated channels at once.

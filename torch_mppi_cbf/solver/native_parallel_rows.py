@@ -61,7 +61,7 @@ from typing import NamedTuple
 import torch
 
 from .native_common import Candidate, Prior, Stage, constant_cache, tolerances
-from .native_single_channel import single_channel_candidates
+from .native_separable import separable_candidates
 
 __all__ = ["MoreParallelRows", "ParallelRows", "parallel_violations", "parallel_rows_candidates"]
 
@@ -383,11 +383,10 @@ class ParallelRows(Stage):
         tracked = torch.is_grad_enabled() and any(t.requires_grad for t in data)
         if fixed or tracked or solver.form != "gaussian":
             return solve_parallel_rows(solver, data, rows=solver.max_rows, with_cost=fixed)
-        # compact mode, no derivative: the rows on one channel first (the unicycle's), in closed form
-        # (:mod:`.native_single_channel`); the general closed form on the instances it leaves
-        one = single_channel_candidates(*data, feas_tol=tolerances(data[0].dtype)[0])
-        if one is None:
-            return solve_parallel_rows(solver, data, rows=solver.max_rows)
+        # compact mode, no derivative: the programs whose binding rows lie on the axes first (the unicycle's, the
+        # limits of a robot away from the obstacles, none binding), in closed form (:mod:`.native_separable`);
+        # the general closed form on the instances it leaves
+        one = separable_candidates(*data, feas_tol=tolerances(data[0].dtype)[0])
         if bool(one.found.all()):
             return one
         rest = (~one.found).nonzero().squeeze(-1)

@@ -1,0 +1,104 @@
+r"""Closed form of the safe-distribution program whose binding rows lie on the control axes (gaussian form).
+
+Two families of the controllers' programs have it: the unicycle's rows ``A_j = [L_g h_j, 0]`` all weigh the
+speed channel only, and an acceleration-controlled robot with its action limits as rows (``+-e_i``) has, away
+from the obstacles, only the limits binding, its CBF rows holding. A row on axis ``i`` (``a_j = k_j e_i``) sees
+the mean through ``y_i = mu_i`` and the scale through ``xi_i = ||P^T e_i||`` (row ``i`` of ``P``). Dividing it by
+``|k_j|`` (gaussian form: ``c ||P^T a_j|| = c |k_j| xi_i``), a row with ``k_j > 0`` reads ``y_i >= beta_j + c xi_i``
+and one with ``k_j < 0`` reads ``y_i <= beta_j - c xi_i``, ``beta_j = b_j / k_j``: every lower row of a channel has
+the slope ``c``, every upper one ``-c``, so only the tightest of each side can bind,
+``lo_i + c xi_i <= y_i <= hi_i - c xi_i`` with ``lo_i = max beta_j`` over the lower rows of channel ``i`` and
+``hi_i = min beta_j`` over its upper rows. As ``||mu - mu0||_1 >= sum_i |y_i - y0_i|`` and
+``||P - P0||_F >= ||xi0 - xi||_2`` (each row of ``P - P0`` is at least the change of its norm; equality for the
+moves ``mu_i = y_i`` and each row of ``P0`` scaled by ``xi_i / xi0_i``), the program over the axis rows is
+
+.. math::
+
+    \min_{y,\ 0 \le \xi \le \xi_0}\ \sum_i |y_i - y_{0,i}| + \|\xi_0 - \xi\|_2
+    \quad\text{s.t.}\quad lo_i + c\,\xi_i \le y_i \le hi_i - c\,\xi_i .
+
+**Separable cases, exact.** Where ``lo_i <= hi_i`` for every channel (no slack needed):
+
+* ``c >= 1``: the scale shrinks first, ``xi_i = clamp(min(xi0_i, (y0_i - lo_i) / c, (hi_i - y0_i) / c), 0)``,
+  ``y_i = clamp(y0_i, lo_i, hi_i)`` (the paper's collapse of a channel at a binding row). A move of ``y_i`` by
+  ``eps`` costs ``eps`` and lowers the shrink that channel needs by at most ``eps / c``, hence the 2-norm by at
+  most ``eps / c <= eps`` (it is 1-Lipschitz in each coordinate): no move pays except into ``[lo_i, hi_i]``,
+  and the least shrink per channel gives the least 2-norm.
+* one channel carrying rows, any ``c``: for ``c < 1`` the mean moves first, ``xi = clamp(min(xi0,
+  (hi - lo) / (2 c)), 0)``, ``y = clamp(y0, lo + c xi, hi - c xi)`` (a unit of relief costs ``1`` in mean and
+  ``1 / c`` in scale).
+
+(Two channels with ``c < 1`` couple through the 2-norm: left to :mod:`.native_axis_aligned`.) The rows off
+the axes do not enter; the point is a relaxation's optimum, so where it satisfies them (checked in the full
+space) it is the program's optimum, ``found``. Zero rows hold where ``b_j <= 0``. Where no row binds at all
+(any model) the point is the nominal ``(mu0, P0)``.
+
+About 50 tensor operations for the whole batch whatever ``J`` (no candidates), against about 180 for the
+parallel-row closed form and the axis-aligned stage's enumeration in float64.
+:class:`~.native_parallel_rows.ParallelRows` runs it first when no derivative is wanted (gaussian form); the
+instances it leaves go to the general closed forms. With derivatives wanted it does not run, so they are the
+general stages' (this structure would miss changes of ``A`` off the axes).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .native_common import Candidate
+
+__all__ = ["separable_candidates"]
+
+
+def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, *,
+                         feas_tol: float) -> Candidate:
+    """The exact optimum of every instance whose binding rows lie on the axes in a separable case (module
+    docstring); ``found`` marks those, the others get the nominal point (not certified).
+
+    Args:
+        A: ``(B, J, m)``.
+        b: ``(B, J)``.
+        mu0: ``(B, m)``.
+        P0: ``(B, m, m)``.
+        c: ``(B,)``, positive.
+        feas_tol: relative tolerance of the certificate (the rows off the axes, the zero rows).
+
+    Returns:
+        :class:`~.native_common.Candidate` (``cost`` None), zero slack everywhere.
+    """
+    B, J, m = A.shape
+    # (reductions over the m entries of a row as products with constant vectors: faster than sum/argmax on CPU)
+    ones = torch.ones(m, dtype=A.dtype, device=A.device)
+    nzf = (A != 0).to(A.dtype)
+    cnt = nzf @ ones  # (B, J) channels each row weighs
+    axis = cnt == 1
+    k = A @ ones  # (B, J): a_j = k_j e_i on its axis
+    ch = (nzf @ torch.arange(m, dtype=A.dtype, device=A.device)).long().clamp(0, m - 1)  # (B, J): that axis
+    beta = b / torch.where(axis, k, 1.0)
+    # per channel, the tightest lower and upper row (scatter-reduced over the rows: (B, J) work)
+    lo = torch.full((B, m), -torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
+        1, ch, torch.where(axis & (k > 0), beta, -torch.inf), "amax")
+    hi = torch.full((B, m), torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
+        1, ch, torch.where(axis & (k < 0), beta, torch.inf), "amin")
+    used = torch.zeros((B, m), dtype=A.dtype, device=A.device).scatter_add(1, ch, axis.to(A.dtype)) > 0
+    cc = c.unsqueeze(-1)
+    shrink = cc >= 1.0
+    xi0 = torch.linalg.vector_norm(P0, dim=-1)  # (B, m): the rows' norms
+    xi = torch.where(shrink, torch.minimum(mu0 - lo, hi - mu0) / cc, (hi - lo) / (2.0 * cc))
+    xi = torch.minimum(xi, xi0).clamp_min(0.0)
+    cx = torch.where(shrink, 0.0, cc * xi)
+    y = torch.maximum(torch.minimum(mu0, hi - cx), lo + cx)
+    f = torch.where(xi0 > 0, xi / torch.where(xi0 > 0, xi0, 1.0), 1.0)
+    scale = P0 * f.unsqueeze(-1)
+    # the certificate: separable, no slack on the axes, the zero rows and the rows off the axes hold at the point
+    zero = cnt == 0
+    holds = (~zero | (b <= feas_tol * (1.0 + b.abs()))).all(-1)
+    if not bool((axis | zero).all()):  # rows off the axes (a host synchronisation; none for the unicycle)
+        Ay = (A @ y.unsqueeze(-1)).squeeze(-1)
+        spread = c.unsqueeze(-1) * torch.linalg.vector_norm(A @ scale, dim=-1)
+        tol = feas_tol * (1.0 + b.abs() + Ay.abs() + spread)
+        holds = holds & (axis | zero | (Ay - b - spread >= -tol)).all(-1)
+    ok = (c >= 1.0) | (used.sum(-1) <= 1)
+    ok = ok & (lo <= hi).all(-1) & holds & torch.isfinite(y).all(-1) & torch.isfinite(xi).all(-1)
+    mean = torch.where(ok.unsqueeze(-1), y, mu0)
+    scale = torch.where(ok[:, None, None], scale, P0)
+    return Candidate(mean, scale, torch.zeros_like(b), ok)
