@@ -74,6 +74,29 @@ def _sqnorm(d: torch.Tensor) -> torch.Tensor:
     return torch.addcmul(d[..., 0].square(), d[..., 1], d[..., 1])
 
 
+def position_rows_product(g: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """``g @ G[..., :2, :]``: gradients ``g (..., J, 2)`` in the position times the position rows of ``G (..., n, m)``,
+    as two multiply-adds (a batched product with an inner dimension of 2 is several times slower on CPU)."""
+    return torch.addcmul(g[..., :1] * G[..., None, 0, :], g[..., 1:], G[..., None, 1, :])
+
+
+def dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(a * b).sum(-1)`` over a last dimension of size 2, as two multiplies (see :func:`_sqnorm`)."""
+    return torch.addcmul(a[..., 0] * b[..., 0], a[..., 1], b[..., 1])
+
+
+def rows_times(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``(A @ v.unsqueeze(-1)).squeeze(-1)`` for rows ``A (..., J, m)`` and ``v (..., m)``: for ``m <= 4`` as ``m``
+    multiply-adds (a batched product with so small an inner dimension is several times slower on CPU)."""
+    m = A.shape[-1]
+    if m > 4:
+        return (A @ v.unsqueeze(-1)).squeeze(-1)
+    out = A[..., 0] * v[..., None, 0]
+    for k in range(1, m):
+        out = torch.addcmul(out, A[..., k], v[..., None, k])
+    return out
+
+
 def row_copies(x: torch.Tensor, J: int) -> torch.Tensor:
     """``(..., n) -> (..., J, n)``: one copy of each state per barrier row, a view of ``x`` (no copy).
 
@@ -596,8 +619,8 @@ class CircleObstacles(ObstacleRows, Barrier):
             fp = dynamics.f(x)[..., None, :2] if not dynamics.drift_free else 0.0
             if self.velocities is not None:
                 fp = fp - align(self.velocities, x, self._batch_dims, 2)
-            lfh = (g * fp).sum(-1)
-        lgh = g @ dynamics.G(x)[..., :2, :]
+            lfh = dot2(g, fp)
+        lgh = position_rows_product(g, dynamics.G(x))
         return self._pad(x, h, lfh, lgh)
 
     def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):

@@ -23,7 +23,7 @@ import math
 from typing import Callable, NamedTuple
 
 import torch
-from .barriers import Barrier, row_copies
+from .barriers import Barrier, row_copies, rows_times
 from ..dynamics import ControlAffineDynamics
 
 __all__ = [
@@ -137,7 +137,7 @@ def continuous_rows(
         :class:`Rows` ``A = L_g h``, ``b = -alpha(h) - dh/dt - L_f h - A u``, ``h``.
     """
     h, lfh, lgh = lie_derivatives(barrier, dynamics, x, u, t)
-    b = -alpha(h, x) - lfh - (lgh @ u.unsqueeze(-1)).squeeze(-1)
+    b = -alpha(h, x) - lfh - rows_times(lgh, u)
     return Rows(lgh, b, h)
 
 

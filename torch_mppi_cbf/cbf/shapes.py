@@ -47,7 +47,7 @@ import math
 
 import torch
 
-from .barriers import PAD_VALUE, Barrier, BarrierUnion, ObstacleRows, align
+from .barriers import PAD_VALUE, Barrier, BarrierUnion, ObstacleRows, align, dot2, position_rows_product
 from ..dynamics import ControlAffineDynamics
 
 __all__ = [
@@ -281,8 +281,8 @@ class PlanarShapes(ObstacleRows, Barrier):
             fp = 0.0 if dynamics.drift_free else dynamics.f(x)[..., None, :2]
             if self.velocities is not None:
                 fp = fp - self._align(self.velocities, x, 2)
-            drift = (g * fp).sum(-1)
-        lgh = g @ dynamics.G(x)[..., :2, :]
+            drift = dot2(g, fp)
+        lgh = position_rows_product(g, dynamics.G(x))
         return self._masked(x, h, drift, lgh)
 
 

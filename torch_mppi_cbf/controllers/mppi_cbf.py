@@ -326,8 +326,21 @@ class MPPICBF(SamplingController):
         form; exact where the program removed ``P``'s spread along ``a``), and the paper form's variance bound
         ``c (||P^T a||^2 + ||F^T a||^2)`` holds exactly.
         """
-        f = torch.linalg.vector_norm(A @ floor, dim=-1)  # (B, J)
-        return c.unsqueeze(-1) * (f if self.form == "gaussian" else f.square())
+        # ||F^T a||^2 = a^T (F F^T) a, as multiply-adds over the entries of a (m small: a product with an inner
+        # dimension of m is several times slower on CPU); the floor under the root: a zero row's derivative is zero
+        m = A.shape[-1]
+        if m > 3:
+            f = torch.linalg.vector_norm(A @ floor, dim=-1)  # (B, J)
+            return c.unsqueeze(-1) * (f if self.form == "gaussian" else f.square())
+        Q = floor @ floor.mT
+        fsq = None
+        for i in range(m):
+            for k in range(i, m):
+                term = A[..., i] * A[..., k] * (Q[i, k] if i == k else 2.0 * Q[i, k])
+                fsq = term if fsq is None else fsq + term
+        if self.form != "gaussian":
+            return c.unsqueeze(-1) * fsq
+        return c.unsqueeze(-1) * fsq.clamp_min(torch.finfo(fsq.dtype).tiny).sqrt()
 
     def box_minimum(self, A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``min_{u_min <= v <= u_max} a_j^T (v - u)`` per row of ``A (..., J, m)`` around ``u (..., m)``

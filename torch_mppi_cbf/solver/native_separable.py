@@ -82,7 +82,7 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     used = torch.zeros((B, m), dtype=A.dtype, device=A.device).scatter_add(1, ch, axis.to(A.dtype)) > 0
     cc = c.unsqueeze(-1)
     shrink = cc >= 1.0
-    xi0 = torch.linalg.vector_norm(P0, dim=-1)  # (B, m): the rows' norms
+    xi0 = (P0.square() @ ones).sqrt()  # (B, m): the rows' norms (as a product: see above)
     xi = torch.where(shrink, torch.minimum(mu0 - lo, hi - mu0) / cc, (hi - lo) / (2.0 * cc))
     xi = torch.minimum(xi, xi0).clamp_min(0.0)
     cx = torch.where(shrink, 0.0, cc * xi)
