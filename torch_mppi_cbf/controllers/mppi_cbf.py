@@ -311,12 +311,20 @@ class MPPICBF(SamplingController):
         floor = None
         if self.spread_floor is not None:  # the program keeps sqrt(1 - rho^2) P0 of the nominal, rho P0 is fixed
             rho = self.spread_floor
-            floor = (rho * P0, P0.expand(batch, *P0.shape))
+            floor = (rho * P0, P0.expand(batch, *P0.shape), self.quadratic_terms(rho * P0) if self.control_dim <= 3 else None)
             P0 = math.sqrt(1.0 - rho * rho) * P0
         return (P0.new_zeros(()).expand(batch, self.control_dim), P0.expand(batch, *P0.shape), c.expand(batch),
                 None if self.objective != "explore" else self.spread_weight_of(c).expand(batch), floor)  # fmt: skip
 
-    def floor_margin(self, A: torch.Tensor, floor: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def quadratic_terms(floor: torch.Tensor) -> list[tuple[int, int, torch.Tensor]]:
+        """``(i, k, w_ik)`` with ``a^T F F^T a = sum w_ik a_i a_k`` over ``i <= k`` (``w_ii = Q_ii``, ``w_ik = 2 Q_ik``,
+        ``Q = F F^T``): :meth:`floor_margin`'s form for ``m <= 3``, computed once per call."""
+        Q = floor @ floor.mT
+        m = Q.shape[-1]
+        return [(i, k, Q[i, k] if i == k else 2.0 * Q[i, k]) for i in range(m) for k in range(i, m)]
+
+    def floor_margin(self, A: torch.Tensor, floor: torch.Tensor, c: torch.Tensor, terms=None) -> torch.Tensor:
         r"""``objective="floor"``: the margin ``c ||F^T a_j||`` (``c ||F^T a_j||^2``, paper form) that the fixed
         part ``F = rho P0`` of the samples takes from each row ``a_j`` of ``A (B, J, m)``, for ``c (B,)``.
 
@@ -332,12 +340,10 @@ class MPPICBF(SamplingController):
         if m > 3:
             f = torch.linalg.vector_norm(A @ floor, dim=-1)  # (B, J)
             return c.unsqueeze(-1) * (f if self.form == "gaussian" else f.square())
-        Q = floor @ floor.mT
         fsq = None
-        for i in range(m):
-            for k in range(i, m):
-                term = A[..., i] * A[..., k] * (Q[i, k] if i == k else 2.0 * Q[i, k])
-                fsq = term if fsq is None else fsq + term
+        for i, k, w in self.quadratic_terms(floor) if terms is None else terms:
+            term = A[..., i] * A[..., k] * w
+            fsq = term if fsq is None else fsq + term
         if self.form != "gaussian":
             return c.unsqueeze(-1) * fsq
         return c.unsqueeze(-1) * fsq.clamp_min(torch.finfo(fsq.dtype).tiny).sqrt()
@@ -399,15 +405,16 @@ class MPPICBF(SamplingController):
         Args:
             A, b: ``(B, J, m)``, ``(B, J)`` the rows (void rows zero).
             mu0, P0, c: the program's nominal mean, its nominal scale ``sqrt(1 - rho^2) P0`` and ``c`` (batched).
-            floor: ``(F, P0_full)``: the floor ``rho P0`` ``(m, m)`` and the nominal scale ``P0`` batched.
+            floor: ``(F, P0_full, terms)``: the floor ``rho P0`` ``(m, m)``, the nominal scale ``P0`` batched and
+                :meth:`quadratic_terms` of ``F`` (None for ``m > 3``).
 
         Returns:
             ``(mean, scale, slack, converged, b, keep, status)``: the solution, the rows' bounds it holds (``b``
             plus the floor's margin where kept), ``keep (B,)`` bool, the floor kept, and the int64
             :class:`~torch_mppi_cbf.solver.safe_distribution.Status` of each program that was kept.
         """
-        F, P0_full = floor
-        fm = self.floor_margin(A, F, c)
+        F, P0_full, terms = floor
+        fm = self.floor_margin(A, F, c, terms)
         tight = b + fm
         mean, scale, slack, converged = self.layer.solve_prepared(A, tight, mu0, P0, c, None)
         keep, status = self.layer.status(slack, tight, converged)
