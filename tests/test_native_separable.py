@@ -151,3 +151,22 @@ def test_the_solver_route_without_derivatives_matches_the_one_with(dtype):
     with torch.no_grad():
         stage = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO).stage_of(U.A, U.b, U.mu0, U.P0, U.c)
     assert bool((stage == 0).all())
+
+
+def test_frozen_gains_take_the_no_derivative_route():
+    """``ctrl.requires_grad_(False)``: no input of the programs requires grad, so a call with gradients enabled gives
+    the action of a ``torch.no_grad()`` call, without a graph (docs/controllers.md)."""
+    from torch_mppi_cbf import MPPICBF, GoalCost, Unicycle
+    from torch_mppi_cbf.experiments.fields import cluttered_field
+
+    field = cluttered_field(3)
+    x = torch.tensor([*field.start[:2], field.start[2]])
+    make = lambda: MPPICBF(Unicycle(), GoalCost(field.goal), field.barrier(), num_samples=32, horizon=6, seed=0)  # noqa: E731
+    ref = make()
+    with torch.no_grad():
+        want = [ref(x) for _ in range(3)]
+    frozen = make().requires_grad_(False)
+    got = [frozen(x) for _ in range(3)]
+    assert not any(u.requires_grad for u in got)
+    for u, v in zip(got, want):
+        torch.testing.assert_close(u, v, rtol=0, atol=0)
