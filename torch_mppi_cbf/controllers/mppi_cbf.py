@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from ..solver.native import NativeSafeDistribution
-from ..cbf.barriers import Barrier
+from ..cbf.barriers import Barrier, rows_times
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer, feasibility_tolerance
 from .base import SamplingController, perturb
@@ -340,9 +340,9 @@ class MPPICBF(SamplingController):
         if m > 3:
             f = torch.linalg.vector_norm(A @ floor, dim=-1)  # (B, J)
             return c.unsqueeze(-1) * (f if self.form == "gaussian" else f.square())
-        fsq = None
+        cols, fsq = A.unbind(-1), None
         for i, k, w in self.quadratic_terms(floor) if terms is None else terms:
-            term = A[..., i] * A[..., k] * w
+            term = (cols[i].square() if i == k else cols[i] * cols[k]) * w
             fsq = term if fsq is None else fsq + term
         if self.form != "gaussian":
             return c.unsqueeze(-1) * fsq
@@ -492,7 +492,7 @@ class MPPICBF(SamplingController):
             mean, scale, slack, converged, b, keep, status = self.solve_with_floor(A, b, mu0, P0, c, floor)
         if self._box_rows:
             mean, scale = self.mean_in_box(A, b, slack, mean, scale, ut.expand(E, K, m).reshape(B, m), c)
-        du = (mean + (scale @ eps_k[..., :m].reshape(B, m, 1)).squeeze(-1)).reshape(E, K, m)  # reparameterised
+        du = (mean + rows_times(scale, eps_k[..., :m].reshape(B, m))).reshape(E, K, m)  # reparameterised
         if keep is not None:
             du = du + keep.to(du.dtype).reshape(E, K, 1) * perturb(eps_k[..., m:], floor[0])
         v = self.clamp(ut + du)  # the actuator saturates (limits="saturate": the limits' semantics)
