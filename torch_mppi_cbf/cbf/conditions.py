@@ -190,7 +190,7 @@ def hocbf_rows(
         h, psi, dpsi_drift, lg_psi = terms(x, dynamics, t, alpha1.gain)
     else:
         h, psi, dpsi_drift, lg_psi = hocbf_autograd(barrier, dynamics, x, u, t, alpha1)
-    b = -alpha2(psi, x) - dpsi_drift - (lg_psi @ u.unsqueeze(-1)).squeeze(-1)
+    b = -alpha2(psi, x) - dpsi_drift - rows_times(lg_psi, u)
     return Rows(lg_psi, b, h)
 
 
