@@ -21,9 +21,12 @@ where the cone ``K`` is the product of
 The solver is the path-following method of CVXOPT's ``coneqp`` (Vandenberghe 2010, "The CVXOPT linear
 and quadratic cone program solvers") without equality constraints: Nesterov-Todd scaling, Mehrotra
 predictor-corrector, the dense ``n x n`` normal equations ``G^T W^{-2} G`` (``n = 2m + m^2 + 1 + J``,
-at most 33 for ``m = 4``, ``J = 8``) by batched Cholesky. Every instance runs the same fixed number of
-iterations; converged instances are frozen (step zero), so nothing synchronises with the host unless
-``check_every`` asks for an early exit.
+at most 33 for ``m = 4``, ``J = 8``) by batched Cholesky; the predictor's direction without iterative
+refinement (it only sets the step to the boundary and the centring), the corrector's with one step. With the
+fixed budget (``check_every=0``) every instance runs the same number of iterations, converged ones frozen
+(step zero), and nothing synchronises with the host; with an early-exit test every ``check_every``
+iterations, the instances finished then leave the batch. It stops at ``1e-10`` (relative residuals) and the
+Newton polish (:func:`polish`) takes the point to rounding level.
 
 Differentiation is implicit, at the returned point ``(x, s, z)``: with ``F1 = G^T z + q`` and
 ``F2 = G x + s - h`` rebuilt from the differentiable data ``(G(theta), h(theta))`` and the complementarity
@@ -298,7 +301,7 @@ class IPMSettings:
 
 def default_settings(dtype: torch.dtype, check_every: int = 0) -> IPMSettings:
     if dtype == torch.float64:
-        return IPMSettings(max_iter=40, feastol=1e-13, gaptol=1e-14, converged_tol=1e-8, check_every=check_every)
+        return IPMSettings(max_iter=40, feastol=1e-10, gaptol=1e-11, converged_tol=1e-8, check_every=check_every)
     return IPMSettings(max_iter=30, feastol=1e-6, gaptol=1e-6, converged_tol=1e-3, check_every=check_every)
 
 
@@ -348,6 +351,11 @@ def ipm_solve(
 ):
     """Solve ``min q^T x s.t. G x + s = h, s in K`` for a batch (all inputs detached).
 
+    With ``settings.check_every = k > 0`` the instances found done at a test (every ``k`` iterations: converged,
+    stalled at the rounding floor, or not finite) leave the batch, their best iterate written out, so that the
+    later iterations run on the instances still open only (one host synchronisation per test); with ``k = 0``
+    every instance runs the whole budget, done ones frozen (step zero), on fixed shapes.
+
     Args:
         G: ``(B, M, n)``.
         h: ``(B, M)``.
@@ -363,7 +371,6 @@ def ipm_solve(
     dtype = G.dtype
     e = cones.unit(G)
     deg = cones.lay.degree
-    qB = q.expand(B, n)
     hn = torch.linalg.vector_norm(h, dim=-1).clamp_min(1.0)
     qn = torch.linalg.vector_norm(q).clamp_min(1.0)
 
@@ -376,12 +383,13 @@ def ipm_solve(
     # update W^{-1} dz~ amplifies rounding on nearly active cones).
     best = (x, s, z)
     best_merit = torch.full((B,), float("inf"), dtype=dtype, device=G.device)
+    # early exit: the output, written as instances finish; `act` maps the open batch to the full one
+    out, act = None, None
 
     def residuals(x, s, z):
-        rx = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + qB
+        rx = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
         rz = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
         gap = (s * z).sum(-1)
-        pcost = (qB * x).sum(-1)
         pres = torch.linalg.vector_norm(rz, dim=-1) / hn
         dres = torch.linalg.vector_norm(rx, dim=-1) / qn
         relgap = gap / hn  # absolute in the scale of the data: the rho-weighted cost would hide errors in x
@@ -404,8 +412,21 @@ def ipm_solve(
             if it > 0:
                 done = done | ((best_merit > 0.5 * checked) & (best_merit <= settings.converged_tol))
             checked = best_merit
-            if bool(done.all()):
-                break
+            if bool(done.any()):  # the finished instances leave the batch (their best is final)
+                if out is None:
+                    out = [t.clone() for t in best] + [best_merit.clone()]
+                    act = torch.arange(B, device=G.device)
+                fin = act[done]
+                for o, t in zip(out, (*best, best_merit)):
+                    o.index_copy_(0, fin, t[done])
+                if bool(done.all()):
+                    return (*out[:3], out[3] <= settings.converged_tol)
+                keep = ~done
+                act = act[keep]
+                G, h, hn, x, s, z, best_merit, checked, gap, rx, rz = (
+                    t[keep] for t in (G, h, hn, x, s, z, best_merit, checked, gap, rx, rz))
+                best = tuple(t[keep] for t in best)
+                done = done[keep]
         mu = gap / deg
         scaling, lam = cones.nt_scaling(s, z)
         Gs = cones.apply_winv_mat(scaling, G)  # (B, M, n) = W^{-1} G
@@ -414,34 +435,41 @@ def ipm_solve(
         H = H + torch.diag_embed(torch.finfo(dtype).eps * (1.0 + Hd))
         L, _ = torch.linalg.cholesky_ex(H)
         def solve(bx, bz, bs):
-            # G^T dz = bx, G dx + ds = bz, lam o (W dz + W^{-1} ds) = bs, via the normal equations
+            # G^T dz = bx, G dx + ds = bz, lam o (W dz + W^{-1} ds) = bs, via the normal equations;
+            # also the scaled directions W^{-1} ds = u - dz~ and W dz = dz~ (for the step lengths)
             u = cones.div(lam, bs)
             v = u - cones.apply_w(scaling, bz, inverse=True)
             dx = torch.cholesky_solve((bx - (Gs.mT @ v.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L).squeeze(-1)
             dz_t = (Gs @ dx.unsqueeze(-1)).squeeze(-1) + v
-            return dx, cones.apply_w(scaling, u - dz_t), cones.apply_w(scaling, dz_t, inverse=True)
+            ds_t = u - dz_t
+            return dx, cones.apply_w(scaling, ds_t), cones.apply_w(scaling, dz_t, inverse=True), ds_t, dz_t
 
-        def kkt(bs):
+        def kkt(bs, refine: bool = True):
             # one step of iterative refinement on the unscaled residuals (as CVXOPT does): the
             # scaled solve loses accuracy in dz = W^{-1} dz~ where W^{-1} is huge (nearly active cones)
             bx, bz = -rx, -rz
-            dx, ds, dz = solve(bx, bz, bs)
+            dx, ds, dz, ds_t, dz_t = solve(bx, bz, bs)
+            if not refine:
+                return dx, ds, dz, ds_t, dz_t
             e1 = bx - (G.mT @ dz.unsqueeze(-1)).squeeze(-1)
             e2 = bz - (G @ dx.unsqueeze(-1)).squeeze(-1) - ds
             e3 = bs - cones.prod(lam, cones.apply_w(scaling, dz) + cones.apply_w(scaling, ds, inverse=True))
-            cx, cs, cz = solve(e1, e2, e3)
-            dx, ds, dz = dx + cx, ds + cs, dz + cz
-            return dx, ds, dz, cones.apply_w(scaling, ds, inverse=True), cones.apply_w(scaling, dz)
+            cx, cs, cz, cs_t, cz_t = solve(e1, e2, e3)
+            return dx + cx, ds + cs, dz + cz, ds_t + cs_t, dz_t + cz_t
+
+        def max_step(ds_t, dz_t):  # the step to the boundary of both, one call on the stacked pair
+            both = cones.max_step(lam.repeat(2, 1), torch.cat([ds_t, dz_t]))
+            return torch.minimum(both[: lam.shape[0]], both[lam.shape[0] :])
 
         lam2 = cones.prod(lam, lam)
-        dx_a, _, _, ds_a, dz_a = kkt(-lam2)
-        step_a = torch.minimum(cones.max_step(lam, ds_a), cones.max_step(lam, dz_a)).clamp(max=1.0)
+        # the predictor only sets the step to the boundary and the centering: no refinement
+        dx_a, _, _, ds_a, dz_a = kkt(-lam2, refine=False)
+        step_a = max_step(ds_a, dz_a).clamp(max=1.0)
         dsdz = (ds_a * dz_a).sum(-1)
         sig = ((1.0 - step_a) + step_a * step_a * dsdz / gap.clamp_min(torch.finfo(dtype).tiny)).clamp(0.0, 1.0) ** 3
         bs = -lam2 - cones.prod(ds_a, dz_a) + (sig * mu).unsqueeze(-1) * e
         dx, ds, dz, ds_t, dz_t = kkt(bs)
-        step = torch.minimum(cones.max_step(lam, ds_t), cones.max_step(lam, dz_t))
-        step = (0.99 * step).clamp(max=1.0)
+        step = (0.99 * max_step(ds_t, dz_t)).clamp(max=1.0)
         step = torch.where(done | ~torch.isfinite(step), torch.zeros_like(step), step)
         upd = step.unsqueeze(-1)
         x = x + upd * dx.nan_to_num()
@@ -454,13 +482,19 @@ def ipm_solve(
     better = (merit < best_merit).unsqueeze(-1)
     x, s, z = (torch.where(better, new, old) for new, old in zip((x, s, z), best))
     best_merit = torch.minimum(merit, best_merit)
-    converged = best_merit <= settings.converged_tol
-    return x, s, z, converged
+    if out is not None:
+        for o, t in zip(out, (x, s, z, best_merit)):
+            o.index_copy_(0, act, t)
+        x, s, z, best_merit = out
+    return x, s, z, best_merit <= settings.converged_tol
 
 
 def _kkt_matrix(G: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones) -> torch.Tensor:
-    """``(B, n + 2M, n + 2M)`` Jacobian of ``F = (G^T z + q, G x + s - h, s o z)`` in ``(x, z, s)``:
-    ``[[0, G^T, 0], [G, 0, I], [0, Arw(s), Arw(z)]]`` (``Arw(v) y = v o y``, the Jordan product)."""
+    """``(B, n + M, n + M)`` Jacobian of ``F = (G^T z + q, G x + s - h, s o z)`` in ``(x, z, s)``,
+    ``[[0, G^T, 0], [G, 0, I], [0, Arw(s), Arw(z)]]`` (``Arw(v) y = v o y``, the Jordan product), with ``ds``
+    eliminated through its identity block (``ds = -F_2 - G dx``): ``[[0, G^T], [-Arw(z) G, Arw(s)]]`` in
+    ``(dx, dz)``, right-hand side ``(-F_1, -F_3 + z o F_2)`` (:func:`_newton_rhs`). Exact (the same step;
+    the determinants agree up to sign), and ``(n + M)^3`` against ``(n + 2M)^3`` for the factorisation."""
     B, M, n = G.shape
     S, head, tail, jsign, hidx = cones.consts(G.dtype, G.device)
     same = S @ S.T  # (M, M) entries of one cone
@@ -470,15 +504,16 @@ def _kkt_matrix(G: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones)
         v0 = v[..., hidx] @ S.T
         return head[:, None] * same * v[:, None, :] + torch.diag_embed(tail * v0) + (tail * v)[..., None] * to_head
 
-    eye = torch.eye(M, dtype=G.dtype, device=G.device).expand(B, M, M)
     return torch.cat(
-        [
-            torch.cat([G.new_zeros(B, n, n), G.mT, G.new_zeros(B, n, M)], -1),
-            torch.cat([G, G.new_zeros(B, M, M), eye], -1),
-            torch.cat([G.new_zeros(B, M, n), arrow(s), arrow(z)], -1),
-        ],
-        1,
+        [torch.cat([G.new_zeros(B, n, n), G.mT], -1), torch.cat([-(arrow(z) @ G), arrow(s)], -1)], 1
     )
+
+
+def _newton_rhs(F1: torch.Tensor, F2: torch.Tensor, F3: torch.Tensor | None, z: torch.Tensor, cones: Cones) -> torch.Tensor:
+    """``(B, n + M)`` right-hand side of :func:`_kkt_matrix`'s reduced system for ``J_F d = -F`` (``F3`` None:
+    zero)."""
+    low = cones.prod(z, F2) if F3 is None else cones.prod(z, F2) - F3
+    return torch.cat([-F1, low], -1)
 
 
 def _factor(Jf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -534,9 +569,9 @@ def polish(
         LU, piv, ok = _factor(_kkt_matrix(G, s, z, cones))
         F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
         F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
-        rhs = -torch.cat([F1, F2, cones.prod(s, z)], -1)
-        d = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)
-        xn, zn, sn = x + d[:, :n], z + d[:, n : n + M], s + d[:, n + M :]
+        d = torch.linalg.lu_solve(LU, piv, _newton_rhs(F1, F2, cones.prod(s, z), z, cones).unsqueeze(-1)).squeeze(-1)
+        dx = d[:, :n]
+        xn, zn, sn = x + dx, z + d[:, n:], s - F2 - (G @ dx.unsqueeze(-1)).squeeze(-1)
         mn = _kkt_merit(G, h, q, xn, sn, zn, cones)
         slack_s = 1e-9 * (1.0 + sn.abs().amax(-1))
         slack_z = 1e-9 * (1.0 + zn.abs().amax(-1))
@@ -559,7 +594,8 @@ def implicit_step(
     detached and ``F`` differentiable has value ~0 and derivative ``-J_F^{-1} dF/dtheta``, the
     implicit-function derivative (OptNet). ``J_F`` is nonsingular and well conditioned at a strictly
     complementary solution, unlike the NT-scaled normal equations at tiny ``mu``, so it is solved
-    densely (size ``n + 2M``, at most 195, for the interior-point instances only). At a degenerate
+    densely, ``ds`` eliminated (:func:`_kkt_matrix`: size ``n + M``, at most 114), for the interior-point
+    instances only. At a degenerate
     solution (``J_F`` singular: no strict complementarity, where the solution is not differentiable)
     the derivative is set to zero rather than to the non-finite result of a singular solve. The
     returned tensor equals ``x`` in value; with ``return_ok``, also the ``(B,)`` mask of the instances
@@ -569,7 +605,7 @@ def implicit_step(
     LU, piv, ok = _factor(_kkt_matrix(G.detach(), s, z, cones))
     F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
     F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
-    rhs = -torch.cat([F1, F2, G.new_zeros(B, M)], -1)
+    rhs = _newton_rhs(F1, F2, None, z, cones)
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
     x = x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
     return (x, ok) if return_ok else x
