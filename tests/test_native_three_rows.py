@@ -52,3 +52,44 @@ def test_three_row_candidates_degenerate_input():
     args3 = (A3, torch.tensor([[-5.0, -5.0, -5.0]], dtype=torch.float64), *args[2:])
     cand = three_row_candidates(*args3, rho=RHO, feas_tol=1e-9)
     assert not bool(cand.found.any()) and torch.equal(cand.mean, args3[2])
+
+
+def test_three_row_compact_mode_finds_what_the_fixed_budget_finds():
+    """Compact mode (the admissible patterns only, the instances certified after ``first`` steps stopping, the
+    certificate on the converged systems) certifies the same instances as every system on the whole budget, at
+    the same points; and every pattern it drops is one no certified system of the fixed run has."""
+    from torch_mppi_cbf.solver.native_three_rows import _admissible
+
+    pool = model_pool("double-integrator", 20, fields=1, envs=8, steps=4)
+    solver = NativeSafeDistribution(2, pool.A.shape[1], form="gaussian", slack_penalty=RHO)
+    sub = pool.select((solver.stage_of(*pool.args) >= THREE - 1).nonzero().squeeze(-1))
+    fixed = three_row_candidates(*sub.args, rho=RHO, feas_tol=1e-9)
+    compact = three_row_candidates(*sub.args, rho=RHO, feas_tol=1e-9, first=6)
+    assert int(fixed.found.sum()) >= 20
+    assert torch.equal(fixed.found, compact.found)
+    f = fixed.found
+    assert torch.allclose(compact.mean[f], fixed.mean[f], atol=1e-8) and torch.allclose(compact.scale[f], fixed.scale[f], atol=1e-8)
+    # the admissibility test against the multipliers of certified points: sigma = A_S^T lambda with lambda > 0
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(4000, 3, 2, generator=g, dtype=torch.float64)
+    lam = torch.rand(4000, 3, generator=g, dtype=torch.float64) + 0.01
+    sigma = (lam.unsqueeze(-1) * a).sum(1)  # in the cone of the rows
+    assert bool(_admissible(a, sigma / sigma.abs().amax(-1, keepdim=True)).all())  # one coordinate at |1|, any other
+    # one coordinate moving, the other staying: (A_S^T lambda)_0 = sign(v) is met by lambda / |v|
+    one = torch.stack([sigma[:, 0].sign(), torch.zeros(4000, dtype=torch.float64)], -1)
+    assert bool(_admissible(a, one).all())
+    assert bool(_admissible(a, torch.stack([torch.zeros(4000, dtype=torch.float64), sigma[:, 1].sign()], -1)).all())
+    assert not bool(_admissible(a.abs(), -one.abs()).any())  # every row pushes the coordinate up: down is not met
+    both = sigma.sign()
+    inside = _admissible(a, both)
+    # a sign pattern outside the cone: no positive combination equals it (checked by a least-squares solve)
+    out = ~inside
+    A2 = a[out].mT  # (n, 2, 3)
+    sol = torch.linalg.lstsq(A2, both[out].unsqueeze(-1)).solution.squeeze(-1)
+    null = torch.linalg.svd(A2).Vh[:, -1]  # the one-dimensional null space: every solution is sol + t null
+    # lambda(t) = sol + t null > 0 for some t iff the interval of t is not empty
+    inf = torch.full_like(sol, torch.inf)
+    lo = torch.where(null > 0, -sol / null, torch.where(null < 0, -inf, torch.where(sol > 0, -inf, inf))).amax(-1)
+    hi = torch.where(null < 0, -sol / null, torch.where(null > 0, inf, torch.where(sol > 0, inf, -inf))).amin(-1)
+    assert bool((lo >= hi - 1e-9).all())
+    assert int(inside.sum()) > 0 and int(out.sum()) > 0

@@ -46,11 +46,14 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    two cars' stopping-distance rows), by Newton on the two multipliers of the scale's stationarity, every
    pair of the most pressing rows and every pattern of the mean's move batched; certified by
    :func:`.native_collapsed_row.kkt_certificate` on every row.
+   The table runs its first Newton run here and the rest of it (continuation, restarts, further pairs) as
+   stage 8, after the three-row stage, which serves the programs the continuation cannot.
 7. **Three rows** (:mod:`.native_three_rows`, gaussian form, ``m = 2``, solves without gradient only): three
    active rows, the mean moving (an acceleration-controlled robot's CBF row with two limit rows), by Newton on
    the active set's optimality conditions in ``(log kappa, d)``, every triple of the four most pressing rows
    and every pattern; certified like the two-row points.
-8. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, collapsed rows
+8. **Two rows, more**: the rest of the two-row procedure.
+9. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, collapsed rows
    with gradients wanted, or a Newton run that did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
@@ -198,7 +201,7 @@ class NativeSafeDistribution(nn.Module):
         return f"m={self.m}, J={self.J}, form={self.form!r}, slack_penalty={self.slack_penalty:g}, fallback={self.fallback!r}{extra}"
 
     STAGES: tuple[Stage, ...] = (ParallelRows(), MoreParallelRows(), AxisAligned(), SingleRow(), ScaleOnly(), CollapsedRow(),
-                                 TwoRows(), ThreeRows(), InteriorPoint())  # fmt: skip
+                                 TwoRows(phase="first"), ThreeRows(), TwoRows(phase="rest"), InteriorPoint())  # fmt: skip
 
     @classmethod
     def stage_index(cls, name: str) -> int:

@@ -106,10 +106,56 @@ def _newton(z, data, iters: int):
     return z
 
 
+def _admissible(a: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` bool: the pattern ``sigma (N, 2)`` can be met by multipliers ``lambda > 0`` of the triple ``a (N, 3,
+    2)`` (a necessary condition of the certificate, whose multipliers of active rows are positive): both coordinates
+    moving, ``A_S^T lambda = sigma``, so ``sigma`` lies in the cone of the three rows, the union of the cones of
+    their pairs in the plane (Caratheodory), tested by cross products with a margin (kept where a pair is nearly
+    parallel); one moving, ``(A_S^T lambda)_k = sigma_k``, so some row has ``sigma_k a_jk > 0``. Never drops a
+    system that could be certified; the fixed-shape mode keeps every system."""
+    both = (sigma != 0).all(-1)
+    one = (sigma.unsqueeze(-2) * a).sum(-1).amax(-1) > 0  # (N,): a row pushes the moving coordinate its way
+    inside = torch.zeros_like(both)
+    scale = a.norm(dim=-1).amax(-1) * sigma.norm(dim=-1)  # (N,)
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        ai, aj = a[:, i], a[:, j]
+        cij = ai[:, 0] * aj[:, 1] - ai[:, 1] * aj[:, 0]
+        ci = ai[:, 0] * sigma[:, 1] - ai[:, 1] * sigma[:, 0]  # cross(a_i, sigma)
+        cj = sigma[:, 0] * aj[:, 1] - sigma[:, 1] * aj[:, 0]  # cross(sigma, a_j)
+        tol = 1e-9 * scale * a.norm(dim=-1).amax(-1)
+        flat = cij.abs() <= tol
+        sg = torch.where(cij >= 0, 1.0, -1.0)
+        inside = inside | flat | ((ci * sg >= -tol) & (cj * sg >= -tol))
+    return torch.where(both, inside, one)
+
+
 @torch.no_grad()
-def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 4, iters: int = 12) -> Candidate:
+def _certified(z, data, inst, inst_of, *, rho: float, feas_tol: float, compact: bool):
+    """``(certified (N,), mu, P)`` of the systems ``z (N, 5)`` on ``data``, instance ``inst (N,)`` of the batch
+    ``inst_of`` (the instances' data): converged, every row held, the full program's KKT conditions. Compact mode
+    tests the rows and the KKT conditions on the converged systems only (a gather)."""
+    F, mu, P = _evaluate(z, *data, jac=False)
+    conv = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10)
+    idx = conv.nonzero().squeeze(-1) if compact else torch.arange(z.shape[0], device=z.device)
+    pick = inst.index_select(0, idx)
+    sub = tuple(t.index_select(0, pick) for t in inst_of)
+    mu_i, P_i = mu.index_select(0, idx), P.index_select(0, idx)
+    ok = _held(sub, mu_i, P_i, feas_tol) & kkt_certificate(*sub, mu_i, P_i, torch.zeros_like(sub[1]), rho=rho,
+                                                           feas_tol=feas_tol)  # fmt: skip
+    ok = ok & conv.index_select(0, idx)
+    return torch.zeros_like(conv).index_copy(0, idx, ok), mu, P
+
+
+@torch.no_grad()
+def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 4, iters: int = 12,
+                         first: int | None = None) -> Candidate:  # fmt: skip
     """The stage's candidate for every instance (module docstring): the first certified system's point, elsewhere
-    the feasible no-change point ``(mu0, P0)`` with its least slack (not found)."""
+    the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
+
+    ``first``: compact mode (host synchronisations): ``first`` Newton steps on every system, the instances
+    certified then are done, the systems of the others run the remaining ``iters - first`` steps (each
+    system's iterates are those of one run of ``iters`` steps); the rows and the KKT conditions are tested on
+    the converged systems only. None: fixed shapes, ``iters`` steps on every system."""
     dt = A.dtype
     A, b, mu0, P0, c = (t.to(torch.float64) for t in (A, b, mu0, P0, c))
     B, J, m = A.shape
@@ -125,17 +171,32 @@ def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows:
         inst = torch.arange(B, device=dev).repeat_interleave(C)
         i = inst.unsqueeze(-1)
         data = (A[i, tri], b[i, tri], mu0[inst], P0[inst], c[inst], sig.repeat(B, 1))
-        z0 = torch.cat([A.new_full((B * C, 3), -1.0), A.new_zeros(B * C, 2)], -1)
-        z = _newton(z0, data, iters)
-        F, mu, P = _evaluate(z, *data, jac=False)
-        inst_data = tuple(t.index_select(0, inst) for t in (A, b, mu0, P0, c))
-        ok = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10) & _held(inst_data, mu, P, feas_tol)
-        cert = ok & kkt_certificate(*inst_data, mu, P, torch.zeros_like(inst_data[1]), rho=rho, feas_tol=feas_tol)
-        cert = cert.view(B, C)
-        found = cert.any(-1)
-        pick = torch.arange(B, device=dev) * C + cert.to(torch.int8).argmax(-1)
-        mean = torch.where(found.unsqueeze(-1), mu[pick], mu0)
-        scale = torch.where(found[:, None, None], P[pick], P0)
+        z = torch.cat([A.new_full((B * C, 3), -1.0), A.new_zeros(B * C, 2)], -1)
+        compact = first is not None and first < iters
+        system = torch.arange(B * C, device=dev)
+        first_cert = torch.full((B,), B * C, dtype=torch.long, device=dev)  # the first certified system
+        mu_all, P_all = mu0.index_select(0, inst), P0.index_select(0, inst)
+        if compact:  # only the systems whose pattern positive multipliers can meet
+            keep = _admissible(data[0], data[5]).nonzero().squeeze(-1)
+            z, inst, system = z.index_select(0, keep), inst.index_select(0, keep), system.index_select(0, keep)
+            data = tuple(t.index_select(0, keep) for t in data)
+        done_steps = 0
+        for steps in ((first, iters - first) if compact else (iters,)):
+            z = _newton(z, data, steps)
+            done_steps += steps
+            cert, mu, P = _certified(z, data, inst, (A, b, mu0, P0, c), rho=rho, feas_tol=feas_tol, compact=compact)
+            mu_all, P_all = mu_all.index_copy(0, system, mu), P_all.index_copy(0, system, P)
+            first_cert = first_cert.scatter_reduce(0, inst, torch.where(cert, system, B * C), "amin")
+            if done_steps < iters:  # compact mode: the systems of the instances not yet certified go on
+                keep = (first_cert.index_select(0, inst) == B * C).nonzero().squeeze(-1)
+                if keep.numel() == 0:
+                    break
+                z, inst, system = z.index_select(0, keep), inst.index_select(0, keep), system.index_select(0, keep)
+                data = tuple(t.index_select(0, keep) for t in data)
+        found = first_cert < B * C
+        pick = first_cert.clamp_max(B * C - 1)
+        mean = torch.where(found.unsqueeze(-1), mu_all[pick], mu0)
+        scale = torch.where(found[:, None, None], P_all[pick], P0)
     slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
     return Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
 
@@ -147,16 +208,18 @@ class ThreeRows(Stage):
     Args:
         rows: the working set (every triple of its rows is tried).
         iters: Newton steps.
+        first: compact mode: the steps after which the instances certified stop (:func:`three_row_candidates`).
     """
 
     name = "three rows"
 
-    def __init__(self, rows: int = 4, iters: int = 12) -> None:
-        self.rows, self.iters = rows, iters
+    def __init__(self, rows: int = 4, iters: int = 12, first: int = 6) -> None:
+        self.rows, self.iters, self.first = rows, iters, first
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.form == "gaussian" and solver.m == 2 and solver.J >= 3 and not track
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
-        return three_row_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows, iters=self.iters)
+        return three_row_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows, iters=self.iters,
+                                    first=None if fixed else self.first)

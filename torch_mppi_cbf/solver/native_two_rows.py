@@ -352,6 +352,13 @@ class TwoRows(Stage):
         iters: Newton steps.
         first: compact mode: the steps of a first run; the instances it leaves continue to ``iters``.
         more_rows: compact mode: the instances still left, on the further pairs of this many rows.
+        phase: ``"all"`` (the whole procedure); ``"first"``, compact mode's first run only (``first`` steps on
+            the plausible systems of the working set), the instances it leaves going on; ``"rest"`` (named ``"two
+            rows, more"``), the whole procedure on what reaches it, serving none in the fixed-shape modes (where
+            ``"first"`` runs the whole fixed budget). The table splits the stage around
+            :class:`~.native_three_rows.ThreeRows`: the first run serves most two-row programs cheaply (a car among
+            cars), and the three-row programs (a CBF row with two limits) reach their stage without the
+            continuation and further pairs, which cannot serve them.
         max_m: the largest control dimension it runs for (its patterns grow as ``m^2``). Default 2: on random
             general programs with ``m = 3`` the programs left by the earlier stages mostly collapse a row's scale
             (which this stage does not cover), and running it there doubled the solve time (``python
@@ -361,13 +368,27 @@ class TwoRows(Stage):
 
     name = "two rows"
 
-    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 2, more_rows: int = 6) -> None:
+    def __init__(self, rows: int = 3, iters: int = 12, first: int = 6, max_m: int = 2, more_rows: int = 6,
+                 phase: str = "all") -> None:  # fmt: skip
+        if phase not in ("all", "first", "rest"):
+            raise ValueError(f"phase: must be one of ['all', 'first', 'rest'], got {phase!r}")
         self.rows, self.iters, self.first, self.max_m, self.more_rows = rows, iters, first, max_m, more_rows
+        self.phase = phase
+        if phase == "rest":
+            self.name = "two rows, more"
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.form == "gaussian" and 2 <= solver.m <= self.max_m and solver.J >= 2
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
-        return two_row_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows, iters=self.iters,
-                                  first=None if fixed else self.first, more_rows=None if fixed else self.more_rows)
+        kw = dict(rho=solver.slack_penalty, feas_tol=feas_tol, rows=self.rows)
+        if fixed:
+            if self.phase == "rest":  # the first phase ran the whole fixed budget
+                A, b, mu0, P0, c = data
+                slack = feasible_completion(A, b, mu0, P0, c, form="gaussian")
+                return Candidate(mu0, P0, slack, torch.zeros(A.shape[0], dtype=torch.bool, device=A.device))
+            return two_row_candidates(*data, iters=self.iters, first=None, more_rows=None, **kw)
+        if self.phase == "first":
+            return two_row_candidates(*data, iters=self.first, first=self.first, more_rows=None, **kw)
+        return two_row_candidates(*data, iters=self.iters, first=self.first, more_rows=self.more_rows, **kw)
