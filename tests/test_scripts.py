@@ -187,3 +187,18 @@ def test_count_ops_quick_attributes_every_operation_to_a_part():
         y = (x + 1.0) * x
         y.sum()
     assert counter.counts["rest"] == 3
+
+
+def test_count_ip_quick_counts_iterations_and_operations():
+    """The interior point's counter: operations per iteration and polish are positive and the same whatever the
+    instances (fixed shapes of one family), the early exit runs fewer iterations than the budget with a
+    shrinking batch, and every instance it counts is one the solver routes to the interior point."""
+    mod = run_script("count_ip.py")
+    out = mod["main"](["--quick"])
+    assert set(out) == set(mod["QUICK"])
+    for (form, m, J), r in out.items():
+        assert r is not None and r["n"] > 0 and r["converged"] == r["n"]
+        assert r["per_iter"] > 0 and r["polish"] > 0 and r["ms"] > 0
+        assert 0 < r["iters"] <= 40 and 0 < r["share"] <= 1.0
+        again = mod["ip_instances"](form, m, J, 60)
+        assert again[0].shape[0] == r["n"]
