@@ -71,6 +71,7 @@ __all__ = ["TwoRows", "two_row_candidates"]
 _STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)  # step lengths tried per Newton step (0: keep the point)
 _START = -1.0  # the first run's start, u = log(kappa ||a||^2) for both rows
 _RESTARTS = (0.0, 2.0)  # compact mode's second run: starts beside the continued first run
+PARALLEL_COS = 0.9  # compact mode's further pairs: where two rows of the working set have cos >= this
 
 
 @constant_cache(16)
@@ -246,8 +247,11 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         first: compact mode: Newton steps of a first run, certified, then the systems of the instances it
             leaves continue to ``iters`` (one host synchronisation). None: ``iters`` at once.
         more_rows: compact mode: the instances left are tried again on the pairs of the ``more_rows`` most
-            pressing rows that the first working set did not hold (rows of one obstacle seen by several
-            discs of a footprint fill the first working set with nearly parallel rows).
+            pressing rows that the first working set did not hold, where two of its rows are nearly parallel
+            (``cos >= PARALLEL_COS``, pointing the same way: rows of one obstacle seen by several discs fill the
+            first working set so; elsewhere its pairs were the most pressing ones, and the further pairs
+            served none of the double integrator's programs with limit rows, ``tools/instance_suite.py:
+            model_pool``, while taking three quarters of the stage's time there).
     """
     dt = A.dtype
     data = tuple(t.to(torch.float64) for t in (A, b, mu0, P0, c))
@@ -336,7 +340,16 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
     slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
     out = Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
     if first is not None and more_rows is not None and min(J, more_rows) > L and not bool(found.all()):
-        left = (~found).nonzero().squeeze(-1)
+        # only where the working set holds a nearly parallel pair (one obstacle seen by several discs: the
+        # pairs it lacks are what the further rows add); elsewhere its pairs were the most pressing ones
+        with torch.no_grad():
+            w = A.gather(1, work.unsqueeze(-1).expand(-1, -1, m))
+            w = w / w.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+            near = ((w @ w.mT) >= PARALLEL_COS).triu(1).flatten(1).any(-1)
+        left = (~found & near).nonzero().squeeze(-1)
+    else:
+        left = None
+    if left is not None and left.numel() > 0:
         again = two_row_candidates(*(t.index_select(0, left) for t in data), rho=rho, feas_tol=feas_tol, rows=more_rows,
                                    iters=iters, first=first, _beyond=L)  # fmt: skip
         out = out.index_copy(left, Candidate(*(t.to(dt) for t in again[:3]), again.found))
