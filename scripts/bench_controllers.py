@@ -20,6 +20,18 @@ compilation pays (compile time / time saved per call). pytorch_mppi's own ``.com
 Writes BENCHMARKS.md between ``<!-- bench_controllers:start -->`` and ``<!-- bench_controllers:end -->``
 (only that section) and a PNG of time against K (``docs/bench_controllers.png``).
 
+``--models-only``: the robots of ``scripts/count_ops.py`` in the 20-circle field ``cluttered_field(3)``: the
+unicycle (the paper's CBF condition) and, at rest, ``DoubleIntegrator2D`` and ``DynamicUnicycle`` with
+``condition="hocbf"`` and the limits ``|u_i| <= 2`` (MPPI-CBF: as rows, ``limits="rows"``; FilteredMPPI, MPPI and
+pytorch_mppi: the actuator's saturation, pytorch_mppi's ``u_min``/``u_max``), MPPI, FilteredMPPI, MPPI-CBF and
+pytorch_mppi side by side at ``--model-samples`` (default 100 and 1000), T = 20, float32, each called on the
+field's start state (the median of ``--repeats`` calls after ``--warmup``). Each under two thread settings,
+``1 thread`` (``torch.set_num_threads(1)``) and ``default`` (torch's intra-op threads at start-up; this
+library's controllers keep their default ``num_threads=1`` around their hot path, pytorch_mppi runs with
+them), and two load conditions, ``idle`` and ``loaded``: ``--load`` (default 2) busy Python processes, the
+load generator of ``scripts/bench_threads.py`` (each spinning on float arithmetic, started before and stopped
+after the condition's timings). Its own section of BENCHMARKS.md (``bench_controllers:models``).
+
 Example:
     python scripts/bench_controllers.py                     # the full grid (about 25 min on 2 cores)
     python scripts/bench_controllers.py --quick --no-write  # smoke test
@@ -42,10 +54,17 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
+from torch_mppi_cbf import DoubleIntegrator2D, DynamicUnicycle, GoalCost, Unicycle
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import CollisionPenalty
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.experiments.tables import write_section
+from torch_mppi_cbf.experiments.tables import markdown_table, write_section
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_threads import Load  # noqa: E402  (the load generator, scripts/bench_threads.py)
+
+DEFAULT_THREADS = torch.get_num_threads()  # torch's intra-op threads at start-up, before main sets --threads
+MODEL_MARKERS = ("<!-- bench_controllers:models:start -->", "<!-- bench_controllers:models:end -->")
 
 START, END = "<!-- bench_controllers:start -->", "<!-- bench_controllers:end -->"
 HAVE_THEIRS = importlib.util.find_spec("pytorch_mppi") is not None
@@ -134,6 +153,100 @@ def run(name, J, K, T, dtype, repeats, warmup, *, compile=False, memory=False): 
     return statistics.median(times[max(0, warmup - 1) :]), first, peak
 
 
+
+
+MODEL_CONTROLLERS = ("pytorch_mppi", "MPPI", "FilteredMPPI", "MPPI-CBF")
+
+
+def model_case(case: str, K: int, T: int):
+    """``{controller: (call, x)}`` of one ``--models-only`` case (module docstring), float32."""
+    field = cluttered_field(3)
+    bar, cost = field.barrier(), GoalCost(field.goal)
+    if case == "unicycle":
+        dyn, x, lim = Unicycle(), torch.tensor([*field.start[:2], field.start[2]]), None
+    else:
+        dyn = DoubleIntegrator2D() if case == "double integrator" else DynamicUnicycle()
+        x, lim = torch.tensor([*field.start[:2], 0.0, 0.0]), 2.0  # at rest
+    box = {} if lim is None else {"u_min": -lim, "u_max": lim}
+    cbf = {} if lim is None else {"condition": "hocbf", **box}
+    out = {}
+    if HAVE_THEIRS:
+        from pytorch_mppi import MPPI as TheirMPPI
+
+        penalty = CollisionPenalty(bar, 1e4)
+        theirs = {} if lim is None else {"u_min": torch.full((2,), -lim), "u_max": torch.full((2,), lim)}
+        their = TheirMPPI(dyn.step, lambda x_, u_: cost(x_, u_, dyn) + penalty(x_), x.numel(), torch.eye(2),
+                          num_samples=K, horizon=T, lambda_=1.0, **theirs)  # fmt: skip
+        out["pytorch_mppi"] = their.command
+    common = dict(num_samples=K, horizon=T, seed=0)
+    out["MPPI"] = MPPI(dyn, cost, bar, **common, **box)
+    out["FilteredMPPI"] = FilteredMPPI(dyn, cost, bar, **common, **cbf)
+    out["MPPI-CBF"] = MPPICBF(dyn, cost, bar, **common, **cbf, **({} if lim is None else {"limits": "rows"}))
+    return out, x
+
+
+@torch.no_grad()
+def time_model_call(call, x, repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        call(x)
+    times = []
+    for _ in range(repeats):
+        t0 = clock()
+        call(x)
+        times.append((clock() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def models_section(a, argv) -> dict:
+    """The ``--models-only`` table: ``{(case, K, threads, load, controller): ms}``, printed and written."""
+    cases = ("unicycle", "double integrator", "dynamic unicycle")
+    Ks = [16] if a.quick else [int(v) for v in a.model_samples.split(",")]
+    T = 4 if a.quick else 20
+    settings = (("1 thread", 1), ("default", DEFAULT_THREADS))
+    results, t0, load0 = {}, time.perf_counter(), os.getloadavg()
+    try:
+        for cond, count in (("idle", 0), ("loaded", a.load)):
+            with Load(count):
+                for case in cases:
+                    for K in Ks:
+                        for label, threads in settings:
+                            torch.set_num_threads(threads)
+                            ctrls, x = model_case(case, K, T)
+                            for name, call in ctrls.items():
+                                results[case, K, label, cond, name] = time_model_call(call, x, a.repeats, a.warmup)
+                            print(f"{cond} {case} K={K} {label}: " + ", ".join(
+                                f"{n} {results[case, K, label, cond, n]:.1f} ms" for n in ctrls), flush=True)  # fmt: skip
+    finally:
+        torch.set_num_threads(a.threads)
+    nan = float("nan")
+    rows = []
+    for (case, K, label, cond, name), ms in results.items():
+        if name != "MPPI":
+            continue
+        get = {n: results.get((case, K, label, cond, n), nan) for n in MODEL_CONTROLLERS}
+        ref1 = results.get((case, K, "1 thread", cond, "MPPI-CBF"), nan)
+        rows.append([case, str(K), label, cond, *(f"{get[n]:.1f}" for n in MODEL_CONTROLLERS),
+                     f"{get['MPPI-CBF'] / get['MPPI']:.1f}", f"{get['FilteredMPPI'] / get['MPPI']:.1f}",
+                     f"{get['MPPI-CBF'] / get['pytorch_mppi']:.1f}", f"{get['MPPI-CBF'] / ref1:.2f}"])  # fmt: skip
+    head = ["robot", "K", "threads", "load", *(f"{n} (ms)" for n in MODEL_CONTROLLERS), "MPPI-CBF / MPPI",
+            "FilteredMPPI / MPPI", "MPPI-CBF / pytorch_mppi", "MPPI-CBF / its 1-thread time"]  # fmt: skip
+    theirs = importlib.metadata.version("pytorch-mppi") if HAVE_THEIRS else "not installed (nan)"
+    command = "python scripts/bench_controllers.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    body = "\n".join([
+        "## Robots side by side: threads and load", "",
+        markdown_table(head, rows), "",
+        f"`scripts/bench_controllers.py --models-only` (module docstring): the 20-circle field `cluttered_field(3)`, "
+        f"T = {T}, float32, the field's start state; the median of {a.repeats} calls after {a.warmup} ({a.clock} "
+        f"clock); `default` = {DEFAULT_THREADS} threads (torch's at start-up; this library's controllers keep "
+        f"`num_threads=1` around their hot path); `loaded`: {a.load} busy processes (`scripts/bench_threads.py`'s load "
+        f"generator). {(time.perf_counter() - t0) / 60:.1f} min on {platform.machine()} ({os.cpu_count()} cores, shared; "
+        f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, "
+        f"pytorch_mppi {theirs}, Python {platform.python_version()}.",
+        "", f"Command: `{command.strip()}`"])  # fmt: skip
+    print(body)
+    if not (a.quick or a.no_write):
+        write_section(a.output, *MODEL_MARKERS, body)
+    return results
 
 
 def plot(rows, path: Path, T: int, J: int, dtype: str) -> None:
@@ -238,7 +351,7 @@ def report_compiled(a, argv, compiled, load0, t_start) -> None:
         write_section(a.output, *COMPILED_MARKERS, body)
 
 
-def main(argv=None) -> None:
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", default="100,1000,10000,100000")
     p.add_argument("--horizons", default="20,40")
@@ -260,10 +373,20 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="K=16, T=4, J=3, float32, 2 calls; prints only")
     p.add_argument("--compiled-only", action="store_true",
                    help="only the --compiled configurations, to their own section of --output")
+    p.add_argument("--models-only", action="store_true",
+                   help="only the robots side by side (threads and load), to their own section of --output")
+    p.add_argument("--model-samples", default="100,1000", help="--models-only: K values")
+    p.add_argument("--load", type=int, default=2, help="--models-only: busy processes of the loaded condition")
     a = p.parse_args(argv)
+    if a.load < 0:
+        raise SystemExit(f"--load: expected an int >= 0, got {a.load}")
     torch.set_num_threads(a.threads)
     global clock
     clock = CLOCK[a.clock]
+    if a.models_only:
+        if a.quick:
+            a.repeats, a.warmup, a.load = 1, 1, 1
+        return models_section(a, argv)
     if a.quick:
         a.samples, a.horizons, a.obstacles, a.dtypes, a.repeats, a.warmup, a.compiled = "16", "4", "3", "float32", 2, 1, ""
     Ks, Ts, Js = ([int(v) for v in s.split(",")] for s in (a.samples, a.horizons, a.obstacles))

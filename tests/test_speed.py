@@ -139,6 +139,21 @@ def test_bench_controllers_quick_runs_side_by_side(capsys, tmp_path):
     assert (tmp_path / "k.png").stat().st_size > 0
 
 
+def test_bench_controllers_models_quick_covers_every_robot_thread_setting_and_load(capsys):
+    """``--models-only``: the three robots, both thread settings and both load conditions, each controller timed
+    (pytorch_mppi where the ``[bench]`` extra is installed), the thread setting restored after, the table printed."""
+    mod = run_script("bench_controllers.py", run_name="bench")
+    out = mod["main"](["--models-only", "--quick"])
+    names = set(mod["MODEL_CONTROLLERS"]) - (set() if mod["HAVE_THEIRS"] else {"pytorch_mppi"})
+    cases = {"unicycle", "double integrator", "dynamic unicycle"}
+    assert {k[0] for k in out} == cases and {k[2] for k in out} == {"1 thread", "default"}
+    assert {k[3] for k in out} == {"idle", "loaded"} and {k[4] for k in out} == names
+    assert len(out) == len(cases) * 2 * 2 * len(names) and all(v > 0 and math.isfinite(v) for v in out.values())
+    assert torch.get_num_threads() == 1
+    text = capsys.readouterr().out
+    assert "MPPI-CBF / its 1-thread time" in text and "| double integrator | 16 | default | loaded |" in text
+
+
 def test_check_memory_quick_runs(capsys, tmp_path):
     mod = run_script("check_memory.py", run_name="check")
     assert mod["main"](["--quick", "--output", str(tmp_path / "B.md")]) == 0
