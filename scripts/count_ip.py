@@ -24,8 +24,6 @@ families, one call, for the tests; never writes).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -35,7 +33,7 @@ from pathlib import Path
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from torch_mppi_cbf.experiments.tables import markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import machine_line, markdown_table, write_section
 from torch_mppi_cbf.solver import native_interior_point as nip
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
@@ -161,9 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"Of {a.batch} random general programs per family (`tools/instance_suite.py: random_instances`, seed 0), the "
         f"`instances` the native solver routes to its interior point; float64, one thread, `ms`: the median of "
         f"{a.repeats} calls of `interior_point` on them (module docstring of the script). "
-        f"{(time.perf_counter() - t0) / 60:.1f} min on {platform.machine()} ({platform.system()}), {os.cpu_count()} "
-        f"cores shared with other users (1-minute load average {os.getloadavg()[0]:.1f} at the end), torch "
-        f"{torch.__version__}, Python {platform.python_version()}.",
+        f"{machine_line((time.perf_counter() - t0) / 60)}",
         "", f"Command: `{command}`"])  # fmt: skip
     print(text)
     if not a.no_write and not a.quick:

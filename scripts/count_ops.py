@@ -28,8 +28,6 @@ import argparse
 import collections
 import functools
 import inspect
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -42,7 +40,7 @@ import torch_mppi_cbf.controllers.mppi_cbf as mppi_cbf
 from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, DynamicUnicycle, FilteredMPPI, GoalCost, Unicycle
 from torch_mppi_cbf.controllers.rows import ConstraintRows
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.experiments.tables import markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import machine_line, markdown_table, write_section
 from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer
 
 START, END = "<!-- count_ops:start -->", "<!-- count_ops:end -->"
@@ -191,9 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"Operations that reach a kernel (a `TorchDispatchMode`, under `torch.no_grad()`) per horizon step of one call, "
         f"by the part that issued them (module docstring of the script); T = {a.horizon}, float32, one state; "
         f"`ms per call`: one thread, median over {a.rounds} alternating rounds of the mean of {a.calls} calls; "
-        f"`/ MPPI`: against MPPI in the same case and run. {(time.perf_counter() - start) / 60:.1f} min on "
-        f"{platform.machine()} ({platform.system()}), {os.cpu_count()} cores shared with other users (1-minute load "
-        f"average {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, Python {platform.python_version()}.",
+        f"`/ MPPI`: against MPPI in the same case and run. {machine_line((time.perf_counter() - start) / 60)}",
         "", f"Command: `{command}`"])  # fmt: skip
     print(text)
     if not a.no_write and not a.quick:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import re
 from typing import Any, Iterable, Sequence
 
@@ -120,3 +121,13 @@ def write_section(path: str | os.PathLike[str], start: str, end: str, text: str,
         new = old.rstrip("\n") + "\n\n" + section + "\n"
     with open(path, "w", encoding="utf-8") as fh:
         fh.write(new)
+
+
+def machine_line(minutes: float) -> str:
+    """The provenance sentence of a benchmark section: the run's minutes, the machine, its load at the end and
+    the versions (torch imported here only when this is called)."""
+    import torch
+
+    return (f"{minutes:.1f} min on {platform.machine()} ({platform.system()}), {os.cpu_count()} cores shared with other "
+            f"users (1-minute load average {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, Python "
+            f"{platform.python_version()}.")  # fmt: skip
