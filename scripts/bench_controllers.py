@@ -380,6 +380,9 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.load < 0:
         raise SystemExit(f"--load: expected an int >= 0, got {a.load}")
+    for flag, value in (("repeats", a.repeats), ("repeats-large", a.repeats_large)):
+        if value < 1:
+            raise SystemExit(f"--{flag}: expected a positive int, got {value}")
     torch.set_num_threads(a.threads)
     global clock
     clock = CLOCK[a.clock]

@@ -31,7 +31,7 @@ def _batches():
 class _AnyM(NativeSafeDistribution):
     """The solver with the two-row stage for ``m`` up to 4 (the default table runs it for ``m = 2``)."""
 
-    STAGES = tuple(TwoRows(max_m=4) if s.name == "two rows" else s for s in NativeSafeDistribution.STAGES)
+    STAGES = tuple(TwoRows(max_m=4, phase=s.phase) if isinstance(s, TwoRows) else s for s in NativeSafeDistribution.STAGES)
 
 
 def _two_row(batch: Batch):

@@ -353,7 +353,8 @@ def ipm_solve(
 
     With ``settings.check_every = k > 0`` the instances found done at a test (every ``k`` iterations: converged,
     stalled at the rounding floor, or not finite) leave the batch, their best iterate written out, so that the
-    later iterations run on the instances still open only (one host synchronisation per test); with ``k = 0``
+    later iterations run on the instances still open only (host synchronisations at each test: the tests of the
+    mask and the gathers); with ``k = 0``
     every instance runs the whole budget, done ones frozen (step zero), on fixed shapes.
 
     Args:

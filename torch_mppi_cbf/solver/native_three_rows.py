@@ -116,16 +116,17 @@ def _admissible(a: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     both = (sigma != 0).all(-1)
     one = (sigma.unsqueeze(-2) * a).sum(-1).amax(-1) > 0  # (N,): a row pushes the moving coordinate its way
     inside = torch.zeros_like(both)
-    scale = a.norm(dim=-1).amax(-1) * sigma.norm(dim=-1)  # (N,)
+    an = a.norm(dim=-1).amax(-1)  # (N,)
+    tol_s = 1e-9 * an * sigma.norm(dim=-1)  # the margins in the units of the crosses with sigma ...
+    tol_a = 1e-9 * an.square()  # ... and of those of two rows
     for i, j in ((0, 1), (0, 2), (1, 2)):
         ai, aj = a[:, i], a[:, j]
         cij = ai[:, 0] * aj[:, 1] - ai[:, 1] * aj[:, 0]
         ci = ai[:, 0] * sigma[:, 1] - ai[:, 1] * sigma[:, 0]  # cross(a_i, sigma)
         cj = sigma[:, 0] * aj[:, 1] - sigma[:, 1] * aj[:, 0]  # cross(sigma, a_j)
-        tol = 1e-9 * scale * a.norm(dim=-1).amax(-1)
-        flat = cij.abs() <= tol
+        flat = cij.abs() <= tol_a
         sg = torch.where(cij >= 0, 1.0, -1.0)
-        inside = inside | flat | ((ci * sg >= -tol) & (cj * sg >= -tol))
+        inside = inside | flat | ((ci * sg >= -tol_s) & (cj * sg >= -tol_s))
     return torch.where(both, inside, one)
 
 
