@@ -578,3 +578,15 @@ def test_parallel_rows_gradients(form):
         grads.append(torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, W)), inp))
     for gp, gi in zip(*grads):
         torch.testing.assert_close(gp, gi, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+@pytest.mark.parametrize("fallback", ["compact", "dense", "bounded"])
+def test_empty_batch_gives_empty_results_in_every_driver(form, fallback):
+    solver = NativeSafeDistribution(2, 3, form=form, fallback=fallback)
+    f64 = torch.float64
+    A = torch.zeros(0, 3, 2, dtype=f64, requires_grad=True)
+    mean, scale, slack, ok = solver(A, torch.zeros(0, 3, dtype=f64), torch.zeros(0, 2, dtype=f64),
+                                    torch.zeros(0, 2, 2, dtype=f64), torch.zeros(0, dtype=f64))  # fmt: skip
+    assert (mean.shape, scale.shape, slack.shape, ok.shape) == ((0, 2), (0, 2, 2), (0, 3), (0,))
+    assert ok.dtype == torch.bool and mean.dtype == f64

@@ -83,3 +83,4 @@ def test_early_exit_drops_finished_instances_and_matches_the_fixed_budget(form, 
     assert torch.equal(out[3], ref[3]) and bool(out[3].all())
     for a, b in zip(out[:3], ref[:3]):
         torch.testing.assert_close(a, b, atol=1e-7 * (1.0 + float(b.abs().max())), rtol=0)
+

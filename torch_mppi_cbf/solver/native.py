@@ -229,6 +229,8 @@ class NativeSafeDistribution(nn.Module):
             five inputs, dtype and device of ``A``) and ``converged (B,)`` bool.
         """
         data = (A, b, mu0, P0, c)
+        if A.shape[0] == 0:  # an empty batch: empty results (the stages' reshapes need at least one instance)
+            return mu0.clone(), P0.clone(), b * 0.0, torch.ones(0, dtype=torch.bool, device=A.device)
         if self.fallback != "compact":
             return self._fixed(data, bounded=self.fallback == "bounded")
         if torch.is_grad_enabled() and any(t.requires_grad for t in data):
