@@ -69,7 +69,11 @@ go to the next stages (the parallel-row derivative misses changes of ``A`` that 
 :mod:`.native_parallel_rows`). Where the active set changes, the solution is continuous but not
 differentiable; the closed forms then return the one-sided derivative of the branch they selected, the
 interior point a smoothed generalised derivative (the central-path derivative at the final barrier
-parameter).
+parameter). Both drivers pass each stage's inputs through a
+:class:`~.native_common.GradientGate` that lets only the instances whose point the driver keeps from that
+stage send a derivative back (a discarded point's zero gradient times an infinite local derivative of the
+stage's arithmetic would otherwise put a nan into the data's gradient); in ``"bounded"`` mode the
+instances beyond the buffer keep a closed-form point without a derivative.
 
 Two drivers run the table (``fallback``), over the stages that apply to the solve (a static test of
 ``m``, ``J``, the form and the derivatives wanted, :meth:`~.native_common.Stage.applies`); the first stage
@@ -103,7 +107,7 @@ from torch import nn
 
 from .native_axis_aligned import AxisAligned
 from .native_collapsed_row import CollapsedRow
-from .native_common import Candidate, Prior, Stage, detach_where, feasible_completion, pick
+from .native_common import Candidate, GradientGate, Prior, Stage, detach_where, feasible_completion, pick
 from .native_interior_point import InteriorPoint, screen_rows
 from .native_parallel_rows import MoreParallelRows, ParallelRows
 from .native_scale_only import ScaleOnly
@@ -265,22 +269,33 @@ class NativeSafeDistribution(nn.Module):
     def _compact(self, data, *, record: bool = False):
         """``fallback="compact"``: the solution, or with ``record`` the ``(B,)`` index of the serving stage."""
         # the first stage applies to every solve, the last serves every instance that reaches it
-        start = self.STAGES[0].solve(self, data, Prior(), fixed=False)
+        # with a derivative wanted, each stage's inputs pass through a gate that lets only the instances whose
+        # point is kept from it send a derivative back (GradientGate: no nan from the points discarded)
+        track = torch.is_grad_enabled() and any(t.requires_grad for t in data)
+
+        def gate(g: GradientGate, d):
+            return g(d) if track else d
+
+        first = GradientGate()
+        start = self.STAGES[0].solve(self, gate(first, data), Prior(), fixed=False)
         served = start.served
         stage = torch.where(served, 0, len(self.STAGES) - 1) if record else None
         if bool(served.all()):  # the one host synchronisation of "compact" when the first stage suffices
-            return stage if record else (start.mean, start.scale, start.slack, served)
+            return stage if record else (start.mean, start.scale, start.slack, served)  # (the gate: open)
+        first.keep = served
         _, *middle, (_, terminal) = self._stages(data)
         point, converged = start[:3], torch.ones_like(served)
         need = (~served).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, need) for t in data)
         bound = None  # the interior point's screening bound: the point of the last bounding stage
         for i, s in middle:
-            cand = s.solve(self, sub, Prior(start, need, bound), fixed=False)
+            keep = GradientGate()
+            cand = s.solve(self, gate(keep, sub), Prior(start, need, bound), fixed=False)
             if cand is None:  # it served none of them
                 continue
             point = tuple(t.index_put((need,), v) for t, v in zip(point, cand[:3]))
             ok = cand.served
+            keep.keep = ok
             if record:
                 stage[need[ok]] = i
             if bool(ok.all()):
@@ -293,9 +308,12 @@ class NativeSafeDistribution(nn.Module):
                 bound = (bound[0][keep], bound[1][keep])
         if record:
             return stage
-        cand = terminal.solve(self, sub, Prior(start, need, bound), fixed=False)
+        last = GradientGate()
+        cand = terminal.solve(self, gate(last, sub), Prior(start, need, bound), fixed=False)
+        kept = self._kept(cand, start, need)  # these keep the first stage's point
+        last.keep, first.keep = ~kept, served.index_put((need,), kept)
         point = tuple(t.index_put((need,), v) for t, v in zip(point, self._keep_start(cand, start, need)))
-        return (*point, converged.index_put((need,), cand.found | self._kept(cand, start, need)))
+        return (*point, converged.index_put((need,), cand.found | kept))
 
     @staticmethod
     def _kept(cand: Candidate, start: Candidate, idx) -> torch.Tensor:
@@ -315,36 +333,69 @@ class NativeSafeDistribution(nn.Module):
     def _fixed(self, data, *, bounded: bool):
         """``"dense"`` and ``"bounded"``: fixed shapes, no host synchronisation."""
         (_, first), *rest = self._stages(data)
-        start = first.solve(self, data, Prior(), fixed=True)
+        # with a derivative wanted, every stage's inputs pass a GradientGate; ``src`` records which run's point
+        # each instance holds (0: the first stage), and the gates open for those instances at the end
+        track = torch.is_grad_enabled() and any(t.requires_grad for t in data)
+        gates: list[tuple[GradientGate, bool, int]] = []  # (gate, on the buffer, run)
+
+        def run(s: Stage, d, prior: Prior, buffer: bool) -> Candidate:
+            if not track:
+                return s.solve(self, d, prior, fixed=True)
+            gates.append((GradientGate(), buffer, len(gates)))
+            return s.solve(self, gates[-1][0](d), prior, fixed=True)
+
+        start = run(first, data, Prior(), False)
         point, cost, served = start[:3], start.cost, start.served
+        src = torch.zeros_like(served, dtype=torch.int16)
         terminal = self.STAGES[-1]
         if not bounded:  # every stage in table order, on every instance
             for _, s in rest:
                 if s.whole_batch:
-                    point, cost, served = self._fallback(s.solve(self, data, Prior(start), fixed=True), point, cost, served)
+                    point, cost, served, take = self._fallback(run(s, data, Prior(start), False), point, cost, served)
+                    src = torch.where(take, len(gates) - 1, src) if track else src
                     continue
                 sub = tuple(detach_where(served, t) for t in data)
-                point, took = self._take(s, s is terminal, sub, Prior(start), start, None, point, ~served)
+                point, took, mine, kept = self._take(run(s, sub, Prior(start), False), s is terminal, start, None, point, ~served)
+                src = torch.where(mine, len(gates) - 1, torch.where(kept, 0, src)) if track else src
                 served = served | took
+            if track:
+                self._open(gates, src, None)
             return (*point, served)
         for _, s in rest:
             if s.whole_batch:
-                point, cost, served = self._fallback(s.solve(self, data, Prior(start), fixed=True), point, cost, served)
+                point, cost, served, take = self._fallback(run(s, data, Prior(start), False), point, cost, served)
+                src = torch.where(take, len(gates) - 1, src) if track else src
         buffered = [s for _, s in rest if not s.whole_batch]
         F = min(self.capacity, data[0].shape[0])
         if F == 0 or not buffered:  # closed forms only: the instances they leave keep the feasible closed-form point
+            if track:  # (without a derivative: see below)
+                self._open(gates, torch.where(served, src, -1), None)
+                point = tuple(detach_where(~served, t) for t in point)
             return (*point, served)
         # the first F instances that need more, in order, without a host synchronisation
         need = ~served
         idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
         valid = need.index_select(0, idx)  # (F,) the slot holds an instance that needs it
         sub = tuple(detach_where(~valid, t.index_select(0, idx)) for t in data)
-        cur, open_ = tuple(t.index_select(0, idx) for t in point), valid
+        cur, open_, cur_src = tuple(t.index_select(0, idx) for t in point), valid, src.index_select(0, idx)
         for s in buffered:
-            cur, took = self._take(s, s is terminal, sub, Prior(start, idx), start, idx, cur, open_)
+            cur, took, mine, kept = self._take(run(s, sub, Prior(start, idx), True), s is terminal, start, idx, cur, open_)
+            cur_src = torch.where(mine, len(gates) - 1, torch.where(kept, 0, cur_src)) if track else cur_src
             open_ = open_ & ~took
         point = tuple(t.index_copy(0, idx, v) for t, v in zip(point, cur))
+        # beyond the buffer: the closed-form point, feasible but not optimal, without a derivative (that point's
+        # is not the solution's, and where the closed form does not serve an instance it need not be finite)
+        if track:
+            beyond = ~served & ~torch.zeros_like(served).index_copy(0, idx, valid)
+            self._open(gates, torch.where(beyond, -1, src.index_copy(0, idx, cur_src)), cur_src)
+            point = tuple(detach_where(beyond, t) for t in point)
         return (*point, served | torch.zeros_like(served).index_copy(0, idx, valid & ~open_))
+
+    @staticmethod
+    def _open(gates, src: torch.Tensor, buffer_src: torch.Tensor | None) -> None:
+        """Each gate of a fixed-shape solve opened for the instances (or buffer slots) whose point its run gave."""
+        for gate, on_buffer, k in gates:
+            gate.keep = (buffer_src if on_buffer else src) == k
 
     @staticmethod
     def _fallback(cand: Candidate, point, cost, served):
@@ -353,15 +404,16 @@ class NativeSafeDistribution(nn.Module):
         with torch.no_grad():
             take = ~served & (cand.found | (cand.cost < cost))
             cost = torch.where(take, cand.cost, cost)
-        return pick(take, cand[:3], point), cost, served | cand.served
+        return pick(take, cand[:3], point), cost, served | cand.served, take
 
-    def _take(self, s: Stage, terminal: bool, data, prior: Prior, start: Candidate, idx, point, open_):
+    def _take(self, cand: Candidate, terminal: bool, start: Candidate, idx, point, open_):
         """A buffer stage's candidate merged into ``point`` on the instances ``open_``: where it serves them
         (the last stage: all of them, its point or the first stage's, :meth:`_keep_start`). Returns the
-        point and the ``(B',)`` instances served."""
-        cand = s.solve(self, data, prior, fixed=True)
+        point, the ``(B',)`` instances served, those that now hold this stage's point and those that hold the
+        first stage's."""
         if not terminal:
             took = open_ & cand.served
-            return pick(took, cand[:3], point), took
+            return pick(took, cand[:3], point), took, took, torch.zeros_like(took)
+        kept = open_ & self._kept(cand, start, idx)
         point = pick(open_, self._keep_start(cand, start, idx), point)
-        return point, open_ & (cand.found | self._kept(cand, start, idx))
+        return point, open_ & cand.found | kept, open_ & ~kept, kept

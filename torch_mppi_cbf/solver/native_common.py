@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["Candidate", "Prior", "Stage", "constant_cache", "detach_where", "feasible_completion", "objective", "pairs",
-           "pick", "pressing_order", "tolerances"]  # fmt: skip
+__all__ = ["Candidate", "GradientGate", "Prior", "Stage", "constant_cache", "detach_where", "feasible_completion", "objective",
+           "pairs", "pick", "pressing_order", "tolerances"]  # fmt: skip
 
 
 def constant_cache(maxsize: int):
@@ -86,6 +86,48 @@ def pick(mask: torch.Tensor, new, old):
 def detach_where(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``t`` with the instances where ``mask (B,)`` detached (no derivative flows to them)."""
     return torch.where(mask.view(-1, *([1] * (t.dim() - 1))), t.detach(), t)
+
+
+class _Gate(torch.autograd.Function):
+    """Identity on a tuple of ``(B, ...)`` tensors; backward passes the gradient of the instances the gate's
+    mask keeps, zero elsewhere (:class:`GradientGate`)."""
+
+    @staticmethod
+    def forward(ctx, gate, *ts):
+        ctx.gate = gate
+        return tuple(t.view_as(t) for t in ts)  # (views: no copy; the stages never write into their inputs)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        keep = ctx.gate.keep
+        if keep is None:  # the driver never said which instances it kept: pass everything
+            return (None, *grads)
+        return (None, *(None if g is None else torch.where(keep.view(-1, *([1] * (g.dim() - 1))), g, 0.0) for g in grads))
+
+
+class GradientGate:
+    r"""What a stage's derivative may reach: the inputs of a stage, gated so that only the instances whose
+    point the driver keeps from that stage send a derivative back to the data.
+
+    A stage computes a point for every instance it runs on; the compact driver keeps the points it serves
+    and overwrites the rest. The rest then get a zero gradient from the output, but that zero still flows
+    back through the stage's arithmetic, where at a point the stage does not serve a local derivative can be
+    infinite (a division by a vanishing norm, the unselected branch of a ``torch.where``): ``0 * inf = nan``
+    reaches ``A``, ``b``, ``P0`` and ``c`` of an instance that another stage solved exactly. The gate is the
+    identity forward; its backward zeros the gradient of the instances outside :attr:`keep` (their exact
+    contribution: their point was discarded), so a non-finite value can only come from the point kept.
+
+    Usage: ``data = gate(data)`` before the stage runs, ``gate.keep = mask`` once the driver knows which of
+    its points it keeps (before ``backward``). The gate holds no host synchronisation.
+    """
+
+    __slots__ = ("keep",)
+
+    def __init__(self) -> None:
+        self.keep: torch.Tensor | None = None
+
+    def __call__(self, data: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        return _Gate.apply(self, *data)
 
 
 # ------------------------------------------------------------------------------------------ stage protocol
