@@ -583,6 +583,23 @@ def polish(
     return x, s, z, merit
 
 
+PINV_RTOL = 1e-12
+"""Relative cut-off of :func:`_least_squares_step`'s pseudo-inverse: at the degenerate points of the
+programs tested the singular values of the degeneracy sit at 1e-18 to 1e-21 of the largest, the others above
+3e-8 (float64)."""
+
+
+def _least_squares_step(K: torch.Tensor, rhs: torch.Tensor, n: int) -> torch.Tensor:
+    """``(B, n)``: the ``x``-part of the least-squares solution ``K^+ rhs`` of the reduced Newton system ``K``
+    (detached, singular) with the differentiable ``rhs`` (zero where either is not finite)."""
+    with torch.no_grad():
+        finite = torch.isfinite(K).flatten(1).all(-1) & torch.isfinite(rhs).all(-1)
+        eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+        pinv = torch.linalg.pinv(torch.where(finite[:, None, None], K, eye), rtol=PINV_RTOL)
+    d = (pinv @ torch.where(finite[:, None], rhs, 0.0).unsqueeze(-1)).squeeze(-1)[:, :n]
+    return torch.where(finite[:, None], d, 0.0)
+
+
 def implicit_step(
     G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones,
     return_ok: bool = False,
@@ -596,19 +613,29 @@ def implicit_step(
     implicit-function derivative (OptNet). ``J_F`` is nonsingular and well conditioned at a strictly
     complementary solution, unlike the NT-scaled normal equations at tiny ``mu``, so it is solved
     densely, ``ds`` eliminated (:func:`_kkt_matrix`: size ``n + M``, at most 114), for the interior-point
-    instances only. At a degenerate
-    solution (``J_F`` singular: no strict complementarity, where the solution is not differentiable)
-    the derivative is set to zero rather than to the non-finite result of a singular solve. The
-    returned tensor equals ``x`` in value; with ``return_ok``, also the ``(B,)`` mask of the instances
-    whose derivative was computed.
+    instances only. Where ``J_F`` is singular (a degenerate solution: the programs with slack whose scale
+    collapses to zero put every row cone at its apex, and the multipliers are not unique) the step is the
+    least-squares one, ``J_F^+ (-F)`` (:func:`_least_squares_step`): its ``x``-part is the derivative wherever
+    the solution is differentiable there (it matches central differences and the cvxpylayers backend, test),
+    and a generalised derivative where it is not. The returned tensor equals ``x`` in value; with
+    ``return_ok``, also the ``(B,)`` mask of the instances whose ``J_F`` was factorised (not singular).
     """
     B, M, n = G.shape
-    LU, piv, ok = _factor(_kkt_matrix(G.detach(), s, z, cones))
+    K = _kkt_matrix(G.detach(), s, z, cones)
+    LU, piv, ok = _factor(K)
     F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
     F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
     rhs = _newton_rhs(F1, F2, None, z, cones)
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
-    x = x + torch.where(ok.unsqueeze(-1), dx - dx.detach(), 0.0)
+    # a singular J_F (a degenerate solution: every row cone at its apex, the multipliers not unique): the
+    # least-squares step J_F^+ (-F), whose x-part is the derivative wherever the solution is differentiable
+    if torch.compiler.is_compiling():  # no host synchronisation: every instance
+        dx = torch.where(ok.unsqueeze(-1), dx, _least_squares_step(K, rhs, n))
+    else:
+        deg = (~ok).nonzero().squeeze(-1)
+        if deg.numel():
+            dx = dx.index_put((deg,), _least_squares_step(K.index_select(0, deg), rhs.index_select(0, deg), n))
+    x = x + (dx - dx.detach())
     return (x, ok) if return_ok else x
 
 
