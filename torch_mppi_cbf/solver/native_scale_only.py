@@ -185,11 +185,14 @@ def scale_candidates(
 
     eye = torch.eye(J, dtype=f64, device=A.device)
 
-    def newton(g, H, free, reg=1e-12):
-        """``(-H_FF + reg max diag I)^{-1} g_F`` on the free rows ``F``, zero elsewhere; ``g (B, [k,] J)``."""
+    def newton(g, H, free, reg=1e-12, own=False):
+        """``(-H_FF + reg max diag I)^{-1} g_F`` on the free rows ``F``, zero elsewhere; ``g (B, [k,] J)``.
+        ``own``: each row regularised by ``reg`` times its own diagonal entry instead (scale-free: a row whose
+        spread has nearly collapsed has a diagonal many orders below the others')."""
         pair = free.unsqueeze(-1) & free.unsqueeze(-2)
         Hn = torch.where(pair, -H, 0.0)
-        Hn = Hn + eye * (torch.where(free, 0.0, 1.0) + reg * Hn.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)).unsqueeze(-1)
+        diag = Hn.diagonal(dim1=-2, dim2=-1).abs()
+        Hn = Hn + eye * (torch.where(free, 0.0, 1.0) + reg * (diag if own else diag.amax(-1, keepdim=True))).unsqueeze(-1)
         if g.dim() == 3:
             step = lapack(torch.linalg.solve_ex, Hn.unsqueeze(1), g.unsqueeze(-1))[0].squeeze(-1)
         else:
@@ -227,10 +230,11 @@ def scale_candidates(
                     break
         g, H = grad_hess(kappa, Ad, td, Pd)
         free = newton_rows & (kappa > 0)
-
-    # one Newton step with the data's graph: value ~kappa, derivative the implicit one (module docstring)
+    # one Newton step with the data's graph: value ~kappa, derivative the implicit one (module docstring);
+    # each row regularised on its own scale, so the derivative of a nearly collapsed row's multiplier (kappa_j
+    # in the hundreds, its diagonal 1e-9 of the others') is not biased by the largest row's
     g_graph = grad_hess(kappa, Ap, t, Pp)[0] if torch.is_grad_enabled() else g
-    kappa = (kappa + newton(torch.where(free, g_graph, 0.0), H, free)).clamp_min(0.0)
+    kappa = (kappa + newton(torch.where(free, g_graph, 0.0), H, free, own=True)).clamp_min(0.0)
     scale = _inverse(_gram(Ap, kappa)) @ Pp
     mean = mu0
     with torch.no_grad():
@@ -287,7 +291,13 @@ class ScaleOnly(Stage):
                          torch.zeros_like(ok).index_copy(0, idx, sc.found), cost)  # fmt: skip
 
     def _runs(self, data, kw) -> Candidate:
-        """A short first run (most instances are certified within a few steps), the rest again with the full budget."""
+        """A short first run (most instances are certified within a few steps), the rest again with the full budget.
+        With a derivative wanted, the full budget for all: the derivative is taken at the returned multipliers,
+        which the certificate accepts within its tolerances (1e-9 relative in the rows), with a binding row's
+        still at zero among them. After the short run, derivatives off by up to 1e-5 relative on random
+        programs; after the full budget they match central differences (``tests/test_native_gradient_gate.py``)."""
+        if torch.is_grad_enabled() and any(t.requires_grad for t in data):
+            return scale_candidates(*data, check_every=0, **kw)
         sc = scale_candidates(*data, check_every=0, **{**kw, "iters": self.check_every})
         if not bool(sc.found.all()):
             rest = (~sc.found).nonzero().squeeze(-1)
