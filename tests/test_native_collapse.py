@@ -119,7 +119,7 @@ def test_collapse_candidates_never_beat_the_optimum_and_stay_feasible():
 def test_collapse_stage_float32_fixed_modes_and_gradients():
     """float32 data: computed in float64, equal to the float64 solve to float32 rounding; the fixed-shape modes
     (``dense``; ``bounded``: the stage runs on the buffer) return the same solutions; with gradients wanted the
-    stage steps aside (its programs go to the interior point): same solution, finite gradients."""
+    same solution, finite gradients (their values: the next test)."""
     batch = limit_instances(60, 1, seed=15, mean_moves=1.0)
     compact = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO)
     on = compact.stage_of(*batch.args) == COLLAPSE
@@ -141,6 +141,46 @@ def test_collapse_stage_float32_fixed_modes_and_gradients():
         torch.testing.assert_close(x.detach(), y, rtol=1e-7, atol=1e-7)
     sum(t.sum() for t in tracked[:3]).backward()
     assert all(torch.isfinite(t.grad).all() for t in grads)
+
+
+def _directional(solver_or_fn, args, weights, direction):
+    """``(B,)`` the derivative of a fixed linear functional of each instance's solution along ``direction``."""
+    inputs = [t.clone().requires_grad_(True) for t in args]
+    out = solver_or_fn(*inputs)
+    value = sum((o * w).flatten(1).sum(-1) for o, w in zip(out[:3], weights)).sum()
+    grads = torch.autograd.grad(value, inputs)
+    return sum((g * d).reshape(g.shape[0], -1).sum(-1) for g, d in zip(grads, direction))
+
+
+def test_collapse_stage_derivatives_match_central_differences():
+    """With every input requiring grad the stage serves its programs (the derivative of the selected structure:
+    the collapsed row, the mean's vertex and the norm's breakpoint or stationary point). Along a random
+    direction of all five inputs it equals central differences of the solver's values (which the other tests
+    check against cvxpy) wherever the solution is smooth at the differences' scale. These programs (limits at
+    the nominal, the mean moving) are often at a kink: there the one-sided quotients differ, no derivative
+    exists, and the interior point's and cvxpylayers' generalised derivatives differ from this one too."""
+    batch = limit_instances(60, 1, seed=15, mean_moves=1.0)
+    solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO)
+    tracked = [t.clone().requires_grad_(True) for t in batch.args]
+    with torch.enable_grad():
+        route = solver._compact(tuple(tracked), record=True)  # the routing of a solve with gradients
+    sub = batch.select((route == COLLAPSE).nonzero().squeeze(-1))
+    B = len(sub)
+    assert B >= 25, collections.Counter(route.tolist())
+    g = torch.Generator().manual_seed(4)
+    weights = [torch.randn(shape, generator=g, dtype=F64) for shape in ((B, 2), (B, 2, 2), (B, 5))]
+    direction = [torch.randn(t.shape, generator=g, dtype=F64) for t in sub.args]
+    native = _directional(solver, sub.args, weights, direction)
+    h = 1e-5
+    with torch.no_grad():
+        f = lambda a: sum((o * w).flatten(1).sum(-1) for o, w in zip(solver(*a)[:3], weights))  # noqa: E731
+        f0 = f(sub.args)
+        fp, fm = f([t + h * d for t, d in zip(sub.args, direction)]), f([t - h * d for t, d in zip(sub.args, direction)])
+    central = (fp - fm) / (2 * h)
+    smooth = ((fp - f0) / h - (f0 - fm) / h).abs() <= 1e-4 * (1.0 + central.abs())
+    assert int(smooth.sum()) >= 0.6 * B, int(smooth.sum())
+    err = (native - central).abs() / (1.0 + central.abs())
+    assert float(err[smooth].max()) < 1e-5, float(err[smooth].max())
 
 
 def test_collapse_stage_interior_norm_from_a_rollout():
@@ -167,6 +207,16 @@ def test_collapse_stage_interior_norm_from_a_rollout():
     r = reference_solve(*(x[0].numpy() for x in batch.args[:4]), float(c[0]), "gaussian")
     for x, key in zip((mean, scale, slack), ("mean", "scale", "slack")):
         torch.testing.assert_close(x[0], torch.as_tensor(r[key]), rtol=1e-6, atol=1e-6)
+    # the stationary point's derivative (the norm inside its piece), against the interior point's, every input
+    tracked = [t.clone().requires_grad_(True) for t in batch.args]
+    with torch.enable_grad():
+        assert solver._compact(tuple(tracked), record=True).tolist() == [COLLAPSE]
+    g = torch.Generator().manual_seed(5)
+    weights = [torch.randn(shape, generator=g, dtype=F64) for shape in ((1, 2), (1, 2, 2), (1, 7))]
+    direction = [torch.randn(t.shape, generator=g, dtype=F64) for t in batch.args]
+    native = _directional(solver, batch.args, weights, direction)
+    ip = _directional(lambda *a: solver.run_stage("interior point", *a), batch.args, weights, direction)
+    assert abs(float(native - ip)) < 1e-6 * (1.0 + abs(float(ip)))
 
 
 def test_certificate_refuses_wrong_slack_and_stage_handles_zero_rows_and_empty_batches():

@@ -34,7 +34,7 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    scale exactly; certified by the KKT conditions of the full program (the mean's and the slack's
    multipliers within their bounds). Covers the programs of robots with limit rows near obstacles: a CBF
    row off the axes binding with a limit or with another obstacle's row.
-5. **Collapsed row** (:mod:`.native_collapsed_row`, gaussian form, ``m = 2``, solves without gradient only):
+5. **Collapsed row** (:mod:`.native_collapsed_row`, gaussian form, ``m = 2``, with or without gradient):
    the optimum with the scale collapsed along one row (``P^T a = 0``, the mean moved to that row's
    boundary, the row's slack allowed), the other rows binding as they may: a program in the mean and one
    norm, solved exactly by enumerating the vertices of the rows' lines (affine in the norm) and the
@@ -54,7 +54,7 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    the active set's optimality conditions in ``(log kappa, d)``, every triple of the four most pressing rows
    and every pattern; certified like the two-row points.
 8. **Two rows, more**: the rest of the two-row procedure.
-9. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, collapsed rows
+9. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, three rows
    with gradients wanted, or a Newton run that did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
@@ -248,8 +248,8 @@ class NativeSafeDistribution(nn.Module):
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that serves each instance in ``fallback="compact"`` (an index into
-        :attr:`STAGES`), as a solve without gradient routes it (with gradients wanted, the collapsed-row
-        stage's programs go to the interior point): the compact driver's record, without the interior
+        :attr:`STAGES`), as a solve without gradient routes it (with gradients wanted, the axis-aligned stage's
+        programs with ``A`` requiring grad and the three-row stage's go on to later stages): the compact driver's record, without the interior
         point's solve (it serves every instance that reaches it). For reports and tests."""
         return self._compact((A, b, mu0, P0, c), record=True)
 

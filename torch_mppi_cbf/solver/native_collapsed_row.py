@@ -40,9 +40,16 @@ rho`` (``lambda_j = rho`` where the slack is used), ``|A^T lambda|_k <= 1`` on t
 ``||u_j|| <= c lambda_j`` and the residual at rounding level. A certified point is the global optimum (the
 program is convex); the others go on to the interior point.
 
-**Derivatives.** None: the stage runs only when no input requires grad (controllers under
-``torch.no_grad``, benchmarks); a solve with gradients sends these programs to the interior point, whose
-implicit derivative is exact. Runs in float64 whatever the input dtype; results are cast back.
+**Derivatives.** The same computation carries the data's autograd graph where the inputs require grad, and
+the selection (the collapsed row, the pair of lines, the point along the candidate: ``argmin`` and the sort
+of the breakpoints) picks one structure, so the derivative is that of the selected structure's formulas:
+the collapsed row's normal ``n``, the vertex ``d(t) = d_0 + d_1 t`` of its two lines, and ``t`` either a
+breakpoint (a crossing ``-v_0 / v_1``, ``0`` or ``t_0``) or the stationary point of its piece, whose slope
+is computed from the signs at the piece's midpoint (detached), not as a difference quotient across the
+piece's kinked ends. With respect to every input, ``A`` included (no structure is assumed of it); where the
+active set changes it is the one-sided derivative of the structure selected (central differences:
+``tests/test_native_collapse.py``). The ordering of the rows and the certificate take no derivative. Runs in
+float64 whatever the input dtype; results are cast back.
 """
 
 from __future__ import annotations
@@ -154,14 +161,14 @@ def _chunk(K: int) -> int:
     return max(1, CHUNK_ENTRIES // ((K + 2) * (K + 1) // 2 * (2 * K + 7) * K))
 
 
-@torch.no_grad()
 def collapse_candidates(
     A, b, mu0, P0, c, *, rho: float, feas_tol: float, par_tol: float, rows: int = 2, max_rows: int = 5,
     adaptive: bool = True,
 ) -> Candidate:
     """The optimum of every instance with the scale collapsed along one of its ``rows`` rows of least
     normalised margin at ``(mu0, P0)`` (module docstring), and whether it is certified. ``m = 2``, gaussian
-    form, no derivatives.
+    form; differentiable where the inputs require grad (the derivative of the selected structure, module
+    docstring).
 
     The enumeration costs ``O(K^4)`` per instance for ``K`` rows (pairs of lines, points along each, rows
     evaluated at each), so it runs on a working set: the ``max_rows`` rows of least normalised margin at
@@ -198,7 +205,7 @@ def collapse_candidates(
     if B == 0:
         empty = torch.zeros(0, dtype=torch.bool, device=A.device)
         return Candidate(mu0.to(dtype), P0.to(dtype), b.new_zeros(0, J).to(dtype), empty, b.new_zeros(0).to(dtype))
-    order = pressing_order(A, b, mu0, P0, c)  # (B, J) most pressing rows first
+    order = pressing_order(A, b, mu0, P0, c)  # (B, J) most pressing rows first (no derivative: a selection)
     data = (A, b, mu0, P0, c)
 
     def solve(idx, K, rank):
@@ -219,7 +226,9 @@ def collapse_candidates(
         g = Amean - bi - ci[:, None] * (Ai @ scale).norm(dim=-1)
         # the slack that makes the point feasible (margins within 1e-12 of the data count as met)
         slack = torch.where(g < -1e-12 * (1.0 + bi.abs() + Amean.abs()), -g, 0.0)
-        found = ok & kkt_certificate(Ai, bi, mu0i, P0i, ci, mean, scale, slack, rho=rho, feas_tol=feas_tol)
+        with torch.no_grad():
+            found = ok & kkt_certificate(*(t.detach() for t in (Ai, bi, mu0i, P0i, ci, mean, scale, slack)), rho=rho,
+                                         feas_tol=feas_tol)  # fmt: skip
         return mean, scale, slack, found
 
     everyone = torch.arange(B, device=A.device)
@@ -246,7 +255,7 @@ def collapse_candidates(
             break
         more(K, rank, ~found)
     while adaptive and K < J:  # a larger working set where the best point violates a dropped row
-        need = ~found & (slack.gather(1, order[:, K:]) > 0).any(-1)
+        need = ~found & (slack.detach().gather(1, order[:, K:]) > 0).any(-1)
         if not bool(need.any()):
             break
         K = min(J, 2 * K)
@@ -254,7 +263,8 @@ def collapse_candidates(
             more(K, rank, need & ~found)
             if not bool((need & ~found).any()):
                 break
-    cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
+    with torch.no_grad():
+        cost = (mean - mu0).abs().sum(-1) + (scale - P0).flatten(1).norm(dim=-1) + rho * slack.sum(-1)
     return Candidate(mean.to(dtype), scale.to(dtype), slack.to(dtype), found, cost.to(dtype))
 
 
@@ -316,10 +326,18 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     # ends, sorted; on each piece the part is linear (its slope from its values at the piece's ends)
     bp = torch.cat([torch.zeros_like(g0[..., :1]), T0.expand_as(g0[..., :1]), cross(d0, d1), cross(g0, g1)], -1)
     bp = torch.minimum(bp.clamp_min(0.0), T0).sort(-1).values  # (B, R, Q, N)
-    ell = linear_part(bp)[1]
     width = bp[..., 1:] - bp[..., :-1]
     wide = width > tiny
-    slope = torch.where(wide, (ell[..., 1:] - ell[..., :-1]) / torch.where(wide, width, 1.0), 0.0)
+    # each piece's slope from the signs at its midpoint: sum_k sign(d_k) d1_k - rho sum_{g_j < 0} g1_j (the
+    # signs detached, so that a derivative of the slope is that of the piece's formula, not of a difference
+    # quotient across its kinked ends)
+    with torch.no_grad():
+        d_mid, _ = linear_part(0.5 * (bp[..., 1:] + bp[..., :-1]))
+        g_mid = g0.unsqueeze(-2) + g1.unsqueeze(-2) * (0.5 * (bp[..., 1:] + bp[..., :-1])).unsqueeze(-1)
+        sgn = d_mid.sign()  # (B, R, Q, N-1, 2)
+        short = (live[:, None, None, None, :] & (g_mid < 0)).to(f64)  # (B, R, Q, N-1, J)
+    slope = (sgn * d1.unsqueeze(-2)).sum(-1) - rho * (short * g1.unsqueeze(-2)).sum(-1)
+    slope = torch.where(wide, slope, 0.0)
     # stationary point of slope t + sqrt(C + (t0 - t)^2): t = t0 - s sqrt(C / (1 - s^2)), 0 <= s < 1
     ok_s = wide & (slope >= 0) & (slope < 1)
     sq = torch.where(ok_s, slope, 0.0)
@@ -344,14 +362,14 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
 
 class CollapsedRow(Stage):
     """The optimum with the scale collapsed along one of the rows of least normalised margin (module
-    docstring), gaussian form, ``m = 2``; certified by :func:`kkt_certificate`. It has no derivative: with
-    one wanted its programs go to the interior point, whose implicit derivative is exact. Compact mode
-    gathers the instances left for the next row and the next working set (``adaptive``)."""
+    docstring), gaussian form, ``m = 2``, with or without gradient (the derivative of the selected
+    structure); certified by :func:`kkt_certificate`. Compact mode gathers the instances left for the next
+    row and the next working set (``adaptive``)."""
 
     name = "collapsed row"
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
-        return solver.form == "gaussian" and solver.m == 2 and not track
+        return solver.form == "gaussian" and solver.m == 2
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, par_tol = tolerances(data[0].dtype)
