@@ -1,8 +1,8 @@
 """One MPPI-CBF call on a batch of cluttered fields, with and without gradients, per objective.
 
-What the exploring objective costs where gradients are wanted (tuning): with them, the collapsed-row stage
-(gradient-free) does not serve programs whose rows press from both sides, which the kept spread makes common
-in clutter, and they go to the interior point.
+What the exploring objective costs where gradients are wanted (tuning): with them, the parallel-row closed form
+does not serve programs with two or more parallel rows binding, which the kept spread makes common in clutter,
+and they go to the interior point. The default objective (``"floor"``) is timed beside the two.
 
 Example:
     python scripts/bench_explore_grad.py            # 4 fields, K = 30, T = 20, 3 calls each
@@ -32,7 +32,7 @@ def main(argv=None) -> dict:
     x = torch.stack([torch.tensor(s.start, dtype=torch.float32) for s in scenes.scenarios])
     out = {}
     print("| objective | with gradients (s per call) | without (s per call) |\n|---|---|---|")
-    for objective in ("paper", "explore"):
+    for objective in ("floor", "paper", "explore"):  # floor: the default
         ctrl = scenes.controller(num_samples=a.samples, horizon=a.horizon, objective=objective)
         times = []
         for grad in (True, False):

@@ -202,3 +202,12 @@ def test_count_ip_quick_counts_iterations_and_operations():
         assert 0 < r["iters"] <= 40 and 0 < r["share"] <= 1.0
         again = mod["ip_instances"](form, m, J, 60)
         assert again[0].shape[0] == r["n"]
+
+
+def test_bench_grad_quick_times_both_modes_with_finite_gradients():
+    """Every robot's call timed without and with the gradient (the script raises on a non-finite one)."""
+    mod = run_script("bench_grad.py")
+    ms = mod["main"](["--quick"])
+    cases = {case for case, _ in ms}
+    assert cases == {"unicycle", "double integrator, hocbf, limit rows", "dynamic unicycle, hocbf, limit rows"}
+    assert all(ms[c, False] > 0 and ms[c, True] > 0 for c in cases)
