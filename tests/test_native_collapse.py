@@ -249,3 +249,25 @@ def test_certificate_refuses_wrong_slack_and_stage_handles_zero_rows_and_empty_b
             assert not bool(kkt_certificate(A, b, batch.mu0, batch.P0, batch.c, co.mean, co.scale, no, **args).any())
     empty = collapse_candidates(*(t[:0] for t in batch.args), rho=RHO, feas_tol=1e-9, par_tol=1e-12)
     assert empty.found.shape == (0,) and empty.mean.shape == (0, 2) and empty.slack.shape == (0, 5)
+
+
+def test_collapse_stage_gradients_stay_finite_without_noise_on_a_channel():
+    """A sampling scale with no spread on one channel (``P0 = diag(0.41, 0)``: ``C = 0`` for a collapsed limit
+    row): the fixed-shape drivers run every pass of the stage on every instance and keep one, and a discarded
+    pass's stationary point must not send a nan through the square root's derivative at zero (found in review:
+    nan in the derivatives w.r.t. ``A`` and ``P0`` in "dense" and "bounded")."""
+    A = torch.tensor([[[-2.649579525105078, 1.1780295150182065], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]], dtype=F64)
+    b = torch.tensor([[3.0371290912976745, -1.5861705187946717, -2.4138294812053283, -4.0, 0.0]], dtype=F64)
+    mu0, P0 = torch.zeros(1, 2, dtype=F64), torch.tensor([[[0.4113662689677083, 0.0], [0.0, 0.0]]], dtype=F64)
+    c = torch.tensor([1.6895785064866857], dtype=F64)
+    means = []
+    for fallback in ("compact", "dense", "bounded"):
+        solver = NativeSafeDistribution(2, 5, form="gaussian", slack_penalty=RHO, fallback=fallback)
+        args = [t.clone().requires_grad_() for t in (A, b, mu0, P0, c)]
+        mean, scale, slack, ok = solver(*args)
+        assert bool(ok.all())
+        (mean.sum() + scale.sum() + slack.sum()).backward()
+        assert all(bool(torch.isfinite(t.grad).all()) for t in args), fallback
+        means.append(mean.detach())
+    for m in means[1:]:
+        torch.testing.assert_close(m, means[0], rtol=1e-9, atol=1e-9)

@@ -105,3 +105,8 @@ def test_gate_passes_the_kept_instances_and_zeros_the_rest():
     z = torch.ones(2, requires_grad=True)
     (GradientGate()((z,))[0] * 2).sum().backward()
     assert torch.equal(z.grad, torch.tensor([2.0, 2.0]))
+    # a tensor that does not require grad passes as it is (the stages read requires_grad to pick their
+    # derivative: found in review, the parallel-row stage sent the unicycle's programs on when only b required it)
+    a, w = torch.ones(3, 2), torch.ones(3, requires_grad=True)
+    ga, gw = GradientGate()((a, w))
+    assert ga is a and not ga.requires_grad and gw.requires_grad

@@ -341,7 +341,12 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     # stationary point of slope t + sqrt(C + (t0 - t)^2): t = t0 - s sqrt(C / (1 - s^2)), 0 <= s < 1
     ok_s = wide & (slope >= 0) & (slope < 1)
     sq = torch.where(ok_s, slope, 0.0)
-    stat = torch.where(ok_s, T0 - sq * (C[..., None, None] / (1.0 - sq.square())).sqrt(), bp[..., :-1])
+    # the root's argument guarded where it can vanish (C = 0: no spread off the collapsed row), so that a
+    # discarded candidate's zero gradient does not meet the root's infinite derivative (a nan)
+    Cs = C[..., None, None].expand_as(sq)
+    live_s = ok_s & (Cs > 0)
+    root = torch.where(live_s, Cs / (1.0 - sq.square()), 1.0).sqrt()
+    stat = torch.where(ok_s, T0 - sq * torch.where(live_s, root, 0.0), bp[..., :-1])
     stat = torch.minimum(torch.maximum(stat, bp[..., :-1]), bp[..., 1:])
     pts = torch.cat([bp, stat], -1)  # (B, R, Q, P)
     dt, lin = linear_part(pts)

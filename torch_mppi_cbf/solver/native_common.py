@@ -118,7 +118,9 @@ class GradientGate:
     contribution: their point was discarded), so a non-finite value can only come from the point kept.
 
     Usage: ``data = gate(data)`` before the stage runs, ``gate.keep = mask`` once the driver knows which of
-    its points it keeps (before ``backward``). The gate holds no host synchronisation.
+    its points it keeps (before ``backward``). Only the tensors that require grad pass through the gate; the
+    others are returned as they are (an autograd function's outputs all require grad, and the stages read
+    ``requires_grad`` of their inputs to choose their derivative). The gate holds no host synchronisation.
     """
 
     __slots__ = ("keep",)
@@ -127,7 +129,13 @@ class GradientGate:
         self.keep: torch.Tensor | None = None
 
     def __call__(self, data: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        return _Gate.apply(self, *data)
+        tracked = [i for i, t in enumerate(data) if t.requires_grad]
+        if not tracked:
+            return tuple(data)
+        out = list(data)
+        for i, t in zip(tracked, _Gate.apply(self, *(data[i] for i in tracked))):
+            out[i] = t
+        return tuple(out)
 
 
 # ------------------------------------------------------------------------------------------ stage protocol

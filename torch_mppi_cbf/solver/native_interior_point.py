@@ -602,7 +602,7 @@ def _least_squares_step(K: torch.Tensor, rhs: torch.Tensor, n: int) -> torch.Ten
 
 def implicit_step(
     G: torch.Tensor, h: torch.Tensor, q: torch.Tensor, x: torch.Tensor, s: torch.Tensor, z: torch.Tensor, cones: Cones,
-    return_ok: bool = False,
+    return_ok: bool = False, fixed: bool = False,
 ):
     """``x`` carrying the implicit-function derivative of the solution with respect to ``(G, h)``.
 
@@ -617,8 +617,11 @@ def implicit_step(
     collapses to zero put every row cone at its apex, and the multipliers are not unique) the step is the
     least-squares one, ``J_F^+ (-F)`` (:func:`_least_squares_step`): its ``x``-part is the derivative wherever
     the solution is differentiable there (it matches central differences and the cvxpylayers backend, test),
-    and a generalised derivative where it is not. The returned tensor equals ``x`` in value; with
-    ``return_ok``, also the ``(B,)`` mask of the instances whose ``J_F`` was factorised (not singular).
+    and a generalised derivative where it is not. ``fixed``: no host synchronisation (the fixed-shape modes,
+    and always under ``torch.compile``): the pseudo-inverse of every instance's matrix, the least-squares step
+    taken where the factorisation is not usable; otherwise of the singular ones only (an index of them). The
+    returned tensor equals ``x`` in value; with ``return_ok``, also the ``(B,)`` mask of the instances whose
+    ``J_F`` was factorised (not singular).
     """
     B, M, n = G.shape
     K = _kkt_matrix(G.detach(), s, z, cones)
@@ -629,7 +632,7 @@ def implicit_step(
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
     # a singular J_F (a degenerate solution: every row cone at its apex, the multipliers not unique): the
     # least-squares step J_F^+ (-F), whose x-part is the derivative wherever the solution is differentiable
-    if torch.compiler.is_compiling():  # no host synchronisation: every instance
+    if fixed or torch.compiler.is_compiling():  # no host synchronisation: every instance
         dx = torch.where(ok.unsqueeze(-1), dx, _least_squares_step(K, rhs, n))
     else:
         deg = (~ok).nonzero().squeeze(-1)
@@ -753,7 +756,7 @@ def interior_point(
         conv = conv | (merit <= settings.converged_tol)
     grad_ok = torch.ones_like(conv)
     if torch.is_grad_enabled() and any(t.requires_grad for t in (A, bv, mu0, P0, c)):
-        x, grad_ok = implicit_step(G, h, q, x, s, z, cones, return_ok=True)
+        x, grad_ok = implicit_step(G, h, q, x, s, z, cones, return_ok=True, fixed=check_every == 0)
     m = lay.m
     B = A.shape[0]
     mean = mu0 + x[:, :m]
