@@ -88,6 +88,19 @@ def test_intra_op_threads_switches_only_where_asked(caller_threads):
     assert torch.get_num_threads() == caller_threads
 
 
+def test_lapack_calls_trace_into_one_graph():
+    """Under ``torch.compile(fullgraph=True)`` the thread switch around a LAPACK call is left out of the graph
+    (``torch.get_num_threads`` would break it: the native solver could not be compiled whole); the compiled
+    function's result is the eager one."""
+
+    def f(A, b):
+        return lapack(torch.linalg.solve_ex, A, b)[0] * 2.0
+
+    A = torch.eye(3).expand(4, 3, 3) * torch.arange(1.0, 5.0)[:, None, None] + 0.1
+    b = torch.ones(4, 3, 1)
+    torch.testing.assert_close(torch.compile(f, fullgraph=True, backend="eager")(A, b), f(A, b))
+
+
 @pytest.mark.parametrize("bad, got", [(0, "0"), (-2, "-2"), (1.5, "1.5"), (True, "True"), ("2", "'2'")])
 def test_invalid_num_threads_is_refused_naming_the_option(bad, got):
     with pytest.raises(ValueError, match=f"^num_threads: expected a positive int or None, got {got}$"):

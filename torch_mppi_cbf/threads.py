@@ -25,12 +25,17 @@ def intra_op_threads(num_threads: int | None, device: torch.device):
     ``torch.get_num_threads()``, also when the block raises.
 
     Nothing is switched for ``num_threads=None``, for a device other than the CPU (CUDA kernels do not use
-    torch's CPU thread pool) or when the count is already ``num_threads``. ``torch.set_num_threads`` is
-    process-wide: other Python threads running torch while the block runs see the count too. A switch costs
-    well under a microsecond (``docs/controllers.md``, "Threads").
+    torch's CPU thread pool), when the count is already ``num_threads``, or while ``torch.compile`` traces the
+    block (the switch is a side effect a graph cannot hold: the compiled code runs with the caller's count,
+    which the controllers set around their call). ``torch.set_num_threads`` is process-wide: other Python
+    threads running torch while the block runs see the count too. A switch costs well under a microsecond
+    (``docs/controllers.md``, "Threads").
     """
+    if num_threads is None or device.type != "cpu" or torch.compiler.is_compiling():
+        yield
+        return
     old = torch.get_num_threads()
-    if num_threads is None or device.type != "cpu" or old == num_threads:
+    if old == num_threads:
         yield
         return
     torch.set_num_threads(num_threads)
