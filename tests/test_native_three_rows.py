@@ -33,11 +33,59 @@ def test_three_row_stage_serves_limit_programs_and_matches_references():
     assert bool((active.sum(-1) >= 3).all())
     assert bool(((mean - sub.mu0).abs().amax(-1) > 1e-6).all())
     assert bool(((sub.A @ scale).norm(dim=-1)[active] > 1e-6).all())  # not collapsed
-    # gradients wanted: the stage steps aside (the interior point's implicit derivative serves them)
-    inp = [t[:2].clone().requires_grad_(True) for t in sub.args]
-    assert not solver.STAGES[THREE].applies(solver, grad_A=True, track=True)
-    m_, s_ = solver(*inp)[:2]
-    torch.autograd.grad((m_.sum() + s_.sum()), inp)
+
+
+def test_three_row_stage_derivative_matches_central_differences_and_the_interior_point():
+    """With every input requiring grad the stage serves the programs where exactly its three rows are active
+    (one Newton step of the certified system with the data's graph); along a random direction of each input
+    the derivative equals central differences of the solver and the interior point's implicit derivative. The
+    programs where a fourth row binds too (four limit rows equally tight, the mean at the nominal) are not
+    served with a derivative (the triple's would miss that row)."""
+    pool = model_pool("double-integrator", 20, fields=1, envs=8, steps=4)
+    J = pool.A.shape[1]
+    solver = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
+    tracked = [t.clone().requires_grad_(True) for t in pool.args]
+    with torch.enable_grad():
+        route = solver._compact(tuple(tracked), record=True)
+    sub = pool.select((route == THREE).nonzero().squeeze(-1)[:40])
+    B = len(sub)
+    assert B >= 20
+    with torch.no_grad():
+        mean, scale, slack, _ = solver(*sub.args)
+    resid = (sub.A @ mean[..., None]).squeeze(-1) - sub.b + slack - spread(sub.A, scale, sub.c, "gaussian")
+    assert bool((((resid.abs() <= 1e-8 * (1.0 + sub.b.abs())) & (sub.A.norm(dim=-1) > 0)).sum(-1) == 3).all())
+    g = torch.Generator().manual_seed(0)
+    weights = [torch.randn(shape, generator=g, dtype=torch.float64) for shape in ((B, 2), (B, 2, 2), (B, J))]
+
+    def functional(fn, args):
+        out = fn(*args)
+        return sum((o * w).flatten(1).sum(-1) for o, w in zip(out[:3], weights))
+
+    def directional(fn, direction):
+        inputs = [t.clone().requires_grad_(True) for t in sub.args]
+        grads = torch.autograd.grad(functional(fn, inputs).sum(), inputs)
+        return sum((gr * d).reshape(B, -1).sum(-1) for gr, d in zip(grads, direction))
+
+    ip = lambda *a: solver.run_stage("interior point", *a)  # noqa: E731
+    h = 1e-5
+    for k in range(5):  # one input at a time: A, b, mu0, P0, c
+        direction = [torch.randn(t.shape, generator=g, dtype=torch.float64) if i == k else torch.zeros_like(t)
+                     for i, t in enumerate(sub.args)]  # fmt: skip
+        native = directional(solver, direction)
+        with torch.no_grad():
+            f0 = functional(solver, sub.args)
+            fp = functional(solver, [t + h * d for t, d in zip(sub.args, direction)])
+            fm = functional(solver, [t - h * d for t, d in zip(sub.args, direction)])
+        central = (fp - fm) / (2 * h)
+        smooth = ((fp - f0) / h - (f0 - fm) / h).abs() <= 1e-4 * (1.0 + central.abs())
+        assert int(smooth.sum()) >= 0.9 * B
+        assert float(((native - central).abs() / (1.0 + central.abs()))[smooth].max()) < 1e-6, k
+        ref = directional(ip, direction)
+        assert float(((native - ref).abs() / (1.0 + ref.abs())).max()) < 1e-6, k
+    # the four-row programs of the same pool: certified by the stage without gradient, not served with one
+    four = pool.select((solver.stage_of(*pool.args) != THREE) & (route != THREE))
+    cand = solver.run_stage("three rows", *[t.clone().requires_grad_(True) for t in four.args[:1]], *four.args[1:])
+    assert not bool((cand.found & cand.grad_ok).any()) or bool(cand.grad_ok[cand.found].float().mean() < 1.0)
 
 
 def test_three_row_candidates_degenerate_input():

@@ -49,13 +49,13 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    The table runs its first Newton run here and the whole procedure again (the first run repeated, then the
    continuation, restarts and further pairs) as stage 8 on what reaches it, after the three-row stage, which
    serves the programs the continuation cannot.
-7. **Three rows** (:mod:`.native_three_rows`, gaussian form, ``m = 2``, solves without gradient only): three
+7. **Three rows** (:mod:`.native_three_rows`, gaussian form, ``m = 2``, with or without gradient): three
    active rows, the mean moving (an acceleration-controlled robot's CBF row with two limit rows), by Newton on
    the active set's optimality conditions in ``(log kappa, d)``, every triple of the four most pressing rows
    and every pattern; certified like the two-row points.
 8. **Two rows, more**: the rest of the two-row procedure.
-9. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, three rows
-   with gradients wanted, or a Newton run that did not converge), by a batched
+9. **Interior point** (:mod:`.native_interior_point`): the rest (four or more active rows, or a
+   Newton run that did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
    first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
@@ -73,7 +73,8 @@ parameter). Both drivers pass each stage's inputs through a
 :class:`~.native_common.GradientGate` that lets only the instances whose point the driver keeps from that
 stage send a derivative back (a discarded point's zero gradient times an infinite local derivative of the
 stage's arithmetic would otherwise put a nan into the data's gradient); in ``"bounded"`` mode the
-instances beyond the buffer keep a closed-form point without a derivative.
+instances beyond the buffer keep a closed-form point without a derivative. Under ``torch.compile`` the
+gates are left out (their masks are set after their forward, which a traced backward cannot read).
 
 Two drivers run the table (``fallback``), over the stages that apply to the solve (a static test of
 ``m``, ``J``, the form and the derivatives wanted, :meth:`~.native_common.Stage.applies`); the first stage
@@ -248,8 +249,9 @@ class NativeSafeDistribution(nn.Module):
     @torch.no_grad()
     def stage_of(self, A, b, mu0, P0, c) -> torch.Tensor:
         """``(B,)`` int64: the stage that serves each instance in ``fallback="compact"`` (an index into
-        :attr:`STAGES`), as a solve without gradient routes it (with gradients wanted, the axis-aligned stage's
-        programs with ``A`` requiring grad and the three-row stage's go on to later stages): the compact driver's record, without the interior
+        :attr:`STAGES`), as a solve without gradient routes it (with ``A`` requiring grad, the axis-aligned stage
+        and the parallel-row stage's programs with two or more rows in their structure go on to later stages
+        under ``a_grad="exact"``): the compact driver's record, without the interior
         point's solve (it serves every instance that reaches it). For reports and tests."""
         return self._compact((A, b, mu0, P0, c), record=True)
 
@@ -334,8 +336,9 @@ class NativeSafeDistribution(nn.Module):
         """``"dense"`` and ``"bounded"``: fixed shapes, no host synchronisation."""
         (_, first), *rest = self._stages(data)
         # with a derivative wanted, every stage's inputs pass a GradientGate; ``src`` records which run's point
-        # each instance holds (0: the first stage), and the gates open for those instances at the end
-        track = torch.is_grad_enabled() and any(t.requires_grad for t in data)
+        # each instance holds (0: the first stage), and the gates open for those instances at the end. Not while
+        # torch.compile traces: the gate's mask is set after its forward, which a traced backward cannot see
+        track = torch.is_grad_enabled() and any(t.requires_grad for t in data) and not torch.compiler.is_compiling()
         gates: list[tuple[GradientGate, bool, int]] = []  # (gate, on the buffer, run)
 
         def run(s: Stage, d, prior: Prior, buffer: bool) -> Candidate:

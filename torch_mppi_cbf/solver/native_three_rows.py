@@ -22,8 +22,14 @@ and every pattern batched.
 
 **Certificate.** As for two rows: a converged point (residual at rounding level) that satisfies every row
 and the KKT conditions of the full program (:func:`.native_collapsed_row.kkt_certificate`) is the global
-optimum. Without gradient only (its programs go on to the interior point when a derivative is wanted).
-Runs in float64 whatever the input dtype.
+optimum.
+
+**Derivatives.** Where the inputs require grad, one Newton step of each instance's certified system with the
+data's autograd graph and the Jacobian detached: its value is the point, its derivative the implicit one of
+the system (with respect to every input, ``A`` included: the equations hold the triple's rows as they are),
+exact where the active triple and the pattern are stable. Where a fourth row is active at the point (four
+limit rows equally tight around a nominal mean that stays), the triple's derivative misses it: those
+instances are not served with a derivative (``grad_ok``) and go on. Runs in float64 whatever the input dtype.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import torch
 
 from ..threads import lapack
 from .native_collapsed_row import kkt_certificate
-from .native_common import Candidate, Prior, Stage, constant_cache, feasible_completion, pressing_order, tolerances
+from .native_common import Candidate, Prior, Stage, constant_cache, detach_where, feasible_completion, pressing_order, tolerances
 from .native_scale_only import _inverse
 from .native_two_rows import _STEPS, _held
 
@@ -147,23 +153,55 @@ def _certified(z, data, inst, inst_of, *, rho: float, feas_tol: float, compact: 
     return torch.zeros_like(conv).index_copy(0, idx, ok), mu, P
 
 
-@torch.no_grad()
 def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 4, iters: int = 12,
                          first: int | None = None) -> Candidate:  # fmt: skip
     """The stage's candidate for every instance (module docstring): the first certified system's point, elsewhere
-    the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
+    the feasible no-change point ``(mu0, P0)`` with its least slack (not found). Where the inputs require grad,
+    the certified point carries the implicit derivative of its system (module docstring).
 
     ``first``: compact mode (host synchronisations): ``first`` Newton steps on every system, the instances
     certified then are done, the systems of the others run the remaining ``iters - first`` steps (each
     system's iterates are those of one run of ``iters`` steps); the rows and the KKT conditions are tested on
     the converged systems only. None: fixed shapes, ``iters`` steps on every system."""
     dt = A.dtype
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in (A, b, mu0, P0, c))
     A, b, mu0, P0, c = (t.to(torch.float64) for t in (A, b, mu0, P0, c))
+    with torch.no_grad():
+        found, mean, scale, chosen = _solve(*(t.detach() for t in (A, b, mu0, P0, c)), rho=rho, feas_tol=feas_tol,
+                                            rows=rows, iters=iters, first=first)  # fmt: skip
+    grad_ok = None
+    if graph and chosen is not None:
+        # one Newton step of the chosen system with the data's graph and the Jacobian detached: value ~z, derivative
+        # the implicit one; every input (A included: the system holds the triple's rows whatever they are)
+        z, tri, sig = chosen
+        i = torch.arange(A.shape[0], device=A.device).unsqueeze(-1)
+        sel = tuple(detach_where(~found, t) for t in (A[i, tri], b[i, tri], mu0, P0, c))
+        F, _, _, dF = _evaluate(z, *sel, sig)
+        step, info = lapack(torch.linalg.solve_ex, dF.detach(), F.unsqueeze(-1))
+        ok = found & (info == 0)
+        step = torch.where(ok.unsqueeze(-1), step.squeeze(-1), 0.0).nan_to_num(0.0, 0.0, 0.0)
+        _, mu_g, P_g = _evaluate(z - step, *sel, sig, jac=False)
+        mean = torch.where(ok.unsqueeze(-1), mu_g, mean)
+        scale = torch.where(ok[:, None, None], P_g, scale)
+        # the system's derivative is the program's only where exactly its three rows are active: at a point where
+        # a fourth binds too (four limit rows equally tight, the mean at the nominal) it misses that row
+        with torch.no_grad():
+            Amean = (A @ mean.unsqueeze(-1)).squeeze(-1)
+            margin = Amean - b - c[:, None] * (A @ scale).norm(dim=-1)
+            active = (margin.abs() <= feas_tol * (1.0 + b.abs() + Amean.abs())) & (A.abs().amax(-1) > 0)
+            grad_ok = ok & (active.sum(-1) == 3)
+    slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
+    return Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found, None, grad_ok)
+
+
+def _solve(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int, iters: int, first: int | None):
+    """:func:`three_row_candidates` without derivatives: ``found (B,)``, ``mean``, ``scale`` and, where some system
+    ran, ``(z (B, 5), triple (B, 3), sigma (B, 2))`` of each instance's chosen system (None otherwise)."""
     B, J, m = A.shape
     L = min(J, rows)
     dev = A.device
     found = torch.zeros(B, dtype=torch.bool, device=dev)
-    mean, scale = mu0, P0
+    mean, scale, chosen = mu0, P0, None
     if B > 0 and L >= 3:
         pos, sig = _systems(L, dev)
         C = pos.shape[0]
@@ -176,7 +214,8 @@ def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows:
         compact = first is not None and first < iters
         system = torch.arange(B * C, device=dev)
         first_cert = torch.full((B,), B * C, dtype=torch.long, device=dev)  # the first certified system
-        mu_all, P_all = mu0.index_select(0, inst), P0.index_select(0, inst)
+        mu_all, P_all, z_all = mu0.index_select(0, inst), P0.index_select(0, inst), z.clone()
+        tri_all, sig_all = tri, data[5]
         if compact:  # only the systems whose pattern positive multipliers can meet
             keep = _admissible(data[0], data[5]).nonzero().squeeze(-1)
             z, inst, system = z.index_select(0, keep), inst.index_select(0, keep), system.index_select(0, keep)
@@ -186,7 +225,7 @@ def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows:
             z = _newton(z, data, steps)
             done_steps += steps
             cert, mu, P = _certified(z, data, inst, (A, b, mu0, P0, c), rho=rho, feas_tol=feas_tol, compact=compact)
-            mu_all, P_all = mu_all.index_copy(0, system, mu), P_all.index_copy(0, system, P)
+            mu_all, P_all, z_all = mu_all.index_copy(0, system, mu), P_all.index_copy(0, system, P), z_all.index_copy(0, system, z)
             first_cert = first_cert.scatter_reduce(0, inst, torch.where(cert, system, B * C), "amin")
             if done_steps < iters:  # compact mode: the systems of the instances not yet certified go on
                 keep = (first_cert.index_select(0, inst) == B * C).nonzero().squeeze(-1)
@@ -198,13 +237,13 @@ def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows:
         pick = first_cert.clamp_max(B * C - 1)
         mean = torch.where(found.unsqueeze(-1), mu_all[pick], mu0)
         scale = torch.where(found[:, None, None], P_all[pick], P0)
-    slack = torch.where(found.unsqueeze(-1), 0.0, feasible_completion(A, b, mean, scale, c, form="gaussian"))
-    return Candidate(mean.to(dt), scale.to(dt), slack.to(dt), found)
+        chosen = (z_all[pick], tri_all[pick], sig_all[pick])
+    return found, mean, scale, chosen
 
 
 class ThreeRows(Stage):
-    """Three active rows (module docstring), gaussian form, ``m = 2``, solves without gradient only; certified by
-    the KKT conditions of the full program.
+    """Three active rows (module docstring), gaussian form, ``m = 2``, with or without gradient (the implicit
+    derivative of the certified system); certified by the KKT conditions of the full program.
 
     Args:
         rows: the working set (every triple of its rows is tried).
@@ -218,7 +257,7 @@ class ThreeRows(Stage):
         self.rows, self.iters, self.first = rows, iters, first
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
-        return solver.form == "gaussian" and solver.m == 2 and solver.J >= 3 and not track
+        return solver.form == "gaussian" and solver.m == 2 and solver.J >= 3
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         feas_tol, _ = tolerances(torch.float64)  # it solves in float64 whatever the input dtype
