@@ -263,13 +263,13 @@ def test_rows_the_box_implies_leave_the_samples_at_the_nominal_spread():
 
 
 def test_explore_gradient_benchmark_runs():
-    """``scripts/bench_explore_grad.py`` at a tiny size: both objectives timed, with and without gradients."""
+    """``scripts/bench_explore_grad.py`` at a tiny size: the three objectives timed, with and without gradients."""
     import runpy
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "bench_explore_grad.py"
     out = runpy.run_path(str(script))["main"](["--fields", "1", "--samples", "4", "--horizon", "2", "--calls", "1"])
-    assert sorted(out) == ["explore", "paper"] and all(len(t) == 2 and min(t) > 0 for t in out.values())
+    assert sorted(out) == ["explore", "floor", "paper"] and all(len(t) == 2 and min(t) > 0 for t in out.values())
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
