@@ -349,15 +349,18 @@ def test_mppi_cbf_slack_penalty_other_than_1e4_against_the_reference():
 
 # ---------------------------------------------------------------------------- statuses of the solves
 def test_native_non_convergence_is_reported_as_inaccurate():
-    """Two binding circles (general rows): with gradients the programs need the interior point; with a budget
-    of one iteration the ones it does not finish are INACCURATE, exactly those the solver reports not
-    converged. Without gradient the collapsed-row stage serves them (none INACCURATE). (The paper's
-    objective: its programs are solved with the controller's ``P0`` and ``c`` as given.)"""
+    """Two binding circles (general rows): the collapsed-row stage serves these programs; without it (taken out
+    of this solver's table) they need the interior point, and with a budget of one iteration the ones it does
+    not finish are INACCURATE, exactly those the solver reports not converged. With the stage back none is
+    INACCURATE. (The paper's objective: its programs are solved with the controller's ``P0`` and ``c`` as
+    given.)"""
     ctrl = _si_ctrl(MPPICBF, **PAPER)
     X = torch.tensor([[0.1, 0.1], [0.15, -0.05]], dtype=D)
     ctrl(X)
     assert bool((ctrl.last.status == Status.SOLVED.value).all())
-    ctrl.layer.solver.max_iter = 1
+    solver = ctrl.layer.solver
+    solver.STAGES = tuple(s for s in type(solver).STAGES if s.name != "collapsed row")
+    solver.max_iter = 1
     U = ctrl.nominal.clone()
     u = ctrl(X)
     last = ctrl.last
@@ -366,18 +369,19 @@ def test_native_non_convergence_is_reported_as_inaccurate():
     n = 2 * 16 * 4
     A, b = A.detach().reshape(n, 3, 2), b.detach().reshape(n, 3)
     P0, c = ctrl.noise_scale.expand(n, 2, 2), ctrl.c.detach().expand(n)
-    # the controller's rows carry alpha's gradient, so its solves skip the no-gradient collapsed-row stage:
-    # solve the same programs the same way (A requiring grad)
-    *_, converged = ctrl.layer.solver(A.requires_grad_(), b, torch.zeros(n, 2, dtype=D), P0, c)
+    # the same programs solved the same way (the controller's rows carry alpha's gradient: A requiring grad)
+    *_, converged = solver(A.requires_grad_(), b, torch.zeros(n, 2, dtype=D), P0, c)
     inaccurate = last.status.reshape(-1) == Status.INACCURATE.value
     assert torch.equal(inaccurate, ~converged)
     assert 0 < int(inaccurate.sum()) < n  # some finish in one iteration, most do not
-    # without gradient the collapsed-row stage certifies them (one iteration of the interior point is then
-    # enough for what is left): every status SOLVED or INFEASIBLE
-    with torch.no_grad():
-        ctrl.nominal.copy_(U)
-        ctrl(X)
-    assert not bool((ctrl.last.status == Status.INACCURATE.value).any())
+    # with the collapsed-row stage back it certifies them (one iteration of the interior point is then enough for
+    # what is left), with or without gradient: every status SOLVED or INFEASIBLE
+    del solver.STAGES
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            ctrl.nominal.data.copy_(U)
+            ctrl(X)
+        assert not bool((ctrl.last.status == Status.INACCURATE.value).any()), grad
 
 
 def test_feasibility_threshold_at_the_boundary():
