@@ -254,8 +254,8 @@ def test_certificate_refuses_wrong_slack_and_stage_handles_zero_rows_and_empty_b
 def test_collapse_stage_gradients_stay_finite_without_noise_on_a_channel():
     """A sampling scale with no spread on one channel (``P0 = diag(0.41, 0)``: ``C = 0`` for a collapsed limit
     row): the fixed-shape drivers run every pass of the stage on every instance and keep one, and a discarded
-    pass's stationary point must not send a nan through the square root's derivative at zero (found in review:
-    nan in the derivatives w.r.t. ``A`` and ``P0`` in "dense" and "bounded")."""
+    pass's stationary point must not send a nan through the square root's derivative at zero (the derivatives
+    w.r.t. ``A`` and ``P0`` in "dense" and "bounded")."""
     A = torch.tensor([[[-2.649579525105078, 1.1780295150182065], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]], dtype=F64)
     b = torch.tensor([[3.0371290912976745, -1.5861705187946717, -2.4138294812053283, -4.0, 0.0]], dtype=F64)
     mu0, P0 = torch.zeros(1, 2, dtype=F64), torch.tensor([[[0.4113662689677083, 0.0], [0.0, 0.0]]], dtype=F64)

@@ -1,17 +1,16 @@
 """The native solver's derivatives on batches routed through several stages: finite, and the derivative of
-the point each instance keeps (against central finite differences of the solver itself, float64; the
-cvxpylayers backend agreed with those differences on the instances below that failed before).
+the point each instance keeps (against central finite differences of the solver itself, float64, whose values
+the other tests check against cvxpy).
 
-Three faults this file caught, each in all three drivers where it applies:
-- about 1 % of random gaussian-form instances got a nan derivative with respect to ``A``, ``b``, ``P0`` and
-  ``c``: the zero gradient of a point a stage computed and the driver discarded, times an infinite local
-  derivative of that stage's arithmetic there (now gated:
-  :class:`~torch_mppi_cbf.solver.native_common.GradientGate`);
-- a fifth of the ``m = 2, J = 5`` batch (programs with slack whose scale collapses to zero) got a zero
-  implicit derivative from the interior point's singular KKT system (now its least-squares step);
-- the scale-only stage's derivative was off by up to 1e-2 relative where a row's spread had nearly
-  collapsed (a regularisation scaled by the largest row's curvature) and by up to 1e-4 after its short
-  first run (multipliers converged to the certificate's tolerance only).
+What it guards, in all three drivers where it applies:
+- no nan derivative with respect to ``A``, ``b``, ``P0`` and ``c``: the zero gradient of a point a stage
+  computed and the driver discarded must not meet an infinite local derivative of that stage's arithmetic
+  (:class:`~torch_mppi_cbf.solver.native_common.GradientGate`); about 1 % of random gaussian-form instances
+  without the gate;
+- the interior point's derivative where its KKT system is singular (programs with slack whose scale collapses
+  to zero: a fifth of the ``m = 2, J = 5`` batch), by its least-squares step;
+- the scale-only stage's derivative where a row's spread has nearly collapsed (its derivative step regularised
+  per row) and after its multipliers are converged (the full Newton budget with a derivative wanted).
 """
 
 from __future__ import annotations
@@ -106,7 +105,7 @@ def test_gate_passes_the_kept_instances_and_zeros_the_rest():
     (GradientGate()((z,))[0] * 2).sum().backward()
     assert torch.equal(z.grad, torch.tensor([2.0, 2.0]))
     # a tensor that does not require grad passes as it is (the stages read requires_grad to pick their
-    # derivative: found in review, the parallel-row stage sent the unicycle's programs on when only b required it)
+    # derivative: the parallel-row stage would send the unicycle's programs on when only b requires it)
     a, w = torch.ones(3, 2), torch.ones(3, requires_grad=True)
     ga, gw = GradientGate()((a, w))
     assert ga is a and not ga.requires_grad and gw.requires_grad
