@@ -82,10 +82,15 @@ def test_three_row_stage_derivative_matches_central_differences_and_the_interior
         assert float(((native - central).abs() / (1.0 + central.abs()))[smooth].max()) < 1e-6, k
         ref = directional(ip, direction)
         assert float(((native - ref).abs() / (1.0 + ref.abs())).max()) < 1e-6, k
-    # the four-row programs of the same pool: certified by the stage without gradient, not served with one
-    four = pool.select((solver.stage_of(*pool.args) != THREE) & (route != THREE))
-    cand = solver.run_stage("three rows", *[t.clone().requires_grad_(True) for t in four.args[:1]], *four.args[1:])
-    assert not bool((cand.found & cand.grad_ok).any()) or bool(cand.grad_ok[cand.found].float().mean() < 1.0)
+    # the stage alone on the pool's other programs, with gradients: where it certifies a point, it offers its
+    # derivative exactly where three rows are active there (a fourth one binding: not served)
+    rest = pool.select((route != THREE).nonzero().squeeze(-1)[:400])
+    cand = solver.run_stage("three rows", *[t.clone().requires_grad_(True) for t in rest.args])
+    found = cand.found
+    resid = (rest.A @ cand.mean.detach()[..., None]).squeeze(-1) - rest.b - spread(rest.A, cand.scale.detach(), rest.c, "gaussian")
+    three = ((resid.abs() <= 1e-8 * (1.0 + rest.b.abs())) & (rest.A.norm(dim=-1) > 0)).sum(-1) == 3
+    assert int((found & ~three).sum()) >= 10  # certified points with a fourth active row exist here
+    assert torch.equal(cand.grad_ok[found], three[found])
 
 
 def test_three_row_candidates_degenerate_input():
