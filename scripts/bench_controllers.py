@@ -58,7 +58,7 @@ from torch_mppi_cbf import DoubleIntegrator2D, DynamicUnicycle, GoalCost, Unicyc
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import CollisionPenalty
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.experiments.tables import markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import benchmark_section, markdown_table, publish, write_section
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_threads import Load  # noqa: E402  (the load generator, scripts/bench_threads.py)
@@ -231,10 +231,8 @@ def models_section(a, argv) -> dict:
     head = ["robot", "K", "threads", "load", *(f"{n} (ms)" for n in MODEL_CONTROLLERS), "MPPI-CBF / MPPI",
             "FilteredMPPI / MPPI", "MPPI-CBF / pytorch_mppi", "MPPI-CBF / its 1-thread time"]  # fmt: skip
     theirs = importlib.metadata.version("pytorch-mppi") if HAVE_THEIRS else "not installed (nan)"
-    command = "python scripts/bench_controllers.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    body = "\n".join([
-        "## Robots side by side: threads and load", "",
-        markdown_table(head, rows), "",
+    body = benchmark_section(
+        "Robots side by side: threads and load", markdown_table(head, rows),
         f"`scripts/bench_controllers.py --models-only` (module docstring): the 20-circle field `cluttered_field(3)`, "
         f"T = {T}, float32, the field's start state; the median of {a.repeats} calls after {a.warmup} ({a.clock} "
         f"clock); `default` = {DEFAULT_THREADS} threads (torch's at start-up; this library's controllers keep "
@@ -242,10 +240,8 @@ def models_section(a, argv) -> dict:
         f"generator). {(time.perf_counter() - t0) / 60:.1f} min on {platform.machine()} ({os.cpu_count()} cores, shared; "
         f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, "
         f"pytorch_mppi {theirs}, Python {platform.python_version()}.",
-        "", f"Command: `{command.strip()}`"])  # fmt: skip
-    print(body)
-    if not (a.quick or a.no_write):
-        write_section(a.output, *MODEL_MARKERS, body)
+        "bench_controllers.py", argv)  # fmt: skip
+    publish(body, *MODEL_MARKERS, write=not (a.quick or a.no_write), path=a.output)
     return results
 
 

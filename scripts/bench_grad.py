@@ -19,16 +19,14 @@ T = 4, one round, for the tests; never writes).
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
-import sys
 import time
 
 import torch
 
 from torch_mppi_cbf import MPPICBF, DoubleIntegrator2D, DynamicUnicycle, GoalCost, Unicycle
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.experiments.tables import machine_line, markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 
 START, END = "<!-- bench_grad:start -->", "<!-- bench_grad:end -->"
 
@@ -97,17 +95,14 @@ def main(argv: list[str] | None = None) -> dict:
         torch.set_num_threads(threads)
     rows = [[case, f"{ms[case, False]:.0f}", f"{ms[case, True]:.0f}", f"{ms[case, True] / ms[case, False]:.1f}"]
             for case in dict.fromkeys(c for c, _ in ms)]  # fmt: skip
-    command = shlex.join(["python", "scripts/bench_grad.py", *(argv if argv is not None else sys.argv[1:])])
-    text = "\n".join([
-        "## What a gradient costs (MPPI-CBF, tuning)", "",
-        markdown_table(["case", "ms per call, no gradient", "ms per call + backward", "ratio"], rows), "",
+    text = benchmark_section(
+        "What a gradient costs (MPPI-CBF, tuning)",
+        markdown_table(["case", "ms per call, no gradient", "ms per call + backward", "ratio"], rows),
         f"One MPPI-CBF call (defaults, K = {a.samples}, T = {a.horizon}, float32, one state) under `torch.no_grad()` "
         f"and one followed by `backward()` of the action's sum (to `log_alpha`, `log_c`); median of {a.rounds} "
         f"alternating rounds, one thread. {machine_line((time.perf_counter() - start) / 60)}",
-        "", f"Command: `{command}`"])  # fmt: skip
-    print(text)
-    if not a.no_write and not a.quick:
-        write_section("BENCHMARKS.md", START, END, text)
+        "bench_grad.py", argv)  # fmt: skip
+    publish(text, START, END, write=not a.no_write and not a.quick)
     return ms
 
 

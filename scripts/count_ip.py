@@ -24,7 +24,6 @@ families, one call, for the tests; never writes).
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
 import sys
 import time
@@ -33,7 +32,7 @@ from pathlib import Path
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from torch_mppi_cbf.experiments.tables import machine_line, markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver import native_interior_point as nip
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
@@ -152,18 +151,14 @@ def main(argv: list[str] | None = None) -> dict:
             for (form, m, J), r in results.items() if r is not None]  # fmt: skip
     head = ["form", "m", "J", "instances", "ops / iteration", "iterations", "open per iteration", "polish ops", "ms",
             "converged"]  # fmt: skip
-    command = shlex.join(["python", "scripts/count_ip.py", *(argv if argv is not None else sys.argv[1:])])
-    text = "\n".join([
-        "## The interior point: operations per iteration, iterations", "",
-        markdown_table(head, rows), "",
+    text = benchmark_section(
+        "The interior point: operations per iteration, iterations", markdown_table(head, rows),
         f"Of {a.batch} random general programs per family (`tools/instance_suite.py: random_instances`, seed 0), the "
         f"`instances` the native solver routes to its interior point; float64, one thread, `ms`: the median of "
         f"{a.repeats} calls of `interior_point` on them (module docstring of the script). "
         f"{machine_line((time.perf_counter() - t0) / 60)}",
-        "", f"Command: `{command}`"])  # fmt: skip
-    print(text)
-    if not a.no_write and not a.quick:
-        write_section("BENCHMARKS.md", START, END, text)
+        "count_ip.py", argv)  # fmt: skip
+    publish(text, START, END, write=not a.no_write and not a.quick)
     return results
 
 

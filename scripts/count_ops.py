@@ -28,9 +28,7 @@ import argparse
 import collections
 import functools
 import inspect
-import shlex
 import statistics
-import sys
 import time
 
 import torch
@@ -40,7 +38,7 @@ import torch_mppi_cbf.controllers.mppi_cbf as mppi_cbf
 from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, DynamicUnicycle, FilteredMPPI, GoalCost, Unicycle
 from torch_mppi_cbf.controllers.rows import ConstraintRows
 from torch_mppi_cbf.experiments.fields import cluttered_field
-from torch_mppi_cbf.experiments.tables import machine_line, markdown_table, write_section
+from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer
 
 START, END = "<!-- count_ops:start -->", "<!-- count_ops:end -->"
@@ -182,18 +180,14 @@ def main(argv: list[str] | None = None) -> dict:
         results = measure(samples, a.horizon, a.rounds, a.calls)
     finally:
         torch.set_num_threads(threads)
-    command = shlex.join(["python", "scripts/count_ops.py", *(argv if argv is not None else sys.argv[1:])])
-    text = "\n".join([
-        "## Tensor operations per horizon step", "",
-        table(results), "",
+    text = benchmark_section(
+        "Tensor operations per horizon step", table(results),
         f"Operations that reach a kernel (a `TorchDispatchMode`, under `torch.no_grad()`) per horizon step of one call, "
         f"by the part that issued them (module docstring of the script); T = {a.horizon}, float32, one state; "
         f"`ms per call`: one thread, median over {a.rounds} alternating rounds of the mean of {a.calls} calls; "
         f"`/ MPPI`: against MPPI in the same case and run. {machine_line((time.perf_counter() - start) / 60)}",
-        "", f"Command: `{command}`"])  # fmt: skip
-    print(text)
-    if not a.no_write and not a.quick:
-        write_section("BENCHMARKS.md", START, END, text)
+        "count_ops.py", argv)  # fmt: skip
+    publish(text, START, END, write=not a.no_write and not a.quick)
     return results
 
 

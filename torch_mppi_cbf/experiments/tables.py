@@ -131,3 +131,21 @@ def machine_line(minutes: float) -> str:
     return (f"{minutes:.1f} min on {platform.machine()} ({platform.system()}), {os.cpu_count()} cores shared with other "
             f"users (1-minute load average {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, Python "
             f"{platform.python_version()}.")  # fmt: skip
+
+
+def benchmark_section(title: str, table: str, caption: str, script: str, argv: Sequence[str] | None) -> str:
+    """A benchmark script's section of ``BENCHMARKS.md``: ``## title``, the table, the caption (what was measured,
+    with :func:`machine_line`) and the command that reproduces it (``python scripts/<script> <argv>``; ``argv``
+    None: this process's arguments)."""
+    import shlex
+    import sys
+
+    command = shlex.join(["python", f"scripts/{script}", *(argv if argv is not None else sys.argv[1:])])
+    return "\n".join([f"## {title}", "", table, "", caption, "", f"Command: `{command}`"])
+
+
+def publish(text: str, start: str, end: str, *, write: bool, path: str | os.PathLike[str] = "BENCHMARKS.md") -> None:
+    """Print a benchmark section and, with ``write``, put it between its markers in ``path`` (:func:`write_section`)."""
+    print(text)
+    if write:
+        write_section(path, start, end, text)
