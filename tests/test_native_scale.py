@@ -159,11 +159,27 @@ def test_scale_stage_float32_and_fixed_modes():
         torch.testing.assert_close(x[on].double(), y[on], rtol=1e-4, atol=1e-5)
 
 
+def _dropped_row_binds(J: int, c: float = 2.0) -> Batch:
+    """One program whose working set (six rows) leaves out a row that binds at the solution: ``P0 =
+    diag(1, 0.01)``, ``mu0 = 0``; a row along ``(1, 1) / sqrt 2`` violated at ``P0`` (margin ``0.3 c`` at the
+    mean against a spread of ``0.71 c``), five rows along ``(1, 0)`` that hold with margin ``0.02..0.06 c`` to
+    spare, and a row along ``(0, 1)`` with ``0.09 c`` to spare, the least pressing: shrinking the scale along the
+    first row turns ``P^T (0, 1)`` (spread ``0.01 c`` at ``P0``) into ``0.1 c``, where it binds; the rest zero rows."""
+    A, b = torch.zeros(1, J, 2, dtype=F64), -torch.ones(1, J, dtype=F64)
+    A[0, 0], b[0, 0] = torch.tensor([1.0, 1.0], dtype=F64) / 2**0.5, -0.3 * c
+    for k in range(5):
+        A[0, 1 + k], b[0, 1 + k] = torch.tensor([1.0, 0.0], dtype=F64), -(1.02 + 0.01 * k) * c
+    A[0, 6], b[0, 6] = torch.tensor([0.0, 1.0], dtype=F64), -0.1 * c
+    P0 = torch.diag(torch.tensor([1.0, 0.01], dtype=F64)).unsqueeze(0)
+    return Batch(A, b, torch.zeros(1, 2, dtype=F64), P0, torch.full((1,), c, dtype=F64), family="limits")
+
+
 def test_scale_stage_working_set_equals_all_rows():
     """Compact mode runs the scale stage on its ``rows`` most pressing rows: with extra rows (random
     directions, margins of 0.4 to 1.5 times their spread at P0) the solution equals the stage on all rows to
     1e-9 on every instance, and instances where a dropped row binds at the working set's point are solved
-    again on all rows (the case occurs in this batch)."""
+    again on all rows (a program built so, :func:`_dropped_row_binds`, the last of the batch: its solution
+    has the dropped row active and equals cvxpy's)."""
     base = limit_instances(100, 2, seed=9)
     g = torch.Generator().manual_seed(10)
     B, extra = len(base), 6
@@ -171,7 +187,9 @@ def test_scale_stage_working_set_equals_all_rows():
     Ax = (0.5 + 2.0 * torch.rand(B, extra, 1, generator=g, dtype=F64)) * torch.stack([ang.cos(), ang.sin()], -1)
     spread0 = base.c[:, None] * (Ax @ base.P0).norm(dim=-1)
     bx = -(0.4 + 1.1 * torch.rand(B, extra, generator=g, dtype=F64)) * spread0  # margin at the mean, mu0 = 0
-    batch = Batch(torch.cat([base.A, Ax], 1), torch.cat([base.b, bx], 1), base.mu0, base.P0, base.c, family="limits")
+    hand = _dropped_row_binds(base.A.shape[1] + extra)
+    batch = Batch(*(torch.cat([x, y], 0) for x, y in zip((torch.cat([base.A, Ax], 1), torch.cat([base.b, bx], 1), base.mu0, base.P0, base.c), hand.args)),
+                  family="limits")  # fmt: skip
     J = batch.A.shape[1]
     solver = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
     full_calls = []
@@ -192,3 +210,30 @@ def test_scale_stage_working_set_equals_all_rows():
     f = ref.found
     for x, y in zip(ws[:3], ref[:3]):
         torch.testing.assert_close(x[f], y[f], rtol=1e-9, atol=1e-9)
+    # the built program: certified, its dropped row (row 6) active with row 0, cvxpy's solution
+    assert bool(ws.found[-1])
+    act = _active(hand, ws.mean[-1:], ws.scale[-1:], ws.slack[-1:], "gaussian")[0]
+    assert bool(act[0]) and bool(act[6]) and int(act.sum()) == 2, act
+    r = reference_solve(*(t[0].numpy() for t in hand.args[:4]), float(hand.c[0]), "gaussian")
+    torch.testing.assert_close(ws.scale[-1], torch.as_tensor(r["scale"]), rtol=0, atol=1e-6)
+    torch.testing.assert_close(ws.mean[-1], torch.as_tensor(r["mean"]), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("form", ["gaussian", "paper"])
+def test_scale_stage_early_exit_equals_full_budget(form):
+    """The early-exit run (instances leave once certified or at the scale-only optimum the certificate
+    refuses) certifies exactly the instances the full fixed budget does, at the same point (1e-9), on
+    programs of a robot with limits (the mean stays in most) and random ones (the mean must move in many),
+    m = 2 and 3."""
+    batches = [limit_instances(150, 2, seed=21, form=form, mean_moves=0.3),
+               random_instances(150, 4, 2, seed=22, form=form), random_instances(150, 5, 3, seed=23, form=form)]  # fmt: skip
+    for batch in batches:
+        kw = dict(form=form, rho=RHO, feas_tol=1e-9, par_tol=1e-12, iters=12)
+        with torch.no_grad():
+            full = scale_candidates(*batch.args, check_every=0, **kw)
+            early = scale_candidates(*batch.args, check_every=4, **kw)
+        assert int(full.found.sum()) >= 10 and int((~full.found).sum()) >= 10, int(full.found.sum())
+        assert bool((early.found == full.found).all())
+        f = full.found
+        for x, y in zip(early[:3], full[:3]):
+            torch.testing.assert_close(x[f], y[f], rtol=1e-9, atol=1e-9)

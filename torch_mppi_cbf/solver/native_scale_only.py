@@ -121,7 +121,7 @@ def scale_candidates(
         feas_tol: relative feasibility tolerance of the certificate.
         par_tol: rows with ``|cos| >= 1 - par_tol`` lie on one line.
         iters: Newton steps (at most).
-        check_every: ``k > 0``: stop when every instance is certified, tested every ``k`` steps (a host
+        check_every: ``k > 0``: an early-exit test every ``k`` steps (a host
             synchronisation each); ``0``: always ``iters`` steps, no synchronisation.
 
     Returns:
@@ -200,34 +200,59 @@ def scale_candidates(
         mask = free if g.dim() == 2 else free.unsqueeze(1)
         return torch.where(mask, step, 0.0).nan_to_num(0.0, 0.0, 0.0)
 
+    steps = torch.tensor(_STEPS, dtype=f64, device=A.device)
+
+    def iterate(kappa, Ad, td, Pd, S, r, rows):
+        """One projected Newton step (module docstring) of the instances given."""
+        g, H = grad_hess(kappa, Ad, td, Pd)
+        free = rows & ((kappa > 0) | (g > 0))
+        # Newton on r_j / ||y_j|| = 1 (linear in kappa for one row) and on g = 0, both along the arc
+        yn = (2.0 * g + td).clamp_min(0.0).sqrt()
+        w = torch.where(r > 0, yn.square() * (yn / r.clamp_min(tiny) - 1.0), g)
+        # (several rows free but not all binding make H nearly singular: a damped Newton step and a
+        # diagonal (Jacobi) step keep the ascent going until the free set is the binding one)
+        gf = torch.where(free, g, 0.0)
+        jacobi = gf / (-H.diagonal(dim1=-2, dim2=-1)).clamp_min(tiny)
+        d = torch.cat([newton(torch.stack([torch.where(free, w, 0.0), gf], 1), H, free), newton(gf, H, free, 1e-3).unsqueeze(1),
+                       jacobi.unsqueeze(1)], 1)  # (B, 4, J)  # fmt: skip
+        trial = (kappa[:, None, None] + steps[:, None] * d.unsqueeze(2)).flatten(1, 2).clamp_min(0.0)  # (B, 2T, J)
+        Mt = _inverse(_gram(Ad, trial))
+        phi = -0.5 * (Mt * S.unsqueeze(1)).sum((-1, -2)) - 0.5 * (trial * td.unsqueeze(1)).sum(-1)
+        phi = torch.where(torch.isfinite(phi), phi, -torch.inf)
+        best = phi.max(1, keepdim=True).indices  # ties: the longest step
+        return trial.gather(1, best.unsqueeze(-1).expand(-1, 1, J)).squeeze(1)
+
     with torch.no_grad():
         Ad, Pd, td = Ap.detach(), Pp.detach(), t.detach()
         S = Pd @ Pd.mT
         r = td.sqrt()
         kappa = torch.zeros_like(td)
-        steps = torch.tensor(_STEPS, dtype=f64, device=A.device)
-        for it in range(iters):
-            g, H = grad_hess(kappa, Ad, td, Pd)
-            free = newton_rows & ((kappa > 0) | (g > 0))
-            # Newton on r_j / ||y_j|| = 1 (linear in kappa for one row) and on g = 0, both along the arc
-            yn = (2.0 * g + td).clamp_min(0.0).sqrt()
-            w = torch.where(r > 0, yn.square() * (yn / r.clamp_min(tiny) - 1.0), g)
-            # (several rows free but not all binding make H nearly singular: a damped Newton step and a
-            # diagonal (Jacobi) step keep the ascent going until the free set is the binding one)
-            gf = torch.where(free, g, 0.0)
-            jacobi = gf / (-H.diagonal(dim1=-2, dim2=-1)).clamp_min(tiny)
-            d = torch.cat([newton(torch.stack([torch.where(free, w, 0.0), gf], 1), H, free), newton(gf, H, free, 1e-3).unsqueeze(1),
-                           jacobi.unsqueeze(1)], 1)  # (B, 4, J)  # fmt: skip
-            trial = (kappa[:, None, None] + steps[:, None] * d.unsqueeze(2)).flatten(1, 2).clamp_min(0.0)  # (B, 2T, J)
-            Mt = _inverse(_gram(Ad, trial))
-            phi = -0.5 * (Mt * S.unsqueeze(1)).sum((-1, -2)) - 0.5 * (trial * td.unsqueeze(1)).sum(-1)
-            phi = torch.where(torch.isfinite(phi), phi, -torch.inf)
-            best = phi.max(1, keepdim=True).indices  # ties: the longest step
-            kappa = trial.gather(1, best.unsqueeze(-1).expand(B, 1, J)).squeeze(1)
-            if check_every and (it + 1) % check_every == 0:
-                P = _inverse(_gram(Ad, kappa)) @ Pd
-                if bool(_certify(kappa, P, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol)[0].all()):
+        if not check_every:  # a fixed budget, every instance, no host synchronisation
+            for _ in range(iters):
+                kappa = iterate(kappa, Ad, td, Pd, S, r, newton_rows)
+        else:
+            # early exit: at each test the instances that are done leave the iteration (certified, or at the
+            # scale-only program's optimum, which the full program's certificate refuses: more steps would only
+            # refine a point the next stage takes anyway); it stops when none is left
+            cert = (A, b, e0, Amu0, P0, c, Z, AZp, live)
+            idx = None  # the instances still iterating (None: all)
+            sub = (kappa, Ad, td, Pd, S, r, newton_rows)
+            for it in range(iters):
+                sub = (iterate(*sub),) + sub[1:]
+                if (it + 1) % check_every or it + 1 == iters:
+                    continue
+                P = _inverse(_gram(sub[1], sub[0])) @ sub[3]
+                cs = cert if idx is None else tuple(x.index_select(0, idx) for x in cert)
+                found, _, optimal = _certify(sub[0], P, *cs, paper, rho, feas_tol, parts=True)
+                left = ~(found | optimal)
+                if not bool(left.any()):
                     break
+                if not bool(left.all()):
+                    kappa = sub[0] if idx is None else kappa.index_copy(0, idx, sub[0])
+                    keep = left.nonzero().squeeze(-1)
+                    idx = keep if idx is None else idx.index_select(0, keep)
+                    sub = tuple(x.index_select(0, keep) for x in sub)
+            kappa = sub[0] if idx is None else kappa.index_copy(0, idx, sub[0])
         g, H = grad_hess(kappa, Ad, td, Pd)
         free = newton_rows & (kappa > 0)
     # one Newton step with the data's graph: value ~kappa, derivative the implicit one (module docstring);
@@ -253,13 +278,15 @@ def scale_candidates(
 class ScaleOnly(Stage):
     """The scale-only optimum (module docstring), any ``m``, both forms; certified by the KKT conditions of
     the full program. Compact mode runs it only on the instances it can certify (every row holds at the
-    mean), on a working set of the :attr:`rows` most pressing rows, a short first run then the rest with the
-    full budget; the fixed-shape modes run :attr:`iters` steps on every instance of the buffer.
+    mean), on a working set of the :attr:`rows` most pressing rows, in one run from which, at each early-exit
+    test, the instances that are done leave: certified, or at the scale-only program's optimum where the full
+    program's certificate refuses it (the mean must move: further steps would refine a point the next stage
+    replaces); the fixed-shape modes run :attr:`iters` steps on every instance of the buffer.
 
     Args:
         rows: rows of the working set (compact mode; its Newton systems grow with the rows).
         iters: Newton steps, at most.
-        check_every: compact mode: steps of the first run, then between the early-exit tests.
+        check_every: compact mode: steps between the early-exit tests.
     """
 
     name = "scale only"
@@ -291,19 +318,15 @@ class ScaleOnly(Stage):
                          torch.zeros_like(ok).index_copy(0, idx, sc.found), cost)  # fmt: skip
 
     def _runs(self, data, kw) -> Candidate:
-        """A short first run (most instances are certified within a few steps), the rest again with the full budget.
-        With a derivative wanted, the full budget for all: the derivative is taken at the returned multipliers,
-        which the certificate accepts within its tolerances (1e-9 relative in the rows), with a binding row's
-        still at zero among them. After the short run, derivatives off by up to 1e-5 relative on random
-        programs; after the full budget they match central differences (``tests/test_native_gradient_gate.py``)."""
+        """One run, the instances that are done leaving it at each early-exit test (:func:`scale_candidates`;
+        most are certified within a few steps). With a derivative wanted, the full budget for all: the
+        derivative is taken at the returned multipliers, which the certificate accepts within its tolerances
+        (1e-9 relative in the rows), with a binding row's still at zero among them. After a short run,
+        derivatives off by up to 1e-5 relative on random programs; after the full budget they match central
+        differences (``tests/test_native_gradient_gate.py``)."""
         if torch.is_grad_enabled() and any(t.requires_grad for t in data):
             return scale_candidates(*data, check_every=0, **kw)
-        sc = scale_candidates(*data, check_every=0, **{**kw, "iters": self.check_every})
-        if not bool(sc.found.all()):
-            rest = (~sc.found).nonzero().squeeze(-1)
-            sc2 = scale_candidates(*(t.index_select(0, rest) for t in data), check_every=self.check_every, **kw)
-            sc = sc.index_copy(rest, sc2)
-        return sc
+        return scale_candidates(*data, check_every=self.check_every, **kw)
 
     def _working_set(self, solver, data, kw) -> Candidate:
         """The stage on the :attr:`rows` rows of least normalised margin at ``(mu0, P0)``: a point certified
@@ -333,8 +356,10 @@ class ScaleOnly(Stage):
 
 
 @torch.no_grad()
-def _certify(kappa, scale, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol):
-    """``(B,)`` the KKT certificate of ``(mu0, scale, 0)`` (module docstring) and the ``(B, J)`` margins."""
+def _certify(kappa, scale, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas_tol, parts: bool = False):
+    """``(B,)`` the KKT certificate of ``(mu0, scale, 0)`` (module docstring) and the ``(B, J)`` margins; with
+    ``parts`` also ``(B,)`` whether ``scale`` is the optimum of the scale-only program (every row held, the
+    multipliers complementary: the KKT conditions of the squared program in ``kappa``), certified or not."""
     Y = A @ scale
     rn = Y.norm(dim=-1)
     spread = c[:, None] * (rn.square() if paper else rn)
@@ -359,4 +384,7 @@ def _certify(kappa, scale, A, b, e0, Amu0, P0, c, Z, AZp, live, paper, rho, feas
     mean_stays = (A.mT @ lam.unsqueeze(-1)).squeeze(-1).abs().amax(-1) <= 1.0 + 1e-9
     no_slack = (lam <= rho).all(-1)
     finite = torch.isfinite(scale).flatten(1).all(-1) & torch.isfinite(lam).all(-1)
-    return feasible & complementary & stationary & mean_stays & no_slack & finite & collapse_ok, margin
+    found = feasible & complementary & stationary & mean_stays & no_slack & finite & collapse_ok
+    if parts:
+        return found, margin, feasible & complementary & finite
+    return found, margin
