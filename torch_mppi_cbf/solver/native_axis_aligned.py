@@ -231,7 +231,16 @@ class AxisAligned(Stage):
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.form == "gaussian" and solver.m == 2 and not (grad_A and solver.a_grad == "exact")
 
-    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate | None:
         feas_tol, par_tol = tolerances(data[0].dtype)
+        if not fixed:
+            # no row of the batch on an axis: the reduced program is empty, its optimum (mu0, P0) is certified
+            # only where no row binds, (the first stage serves those); none here (one host synchronisation)
+            with torch.no_grad():
+                A = data[0].to(torch.float64)
+                an2 = A.square().sum(-1)
+                aligned = (an2 > 0) & (an2 - A.abs().amax(-1).square() <= par_tol**2 * an2)
+            if not bool(aligned.any()):
+                return None
         return axis_candidates(*data, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, max_rows=solver.max_rows,
                                adaptive=not fixed)  # fmt: skip
