@@ -217,3 +217,26 @@ def test_more_rows_serve_footprint_programs():
     assert bool((more.found | ~alone.found).all())  # what the first working set serves, it still serves
     for x, y in zip(more[:3], ref[:3]):
         torch.testing.assert_close(x[more.found], y[more.found], rtol=1e-7, atol=1e-7)
+
+
+def test_rest_phase_resumes_the_whole_procedure():
+    """The table's split of the stage: the first phase, then the rest phase (``resume``: it repeats the first
+    run without certifying it again) on the instances the first leaves, serve exactly the instances that the
+    whole procedure (``phase="all"``) serves, at the same points (1e-9); the rest phase serves some."""
+    from torch_mppi_cbf.solver.native_common import Prior
+
+    rest_served = 0
+    for batch in _batches() + [random_instances(400, 6, 2, seed=47, violated=(2, 4))]:
+        solver = NativeSafeDistribution(2, batch.A.shape[1], form="gaussian", slack_penalty=RHO)
+        with torch.no_grad():
+            whole = TwoRows(phase="all").solve(solver, batch.args, Prior(), fixed=False)
+            first = TwoRows(phase="first").solve(solver, batch.args, Prior(), fixed=False)
+            left = (~first.found).nonzero().squeeze(-1)
+            rest = TwoRows(phase="rest").solve(solver, tuple(t.index_select(0, left) for t in batch.args), Prior(), fixed=False)
+        found = first.found.index_put((left,), rest.found)
+        assert bool((found == whole.found).all())
+        rest_served += int(rest.found.sum())
+        points = [x.index_put((left,), y) for x, y in zip(first[:3], rest[:3])]
+        for x, y in zip(points, whole[:3]):
+            torch.testing.assert_close(x[found], y[found], rtol=1e-9, atol=1e-9)
+    assert rest_served >= 5, rest_served

@@ -46,9 +46,9 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    two cars' stopping-distance rows), by Newton on the two multipliers of the scale's stationarity, every
    pair of the most pressing rows and every pattern of the mean's move batched; certified by
    :func:`.native_collapsed_row.kkt_certificate` on every row.
-   The table runs its first Newton run here and the whole procedure again (the first run repeated, then the
-   continuation, restarts and further pairs) as stage 8 on what reaches it, after the three-row stage, which
-   serves the programs the continuation cannot.
+   The table runs its first Newton run here and the rest of the procedure (the first run repeated for its end
+   point, not certified again, then the continuation, restarts and further pairs) as stage 8 on what reaches
+   it, after the three-row stage, which serves the programs the continuation cannot.
 7. **Three rows** (:mod:`.native_three_rows`, gaussian form, ``m = 2``, with or without gradient): three
    active rows, the mean moving (an acceleration-controlled robot's CBF row with two limit rows), by Newton on
    the active set's optimality conditions in ``(log kappa, d)``, every triple of the four most pressing rows

@@ -234,7 +234,8 @@ def _systems_of(data, inst: torch.Tensor, rows: torch.Tensor, coords: torch.Tens
 
 
 def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int = 3, iters: int = 12,
-                       first: int | None = None, more_rows: int | None = None, _beyond: int = 0) -> Candidate:  # fmt: skip
+                       first: int | None = None, more_rows: int | None = None, resume: bool = False,
+                       _beyond: int = 0) -> Candidate:  # fmt: skip
     """The stage's candidate for every instance (module docstring): the first certified system's point
     (``found``), elsewhere the feasible no-change point ``(mu0, P0)`` with its least slack (not found).
 
@@ -252,6 +253,9 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
             first working set so; elsewhere its pairs were the most pressing ones, and the further pairs
             served none of the double integrator's programs with limit rows, ``tools/instance_suite.py:
             model_pool``, while taking three quarters of the stage's time there).
+        resume: compact mode, the instances that a first run of ``first`` steps on this working set left (the
+            table's ``"rest"`` phase): that run is repeated for its end point, the start of the continuation,
+            without certifying its systems or the scale-kept ones again (they certified none of these).
     """
     dt = A.dtype
     data = tuple(t.to(torch.float64) for t in (A, b, mu0, P0, c))
@@ -292,7 +296,8 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
             return tuple(t.index_copy(0, idx, v) for t, v in zip((cert, mu, P), out))
 
         base = torch.arange(B, device=dev).unsqueeze(-1) * C  # static index sets (no host synchronisation)
-        cert, mu, P = certify((base + torch.arange(Cn, C, device=dev)).flatten(), False)
+        if not resume:
+            cert, mu, P = certify((base + torch.arange(Cn, C, device=dev)).flatten(), False)
         one = s.moving.sum(-1) == 1
         a2 = s.a.gather(-1, s.coords.unsqueeze(-2).expand(-1, 2, -1))
         signed = ((a2 * s.sigma.unsqueeze(-2)) > 0).any(-2)  # (N, 2): a row pushes the coordinate towards sigma
@@ -301,9 +306,10 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         run = (base + torch.arange(Cn, device=dev)).flatten() if first is None else plausible.nonzero().squeeze(-1)
         steps = iters if first is None else min(first, iters)
         u = u.index_copy(0, run, _newton(s.index(run), u.index_select(0, run), steps))
-        cert, mu, P = certify(run, True)
+        if not resume:
+            cert, mu, P = certify(run, True)
         left = ~cert.view(B, C).any(-1)
-        if first is not None and steps < iters and bool(left.any()):
+        if first is not None and steps < iters and (resume or bool(left.any())):
             # the systems of the instances the first run leaves, continued and restarted from two other
             # points (a run can stall in a valley of ||F|| where both kappa -> 0), the first certified copy kept
             rest = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1)
@@ -404,4 +410,6 @@ class TwoRows(Stage):
             return two_row_candidates(*data, iters=self.iters, first=None, more_rows=None, **kw)
         if self.phase == "first":
             return two_row_candidates(*data, iters=self.first, first=self.first, more_rows=None, **kw)
-        return two_row_candidates(*data, iters=self.iters, first=self.first, more_rows=self.more_rows, **kw)
+        # "all" runs the whole procedure; "rest" resumes after the first phase's run (which served none of these)
+        return two_row_candidates(*data, iters=self.iters, first=self.first, more_rows=self.more_rows,
+                                  resume=self.phase == "rest", **kw)  # fmt: skip
