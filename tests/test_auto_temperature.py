@@ -76,3 +76,25 @@ def test_cli_takes_lambda_auto_and_the_target(tmp_path):
     assert main(["run", "--scenario", "single", "--controller", "mppi", "--samples", "20", "--horizon", "4",
                  "--lambda", "hot", "--out", str(tmp_path / "bad")]) == 2  # the usage error of --lambda
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("shape, parts", [((3, 50), 16), ((2, 3000), 4), ((5, 6000), 2)])
+def test_auto_temperature_every_grid_size(shape, parts):
+    """Whatever grid the batch's size selects (16, 4 or 2 parts per step), the temperature's weights have the
+    target ESS (1e-6) and it equals a plain 48-step bisection's (1e-9 relative in ``log lambda``'s bracket)."""
+    from torch_mppi_cbf.controllers.base import _temperature_grid
+
+    g = torch.Generator().manual_seed(sum(shape))
+    gap = torch.rand(*shape, generator=g, dtype=F64).pow(3) * 50.0
+    gap = gap - gap.amin(-1, keepdim=True)
+    target = 0.07 * shape[1]
+    lam = auto_temperature(gap, target)
+    torch.testing.assert_close(_ess(gap, lam), torch.full((shape[0],), target, dtype=F64), rtol=1e-6, atol=0)
+    scale = gap.mean(-1, keepdim=True)
+    lo, hi = torch.log(scale * 1e-9), torch.log(scale * 1e9)
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        small = _ess(gap, mid.exp()).unsqueeze(-1) < target
+        lo, hi = torch.where(small, mid, lo), torch.where(small, hi, mid)
+    torch.testing.assert_close(lam.log(), 0.5 * (lo + hi), rtol=0, atol=1e-9 * float((hi - lo).abs().max() * 2**48))
+    assert _temperature_grid(gap.numel()) == parts

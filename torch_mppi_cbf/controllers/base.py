@@ -97,8 +97,16 @@ def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     return F.linear(eps, L)
 
 
-AUTO_TEMPERATURE_STEPS = 48
-"""Bisection steps of :func:`auto_temperature` on ``log lambda`` (the bracket shrinks by ``2^48``)."""
+AUTO_TEMPERATURE_BITS = 48
+"""The bracket of :func:`auto_temperature` on ``log lambda`` shrinks by ``2^48`` (a bisection's 48 steps)."""
+
+
+def _temperature_grid(n: int) -> int:
+    """Parts of :func:`auto_temperature`'s grid per step for ``n = E K`` costs: 16 (12 steps) where the number
+    of tensor operations sets the time, 4 (24 steps) and 2 (a bisection) as the arithmetic grows (measured with
+    one thread on this project's CPU: ``E K = 100``: 0.33 ms against a bisection's 1.13 ms; ``5 000``: 1.16 against
+    1.55; ``50 000``: the bisection fastest)."""
+    return 16 if n <= 2000 else 4 if n <= 20000 else 2
 
 
 def auto_temperature(gap: torch.Tensor, target: float) -> torch.Tensor:
@@ -106,21 +114,28 @@ def auto_temperature(gap: torch.Tensor, target: float) -> torch.Tensor:
     ``1 / sum_k w_k^2`` closest to ``target`` (a number of samples), per row of ``gap (E, K) >= 0``.
 
     The effective sample size grows monotonically from 1 (``lambda -> 0``, only the best sample) to ``K``
-    (``lambda -> inf``, uniform over the finite costs), so a fixed number of bisection steps on ``log lambda``
-    within ``[1e-9, 1e9]`` times the mean finite gap finds it without host synchronisation. Rows with a
-    single finite cost (or none) get the bracket's top. Not differentiated: callers pass a detached ``gap``.
+    (``lambda -> inf``, uniform over the finite costs), so a fixed number of search steps on ``log lambda``
+    within ``[1e-9, 1e9]`` times the mean finite gap finds it without host synchronisation: each step evaluates
+    the interior points of a grid of the bracket at once (16 parts for small batches, :func:`_temperature_grid`)
+    and keeps the part where the size crosses the target, until the bracket has shrunk by ``2^48`` (a bisection's
+    48 steps in 12 steps of batched evaluations where the number of tensor operations, not their size, sets the
+    time). Rows with a single finite cost get the bracket's top. Not differentiated: callers pass a detached
+    ``gap``.
     """
     finite = torch.isfinite(gap)
     scale = torch.where(finite, gap, 0.0).sum(-1, keepdim=True) / finite.sum(-1, keepdim=True).clamp_min(1)
     scale = scale.clamp_min(torch.finfo(gap.dtype).tiny ** 0.5)
     lo = torch.log(scale * 1e-9)
     hi = torch.log(scale * 1e9)
-    for _ in range(AUTO_TEMPERATURE_STEPS):
-        mid = 0.5 * (lo + hi)
-        w = torch.softmax(-gap / mid.exp(), -1)
-        small = 1.0 / (w * w).sum(-1, keepdim=True) < target  # too concentrated: a larger lambda
-        lo = torch.where(small, mid, lo)
-        hi = torch.where(small, hi, mid)
+    G = _temperature_grid(gap.numel())
+    frac = torch.arange(G + 1, dtype=gap.dtype, device=gap.device) / G
+    neg, concentrated = -gap.unsqueeze(-2), 1.0 / target  # sum_k w_k^2 above it: too concentrated
+    for _ in range(AUTO_TEMPERATURE_BITS // (G.bit_length() - 1)):
+        grid = lo + (hi - lo) * frac  # (E, G + 1)
+        w = torch.softmax(neg / grid[:, 1:-1].exp().unsqueeze(-1), -1)  # (E, G - 1, K) at the interior points
+        # the points too concentrated are those below the crossing (monotone): their count is its part
+        n = ((w * w).sum(-1) > concentrated).sum(-1, keepdim=True)
+        lo, hi = grid.gather(-1, n), grid.gather(-1, n + 1)
     return (0.5 * (lo + hi)).exp()
 
 
