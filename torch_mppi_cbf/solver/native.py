@@ -257,8 +257,8 @@ class NativeSafeDistribution(nn.Module):
 
     def run_stage(self, name: str, A, b, mu0, P0, c, *, fixed: bool = False) -> Candidate:
         """The stage called ``name`` alone on a batch, every instance and every row (no earlier stage:
-        the interior point without screening), in compact mode or, with ``fixed``, the fixed-shape one. For
-        tests and reports."""
+        the interior point without screening), in compact mode or, with ``fixed``, the fixed-shape one (compact mode: None where
+        the stage can serve none of the batch, as the driver reads it). For tests and reports."""
         return self.STAGES[self.stage_index(name)].solve(self, (A, b, mu0, P0, c), Prior(), fixed=fixed)
 
     # ------------------------------------------------------------------------------------ drivers

@@ -294,7 +294,7 @@ class ScaleOnly(Stage):
     def __init__(self, rows: int = 6, iters: int = 12, check_every: int = 4) -> None:
         self.rows, self.iters, self.check_every = rows, iters, check_every
 
-    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
+    def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate | None:
         A, b, mu0, P0, c = data
         feas_tol, par_tol = tolerances(A.dtype)
         kw = dict(form=solver.form, rho=solver.slack_penalty, feas_tol=feas_tol, par_tol=par_tol, iters=self.iters)
@@ -308,6 +308,8 @@ class ScaleOnly(Stage):
             live = A.abs().amax(-1) > 0
             ok = ~(live & (e0 < -feas_tol * (1.0 + b.abs() + Amu0.abs()))).any(-1)
         idx = ok.nonzero().squeeze(-1)
+        if idx.numel() == 0:  # a row violated at the mean in every instance: none for this stage
+            return None
         sc = self._working_set(solver, tuple(t.index_select(0, idx) for t in data), kw)
         if bool(ok.all()):
             return sc
