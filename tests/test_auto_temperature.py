@@ -98,3 +98,19 @@ def test_auto_temperature_every_grid_size(shape, parts):
         lo, hi = torch.where(small, mid, lo), torch.where(small, hi, mid)
     torch.testing.assert_close(lam.log(), 0.5 * (lo + hi), rtol=0, atol=1e-9 * float((hi - lo).abs().max() * 2**48))
     assert _temperature_grid(gap.numel()) == parts
+
+
+def test_auto_temperature_huge_gaps_and_leading_dimensions():
+    """float32 gaps near its range (``mean * 1e9`` overflows) still give finite weights at the target ESS, and
+    any leading dimensions give each row's own temperature (``(..., K) -> (..., 1)``)."""
+    g = torch.Generator().manual_seed(3)
+    huge = torch.rand(2, 60, generator=g) * 1e30
+    huge = huge - huge.amin(-1, keepdim=True)
+    lam = auto_temperature(huge, 12.0)
+    assert bool(torch.isfinite(lam).all())
+    torch.testing.assert_close(_ess(huge.double(), lam.double()), torch.full((2,), 12.0, dtype=F64), rtol=1e-4, atol=0)
+    gap = torch.rand(2, 3, 50, generator=g, dtype=F64) * 4.0
+    lam = auto_temperature(gap, 9.0)
+    assert lam.shape == (2, 3, 1)
+    torch.testing.assert_close(lam, torch.stack([auto_temperature(gap[i], 9.0) for i in range(2)]), rtol=0, atol=0)
+    torch.testing.assert_close(auto_temperature(gap[0, 0], 9.0), lam[0, 0], rtol=0, atol=0)

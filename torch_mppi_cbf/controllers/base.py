@@ -111,7 +111,8 @@ def _temperature_grid(n: int) -> int:
 
 def auto_temperature(gap: torch.Tensor, target: float) -> torch.Tensor:
     r"""The temperature ``lambda (E, 1)`` whose weights ``softmax(-gap / lambda)`` have the effective sample size
-    ``1 / sum_k w_k^2`` closest to ``target`` (a number of samples), per row of ``gap (E, K) >= 0``.
+    ``1 / sum_k w_k^2`` closest to ``target`` (a number of samples), per row of ``gap (E, K) >= 0`` (any leading
+    dimensions: ``(..., K) -> (..., 1)``).
 
     The effective sample size grows monotonically from 1 (``lambda -> 0``, only the best sample) to ``K``
     (``lambda -> inf``, uniform over the finite costs), so a fixed number of search steps on ``log lambda``
@@ -125,14 +126,16 @@ def auto_temperature(gap: torch.Tensor, target: float) -> torch.Tensor:
     finite = torch.isfinite(gap)
     scale = torch.where(finite, gap, 0.0).sum(-1, keepdim=True) / finite.sum(-1, keepdim=True).clamp_min(1)
     scale = scale.clamp_min(torch.finfo(gap.dtype).tiny ** 0.5)
-    lo = torch.log(scale * 1e-9)
-    hi = torch.log(scale * 1e9)
+    # the bracket in log space (scale * 1e9 overflows float32 for gaps above ~3e29: the top is then finite here,
+    # its temperature exp(top) = inf, uniform weights, as a bisection's would be)
+    log_scale = torch.log(scale)
+    lo, hi = log_scale - 9.0 * math.log(10.0), log_scale + 9.0 * math.log(10.0)
     G = _temperature_grid(gap.numel())
     frac = torch.arange(G + 1, dtype=gap.dtype, device=gap.device) / G
     neg, concentrated = -gap.unsqueeze(-2), 1.0 / target  # sum_k w_k^2 above it: too concentrated
     for _ in range(AUTO_TEMPERATURE_BITS // (G.bit_length() - 1)):
-        grid = lo + (hi - lo) * frac  # (E, G + 1)
-        w = torch.softmax(neg / grid[:, 1:-1].exp().unsqueeze(-1), -1)  # (E, G - 1, K) at the interior points
+        grid = lo + (hi - lo) * frac  # (..., G + 1)
+        w = torch.softmax(neg / grid[..., 1:-1].exp().unsqueeze(-1), -1)  # (..., G - 1, K) at the interior points
         # the points too concentrated are those below the crossing (monotone): their count is its part
         n = ((w * w).sum(-1) > concentrated).sum(-1, keepdim=True)
         lo, hi = grid.gather(-1, n), grid.gather(-1, n + 1)
