@@ -280,8 +280,8 @@ class ScaleOnly(Stage):
     the full program. Compact mode runs it only on the instances it can certify (every row holds at the
     mean), on a working set of the :attr:`rows` most pressing rows, in one run from which, at each early-exit
     test, the instances that are done leave: certified, or at the scale-only program's optimum where the full
-    program's certificate refuses it (the mean must move: further steps would refine a point the next stage
-    replaces); the fixed-shape modes run :attr:`iters` steps on every instance of the buffer.
+    program's certificate refuses it (the mean must move or slack is needed: further steps would refine a
+    point the next stage replaces); the fixed-shape modes run :attr:`iters` steps on every instance of the buffer.
 
     Args:
         rows: rows of the working set (compact mode; its Newton systems grow with the rows).

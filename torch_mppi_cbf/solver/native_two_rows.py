@@ -373,8 +373,10 @@ class TwoRows(Stage):
         more_rows: compact mode: the instances still left, on the further pairs of this many rows.
         phase: ``"all"`` (the whole procedure); ``"first"``, compact mode's first run only (``first`` steps on
             the plausible systems of the working set), the instances it leaves going on; ``"rest"`` (named ``"two
-            rows, more"``), the whole procedure on what reaches it, serving none in the fixed-shape modes (where
-            ``"first"`` runs the whole fixed budget). The table splits the stage around
+            rows, more"``), the rest of the procedure on what the first phase left (``resume``: its run repeated for
+            the continuation's start, not certified again, nor the scale-kept points: on those instances they
+            certified none), serving none in the fixed-shape modes (where ``"first"`` runs the whole fixed
+            budget). The table splits the stage around
             :class:`~.native_three_rows.ThreeRows`: the first run serves most two-row programs cheaply (a car among
             cars), and the three-row programs (a CBF row with two limits) reach their stage without the
             continuation and further pairs, which cannot serve them.
