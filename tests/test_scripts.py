@@ -211,3 +211,26 @@ def test_bench_grad_quick_times_both_modes_with_finite_gradients():
     cases = {case for case, _ in ms}
     assert cases == {"unicycle", "double integrator, hocbf, limit rows", "dynamic unicycle, hocbf, limit rows"}
     assert all(ms[c, False] > 0 and ms[c, True] > 0 for c in cases)
+
+
+def test_count_stage_ops_quick_attributes_the_highway_calls_to_stages():
+    """The stage counter on highway-env (extra [sim]): every control call counted and timed once, the first
+    stage runs in every horizon step and serves programs, the stages' operations are part of the total, the
+    wrapped methods are restored, and its count of a plain sequence of operations is exact."""
+    pytest.importorskip("highway_env")
+    from torch_mppi_cbf.controllers.mppi_cbf import MPPICBF
+    from torch_mppi_cbf.solver.native import NativeSafeDistribution
+
+    before = MPPICBF.forward, [type(s).solve for s in NativeSafeDistribution.STAGES]
+    mod = run_script("count_stage_ops.py")
+    probe, records = mod["main"](["--quick"])
+    assert (MPPICBF.forward, [type(s).solve for s in NativeSafeDistribution.STAGES]) == before
+    assert probe.calls == len(probe.times) == 2 and len(records) == 1 and not records[0].crashed
+    assert probe.stage_calls["parallel rows"] == 2 * 4  # the first stage: every horizon step (T = 4) of both calls
+    assert probe.served["parallel rows"] > 0 and probe.ops["parallel rows"] > 0 and probe.ops["other"] > 0
+    assert set(probe.ops) <= {s.name for s in NativeSafeDistribution.STAGES} | {"other"}
+    counter = mod["_Count"]()
+    x = torch.ones(3)
+    with counter:
+        (x * 2.0).sum()
+    assert counter.counts["other"] == 2
