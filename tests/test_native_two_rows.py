@@ -240,3 +240,16 @@ def test_rest_phase_resumes_the_whole_procedure():
         for x, y in zip(points, whole[:3]):
             torch.testing.assert_close(x[found], y[found], rtol=1e-9, atol=1e-9)
     assert rest_served >= 5, rest_served
+
+
+def test_no_plausible_system_is_no_candidate():
+    """Instances with no system whose pattern admits multipliers (every row zero) get the no-change point, not
+    found, with and without the continuation (``resume``), instead of an error."""
+    A = torch.zeros(2, 3, 2, dtype=F64)
+    b = torch.tensor([[-1.0, -0.5, -2.0], [-0.1, -0.2, -0.3]], dtype=F64)
+    mu0, P0, c = torch.zeros(2, 2, dtype=F64), torch.eye(2, dtype=F64).expand(2, 2, 2), torch.full((2,), 2.0, dtype=F64)
+    for resume in (False, True):
+        out = two_row_candidates(A, b, mu0, P0, c, rho=RHO, feas_tol=1e-9, iters=12, first=6, more_rows=6, resume=resume)
+        assert not bool(out.found.any())
+        torch.testing.assert_close(out.mean, mu0, rtol=0, atol=0)
+        torch.testing.assert_close(out.scale, P0, rtol=0, atol=0)

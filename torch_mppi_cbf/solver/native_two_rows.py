@@ -309,10 +309,11 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         if not resume:
             cert, mu, P = certify(run, True)
         left = ~cert.view(B, C).any(-1)
-        if first is not None and steps < iters and (resume or bool(left.any())):
+        go_on = first is not None and steps < iters and (resume or bool(left.any()))
+        rest = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1) if go_on else None
+        if rest is not None and rest.numel() > 0:  # (none plausible, e.g. every row zero: nothing to continue)
             # the systems of the instances the first run leaves, continued and restarted from two other
             # points (a run can stall in a valley of ||F|| where both kappa -> 0), the first certified copy kept
-            rest = (plausible & left.repeat_interleave(C)).nonzero().squeeze(-1)
             n = rest.numel()
             idx = rest.repeat(len(_RESTARTS) + 1)
             u0 = torch.cat([u.index_select(0, rest)] + [s.b.new_full((n, 2), v) for v in _RESTARTS])
