@@ -307,3 +307,25 @@ def test_mean_in_box_keeps_every_row_and_the_largest_uniform_spread(form):
     shrunk = k[:, 0] < 1
     gap = (margin[moved] - new_need[moved]).amin(-1)
     assert int(shrunk.sum()) > 20 and bool((gap[shrunk] < 1e-9).all())  # the largest k: a row binds
+
+
+def test_mean_in_box_batch_inside_returns_it_unchanged():
+    """A batch whose program means all lie inside the box comes back as given (the eager shortcut), with the
+    same values and gradient as the full selection computes for it (the compiled path's)."""
+    ctrl = _ctrl(u_min=[-0.5, -2.0], u_max=[1.5, 2.0])
+    g = torch.Generator().manual_seed(4)
+    B, J, m = 50, 3, 2
+    u = torch.zeros(B, m, dtype=F64)
+    mean = (torch.rand(B, m, generator=g, dtype=F64) * 0.8 - 0.4).requires_grad_()
+    scale = torch.randn(B, m, m, generator=g, dtype=F64) * 0.3
+    A = torch.randn(B, J, m, generator=g, dtype=F64)
+    b = (A @ mean.detach().unsqueeze(-1)).squeeze(-1) - 5.0
+    slack, c = torch.zeros(B, J, dtype=F64), torch.full((B,), 2.5, dtype=F64)
+    out_mean, out_scale = ctrl.mean_in_box(A, b, slack, mean, scale, u, c)
+    assert out_mean is mean and out_scale is scale
+    ctrl.compile_rollout = True  # the selection without the shortcut
+    ref_mean, ref_scale = ctrl.mean_in_box(A, b, slack, mean, scale, u, c)
+    assert torch.equal(ref_mean, mean) and torch.equal(ref_scale, scale)
+    (g1,) = torch.autograd.grad(ref_mean.square().sum(), mean)
+    (g2,) = torch.autograd.grad(out_mean.square().sum(), mean)
+    assert torch.equal(g1, g2)

@@ -367,7 +367,9 @@ class MPPICBF(SamplingController):
         (``k^2``, paper form), the program's slack ``s_j`` included. So each row's chance constraint holds as
         in the program (exact for the clamped samples of single-channel rows, as the program's); a sample
         whose rows do not all hold at ``mu_b`` with no spread keeps the program's solution. A mean inside
-        the box is left as it is.
+        the box is left as it is (in eager mode a batch of such means returns at once, after one host
+        synchronisation: the rest of the arithmetic is most of the step's work outside the program where no
+        mean leaves the box).
 
         Args:
             A, b, slack: ``(B, J, m)``, ``(B, J)``, ``(B, J)``: the program's rows and slack.
@@ -379,6 +381,8 @@ class MPPICBF(SamplingController):
             ``(mean, scale)`` as given, or moved into the box.
         """
         inside = torch.minimum(torch.maximum(mean, self.u_min - u), self.u_max - u)
+        if not (self.compile_rollout or torch.compiler.is_compiling()) and not bool((inside != mean).any()):
+            return mean, scale  # eager mode: every mean inside (one host synchronisation; compiled: the selection below)
         margin = (A @ inside.unsqueeze(-1)).squeeze(-1) - b + slack  # (B, J)
         spread = torch.linalg.vector_norm(A @ scale, dim=-1)  # ||P^T A_j^T||
         need = c.unsqueeze(-1) * (spread if self.form == "gaussian" else spread.square())
