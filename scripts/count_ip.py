@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
+from torch_mppi_cbf.experiments.op_count import OperationCounter
 from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver import native_interior_point as nip
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -44,21 +44,11 @@ FAMILIES = tuple((form, m, J) for form in ("gaussian", "paper") for m in (2, 3, 
 QUICK = (("gaussian", 3, 3), ("paper", 2, 5))
 
 
-class _Count(TorchDispatchMode):
-    def __init__(self) -> None:
-        super().__init__()
-        self.n = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.n += 1
-        return func(*args, **(kwargs or {}))
-
-
 def _ops(fn) -> int:
-    counter = _Count()
+    counter = OperationCounter()
     with counter:
         fn()
-    return counter.n
+    return counter.total
 
 
 def ip_instances(form: str, m: int, J: int, B: int):

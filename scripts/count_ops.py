@@ -25,19 +25,18 @@ Usage: ``python scripts/count_ops.py [--samples 100,1000] [--rounds 5] [--calls 
 from __future__ import annotations
 
 import argparse
-import collections
 import functools
 import inspect
 import statistics
 import time
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import torch_mppi_cbf.controllers.mppi_cbf as mppi_cbf
 from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, DynamicUnicycle, FilteredMPPI, GoalCost, Unicycle
 from torch_mppi_cbf.controllers.rows import ConstraintRows
 from torch_mppi_cbf.experiments.fields import cluttered_field
+from torch_mppi_cbf.experiments.op_count import OperationCounter
 from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer
 
@@ -47,19 +46,7 @@ CONTROLLERS = (("MPPI", MPPI, {}), ("FilteredMPPI", FilteredMPPI, {}), ("MPPI-CB
                ("MPPI-CBF, paper", MPPICBF, {"objective": "paper"}))
 
 
-class _Count(TorchDispatchMode):
-    """Counts the operations that reach a kernel, by the innermost part on :attr:`stack`."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.stack, self.counts = ["rest"], collections.Counter()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.counts[self.stack[-1]] += 1
-        return func(*args, **(kwargs or {}))
-
-
-def _labelled(counter: _Count):
+def _labelled(counter: OperationCounter):
     """Wrap the parts' functions so that ``counter`` attributes their operations (undone on exit)."""
     targets = [(SafeDistributionLayer, "solve_prepared", "solve"), (ConstraintRows, "rows", "rows"),
                (SafeDistributionLayer, "status", "status"), (MPPICBF, "floor_margin", "floor"),
@@ -70,11 +57,8 @@ def _labelled(counter: _Count):
         fn = getattr(owner, name)
 
         def wrap(*a, _fn=fn, _part=part, **k):
-            counter.stack.append(_part)
-            try:
+            with counter.label(_part):
                 return _fn(*a, **k)
-            finally:
-                counter.stack.pop()
 
         wrap = functools.wraps(fn)(wrap)
         setattr(owner, name, staticmethod(wrap) if isinstance(raw, staticmethod) else wrap)
@@ -84,7 +68,7 @@ def _labelled(counter: _Count):
 
 def count(ctrl, x, horizon: int) -> dict:
     """Operations per horizon step of one call, by part (:data:`PARTS`) and ``total``."""
-    counter = _Count()
+    counter = OperationCounter("rest")
     saved = _labelled(counter)
     try:
         with torch.no_grad(), counter:
@@ -93,7 +77,7 @@ def count(ctrl, x, horizon: int) -> dict:
         for owner, name, raw in saved:
             setattr(owner, name, raw)
     out = {p: counter.counts[p] / horizon for p in PARTS}
-    out["total"] = sum(counter.counts.values()) / horizon
+    out["total"] = counter.total / horizon
     return out
 
 

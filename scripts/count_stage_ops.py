@@ -25,26 +25,14 @@ import statistics
 import time
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 from torch_mppi_cbf.app import highway
 from torch_mppi_cbf.controllers.mppi_cbf import MPPICBF
+from torch_mppi_cbf.experiments.op_count import OperationCounter
 from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
 
 START, END = "<!-- count_stage_ops:start -->", "<!-- count_stage_ops:end -->"
-
-
-class _Count(TorchDispatchMode):
-    """Counts the operations that reach a kernel, by the innermost stage on :attr:`stack`."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.stack, self.counts = ["other"], collections.Counter()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.counts[self.stack[-1]] += 1
-        return func(*args, **(kwargs or {}))
 
 
 class _Probe:
@@ -53,7 +41,7 @@ class _Probe:
 
     def __init__(self) -> None:
         self.counting = True
-        self.counter: _Count | None = None
+        self.counter: OperationCounter | None = None
         self.calls = 0
         self.ops = collections.Counter()
         self.stage_calls, self.served = collections.Counter(), collections.Counter()
@@ -75,7 +63,7 @@ class _Probe:
                 probe.times.append(time.perf_counter() - start)
                 return out
             probe.calls += 1
-            probe.counter = _Count()
+            probe.counter = OperationCounter("other")
             with probe.counter:
                 out = fwd(ctrl, *a, **k)
             probe.ops.update(probe.counter.counts)
@@ -92,11 +80,8 @@ class _Probe:
         def wrapped(stage, solver, data, prior, *, fixed):
             if probe.counter is None:
                 return solve(stage, solver, data, prior, fixed=fixed)
-            probe.counter.stack.append(stage.name)
-            try:
+            with probe.counter.label(stage.name):
                 out = solve(stage, solver, data, prior, fixed=fixed)
-            finally:
-                probe.counter.stack.pop()
             probe.stage_calls[stage.name] += 1
             probe.served[stage.name] += 0 if out is None else int(out.served.sum())
             return out

@@ -166,8 +166,8 @@ def test_bench_pendulum_quick():
 
 
 def test_count_ops_quick_attributes_every_operation_to_a_part():
-    """The op counter: its parts add up to the total, MPPI issues none of MPPI-CBF's parts, and its count of a
-    plain sequence of operations is exact (the reference: the sequence written out here)."""
+    """The op counter's parts add up to the total and MPPI issues none of MPPI-CBF's parts (the counter itself:
+    tests/test_op_count.py)."""
     mod = run_script("count_ops.py")
     out = mod["main"](["--quick"])
     assert len(out) == 12
@@ -181,12 +181,6 @@ def test_count_ops_quick_attributes_every_operation_to_a_part():
             assert ops["solve"] == 0 and ops["rows"] > 0
         else:
             assert ops["solve"] > 0 and ops["rows"] > 0 and ops["total"] > out[case, "MPPI", K]["ops"]["total"]
-    counter = mod["_Count"]()
-    x = torch.ones(3)
-    with counter:
-        y = (x + 1.0) * x
-        y.sum()
-    assert counter.counts["rest"] == 3
 
 
 def test_count_ip_quick_counts_iterations_and_operations():
@@ -216,7 +210,7 @@ def test_bench_grad_quick_times_both_modes_with_finite_gradients():
 def test_count_stage_ops_quick_attributes_the_highway_calls_to_stages():
     """The stage counter on highway-env (extra [sim]): every control call counted and timed once, the first
     stage runs in every horizon step and serves programs, the stages' operations are part of the total, the
-    wrapped methods are restored, and its count of a plain sequence of operations is exact."""
+    wrapped methods are restored (the counter itself: tests/test_op_count.py)."""
     pytest.importorskip("highway_env")
     from torch_mppi_cbf.controllers.mppi_cbf import MPPICBF
     from torch_mppi_cbf.solver.native import NativeSafeDistribution
@@ -229,8 +223,3 @@ def test_count_stage_ops_quick_attributes_the_highway_calls_to_stages():
     assert probe.stage_calls["parallel rows"] == 2 * 4  # the first stage: every horizon step (T = 4) of both calls
     assert probe.served["parallel rows"] > 0 and probe.ops["parallel rows"] > 0 and probe.ops["other"] > 0
     assert set(probe.ops) <= {s.name for s in NativeSafeDistribution.STAGES} | {"other"}
-    counter = mod["_Count"]()
-    x = torch.ones(3)
-    with counter:
-        (x * 2.0).sum()
-    assert counter.counts["other"] == 2

@@ -10,6 +10,8 @@
 * :mod:`~torch_mppi_cbf.experiments.records`: the episode record and its JSON-lines file;
 * :mod:`~torch_mppi_cbf.experiments.stats`: rates with Wilson intervals, medians, quartiles;
 * :mod:`~torch_mppi_cbf.experiments.tables`: Markdown tables and the marked sections they go into.
+* :mod:`~torch_mppi_cbf.experiments.op_count`: the tensor operations a piece of code issues, by part (the
+  benchmark scripts that count them).
 
 Experiment code only: the controllers never import this package.
 """
