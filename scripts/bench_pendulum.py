@@ -9,10 +9,11 @@ its collision penalty). The swing-up needs saturated torque: it pumps energy at 
 
 Rows: MPPI; MPPI-CBF at its defaults (``limits="saturate"``: the samples and the action clamped to the box, a
 program mean beyond a limit moved into it; ``objective="floor"``; ``alpha = 5``), at its defaults with
-``alpha = 20``, with the exploring objective (at both gains), with the paper's objective, and with the limits as
+``alpha = 10`` and ``alpha = 20`` (``alpha dt = 0.5`` and ``1``), with the exploring objective (at both gains), with the paper's objective, and with the limits as
 chance rows of the program (``limits="rows"``) with the paper's or the exploring objective; pytorch_mppi 0.9.1's MPPI where installed (extra ``[bench]``; no barrier). Per
 controller over the seeds: the episode return (the sum of gymnasium's rewards), the share of steps beyond the
-speed barrier (``|theta_dot| > 6``), the largest ``|u|`` applied (within the limits) and the time per call.
+speed barrier (``|theta_dot| > 6``), the share of steps outside the barrier's condition at the default gain
+(:func:`outside_default_decay`: steps that no controller holding that condition could take), the largest ``|u|`` applied (within the limits) and the time per call.
 Every controller starts from the environment's ``reset(seed=s)`` state and samples with its own seed ``s``.
 
 Example:
@@ -34,12 +35,14 @@ import time
 import torch
 
 from torch_mppi_cbf import MPPI, MPPICBF, Barrier, FunctionDynamics
+from torch_mppi_cbf.controllers.options import DEFAULT_ALPHA
 from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- bench_pendulum:start -->", "<!-- bench_pendulum:end -->"
 G, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0
 SPEED_LIMIT = 6.0
-VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 20)",
+VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 10)",
+            "MPPI-CBF (the defaults, alpha 20)",
             "MPPI-CBF (saturate, explore)", "MPPI-CBF (saturate, explore, alpha 20)", "MPPI-CBF (saturate, paper)",
             "MPPI-CBF (rows, paper)", "MPPI-CBF (rows, explore)", "pytorch_mppi 0.9.1")
 
@@ -82,12 +85,13 @@ def controller(name: str, samples: int, horizon: int, seed: int, noise: float, l
         return MPPI(dyn, cost, SpeedLimit(), **common)
     if name.startswith("MPPI-CBF"):
         options = {"MPPI-CBF (saturate, floor: the defaults)": {}, "MPPI-CBF (the defaults, alpha 20)": {"alpha": 20.0},
+                   "MPPI-CBF (the defaults, alpha 10)": {"alpha": 10.0},
                    "MPPI-CBF (saturate, explore)": {"objective": "explore"},
                    "MPPI-CBF (saturate, explore, alpha 20)": {"objective": "explore", "alpha": 20.0},
                    "MPPI-CBF (saturate, paper)": {"objective": "paper"},
                    "MPPI-CBF (rows, paper)": {"limits": "rows", "objective": "paper"},
                    "MPPI-CBF (rows, explore)": {"limits": "rows", "objective": "explore"}}[name]
-        return MPPICBF(dyn, cost, SpeedLimit(), condition="continuous", **options, **common)
+        return MPPICBF(dyn, cost, SpeedLimit(), **{"condition": "continuous", **options}, **common)
     import pytorch_mppi
 
     torch.manual_seed(seed)
@@ -102,7 +106,7 @@ def episode(name: str, seed: int, a) -> dict:
     env = gym.make("Pendulum-v1")
     env.reset(seed=seed)
     ctrl = controller(name, a.samples, a.horizon, seed, a.noise, a.lam)
-    total, beyond, umax, times = 0.0, 0, 0.0, []
+    total, beyond, outside, umax, times = 0.0, 0, 0, 0.0, []
     with torch.no_grad():
         for _ in range(a.steps):
             x = torch.tensor(env.unwrapped.state, dtype=torch.get_default_dtype())
@@ -115,9 +119,20 @@ def episode(name: str, seed: int, a) -> dict:
             _, reward, _, _, _ = env.step(u.numpy())
             total += float(reward)
             umax = max(umax, abs(float(u[0])))
-            beyond += int(abs(float(env.unwrapped.state[1])) > SPEED_LIMIT)
+            speed = float(env.unwrapped.state[1])
+            beyond += int(abs(speed) > SPEED_LIMIT)
+            outside += int(outside_default_decay(float(x[1]), speed))
     env.close()
-    return {"return": total, "beyond": beyond / a.steps, "umax": umax, "ms": 1e3 * statistics.median(times)}
+    return {"return": total, "beyond": beyond / a.steps, "outside": outside / a.steps, "umax": umax,
+            "ms": 1e3 * statistics.median(times)}
+
+
+def outside_default_decay(speed: float, speed_next: float, alpha: float = DEFAULT_ALPHA) -> bool:
+    """Whether the executed step leaves the barrier's continuous condition at the default gain: the step's
+    ``dh/dt = (h(x_{k+1}) - h(x_k)) / dt`` (exactly the derivative at ``x_k`` of the semi-implicit Euler model while
+    the speed is not clipped) below ``-alpha h(x_k)`` on either row."""
+    rows = ((SPEED_LIMIT - speed, SPEED_LIMIT - speed_next), (SPEED_LIMIT + speed, SPEED_LIMIT + speed_next))
+    return any((h1 - h0) / DT < -alpha * h0 - 1e-9 for h0, h1 in rows)
 
 
 def main(argv=None) -> dict:
@@ -146,12 +161,13 @@ def main(argv=None) -> dict:
         out[name] = runs
         r = [e["return"] for e in runs]
         print(f"{name}: return {statistics.mean(r):.1f} [{min(r):.1f}, {max(r):.1f}]", flush=True)
-    rows = ["| controller | return, mean [min, max] | steps beyond the speed barrier | largest \\|u\\| | ms per call (median) |",
-            "|---|---|---|---|---|"]
+    rows = [f"| controller | return, mean [min, max] | steps beyond the speed barrier | steps outside alpha = {DEFAULT_ALPHA:g}'s "
+            "condition | largest \\|u\\| | ms per call (median) |", "|---|---|---|---|---|---|"]
     for name, runs in out.items():
         r = [e["return"] for e in runs]
         rows.append(f"| {name} | {statistics.mean(r):.1f} [{min(r):.1f}, {max(r):.1f}] | "
-                    f"{100 * statistics.mean(e['beyond'] for e in runs):.1f} % | {max(e['umax'] for e in runs):.3f} | "
+                    f"{100 * statistics.mean(e['beyond'] for e in runs):.1f} % | "
+                    f"{100 * statistics.mean(e['outside'] for e in runs):.1f} % | {max(e['umax'] for e in runs):.3f} | "
                     f"{statistics.mean(e['ms'] for e in runs):.1f} |")
     text = "\n".join(rows) + (
         f"\n\nSeeds 0..{a.seeds - 1} (gymnasium's reset seed and the controllers' sampling seed), {a.steps} steps, K = "

@@ -159,10 +159,16 @@ def test_bench_pendulum_quick():
         env.step([u])
         x = mod["pendulum_step"](x, torch.tensor([u], dtype=torch.float64))
         torch.testing.assert_close(x, torch.tensor(env.unwrapped.state, dtype=torch.float64), rtol=1e-6, atol=1e-6)
+    # the default gain's condition on the executed step: dh/dt = (h1 - h0) / dt >= -alpha h0 on both rows
+    outside, dt, alpha = mod["outside_default_decay"], mod["DT"], mod["DEFAULT_ALPHA"]
+    edge = 4.0 + dt * alpha * (6.0 - 4.0)  # row 6 - theta_dot decays at exactly -alpha h
+    assert not outside(4.0, edge - 1e-6) and outside(4.0, edge + 1e-6)
+    assert not outside(-4.0, -edge + 1e-6) and outside(-4.0, -edge - 1e-6)  # the other row, mirrored
+    assert not outside(4.0, 3.9) and outside(0.0, -1.6)  # receding; towards -6 faster than alpha (6 - 0) dt = 1.5
     out = mod["main"](["--quick", "--no-write"])
     assert set(out) >= set(mod["VARIANTS"][:-1])
     for runs in out.values():
-        assert len(runs) == 1 and all(math.isfinite(r["return"]) and r["umax"] <= 2.0 for r in runs)
+        assert len(runs) == 1 and all(math.isfinite(r["return"]) and r["umax"] <= 2.0 and 0 <= r["outside"] <= 1 for r in runs)
 
 
 def test_count_ops_quick_attributes_every_operation_to_a_part():
