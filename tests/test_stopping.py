@@ -337,3 +337,117 @@ def test_bench_script_quick_runs_every_case():
         e = eps[0]
         assert 0.0 <= e["infeasible"] <= 1.0 and 0.0 <= e["beyond"] <= 1.0 and e["ms"] > 0
         assert math.isfinite(e["progress"])
+
+
+def _axis_terms(boxes: BoxObstacles, dyn, x, t, a_x, a_y, eps):
+    """Independent reference of ``boxes="axes"``: per box and axis ``s_k(|l_k| - a_k) + d/dt |l_k|``, the
+    closing rate from the position's velocity along the heading (the models' ``f_p``) in the box's frame."""
+    th = boxes.angles
+    c, s = th.cos(), th.sin()
+    o = boxes.centers + (t.unsqueeze(-1).unsqueeze(-1) * boxes.velocities if boxes.velocities is not None else 0.0)
+    d = x[..., None, :2] - o  # (S, N, 2)
+    lx, ly = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    v = torch.stack((x[..., 3] * x[..., 2].cos(), x[..., 3] * x[..., 2].sin()), -1).unsqueeze(-2)
+    w = v - (boxes.velocities if boxes.velocities is not None else 0.0)
+    wx, wy = c * w[..., 0] + s * w[..., 1], -s * w[..., 0] + c * w[..., 1]
+    out = []
+    for l, wl, half, a in ((lx, wx, boxes.half_extents[:, 0], a_x), (ly, wy, boxes.half_extents[:, 1], a_y)):
+        g = l.abs() - half
+        sq = torch.where(g >= 0, (2 * a * (g.clamp_min(0) + eps)).sqrt() - math.sqrt(2 * a * eps), a * g / math.sqrt(2 * a * eps))
+        out.append((sq + torch.where(l >= 0, 1.0, -1.0) * wl, g, torch.where(l >= 0, 1.0, -1.0) * wl))
+    return out
+
+
+def _lane_boxes(moving=True):
+    return BoxObstacles([[0.0, 0.0], [30.0, 4.0], [10.0, -3.0]], [[11.0, 5.0], [11.0, 5.0], [4.0, 2.0]], [0.0, 0.1, -0.6],
+                        velocities=[[20.0, 0.0], [15.0, 0.5], [0.0, 0.0]] if moving else None)
+
+
+@pytest.mark.parametrize("model", ["dynamic_unicycle", "bicycle_center", "bicycle_rear"])
+def test_box_axes_value_is_the_smooth_maximum_of_the_axes_stopping_distances(model):
+    dyn = MODELS[model]()
+    boxes = _lane_boxes().double()
+    bar = StoppingDistance(boxes, dyn, a_max=5.0, boxes="axes", a_lat=3.0, sharpness=1.5).double()
+    g = torch.Generator().manual_seed(7)
+    n = 2000
+    x = torch.stack((60 * torch.rand(n, generator=g, dtype=DT) - 20, 16 * torch.rand(n, generator=g, dtype=DT) - 8,
+                     0.6 * torch.rand(n, generator=g, dtype=DT) - 0.3, 35 * torch.rand(n, generator=g, dtype=DT)), -1)
+    t = 2 * torch.rand(n, generator=g, dtype=DT)
+    (hx, _, _), (hy, _, _) = _axis_terms(boxes, dyn, x, t, 5.0, 3.0, bar.eps)
+    ref = (torch.logaddexp(1.5 * hx, 1.5 * hy) - math.log(2.0)) / 1.5
+    torch.testing.assert_close(bar(x, t), ref, rtol=1e-10, atol=1e-10)
+    assert bool((ref <= torch.maximum(hx, hy) + 1e-12).all())
+    assert bool((ref >= torch.maximum(hx, hy) - math.log(2.0) / 1.5 - 1e-12).all())
+
+
+@pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_box_axes_derivatives_match_finite_differences(model, moving):
+    dyn = MODELS[model]()
+    shape = BarrierUnion([_boxes(moving), _circles(moving)])  # the circles keep the Euclidean clearance
+    bar = StoppingDistance(shape, dyn, a_max=A_MAX, boxes="axes", a_lat=1.0).double()
+    x, t = _states(dyn)
+    keep = _outside(shape.parts[0], x, t) & _outside(shape.parts[1], x, t)
+    # away from the axes' kinks (|l_k| = 0, a gap at 0): the local coordinates of the boxes
+    local = bar.obstacles.parts[0]._frame(x, bar.obstacles.parts[0]._offset(x, t))[0]
+    half = bar.obstacles.parts[0].half_extents
+    keep &= ((local.abs() > 0.05) & ((local.abs() - half).abs() > 0.05)).all(-1).all(-1)
+    x, t = x[keep], t[keep]
+    assert x.shape[0] > 50
+    h, dh = bar.jacobian(x, t)
+    torch.testing.assert_close(h, bar(x, t), rtol=0, atol=1e-12)
+    torch.testing.assert_close(dh, _fd(lambda z: bar(z, t), x), rtol=1e-5, atol=1e-5)
+    eps = 1e-6
+    torch.testing.assert_close(bar.partial_t(x, t), (bar(x, t + eps) - bar(x, t - eps)) / (2 * eps), rtol=1e-5, atol=1e-5)
+    u = torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(2), dtype=DT)
+    eps = 1e-7  # the flow's central difference: the short bicycle turns fast (tan of a random steering)
+    hh, drift, lgh = lie_derivatives(bar, dyn, x, u, t)
+    F = dyn.rate(x, u) if hasattr(dyn, "rate") else dyn.f(x) + (dyn.G(x) @ u.unsqueeze(-1)).squeeze(-1)
+    flow = (bar(x + eps * F, t + eps) - bar(x - eps * F, t - eps)) / (2 * eps)
+    torch.testing.assert_close(drift + (lgh @ u.unsqueeze(-1)).squeeze(-1), flow, rtol=1e-5, atol=1e-5)
+
+
+def test_box_axes_passing_beside_a_slower_car_is_safe_and_following_is_the_stopping_distance():
+    dyn = KinematicBicycle(dt=0.2, speed_state=True, wheelbase=5.0, reference="center")
+    car = BoxObstacles([[10.0, 4.0]], [[11.0, 5.0]], [0.0], velocities=[[15.0, 0.0]])
+    dist = StoppingDistance(car, dyn, a_max=5.0).double()
+    axes = StoppingDistance(car, dyn, a_max=5.0, boxes="axes").double()
+    t = torch.zeros(1, dtype=DT)
+    # the next lane (1.5 m between the ego's centre and the box), 27 m/s: 12 m/s faster than the car, 4.5 m behind
+    beside = torch.tensor([[0.0, 0.0, 0.0, 27.0]], dtype=DT)
+    assert float(dist(beside, t)) < 0 < float(axes(beside, t))
+    # in the car's lane: the longitudinal stopping distance s(gap) - closing speed, less the log 2 / kappa shift
+    behind = torch.tensor([[-20.0, 4.0, 0.0, 22.0]], dtype=DT)
+    gap, a, e = 30.0 - 5.5, 5.0, axes.eps
+    ref = math.sqrt(2 * a * (gap + e)) - math.sqrt(2 * a * e) - 7.0
+    assert abs(float(axes(behind, t)) - (ref - math.log(2.0) / axes.sharpness)) < 1e-6
+    assert abs(float(dist(behind, t)) - ref) < 1e-6
+
+
+def test_box_axes_safe_states_inside_a_box_are_near_a_face_they_leave():
+    """Inside the box, h >= 0 only within dot g_k sqrt(2 eps / a_k) of a face left at dot g_k > 0."""
+    dyn = DoubleIntegrator2D()
+    boxes = BoxObstacles([[0.0, 0.0]], [[4.0, 2.0]], [0.3])
+    bar = StoppingDistance(boxes, dyn, a_max=2.0, boxes="axes", a_lat=1.0, eps=0.05).double()
+    g = torch.Generator().manual_seed(9)
+    n = 200000
+    x = torch.cat((4 * torch.rand(n, 2, generator=g, dtype=DT) - 2, 20 * torch.rand(n, 2, generator=g, dtype=DT) - 10), -1)
+    t = torch.zeros(n, dtype=DT)
+    c, s = math.cos(0.3), math.sin(0.3)
+    lx, ly = c * x[:, 0] + s * x[:, 1], -s * x[:, 0] + c * x[:, 1]
+    vx, vy = c * x[:, 2] + s * x[:, 3], -s * x[:, 2] + c * x[:, 3]
+    gx, gy = lx.abs() - 2.0, ly.abs() - 1.0
+    rx, ry = torch.where(lx >= 0, vx, -vx), torch.where(ly >= 0, vy, -vy)  # the gaps' rates
+    inside = (gx < 0) & (gy < 0)
+    safe = inside & (bar(x, t)[:, 0] >= 0)
+    assert int(safe.sum()) > 100  # the property is exercised
+    near = ((-gx <= rx.clamp_min(0) * math.sqrt(2 * 0.05 / 2.0) + 1e-12) | (-gy <= ry.clamp_min(0) * math.sqrt(2 * 0.05 / 1.0) + 1e-12))
+    assert bool(near[safe].all())
+
+
+@pytest.mark.parametrize("kw", [dict(boxes="corners"), dict(boxes="axes", a_lat=0.0), dict(boxes="axes", sharpness=-1.0),
+                                dict(a_lat=math.nan), dict(sharpness=True)])
+def test_bad_box_clearance_options_are_refused(kw):
+    name = next(iter(kw)) if "boxes" not in kw or len(kw) == 1 else [k for k in kw if k != "boxes"][0]
+    with pytest.raises(ValueError, match=name):
+        StoppingDistance(_boxes(False), DoubleIntegrator2D(), a_max=1.0, **kw)

@@ -55,6 +55,28 @@ Hessian of ``d``, ``w = f_p - v_j``): ``dh/dt = s'(d) dot d + grad d . dot f_p +
   braking the action limits allow (the double integrator: the smallest bound of either channel; the unicycle and
   the bicycle: the acceleration channel's, in both directions); a smaller ``a_max`` is more conservative.
 
+**Boxes by axes** (``boxes="axes"``). The Euclidean clearance of a box makes a car that passes beside it look
+like an oblique approach: behind a slower car in the next lane the clearance to the box's corner shrinks at
+almost the whole relative speed, and the row asks for a braking that the lateral gap makes unnecessary. Outside
+a box is outside at least one of its two slabs, so per box ``j``, in its frame (``l = R_j^T (p - o_j)``, half
+sizes ``(a_x, a_y)``, closing velocity ``R_j^T w``),
+
+.. math::
+
+    g_k = |l_k| - a_k,\qquad h_{j,k} = s_k(g_k) + \dot g_k\ (k = x, y),\qquad
+    h_j = \frac{1}{\kappa}\left(\log\left(e^{\kappa h_{j,x}} + e^{\kappa h_{j,y}}\right) - \log 2\right),
+
+``s_x`` with the braking ``a_max``, ``s_y`` with ``a_lat`` (the lateral braking that steering gives), ``kappa``
+the ``sharpness``. ``h_j <= max_k h_{j,k}`` (the ``log 2`` shift), so ``h_j >= 0`` keeps one axis's stopping
+condition: following a car in its slab (``g_y < 0``) it is the longitudinal stopping distance, beside it
+(``g_y >= 0``) the lateral one, at the corner whichever holds. Inside the box (both gaps negative) ``h_j >= 0``
+needs ``dot g_k >= |g_k| sqrt(a_k / (2 eps))`` on one axis: the states of the safe set in a box lie within
+``dot g_k sqrt(2 eps / a_k)`` of a face they are leaving at ``dot g_k`` (0.06 s of that speed at ``eps = 0.01``,
+``a = 5``), as for the Euclidean clearance (tested). The feasibility discussion above holds per axis: braking for
+``x``; for ``y`` the steering's lateral acceleration, which a bicycle at speed ``v`` has up to
+``v^2 tan(delta_max) / L`` (so ``a_lat`` beyond it at low speed is not guaranteed). Boxes only; other shapes keep
+the Euclidean clearance.
+
 **Collision semantics.** ``h_j < 0`` means "cannot stop in time", not a collision. :meth:`StoppingDistance.collision_values`
 returns the wrapped obstacles' values, whose sign is the collision test; the controllers' indicator penalty
 (:class:`~torch_mppi_cbf.costs.CollisionPenalty`) reads it, so ``collision_penalty`` penalises contact with the
@@ -73,7 +95,9 @@ from ..dynamics import ControlAffineDynamics, DoubleIntegrator2D, DynamicUnicycl
 from .barriers import PAD_VALUE, Barrier, BarrierUnion, CircleObstacles, align, obstacle_version
 from .shapes import BoxObstacles, EllipseObstacles, Walls, _box_gradient, ellipse_foot_angle
 
-__all__ = ["StoppingDistance", "clearance"]
+__all__ = ["BOX_CLEARANCES", "StoppingDistance", "clearance"]
+
+BOX_CLEARANCES = ("distance", "axes")
 
 _SHAPES = (CircleObstacles, EllipseObstacles, BoxObstacles, Walls)
 _GRID = 16
@@ -228,10 +252,18 @@ class StoppingDistance(Barrier):
             :class:`~torch_mppi_cbf.dynamics.KinematicBicycle` with ``speed_state=True``).
         a_max: the braking acceleration ``a > 0`` the barrier assumes (at most what the action limits give).
         eps: ``epsilon > 0`` (m), the regularisation of ``sqrt(2 a d)`` at contact (default 0.01).
+        boxes: the clearance to :class:`~torch_mppi_cbf.cbf.shapes.BoxObstacles`: ``"distance"`` (default, the
+            Euclidean distance as for every shape) or ``"axes"``, per box the smooth maximum of one
+            stopping-distance barrier per axis of the box (module docstring, "Boxes by axes"): a car beside the
+            box's long side is safe whatever its speed along it. Other shapes keep the distance.
+        a_lat: ``boxes="axes"``: the braking across the box's long axis (its local ``y``), which steering gives
+            a car (default ``a_max``).
+        sharpness: ``boxes="axes"``: ``k > 0`` (s/m) of the smooth maximum (default 2).
 
     Raises:
-        ValueError: ``a_max`` or ``eps`` not a finite float ``> 0``, ``obstacles`` not one of the shapes above,
-            or a ``dynamics`` that is not acceleration-controlled, naming the argument.
+        ValueError: ``a_max``, ``eps``, ``a_lat`` or ``sharpness`` not a finite float ``> 0``, ``boxes`` not one of
+            :data:`BOX_CLEARANCES`, ``obstacles`` not one of the shapes above, or a ``dynamics`` that is not
+            acceleration-controlled, naming the argument.
 
     Example:
         >>> from torch_mppi_cbf.dynamics import DoubleIntegrator2D
@@ -242,7 +274,8 @@ class StoppingDistance(Barrier):
 
     position_only = False
 
-    def __init__(self, obstacles: Barrier, dynamics: ControlAffineDynamics, a_max: float, *, eps: float = 0.01) -> None:
+    def __init__(self, obstacles: Barrier, dynamics: ControlAffineDynamics, a_max: float, *, eps: float = 0.01,
+                 boxes: str = "distance", a_lat: float | None = None, sharpness: float = 2.0) -> None:
         super().__init__()
         parts = list(obstacles.parts) if isinstance(obstacles, BarrierUnion) else [obstacles]
         for i, p in enumerate(parts):
@@ -252,7 +285,10 @@ class StoppingDistance(Barrier):
                     f"{where}: expected a position barrier of obstacles ({', '.join(c.__name__ for c in _SHAPES)}), "
                     f"got {type(p).__name__}")
         _check_dynamics(dynamics)
-        for name, value in (("a_max", a_max), ("eps", eps)):
+        if boxes not in BOX_CLEARANCES:
+            raise ValueError(f"boxes: must be one of {BOX_CLEARANCES}, got {boxes!r}")
+        a_lat = a_max if a_lat is None else a_lat
+        for name, value in (("a_max", a_max), ("eps", eps), ("a_lat", a_lat), ("sharpness", sharpness)):
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
             if not ok:
                 raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
@@ -260,6 +296,7 @@ class StoppingDistance(Barrier):
         self.dynamics = dynamics
         self.a_max = float(a_max)
         self.eps = float(eps)
+        self.boxes, self.a_lat, self.sharpness = boxes, float(a_lat), float(sharpness)
         self._parts = parts
         self._last_partial = None
         self.num_constraints = obstacles.num_constraints
@@ -270,7 +307,8 @@ class StoppingDistance(Barrier):
         return self.obstacles.batch_shape
 
     def extra_repr(self) -> str:
-        return super().extra_repr() + f", a_max={self.a_max}, eps={self.eps}"
+        axes = f", boxes='axes', a_lat={self.a_lat}, sharpness={self.sharpness}" if self.boxes == "axes" else ""
+        return super().extra_repr() + f", a_max={self.a_max}, eps={self.eps}{axes}"
 
     def update(self, *args, **kwargs) -> None:
         """The wrapped obstacles' ``update`` (:meth:`~torch_mppi_cbf.cbf.barriers.ObstacleRows.update`), in place."""
@@ -280,19 +318,53 @@ class StoppingDistance(Barrier):
         """The wrapped obstacles' values ``(..., J)``: negative exactly in collision (the indicator penalty's test)."""
         return self.obstacles.collision_values(x, t)
 
-    def _speed(self, d: torch.Tensor):
-        """``s(d)`` and ``s'(d)``."""
-        a, root = self.a_max, math.sqrt(2.0 * self.a_max * self.eps)
+    def _speed(self, d: torch.Tensor, a=None):
+        """``s(d)`` and ``s'(d)`` at the braking ``a`` (a float, or a tensor broadcasting with ``d``; default ``a_max``)."""
+        a = self.a_max if a is None else a
+        root = (2.0 * self.eps * a) ** 0.5
         inside = d < 0
         q = (2.0 * a * (d.clamp_min(0.0) + self.eps)).sqrt()
         s = torch.where(inside, (a / root) * d, q - root)
         ds = torch.where(inside, a / root, a / q)
         return s, ds
 
+    def _box_axes(self, part, x, t, fp, Jfp, derivatives: bool):
+        """``boxes="axes"``: ``h = smax_k(s_k(g_k) + dot g_k)`` over the box's two axes (class docstring)."""
+        off = part._offset(x, t)
+        local, R, half = part._frame(x, off)
+        vo = None if part.velocities is None else align(part.velocities, x, part._batch_dims, 2)
+        w = fp.unsqueeze(-2) if vo is None else fp.unsqueeze(-2) - vo  # (..., N, 2)
+        sign = torch.where(local >= 0, 1.0, -1.0).to(local.dtype)
+        gap = local.abs() - half  # (..., N, 2): the slabs' signed gaps
+        wl = (w.unsqueeze(-2) @ R).squeeze(-2)  # R^T w: the closing velocity in the box's frame
+        a = torch.tensor([self.a_max, self.a_lat], dtype=x.dtype, device=x.device)
+        sp, ds = self._speed(gap, a)
+        ha = sp + sign * wl  # (..., N, 2)
+        k = self.sharpness
+        h = (torch.logsumexp(k * ha, -1) - math.log(2.0)) / k
+        pad = ~align(part.mask, x, part._batch_dims, 1) if part._padded else None
+        if pad is not None:
+            h = torch.where(pad, PAD_VALUE, h)
+        if not derivatives:
+            return h, None, None
+        weight = torch.softmax(k * ha, -1) * sign  # dh/dha_k times d|l_k|/dl_k
+        gp = (R @ (weight * ds).unsqueeze(-1)).squeeze(-1)  # dh/dp (..., N, 2)
+        gv = (R @ weight.unsqueeze(-1)).squeeze(-1)  # dh/dw: the closing velocity's weight
+        dx = gv @ Jfp
+        dx = dx + torch.cat((gp, gp.new_zeros(()).expand(*gp.shape[:-1], x.shape[-1] - 2)), -1)
+        dt = None if vo is None else -(gp * vo).sum(-1)
+        if pad is not None:
+            dx = torch.where(pad.unsqueeze(-1), 0.0, dx)
+            dt = None if dt is None else torch.where(pad, 0.0, dt)
+        return h, dx, dt
+
     def _terms(self, x: torch.Tensor, t, derivatives: bool):
         fp, Jfp = _position_velocity(self.dynamics, x) if derivatives else (_position_velocity(self.dynamics, x)[0], None)
         out = []
         for part in self._parts:
+            if self.boxes == "axes" and isinstance(part, BoxObstacles):
+                out.append(self._box_axes(part, x, t, fp, Jfp, derivatives))
+                continue
             d, g, H, vo = clearance(part, x, t)
             w = fp.unsqueeze(-2) if vo is None else fp.unsqueeze(-2) - vo  # (..., N, 2)
             s, ds = self._speed(d)
