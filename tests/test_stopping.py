@@ -292,6 +292,29 @@ def test_environment_dimensions_and_float32():
     torch.testing.assert_close(h[0, 0, 0], torch.tensor(math.sqrt(2 * A_MAX * (3.5 + 0.01)) - math.sqrt(2 * A_MAX * 0.01) - 1.0))
 
 
+def test_box_axes_with_environment_dimensions_padding_and_float32_matches_each_environment_alone():
+    dyn = KinematicBicycle(dt=0.2, speed_state=True, wheelbase=5.0, reference="center")
+    centers = torch.tensor([[[12.0, 4.0], [30.0, 0.0]], [[8.0, 0.0], [50.0, 8.0]]])
+    sizes, angles = torch.tensor([[11.0, 5.0], [11.0, 5.0]]).expand(2, 2, 2), torch.tensor([[0.0, 0.1], [-0.05, 0.0]])
+    vel, mask = torch.tensor([[[20.0, 0.0], [15.0, 0.0]], [[25.0, 0.5], [0.0, 0.0]]]), torch.tensor([[True, True], [True, False]])
+    both = StoppingDistance(BoxObstacles(centers, sizes, angles, velocities=vel, mask=mask), dyn, a_max=5.0, boxes="axes")
+    g = torch.Generator().manual_seed(5)
+    x = torch.cat((torch.randn(2, 7, 2, generator=g) * 6, torch.randn(2, 7, 1, generator=g) * 0.1,
+                   20 + 5 * torch.rand(2, 7, 1, generator=g)), -1)
+    t = torch.tensor(0.4)
+    h, drift, lgh = both.lie_derivatives(x, dyn, t)
+    assert h.shape == (2, 7, 2) and lgh.shape == (2, 7, 2, 2) and h.dtype == torch.float32
+    assert bool((h[1, :, 1] == PAD_VALUE).all()) and bool((lgh[1, :, 1] == 0).all()) and bool((drift[1, :, 1] == 0).all())
+    for e in range(2):
+        keep = mask[e]
+        one = StoppingDistance(BoxObstacles(centers[e][keep], sizes[e][keep], angles[e][keep], velocities=vel[e][keep]), dyn,
+                               a_max=5.0, boxes="axes")
+        he, de, le = one.lie_derivatives(x[e], dyn, t)
+        torch.testing.assert_close(h[e][:, keep], he)
+        torch.testing.assert_close(drift[e][:, keep], de)
+        torch.testing.assert_close(lgh[e][:, keep], le)
+
+
 class _NotObstacles(Barrier):
     num_constraints = 1
 

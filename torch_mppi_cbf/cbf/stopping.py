@@ -297,6 +297,7 @@ class StoppingDistance(Barrier):
         self.a_max = float(a_max)
         self.eps = float(eps)
         self.boxes, self.a_lat, self.sharpness = boxes, float(a_lat), float(sharpness)
+        self._axes_braking: dict = {}
         self._parts = parts
         self._last_partial = None
         self.num_constraints = obstacles.num_constraints
@@ -334,10 +335,13 @@ class StoppingDistance(Barrier):
         local, R, half = part._frame(x, off)
         vo = None if part.velocities is None else align(part.velocities, x, part._batch_dims, 2)
         w = fp.unsqueeze(-2) if vo is None else fp.unsqueeze(-2) - vo  # (..., N, 2)
-        sign = torch.where(local >= 0, 1.0, -1.0).to(local.dtype)
+        sign = torch.ones_like(local).copysign(local)  # + at +0
         gap = local.abs() - half  # (..., N, 2): the slabs' signed gaps
         wl = (w.unsqueeze(-2) @ R).squeeze(-2)  # R^T w: the closing velocity in the box's frame
-        a = torch.tensor([self.a_max, self.a_lat], dtype=x.dtype, device=x.device)
+        key = (x.dtype, x.device)
+        a = self._axes_braking.get(key)
+        if a is None:  # built once per dtype and device: no host-to-device copy per call
+            a = self._axes_braking[key] = torch.tensor([self.a_max, self.a_lat], dtype=x.dtype, device=x.device)
         sp, ds = self._speed(gap, a)
         ha = sp + sign * wl  # (..., N, 2)
         k = self.sharpness
