@@ -468,8 +468,23 @@ def test_box_axes_safe_states_inside_a_box_are_near_a_face_they_leave():
     assert bool(near[safe].all())
 
 
+def test_box_axes_reads_its_gains_at_every_call_and_survives_inference_mode():
+    dyn = DoubleIntegrator2D()
+    x, t = torch.tensor([[-3.0, 2.5, 1.0, -1.0]]), torch.zeros(1)
+    bar = StoppingDistance(_boxes(False), dyn, a_max=2.0, boxes="axes", a_lat=3.0)
+    with torch.inference_mode():
+        bar.jacobian(x, t)  # a first call in inference mode
+    bar.a_lat = 1.0
+    fresh = StoppingDistance(_boxes(False), dyn, a_max=2.0, boxes="axes", a_lat=1.0)
+    torch.testing.assert_close(bar(x, t), fresh(x, t))
+    xg = x.clone().requires_grad_(True)
+    h, dh = bar.jacobian(xg, t)
+    (h.sum() + dh.sum()).backward()  # the cached braking tensor is no inference tensor
+    assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
+
+
 @pytest.mark.parametrize("kw", [dict(boxes="corners"), dict(boxes="axes", a_lat=0.0), dict(boxes="axes", sharpness=-1.0),
-                                dict(a_lat=math.nan), dict(sharpness=True)])
+                                dict(a_lat=math.nan), dict(sharpness=True), dict(sharpness=1e3)])
 def test_bad_box_clearance_options_are_refused(kw):
     name = next(iter(kw)) if "boxes" not in kw or len(kw) == 1 else [k for k in kw if k != "boxes"][0]
     with pytest.raises(ValueError, match=name):

@@ -72,10 +72,15 @@ condition: following a car in its slab (``g_y < 0``) it is the longitudinal stop
 (``g_y >= 0``) the lateral one, at the corner whichever holds. Inside the box (both gaps negative) ``h_j >= 0``
 needs ``dot g_k >= |g_k| sqrt(a_k / (2 eps))`` on one axis: the states of the safe set in a box lie within
 ``dot g_k sqrt(2 eps / a_k)`` of a face they are leaving at ``dot g_k`` (0.06 s of that speed at ``eps = 0.01``,
-``a = 5``), as for the Euclidean clearance (tested). The feasibility discussion above holds per axis: braking for
-``x``; for ``y`` the steering's lateral acceleration, which a bicycle at speed ``v`` has up to
-``v^2 tan(delta_max) / L`` (so ``a_lat`` beyond it at low speed is not guaranteed). Boxes only; other shapes keep
-the Euclidean clearance.
+``a = 5``), as for the Euclidean clearance (tested). Feasibility: each axis's barrier alone is as discussed
+above (braking along ``x``; along ``y`` the steering's lateral acceleration, which a bicycle at speed ``v`` has up
+to ``v^2 tan(delta_max) / L``, so ``a_lat`` beyond it at low speed is not guaranteed), but **not the joined row**:
+the smooth maximum also weighs the axis that cannot be held, and for the double integrator there are states on
+``h_j = 0`` near a box where no input within the limits keeps ``dh_j/dt >= 0`` (found by a review: a 4 x 2 box,
+``a = 2``, the best rate -0.34); with the highway's boxes that weight is below ``e^-30``. ``h_j`` jumps across a
+box's centre line ``l_k = 0`` outside the box (the gap's rate changes sign there), by an amount weighted by
+``exp(kappa (s_k(-a_k) - h_{j,other}))``: negligible unless the box is thin along ``k`` (a half size of
+centimetres; use the Euclidean clearance for such boxes). Boxes only; other shapes keep the Euclidean clearance.
 
 **Collision semantics.** ``h_j < 0`` means "cannot stop in time", not a collision. :meth:`StoppingDistance.collision_values`
 returns the wrapped obstacles' values, whose sign is the collision test; the controllers' indicator penalty
@@ -87,6 +92,7 @@ writes into the wrapped barrier's buffers, which this barrier reads at every cal
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -98,6 +104,15 @@ from .shapes import BoxObstacles, EllipseObstacles, Walls, _box_gradient, ellips
 __all__ = ["BOX_CLEARANCES", "StoppingDistance", "clearance"]
 
 BOX_CLEARANCES = ("distance", "axes")
+SHARPNESS_MAX = 100.0
+
+
+@functools.lru_cache(maxsize=16)
+def _axes_braking(a_x: float, a_y: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``(a_x, a_y)`` as a tensor, built once per values, dtype and device (no host-to-device copy per call),
+    with inference mode off (an inference tensor could not be saved for a later backward)."""
+    with torch.inference_mode(False):
+        return torch.tensor([a_x, a_y], dtype=dtype, device=device)
 
 _SHAPES = (CircleObstacles, EllipseObstacles, BoxObstacles, Walls)
 _GRID = 16
@@ -255,13 +270,15 @@ class StoppingDistance(Barrier):
         boxes: the clearance to :class:`~torch_mppi_cbf.cbf.shapes.BoxObstacles`: ``"distance"`` (default, the
             Euclidean distance as for every shape) or ``"axes"``, per box the smooth maximum of one
             stopping-distance barrier per axis of the box (module docstring, "Boxes by axes"): a car beside the
-            box's long side is safe whatever its speed along it. Other shapes keep the distance.
-        a_lat: ``boxes="axes"``: the braking across the box's long axis (its local ``y``), which steering gives
-            a car (default ``a_max``).
-        sharpness: ``boxes="axes"``: ``k > 0`` (s/m) of the smooth maximum (default 2).
+            box (a lateral gap of a few centimetres, ``s_y(g_y) >= log 2 / k``) is safe whatever its speed along
+            it. Other shapes keep the distance.
+        a_lat: ``boxes="axes"``: the braking along the box's local ``y`` axis (its second size: across a car
+            box given as (length, width)), which steering gives a car (default ``a_max``).
+        sharpness: ``boxes="axes"``: ``k`` (s/m) of the smooth maximum, in ``(0, 100]`` (default 2).
 
     Raises:
-        ValueError: ``a_max``, ``eps``, ``a_lat`` or ``sharpness`` not a finite float ``> 0``, ``boxes`` not one of
+        ValueError: ``a_max``, ``eps``, ``a_lat`` or ``sharpness`` not a finite float ``> 0`` (``sharpness`` above
+            100), ``boxes`` not one of
             :data:`BOX_CLEARANCES`, ``obstacles`` not one of the shapes above, or a ``dynamics`` that is not
             acceleration-controlled, naming the argument.
 
@@ -296,8 +313,9 @@ class StoppingDistance(Barrier):
         self.dynamics = dynamics
         self.a_max = float(a_max)
         self.eps = float(eps)
+        if sharpness > SHARPNESS_MAX:
+            raise ValueError(f"sharpness: expected at most {SHARPNESS_MAX:g} s/m (k h overflows beyond), got {sharpness!r}")
         self.boxes, self.a_lat, self.sharpness = boxes, float(a_lat), float(sharpness)
-        self._axes_braking: dict = {}
         self._parts = parts
         self._last_partial = None
         self.num_constraints = obstacles.num_constraints
@@ -338,11 +356,7 @@ class StoppingDistance(Barrier):
         sign = torch.ones_like(local).copysign(local)  # + at +0
         gap = local.abs() - half  # (..., N, 2): the slabs' signed gaps
         wl = (w.unsqueeze(-2) @ R).squeeze(-2)  # R^T w: the closing velocity in the box's frame
-        key = (x.dtype, x.device)
-        a = self._axes_braking.get(key)
-        if a is None:  # built once per dtype and device: no host-to-device copy per call
-            a = self._axes_braking[key] = torch.tensor([self.a_max, self.a_lat], dtype=x.dtype, device=x.device)
-        sp, ds = self._speed(gap, a)
+        sp, ds = self._speed(gap, _axes_braking(self.a_max, self.a_lat, x.dtype, x.device))
         ha = sp + sign * wl  # (..., N, 2)
         k = self.sharpness
         h = (torch.logsumexp(k * ha, -1) - math.log(2.0)) / k
