@@ -79,6 +79,8 @@ def test_bad_arguments_name_the_flag(capsys):
     assert "--controllers" in capsys.readouterr().err
     assert main(["bench", "highway", "--seeds", "3"]) == 2
     assert "--seeds" in capsys.readouterr().err
+    assert main(["bench", "highway", "--boxes", "corners"]) == 2
+    assert "--boxes" in capsys.readouterr().err
     with pytest.raises(ValueError, match="barrier"):
         H.build_controller("mppi-cbf", H.HighwaySettings(barrier="walls"), seed=0)
 
@@ -92,5 +94,7 @@ def test_the_cbf_controllers_get_the_stopping_distance_barrier_and_mppi_the_boxe
     for name in ("mppi-cbf", "filtered"):
         ctrl = H.build_controller(name, s, 0)
         assert isinstance(ctrl.barrier, StoppingDistance) and ctrl.barrier.a_max == H.A_MAX
+        assert ctrl.barrier.boxes == "axes" and ctrl.barrier.a_lat == H.A_MAX  # the documented clearance
         assert ctrl.condition == "continuous"
+    assert H.build_controller("filtered", H.HighwaySettings(boxes="distance"), 0).barrier.boxes == "distance"
     assert H.build_controller("mppi-cbf", H.HighwaySettings(barrier="position"), 0).condition == "hocbf"

@@ -13,7 +13,9 @@ The model is highway-env's own vehicle model: ``KinematicBicycle(dt=0.2, wheelba
 reference="center")`` (highway-env integrates the same equations at 15 Hz with the action held for the
 control period). A car is the box of the two car bodies' Minkowski sum (``(L_1 + L_2) x (W_1 + W_2)`` plus
 a margin, axis-aligned with that car's heading; exact when the two headings agree), moving at its observed
-velocity. The running cost keeps a lane (the squared lateral offset from the nearest lane centre), a
+velocity; MPPI-CBF and FilteredMPPI keep the stopping-distance barrier of each box by its axes
+(``StoppingDistance(..., boxes="axes")``: a car beside another's long side is not asked to brake for it).
+The running cost keeps a lane (the squared lateral offset from the nearest lane centre), a
 reference speed, a small heading and the road (a steep penalty beyond its edges: highway-env does not end an
 episode off the road, and barrier rows for the road edges would couple the steering's chance constraint to
 both edges at once); plain MPPI adds the paper's indicator penalty on the cars' rows. The temperature is automatic (``lambda_="auto"``), so no cost scale is
@@ -34,6 +36,8 @@ from pathlib import Path
 
 import torch
 from torch import nn
+
+from ..cbf.stopping import BOX_CLEARANCES
 
 __all__ = ["HighwaySettings", "LaneCost", "build_controller", "run_episode", "main", "CONTROLLERS"]
 
@@ -62,6 +66,9 @@ class HighwaySettings:
     noise_steer: float = 0.03  # sampling std of the steering angle (rad): at 25 m/s about 0.15 rad/s of yaw rate
     barrier: str = "stopping"  # "stopping": StoppingDistance + condition "continuous"; "position": the boxes + "hocbf"
     alpha: float = 5.0  # the stopping-distance barrier's gain (docs/driving.md)
+    boxes: str = "axes"  # the stopping-distance barrier's clearance to the car boxes (StoppingDistance's boxes)
+    a_lat: float = 5.0  # boxes="axes": the lateral braking by steering (m/s^2)
+    eps: float = 0.01  # the stopping-distance barrier's regularisation at contact (m)
     alpha2: float = 1.0  # condition "hocbf" only
     collision_penalty: float = 1e4
     extra: dict = field(default_factory=dict)
@@ -132,7 +139,8 @@ def build_controller(name: str, s: HighwaySettings, seed: int):
     if name == "mppi":  # the indicator penalty on contact with the cars
         return MPPI(model, cost, cars, collision_penalty=s.collision_penalty, **common, **s.extra)
     if s.barrier == "stopping":
-        barrier, cbf = StoppingDistance(cars, model, a_max=A_MAX), dict(condition="continuous", alpha=s.alpha)
+        barrier = StoppingDistance(cars, model, a_max=A_MAX, boxes=s.boxes, a_lat=s.a_lat, eps=s.eps)
+        cbf = dict(condition="continuous", alpha=s.alpha)
     else:
         barrier, cbf = cars, dict(condition="hocbf", alpha=s.alpha, alpha2=s.alpha2)
     if name == "filtered":
@@ -253,6 +261,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--barrier", choices=BARRIERS, default=d.barrier,
                    help="stopping: StoppingDistance, condition continuous; position: the car boxes, condition hocbf")
     p.add_argument("--alpha", type=float, default=d.alpha)
+    p.add_argument("--boxes", choices=BOX_CLEARANCES, default=d.boxes,
+                   help="--barrier stopping: the clearance to the car boxes (StoppingDistance's boxes)")
     p.add_argument("--objective", choices=("floor", "explore", "paper"), default=None, help="MPPI-CBF's program objective")
     p.add_argument("--alpha2", type=float, default=d.alpha2, help="the second gain of --barrier position (hocbf)")
     p.add_argument("--threads", type=int, default=1)
@@ -277,7 +287,7 @@ def main(argv=None, prog: str = "torch-mppi-cbf bench highway") -> int:
     seeds = parse_seeds(a.seeds)
     extra = {} if a.objective is None else {"objective": a.objective}
     s = HighwaySettings(samples=a.samples, horizon=a.horizon, cars=a.cars, barrier=a.barrier, alpha=a.alpha, alpha2=a.alpha2,
-                        extra=extra)
+                        boxes=a.boxes, extra=extra)
     steps = a.steps
     if a.quick:
         seeds, steps, s.samples, s.horizon = range(seeds.start, seeds.start + 2), 5, 16, 5
