@@ -140,16 +140,22 @@ def test_derivatives_match_finite_differences(name, model, moving):
     x, t = _states(dyn)
     keep = _outside(bar.obstacles, x, t)
     x, t = x[keep], t[keep]
+    _check_derivatives(bar, dyn, x, t)
+
+
+def _check_derivatives(bar, dyn, x, t, flow_step: float = 1e-6) -> None:
+    """``h``, ``dh/dx`` and ``dh/dt`` against finite differences, and the Lie derivatives along the model's flow:
+    ``dh/dt + L_f h + L_g h u = d/dtau h(x + tau F(x, u), t + tau)`` (central differences of ``flow_step``)."""
     h, dh = bar.jacobian(x, t)
     torch.testing.assert_close(h, bar(x, t), rtol=0, atol=1e-12)
     torch.testing.assert_close(dh, _fd(lambda z: bar(z, t), x), rtol=1e-5, atol=1e-5)
     eps = 1e-6
     torch.testing.assert_close(bar.partial_t(x, t), (bar(x, t + eps) - bar(x, t - eps)) / (2 * eps), rtol=1e-5, atol=1e-5)
-    # along the model's flow: dh/dt + L_f h + L_g h u = d/dtau h(x + tau F(x, u), t + tau)
     u = torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(2), dtype=DT)
     hh, drift, lgh = lie_derivatives(bar, dyn, x, u, t)
     F = dyn.rate(x, u) if hasattr(dyn, "rate") else dyn.f(x) + (dyn.G(x) @ u.unsqueeze(-1)).squeeze(-1)
-    flow = (bar(x + eps * F, t + eps) - bar(x - eps * F, t - eps)) / (2 * eps)
+    e = flow_step
+    flow = (bar(x + e * F, t + e) - bar(x - e * F, t - e)) / (2 * e)
     torch.testing.assert_close(drift + (lgh @ u.unsqueeze(-1)).squeeze(-1), flow, rtol=1e-5, atol=1e-5)
 
 
@@ -417,17 +423,7 @@ def test_box_axes_derivatives_match_finite_differences(model, moving):
     keep &= ((local.abs() > 0.05) & ((local.abs() - half).abs() > 0.05)).all(-1).all(-1)
     x, t = x[keep], t[keep]
     assert x.shape[0] > 50
-    h, dh = bar.jacobian(x, t)
-    torch.testing.assert_close(h, bar(x, t), rtol=0, atol=1e-12)
-    torch.testing.assert_close(dh, _fd(lambda z: bar(z, t), x), rtol=1e-5, atol=1e-5)
-    eps = 1e-6
-    torch.testing.assert_close(bar.partial_t(x, t), (bar(x, t + eps) - bar(x, t - eps)) / (2 * eps), rtol=1e-5, atol=1e-5)
-    u = torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(2), dtype=DT)
-    eps = 1e-7  # the flow's central difference: the short bicycle turns fast (tan of a random steering)
-    hh, drift, lgh = lie_derivatives(bar, dyn, x, u, t)
-    F = dyn.rate(x, u) if hasattr(dyn, "rate") else dyn.f(x) + (dyn.G(x) @ u.unsqueeze(-1)).squeeze(-1)
-    flow = (bar(x + eps * F, t + eps) - bar(x - eps * F, t - eps)) / (2 * eps)
-    torch.testing.assert_close(drift + (lgh @ u.unsqueeze(-1)).squeeze(-1), flow, rtol=1e-5, atol=1e-5)
+    _check_derivatives(bar, dyn, x, t, flow_step=1e-7)  # the short bicycle turns fast (tan of a random steering)
 
 
 def test_box_axes_passing_beside_a_slower_car_is_safe_and_following_is_the_stopping_distance():
