@@ -309,12 +309,12 @@ class StoppingDistance(Barrier):
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
             if not ok:
                 raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
+        if sharpness > SHARPNESS_MAX:
+            raise ValueError(f"sharpness: expected at most {SHARPNESS_MAX:g} s/m (k h overflows beyond), got {sharpness!r}")
         self.obstacles = obstacles
         self.dynamics = dynamics
         self.a_max = float(a_max)
         self.eps = float(eps)
-        if sharpness > SHARPNESS_MAX:
-            raise ValueError(f"sharpness: expected at most {SHARPNESS_MAX:g} s/m (k h overflows beyond), got {sharpness!r}")
         self.boxes, self.a_lat, self.sharpness = boxes, float(a_lat), float(sharpness)
         self._parts = parts
         self._last_partial = None
@@ -340,7 +340,7 @@ class StoppingDistance(Barrier):
     def _speed(self, d: torch.Tensor, a=None):
         """``s(d)`` and ``s'(d)`` at the braking ``a`` (a float, or a tensor broadcasting with ``d``; default ``a_max``)."""
         a = self.a_max if a is None else a
-        root = (2.0 * self.eps * a) ** 0.5
+        root = math.sqrt(2.0 * a * self.eps) if isinstance(a, float) else (2.0 * a * self.eps).sqrt()
         inside = d < 0
         q = (2.0 * a * (d.clamp_min(0.0) + self.eps)).sqrt()
         s = torch.where(inside, (a / root) * d, q - root)
