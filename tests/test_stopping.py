@@ -464,6 +464,18 @@ def test_box_axes_safe_states_inside_a_box_are_near_a_face_they_leave():
     assert bool(near[safe].all())
 
 
+def test_box_axes_joined_row_can_be_infeasible_within_the_limits_as_documented():
+    """The docs' counterexample: the double integrator beside a 4 x 2 box, |a_i| <= 2, h = 0 (to 2e-5): the best
+    rate over the box of inputs is -0.34, so no input keeps dh/dt >= -alpha h for any alpha up to 1000."""
+    dyn = DoubleIntegrator2D()
+    bar = StoppingDistance(BoxObstacles([[0.0, 0.0]], [[4.0, 2.0]], [0.0]), dyn, a_max=2.0, boxes="axes").double()
+    x = torch.tensor([[-1.999, 4.936, 0.476, -3.5312]], dtype=DT)
+    h, drift, lgh = _braking_rows(bar, dyn, x, torch.zeros(1, dtype=DT))
+    best = drift + 2.0 * lgh.abs().sum(-1)  # max over |u_i| <= 2 of L_f h + L_g h u
+    assert abs(float(h)) < 2e-5 and float(bar.obstacles(x)) > 3.9  # on the boundary, far from contact
+    assert float(best) < -0.3 < -1000.0 * abs(float(h))
+
+
 def test_box_axes_reads_its_gains_at_every_call_and_survives_inference_mode():
     dyn = DoubleIntegrator2D()
     x, t = torch.tensor([[-3.0, 2.5, 1.0, -1.0]]), torch.zeros(1)

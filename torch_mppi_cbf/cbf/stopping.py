@@ -76,11 +76,12 @@ needs ``dot g_k >= |g_k| sqrt(a_k / (2 eps))`` on one axis: the states of the sa
 above (braking along ``x``; along ``y`` the steering's lateral acceleration, which a bicycle at speed ``v`` has up
 to ``v^2 tan(delta_max) / L``, so ``a_lat`` beyond it at low speed is not guaranteed), but **not the joined row**:
 the smooth maximum also weighs the axis that cannot be held, and for the double integrator there are states on
-``h_j = 0`` near a box where no input within the limits keeps ``dh_j/dt >= 0`` (found by a review: a 4 x 2 box,
-``a = 2``, the best rate -0.34); with the highway's boxes that weight is below ``e^-30``. ``h_j`` jumps across a
+``h_j = 0`` near a box where no input within the limits keeps ``dh_j/dt >= 0`` (a 4 x 2 box, ``a = 2``: the best
+rate -0.34, tested). ``h_j`` jumps across a
 box's centre line ``l_k = 0`` outside the box (the gap's rate changes sign there), by an amount weighted by
-``exp(kappa (s_k(-a_k) - h_{j,other}))``: negligible unless the box is thin along ``k`` (a half size of
-centimetres; use the Euclidean clearance for such boxes). Boxes only; other shapes keep the Euclidean clearance.
+``exp(kappa (s_k(-a_k) - h_{j,other}))``: negligible where ``s_k(-a_k) = -a_k sqrt(a_k / (2 eps))`` lies well
+below the other axis's value (-7.9 m/s for a half size of 0.5 m at ``a = 5``, ``eps = 0.01``); keep the Euclidean
+clearance for boxes thin along an axis. Boxes only; other shapes keep the Euclidean clearance.
 
 **Collision semantics.** ``h_j < 0`` means "cannot stop in time", not a collision. :meth:`StoppingDistance.collision_values`
 returns the wrapped obstacles' values, whose sign is the collision test; the controllers' indicator penalty
