@@ -8,12 +8,13 @@ the environment's own step (``g = 10``, ``m = l = 1``, ``dt = 0.05``, semi-impli
 its collision penalty). The swing-up needs saturated torque: it pumps energy at the limits.
 
 Rows: MPPI; MPPI-CBF at its defaults (``limits="saturate"``: the samples and the action clamped to the box, a
-program mean beyond a limit moved into it; ``objective="floor"``; ``alpha = 5``), at its defaults with
-``alpha = 10`` and ``alpha = 20`` (``alpha dt = 0.5`` and ``1``), with the exploring objective (at both gains), with the paper's objective, and with the limits as
+program mean beyond a limit moved into it; ``objective="floor"``; ``alpha = DEFAULT_ALPHA_DT / dt = 10``), at its
+defaults with ``alpha = 5`` (``alpha dt = 0.25``, the default before ``alpha`` followed ``dt``) and ``alpha = 20``
+(``alpha dt = 1``), with the exploring objective (also at ``alpha = 5``), with the paper's objective, and with the limits as
 chance rows of the program (``limits="rows"``) with the paper's or the exploring objective; pytorch_mppi 0.9.1's MPPI where installed (extra ``[bench]``; no barrier). Per
 controller over the seeds: the episode return (the sum of gymnasium's rewards), the share of steps beyond the
-speed barrier (``|theta_dot| > 6``), the share of steps outside the barrier's condition at the default gain
-(:func:`outside_default_decay`: steps that no controller holding that condition could take), the largest ``|u|`` applied (within the limits) and the time per call.
+speed barrier (``|theta_dot| > 6``), the share of steps outside the barrier's condition at ``alpha = 5``
+(:func:`outside_decay`: steps that no controller holding that condition could take), the largest ``|u|`` applied (within the limits) and the time per call.
 Every controller starts from the environment's ``reset(seed=s)`` state and samples with its own seed ``s``.
 
 Example:
@@ -35,15 +36,16 @@ import time
 import torch
 
 from torch_mppi_cbf import MPPI, MPPICBF, Barrier, FunctionDynamics
-from torch_mppi_cbf.controllers.options import DEFAULT_ALPHA
 from torch_mppi_cbf.experiments.tables import write_section
 
 START, END = "<!-- bench_pendulum:start -->", "<!-- bench_pendulum:end -->"
 G, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0
 SPEED_LIMIT = 6.0
-VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 10)",
+SLOW_ALPHA = 5.0
+"""The gain of the condition column (the default before ``alpha`` followed ``dt``: ``alpha dt = 0.25`` here)."""
+VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 5)",
             "MPPI-CBF (the defaults, alpha 20)",
-            "MPPI-CBF (saturate, explore)", "MPPI-CBF (saturate, explore, alpha 20)", "MPPI-CBF (saturate, paper)",
+            "MPPI-CBF (saturate, explore)", "MPPI-CBF (saturate, explore, alpha 5)", "MPPI-CBF (saturate, paper)",
             "MPPI-CBF (rows, paper)", "MPPI-CBF (rows, explore)", "pytorch_mppi 0.9.1")
 
 
@@ -85,9 +87,9 @@ def controller(name: str, samples: int, horizon: int, seed: int, noise: float, l
         return MPPI(dyn, cost, SpeedLimit(), **common)
     if name.startswith("MPPI-CBF"):
         options = {"MPPI-CBF (saturate, floor: the defaults)": {}, "MPPI-CBF (the defaults, alpha 20)": {"alpha": 20.0},
-                   "MPPI-CBF (the defaults, alpha 10)": {"alpha": 10.0},
+                   "MPPI-CBF (the defaults, alpha 5)": {"alpha": 5.0},
                    "MPPI-CBF (saturate, explore)": {"objective": "explore"},
-                   "MPPI-CBF (saturate, explore, alpha 20)": {"objective": "explore", "alpha": 20.0},
+                   "MPPI-CBF (saturate, explore, alpha 5)": {"objective": "explore", "alpha": 5.0},
                    "MPPI-CBF (saturate, paper)": {"objective": "paper"},
                    "MPPI-CBF (rows, paper)": {"limits": "rows", "objective": "paper"},
                    "MPPI-CBF (rows, explore)": {"limits": "rows", "objective": "explore"}}[name]
@@ -121,14 +123,14 @@ def episode(name: str, seed: int, a) -> dict:
             umax = max(umax, abs(float(u[0])))
             speed = float(env.unwrapped.state[1])
             beyond += int(abs(speed) > SPEED_LIMIT)
-            outside += int(outside_default_decay(float(x[1]), speed))
+            outside += int(outside_decay(float(x[1]), speed))
     env.close()
     return {"return": total, "beyond": beyond / a.steps, "outside": outside / a.steps, "umax": umax,
             "ms": 1e3 * statistics.median(times)}
 
 
-def outside_default_decay(speed: float, speed_next: float, alpha: float = DEFAULT_ALPHA) -> bool:
-    """Whether the executed step leaves the barrier's continuous condition at the default gain: the step's
+def outside_decay(speed: float, speed_next: float, alpha: float = SLOW_ALPHA) -> bool:
+    """Whether the executed step leaves the barrier's continuous condition at the gain ``alpha``: the step's
     ``dh/dt = (h(x_{k+1}) - h(x_k)) / dt`` (exactly the derivative at ``x_k`` of the semi-implicit Euler model while
     the speed is not clipped) below ``-alpha h(x_k)`` on either row."""
     rows = ((SPEED_LIMIT - speed, SPEED_LIMIT - speed_next), (SPEED_LIMIT + speed, SPEED_LIMIT + speed_next))
@@ -161,7 +163,7 @@ def main(argv=None) -> dict:
         out[name] = runs
         r = [e["return"] for e in runs]
         print(f"{name}: return {statistics.mean(r):.1f} [{min(r):.1f}, {max(r):.1f}]", flush=True)
-    rows = [f"| controller | return, mean [min, max] | steps beyond the speed barrier | steps outside alpha = {DEFAULT_ALPHA:g}'s "
+    rows = [f"| controller | return, mean [min, max] | steps beyond the speed barrier | steps outside alpha = {SLOW_ALPHA:g}'s "
             "condition | largest \\|u\\| | ms per call (median) |", "|---|---|---|---|---|---|"]
     for name, runs in out.items():
         r = [e["return"] for e in runs]

@@ -3,7 +3,9 @@
 Chooses the defaults ``DEFAULT_ALPHA`` / ``DEFAULT_LAMBDA`` / ``DEFAULT_GAMMA`` of
 :mod:`torch_mppi_cbf.controllers.base` by measurement. Scenarios: :meth:`Scenario.builtin` ``single`` and
 ``narrow`` (paper Sec. V-B, V-C: start ``(0, 0)`` heading 0, goal ``(4, 4)``, ``v_des = 2``, ``dt = 0.05``,
-goal tolerance 0.1), at most ``--max-steps`` steps.
+goal tolerance 0.1), or any built-in scene (``--scenarios single,narrow,crossing,corridor,boxes``), at most
+``--max-steps`` steps; ``--from-rest`` adds each scene from rest with a speed limit at the nominal (``u_min = (0,
+-4)``, ``u_max = (3, 4)``, ``u_init = 0``: the limits of ``scripts/bench_from_rest.py``).
 
 The grid (controller x scenario x K x alpha x lambda x gamma, seeds ``--seed .. --seed + --seeds - 1``)
 runs on the experiment engine (:mod:`torch_mppi_cbf.experiments`): the seeds of one configuration are
@@ -19,6 +21,10 @@ The sweeps behind the defaults (docs/controllers.md, "Defaults chosen by measure
     python scripts/tune_alpha.py --controllers mppi-cbf --scenarios single --alphas 5,10 --lambdas 1,10 --samples 200,500 --seeds 10
     python scripts/tune_alpha.py --controllers mppi,shield --alphas 5 --lambdas 1,10 --samples 50,100 --seeds 10
     python scripts/tune_alpha.py --controllers mppi-cbf --condition discrete --alphas 5 --lambdas 1 --gammas 0.1,0.3,0.6 --samples 50 --seeds 10
+
+The default ``alpha = DEFAULT_ALPHA_DT / dt`` (10 on these scenes, ``dt = 0.05``), at the controllers' current defaults::
+
+    python scripts/tune_alpha.py --controllers mppi-cbf,filtered,shield --scenarios single,narrow,crossing,corridor,boxes --from-rest --alphas 5,10,20 --lambdas 1 --samples 100 --seeds 20 --workers 2
 """
 
 from __future__ import annotations
@@ -35,6 +41,10 @@ from torch_mppi_cbf.experiments.executors import EXECUTORS
 from torch_mppi_cbf.experiments.stats import group
 from torch_mppi_cbf.experiments.tables import markdown_table, num, rate_cell
 
+FROM_REST = dict(u_min=(0.0, -4.0), u_max=(3.0, 4.0))
+"""``--from-rest``: no reversing, the speed limit at the nominal ``u_init = 0``."""
+REST_SCENES = ("single", "narrow", "corridor")
+"""The scenes ``--from-rest`` adds (of those given)."""
 HEADER = ("controller", "scenario", "K", "alpha", "lambda", "gamma", "success", "collision", "deadlock", "timeout",
           "steps (median of successes)", "ms/step (batch of E)")
 
@@ -52,6 +62,7 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, default=10, help="number of environments (seeds) per configuration")
     p.add_argument("--seed", type=int, default=0, help="first seed (it also seeds the batched controller)")
     p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--from-rest", action="store_true", help="also single, narrow, corridor with u_min = (0, -4), u_max = (3, 4)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: in this process)")
     p.add_argument("--executor", default="local", choices=EXECUTORS)
@@ -67,6 +78,8 @@ def main(argv=None) -> None:
             floats(a.gammas))
     ]  # fmt: skip
     scenes = [Scene(name) for name in a.scenarios.split(",")]
+    if a.from_rest:
+        scenes += [Scene(name, **FROM_REST) for name in a.scenarios.split(",") if name in REST_SCENES]
     grid = Grid(configs, cases(scenes, range(a.seed, a.seed + a.seeds)), max_steps=a.max_steps)
     rules = Rules(stop_on_stall=True)
     print(f"# tune_alpha: T={a.horizon}, {a.seeds} seeds (envs), condition={a.condition}, max_steps={a.max_steps}; "

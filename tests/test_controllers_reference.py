@@ -71,7 +71,9 @@ def _unicycle_euler(x: torch.Tensor, v: torch.Tensor, dt: float) -> torch.Tensor
 
 
 def _si_ctrl(cls, obs=OBS3, **kw):
-    opts = dict(num_samples=16, horizon=4, noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.5], seed=0)
+    """The single integrator near ``obs``; ``alpha = 5`` (``alpha dt = 0.25``), the gain these states were chosen
+    at: the CBF rows bind there (the default ``alpha dt = 0.5`` leaves some of them inactive)."""
+    opts = dict(num_samples=16, horizon=4, noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.5], seed=0, alpha=5.0)
     opts.update(kw)
     return cls(SingleIntegrator2D(), GoalCost([3.0, 3.0]), CircleObstacles(*obs), **opts).double()
 
@@ -214,12 +216,13 @@ def test_mppi_cbf_sample_violation_rate_is_delta_with_a_partly_reduced_scale():
     """Per row, ``Pr(a^T du < b) <= delta`` with equality where the chance constraint is active. Here the
     single integrator at rest near the obstacle, a correlated ``noise_sigma`` and ``delta = 0.05``: the
     program shrinks the scale along the row to about 2/3 (neither untouched nor collapsed), and the
-    Monte Carlo rate of K = 4000 samples is checked two-sided against ``delta``. With ``P`` in place of
+    Monte Carlo rate of K = 4000 samples is checked two-sided against ``delta`` (at ``alpha = 5``, where the row
+    binds so). With ``P`` in place of
     ``P^T`` the rate would be 0.13; with half of ``c``, about 0.2."""
     K, delta = 4000, 0.05
     obs = CircleObstacles([[1.0, 0.0]], [0.5])
     ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 1.0]), obs, num_samples=K, horizon=1, delta=delta,
-                   noise_sigma=SIGMA, seed=0, objective="explore").double()  # fmt: skip
+                   noise_sigma=SIGMA, seed=0, objective="explore", alpha=5.0).double()  # fmt: skip
     c = NormalDist().inv_cdf(1 - delta)
     assert ctrl.delta == delta and abs(float(ctrl.c.detach()) - c) < 1e-6  # the default c = Phi^{-1}(1 - delta)
     x = torch.tensor([0.35, 0.1], dtype=D)
@@ -420,7 +423,7 @@ def test_shield_filters_at_the_time_of_the_call_for_moving_obstacles():
     actions = {}
     for t in (0.0, 0.8):
         ctrl = ShieldedMPPI(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=8, horizon=3,
-                            noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.0], seed=0).double()  # fmt: skip
+                            noise_sigma=SMALL_SIGMA, u_init=[1.5, 1.0], seed=0, alpha=5.0).double()  # fmt: skip
         u = ctrl(x, t).detach()
         u_mppi = ctrl.last.nominal[0].detach().numpy()
         L = np.linalg.cholesky(ctrl.noise_sigma.numpy())
@@ -755,7 +758,7 @@ def test_mppi_cbf_action_filter_at_the_time_of_the_call_for_moving_obstacles():
     Lw = np.diag([0.2, 0.1])
     obs = CircleObstacles([c0.tolist()], [r], velocities=[w.tolist()])
     ctrl = MPPICBF(SingleIntegrator2D(), GoalCost([3.0, 3.0]), obs, num_samples=8, horizon=3, noise_sigma=SMALL_SIGMA,
-                   u_init=[1.5, 1.0], disturbance_sigma=[0.2, 0.1], slack_penalty=0.05, seed=0).double()  # fmt: skip
+                   u_init=[1.5, 1.0], disturbance_sigma=[0.2, 0.1], slack_penalty=0.05, seed=0, alpha=5.0).double()  # fmt: skip
     x = torch.tensor([0.1, 0.1], dtype=D)
     u = ctrl(x, t).detach().numpy()
     u0 = ctrl.last.nominal[0].detach().numpy()

@@ -126,7 +126,8 @@ def test_bad_spread_weight_is_refused_by_name(bad):
 
 
 def _ctrl(**kw):
-    opts = dict(num_samples=48, horizon=12, seed=0, noise_sigma=[[1.0, 0.0], [0.0, 4.0]], objective="explore")
+    # alpha = 5: the gain the states of these tests were chosen at (rows that bind there)
+    opts = dict(num_samples=48, horizon=12, seed=0, noise_sigma=[[1.0, 0.0], [0.0, 4.0]], objective="explore", alpha=5.0)
     opts.update(kw)
     return MPPICBF(Unicycle(), GoalCost([4.0, 0.0]), CircleObstacles([[2.0, 0.9]], [0.5]), **opts).double()
 

@@ -201,7 +201,7 @@ def test_more_rows_serve_footprint_programs():
 
     sc = cluttered_field(0, num_obstacles=14, min_gap=0.6)
     ctrl = MPPICBF(sc.dynamics(), sc.cost(), BodyBarrier(sc.barrier(), Footprint.rectangle(1.0, 0.4)), num_samples=16,
-                   horizon=4, seed=0, objective="explore")  # fmt: skip
+                   horizon=4, seed=0, objective="explore", alpha=5.0)  # fmt: skip (alpha: the programs' gain when chosen)
     captured = []
     ctrl.layer.solver.register_forward_pre_hook(lambda mod, args: captured.append(tuple(a.detach().double() for a in args)))
     with torch.no_grad():

@@ -238,3 +238,24 @@ def test_the_controllers_doc_example_runs():
     for i, block in enumerate(blocks):
         runner.run(doctest.DocTestParser().get_doctest(block, {}, f"controllers.md[{i}]", str(path), 0))
     assert runner.tries >= 5 and runner.failures == 0
+
+
+@pytest.mark.parametrize("cls", CONTROLLERS)
+def test_default_alpha_follows_the_time_step(cls):
+    """``alpha=None`` (the default): ``alpha dt = DEFAULT_ALPHA_DT = 0.5`` for the first-order conditions;
+    ``DEFAULT_ALPHA`` for both gains of ``hocbf``; a given ``alpha`` is kept."""
+    from torch_mppi_cbf.controllers.options import DEFAULT_ALPHA, DEFAULT_ALPHA_DT
+    from torch_mppi_cbf.dynamics import DoubleIntegrator2D
+
+    assert DEFAULT_ALPHA_DT == 0.5 and DEFAULT_ALPHA == 5.0
+    barrier = CircleObstacles([[2.2, 2.0]], [0.5])
+    for dt in (0.05, 0.1, 0.2):
+        for condition in ("continuous", "discrete"):
+            ctrl = cls(Unicycle(dt=dt), GoalCost([4.0, 4.0]), barrier, num_samples=4, horizon=2, condition=condition)
+            assert float(ctrl.log_alpha.detach().exp()) == pytest.approx(0.5 / dt, rel=1e-6)
+            assert ctrl.log_alpha2 is None
+        given = cls(Unicycle(dt=dt), GoalCost([4.0, 4.0]), barrier, num_samples=4, horizon=2, alpha=2.0)
+        assert float(given.log_alpha.detach().exp()) == pytest.approx(2.0, rel=1e-6)
+        hocbf = cls(DoubleIntegrator2D(dt=dt), GoalCost([4.0, 4.0]), barrier, num_samples=4, horizon=2, condition="hocbf")
+        assert float(hocbf.log_alpha.detach().exp()) == pytest.approx(5.0, rel=1e-6)
+        assert float(hocbf.log_alpha2.detach().exp()) == pytest.approx(5.0, rel=1e-6)

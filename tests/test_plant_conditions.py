@@ -199,9 +199,9 @@ def test_controller_clock_and_time_argument():
     assert float(ctrl.clock) == pytest.approx(2.05)
     ctrl.reset()
     assert float(ctrl.clock) == 0.0
-    # the rows of horizon step k are those of the obstacle at t + k dt
-    a = MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, num_samples=16, horizon=4, seed=0)
-    b = MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, num_samples=16, horizon=4, seed=0)
+    # the rows of horizon step k are those of the obstacle at t + k dt (alpha = 5: there they bind)
+    a = MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, num_samples=16, horizon=4, seed=0, alpha=5.0)
+    b = MPPICBF(Unicycle(), GoalCost([2.0, 0.0]), obs, num_samples=16, horizon=4, seed=0, alpha=5.0)
     ua, ub = a(x, t=0.0), b(x, t=0.5)
     assert not torch.allclose(ua, ub)
     with pytest.raises(ValueError, match="t: expected a finite time"):

@@ -81,6 +81,13 @@ def test_tune_alpha_tiny(capsys):
     )
     out = capsys.readouterr().out
     assert "mppi-cbf" in out and "single" in out
+    run_script("tune_alpha.py")["main"](
+        ["--controllers", "mppi-cbf", "--scenarios", "single,crossing", "--from-rest", "--alphas", "10", "--lambdas", "1",
+         "--samples", "8", "--seeds", "1", "--max-steps", "3", "--horizon", "3"]
+    )
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mppi-cbf")]
+    # crossing has no from-rest case; single has both, the limits named in the scene's key
+    assert len(rows) == 3 and sum("u_min" in r for r in rows) == 1 and not any("crossing" in r and "u_min" in r for r in rows)
 
 
 def test_step_times_prints_each_step_and_the_stage_shares(capsys):
@@ -159,8 +166,8 @@ def test_bench_pendulum_quick():
         env.step([u])
         x = mod["pendulum_step"](x, torch.tensor([u], dtype=torch.float64))
         torch.testing.assert_close(x, torch.tensor(env.unwrapped.state, dtype=torch.float64), rtol=1e-6, atol=1e-6)
-    # the default gain's condition on the executed step: dh/dt = (h1 - h0) / dt >= -alpha h0 on both rows
-    outside, dt, alpha = mod["outside_default_decay"], mod["DT"], mod["DEFAULT_ALPHA"]
+    # the condition at alpha = 5 on the executed step: dh/dt = (h1 - h0) / dt >= -alpha h0 on both rows
+    outside, dt, alpha = mod["outside_decay"], mod["DT"], mod["SLOW_ALPHA"]
     edge = 4.0 + dt * alpha * (6.0 - 4.0)  # row 6 - theta_dot decays at exactly -alpha h
     assert not outside(4.0, edge - 1e-6) and outside(4.0, edge + 1e-6)
     assert not outside(-4.0, -edge + 1e-6) and outside(-4.0, -edge - 1e-6)  # the other row, mirrored

@@ -238,7 +238,7 @@ def test_evaluate_reproduces_run_episode_and_tells_deadlock_from_timeout():
     scenes = SceneBatch.from_scenarios([noisy])
     torch.set_default_dtype(torch.float64)
     try:  # the same controller for one scene (unbatched barrier and goal)
-        single = MPPICBF(noisy.dynamics(), noisy.cost(), noisy.barrier(), num_samples=16, horizon=20)
+        single = MPPICBF(noisy.dynamics(), noisy.cost(), noisy.barrier(), num_samples=16, horizon=20, alpha=5.0)
     finally:
         torch.set_default_dtype(torch.float32)
     ref = run_episode(single, noisy, seed=4)

@@ -177,8 +177,10 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
             ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per row (``alpha(h) = k(h, x) h``,
             learnable with the module's parameters, :attr:`alpha_net`). For ``condition="hocbf"`` the gain of
-            ``psi_1 = dh/dt + L_f h + alpha h``. Values: a float in (0, 1e+30) or an nn.Module; default ``5.0``.
-            Used by ShieldedMPPI, MPPICBF, FilteredMPPI.
+            ``psi_1 = dh/dt + L_f h + alpha h``. ``None``: ``DEFAULT_ALPHA_DT / dt`` (``alpha dt = 0.5``: the margin
+            at most halves per Euler step; 10 at the paper's ``dt = 0.05``), ``DEFAULT_ALPHA`` (5) with
+            ``condition="hocbf"``. Values: a float in (0, 1e+30), an nn.Module or None; default ``None``. Used by
+            ShieldedMPPI, MPPICBF, FilteredMPPI.
         alpha2: the second gain of ``condition="hocbf"`` (``L_f psi_1 + L_g psi_1 u >= -alpha2 psi_1``), a float or
             a module like ``alpha``; ``None``: ``alpha``'s float value (``DEFAULT_ALPHA`` for a module ``alpha``).
             Only with ``condition="hocbf"``. Values: a float in (0, 1e+30), an nn.Module or None; default ``None``.
@@ -264,7 +266,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
         delta: float = 0.002,
-        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
         c: float | None = None,
         gamma: float = DEFAULT_GAMMA,

@@ -13,7 +13,7 @@ from ..cbf.barriers import Barrier, rows_times
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer, feasibility_tolerance
 from .base import SamplingController, perturb
-from .options import DEFAULT_ALPHA, DEFAULT_GAMMA, DEFAULT_LAMBDA, DEFAULT_SPREAD_FLOOR, EXPLORE_MARGIN, TensorLike, check
+from .options import DEFAULT_GAMMA, DEFAULT_LAMBDA, DEFAULT_SPREAD_FLOOR, EXPLORE_MARGIN, TensorLike, check
 from .shielded import filter_action
 
 __all__ = ["MPPICBF"]
@@ -115,7 +115,9 @@ class MPPICBF(SamplingController):
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
             ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per row (``alpha(h) = k(h, x) h``,
             learnable with the module's parameters, :attr:`alpha_net`). For ``condition="hocbf"`` the gain of
-            ``psi_1 = dh/dt + L_f h + alpha h``. Values: a float in (0, 1e+30) or an nn.Module; default ``5.0``.
+            ``psi_1 = dh/dt + L_f h + alpha h``. ``None``: ``DEFAULT_ALPHA_DT / dt`` (``alpha dt = 0.5``: the margin
+            at most halves per Euler step; 10 at the paper's ``dt = 0.05``), ``DEFAULT_ALPHA`` (5) with
+            ``condition="hocbf"``. Values: a float in (0, 1e+30), an nn.Module or None; default ``None``.
         alpha2: the second gain of ``condition="hocbf"`` (``L_f psi_1 + L_g psi_1 u >= -alpha2 psi_1``), a float or
             a module like ``alpha``; ``None``: ``alpha``'s float value (``DEFAULT_ALPHA`` for a module ``alpha``).
             Only with ``condition="hocbf"``. Values: a float in (0, 1e+30), an nn.Module or None; default ``None``.
@@ -229,7 +231,7 @@ class MPPICBF(SamplingController):
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
         delta: float = 0.002,
-        alpha: float | nn.Module = DEFAULT_ALPHA,
+        alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
         c: float | None = None,
         gamma: float = DEFAULT_GAMMA,

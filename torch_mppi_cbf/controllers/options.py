@@ -48,6 +48,7 @@ from ..solver.safe_distribution import BACKENDS, DEFAULT_BACKEND, FORMS
 __all__ = [
     "ARGUMENTS",
     "DEFAULT_ALPHA",
+    "DEFAULT_ALPHA_DT",
     "DEFAULT_GAMMA",
     "DEFAULT_LAMBDA",
     "OPTIONS",
@@ -65,7 +66,12 @@ __all__ = [
 ]
 
 # Chosen by measurement with scripts/tune_alpha.py (table in docs/controllers.md, "Defaults chosen by measurement").
+DEFAULT_ALPHA_DT = 0.5
+"""``alpha = None`` with a first-order condition (``"continuous"``, ``"discrete"``): ``alpha = DEFAULT_ALPHA_DT / dt``,
+so that ``alpha dt = 0.5``: the condition lets the barrier's margin at most halve per Euler step
+(``h_{k+1} >= (1 - alpha dt) h_k`` to first order), whatever the model's time step."""
 DEFAULT_ALPHA = 5.0
+"""``alpha = None`` with ``condition="hocbf"`` (both gains), and ``alpha2``'s default beside a module ``alpha``."""
 DEFAULT_LAMBDA = 1.0
 DEFAULT_GAMMA = 0.3
 EXPLORE_MARGIN = 1.05
@@ -225,10 +231,12 @@ _DECLARED = (
            "definite); ``None``: the identity (paper).", nullable=True),
     Option("delta", 0.002, ("float",), "violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.", gt=0, lt=0.5,
            used_by=CBF),
-    Option("alpha", DEFAULT_ALPHA, ("float", "module"), "class-K gain, ``alpha(h) = alpha h``: a float (learnable, "
+    Option("alpha", None, ("float", "module"), "class-K gain, ``alpha(h) = alpha h``: a float (learnable, "
            "log-parametrised, :attr:`log_alpha`), or an ``nn.Module`` ``k(h, x) -> (..., J)`` returning a positive gain per "
            "row (``alpha(h) = k(h, x) h``, learnable with the module's parameters, :attr:`alpha_net`). For "
-           "``condition=\"hocbf\"`` the gain of ``psi_1 = dh/dt + L_f h + alpha h``.", gt=0, lt=GAIN_MAX, used_by=CBF,
+           "``condition=\"hocbf\"`` the gain of ``psi_1 = dh/dt + L_f h + alpha h``. ``None``: ``DEFAULT_ALPHA_DT / dt`` "
+           "(``alpha dt = 0.5``: the margin at most halves per Euler step; 10 at the paper's ``dt = 0.05``), "
+           "``DEFAULT_ALPHA`` (5) with ``condition=\"hocbf\"``.", gt=0, lt=GAIN_MAX, nullable=True, used_by=CBF,
            expected=_GAIN),
     Option("alpha2", None, ("float", "module"), "the second gain of ``condition=\"hocbf\"`` (``L_f psi_1 + L_g psi_1 u >= "
            "-alpha2 psi_1``), a float or a module like ``alpha``; ``None``: ``alpha``'s float value (``DEFAULT_ALPHA`` "

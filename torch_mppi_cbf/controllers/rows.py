@@ -27,12 +27,25 @@ from ..cbf.conditions import (
     lie_derivatives,
     limit_rows,
 )
-from .options import DEFAULT_ALPHA, check
+from .options import DEFAULT_ALPHA, DEFAULT_ALPHA_DT, check
 
-__all__ = ["VOID_ROW_TOL", "ConstraintRows"]
+__all__ = ["VOID_ROW_TOL", "ConstraintRows", "default_alpha"]
 
 VOID_ROW_TOL = 1e-9
 """A barrier row with ``max |L_g h| <= VOID_ROW_TOL (1 + |h|)`` at every state of a call is void (relative degree > 1)."""
+
+
+def default_alpha(condition: str, dt: float) -> float:
+    """The class-K gain of ``alpha = None``: ``DEFAULT_ALPHA_DT / dt`` for the first-order conditions (``alpha dt =
+    0.5``: the condition lets the margin at most halve per Euler step, ``h_{k+1} >= (1 - alpha dt) h_k`` to first
+    order; measured on the built-in scenes and the pendulum swing-up, docs/controllers.md), ``DEFAULT_ALPHA`` for
+    ``condition="hocbf"`` (the gains measured with the acceleration-controlled robots, docs/models.md).
+
+    Example:
+        >>> default_alpha("continuous", 0.05), default_alpha("continuous", 0.1), default_alpha("hocbf", 0.05)
+        (10.0, 5.0, 5.0)
+    """
+    return DEFAULT_ALPHA if condition == "hocbf" else DEFAULT_ALPHA_DT / float(dt)
 
 
 class ConstraintRows:
@@ -44,7 +57,10 @@ class ConstraintRows:
     def _init_gains(self, alpha, alpha2, c: float, dtype: torch.dtype) -> None:
         """The class-K gains (a learnable log-parametrised scalar, or a module ``k(h, x) > 0`` per row) and
         the trust-region constant ``c`` (log-parametrised), as parameters ``log_alpha``, ``log_alpha2``,
-        ``log_c`` or submodules ``alpha_net``, ``alpha2_net``; ``alpha2`` only with ``condition="hocbf"``."""
+        ``log_c`` or submodules ``alpha_net``, ``alpha2_net``; ``alpha2`` only with ``condition="hocbf"``.
+        ``alpha = None``: :func:`default_alpha`."""
+        if alpha is None:
+            alpha = default_alpha(self.condition, self.dynamics.dt)
         self.log_alpha, self.alpha_net = self._gain_param("alpha", alpha, dtype)
         self.log_alpha2, self.alpha2_net = None, None
         if self.condition == "hocbf":
