@@ -481,8 +481,8 @@ def rollout_pool(
         g = torch.Generator().manual_seed(20_000 + fs)
         ctrl = MPPICBF(
             Unicycle(), GoalCost(goal), CircleObstacles(centres, radii), num_samples=samples, horizon=horizon,
-            form=form, seed=fs, num_envs=envs, objective="explore",  # the pool as captured before the floor objective
-        )  # fmt: skip
+            form=form, seed=fs, num_envs=envs, objective="explore", alpha=5.0,  # the pool as captured before the floor
+        )  # fmt: skip                                                          # objective and the dt-scaled gain
         inside = torch.rand(envs, generator=g) < 0.5
         which = torch.randint(0, J, (envs,), generator=g)
         ang = 2 * math.pi * torch.rand(envs, generator=g, dtype=torch.float64)
