@@ -1,6 +1,6 @@
 """Position barriers with the high-order CBF against stopping-distance barriers, on acceleration-controlled models.
 
-MPPI-CBF at its defaults (``objective="floor"``, ``safe_update=True``, ``limits="saturate"``: the samples clamped,
+MPPI-CBF at its defaults but ``alpha = 5`` (:data:`ALPHA`; ``objective="floor"``, ``safe_update=True``, ``limits="saturate"``: the samples clamped,
 the program holds the barrier rows only) and with ``limits="rows"`` (the limits as rows of the program), with action limits; two
 barrier setups per model: the position barrier with ``condition="hocbf"`` and
 :class:`~torch_mppi_cbf.cbf.stopping.StoppingDistance` around the same obstacles (``a_max`` the acceleration
@@ -57,6 +57,10 @@ MODELS = ("double integrator", "dynamic unicycle", "bicycle (speed state)")
 SCENES = ("clutter", "follow")
 VARIANTS = ("position + hocbf", "stopping + continuous")
 LIMITS = ("saturate", "rows")
+ALPHA = 5.0
+"""The class-K gain of both setups (``alpha = alpha2`` for ``hocbf``): the gain the tables in docs/models.md and
+BENCHMARKS.md were measured at, and the highway example's for the stopping-distance barrier (the continuous
+condition's default would be ``1 / (2 dt)``: 10 at ``dt = 0.05``, 2.5 for the car at ``dt = 0.2``)."""
 
 
 def model(name: str, scene: str):
@@ -122,7 +126,7 @@ def episode(name: str, scene: str, variant: str, seed: int, K: int, T: int, max_
     torch.manual_seed(seed)
     cost = GoalCost(goal, v_des=v_des, arrive_radius=1.0 if scene == "clutter" else 0.0)
     ctrl = MPPICBF(dyn, cost, barrier, num_samples=K, horizon=T, u_min=lo, u_max=hi, condition=condition,
-                  limits=limits)
+                  limits=limits, alpha=ALPHA)
     infeasible, beyond, times = [], [], []
     collided = reached = False
     t = 0.0
@@ -200,7 +204,7 @@ def main(argv=None) -> dict:
                     print(f"{name} / {scene} / {limits} / {variant}: done", file=sys.stderr, flush=True)
     out = table(results, a.seeds)
     command = shlex.join(["python", "scripts/bench_stopping.py", *(sys.argv[1:] if argv is None else argv)])
-    out += (f"\n\nMPPI-CBF defaults (limits as given), K = {a.samples}, T = {a.horizon}, seeds 0..{a.seeds - 1}; cells: mean [min, max] "
+    out += (f"\n\nMPPI-CBF defaults but alpha = {ALPHA:g} (limits as given), K = {a.samples}, T = {a.horizon}, seeds 0..{a.seeds - 1}; cells: mean [min, max] "
             f"over seeds (ms: median of the per-episode medians). `{command}`; "
             f"{torch.get_num_threads()} thread, torch {torch.__version__}, {platform.machine()} ({os.cpu_count()} cores), "
             f"Python {platform.python_version()}.")

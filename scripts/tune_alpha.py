@@ -24,7 +24,9 @@ The sweeps behind the defaults (docs/controllers.md, "Defaults chosen by measure
 
 The default ``alpha = DEFAULT_ALPHA_DT / dt`` (10 on these scenes, ``dt = 0.05``), at the controllers' current defaults::
 
-    python scripts/tune_alpha.py --controllers mppi-cbf,filtered,shield --scenarios single,narrow,crossing,corridor,boxes --from-rest --alphas 5,10,20 --lambdas 1 --samples 100 --seeds 20 --workers 2
+    python scripts/tune_alpha.py --controllers mppi-cbf --scenarios single,narrow,crossing,corridor,boxes --from-rest --alphas 5,10,20 --lambdas 1 --samples 100 --seeds 20 --workers 2
+    python scripts/tune_alpha.py --controllers filtered,shield --scenarios single,narrow,crossing,corridor,boxes --from-rest --alphas 5,10 --lambdas 1 --samples 100 --seeds 20 --workers 2
+    python scripts/tune_alpha.py --controllers mppi --scenarios single,narrow,crossing,corridor,boxes --from-rest --alphas 10 --lambdas 1 --samples 100 --seeds 20
 """
 
 from __future__ import annotations

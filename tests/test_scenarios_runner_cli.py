@@ -754,3 +754,22 @@ def test_cli_errors_and_help_do_not_import_plotting_or_tensorboard():
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert done.stdout.splitlines()[-1] == "[0, 2] []"
     assert "error: --lambda:" in done.stderr
+
+
+def test_run_records_the_gains_the_controller_was_built_with(tmp_path):
+    """``metrics.json``'s ``config.params``: the gains as built. No ``--alpha``: the default follows the scenario's
+    ``dt`` (``1 / (2 dt)``: 10 at the built-in 0.05, 5 at 0.1); ``config.alpha`` keeps the flag's value (None)."""
+    scen = tmp_path / "slow.json"
+    scen.write_text(json.dumps({**single().to_dict(), "dt": 0.1}))
+    for scenario, want in (("single", 10.0), (str(scen), 5.0)):
+        out = tmp_path / f"out{want:g}"
+        rc = cli.main(["run", "--scenario", scenario, "--controller", "mppi-cbf", "--samples", "4", "--horizon", "2",
+                       "--seeds", "0:1", "--max-steps", "1", "--out", str(out), "--quiet"])
+        assert rc == 0
+        config = json.loads((out / "metrics.json").read_text())["config"]
+        assert config["alpha"] is None and config["params"]["alpha"] == pytest.approx(want)
+    out = tmp_path / "given"
+    assert cli.main(["run", "--scenario", "single", "--controller", "mppi-cbf", "--samples", "4", "--horizon", "2",
+                     "--seeds", "0:1", "--max-steps", "1", "--alpha", "2.5", "--out", str(out), "--quiet"]) == 0
+    config = json.loads((out / "metrics.json").read_text())["config"]
+    assert config["alpha"] == 2.5 and config["params"]["alpha"] == pytest.approx(2.5)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from torch_mppi_cbf.controllers.rows import default_alpha
 from torch_mppi_cbf.experiments import ControllerConfig, EpisodeRecord, Grid, Keep, Scene, cases, run_sweep
 from torch_mppi_cbf.experiments.grid import goal_distance_params
 from torch_mppi_cbf.experiments.stats import wilson_interval
@@ -208,8 +209,11 @@ def main(argv=None, prog: str = PROG, defaults: dict | None = None) -> str:
     results = run(scenes, controllers, range(n), K, T, steps, a.goal_distance)
     minutes = (time.perf_counter() - tic) / 60
     cmd = " ".join([prog, *argv])
+    dts = sorted({Scenario.builtin(name).dt for name in scenes})
+    gain = ", ".join(f"{default_alpha('continuous', dt):g} at dt = {dt:g}" for dt in dts)
     body = (
-        f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, step limit "
+        f"K = {K}, T = {T}, seeds 0..{n - 1}, deterministic plant, the CBF controllers' class-K gain the default "
+        f"alpha = 1 / (2 dt) ({gain}), step limit "
         f"{steps if steps is not None else 'of each scene (200)'}, distance to the goal {a.goal_distance}; `{cmd.strip()}` "
         f"({minutes:.1f} min on {platform.machine()} with {torch.get_num_threads()} torch "
         f"thread(s), load average {os.getloadavg()[0]:.1f} at the end on the shared machine, torch {torch.__version__}, "

@@ -24,8 +24,8 @@ writes
 * a TensorBoard run per seed under ``OUT/tb/<seed>`` (:mod:`torch_mppi_cbf.app.tb`).
 
 A scenario file's ``"controller"`` object sets controller options; the flags given override it
-(:func:`_controller_options`; ``config`` records the condition, its source and reason, and every option with its
-source). ``run --print-schema`` prints the scenario file's JSON Schema (:mod:`torch_mppi_cbf.sim.schema`).
+(:func:`_controller_options`; ``config`` records the condition, its source and reason, every option with its
+source, and in ``params`` the gains the controller was built with: ``alpha``, ``c``, ``lambda_``, ...). ``run --print-schema`` prints the scenario file's JSON Schema (:mod:`torch_mppi_cbf.sim.schema`).
 
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
 invalid value (``error: ...`` on stderr, no traceback, naming the flag: a controller's or scenario's error about
@@ -50,6 +50,7 @@ from .. import __version__
 from ..cbf.conditions import CONDITIONS
 from ..dynamics import MODELS
 from ..experiments import stats
+from ..experiments.episodes import controller_params
 from ..sim.runner import CONTROLLERS, EpisodeResult, build_controller, run_episode
 from ..sim.scenarios import BUILTIN_SCENARIOS, GOAL_DISTANCES, Scenario
 
@@ -545,6 +546,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         first = make(seeds[0])
     except ValueError as err:
         raise flag_error(err, names) from None
+    # the gains as built (``alpha`` above is the flag's or file's value, None for the default: 1 / (2 dt) or 5)
+    config["params"] = controller_params(first)
     from tqdm import tqdm
 
     from .plotting import plot_animation, plot_costs, plot_samples, plot_trajectories
