@@ -9,7 +9,7 @@ its collision penalty). The swing-up needs saturated torque: it pumps energy at 
 
 Rows: MPPI; MPPI-CBF at its defaults (``limits="saturate"``: the samples and the action clamped to the box, a
 program mean beyond a limit moved into it; ``objective="floor"``; ``alpha = DEFAULT_ALPHA_DT / dt = 10``), at its
-defaults with ``alpha = 5`` (``alpha dt = 0.25``, the default before ``alpha`` followed ``dt``) and ``alpha = 20``
+defaults with ``alpha = 5`` (``alpha dt = 0.25``) and ``alpha = 20``
 (``alpha dt = 1``), with the exploring objective (also at ``alpha = 5``), with the paper's objective, and with the limits as
 chance rows of the program (``limits="rows"``) with the paper's or the exploring objective; pytorch_mppi 0.9.1's MPPI where installed (extra ``[bench]``; no barrier). Per
 controller over the seeds: the episode return (the sum of gymnasium's rewards), the share of steps beyond the
@@ -42,7 +42,7 @@ START, END = "<!-- bench_pendulum:start -->", "<!-- bench_pendulum:end -->"
 G, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0
 SPEED_LIMIT = 6.0
 SLOW_ALPHA = 5.0
-"""The gain of the condition column (the default before ``alpha`` followed ``dt``: ``alpha dt = 0.25`` here)."""
+"""The gain of the condition column (``alpha dt = 0.25`` here: half the default's)."""
 VARIANTS = ("MPPI", "MPPI-CBF (saturate, floor: the defaults)", "MPPI-CBF (the defaults, alpha 5)",
             "MPPI-CBF (the defaults, alpha 20)",
             "MPPI-CBF (saturate, explore)", "MPPI-CBF (saturate, explore, alpha 5)", "MPPI-CBF (saturate, paper)",
