@@ -25,7 +25,8 @@ writes
 
 A scenario file's ``"controller"`` object sets controller options; the flags given override it
 (:func:`_controller_options`; ``config`` records the condition, its source and reason, every option with its
-source, and in ``params`` the gains the controller was built with: ``alpha``, ``c``, ``lambda_``, ...). ``run --print-schema`` prints the scenario file's JSON Schema (:mod:`torch_mppi_cbf.sim.schema`).
+source, and in ``params`` the gains the controller was built with: ``alpha``, ``c``, ``lambda_``, ...).
+``run --print-schema`` prints the scenario file's JSON Schema (:mod:`torch_mppi_cbf.sim.schema`).
 
 ``main(argv)`` returns the exit code: 0 on success, 2 for a usage error (argparse's message) or an
 invalid value (``error: ...`` on stderr, no traceback, naming the flag: a controller's or scenario's error about
