@@ -65,6 +65,8 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0, help="first seed (it also seeds the batched controller)")
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--from-rest", action="store_true", help="also single, narrow, corridor with u_min = (0, -4), u_max = (3, 4)")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="a further controller option for every configuration, a float (repeatable), e.g. spread_floor=0.4")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: in this process)")
     p.add_argument("--executor", default="local", choices=EXECUTORS)
@@ -72,9 +74,18 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     floats = lambda s: [float(v) for v in s.split(",")]  # noqa: E731
+    extra = {}
+    for item in a.option:
+        name, sep, value = item.partition("=")
+        try:
+            extra[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            p.error(f"--option: expected NAME=FLOAT, got {item!r}")
     configs = [
         ControllerConfig(name, K, a.horizon, options={"alpha": alpha, "lambda_": lam, "gamma": gamma,
-                                                      "condition": a.condition})
+                                                      "condition": a.condition, **extra})
         for name, K, alpha, lam, gamma in itertools.product(
             a.controllers.split(","), [int(k) for k in a.samples.split(",")], floats(a.alphas), floats(a.lambdas),
             floats(a.gammas))

@@ -88,6 +88,12 @@ def test_tune_alpha_tiny(capsys):
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mppi-cbf")]
     # crossing has no from-rest case; single has both, the limits named in the scene's key
     assert len(rows) == 3 and sum("u_min" in r for r in rows) == 1 and not any("crossing" in r and "u_min" in r for r in rows)
+    script = run_script("tune_alpha.py")
+    with pytest.raises(SystemExit):  # --option needs NAME=FLOAT
+        script["main"](["--controllers", "mppi-cbf", "--option", "spread_floor"])
+    script["main"](["--controllers", "mppi-cbf", "--scenarios", "single", "--alphas", "10", "--lambdas", "1", "--samples", "8",
+                    "--seeds", "1", "--max-steps", "2", "--horizon", "3", "--option", "spread_floor=0.4"])
+    assert any(line.startswith("| mppi-cbf | single") for line in capsys.readouterr().out.splitlines())
 
 
 def test_step_times_prints_each_step_and_the_stage_shares(capsys):
