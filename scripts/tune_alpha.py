@@ -5,7 +5,8 @@ Chooses the defaults ``DEFAULT_ALPHA`` / ``DEFAULT_LAMBDA`` / ``DEFAULT_GAMMA`` 
 ``narrow`` (paper Sec. V-B, V-C: start ``(0, 0)`` heading 0, goal ``(4, 4)``, ``v_des = 2``, ``dt = 0.05``,
 goal tolerance 0.1), or any built-in scene (``--scenarios single,narrow,crossing,corridor,boxes``), at most
 ``--max-steps`` steps; ``--from-rest`` adds each scene from rest with a speed limit at the nominal (``u_min = (0,
--4)``, ``u_max = (3, 4)``, ``u_init = 0``: the limits of ``scripts/bench_from_rest.py``).
+-4)``, ``u_max = (3, 4)``, ``u_init = 0``: the limits of ``scripts/bench_from_rest.py``); ``--option NAME=VALUE``
+sets a further (float) controller option in every configuration.
 
 The grid (controller x scenario x K x alpha x lambda x gamma, seeds ``--seed .. --seed + --seeds - 1``)
 runs on the experiment engine (:mod:`torch_mppi_cbf.experiments`): the seeds of one configuration are
