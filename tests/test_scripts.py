@@ -74,7 +74,7 @@ def test_check_cuda_runs_without_cuda(capsys):
         assert "CUDA is not available" in capsys.readouterr().out
 
 
-def test_tune_alpha_tiny(capsys):
+def test_tune_alpha_tiny(capsys, tmp_path):
     run_script("tune_alpha.py")["main"](
         ["--controllers", "mppi-cbf", "--scenarios", "single", "--alphas", "5", "--lambdas", "1",
          "--samples", "8", "--seeds", "2", "--max-steps", "5", "--horizon", "5"]
@@ -92,8 +92,15 @@ def test_tune_alpha_tiny(capsys):
     with pytest.raises(SystemExit):  # --option needs NAME=FLOAT
         script["main"](["--controllers", "mppi-cbf", "--option", "spread_floor"])
     script["main"](["--controllers", "mppi-cbf", "--scenarios", "single", "--alphas", "10", "--lambdas", "1", "--samples", "8",
-                    "--seeds", "1", "--max-steps", "2", "--horizon", "3", "--option", "spread_floor=0.4"])
+                    "--seeds", "1", "--max-steps", "2", "--horizon", "3", "--option", "delta=0.05", "--out", str(tmp_path)])
     assert any(line.startswith("| mppi-cbf | single") for line in capsys.readouterr().out.splitlines())
+    import json
+    from statistics import NormalDist
+
+    recs = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    recs = [r for r in recs if "outcome" in r]
+    # the controller was built with the option: c = Phi^-1(1 - delta) of delta = 0.05, not of the default 0.002
+    assert recs and all(r["params"]["c"] == pytest.approx(NormalDist().inv_cdf(0.95), rel=1e-5) for r in recs)
 
 
 def test_step_times_prints_each_step_and_the_stage_shares(capsys):
