@@ -237,3 +237,26 @@ def test_scale_stage_early_exit_equals_full_budget(form):
         f = full.found
         for x, y in zip(early[:3], full[:3]):
             torch.testing.assert_close(x[f], y[f], rtol=1e-9, atol=1e-9)
+
+
+def test_two_by_two_adjugate_and_inverse_against_linalg():
+    """The explicit 2 x 2 arithmetic the Newton stages use (``adjugate2``, ``_inverse``) against LAPACK:
+    general and symmetric matrices, the inverse of ``I + K`` for PSD ``K`` (also for m = 3, the LAPACK path)."""
+    from torch_mppi_cbf.solver.native_common import adjugate2
+    from torch_mppi_cbf.solver.native_scale_only import _inverse
+
+    g = torch.Generator().manual_seed(3)
+    X = torch.randn(200, 2, 2, generator=g, dtype=torch.float64) * torch.logspace(-3, 3, 200, dtype=torch.float64)[:, None, None]
+    adj, det = adjugate2(X)
+    assert det.shape == (200, 1, 1)
+    torch.testing.assert_close(det.reshape(-1), torch.linalg.det(X), rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(adj / det, torch.linalg.inv(X), rtol=1e-9, atol=0.0)
+    S = X @ X.mT
+    adj_s, det_s = adjugate2(S, symmetric=True)
+    torch.testing.assert_close(adj_s, adjugate2(S)[0], rtol=0.0, atol=0.0)  # the symmetric shortcut is exact
+    torch.testing.assert_close(det_s.reshape(-1), torch.linalg.det(S), rtol=1e-9, atol=1e-12 * S.abs().amax())
+    for m in (2, 3):
+        F = torch.randn(50, m, m, generator=g, dtype=torch.float64) * 10.0
+        K = F @ F.mT
+        eye = torch.eye(m, dtype=torch.float64)
+        torch.testing.assert_close(_inverse(K), torch.linalg.inv(eye + K), rtol=1e-10, atol=1e-14)

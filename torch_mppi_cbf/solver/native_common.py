@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["Candidate", "GradientGate", "Prior", "Stage", "constant_cache", "detach_where", "feasible_completion", "objective",
-           "pairs", "pick", "pressing_order", "tolerances"]  # fmt: skip
+__all__ = ["Candidate", "GradientGate", "Prior", "Stage", "adjugate2", "constant_cache", "detach_where", "feasible_completion",
+           "objective", "pairs", "pick", "pressing_order", "tolerances"]  # fmt: skip
 
 
 def constant_cache(maxsize: int):
@@ -40,6 +40,24 @@ def tolerances(dtype: torch.dtype) -> tuple[float, float]:
     """``(feas_tol, par_tol)`` of the stages' certificates for data of ``dtype``: the relative tolerance of
     "the point satisfies a row" and of "two rows are parallel"."""
     return (1e-9, 1e-12) if dtype == torch.float64 else (1e-5, 1e-6)
+
+
+@constant_cache(16)
+def _cofactor_signs(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=dtype, device=device)
+
+
+def adjugate2(X: torch.Tensor, *, symmetric: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(adj X, det X)`` of ``(..., 2, 2)`` matrices (``X^{-1} = adj X / det X``), ``det X`` of shape
+    ``(..., 1, 1)``, in five or six tensor operations whatever the batch: ``adj X`` is ``X`` flipped in both
+    axes, transposed, times the cofactor signs (exact: no entry is computed), and ``det X = tr(adj(X) X) / 2``
+    (``ad - bc`` twice over). ``symmetric``: ``X = X^T`` (the transpose left out). Picking the four entries
+    and stacking them takes about twenty operations, and in eager mode on a CPU each costs a few microseconds
+    whatever its size."""
+    flip = X.flip((-2, -1))
+    adj = (flip if symmetric else flip.mT) * _cofactor_signs(X.dtype, X.device)
+    det = (adj * (X if symmetric else X.mT)).sum((-2, -1), keepdim=True) * 0.5
+    return adj, det
 
 
 @constant_cache(32)

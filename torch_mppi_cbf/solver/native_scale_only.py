@@ -68,21 +68,26 @@ from __future__ import annotations
 import torch
 
 from ..threads import lapack
-from .native_common import Candidate, Prior, Stage, feasible_completion, pressing_order, tolerances
+from .native_common import Candidate, Prior, Stage, adjugate2, constant_cache, feasible_completion, pressing_order, tolerances
 
 __all__ = ["ScaleOnly", "scale_candidates"]
 
 _STEPS = (1.0, 0.5, 0.25, 0.125, 1.0 / 32, 1.0 / 256, 0.0)  # step lengths tried along the projected arc
 
 
+@constant_cache(16)
+def _eye(m: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.eye(m, dtype=dtype, device=device)
+
+
 def _inverse(K: torch.Tensor) -> torch.Tensor:
-    """``(I + K)^{-1}`` for symmetric positive semidefinite ``K (..., m, m)`` (explicit for ``m = 2``: a
-    batched LAPACK call per matrix costs more than the formula on this CPU)."""
+    """``(I + K)^{-1}`` for symmetric positive semidefinite ``K (..., m, m)`` (explicit for ``m = 2``, the
+    adjugate over the determinant, ``>= 1``: a batched LAPACK call per matrix costs more than the formula on
+    this CPU)."""
+    eye = _eye(K.shape[-1], K.dtype, K.device)
     if K.shape[-1] == 2:
-        a, bb, d = 1.0 + K[..., 0, 0], K[..., 0, 1], 1.0 + K[..., 1, 1]
-        det = a * d - bb * bb  # >= 1
-        return torch.stack([torch.stack([d, -bb], -1), torch.stack([-bb, a], -1)], -2) / det[..., None, None]
-    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+        adj, det = adjugate2(eye + K, symmetric=True)
+        return adj / det
     return lapack(torch.linalg.inv_ex, eye + K)[0]
 
 

@@ -63,7 +63,7 @@ import itertools
 import torch
 
 from .native_collapsed_row import kkt_certificate
-from .native_common import Candidate, Prior, Stage, constant_cache, detach_where, feasible_completion, pressing_order, tolerances
+from .native_common import Candidate, Prior, Stage, adjugate2, constant_cache, detach_where, feasible_completion, pressing_order, tolerances
 from .native_scale_only import _inverse
 
 __all__ = ["TwoRows", "two_row_candidates"]
@@ -92,12 +92,6 @@ def _systems(L: int, m: int, dtype: torch.dtype, device: torch.device, beyond: i
     return tuple(out)
 
 
-def _adjugate(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(adj X, det X)`` of ``(..., 2, 2)`` matrices (``X^{-1} = adj X / det X``)."""
-    a, b, c, d = X[..., 0, 0], X[..., 0, 1], X[..., 1, 0], X[..., 1, 1]
-    return torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2), a * d - b * c
-
-
 class _Pairs:
     """The data of a batch of systems: the pair's rows ``a (N, 2, m)``, the instance's data, the coordinates
     ``coords (N, 2)`` that move or stay by the pattern ``sigma (N, 2)`` (the others stay at ``mu0``)."""
@@ -107,8 +101,8 @@ class _Pairs:
         self.moving = sigma != 0
         self.an2 = a.square().sum(-1)  # (N, 2)
         a2 = a.gather(-1, coords.unsqueeze(-2).expand(-1, 2, -1))  # (N, 2, 2): the rows on the two coordinates
-        adj, det = _adjugate(a2)
-        self.ainv = adj / det[..., None, None]  # inf where they are parallel there (never certified)
+        adj, det = adjugate2(a2)
+        self.ainv = adj / det  # inf where they are parallel there (never certified)
         self.r0 = b - (a @ mu0.unsqueeze(-1)).squeeze(-1)  # b_j - a_j^T mu0
 
     def mean(self, d: torch.Tensor) -> torch.Tensor:
@@ -158,8 +152,8 @@ def _evaluate(u: torch.Tensor, s: _Pairs, *, jac: bool = True):
 def _newton_step(u: torch.Tensor, F: torch.Tensor, dF: torch.Tensor) -> torch.Tensor:
     """``-dF^{-1} F`` (finite: zero where the Jacobian is singular), shortened to at most 3 in each entry
     (the direction kept: it is the one along which ``||F||`` decreases)."""
-    adj, det = _adjugate(dF)
-    du = torch.nan_to_num(-(adj @ F.unsqueeze(-1)).squeeze(-1) / det.unsqueeze(-1), nan=0.0, posinf=0.0, neginf=0.0)
+    adj, det = adjugate2(dF)
+    du = torch.nan_to_num(-(adj @ F.unsqueeze(-1)).squeeze(-1) / det.squeeze(-1), nan=0.0, posinf=0.0, neginf=0.0)
     return du * (3.0 / du.abs().amax(-1, keepdim=True).clamp_min(3.0))
 
 
@@ -336,8 +330,8 @@ def two_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: i
         sel = _systems_of(tuple(detach_where(k | ~found, t) for t in data), here, flat_rows[pick], flat_crd[pick], flat_sig[pick])
         up = torch.where((k | ~found).unsqueeze(-1), 0.0, u[pick])
         F, _, _, dF = _evaluate(up, sel)
-        adj, det = _adjugate(dF.detach())
-        _, mean_n, scale_n = _evaluate(up - torch.nan_to_num((adj @ F.unsqueeze(-1)).squeeze(-1) / det.unsqueeze(-1)), sel, jac=False)
+        adj, det = adjugate2(dF.detach())
+        _, mean_n, scale_n = _evaluate(up - torch.nan_to_num((adj @ F.unsqueeze(-1)).squeeze(-1) / det.squeeze(-1)), sel, jac=False)
         kd = _systems_of(tuple(detach_where(~k | ~found, t) for t in data), here, flat_rows[pick], flat_crd[pick], flat_sig[pick])
         mean_k = _kept_mean(kd)
         mean = torch.where(k.unsqueeze(-1), mean_k, mean_n)
