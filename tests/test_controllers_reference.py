@@ -672,6 +672,28 @@ def test_mppi_cbf_void_rows_for_samples_whose_state_blew_up(to):
     assert float((ref.detach() - eps[0, ok, 1] @ P0.T).abs().max()) > 1e-3  # their programs are not void
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_void_rows_against_isfinite(dtype):
+    """``void_rows`` voids exactly the rows with a non-finite entry of ``A`` or ``b`` (``torch.isfinite``), and
+    those marked in ``also``; every other row is returned unchanged, huge finite entries included."""
+    from torch_mppi_cbf.controllers.mppi_cbf import void_rows
+
+    gen = torch.Generator().manual_seed(5)
+    A = torch.randn(40, 6, 3, generator=gen, dtype=dtype) * 1e3
+    b = torch.randn(40, 6, generator=gen, dtype=dtype)
+    big = torch.finfo(dtype).max
+    A[0, 1, 2], A[1, 0, 0], A[2, 5, 1], b[3, 2], b[4, 4], A[5, 3] = math.inf, -math.inf, math.nan, -math.inf, math.nan, big
+    b[6, 0] = big
+    also = torch.zeros(40, 6, dtype=torch.bool)
+    also[7, 1] = True
+    want = ~(torch.isfinite(A).all(-1) & torch.isfinite(b)) | also
+    assert int(want.sum()) == 6
+    Av, bv = void_rows(A, b, also)
+    assert torch.equal(Av, torch.where(want.unsqueeze(-1), 0.0, A)) and torch.equal(bv, torch.where(want, 0.0, b))
+    Av, bv = void_rows(A, b)
+    assert torch.equal(bv == 0, ~torch.isfinite(b) | ~torch.isfinite(A).all(-1) | (b == 0))
+
+
 def test_mppi_cbf_collision_penalty_at_the_predicted_times():
     """MPPI-CBF with a collision penalty, starting inside a moving obstacle (the programs use slack): the
     penalty of each predicted state is taken where the obstacle is at that state's time."""

@@ -209,6 +209,15 @@ def test_count_ops_quick_attributes_every_operation_to_a_part():
             assert ops["solve"] > 0 and ops["rows"] > 0 and ops["total"] > out[case, "MPPI", K]["ops"]["total"]
 
 
+def test_bench_layout_quick_times_every_operation_in_both_layouts():
+    """scripts/bench_layout.py --quick: a row per operation, positive times in both layouts, the ratio their quotient."""
+    rows = run_script("bench_layout.py")["main"](["--quick"])
+    assert len(rows) == 10 and len({r[0] for r in rows}) == 10
+    for _, inner, outer, ratio in rows:
+        assert float(inner) > 0 and float(outer) > 0
+        assert abs(float(ratio) - float(inner) / float(outer)) <= 0.05 + 0.05 * float(inner) / float(outer)
+
+
 def test_count_ip_quick_counts_iterations_and_operations():
     """The interior point's counter: operations per iteration and polish are positive and the same whatever the
     instances (fixed shapes of one family), the early exit runs fewer iterations than the budget with a

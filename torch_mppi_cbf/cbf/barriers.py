@@ -47,6 +47,7 @@ import torch
 from torch import nn
 
 from ..dynamics import ControlAffineDynamics
+from ..layout import from_columns
 from ..signatures import arity, describe
 
 __all__ = [
@@ -76,8 +77,10 @@ def _sqnorm(d: torch.Tensor) -> torch.Tensor:
 
 def position_rows_product(g: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
     """``g @ G[..., :2, :]``: gradients ``g (..., J, 2)`` in the position times the position rows of ``G (..., n, m)``,
-    as two multiply-adds (a batched product with an inner dimension of 2 is several times slower on CPU)."""
-    return torch.addcmul(g[..., :1] * G[..., None, 0, :], g[..., 1:], G[..., None, 1, :])
+    column by column as two multiply-adds over ``(..., J)``, in the rows' layout (:func:`~torch_mppi_cbf.layout.from_columns`:
+    a batched product with an inner dimension of 2, or a broadcast into it, is several times slower on CPU)."""
+    g0, g1 = g[..., 0], g[..., 1]
+    return from_columns([torch.addcmul(g0 * G[..., None, 0, k], g1, G[..., None, 1, k]) for k in range(G.shape[-1])])
 
 
 def dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -580,7 +583,9 @@ class CircleObstacles(ObstacleRows, Barrier):
         centers = align(self.centers, x, bd, 2)
         if self.velocities is not None:
             centers = centers + align(self.velocities, x, bd, 2) * self._obs_time(t, x)
-        return x[..., None, :2] - centers
+        # per coordinate, in the rows' layout (torch_mppi_cbf.layout: a broadcast into an innermost last
+        # dimension of size 2 costs several times as much on a CPU)
+        return from_columns((x[..., 0, None] - centers[..., 0], x[..., 1, None] - centers[..., 1]))
 
     def _pad(self, x: torch.Tensor, h: torch.Tensor, *others: torch.Tensor):
         if not self._padded:
@@ -640,24 +645,36 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
         Returns:
             ``h``, ``psi_1``, ``dpsi_1/dt + L_f psi_1`` (``(..., J)``) and ``L_g psi_1`` (``(..., J, m)``).
         """
+        # per coordinate over (..., J) and per state column (the rows' layout, torch_mppi_cbf.layout: batched
+        # products with inner dimensions of 2 and n cost several times as much on a CPU)
         d = self._offset(x, t)  # (..., J, 2)
-        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
+        dx, dy = d[..., 0], d[..., 1]
+        h = torch.addcmul(dx * dx, dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
         f = dynamics.f(x)
-        w = f[..., None, :2]
+        wx, wy = f[..., 0, None], f[..., 1, None]
         vo = None
         if self.velocities is not None:
             vo = align(self.velocities, x, self._batch_dims, 2)
-            w = w - vo
-        psi = 2.0 * (d * w).sum(-1) + gain * h
-        Jfp = dynamics.drift_jacobian(x)[..., :2, :]  # (..., 2, n)
-        grad = 2.0 * (d @ Jfp)  # (..., J, n)
+            wx, wy = wx - vo[..., 0], wy - vo[..., 1]
+        psi = 2.0 * torch.addcmul(dx * wx, dy, wy) + gain * h
+        Jfp = dynamics.drift_jacobian(x)  # (..., n, n): rows 0, 1 are the position's
         n = x.shape[-1]
-        pos = 2.0 * (w + gain * d)  # (..., J, 2)
-        grad = grad + torch.cat((pos, pos.new_zeros(()).expand(*pos.shape[:-1], n - 2)), -1)
-        drift = (grad @ f.unsqueeze(-1)).squeeze(-1)
+        grad = [2.0 * torch.addcmul(dx * Jfp[..., 0, l, None], dy, Jfp[..., 1, l, None]) for l in range(n)]  # (..., J) each
+        grad[0] = grad[0] + 2.0 * (wx + gain * dx)
+        grad[1] = grad[1] + 2.0 * (wy + gain * dy)
+        drift = grad[0] * f[..., 0, None]
+        for l in range(1, n):
+            drift = torch.addcmul(drift, grad[l], f[..., l, None])
         if vo is not None:
-            drift = drift - 2.0 * (vo * w).sum(-1) - 2.0 * gain * (d * vo).sum(-1)
-        lg = grad @ dynamics.G(x)
+            drift = drift - 2.0 * torch.addcmul(vo[..., 0] * wx, vo[..., 1], wy) - 2.0 * gain * torch.addcmul(dx * vo[..., 0], dy, vo[..., 1])
+        G = dynamics.G(x)
+        cols = []
+        for k in range(G.shape[-1]):
+            col = grad[0] * G[..., 0, k, None]
+            for l in range(1, n):
+                col = torch.addcmul(col, grad[l], G[..., l, k, None])
+            cols.append(col)
+        lg = from_columns(cols)
         if self._padded:
             m = align(self.mask, x, self._batch_dims, 1)
             h, psi = torch.where(m, h, PAD_VALUE), torch.where(m, psi, PAD_VALUE)

@@ -30,6 +30,7 @@ import itertools
 
 import torch
 
+from ..layout import row_norm
 from ..threads import lapack
 
 __all__ = ["project_halfspaces", "min_norm_correction", "MAX_DUAL_ROWS"]
@@ -90,7 +91,7 @@ def _facets(
         viol = (r - a * z).clamp_min(0.0)
         return z, (viol <= tol_r).all(-1), viol
     if line is None:  # a sub-problem's rows are not unit
-        n = torch.linalg.vector_norm(A, dim=-1)
+        n = row_norm(A)
         line = n > tol  # a row (nearly) parallel to the whole current subspace has no facet here
         inv = torch.where(line, n.clamp_min(tol).reciprocal(), 0.0)
         unit, rho = A * inv.unsqueeze(-1), r * inv  # rho: signed distance of each facet from 0
@@ -200,7 +201,7 @@ def min_norm_correction(
     if m == 0 or J == 0:
         return A.new_zeros(*batch, m), true, true
     tol = _PARALLEL * torch.finfo(A.dtype).eps
-    n = torch.linalg.vector_norm(A, dim=-1)
+    n = row_norm(A)
     keep = (n * VOID_CORRECTION > 1.0 + r.abs()) & (n < torch.inf)  # False for NaN too
     if void is not None:
         keep = keep & ~void
@@ -268,7 +269,7 @@ def _soft(A: torch.Tensor, r: torch.Tensor, G: torch.Tensor, penalty: float) -> 
     """Softened projection by dual support enumeration (module docstring, stage 2): ``d (E, m)``."""
     E, J, m = A.shape
     if J > MAX_DUAL_ROWS:  # the most violated rows at d = 0
-        an = torch.linalg.vector_norm(A, dim=-1).clamp_min(1e-300)
+        an = row_norm(A).clamp_min(1e-300)
         keep = (r / an).topk(MAX_DUAL_ROWS, dim=-1).indices  # (E, Jc)
         A = A.gather(1, keep[..., None].expand(E, MAX_DUAL_ROWS, m))
         r = r.gather(1, keep)

@@ -22,7 +22,9 @@ __all__ = ["MPPICBF"]
 def void_rows(A: torch.Tensor, b: torch.Tensor, also: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows ``A (..., J, m)``, ``b (..., J)`` with each row that has a non-finite entry (a sample whose state blew
     up), or is marked in ``also (..., J)``, replaced by the void row ``0 >= 0``."""
-    void = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+    # a row's entries times zero add up to zero where they are finite, to nan where one is not: on a CPU
+    # isfinite and a sum over so short a last dimension each cost ten times the product with a vector of ones
+    void = torch.addcmul((A * 0.0) @ A.new_ones(A.shape[-1]), b, b.new_zeros(())) != 0.0
     if also is not None:
         void = void | also
     return torch.where(void.unsqueeze(-1), 0.0, A), torch.where(void, 0.0, b)

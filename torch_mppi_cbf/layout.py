@@ -1,0 +1,38 @@
+r"""The memory layout of the constraint rows, and the reductions over them that stay fast in it.
+
+At the controllers' sizes (``K`` samples times ``J`` rows, ``m = 2`` to ``4`` controls) an eager CPU step is
+set less by the arithmetic than by which kernel path each operation takes, and a last dimension of size ``m``
+that is innermost in memory sends most of them down the slow one: on the shared 2-core CPU (torch 2.13.0, one
+thread, ``(1000, 20, 2)`` float32, ``scripts/count_ops.py``'s unicycle) a broadcast into it, a sum or a
+maximum over it or ``torch.linalg.vector_norm`` over it each took 60 to 180 microseconds, against 5 to 12 for
+the same work on ``(1000, 20)`` slices. The rows ``A (..., J, m)`` are therefore built column by column and
+stacked on a new *first* dimension, then moved last (:func:`from_columns`, a view): ``A[..., k]`` is a
+contiguous slice, reductions over the last dimension run over the outermost one, and elementwise operations on
+``A`` keep the layout. The exception is ``torch.linalg.vector_norm``, which over such a dimension is a hundred
+times slower still (2 to 3 milliseconds there): :func:`row_norm` reduces the squares instead. Values are the
+same in either layout; only the time differs (``BENCHMARKS.md``, "The rows' memory layout").
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["from_columns", "row_norm"]
+
+
+def from_columns(cols: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """``(..., J, m)`` from ``m`` columns ``(..., J)``: stacked on a new first dimension and moved last (a view
+    whose last dimension is outermost in memory; module docstring)."""
+    return torch.stack(tuple(cols), 0).movedim(0, -1)
+
+
+def row_norm(A: torch.Tensor) -> torch.Tensor:
+    """``||a_j||`` over the last dimension of ``A (..., m)``, as ``torch.linalg.vector_norm(A, dim=-1)``.
+
+    Without a derivative the squares are summed and rooted (fast in either layout: module docstring); with
+    ``A`` requiring grad ``vector_norm`` on a contiguous copy (its subgradient at a zero row is zero, the
+    root's derivative there is not finite).
+    """
+    if A.requires_grad:
+        return torch.linalg.vector_norm(A.contiguous(), dim=-1)
+    return A.square().sum(-1).sqrt()
