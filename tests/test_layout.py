@@ -91,3 +91,25 @@ def test_controller_actions_do_not_depend_on_the_rows_layout():
     a = MPPICBF(Unicycle(), GoalCost([3.0, 0.0]), obs, num_samples=64, horizon=8, seed=0)
     b = MPPICBF(Unicycle(), GoalCost([3.0, 0.0]), Contiguous([[1.0, 0.2], [2.0, -0.3]], [0.4, 0.3]), num_samples=64, horizon=8, seed=0)
     torch.testing.assert_close(a(x), b(x), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("m", [2, 3, 5])
+def test_spread_norm_cat_rows_and_rows_times_against_the_products(m):
+    """``spread_norm`` (``||P^T a_j||``), ``rows_times`` (``A v``) and ``cat_rows`` against ``vector_norm``,
+    matmul and ``torch.cat``, in both layouts, with and without a derivative (m = 5: the product path)."""
+    from torch_mppi_cbf.layout import cat_rows, rows_times, spread_norm
+
+    gen = torch.Generator().manual_seed(m)
+    cols = [torch.randn(30, 7, generator=gen, dtype=torch.float64) for _ in range(m)]
+    P = torch.randn(30, m, m, generator=gen, dtype=torch.float64)
+    v = torch.randn(30, m, generator=gen, dtype=torch.float64)
+    for A in (torch.stack(cols, -1), from_columns(cols)):
+        torch.testing.assert_close(spread_norm(A, P), torch.linalg.vector_norm(A @ P, dim=-1), rtol=1e-13, atol=0.0)
+        torch.testing.assert_close(rows_times(A, v), (A @ v.unsqueeze(-1)).squeeze(-1), rtol=1e-13, atol=1e-14)
+        Ar = A.clone().requires_grad_(True)
+        g, = torch.autograd.grad(spread_norm(Ar, P).sum(), Ar)
+        g_ref, = torch.autograd.grad(torch.linalg.vector_norm(Ar @ P, dim=-1).sum(), Ar)
+        torch.testing.assert_close(g, g_ref, rtol=1e-13, atol=0.0)
+        L = torch.randn(30, 3, m, generator=gen, dtype=torch.float64)
+        C = cat_rows((A, L))
+        assert torch.equal(C, torch.cat((A, L), -2)) and C.stride(-1) == 30 * 10

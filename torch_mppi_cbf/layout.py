@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["from_columns", "row_norm"]
+__all__ = ["cat_rows", "from_columns", "row_norm", "rows_times", "spread_norm"]
 
 
 def from_columns(cols: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> torch.Tensor:
@@ -36,3 +36,41 @@ def row_norm(A: torch.Tensor) -> torch.Tensor:
     if A.requires_grad:
         return torch.linalg.vector_norm(A.contiguous(), dim=-1)
     return A.square().sum(-1).sqrt()
+
+
+def cat_rows(parts: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Rows ``(..., J_i, m)`` (broadcastable leading dimensions already expanded) concatenated along the rows,
+    in the rows' layout (``torch.cat`` would interleave the last dimension again)."""
+    return torch.cat([p.movedim(-1, 0) for p in parts], -1).movedim(0, -1)
+
+
+def spread_norm(A: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``||P^T a_j||`` for rows ``A (..., J, m)`` and scales ``P (..., m, m)`` (leading dimensions those of
+    ``A`` without ``J``), as ``torch.linalg.vector_norm(A @ P, dim=-1)``.
+
+    Without a derivative and for ``m <= 4``: per column ``q`` of ``A P``, ``m`` multiply-adds over ``(..., J)``,
+    their squares summed and rooted (a batched product with an inner dimension of ``m`` and the norm over its
+    last dimension cost several times as much on a CPU: module docstring); otherwise the product and
+    ``vector_norm``."""
+    m = A.shape[-1]
+    if A.requires_grad or P.requires_grad or m > 4:
+        return torch.linalg.vector_norm(A @ P, dim=-1)
+    sq = None
+    for q in range(P.shape[-1]):
+        col = A[..., 0] * P[..., None, 0, q]
+        for i in range(1, m):
+            col = torch.addcmul(col, A[..., i], P[..., None, i, q])
+        sq = col * col if sq is None else torch.addcmul(sq, col, col)
+    return sq.sqrt()
+
+
+def rows_times(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``(A @ v.unsqueeze(-1)).squeeze(-1)`` for rows ``A (..., J, m)`` and ``v (..., m)``: for ``m <= 4`` as ``m``
+    multiply-adds (a batched product with so small an inner dimension is several times slower on CPU)."""
+    m = A.shape[-1]
+    if m > 4:
+        return (A @ v.unsqueeze(-1)).squeeze(-1)
+    out = A[..., 0] * v[..., None, 0]
+    for k in range(1, m):
+        out = torch.addcmul(out, A[..., k], v[..., None, k])
+    return out

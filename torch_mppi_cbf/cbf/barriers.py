@@ -88,18 +88,6 @@ def dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.addcmul(a[..., 0] * b[..., 0], a[..., 1], b[..., 1])
 
 
-def rows_times(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``(A @ v.unsqueeze(-1)).squeeze(-1)`` for rows ``A (..., J, m)`` and ``v (..., m)``: for ``m <= 4`` as ``m``
-    multiply-adds (a batched product with so small an inner dimension is several times slower on CPU)."""
-    m = A.shape[-1]
-    if m > 4:
-        return (A @ v.unsqueeze(-1)).squeeze(-1)
-    out = A[..., 0] * v[..., None, 0]
-    for k in range(1, m):
-        out = torch.addcmul(out, A[..., k], v[..., None, k])
-    return out
-
-
 def row_copies(x: torch.Tensor, J: int) -> torch.Tensor:
     """``(..., n) -> (..., J, n)``: one copy of each state per barrier row, a view of ``x`` (no copy).
 

@@ -23,8 +23,10 @@ import math
 from typing import Callable, NamedTuple
 
 import torch
-from .barriers import Barrier, row_copies, rows_times
+
 from ..dynamics import ControlAffineDynamics
+from ..layout import rows_times
+from .barriers import Barrier, row_copies
 
 __all__ = [
     "CONDITIONS",

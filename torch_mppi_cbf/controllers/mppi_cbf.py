@@ -9,8 +9,9 @@ import torch
 from torch import nn
 
 from ..solver.native import NativeSafeDistribution
-from ..cbf.barriers import Barrier, rows_times
+from ..cbf.barriers import Barrier
 from ..dynamics import ControlAffineDynamics
+from ..layout import rows_times
 from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer, feasibility_tolerance
 from .base import SamplingController, perturb
 from .options import DEFAULT_GAMMA, DEFAULT_LAMBDA, DEFAULT_SPREAD_FLOOR, EXPLORE_MARGIN, TensorLike, check

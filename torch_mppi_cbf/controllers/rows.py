@@ -27,6 +27,7 @@ from ..cbf.conditions import (
     lie_derivatives,
     limit_rows,
 )
+from ..layout import cat_rows
 from .options import DEFAULT_ALPHA, DEFAULT_ALPHA_DT, check
 
 __all__ = ["VOID_ROW_TOL", "ConstraintRows", "default_alpha"]
@@ -170,7 +171,7 @@ class ConstraintRows:
         if limits and self.has_limits:
             shape = torch.broadcast_shapes(A.shape[:-2], u.shape[:-1])
             Al, bl = limit_rows(u.expand(*shape, u.shape[-1]), self.u_min, self.u_max, self._lo_idx, self._hi_idx)
-            A = torch.cat((A.expand(*shape, *A.shape[-2:]), Al), -2)
+            A = cat_rows((A.expand(*shape, *A.shape[-2:]), Al.expand(*shape, *Al.shape[-2:])))
             b = torch.cat((b.expand(*shape, b.shape[-1]), bl), -1)
         return Rows(A, b, h)
 

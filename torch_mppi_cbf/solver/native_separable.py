@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import torch
 
+from ..layout import rows_times, spread_norm
 from .native_common import Candidate
 
 __all__ = ["separable_candidates"]
@@ -93,8 +94,8 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     zero = cnt == 0
     holds = (~zero | (b <= feas_tol * (1.0 + b.abs()))).all(-1)
     if not bool((axis | zero).all()):  # rows off the axes (a host synchronisation; none for the unicycle)
-        Ay = (A @ y.unsqueeze(-1)).squeeze(-1)
-        spread = c.unsqueeze(-1) * torch.linalg.vector_norm(A @ scale, dim=-1)
+        Ay = rows_times(A, y)
+        spread = c.unsqueeze(-1) * spread_norm(A, scale)
         tol = feas_tol * (1.0 + b.abs() + Ay.abs() + spread)
         holds = holds & (axis | zero | (Ay - b - spread >= -tol)).all(-1)
     ok = (c >= 1.0) | (used.sum(-1) <= 1)
