@@ -45,9 +45,15 @@ from __future__ import annotations
 import torch
 
 from ..layout import rows_times, spread_norm
-from .native_common import Candidate
+from .native_common import Candidate, constant_cache
 
 __all__ = ["separable_candidates"]
+
+
+@constant_cache(16)
+def _constants(m: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ones(m), arange(m))`` in ``dtype``."""
+    return torch.ones(m, dtype=dtype, device=device), torch.arange(m, dtype=dtype, device=device)
 
 
 def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, *,
@@ -67,20 +73,22 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
         :class:`~.native_common.Candidate` (``cost`` None), zero slack everywhere.
     """
     B, J, m = A.shape
-    # (reductions over the m entries of a row as products with constant vectors: faster than sum/argmax on CPU)
-    ones = torch.ones(m, dtype=A.dtype, device=A.device)
-    nzf = (A != 0).to(A.dtype)
+    # (B, J)-sized work is what costs here (a few microseconds per operation at the controllers' sizes): the
+    # reductions over the m entries of a row as products with constant vectors, the nonzero pattern as
+    # floats (no boolean intermediate of A's size), the per-channel work on (B, m)
+    ones, index = _constants(m, A.dtype, A.device)
+    nzf = A.abs().sign().nan_to_num(1.0)  # 1 where a_ji != 0 (NaN counts as an entry)
     cnt = nzf @ ones  # (B, J) channels each row weighs
     axis = cnt == 1
     k = A @ ones  # (B, J): a_j = k_j e_i on its axis
-    ch = (nzf @ torch.arange(m, dtype=A.dtype, device=A.device)).long().clamp(0, m - 1)  # (B, J): that axis
-    beta = b / torch.where(axis, k, 1.0)
+    ch = nzf @ index  # (B, J): that axis (on the others any index: their entries are masked)
+    ch = (ch if m == 2 else ch.clamp(0, m - 1)).long()
+    beta = b / k  # only read on axis rows (k != 0 there)
     # per channel, the tightest lower and upper row (scatter-reduced over the rows: (B, J) work)
     lo = torch.full((B, m), -torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
         1, ch, torch.where(axis & (k > 0), beta, -torch.inf), "amax")
     hi = torch.full((B, m), torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
         1, ch, torch.where(axis & (k < 0), beta, torch.inf), "amin")
-    used = torch.zeros((B, m), dtype=A.dtype, device=A.device).scatter_add(1, ch, axis.to(A.dtype)) > 0
     cc = c.unsqueeze(-1)
     shrink = cc >= 1.0
     xi0 = (P0.square() @ ones).sqrt()  # (B, m): the rows' norms (as a product: see above)
@@ -88,18 +96,23 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     xi = torch.minimum(xi, xi0).clamp_min(0.0)
     cx = torch.where(shrink, 0.0, cc * xi)
     y = torch.maximum(torch.minimum(mu0, hi - cx), lo + cx)
-    f = torch.where(xi0 > 0, xi / torch.where(xi0 > 0, xi0, 1.0), 1.0)
-    scale = P0 * f.unsqueeze(-1)
-    # the certificate: separable, no slack on the axes, the zero rows and the rows off the axes hold at the point
+    scale = P0 * torch.where(xi0 > 0, xi / xi0, 1.0).unsqueeze(-1)  # (no derivative through this stage)
+    # the certificate: separable, no slack on the axes, the zero rows and the rows off the axes hold at the point;
+    # a zero row holds where b_j <= tol (1 + |b_j|), i.e. b_j <= tol / (1 - tol)
     zero = cnt == 0
-    holds = (~zero | (b <= feas_tol * (1.0 + b.abs()))).all(-1)
+    fails = (zero & (b > feas_tol / (1.0 - feas_tol))).any(-1)
     if not bool((axis | zero).all()):  # rows off the axes (a host synchronisation; none for the unicycle)
         Ay = rows_times(A, y)
         spread = c.unsqueeze(-1) * spread_norm(A, scale)
         tol = feas_tol * (1.0 + b.abs() + Ay.abs() + spread)
-        holds = holds & (axis | zero | (Ay - b - spread >= -tol)).all(-1)
-    ok = (c >= 1.0) | (used.sum(-1) <= 1)
-    ok = ok & (lo <= hi).all(-1) & holds & torch.isfinite(y).all(-1) & torch.isfinite(xi).all(-1)
+        fails = fails | ~(axis | zero | (Ay - b - spread >= -tol)).all(-1)
+    # c < 1 with two channels carrying rows couples them (left to the axis-aligned stage); a channel carries
+    # rows where it has a finite bound (b finite: void rows are zero rows)
+    used = (lo > -torch.inf) | (hi < torch.inf)
+    coupled = (c < 1.0) & (used.to(A.dtype) @ ones > 1.0)
+    # a point with a non-finite coordinate (NaN times zero) is refused, never certified; lo > hi: slack needed
+    bad = ((y + xi) * 0.0 @ ones != 0.0) | (lo > hi).any(-1)
+    ok = ~(fails | coupled | bad)
     mean = torch.where(ok.unsqueeze(-1), y, mu0)
-    scale = torch.where(ok[:, None, None], scale, P0)
+    scale = torch.where(ok.view(B, 1, 1), scale, P0)
     return Candidate(mean, scale, torch.zeros_like(b), ok)
