@@ -33,8 +33,8 @@ the axes do not enter; the point is a relaxation's optimum, so where it satisfie
 space) it is the program's optimum, ``found``. Zero rows hold where ``b_j <= 0``. Where no row binds at all
 (any model) the point is the nominal ``(mu0, P0)``.
 
-About 50 tensor operations for the whole batch whatever ``J`` (no candidates), against about 180 for the
-parallel-row closed form and the axis-aligned stage's enumeration in float64.
+About 90 tensor operations for the whole batch whatever ``J`` (no candidates; about 135 where rows off the
+axes are checked at the point), counted for ``B = 1000``, ``J = 20``, ``m = 2``.
 :class:`~.native_parallel_rows.ParallelRows` runs it first when no derivative is wanted (gaussian form); the
 instances it leaves go to the general closed forms. With derivatives wanted it does not run, so they are the
 general stages' (this structure would miss changes of ``A`` off the axes).
