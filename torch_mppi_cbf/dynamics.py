@@ -185,9 +185,7 @@ class Unicycle(ControlAffineDynamics):
     def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
         th = x[..., 2]
         zero, one = torch.zeros_like(th), torch.ones_like(th)
-        col_v = torch.stack((th.cos(), th.sin(), zero), -1)
-        col_w = torch.stack((zero, zero, one), -1)
-        return torch.stack((col_v, col_w), -1)
+        return torch.stack((th.cos(), zero, th.sin(), zero, zero, one), -1).unflatten(-1, (3, 2))  # one stack
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         # Same as the base Euler step, written out: avoids building G for (K, n, m) batches in the hot loop.
