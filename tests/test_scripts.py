@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 
@@ -216,6 +217,14 @@ def test_bench_layout_quick_times_every_operation_in_both_layouts():
     for _, inner, outer, ratio in rows:
         assert float(inner) > 0 and float(outer) > 0
         assert abs(float(ratio) - float(inner) / float(outer)) <= 0.05 + 0.05 * float(inner) / float(outer)
+
+
+def test_ab_checkout_against_this_checkout_gives_the_same_actions():
+    """scripts/ab_checkout.py with --old this very checkout: every controller's action identical, positive times."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rows = run_script("ab_checkout.py")["main"](["--old", root, "--samples", "8", "--cases", "unicycle", "--rounds", "1"])
+    assert [r[2] for r in rows] == ["MPPI", "FilteredMPPI", "MPPI-CBF", "MPPI-CBF, paper"]
+    assert all(float(r[3]) > 0 and float(r[4]) > 0 and float(r[6]) == 0.0 for r in rows)
 
 
 def test_count_ip_quick_counts_iterations_and_operations():
