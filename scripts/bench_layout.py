@@ -65,7 +65,7 @@ def measure(K: int, J: int, m: int, rounds: int, calls: int) -> list[list[str]]:
                     fn()
                 per.append((time.process_time() - start) / calls * 1e6)
             times[layout] = statistics.median(per)
-        out.append([name, f"{times['innermost']:.1f}", f"{times['outermost']:.1f}", f"{times['innermost'] / times['outermost']:.1f}"])
+        out.append([name, f"{times['innermost']:.1f}", f"{times['outermost']:.1f}", f"{times['innermost'] / times['outermost']:.2g}"])
     return out
 
 

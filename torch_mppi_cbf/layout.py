@@ -2,15 +2,16 @@ r"""The memory layout of the constraint rows, and the reductions over them that 
 
 At the controllers' sizes (``K`` samples times ``J`` rows, ``m = 2`` to ``4`` controls) an eager CPU step is
 set less by the arithmetic than by which kernel path each operation takes, and a last dimension of size ``m``
-that is innermost in memory sends most of them down the slow one: on the shared 2-core CPU (torch 2.13.0, one
-thread, ``(1000, 20, 2)`` float32, ``scripts/count_ops.py``'s unicycle) a broadcast into it, a sum or a
-maximum over it or ``torch.linalg.vector_norm`` over it each took 60 to 180 microseconds, against 5 to 12 for
-the same work on ``(1000, 20)`` slices. The rows ``A (..., J, m)`` are therefore built column by column and
-stacked on a new *first* dimension, then moved last (:func:`from_columns`, a view): ``A[..., k]`` is a
-contiguous slice, reductions over the last dimension run over the outermost one, and elementwise operations on
-``A`` keep the layout. The exception is ``torch.linalg.vector_norm``, which over such a dimension is a hundred
-times slower still (2 to 3 milliseconds there): :func:`row_norm` reduces the squares instead. Values are the
-same in either layout; only the time differs (``BENCHMARKS.md``, "The rows' memory layout").
+that is innermost in memory sends most of them down the slow one. In one run of ``scripts/bench_layout.py``
+(the shared 2-core CPU, torch 2.13.0, one thread, ``(1000, 20, 2)`` float32) building the rows from their
+columns, a broadcast product into that dimension, a sum or a maximum over it each took 66 to 144
+microseconds, against 5 to 13 for the same work with the last dimension outermost. The rows ``A (..., J, m)``
+are therefore built column by column and stacked on a new *first* dimension, then moved last
+(:func:`from_columns`, a view): ``A[..., k]`` is a contiguous slice, reductions over the last dimension run
+over the outermost one, and elementwise operations on ``A`` keep the layout. The exception is
+``torch.linalg.vector_norm``: 219 microseconds over an innermost last dimension, 2.5 milliseconds over an
+outermost one, where :func:`row_norm` reduces the squares instead (23). Values are the same in either layout;
+only the time differs (``BENCHMARKS.md``, "The rows' memory layout").
 """
 
 from __future__ import annotations
@@ -29,11 +30,12 @@ def from_columns(cols: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> torch.T
 def row_norm(A: torch.Tensor) -> torch.Tensor:
     """``||a_j||`` over the last dimension of ``A (..., m)``, as ``torch.linalg.vector_norm(A, dim=-1)``.
 
-    Without a derivative the squares are summed and rooted (fast in either layout: module docstring); with
-    ``A`` requiring grad ``vector_norm`` on a contiguous copy (its subgradient at a zero row is zero, the
-    root's derivative there is not finite).
+    In the rows' layout (last dimension not innermost) and without a derivative the squares are summed and
+    rooted (module docstring); a contiguous ``A`` keeps ``vector_norm``, faster there; with ``A`` requiring grad
+    ``vector_norm`` on a contiguous copy (its subgradient at a zero row is zero, the root's derivative there
+    is not finite).
     """
-    if A.requires_grad:
+    if A.requires_grad or A.stride(-1) == 1:
         return torch.linalg.vector_norm(A.contiguous(), dim=-1)
     return A.square().sum(-1).sqrt()
 
