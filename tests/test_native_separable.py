@@ -170,3 +170,19 @@ def test_frozen_gains_take_the_no_derivative_route():
     assert not any(u.requires_grad for u in got)
     for u, v in zip(got, want):
         torch.testing.assert_close(u, v, rtol=0, atol=0)
+
+
+def test_a_row_with_a_nan_entry_is_never_certified():
+    """A NaN entry counts as an entry: the row ``[nan, 1]`` is not an axis row, and the stage refuses the
+    instance (``torch.sign(nan)`` is 0, so the nonzero pattern must not rest on the sign alone)."""
+    import math
+
+    from torch_mppi_cbf.solver.native_separable import separable_candidates
+
+    f64 = torch.float64
+    for row in ([math.nan, 1.0], [1.0, math.nan], [math.nan, 0.0]):
+        A = torch.tensor([[row, [0.0, 1.0]]], dtype=f64)
+        b = torch.tensor([[0.5, -1.0]], dtype=f64)
+        r = separable_candidates(A, b, torch.zeros(1, 2, dtype=f64), torch.eye(2, dtype=f64)[None],
+                                 torch.tensor([0.7], dtype=f64), feas_tol=1e-9)  # fmt: skip
+        assert not bool(r.found.any()), row

@@ -77,7 +77,7 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     # reductions over the m entries of a row as products with constant vectors, the nonzero pattern as
     # floats (no boolean intermediate of A's size), the per-channel work on (B, m)
     ones, index = _constants(m, A.dtype, A.device)
-    nzf = A.abs().sign().nan_to_num(1.0)  # 1 where a_ji != 0 (NaN counts as an entry)
+    nzf = torch.maximum(A.abs().sign(), (A - A).nan_to_num(1.0))  # 1 where a_ji != 0, NaN included (sign(NaN) is 0)
     cnt = nzf @ ones  # (B, J) channels each row weighs
     axis = cnt == 1
     k = A @ ones  # (B, J): a_j = k_j e_i on its axis
@@ -86,7 +86,7 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     beta = b / k  # only read on axis rows (k != 0 there)
     # per channel, the tightest lower and upper row (scatter-reduced over the rows: (B, J) work)
     lo = torch.full((B, m), -torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
-        1, ch, torch.where(axis & (k > 0), beta, -torch.inf), "amax")
+        1, ch, torch.where(axis & ~(k <= 0), beta, -torch.inf), "amax")  # (a NaN k: a NaN bound, refused below)
     hi = torch.full((B, m), torch.inf, dtype=A.dtype, device=A.device).scatter_reduce(
         1, ch, torch.where(axis & (k < 0), beta, torch.inf), "amin")
     cc = c.unsqueeze(-1)
