@@ -30,7 +30,7 @@ import itertools
 
 import torch
 
-from ..layout import row_norm
+from ..layout import row_norm, rows_times
 from ..threads import lapack
 
 __all__ = ["project_halfspaces", "min_norm_correction", "MAX_DUAL_ROWS"]
@@ -216,8 +216,9 @@ def min_norm_correction(
     B = An.shape[0]
     idx = rn.topk(screen, -1).indices  # (B, k)
     d, ok = _solve(An.gather(1, idx.unsqueeze(-1).expand(B, screen, m)), rn.gather(1, idx), keep.gather(1, idx), tol)
-    slack = rn - (An @ d.unsqueeze(-1)).squeeze(-1)
-    certified = ~ok | (slack <= tol * (1.0 + rn.abs())).all(-1)  # infeasible screened: infeasible overall
+    slack = rn - rows_times(An, d)
+    # infeasible screened: infeasible overall; the rows' excess over the tolerance summed (a float reduction)
+    certified = ~ok | ((slack - tol * (1.0 + rn.abs())).clamp_min(0.0).sum(-1) == 0.0)
     F = min(B, -(-B // FALLBACK_SHARE))
     redo = (~certified).to(rn.dtype).topk(F).indices  # (F,): the uncertified first
     d_f, ok_f = _solve(An[redo], rn[redo], keep[redo], tol)

@@ -16,6 +16,7 @@ from torch import nn
 from ..cbf.barriers import Barrier
 from ..cbf.conditions import chance_margin
 from ..dynamics import ControlAffineDynamics
+from ..layout import rows_times
 from ..cbf.projection import min_norm_correction
 from ..solver.safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
 from .base import SamplingController, perturb
@@ -279,8 +280,8 @@ class FilteredMPPI(SamplingController):
         vf = self.clamp(v + d)
         # the residual violation of every row after the clamp (a non-finite row, from a sample whose state
         # blew up, counts as void, as in MPPI-CBF; its cost is non-finite)
-        slack = torch.nan_to_num((b - (A * (vf - v).unsqueeze(-2)).sum(-1)).clamp_min(0.0), nan=0.0, posinf=0.0)
-        held = (slack.detach() <= feasibility_tolerance(xt.dtype) * (1.0 + b.detach().abs())).all(-1)
+        slack = torch.nan_to_num((b - rows_times(A, vf - v)).clamp_min(0.0), nan=0.0, posinf=0.0)
+        held = (slack.detach() - feasibility_tolerance(xt.dtype) * (1.0 + b.detach().abs())).clamp_min(0.0).sum(-1) == 0.0
         status = torch.where(held, Status.SOLVED.value, Status.INFEASIBLE.value)
         status = torch.where(exact, status, Status.INACCURATE.value)
         return vf, vf - ut, status, slack
