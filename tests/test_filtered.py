@@ -315,12 +315,14 @@ def test_registered_in_the_runner_cli_and_top_level(tmp_path):
 
 
 @pytest.mark.parametrize("options", [{}, {"screen": 2, "u_min": [-1.0, -2.0], "u_max": [3.0, 2.0], "chance_margin": True}])
-def test_horizon_loop_does_not_synchronise(forbid_sync, options):
-    """No ``.item()``, ``bool(tensor)``, ``nonzero()`` or ``.tolist()`` in the rollout (what torch.compile(fullgraph=True)
-    and CUDA graphs need): they raise while it runs."""
+def test_horizon_loop_does_not_synchronise(forbid_sync, options, monkeypatch):
+    """No ``.item()``, ``bool(tensor)``, ``nonzero()`` or ``.tolist()`` in the rollout on the path torch.compile
+    traces (``torch.compiler.is_compiling()`` True: what torch.compile(fullgraph=True) and CUDA graphs need; on
+    the CPU in eager mode the screened projection may synchronise to skip its re-solve): they raise while it runs."""
     ctrl = make_controller(FilteredMPPI, barrier=CircleObstacles([[2.2, 2.0], [1.0, 2.5], [3.0, 0.8]], [0.5, 0.3, 0.4]), **options)
     args = (NEAR[None], torch.full((1, 8, 2), 0.5), torch.randn(1, 32, 8, 2), torch.zeros(1))
 
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     with forbid_sync():
         states, du, S, status, slack = ctrl._rollout(*args)
     assert bool(torch.isfinite(S).all()) and bool((status == Status.SOLVED.value).any())
@@ -469,3 +471,24 @@ def test_sample_step_screens_large_batches_and_reports_uncertified_samples():
     torch.testing.assert_close(vf[~reported], d_full[~reported])
     assert bool((slack[reported].amax(-1) > 1e-6).all())  # not the optimum: a row is violated
     assert bool((status[~reported] == Status.SOLVED.value).all())
+
+
+def test_screened_correction_skips_its_re_solve_only_where_it_changes_nothing(monkeypatch):
+    """Eager on a CPU, ``min_norm_correction`` skips the re-solve of the uncertified share when every screened
+    point is certified: the same ``d``, ``feasible`` and ``exact`` as the fixed-size path compile takes, on
+    batches with and without uncertified instances."""
+    gen = torch.Generator().manual_seed(11)
+    for near in (False, True):  # every row slack at 0 (all certified), rows around a point away from 0 (some not)
+        A, r = _random_rows(gen, 300, 12, 2)
+        if not near:
+            r = -1.0 - torch.rand(300, 12, generator=gen, dtype=D)
+        eager = min_norm_correction(A, r, screen=2)
+        with monkeypatch.context() as mp:
+            mp.setattr(torch.compiler, "is_compiling", lambda: True)
+            fixed = min_norm_correction(A, r, screen=2)
+        for x, y in zip(eager, fixed):
+            assert torch.equal(x, y)
+        if near:
+            assert not bool(eager[2].all())  # some uncertified: the re-solve ran in both
+        else:
+            assert bool(eager[2].all())  # every instance certified: the re-solve was skipped

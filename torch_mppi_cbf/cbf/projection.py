@@ -144,7 +144,7 @@ def _solve(An: torch.Tensor, rn: torch.Tensor, keep: torch.Tensor, tol: float) -
 def min_norm_correction(
     A: torch.Tensor, r: torch.Tensor, void: torch.Tensor | None = None, *, screen: int | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    r"""Exact least-norm correction onto an intersection of halfspaces, batched and synchronisation-free.
+    r"""Exact least-norm correction onto an intersection of halfspaces, batched (synchronisation-free: see Screening).
 
     .. math::
 
@@ -164,7 +164,10 @@ def min_norm_correction(
     optimal for all rows iff it satisfies all of them (the ``k``-row problem is a relaxation), which is
     checked in ``O(J m)``: such instances are exact. Up to ``ceil(B / FALLBACK_SHARE)`` instances (of the ``B``
     in the batch) that fail the check are re-solved on all rows (a fixed-size gather, still without
-    synchronisation); any beyond that keep ``d_k`` and are reported with ``exact`` False. Cost ``O(k^m + J m)``
+    synchronisation); any beyond that keep ``d_k`` and are reported with ``exact`` False. In eager mode on a
+    CPU the re-solve is skipped where every instance passed the check (one host synchronisation, which costs
+    nothing there, against a full solve of the re-solved share: the same result); compiled, or on another
+    device, it always runs and the call has no host synchronisation. Cost ``O(k^m + J m)``
     per instance plus ``O(J^m)`` for the re-solved eighth, instead of ``O(J^m)`` for all. Far obstacles have very
     negative ``r_j / ||a_j||`` and cannot bind. Where the screened rows do not intersect, neither do all
     rows: ``feasible`` is False and the screened problem's least-violating point is returned.
@@ -219,6 +222,11 @@ def min_norm_correction(
     slack = rn - rows_times(An, d)
     # infeasible screened: infeasible overall; the rows' excess over the tolerance summed (a float reduction)
     certified = ~ok | ((slack - tol * (1.0 + rn.abs())).clamp_min(0.0).sum(-1) == 0.0)
+    if A.device.type == "cpu" and not torch.compiler.is_compiling() and bool(certified.all()):
+        # eager on a CPU, every screened point certified (the common case): the re-solve below would change
+        # nothing. One host synchronisation (free there: the data is on the host), against a full solve of the
+        # share's J rows; compiled or on another device the re-solve always runs (no synchronisation)
+        return d.reshape(*batch, m), ok.reshape(batch), certified.reshape(batch)
     F = min(B, -(-B // FALLBACK_SHARE))
     redo = (~certified).to(rn.dtype).topk(F).indices  # (F,): the uncertified first
     d_f, ok_f = _solve(An[redo], rn[redo], keep[redo], tol)

@@ -89,8 +89,10 @@ class FilteredMPPI(SamplingController):
     start), rows that do not intersect (reported), rows with ``L_g h = 0`` (skipped: no correction can
     change them; reported in ``slack``).
 
-    The horizon loop has no host synchronisation (no ``.item()``, ``bool(tensor)``, ``nonzero()``): it can be
-    compiled with ``torch.compile(fullgraph=True)``. The action is differentiable w.r.t. ``alpha`` and ``c``
+    Compiled, or on a device other than the CPU, the horizon loop has no host synchronisation (no ``.item()``,
+    ``bool(tensor)``, ``nonzero()``): it can be compiled with ``torch.compile(fullgraph=True)`` and captured in a
+    CUDA graph. In eager mode on a CPU the screened projection synchronises once per step to skip a re-solve
+    that would change nothing (:func:`~torch_mppi_cbf.cbf.projection.min_norm_correction`). The action is differentiable w.r.t. ``alpha`` and ``c``
     (where a row is active) through the filter. Related: MPPI-DBaS (arXiv 2502.14387) embeds the barrier in
     the sampled dynamics as a barrier state instead of projecting the controls.
 
