@@ -18,7 +18,7 @@ from ..cbf.conditions import chance_margin
 from ..dynamics import ControlAffineDynamics
 from ..layout import rows_times
 from ..cbf.projection import min_norm_correction
-from ..solver.safe_distribution import DEFAULT_BACKEND, Status, feasibility_tolerance
+from ..solver.safe_distribution import DEFAULT_BACKEND, SafeDistributionLayer
 from .base import SamplingController, perturb
 from .options import DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike, check
 
@@ -283,7 +283,7 @@ class FilteredMPPI(SamplingController):
         # the residual violation of every row after the clamp (a non-finite row, from a sample whose state
         # blew up, counts as void, as in MPPI-CBF; its cost is non-finite)
         slack = torch.nan_to_num((b - rows_times(A, vf - v)).clamp_min(0.0), nan=0.0, posinf=0.0)
-        held = (slack.detach() - feasibility_tolerance(xt.dtype) * (1.0 + b.detach().abs())).clamp_min(0.0).sum(-1) == 0.0
-        status = torch.where(held, Status.SOLVED.value, Status.INFEASIBLE.value)
-        status = torch.where(exact, status, Status.INACCURATE.value)
+        # SOLVED where every row holds within the tolerance, INFEASIBLE where not, INACCURATE where screening
+        # could not certify the point: the programs' statuses, with ``exact`` as "converged"
+        _, status = SafeDistributionLayer.status(slack, b, exact)
         return vf, vf - ut, status, slack
