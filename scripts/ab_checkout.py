@@ -31,6 +31,9 @@ import time
 
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import count_ops  # noqa: E402 (the benchmark's cases, scripts/count_ops.py)
+
 ALIAS = "torch_mppi_cbf_old"
 CASES = ("unicycle", "double", "dynamic")
 
@@ -56,28 +59,9 @@ def load_old(directory: str):
 
 
 def build(pkg: str, case: str, K: int) -> dict:
-    """``{controller: (ctrl, x)}`` of ``case`` from package ``pkg`` (``scripts/count_ops.py``'s settings)."""
-    P = importlib.import_module(pkg)
-    field = importlib.import_module(pkg + ".experiments.fields").cluttered_field(3)
-    bar, cost = field.barrier(), P.GoalCost(field.goal)
-    limits = {"condition": "hocbf", "u_min": -2.0, "u_max": 2.0, "limits": "rows"}
-    dyn, x, kw = {
-        "unicycle": (P.Unicycle(), torch.tensor([*field.start[:2], field.start[2]]), {}),
-        "double": (P.DoubleIntegrator2D(), torch.tensor([*field.start[:2], 0.0, 0.0]), limits),
-        "dynamic": (P.DynamicUnicycle(), torch.tensor([*field.start[:2], 0.0, 0.0]), limits),
-    }[case]
-    out = {}
-    for label, cls, extra in (("MPPI", P.MPPI, {}), ("FilteredMPPI", P.FilteredMPPI, {}), ("MPPI-CBF", P.MPPICBF, {}),
-                              ("MPPI-CBF, paper", P.MPPICBF, {"objective": "paper"})):  # fmt: skip
-        opts = dict(num_samples=K, horizon=20, seed=0, **extra)
-        if cls is P.MPPI:
-            opts.update({k: v for k, v in kw.items() if k in ("u_min", "u_max")})
-        elif cls is P.FilteredMPPI:
-            opts.update({k: v for k, v in kw.items() if k != "limits"})
-        else:
-            opts.update(kw)
-        out[label] = (cls(dyn, cost, bar, **opts), x)
-    return out
+    """``{controller: (ctrl, x)}`` of ``case`` (a prefix of a :func:`count_ops.cases` case) from package ``pkg``."""
+    return {label: (ctrl, x) for name, label, ctrl, x in count_ops.cases(K, 20, importlib.import_module(pkg))
+            if name.startswith(case)}  # fmt: skip
 
 
 def compare(case: str, K: int, rounds: int) -> list[list[str]]:

@@ -26,24 +26,25 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
 import inspect
 import statistics
 import time
 
 import torch
 
+import torch_mppi_cbf
 import torch_mppi_cbf.controllers.mppi_cbf as mppi_cbf
-from torch_mppi_cbf import MPPI, MPPICBF, DoubleIntegrator2D, DynamicUnicycle, FilteredMPPI, GoalCost, Unicycle
+from torch_mppi_cbf import MPPICBF
 from torch_mppi_cbf.controllers.rows import ConstraintRows
-from torch_mppi_cbf.experiments.fields import cluttered_field
 from torch_mppi_cbf.experiments.op_count import OperationCounter
 from torch_mppi_cbf.experiments.tables import benchmark_section, machine_line, markdown_table, publish
 from torch_mppi_cbf.solver.safe_distribution import SafeDistributionLayer
 
 START, END = "<!-- count_ops:start -->", "<!-- count_ops:end -->"
 PARTS = ("solve", "rows", "status", "floor", "void", "rest")
-CONTROLLERS = (("MPPI", MPPI, {}), ("FilteredMPPI", FilteredMPPI, {}), ("MPPI-CBF", MPPICBF, {}),
-               ("MPPI-CBF, paper", MPPICBF, {"objective": "paper"}))
+CONTROLLERS = (("MPPI", "MPPI", {}), ("FilteredMPPI", "FilteredMPPI", {}), ("MPPI-CBF", "MPPICBF", {}),
+               ("MPPI-CBF, paper", "MPPICBF", {"objective": "paper"}))  # (label, class name in the package, options)
 
 
 def _labelled(counter: OperationCounter):
@@ -81,22 +82,24 @@ def count(ctrl, x, horizon: int) -> dict:
     return out
 
 
-def cases(K: int, T: int):
-    """``(case, controller, ctrl, x)`` of the benchmark."""
-    field = cluttered_field(3)
-    bar, cost = field.barrier(), GoalCost(field.goal)
-    uni = Unicycle()
+def cases(K: int, T: int, package=None):
+    """``(case, controller, ctrl, x)`` of the benchmark; ``package``: the ``torch_mppi_cbf`` module to build them
+    from (default this one; ``scripts/ab_checkout.py`` passes another checkout's)."""
+    P = torch_mppi_cbf if package is None else package
+    field = importlib.import_module(P.__name__ + ".experiments.fields").cluttered_field(3)
+    bar, cost = field.barrier(), P.GoalCost(field.goal)
     x_uni = torch.tensor([*field.start[:2], field.start[2]])
     x_acc = torch.tensor([*field.start[:2], 0.0, 0.0])  # at rest (the dynamic unicycle heading 0)
     limits = {"condition": "hocbf", "u_min": -2.0, "u_max": 2.0, "limits": "rows"}
-    for case, dyn, x, kw in (("unicycle", uni, x_uni, {}),
-                             ("double integrator, hocbf, limit rows", DoubleIntegrator2D(), x_acc, limits),
-                             ("dynamic unicycle, hocbf, limit rows", DynamicUnicycle(), x_acc, limits)):  # fmt: skip
-        for label, cls, extra in CONTROLLERS:
+    for case, dyn, x, kw in (("unicycle", P.Unicycle(), x_uni, {}),
+                             ("double integrator, hocbf, limit rows", P.DoubleIntegrator2D(), x_acc, limits),
+                             ("dynamic unicycle, hocbf, limit rows", P.DynamicUnicycle(), x_acc, limits)):  # fmt: skip
+        for label, name, extra in CONTROLLERS:
+            cls = getattr(P, name)
             opts = dict(num_samples=K, horizon=T, seed=0, **extra)
-            if cls is MPPI:
+            if name == "MPPI":
                 opts.update({k: v for k, v in kw.items() if k in ("u_min", "u_max")})
-            elif cls is FilteredMPPI:
+            elif name == "FilteredMPPI":
                 opts.update({k: v for k, v in kw.items() if k != "limits"})
             else:
                 opts.update(kw)
