@@ -332,8 +332,9 @@ def _collapse_point(A, b, mu0, P0, c, *, rho: float, par_tol: float, rank: int):
     # signs detached, so that a derivative of the slope is that of the piece's formula, not of a difference
     # quotient across its kinked ends)
     with torch.no_grad():
-        d_mid, _ = linear_part(0.5 * (bp[..., 1:] + bp[..., :-1]))
-        g_mid = g0.unsqueeze(-2) + g1.unsqueeze(-2) * (0.5 * (bp[..., 1:] + bp[..., :-1])).unsqueeze(-1)
+        mid = (0.5 * (bp[..., 1:] + bp[..., :-1])).unsqueeze(-1)
+        d_mid = d0.unsqueeze(-2) + d1.unsqueeze(-2) * mid
+        g_mid = g0.unsqueeze(-2) + g1.unsqueeze(-2) * mid
         sgn = d_mid.sign()  # (B, R, Q, N-1, 2)
         short = (live[:, None, None, None, :] & (g_mid < 0)).to(f64)  # (B, R, Q, N-1, J)
     slope = (sgn * d1.unsqueeze(-2)).sum(-1) - rho * (short * g1.unsqueeze(-2)).sum(-1)

@@ -58,11 +58,12 @@ def _systems(L: int, device: torch.device):
             torch.tensor([s for _, s in combos], dtype=torch.float64, device=device))  # fmt: skip
 
 
-def _evaluate(z: torch.Tensor, a, b, mu0, P0, c, sigma, *, jac: bool = True):
-    """Residual ``F (N, 5)`` at ``z = (u (3), d (2))``, the point ``(mu, P)`` and (``jac``) ``dF / dz``."""
+def _evaluate(z: torch.Tensor, a, b, mu0, P0, c, sigma, *, jac: bool = True, an2: torch.Tensor | None = None):
+    """Residual ``F (N, 5)`` at ``z = (u (3), d (2))``, the point ``(mu, P)`` and (``jac``) ``dF / dz``; ``an2``:
+    ``||a_j||^2 (N, 3)`` where the caller has it (Newton evaluates the same systems many times)."""
     u, d = z[:, :3], z[:, 3:]
     moving = sigma != 0
-    an2 = a.square().sum(-1)
+    an2 = a.square().sum(-1) if an2 is None else an2
     kap = u.exp() / an2  # (N, 3)
     M = _inverse((a.mT * kap.unsqueeze(-2)) @ a)
     P = M @ P0
@@ -97,8 +98,10 @@ def _newton(z, data, iters: int):
     N = z.shape[0]
     steps = torch.tensor(_STEPS, dtype=z.dtype, device=z.device)
     S = len(_STEPS)
-    dataS = tuple(t.unsqueeze(0).expand(S, *t.shape).reshape(S * N, *t.shape[1:]) for t in data)
-    F, _, _, dF = _evaluate(z, *data)
+    an2 = data[0].square().sum(-1)
+    dataS = tuple(t.unsqueeze(0).expand(S, *t.shape).reshape(S * N, *t.shape[1:]) for t in data + (an2,))
+    dataS, an2S = dataS[:-1], dataS[-1]
+    F, _, _, dF = _evaluate(z, *data, an2=an2)
     rows = torch.arange(N, device=z.device)
     for _ in range(iters):
         step, info = lapack(torch.linalg.solve_ex, dF, -F.unsqueeze(-1))
@@ -106,9 +109,10 @@ def _newton(z, data, iters: int):
         step = torch.where((info == 0).unsqueeze(-1), step, 0.0)
         step = step * (3.0 / step[:, :3].abs().amax(-1, keepdim=True).clamp_min(3.0))  # u moves at most 3 per step
         zt = (z + steps[:, None, None] * step).reshape(S * N, 5)
-        Ft, _, _, dFt = _evaluate(zt, *dataS)
+        Ft = _evaluate(zt, *dataS, jac=False, an2=an2S)[0]  # the residuals of every step length; the Jacobian at the best only
         kbest = torch.nan_to_num(Ft.norm(dim=-1), nan=torch.inf).view(S, N).argmin(0) * N + rows
-        z, F, dF = zt[kbest], Ft[kbest], dFt[kbest]
+        z = zt[kbest]
+        F, _, _, dF = _evaluate(z, *data, an2=an2)
     return z
 
 

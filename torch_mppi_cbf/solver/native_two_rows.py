@@ -168,9 +168,10 @@ def _newton(s: _Pairs, u: torch.Tensor, iters: int) -> torch.Tensor:
     rows = torch.arange(N, device=u.device)
     for _ in range(iters):
         ut = (u + steps[:, None, None] * _newton_step(u, F, dF)).reshape(S * N, 2)
-        Ft, _, _, dFt = _evaluate(ut, sS)
+        Ft = _evaluate(ut, sS, jac=False)[0]  # the residuals of every step length; the Jacobian at the best only
         k = torch.nan_to_num(Ft.norm(dim=-1), nan=torch.inf).view(S, N).argmin(0) * N + rows  # the longest of the best
-        u, F, dF = ut[k], Ft[k], dFt[k]
+        u = ut[k]
+        F, _, _, dF = _evaluate(u, s)
     return u
 
 
