@@ -146,3 +146,30 @@ def test_three_row_compact_mode_finds_what_the_fixed_budget_finds():
     hi = torch.where(null < 0, -sol / null, torch.where(null > 0, inf, torch.where(sol > 0, inf, -inf))).amin(-1)
     assert bool((lo >= hi - 1e-9).all())
     assert int(inside.sum()) > 0 and int(out.sum()) > 0
+
+
+def test_newton_line_search_gives_the_same_points_with_the_jacobian_at_every_trial_or_at_the_best(monkeypatch):
+    """Newton's line search evaluates the Jacobian at every trial step length (small batches: fewer operations)
+    or at the chosen one only (large batches: less arithmetic), by ``JACOBIAN_AT_BEST``; the iterates, so the
+    points, are the same either way (the three-row and the two-row stages, which share the rule)."""
+    from torch_mppi_cbf.solver import native_three_rows, native_two_rows
+
+    from instance_suite import random_instances
+
+    later = NativeSafeDistribution.stage_index("two rows")
+    subs = []
+    for pool in (model_pool("double-integrator", 20, fields=1, envs=8, steps=4), random_instances(400, 5, 2, seed=3, violated=(1, 3))):
+        solver = NativeSafeDistribution(2, pool.A.shape[1], form="gaussian", slack_penalty=RHO)
+        subs.append((solver, pool.select((solver.stage_of(*pool.args) >= later).nonzero().squeeze(-1)[:40])))
+    out = {}
+    for threshold in (0, 10**9):
+        monkeypatch.setattr(native_two_rows, "JACOBIAN_AT_BEST", threshold)
+        monkeypatch.setattr(native_three_rows, "JACOBIAN_AT_BEST", threshold)
+        with torch.no_grad():
+            out[threshold] = [solver.run_stage(name, *sub.args) for solver, sub in subs
+                              for name in ("two rows", "three rows", "two rows, more")]  # fmt: skip
+    served = [int(a.served.sum()) for a in out[0]]
+    assert served[1] > 0 and served[3] > 0, served  # three rows on the limit programs, two rows on random ones
+    for a, b in zip(out[0], out[10**9]):
+        assert torch.equal(a.served, b.served)
+        assert torch.equal(a.mean, b.mean) and torch.equal(a.scale, b.scale) and torch.equal(a.slack, b.slack)

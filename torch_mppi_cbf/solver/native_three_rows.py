@@ -42,7 +42,7 @@ from ..threads import lapack
 from .native_collapsed_row import kkt_certificate
 from .native_common import Candidate, Prior, Stage, constant_cache, detach_where, feasible_completion, pressing_order, tolerances
 from .native_scale_only import _inverse
-from .native_two_rows import _STEPS, _held
+from .native_two_rows import _STEPS, JACOBIAN_AT_BEST, _held
 
 __all__ = ["ThreeRows", "three_row_candidates"]
 
@@ -109,10 +109,11 @@ def _newton(z, data, iters: int):
         step = torch.where((info == 0).unsqueeze(-1), step, 0.0)
         step = step * (3.0 / step[:, :3].abs().amax(-1, keepdim=True).clamp_min(3.0))  # u moves at most 3 per step
         zt = (z + steps[:, None, None] * step).reshape(S * N, 5)
-        Ft = _evaluate(zt, *dataS, jac=False, an2=an2S)[0]  # the residuals of every step length; the Jacobian at the best only
+        at_best = S * N > JACOBIAN_AT_BEST  # (as in the two-row stage's Newton)
+        Ft, _, _, *dFt = _evaluate(zt, *dataS, jac=not at_best, an2=an2S)
         kbest = torch.nan_to_num(Ft.norm(dim=-1), nan=torch.inf).view(S, N).argmin(0) * N + rows
         z = zt[kbest]
-        F, _, _, dF = _evaluate(z, *data, an2=an2)
+        F, _, _, dF = _evaluate(z, *data, an2=an2) if at_best else (Ft[kbest], None, None, dFt[0][kbest])
     return z
 
 
@@ -148,6 +149,8 @@ def _certified(z, data, inst, inst_of, *, rho: float, feas_tol: float, compact: 
     F, mu, P = _evaluate(z, *data, jac=False)
     conv = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10)
     idx = conv.nonzero().squeeze(-1) if compact else torch.arange(z.shape[0], device=z.device)
+    if compact and idx.numel() == 0:  # none converged: nothing to certify (the size is known after nonzero)
+        return conv, mu, P
     pick = inst.index_select(0, idx)
     sub = tuple(t.index_select(0, pick) for t in inst_of)
     mu_i, P_i = mu.index_select(0, idx), P.index_select(0, idx)

@@ -71,6 +71,10 @@ __all__ = ["TwoRows", "two_row_candidates"]
 _STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)  # step lengths tried per Newton step (0: keep the point)
 _START = -1.0  # the first run's start, u = log(kappa ||a||^2) for both rows
 _RESTARTS = (0.0, 2.0)  # compact mode's second run: starts beside the continued first run
+# Newton's line search: above this many trial systems (step lengths times systems) the Jacobian is evaluated at
+# the chosen step length only, the others' residuals alone (less arithmetic, a few more operations); below it,
+# at every trial with its residual (fewer operations, which set the time of small batches). The same iterates.
+JACOBIAN_AT_BEST = 256  # the crossover measured on the highway and model pools (one thread)
 PARALLEL_COS = 0.9  # compact mode's further pairs: where two rows of the working set have cos >= this
 
 
@@ -168,10 +172,11 @@ def _newton(s: _Pairs, u: torch.Tensor, iters: int) -> torch.Tensor:
     rows = torch.arange(N, device=u.device)
     for _ in range(iters):
         ut = (u + steps[:, None, None] * _newton_step(u, F, dF)).reshape(S * N, 2)
-        Ft = _evaluate(ut, sS, jac=False)[0]  # the residuals of every step length; the Jacobian at the best only
+        at_best = S * N > JACOBIAN_AT_BEST
+        Ft, _, _, *dFt = _evaluate(ut, sS, jac=not at_best)
         k = torch.nan_to_num(Ft.norm(dim=-1), nan=torch.inf).view(S, N).argmin(0) * N + rows  # the longest of the best
         u = ut[k]
-        F, _, _, dF = _evaluate(u, s)
+        F, _, _, dF = _evaluate(u, s) if at_best else (Ft[k], None, None, dFt[0][k])
     return u
 
 
@@ -190,6 +195,8 @@ def _certify_newton(s: _Pairs, u: torch.Tensor, inst_data, *, rho: float, feas_t
     F, mu, P = _evaluate(u, s, jac=False)
     ok = torch.isfinite(F).all(-1) & (F.abs().amax(-1) <= 1e-10) & _held(inst_data, mu, P, feas_tol)
     idx = ok.nonzero().squeeze(-1) if compact else None
+    if idx is not None and idx.numel() == 0:  # none converged and held: nothing to certify
+        return ok, mu, P
     sub = (lambda t: t) if idx is None else (lambda t: t.index_select(0, idx))
     A, b, mu0, P0, c = (sub(t) for t in inst_data)
     kkt = kkt_certificate(A, b, mu0, P0, c, sub(mu), sub(P), torch.zeros_like(b), rho=rho, feas_tol=feas_tol)
