@@ -13,8 +13,15 @@ Cases: :func:`count_ops.cases`' (``scripts/count_ops.py``): the unicycle in the 
 integrator and the dynamic unicycle with ``condition="hocbf"`` and limit rows; MPPI, FilteredMPPI, MPPI-CBF and
 MPPI-CBF with the paper's objective; ``K`` samples, ``T = 20``, float32, one thread.
 
+With ``--solver``, the native solver instead of the controllers: ``--samples`` programs (default 1000) of the
+pools ``scripts/bench_solver.py`` measures (``unicycle``: ``tools/instance_suite.py: controller_mix``, J = 20;
+``double`` and ``dynamic``: ``model_pool`` of the double integrator and the dynamic unicycle with limit rows,
+as ``--suite models``; ``--quick``: smaller pools, for the tests), float64, ``rho = 1e4``; the largest
+difference of mean, scale and slack is printed beside the times.
+
 Usage: ``python scripts/ab_checkout.py --old DIR [--samples 100,1000] [--cases unicycle,double,dynamic]
-[--rounds 9]``. Prints only (a comparison of two checkouts belongs in the note that reports it).
+[--rounds 9] [--solver [--quick]]``. Prints only (a comparison of two checkouts belongs in the note that reports
+it).
 """
 
 from __future__ import annotations
@@ -89,13 +96,51 @@ def compare(case: str, K: int, rounds: int) -> list[list[str]]:
     return rows
 
 
+SOLVER_POOLS = {"double": "double-integrator", "dynamic": "dynamic-unicycle"}
+
+
+def solver_batch(case: str, B: int, quick: bool):
+    """``B`` programs (float64) of ``case``'s pool, as ``scripts/bench_solver.py`` draws them."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools"))
+    from instance_suite import controller_mix, model_pool
+
+    if case == "unicycle":
+        return controller_mix(20, "gaussian", B=B)
+    pool = model_pool(SOLVER_POOLS[case], 20, **(dict(fields=1, envs=4, steps=2) if quick else dict(fields=4, envs=8, steps=6)))
+    g = torch.Generator().manual_seed(0)
+    return pool.select(torch.randperm(len(pool), generator=g)[: min(B, len(pool))])
+
+
+def compare_solver(case: str, B: int, rounds: int, quick: bool) -> list[list[str]]:
+    """The native solver of both checkouts on ``B`` programs of ``case`` (``--solver``)."""
+    batch = solver_batch(case, B, quick)
+    J = batch.A.shape[1]
+    solvers = {v: importlib.import_module(pkg + ".solver.native").NativeSafeDistribution(2, J, form="gaussian", slack_penalty=1e4)
+               for v, pkg in (("old", ALIAS), ("new", "torch_mppi_cbf"))}  # fmt: skip
+    times = {"old": [], "new": []}
+    with torch.no_grad():
+        out = {v: s(*batch.args) for v, s in solvers.items()}
+        diff = max(float((x - y).abs().max()) for x, y in zip(out["old"][:3], out["new"][:3]))
+        for r in range(rounds):
+            for v in ("old", "new") if r % 2 == 0 else ("new", "old"):
+                start = time.process_time()
+                solvers[v](*batch.args)
+                times[v].append((time.process_time() - start) * 1e3)
+    o, n = statistics.median(times["old"]), statistics.median(times["new"])
+    return [[case, str(len(batch)), "native solver", f"{o:.1f}", f"{n:.1f}", f"{n / o:.2f}", f"{diff:.1e}"]]
+
+
 def main(argv: list[str] | None = None) -> list[list[str]]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--old", required=True, help="a directory holding the other checkout's torch_mppi_cbf package")
     p.add_argument("--samples", default="100,1000")
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--rounds", type=int, default=9)
+    p.add_argument("--solver", action="store_true", help="the native solver on the pools of bench_solver.py instead of the controllers")
+    p.add_argument("--quick", action="store_true", help="with --solver: smaller pools (for the tests)")
     a = p.parse_args(argv)
+    if a.samples == "100,1000" and a.solver:
+        a.samples = "1000"
     try:
         samples = [int(s) for s in a.samples.split(",")]
     except ValueError:
@@ -111,9 +156,16 @@ def main(argv: list[str] | None = None) -> list[list[str]]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        rows = [row for K in samples for case in cases for row in compare(case, K, a.rounds)]
+        if a.solver:
+            rows = [row for B in samples for case in cases for row in compare_solver(case, B, a.rounds, a.quick)]
+        else:
+            rows = [row for K in samples for case in cases for row in compare(case, K, a.rounds)]
     finally:
         torch.set_num_threads(threads)
+    if a.solver:
+        print(markdown_table(["pool", "B", "", "old (ms)", "new (ms)", "new / old", "largest difference"], rows))
+        print(f"\nmedian of {a.rounds} alternating calls, process CPU time, one thread; float64, rho = 1e4")
+        return rows
     print(markdown_table(["case", "K", "controller", "old (ms)", "new (ms)", "new / old", "largest action difference"], rows))
     print(f"\nmedian of {a.rounds} alternating rounds of 2 calls each, process CPU time, one thread; T = 20, float32")
     return rows

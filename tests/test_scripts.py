@@ -227,6 +227,14 @@ def test_ab_checkout_against_this_checkout_gives_the_same_actions():
     assert all(float(r[3]) > 0 and float(r[4]) > 0 and float(r[6]) == 0.0 for r in rows)
 
 
+def test_ab_checkout_solver_against_this_checkout_gives_the_same_points():
+    """scripts/ab_checkout.py --solver with --old this very checkout: identical solutions, positive times."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rows = run_script("ab_checkout.py")["main"](["--old", root, "--solver", "--quick", "--samples", "40", "--cases", "double", "--rounds", "1"])
+    assert [r[0] for r in rows] == ["double"] and int(rows[0][1]) > 0
+    assert float(rows[0][3]) > 0 and float(rows[0][4]) > 0 and float(rows[0][6]) == 0.0
+
+
 def test_count_ip_quick_counts_iterations_and_operations():
     """The interior point's counter: operations per iteration and polish are positive and the same whatever the
     instances (fixed shapes of one family), the early exit runs fewer iterations than the budget with a
