@@ -25,7 +25,7 @@ unicycle (the paper's CBF condition) and, at rest, ``DoubleIntegrator2D`` and ``
 ``condition="hocbf"`` and the limits ``|u_i| <= 2`` (MPPI-CBF: as rows, ``limits="rows"``; FilteredMPPI, MPPI and
 pytorch_mppi: the actuator's saturation, pytorch_mppi's ``u_min``/``u_max``), MPPI, FilteredMPPI, MPPI-CBF and
 pytorch_mppi side by side at ``--model-samples`` (default 100 and 1000), T = 20, float32, each called on the
-field's start state (the median of ``--repeats`` calls after ``--warmup``). Each under two thread settings,
+field's start state (the median of ``--repeats`` calls after ``--warmup``). Each under two thread settings, alternated call by call,
 ``1 thread`` (``torch.set_num_threads(1)``) and ``default`` (torch's intra-op threads at start-up; this
 library's controllers keep their default ``num_threads=1`` around their hot path, pytorch_mppi runs with
 them), and two load conditions, ``idle`` and ``loaded``: ``--load`` (default 2) busy Python processes, the
@@ -186,15 +186,27 @@ def model_case(case: str, K: int, T: int):
 
 
 @torch.no_grad()
-def time_model_call(call, x, repeats: int, warmup: int) -> float:
-    for _ in range(warmup):
-        call(x)
-    times = []
-    for _ in range(repeats):
-        t0 = clock()
-        call(x)
-        times.append((clock() - t0) * 1e3)
-    return statistics.median(times)
+def time_settings(built: dict, settings, repeats: int, warmup: int) -> dict:
+    """``{(label, controller): ms}``, the median of ``repeats`` calls of each controller of ``built[label] = (ctrls,
+    x)`` under each thread setting ``(label, threads)``, the settings alternated round by round (their order
+    reversed every other round), so that a drift of this shared machine's load between them does not enter the
+    ratio of their times."""
+    for label, threads in settings:
+        torch.set_num_threads(threads)
+        ctrls, x = built[label]
+        for call in ctrls.values():
+            for _ in range(warmup):
+                call(x)
+    times = {(label, name): [] for label, _ in settings for name in built[label][0]}
+    for r in range(repeats):
+        for label, threads in settings if r % 2 == 0 else settings[::-1]:
+            torch.set_num_threads(threads)
+            ctrls, x = built[label]
+            for name, call in ctrls.items():
+                t0 = clock()
+                call(x)
+                times[label, name].append((clock() - t0) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def models_section(a, argv) -> dict:
@@ -209,13 +221,12 @@ def models_section(a, argv) -> dict:
             with Load(count):
                 for case in cases:
                     for K in Ks:
-                        for label, threads in settings:
-                            torch.set_num_threads(threads)
-                            ctrls, x = model_case(case, K, T)
-                            for name, call in ctrls.items():
-                                results[case, K, label, cond, name] = time_model_call(call, x, a.repeats, a.warmup)
+                        built = {label: model_case(case, K, T) for label, _ in settings}
+                        for (label, name), ms in time_settings(built, settings, a.repeats, a.warmup).items():
+                            results[case, K, label, cond, name] = ms
+                        for label, _ in settings:
                             print(f"{cond} {case} K={K} {label}: " + ", ".join(
-                                f"{n} {results[case, K, label, cond, n]:.1f} ms" for n in ctrls), flush=True)  # fmt: skip
+                                f"{n} {results[case, K, label, cond, n]:.1f} ms" for n in built[label][0]), flush=True)  # fmt: skip
     finally:
         torch.set_num_threads(a.threads)
     nan = float("nan")
@@ -235,7 +246,7 @@ def models_section(a, argv) -> dict:
         "Robots side by side: threads and load", markdown_table(head, rows),
         f"`scripts/bench_controllers.py --models-only` (module docstring): the 20-circle field `cluttered_field(3)`, "
         f"T = {T}, float32, the field's start state; the median of {a.repeats} calls after {a.warmup} ({a.clock} "
-        f"clock); `default` = {DEFAULT_THREADS} threads (torch's at start-up; this library's controllers keep "
+        f"clock), the two thread settings alternated call by call; `default` = {DEFAULT_THREADS} threads (torch's at start-up; this library's controllers keep "
         f"`num_threads=1` around their hot path); `loaded`: {a.load} busy processes (`scripts/bench_threads.py`'s load "
         f"generator). {(time.perf_counter() - t0) / 60:.1f} min on {platform.machine()} ({os.cpu_count()} cores, shared; "
         f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, "

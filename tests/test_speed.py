@@ -154,6 +154,27 @@ def test_bench_controllers_models_quick_covers_every_robot_thread_setting_and_lo
     assert "MPPI-CBF / its 1-thread time" in text and "| double integrator | 16 | default | loaded |" in text
 
 
+def test_bench_controllers_alternates_the_thread_settings():
+    """``time_settings`` calls every controller ``repeats`` times under each setting (after ``warmup`` calls), the
+    settings alternated round by round with the order reversed every other round, each under its thread count."""
+    mod = run_script("bench_controllers.py", run_name="bench")
+    log = []
+
+    def controller(label):
+        return lambda x: log.append((label, torch.get_num_threads()))
+
+    built = {label: ({"c1": controller(label), "c2": controller(label)}, None) for label in ("one", "two")}
+    saved = torch.get_num_threads()
+    try:
+        out = mod["time_settings"](built, (("one", 1), ("two", 2)), 4, 1)
+    finally:
+        torch.set_num_threads(saved)
+    assert set(out) == {(label, c) for label in ("one", "two") for c in ("c1", "c2")}
+    assert all(threads == (1 if label == "one" else 2) for label, threads in log)
+    timed = [label for label, _ in log[4:]]  # after the warm-up calls (one per controller and setting)
+    assert timed == ["one"] * 2 + ["two"] * 4 + ["one"] * 4 + ["two"] * 4 + ["one"] * 2
+
+
 def test_check_memory_quick_runs(capsys, tmp_path):
     mod = run_script("check_memory.py", run_name="check")
     assert mod["main"](["--quick", "--output", str(tmp_path / "B.md")]) == 0
