@@ -100,7 +100,8 @@ SOLVER_POOLS = {"double": "double-integrator", "dynamic": "dynamic-unicycle"}
 
 
 def solver_batch(case: str, B: int, quick: bool):
-    """``B`` programs (float64) of ``case``'s pool, as ``scripts/bench_solver.py`` draws them."""
+    """``B`` programs (float64) of ``case``'s pool: the first ``B`` of a seed-0 permutation (``scripts/bench_solver.py``
+    draws its B = 40 batch so, then its B = 1000 batch from the same generator: another draw of the same pool)."""
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools"))
     from instance_suite import controller_mix, model_pool
 
@@ -133,14 +134,16 @@ def compare_solver(case: str, B: int, rounds: int, quick: bool) -> list[list[str
 def main(argv: list[str] | None = None) -> list[list[str]]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--old", required=True, help="a directory holding the other checkout's torch_mppi_cbf package")
-    p.add_argument("--samples", default="100,1000")
+    p.add_argument("--samples", default=None, help="comma-separated K (controllers; default 100,1000) or B (--solver; default 1000)")
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--rounds", type=int, default=9)
     p.add_argument("--solver", action="store_true", help="the native solver on the pools of bench_solver.py instead of the controllers")
     p.add_argument("--quick", action="store_true", help="with --solver: smaller pools (for the tests)")
     a = p.parse_args(argv)
-    if a.samples == "100,1000" and a.solver:
-        a.samples = "1000"
+    if a.quick and not a.solver:
+        p.error("--quick: only with --solver")
+    if a.samples is None:
+        a.samples = "1000" if a.solver else "100,1000"
     try:
         samples = [int(s) for s in a.samples.split(",")]
     except ValueError:
