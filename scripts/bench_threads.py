@@ -6,7 +6,11 @@ The unicycle in a 20-circle cluttered field (:func:`~torch_mppi_cbf.experiments.
 
 * ``1 thread``: ``torch.set_num_threads(1)`` by the caller, ``num_threads=None`` (what the scripts and the CLI do);
 * ``default, None``: torch's default intra-op threads (``torch.get_num_threads()`` at start-up), ``num_threads=None``;
-* ``default, option``: torch's default threads around the call, the controller's default ``num_threads=1``.
+* ``default, option``: torch's default threads around the call, the controller's default ``num_threads=1``;
+* ``option, after an op``: the same, each call right after an untimed multi-threaded torch operation of the caller
+  (a 256 x 256 matrix product on the default threads, as the caller's own torch code would run), whose pool
+  workers may still spin-wait when the call starts (GNU OpenMP's default wait policy; ``OMP_WAIT_POLICY=PASSIVE``
+  in the environment makes them sleep: docs/controllers.md, "Threads").
 
 Each load condition: ``idle`` (no load of the script's own; the machine's other users are not stopped) and
 ``loaded``: ``--load`` (default 2) busy Python processes (multiprocessing, each spinning on float arithmetic),
@@ -38,7 +42,7 @@ from torch_mppi_cbf.sim.runner import build_controller
 
 START, END = "<!-- bench_threads:start -->", "<!-- bench_threads:end -->"
 CONTROLLERS = (("MPPI", "mppi"), ("FilteredMPPI", "filtered"), ("MPPICBF", "mppi-cbf"))
-VARIANTS = ("1 thread", "default, None", "default, option")
+VARIANTS = ("1 thread", "default, None", "default, option", "option, after an op")
 
 
 def _spin(stop) -> None:  # a load process: float arithmetic until told to stop
@@ -84,13 +88,21 @@ def set_threads_pair_us(default: int, reps: int = 20000) -> float:
     return statistics.median(times)
 
 
-def time_calls(ctrl, x, threads: int, calls: int) -> float:
-    """Mean seconds per call of ``ctrl(x)`` with ``threads`` intra-op threads set by the caller."""
+_CALLER_OP = torch.randn(256, 256)
+
+
+def time_calls(ctrl, x, threads: int, calls: int, after_op: bool = False) -> float:
+    """Mean seconds per call of ``ctrl(x)`` with ``threads`` intra-op threads set by the caller; ``after_op``: each
+    call right after an untimed matrix product of the caller on those threads."""
     torch.set_num_threads(threads)
-    t0 = time.perf_counter()
+    total = 0.0
     for _ in range(calls):
+        if after_op:
+            _CALLER_OP @ _CALLER_OP
+        t0 = time.perf_counter()
         ctrl(x)
-    return (time.perf_counter() - t0) / calls
+        total += time.perf_counter() - t0
+    return total / calls
 
 
 def measure(samples, horizon: int, rounds: int, calls: int, default: int) -> dict:
@@ -101,15 +113,15 @@ def measure(samples, horizon: int, rounds: int, calls: int, default: int) -> dic
     for label, name in CONTROLLERS:
         for K in samples:
             ctrls = {v: build_controller(name, sc, samples=K, horizon=horizon, seed=0,
-                                         num_threads=1 if v == "default, option" else None) for v in VARIANTS}
-            threads = {"1 thread": 1, "default, None": default, "default, option": default}
+                                         num_threads=None if v in ("1 thread", "default, None") else 1) for v in VARIANTS}
+            threads = {v: 1 if v == "1 thread" else default for v in VARIANTS}
             for v in VARIANTS:  # warm-up
                 time_calls(ctrls[v], x, threads[v], 2)
             times = {v: [] for v in VARIANTS}
             for r in range(rounds):
                 order = VARIANTS if r % 2 == 0 else VARIANTS[::-1]
                 for v in order:
-                    times[v].append(time_calls(ctrls[v], x, threads[v], calls))
+                    times[v].append(time_calls(ctrls[v], x, threads[v], calls, after_op=v == "option, after an op"))
             for v in VARIANTS:
                 out[label, K, v] = statistics.median(times[v])
     torch.set_num_threads(default)
@@ -196,13 +208,14 @@ def table(results: dict, samples) -> str:
                 r = results[cond]
                 one = r[label, K, "1 thread"]
                 row += [f"{1e3 * one:.1f}", f"{1e3 * r[label, K, 'default, None']:.1f}",
-                        f"{1e3 * r[label, K, 'default, option']:.1f}",
-                        f"{r[label, K, 'default, None'] / one:.2f}x", f"{r[label, K, 'default, option'] / one:.2f}x"]
+                        f"{1e3 * r[label, K, 'default, option']:.1f}", f"{1e3 * r[label, K, 'option, after an op']:.1f}",
+                        f"{r[label, K, 'default, None'] / one:.2f}x", f"{r[label, K, 'default, option'] / one:.2f}x",
+                        f"{r[label, K, 'option, after an op'] / one:.2f}x"]
             rows.append(row)
     head = ["controller", "K"]
     for cond in ("idle", "loaded"):
-        head += [f"{cond}: 1 thread (ms)", "default, None (ms)", "default, option (ms)", "None / 1 thread",
-                 "option / 1 thread"]
+        head += [f"{cond}: 1 thread (ms)", "default, None (ms)", "default, option (ms)", "option, after an op (ms)",
+                 "None / 1 thread", "option / 1 thread", "after an op / 1 thread"]
     return markdown_table(head, rows)
 
 
@@ -252,7 +265,9 @@ def main(argv: list[str] | None = None) -> dict:
         f"Unicycle in the 20-circle cluttered field (seed 0), T = {a.horizon}, float32, one state; median over "
         f"{a.rounds} alternating rounds of the mean of {a.calls} calls. `1 thread`: `torch.set_num_threads(1)`, "
         f"`num_threads=None`; `default, None`: torch's default {default} intra-op threads, `num_threads=None`; "
-        f"`default, option`: {default} threads around the call, the controller's default `num_threads=1`. "
+        f"`default, option`: {default} threads around the call, the controller's default `num_threads=1`; `option, after an "
+        f"op`: the same, each call right after an untimed 256 x 256 matrix product on the {default} threads. "
+        f"OMP_WAIT_POLICY: {os.environ.get('OMP_WAIT_POLICY', 'not set')}. "
         f"`loaded`: {a.load} busy Python processes started by the script. A pair of `torch.set_num_threads` calls "
         f"(the option's switch and restore) took {pair:.2f} us. {(time.perf_counter() - start) / 60:.1f} min on "
         f"{platform.machine()} ({platform.processor() or platform.system()}), {os.cpu_count()} cores shared with other "

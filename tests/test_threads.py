@@ -112,7 +112,7 @@ def test_bench_threads_quick_runs(caller_threads):
     results = run_script("bench_threads.py")["main"](["--quick", "--no-write", "--load", "1"])
     assert set(results) == {"idle", "loaded"}
     for r in results.values():
-        assert len(r) == 3 * 3 and all(v > 0 for v in r.values())
+        assert len(r) == 3 * 4 and all(v > 0 for v in r.values())
     assert torch.get_num_threads() == caller_threads
 
 
