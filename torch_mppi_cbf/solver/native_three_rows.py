@@ -98,9 +98,11 @@ def _newton(z, data, iters: int):
     N = z.shape[0]
     steps = torch.tensor(_STEPS, dtype=z.dtype, device=z.device)
     S = len(_STEPS)
+    def repeat(t):  # the systems S times over, one copy per step length
+        return t.unsqueeze(0).expand(S, *t.shape).reshape(S * N, *t.shape[1:])
+
     an2 = data[0].square().sum(-1)
-    dataS = tuple(t.unsqueeze(0).expand(S, *t.shape).reshape(S * N, *t.shape[1:]) for t in data + (an2,))
-    dataS, an2S = dataS[:-1], dataS[-1]
+    dataS, an2S = tuple(repeat(t) for t in data), repeat(an2)
     F, _, _, dF = _evaluate(z, *data, an2=an2)
     rows = torch.arange(N, device=z.device)
     for _ in range(iters):
