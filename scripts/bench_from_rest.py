@@ -2,7 +2,8 @@
 
 The unicycle with ``u_min = (0, -omega_max)`` (no reversing) and the default ``u_init = 0``: the speed limit
 binds at the nominal. Rows: MPPI-CBF at its defaults (``objective="floor"``, ``limits="saturate"``), with ``objective="explore"``, the
-paper's program with the limits as chance rows (``objective="paper"``, ``limits="rows"``), and MPPI; scenes
+paper's program with the limits as chance rows (``objective="paper"``, ``limits="rows"``), at its defaults with
+perturbations correlated between horizon steps (``noise_correlation=0.7``), and MPPI without and with it; scenes
 ``single``, ``narrow`` and ``corridor``, seeds 0..N-1, deterministic plant, on the experiment engine; each with
 the running cost's distance to the goal of ``--goal-distance`` (``euclidean``, the paper's, and ``geodesic``,
 the shortest way round the obstacles: the scene field ``goal_distance``).
@@ -32,7 +33,9 @@ VARIANTS = {
     "MPPI-CBF (floor, saturate: the defaults)": ("mppi-cbf", {}),
     "MPPI-CBF (explore, saturate)": ("mppi-cbf", {"objective": "explore"}),
     "MPPI-CBF (paper, rows)": ("mppi-cbf", {"objective": "paper", "limits": "rows"}),
+    "MPPI-CBF (floor, saturate, noise_correlation=0.7)": ("mppi-cbf", {"noise_correlation": 0.7}),
     "MPPI": ("mppi", {}),
+    "MPPI (noise_correlation=0.7)": ("mppi", {"noise_correlation": 0.7}),
 }
 
 

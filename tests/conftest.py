@@ -17,6 +17,12 @@ def one_thread():
 
 
 @pytest.fixture
+def no_compile(monkeypatch):
+    """``torch.compile`` as the identity: the compiled code path, run eagerly."""
+    monkeypatch.setattr(torch, "compile", lambda fn, **_: fn)
+
+
+@pytest.fixture
 def forbid_sync(monkeypatch):
     """A context manager under which every data-dependent host synchronisation (``bool(tensor)``,
     ``.item()``, ``nonzero()``, ``tolist()``, ``int()``, ``float()``) raises an ``AssertionError``: what a

@@ -222,7 +222,7 @@ def test_protocol_fields_and_the_benchmark_scripts_quick_modes():
                                    for dist in ("euclidean", "geodesic"))
     assert all(s["n"] == 2 and s["errors"] == 0 for s in stats.values())
     counts = runpy.run_path(str(scripts / "bench_from_rest.py"))["main"](["--quick"])
-    assert len(counts) == 24 and all(n == 1 for n, _, _ in counts.values())
+    assert len(counts) == 36 and all(n == 1 for n, _, _ in counts.values())  # 6 variants, 3 scenes, 2 distances
 
 
 def test_box_minimum_is_the_least_row_value_over_the_box():

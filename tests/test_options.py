@@ -33,7 +33,7 @@ from torch_mppi_cbf.dynamics import Unicycle
 CLASSES = (SamplingController, MPPI, ShieldedMPPI, MPPICBF, FilteredMPPI)
 CONTROLLERS = CLASSES[1:]
 COMMON = (
-    "num_samples", "horizon", "lambda_", "target_ess", "noise_sigma", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
+    "num_samples", "horizon", "lambda_", "target_ess", "noise_sigma", "noise_correlation", "delta", "alpha", "alpha2", "c", "gamma", "form", "backend",
     "condition", "u_min", "u_max", "disturbance_sigma", "collision_penalty", "slack_penalty", "u_init",
     "detach_nominal", "seed", "generator", "num_envs", "compile", "terminal_cost", "num_threads",
 )  # fmt: skip

@@ -35,12 +35,6 @@ def _cluttered(cls, K=24, T=6, barrier=None, **kw):
     return make_controller(cls, K, T, barrier, Unicycle(), double=True, **kw)
 
 
-@pytest.fixture
-def no_compile(monkeypatch):
-    """``torch.compile`` as the identity: the compiled code path, run eagerly."""
-    monkeypatch.setattr(torch, "compile", lambda fn, **_: fn)
-
-
 @pytest.mark.parametrize("chunk", [1, 2**40])
 @pytest.mark.parametrize("cls", ALL)
 def test_accumulated_cost_equals_whole_rollout_reference(monkeypatch, cls, chunk):

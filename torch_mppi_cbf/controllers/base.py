@@ -172,6 +172,12 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
+        noise_correlation: ``beta in [0, 1)``: the perturbations' correlation between consecutive horizon steps;
+            each sample's step ``k >= 1`` is drawn from ``N(u_k + beta delta u_{k-1}, (1 - beta^2) Sigma_0)`` given
+            its previous perturbation ``delta u_{k-1}`` (after the safety and the limits), an AR(1) process whose
+            steps have the marginal ``N(u_k, Sigma_0)`` without them; the safe-distribution program, the filter's
+            margin and the update see that conditional distribution. ``0``: independent steps (the paper). Values: a
+            float in [0, 1); default ``0.0``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
             default ``0.002``. Used by ShieldedMPPI, MPPICBF, FilteredMPPI.
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
@@ -265,6 +271,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         lambda_: float | str = DEFAULT_LAMBDA,
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
+        noise_correlation: float = 0.0,
         delta: float = 0.002,
         alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
@@ -335,6 +342,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.num_constraints = barrier.num_constraints + int(self._lo_idx.numel() + self._hi_idx.numel())
         self.register_buffer("disturbance_scale", disturbance_factor(disturbance_sigma, m, dtype))
         self.register_buffer("noise_sigma", sigma)
+        self.noise_correlation = float(check("noise_correlation", noise_correlation))
         self.register_buffer("u_init", u0)
         self._batch: tuple[int, ...] | None = (num_envs,) if num_envs is not None else None
         self.register_buffer("nominal", u0.expand(*(self._batch or ()), self.horizon, m).clone())
@@ -613,6 +621,10 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         n, J, dt = x.shape[-1], self.num_constraints, self.dynamics.dt
         compiled = self._compiled_step() if self.compile_rollout else None
         inv = self._loop_invariants(E * K)
+        beta = self.noise_correlation
+        # noise_correlation: step k >= 1 of a sample is drawn around u_k + beta du_{k-1} with the scale
+        # sqrt(1 - beta^2) P0 (the AR(1) conditional), which the step's program or filter sees as its nominal
+        inv_next = inv if beta == 0.0 else self._loop_invariants(E * K, math.sqrt(1.0 - beta * beta) * self.noise_scale)
         moving = self.barrier.time_varying
         te = t[:, None]  # (E, 1): time of the samples' start states
         xt = x.unsqueeze(1).expand(E, K, n)
@@ -637,16 +649,20 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         start = 0
         for k in range(T):
             tk = te + k * dt if moving else None
+            ut, inv_k = U[:, None, k], inv
+            if beta != 0.0:  # the sample's own nominal (E, K, m): one shape for every step (one compiled graph)
+                ut = ut.expand(E, K, m) if k == 0 else ut + beta * du[:, k - 1]
+                inv_k = inv if k == 0 else inv_next
             if compiled is not None:
-                xt, du_k, S, status_k, slack_k = compiled(xt, U[:, None, k], eps[:, :, k], tk, S, inv)
+                xt, du_k, S, status_k, slack_k = compiled(xt, ut, eps[:, :, k], tk, S, inv_k)
             elif pre is not None:
                 xt = self.dynamics.step(xt, v_all[:, k])
             else:
-                v, du_k, status_k, slack_k = self._sample_step(xt, U[:, None, k], eps[:, :, k], tk, inv)
+                v, du_k, status_k, slack_k = self._sample_step(xt, ut, eps[:, :, k], tk, inv_k)
                 xt = self.dynamics.step(xt, v)
             states[:, k + 1] = xt
             if pre is None:
-                du[:, k] = du_k
+                du[:, k] = du_k if beta == 0.0 or k == 0 else du_k + beta * du[:, k - 1]
             if self._reports:
                 status[:, k] = status_k
                 slack[:, k] = slack_k
@@ -691,9 +707,11 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         """The costs ``(E, K)`` that the update law weighs, from the rollout costs ``S``: ``S`` itself."""
         return S
 
-    def _loop_invariants(self, batch: int) -> tuple:
-        """Tensors the horizon step needs, computed once per call for ``batch = E K`` samples."""
-        return (self.noise_scale,)
+    def _loop_invariants(self, batch: int, scale: torch.Tensor | None = None) -> tuple:
+        """Tensors the horizon step needs, computed once per call for ``batch = E K`` samples, with the sampling
+        scale ``scale`` (default :attr:`noise_scale`, ``P0``; ``sqrt(1 - beta^2) P0`` for the steps after the
+        first with ``noise_correlation = beta``)."""
+        return (self.noise_scale if scale is None else scale,)
 
     def _open_loop_samples(self, U, eps, inv):
         """Eager only: ``(v, delta u)``, both time-major ``(E, T, K, m)``, for controllers whose samples do not depend on the

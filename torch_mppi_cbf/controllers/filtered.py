@@ -118,6 +118,12 @@ class FilteredMPPI(SamplingController):
             Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
+        noise_correlation: ``beta in [0, 1)``: the perturbations' correlation between consecutive horizon steps;
+            each sample's step ``k >= 1`` is drawn from ``N(u_k + beta delta u_{k-1}, (1 - beta^2) Sigma_0)`` given
+            its previous perturbation ``delta u_{k-1}`` (after the safety and the limits), an AR(1) process whose
+            steps have the marginal ``N(u_k, Sigma_0)`` without them; the safe-distribution program, the filter's
+            margin and the update see that conditional distribution. ``0``: independent steps (the paper). Values: a
+            float in [0, 1); default ``0.0``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
             default ``0.002``.
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
@@ -211,6 +217,7 @@ class FilteredMPPI(SamplingController):
         lambda_: float | str = DEFAULT_LAMBDA,
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
+        noise_correlation: float = 0.0,
         delta: float = 0.002,
         alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
@@ -238,7 +245,7 @@ class FilteredMPPI(SamplingController):
     ) -> None:
         super().__init__(
             dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_, target_ess=target_ess,
-            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            noise_sigma=noise_sigma, noise_correlation=noise_correlation, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
@@ -255,11 +262,15 @@ class FilteredMPPI(SamplingController):
         J = self.num_constraints
         return AUTO_SCREEN if J >= AUTO_SCREEN_ROWS and batch * J * J >= AUTO_SCREEN_ENTRIES else None
 
-    def margin_scale(self) -> torch.Tensor | None:
-        """``(m, m)`` factor ``L`` of the chance margin: the disturbance's, else (``chance_margin``) the noise's, else None."""
+    def margin_scale(self, scale: torch.Tensor | None = None) -> torch.Tensor | None:
+        """``(m, m)`` factor ``L`` of the chance margin: the disturbance's, else (``chance_margin``) the noise's (``scale``,
+        default :attr:`noise_scale`; the conditional ``sqrt(1 - beta^2) L`` after the first step with
+        ``noise_correlation``), else None."""
         if self.disturbance_scale is not None:
             return self.disturbance_scale
-        return self.noise_scale if self.chance_margin else None
+        if not self.chance_margin:
+            return None
+        return self.noise_scale if scale is None else scale
 
     def filter_rows(self, x: torch.Tensor, v: torch.Tensor, t=None, *, class_k=None, scale=None):
         """The filter's rows on a correction ``d`` of ``v``: ``A (..., J, m)``, ``b (..., J)``; with ``scale`` (the
@@ -270,8 +281,9 @@ class FilteredMPPI(SamplingController):
         Jb = self.num_barrier_rows
         return A, torch.cat((b[..., :Jb] + chance_margin(A[..., :Jb, :], scale, self.c, self.form), b[..., Jb:]), -1)
 
-    def _loop_invariants(self, batch):
-        return self.noise_scale, self.margin_scale()
+    def _loop_invariants(self, batch, scale=None):
+        scale = self.noise_scale if scale is None else scale
+        return scale, self.margin_scale(scale)
 
     def _sample_step(self, xt, ut, eps_k, tk, inv):
         L, scale = inv

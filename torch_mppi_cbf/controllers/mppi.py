@@ -56,6 +56,12 @@ class MPPI(SamplingController):
             Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
+        noise_correlation: ``beta in [0, 1)``: the perturbations' correlation between consecutive horizon steps;
+            each sample's step ``k >= 1`` is drawn from ``N(u_k + beta delta u_{k-1}, (1 - beta^2) Sigma_0)`` given
+            its previous perturbation ``delta u_{k-1}`` (after the safety and the limits), an AR(1) process whose
+            steps have the marginal ``N(u_k, Sigma_0)`` without them; the safe-distribution program, the filter's
+            margin and the update see that conditional distribution. ``0``: independent steps (the paper). Values: a
+            float in [0, 1); default ``0.0``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
             default ``0.002``. Accepted and unused by MPPI.
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
@@ -148,6 +154,7 @@ class MPPI(SamplingController):
         lambda_: float | str = DEFAULT_LAMBDA,
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
+        noise_correlation: float = 0.0,
         delta: float = 0.002,
         alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
@@ -173,7 +180,7 @@ class MPPI(SamplingController):
     ) -> None:
         super().__init__(
             dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_, target_ess=target_ess,
-            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            noise_sigma=noise_sigma, noise_correlation=noise_correlation, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
@@ -182,6 +189,8 @@ class MPPI(SamplingController):
         )  # fmt: skip
 
     def _open_loop_samples(self, U, eps, inv):
+        if self.noise_correlation != 0.0:  # each step's draw depends on the previous (clamped) one: per step
+            return None
         (L,) = inv
         # time-major: each step then reads a contiguous block, not a cache line per sample (F.linear of the
         # transposed view writes its output contiguous: the transposing copy and the product in one pass less)

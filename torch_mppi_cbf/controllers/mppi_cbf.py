@@ -113,6 +113,12 @@ class MPPICBF(SamplingController):
             Values: a float in (0, 1]; default ``0.1``.
         noise_sigma: ``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive definite); ``None``:
             the identity (paper). Values: an (m, m) matrix or None; default ``None``.
+        noise_correlation: ``beta in [0, 1)``: the perturbations' correlation between consecutive horizon steps;
+            each sample's step ``k >= 1`` is drawn from ``N(u_k + beta delta u_{k-1}, (1 - beta^2) Sigma_0)`` given
+            its previous perturbation ``delta u_{k-1}`` (after the safety and the limits), an AR(1) process whose
+            steps have the marginal ``N(u_k, Sigma_0)`` without them; the safe-distribution program, the filter's
+            margin and the update see that conditional distribution. ``0``: independent steps (the paper). Values: a
+            float in [0, 1); default ``0.0``.
         delta: violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``. Values: a float in (0, 0.5);
             default ``0.002``.
         alpha: class-K gain, ``alpha(h) = alpha h``: a float (learnable, log-parametrised, :attr:`log_alpha`), or an
@@ -233,6 +239,7 @@ class MPPICBF(SamplingController):
         lambda_: float | str = DEFAULT_LAMBDA,
         target_ess: float = 0.1,
         noise_sigma: TensorLike | None = None,
+        noise_correlation: float = 0.0,
         delta: float = 0.002,
         alpha: float | nn.Module | None = None,
         alpha2: float | nn.Module | None = None,
@@ -265,7 +272,7 @@ class MPPICBF(SamplingController):
     ) -> None:
         super().__init__(
             dynamics, cost, barrier, num_samples=num_samples, horizon=horizon, lambda_=lambda_, target_ess=target_ess,
-            noise_sigma=noise_sigma, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
+            noise_sigma=noise_sigma, noise_correlation=noise_correlation, delta=delta, alpha=alpha, alpha2=alpha2, c=c, gamma=gamma, form=form,
             backend=backend, condition=condition, u_min=u_min, u_max=u_max, disturbance_sigma=disturbance_sigma,
             collision_penalty=collision_penalty, slack_penalty=slack_penalty, u_init=u_init,
             detach_nominal=detach_nominal, seed=seed, generator=generator, num_envs=num_envs, compile=compile,
@@ -309,10 +316,10 @@ class MPPICBF(SamplingController):
         # objective="floor": m draws for the program's scale, m for the fixed floor
         return 2 * self.control_dim if self.spread_floor is not None else self.control_dim
 
-    def _loop_invariants(self, batch):
+    def _loop_invariants(self, batch, scale=None):
         # Computed and broadcast to the solver's batch once per call: the step is overhead-bound in eager
         # mode (B small tensors per op), so every op saved there counts T times.
-        P0, c = self.noise_scale, self.c
+        P0, c = (self.noise_scale if scale is None else scale), self.c
         floor = None
         if self.spread_floor is not None:  # the program keeps sqrt(1 - rho^2) P0 of the nominal, rho P0 is fixed
             rho = self.spread_floor

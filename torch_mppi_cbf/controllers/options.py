@@ -229,6 +229,11 @@ _DECLARED = (
            "as a share of ``K``.", gt=0, le=1),
     Option("noise_sigma", None, ("matrix",), "``(m, m)`` covariance ``Sigma_0`` of the perturbations (symmetric positive "
            "definite); ``None``: the identity (paper).", nullable=True),
+    Option("noise_correlation", 0.0, ("float",), "``beta in [0, 1)``: the perturbations' correlation between consecutive "
+           "horizon steps; each sample's step ``k >= 1`` is drawn from ``N(u_k + beta delta u_{k-1}, (1 - beta^2) Sigma_0)`` "
+           "given its previous perturbation ``delta u_{k-1}`` (after the safety and the limits), an AR(1) process whose "
+           "steps have the marginal ``N(u_k, Sigma_0)`` without them; the safe-distribution program, the filter's margin "
+           "and the update see that conditional distribution. ``0``: independent steps (the paper).", ge=0, lt=1),
     Option("delta", 0.002, ("float",), "violation probability; the default ``c`` is ``Phi^{-1}(1 - delta)``.", gt=0, lt=0.5,
            used_by=CBF),
     Option("alpha", None, ("float", "module"), "class-K gain, ``alpha(h) = alpha h``: a float (learnable, "
