@@ -19,9 +19,10 @@ import torch
 from helpers import make_controller
 from reference import reference_solve
 from torch_mppi_cbf.cbf.barriers import CircleObstacles
+from torch_mppi_cbf.cbf.shapes import BoxObstacles
 from torch_mppi_cbf.controllers import MPPI, MPPICBF, FilteredMPPI, ShieldedMPPI
 from torch_mppi_cbf.costs import GoalCost
-from torch_mppi_cbf.dynamics import SingleIntegrator2D, Unicycle
+from torch_mppi_cbf.dynamics import DoubleIntegrator2D, KinematicBicycle, SingleIntegrator2D, Unicycle
 
 D = torch.float64
 SIGMA = [[0.5, 0.3], [0.3, 0.4]]  # correlated channels: L != L^T
@@ -118,13 +119,14 @@ def test_filtered_mppi_without_active_rows_is_the_ar1_recursion():
 def test_mppi_cbf_programs_are_the_conditional_ones_against_cvxpy():
     """The paper's program at each step ``k >= 1`` is solved around the conditional nominal: per instance in cvxpy,
     ``mu_0 = beta du_{k-1}`` and ``P_0 = sqrt(1 - beta^2) L`` (step 0: ``0`` and ``L``), and the sample is
-    ``mean + scale e_k``. The rows bind on some of them (the programs move the distribution)."""
+    ``mean + scale e_k``. At this state every program shrinks the scale only partly (neither kept nor collapsed),
+    so the draws, the conditional mean and the conditional scale all enter every sample."""
     K, T, beta = 3, 3, 0.6
     ctrl = _si(MPPICBF, num_samples=K, horizon=T, noise_correlation=beta, objective="paper", limits="rows",
                safe_update=False)
     eps = torch.randn(1, K, T, 2, generator=torch.Generator().manual_seed(11), dtype=D)
     _feed(ctrl, eps)
-    ctrl(torch.tensor([0.1, 0.1], dtype=D))
+    ctrl(torch.tensor([-0.5, 0.0], dtype=D))
     last = ctrl.last
     U = ctrl.u_init.expand(K, T, 2)
     A, b, _ = (t.detach() for t in ctrl.rows(last.states[:, :-1], U))
@@ -138,8 +140,69 @@ def test_mppi_cbf_programs_are_the_conditional_ones_against_cvxpy():
             P0 = math.sqrt(1 - beta * beta) * L if t else L
             ref = reference_solve(A[k, t].numpy(), b[k, t].numpy(), mu0, P0, c)
             np.testing.assert_allclose(du[k, t], ref["mean"] + ref["scale"] @ eps[0, k, t].numpy(), atol=1e-5)
-            moved += int(np.linalg.norm(ref["scale"] - P0) > 1e-3)
-    assert moved >= 2
+            moved += int(np.linalg.norm(ref["scale"] - P0) > 1e-3 and np.linalg.norm(ref["scale"]) > 1e-3)
+    assert moved == K * T
+    assert len({tuple(np.round(d, 6)) for d in du[:, 1]}) == K  # the samples differ
+
+
+_MODELS = {
+    # moving circles (the rows at the predicted times), the speed limit at the nominal's side
+    "unicycle": (Unicycle, lambda: CircleObstacles([[0.9, 0.9], [0.3, 1.2]], [0.4, 0.3], velocities=[[-0.2, 0.0], [0.0, 0.0]]),
+                 [0.3, 0.3, 0.8], dict(alpha=3.0, u_init=[1.0, 0.0]), dict(u_min=[0.0, -2.0], u_max=[1.2, 2.0])),
+    "double integrator": (DoubleIntegrator2D, lambda: CircleObstacles([[0.9, 0.9]], [0.4]), [0.3, 0.3, 0.6, 0.6],
+                          dict(alpha=2.0, alpha2=2.0, condition="hocbf", u_init=[0.5, 0.5]),
+                          dict(u_min=[-1.0, -1.0], u_max=[1.0, 1.0])),
+    "bicycle": (KinematicBicycle, lambda: BoxObstacles([[1.0, 1.0]], [[0.5, 0.4]], [0.3]), [0.3, 0.3, 0.8],
+                dict(alpha=3.0, u_init=[1.0, 0.0]), dict(u_min=[0.0, -0.5], u_max=[1.5, 0.5])),
+}  # fmt: skip
+_STEP_CASES = [
+    ("unicycle", MPPICBF, {}), ("unicycle", MPPICBF, {"objective": "explore"}),
+    ("unicycle", MPPICBF, {"objective": "paper", "limits": "rows"}),
+    ("unicycle", MPPICBF, {"disturbance_sigma": [[0.02, 0.0], [0.0, 0.02]]}),
+    ("double integrator", MPPICBF, {}), ("double integrator", MPPICBF, {"limits": "rows"}),
+    ("bicycle", MPPICBF, {}), ("unicycle", FilteredMPPI, {"chance_margin": True}), ("double integrator", FilteredMPPI, {}),
+    ("unicycle", MPPI, {}), ("bicycle", ShieldedMPPI, {}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("limits", [False, True])
+@pytest.mark.parametrize("model, cls, extra", _STEP_CASES)
+def test_each_later_step_is_a_first_step_around_the_conditional_nominal(model, cls, extra, limits):
+    """Step ``k >= 1`` of a correlated rollout is, sample by sample, the first step of an independent controller
+    with ``noise_sigma = (1 - beta^2) Sigma_0``, run at the sample's state ``x_k`` and time with the nominal
+    ``u_k + beta du_{k-1}`` (K environments of one sample each, the same draws): ``du_k - beta du_{k-1}`` is that
+    controller's perturbation. Over the objectives, the limits as clamps and as rows, a disturbance, the filter,
+    hocbf rows, a moving obstacle and a box, with and without action limits."""
+    dyn, bar, x0, base_kw, lim_kw = _MODELS[model]
+    kw = {**base_kw, **extra, **(lim_kw if limits else {})}
+    sigma = torch.tensor([[0.5, 0.2], [0.2, 0.4]], dtype=D)
+    beta, K, T, t0 = 0.6, 12, 4, 0.1
+
+    def build(scale, samples, horizon, **more):
+        return cls(dyn(), GoalCost([3.0, 3.0]), bar(), num_samples=samples, horizon=horizon, noise_sigma=scale * sigma,
+                   seed=0, **kw, **more).double()  # fmt: skip
+
+    ctrl = build(1.0, K, T, noise_correlation=beta)
+    w = ctrl._noise_width
+    eps = torch.randn(1, K, T, w, generator=torch.Generator().manual_seed(7), dtype=D)
+    _feed(ctrl, eps)
+    ctrl(torch.tensor(x0, dtype=D), t0)
+    du, states = ctrl.last.perturbations.detach(), ctrl.last.states.detach()
+    U = ctrl.u_init.expand(T, 2)
+    moved = 0.0
+    for k in range(1, T):
+        first = build(1 - beta * beta, 1, 1, num_envs=K)
+        first.nominal = (U[k] + beta * du[:, k - 1]).reshape(K, 1, 2).clone()
+        _feed(first, eps[0, :, k].reshape(K, 1, 1, w))
+        first(states[:, k], torch.full((K,), t0 + k * ctrl.dynamics.dt, dtype=D))
+        want = first.last.perturbations.detach()[:, 0, 0]
+        # the same programs in batches of another composition: the native solver's tolerance, not round-off
+        torch.testing.assert_close(du[:, k] - beta * du[:, k - 1], want, rtol=0, atol=1e-6)
+        moved = max(moved, float((want - eps[0, :, k, :2] @ first.noise_scale.T).abs().max()))
+    if cls is not MPPI and not (cls is ShieldedMPPI):
+        assert moved > 1e-3  # the safety (or the limits) moved some samples: the case checks a program or filter
+    elif limits:
+        assert moved > 1e-3  # the clamp acted
 
 
 def test_invariants_and_filter_margin_at_the_conditional_scale():

@@ -650,7 +650,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         for k in range(T):
             tk = te + k * dt if moving else None
             ut, inv_k = U[:, None, k], inv
-            if beta != 0.0:  # the sample's own nominal (E, K, m): one shape for every step (one compiled graph)
+            if beta != 0.0:  # the sample's own nominal (E, K, m), the same shape at every step (no recompilation)
                 ut = ut.expand(E, K, m) if k == 0 else ut + beta * du[:, k - 1]
                 inv_k = inv if k == 0 else inv_next
             if compiled is not None:
@@ -683,7 +683,8 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
     def _step(self, xt, ut, eps_k, tk, S, inv):
         """One horizon step: ``(x_{k+1}, delta u_k, S + q(x_{k+1}, v_k), status_k, slack_k)``.
 
-        ``xt (E, K, n)``, ``ut (E, 1, m)``, ``eps_k (E, K, m)``, ``tk (E, 1)`` or ``None`` (static barrier),
+        ``xt (E, K, n)``, ``ut (E, 1, m)`` (``(E, K, m)``, each sample's own, with ``noise_correlation``), ``eps_k (E, K, m)``,
+        ``tk (E, 1)`` or ``None`` (static barrier),
         ``S (E, K)``, ``inv`` the tensors of :meth:`_loop_invariants`. Free of host synchronisation.
         """
         v, du_k, status_k, slack_k = self._sample_step(xt, ut, eps_k, tk, inv)
