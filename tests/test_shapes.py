@@ -139,6 +139,35 @@ def test_box_gradient_is_unit_and_points_away_outside():
     torch.testing.assert_close(moved[out], h[out] + 0.05, rtol=0, atol=1e-9)
 
 
+def test_box_gradient_derivatives_are_finite_where_a_component_of_the_gradient_vanishes():
+    """The analytic gradient's first and second derivatives (``condition="hocbf"`` differentiates the rows built
+    from it again, for the gains' gradient) at points where a component of the gradient is 0 (beside a face,
+    inside) and at corners: finite, each equal to central differences of the one before. Taking the sign of
+    the local coordinates by ``copysign`` gave 0 / 0 in the double backward there."""
+    from torch_mppi_cbf.cbf.shapes import _box_gradient
+
+    half = torch.tensor([1.0, 0.5], dtype=DT)
+    pts = torch.tensor([[1.5, 0.0], [1.5, 0.2], [0.0, -2.0], [-1.5, 0.1], [0.1, 0.05], [-0.3, -0.2],
+                        [1.5, 0.8], [-1.3, -0.9]], dtype=DT)  # fmt: skip
+    w = torch.tensor([0.7, -1.3], dtype=DT)  # a fixed combination of the two components
+
+    def first(p, create_graph=False):
+        p = p.clone().requires_grad_(True)
+        (jac,) = torch.autograd.grad((_box_gradient(p, half)[1] * w).sum(), p, create_graph=create_graph)
+        return p, jac
+
+    def central(f):
+        e = 1e-6
+        return torch.stack([((f(pts + e * d) - f(pts - e * d)) * w).sum(-1) / (2 * e) for d in torch.eye(2, dtype=DT)], -1)
+
+    p, jac = first(pts, create_graph=True)
+    (second,) = torch.autograd.grad((jac * w).sum(), p)
+    assert bool(torch.isfinite(jac).all()) and bool(torch.isfinite(second).all())
+    torch.testing.assert_close(jac.detach(), central(lambda q: _box_gradient(q, half)[1]), rtol=0, atol=1e-6)
+    torch.testing.assert_close(second, central(lambda q: first(q)[1]), rtol=0, atol=1e-5)
+    assert float(second[-2:].abs().min()) > 0.1  # the corners' gradient turns: the check is not of zeros only
+
+
 def test_ellipse_distance_against_a_dense_boundary_and_barrier_sign():
     axes = torch.tensor([2.0, 0.5], dtype=DT)
     phi = torch.linspace(0, 2 * math.pi, 40_001, dtype=DT)

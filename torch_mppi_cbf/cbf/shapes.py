@@ -102,9 +102,12 @@ def _box_gradient(local: torch.Tensor, half: torch.Tensor) -> tuple[torch.Tensor
     out = torch.linalg.vector_norm(qp, dim=-1, keepdim=True)
     qmax = q.amax(-1, keepdim=True)
     h = (out + qmax.clamp_max(0.0)).squeeze(-1)
-    # inside or on the boundary (out = 0): the nearest face's axis, (q == max q); outside: qp / ||qp||
-    g = torch.where(out > 0, qp / out.clamp_min(torch.finfo(out.dtype).tiny), (q >= qmax).to(q.dtype))
-    return h, g.copysign(local)  # the sign of each local coordinate (+ at 0)
+    # inside or on the boundary (out = 0): the nearest face's axis, (q == max q); outside: qp / ||qp||. The
+    # unused branch divides by 1, not by ~0, so its (zero) gradient stays finite through create_graph (hocbf)
+    g = torch.where(out > 0, qp / torch.where(out > 0, out, 1.0), (q >= qmax).to(q.dtype))
+    # the sign of each local coordinate (+ at +0), g >= 0: copysign without its ratio result / g, which is
+    # 0 / 0 in the double backward where a component of g is 0
+    return h, torch.where(local.signbit(), -g, g)
 
 
 def ellipse_signed_distance(local: torch.Tensor, axes: torch.Tensor, iters: int = 8) -> torch.Tensor:
