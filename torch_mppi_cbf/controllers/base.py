@@ -649,17 +649,18 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         start = 0
         for k in range(T):
             tk = te + k * dt if moving else None
-            ut, inv_k = U[:, None, k], inv
-            if beta != 0.0:  # the sample's own nominal (E, K, m), the same shape at every step (no recompilation)
-                ut = ut.expand(E, K, m) if k == 0 else ut + beta * du[:, k - 1]
-                inv_k = inv if k == 0 else inv_next
-            if compiled is not None:
-                xt, du_k, S, status_k, slack_k = compiled(xt, ut, eps[:, :, k], tk, S, inv_k)
-            elif pre is not None:
+            if pre is not None:  # eager open-loop samples (never with compile)
                 xt = self.dynamics.step(xt, v_all[:, k])
             else:
-                v, du_k, status_k, slack_k = self._sample_step(xt, ut, eps[:, :, k], tk, inv_k)
-                xt = self.dynamics.step(xt, v)
+                ut, inv_k = U[:, None, k], inv
+                if beta != 0.0:  # the sample's own nominal (E, K, m), the same shape at every step (no recompilation)
+                    ut = ut.expand(E, K, m) if k == 0 else ut + beta * du[:, k - 1]
+                    inv_k = inv if k == 0 else inv_next
+                if compiled is not None:
+                    xt, du_k, S, status_k, slack_k = compiled(xt, ut, eps[:, :, k], tk, S, inv_k)
+                else:
+                    v, du_k, status_k, slack_k = self._sample_step(xt, ut, eps[:, :, k], tk, inv_k)
+                    xt = self.dynamics.step(xt, v)
             states[:, k + 1] = xt
             if pre is None:
                 du[:, k] = du_k if beta == 0.0 or k == 0 else du_k + beta * du[:, k - 1]
