@@ -32,7 +32,7 @@ from helpers import close_per_instance, cvxpylayers_solution
 
 from torch_mppi_cbf import SafeDistributionLayer
 from torch_mppi_cbf.solver.cvxpylayers_backend import CvxpyLayersSafeDistribution
-from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native import NativeSafeDistribution, feasible_completion
 from torch_mppi_cbf.solver.native_single_row import single_row_candidates
 from torch_mppi_cbf.solver.native_parallel_rows import parallel_rows_candidates
 
@@ -331,6 +331,30 @@ def test_bounded_buffer_with_spare_slots_keeps_the_closed_form_points_and_deriva
         got.append((mean, scale, slack) + torch.autograd.grad(mean.sum() + scale.sum() + slack.sum(), inputs))
     for x, y in zip(*got):
         torch.testing.assert_close(x[closed], y[closed], rtol=1e-9, atol=1e-9)
+
+
+def test_bounded_without_a_buffer_returns_finite_feasible_points_with_a_derivative_wanted():
+    """``fallback="bounded"``, ``capacity=0`` (compile's default), every input requiring grad: an instance the closed
+    forms leave (two hocbf rows of the double integrator and its four limit rows, as MPPI-CBF built them) whose
+    closed-form candidates are not finite gets the nominal with the slack that makes it feasible: finite, not
+    converged, its slack the feasible completion of its point, a finite (zero) derivative; without a derivative
+    wanted the closed forms' finite point."""
+    A = torch.tensor([[[-1.31, -1.2919210875036815], [-3.31, -0.2919210875036815], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0],
+                       [0.0, -1.0]]], dtype=F64)  # fmt: skip
+    b = torch.tensor([[1.9987423759325211, -5.322504648525625, -2.5, -2.100000001490116, -1.5, -1.8999999985098839]], dtype=F64)
+    mu0, P0, c = torch.zeros(1, 2, dtype=F64), torch.eye(2, dtype=F64)[None], torch.tensor([2.878161707759917], dtype=F64)
+    solver = NativeSafeDistribution(2, 6, form="gaussian", fallback="bounded", capacity=0)
+    inputs = [t.clone().requires_grad_(True) for t in (A, b, mu0, P0, c)]
+    mean, scale, slack, ok = solver(*inputs)
+    assert not bool(ok.any())
+    assert all(bool(torch.isfinite(t).all()) for t in (mean, scale, slack))
+    torch.testing.assert_close(slack, feasible_completion(A, b, mean, scale, c, form="gaussian"), rtol=0, atol=1e-12)
+    grads = torch.autograd.grad(mean.sum() + scale.sum() + slack.sum(), inputs, allow_unused=True)
+    assert all(g is None or bool(torch.isfinite(g).all()) for g in grads)
+    with torch.no_grad():
+        plain = solver(A, b, mu0, P0, c)
+    assert all(bool(torch.isfinite(t).all()) for t in plain[:3]) and not bool(plain[3].any())
+    torch.testing.assert_close(plain[2], feasible_completion(A, b, plain[0], plain[1], c, form="gaussian"), rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("form", ["gaussian", "paper"])

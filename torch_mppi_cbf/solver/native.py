@@ -96,7 +96,7 @@ runs on every instance, the last (the interior point) serves every instance that
   the whole-batch stages first, then the buffer of the first ``capacity`` instances they leave (a stable
   ``argsort`` of the need mask, no boolean indexing), gathered, solved and scattered back. Instances
   beyond the capacity are reported not converged (status INACCURATE) and keep the best closed-form point
-  (finite, feasible, not optimal). ``torch.compile(fullgraph=True)`` takes it whole. ``capacity=0``
+  (feasible, not optimal; where it is not finite, the nominal ``(mu0, P0)`` with the slack that makes it feasible). ``torch.compile(fullgraph=True)`` takes it whole. ``capacity=0``
   leaves the buffer out altogether (closed forms only: the smallest graph, exact wherever they certify
   every instance, e.g. the unicycle's parallel rows).
 """
@@ -374,7 +374,7 @@ class NativeSafeDistribution(nn.Module):
             if track:  # (without a derivative: see below)
                 self._open(gates, torch.where(served, src, -1), None)
                 point = tuple(detach_where(~served, t) for t in point)
-            return (*point, served)
+            return (*self._finite(point, data, served), served)
         # the first F instances that need more, in order, without a host synchronisation
         need = ~served
         idx = torch.argsort(need.to(torch.int8), descending=True, stable=True)[:F]  # (F,)
@@ -388,11 +388,22 @@ class NativeSafeDistribution(nn.Module):
         point = tuple(t.index_copy(0, idx, v) for t, v in zip(point, cur))
         # beyond the buffer: the closed-form point, feasible but not optimal, without a derivative (that point's
         # is not the solution's, and where the closed form does not serve an instance it need not be finite)
+        beyond = ~served & ~torch.zeros_like(served).index_copy(0, idx, valid)
         if track:
-            beyond = ~served & ~torch.zeros_like(served).index_copy(0, idx, valid)
             self._open(gates, torch.where(beyond, -1, src.index_copy(0, idx, cur_src)), cur_src)
             point = tuple(detach_where(beyond, t) for t in point)
-        return (*point, served | torch.zeros_like(served).index_copy(0, idx, valid & ~open_))
+        return (*self._finite(point, data, ~beyond), served | torch.zeros_like(served).index_copy(0, idx, valid & ~open_))
+
+    def _finite(self, point, data, kept: torch.Tensor):
+        """``"bounded"``: the instances left to the closed forms (not ``kept``) whose point is not finite (a closed
+        form that does not serve an instance need not give a finite point) get the nominal ``(mu0, P0)`` with the
+        slack that makes it feasible (:func:`feasible_completion`), without a derivative, as the others left."""
+        A, b, mu0, P0, c = data
+        mean, scale, slack = point
+        bad = ~kept & ~(torch.isfinite(mean).all(-1) & torch.isfinite(scale).flatten(1).all(-1) & torch.isfinite(slack).all(-1))
+        with torch.no_grad():
+            nominal = (mu0, P0, feasible_completion(A, b, mu0, P0, c, form=self.form))
+        return pick(bad, tuple(t.detach() for t in nominal), point)
 
     @staticmethod
     def _open(gates, src: torch.Tensor, buffer_src: torch.Tensor | None) -> None:
