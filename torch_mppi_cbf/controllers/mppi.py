@@ -2,6 +2,8 @@ r"""MPPI, paper Sec. IV-A: Gaussian perturbations of the nominal sequence, indic
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 
 import torch
@@ -14,6 +16,17 @@ from .base import SamplingController, perturb
 from .options import DEFAULT_GAMMA, DEFAULT_LAMBDA, TensorLike
 
 __all__ = ["MPPI"]
+
+
+def ar1_matrix(T: int, beta: float, like: torch.Tensor) -> torch.Tensor:
+    """``(T, T)`` lower-triangular ``M`` with ``e = M n`` the AR(1) process of ``noise_correlation = beta`` over
+    independent draws ``n``: ``e_0 = n_0``, ``e_k = beta e_{k-1} + sqrt(1 - beta^2) n_k``, so ``M_k0 = beta^k`` and
+    ``M_kj = sqrt(1 - beta^2) beta^(k-j)`` for ``1 <= j <= k`` (dtype and device of ``like``)."""
+    k = torch.arange(T, dtype=like.dtype, device=like.device)
+    lag = k[:, None] - k[None, :]
+    M = torch.where(lag >= 0, beta ** lag.clamp_min(0.0), 0.0)
+    M[:, 1:] *= math.sqrt(1.0 - beta * beta)
+    return M
 
 
 class MPPI(SamplingController):
@@ -189,12 +202,16 @@ class MPPI(SamplingController):
         )  # fmt: skip
 
     def _open_loop_samples(self, U, eps, inv):
-        if self.noise_correlation != 0.0:  # each step's draw depends on the previous (clamped) one: per step
+        beta = self.noise_correlation
+        if beta != 0.0 and self.has_limits:  # each step's draw follows the previous clamped one: per step
             return None
         (L,) = inv
         # time-major: each step then reads a contiguous block, not a cache line per sample (F.linear of the
         # transposed view writes its output contiguous: the transposing copy and the product in one pass less)
         du = perturb(eps.transpose(1, 2), L)  # (E, T, K, m), covariance L L^T
+        if beta != 0.0:  # without limits the AR(1) recursion is linear: du_k = sum_j M_kj L eps_j, one product
+            E, T, K, m = du.shape
+            du = (ar1_matrix(T, beta, du) @ du.reshape(E, T, K * m)).reshape(E, T, K, m)
         v = self.clamp(U.unsqueeze(2) + du)
         return v, (v - U.unsqueeze(2) if self.has_limits else du)
 
