@@ -197,6 +197,53 @@ def test_screening_never_changes_the_solution(form):
     assert bool((resid[scr] > 0).all())
 
 
+def test_interior_point_screens_with_the_least_cost_of_the_stages_points(monkeypatch):
+    """Compact mode's screening bound (``Prior.bound``) is, per instance, the least cost of the feasible points
+    the earlier stages gave it (each with the least slack that makes it feasible): an upper bound on the optimum
+    (the screening is then exact: ``screen_rows``). On the double integrator's high-order and limit programs that
+    reach the interior point (24 rows), the Newton stages' points bound tightly enough that it drops rows there
+    (the first stages' points need large slack, whose cost screens none out); the solution is the one without
+    screening (these optima are flat: the same objective to 1e-9, the points to 1e-5) and cvxpylayers'."""
+    from instance_suite import model_pool
+
+    from torch_mppi_cbf.solver import native_interior_point as nip
+
+    pool = model_pool("double-integrator", 20, fields=1, envs=8, steps=4)
+    J = pool.A.shape[1]
+    on = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO)
+    off = NativeSafeDistribution(2, J, form="gaussian", slack_penalty=RHO, screen=False)
+    need = on.stage_of(*pool.args) == on.stage_index("interior point")
+    assert int(need.sum()) >= 10
+    sub = pool.select(need.nonzero().squeeze(-1))
+    seen = {}
+    solve, interior_point = nip.InteriorPoint.solve, nip.interior_point
+
+    def spy_solve(self, solver, data, prior, *, fixed):
+        seen["bound"] = prior.bound
+        return solve(self, solver, data, prior, fixed=fixed)
+
+    def spy_ip(*args, rows=None, **kw):
+        seen["rows"] = rows
+        return interior_point(*args, rows=rows, **kw)
+
+    monkeypatch.setattr(nip.InteriorPoint, "solve", spy_solve)
+    monkeypatch.setattr(nip, "interior_point", spy_ip)
+    with torch.no_grad():
+        screened = on(*sub.args)
+        rows, bound = seen["rows"], seen["bound"]
+        full = off(*sub.args)
+    assert bool(screened[3].all()) and bool(full[3].all())
+    assert rows is not None and rows.shape == (len(sub), rows.shape[1]) and rows.shape[1] < J // 2, None if rows is None else rows.shape
+    cost = [(p[0] - sub.mu0).abs().sum(-1) + (p[1] - sub.P0).flatten(1).norm(dim=-1) + RHO * p[2].sum(-1) for p in (screened, full)]
+    assert bool((bound >= cost[1] * (1 - 1e-12)).all()) and bool(torch.isfinite(bound).all())  # an upper bound
+    torch.testing.assert_close(cost[0], cost[1], rtol=1e-9, atol=1e-9)
+    for x, y in zip(screened[:3], full[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+    ref = cvxpylayers_solution(sub.select(torch.arange(4)), "gaussian", rho=RHO)
+    for x, y in zip(screened[:3], ref[:3]):
+        torch.testing.assert_close(x[:4], y, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("form", ["gaussian", "paper"])
 def test_mix_gradients_match_cvxpylayers(form):
     """Vector-Jacobian products w.r.t. A, b, mu0, P0, c on J = 3 mix instances of each kind agree with

@@ -58,7 +58,9 @@ stages, in the order of the one table :attr:`NativeSafeDistribution.STAGES` (eac
    Newton run that did not converge), by a batched
    primal-dual interior-point method on the conic form, then Newton steps on its optimality conditions
    (:func:`.native_interior_point.polish`: from ~1e-8 to ~1e-15). Rows that provably cannot bind are screened out
-   first (:func:`screen_rows`), so it runs on fewer rows. It is the table's last stage: a faster interior
+   first (:func:`screen_rows`, compact mode: given an upper bound on the optimum, the least cost of the points the
+   earlier stages gave the instance, each made feasible with the least slack), so it runs on fewer rows. It is
+   the table's last stage: a faster interior
    point, a new closed form or a screening plugs in as a stage.
 
 Derivatives: closed-form instances are differentiated by autograd through the closed-form expressions
@@ -108,7 +110,7 @@ from torch import nn
 
 from .native_axis_aligned import AxisAligned
 from .native_collapsed_row import CollapsedRow
-from .native_common import Candidate, GradientGate, Prior, Stage, detach_where, feasible_completion, pick
+from .native_common import Candidate, GradientGate, Prior, Stage, detach_where, feasible_completion, objective, pick
 from .native_interior_point import InteriorPoint, screen_rows
 from .native_parallel_rows import MoreParallelRows, ParallelRows
 from .native_scale_only import ScaleOnly
@@ -289,10 +291,12 @@ class NativeSafeDistribution(nn.Module):
         point, converged = start[:3], torch.ones_like(served)
         need = (~served).nonzero().squeeze(-1)
         sub = tuple(t.index_select(0, need) for t in data)
-        bound = None  # the interior point's screening bound: the point of the last bounding stage
+        # the points the stages gave the instances still open, as (their indices, mean, scale): the interior
+        # point's screening bound is the least cost among them (:meth:`_bound`), computed only if it runs
+        points = [(None, start.mean, start.scale)]
         for i, s in middle:
             keep = GradientGate()
-            cand = s.solve(self, gate(keep, sub), Prior(start, need, bound), fixed=False)
+            cand = s.solve(self, gate(keep, sub), Prior(start, need), fixed=False)
             if cand is None:  # it served none of them
                 continue
             point = tuple(t.index_put((need,), v) for t, v in zip(point, cand[:3]))
@@ -302,20 +306,33 @@ class NativeSafeDistribution(nn.Module):
                 stage[need[ok]] = i
             if bool(ok.all()):
                 return stage if record else (*point, converged)
+            points.append((need, cand.mean, cand.scale))
             keep = ~ok
             need, sub = need[keep], tuple(t[keep] for t in sub)
-            if s.bounds:
-                bound = (cand.mean[keep], cand.scale[keep])
-            elif bound is not None:
-                bound = (bound[0][keep], bound[1][keep])
         if record:
             return stage
         last = GradientGate()
-        cand = terminal.solve(self, gate(last, sub), Prior(start, need, bound), fixed=False)
+        cand = terminal.solve(self, gate(last, sub), Prior(start, need, self._bound(points, data, need)), fixed=False)
         kept = self._kept(cand, start, need)  # these keep the first stage's point
         last.keep, first.keep = ~kept, served.index_put((need,), kept)
         point = tuple(t.index_put((need,), v) for t, v in zip(point, self._keep_start(cand, start, need)))
         return (*point, converged.index_put((need,), cand.found | kept))
+
+    def _bound(self, points, data, need) -> torch.Tensor:
+        """``(B',)`` an upper bound on the optimum of the instances ``need``: the least cost among the points the
+        stages gave them (``points``: ``(indices or None for all, mean, scale)``), each with the least slack that
+        makes it feasible (:func:`feasible_completion`), in float64 and raised by ``1e-9`` relative (rounding never
+        lets it fall below the cost of a feasible point); ``inf`` where no point is finite."""
+        with torch.no_grad():
+            data = tuple(t.detach().to(torch.float64) for t in data)
+            best = torch.full((data[0].shape[0],), torch.inf, dtype=torch.float64, device=data[0].device)
+            for idx, mean, scale in points:
+                A, b, mu0, P0, c = data if idx is None else tuple(t.index_select(0, idx) for t in data)
+                mean, scale = mean.detach().to(torch.float64), scale.detach().to(torch.float64)
+                cost = objective(mean, scale, feasible_completion(A, b, mean, scale, c, form=self.form), mu0, P0, self.slack_penalty)
+                cost = torch.where(torch.isnan(cost), torch.inf, cost * (1.0 + 1e-9))
+                best = torch.fmin(best, cost) if idx is None else best.index_copy(0, idx, torch.fmin(best.index_select(0, idx), cost))
+            return best.index_select(0, need)
 
     @staticmethod
     def _kept(cand: Candidate, start: Candidate, idx) -> torch.Tensor:

@@ -226,7 +226,6 @@ class AxisAligned(Stage):
 
     name = "axis-aligned"
     whole_batch = True
-    bounds = True
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         return solver.form == "gaussian" and solver.m == 2 and not (grad_A and solver.a_grad == "exact")

@@ -197,8 +197,8 @@ class Prior:
     Args:
         start: the first stage's candidate, on every instance of the batch.
         idx: ``(B',)`` the instances the stage runs on (None: all of them, in order).
-        bound: ``(mean, scale)`` of the instances, a feasible point (with its least slack) whose cost bounds
-            the optimum, or None.
+        bound: ``(B',)`` an upper bound on each instance's optimum (the cost of a feasible point: the least over
+            the points the stages before gave it, each with the least slack that makes it feasible), or None.
     """
 
     __slots__ = ("_start", "_idx", "bound")
@@ -231,13 +231,10 @@ class Stage:
             point's buffer is formed, and its uncertified points compete by cost as the fallback of the
             instances no stage certifies (cheap closed forms); otherwise it runs on the buffer (``"dense"``:
             every instance, the data of those already served detached).
-        bounds: in compact mode, its point is the interior point's screening bound where it does not
-            certify (the last such stage's).
     """
 
     name: str = ""
     whole_batch: bool = False
-    bounds: bool = False
 
     def applies(self, solver, *, grad_A: bool, track: bool) -> bool:
         """Whether the stage runs for this solver and solve (a static test: no tensor is read).

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 
 from ..threads import lapack
-from .native_common import Candidate, Prior, Stage, feasible_completion, objective
+from .native_common import Candidate, Prior, Stage
 
 __all__ = ["InteriorPoint", "interior_point", "screen_rows"]
 
@@ -778,7 +778,7 @@ def interior_point(
 class InteriorPoint(Stage):
     """The last stage: every instance the others leave, by the interior point (+ polish) on the conic form
     (module docstring); ``found``: converged. Compact mode screens out the rows that cannot bind first
-    (:func:`screen_rows`, with the cost of the last bounding stage's point made feasible; ``screen=True``)
+    (:func:`screen_rows`, with the least cost of the feasible points the earlier stages gave, :attr:`Prior.bound`; ``screen=True``)
     and tests for an early exit every 4 iterations; the fixed-shape modes run the fixed iteration budget on
     every row."""
 
@@ -788,9 +788,6 @@ class InteriorPoint(Stage):
         A, b, mu0, P0, c = data
         rows = None
         if not fixed and solver.screen and prior.bound is not None:
-            pm, pP = prior.bound
-            with torch.no_grad():
-                ps = feasible_completion(A, b, pm, pP, c, form=solver.form)
-                rows = screened_rows(A, b, mu0, P0, c, objective(pm, pP, ps, mu0, P0, solver.slack_penalty), form=solver.form)
+            rows = screened_rows(*(t.to(torch.float64) for t in data), prior.bound.to(torch.float64), form=solver.form)
         return interior_point(A, b, mu0, P0, c, form=solver.form, rho=solver.slack_penalty, check_every=0 if fixed else 4,
                               max_iter=solver.max_iter, rows=rows)  # fmt: skip

@@ -167,7 +167,6 @@ class SingleRow(Stage):
 
     name = "single row"
     whole_batch = True
-    bounds = True
 
     def solve(self, solver, data, prior: Prior, *, fixed: bool) -> Candidate:
         A, b, mu0, P0, c = data
