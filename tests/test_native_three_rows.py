@@ -13,6 +13,7 @@ from helpers import solve_against_references
 from instance_suite import model_pool, spread
 
 from torch_mppi_cbf.solver.native import NativeSafeDistribution
+from torch_mppi_cbf.solver.native_common import pressing_order
 from torch_mppi_cbf.solver.native_three_rows import three_row_candidates
 
 RHO = 1e4
@@ -105,6 +106,31 @@ def test_three_row_candidates_degenerate_input():
     args3 = (A3, torch.tensor([[-5.0, -5.0, -5.0]], dtype=torch.float64), *args[2:])
     cand = three_row_candidates(*args3, rho=RHO, feas_tol=1e-9)
     assert not bool(cand.found.any()) and torch.equal(cand.mean, args3[2])
+
+
+def test_three_row_lead_triple_first_finds_what_all_systems_at_once_find():
+    """Compact mode on a large batch runs the systems of the lead triple (the three most pressing rows) first and
+    those of the other triples only on the instances it leaves; a small batch runs all at once. Both certify the
+    same instances at the same points, on programs of which the lead triple serves most, the others some."""
+    from torch_mppi_cbf.solver import native_three_rows as n3
+
+    pool = model_pool("double-integrator", 20, fields=2, envs=8, steps=4)
+    solver = NativeSafeDistribution(2, pool.A.shape[1], form="gaussian", slack_penalty=RHO)
+    sub = pool.select((solver.stage_of(*pool.args) >= THREE - 1).nonzero().squeeze(-1)[:400])
+    runs = {}
+    for lead_first in (0, 10**9):
+        n3.LEAD_FIRST, saved = lead_first, n3.LEAD_FIRST
+        try:
+            with torch.no_grad():
+                runs[lead_first] = n3._solve(*sub.args, rho=RHO, feas_tol=1e-9, rows=4, iters=12, first=6)
+        finally:
+            n3.LEAD_FIRST = saved
+    (found, mean, scale, chosen), joint = runs[0], runs[10**9]
+    assert torch.equal(found, joint[0]) and int(found.sum()) >= 100
+    assert torch.allclose(mean[found], joint[1][found], atol=1e-8) and torch.allclose(scale[found], joint[2][found], atol=1e-8)
+    top = pressing_order(*sub.args)[:, :3].sort(-1).values
+    on_lead = (chosen[1][found].sort(-1).values == top[found]).all(-1)
+    assert int(found.sum()) // 2 < int(on_lead.sum()) < int(found.sum())
 
 
 def test_three_row_compact_mode_finds_what_the_fixed_budget_finds():

@@ -21,8 +21,10 @@ where the cone ``K`` is the product of
 The solver is the path-following method of CVXOPT's ``coneqp`` (Vandenberghe 2010, "The CVXOPT linear
 and quadratic cone program solvers") without equality constraints: Nesterov-Todd scaling, Mehrotra
 predictor-corrector, the dense ``n x n`` normal equations ``G^T W^{-2} G`` (``n = 2m + m^2 + 1 + J``,
-at most 33 for ``m = 4``, ``J = 8``) by batched Cholesky; the predictor's direction without iterative
-refinement (it only sets the step to the boundary and the centring), the corrector's with one step. With the
+at most 33 for ``m = 4``, ``J = 8``) by batched Cholesky; both directions without iterative refinement (the
+predictor's only sets the step to the boundary and the centring; the corrector's loss of accuracy near active
+cones only perturbs the step, which the polish corrects: on random general programs of both forms, m = 2 to 4,
+J = 2 to 8, the points with and without a refinement step agree to 5e-13, and it takes 17 % less time without). With the
 fixed budget (``check_every=0``) every instance runs the same number of iterations, converged ones frozen
 (step zero), and nothing synchronises with the host; with an early-exit test every ``check_every``
 iterations, the instances finished then leave the batch. It stops at ``1e-10`` (relative residuals) and the
@@ -445,26 +447,18 @@ def ipm_solve(
             ds_t = u - dz_t
             return dx, cones.apply_w(scaling, ds_t), cones.apply_w(scaling, dz_t, inverse=True), ds_t, dz_t
 
-        def kkt(bs, refine: bool = True):
-            # one step of iterative refinement on the unscaled residuals (as CVXOPT does): the
-            # scaled solve loses accuracy in dz = W^{-1} dz~ where W^{-1} is huge (nearly active cones)
-            bx, bz = -rx, -rz
-            dx, ds, dz, ds_t, dz_t = solve(bx, bz, bs)
-            if not refine:
-                return dx, ds, dz, ds_t, dz_t
-            e1 = bx - (G.mT @ dz.unsqueeze(-1)).squeeze(-1)
-            e2 = bz - (G @ dx.unsqueeze(-1)).squeeze(-1) - ds
-            e3 = bs - cones.prod(lam, cones.apply_w(scaling, dz) + cones.apply_w(scaling, ds, inverse=True))
-            cx, cs, cz, cs_t, cz_t = solve(e1, e2, e3)
-            return dx + cx, ds + cs, dz + cz, ds_t + cs_t, dz_t + cz_t
+        def kkt(bs):
+            # without iterative refinement (CVXOPT refines each solve once on the unscaled residuals): the scaled
+            # solve's loss of accuracy in dz = W^{-1} dz~ near active cones only perturbs the direction, and the
+            # Newton polish after the iterations takes the point to rounding level (module docstring)
+            return solve(-rx, -rz, bs)
 
         def max_step(ds_t, dz_t):  # the step to the boundary of both, one call on the stacked pair
             both = cones.max_step(lam.repeat(2, 1), torch.cat([ds_t, dz_t]))
             return torch.minimum(both[: lam.shape[0]], both[lam.shape[0] :])
 
         lam2 = cones.prod(lam, lam)
-        # the predictor only sets the step to the boundary and the centering: no refinement
-        dx_a, _, _, ds_a, dz_a = kkt(-lam2, refine=False)
+        dx_a, _, _, ds_a, dz_a = kkt(-lam2)  # the predictor: the step to the boundary and the centering
         step_a = max_step(ds_a, dz_a).clamp(max=1.0)
         dsdz = (ds_a * dz_a).sum(-1)
         sig = ((1.0 - step_a) + step_a * step_a * dsdz / gap.clamp_min(torch.finfo(dtype).tiny)).clamp(0.0, 1.0) ** 3

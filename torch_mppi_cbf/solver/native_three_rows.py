@@ -47,6 +47,10 @@ from .native_two_rows import _STEPS, JACOBIAN_AT_BEST, _held
 __all__ = ["ThreeRows", "three_row_candidates"]
 
 
+LEAD_FIRST = 1024
+"""Compact mode: a batch with more systems than this runs the lead triple's first (:func:`_solve`)."""
+
+
 @constant_cache(16)
 def _systems(L: int, device: torch.device):
     """``(rows (C, 3) positions of the triple in the working set, sigma (C, 2))``: every triple of ``L`` rows and
@@ -205,14 +209,38 @@ def three_row_candidates(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows:
 
 def _solve(A, b, mu0, P0, c, *, rho: float, feas_tol: float, rows: int, iters: int, first: int | None):
     """:func:`three_row_candidates` without derivatives: ``found (B,)``, ``mean``, ``scale`` and, where some system
-    ran, ``(z (B, 5), triple (B, 3), sigma (B, 2))`` of each instance's chosen system (None otherwise)."""
+    ran, ``(z (B, 5), triple (B, 3), sigma (B, 2))`` of each instance's chosen system (None otherwise).
+
+    Compact mode on a large batch (more than :data:`LEAD_FIRST` systems): the systems of the lead triple (the three
+    most pressing rows, the one most programs it serves have active) run first, on every instance, and only the
+    instances they leave run the systems of the other triples (less arithmetic; a small batch, whose time is its
+    number of operations, runs all its systems at once). Either way an instance gets a certified system's point."""
     B, J, m = A.shape
     L = min(J, rows)
+    if first is not None and first < iters and L > 3 and B * _systems(L, A.device)[0].shape[0] > LEAD_FIRST:
+        out = _run(A, b, mu0, P0, c, rho=rho, feas_tol=feas_tol, L=L, iters=iters, first=first, lead=True)
+        left = (~out[0]).nonzero().squeeze(-1)
+        if left.numel() == 0:
+            return out
+        rest = _run(*(t.index_select(0, left) for t in (A, b, mu0, P0, c)), rho=rho, feas_tol=feas_tol, L=L, iters=iters,
+                    first=first, lead=False)  # fmt: skip
+        found, mean, scale = (t.index_copy(0, left, v) for t, v in zip(out[:3], rest[:3]))
+        chosen = tuple(t.index_copy(0, left, v) for t, v in zip(out[3], rest[3]))
+        return found, mean, scale, chosen
+    return _run(A, b, mu0, P0, c, rho=rho, feas_tol=feas_tol, L=L, iters=iters, first=first, lead=None)
+
+
+def _run(A, b, mu0, P0, c, *, rho: float, feas_tol: float, L: int, iters: int, first: int | None, lead: bool | None):
+    """:func:`_solve` on the systems of the lead triple only (``lead`` True), of the others (False) or all (None)."""
+    B, J, m = A.shape
     dev = A.device
     found = torch.zeros(B, dtype=torch.bool, device=dev)
     mean, scale, chosen = mu0, P0, None
     if B > 0 and L >= 3:
         pos, sig = _systems(L, dev)
+        if lead is not None:
+            on = (pos == torch.arange(3, device=dev)).all(-1)  # the triple (0, 1, 2) of the working set
+            pos, sig = pos[on if lead else ~on], sig[on if lead else ~on]
         C = pos.shape[0]
         work = pressing_order(A, b, mu0, P0, c)[:, :L]
         tri = work.gather(1, pos.reshape(1, -1).expand(B, -1)).view(B * C, 3)
