@@ -258,12 +258,18 @@ class Cones:
         return out / be if inverse else out * be
 
     def apply_winv_mat(self, scaling, G: torch.Tensor) -> torch.Tensor:
-        """``W^{-1} G`` for ``G (B, M, n)``."""
+        """``W^{-1} G`` for ``G (B, M, n)``. The per-cone sums ``(Jv)^T G`` by the layout's blocks (the orthant's
+        entries, the Frobenius cone, the ``J`` row cones of one size), not by products with the segment matrix:
+        on a CPU a batched product with a broadcast ``(nc, M)`` factor costs about twice the slices and sums at
+        the interior point's batches of a few hundred programs."""
         S, head, tail, jsign, hidx = self.consts(G.dtype, G.device)
         beta, v = scaling
+        nl, kf, kr, J = self.lay.nl, self.lay.kf, self.lay.kr, self.lay.J
         jv = (jsign * v).unsqueeze(-1)  # (B, M, 1)
-        proj = S.T @ (jv * G)  # (B, nc, n): (Jv)^T G per cone
-        out = 2.0 * jv * (S @ proj) - jsign[:, None] * G
+        X = jv * G
+        proj = torch.cat([X[:, :nl], X[:, nl : nl + kf].sum(1, keepdim=True), X[:, nl + kf :].unflatten(1, (J, kr)).sum(2)], 1)
+        each = torch.cat([proj[:, :nl], proj[:, nl : nl + 1].expand(-1, kf, -1), proj[:, nl + 1 :].repeat_interleave(kr, 1)], 1)
+        out = 2.0 * jv * each - jsign[:, None] * G  # (B, M, n): (Jv)^T G of each entry's cone
         return out / (beta @ S.T).unsqueeze(-1)
 
     def max_step(self, lam: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
@@ -305,6 +311,17 @@ def default_settings(dtype: torch.dtype, check_every: int = 0) -> IPMSettings:
     if dtype == torch.float64:
         return IPMSettings(max_iter=40, feastol=1e-10, gaptol=1e-11, converged_tol=1e-8, check_every=check_every)
     return IPMSettings(max_iter=30, feastol=1e-6, gaptol=1e-6, converged_tol=1e-3, check_every=check_every)
+
+
+def _gx(G: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``G x`` for ``G (B, M, n)``, ``x (B, n)``, as the row ``x^T G^T``: on a CPU a batched product with one row
+    takes a quarter to a half of the time of the same product with one column (``(B, M, n) @ (B, n, 1)``)."""
+    return (x.unsqueeze(-2) @ G.mT).squeeze(-2)
+
+
+def _gtz(G: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``G^T z`` for ``G (B, M, n)``, ``z (B, M)``, as the row ``z^T G`` (:func:`_gx`)."""
+    return (z.unsqueeze(-2) @ G).squeeze(-2)
 
 
 def _solve_normal(Gs: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
@@ -378,7 +395,7 @@ def ipm_solve(
     qn = torch.linalg.vector_norm(q).clamp_min(1.0)
 
     x, z = start
-    s = h - (G @ x.unsqueeze(-1)).squeeze(-1)
+    s = h - _gx(G, x)
 
     done = torch.zeros(B, dtype=torch.bool, device=G.device)
     # The best iterate so far (by the largest of the three relative residuals) is what is returned:
@@ -390,8 +407,8 @@ def ipm_solve(
     out, act = None, None
 
     def residuals(x, s, z):
-        rx = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
-        rz = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+        rx = _gtz(G, z) + q
+        rz = _gx(G, x) + s - h
         gap = (s * z).sum(-1)
         pres = torch.linalg.vector_norm(rz, dim=-1) / hn
         dres = torch.linalg.vector_norm(rx, dim=-1) / qn
@@ -442,8 +459,8 @@ def ipm_solve(
             # also the scaled directions W^{-1} ds = u - dz~ and W dz = dz~ (for the step lengths)
             u = cones.div(lam, bs)
             v = u - cones.apply_w(scaling, bz, inverse=True)
-            dx = torch.cholesky_solve((bx - (Gs.mT @ v.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L).squeeze(-1)
-            dz_t = (Gs @ dx.unsqueeze(-1)).squeeze(-1) + v
+            dx = torch.cholesky_solve((bx - _gtz(Gs, v)).unsqueeze(-1), L).squeeze(-1)
+            dz_t = _gx(Gs, dx) + v
             ds_t = u - dz_t
             return dx, cones.apply_w(scaling, ds_t), cones.apply_w(scaling, dz_t, inverse=True), ds_t, dz_t
 
@@ -532,8 +549,8 @@ def _kkt_merit(G, h, q, x, s, z, cones) -> torch.Tensor:
     norm of ``s o z`` in place of the gap, which can be negative off the cone)."""
     hn = torch.linalg.vector_norm(h, dim=-1).clamp_min(1.0)
     qn = torch.linalg.vector_norm(q).clamp_min(1.0)
-    rx = torch.linalg.vector_norm((G.mT @ z.unsqueeze(-1)).squeeze(-1) + q, dim=-1) / qn
-    rz = torch.linalg.vector_norm((G @ x.unsqueeze(-1)).squeeze(-1) + s - h, dim=-1) / hn
+    rx = torch.linalg.vector_norm(_gtz(G, z) + q, dim=-1) / qn
+    rz = torch.linalg.vector_norm(_gx(G, x) + s - h, dim=-1) / hn
     rc = torch.linalg.vector_norm(cones.prod(s, z), dim=-1) / hn
     merit = torch.maximum(torch.maximum(rx, rz), rc)
     finite = torch.isfinite(x).all(-1) & torch.isfinite(s).all(-1) & torch.isfinite(z).all(-1)
@@ -562,11 +579,11 @@ def polish(
     n, M = G.shape[2], G.shape[1]
     for _ in range(steps):
         LU, piv, ok = _factor(_kkt_matrix(G, s, z, cones))
-        F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
-        F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+        F1 = _gtz(G, z) + q
+        F2 = _gx(G, x) + s - h
         d = torch.linalg.lu_solve(LU, piv, _newton_rhs(F1, F2, cones.prod(s, z), z, cones).unsqueeze(-1)).squeeze(-1)
         dx = d[:, :n]
-        xn, zn, sn = x + dx, z + d[:, n:], s - F2 - (G @ dx.unsqueeze(-1)).squeeze(-1)
+        xn, zn, sn = x + dx, z + d[:, n:], s - F2 - _gx(G, dx)
         mn = _kkt_merit(G, h, q, xn, sn, zn, cones)
         slack_s = 1e-9 * (1.0 + sn.abs().amax(-1))
         slack_z = 1e-9 * (1.0 + zn.abs().amax(-1))
@@ -620,8 +637,8 @@ def implicit_step(
     B, M, n = G.shape
     K = _kkt_matrix(G.detach(), s, z, cones)
     LU, piv, ok = _factor(K)
-    F1 = (G.mT @ z.unsqueeze(-1)).squeeze(-1) + q
-    F2 = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+    F1 = _gtz(G, z) + q
+    F2 = _gx(G, x) + s - h
     rhs = _newton_rhs(F1, F2, None, z, cones)
     dx = torch.linalg.lu_solve(LU, piv, rhs.unsqueeze(-1)).squeeze(-1)[:, :n]
     # a singular J_F (a degenerate solution: every row cone at its apex, the multipliers not unique): the
