@@ -16,10 +16,11 @@ MPPI-CBF with the paper's objective; ``K`` samples, ``T = 20``, float32, one thr
 With ``--solver``, the native solver instead of the controllers: ``--samples`` programs (default 1000) of the
 pools ``scripts/bench_solver.py`` measures (``unicycle``: ``tools/instance_suite.py: controller_mix``, J = 20;
 ``double`` and ``dynamic``: ``model_pool`` of the double integrator and the dynamic unicycle with limit rows,
-as ``--suite models``; ``--quick``: smaller pools, for the tests), float64, ``rho = 1e4``; the largest
-difference of mean, scale and slack is printed beside the times.
+as ``--suite models``; ``general-mM-JJ``, e.g. ``general-m3-J5``: ``random_instances`` of ``--suite general``, seed 0;
+``--quick``: smaller pools, for the tests), float64, ``rho = 1e4``; the largest difference of mean, scale and
+slack is printed beside the times.
 
-Usage: ``python scripts/ab_checkout.py --old DIR [--samples 100,1000] [--cases unicycle,double,dynamic]
+Usage: ``python scripts/ab_checkout.py --old DIR [--samples 100,1000] [--cases unicycle,double,dynamic,...]
 [--rounds 9] [--solver [--quick]]``. Prints only (a comparison of two checkouts belongs in the note that reports
 it).
 """
@@ -99,6 +100,12 @@ def compare(case: str, K: int, rounds: int) -> list[list[str]]:
 SOLVER_POOLS = {"double": "double-integrator", "dynamic": "dynamic-unicycle"}
 
 
+def _general(case: str) -> tuple[int, int] | None:
+    """``(m, J)`` of a ``general-mM-JJ`` pool name, else None."""
+    match = re.fullmatch(r"general-m([1-9])-J([1-9][0-9]*)", case)
+    return None if match is None else (int(match.group(1)), int(match.group(2)))
+
+
 def solver_batch(case: str, B: int, quick: bool):
     """``B`` programs (float64) of ``case``'s pool: the first ``B`` of a seed-0 permutation (``scripts/bench_solver.py``
     draws its B = 40 batch so, then its B = 1000 batch from the same generator: another draw of the same pool)."""
@@ -107,6 +114,12 @@ def solver_batch(case: str, B: int, quick: bool):
 
     if case == "unicycle":
         return controller_mix(20, "gaussian", B=B)
+    general = _general(case)
+    if general is not None:
+        from instance_suite import random_instances
+
+        m, J = general
+        return random_instances(B, J, m, seed=0, form="gaussian")
     pool = model_pool(SOLVER_POOLS[case], 20, **(dict(fields=1, envs=4, steps=2) if quick else dict(fields=4, envs=8, steps=6)))
     g = torch.Generator().manual_seed(0)
     return pool.select(torch.randperm(len(pool), generator=g)[: min(B, len(pool))])
@@ -115,8 +128,8 @@ def solver_batch(case: str, B: int, quick: bool):
 def compare_solver(case: str, B: int, rounds: int, quick: bool) -> list[list[str]]:
     """The native solver of both checkouts on ``B`` programs of ``case`` (``--solver``)."""
     batch = solver_batch(case, B, quick)
-    J = batch.A.shape[1]
-    solvers = {v: importlib.import_module(pkg + ".solver.native").NativeSafeDistribution(2, J, form="gaussian", slack_penalty=1e4)
+    J, m = batch.A.shape[1:]
+    solvers = {v: importlib.import_module(pkg + ".solver.native").NativeSafeDistribution(m, J, form="gaussian", slack_penalty=1e4)
                for v, pkg in (("old", ALIAS), ("new", "torch_mppi_cbf"))}  # fmt: skip
     times = {"old": [], "new": []}
     with torch.no_grad():
@@ -149,8 +162,8 @@ def main(argv: list[str] | None = None) -> list[list[str]]:
     except ValueError:
         p.error(f"--samples: expected comma-separated ints, got {a.samples!r}")
     cases = a.cases.split(",")
-    if any(c not in CASES for c in cases):
-        p.error(f"--cases: expected a comma-separated subset of {CASES}, got {a.cases!r}")
+    if any(c not in CASES and (not a.solver or _general(c) is None) for c in cases):
+        p.error(f"--cases: expected a comma-separated subset of {CASES} (with --solver also general-mM-JJ), got {a.cases!r}")
     if a.rounds < 1 or min(samples) < 1:
         p.error("--rounds and --samples: positive ints")
     load_old(a.old)

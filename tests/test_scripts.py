@@ -230,9 +230,12 @@ def test_ab_checkout_against_this_checkout_gives_the_same_actions():
 def test_ab_checkout_solver_against_this_checkout_gives_the_same_points():
     """scripts/ab_checkout.py --solver with --old this very checkout: identical solutions, positive times."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    rows = run_script("ab_checkout.py")["main"](["--old", root, "--solver", "--quick", "--samples", "40", "--cases", "double", "--rounds", "1"])
-    assert [r[0] for r in rows] == ["double"] and int(rows[0][1]) > 0
-    assert float(rows[0][3]) > 0 and float(rows[0][4]) > 0 and float(rows[0][6]) == 0.0
+    rows = run_script("ab_checkout.py")["main"](["--old", root, "--solver", "--quick", "--samples", "40", "--cases", "double,general-m3-J4",
+                                                 "--rounds", "1"])  # fmt: skip
+    assert [r[0] for r in rows] == ["double", "general-m3-J4"] and [int(r[1]) for r in rows] == [40, 40]
+    assert all(float(r[3]) > 0 and float(r[4]) > 0 and float(r[6]) == 0.0 for r in rows)
+    with pytest.raises(SystemExit):  # a general pool is a solver pool only
+        run_script("ab_checkout.py")["main"](["--old", root, "--cases", "general-m3-J4"])
 
 
 def test_count_ip_quick_counts_iterations_and_operations():
