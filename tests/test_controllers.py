@@ -395,7 +395,7 @@ def test_gain_modules_enter_the_rows_as_k_h_x_times_h():
     for net_part, float_part in zip(rows[0], rows[1]):  # the float alpha2 is held as log(3) in float32: rtol 1e-6
         torch.testing.assert_close(net_part.detach(), float_part.detach(), rtol=1e-6, atol=1e-12)
     two = make_controller(MPPICBF, dyn=DoubleIntegrator2D(), condition="hocbf", alpha=2.0, alpha2=2.0).double().rows(xd, u)
-    assert float((two.b - rows[1].b).abs().max()) > 1e-3  # alpha2 matters in these rows
+    assert float((two.b - rows[1].b).detach().abs().max()) > 1e-3  # alpha2 matters in these rows
 
 
 def test_rows_broadcast_a_single_state_over_a_batch_of_controls_with_limits():
