@@ -529,7 +529,7 @@ def test_update_law_where_the_perturbations_are_contiguous(cls):
         w = torch.softmax(-(last.costs - last.costs.amin(-1, keepdim=True)) / 0.5, -1)
         torch.testing.assert_close(last.weights, w)
         torch.testing.assert_close(last.nominal, ctrl.u_init + (w[..., None, None] * last.perturbations).sum(1))
-        assert float((last.nominal - ctrl.u_init).abs().max()) > 1e-3  # the update moved the nominal
+        assert float((last.nominal - ctrl.u_init).detach().abs().max()) > 1e-3  # the update moved the nominal
 
 
 @pytest.mark.parametrize("cls", [MPPI, FilteredMPPI])
