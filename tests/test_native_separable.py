@@ -20,10 +20,22 @@ RHO = 1e4
 TOL = 1e-12
 
 
-def _instances(n, J, m, *, seed, c_range, zero_share=0.1, channels=1, off_axis=0):
+def _instances(n, J, m, *, seed, c_range, zero_share=0.1, channels=1, off_axis=0, axis=None):
     """Rows ``k_j e_i`` (either sign, some zero rows with ``b_j <= 0``) on ``channels`` random channels per
     instance, bounds around the nominal's margin so that rows on both sides bind or hold; ``off_axis`` more rows
-    off the axes that hold at the nominal by a margin (they may or may not hold at the optimum)."""
+    off the axes that hold at the nominal by a margin (they may or may not hold at the optimum). ``axis``: with
+    one channel, that channel for every instance (the batch's other columns zero: the one-channel form)."""
+    if axis is not None:
+        A, b, mu0, P0, c = _instances(n, J, m, seed=seed, c_range=c_range, zero_share=zero_share)
+        # the program is equivariant under a permutation of the channels (the mean's coordinates, the rows of P):
+        # per instance, swap its channel with ``axis``
+        src = (A != 0).any(1).to(torch.int64).argmax(-1)  # (n,) the instance's channel (0 where all rows are zero)
+        perm = torch.arange(m).repeat(n, 1)
+        perm[torch.arange(n), src], perm[torch.arange(n), axis] = axis, src
+        A = A.gather(2, perm[:, None, :].expand(n, J, m))
+        mu0 = mu0.gather(1, perm)
+        P0 = P0.gather(1, perm[:, :, None].expand(n, m, m))
+        return A, b, mu0, P0, c
     g = torch.Generator().manual_seed(seed)
     ch = torch.stack([torch.randperm(m, generator=g)[:channels] for _ in range(n)])  # (n, channels)
     pick = ch.gather(1, torch.randint(0, channels, (n, J), generator=g))  # (n, J) each row's channel
@@ -59,6 +71,8 @@ def _feasible(A, b, mean, scale, c, tol=1e-9):
 CASES = {
     "one channel, scale first": dict(c_range=(1.2, 3.0)),
     "one channel, mean first": dict(c_range=(0.3, 0.9)),
+    "the batch on one axis, scale first": dict(c_range=(1.2, 3.0), axis=1),
+    "the batch on one axis, mean first": dict(c_range=(0.3, 0.9), axis=0),
     "two channels, scale first": dict(c_range=(1.0, 3.0), channels=2),
     "two channels and rows off the axes": dict(c_range=(1.0, 3.0), channels=2, off_axis=2),
 }
@@ -91,6 +105,41 @@ def test_one_channel_agrees_with_the_general_parallel_row_closed_form(m, J):
     torch.testing.assert_close(one.scale[ok], ref.scale[ok], rtol=0, atol=1e-9)
     # where it refuses, the program needs slack (contradicting rows) or a zero row with b_j > 0
     assert bool((ref.slack[~ok].sum(-1) > 0).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(("m", "axis"), [(2, 0), (2, 1), (3, 2)])
+def test_a_batch_on_one_axis_takes_the_one_channel_form_and_matches_the_general_one(m, axis, dtype, monkeypatch):
+    """Every row of the batch on one axis (the unicycle's rows): the float-arithmetic form
+    (``native_separable._one_channel``, module docstring "One channel") runs, and gives the general form's points
+    and certificates bit for bit, including the instances both refuse (slack needed, a zero row that fails, a NaN
+    or an infinite entry)."""
+    import math
+
+    from torch_mppi_cbf.solver import native_separable as ns
+
+    A, b, mu0, P0, c = (t.to(dtype) for t in _instances(300, 12, m, seed=21 + m + axis, c_range=(0.3, 3.0), axis=axis))
+    b[:40, 0] = torch.where(A[:40, 0, axis] == 0, 0.5, b[:40, 0])  # zero rows that fail
+    A[40, 3, axis], b[41, 2], b[42, 5], P0[43, (axis + 1) % m, 0] = math.nan, math.inf, math.nan, math.inf
+    mu0[44, (axis + 1) % m] = -math.inf
+    b[45, 1] = -math.inf  # a row that always holds
+    A[46, 4, axis], b[46, 4] = -0.0, 0.25  # a zero row written -0
+    b[47, 3] = torch.where(A[47, 3, axis] == 0, math.nan, b[47, 3])  # NaN: refused where it decides
+    calls, original = [], ns._one_channel
+    monkeypatch.setattr(ns, "_one_channel", lambda *a, **k: calls.append(1) or original(*a, **k))
+    got = ns.separable_candidates(A, b, mu0, P0, c, feas_tol=TOL)
+    want = ns._channels(A, b, mu0, P0, c, feas_tol=TOL)
+    assert calls == [1]
+    assert torch.equal(got.found, want.found)
+    for x, y in zip(got[:3], want[:3]):
+        assert torch.equal(x, y)
+    assert 0.2 < float(got.found.double().mean()) < 0.95  # both certified and refused instances
+    assert not bool(got.found[40:45].any()) and not bool(got.found[:40][(A[:40, 0, axis] == 0)].any())
+    # a batch with a second column carrying an entry takes the general form
+    calls.clear()
+    A[7, 2, (axis + 1) % m] = 0.5
+    ns.separable_candidates(A, b, mu0, P0, c, feas_tol=TOL)
+    assert calls == []
 
 
 @pytest.mark.parametrize("off_axis", [0, 3])

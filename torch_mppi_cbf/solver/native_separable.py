@@ -35,6 +35,16 @@ space) it is the program's optimum, ``found``. Zero rows hold where ``b_j <= 0``
 
 About 90 tensor operations for the whole batch whatever ``J`` (no candidates; about 135 where rows off the
 axes are checked at the point), counted for ``B = 1000``, ``J = 20``, ``m = 2``.
+
+**One channel.** Where every row of the batch lies on one axis ``i`` (one column of ``A`` carries all its
+nonzero entries, found by one reduction and a host synchronisation: the unicycle's rows ``[L_g h_j, 0]``), the
+per-row bookkeeping (which channel, which side) is the sign of ``k_j = a_ji``, and the stage computes ``lo``,
+``hi`` and the zero rows' test in float arithmetic on ``(B, J)``: ``lo = max_j n_j / k_j^+`` with ``k^+ =
+max(k, 0) + 0`` and ``n_j = b_j`` where ``k_j > 0``, ``-1`` elsewhere (``-1 / +0 = -inf``), ``hi`` the same on
+``-k``, a zero row failing where ``max(b_j - tol', 0)`` is positive. The result is the general formula's, bit
+for bit (``tests/test_native_separable.py``); on this CPU a comparison, a ``where`` or a maximum over a
+last dimension of ``J`` costs four to fifteen times a multiply at these sizes, and this form has few of them
+(``BENCHMARKS.md``, "One unicycle in real time").
 :class:`~.native_parallel_rows.ParallelRows` runs it first when no derivative is wanted (gaussian form); the
 instances it leaves go to the general closed forms. With derivatives wanted it does not run, so they are the
 general stages' (this structure would miss changes of ``A`` off the axes).
@@ -73,6 +83,18 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
         :class:`~.native_common.Candidate` (``cost`` None), zero slack everywhere.
     """
     B, J, m = A.shape
+    if A.numel():
+        # the columns that carry an entry (NaN counts: amax propagates it); at most one: the one-channel form
+        carried = [i for i, v in enumerate(A.abs().amax((0, 1)).tolist()) if v != 0.0]
+        if len(carried) <= 1:
+            return _one_channel(A, b, mu0, P0, c, carried[0] if carried else 0, feas_tol=feas_tol)
+    return _channels(A, b, mu0, P0, c, feas_tol=feas_tol)
+
+
+def _channels(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, *,
+              feas_tol: float) -> Candidate:
+    """:func:`separable_candidates` on rows on any axes (module docstring)."""
+    B, J, m = A.shape
     # (B, J)-sized work is what costs here (a few microseconds per operation at the controllers' sizes): the
     # reductions over the m entries of a row as products with constant vectors, the nonzero pattern as
     # floats (no boolean intermediate of A's size), the per-channel work on (B, m)
@@ -100,7 +122,7 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     # the certificate: separable, no slack on the axes, the zero rows and the rows off the axes hold at the point;
     # a zero row holds where b_j <= tol (1 + |b_j|), i.e. b_j <= tol / (1 - tol)
     zero = cnt == 0
-    fails = (zero & (b > feas_tol / (1.0 - feas_tol))).any(-1)
+    fails = (zero & ~(b <= feas_tol / (1.0 - feas_tol))).any(-1)  # (a NaN b_j fails)
     if not bool((axis | zero).all()):  # rows off the axes (a host synchronisation; none for the unicycle)
         Ay = rows_times(A, y)
         spread = c.unsqueeze(-1) * spread_norm(A, scale)
@@ -115,4 +137,43 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     ok = ~(fails | coupled | bad)
     mean = torch.where(ok.unsqueeze(-1), y, mu0)
     scale = torch.where(ok.view(B, 1, 1), scale, P0)
+    return Candidate(mean, scale, torch.zeros_like(b), ok)
+
+
+def _one_channel(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, i: int, *,
+                 feas_tol: float) -> Candidate:
+    """:func:`separable_candidates` where no column of ``A`` but ``i`` has a nonzero entry (module docstring,
+    "One channel"): the same point and certificate, in float arithmetic over the rows."""
+    B, J, m = A.shape
+    ones = _constants(m, A.dtype, A.device)[0]
+    k = A[..., i]  # (B, J): a_j = k_j e_i (a contiguous slice in the rows' layout)
+    b = b.clamp_min(-torch.finfo(b.dtype).max)  # b_j = -inf (a row that always holds) times 0 below is not NaN
+    # lo = max of b_j / k_j over k_j > 0 and hi = min over k_j < 0 (a NaN k_j: a NaN bound, refused below, as
+    # the general form): numerators -1 over +0 (-inf) outside the side, so no mask and no where over (B, J)
+    kp = k.clamp_min(0.0) + 0.0  # (+ 0: -0 becomes +0)
+    sp = kp.sign()
+    lo = (torch.addcmul(sp - 1.0, b, sp) / kp).max(-1).values
+    kn = (-k).clamp_min(0.0) + 0.0
+    sn = kn.sign()
+    hi = -(torch.addcmul(sn - 1.0, b, sn) / kn).max(-1).values  # b_j / -k_j = -(b_j / k_j)
+    # a zero row (k_j = 0) holds where b_j <= tol / (1 - tol): the excess over that summed over the zero rows
+    zero = 1.0 - k.abs().sign()
+    fails = ((b - feas_tol / (1.0 - feas_tol)).clamp_min(0.0) * zero) @ _constants(J, A.dtype, A.device)[0] > 0.0
+    mu = mu0[:, i]
+    xi0 = (P0.square() @ ones).sqrt()  # (B, m)
+    xi0_i = xi0[:, i]
+    shrink = c >= 1.0
+    xi = torch.where(shrink, torch.minimum(mu - lo, hi - mu) / c, (hi - lo) / (2.0 * c))
+    xi = torch.minimum(xi, xi0_i).clamp_min(0.0)
+    cx = torch.where(shrink, 0.0, c * xi)
+    y = torch.maximum(torch.minimum(mu, hi - cx), lo + cx)
+    # refused as in the general form: a non-finite coordinate of the point (the other channels keep mu0 and
+    # their rows of P0), lo > hi (slack needed), a zero row that fails
+    bad = ((y + xi + (mu0 + xi0) @ ones) * 0.0 != 0.0) | (lo > hi) | fails
+    ok = ~bad
+    y = torch.where(ok, y, mu)
+    ratio = torch.where(ok & (xi0_i > 0), xi / xi0_i, 1.0)
+    one = torch.ones_like(ratio)
+    mean = torch.stack([y if j == i else mu0[:, j] for j in range(m)], -1)
+    scale = P0 * torch.stack([ratio if j == i else one for j in range(m)], -1).unsqueeze(-1)
     return Candidate(mean, scale, torch.zeros_like(b), ok)
