@@ -20,14 +20,20 @@ from .shielded import filter_action
 __all__ = ["MPPICBF"]
 
 
-def void_rows(A: torch.Tensor, b: torch.Tensor, also: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def void_rows(
+    A: torch.Tensor, b: torch.Tensor, also: torch.Tensor | None = None, *, sync: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows ``A (..., J, m)``, ``b (..., J)`` with each row that has a non-finite entry (a sample whose state blew
-    up), or is marked in ``also (..., J)``, replaced by the void row ``0 >= 0``."""
+    up), or is marked in ``also (..., J)``, replaced by the void row ``0 >= 0``. ``sync``: where no row is void
+    (the common case) the rows are returned as they are, after one host synchronisation (eager mode: on a CPU
+    that costs less than the two selections over the rows)."""
     # a row's entries times zero add up to zero where they are finite, to nan where one is not: on a CPU
     # isfinite and a sum over so short a last dimension each cost ten times the product with a vector of ones
     void = torch.addcmul((A * 0.0) @ A.new_ones(A.shape[-1]), b, b.new_zeros(())) != 0.0
     if also is not None:
         void = void | also
+    if sync and not bool(void.any()):
+        return A, b
     return torch.where(void.unsqueeze(-1), 0.0, A), torch.where(void, 0.0, b)
 
 
@@ -499,7 +505,8 @@ class MPPICBF(SamplingController):
             b = torch.cat((b[..., :Jb] + margin, b[..., Jb:]), -1)
         # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
         # limits="saturate": a row every clamped sample satisfies is void too
-        A, b = void_rows(A, b, self.box_minimum(A, ut) >= b if self._box_rows else None)
+        eager = not (self.compile_rollout or torch.compiler.is_compiling())
+        A, b = void_rows(A, b, self.box_minimum(A, ut) >= b if self._box_rows else None, sync=eager)
         A, b = A.reshape(B, Jp, m), b.reshape(B, Jp)
         if floor is None:
             mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
