@@ -188,3 +188,63 @@ def test_compiled_rollout_matches_eager(cls):
             u_e, u_c = eager(x), comp(x)
             torch.testing.assert_close(u_c, u_e, rtol=1e-9, atol=1e-9)
             x = eager.dynamics.step(x, u_e)
+
+
+def _tensors(obj) -> dict:
+    return {k: v for k, v in vars(obj).items() if isinstance(v, torch.Tensor)}
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_a_call_without_gradients_runs_the_loop_in_inference_mode_and_leaves_ordinary_tensors(monkeypatch, cls):
+    """Without gradients the horizon loop runs in inference mode (controllers/base.py, "Inference mode"): the
+    action and the diagnostics are those of the same controller with gains frozen called with gradients on (the
+    same arithmetic outside inference mode, bit for bit); the nominal, the clock and every diagnostic are ordinary
+    tensors, which a later graph can use; a call with gradients after it still differentiates in the gains."""
+    seen = []
+    loop = base.SamplingController._rollout
+    monkeypatch.setattr(base.SamplingController, "_rollout", lambda self, *a: seen.append(torch.is_inference_mode_enabled()) or loop(self, *a))
+    ctrl, twin = _cluttered(cls, seed=3), _cluttered(cls, seed=3).requires_grad_(False)
+    for _ in range(2):
+        with torch.no_grad():
+            u = ctrl(NEAR)
+        v = twin(NEAR)
+        torch.testing.assert_close(u, v, rtol=0, atol=0)
+        for name, t in _tensors(ctrl.last).items():
+            torch.testing.assert_close(t, getattr(twin.last, name), rtol=0, atol=0, equal_nan=True, msg=name)
+    assert seen == [True, False, True, False] and ctrl.inference_mode
+    for t in (ctrl.nominal, ctrl.clock, u, *_tensors(ctrl.last).values()):
+        assert not t.is_inference()
+    w = torch.ones(3, dtype=D, requires_grad=True)
+    (ctrl.last.states * w).sum().backward()  # a diagnostic inside a graph (saved for backward)
+    torch.testing.assert_close(w.grad, ctrl.last.states.flatten(0, -2).sum(0))
+    if cls is not MPPI:  # the gains enter the action
+        ctrl(NEAR).sum().backward()
+        assert ctrl.log_alpha.grad is not None and bool(torch.isfinite(ctrl.log_alpha.grad).all())
+
+
+class _PlainCircle(CircleObstacles):
+    """A circle known only by ``h(x, t)``: its Jacobian and the high-order terms by autograd (the base class's)."""
+
+    jacobian = base.Barrier.jacobian
+    lie_derivatives = base.Barrier.lie_derivatives
+    hocbf_terms = None
+
+
+def test_a_loop_that_needs_autograd_on_its_tensors_runs_again_without_inference_mode():
+    """The high-order CBF by autograd differentiates through the class-K gain made in the loop, which inference
+    mode cannot save for backward: the first call runs the loop again without it, gives the action of a controller
+    that never tried (``inference_mode = False``), and the controller stays out of inference mode; a barrier whose
+    Jacobian alone is by autograd (the library's :func:`~torch_mppi_cbf.local_grad.local_grad`) keeps it."""
+    from helpers import AutogradDoubleIntegrator
+
+    make = lambda cond, dyn: make_controller(MPPICBF, 16, 5, _PlainCircle([[2.2, 2.0]], [0.5]), dyn, double=True, seed=1,  # noqa: E731
+                                             condition=cond, u_min=-2.0, u_max=2.0, limits="rows")  # fmt: skip
+    cases = (("hocbf", AutogradDoubleIntegrator, torch.tensor([1.2, 1.1, 0.4, 0.3], dtype=D), False),
+             ("continuous", Unicycle, NEAR, True))  # fmt: skip
+    for cond, dyn, x, stays in cases:
+        ctrl, ref = make(cond, dyn()), make(cond, dyn())
+        ref.inference_mode = False
+        with torch.no_grad():
+            for _ in range(2):
+                torch.testing.assert_close(ctrl(x), ref(x), rtol=0, atol=0)
+        assert ctrl.inference_mode is stays, cond

@@ -33,6 +33,7 @@ import math
 import torch
 from torch import nn
 
+from .local_grad import local_grad, ordinary
 from .signatures import arity, describe
 
 __all__ = [
@@ -134,8 +135,8 @@ class ControlAffineDynamics(nn.Module):
     def drift_jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``df/dx (..., n, n)`` (autograd, one backward pass per state coordinate; models override it
         analytically). Used by the high-order CBF's analytic path."""
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
+        with local_grad():
+            xg = ordinary(x).detach().requires_grad_(True)
             f = self.f(xg)
             if not f.requires_grad:  # a constant drift (e.g. zero)
                 return x.new_zeros(()).expand(*x.shape, x.shape[-1])
@@ -514,8 +515,8 @@ class FunctionDynamics(ControlAffineDynamics):
         shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         x = x.expand(*shape, x.shape[-1])
         create = torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
-        with torch.enable_grad():
-            ug = u.expand(*shape, u.shape[-1])
+        with local_grad():
+            x, ug = ordinary(x), ordinary(u.expand(*shape, u.shape[-1]))
             ug = ug if ug.requires_grad else ug.detach().requires_grad_(True)
             F = (self._step(x, ug) - x) / self.dt
             cols = [torch.autograd.grad(F[..., i].sum(), ug, create_graph=create, retain_graph=True, allow_unused=True)[0]

@@ -48,6 +48,7 @@ from torch import nn
 
 from ..dynamics import ControlAffineDynamics
 from ..layout import from_columns
+from ..local_grad import local_grad, ordinary
 from ..signatures import arity, describe
 
 __all__ = [
@@ -225,7 +226,8 @@ class Barrier(nn.Module):
         row ``j`` evaluated at its own copy of the state (:func:`row_copies`)."""
         create_graph = torch.is_grad_enabled() and x.requires_grad
         J = self.num_constraints
-        with torch.enable_grad():
+        with local_grad():
+            x, t = ordinary(x), ordinary(t)
             xg = x if x.requires_grad else x.detach().requires_grad_(True)
             xr = row_copies(xg, J)
             tr = t if not torch.is_tensor(t) or t.dim() == 0 else t.unsqueeze(-1)
@@ -244,7 +246,8 @@ class Barrier(nn.Module):
         J = self.num_constraints
         tt = as_time(t, x).expand(x.shape[:-1])
         create_graph = torch.is_grad_enabled() and (x.requires_grad or tt.requires_grad)
-        with torch.enable_grad():
+        with local_grad():
+            x, tt = ordinary(x), ordinary(tt)
             # keep a caller's graph to t (the high-order CBF differentiates dh/dt again in t)
             tg = tt if tt.requires_grad else tt.detach().clone().requires_grad_(True)
             tr = tg.unsqueeze(-1).expand(*tg.shape, J)

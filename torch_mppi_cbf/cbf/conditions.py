@@ -26,6 +26,7 @@ import torch
 
 from ..dynamics import ControlAffineDynamics
 from ..layout import rows_times
+from ..local_grad import local_grad, ordinary
 from .barriers import Barrier, row_copies
 
 __all__ = [
@@ -207,7 +208,8 @@ def hocbf_autograd(barrier: Barrier, dynamics: ControlAffineDynamics, x: torch.T
     create_graph = torch.is_grad_enabled()
     J = barrier.num_constraints
     shape = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    with torch.enable_grad():
+    with local_grad():
+        x, u, t = ordinary(x), ordinary(u), ordinary(t)
         xg = x.expand(*shape, x.shape[-1])
         xg = xg if xg.requires_grad else xg.detach().requires_grad_(True)
         xr = row_copies(xg, J)  # (..., J, n)

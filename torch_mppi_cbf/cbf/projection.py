@@ -239,8 +239,9 @@ def min_norm_correction(
 
 @functools.lru_cache(maxsize=16)
 def _dual_masks(J: int) -> torch.Tensor:
-    """``(2^J, J)`` bool, every subset of ``J`` rows."""
-    return torch.tensor(list(itertools.product((False, True), repeat=J)), dtype=torch.bool)
+    """``(2^J, J)`` bool, every subset of ``J`` rows (built with inference mode off: it outlives the call)."""
+    with torch.inference_mode(False):
+        return torch.tensor(list(itertools.product((False, True), repeat=J)), dtype=torch.bool)
 
 
 def project_halfspaces(A: torch.Tensor, r: torch.Tensor, penalty: float = 1e6) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,6 +35,17 @@ diagnostics): obstacles updated in place between calls
 effect at the next call. Assigning ``ctrl.barrier = other`` replaces it everywhere (the penalty included) if
 ``other`` has the same rows and environment batch; anything else is refused.
 
+**Inference mode.** A call with gradients disabled (``torch.no_grad()``, the usual closed loop) runs the horizon
+loop under ``torch.inference_mode()``: no autograd bookkeeping per operation, which the eager step, set by its
+number of operations, pays at every one of them (``BENCHMARKS.md``, "One unicycle in real time"). The loop's
+results are copied out as ordinary tensors (:func:`_ordinary`), so the nominal sequence, the clock and
+``ctrl.last`` hold none of inference mode's tensors and may enter a later computation with gradients. The
+library's own Jacobians by autograd run with inference mode off (:mod:`torch_mppi_cbf.local_grad`); where the
+loop still needs autograd on its own tensors (the high-order CBF by autograd, which differentiates through the
+class-K gain; a model, barrier or cost of the user's that runs autograd), its first call fails in inference mode
+and runs again without it, and :attr:`inference_mode` turns False for good. Set ``ctrl.inference_mode = False``
+to skip that first try. With gradients enabled, or ``compile=True``, the loop runs as it is.
+
 **Modules.** The loop lives here (:class:`SamplingController`: construction, state handling, ``forward``, the
 horizon loop); the options' defaults, validators and memory budget in :mod:`.options`, the class-K gains and
 constraint rows in :mod:`.rows`, the record of a step in :mod:`.diagnostics`.
@@ -89,6 +100,16 @@ about this many bytes, ``E K (2 J + n + m)`` entries per step (the barrier's off
 row): the whole rollout at once for small batches, where fewer operations win, single steps for large
 ones, where temporaries beyond the cache cost more than the operations saved (chosen by timing MPPI on the
 unicycle, K from 10^2 to 10^4, J = 3 and 20, float32 and float64: a budget in bytes serves both dtypes)."""
+
+
+def _ordinary(t: torch.Tensor) -> torch.Tensor:
+    """``t`` (made in inference mode) as an ordinary tensor: a copy in its own layout (a broadcast view, e.g.
+    the zero status of a controller that solves nothing, stays a view of one copied element per broadcast
+    dimension)."""
+    if not t.is_inference():
+        return t
+    one = tuple(slice(0, 1) if st == 0 and n > 1 else slice(None) for st, n in zip(t.stride(), t.shape))
+    return t[one].clone().expand(t.shape)
 
 
 def perturb(eps: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
@@ -325,6 +346,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.compile_rollout = check("compile", compile)
         self.terminal_cost = check("terminal_cost", terminal_cost)
         self.num_threads = check("num_threads", num_threads)
+        self.inference_mode = True  # a call without gradients runs the loop in inference mode (module docstring)
 
         dtype = torch.get_default_dtype()
         self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
@@ -553,7 +575,7 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         eps = torch.randn(
             (E, K, T, self._noise_width), generator=self._generator_on(x.device), dtype=x.dtype, device=x.device
         )
-        states, du, S, status, slack = self._rollout(x, U, eps, time)
+        states, du, S, status, slack = self._loop(x, U, eps, time)
         if self.terminal_cost is not None:
             S = S + self._terminal_cost(states[:, :, -1])
         S = torch.where(torch.isfinite(S), S, torch.inf)
@@ -594,6 +616,21 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         return pick(action)
 
     # ------------------------------------------------------------------------------ the horizon loop
+    def _loop(self, x, U, eps, t):
+        """:meth:`_rollout`, in inference mode where no gradient is wanted (module docstring, "Inference mode")."""
+        if torch.is_grad_enabled() or self.compile_rollout or not self.inference_mode:
+            return self._rollout(x, U, eps, t)
+        try:
+            with torch.inference_mode():
+                rollout = self._rollout(x, U, eps, t)
+        except RuntimeError:
+            # something in the loop runs autograd on the loop's tensors (a Jacobian of the high-order CBF that
+            # saves a class-K gain made in the loop, a model or barrier of the user's): the loop again without
+            # inference mode, and so from now on (an error of another cause comes again from that run)
+            self.inference_mode = False
+            return self._rollout(x, U, eps, t)
+        return tuple(_ordinary(r) for r in rollout)
+
     def _rollout(
         self, x: torch.Tensor, U: torch.Tensor, eps: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -244,6 +244,9 @@ class NativeSafeDistribution(nn.Module):
             return self._compact(data)
         # no derivative wanted: solve in inference mode (no autograd bookkeeping per operation, ~10% of
         # the closed forms' time, which is set by the number of operations), returning ordinary tensors
+        # (a caller already in inference mode, the controllers' loop without gradients, takes its own)
+        if torch.is_inference_mode_enabled():
+            return self._compact(data)
         with torch.inference_mode():
             out = self._compact(data)
         return tuple(t.clone() for t in out)
