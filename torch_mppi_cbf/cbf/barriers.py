@@ -80,8 +80,12 @@ def position_rows_product(g: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
     """``g @ G[..., :2, :]``: gradients ``g (..., J, 2)`` in the position times the position rows of ``G (..., n, m)``,
     column by column as two multiply-adds over ``(..., J)``, in the rows' layout (:func:`~torch_mppi_cbf.layout.from_columns`:
     a batched product with an inner dimension of 2, or a broadcast into it, is several times slower on CPU)."""
-    g0, g1 = g[..., 0], g[..., 1]
-    return from_columns([torch.addcmul(g0 * G[..., None, 0, k], g1, G[..., None, 1, k]) for k in range(G.shape[-1])])
+    return position_rows(g[..., 0], g[..., 1], G)
+
+
+def position_rows(gx: torch.Tensor, gy: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """:func:`position_rows_product` from the gradient's two coordinates ``gx, gy (..., J)``."""
+    return from_columns([torch.addcmul(gx * G[..., None, 0, k], gy, G[..., None, 1, k]) for k in range(G.shape[-1])])
 
 
 def dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -563,20 +567,26 @@ class CircleObstacles(ObstacleRows, Barrier):
         return tuple(self.centers.shape[: self._batch_dims])
 
     def _offset(self, x: torch.Tensor, t) -> torch.Tensor:
-        """``p - o_j(t)``: ``(..., J, 2)``."""
+        """``p - o_j(t)``: ``(..., J, 2)``, in the rows' layout (:func:`~torch_mppi_cbf.layout.from_columns`)."""
+        return from_columns(self._offset_xy(x, t))
+
+    def _offset_xy(self, x: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_offset` by coordinate, two ``(..., J)``: what the analytic rows read (no ``(..., J, 2)``
+        tensor: at the controllers' sizes each one that is made and read again costs as much as several of
+        ``(..., J)``, out of the cache)."""
         bd = self._batch_dims
         if self.velocities is None and x.dim() > bd + 2:
             # static obstacles: the sample dimensions as one (a view for the controllers' states); size-1
             # dimensions with large strides, as in a step of a rollout buffer, make the broadcast several
             # times slower on CPU
             flat = x.reshape(*x.shape[:bd], -1, x.shape[-1])
-            return self._offset(flat, t).view(*x.shape[:-1], self.num_constraints, 2)
+            return tuple(c.view(*x.shape[:-1], self.num_constraints) for c in self._offset_xy(flat, t))
         centers = align(self.centers, x, bd, 2)
         if self.velocities is not None:
             centers = centers + align(self.velocities, x, bd, 2) * self._obs_time(t, x)
-        # per coordinate, in the rows' layout (torch_mppi_cbf.layout: a broadcast into an innermost last
-        # dimension of size 2 costs several times as much on a CPU)
-        return from_columns((x[..., 0, None] - centers[..., 0], x[..., 1, None] - centers[..., 1]))
+        # per coordinate (torch_mppi_cbf.layout: a broadcast into an innermost last dimension of size 2 costs
+        # several times as much on a CPU)
+        return x[..., 0, None] - centers[..., 0], x[..., 1, None] - centers[..., 1]
 
     def _pad(self, x: torch.Tensor, h: torch.Tensor, *others: torch.Tensor):
         if not self._padded:
@@ -586,8 +596,8 @@ class CircleObstacles(ObstacleRows, Barrier):
         return (h, *(torch.where(m.reshape(*m.shape, *([1] * (o.dim() - h.dim()))), o, 0.0) for o in others))
 
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
-        d = self._offset(x, t)
-        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
+        dx, dy = self._offset_xy(x, t)
+        h = torch.addcmul(dx.square(), dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
         return self._pad(x, h)[0]
 
     def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -606,17 +616,18 @@ class CircleObstacles(ObstacleRows, Barrier):
     def lie_derivatives(self, x, dynamics, t=None):
         # Only the position rows of f and G matter: dh/dx is zero elsewhere. Without drift and motion
         # the drift term is zero; skipping it saves a multiply-reduce per horizon step of the controllers.
-        d = self._offset(x, t)
-        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
-        g = 2.0 * d  # dh/dp, (..., J, 2)
+        # dh/dp = 2 d, by coordinate; the factor 2 on the small operands (exact: a power of two)
+        dx, dy = self._offset_xy(x, t)
+        h = torch.addcmul(dx.square(), dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
         if dynamics.drift_free and self.velocities is None:
             lfh = h.new_zeros(()).expand(h.shape)
         else:
             fp = dynamics.f(x)[..., None, :2] if not dynamics.drift_free else 0.0
             if self.velocities is not None:
                 fp = fp - align(self.velocities, x, self._batch_dims, 2)
-            lfh = dot2(g, fp)
-        lgh = position_rows_product(g, dynamics.G(x))
+            fp = 2.0 * fp
+            lfh = torch.addcmul(dx * fp[..., 0], dy, fp[..., 1])
+        lgh = position_rows(dx, dy, 2.0 * dynamics.G(x))
         return self._pad(x, h, lfh, lgh)
 
     def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):
@@ -638,8 +649,7 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
         """
         # per coordinate over (..., J) and per state column (the rows' layout, torch_mppi_cbf.layout: batched
         # products with inner dimensions of 2 and n cost several times as much on a CPU)
-        d = self._offset(x, t)  # (..., J, 2)
-        dx, dy = d[..., 0], d[..., 1]
+        dx, dy = self._offset_xy(x, t)  # (..., J) each: p - o_j(t)
         h = torch.addcmul(dx * dx, dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
         f = dynamics.f(x)
         wx, wy = f[..., 0, None], f[..., 1, None]

@@ -27,9 +27,14 @@ def void_rows(
     up), or is marked in ``also (..., J)``, replaced by the void row ``0 >= 0``. ``sync``: where no row is void
     (the common case) the rows are returned as they are, after one host synchronisation (eager mode: on a CPU
     that costs less than the two selections over the rows)."""
-    # a row's entries times zero add up to zero where they are finite, to nan where one is not: on a CPU
-    # isfinite and a sum over so short a last dimension each cost ten times the product with a vector of ones
-    void = torch.addcmul((A * 0.0) @ A.new_ones(A.shape[-1]), b, b.new_zeros(())) != 0.0
+    # a row's entries times zero add up to zero where they are finite, to nan where one is not, column by column
+    # (a CPU's isfinite and a sum over so short a last dimension each cost ten times a multiply-add over (..., J),
+    # and a temporary of A's size several of them)
+    zero = b.new_zeros(())
+    void = b * 0.0
+    for k in range(A.shape[-1]):
+        void = torch.addcmul(void, A[..., k], zero)
+    void = void != 0.0
     if also is not None:
         void = void | also
     if sync and not bool(void.any()):
