@@ -212,11 +212,17 @@ def test_count_ops_quick_attributes_every_operation_to_a_part():
 
 def test_bench_layout_quick_times_every_operation_in_both_layouts():
     """scripts/bench_layout.py --quick: a row per operation, positive times in both layouts, the ratio their quotient."""
-    rows = run_script("bench_layout.py")["main"](["--quick"])
+    script = run_script("bench_layout.py")
+    rows, book = script["main"](["--quick"])
     assert len(rows) == 10 and len({r[0] for r in rows}) == 10
     for _, inner, outer, ratio in rows:
         assert float(inner) > 0 and float(outer) > 0
         assert abs(float(ratio) - float(inner) / float(outer)) <= 0.05 + 0.05 * float(inner) / float(outer)
+    # the bookkeeping table: a positive time per operation; its two forms of the bound lo agree
+    assert len(book) == 11 and all(float(us) > 0 for _, us in book)
+    ops = dict(script["bookkeeping"](16, 5))
+    torch.testing.assert_close(ops["lo, float: (b s + s - 1) / k+, max over rows"](),
+                               ops["lo, masked: where(k > 0, b / k, -inf).amax(-1)"](), rtol=0, atol=0)
 
 
 def test_ab_checkout_against_this_checkout_gives_the_same_actions():

@@ -37,7 +37,7 @@ effect at the next call. Assigning ``ctrl.barrier = other`` replaces it everywhe
 
 **Inference mode.** A call with gradients disabled (``torch.no_grad()``, the usual closed loop) runs the horizon
 loop under ``torch.inference_mode()``: no autograd bookkeeping per operation, which the eager step, set by its
-number of operations, pays at every one of them (``BENCHMARKS.md``, "One unicycle in real time"). The loop's
+number of operations, pays at every one of them (docs/controllers.md, "Speed, compilation and memory"). The loop's
 results are copied out as ordinary tensors (:func:`_ordinary`), so the nominal sequence, the clock and
 ``ctrl.last`` hold none of inference mode's tensors and may enter a later computation with gradients. The
 library's own Jacobians by autograd run with inference mode off (:mod:`torch_mppi_cbf.local_grad`); where the

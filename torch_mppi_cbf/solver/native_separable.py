@@ -42,9 +42,10 @@ per-row bookkeeping (which channel, which side) is the sign of ``k_j = a_ji``, a
 ``hi`` and the zero rows' test in float arithmetic on ``(B, J)``: ``lo = max_j n_j / k_j^+`` with ``k^+ =
 max(k, 0) + 0`` and ``n_j = b_j`` where ``k_j > 0``, ``-1`` elsewhere (``-1 / +0 = -inf``), ``hi`` the same on
 ``-k``, a zero row failing where ``max(b_j - tol', 0)`` is positive. The result is the general formula's, bit
-for bit (``tests/test_native_separable.py``); on this CPU a comparison, a ``where`` or a maximum over a
-last dimension of ``J`` costs four to fifteen times a multiply at these sizes, and this form has few of them
-(``BENCHMARKS.md``, "One unicycle in real time").
+for bit (``tests/test_native_separable.py``). On this CPU a comparison that makes a bool tensor, a ``where``, a
+``masked_fill`` or a maximum over a last dimension of ``J`` costs 5 to 16 times a multiply at ``(1000, 20)``,
+and this form has few of them (``BENCHMARKS.md``, "The rows' bookkeeping: masks against float arithmetic",
+``scripts/bench_layout.py``: the bound ``lo`` in 73 against 128 microseconds).
 :class:`~.native_parallel_rows.ParallelRows` runs it first when no derivative is wanted (gaussian form); the
 instances it leaves go to the general closed forms. With derivatives wanted it does not run, so they are the
 general stages' (this structure would miss changes of ``A`` off the axes).
