@@ -248,3 +248,16 @@ def test_a_loop_that_needs_autograd_on_its_tensors_runs_again_without_inference_
             for _ in range(2):
                 torch.testing.assert_close(ctrl(x), ref(x), rtol=0, atol=0)
         assert ctrl.inference_mode is stays, cond
+
+
+def test_a_call_inside_the_callers_inference_mode_runs_as_it_is():
+    """Called inside ``torch.inference_mode()`` the loop runs in the caller's mode (no copies out of it): the action
+    of a ``torch.no_grad()`` call, and the library's Jacobians by autograd still work there (``local_grad``)."""
+    make = lambda: _cluttered(MPPICBF, seed=4, barrier=_PlainCircle([[2.2, 2.0]], [0.5]))  # noqa: E731
+    ctrl, ref = make(), make()
+    with torch.inference_mode():
+        u = ctrl(NEAR)
+    with torch.no_grad():
+        v = ref(NEAR)
+    torch.testing.assert_close(u, v, rtol=0, atol=0)
+    assert u.is_inference() and ctrl.inference_mode

@@ -618,8 +618,8 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
     # ------------------------------------------------------------------------------ the horizon loop
     def _loop(self, x, U, eps, t):
         """:meth:`_rollout`, in inference mode where no gradient is wanted (module docstring, "Inference mode")."""
-        if torch.is_grad_enabled() or self.compile_rollout or not self.inference_mode:
-            return self._rollout(x, U, eps, t)
+        if torch.is_grad_enabled() or self.compile_rollout or not self.inference_mode or torch.is_inference_mode_enabled():
+            return self._rollout(x, U, eps, t)  # (a caller already in inference mode gets its own tensors)
         try:
             with torch.inference_mode():
                 rollout = self._rollout(x, U, eps, t)
