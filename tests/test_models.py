@@ -192,6 +192,30 @@ def test_hocbf_analytic_terms_match_autograd_and_finite_differences(dyn, moving)
     assert float(A.abs().min()) > 0  # the second-order rows are not void
 
 
+@pytest.mark.parametrize("dyn", [DoubleIntegrator2D(), DynamicUnicycle(), KinematicBicycle(speed_state=True)])
+def test_position_parts_are_the_dense_parts_entry_by_entry(dyn):
+    """``position_parts``: ``f``, the position's rows of ``df/dx`` and ``G`` entry by entry, the models' overrides
+    with ``None`` exactly where the dense part is zero at every state and floats where it is that constant
+    (the analytic high-order terms skip the zeros; the default reads the dense parts)."""
+    dyn = dyn.double()
+    n, m = dyn.state_dim, dyn.control_dim
+    x = _rand(64, n, seed=7)
+    fs, Jp, Gs = dyn.position_parts(x)
+    dense = (dyn.f(x), dyn.drift_jacobian(x)[..., :2, :], dyn.G(x))
+    for got, ref in ((fs, dense[0]), (Jp, dense[1].unbind(-2)), (Gs, dense[2].unbind(-2))):
+        entries = got if ref is dense[0] else [v for row in got for v in row]
+        want = ref.unbind(-1) if ref is dense[0] else [c for r in ref for c in r.unbind(-1)]
+        assert len(entries) == len(want)
+        for e, w in zip(entries, want):
+            if e is None:
+                assert float(w.abs().max()) == 0.0
+            elif isinstance(e, float):
+                assert bool((w == e).all())
+            else:
+                torch.testing.assert_close(e, w, rtol=0, atol=0)
+    assert len(fs) == n and all(len(row) == n for row in Jp) and len(Gs) == n and all(len(row) == m for row in Gs)
+
+
 def test_relative_degree_two_with_a_first_order_condition_is_an_error():
     obs = CircleObstacles([[1.0, 0.0]], [0.3])
     for dyn in (DoubleIntegrator2D(), DynamicUnicycle(), KinematicBicycle(speed_state=True)):

@@ -145,6 +145,18 @@ class ControlAffineDynamics(nn.Module):
         rows = [torch.zeros_like(x) if r is None else r for r in rows]
         return torch.stack(rows, -2)
 
+    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
+        """The parts of the model that analytic high-order CBF terms read, entry by entry: ``f_l`` (``n``
+        entries), the position's rows of ``df/dx`` (``[[df_0/dx_l], [df_1/dx_l]]``) and ``G_lk`` (``n`` lists of
+        ``m``), each a tensor ``(...)``, a float, or ``None`` for a structural zero (an entry that is zero for every
+        state). This default reads them off :meth:`f`, :meth:`drift_jacobian` and :meth:`G`, none zero; models
+        whose parts are sparse override it, and the terms skip their zeros
+        (:meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms`)."""
+        f, Jf, G = self.f(x), self.drift_jacobian(x), self.G(x)
+        n, m = self.state_dim, self.control_dim
+        return ([f[..., l] for l in range(n)], [[Jf[..., i, l] for l in range(n)] for i in (0, 1)],
+                [[G[..., l, k] for k in range(m)] for l in range(n)])  # fmt: skip
+
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """Planar position ``(..., n) -> (..., 2)`` (the first two coordinates)."""
         return x[..., :2]
@@ -264,6 +276,11 @@ class DoubleIntegrator2D(ControlAffineDynamics):
         J[0, 2] = J[1, 3] = 1.0
         return J.expand(*x.shape[:-1], 4, 4)
 
+    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
+        # f = (v_x, v_y, 0, 0), df_p/dx = [E_3; E_4] (the velocity), G = [0; I]
+        return ([x[..., 2], x[..., 3], None, None], [[None, None, 1.0, None], [None, None, None, 1.0]],
+                [[None, None], [None, None], [1.0, None], [None, 1.0]])  # fmt: skip
+
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         v = x[..., 2:4]
         return x + torch.cat((v, u.expand(v.shape)), -1) * self.dt
@@ -311,6 +328,13 @@ class DynamicUnicycle(ControlAffineDynamics):
         row1 = torch.stack((zero, zero, v * c, s), -1)
         zrow = torch.zeros_like(row0)
         return torch.stack((row0, row1, zrow, zrow), -2)
+
+    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
+        # f = (v cos, v sin, 0, 0), df_p/dx: (0, 0, -v sin, cos) and (0, 0, v cos, sin), G: a -> v, omega -> theta
+        th, v = x[..., 2], x[..., 3]
+        c, s = th.cos(), th.sin()
+        vc, vs = v * c, v * s
+        return [vc, vs, None, None], [[None, None, -vs, c], [None, None, vc, s]], [[None, None], [None, None], [None, 1.0], [1.0, None]]
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         th, v = x[..., 2], x[..., 3]

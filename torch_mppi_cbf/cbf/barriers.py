@@ -643,6 +643,11 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
             \partial_t\psi_1 = -2 v_o^	op w - 2k\,d^	op v_o ,
 
         ``E = [I_2\ 0]`` the position selector, ``df_p/dx`` from :meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.drift_jacobian`.
+        The model's parts are read entry by entry
+        (:meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.position_parts`) and its structural zeros skipped:
+        the double integrator's and the dynamic unicycle's rows take 74 and 87 tensor operations per horizon
+        step in the 20-circle field, against 174 and 187 with the dense parts (``scripts/count_ops.py``), with the
+        same values bit for bit.
 
         Returns:
             ``h``, ``psi_1``, ``dpsi_1/dt + L_f psi_1`` (``(..., J)``) and ``L_g psi_1`` (``(..., J, m)``).
@@ -651,36 +656,78 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
         # products with inner dimensions of 2 and n cost several times as much on a CPU)
         dx, dy = self._offset_xy(x, t)  # (..., J) each: p - o_j(t)
         h = torch.addcmul(dx * dx, dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
-        f = dynamics.f(x)
-        wx, wy = f[..., 0, None], f[..., 1, None]
+        # the model's parts entry by entry, its structural zeros (None) skipped (ControlAffineDynamics.position_parts)
+        fs, Jp, Gs = dynamics.position_parts(x)
+        fs = [None if v is None else v[..., None] for v in fs]
+        Jp = [[v[..., None] if isinstance(v, torch.Tensor) else v for v in row] for row in Jp]
+        Gs = [[v[..., None] if isinstance(v, torch.Tensor) else v for v in row] for row in Gs]
+        wx, wy = _or_zero(fs[0], dx), _or_zero(fs[1], dx)
         vo = None
         if self.velocities is not None:
             vo = align(self.velocities, x, self._batch_dims, 2)
             wx, wy = wx - vo[..., 0], wy - vo[..., 1]
         psi = 2.0 * torch.addcmul(dx * wx, dy, wy) + gain * h
-        Jfp = dynamics.drift_jacobian(x)  # (..., n, n): rows 0, 1 are the position's
         n = x.shape[-1]
-        grad = [2.0 * torch.addcmul(dx * Jfp[..., 0, l, None], dy, Jfp[..., 1, l, None]) for l in range(n)]  # (..., J) each
-        grad[0] = grad[0] + 2.0 * (wx + gain * dx)
-        grad[1] = grad[1] + 2.0 * (wy + gain * dy)
-        drift = grad[0] * f[..., 0, None]
-        for l in range(1, n):
-            drift = torch.addcmul(drift, grad[l], f[..., l, None])
+        grad = [_double(_mac(_times(dx, Jp[0][l]), dy, Jp[1][l])) for l in range(n)]  # (..., J) each, or None
+        grad[0] = _sum(grad[0], 2.0 * (wx + gain * dx))
+        grad[1] = _sum(grad[1], 2.0 * (wy + gain * dy))
+        drift = None
+        for l in range(n):
+            drift = _mac(drift, grad[l], fs[l])
+        drift = _or_zero(drift, dx)
         if vo is not None:
             drift = drift - 2.0 * torch.addcmul(vo[..., 0] * wx, vo[..., 1], wy) - 2.0 * gain * torch.addcmul(dx * vo[..., 0], dy, vo[..., 1])
-        G = dynamics.G(x)
         cols = []
-        for k in range(G.shape[-1]):
-            col = grad[0] * G[..., 0, k, None]
-            for l in range(1, n):
-                col = torch.addcmul(col, grad[l], G[..., l, k, None])
-            cols.append(col)
+        for k in range(len(Gs[0])):
+            col = None
+            for l in range(n):
+                col = _mac(col, grad[l], Gs[l][k])
+            cols.append(_or_zero(col, dx))
         lg = from_columns(cols)
         if self._padded:
             m = align(self.mask, x, self._batch_dims, 1)
             h, psi = torch.where(m, h, PAD_VALUE), torch.where(m, psi, PAD_VALUE)
             drift, lg = torch.where(m, drift, 0.0), torch.where(m[..., None], lg, 0.0)
         return h, psi, drift, lg
+
+
+def _times(a, b):
+    """``a * b`` for entries that are tensors, floats or ``None`` (a structural zero: the product is one too)."""
+    if a is None or b is None:
+        return None
+    if isinstance(b, float) and b == 1.0:
+        return a
+    return a * b
+
+
+def _mac(acc, a, b):
+    """``acc + a * b`` for entries that are tensors, floats or ``None`` (a structural zero), as one multiply-add
+    where all three are tensors."""
+    if a is None or b is None:
+        return acc
+    if acc is None:
+        return _times(a, b)
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        return torch.addcmul(acc, a, b)
+    return acc + _times(a, b)
+
+
+def _sum(*terms):
+    """The sum of the entries that are not ``None`` (``None`` if all are)."""
+    out = None
+    for t in terms:
+        if t is not None:
+            out = t if out is None else out + t
+    return out
+
+
+def _double(t):
+    return None if t is None else 2.0 * t
+
+
+def _or_zero(t, like: torch.Tensor):
+    """``t``, or zeros shaped and typed like ``like`` where it is a structural zero."""
+    return torch.zeros_like(like) if t is None else t
 
 
 class BarrierUnion(Barrier):

@@ -451,13 +451,16 @@ class MPPICBF(SamplingController):
             pick = lambda x, y: torch.where(keep.reshape(-1, *([1] * (x.dim() - 1))), x, y)  # noqa: E731
             mean, scale, slack, converged = (pick(x, y) for x, y in zip((mean, scale, slack, converged), alt))
             status = pick(status, self.layer.status(alt[2], b, alt[3])[1])
+            bounds = torch.where(keep.unsqueeze(-1), tight, b)
         else:
             redo = (~keep).nonzero().squeeze(-1)
+            bounds = tight  # (no selection over the rows where every program kept the floor, the common case)
             if redo.numel():
                 alt = self.layer.solve_prepared(A[redo], b[redo], mu0[redo], P0_full[redo], c[redo], None)
                 mean, scale, slack, converged = (x.index_put((redo,), y) for x, y in zip((mean, scale, slack, converged), alt))
                 status = status.index_put((redo,), self.layer.status(alt[2], b[redo], alt[3])[1])
-        return mean, scale, slack, converged, torch.where(keep.unsqueeze(-1), tight, b), keep, status
+                bounds = tight.index_put((redo,), b[redo])
+        return mean, scale, slack, converged, bounds, keep, status
 
     def _update_costs(self, x, U, du, S, t):
         return self.safe_update_costs(x, U, du, S, t) if self.safe_update else S
