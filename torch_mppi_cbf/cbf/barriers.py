@@ -646,8 +646,9 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
         The model's parts are read entry by entry
         (:meth:`~torch_mppi_cbf.dynamics.ControlAffineDynamics.position_parts`) and its structural zeros skipped:
         the double integrator's and the dynamic unicycle's rows take 74 and 87 tensor operations per horizon
-        step in the 20-circle field, against 174 and 187 with the dense parts (``scripts/count_ops.py``), with the
-        same values bit for bit.
+        step in the 20-circle field, against 174 and 187 with the dense parts (``scripts/count_ops.py``); against the
+        dense form on random states (both dtypes, static and moving circles, and the bicycle's default parts) the
+        values are the same bit for bit.
 
         Returns:
             ``h``, ``psi_1``, ``dpsi_1/dt + L_f psi_1`` (``(..., J)``) and ``L_g psi_1`` (``(..., J, m)``).
