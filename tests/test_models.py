@@ -216,6 +216,30 @@ def test_position_parts_are_the_dense_parts_entry_by_entry(dyn):
     assert len(fs) == n and all(len(row) == n for row in Jp) and len(Gs) == n and all(len(row) == m for row in Gs)
 
 
+def test_a_subclass_that_overrides_a_part_gets_the_dense_parts():
+    """A model derived from one with sparse ``position_parts`` that overrides ``f``, ``G`` or ``drift_jacobian``
+    reads the dense parts: its rows are those of its own overrides, not of the parent's zeros."""
+
+    class Pushed(DoubleIntegrator2D):
+        def f(self, x):
+            return super().f(x) + torch.tensor([0.5, 0.0, 0.3, 0.0], dtype=x.dtype)
+
+        def drift_jacobian(self, x):
+            return super().drift_jacobian(x)
+
+    dyn, ref = Pushed().double(), DoubleIntegrator2D().double()
+    x = _rand(6, 4, seed=8)
+    fs, _, _ = dyn.position_parts(x)
+    assert all(v is not None for v in fs) and float(fs[2].min()) == 0.3
+    obs = CircleObstacles([[1.0, 0.5]], [0.3]).double()
+    k1 = torch.tensor(1.3, dtype=D)
+    mine, theirs = obs.hocbf_terms(x, dyn, None, k1), obs.hocbf_terms(x, ref, None, k1)
+    auto = hocbf_autograd(obs, dyn, x, torch.zeros(6, 2, dtype=D), None, LinearClassK(k1))
+    for a, b in zip(mine, auto):
+        torch.testing.assert_close(a, b)
+    assert not torch.allclose(mine[1], theirs[1])  # the push enters psi_1
+
+
 def test_relative_degree_two_with_a_first_order_condition_is_an_error():
     obs = CircleObstacles([[1.0, 0.0]], [0.3])
     for dyn in (DoubleIntegrator2D(), DynamicUnicycle(), KinematicBicycle(speed_state=True)):

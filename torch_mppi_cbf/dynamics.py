@@ -145,17 +145,27 @@ class ControlAffineDynamics(nn.Module):
         rows = [torch.zeros_like(x) if r is None else r for r in rows]
         return torch.stack(rows, -2)
 
-    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
-        """The parts of the model that analytic high-order CBF terms read, entry by entry: ``f_l`` (``n``
-        entries), the position's rows of ``df/dx`` (``[[df_0/dx_l], [df_1/dx_l]]``) and ``G_lk`` (``n`` lists of
-        ``m``), each a tensor ``(...)``, a float, or ``None`` for a structural zero (an entry that is zero for every
-        state). This default reads them off :meth:`f`, :meth:`drift_jacobian` and :meth:`G`, none zero; models
-        whose parts are sparse override it, and the terms skip their zeros
-        (:meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.hocbf_terms`)."""
-        f, Jf, G = self.f(x), self.drift_jacobian(x), self.G(x)
+    def position_parts(self, x: torch.Tensor, jacobian: bool = True) -> tuple[list, list | None, list]:
+        """The parts of the model that analytic barrier rows read, entry by entry: ``f_l`` (``n`` entries), the
+        position's rows of ``df/dx`` (``[[df_0/dx_l], [df_1/dx_l]]``; ``None`` without ``jacobian``) and ``G_lk``
+        (``n`` lists of ``m``), each a tensor ``(...)``, a float, or ``None`` for a structural zero (an entry that is
+        zero for every state). This default reads them off :meth:`f`, :meth:`drift_jacobian` and :meth:`G`, none
+        zero; models whose parts are sparse override it, and the rows skip their zeros
+        (:meth:`~torch_mppi_cbf.cbf.barriers.CircleObstacles.lie_derivatives` and ``hocbf_terms``). An override
+        holds only for the class that wrote it: a subclass that overrides :meth:`f`, :meth:`G` or
+        :meth:`drift_jacobian` gets this default (:meth:`_parts_hold`)."""
+        f, G = self.f(x), self.G(x)
         n, m = self.state_dim, self.control_dim
-        return ([f[..., l] for l in range(n)], [[Jf[..., i, l] for l in range(n)] for i in (0, 1)],
-                [[G[..., l, k] for k in range(m)] for l in range(n)])  # fmt: skip
+        Jp = None
+        if jacobian:
+            Jf = self.drift_jacobian(x)
+            Jp = [[Jf[..., i, l] for l in range(n)] for i in (0, 1)]
+        return [f[..., l] for l in range(n)], Jp, [[G[..., l, k] for k in range(m)] for l in range(n)]
+
+    def _parts_hold(self, owner: type) -> bool:
+        """The sparse :meth:`position_parts` written for class ``owner`` apply to this model: it overrides none of
+        ``f``, ``G`` and ``drift_jacobian``."""
+        return all(getattr(type(self), name) is getattr(owner, name) for name in ("f", "G", "drift_jacobian"))
 
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """Planar position ``(..., n) -> (..., 2)`` (the first two coordinates)."""
@@ -200,6 +210,14 @@ class Unicycle(ControlAffineDynamics):
         zero, one = torch.zeros_like(th), torch.ones_like(th)
         return torch.stack((th.cos(), zero, th.sin(), zero, zero, one), -1).unflatten(-1, (3, 2))  # one stack
 
+    def position_parts(self, x: torch.Tensor, jacobian: bool = True) -> tuple[list, list | None, list]:
+        # f = 0, G = [[cos, 0], [sin, 0], [0, 1]]
+        if not self._parts_hold(Unicycle):
+            return super().position_parts(x, jacobian)
+        th = x[..., 2]
+        none = [None, None, None]
+        return none, [none, none] if jacobian else None, [[th.cos(), None], [th.sin(), None], [None, 1.0]]
+
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         # Same as the base Euler step, written out: avoids building G for (K, n, m) batches in the hot loop.
         # One stack and one fused update instead of three: fewer ops per horizon step, same arithmetic.
@@ -231,6 +249,12 @@ class SingleIntegrator2D(ControlAffineDynamics):
     def G(self, x: torch.Tensor) -> torch.Tensor:  # noqa: N802
         eye = torch.eye(2, dtype=x.dtype, device=x.device)
         return eye.expand(*x.shape[:-1], 2, 2)
+
+    def position_parts(self, x: torch.Tensor, jacobian: bool = True) -> tuple[list, list | None, list]:
+        # f = 0, G = I
+        if not self._parts_hold(SingleIntegrator2D):
+            return super().position_parts(x, jacobian)
+        return [None, None], [[None, None], [None, None]] if jacobian else None, [[1.0, None], [None, 1.0]]
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return x + u * self.dt
@@ -276,10 +300,12 @@ class DoubleIntegrator2D(ControlAffineDynamics):
         J[0, 2] = J[1, 3] = 1.0
         return J.expand(*x.shape[:-1], 4, 4)
 
-    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
+    def position_parts(self, x: torch.Tensor, jacobian: bool = True) -> tuple[list, list | None, list]:
         # f = (v_x, v_y, 0, 0), df_p/dx = [E_3; E_4] (the velocity), G = [0; I]
-        return ([x[..., 2], x[..., 3], None, None], [[None, None, 1.0, None], [None, None, None, 1.0]],
-                [[None, None], [None, None], [1.0, None], [None, 1.0]])  # fmt: skip
+        if not self._parts_hold(DoubleIntegrator2D):
+            return super().position_parts(x, jacobian)
+        Jp = [[None, None, 1.0, None], [None, None, None, 1.0]] if jacobian else None
+        return [x[..., 2], x[..., 3], None, None], Jp, [[None, None], [None, None], [1.0, None], [None, 1.0]]
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         v = x[..., 2:4]
@@ -329,12 +355,15 @@ class DynamicUnicycle(ControlAffineDynamics):
         zrow = torch.zeros_like(row0)
         return torch.stack((row0, row1, zrow, zrow), -2)
 
-    def position_parts(self, x: torch.Tensor) -> tuple[list, list, list]:
+    def position_parts(self, x: torch.Tensor, jacobian: bool = True) -> tuple[list, list | None, list]:
         # f = (v cos, v sin, 0, 0), df_p/dx: (0, 0, -v sin, cos) and (0, 0, v cos, sin), G: a -> v, omega -> theta
+        if not self._parts_hold(DynamicUnicycle):
+            return super().position_parts(x, jacobian)
         th, v = x[..., 2], x[..., 3]
         c, s = th.cos(), th.sin()
         vc, vs = v * c, v * s
-        return [vc, vs, None, None], [[None, None, -vs, c], [None, None, vc, s]], [[None, None], [None, None], [None, 1.0], [1.0, None]]
+        Jp = [[None, None, -vs, c], [None, None, vc, s]] if jacobian else None
+        return [vc, vs, None, None], Jp, [[None, None], [None, None], [None, 1.0], [1.0, None]]
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         th, v = x[..., 2], x[..., 3]

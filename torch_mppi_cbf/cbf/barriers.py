@@ -616,18 +616,21 @@ class CircleObstacles(ObstacleRows, Barrier):
     def lie_derivatives(self, x, dynamics, t=None):
         # Only the position rows of f and G matter: dh/dx is zero elsewhere. Without drift and motion
         # the drift term is zero; skipping it saves a multiply-reduce per horizon step of the controllers.
-        # dh/dp = 2 d, by coordinate; the factor 2 on the small operands (exact: a power of two)
+        # dh/dp = 2 d, by coordinate; the factor 2 on the small operands (exact: a power of two); the model's parts
+        # entry by entry, its structural zeros skipped (ControlAffineDynamics.position_parts)
         dx, dy = self._offset_xy(x, t)
         h = torch.addcmul(dx.square(), dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
+        fs, _, Gs = dynamics.position_parts(x, jacobian=False)
         if dynamics.drift_free and self.velocities is None:
             lfh = h.new_zeros(()).expand(h.shape)
         else:
-            fp = dynamics.f(x)[..., None, :2] if not dynamics.drift_free else 0.0
+            w = [None if dynamics.drift_free or v is None else v[..., None] for v in fs[:2]]
             if self.velocities is not None:
-                fp = fp - align(self.velocities, x, self._batch_dims, 2)
-            fp = 2.0 * fp
-            lfh = torch.addcmul(dx * fp[..., 0], dy, fp[..., 1])
-        lgh = position_rows(dx, dy, 2.0 * dynamics.G(x))
+                vo = align(self.velocities, x, self._batch_dims, 2)
+                w = [-vo[..., i] if w[i] is None else w[i] - vo[..., i] for i in (0, 1)]
+            lfh = _or_zero(_mac(_times(dx, _double(w[0])), dy, _double(w[1])), dx)
+        two = [[_double(v[..., None] if isinstance(v, torch.Tensor) else v) for v in row] for row in Gs[:2]]
+        lgh = from_columns([_or_zero(_mac(_times(dx, two[0][k]), dy, two[1][k]), dx) for k in range(len(Gs[0]))])
         return self._pad(x, h, lfh, lgh)
 
     def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):
