@@ -112,8 +112,9 @@ def test_one_channel_agrees_with_the_general_parallel_row_closed_form(m, J):
 def test_a_batch_on_one_axis_takes_the_one_channel_form_and_matches_the_general_one(m, axis, dtype, monkeypatch):
     """Every row of the batch on one axis (the unicycle's rows): the float-arithmetic form
     (``native_separable._one_channel``, module docstring "One channel") runs, and gives the general form's points
-    and certificates bit for bit, including the instances both refuse (slack needed, a zero row that fails, a NaN
-    or an infinite entry)."""
+    and certificates (equal values: signed zeros aside, bit for bit), including the instances both refuse (slack
+    needed, a zero row that fails, a NaN or an infinite entry) and non-finite or overflowing nominals; a batch with
+    a bound ``-inf`` or a second column takes the general form."""
     import math
 
     from torch_mppi_cbf.solver import native_separable as ns
@@ -122,7 +123,7 @@ def test_a_batch_on_one_axis_takes_the_one_channel_form_and_matches_the_general_
     b[:40, 0] = torch.where(A[:40, 0, axis] == 0, 0.5, b[:40, 0])  # zero rows that fail
     A[40, 3, axis], b[41, 2], b[42, 5], P0[43, (axis + 1) % m, 0] = math.nan, math.inf, math.nan, math.inf
     mu0[44, (axis + 1) % m] = -math.inf
-    b[45, 1] = -math.inf  # a row that always holds
+    mu0[45, axis] = math.inf  # an infinite nominal on the channel: the general form certifies a finite point
     A[46, 4, axis], b[46, 4] = -0.0, 0.25  # a zero row written -0
     b[47, 3] = torch.where(A[47, 3, axis] == 0, math.nan, b[47, 3])  # NaN: refused where it decides
     calls, original = [], ns._one_channel
@@ -135,11 +136,19 @@ def test_a_batch_on_one_axis_takes_the_one_channel_form_and_matches_the_general_
         assert torch.equal(x, y)
     assert 0.2 < float(got.found.double().mean()) < 0.95  # both certified and refused instances
     assert not bool(got.found[40:45].any()) and not bool(got.found[:40][(A[:40, 0, axis] == 0)].any())
-    # a batch with a second column carrying an entry takes the general form
-    calls.clear()
-    A[7, 2, (axis + 1) % m] = 0.5
-    ns.separable_candidates(A, b, mu0, P0, c, feas_tol=TOL)
-    assert calls == []
+    # a bound -inf (a row that always holds; NaN bounds beside it), or a second column carrying an entry: the
+    # general form
+    for edit in ("inf", "column"):
+        calls.clear()
+        A2, b2 = A.clone(), b.clone()
+        if edit == "inf":
+            b2[7, 1] = -math.inf
+        else:
+            A2[7, 2, (axis + 1) % m] = 0.5
+        got = ns.separable_candidates(A2, b2, mu0, P0, c, feas_tol=TOL)
+        assert calls == [], edit
+        for x, y in zip(got, ns._channels(A2, b2, mu0, P0, c, feas_tol=TOL)[:4]):
+            assert torch.equal(x, y)
 
 
 @pytest.mark.parametrize("off_axis", [0, 3])

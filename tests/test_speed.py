@@ -211,7 +211,7 @@ def test_a_call_without_gradients_runs_the_loop_in_inference_mode_and_leaves_ord
         torch.testing.assert_close(u, v, rtol=0, atol=0)
         for name, t in _tensors(ctrl.last).items():
             torch.testing.assert_close(t, getattr(twin.last, name), rtol=0, atol=0, equal_nan=True, msg=name)
-    assert seen == [True, False, True, False] and ctrl.inference_mode
+    assert seen == [True, False, True, False] and ctrl.inference_mode is None
     for t in (ctrl.nominal, ctrl.clock, u, *_tensors(ctrl.last).values()):
         assert not t.is_inference()
     w = torch.ones(3, dtype=D, requires_grad=True)
@@ -231,10 +231,12 @@ class _PlainCircle(CircleObstacles):
 
 
 def test_a_loop_that_needs_autograd_on_its_tensors_runs_again_without_inference_mode():
-    """The high-order CBF by autograd differentiates through the class-K gain made in the loop, which inference
-    mode cannot save for backward: the first call runs the loop again without it, gives the action of a controller
-    that never tried (``inference_mode = False``), and the controller stays out of inference mode; a barrier whose
-    Jacobian alone is by autograd (the library's :func:`~torch_mppi_cbf.local_grad.local_grad`) keeps it."""
+    """With inference mode asked for (``inference_mode = True``; by default a barrier class written outside the
+    library keeps the loop out of it): the high-order CBF by autograd differentiates through the class-K gain made
+    in the loop, which inference mode cannot save for backward, so the first call runs the loop again without it,
+    gives the action of a controller that never tried (``inference_mode = False``), and the controller stays out of
+    inference mode; a barrier whose Jacobian alone is by autograd (the library's
+    :func:`~torch_mppi_cbf.local_grad.local_grad`) keeps it."""
     from helpers import AutogradDoubleIntegrator
 
     make = lambda cond, dyn: make_controller(MPPICBF, 16, 5, _PlainCircle([[2.2, 2.0]], [0.5]), dyn, double=True, seed=1,  # noqa: E731
@@ -243,7 +245,7 @@ def test_a_loop_that_needs_autograd_on_its_tensors_runs_again_without_inference_
              ("continuous", Unicycle, NEAR, True))  # fmt: skip
     for cond, dyn, x, stays in cases:
         ctrl, ref = make(cond, dyn()), make(cond, dyn())
-        ref.inference_mode = False
+        ctrl.inference_mode, ref.inference_mode = True, False
         with torch.no_grad():
             for _ in range(2):
                 torch.testing.assert_close(ctrl(x), ref(x), rtol=0, atol=0)
@@ -260,4 +262,24 @@ def test_a_call_inside_the_callers_inference_mode_runs_as_it_is():
     with torch.no_grad():
         v = ref(NEAR)
     torch.testing.assert_close(u, v, rtol=0, atol=0)
-    assert u.is_inference() and ctrl.inference_mode
+    assert u.is_inference() and ctrl.inference_mode is None
+    assert not ctrl.nominal.is_inference() and not ctrl.clock.is_inference()  # the kept state stays ordinary
+    ctrl(NEAR).sum().backward()  # a call with gradients after it
+    assert ctrl.log_alpha.grad is not None
+
+
+def test_parts_written_outside_the_library_keep_the_loop_out_of_inference_mode(monkeypatch):
+    """``inference_mode = None`` (the default): a barrier class written elsewhere, or a plain cost function
+    (``FunctionCost``, user code), keeps the loop out of inference mode (``torch.enable_grad()`` does nothing
+    there, so an autograd Jacobian of the user's could silently change); the library's own parts take it."""
+    seen = []
+    loop = base.SamplingController._rollout
+    monkeypatch.setattr(base.SamplingController, "_rollout", lambda self, *a: seen.append(torch.is_inference_mode_enabled()) or loop(self, *a))
+    plain = lambda x, u: (x[..., :2] - 4.0).square().sum(-1)  # noqa: E731
+    cases = ((_cluttered(MPPICBF), True), (_cluttered(MPPICBF, barrier=_PlainCircle([[2.2, 2.0]], [0.5])), False),
+             (MPPI(Unicycle(), plain, CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=8, horizon=4), False))  # fmt: skip
+    for ctrl, on in cases:
+        seen.clear()
+        with torch.no_grad():
+            ctrl(NEAR)
+        assert seen == [on]

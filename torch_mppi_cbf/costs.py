@@ -152,6 +152,9 @@ class CollisionPenalty(nn.Module):
 class FunctionCost(nn.Module):
     """A plain running cost ``fn(x, u) -> (...)`` (pytorch_mppi's ``running_cost(state, action)``) as a cost module.
 
+    (``runs_user_code``: the controllers' loop keeps inference mode off for it unless told otherwise,
+    :mod:`torch_mppi_cbf.controllers.base`, "Inference mode".)
+
     The controllers call costs as ``cost(x, u, dynamics)`` inside their horizon loop, on chunks of steps
     ``x (E, c, K, n)``, ``u (E, c, K, m)`` (one step ``(E, K, n)`` when compiled; the whole rollout
     ``(E, K, T, n)`` in ``_running_cost``): ``fn`` must treat each state independently and broadcast over
@@ -164,6 +167,8 @@ class FunctionCost(nn.Module):
         >>> cost(torch.ones(4, 3), torch.ones(4, 2), None)
         tensor([3.2000, 3.2000, 3.2000, 3.2000])
     """
+
+    runs_user_code = True
 
     def __init__(self, fn) -> None:
         super().__init__()

@@ -537,6 +537,8 @@ class FunctionDynamics(ControlAffineDynamics):
                 [0., 1.]]))
     """
 
+    runs_user_code = True  # (the controllers' loop keeps inference mode off for it unless told otherwise)
+
     control_affine = False
 
     def __init__(self, step, state_dim: int, control_dim: int, dt: float, *, speed=None,

@@ -596,8 +596,8 @@ class CircleObstacles(ObstacleRows, Barrier):
         return (h, *(torch.where(m.reshape(*m.shape, *([1] * (o.dim() - h.dim()))), o, 0.0) for o in others))
 
     def forward(self, x: torch.Tensor, t=None) -> torch.Tensor:
-        dx, dy = self._offset_xy(x, t)
-        h = torch.addcmul(dx.square(), dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
+        d = self._offset(x, t)
+        h = _sqnorm(d) - align(self.radii, x, self._batch_dims, 1).square()
         return self._pad(x, h)[0]
 
     def jacobian(self, x: torch.Tensor, t=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -36,15 +36,21 @@ effect at the next call. Assigning ``ctrl.barrier = other`` replaces it everywhe
 ``other`` has the same rows and environment batch; anything else is refused.
 
 **Inference mode.** A call with gradients disabled (``torch.no_grad()``, the usual closed loop) runs the horizon
-loop under ``torch.inference_mode()``: no autograd bookkeeping per operation, which the eager step, set by its
-number of operations, pays at every one of them (docs/controllers.md, "Speed, compilation and memory"). The loop's
-results are copied out as ordinary tensors (:func:`_ordinary`), so the nominal sequence, the clock and
+loop under ``torch.inference_mode()`` where every part the loop calls is this library's own (:attr:`inference_mode`
+``None``, the default: each module of the controller a class of the package, not a subclass written elsewhere, and
+no wrapped function of the user's, ``FunctionCost`` or ``FunctionDynamics``): no autograd bookkeeping per
+operation, which the eager step, set by its number of operations, pays at every one of them (docs/controllers.md,
+"Speed, compilation and memory"). Code of the user's stays out of it, because ``torch.enable_grad()`` does nothing
+in inference mode: an autograd Jacobian guarded by ``requires_grad`` would silently give zeros there.
+``ctrl.inference_mode = True`` turns it on whatever the parts (for code that runs no autograd), ``False`` off. The
+loop's results are copied out as ordinary tensors (:func:`_ordinary`), so the nominal sequence, the clock and
 ``ctrl.last`` hold none of inference mode's tensors and may enter a later computation with gradients. The
 library's own Jacobians by autograd run with inference mode off (:mod:`torch_mppi_cbf.local_grad`); where the
 loop still needs autograd on its own tensors (the high-order CBF by autograd, which differentiates through the
-class-K gain; a model, barrier or cost of the user's that runs autograd), its first call fails in inference mode
-and runs again without it, and :attr:`inference_mode` turns False for good. Set ``ctrl.inference_mode = False``
-to skip that first try. With gradients enabled, or ``compile=True``, the loop runs as it is.
+class-K gain), the call's loop fails in inference mode with autograd's error and runs again without it, and
+:attr:`inference_mode` turns False for good (any other error is raised as it is). With gradients enabled, or
+``compile=True``, the loop runs as it is; inside the caller's own inference mode it runs in that, and the nominal
+sequence and the clock are still stored as ordinary tensors.
 
 **Modules.** The loop lives here (:class:`SamplingController`: construction, state handling, ``forward``, the
 horizon loop); the options' defaults, validators and memory budget in :mod:`.options`, the class-K gains and
@@ -100,6 +106,16 @@ about this many bytes, ``E K (2 J + n + m)`` entries per step (the barrier's off
 row): the whole rollout at once for small batches, where fewer operations win, single steps for large
 ones, where temporaries beyond the cache cost more than the operations saved (chosen by timing MPPI on the
 unicycle, K from 10^2 to 10^4, J = 3 and 20, float32 and float64: a budget in bytes serves both dtypes)."""
+
+
+_PACKAGE = __name__.split(".")[0]
+
+
+def _autograd_error(err: RuntimeError) -> bool:
+    """``err`` is autograd's refusal in inference mode (a tensor made there saved for backward, a gradient of a
+    value without a graph, ``requires_grad`` set on an inference tensor)."""
+    text = str(err).lower()
+    return "inference" in text or "grad" in text
 
 
 def _ordinary(t: torch.Tensor) -> torch.Tensor:
@@ -346,7 +362,6 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         self.compile_rollout = check("compile", compile)
         self.terminal_cost = check("terminal_cost", terminal_cost)
         self.num_threads = check("num_threads", num_threads)
-        self.inference_mode = True  # a call without gradients runs the loop in inference mode (module docstring)
 
         dtype = torch.get_default_dtype()
         self._init_gains(alpha, alpha2, c if c is not None else c_default, dtype)
@@ -599,8 +614,12 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
             action = torch.where(keep[:, None], action, self.u_init)
             shifted = torch.where(keep[:, None, None], shifted, U)
             clock = torch.where(keep, clock, self.clock.reshape(-1))
-        self.nominal = (shifted.detach() if self.detach_nominal else shifted).reshape(self.nominal.shape)
-        self.clock = clock.reshape(self.clock.shape)
+        nominal = (shifted.detach() if self.detach_nominal else shifted).reshape(self.nominal.shape)
+        clock = clock.reshape(self.clock.shape)
+        if torch.is_inference_mode_enabled():  # the caller's inference mode: the state kept is ordinary all the same
+            with torch.inference_mode(False):
+                nominal, clock = nominal.clone(), clock.clone()
+        self.nominal, self.clock = nominal, clock
         if self._void_checks > 0:
             self._void_checks -= 1
             self._warn_void_rows(states, time)
@@ -616,17 +635,37 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         return pick(action)
 
     # ------------------------------------------------------------------------------ the horizon loop
+    inference_mode: bool | None = None
+    """Run the loop of a call without gradients in inference mode: ``None`` (default) where every part is this
+    library's own, ``True`` always, ``False`` never (module docstring, "Inference mode")."""
+
+    def _library_loop(self) -> bool:
+        """Every module of the controller is a class of this package (not a subclass written elsewhere) and none
+        runs a function of the user's (``runs_user_code``)."""
+        for mod in self.modules():
+            cls = type(mod)
+            name = cls.__module__
+            if getattr(cls, "runs_user_code", False):
+                return False
+            if not (name == _PACKAGE or name.startswith(_PACKAGE + ".") or name.startswith("torch.nn.")):
+                return False
+        return True
+
     def _loop(self, x, U, eps, t):
         """:meth:`_rollout`, in inference mode where no gradient is wanted (module docstring, "Inference mode")."""
-        if torch.is_grad_enabled() or self.compile_rollout or not self.inference_mode or torch.is_inference_mode_enabled():
+        on = self.inference_mode
+        if torch.is_grad_enabled() or self.compile_rollout or on is False or torch.is_inference_mode_enabled():
             return self._rollout(x, U, eps, t)  # (a caller already in inference mode gets its own tensors)
+        if on is None and not self._library_loop():
+            return self._rollout(x, U, eps, t)
         try:
             with torch.inference_mode():
                 rollout = self._rollout(x, U, eps, t)
-        except RuntimeError:
-            # something in the loop runs autograd on the loop's tensors (a Jacobian of the high-order CBF that
-            # saves a class-K gain made in the loop, a model or barrier of the user's): the loop again without
-            # inference mode, and so from now on (an error of another cause comes again from that run)
+        except RuntimeError as err:
+            if not _autograd_error(err):
+                raise
+            # the loop runs autograd on its own tensors (a Jacobian of the high-order CBF that saves a class-K gain
+            # made in the loop): the loop again without inference mode, and so from now on
             self.inference_mode = False
             return self._rollout(x, U, eps, t)
         return tuple(_ordinary(r) for r in rollout)

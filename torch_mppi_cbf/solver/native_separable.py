@@ -41,8 +41,10 @@ nonzero entries, found by one reduction and a host synchronisation: the unicycle
 per-row bookkeeping (which channel, which side) is the sign of ``k_j = a_ji``, and the stage computes ``lo``,
 ``hi`` and the zero rows' test in float arithmetic on ``(B, J)``: ``lo = max_j n_j / k_j^+`` with ``k^+ =
 max(k, 0) + 0`` and ``n_j = b_j`` where ``k_j > 0``, ``-1`` elsewhere (``-1 / +0 = -inf``), ``hi`` the same on
-``-k``, a zero row failing where ``max(b_j - tol', 0)`` is positive. The result is the general formula's, bit
-for bit (``tests/test_native_separable.py``). On this CPU a comparison that makes a bool tensor, a ``where``, a
+``-k``, a zero row failing where ``max(b_j - tol', 0)`` is positive. A batch with a bound ``b_j = -inf`` (a row
+that always holds, whose numerator would be ``-inf`` times 0) takes the general form. The result is the general
+formula's, bit for bit but for the sign of a zero (``tests/test_native_separable.py``; 20 000 random batches
+with infinite, NaN, huge and signed-zero entries, a scratch comparison, agreed on every value). On this CPU a comparison that makes a bool tensor, a ``where``, a
 ``masked_fill`` or a maximum over a last dimension of ``J`` costs 5 to 16 times a multiply at ``(1000, 20)``,
 and this form has few of them (``BENCHMARKS.md``, "The rows' bookkeeping: masks against float arithmetic",
 ``scripts/bench_layout.py``: the bound ``lo`` in 73 against 128 microseconds).
@@ -52,6 +54,8 @@ general stages' (this structure would miss changes of ``A`` off the axes).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -85,9 +89,11 @@ def separable_candidates(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0
     """
     B, J, m = A.shape
     if A.numel():
-        # the columns that carry an entry (NaN counts: amax propagates it); at most one: the one-channel form
-        carried = [i for i, v in enumerate(A.abs().amax((0, 1)).tolist()) if v != 0.0]
-        if len(carried) <= 1:
+        # the columns that carry an entry (NaN counts: amax propagates it); at most one, and no bound -inf (a row
+        # that always holds: its numerator below would be -inf times 0), the one-channel form
+        stats = torch.cat((A.abs().amax((0, 1)), b.fmin(b.new_tensor(math.inf)).amin().reshape(1))).tolist()  # (NaN b: +inf)
+        carried = [i for i, v in enumerate(stats[:m]) if v != 0.0]
+        if len(carried) <= 1 and stats[m] != -math.inf:
             return _one_channel(A, b, mu0, P0, c, carried[0] if carried else 0, feas_tol=feas_tol)
     return _channels(A, b, mu0, P0, c, feas_tol=feas_tol)
 
@@ -141,6 +147,13 @@ def _channels(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Ten
     return Candidate(mean, scale, torch.zeros_like(b), ok)
 
 
+@constant_cache(16)
+def _others(m: int, i: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The channels but ``i`` (an index ``(m - 1,)``) and ``m - 1`` ones."""
+    idx = torch.tensor([j for j in range(m) if j != i], device=device)
+    return idx, torch.ones(m - 1, dtype=dtype, device=device)
+
+
 def _one_channel(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.Tensor, c: torch.Tensor, i: int, *,
                  feas_tol: float) -> Candidate:
     """:func:`separable_candidates` where no column of ``A`` but ``i`` has a nonzero entry (module docstring,
@@ -148,7 +161,6 @@ def _one_channel(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.
     B, J, m = A.shape
     ones = _constants(m, A.dtype, A.device)[0]
     k = A[..., i]  # (B, J): a_j = k_j e_i (a contiguous slice in the rows' layout)
-    b = b.clamp_min(-torch.finfo(b.dtype).max)  # b_j = -inf (a row that always holds) times 0 below is not NaN
     # lo = max of b_j / k_j over k_j > 0 and hi = min over k_j < 0 (a NaN k_j: a NaN bound, refused below, as
     # the general form): numerators -1 over +0 (-inf) outside the side, so no mask and no where over (B, J)
     kp = k.clamp_min(0.0) + 0.0  # (+ 0: -0 becomes +0)
@@ -169,8 +181,12 @@ def _one_channel(A: torch.Tensor, b: torch.Tensor, mu0: torch.Tensor, P0: torch.
     cx = torch.where(shrink, 0.0, c * xi)
     y = torch.maximum(torch.minimum(mu, hi - cx), lo + cx)
     # refused as in the general form: a non-finite coordinate of the point (the other channels keep mu0 and
-    # their rows of P0), lo > hi (slack needed), a zero row that fails
-    bad = ((y + xi + (mu0 + xi0) @ ones) * 0.0 != 0.0) | (lo > hi) | fails
+    # the norms of their rows of P0), lo > hi (slack needed), a zero row that fails
+    finite = (y + xi) * 0.0
+    if m > 1:
+        idx, ones_rest = _others(m, i, A.dtype, A.device)
+        finite = finite + ((mu0 + xi0).index_select(1, idx) * 0.0) @ ones_rest
+    bad = (finite != 0.0) | (lo > hi) | fails
     ok = ~bad
     y = torch.where(ok, y, mu)
     ratio = torch.where(ok & (xi0_i > 0), xi / xi0_i, 1.0)
