@@ -269,15 +269,18 @@ def test_a_call_inside_the_callers_inference_mode_runs_as_it_is():
 
 
 def test_parts_written_outside_the_library_keep_the_loop_out_of_inference_mode(monkeypatch):
-    """``inference_mode = None`` (the default): a barrier class written elsewhere, or a plain cost function
-    (``FunctionCost``, user code), keeps the loop out of inference mode (``torch.enable_grad()`` does nothing
-    there, so an autograd Jacobian of the user's could silently change); the library's own parts take it."""
+    """``inference_mode = None`` (the default): a barrier class written elsewhere, or a plain cost function of the
+    user's (wrapped in ``FunctionCost``), keeps the loop out of inference mode (``torch.enable_grad()`` does nothing
+    there, so an autograd Jacobian of the user's could silently change); the library's own parts, a wrapped method
+    of a library object included, take it."""
     seen = []
     loop = base.SamplingController._rollout
     monkeypatch.setattr(base.SamplingController, "_rollout", lambda self, *a: seen.append(torch.is_inference_mode_enabled()) or loop(self, *a))
     plain = lambda x, u: (x[..., :2] - 4.0).square().sum(-1)  # noqa: E731
+    circle = lambda: CircleObstacles([[2.2, 2.0]], [0.5])  # noqa: E731
     cases = ((_cluttered(MPPICBF), True), (_cluttered(MPPICBF, barrier=_PlainCircle([[2.2, 2.0]], [0.5])), False),
-             (MPPI(Unicycle(), plain, CircleObstacles([[2.2, 2.0]], [0.5]), num_samples=8, horizon=4), False))  # fmt: skip
+             (MPPI(Unicycle(), plain, circle(), num_samples=8, horizon=4), False),
+             (MPPI(Unicycle(), GoalCost([4.0, 4.0]).forward, circle(), num_samples=8, horizon=4), True))  # fmt: skip
     for ctrl, on in cases:
         seen.clear()
         with torch.no_grad():

@@ -14,6 +14,7 @@ from torch import nn
 
 from .cbf.barriers import Barrier, align
 from .dynamics import ControlAffineDynamics
+from .local_grad import library_code
 from .signatures import arity, describe
 
 __all__ = ["GoalCost", "CollisionPenalty", "FunctionCost", "as_cost"]
@@ -152,8 +153,8 @@ class CollisionPenalty(nn.Module):
 class FunctionCost(nn.Module):
     """A plain running cost ``fn(x, u) -> (...)`` (pytorch_mppi's ``running_cost(state, action)``) as a cost module.
 
-    (``runs_user_code``: the controllers' loop keeps inference mode off for it unless told otherwise,
-    :mod:`torch_mppi_cbf.controllers.base`, "Inference mode".)
+    (:attr:`runs_user_code`: a function that is not the package's own keeps the controllers' loop out of
+    inference mode unless told otherwise, :mod:`torch_mppi_cbf.controllers.base`, "Inference mode".)
 
     The controllers call costs as ``cost(x, u, dynamics)`` inside their horizon loop, on chunks of steps
     ``x (E, c, K, n)``, ``u (E, c, K, m)`` (one step ``(E, K, n)`` when compiled; the whole rollout
@@ -168,7 +169,10 @@ class FunctionCost(nn.Module):
         tensor([3.2000, 3.2000, 3.2000, 3.2000])
     """
 
-    runs_user_code = True
+    @property
+    def runs_user_code(self) -> bool:
+        """The wrapped function is not this package's own (:func:`~torch_mppi_cbf.local_grad.library_code`)."""
+        return not library_code(self.fn)
 
     def __init__(self, fn) -> None:
         super().__init__()

@@ -33,7 +33,7 @@ import math
 import torch
 from torch import nn
 
-from .local_grad import local_grad, ordinary
+from .local_grad import library_code, local_grad, ordinary
 from .signatures import arity, describe
 
 __all__ = [
@@ -537,7 +537,11 @@ class FunctionDynamics(ControlAffineDynamics):
                 [0., 1.]]))
     """
 
-    runs_user_code = True  # (the controllers' loop keeps inference mode off for it unless told otherwise)
+    @property
+    def runs_user_code(self) -> bool:
+        """The step (or speed) function is not this package's own: it keeps the controllers' loop out of
+        inference mode unless told otherwise (:func:`~torch_mppi_cbf.local_grad.library_code`)."""
+        return not all(library_code(fn) for fn in (self._step, self._speed) if fn is not None)
 
     control_affine = False
 

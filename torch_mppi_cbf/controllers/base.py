@@ -71,6 +71,7 @@ from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
 from ..solver.safe_distribution import DEFAULT_BACKEND, chance_constant
+from ..local_grad import library_code
 from ..threads import intra_op_threads
 from .diagnostics import Diagnostics
 from .options import (
@@ -106,9 +107,6 @@ about this many bytes, ``E K (2 J + n + m)`` entries per step (the barrier's off
 row): the whole rollout at once for small batches, where fewer operations win, single steps for large
 ones, where temporaries beyond the cache cost more than the operations saved (chosen by timing MPPI on the
 unicycle, K from 10^2 to 10^4, J = 3 and 20, float32 and float64: a budget in bytes serves both dtypes)."""
-
-
-_PACKAGE = __name__.split(".")[0]
 
 
 def _autograd_error(err: RuntimeError) -> bool:
@@ -643,11 +641,9 @@ class SamplingController(ConstraintRows, MemoryBudget, nn.Module):
         """Every module of the controller is a class of this package (not a subclass written elsewhere) and none
         runs a function of the user's (``runs_user_code``)."""
         for mod in self.modules():
-            cls = type(mod)
-            name = cls.__module__
-            if getattr(cls, "runs_user_code", False):
+            if getattr(mod, "runs_user_code", False):
                 return False
-            if not (name == _PACKAGE or name.startswith(_PACKAGE + ".") or name.startswith("torch.nn.")):
+            if not (library_code(mod) or type(mod).__module__.startswith("torch.nn.")):
                 return False
         return True
 
