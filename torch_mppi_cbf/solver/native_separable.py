@@ -44,8 +44,9 @@ max(k, 0) + 0`` and ``n_j = b_j`` where ``k_j > 0``, ``-1`` elsewhere (``-1 / +0
 ``-k``, a zero row failing where ``max(b_j - tol', 0)`` is positive. A batch with a bound ``b_j = -inf`` (a row
 that always holds, whose numerator would be ``-inf`` times 0) takes the general form. The result is the general
 formula's, bit for bit but for the sign of a zero (``tests/test_native_separable.py``; 20 000 random batches
-with infinite, NaN, huge and signed-zero entries, a scratch comparison, agreed on every value). On this CPU a comparison that makes a bool tensor, a ``where``, a
-``masked_fill`` or a maximum over a last dimension of ``J`` costs 5 to 16 times a multiply at ``(1000, 20)``,
+with infinite, NaN, huge and signed-zero entries and a positive finite ``c``, a scratch comparison, agreed on
+every value). On this CPU a comparison that makes a bool tensor, a ``where``, a ``masked_fill`` or a maximum over
+a last dimension of ``J`` costs 5 to 16 times a multiply at ``(1000, 20)``,
 and this form has few of them (``BENCHMARKS.md``, "The rows' bookkeeping: masks against float arithmetic",
 ``scripts/bench_layout.py``: the bound ``lo`` in 73 against 128 microseconds).
 :class:`~.native_parallel_rows.ParallelRows` runs it first when no derivative is wanted (gaussian form); the
