@@ -70,8 +70,8 @@ from ..cbf.barriers import Barrier, check_time_use, obstacle_version
 from ..cbf.conditions import CONDITIONS
 from ..costs import CollisionPenalty
 from ..dynamics import ControlAffineDynamics
-from ..solver.safe_distribution import DEFAULT_BACKEND, chance_constant
 from ..local_grad import library_code
+from ..solver.safe_distribution import DEFAULT_BACKEND, chance_constant
 from ..threads import intra_op_threads
 from .diagnostics import Diagnostics
 from .options import (
