@@ -80,12 +80,8 @@ def position_rows_product(g: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
     """``g @ G[..., :2, :]``: gradients ``g (..., J, 2)`` in the position times the position rows of ``G (..., n, m)``,
     column by column as two multiply-adds over ``(..., J)``, in the rows' layout (:func:`~torch_mppi_cbf.layout.from_columns`:
     a batched product with an inner dimension of 2, or a broadcast into it, is several times slower on CPU)."""
-    return position_rows(g[..., 0], g[..., 1], G)
-
-
-def position_rows(gx: torch.Tensor, gy: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
-    """:func:`position_rows_product` from the gradient's two coordinates ``gx, gy (..., J)``."""
-    return from_columns([torch.addcmul(gx * G[..., None, 0, k], gy, G[..., None, 1, k]) for k in range(G.shape[-1])])
+    g0, g1 = g[..., 0], g[..., 1]
+    return from_columns([torch.addcmul(g0 * G[..., None, 0, k], g1, G[..., None, 1, k]) for k in range(G.shape[-1])])
 
 
 def dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -624,13 +620,13 @@ class CircleObstacles(ObstacleRows, Barrier):
         if dynamics.drift_free and self.velocities is None:
             lfh = h.new_zeros(()).expand(h.shape)
         else:
-            w = [None if dynamics.drift_free or v is None else v[..., None] for v in fs[:2]]
+            w = [None if dynamics.drift_free else _column(v) for v in fs[:2]]
             if self.velocities is not None:
                 vo = align(self.velocities, x, self._batch_dims, 2)
                 w = [-vo[..., i] if w[i] is None else w[i] - vo[..., i] for i in (0, 1)]
-            lfh = _or_zero(_mac(_times(dx, _double(w[0])), dy, _double(w[1])), dx)
-        two = [[_double(v[..., None] if isinstance(v, torch.Tensor) else v) for v in row] for row in Gs[:2]]
-        lgh = from_columns([_or_zero(_mac(_times(dx, two[0][k]), dy, two[1][k]), dx) for k in range(len(Gs[0]))])
+            lfh = _or_zero(_dot(dx, dy, _double(w[0]), _double(w[1])), dx)
+        two = [[_double(_column(v)) for v in row] for row in Gs[:2]]
+        lgh = from_columns([_or_zero(_dot(dx, dy, two[0][k], two[1][k]), dx) for k in range(len(Gs[0]))])
         return self._pad(x, h, lfh, lgh)
 
     def hocbf_terms(self, x: torch.Tensor, dynamics: ControlAffineDynamics, t, gain: torch.Tensor):
@@ -662,9 +658,7 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
         h = torch.addcmul(dx * dx, dy, dy) - align(self.radii, x, self._batch_dims, 1).square()
         # the model's parts entry by entry, its structural zeros (None) skipped (ControlAffineDynamics.position_parts)
         fs, Jp, Gs = dynamics.position_parts(x)
-        fs = [None if v is None else v[..., None] for v in fs]
-        Jp = [[v[..., None] if isinstance(v, torch.Tensor) else v for v in row] for row in Jp]
-        Gs = [[v[..., None] if isinstance(v, torch.Tensor) else v for v in row] for row in Gs]
+        fs, Jp, Gs = [_column(v) for v in fs], [[_column(v) for v in row] for row in Jp], [[_column(v) for v in row] for row in Gs]
         wx, wy = _or_zero(fs[0], dx), _or_zero(fs[1], dx)
         vo = None
         if self.velocities is not None:
@@ -672,7 +666,7 @@ abla_x\psi_1 = 2 w^	op E + 2 d^	op rac{\partial f_p}{\partial x} + 2k\,d^	op E,
             wx, wy = wx - vo[..., 0], wy - vo[..., 1]
         psi = 2.0 * torch.addcmul(dx * wx, dy, wy) + gain * h
         n = x.shape[-1]
-        grad = [_double(_mac(_times(dx, Jp[0][l]), dy, Jp[1][l])) for l in range(n)]  # (..., J) each, or None
+        grad = [_double(_dot(dx, dy, Jp[0][l], Jp[1][l])) for l in range(n)]  # (..., J) each, or None
         grad[0] = _sum(grad[0], 2.0 * (wx + gain * dx))
         grad[1] = _sum(grad[1], 2.0 * (wy + gain * dy))
         drift = None
@@ -714,6 +708,16 @@ def _mac(acc, a, b):
     if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
         return torch.addcmul(acc, a, b)
     return acc + _times(a, b)
+
+
+def _dot(dx: torch.Tensor, dy: torch.Tensor, a, b):
+    """``dx a + dy b`` for entries ``a, b`` (tensors, floats or ``None``), as :func:`_mac` writes it."""
+    return _mac(_times(dx, a), dy, b)
+
+
+def _column(v):
+    """A model's part ``(...)`` as a column ``(..., 1)`` against the rows ``(..., J)``; a float or ``None`` as it is."""
+    return v[..., None] if isinstance(v, torch.Tensor) else v
 
 
 def _sum(*terms):

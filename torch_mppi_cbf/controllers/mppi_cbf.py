@@ -327,6 +327,11 @@ class MPPICBF(SamplingController):
         # objective="floor": m draws for the program's scale, m for the fixed floor
         return 2 * self.control_dim if self.spread_floor is not None else self.control_dim
 
+    @property
+    def _syncs(self) -> bool:
+        """The step may synchronise with the host (eager mode: neither ``compile=True`` nor inside a trace)."""
+        return not (self.compile_rollout or torch.compiler.is_compiling())
+
     def _loop_invariants(self, batch, scale=None):
         # Computed and broadcast to the solver's batch once per call: the step is overhead-bound in eager
         # mode (B small tensors per op), so every op saved there counts T times.
@@ -404,7 +409,7 @@ class MPPICBF(SamplingController):
             ``(mean, scale)`` as given, or moved into the box.
         """
         inside = torch.minimum(torch.maximum(mean, self.u_min - u), self.u_max - u)
-        if not (self.compile_rollout or torch.compiler.is_compiling()) and not bool((inside != mean).any()):
+        if self._syncs and not bool((inside != mean).any()):
             return mean, scale  # eager mode: every mean inside (one host synchronisation; compiled: the selection below)
         margin = (A @ inside.unsqueeze(-1)).squeeze(-1) - b + slack  # (B, J)
         spread = torch.linalg.vector_norm(A @ scale, dim=-1)  # ||P^T A_j^T||
@@ -513,8 +518,7 @@ class MPPICBF(SamplingController):
             b = torch.cat((b[..., :Jb] + margin, b[..., Jb:]), -1)
         # a row with any non-finite entry (a sample whose state blew up) becomes the void 0 >= 0
         # limits="saturate": a row every clamped sample satisfies is void too
-        eager = not (self.compile_rollout or torch.compiler.is_compiling())
-        A, b = void_rows(A, b, self.box_minimum(A, ut) >= b if self._box_rows else None, sync=eager)
+        A, b = void_rows(A, b, self.box_minimum(A, ut) >= b if self._box_rows else None, sync=self._syncs)
         A, b = A.reshape(B, Jp, m), b.reshape(B, Jp)
         if floor is None:
             mean, scale, slack, converged = self.layer.solve_prepared(A, b, mu0, P0, c, w)
